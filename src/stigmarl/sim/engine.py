@@ -1,0 +1,182 @@
+"""Step-at-a-time driver of the compiled transition, for the PettingZoo env and for tests.
+
+:class:`Engine` owns the episode state arrays and calls the same compiled
+:func:`~stigmarl.sim.step.transition` that the whole-episode path uses, so the same world, seeds
+and actions give the same trajectory through either. Its attributes follow the interface of
+:class:`~stigmarl.sim.reference.ReferenceEngine`, which tests compare it against.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stigmarl.config import EnvConfig
+from stigmarl.sim.episode import N_STATS, metrics_from_stats, track_reset, track_step
+from stigmarl.sim.maps import OBSTACLE, World
+from stigmarl.sim.params import pack
+from stigmarl.sim.step import (
+    C_COVERED,
+    C_DETECTED,
+    I_COLLIDED,
+    I_ENTERED,
+    I_NEW_CELLS,
+    I_NEW_VICTIMS,
+    N_INTS,
+    post_move,
+    transition,
+)
+
+__all__ = ["Engine"]
+
+
+class Engine:
+    """Episode state and the compiled step (SPEC §2–§7, §11).
+
+    Attributes after :meth:`reset` and each :meth:`step` (views; copy to keep):
+        t: steps done; ``pos (N, 2)``; ``covered (H, W) bool``; ``detected (V,) bool``;
+        ``fields (M, 4, H, W)``; ``features (N, 18) float64``; ``obs (N, F) float32``;
+        ``state_index (N,)``; ``rewards (N,)``; ``reward_terms (N, 6)``; ``links (N, N)``.
+    """
+
+    def __init__(self, config: EnvConfig, features: str = "hybrid", comm: str = "global",
+                 dropout: float = 0.0) -> None:  # fmt: skip
+        self.config = config
+        self.feature_set = features
+        self.comm = comm
+        self.dropout = float(dropout)
+        self.params = pack(config, features, comm, self.dropout)
+        self._args = self.params.kernel_args()
+        n, h, w = config.n_drones, config.height, config.width
+        n_maps = n if comm == "local" else 1
+        self._bufs = [np.zeros((n_maps, 4, h, w)), np.zeros((n_maps, 4, h, w))]
+        self._cur = 0
+        self._delta = np.zeros((n_maps, 4, h, w))
+        self.links = np.zeros((n, n), dtype=np.bool_)
+        self._ints = np.zeros((n, N_INTS), dtype=np.int64)
+        self.reward_terms = np.zeros((n, 6))
+        self.rewards = np.zeros(n)
+        self.features = np.zeros((n, 18))
+        self.state_index = np.zeros(n, dtype=np.int64)
+        self._link_u = np.zeros(n * (n - 1) // 2)
+        self._counters = np.zeros(2, dtype=np.int64)
+        self._stats = np.zeros(N_STATS)
+        self._curve = np.zeros(config.max_steps)
+        self._actions = np.zeros(n, dtype=np.int64)
+        self._cols = self.params.cols
+        self.t = 0
+        self.world: World | None = None
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, world: World, comm_rng: np.random.Generator) -> None:
+        """Place the drones on ``world.starts`` and run the post-move part of a step (§3)."""
+        _check_world(self.config, world)
+        self.world = world
+        self._comm_rng = comm_rng
+        self._kinds = np.ascontiguousarray(world.kinds)
+        self._victim_at = world.victim_index()
+        self._n_free = int((world.kinds != OBSTACLE).sum())
+        self.pos = np.array(world.starts, dtype=np.int64)
+        self.covered = np.zeros(world.shape, dtype=np.bool_)
+        self.detected = np.zeros(len(world.victims), dtype=np.bool_)
+        self.t = 0
+        for buf in (*self._bufs, self._delta):
+            buf.fill(0.0)
+        self._cur = 0
+        self._ints.fill(0)
+        self.reward_terms.fill(0.0)
+        self.rewards.fill(0.0)
+        self._counters.fill(0)
+        self._curve.fill(0.0)
+        self._draw_links()
+        fields, scratch = self._bufs[self._cur], self._bufs[1 - self._cur]
+        if post_move(self._kinds, self._victim_at, self.pos, 0, self.covered, self.detected,
+                     self._counters, fields, scratch, self._delta, self._link_u, self.links,
+                     self._ints, self.features, self.state_index, *self._args):  # fmt: skip
+            self._cur = 1 - self._cur
+        track_reset(self._counters, self._n_free, self._stats)
+
+    def step(self, actions: np.ndarray) -> None:
+        """Advance one step with ``actions`` ``(N,)`` in ``0..4`` (N, S, W, E, HOVER)."""
+        if self.world is None:
+            raise RuntimeError("step() before reset()")
+        if self.t >= self.config.max_steps:
+            raise RuntimeError(f"episode is over: all {self.config.max_steps} steps are done")
+        acts = self._actions
+        acts[:] = actions
+        if acts.min() < 0 or acts.max() > 4:
+            raise ValueError(f"actions: must be in 0..4, got {np.asarray(actions).tolist()}")
+        self.t += 1
+        self._draw_links()
+        fields, scratch = self._bufs[self._cur], self._bufs[1 - self._cur]
+        if transition(self._kinds, self._victim_at, self.pos, acts, self.t, self.covered,
+                      self.detected, self._counters, fields, scratch, self._delta, self._link_u,
+                      self.links, self._ints, self.reward_terms, self.rewards, self.features,
+                      self.state_index, *self._args):  # fmt: skip
+            self._cur = 1 - self._cur
+        track_step(self.t, self._ints, self.rewards, self._counters, self._n_free, self._stats,
+                   self._curve)  # fmt: skip
+
+    def _draw_links(self) -> None:
+        # local comm: one U[0, 1) draw per drone pair (i < j) per step, in pair order (§6, §11)
+        if self.comm == "local" and self._link_u.size:
+            self._link_u[:] = self._comm_rng.random(self._link_u.size)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def fields(self) -> np.ndarray:
+        """``(M, 4, H, W)`` current pheromone map(s)."""
+        return self._bufs[self._cur]
+
+    @property
+    def obs(self) -> np.ndarray:
+        """``(N, F) float32`` observations of the feature set."""
+        return self.features[:, self._cols].astype(np.float32)
+
+    @property
+    def collided(self) -> np.ndarray:
+        """``(N,) bool`` collisions of the last step."""
+        return self._ints[:, I_COLLIDED].astype(bool)
+
+    @property
+    def entered_hazard(self) -> np.ndarray:
+        """``(N,) bool`` hazard entries of the last step."""
+        return self._ints[:, I_ENTERED].astype(bool)
+
+    @property
+    def new_cells(self) -> np.ndarray:
+        """``(N,)`` cells credited to each drone in the last step (or at reset)."""
+        return self._ints[:, I_NEW_CELLS].copy()
+
+    @property
+    def new_victims(self) -> np.ndarray:
+        """``(N,)`` victims credited to each drone in the last step (or at reset)."""
+        return self._ints[:, I_NEW_VICTIMS].copy()
+
+    @property
+    def n_covered(self) -> int:
+        """Covered non-obstacle cells."""
+        return int(self._counters[C_COVERED])
+
+    @property
+    def n_detected(self) -> int:
+        """Detected victims."""
+        return int(self._counters[C_DETECTED])
+
+    def metrics(self) -> dict:
+        """The §10 per-run record so far, with ``coverage_curve`` up to step ``t``."""
+        if self.world is None:
+            raise RuntimeError("metrics() before reset()")
+        out = metrics_from_stats(self._stats, self._counters, self._n_free,
+                                 len(self.world.victims), self.config.max_steps)  # fmt: skip
+        out["coverage_curve"] = self._curve[: self.t].copy()
+        return out
+
+
+def _check_world(config: EnvConfig, world: World) -> None:
+    h, w = world.shape
+    if (h, w) != (config.height, config.width):
+        raise ValueError(f"world: {h} x {w} map does not match the {config.height} x "
+                         f"{config.width} config")  # fmt: skip
+    if world.starts.shape[0] != config.n_drones:
+        raise ValueError(f"world: {world.starts.shape[0]} drone starts, config has "
+                         f"{config.n_drones} drones")  # fmt: skip

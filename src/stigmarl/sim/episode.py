@@ -1,0 +1,223 @@
+"""Whole episodes inside compiled code, and the per-run metrics of SPEC §10.
+
+:func:`run_episode` is the fast path that training, evaluation and experiments use: one call
+simulates ``max_steps`` steps with a built-in policy and returns the metrics and the coverage
+curve. :class:`~stigmarl.sim.engine.Engine` steps the same compiled functions one step at a
+time for the PettingZoo environment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from stigmarl.config import EnvConfig
+from stigmarl.sim.maps import OBSTACLE, World
+from stigmarl.sim.params import IP_LOCAL, IP_MAX_STEPS, Params, pack
+from stigmarl.sim.step import (
+    C_COVERED,
+    C_DETECTED,
+    I_COLLIDED,
+    I_ENTERED,
+    N_INTS,
+    post_move,
+    transition,
+)
+
+__all__ = ["POLICY_CODES", "EpisodeResult", "metrics_from_stats", "run_episode"]
+
+POLICY_CODES = {"random": 0}
+"""Built-in policies the compiled episode loop can run (more come with the policies module)."""
+
+# columns of the running ``stats`` array
+S_COLLISIONS, S_HAZARD, S_RETURN, S_FIRST_VICTIM, S_STEPS_90 = 0, 1, 2, 3, 4
+N_STATS = 5
+
+
+@njit(cache=True)
+def track_reset(counters, n_free, stats):
+    """Start the §10 statistics after reset (first victim / 90 % coverage at step 0)."""
+    stats[:] = 0.0
+    stats[S_FIRST_VICTIM] = 0.0 if counters[C_DETECTED] > 0 else -1.0
+    stats[S_STEPS_90] = 0.0 if counters[C_COVERED] / n_free * 100.0 >= 90.0 else -1.0
+
+
+@njit(cache=True)
+def track_step(t, ints, rewards, counters, n_free, stats, curve):
+    """Add step ``t``'s collisions, hazard entries and rewards; record its coverage %."""
+    step_return = 0.0
+    for i in range(ints.shape[0]):
+        stats[S_COLLISIONS] += ints[i, I_COLLIDED]
+        stats[S_HAZARD] += ints[i, I_ENTERED]
+        step_return += rewards[i]
+    stats[S_RETURN] += step_return
+    cov = counters[C_COVERED] / n_free * 100.0
+    curve[t - 1] = cov
+    if stats[S_FIRST_VICTIM] < 0 and counters[C_DETECTED] > 0:
+        stats[S_FIRST_VICTIM] = t
+    if stats[S_STEPS_90] < 0 and cov >= 90.0:
+        stats[S_STEPS_90] = t
+
+
+@njit(cache=True)
+def _act(policy, n, rng, actions):
+    """Fill ``actions`` for policy code ``policy``. ``random``: ``floor(5 u)``, u ~ U[0, 1)."""
+    if policy == 0:
+        for i in range(n):
+            actions[i] = min(int(rng.random() * 5.0), 4)
+
+
+@njit(cache=True)
+def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp, ip, keep, diff,
+             cov_edges, vic_edges, dens_edges, radix, factors, curve, stats, counters,
+             trace_pos, trace_act):  # fmt: skip
+    """Reset, then ``max_steps`` steps of ``policy``; fills ``curve``, ``stats``, ``counters``.
+
+    ``trace_pos`` ``(T + 1, N, 2)`` and ``trace_act`` ``(T, N)`` record the trajectory when
+    their first dimension is non-zero.
+    """
+    h, w = kinds.shape
+    n = starts.shape[0]
+    local = ip[IP_LOCAL] == 1
+    n_maps = n if local else 1
+    max_steps = ip[IP_MAX_STEPS]
+    fields = np.zeros((n_maps, 4, h, w))
+    scratch = np.zeros((n_maps, 4, h, w))
+    delta = np.zeros((n_maps, 4, h, w))
+    pos = starts.copy()
+    covered = np.zeros((h, w), dtype=np.bool_)
+    detected = np.zeros(victim_at.max() + 1 if victim_at.size else 0, dtype=np.bool_)
+    n_pairs = n * (n - 1) // 2
+    link_u = np.zeros(n_pairs)
+    links = np.zeros((n, n), dtype=np.bool_)
+    ints = np.zeros((n, N_INTS), dtype=np.int64)
+    terms = np.zeros((n, 6))
+    rewards = np.zeros(n)
+    feats = np.zeros((n, 18))
+    state = np.zeros(n, dtype=np.int64)
+    actions = np.zeros(n, dtype=np.int64)
+    tracing = trace_pos.shape[0] > 0
+    counters[:] = 0
+    if local:
+        for p in range(n_pairs):
+            link_u[p] = comm_rng.random()
+    if post_move(kinds, victim_at, pos, 0, covered, detected, counters, fields, scratch, delta,
+                 link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
+                 dens_edges, radix, factors):  # fmt: skip
+        fields, scratch = scratch, fields
+    track_reset(counters, n_free, stats)
+    if tracing:
+        trace_pos[0] = pos
+    for t in range(1, max_steps + 1):
+        _act(policy, n, policy_rng, actions)
+        if local:
+            for p in range(n_pairs):
+                link_u[p] = comm_rng.random()
+        if transition(kinds, victim_at, pos, actions, t, covered, detected, counters, fields,
+                      scratch, delta, link_u, links, ints, terms, rewards, feats, state, fp, ip,
+                      keep, diff, cov_edges, vic_edges, dens_edges, radix, factors):  # fmt: skip
+            fields, scratch = scratch, fields
+        track_step(t, ints, rewards, counters, n_free, stats, curve)
+        if tracing:
+            trace_pos[t] = pos
+            trace_act[t - 1] = actions
+
+
+def metrics_from_stats(stats: np.ndarray, counters: np.ndarray, n_free: int, n_victims: int,
+                       max_steps: int) -> dict[str, float | int | bool]:  # fmt: skip
+    """The §10 per-run record from the running statistics."""
+    first = int(stats[S_FIRST_VICTIM])
+    s90 = int(stats[S_STEPS_90])
+    return {
+        "coverage_pct": int(counters[C_COVERED]) / n_free * 100.0,
+        "victims_pct": int(counters[C_DETECTED]) / n_victims * 100.0 if n_victims else 0.0,
+        "first_victim_step": first if first >= 0 else max_steps,
+        "first_victim_found": first >= 0,
+        "steps_to_90_coverage": s90 if s90 >= 0 else max_steps,
+        "collisions": int(stats[S_COLLISIONS]),
+        "hazard_entries": int(stats[S_HAZARD]),
+        "team_return": float(stats[S_RETURN]),
+    }
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of one compiled episode.
+
+    Attributes:
+        metrics: the §10 per-run record (``coverage_pct``, ``victims_pct``, ...).
+        coverage_curve: ``(max_steps,) float64`` coverage % after every step.
+        positions: ``(max_steps + 1, N, 2) int64`` trajectory (reset first), if traced.
+        actions: ``(max_steps, N) int64`` actions taken, if traced.
+    """
+
+    metrics: dict[str, float | int | bool]
+    coverage_curve: np.ndarray
+    positions: np.ndarray | None = None
+    actions: np.ndarray | None = None
+
+
+def run_episode(
+    config: EnvConfig,
+    world: World,
+    policy: str = "random",
+    *,
+    policy_rng: np.random.Generator,
+    comm_rng: np.random.Generator | None = None,
+    features: str = "hybrid",
+    comm: str = "global",
+    dropout: float = 0.0,
+    trace: bool = False,
+    params: Params | None = None,
+) -> EpisodeResult:
+    """Simulate one whole episode in compiled code and return its metrics and curve.
+
+    Args:
+        config: the world's parameters.
+        world: the map (see :func:`~stigmarl.sim.maps.generate_world`).
+        policy: a built-in policy name (``random``).
+        policy_rng: stream of the policy's draws (actions, tie-breaks).
+        comm_rng: stream of the link draws; required for ``comm="local"``.
+        features, comm, dropout: observation feature set and comm mode (SPEC §5, §6).
+        trace: also return the positions and actions of every step.
+        params: pre-packed parameters (saves packing when running many episodes).
+    """
+    if policy not in POLICY_CODES:
+        raise ValueError(f"policy: unknown policy {policy!r} (choose from {', '.join(POLICY_CODES)})")
+    if params is None:
+        params = pack(config, features, comm, dropout)
+    if comm == "local" and comm_rng is None:
+        raise ValueError("comm_rng: local comm needs a generator for the link draws")
+    if comm_rng is None:
+        comm_rng = np.random.default_rng(0)  # never drawn from in global comm
+    _check_world(config, world)
+    n = world.starts.shape[0]
+    t_max = config.max_steps
+    curve = np.zeros(t_max)
+    stats = np.zeros(N_STATS)
+    counters = np.zeros(2, dtype=np.int64)
+    trace_pos = np.zeros((t_max + 1 if trace else 0, n, 2), dtype=np.int64)
+    trace_act = np.zeros((t_max if trace else 0, n), dtype=np.int64)
+    n_free = int((world.kinds != OBSTACLE).sum())
+    _episode(np.ascontiguousarray(world.kinds), world.victim_index(),
+             np.ascontiguousarray(world.starts, dtype=np.int64), n_free, POLICY_CODES[policy],
+             policy_rng, comm_rng, *params.kernel_args(), curve, stats, counters, trace_pos,
+             trace_act)  # fmt: skip
+    return EpisodeResult(
+        metrics=metrics_from_stats(stats, counters, n_free, len(world.victims), t_max),
+        coverage_curve=curve,
+        positions=trace_pos if trace else None,
+        actions=trace_act if trace else None,
+    )
+
+
+def _check_world(config: EnvConfig, world: World) -> None:
+    h, w = world.shape
+    if (h, w) != (config.height, config.width):
+        raise ValueError(f"world: {h} x {w} map does not match the {config.height} x "
+                         f"{config.width} config")  # fmt: skip
+    if world.starts.shape[0] != config.n_drones:
+        raise ValueError(f"world: {world.starts.shape[0]} drone starts, config has "
+                         f"{config.n_drones} drones")  # fmt: skip

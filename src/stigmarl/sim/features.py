@@ -1,0 +1,190 @@
+"""Observation kernels: the 18 features of Eq. (2) and the Table 3 state index (SPEC §5)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from stigmarl.sim.maps import OBSTACLE
+from stigmarl.sim.params import (
+    FP_TAU_MAX,
+    FP_RISK_THR,
+    FP_VDIR_THR,
+    IP_BATT_BINS,
+    IP_CONE,
+    IP_LOCAL,
+    IP_MAX_STEPS,
+)
+
+__all__ = ["blocked", "cone_mean", "discretise", "observe"]
+
+# direction order N, S, W, E: unit step (dr, dc) and the perpendicular axis (pr, pc)
+_DR = np.array([-1, 1, 0, 0], dtype=np.int64)
+_DC = np.array([0, 0, -1, 1], dtype=np.int64)
+
+
+@njit(cache=True, inline="always")
+def _clip(v: float, hi: float) -> float:
+    if v < 0.0:
+        return 0.0
+    if v > hi:
+        return hi
+    return v
+
+
+@njit(cache=True)
+def cone_mean(layer: np.ndarray, r: int, c: int, d: int, depth: int, empty: float) -> float:
+    """Mean of ``layer`` over the depth-``depth`` cone from ``(r, c)`` in direction ``d``.
+
+    Ring ``k`` (1..depth) holds the ``2k - 1`` cells at distance ``k`` along ``d``, centred on
+    the drone's row/column; cells are summed ring by ring, each ring in ascending order of the
+    perpendicular offset. Out-of-grid cells are skipped; ``empty`` is returned when none is in
+    the grid.
+    """
+    h, w = layer.shape
+    dr = _DR[d]
+    dc = _DC[d]
+    total = 0.0
+    count = 0
+    for k in range(1, depth + 1):
+        for off in range(-(k - 1), k):
+            rr = r + dr * k + (off if dr == 0 else 0)
+            cc = c + dc * k + (off if dc == 0 else 0)
+            if 0 <= rr < h and 0 <= cc < w:
+                total += layer[rr, cc]
+                count += 1
+    if count == 0:
+        return empty
+    return total / count
+
+
+@njit(cache=True, inline="always")
+def blocked(kinds: np.ndarray, r: int, c: int, d: int) -> bool:
+    """Whether a move from ``(r, c)`` in direction ``d`` leaves the grid or hits an obstacle."""
+    h, w = kinds.shape
+    rr = r + _DR[d]
+    cc = c + _DC[d]
+    return not (0 <= rr < h and 0 <= cc < w) or kinds[rr, cc] == OBSTACLE
+
+
+@njit(cache=True, inline="always")
+def _bin(value: float, edges: np.ndarray) -> int:
+    """Number of edges ``<= value`` (a value equal to an edge goes into the higher bin)."""
+    b = 0
+    for e in edges:
+        if value >= e:
+            b += 1
+    return b
+
+
+@njit(cache=True)
+def discretise(
+    f: np.ndarray,
+    n_neigh: int,
+    fp: np.ndarray,
+    ip: np.ndarray,
+    cov_edges: np.ndarray,
+    vic_edges: np.ndarray,
+    dens_edges: np.ndarray,
+    radix: np.ndarray,
+    factors: np.ndarray,
+) -> int:
+    """Table 3 state index of one drone's 18-feature vector ``f`` (float64).
+
+    Factors: tau_c bin, tau_v bin, risk flag, battery bin, obstacle bits, victim direction
+    (argmax of v_*, NONE = 4 unless above the threshold), coverage direction (argmin of c_*),
+    neighbour-density bin; combined mixed-radix over ``factors``, first most significant.
+    """
+    tc = _bin(f[0], cov_edges)
+    tv = _bin(f[1], vic_edges)
+    risk = 1 if f[2] > fp[FP_RISK_THR] else 0
+    bins = ip[IP_BATT_BINS]
+    battery = min(bins - 1, int(math.floor(bins * f[4])))
+    obstacles = int(f[14]) + 2 * int(f[15]) + 4 * int(f[16]) + 8 * int(f[17])
+    best = 0
+    for d in range(1, 4):
+        if f[5 + d] > f[5 + best]:
+            best = d
+    victim_dir = best if f[5 + best] > fp[FP_VDIR_THR] else 4
+    coverage_dir = 0
+    for d in range(1, 4):
+        if f[9 + d] < f[9 + coverage_dir]:
+            coverage_dir = d
+    density = 0
+    for e in dens_edges:
+        if n_neigh >= e:
+            density += 1
+    idx = 0
+    for fac in factors:
+        if fac == 0:
+            v = tc
+        elif fac == 1:
+            v = tv
+        elif fac == 2:
+            v = risk
+        elif fac == 3:
+            v = battery
+        elif fac == 4:
+            v = obstacles
+        elif fac == 5:
+            v = victim_dir
+        elif fac == 6:
+            v = coverage_dir
+        else:
+            v = density
+        idx = idx * radix[fac] + v
+    return idx
+
+
+@njit(cache=True)
+def observe(
+    fields: np.ndarray,
+    kinds: np.ndarray,
+    pos: np.ndarray,
+    t: int,
+    n_neigh: np.ndarray,
+    fp: np.ndarray,
+    ip: np.ndarray,
+    cov_edges: np.ndarray,
+    vic_edges: np.ndarray,
+    dens_edges: np.ndarray,
+    radix: np.ndarray,
+    factors: np.ndarray,
+    feats: np.ndarray,
+    state: np.ndarray,
+) -> None:
+    """Fill every drone's 18 features (Eq. 2) and Table 3 state index.
+
+    Args:
+        fields: ``(M, 4, H, W)`` current maps; drone ``i`` reads map ``i`` in local comm.
+        kinds: ``(H, W)`` cell kinds.
+        pos: ``(N, 2)`` positions.
+        t: steps done (battery = max_steps - t).
+        n_neigh: ``(N,)`` drones within r_c of each drone (physical positions).
+        feats: ``(N, 18) float64`` output.
+        state: ``(N,) int64`` output.
+    """
+    n = pos.shape[0]
+    tau_max = fp[FP_TAU_MAX]
+    depth = ip[IP_CONE]
+    max_steps = ip[IP_MAX_STEPS]
+    local = ip[IP_LOCAL] == 1
+    for i in range(n):
+        m = i if local else 0
+        r = pos[i, 0]
+        c = pos[i, 1]
+        f = feats[i]
+        for k in range(4):
+            f[k] = _clip(fields[m, k, r, c], tau_max)
+        f[4] = (max_steps - t) / max_steps
+        for d in range(4):
+            f[5 + d] = _clip(cone_mean(fields[m, 1], r, c, d, depth, 0.0), tau_max)
+            f[9 + d] = _clip(cone_mean(fields[m, 0], r, c, d, depth, tau_max), tau_max)
+        f[13] = n_neigh[i] / (n - 1) if n > 1 else 0.0
+        for d in range(4):
+            f[14 + d] = 1.0 if blocked(kinds, r, c, d) else 0.0
+        state[i] = discretise(
+            f, n_neigh[i], fp, ip, cov_edges, vic_edges, dens_edges, radix, factors
+        )

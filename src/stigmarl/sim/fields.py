@@ -1,0 +1,79 @@
+"""Pheromone field kernels: the Eq. (1) update and the local-comm max-merge (SPEC §4, §6).
+
+Fields are ``(M, 4, H, W) float64`` arrays: M = 1 map in ``global`` comm, one per drone in
+``local`` comm. Deposits are collected in a ``delta`` array of the same shape that is zero
+outside the cells touched this step; the update adds and clears only those cells.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["diffuse", "merge_max"]
+
+
+@njit(cache=True)
+def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray) -> None:
+    """``dst = (1 - rho) * src + D * lap(src)`` per map and layer (Eq. 1 without deposits).
+
+    ``lap`` sums ``src[n] - src[cell]`` over the in-grid 4-neighbours in the order N, S, W, E;
+    an out-of-grid neighbour is replaced by the cell itself, whose difference is exactly 0.0,
+    so the sum is bit-identical to skipping it (closed, no-flux edge).
+
+    Args:
+        src: ``(M, 4, H, W)`` fields before the step.
+        dst: ``(M, 4, H, W)`` output, must not alias ``src``.
+        keep: ``(4,)`` ``1 - rho_k``.
+        diff: ``(4,)`` ``D_k``.
+    """
+    n_maps, n_layers, h, w = src.shape
+    for m in range(n_maps):
+        for k in range(n_layers):
+            a = keep[k]
+            d = diff[k]
+            for r in range(h):
+                rn = r - 1 if r > 0 else r
+                rs = r + 1 if r < h - 1 else r
+                if w == 1:
+                    x = src[m, k, r, 0]
+                    dst[m, k, r, 0] = a * x + d * ((src[m, k, rn, 0] - x) + (src[m, k, rs, 0] - x))
+                    continue
+                x = src[m, k, r, 0]
+                lap = (src[m, k, rn, 0] - x) + (src[m, k, rs, 0] - x)
+                dst[m, k, r, 0] = a * x + d * ((lap + 0.0) + (src[m, k, r, 1] - x))
+                for c in range(1, w - 1):
+                    x = src[m, k, r, c]
+                    lap = (
+                        ((src[m, k, rn, c] - x) + (src[m, k, rs, c] - x))
+                        + (src[m, k, r, c - 1] - x)
+                    ) + (src[m, k, r, c + 1] - x)
+                    dst[m, k, r, c] = a * x + d * lap
+                x = src[m, k, r, w - 1]
+                lap = (src[m, k, rn, w - 1] - x) + (src[m, k, rs, w - 1] - x)
+                dst[m, k, r, w - 1] = a * x + d * ((lap + (src[m, k, r, w - 2] - x)) + 0.0)
+
+
+@njit(cache=True)
+def merge_max(src: np.ndarray, dst: np.ndarray, links: np.ndarray) -> None:
+    """Synchronous one-hop max-merge of local maps (SPEC §6).
+
+    ``dst[i] = max(src[i], src[j] for j linked to i)``, every map taken from ``src`` (before
+    the merge).
+
+    Args:
+        src: ``(N, 4, H, W)`` maps after the field update.
+        dst: ``(N, 4, H, W)`` output, must not alias ``src``.
+        links: ``(N, N) bool`` links up this step.
+    """
+    n, n_layers, h, w = src.shape
+    for i in range(n):
+        dst[i] = src[i]
+        for j in range(n):
+            if j != i and links[i, j]:
+                for k in range(n_layers):
+                    for r in range(h):
+                        for c in range(w):
+                            v = src[j, k, r, c]
+                            if v > dst[i, k, r, c]:
+                                dst[i, k, r, c] = v

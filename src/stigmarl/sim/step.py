@@ -1,0 +1,234 @@
+"""One transition of the world, compiled (SPEC §2–§7 in the order of §11).
+
+All functions take and fill plain arrays. Per-drone integer results of a step live in one
+``ints (N, N_INTS) int64`` array with the ``I_*`` columns below.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from stigmarl.sim.features import observe
+from stigmarl.sim.fields import diffuse, merge_max
+from stigmarl.sim.maps import HAZARD, OBSTACLE
+from stigmarl.sim.params import (
+    FP_COMM_RADIUS,
+    FP_DEP_COV,
+    FP_DEP_RISK,
+    FP_DEP_VIC,
+    FP_DROPOUT,
+    FP_E_HOVER,
+    FP_E_MOVE,
+    FP_W_CELLS,
+    FP_W_COLL,
+    FP_W_ENERGY,
+    FP_W_HAZ,
+    FP_W_NEIGH,
+    FP_W_VICTIM,
+    IP_LOCAL,
+    IP_RS,
+)
+
+__all__ = ["I_COLLIDED", "I_ENTERED", "I_NEW_CELLS", "I_NEW_VICTIMS", "I_NEIGH", "I_LINKS",
+           "N_INTS", "move", "post_move", "transition"]  # fmt: skip
+
+I_COLLIDED, I_ENTERED, I_NEW_CELLS, I_NEW_VICTIMS, I_NEIGH, I_LINKS = 0, 1, 2, 3, 4, 5
+N_INTS = 6
+C_COVERED, C_DETECTED = 0, 1  # columns of the ``counters`` array
+
+_MOVE_DR = np.array([-1, 1, 0, 0, 0], dtype=np.int64)
+_MOVE_DC = np.array([0, 0, -1, 1, 0], dtype=np.int64)
+HOVER = 4
+
+
+@njit(cache=True)
+def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarray) -> None:
+    """Simultaneous moves (§2) and collisions (§11 steps 1–2), updating ``pos`` in place.
+
+    A move off the grid or into an obstacle fails (the drone stays, a collision); a drone that
+    shares its cell after the move also collides; moving onto a hazard cell is an entry.
+    """
+    h, w = kinds.shape
+    n = pos.shape[0]
+    for i in range(n):
+        a = actions[i]
+        ints[i, I_COLLIDED] = 0
+        ints[i, I_ENTERED] = 0
+        if a == HOVER:
+            continue
+        r = pos[i, 0] + _MOVE_DR[a]
+        c = pos[i, 1] + _MOVE_DC[a]
+        if r < 0 or r >= h or c < 0 or c >= w or kinds[r, c] == OBSTACLE:
+            ints[i, I_COLLIDED] = 1
+        else:
+            pos[i, 0] = r
+            pos[i, 1] = c
+            if kinds[r, c] == HAZARD:
+                ints[i, I_ENTERED] = 1
+    for i in range(n):
+        for j in range(n):
+            if j != i and pos[i, 0] == pos[j, 0] and pos[i, 1] == pos[j, 1]:
+                ints[i, I_COLLIDED] = 1
+                break
+
+
+@njit(cache=True)
+def _sense(kinds, victim_at, pos, covered, detected, delta, fp, rs, local, ints):
+    """Credit each drone with the new cells and victims of its window (against the state at
+    the start of the step) and collect its coverage, victim and risk deposits."""
+    h, w = kinds.shape
+    dep_cov = fp[FP_DEP_COV]
+    dep_vic = fp[FP_DEP_VIC]
+    dep_risk = fp[FP_DEP_RISK]
+    for i in range(pos.shape[0]):
+        m = i if local else 0
+        r = pos[i, 0]
+        c = pos[i, 1]
+        n_cells = 0
+        n_vic = 0
+        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
+            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
+                kind = kinds[rr, cc]
+                delta[m, 0, rr, cc] += dep_cov
+                if kind != OBSTACLE and not covered[rr, cc]:
+                    n_cells += 1
+                v = victim_at[rr, cc]
+                if v >= 0 and not detected[v]:
+                    n_vic += 1
+                    delta[m, 1, rr, cc] += dep_vic
+                if kind == HAZARD:
+                    delta[m, 2, rr, cc] += dep_risk
+        ints[i, I_NEW_CELLS] = n_cells
+        ints[i, I_NEW_VICTIMS] = n_vic
+
+
+@njit(cache=True)
+def _mark(kinds, victim_at, pos, covered, detected, counters, rs):
+    """Mark every window cell covered and every victim in a window detected."""
+    h, w = kinds.shape
+    for i in range(pos.shape[0]):
+        r = pos[i, 0]
+        c = pos[i, 1]
+        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
+            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
+                if kinds[rr, cc] != OBSTACLE and not covered[rr, cc]:
+                    covered[rr, cc] = True
+                    counters[C_COVERED] += 1
+                v = victim_at[rr, cc]
+                if v >= 0 and not detected[v]:
+                    detected[v] = True
+                    counters[C_DETECTED] += 1
+
+
+@njit(cache=True)
+def _links(pos, link_u, fp, local, links, ints):
+    """Neighbours within r_c (physical) and links up (local: one draw per pair, §6)."""
+    n = pos.shape[0]
+    radius = fp[FP_COMM_RADIUS]
+    up_prob = 1.0 - fp[FP_DROPOUT]
+    for i in range(n):
+        ints[i, I_NEIGH] = 0
+        ints[i, I_LINKS] = 0
+        links[i, i] = False
+    p = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dr = pos[i, 0] - pos[j, 0]
+            dc = pos[i, 1] - pos[j, 1]
+            within = math.sqrt(dr * dr + dc * dc) <= radius
+            up = within and (not local or link_u[p] < up_prob)
+            p += 1
+            links[i, j] = up
+            links[j, i] = up
+            if within:
+                ints[i, I_NEIGH] += 1
+                ints[j, I_NEIGH] += 1
+            if up:
+                ints[i, I_LINKS] += 1
+                ints[j, I_LINKS] += 1
+
+
+@njit(cache=True)
+def _apply_deposits(kinds, pos, delta, dst, rs, local):
+    """Add the collected deposits into the updated fields and clear them from ``delta``.
+
+    Only cells a drone touched can hold a deposit; each is added once (the second visit finds
+    zero) so a cell's deposits are summed first, then added: ``(Eq.1 part) + delta``.
+    """
+    h, w = kinds.shape
+    for i in range(pos.shape[0]):
+        m = i if local else 0
+        r = pos[i, 0]
+        c = pos[i, 1]
+        for k in range(3):
+            for rr in range(max(0, r - rs), min(h, r + rs + 1)):
+                for cc in range(max(0, c - rs), min(w, c + rs + 1)):
+                    dst[m, k, rr, cc] += delta[m, k, rr, cc]
+                    delta[m, k, rr, cc] = 0.0
+        dst[m, 3, r, c] += delta[m, 3, r, c]
+        delta[m, 3, r, c] = 0.0
+
+
+@njit(cache=True)
+def post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scratch, delta,
+              link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
+              dens_edges, radix, factors) -> bool:  # fmt: skip
+    """§11 steps 3–5 and 7–9 at the current positions (reset runs exactly this).
+
+    Returns True when the new fields are in ``scratch`` (global comm) and False when they
+    are back in ``fields`` (local comm, after the merge); the caller swaps accordingly.
+    """
+    n = pos.shape[0]
+    rs = ip[IP_RS]
+    local = ip[IP_LOCAL] == 1
+    _sense(kinds, victim_at, pos, covered, detected, delta, fp, rs, local, ints)
+    _mark(kinds, victim_at, pos, covered, detected, counters, rs)
+    _links(pos, link_u, fp, local, links, ints)
+    for i in range(n):
+        m = i if local else 0
+        share = ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
+        delta[m, 3, pos[i, 0], pos[i, 1]] += share
+    diffuse(fields, scratch, keep, diff)
+    _apply_deposits(kinds, pos, delta, scratch, rs, local)
+    if local:
+        merge_max(scratch, fields, links)
+        current = fields
+    else:
+        current = scratch
+    observe(current, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
+            dens_edges, radix, factors, feats, state)  # fmt: skip
+    return not local
+
+
+@njit(cache=True)
+def _rewards(actions, ints, fp, rs, terms, rewards):
+    """Eq. (3) per drone: the six weighted terms and their sum."""
+    for i in range(actions.shape[0]):
+        energy = fp[FP_E_HOVER] if actions[i] == HOVER else fp[FP_E_MOVE]
+        terms[i, 0] = fp[FP_W_VICTIM] * ints[i, I_NEW_VICTIMS]
+        terms[i, 1] = fp[FP_W_CELLS] * ints[i, I_NEW_CELLS] / (2 * rs + 1)
+        terms[i, 2] = fp[FP_W_NEIGH] * (1.0 if ints[i, I_NEIGH] > 0 else 0.0)
+        terms[i, 3] = -(fp[FP_W_ENERGY] * energy)
+        terms[i, 4] = -(fp[FP_W_COLL] * ints[i, I_COLLIDED])
+        terms[i, 5] = -(fp[FP_W_HAZ] * ints[i, I_ENTERED])
+        rewards[i] = terms[i, 0] + terms[i, 1] + terms[i, 2] + terms[i, 3] + terms[i, 4] + terms[i, 5]
+
+
+@njit(cache=True)
+def transition(kinds, victim_at, pos, actions, t, covered, detected, counters, fields, scratch,
+               delta, link_u, links, ints, terms, rewards, feats, state, fp, ip, keep, diff,
+               cov_edges, vic_edges, dens_edges, radix, factors) -> bool:  # fmt: skip
+    """One full step (§11) from the state after ``t - 1`` steps to the state after ``t``.
+
+    Updates ``pos``, ``covered``, ``detected``, ``counters`` and the fields in place and fills
+    ``ints``, ``terms``, ``rewards``, ``feats`` and ``state``. Returns like :func:`post_move`.
+    """
+    move(kinds, pos, actions, ints)
+    swapped = post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scratch,
+                        delta, link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges,
+                        vic_edges, dens_edges, radix, factors)  # fmt: skip
+    _rewards(actions, ints, fp, ip[IP_RS], terms, rewards)
+    return swapped
