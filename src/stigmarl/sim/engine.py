@@ -63,6 +63,7 @@ class Engine:
         self._curve = np.zeros(config.max_steps)
         self._actions = np.zeros(n, dtype=np.int64)
         self._cols = self.params.cols
+        self._all_cols = len(self._cols) == 18
         self.t = 0
         self.world: World | None = None
 
@@ -102,17 +103,21 @@ class Engine:
         if self.t >= self.config.max_steps:
             raise RuntimeError(f"episode is over: all {self.config.max_steps} steps are done")
         acts = self._actions
-        acts[:] = actions
-        if acts.min() < 0 or acts.max() > 4:
-            raise ValueError(f"actions: must be in 0..4, got {np.asarray(actions).tolist()}")
-        self.t += 1
+        try:
+            acts[:] = actions
+        except (ValueError, TypeError):
+            raise ValueError(
+                f"actions: expected {len(acts)} integers in 0..4, got {actions!r}"
+            ) from None
         self._draw_links()
         fields, scratch = self._bufs[self._cur], self._bufs[1 - self._cur]
-        if transition(self._kinds, self._victim_at, self.pos, acts, self.t, self.covered,
+        # the kernel checks the action range before it changes anything
+        if transition(self._kinds, self._victim_at, self.pos, acts, self.t + 1, self.covered,
                       self.detected, self._counters, fields, scratch, self._delta, self._link_u,
                       self.links, self._ints, self.reward_terms, self.rewards, self.features,
                       self.state_index, *self._args):  # fmt: skip
             self._cur = 1 - self._cur
+        self.t += 1
         track_step(self.t, self._ints, self.rewards, self._counters, self._n_free, self._stats,
                    self._curve)  # fmt: skip
 
@@ -129,8 +134,15 @@ class Engine:
 
     @property
     def obs(self) -> np.ndarray:
-        """``(N, F) float32`` observations of the feature set."""
-        return self.features[:, self._cols].astype(np.float32)
+        """``(N, F) float32`` observations of the feature set (a new array)."""
+        if self._all_cols:
+            return self.features.astype(np.float32)
+        return self.features.take(self._cols, axis=1).astype(np.float32)
+
+    @property
+    def step_flags(self) -> np.ndarray:
+        """``(N, 2) bool`` (collided, entered_hazard) of the last step."""
+        return self._ints[:, :2].astype(bool)
 
     @property
     def collided(self) -> np.ndarray:

@@ -18,7 +18,7 @@ from stigmarl.sim.params import (
     IP_MAX_STEPS,
 )
 
-__all__ = ["blocked", "cone_mean", "discretise", "observe"]
+__all__ = ["blocked", "cone_means", "discretise", "observe"]
 
 # direction order N, S, W, E: unit step (dr, dc) and the perpendicular axis (pr, pc)
 _DR = np.array([-1, 1, 0, 0], dtype=np.int64)
@@ -34,30 +34,49 @@ def _clip(v: float, hi: float) -> float:
     return v
 
 
-@njit(cache=True)
-def cone_mean(layer: np.ndarray, r: int, c: int, d: int, depth: int, empty: float) -> float:
-    """Mean of ``layer`` over the depth-``depth`` cone from ``(r, c)`` in direction ``d``.
+@njit(cache=True, error_model="numpy")
+def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
+               tau_max: float) -> tuple[float, float]:  # fmt: skip
+    """Victim and coverage means over the depth-``depth`` cone from ``(r, c)`` towards ``d``.
 
     Ring ``k`` (1..depth) holds the ``2k - 1`` cells at distance ``k`` along ``d``, centred on
     the drone's row/column; cells are summed ring by ring, each ring in ascending order of the
-    perpendicular offset. Out-of-grid cells are skipped; ``empty`` is returned when none is in
-    the grid.
+    perpendicular offset. Out-of-grid cells are skipped; a cone with no in-grid cell has
+    victim mean 0 and coverage mean ``tau_max`` (SPEC §5).
+
+    Returns:
+        ``(victim_mean, coverage_mean)`` read from map ``m`` of ``fields (M, 4, H, W)``.
     """
-    h, w = layer.shape
-    dr = _DR[d]
-    dc = _DC[d]
-    total = 0.0
+    h = fields.shape[2]
+    w = fields.shape[3]
+    sv = 0.0
+    sc = 0.0
     count = 0
+    vertical = d < 2  # N or S: rings are rows; W or E: rings are columns
     for k in range(1, depth + 1):
-        for off in range(-(k - 1), k):
-            rr = r + dr * k + (off if dr == 0 else 0)
-            cc = c + dc * k + (off if dc == 0 else 0)
-            if 0 <= rr < h and 0 <= cc < w:
-                total += layer[rr, cc]
-                count += 1
+        if vertical:
+            rr = r - k if d == 0 else r + k
+            if rr < 0 or rr >= h:
+                continue
+            lo = max(0, c - k + 1)
+            hi = min(w - 1, c + k - 1)
+            for cc in range(lo, hi + 1):
+                sv += fields[m, 1, rr, cc]
+                sc += fields[m, 0, rr, cc]
+            count += hi - lo + 1
+        else:
+            cc = c - k if d == 2 else c + k
+            if cc < 0 or cc >= w:
+                continue
+            lo = max(0, r - k + 1)
+            hi = min(h - 1, r + k - 1)
+            for rr in range(lo, hi + 1):
+                sv += fields[m, 1, rr, cc]
+                sc += fields[m, 0, rr, cc]
+            count += hi - lo + 1
     if count == 0:
-        return empty
-    return total / count
+        return 0.0, tau_max
+    return sv / count, sc / count
 
 
 @njit(cache=True, inline="always")
@@ -138,7 +157,7 @@ def discretise(
     return idx
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def observe(
     fields: np.ndarray,
     kinds: np.ndarray,
@@ -180,8 +199,9 @@ def observe(
             f[k] = _clip(fields[m, k, r, c], tau_max)
         f[4] = (max_steps - t) / max_steps
         for d in range(4):
-            f[5 + d] = _clip(cone_mean(fields[m, 1], r, c, d, depth, 0.0), tau_max)
-            f[9 + d] = _clip(cone_mean(fields[m, 0], r, c, d, depth, tau_max), tau_max)
+            v_mean, c_mean = cone_means(fields, m, r, c, d, depth, tau_max)
+            f[5 + d] = _clip(v_mean, tau_max)
+            f[9 + d] = _clip(c_mean, tau_max)
         f[13] = n_neigh[i] / (n - 1) if n > 1 else 0.0
         for d in range(4):
             f[14 + d] = 1.0 if blocked(kinds, r, c, d) else 0.0

@@ -66,14 +66,17 @@ def merge_max(src: np.ndarray, dst: np.ndarray, links: np.ndarray) -> None:
         dst: ``(N, 4, H, W)`` output, must not alias ``src``.
         links: ``(N, N) bool`` links up this step.
     """
-    n, n_layers, h, w = src.shape
+    n = src.shape[0]
+    size = src[0].size
+    flat_src = src.reshape(n, size)
+    flat_dst = dst.reshape(n, size)
     for i in range(n):
-        dst[i] = src[i]
+        out = flat_dst[i]
+        out[:] = flat_src[i]
         for j in range(n):
             if j != i and links[i, j]:
-                for k in range(n_layers):
-                    for r in range(h):
-                        for c in range(w):
-                            v = src[j, k, r, c]
-                            if v > dst[i, k, r, c]:
-                                dst[i, k, r, c] = v
+                other = flat_src[j]
+                for q in range(size):
+                    a = out[q]
+                    b = other[q]
+                    out[q] = b if b > a else a

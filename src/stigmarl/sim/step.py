@@ -54,6 +54,9 @@ def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarr
     h, w = kinds.shape
     n = pos.shape[0]
     for i in range(n):
+        if actions[i] < 0 or actions[i] > HOVER:
+            raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")
+    for i in range(n):
         a = actions[i]
         ints[i, I_COLLIDED] = 0
         ints[i, I_ENTERED] = 0
@@ -152,22 +155,27 @@ def _links(pos, link_u, fp, local, links, ints):
 
 
 @njit(cache=True)
-def _apply_deposits(kinds, pos, delta, dst, rs, local):
+def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
     """Add the collected deposits into the updated fields and clear them from ``delta``.
 
-    Only cells a drone touched can hold a deposit; each is added once (the second visit finds
-    zero) so a cell's deposits are summed first, then added: ``(Eq.1 part) + delta``.
+    Only cells a drone touched can hold a deposit; each is added once (a second visit finds
+    zero) so a cell's deposits are summed first, then added: ``(Eq. 1 part) + delta``.
     """
     h, w = kinds.shape
     for i in range(pos.shape[0]):
         m = i if local else 0
         r = pos[i, 0]
         c = pos[i, 1]
-        for k in range(3):
-            for rr in range(max(0, r - rs), min(h, r + rs + 1)):
-                for cc in range(max(0, c - rs), min(w, c + rs + 1)):
-                    dst[m, k, rr, cc] += delta[m, k, rr, cc]
-                    delta[m, k, rr, cc] = 0.0
+        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
+            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
+                dst[m, 0, rr, cc] += delta[m, 0, rr, cc]
+                delta[m, 0, rr, cc] = 0.0
+                if victim_at[rr, cc] >= 0:
+                    dst[m, 1, rr, cc] += delta[m, 1, rr, cc]
+                    delta[m, 1, rr, cc] = 0.0
+                if kinds[rr, cc] == HAZARD:
+                    dst[m, 2, rr, cc] += delta[m, 2, rr, cc]
+                    delta[m, 2, rr, cc] = 0.0
         dst[m, 3, r, c] += delta[m, 3, r, c]
         delta[m, 3, r, c] = 0.0
 
@@ -192,7 +200,7 @@ def post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scr
         share = ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
         delta[m, 3, pos[i, 0], pos[i, 1]] += share
     diffuse(fields, scratch, keep, diff)
-    _apply_deposits(kinds, pos, delta, scratch, rs, local)
+    _apply_deposits(kinds, victim_at, pos, delta, scratch, rs, local)
     if local:
         merge_max(scratch, fields, links)
         current = fields

@@ -1,0 +1,270 @@
+"""PettingZoo ``ParallelEnv`` of the paper's swarm search-and-rescue world.
+
+Orchestration only: the state and the step live in :class:`~stigmarl.sim.engine.Engine`,
+which runs the same compiled transition as the whole-episode fast path.
+
+Description:
+    ``n_drones`` drones search a grid with obstacles and hazards for hidden victims, and
+    coordinate through four virtual pheromone layers (coverage, victim, risk, comm) that
+    evaporate and diffuse (paper Eq. 1; SPEC §1–§7).
+
+Action Space:
+    ``Discrete(5)`` per drone: ``0 N, 1 S, 2 W, 3 E, 4 HOVER``.
+
+Observation Space:
+    ``Box(float32)`` per drone with the features of the chosen feature set (SPEC §5):
+    ``hybrid`` 18, ``rl_only`` 9, ``no_gradient`` 10, ``no_density`` 17. Pheromone features
+    are in ``[0, tau_max]``, the others in ``[0, 1]``.
+
+Rewards:
+    Paper Eq. (3) per drone (SPEC §7); ``infos[agent]["reward_terms"]`` has the components.
+
+Episode End:
+    All drones terminate together when the battery runs out (``max_steps`` steps); there
+    are no truncations.
+
+Arguments:
+    ``config`` (an :class:`~stigmarl.config.EnvConfig` or a preset name), ``features``,
+    ``comm`` (``global`` or ``local``), ``dropout`` (local link failure probability),
+    ``render_mode`` (``None``, ``ansi`` or ``rgb_array``).
+
+Version History:
+    v0: first release.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from stigmarl.config import EnvConfig, preset
+from stigmarl.seeding import env_streams
+from stigmarl.sim.engine import Engine
+from stigmarl.sim.maps import HAZARD, OBSTACLE, world_for
+from stigmarl.sim.params import FEATURE_NAMES, feature_columns
+
+__all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
+
+REWARD_TERMS = ("victim", "new_cells", "neighbour", "energy", "collision", "hazard")
+"""Names of the Eq. (3) reward components, in ``infos[agent]["reward_terms"]``."""
+
+STATE_CHANNELS = (
+    "coverage", "victim", "risk", "comm", "obstacle", "hazard", "covered",
+    "victim_unfound", "victim_found", "drones", "battery",
+)  # fmt: skip
+"""Channels of :meth:`StigmergyEnv.state`, a ``(11, H, W) float32`` array."""
+
+_PHEROMONE_FEATURES = {"tau_c", "tau_v", "tau_r", "tau_m", "v_N", "v_S", "v_W", "v_E",
+                       "c_N", "c_S", "c_W", "c_E"}  # fmt: skip
+
+
+class StigmergyEnv(ParallelEnv):
+    """The swarm-drone search-and-rescue world as a PettingZoo ``ParallelEnv``.
+
+    See the module docstring for the spaces, rewards and episode end.
+    """
+
+    metadata = {
+        "name": "stigmarl_v0",
+        "render_modes": ["ansi", "rgb_array"],
+        "is_parallelizable": True,
+        "render_fps": 10,
+    }
+
+    def __init__(
+        self,
+        config: EnvConfig | str = "paper",
+        features: str = "hybrid",
+        comm: str = "global",
+        dropout: float = 0.0,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = preset(config) if isinstance(config, str) else config
+        if not isinstance(self.config, EnvConfig):
+            raise TypeError(f"config: expected an EnvConfig or a preset name, got {config!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode: unknown mode {render_mode!r} (choose from None, ansi, rgb_array)"
+            )
+        self.render_mode = render_mode
+        self._engine = Engine(self.config, features, comm, dropout)
+        self.features = features
+        self.comm = comm
+        self.dropout = float(dropout)
+        n = self.config.n_drones
+        self.possible_agents = [f"drone_{i}" for i in range(n)]
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        cols = feature_columns(features)
+        high = np.array(
+            [self.config.tau_max if FEATURE_NAMES[c] in _PHEROMONE_FEATURES else 1.0 for c in cols],
+            dtype=np.float32,
+        )
+        obs_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float32)
+        act_space = spaces.Discrete(5)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        h, w = self.config.height, self.config.width
+        state_high = np.ones((len(STATE_CHANNELS), h, w), dtype=np.float32)
+        state_high[:4] = self.config.tau_max
+        state_high[STATE_CHANNELS.index("drones")] = n
+        self.state_space = spaces.Box(low=np.zeros_like(state_high), high=state_high,
+                                      dtype=np.float32)  # fmt: skip
+        self._map_rng: np.random.Generator | None = None
+        self._comm_rng: np.random.Generator | None = None
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> spaces.Box:
+        """The (shared, cached) observation space of ``agent``."""
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        """The (shared, cached) action space of ``agent``: ``Discrete(5)``."""
+        return self.action_spaces[agent]
+
+    # ------------------------------------------------------------------ API
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+        """Start an episode on a new map.
+
+        ``seed`` re-creates the env's random streams (map, comm links); without it the
+        streams continue, so successive resets give new maps (Gymnasium's contract).
+        """
+        if seed is not None or self._map_rng is None:
+            self._map_rng, self._comm_rng = env_streams(seed)
+        world = world_for(self.config, self._map_rng)
+        self._engine.reset(world, self._comm_rng)
+        self.agents = list(self.possible_agents)
+        return self._observations(), self._infos()
+
+    def step(
+        self, actions: dict[str, int]
+    ) -> tuple[
+        dict[str, np.ndarray],
+        dict[str, float],
+        dict[str, bool],
+        dict[str, bool],
+        dict[str, dict[str, Any]],
+    ]:
+        """Move every drone at once; ``actions`` maps each live agent to ``0..4``."""
+        if not self.agents:
+            raise RuntimeError("step() needs a live episode: call reset() first")
+        try:
+            acts = [actions[a] for a in self.possible_agents]
+        except KeyError:
+            missing = [a for a in self.agents if a not in actions]
+            raise KeyError(f"actions: no action for {', '.join(missing)}") from None
+        self._engine.step(acts)
+        done = self._engine.t >= self.config.max_steps
+        agents = self.possible_agents
+        rewards = dict(zip(agents, self._engine.rewards.tolist(), strict=False))
+        terminations = dict.fromkeys(agents, done)
+        truncations = dict.fromkeys(agents, False)
+        obs, infos = self._observations(), self._infos()
+        if done:
+            self.agents = []
+        return obs, rewards, terminations, truncations, infos
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        obs = self._engine.obs
+        return {a: obs[i] for i, a in enumerate(self.possible_agents)}
+
+    def _infos(self) -> dict[str, dict[str, Any]]:
+        eng = self._engine
+        out = {}
+        # a literal dict per agent: the fastest way to build these in CPython
+        for agent, state, (vic, cells, neigh, energy, coll, haz), (collided, entered) in zip(
+            self.possible_agents,
+            eng.state_index.tolist(),
+            eng.reward_terms.tolist(),
+            eng.step_flags.tolist(),
+            strict=True,
+        ):
+            out[agent] = {
+                "state_index": state,
+                "reward_terms": {
+                    "victim": vic,
+                    "new_cells": cells,
+                    "neighbour": neigh,
+                    "energy": energy,
+                    "collision": coll,
+                    "hazard": haz,
+                },
+                "collided": collided,
+                "entered_hazard": entered,
+            }
+        return out
+
+    def state(self) -> np.ndarray:
+        """Global state for centralised training: ``(11, H, W) float32`` (see STATE_CHANNELS).
+
+        Pheromone channels are the shared map in ``global`` comm and the element-wise maximum
+        of the drones' maps in ``local`` comm, clipped to ``[0, tau_max]``.
+        """
+        eng = self._engine
+        if eng.world is None:
+            raise RuntimeError("state() before reset()")
+        world = eng.world
+        out = np.zeros(self.state_space.shape, dtype=np.float32)
+        out[:4] = np.clip(eng.fields.max(axis=0), 0.0, self.config.tau_max)
+        out[4] = world.kinds == OBSTACLE
+        out[5] = world.kinds == HAZARD
+        out[6] = eng.covered
+        vr, vc = world.victims[:, 0], world.victims[:, 1]
+        out[7, vr, vc] = ~eng.detected
+        out[8, vr, vc] = eng.detected
+        np.add.at(out[9], (eng.pos[:, 0], eng.pos[:, 1]), 1.0)
+        out[10] = (self.config.max_steps - eng.t) / self.config.max_steps
+        return out
+
+    # ------------------------------------------------------------------ extras
+    @property
+    def fields(self) -> np.ndarray:
+        """Read-only pheromone map(s): ``(4, H, W)`` in global comm, ``(N, 4, H, W)`` local."""
+        f = self._engine.fields
+        view = (f[0] if self.comm == "global" else f).view()
+        view.flags.writeable = False
+        return view
+
+    def metrics(self) -> dict[str, Any]:
+        """The §10 per-run metrics so far (with ``coverage_curve``)."""
+        return self._engine.metrics()
+
+    @property
+    def engine(self) -> Engine:
+        """The underlying :class:`~stigmarl.sim.engine.Engine` (state arrays, world)."""
+        return self._engine
+
+    def render(self) -> str | np.ndarray | None:
+        """``ansi``: a text grid; ``rgb_array``: an image of the world and the four layers."""
+        if self.render_mode is None:
+            return None
+        from stigmarl.render import render_ansi, render_rgb
+
+        eng = self._engine
+        if eng.world is None:
+            raise RuntimeError("render() before reset()")
+        world = eng.world
+        if self.render_mode == "ansi":
+            return render_ansi(world.kinds, world.victims, eng.detected, eng.covered, eng.pos)
+        return render_rgb(world.kinds, world.victims, eng.detected, eng.covered, eng.pos,
+                          eng.fields.max(axis=0), sensing_radius=self.config.sensing_radius,
+                          comm_links=eng.links)  # fmt: skip
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def parallel_env(
+    config: EnvConfig | str = "paper",
+    features: str = "hybrid",
+    comm: str = "global",
+    dropout: float = 0.0,
+    render_mode: str | None = None,
+) -> StigmergyEnv:
+    """Create the PettingZoo ``ParallelEnv`` (see :class:`StigmergyEnv`)."""
+    return StigmergyEnv(config, features, comm, dropout, render_mode)

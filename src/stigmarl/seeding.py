@@ -1,0 +1,36 @@
+"""Every random stream, spawned from one root seed (SPEC §9).
+
+No global random state is used anywhere: each draw comes from a ``numpy.random.Generator``
+made here. A stream is identified by its name and optional integer keys (e.g. the map index),
+so ``stream(seed, "eval_maps", k)`` is the same generator in every process and on every
+backend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["STREAMS", "env_streams", "stream"]
+
+STREAMS = ("train_maps", "eval_maps", "exploration", "policy", "comm", "env")
+"""Names of the independent streams, in spawn-key order (append only: order is the key)."""
+
+
+def stream(seed: int, name: str, *keys: int) -> np.random.Generator:
+    """The generator of stream ``name`` (and sub-stream ``keys``) under root ``seed``."""
+    if name not in STREAMS:
+        raise ValueError(f"stream: unknown stream {name!r} (choose from {', '.join(STREAMS)})")
+    if int(seed) < 0 or any(int(k) < 0 for k in keys):
+        raise ValueError(f"stream: seed and keys must be non-negative, got {seed}, {keys}")
+    ss = np.random.SeedSequence(int(seed), spawn_key=(STREAMS.index(name), *map(int, keys)))
+    return np.random.Generator(np.random.PCG64(ss))
+
+
+def env_streams(seed: int | None) -> tuple[np.random.Generator, np.random.Generator]:
+    """The PettingZoo env's (map, comm) generators for ``reset(seed=...)``.
+
+    ``None`` draws fresh OS entropy, as Gymnasium does.
+    """
+    root = np.random.SeedSequence(seed)
+    maps, comm = root.spawn(2)
+    return np.random.Generator(np.random.PCG64(maps)), np.random.Generator(np.random.PCG64(comm))
