@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -76,8 +74,11 @@ def test_rgb_shape_with_fields(cp: int) -> None:
     assert img.dtype == np.uint8
     pw = 10 * cp
     assert img.shape == (9 * cp, pw + 4 * (panel_gap(cp) + pw), 3)
-    # The gaps are background colour.
-    assert (img[:, pw : pw + panel_gap(cp)] == COLORS["background"]).all()
+    # The four gaps are background colour.
+    gap = panel_gap(cp)
+    for k in range(4):
+        x0 = pw + k * (gap + pw)
+        assert (img[:, x0 : x0 + gap] == COLORS["background"]).all()
 
 
 def test_layer_panels_shapes() -> None:
@@ -172,6 +173,12 @@ def test_sensing_outline_clipped_to_grid() -> None:
     assert _px(img, (0, 3 * CP + 4)) == COLORS["sensing"]
     assert _px(img, (3 * CP - 1, 3 * CP + 4)) == COLORS["sensing"]
     assert _px(img, (3 * CP + 1, 3 * CP + 4)) != COLORS["sensing"]
+    # Bottom-right corner drone (8, 9): window rows 6..8, cols 7..9, edges on the image border.
+    s["pos"] = np.array([[8, 9]], dtype=np.int64)
+    img = render_rgb(**s, cell_px=CP, sensing_radius=2)
+    assert _px(img, (9 * CP - 1, 7 * CP + 4)) == COLORS["sensing"]
+    assert _px(img, (6 * CP + 4, 10 * CP - 1)) == COLORS["sensing"]
+    assert _px(img, (6 * CP, 7 * CP + 4)) == COLORS["sensing"]
 
 
 def test_comm_link_line() -> None:
@@ -329,10 +336,11 @@ def test_ansi_rows_and_row_length() -> None:
     assert not out.endswith("\n")
 
 
-# --------------------------------------------------------------------------- speed
+# --------------------------------------------------------------------------- paper size
 
 
-def test_render_rgb_is_fast_on_paper_map() -> None:
+def test_render_rgb_paper_size_map_with_links() -> None:
+    # Speed is measured by benchmarks, not here; this checks the full-size composition.
     rng = np.random.default_rng(2)
     h = w = 40
     kinds = rng.choice(np.array([0, 1, 2], dtype=np.int8), size=(h, w), p=[0.86, 0.11, 0.03])
@@ -342,12 +350,7 @@ def test_render_rgb_is_fast_on_paper_map() -> None:
     pos = np.stack([rng.integers(0, h, 10), rng.integers(0, w, 10)], axis=1)
     fields = rng.random((4, h, w)) * 5
     links = rng.random((10, 10)) < 0.3
-    args = (kinds, victims, detected, covered, pos, fields)
-    render_rgb(*args, comm_links=links)  # warm-up
-    timings = []
-    for _ in range(10):
-        t0 = time.perf_counter()
-        render_rgb(*args, comm_links=links)
-        timings.append(time.perf_counter() - t0)
-    # Generous bound (the target is well under 20 ms); guards against accidental per-pixel loops.
-    assert min(timings) < 0.1
+    links = links | links.T
+    img = render_rgb(kinds, victims, detected, covered, pos, fields, comm_links=links)
+    assert img.dtype == np.uint8
+    assert img.shape == (h * 12, w * 12 + 4 * (panel_gap(12) + w * 12), 3)

@@ -13,7 +13,6 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-
 from stigmarl import __version__
 from stigmarl.config import PRESETS, ConfigError, EnvConfig, resolve_config
 from stigmarl.seeding import stream

@@ -406,10 +406,11 @@ def render_rgb(
             raise ValueError(f"fields has shape {fields.shape}, expected {(_N_LAYERS, h, w)}")
         gap = panel_gap(cell_px)
         out = np.empty((h * cell_px, pw + _N_LAYERS * (gap + pw), 3), dtype=np.uint8)
-        out[:] = _rgb("background")
         heat = _layer_cells(fields)
         for k in range(_N_LAYERS):
             x0 = pw + gap + k * (gap + pw)
+            # Fill only the gaps (broadcasting a colour over the whole image is slow).
+            out[:, x0 - gap : x0] = _rgb("background")
             _blocks(heat[k], cell_px, out=out[:, x0 : x0 + pw])
     world = _blocks(palette[kind_idx * 2 + covered], cell_px, out=out[:, :pw])
 

@@ -185,7 +185,8 @@ def run_episode(
         params: pre-packed parameters (saves packing when running many episodes).
     """
     if policy not in POLICY_CODES:
-        raise ValueError(f"policy: unknown policy {policy!r} (choose from {', '.join(POLICY_CODES)})")
+        names = ", ".join(POLICY_CODES)
+        raise ValueError(f"policy: unknown policy {policy!r} (choose from {names})")
     if params is None:
         params = pack(config, features, comm, dropout)
     if comm == "local" and comm_rng is None:

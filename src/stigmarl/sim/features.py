@@ -9,8 +9,8 @@ from numba import njit
 
 from stigmarl.sim.maps import OBSTACLE
 from stigmarl.sim.params import (
-    FP_TAU_MAX,
     FP_RISK_THR,
+    FP_TAU_MAX,
     FP_VDIR_THR,
     IP_BATT_BINS,
     IP_CONE,

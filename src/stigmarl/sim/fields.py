@@ -17,9 +17,13 @@ __all__ = ["diffuse", "merge_max"]
 def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray) -> None:
     """``dst = (1 - rho) * src + D * lap(src)`` per map and layer (Eq. 1 without deposits).
 
-    ``lap`` sums ``src[n] - src[cell]`` over the in-grid 4-neighbours in the order N, S, W, E;
-    an out-of-grid neighbour is replaced by the cell itself, whose difference is exactly 0.0,
-    so the sum is bit-identical to skipping it (closed, no-flux edge).
+    ``lap`` sums ``src[n] - src[cell]`` over the in-grid 4-neighbours (closed, no-flux edge).
+    It is evaluated as ``(1 - rho - 4 D) * x + D * (n + s + w + e)`` with an out-of-grid
+    neighbour replaced by the cell itself (its difference is 0): the same value, with 7
+    floating-point operations per cell instead of 10. It differs from the literal form by
+    rounding only (about 1e-16 relative per step; the reference tests allow 1e-12). Both
+    coefficients are non-negative (the config requires ``rho + 4 D <= 1``), so the update
+    never makes a value negative, and with ``rho = 0`` it conserves each layer's total.
 
     Args:
         src: ``(M, 4, H, W)`` fields before the step.
@@ -30,28 +34,28 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
     n_maps, n_layers, h, w = src.shape
     for m in range(n_maps):
         for k in range(n_layers):
-            a = keep[k]
             d = diff[k]
+            a = keep[k] - 4.0 * d
             for r in range(h):
                 rn = r - 1 if r > 0 else r
                 rs = r + 1 if r < h - 1 else r
                 if w == 1:
                     x = src[m, k, r, 0]
-                    dst[m, k, r, 0] = a * x + d * ((src[m, k, rn, 0] - x) + (src[m, k, rs, 0] - x))
+                    dst[m, k, r, 0] = a * x + d * ((src[m, k, rn, 0] + src[m, k, rs, 0]) + (x + x))
                     continue
                 x = src[m, k, r, 0]
-                lap = (src[m, k, rn, 0] - x) + (src[m, k, rs, 0] - x)
-                dst[m, k, r, 0] = a * x + d * ((lap + 0.0) + (src[m, k, r, 1] - x))
+                dst[m, k, r, 0] = a * x + d * (
+                    (src[m, k, rn, 0] + src[m, k, rs, 0]) + (x + src[m, k, r, 1])
+                )
                 for c in range(1, w - 1):
-                    x = src[m, k, r, c]
-                    lap = (
-                        ((src[m, k, rn, c] - x) + (src[m, k, rs, c] - x))
-                        + (src[m, k, r, c - 1] - x)
-                    ) + (src[m, k, r, c + 1] - x)
-                    dst[m, k, r, c] = a * x + d * lap
+                    dst[m, k, r, c] = a * src[m, k, r, c] + d * (
+                        (src[m, k, rn, c] + src[m, k, rs, c])
+                        + (src[m, k, r, c - 1] + src[m, k, r, c + 1])
+                    )
                 x = src[m, k, r, w - 1]
-                lap = (src[m, k, rn, w - 1] - x) + (src[m, k, rs, w - 1] - x)
-                dst[m, k, r, w - 1] = a * x + d * ((lap + (src[m, k, r, w - 2] - x)) + 0.0)
+                dst[m, k, r, w - 1] = a * x + d * (
+                    (src[m, k, rn, w - 1] + src[m, k, rs, w - 1]) + (src[m, k, r, w - 2] + x)
+                )
 
 
 @njit(cache=True)

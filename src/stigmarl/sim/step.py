@@ -222,7 +222,8 @@ def _rewards(actions, ints, fp, rs, terms, rewards):
         terms[i, 3] = -(fp[FP_W_ENERGY] * energy)
         terms[i, 4] = -(fp[FP_W_COLL] * ints[i, I_COLLIDED])
         terms[i, 5] = -(fp[FP_W_HAZ] * ints[i, I_ENTERED])
-        rewards[i] = terms[i, 0] + terms[i, 1] + terms[i, 2] + terms[i, 3] + terms[i, 4] + terms[i, 5]
+        total = terms[i, 0] + terms[i, 1] + terms[i, 2]
+        rewards[i] = total + terms[i, 3] + terms[i, 4] + terms[i, 5]
 
 
 @njit(cache=True)

@@ -1,0 +1,112 @@
+"""Simulator speed on the paper config with random actions, all measured in this run.
+
+Prints the compiled whole-episode rate (global and local comm), the plain-Python reference's
+rate and the ratio, and the PettingZoo-API step rate, each against the issue's target.
+Run: ``.venv/bin/python benchmarks/bench_sim.py [--episodes N] [--reference-episodes N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+import stigmarl
+from stigmarl.config import preset
+from stigmarl.seeding import stream
+from stigmarl.sim.episode import run_episode
+from stigmarl.sim.maps import generate_world
+from stigmarl.sim.params import pack
+from stigmarl.sim.reference import ReferenceEngine
+
+
+def _worlds(cfg, n):
+    return [generate_world(cfg, stream(0, "eval_maps", k)) for k in range(n)]
+
+
+def bench_compiled(cfg, worlds, comm, dropout, repeats):
+    params = pack(cfg, "hybrid", comm, dropout)
+    run_episode(cfg, worlds[0], policy_rng=stream(0, "policy", 0), comm_rng=stream(0, "comm", 0),
+                comm=comm, dropout=dropout, params=params)  # fmt: skip  # warm-up (cache load)
+    times = []
+    for rep in range(repeats):
+        for k, world in enumerate(worlds):
+            t0 = time.perf_counter()
+            run_episode(cfg, world, policy_rng=stream(rep, "policy", k),
+                        comm_rng=stream(rep, "comm", k), comm=comm, dropout=dropout,
+                        params=params)  # fmt: skip
+            times.append(time.perf_counter() - t0)
+    return np.array(times)
+
+
+def bench_reference(cfg, worlds):
+    times = []
+    for k, world in enumerate(worlds):
+        eng = ReferenceEngine(cfg)
+        rng = stream(0, "policy", k)
+        t0 = time.perf_counter()
+        eng.reset(world, stream(0, "comm", k))
+        for _ in range(cfg.max_steps):
+            eng.step(np.minimum((rng.random(cfg.n_drones) * 5).astype(np.int64), 4))
+        times.append(time.perf_counter() - t0)
+    return np.array(times)
+
+
+def bench_env(cfg, episodes):
+    env = stigmarl.parallel_env(cfg)
+    rng = np.random.default_rng(0)
+    plan = rng.integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    acts = [dict(zip(env.possible_agents, row.tolist(), strict=True)) for row in plan]
+    env.reset(seed=0)
+    env.step(acts[0])  # warm-up
+    steps = 0
+    t0 = time.perf_counter()
+    for ep in range(episodes):
+        env.reset(seed=ep)
+        for a in acts:
+            env.step(a)
+            steps += 1
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=20, help="compiled episodes per repeat")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--reference-episodes", type=int, default=3)
+    ap.add_argument("--env-episodes", type=int, default=6)
+    args = ap.parse_args()
+    cfg = preset("paper")
+    worlds = _worlds(cfg, args.episodes)
+    agent_steps = cfg.max_steps * cfg.n_drones
+    print(f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
+          f"{platform.machine()} | {os.cpu_count()} cores (single-threaded run)")  # fmt: skip
+    print(f"paper config: {cfg.height}x{cfg.width}, {cfg.n_drones} drones, {cfg.max_steps} steps,"
+          " random actions\n")  # fmt: skip
+
+    glob = bench_compiled(cfg, worlds, "global", 0.0, args.repeats)
+    med = float(np.median(glob))
+    print(f"compiled episode, global comm : median {med * 1e3:7.2f} ms  (min "
+          f"{glob.min() * 1e3:.2f})  {1 / med:8.1f} episodes/s  {agent_steps / med:12,.0f} "
+          f"agent-steps/s   target <= 5 ms: {'met' if med <= 5e-3 else 'NOT met'}")  # fmt: skip
+    loc = bench_compiled(cfg, worlds[: max(2, args.episodes // 4)], "local", 0.25, 1)
+    lmed = float(np.median(loc))
+    print(f"compiled episode, local comm  : median {lmed * 1e3:7.2f} ms  "
+          f"{1 / lmed:8.1f} episodes/s  (dropout 0.25, one map per drone)")  # fmt: skip
+    ref = bench_reference(cfg, worlds[: args.reference_episodes])
+    rmed = float(np.median(ref))
+    ratio = rmed / med
+    print(f"reference episode, global     : median {rmed * 1e3:7.1f} ms  "
+          f"{1 / rmed:8.2f} episodes/s   compiled/reference speed-up {ratio:7.0f}x   "
+          f"target >= 100x: {'met' if ratio >= 100 else 'NOT met'}")  # fmt: skip
+    rate = bench_env(cfg, args.env_episodes)
+    verdict = "met" if rate >= 20_000 else "NOT met"
+    print(f"PettingZoo parallel API       : {rate:10,.0f} env steps/s "
+          f"({rate * cfg.n_drones:,.0f} agent-steps/s)   target >= 20,000: {verdict}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

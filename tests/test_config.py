@@ -1,0 +1,451 @@
+"""EnvConfig: paper defaults, presets, overrides, validation, TOML, map files, JSON and hash."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stigmarl.config import (
+    PRESETS,
+    ConfigError,
+    EnvConfig,
+    load_config,
+    parse_overrides,
+    preset,
+    resolve_config,
+)
+from stigmarl.sim.maps import parse_map_text
+
+# ---------------------------------------------------------------------- defaults and presets
+PAPER_VALUES = {
+    "height": 40,
+    "width": 40,
+    "n_drones": 10,
+    "n_victims": 20,
+    "n_obstacles": 180,
+    "n_hazards": 50,
+    "exclusion_size": 9,
+    "start_size": 7,
+    "map_file": None,
+    "max_steps": 500,
+    "sensing_radius": 2,
+    "deposit_coverage": 0.8,
+    "deposit_victim": 1.5,
+    "deposit_risk": 1.0,
+    "evaporation": (0.05, 0.02, 0.03, 0.04),
+    "diffusion": (0.08, 0.05, 0.06, 0.07),
+    "comm_radius": 6.0,
+    "cone_depth": 3,
+    "tau_max": 100.0,
+    "coverage_bin_edges": (0.01, 0.1, 0.5, 1.5, 4.0),
+    "victim_bin_edges": (0.01, 0.1, 0.5, 1.5, 4.0),
+    "risk_threshold": 0.1,
+    "battery_bins": 4,
+    "victim_dir_threshold": 0.05,
+    "density_bin_edges": (1, 3),
+    "reward_victim": 5.0,
+    "reward_new_cells": 1.0,
+    "reward_neighbour": 0.3,
+    "reward_energy": 0.1,
+    "energy_move": 1.0,
+    "energy_hover": 0.5,
+    "reward_collision": 2.0,
+    "reward_hazard": 1.5,
+}
+
+SMOKE_VALUES = {
+    "height": 12,
+    "width": 12,
+    "n_drones": 3,
+    "n_victims": 4,
+    "n_obstacles": 10,
+    "n_hazards": 4,
+    "max_steps": 60,
+}
+
+
+def public_keys(cfg: EnvConfig) -> set[str]:
+    return {f.name for f in dataclasses.fields(cfg) if not f.name.startswith("_")}
+
+
+def test_paper_values_cover_every_key() -> None:
+    assert set(PAPER_VALUES) == public_keys(EnvConfig())
+
+
+@pytest.mark.parametrize(("key", "value"), sorted(PAPER_VALUES.items()))
+def test_defaults_are_the_paper_values(key: str, value: object) -> None:
+    assert getattr(EnvConfig(), key) == value
+
+
+def test_paper_preset_is_the_default() -> None:
+    assert preset("paper") == EnvConfig()
+    assert resolve_config() == EnvConfig()
+
+
+def test_smoke_preset() -> None:
+    cfg = preset("smoke")
+    for key, value in SMOKE_VALUES.items():
+        assert getattr(cfg, key) == value, key
+    # everything else stays at the paper value
+    for key in set(PAPER_VALUES) - set(SMOKE_VALUES):
+        assert getattr(cfg, key) == PAPER_VALUES[key], key
+    assert resolve_config("smoke") == cfg
+
+
+def test_large_preset_builds() -> None:
+    cfg = preset("large")
+    assert (cfg.height, cfg.width, cfg.n_drones) == (100, 100, 50)
+    assert cfg.n_drones <= cfg.start_size**2
+
+
+def test_unknown_preset() -> None:
+    with pytest.raises(ConfigError, match=r"^preset\b"):
+        preset("huge")
+    with pytest.raises(ConfigError, match=r"^preset\b"):
+        resolve_config("huge")
+
+
+def test_config_is_frozen() -> None:
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        EnvConfig().height = 3  # type: ignore[misc]
+
+
+def test_numbers_are_normalised() -> None:
+    cfg = EnvConfig(tau_max=100, evaporation=[0, 0, 0, 0], density_bin_edges=[1, 3])
+    assert isinstance(cfg.tau_max, float)
+    assert cfg.evaporation == (0.0, 0.0, 0.0, 0.0)
+    assert all(isinstance(x, float) for x in cfg.evaporation)
+    assert cfg.density_bin_edges == (1, 3)
+    assert cfg == EnvConfig(evaporation=(0.0, 0.0, 0.0, 0.0))
+
+
+# ---------------------------------------------------------------------- overrides
+@pytest.mark.parametrize(
+    ("item", "key", "value", "typ"),
+    [
+        ("height=12", "height", 12, int),
+        ("height = 12", "height", 12, int),
+        ("tau_max=2.5", "tau_max", 2.5, float),
+        ("comm_radius=6", "comm_radius", 6, int),
+        ("evaporation=[0.1, 0, 0, 0.2]", "evaporation", [0.1, 0, 0, 0.2], list),
+        ("map_file=maps/scene one.txt", "map_file", "maps/scene one.txt", str),
+        ('map_file="quoted.txt"', "map_file", "quoted.txt", str),
+        ("n_drones=true", "n_drones", True, bool),
+        ("x=a=b", "x", "a=b", str),
+    ],
+)
+def test_parse_overrides(item: str, key: str, value: object, typ: type) -> None:
+    out = parse_overrides([item])
+    assert out == {key: value}
+    assert type(out[key]) is typ
+
+
+def test_parse_overrides_later_wins() -> None:
+    assert parse_overrides(["height=12", "width=9", "height=13"]) == {"height": 13, "width": 9}
+
+
+@pytest.mark.parametrize("item", ["height", "=5", " = 5"])
+def test_parse_overrides_malformed(item: str) -> None:
+    with pytest.raises(ConfigError):
+        parse_overrides([item])
+
+
+def test_resolve_overrides_on_a_preset() -> None:
+    cfg = resolve_config("smoke", overrides=["max_steps=30", "tau_max=50.5", "comm_radius=4"])
+    assert (cfg.height, cfg.max_steps, cfg.tau_max, cfg.comm_radius) == (12, 30, 50.5, 4.0)
+    cfg2 = resolve_config(EnvConfig(height=30), overrides={"width": 31})
+    assert (cfg2.height, cfg2.width) == (30, 31)
+
+
+# ---------------------------------------------------------------------- validation
+ERROR_CASES = [
+    # (keys, key named by the error) -- unknown keys
+    pytest.param({"heigth": 40}, "heigth", id="unknown-key"),
+    # wrong types
+    pytest.param({"height": 4.5}, "height", id="height-float"),
+    pytest.param({"height": "40"}, "height", id="height-str"),
+    pytest.param({"n_drones": True}, "n_drones", id="n_drones-bool"),
+    pytest.param({"tau_max": "big"}, "tau_max", id="tau_max-str"),
+    pytest.param({"tau_max": float("nan")}, "tau_max", id="tau_max-nan"),
+    pytest.param({"deposit_victim": False}, "deposit_victim", id="deposit-bool"),
+    pytest.param({"evaporation": (0.1, 0.1, 0.1)}, "evaporation", id="evaporation-3"),
+    pytest.param({"evaporation": "0.1"}, "evaporation", id="evaporation-str"),
+    pytest.param({"density_bin_edges": (1.5, 3)}, "density_bin_edges", id="density-float"),
+    pytest.param({"map_file": 3}, "map_file", id="map_file-int"),
+    # impossible values
+    pytest.param({"height": 10, "width": 10}, "n_obstacles", id="too-many-objects"),
+    pytest.param({"n_obstacles": 1450}, "n_obstacles", id="one-object-too-many"),
+    pytest.param({"height": 8, "n_obstacles": 10}, "exclusion_size", id="zone-larger-than-grid"),
+    pytest.param({"exclusion_size": 8}, "exclusion_size", id="zone-even"),
+    pytest.param({"start_size": 11}, "start_size", id="start-larger-than-zone"),
+    pytest.param({"n_drones": 50}, "n_drones", id="more-drones-than-starts"),
+    pytest.param({"diffusion": (0.25, 0.05, 0.06, 0.07)}, "diffusion", id="4D-equals-1"),
+    pytest.param({"diffusion": (0.08, 0.05, 0.06, 0.3)}, "diffusion", id="4D-above-1"),
+    pytest.param({"diffusion": (-0.01, 0.05, 0.06, 0.07)}, "diffusion", id="D-negative"),
+    pytest.param({"evaporation": (1.0, 0.02, 0.03, 0.04)}, "evaporation", id="rho-equals-1"),
+    pytest.param({"evaporation": (0.05, -0.1, 0.03, 0.04)}, "evaporation", id="rho-negative"),
+    # documented in EnvConfig.diffusion: rho + 4 D <= 1, else values can turn negative
+    pytest.param(
+        {"evaporation": (0.7, 0.02, 0.03, 0.04), "diffusion": (0.2, 0.05, 0.06, 0.07)},
+        "diffusion",
+        id="rho-plus-4D-above-1",
+    ),
+    pytest.param({"height": 0}, "height", id="height-zero"),
+    pytest.param({"n_victims": -1}, "n_victims", id="victims-negative"),
+    pytest.param({"n_hazards": -3}, "n_hazards", id="hazards-negative"),
+    pytest.param({"max_steps": 0}, "max_steps", id="max_steps-zero"),
+    pytest.param({"sensing_radius": -1}, "sensing_radius", id="radius-negative"),
+    pytest.param({"comm_radius": -6.0}, "comm_radius", id="comm-negative"),
+    pytest.param({"deposit_coverage": -0.8}, "deposit_coverage", id="deposit-negative"),
+    pytest.param({"tau_max": 0.0}, "tau_max", id="tau_max-zero"),
+    pytest.param({"coverage_bin_edges": (0.5, 0.1)}, "coverage_bin_edges", id="edges-decreasing"),
+    pytest.param({"victim_bin_edges": ()}, "victim_bin_edges", id="edges-empty"),
+]
+
+
+def assert_names_key(exc: pytest.ExceptionInfo, key: str) -> None:
+    msg = str(exc.value)
+    assert re.match(rf"{re.escape(key)}\b", msg), f"message should start with {key!r}: {msg!r}"
+
+
+@pytest.mark.parametrize(("values", "key"), ERROR_CASES)
+def test_bad_config_names_the_key(values: dict, key: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve_config(overrides=values)
+    assert_names_key(exc, key)
+
+
+def test_bad_key_through_constructor_and_replace() -> None:
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig(height=4.5)
+    assert_names_key(exc, "height")
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig().replace(colour="red")
+    assert_names_key(exc, "colour")
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig().replace(n_drones=50)
+    assert_names_key(exc, "n_drones")
+
+
+@pytest.mark.parametrize(
+    ("item", "key"),
+    [("height=abc", "height"), ("n_drones=true", "n_drones"), ("height=12.0", "height")],
+)
+def test_bad_override_strings(item: str, key: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve_config("smoke", overrides=[item])
+    assert_names_key(exc, key)
+
+
+def test_exact_fit_is_accepted() -> None:
+    # 12 x 12 grid, 9 x 9 zone: 144 - 81 = 63 cells for objects; 49 start cells for drones
+    cfg = EnvConfig(height=12, width=12, n_obstacles=40, n_hazards=13, n_victims=10, n_drones=49)
+    assert cfg.n_obstacles + cfg.n_hazards + cfg.n_victims == 63
+    with pytest.raises(ConfigError):
+        cfg.replace(n_victims=11)
+
+
+# ---------------------------------------------------------------------- TOML
+def write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+TINY_MAP = "D.V.#\n.~..D\n#....\n"  # 3 x 5, drones (0,0) and (1,4)
+
+
+def test_toml_with_preset(tmp_path: Path) -> None:
+    cfg_file = write(tmp_path / "run.toml", 'preset = "smoke"\nmax_steps = 30\ntau_max = 50\n')
+    cfg = resolve_config(config_file=cfg_file)
+    assert cfg == preset("smoke").replace(max_steps=30, tau_max=50.0)
+
+
+def test_toml_then_overrides(tmp_path: Path) -> None:
+    cfg_file = write(tmp_path / "run.toml", 'preset = "smoke"\nmax_steps = 30\n')
+    cfg = resolve_config("paper", config_file=cfg_file, overrides=["max_steps=40"])
+    assert (cfg.height, cfg.max_steps) == (12, 40)
+
+
+def test_toml_relative_map_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    map_path = write(tmp_path / "conf" / "maps" / "tiny.txt", TINY_MAP)
+    cfg_file = write(
+        tmp_path / "conf" / "run.toml", 'preset = "smoke"\nmap_file = "maps/tiny.txt"\n'
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # the map path must be relative to the TOML file, not cwd
+    assert Path(load_config(cfg_file)["map_file"]).resolve() == map_path.resolve()
+    cfg = resolve_config(config_file=cfg_file)
+    assert Path(cfg.map_file).resolve() == map_path.resolve()
+    assert (cfg.height, cfg.width, cfg.n_drones, cfg.max_steps) == (3, 5, 2, 60)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("height = 12.0\n", "height"),
+        ("colour = 'red'\n", "colour"),
+        ('preset = "bogus"\n', "preset"),
+        ("height = = 3\n", "config"),
+    ],
+)
+def test_bad_toml(tmp_path: Path, text: str, key: str) -> None:
+    cfg_file = write(tmp_path / "bad.toml", text)
+    with pytest.raises(ConfigError) as exc:
+        resolve_config(config_file=cfg_file)
+    assert_names_key(exc, key)
+
+
+def test_missing_toml(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve_config(config_file=tmp_path / "nope.toml")
+    assert_names_key(exc, "config")
+
+
+# ---------------------------------------------------------------------- map files
+def test_map_file_defines_size_and_counts(tmp_path: Path) -> None:
+    path = write(tmp_path / "tiny.txt", TINY_MAP)
+    # inherited size / counts are overridden by the file; the 9 x 9 zone does not apply
+    cfg = EnvConfig(map_file=str(path), height=99, n_drones=7, max_steps=25)
+    got = (cfg.height, cfg.width, cfg.n_drones, cfg.n_victims, cfg.n_obstacles, cfg.n_hazards)
+    assert got == (3, 5, 2, 1, 2, 1)
+    assert cfg.max_steps == 25
+    world = cfg.map_world
+    np.testing.assert_array_equal(world.starts, [[0, 0], [1, 4]])
+    np.testing.assert_array_equal(world.victims, [[0, 2]])
+    np.testing.assert_array_equal(world.kinds, parse_map_text(TINY_MAP).kinds)
+
+
+def test_map_file_through_resolve(tmp_path: Path) -> None:
+    path = write(tmp_path / "tiny.txt", TINY_MAP)
+    cfg = resolve_config("smoke", overrides=[f"map_file={path}"])
+    assert (cfg.height, cfg.width, cfg.n_drones, cfg.max_steps) == (3, 5, 2, 60)
+
+
+BAD_MAPS = [
+    pytest.param(".D.\n.X.\n", ["line 2", "column 2", "'X'"], id="bad-char"),
+    pytest.param("D..\n...\n..\n", ["line 3"], id="ragged"),
+    pytest.param("D..\n....\n", ["line 2"], id="ragged-long"),
+    pytest.param("...\n.V.\n", ["'D'"], id="no-drone"),
+    pytest.param("\n\n", ["empty"], id="empty"),
+]
+
+
+@pytest.mark.parametrize(("text", "fragments"), BAD_MAPS)
+def test_bad_map_text(text: str, fragments: list[str]) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_map_text(text, source="scene.txt")
+    assert_names_key(exc, "map_file")
+    for fragment in fragments:
+        assert fragment in str(exc.value)
+
+
+@pytest.mark.parametrize(("text", "fragments"), BAD_MAPS)
+def test_bad_map_file(tmp_path: Path, text: str, fragments: list[str]) -> None:
+    path = write(tmp_path / "scene.txt", text)
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig(map_file=str(path))
+    assert_names_key(exc, "map_file")
+    assert str(path) in str(exc.value)
+    for fragment in fragments:
+        assert fragment in str(exc.value)
+
+
+def test_missing_map_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig(map_file=str(tmp_path / "nope.txt"))
+    assert_names_key(exc, "map_file")
+
+
+def test_map_text_tolerates_crlf_and_trailing_blank_lines() -> None:
+    world = parse_map_text("D.~  \r\n#V.\r\n\r\n\n")
+    np.testing.assert_array_equal(world.kinds, [[0, 0, 2], [1, 0, 0]])
+
+
+# ---------------------------------------------------------------------- JSON and hash
+def from_json(text: str) -> EnvConfig:
+    data = json.loads(text)
+    data.pop("map_sha256", None)
+    return EnvConfig(**data)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_to_json_round_trips(name: str) -> None:
+    cfg = preset(name)
+    again = from_json(cfg.to_json())
+    assert again == cfg
+    assert again.to_json() == cfg.to_json()
+
+
+def test_to_json_round_trips_with_map_file(tmp_path: Path) -> None:
+    cfg = EnvConfig(map_file=str(write(tmp_path / "tiny.txt", TINY_MAP)))
+    data = json.loads(cfg.to_json())
+    assert len(data["map_sha256"]) == 64
+    assert from_json(cfg.to_json()) == cfg
+
+
+def test_config_hash_is_stable() -> None:
+    h = EnvConfig().config_hash()
+    assert re.fullmatch(r"[0-9a-f]{64}", h)
+    assert EnvConfig().config_hash() == h
+    assert EnvConfig(height=40, tau_max=100).config_hash() == h  # same values, other spelling
+    assert resolve_config("paper").config_hash() == h
+
+
+CHANGED_VALUES = {
+    "height": 41,
+    "width": 39,
+    "n_drones": 9,
+    "n_victims": 19,
+    "n_obstacles": 179,
+    "n_hazards": 49,
+    "exclusion_size": 11,
+    "start_size": 5,
+    "max_steps": 499,
+    "sensing_radius": 3,
+    "deposit_coverage": 0.9,
+    "deposit_victim": 1.6,
+    "deposit_risk": 1.1,
+    "evaporation": (0.05, 0.02, 0.03, 0.05),
+    "diffusion": (0.08, 0.05, 0.06, 0.08),
+    "comm_radius": 5.0,
+    "cone_depth": 2,
+    "tau_max": 99.0,
+    "coverage_bin_edges": (0.01, 0.1, 0.5, 1.5, 5.0),
+    "victim_bin_edges": (0.02, 0.1, 0.5, 1.5, 4.0),
+    "risk_threshold": 0.2,
+    "battery_bins": 5,
+    "victim_dir_threshold": 0.06,
+    "density_bin_edges": (1, 4),
+    "reward_victim": 4.0,
+    "reward_new_cells": 2.0,
+    "reward_neighbour": 0.4,
+    "reward_energy": 0.2,
+    "energy_move": 1.1,
+    "energy_hover": 0.6,
+    "reward_collision": 3.0,
+    "reward_hazard": 1.0,
+}
+
+
+def test_changed_values_cover_every_key() -> None:
+    assert set(CHANGED_VALUES) == public_keys(EnvConfig()) - {"map_file"}
+
+
+@pytest.mark.parametrize(("key", "value"), sorted(CHANGED_VALUES.items()))
+def test_config_hash_changes_with_each_key(key: str, value: object) -> None:
+    assert EnvConfig().replace(**{key: value}).config_hash() != EnvConfig().config_hash()
+
+
+def test_config_hash_follows_map_content(tmp_path: Path) -> None:
+    path = write(tmp_path / "tiny.txt", TINY_MAP)
+    h1 = EnvConfig(map_file=str(path)).config_hash()
+    write(path, TINY_MAP.replace("D.V.#", "DV..#"))  # same size and counts, victim moved
+    h2 = EnvConfig(map_file=str(path)).config_hash()
+    assert h1 != h2
