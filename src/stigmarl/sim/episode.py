@@ -71,7 +71,7 @@ def _act(policy, n, rng, actions):
 
 @njit(cache=True)
 def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp, ip, keep, diff,
-             cov_edges, vic_edges, dens_edges, radix, factors, curve, stats, counters,
+             cov_edges, vic_edges, dens_edges, weights, curve, stats, counters,
              trace_pos, trace_act):  # fmt: skip
     """Reset, then ``max_steps`` steps of ``policy``; fills ``curve``, ``stats``, ``counters``.
 
@@ -105,7 +105,7 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp,
             link_u[p] = comm_rng.random()
     if post_move(kinds, victim_at, pos, 0, covered, detected, counters, fields, scratch, delta,
                  link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
-                 dens_edges, radix, factors):  # fmt: skip
+                 dens_edges, weights):  # fmt: skip
         fields, scratch = scratch, fields
     track_reset(counters, n_free, stats)
     if tracing:
@@ -117,7 +117,7 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp,
                 link_u[p] = comm_rng.random()
         if transition(kinds, victim_at, pos, actions, t, covered, detected, counters, fields,
                       scratch, delta, link_u, links, ints, terms, rewards, feats, state, fp, ip,
-                      keep, diff, cov_edges, vic_edges, dens_edges, radix, factors):  # fmt: skip
+                      keep, diff, cov_edges, vic_edges, dens_edges, weights):  # fmt: skip
             fields, scratch = scratch, fields
         track_step(t, ints, rewards, counters, n_free, stats, curve)
         if tracing:

@@ -20,10 +20,6 @@ from stigmarl.sim.params import (
 
 __all__ = ["blocked", "cone_means", "discretise", "observe"]
 
-# direction order N, S, W, E: unit step (dr, dc) and the perpendicular axis (pr, pc)
-_DR = np.array([-1, 1, 0, 0], dtype=np.int64)
-_DC = np.array([0, 0, -1, 1], dtype=np.int64)
-
 
 @njit(cache=True, inline="always")
 def _clip(v: float, hi: float) -> float:
@@ -34,15 +30,41 @@ def _clip(v: float, hi: float) -> float:
     return v
 
 
+@njit(cache=True, inline="always")
+def _ring_row(fields, m, rr, c, k, w):
+    """Sums of the victim and coverage layers over row ``rr``, cols ``c-k+1..c+k-1``."""
+    lo = max(0, c - k + 1)
+    hi = min(w - 1, c + k - 1)
+    sv = 0.0
+    sc = 0.0
+    for cc in range(lo, hi + 1):
+        sv += fields[m, 1, rr, cc]
+        sc += fields[m, 0, rr, cc]
+    return sv, sc, hi - lo + 1
+
+
+@njit(cache=True, inline="always")
+def _ring_col(fields, m, r, cc, k, h):
+    """Sums of the victim and coverage layers over col ``cc``, rows ``r-k+1..r+k-1``."""
+    lo = max(0, r - k + 1)
+    hi = min(h - 1, r + k - 1)
+    sv = 0.0
+    sc = 0.0
+    for rr in range(lo, hi + 1):
+        sv += fields[m, 1, rr, cc]
+        sc += fields[m, 0, rr, cc]
+    return sv, sc, hi - lo + 1
+
+
 @njit(cache=True, error_model="numpy")
 def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
                tau_max: float) -> tuple[float, float]:  # fmt: skip
     """Victim and coverage means over the depth-``depth`` cone from ``(r, c)`` towards ``d``.
 
-    Ring ``k`` (1..depth) holds the ``2k - 1`` cells at distance ``k`` along ``d``, centred on
-    the drone's row/column; cells are summed ring by ring, each ring in ascending order of the
-    perpendicular offset. Out-of-grid cells are skipped; a cone with no in-grid cell has
-    victim mean 0 and coverage mean ``tau_max`` (SPEC §5).
+    ``d`` is 0 N, 1 S, 2 W, 3 E. Ring ``k`` (1..depth) holds the ``2k - 1`` cells at distance
+    ``k`` along ``d``, centred on the drone's row/column; cells are summed ring by ring, each
+    ring in ascending order of the perpendicular offset. Out-of-grid cells are skipped; a cone
+    with no in-grid cell has victim mean 0 and coverage mean ``tau_max`` (SPEC §5).
 
     Returns:
         ``(victim_mean, coverage_mean)`` read from map ``m`` of ``fields (M, 4, H, W)``.
@@ -52,28 +74,20 @@ def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
     sv = 0.0
     sc = 0.0
     count = 0
-    vertical = d < 2  # N or S: rings are rows; W or E: rings are columns
     for k in range(1, depth + 1):
-        if vertical:
+        if d < 2:
             rr = r - k if d == 0 else r + k
             if rr < 0 or rr >= h:
-                continue
-            lo = max(0, c - k + 1)
-            hi = min(w - 1, c + k - 1)
-            for cc in range(lo, hi + 1):
-                sv += fields[m, 1, rr, cc]
-                sc += fields[m, 0, rr, cc]
-            count += hi - lo + 1
+                break  # further rings are further out of the grid
+            a, b, n = _ring_row(fields, m, rr, c, k, w)
         else:
             cc = c - k if d == 2 else c + k
             if cc < 0 or cc >= w:
-                continue
-            lo = max(0, r - k + 1)
-            hi = min(h - 1, r + k - 1)
-            for rr in range(lo, hi + 1):
-                sv += fields[m, 1, rr, cc]
-                sc += fields[m, 0, rr, cc]
-            count += hi - lo + 1
+                break
+            a, b, n = _ring_col(fields, m, r, cc, k, h)
+        sv += a
+        sc += b
+        count += n
     if count == 0:
         return 0.0, tau_max
     return sv / count, sc / count
@@ -81,11 +95,16 @@ def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
 
 @njit(cache=True, inline="always")
 def blocked(kinds: np.ndarray, r: int, c: int, d: int) -> bool:
-    """Whether a move from ``(r, c)`` in direction ``d`` leaves the grid or hits an obstacle."""
+    """Whether a move from ``(r, c)`` in direction ``d`` (0 N, 1 S, 2 W, 3 E) is blocked
+    by the grid edge or an obstacle."""
     h, w = kinds.shape
-    rr = r + _DR[d]
-    cc = c + _DC[d]
-    return not (0 <= rr < h and 0 <= cc < w) or kinds[rr, cc] == OBSTACLE
+    if d == 0:
+        return r == 0 or kinds[r - 1, c] == OBSTACLE
+    if d == 1:
+        return r == h - 1 or kinds[r + 1, c] == OBSTACLE
+    if d == 2:
+        return c == 0 or kinds[r, c - 1] == OBSTACLE
+    return c == w - 1 or kinds[r, c + 1] == OBSTACLE
 
 
 @njit(cache=True, inline="always")
@@ -98,6 +117,30 @@ def _bin(value: float, edges: np.ndarray) -> int:
     return b
 
 
+@njit(cache=True, inline="always")
+def _state_index(f, n_neigh, risk_thr, vdir_thr, bins, cov_edges, vic_edges, dens_edges, wt):
+    tc = _bin(f[0], cov_edges)
+    tv = _bin(f[1], vic_edges)
+    risk = 1 if f[2] > risk_thr else 0
+    battery = min(bins - 1, int(math.floor(bins * f[4])))
+    obstacles = int(f[14]) + 2 * int(f[15]) + 4 * int(f[16]) + 8 * int(f[17])
+    best = 0
+    for d in range(1, 4):
+        if f[5 + d] > f[5 + best]:
+            best = d
+    victim_dir = best if f[5 + best] > vdir_thr else 4
+    coverage_dir = 0
+    for d in range(1, 4):
+        if f[9 + d] < f[9 + coverage_dir]:
+            coverage_dir = d
+    density = 0
+    for e in dens_edges:
+        if n_neigh >= e:
+            density += 1
+    return (tc * wt[0] + tv * wt[1] + risk * wt[2] + battery * wt[3] + obstacles * wt[4]
+            + victim_dir * wt[5] + coverage_dir * wt[6] + density * wt[7])  # fmt: skip
+
+
 @njit(cache=True)
 def discretise(
     f: np.ndarray,
@@ -107,54 +150,17 @@ def discretise(
     cov_edges: np.ndarray,
     vic_edges: np.ndarray,
     dens_edges: np.ndarray,
-    radix: np.ndarray,
-    factors: np.ndarray,
+    weights: np.ndarray,
 ) -> int:
     """Table 3 state index of one drone's 18-feature vector ``f`` (float64).
 
     Factors: tau_c bin, tau_v bin, risk flag, battery bin, obstacle bits, victim direction
-    (argmax of v_*, NONE = 4 unless above the threshold), coverage direction (argmin of c_*),
-    neighbour-density bin; combined mixed-radix over ``factors``, first most significant.
+    (argmax of v_*, first on ties; NONE = 4 unless above the threshold), coverage direction
+    (argmin of c_*, first on ties), neighbour-density bin of the neighbour count; combined
+    with ``weights`` (``Params.weights``: each factor's place value, 0 if absent).
     """
-    tc = _bin(f[0], cov_edges)
-    tv = _bin(f[1], vic_edges)
-    risk = 1 if f[2] > fp[FP_RISK_THR] else 0
-    bins = ip[IP_BATT_BINS]
-    battery = min(bins - 1, int(math.floor(bins * f[4])))
-    obstacles = int(f[14]) + 2 * int(f[15]) + 4 * int(f[16]) + 8 * int(f[17])
-    best = 0
-    for d in range(1, 4):
-        if f[5 + d] > f[5 + best]:
-            best = d
-    victim_dir = best if f[5 + best] > fp[FP_VDIR_THR] else 4
-    coverage_dir = 0
-    for d in range(1, 4):
-        if f[9 + d] < f[9 + coverage_dir]:
-            coverage_dir = d
-    density = 0
-    for e in dens_edges:
-        if n_neigh >= e:
-            density += 1
-    idx = 0
-    for fac in factors:
-        if fac == 0:
-            v = tc
-        elif fac == 1:
-            v = tv
-        elif fac == 2:
-            v = risk
-        elif fac == 3:
-            v = battery
-        elif fac == 4:
-            v = obstacles
-        elif fac == 5:
-            v = victim_dir
-        elif fac == 6:
-            v = coverage_dir
-        else:
-            v = density
-        idx = idx * radix[fac] + v
-    return idx
+    return _state_index(f, n_neigh, fp[FP_RISK_THR], fp[FP_VDIR_THR], ip[IP_BATT_BINS],
+                        cov_edges, vic_edges, dens_edges, weights)  # fmt: skip
 
 
 @njit(cache=True, error_model="numpy")
@@ -169,8 +175,7 @@ def observe(
     cov_edges: np.ndarray,
     vic_edges: np.ndarray,
     dens_edges: np.ndarray,
-    radix: np.ndarray,
-    factors: np.ndarray,
+    weights: np.ndarray,
     feats: np.ndarray,
     state: np.ndarray,
 ) -> None:
@@ -182,14 +187,19 @@ def observe(
         pos: ``(N, 2)`` positions.
         t: steps done (battery = max_steps - t).
         n_neigh: ``(N,)`` drones within r_c of each drone (physical positions).
+        weights: ``(8,)`` factor place values (``Params.weights``).
         feats: ``(N, 18) float64`` output.
         state: ``(N,) int64`` output.
     """
     n = pos.shape[0]
     tau_max = fp[FP_TAU_MAX]
+    risk_thr = fp[FP_RISK_THR]
+    vdir_thr = fp[FP_VDIR_THR]
+    bins = ip[IP_BATT_BINS]
     depth = ip[IP_CONE]
     max_steps = ip[IP_MAX_STEPS]
     local = ip[IP_LOCAL] == 1
+    b_norm = (max_steps - t) / max_steps
     for i in range(n):
         m = i if local else 0
         r = pos[i, 0]
@@ -197,7 +207,7 @@ def observe(
         f = feats[i]
         for k in range(4):
             f[k] = _clip(fields[m, k, r, c], tau_max)
-        f[4] = (max_steps - t) / max_steps
+        f[4] = b_norm
         for d in range(4):
             v_mean, c_mean = cone_means(fields, m, r, c, d, depth, tau_max)
             f[5 + d] = _clip(v_mean, tau_max)
@@ -205,6 +215,5 @@ def observe(
         f[13] = n_neigh[i] / (n - 1) if n > 1 else 0.0
         for d in range(4):
             f[14 + d] = 1.0 if blocked(kinds, r, c, d) else 0.0
-        state[i] = discretise(
-            f, n_neigh[i], fp, ip, cov_edges, vic_edges, dens_edges, radix, factors
-        )
+        state[i] = _state_index(f, n_neigh[i], risk_thr, vdir_thr, bins, cov_edges, vic_edges,
+                                dens_edges, weights)  # fmt: skip

@@ -117,6 +117,7 @@ class Params:
         dens_edges: ``int64`` neighbour-count bin edges.
         radix: ``(8,) int64`` number of values of each Table 3 factor.
         factors: ``int64`` the factors of the feature set, most significant first.
+        weights: ``(8,) int64`` place value of each factor in the state index (0 if absent).
         cols: ``int64`` the continuous feature columns of the feature set.
     """
 
@@ -129,13 +130,14 @@ class Params:
     dens_edges: np.ndarray
     radix: np.ndarray
     factors: np.ndarray
+    weights: np.ndarray
     cols: np.ndarray
 
     def kernel_args(self) -> tuple[np.ndarray, ...]:
         """The arrays in the order the kernels take them."""
         return (
             self.fp, self.ip, self.keep, self.diff, self.cov_edges, self.vic_edges,
-            self.dens_edges, self.radix, self.factors,
+            self.dens_edges, self.weights,
         )  # fmt: skip
 
 
@@ -167,6 +169,12 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: str = "global",
     ip[IP_BATT_BINS] = config.battery_bins
     ip[IP_LOCAL] = 1 if comm == "local" else 0
     cols, factors = FEATURE_SETS[features]
+    radix = _radix(config)
+    place = 1
+    weights = np.zeros(8, dtype=np.int64)
+    for f in reversed(factors):  # mixed radix, first factor most significant
+        weights[f] = place
+        place *= int(radix[f])
     return Params(
         fp=fp,
         ip=ip,
@@ -175,7 +183,8 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: str = "global",
         cov_edges=np.array(config.coverage_bin_edges, dtype=np.float64),
         vic_edges=np.array(config.victim_bin_edges, dtype=np.float64),
         dens_edges=np.array(config.density_bin_edges, dtype=np.int64),
-        radix=_radix(config),
+        radix=radix,
         factors=np.array(factors, dtype=np.int64),
+        weights=weights,
         cols=np.array(cols, dtype=np.int64),
     )

@@ -44,7 +44,7 @@ _MOVE_DC = np.array([0, 0, -1, 1, 0], dtype=np.int64)
 HOVER = 4
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarray) -> None:
     """Simultaneous moves (§2) and collisions (§11 steps 1–2), updating ``pos`` in place.
 
@@ -78,7 +78,7 @@ def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarr
                 break
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _sense(kinds, victim_at, pos, covered, detected, delta, fp, rs, local, ints):
     """Credit each drone with the new cells and victims of its window (against the state at
     the start of the step) and collect its coverage, victim and risk deposits."""
@@ -108,7 +108,7 @@ def _sense(kinds, victim_at, pos, covered, detected, delta, fp, rs, local, ints)
         ints[i, I_NEW_VICTIMS] = n_vic
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _mark(kinds, victim_at, pos, covered, detected, counters, rs):
     """Mark every window cell covered and every victim in a window detected."""
     h, w = kinds.shape
@@ -126,7 +126,7 @@ def _mark(kinds, victim_at, pos, covered, detected, counters, rs):
                     counters[C_DETECTED] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _links(pos, link_u, fp, local, links, ints):
     """Neighbours within r_c (physical) and links up (local: one draw per pair, §6)."""
     n = pos.shape[0]
@@ -154,7 +154,7 @@ def _links(pos, link_u, fp, local, links, ints):
                 ints[j, I_LINKS] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
     """Add the collected deposits into the updated fields and clear them from ``delta``.
 
@@ -180,10 +180,10 @@ def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
         delta[m, 3, r, c] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scratch, delta,
               link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
-              dens_edges, radix, factors) -> bool:  # fmt: skip
+              dens_edges, weights) -> bool:  # fmt: skip
     """§11 steps 3–5 and 7–9 at the current positions (reset runs exactly this).
 
     Returns True when the new fields are in ``scratch`` (global comm) and False when they
@@ -207,11 +207,11 @@ def post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scr
     else:
         current = scratch
     observe(current, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
-            dens_edges, radix, factors, feats, state)  # fmt: skip
+            dens_edges, weights, feats, state)  # fmt: skip
     return not local
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rewards(actions, ints, fp, rs, terms, rewards):
     """Eq. (3) per drone: the six weighted terms and their sum."""
     for i in range(actions.shape[0]):
@@ -226,10 +226,10 @@ def _rewards(actions, ints, fp, rs, terms, rewards):
         rewards[i] = total + terms[i, 3] + terms[i, 4] + terms[i, 5]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def transition(kinds, victim_at, pos, actions, t, covered, detected, counters, fields, scratch,
                delta, link_u, links, ints, terms, rewards, feats, state, fp, ip, keep, diff,
-               cov_edges, vic_edges, dens_edges, radix, factors) -> bool:  # fmt: skip
+               cov_edges, vic_edges, dens_edges, weights) -> bool:  # fmt: skip
     """One full step (§11) from the state after ``t - 1`` steps to the state after ``t``.
 
     Updates ``pos``, ``covered``, ``detected``, ``counters`` and the fields in place and fills
@@ -238,6 +238,6 @@ def transition(kinds, victim_at, pos, actions, t, covered, detected, counters, f
     move(kinds, pos, actions, ints)
     swapped = post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scratch,
                         delta, link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges,
-                        vic_edges, dens_edges, radix, factors)  # fmt: skip
+                        vic_edges, dens_edges, weights)  # fmt: skip
     _rewards(actions, ints, fp, ip[IP_RS], terms, rewards)
     return swapped

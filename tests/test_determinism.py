@@ -1,0 +1,127 @@
+"""Same world, seeds and actions give bit-identical results (SPEC §9)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stigmarl.config import EnvConfig, preset
+from stigmarl.sim.engine import Engine
+from stigmarl.sim.episode import run_episode
+from stigmarl.sim.maps import generate_world
+
+PAPER = EnvConfig()
+SMOKE = preset("smoke")
+
+
+def trajectory(cfg: EnvConfig, world, actions: np.ndarray, comm: str = "global",
+               dropout: float = 0.0, comm_seed: int = 7, engine: Engine | None = None):  # fmt: skip
+    """Every step's fields, positions, rewards and links, and the final metrics."""
+    eng = engine or Engine(cfg, comm=comm, dropout=dropout)
+    eng.reset(world, np.random.default_rng(comm_seed))
+    record = {"fields": [eng.fields.copy()], "pos": [eng.pos.copy()], "rewards": [],
+              "links": [eng.links.copy()], "features": [eng.features.copy()]}  # fmt: skip
+    for a in actions:
+        eng.step(a)
+        record["fields"].append(eng.fields.copy())
+        record["pos"].append(eng.pos.copy())
+        record["rewards"].append(eng.rewards.copy())
+        record["links"].append(eng.links.copy())
+        record["features"].append(eng.features.copy())
+    return {k: np.array(v) for k, v in record.items()}, eng.metrics()
+
+
+def assert_identical(a: tuple, b: tuple) -> None:
+    rec_a, m_a = a
+    rec_b, m_b = b
+    for key in rec_a:
+        assert rec_a[key].tobytes() == rec_b[key].tobytes(), key  # bit-identical
+    curve_a, curve_b = m_a.pop("coverage_curve"), m_b.pop("coverage_curve")
+    assert curve_a.tobytes() == curve_b.tobytes()
+    assert m_a == m_b
+
+
+def random_actions(cfg: EnvConfig, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+
+
+@pytest.mark.parametrize(("comm", "dropout"), [("global", 0.0), ("local", 0.5)])
+def test_engine_runs_are_bit_identical(comm: str, dropout: float) -> None:
+    world = generate_world(PAPER, np.random.default_rng(1))
+    actions = random_actions(PAPER, 2)
+    first = trajectory(PAPER, world, actions, comm, dropout)
+    second = trajectory(PAPER, world, actions, comm, dropout)
+    assert_identical(first, second)
+
+
+def test_reused_engine_equals_a_fresh_one() -> None:
+    # a second reset must not leak fields, coverage or statistics from the first episode
+    worlds = [generate_world(SMOKE, np.random.default_rng(s)) for s in (3, 4)]
+    eng = Engine(SMOKE, comm="local", dropout=0.25)
+    trajectory(SMOKE, worlds[0], random_actions(SMOKE, 5), engine=eng)
+    reused = trajectory(SMOKE, worlds[1], random_actions(SMOKE, 6), engine=eng)
+    fresh = trajectory(SMOKE, worlds[1], random_actions(SMOKE, 6), comm="local", dropout=0.25)
+    assert_identical(reused, fresh)
+
+
+def test_half_run_engine_reset_equals_a_fresh_one() -> None:
+    world = generate_world(SMOKE, np.random.default_rng(8))
+    eng = Engine(SMOKE)
+    trajectory(SMOKE, world, random_actions(SMOKE, 9)[:17], engine=eng)
+    assert_identical(trajectory(SMOKE, world, random_actions(SMOKE, 10), engine=eng),
+                     trajectory(SMOKE, world, random_actions(SMOKE, 10)))  # fmt: skip
+
+
+def episode(cfg: EnvConfig, world, policy_seed: int, comm_seed: int = 3, comm: str = "global",
+            dropout: float = 0.0):  # fmt: skip
+    return run_episode(cfg, world, "random", policy_rng=np.random.default_rng(policy_seed),
+                       comm_rng=np.random.default_rng(comm_seed), comm=comm, dropout=dropout,
+                       trace=True)  # fmt: skip
+
+
+@pytest.mark.parametrize(("comm", "dropout"), [("global", 0.0), ("local", 0.5)])
+def test_run_episode_is_bit_identical(comm: str, dropout: float) -> None:
+    world = generate_world(PAPER, np.random.default_rng(1))
+    a = episode(PAPER, world, 5, comm=comm, dropout=dropout)
+    b = episode(PAPER, world, 5, comm=comm, dropout=dropout)
+    assert a.metrics == b.metrics
+    assert a.coverage_curve.tobytes() == b.coverage_curve.tobytes()
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_different_policy_seeds_give_different_trajectories() -> None:
+    world = generate_world(PAPER, np.random.default_rng(1))
+    a, b = episode(PAPER, world, 5), episode(PAPER, world, 6)
+    assert not np.array_equal(a.actions, b.actions)
+    assert not np.array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.positions[0], b.positions[0])  # same starts
+
+
+def test_different_comm_seeds_change_local_links_only() -> None:
+    world = generate_world(PAPER, np.random.default_rng(1))
+    actions = random_actions(PAPER, 2)
+    a = trajectory(PAPER, world, actions, "local", 0.5, comm_seed=1)[0]
+    b = trajectory(PAPER, world, actions, "local", 0.5, comm_seed=2)[0]
+    assert not np.array_equal(a["links"], b["links"])
+    assert not np.array_equal(a["fields"], b["fields"])
+    np.testing.assert_array_equal(a["pos"], b["pos"])  # moves do not depend on links
+    np.testing.assert_array_equal(a["rewards"], b["rewards"])  # nor do rewards (§6)
+
+
+def test_global_comm_ignores_the_comm_stream() -> None:
+    world = generate_world(PAPER, np.random.default_rng(1))
+    actions = random_actions(PAPER, 2)
+    assert_identical(trajectory(PAPER, world, actions, comm_seed=1),
+                     trajectory(PAPER, world, actions, comm_seed=2))  # fmt: skip
+    a, b = episode(PAPER, world, 5, comm_seed=1), episode(PAPER, world, 5, comm_seed=2)
+    assert a.metrics == b.metrics
+    np.testing.assert_array_equal(a.positions, b.positions)
+
+
+def test_generation_is_bit_identical() -> None:
+    a = generate_world(PAPER, np.random.default_rng(123))
+    b = generate_world(PAPER, np.random.default_rng(123))
+    assert a.to_text() == b.to_text()
+    np.testing.assert_array_equal(a.victims, b.victims)
+    np.testing.assert_array_equal(a.starts, b.starts)
