@@ -9,6 +9,7 @@ from stigmarl.config import EnvConfig, preset
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.episode import run_episode
 from stigmarl.sim.maps import generate_world
+from stigmarl.sim.reference import ReferenceEngine
 
 PAPER = EnvConfig()
 SMOKE = preset("smoke")
@@ -125,3 +126,72 @@ def test_generation_is_bit_identical() -> None:
     assert a.to_text() == b.to_text()
     np.testing.assert_array_equal(a.victims, b.victims)
     np.testing.assert_array_equal(a.starts, b.starts)
+
+
+ENGINE_MODES = [
+    pytest.param(cls, comm, id=f"{cls.__name__}-{comm}")
+    for cls in (Engine, ReferenceEngine)
+    for comm in ("global", "local")
+]
+
+
+@pytest.mark.parametrize(("engine_cls", "comm"), ENGINE_MODES)
+def test_a_rejected_step_changes_nothing(engine_cls, comm: str) -> None:
+    world = generate_world(SMOKE, np.random.default_rng(12))
+    actions = random_actions(SMOKE, 13)
+    dropout = 0.5 if comm == "local" else 0.0
+
+    def run(bad_step_at: int | None):
+        eng = engine_cls(SMOKE, comm=comm, dropout=dropout)
+        eng.reset(world, np.random.default_rng(14))
+        out = []
+        for t, a in enumerate(actions):
+            if t == bad_step_at:
+                with pytest.raises(ValueError):
+                    eng.step([0, 5, 1])  # action 5 does not exist
+                assert eng.t == t
+            eng.step(a)
+            out.append((eng.pos.copy(), eng.links.copy(), eng.fields.copy()))
+        return out
+
+    clean, interrupted = run(None), run(10)
+    for t, (a, b) in enumerate(zip(clean, interrupted, strict=True)):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {t + 1}")
+
+
+@pytest.mark.parametrize("engine_cls", [Engine, ReferenceEngine])
+@pytest.mark.parametrize("bad", [[0, 1], [0, 1, 2, 3], [0, -1, 4], [0, 0, 5]])
+def test_bad_actions_raise(engine_cls, bad) -> None:
+    eng = engine_cls(SMOKE)
+    eng.reset(generate_world(SMOKE, np.random.default_rng(0)), np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        eng.step(bad)
+
+
+@pytest.mark.parametrize(
+    "engine_cls",
+    [
+        pytest.param(
+            Engine,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="Engine.step casts actions into an int64 buffer: 4.9 becomes 4 and a "
+                "scalar is broadcast to every drone; ReferenceEngine rejects both",
+            ),
+        ),
+        ReferenceEngine,
+    ],
+)
+@pytest.mark.parametrize("bad", [[4.9, 0, 0], 2], ids=["float", "scalar"])
+def test_non_integer_actions_raise(engine_cls, bad) -> None:
+    eng = engine_cls(SMOKE)
+    eng.reset(generate_world(SMOKE, np.random.default_rng(0)), np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        eng.step(bad)
+
+
+@pytest.mark.parametrize("engine_cls", [Engine, ReferenceEngine])
+def test_step_before_reset_raises(engine_cls) -> None:
+    with pytest.raises(RuntimeError):
+        engine_cls(SMOKE).step([4, 4, 4])

@@ -8,6 +8,8 @@ After ``reset`` the fields are exactly the deposits (Eq. 1 on all-zero fields).
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 import pytest
 from conftest import (
@@ -303,9 +305,11 @@ def vec(tau_c=0.0, tau_v=0.0, tau_r=0.0, b=1.0, v=(0.0,) * 4, c=(1.0,) * 4, w=(0
 
 
 def compiled_index(cfg: EnvConfig, features: str, f: np.ndarray, n_neigh: int) -> int:
+    # discretise(f, n_neigh, <Params arrays by name>): look the arrays up by parameter name so
+    # the test follows kernel-signature refactors (e.g. radix/factors -> weights)
     p = pack(cfg, features)
-    return int(discretise(f, n_neigh, p.fp, p.ip, p.cov_edges, p.vic_edges, p.dens_edges,
-                          p.radix, p.factors))  # fmt: skip
+    names = list(inspect.signature(discretise.py_func).parameters)[2:]
+    return int(discretise(f, n_neigh, *(getattr(p, name) for name in names)))
 
 
 def reference_index(cfg: EnvConfig, features: str, f: np.ndarray, n_neigh: int) -> int:
@@ -687,3 +691,54 @@ def test_dropout_one_never_links(engine_cls) -> None:
         assert not eng.links.any()
         np.testing.assert_array_equal(eng.fields[:, COMM], 0.0)
         np.testing.assert_array_equal(eng.features[:, 3], 0.0)
+
+
+def test_local_links_follow_the_comm_stream(engine_cls) -> None:
+    # one U[0, 1) draw per pair (0,1), (0,2), (1,2) at reset and every step; up iff u < 0.5
+    world, cfg = scene(LINE)
+    comm_rng = np.random.default_rng(21)
+    eng = engine_cls(cfg, comm="local", dropout=0.5)
+    eng.reset(world, comm_rng)
+    mirror = np.random.default_rng(21)
+    seen = set()
+    for t in range(12):
+        if t:
+            eng.step([HOVER] * 3)
+        u = mirror.random(3)
+        up01, up12 = bool(u[0] < 0.5), bool(u[2] < 0.5)  # drones 0 and 2 are 12 apart
+        expected = np.array([[0, up01, 0], [up01, 0, up12], [0, up12, 0]], dtype=bool)
+        np.testing.assert_array_equal(eng.links, expected, err_msg=f"step {t}")
+        seen.add((up01, up12))
+    assert len(seen) >= 3  # the scene exercised links both up and down
+    assert comm_rng.random() == mirror.random()  # exactly 3 draws per step, no more
+
+
+def test_global_comm_draws_nothing(engine_cls) -> None:
+    world, cfg = scene(LINE)
+    comm_rng = np.random.default_rng(22)
+    eng = engine_cls(cfg)
+    eng.reset(world, comm_rng)
+    for _ in range(5):
+        eng.step([E, W, HOVER])
+    assert comm_rng.random() == np.random.default_rng(22).random()
+
+
+def test_steps_to_90_coverage(engine_cls) -> None:
+    # 5 x 9: 25 cells at reset; W, W add columns 1 and 0; E x 4 reaches columns 7 and 8
+    world, cfg = scene(empty_rows(5, 9, drones=[(2, 4)]), max_steps=10)
+    eng = started(engine_cls, world, cfg)
+    assert eng.metrics()["steps_to_90_coverage"] == cfg.max_steps
+    counts = [30, 35, 35, 35, 40, 45]  # 40 / 45 = 88.9 % is not yet 90 %
+    for action, count in zip([W, W, E, E, E, E], counts, strict=True):
+        eng.step([action])
+        assert eng.covered.sum() == count
+    m = eng.metrics()
+    assert m["steps_to_90_coverage"] == 6
+    np.testing.assert_allclose(m["coverage_curve"], np.array(counts) / 45 * 100, rtol=1e-12)
+
+
+def test_full_coverage_at_reset_gives_steps_to_90_zero(engine_cls) -> None:
+    world, cfg = scene(empty_rows(5, 5, drones=[(2, 2)], victims=[(0, 0)]))
+    m = started(engine_cls, world, cfg).metrics()
+    assert (m["coverage_pct"], m["steps_to_90_coverage"], m["first_victim_step"]) == (100.0, 0, 0)
+    assert len(m["coverage_curve"]) == 0

@@ -109,6 +109,9 @@ class Engine:
             raise ValueError(
                 f"actions: expected {len(acts)} integers in 0..4, got {actions!r}"
             ) from None
+        if self.comm == "local" and (acts.min() < 0 or acts.max() > 4):
+            # checked before the link draws so a refused step leaves the comm stream alone
+            raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")
         self._draw_links()
         fields, scratch = self._bufs[self._cur], self._bufs[1 - self._cur]
         # the kernel checks the action range before it changes anything

@@ -1,0 +1,106 @@
+"""The ``stigmarl`` command: outputs, and one-line errors with exit code 2 on bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from stigmarl.cli import main
+
+
+def _run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_run_prints_every_metric(capsys):
+    code, out, err = _run(capsys, "run", "--preset", "smoke", "--method", "all")
+    assert code == 0 and err == ""
+    for key in ("coverage_pct", "victims_pct", "first_victim_step", "steps_to_90_coverage",
+                "collisions", "hazard_entries", "team_return"):  # fmt: skip
+        assert key in out
+
+
+def test_run_json_is_deterministic(capsys):
+    args = ("run", "--preset", "smoke", "--json", "--seed", "3", "--comm", "local",
+            "--dropout", "0.5")  # fmt: skip
+    _, first, _ = _run(capsys, *args)
+    _, second, _ = _run(capsys, *args)
+    assert first == second
+    row = json.loads(first)
+    assert row["method"] == "random" and row["comm"] == "local" and row["dropout"] == 0.5
+    assert 0 <= row["coverage_pct"] <= 100
+
+
+def test_run_out_writes_config_metrics_curves_and_refuses_to_overwrite(capsys, tmp_path):
+    out = tmp_path / "run"
+    code, _, _ = _run(capsys, "run", "--preset", "smoke", "--out", str(out), "--set",
+                      "max_steps=25")  # fmt: skip
+    assert code == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["max_steps"] == 25 and cfg["height"] == 12
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics[0]["method"] == "random"
+    lines = (out / "curves.csv").read_text().splitlines()
+    assert lines[0] == "method,step,coverage_pct" and len(lines) == 1 + 25
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    code, _, err = _run(capsys, "run", "--preset", "smoke", "--out", str(out))
+    assert code == 2 and "not empty" in err and err.count("\n") == 1
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing lost
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["run", "--preset", "tiny"], "preset"),
+        (["run", "--set", "bogus=1"], "bogus: unknown key"),
+        (["run", "--set", "height=4.5"], "height"),
+        (["run", "--set", "n_obstacles=99999"], "n_obstacles"),
+        (["run", "--method", "genius"], "--method"),
+        (["run", "--comm", "local", "--dropout", "2"], "--dropout"),
+        (["run", "--dropout", "0.5"], "--dropout"),
+        (["run", "--seed", "-1"], "non-negative"),
+        (["run", "--config", "/nonexistent/x.toml"], "config"),
+        (["run", "--set", "nokeyvalue"], "key=value"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
+    code, out, err = _run(capsys, *argv)
+    assert code == 2
+    assert err.startswith("stigmarl: error: ") and err.count("\n") == 1
+    assert needle in err
+
+
+def test_bad_map_file_names_line_and_column(capsys, tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("D....\n..x..\n")
+    code, _, err = _run(capsys, "run", "--set", f"map_file={bad}")
+    assert code == 2 and "line 2 column 3" in err and err.count("\n") == 1
+
+
+def test_map_file_from_toml_and_map_command(capsys, tmp_path):
+    (tmp_path / "scene.txt").write_text("D..#V\n.~...\n..D..\n")
+    (tmp_path / "cfg.toml").write_text('preset = "smoke"\nmap_file = "scene.txt"\nmax_steps = 7\n')
+    code, out, _ = _run(capsys, "config", "--config", str(tmp_path / "cfg.toml"))
+    cfg = json.loads(out)
+    assert code == 0 and (cfg["height"], cfg["width"], cfg["n_drones"]) == (3, 5, 2)
+    assert cfg["n_victims"] == 1 and cfg["n_obstacles"] == 1 and cfg["n_hazards"] == 1
+    code, out, _ = _run(capsys, "map", "--config", str(tmp_path / "cfg.toml"))
+    assert out == "D..#V\n.~...\n..D..\n"
+    code, out, _ = _run(capsys, "run", "--config", str(tmp_path / "cfg.toml"), "--json")
+    assert code == 0 and json.loads(out)["victims_pct"] == 100.0  # V is 2 cells from D
+
+
+def test_console_script_argparse_error_exit_2():
+    exe = Path(sys.executable).with_name("stigmarl")
+    proc = subprocess.run([str(exe), "run", "--comm", "carrier-pigeon"], capture_output=True,
+                          text=True, check=False)  # fmt: skip
+    assert proc.returncode == 2 and "--comm" in proc.stderr
+    proc = subprocess.run([str(exe), "run", "--preset", "smoke", "--json"], capture_output=True,
+                          text=True, check=False)  # fmt: skip
+    assert proc.returncode == 0 and json.loads(proc.stdout)["method"] == "random"

@@ -1,0 +1,215 @@
+"""The PettingZoo environment: API conformance, spaces, seeding, determinism, extras."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from pettingzoo.test import api_test, parallel_api_test
+from pettingzoo.utils.conversions import parallel_to_aec
+
+import stigmarl
+from stigmarl.config import preset
+from stigmarl.env import REWARD_TERMS, STATE_CHANNELS
+from stigmarl.seeding import env_streams
+from stigmarl.sim.episode import run_episode
+from stigmarl.sim.params import FEATURE_SETS
+
+FEATURES = list(FEATURE_SETS)
+OBS_LEN = {"hybrid": 18, "rl_only": 9, "no_gradient": 10, "no_density": 17}
+
+
+def _random_actions(env, rng):
+    return {a: int(rng.integers(5)) for a in env.agents}
+
+
+@pytest.mark.parametrize("features", FEATURES)
+@pytest.mark.parametrize("cfg", ["smoke", "paper"])
+def test_pettingzoo_api_tests_pass_without_warnings(cfg, features):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parallel_api_test(stigmarl.parallel_env(cfg, features=features), num_cycles=70)
+        api_test(parallel_to_aec(stigmarl.parallel_env(cfg, features=features)), num_cycles=70)
+
+
+def test_aec_helper_is_pettingzoo_conversion():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        api_test(stigmarl.env(config="smoke"), num_cycles=20)
+
+
+@pytest.mark.parametrize("features", FEATURES)
+def test_spaces(features):
+    env = stigmarl.parallel_env("paper", features=features)
+    assert env.possible_agents == [f"drone_{i}" for i in range(10)]
+    space = env.observation_space("drone_3")
+    assert space is env.observation_space("drone_3")  # cached, same object
+    assert space.shape == (OBS_LEN[features],)
+    assert space.dtype == np.float32
+    assert np.all(np.isfinite(space.high)) and np.all(space.low == 0)
+    assert env.action_space("drone_0").n == 5
+
+
+@pytest.mark.parametrize("comm,dropout", [("global", 0.0), ("local", 0.4)])
+def test_every_observation_in_space_and_termination_at_last_step(comm, dropout):
+    env = stigmarl.parallel_env("smoke", comm=comm, dropout=dropout)
+    rng = np.random.default_rng(0)
+    obs, infos = env.reset(seed=3)
+    max_steps = env.config.max_steps
+    for t in range(1, max_steps + 1):
+        for a, o in obs.items():
+            assert env.observation_space(a).contains(o), (t, a, o)
+        obs, rewards, terms, truncs, infos = env.step(_random_actions(env, rng))
+        assert set(rewards) == set(env.possible_agents)
+        assert all(v is (t == max_steps) for v in terms.values())
+        assert not any(truncs.values())
+    assert env.agents == []
+    for a, o in obs.items():
+        assert env.observation_space(a).contains(o)
+    with pytest.raises(RuntimeError):
+        env.step({a: 4 for a in env.possible_agents})
+
+
+def test_infos_carry_state_index_and_reward_terms():
+    env = stigmarl.parallel_env("smoke")
+    env.reset(seed=1)
+    obs, rewards, _, _, infos = env.step({a: 0 for a in env.agents})
+    for a in env.possible_agents:
+        info = infos[a]
+        assert set(info["reward_terms"]) == set(REWARD_TERMS)
+        assert sum(info["reward_terms"].values()) == pytest.approx(rewards[a], abs=1e-12)
+        assert 0 <= info["state_index"] < 276_480
+        assert isinstance(info["collided"], bool) and isinstance(info["entered_hazard"], bool)
+        assert info["reward_terms"]["energy"] == pytest.approx(-0.1)  # every drone moved
+
+
+def _episode_trace(env, seed, actions):
+    obs, _ = env.reset(seed=seed)
+    out = [np.stack([obs[a] for a in env.possible_agents])]
+    rewards = []
+    for row in actions:
+        obs, rew, _, _, _ = env.step(dict(zip(env.possible_agents, row.tolist(), strict=True)))
+        out.append(np.stack([obs[a] for a in env.possible_agents]))
+        rewards.append([rew[a] for a in env.possible_agents])
+    return np.stack(out), np.array(rewards), env.fields.copy(), env.metrics()
+
+
+@pytest.mark.parametrize("comm,dropout", [("global", 0.0), ("local", 0.5)])
+def test_full_episode_is_bit_identical_for_the_same_seed(comm, dropout):
+    plan = np.random.default_rng(9).integers(0, 5, size=(60, 3))
+    a = _episode_trace(stigmarl.parallel_env("smoke", comm=comm, dropout=dropout), 5, plan)
+    b = _episode_trace(stigmarl.parallel_env("smoke", comm=comm, dropout=dropout), 5, plan)
+    for x, y in zip(a[:3], b[:3], strict=True):
+        assert np.array_equal(x, y)
+    assert a[3]["coverage_pct"] == b[3]["coverage_pct"]
+    assert np.array_equal(a[3]["coverage_curve"], b[3]["coverage_curve"])
+    c = _episode_trace(stigmarl.parallel_env("smoke", comm=comm, dropout=dropout), 6, plan)
+    assert not np.array_equal(a[0], c[0])  # another seed, another map
+
+
+def test_reset_seed_contract():
+    env = stigmarl.parallel_env("smoke")
+    env.reset(seed=11)
+    first = env.engine.world.to_text()
+    env.reset()  # continues the stream: a new map
+    second = env.engine.world.to_text()
+    env.reset(seed=11)  # re-seeding repeats the first map
+    assert env.engine.world.to_text() == first
+    assert second != first
+
+
+@pytest.mark.parametrize("comm,dropout", [("global", 0.0), ("local", 0.3)])
+def test_env_and_compiled_episode_give_the_same_trajectory(comm, dropout):
+    cfg = preset("smoke")
+    env = stigmarl.parallel_env(cfg, comm=comm, dropout=dropout)
+    env.reset(seed=21)
+    world = env.engine.world
+    _, comm_rng = env_streams(21)
+    res = run_episode(cfg, world, "random", policy_rng=np.random.default_rng(4),
+                      comm_rng=comm_rng, comm=comm, dropout=dropout, trace=True)  # fmt: skip
+    env.reset(seed=21)
+    assert np.array_equal(env.engine.pos, res.positions[0])
+    for t, row in enumerate(res.actions, start=1):
+        env.step(dict(zip(env.possible_agents, row.tolist(), strict=True)))
+        assert np.array_equal(env.engine.pos, res.positions[t]), t
+    m = env.metrics()
+    for key, value in res.metrics.items():
+        assert m[key] == value, key
+    assert np.array_equal(m["coverage_curve"], res.coverage_curve)
+
+
+def test_state_is_global_and_bounded():
+    env = stigmarl.parallel_env("smoke", comm="local", dropout=0.2)
+    env.reset(seed=2)
+    env.step({a: 3 for a in env.agents})
+    s = env.state()
+    assert s.shape == (len(STATE_CHANNELS), 12, 12) and s.dtype == np.float32
+    assert env.state_space.contains(s)
+    eng = env.engine
+    assert s[STATE_CHANNELS.index("drones")].sum() == 3
+    assert np.array_equal(s[STATE_CHANNELS.index("covered")] == 1, eng.covered)
+    assert np.allclose(s[:4], np.clip(eng.fields.max(axis=0), 0, 100).astype(np.float32))
+    assert s[STATE_CHANNELS.index("battery")][0, 0] == pytest.approx(59 / 60)
+
+
+def test_fields_are_read_only_views():
+    env = stigmarl.parallel_env("smoke")
+    env.reset(seed=0)
+    f = env.fields
+    assert f.shape == (4, 12, 12)
+    with pytest.raises(ValueError):
+        f[0, 0, 0] = 1.0
+    local = stigmarl.parallel_env("smoke", comm="local")
+    local.reset(seed=0)
+    assert local.fields.shape == (3, 4, 12, 12)
+
+
+def test_render_modes():
+    env = stigmarl.parallel_env("smoke", render_mode="ansi")
+    env.reset(seed=0)
+    text = env.render()
+    rows = text.splitlines()
+    assert all(len(r) == 12 for r in rows[:12])
+    env = stigmarl.parallel_env("smoke", render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+    assert stigmarl.parallel_env("smoke").render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        stigmarl.parallel_env("smoke", render_mode="human-ish")
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="features"):
+        stigmarl.parallel_env("smoke", features="everything")
+    with pytest.raises(ValueError, match="comm"):
+        stigmarl.parallel_env("smoke", comm="radio")
+    with pytest.raises(ValueError, match="dropout"):
+        stigmarl.parallel_env("smoke", comm="local", dropout=1.5)
+    with pytest.raises(ValueError, match="dropout"):
+        stigmarl.parallel_env("smoke", comm="global", dropout=0.5)
+    with pytest.raises(stigmarl.ConfigError):
+        stigmarl.parallel_env("tiny")
+    env = stigmarl.parallel_env("smoke")
+    env.reset(seed=0)
+    with pytest.raises(KeyError, match="drone_2"):
+        env.step({"drone_0": 0, "drone_1": 0})
+    with pytest.raises(ValueError, match="0..4"):
+        env.step({a: 7 for a in env.agents})
+    assert env.engine.t == 0  # the refused step changed nothing
+
+
+@pytest.mark.parametrize("comm,dropout", [("global", 0.0), ("local", 0.5)])
+def test_refused_step_leaves_the_episode_unchanged(comm, dropout):
+    plan = np.random.default_rng(1).integers(0, 5, size=(20, 3))
+    clean = _episode_trace(stigmarl.parallel_env("smoke", comm=comm, dropout=dropout), 8, plan)
+    env = stigmarl.parallel_env("smoke", comm=comm, dropout=dropout)
+    obs, _ = env.reset(seed=8)
+    trace = [np.stack([obs[a] for a in env.possible_agents])]
+    for row in plan:
+        with pytest.raises(ValueError):
+            env.step({a: -1 for a in env.agents})
+        obs, *_ = env.step(dict(zip(env.possible_agents, row.tolist(), strict=True)))
+        trace.append(np.stack([obs[a] for a in env.possible_agents]))
+    assert np.array_equal(np.stack(trace), clean[0])
