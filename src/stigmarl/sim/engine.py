@@ -11,7 +11,13 @@ from __future__ import annotations
 import numpy as np
 
 from stigmarl.config import EnvConfig
-from stigmarl.sim.episode import N_STATS, metrics_from_stats, track_reset, track_step
+from stigmarl.sim.episode import (
+    N_STATS,
+    check_world,
+    metrics_from_stats,
+    track_reset,
+    track_step,
+)
 from stigmarl.sim.maps import OBSTACLE, World
 from stigmarl.sim.params import pack
 from stigmarl.sim.step import (
@@ -70,7 +76,7 @@ class Engine:
     # ------------------------------------------------------------------ episode
     def reset(self, world: World, comm_rng: np.random.Generator) -> None:
         """Place the drones on ``world.starts`` and run the post-move part of a step (§3)."""
-        _check_world(self.config, world)
+        check_world(self.config, world)
         self.world = world
         self._comm_rng = comm_rng
         self._kinds = np.ascontiguousarray(world.kinds)
@@ -186,12 +192,3 @@ class Engine:
         out["coverage_curve"] = self._curve[: self.t].copy()
         return out
 
-
-def _check_world(config: EnvConfig, world: World) -> None:
-    h, w = world.shape
-    if (h, w) != (config.height, config.width):
-        raise ValueError(f"world: {h} x {w} map does not match the {config.height} x "
-                         f"{config.width} config")  # fmt: skip
-    if world.starts.shape[0] != config.n_drones:
-        raise ValueError(f"world: {world.starts.shape[0]} drone starts, config has "
-                         f"{config.n_drones} drones")  # fmt: skip

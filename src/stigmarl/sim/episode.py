@@ -14,8 +14,18 @@ import numpy as np
 from numba import njit
 
 from stigmarl.config import EnvConfig
+from stigmarl.policies.kernels import (
+    epsilon_greedy_actions,
+    frontier_actions,
+    greedy_actions,
+    label_components,
+    q_update,
+    random_actions,
+    stigmergy_actions,
+    update_known,
+)
 from stigmarl.sim.maps import OBSTACLE, World
-from stigmarl.sim.params import IP_LOCAL, IP_MAX_STEPS, Params, pack
+from stigmarl.sim.params import IP_LOCAL, IP_MAX_STEPS, IP_RS, Params, pack
 from stigmarl.sim.step import (
     C_COVERED,
     C_DETECTED,
@@ -26,10 +36,18 @@ from stigmarl.sim.step import (
     transition,
 )
 
-__all__ = ["POLICY_CODES", "EpisodeResult", "metrics_from_stats", "run_episode"]
+__all__ = [
+    "POLICY_CODES",
+    "EpisodeResult",
+    "Learning",
+    "check_world",
+    "metrics_from_stats",
+    "run_episode",
+]
 
-POLICY_CODES = {"random": 0}
-"""Built-in policies the compiled episode loop can run (more come with the policies module)."""
+RANDOM, FRONTIER, STIGMERGY, Q_TABLE = 0, 1, 2, 3
+POLICY_CODES = {"random": RANDOM, "frontier": FRONTIER, "stigmergy": STIGMERGY, "q": Q_TABLE}
+"""Decision rules the compiled episode loop runs (SPEC §8); ``q`` needs Q-tables."""
 
 # columns of the running ``stats`` array
 S_COLLISIONS, S_HAZARD, S_RETURN, S_FIRST_VICTIM, S_STEPS_90 = 0, 1, 2, 3, 4
@@ -62,27 +80,24 @@ def track_step(t, ints, rewards, counters, n_free, stats, curve):
 
 
 @njit(cache=True)
-def _act(policy, n, rng, actions):
-    """Fill ``actions`` for policy code ``policy``. ``random``: ``floor(5 u)``, u ~ U[0, 1)."""
-    if policy == 0:
-        for i in range(n):
-            actions[i] = min(int(rng.random() * 5.0), 4)
-
-
-@njit(cache=True)
-def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp, ip, keep, diff,
-             cov_edges, vic_edges, dens_edges, weights, curve, stats, counters,
-             trace_pos, trace_act):  # fmt: skip
+def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, comm_rng, fp, ip,
+             keep, diff, cov_edges, vic_edges, dens_edges, weights, q, touched, learn, epsilon,
+             learning_rate, discount, curve, stats, counters, trace_pos,
+             trace_act):  # fmt: skip
     """Reset, then ``max_steps`` steps of ``policy``; fills ``curve``, ``stats``, ``counters``.
 
-    ``trace_pos`` ``(T + 1, N, 2)`` and ``trace_act`` ``(T, N)`` record the trajectory when
-    their first dimension is non-zero.
+    ``policy`` is a :data:`POLICY_CODES` value. With ``policy = Q_TABLE``, ``q (T, S, 5)``
+    holds the tables (drone ``i`` uses table ``i``, or 0 when ``T == 1``); with ``learn`` the
+    drones act epsilon-greedily and ``q`` / ``touched (T, S)`` are updated in place after
+    every step (training), else they act greedily (evaluation). ``trace_pos (T + 1, N, 2)``
+    and ``trace_act (T, N)`` record the trajectory when their first dimension is non-zero.
     """
     h, w = kinds.shape
     n = starts.shape[0]
     local = ip[IP_LOCAL] == 1
     n_maps = n if local else 1
     max_steps = ip[IP_MAX_STEPS]
+    rs = ip[IP_RS]
     fields = np.zeros((n_maps, 4, h, w))
     scratch = np.zeros((n_maps, 4, h, w))
     delta = np.zeros((n_maps, 4, h, w))
@@ -97,7 +112,15 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp,
     rewards = np.zeros(n)
     feats = np.zeros((n, 18))
     state = np.zeros(n, dtype=np.int64)
+    prev_state = np.zeros(n, dtype=np.int64)
     actions = np.zeros(n, dtype=np.int64)
+    # frontier: what each drone knows is covered (global: the ground truth itself)
+    frontier = policy == FRONTIER
+    known = np.zeros((n if local and frontier else 0, h, w), dtype=np.bool_)
+    known_prev = np.zeros_like(known)
+    bfs = np.zeros((3, h * w if frontier else 0), dtype=np.int64)
+    labels = label_components(kinds) if frontier else np.zeros((0, 0), dtype=np.int64)
+    marks = np.zeros(1, dtype=np.int64)
     tracing = trace_pos.shape[0] > 0
     counters[:] = 0
     if local:
@@ -107,11 +130,27 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp,
                  link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
                  dens_edges, weights):  # fmt: skip
         fields, scratch = scratch, fields
+    if known.shape[0]:
+        update_known(known, pos, rs, links, known_prev)
     track_reset(counters, n_free, stats)
     if tracing:
         trace_pos[0] = pos
     for t in range(1, max_steps + 1):
-        _act(policy, n, policy_rng, actions)
+        if policy == RANDOM:
+            random_actions(n, policy_rng, actions)
+        elif policy == FRONTIER:
+            if local:
+                frontier_actions(kinds, labels, known, pos, policy_rng, bfs, marks, actions)
+            else:
+                frontier_actions(kinds, labels, covered.reshape(1, h, w), pos, policy_rng, bfs,
+                                 marks, actions)  # fmt: skip
+        elif policy == STIGMERGY:
+            stigmergy_actions(kinds, fields, pos, policy_rng, actions)
+        elif learn:
+            epsilon_greedy_actions(q, state, epsilon, explore_rng, policy_rng, actions)
+        else:
+            greedy_actions(q, state, policy_rng, actions)
+        prev_state[:] = state
         if local:
             for p in range(n_pairs):
                 link_u[p] = comm_rng.random()
@@ -119,6 +158,11 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, comm_rng, fp,
                       scratch, delta, link_u, links, ints, terms, rewards, feats, state, fp, ip,
                       keep, diff, cov_edges, vic_edges, dens_edges, weights):  # fmt: skip
             fields, scratch = scratch, fields
+        if known.shape[0]:
+            update_known(known, pos, rs, links, known_prev)
+        if learn:
+            q_update(q, touched, prev_state, actions, rewards, state, t == max_steps,
+                     learning_rate, discount)  # fmt: skip
         track_step(t, ints, rewards, counters, n_free, stats, curve)
         if tracing:
             trace_pos[t] = pos
@@ -169,6 +213,8 @@ def run_episode(
     features: str = "hybrid",
     comm: str = "global",
     dropout: float = 0.0,
+    q: np.ndarray | None = None,
+    learning: Learning | None = None,
     trace: bool = False,
     params: Params | None = None,
 ) -> EpisodeResult:
@@ -177,10 +223,12 @@ def run_episode(
     Args:
         config: the world's parameters.
         world: the map (see :func:`~stigmarl.sim.maps.generate_world`).
-        policy: a built-in policy name (``random``).
-        policy_rng: stream of the policy's draws (actions, tie-breaks).
+        policy: ``random``, ``frontier``, ``stigmergy`` or ``q`` (SPEC §8).
+        policy_rng: stream of the policy's draws (actions, tie-breaks, noise).
         comm_rng: stream of the link draws; required for ``comm="local"``.
         features, comm, dropout: observation feature set and comm mode (SPEC §5, §6).
+        q: ``(T, S, 5) float64`` Q-tables for ``policy="q"`` (``T`` = drones, or 1 shared).
+        learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
         trace: also return the positions and actions of every step.
         params: pre-packed parameters (saves packing when running many episodes).
     """
@@ -191,10 +239,21 @@ def run_episode(
         params = pack(config, features, comm, dropout)
     if comm == "local" and comm_rng is None:
         raise ValueError("comm_rng: local comm needs a generator for the link draws")
-    if comm_rng is None:
-        comm_rng = np.random.default_rng(0)  # never drawn from in global comm
-    _check_world(config, world)
+    check_world(config, world)
     n = world.starts.shape[0]
+    if policy == "q":
+        n_states = int(np.prod([params.radix[f] for f in params.factors]))
+        if q is None or q.ndim != 3 or q.shape[0] not in (1, n) or q.shape[1:] != (n_states, 5):
+            got = None if q is None else q.shape
+            raise ValueError(f"q: policy 'q' needs Q-tables of shape (1 or {n}, {n_states}, 5), "
+                             f"got {got}")  # fmt: skip
+    elif learning is not None:
+        raise ValueError("learning: only policy 'q' learns")
+    if q is None:
+        q = np.zeros((1, 1, 5))
+    unused = np.random.default_rng(0)  # stands in for streams a mode never draws from
+    if learning is None:
+        learning = Learning(0.0, 0.0, 0.0, unused, np.zeros((1, 1), dtype=np.bool_), False)
     t_max = config.max_steps
     curve = np.zeros(t_max)
     stats = np.zeros(N_STATS)
@@ -204,8 +263,9 @@ def run_episode(
     n_free = int((world.kinds != OBSTACLE).sum())
     _episode(np.ascontiguousarray(world.kinds), world.victim_index(),
              np.ascontiguousarray(world.starts, dtype=np.int64), n_free, POLICY_CODES[policy],
-             policy_rng, comm_rng, *params.kernel_args(), curve, stats, counters, trace_pos,
-             trace_act)  # fmt: skip
+             policy_rng, learning.explore_rng, comm_rng or unused, *params.kernel_args(), q,
+             learning.touched, learning.active, learning.epsilon, learning.learning_rate,
+             learning.discount, curve, stats, counters, trace_pos, trace_act)  # fmt: skip
     return EpisodeResult(
         metrics=metrics_from_stats(stats, counters, n_free, len(world.victims), t_max),
         coverage_curve=curve,
@@ -214,7 +274,28 @@ def run_episode(
     )
 
 
-def _check_world(config: EnvConfig, world: World) -> None:
+@dataclass(frozen=True)
+class Learning:
+    """What a training episode needs besides the Q-tables (SPEC §8).
+
+    Attributes:
+        epsilon: exploration probability of this episode.
+        learning_rate, discount: Q-learning step size and discount.
+        explore_rng: stream of the exploration draws.
+        touched: ``(T, S) bool`` marks of updated rows, updated in place.
+        active: False only for the inert stand-in used when not learning.
+    """
+
+    epsilon: float
+    learning_rate: float
+    discount: float
+    explore_rng: np.random.Generator
+    touched: np.ndarray
+    active: bool = True
+
+
+def check_world(config: EnvConfig, world: World) -> None:
+    """Raise ``ValueError`` when ``world`` does not fit ``config`` (size, drone count)."""
     h, w = world.shape
     if (h, w) != (config.height, config.width):
         raise ValueError(f"world: {h} x {w} map does not match the {config.height} x "
