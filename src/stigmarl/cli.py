@@ -16,11 +16,14 @@ from pathlib import Path
 from stigmarl import __version__
 from stigmarl.config import PRESETS, ConfigError, EnvConfig, resolve_config
 from stigmarl.seeding import stream
-from stigmarl.sim.episode import POLICY_CODES, run_episode
+from stigmarl.sim.episode import run_episode
 from stigmarl.sim.maps import generate_world, world_for
 from stigmarl.sim.params import COMM_MODES, FEATURE_SETS
 
 __all__ = ["main"]
+
+RULE_METHODS = ("random", "frontier", "stigmergy")
+"""Methods that need no trained model."""
 
 METRIC_ORDER = (
     "coverage_pct", "victims_pct", "first_victim_step", "first_victim_found",
@@ -42,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run evaluation episodes of built-in methods, print metrics")
     run.add_argument("--method", default="random",
-                     help=f"built-in method ({', '.join(POLICY_CODES)}) or 'all'")  # fmt: skip
+                     help=f"built-in method ({', '.join(RULE_METHODS)}) or 'all'")  # fmt: skip
     _add_config_args(run)
     run.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     run.add_argument("--map-index", type=int, default=0,
@@ -85,12 +88,12 @@ def _eval_world(cfg: EnvConfig, seed: int, index: int):
 def _cmd_run(args: argparse.Namespace) -> int:
     cfg = _config(args)
     if args.method == "all":
-        methods = list(POLICY_CODES)
-    elif args.method in POLICY_CODES:
+        methods = list(RULE_METHODS)
+    elif args.method in RULE_METHODS:
         methods = [args.method]
     else:
         raise UsageError(
-            f"--method: unknown method {args.method!r} (available: {', '.join(POLICY_CODES)}, all)"
+            f"--method: unknown method {args.method!r} (available: {', '.join(RULE_METHODS)}, all)"
         )
     if not 0.0 <= args.dropout <= 1.0:
         raise UsageError(f"--dropout: must be in [0, 1], got {args.dropout}")
