@@ -1,7 +1,8 @@
 """The ``stigmarl`` command.
 
-Bad input (an unknown key, a bad value, a malformed map file) ends with one line on stderr,
-``stigmarl: error: ...``, and exit code 2; nothing already written is overwritten.
+Bad input (an unknown key, a bad value, a malformed map file, a missing or mismatched model)
+ends with one line on stderr, ``stigmarl: error: ...``, and exit code 2; nothing already
+written is overwritten.
 """
 
 from __future__ import annotations
@@ -12,18 +13,16 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from stigmarl import __version__
-from stigmarl.config import PRESETS, ConfigError, EnvConfig, resolve_config
+from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_overrides
+from stigmarl.config import resolve_config as _resolve_env
 from stigmarl.seeding import stream
-from stigmarl.sim.episode import run_episode
-from stigmarl.sim.maps import generate_world, world_for
+from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import COMM_MODES, FEATURE_SETS
 
 __all__ = ["main"]
-
-RULE_METHODS = ("random", "frontier", "stigmergy")
-"""Methods that need no trained model."""
 
 METRIC_ORDER = (
     "coverage_pct", "victims_pct", "first_victim_step", "first_victim_found",
@@ -35,7 +34,11 @@ class UsageError(Exception):
     """Bad command-line input; reported as one line with exit code 2."""
 
 
+# ---------------------------------------------------------------------- parser
 def _parser() -> argparse.ArgumentParser:
+    from stigmarl.evaluation import METHODS, RULE_METHODS
+    from stigmarl.training import LEARNED_METHODS
+
     p = argparse.ArgumentParser(
         prog="stigmarl",
         description="Swarm-drone search and rescue with virtual pheromones and MARL.",
@@ -43,20 +46,39 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"stigmarl {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    run = sub.add_parser("run", help="run evaluation episodes of built-in methods, print metrics")
+    run = sub.add_parser("run", help="one episode of rule-based methods on an evaluation map")
     run.add_argument("--method", default="random",
-                     help=f"built-in method ({', '.join(RULE_METHODS)}) or 'all'")  # fmt: skip
+                     help=f"{', '.join(RULE_METHODS)} or 'all'")  # fmt: skip
     _add_config_args(run)
     run.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     run.add_argument("--map-index", type=int, default=0,
                      help="evaluation map index under the seed (default 0)")  # fmt: skip
-    run.add_argument("--features", default="hybrid", choices=list(FEATURE_SETS))
-    run.add_argument("--comm", default="global", choices=list(COMM_MODES))
-    run.add_argument("--dropout", type=float, default=0.0,
-                     help="local-comm link failure probability in [0, 1]")  # fmt: skip
+    _add_comm_args(run)
     run.add_argument("--out", type=Path, help="write config.json, metrics.json, curves.csv here")
     run.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
     run.add_argument("--json", action="store_true", help="print metrics as JSON lines")
+
+    tr = sub.add_parser("train", help="train tabular Q-learning (SPEC §8) with checkpoints")
+    tr.add_argument("--method", required=True, help=", ".join(LEARNED_METHODS))
+    tr.add_argument("--seed", type=int, default=0, help="root seed of the run (default 0)")
+    tr.add_argument("--episodes", type=int, help="training episodes (default 5000)")
+    tr.add_argument("--checkpoint-every", type=int, help="episodes between checkpoints (500)")
+    _add_config_args(tr)
+    tr.add_argument("--out", type=Path, required=True, help="output folder")
+    tr.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    tr.add_argument("--force", action="store_true", help="start over in a non-empty --out")
+
+    ev = sub.add_parser("evaluate", help="greedy evaluation on the evaluation maps (SPEC §10)")
+    ev.add_argument("--method", required=True, help=", ".join(METHODS))
+    ev.add_argument("--model", type=Path, help="trained model folder (learned methods)")
+    ev.add_argument("--maps", type=int, default=30, help="evaluation maps (default 30)")
+    ev.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
+    ev.add_argument("--seeds", type=int, default=1,
+                    help="policy seeds of a rule-based method (default 1)")  # fmt: skip
+    _add_config_args(ev, preset_default=None)
+    _add_comm_args(ev, features=False)
+    ev.add_argument("--out", type=Path, required=True, help="output folder")
+    ev.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
 
     show = sub.add_parser("config", help="print the resolved config as JSON")
     _add_config_args(show)
@@ -68,40 +90,76 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="paper", help=f"one of {', '.join(PRESETS)}")
+def _add_config_args(p: argparse.ArgumentParser, preset_default: str | None = "paper") -> None:
+    p.add_argument("--preset", default=preset_default, help=f"one of {', '.join(PRESETS)}")
     p.add_argument("--config", type=Path, help="TOML file of config keys")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config key (repeatable)")  # fmt: skip
 
 
+def _add_comm_args(p: argparse.ArgumentParser, features: bool = True) -> None:
+    if features:
+        p.add_argument("--features", default="hybrid", choices=list(FEATURE_SETS))
+    p.add_argument("--comm", default="global", choices=list(COMM_MODES))
+    p.add_argument("--dropout", type=float, default=0.0,
+                   help="local-comm link failure probability in [0, 1]")  # fmt: skip
+
+
+# ---------------------------------------------------------------------- config
+def _split_config(args: argparse.Namespace) -> tuple[EnvConfig, dict[str, Any]]:
+    """The env config and the training keys, from --preset, --config and --set."""
+    from stigmarl.training import TrainConfig
+
+    train_keys = set(TrainConfig.keys())
+    file_values: dict[str, Any] = {}
+    train_values: dict[str, Any] = {}
+    if args.config is not None:
+        file_values = load_config(args.config)
+    overrides = parse_overrides(args.overrides)
+    for source in (file_values, overrides):
+        for key in [k for k in source if k in train_keys]:
+            train_values[key] = source.pop(key)
+    preset = file_values.pop("preset", None) or args.preset or "paper"
+    env_values = {**PRESETS.get(preset, {}), **file_values, **overrides}
+    if preset not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    return _resolve_env("paper", None, env_values), train_values
+
+
 def _config(args: argparse.Namespace) -> EnvConfig:
-    return resolve_config(args.preset, args.config, args.overrides)
+    cfg, train_values = _split_config(args)
+    if train_values and args.command != "train":
+        raise UsageError(f"{next(iter(train_values))}: a training key, only for 'train'")
+    return cfg
 
 
-def _eval_world(cfg: EnvConfig, seed: int, index: int):
-    if seed < 0 or index < 0:
-        raise UsageError("--seed and --map-index must be non-negative")
-    return world_for(cfg, stream(seed, "eval_maps", index))
+def _check_out(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise UsageError(f"--out: {out} is not empty (use --force to overwrite its files)")
 
 
+# ---------------------------------------------------------------------- run
 def _cmd_run(args: argparse.Namespace) -> int:
+    from stigmarl.evaluation import RULE_METHODS, eval_world
+    from stigmarl.sim.episode import run_episode
+
     cfg = _config(args)
     if args.method == "all":
         methods = list(RULE_METHODS)
     elif args.method in RULE_METHODS:
         methods = [args.method]
     else:
-        raise UsageError(
-            f"--method: unknown method {args.method!r} (available: {', '.join(RULE_METHODS)}, all)"
-        )
-    if not 0.0 <= args.dropout <= 1.0:
-        raise UsageError(f"--dropout: must be in [0, 1], got {args.dropout}")
-    if args.comm == "global" and args.dropout != 0.0:
-        raise UsageError("--dropout: link dropout needs --comm local")
+        raise UsageError(f"--method: {args.method!r} is not a rule-based method (available: "
+                         f"{', '.join(RULE_METHODS)}, all; learned methods: train, then "
+                         "evaluate)")  # fmt: skip
+    _check_comm(args)
+    if args.seed < 0 or args.map_index < 0:
+        raise UsageError("--seed and --map-index must be non-negative")
     if args.out is not None:
         _check_out(args.out, args.force)
-    world = _eval_world(cfg, args.seed, args.map_index)
+    world = eval_world(cfg, args.seed, args.map_index)
     rows = []
     for m, method in enumerate(methods):
         start = time.perf_counter()
@@ -121,11 +179,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_out(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out: {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise UsageError(f"--out: {out} is not empty (use --force to overwrite its files)")
+def _check_comm(args: argparse.Namespace) -> None:
+    if not 0.0 <= args.dropout <= 1.0:
+        raise UsageError(f"--dropout: must be in [0, 1], got {args.dropout}")
+    if args.comm == "global" and args.dropout != 0.0:
+        raise UsageError("--dropout: link dropout needs --comm local")
 
 
 def _write_run(out: Path, cfg: EnvConfig, rows) -> None:
@@ -153,14 +211,98 @@ def _print_rows(rows, as_json: bool) -> None:
         return
     for row, _, wall in rows:
         print(f"{row['method']} (seed {row['seed']}, map {row['map_index']}, {row['comm']} comm"
-              f"{_dropout_text(row)}"
-              f", {wall * 1e3:.1f} ms)")  # fmt: skip
+              f"{_dropout_text(row)}, {wall * 1e3:.1f} ms)")  # fmt: skip
         for key in METRIC_ORDER:
             v = row[key]
             text = f"{v:.2f}" if isinstance(v, float) else str(v)
             print(f"  {key:<22} {text}")
 
 
+# ---------------------------------------------------------------------- train
+def _cmd_train(args: argparse.Namespace) -> int:
+    from stigmarl.progress import Progress
+    from stigmarl.training import LEARNED_METHODS, TrainConfig, train
+
+    if args.method not in LEARNED_METHODS:
+        raise UsageError(f"--method: {args.method!r} is not a learned method "
+                         f"(choose from {', '.join(LEARNED_METHODS)})")  # fmt: skip
+    if args.seed < 0:
+        raise UsageError(f"--seed: must be non-negative, got {args.seed}")
+    cfg, train_values = _split_config(args)
+    if args.episodes is not None:
+        if args.episodes < 1:
+            raise UsageError(f"--episodes: must be >= 1, got {args.episodes}")
+        train_values["episodes"] = args.episodes
+    if args.checkpoint_every is not None:
+        train_values["checkpoint_every"] = args.checkpoint_every
+    unknown = [k for k in train_values if k not in TrainConfig.keys()]
+    if unknown:  # pragma: no cover - routing only sends known keys here
+        raise UsageError(f"{unknown[0]}: unknown training key")
+    tc = TrainConfig(**train_values)
+    bar = Progress(tc.episodes, f"train {args.method} seed {args.seed}", unit="ep")
+
+    def on_episode(e: int, row: tuple) -> None:
+        if bar.done == 0 and e > 0:
+            bar.done = bar._start_done = e
+        bar.update()
+
+    res = train(args.method, args.seed, cfg, tc, args.out, resume=args.resume, force=args.force,
+                on_episode=on_episode)  # fmt: skip
+    bar.close()
+    ran = res.episodes_done - res.resumed_from
+    rate = ran / res.wall_seconds if res.wall_seconds > 0 else float("inf")
+    resumed = f" (resumed at {res.resumed_from})" if res.resumed_from else ""
+    f = res.final
+    print(f"trained {args.method} seed {args.seed}: {res.episodes_done} episodes{resumed} in "
+          f"{res.wall_seconds:.1f} s ({rate:.0f} episodes/s); last 100 episodes: coverage "
+          f"{f['coverage_pct']:.1f} %, victims {f['victims_pct']:.1f} %, team return "
+          f"{f['team_return']:.1f} -> {res.out}")  # fmt: skip
+    return 0
+
+
+# ---------------------------------------------------------------------- evaluate
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from stigmarl.evaluation import METHODS, evaluate
+    from stigmarl.progress import Progress
+    from stigmarl.training import LEARNED_METHODS, load_model
+
+    if args.method not in METHODS:
+        raise UsageError(f"--method: unknown method {args.method!r} "
+                         f"(choose from {', '.join(METHODS)})")  # fmt: skip
+    if args.maps < 1 or args.seeds < 1 or args.seed < 0:
+        raise UsageError("--maps and --seeds must be >= 1, --seed non-negative")
+    _check_comm(args)
+    model = None
+    if args.method in LEARNED_METHODS:
+        if args.model is None:
+            raise UsageError(f"--model: method {args.method!r} needs a trained model folder")
+        model = load_model(args.model)
+    elif args.model is not None:
+        raise UsageError(f"--model: method {args.method!r} is rule-based and takes no model")
+    given = args.preset is not None or args.config is not None or args.overrides
+    if model is not None and not given:
+        cfg = EnvConfig(**model.manifest["config"])
+    else:
+        cfg = _config(args)
+    _check_out(args.out, args.force)
+    n_runs = args.maps * (1 if model is not None else args.seeds)
+    bar = Progress(n_runs, f"evaluate {args.method}", unit="run")
+    result = evaluate(args.method, cfg, model=model, maps=args.maps, eval_seed=args.seed,
+                      seeds=range(args.seeds), comm=args.comm, dropout=args.dropout,
+                      on_run=lambda rec: bar.update())  # fmt: skip
+    bar.close()
+    result.save(args.out)
+    cfg.save_json(args.out / "config.json")
+    cov = [r["coverage_pct"] for r in result.records]
+    vic = [r["victims_pct"] for r in result.records]
+    print(f"evaluated {args.method} on {args.maps} maps ({len(result.records)} runs, "
+          f"{args.comm} comm{'' if args.comm == 'global' else f', dropout {args.dropout}'}): "
+          f"coverage {sum(cov) / len(cov):.1f} %, victims {sum(vic) / len(vic):.1f} % "
+          f"-> {args.out}/episodes.csv, curves.npz")  # fmt: skip
+    return 0
+
+
+# ---------------------------------------------------------------------- misc
 def _cmd_config(args: argparse.Namespace) -> int:
     sys.stdout.write(_config(args).to_json())
     return 0
@@ -176,7 +318,8 @@ def _cmd_map(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"run": _cmd_run, "config": _cmd_config, "map": _cmd_map}
+_COMMANDS = {"run": _cmd_run, "train": _cmd_train, "evaluate": _cmd_evaluate,
+             "config": _cmd_config, "map": _cmd_map}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

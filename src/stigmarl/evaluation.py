@@ -1,0 +1,154 @@
+"""The evaluation protocol of SPEC §9–§10: greedy policies on the fixed evaluation maps.
+
+Evaluation map ``k`` is ``world_for(config, stream(eval_seed, "eval_maps", k))``: the same maps
+for every method and training seed (paired comparison), from a stream disjoint from the
+training maps'. Run ``(train_seed s, map k)`` draws its policy tie-breaks / noise from
+``stream(eval_seed, "policy", s, k)`` and its link failures from ``stream(eval_seed, "comm",
+s, k)``. For a learned method ``s`` is the model's training seed; for a rule-based one it is
+a policy seed (``0 .. n_seeds - 1``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stigmarl.config import ConfigError, EnvConfig
+from stigmarl.io import atomic_write_text, save_npz
+from stigmarl.seeding import stream
+from stigmarl.sim.episode import run_episode
+from stigmarl.sim.maps import world_for
+from stigmarl.sim.params import COMM_MODES, pack
+from stigmarl.training import LEARNED_METHODS, QModel
+
+__all__ = [
+    "METHODS",
+    "RECORD_COLUMNS",
+    "RULE_METHODS",
+    "EvalResult",
+    "eval_world",
+    "evaluate",
+]
+
+RULE_METHODS = ("random", "frontier", "stigmergy")
+"""Methods that need no trained model (SPEC §8)."""
+METHODS = RULE_METHODS + LEARNED_METHODS
+RECORD_COLUMNS = (
+    "method", "train_seed", "map_seed", "comm", "dropout",
+    "coverage_pct", "victims_pct", "first_victim_step", "first_victim_found",
+    "steps_to_90_coverage", "collisions", "hazard_entries", "team_return",
+)  # fmt: skip
+"""Columns of ``episodes.csv``, one row per run (SPEC §10)."""
+
+
+def eval_world(config: EnvConfig, eval_seed: int, k: int):
+    """Evaluation map ``k`` under ``eval_seed``."""
+    return world_for(config, stream(eval_seed, "eval_maps", k))
+
+
+@dataclass
+class EvalResult:
+    """Records of evaluation runs.
+
+    Attributes:
+        records: one dict per run with the :data:`RECORD_COLUMNS` (DataFrame-ready:
+            ``pandas.DataFrame(result.records)``).
+        curves: ``(runs, max_steps) float64`` coverage % after every step, row-aligned.
+    """
+
+    records: list[dict]
+    curves: np.ndarray
+
+    def extend(self, other: EvalResult) -> None:
+        """Append another result's runs."""
+        self.records.extend(other.records)
+        self.curves = np.concatenate([self.curves, other.curves]) if len(self.curves) \
+            else other.curves  # fmt: skip
+
+    def csv_text(self) -> str:
+        """``episodes.csv`` content (floats written exactly, with ``repr``)."""
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        writer.writerow(RECORD_COLUMNS)
+        for rec in self.records:
+            writer.writerow([repr(v) if isinstance(v, float) else v
+                             for v in (rec[c] for c in RECORD_COLUMNS)])  # fmt: skip
+        return buf.getvalue()
+
+    def save(self, out: str | Path) -> list[Path]:
+        """Write ``episodes.csv`` and ``curves.npz`` (``coverage`` ``(runs, steps)``)."""
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        return [atomic_write_text(out / "episodes.csv", self.csv_text()),
+                save_npz(out / "curves.npz", {"coverage": self.curves})]  # fmt: skip
+
+
+def evaluate(
+    method: str,
+    config: EnvConfig,
+    *,
+    model: QModel | None = None,
+    maps: int = 30,
+    eval_seed: int = 0,
+    seeds: Sequence[int] | None = None,
+    comm: str = "global",
+    dropout: float = 0.0,
+    on_run: Callable[[dict], None] | None = None,
+) -> EvalResult:
+    """Run ``method`` greedily on evaluation maps ``0 .. maps - 1``.
+
+    Args:
+        method: one of :data:`METHODS`; a learned method needs ``model``.
+        config: env config (must match the model's).
+        maps: number of evaluation maps.
+        eval_seed: root seed of the evaluation maps and run streams.
+        seeds: policy seeds of a rule-based method (default ``[0]``); ignored for a learned
+            one, whose seed is the model's training seed.
+        comm, dropout: comm mode of the evaluation (SPEC §6).
+        on_run: called with each record as it finishes (progress bars).
+    """
+    if method not in METHODS:
+        raise ConfigError(f"method: unknown method {method!r} (choose from {', '.join(METHODS)})")
+    if maps < 1:
+        raise ConfigError(f"maps: must be >= 1, got {maps}")
+    if comm not in COMM_MODES:
+        raise ConfigError(f"comm: unknown comm mode {comm!r} (choose from global, local)")
+    if eval_seed < 0:
+        raise ConfigError(f"seed: must be non-negative, got {eval_seed}")
+    if method in LEARNED_METHODS:
+        if model is None:
+            raise ConfigError(f"model: method {method!r} needs a trained model (--model DIR)")
+        if model.method != method:
+            raise ConfigError(f"model: the model was trained for {model.method!r}, "
+                              f"not {method!r}")  # fmt: skip
+        model.check_env(config, method)
+        run_seeds: Iterable[int] = [model.train_seed]
+        policy, features, q = "q", method, model.q
+    else:
+        if model is not None:
+            raise ConfigError(f"model: method {method!r} takes no model")
+        run_seeds = [0] if seeds is None else list(seeds)
+        if any(s < 0 for s in run_seeds):
+            raise ConfigError("seeds: policy seeds must be non-negative")
+        policy, features, q = method, "hybrid", None
+    params = pack(config, features, comm, dropout)
+    records: list[dict] = []
+    curves = []
+    for s in run_seeds:
+        for k in range(maps):
+            res = run_episode(config, eval_world(config, eval_seed, k), policy,
+                              policy_rng=stream(eval_seed, "policy", s, k),
+                              comm_rng=stream(eval_seed, "comm", s, k), features=features,
+                              comm=comm, dropout=dropout, q=q, params=params)  # fmt: skip
+            rec = {"method": method, "train_seed": s, "map_seed": k, "comm": comm,
+                   "dropout": float(dropout), **res.metrics}  # fmt: skip
+            records.append(rec)
+            curves.append(res.coverage_curve)
+            if on_run is not None:
+                on_run(rec)
+    return EvalResult(records=records, curves=np.stack(curves))

@@ -1,0 +1,440 @@
+"""Tabular Q-learning training (SPEC §8–§9) with crash-safe checkpoints and exact resume.
+
+A run is fully determined by (method, seed, env config, train config): every episode ``e``
+draws its map from ``stream(seed, "train_maps", e)``, its exploration from
+``stream(seed, "exploration", e)`` and its greedy tie-breaks from ``stream(seed, "policy", e)``,
+so a run resumed from a checkpoint after episode ``E`` continues exactly where an uninterrupted
+run would be, and ends with byte-identical tables, log and manifest.
+
+Output folder::
+
+    manifest.json          commit point of the last checkpoint (format, method, config and
+                           its hash, seed, episodes done, sha256 of every array and file)
+    model-0005000.npz      Q-tables: only the rows training touched (table, row, values)
+    train_log.csv          episode, epsilon, team_return, coverage_pct, victims_pct
+    config.json            the resolved env config
+
+A checkpoint writes the model under a new name, then the log, then the manifest, each
+atomically (temp file, fsync, rename), and only then deletes the previous model: a crash at
+any moment leaves the last good checkpoint readable.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import io
+import json
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stigmarl import __version__
+from stigmarl.config import ConfigError, EnvConfig
+from stigmarl.io import atomic_write_text, load_npz, save_npz, sha256_array, sha256_file
+from stigmarl.seeding import stream
+from stigmarl.sim.episode import Learning, run_episode
+from stigmarl.sim.maps import world_for
+from stigmarl.sim.params import n_states, pack
+
+__all__ = [
+    "LEARNED_METHODS",
+    "LOG_COLUMNS",
+    "ModelError",
+    "QModel",
+    "TrainConfig",
+    "epsilon",
+    "load_model",
+    "train",
+]
+
+FORMAT = "stigmarl-qtable"
+FORMAT_VERSION = 1
+LEARNED_METHODS = ("hybrid", "rl_only", "no_gradient", "no_density")
+"""Learned methods; each uses the feature set of the same name (SPEC §5, §8)."""
+LOG_COLUMNS = ("episode", "epsilon", "team_return", "coverage_pct", "victims_pct")
+N_ACTIONS = 5
+
+
+class ModelError(ValueError):
+    """A model folder is missing, corrupted, or does not match the env it is used with."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Q-learning hyper-parameters (SPEC §8); defaults are the paper's."""
+
+    episodes: int = 5000
+    """Training episodes, each on a new map."""
+    learning_rate: float = 0.18
+    """Step size alpha."""
+    discount: float = 0.93
+    """Discount gamma."""
+    q_init: float = 2.0
+    """Optimistic initial Q value."""
+    epsilon_decay: float = 0.9996
+    """epsilon_e = max(epsilon_min, epsilon_decay ** e)."""
+    epsilon_min: float = 0.05
+    """Floor of the exploration rate."""
+    q_sharing: str = "independent"
+    """``independent``: one Q-table per drone; ``shared``: one table for all drones."""
+    checkpoint_every: int = 500
+    """Episodes between checkpoints (and one at the end)."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type == "int" and (not isinstance(v, int) or isinstance(v, bool)):
+                raise ConfigError(f"{f.name}: expected an integer, got {v!r}")
+            if f.type == "float":
+                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                    raise ConfigError(f"{f.name}: expected a finite number, got {v!r}")
+                object.__setattr__(self, f.name, float(v))
+        if self.episodes < 1:
+            raise ConfigError(f"episodes: must be >= 1, got {self.episodes}")
+        if self.checkpoint_every < 1:
+            raise ConfigError(f"checkpoint_every: must be >= 1, got {self.checkpoint_every}")
+        if not 0.0 < self.learning_rate <= 1.0:
+            raise ConfigError(f"learning_rate: must be in (0, 1], got {self.learning_rate}")
+        if not 0.0 <= self.discount <= 1.0:
+            raise ConfigError(f"discount: must be in [0, 1], got {self.discount}")
+        if not 0.0 < self.epsilon_decay <= 1.0:
+            raise ConfigError(f"epsilon_decay: must be in (0, 1], got {self.epsilon_decay}")
+        if not 0.0 <= self.epsilon_min <= 1.0:
+            raise ConfigError(f"epsilon_min: must be in [0, 1], got {self.epsilon_min}")
+        if self.q_sharing not in ("independent", "shared"):
+            raise ConfigError(
+                f"q_sharing: must be 'independent' or 'shared', got {self.q_sharing!r}"
+            )
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        """The config keys this class holds (used to route ``--set`` overrides)."""
+        return tuple(f.name for f in fields(cls))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of every key."""
+        return dataclasses.asdict(self)
+
+
+def epsilon(episode: int, decay: float = 0.9996, minimum: float = 0.05) -> float:
+    """Exploration rate of training episode ``episode`` (0-based): ``max(min, decay ** e)``."""
+    return max(minimum, decay**episode)
+
+
+# ---------------------------------------------------------------------- the model
+@dataclass
+class QModel:
+    """Q-tables of one learned method.
+
+    Attributes:
+        method: learned method name (also its feature set).
+        q: ``(T, S, 5) float64`` tables; ``T`` = drones, or 1 when shared.
+        touched: ``(T, S) bool`` rows training has updated.
+        manifest: the manifest it was loaded from or saved with.
+    """
+
+    method: str
+    q: np.ndarray
+    touched: np.ndarray
+    manifest: dict[str, Any]
+
+    @property
+    def features(self) -> str:
+        """Feature set of the method."""
+        return self.method
+
+    @property
+    def train_seed(self) -> int:
+        """Root seed of the training run."""
+        return int(self.manifest["seed"])
+
+    def check_env(self, config: EnvConfig, features: str | None = None) -> None:
+        """Raise :class:`ModelError` naming what differs between the model and an env."""
+        m = self.manifest
+        want = features or self.method
+        checks = [
+            ("feature set", m["features"], want),
+            ("action count", m["n_actions"], N_ACTIONS),
+            ("drone count", m["n_drones"], config.n_drones),
+            ("state count", m["n_states"], n_states(config, want)),
+            ("config hash", m["config_hash"], config.config_hash()),
+        ]
+        for what, have, need in checks:
+            if have != need:
+                raise ModelError(f"model: {what} differs: the model has {have!r}, "
+                                 f"the env needs {need!r}")  # fmt: skip
+
+
+def _compact(q: np.ndarray, touched: np.ndarray) -> dict[str, np.ndarray]:
+    tables, rows = np.nonzero(touched)
+    return {
+        "table": tables.astype(np.int64),
+        "row": rows.astype(np.int64),
+        "values": q[tables, rows].astype(np.float64),
+    }
+
+
+def _model_name(episodes_done: int) -> str:
+    return f"model-{episodes_done:07d}.npz"
+
+
+def _log_text(rows: list[tuple]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(LOG_COLUMNS)
+    for e, eps, ret, cov, vic in rows:
+        writer.writerow((e, repr(eps), repr(ret), repr(cov), repr(vic)))
+    return buf.getvalue()
+
+
+def load_model(folder: str | Path) -> QModel:
+    """Load and verify a model folder written by :func:`train`.
+
+    Checks the manifest's format and version, the model file's sha256 and every array's
+    sha256, and reads the arrays with ``allow_pickle=False``. Raises :class:`ModelError`.
+    """
+    folder = Path(folder)
+    manifest = _read_manifest(folder)
+    fname = manifest.get("model_file")
+    if not isinstance(fname, str) or "/" in fname or not fname.endswith(".npz"):
+        raise ModelError(f"model: {folder}/manifest.json names no valid model file")
+    path = folder / fname
+    if not path.is_file():
+        raise ModelError(f"model: {path} is missing")
+    if sha256_file(path) != manifest["file_sha256"]["model"]:
+        raise ModelError(f"model: {path} does not match its manifest (corrupted or replaced)")
+    try:
+        arrays = load_npz(path)
+    except ValueError as exc:
+        raise ModelError(f"model: {exc}") from None
+    for name in ("table", "row", "values"):
+        if name not in arrays:
+            raise ModelError(f"model: {path} has no array {name!r}")
+        if sha256_array(arrays[name]) != manifest["array_sha256"].get(name):
+            raise ModelError(f"model: array {name!r} of {path} does not match its sha256")
+    n_tables, n_st = int(manifest["n_tables"]), int(manifest["n_states"])
+    table, row, values = arrays["table"], arrays["row"], arrays["values"]
+    if values.shape != (len(row), N_ACTIONS) or len(table) != len(row) \
+            or (len(row) and (table.max() >= n_tables or row.max() >= n_st)):  # fmt: skip
+        raise ModelError(f"model: {path} arrays do not fit {n_tables} tables of {n_st} states")
+    q = np.full((n_tables, n_st, N_ACTIONS), float(manifest["train_config"]["q_init"]))
+    touched = np.zeros((n_tables, n_st), dtype=np.bool_)
+    q[table, row] = values
+    touched[table, row] = True
+    return QModel(method=str(manifest["method"]), q=q, touched=touched, manifest=manifest)
+
+
+def _read_manifest(folder: Path) -> dict[str, Any]:
+    path = folder / "manifest.json"
+    if not path.is_file():
+        raise ModelError(f"model: {folder} has no manifest.json (not a trained model folder)")
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ModelError(f"model: {path} is not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ModelError(f"model: {path} is not a stigmarl Q-table manifest")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ModelError(f"model: format version {manifest.get('format_version')!r} is not "
+                         f"supported (this stigmarl reads version {FORMAT_VERSION})")  # fmt: skip
+    required = ("method", "features", "n_actions", "n_drones", "n_tables", "n_states",
+                "config_hash", "seed", "episodes_done", "model_file", "file_sha256",
+                "array_sha256", "train_config", "log_sha256")  # fmt: skip
+    missing = [k for k in required if k not in manifest]
+    if missing:
+        raise ModelError(f"model: {path} lacks {', '.join(missing)}")
+    return manifest
+
+
+# ---------------------------------------------------------------------- training
+@dataclass(frozen=True)
+class TrainResult:
+    """Summary of a finished training run."""
+
+    out: Path
+    episodes_done: int
+    resumed_from: int
+    wall_seconds: float
+    final: dict[str, float]
+
+
+def _manifest(method: str, seed: int, cfg: EnvConfig, tc: TrainConfig, done: int,
+              n_tables: int, model_file: str, file_sha: str, arrays: Mapping[str, np.ndarray],
+              log_sha: str) -> dict[str, Any]:  # fmt: skip
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "stigmarl_version": __version__,
+        "method": method,
+        "features": method,
+        "n_actions": N_ACTIONS,
+        "n_drones": cfg.n_drones,
+        "n_tables": n_tables,
+        "n_states": n_states(cfg, method),
+        "config": cfg.to_dict(),
+        "config_hash": cfg.config_hash(),
+        "train_config": tc.to_dict(),
+        "seed": seed,
+        "episodes_done": done,
+        "episodes_total": tc.episodes,
+        "rng": {
+            "scheme": "per-episode streams: numpy SeedSequence(seed, spawn_key=(stream, e))",
+            "train_maps": "stream(seed, 'train_maps', e)",
+            "exploration": "stream(seed, 'exploration', e)",
+            "tie_breaks": "stream(seed, 'policy', e)",
+            "next_episode": done,
+        },
+        "model_file": model_file,
+        "file_sha256": {"model": file_sha},
+        "array_sha256": {k: sha256_array(v) for k, v in arrays.items()},
+        "log_sha256": log_sha,
+        "rows_stored": int(len(arrays["row"])),
+    }
+
+
+def _check_resume(manifest: dict[str, Any], method: str, seed: int, cfg: EnvConfig,
+                  tc: TrainConfig) -> None:  # fmt: skip
+    checks = [
+        ("method", manifest["method"], method),
+        ("seed", manifest["seed"], seed),
+        ("config hash", manifest["config_hash"], cfg.config_hash()),
+    ]
+    saved = dict(manifest["train_config"])
+    now = tc.to_dict()
+    for key in now:
+        if key != "episodes":
+            checks.append((key, saved.get(key), now[key]))
+    for what, have, need in checks:
+        if have != need:
+            raise ModelError(f"--resume: {what} differs from the checkpoint "
+                             f"(checkpoint {have!r}, now {need!r})")  # fmt: skip
+    if manifest["episodes_done"] > tc.episodes:
+        raise ModelError(f"--resume: the checkpoint already has {manifest['episodes_done']} "
+                         f"episodes, more than --episodes {tc.episodes}")  # fmt: skip
+
+
+def _read_log_prefix(path: Path, done: int, expected_sha: str) -> list[tuple]:
+    if not path.is_file():
+        raise ModelError(f"--resume: {path} is missing")
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    text = "".join(lines[: done + 1])
+    if hashlib.sha256(text.encode()).hexdigest() != expected_sha:
+        raise ModelError(f"--resume: {path} does not match the checkpoint")
+    rows = []
+    for rec in list(csv.reader(io.StringIO(text)))[1:]:
+        rows.append((int(rec[0]), float(rec[1]), float(rec[2]), float(rec[3]), float(rec[4])))
+    return rows
+
+
+def prepare_out(out: Path, resume: bool, force: bool) -> None:
+    """Refuse a non-empty ``out`` unless resuming or forced (raises ``ModelError``)."""
+    if out.exists() and not out.is_dir():
+        raise ModelError(f"--out: {out} exists and is not a folder")
+    if resume:
+        if not (out / "manifest.json").is_file():
+            raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
+        return
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise ModelError(f"--out: {out} is not empty (use --resume to continue or --force "
+                         "to start over)")  # fmt: skip
+
+
+def train(
+    method: str,
+    seed: int,
+    config: EnvConfig,
+    train_config: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    on_episode: Callable[[int, tuple], None] | None = None,
+) -> TrainResult:
+    """Train the Q-tables of ``method`` and checkpoint them into ``out``.
+
+    Args:
+        method: one of :data:`LEARNED_METHODS`.
+        seed: root seed of the run (non-negative).
+        config: env config (training uses ``global`` comm, SPEC §10).
+        train_config: hyper-parameters.
+        out: output folder (see the module docstring).
+        resume: continue from the checkpoint in ``out``.
+        force: start over in a non-empty ``out``.
+        on_episode: called with (episode, log row) after each episode (progress bars).
+    """
+    import time
+
+    if method not in LEARNED_METHODS:
+        raise ConfigError(f"method: {method!r} is not a learned method "
+                          f"(choose from {', '.join(LEARNED_METHODS)})")  # fmt: skip
+    if seed < 0:
+        raise ConfigError(f"seed: must be non-negative, got {seed}")
+    out = Path(out)
+    prepare_out(out, resume, force)
+    params = pack(config, method, "global", 0.0)
+    n = config.n_drones
+    n_tables = 1 if train_config.q_sharing == "shared" else n
+    n_st = n_states(config, method)
+    start_ep = 0
+    rows: list[tuple] = []
+    if resume:
+        manifest = _read_manifest(out)
+        _check_resume(manifest, method, seed, config, train_config)
+        model = load_model(out)
+        q, touched = model.q, model.touched
+        start_ep = int(manifest["episodes_done"])
+        rows = _read_log_prefix(out / "train_log.csv", start_ep, manifest["log_sha256"])
+    else:
+        q = np.full((n_tables, n_st, N_ACTIONS), train_config.q_init)
+        touched = np.zeros((n_tables, n_st), dtype=np.bool_)
+        out.mkdir(parents=True, exist_ok=True)
+    config.save_json(out / "config.json")
+    t0 = time.perf_counter()
+    tc = train_config
+    for e in range(start_ep, tc.episodes):
+        eps = epsilon(e, tc.epsilon_decay, tc.epsilon_min)
+        world = world_for(config, stream(seed, "train_maps", e))
+        learning = Learning(eps, tc.learning_rate, tc.discount, stream(seed, "exploration", e),
+                            touched)  # fmt: skip
+        res = run_episode(config, world, "q", policy_rng=stream(seed, "policy", e),
+                          features=method, q=q, learning=learning, params=params)  # fmt: skip
+        m = res.metrics
+        row = (e, eps, m["team_return"], m["coverage_pct"], m["victims_pct"])
+        rows.append(row)
+        if on_episode is not None:
+            on_episode(e, row)
+        done = e + 1
+        if done % tc.checkpoint_every == 0 or done == tc.episodes:
+            _checkpoint(out, method, seed, config, tc, done, n_tables, q, touched, rows)
+    if start_ep == tc.episodes and not rows:
+        raise ModelError("--resume: nothing to do")
+    last = rows[-100:]
+    final = {
+        "team_return": float(np.mean([r[2] for r in last])),
+        "coverage_pct": float(np.mean([r[3] for r in last])),
+        "victims_pct": float(np.mean([r[4] for r in last])),
+    }
+    return TrainResult(out=out, episodes_done=tc.episodes, resumed_from=start_ep,
+                       wall_seconds=time.perf_counter() - t0, final=final)  # fmt: skip
+
+
+def _checkpoint(out: Path, method: str, seed: int, cfg: EnvConfig, tc: TrainConfig, done: int,
+                n_tables: int, q: np.ndarray, touched: np.ndarray,
+                rows: list[tuple]) -> None:  # fmt: skip
+    arrays = _compact(q, touched)
+    name = _model_name(done)
+    save_npz(out / name, arrays)
+    log = _log_text(rows[:done])
+    atomic_write_text(out / "train_log.csv", log)
+    manifest = _manifest(method, seed, cfg, tc, done, n_tables, name, sha256_file(out / name),
+                         arrays, hashlib.sha256(log.encode()).hexdigest())  # fmt: skip
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    for old in out.glob("model-*.npz"):
+        if old.name != name:
+            old.unlink()
