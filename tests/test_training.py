@@ -1,0 +1,273 @@
+"""Training, checkpoints, exact resume (also after SIGKILL), models, evaluation and their CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stigmarl.cli import main
+from stigmarl.config import ConfigError, preset
+from stigmarl.evaluation import RECORD_COLUMNS, eval_world, evaluate
+from stigmarl.io import save_npz, sha256_file
+from stigmarl.training import ModelError, TrainConfig, epsilon, load_model, train
+
+SMOKE = preset("smoke")
+EXE = str(Path(sys.executable).with_name("stigmarl"))
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_epsilon_schedule():
+    assert epsilon(0) == 1.0
+    assert round(epsilon(5000), 4) == 0.1353
+    assert epsilon(10_000) == 0.05 and epsilon(100_000) == 0.05
+    assert all(epsilon(e) >= 0.05 for e in range(0, 20_000, 97))
+
+
+@pytest.mark.parametrize(
+    "kwargs,key",
+    [({"episodes": 0}, "episodes"), ({"learning_rate": 0.0}, "learning_rate"),
+     ({"discount": 1.5}, "discount"), ({"q_sharing": "pooled"}, "q_sharing"),
+     ({"episodes": 2.5}, "episodes"), ({"checkpoint_every": 0}, "checkpoint_every")],
+)  # fmt: skip
+def test_train_config_validation(kwargs, key):
+    with pytest.raises(ConfigError, match=f"^{key}:"):
+        TrainConfig(**kwargs)
+
+
+@pytest.fixture(scope="module")
+def smoke_model(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("model") / "hybrid"
+    train("hybrid", 0, SMOKE, TrainConfig(episodes=2000, checkpoint_every=400), out)
+    return out
+
+
+def test_training_output_layout_and_compact_model(smoke_model):
+    names = sorted(p.name for p in smoke_model.iterdir())
+    assert names == ["config.json", "manifest.json", "model-0002000.npz", "train_log.csv"]
+    manifest = json.loads((smoke_model / "manifest.json").read_text())
+    assert manifest["episodes_done"] == 2000 and manifest["method"] == "hybrid"
+    assert manifest["config_hash"] == SMOKE.config_hash()
+    assert manifest["file_sha256"]["model"] == sha256_file(smoke_model / "model-0002000.npz")
+    lines = (smoke_model / "train_log.csv").read_text().splitlines()
+    assert lines[0] == "episode,epsilon,team_return,coverage_pct,victims_pct"
+    assert len(lines) == 2001 and lines[1].startswith("0,1.0,")
+    model = load_model(smoke_model)
+    assert model.q.shape == (3, 276_480, 5)
+    assert manifest["rows_stored"] == int(model.touched.sum())
+    untouched = model.q[~model.touched]
+    assert np.all(untouched == 2.0)  # optimistic init where training never went
+    full_size = model.q.nbytes
+    assert (smoke_model / "model-0002000.npz").stat().st_size < full_size / 50
+
+
+def test_training_is_deterministic(tmp_path, smoke_model):
+    out = tmp_path / "again"
+    train("hybrid", 0, SMOKE, TrainConfig(episodes=2000, checkpoint_every=400), out)
+    assert _files(out) == _files(smoke_model)
+
+
+def test_learning_beats_random_on_smoke(smoke_model):
+    model = load_model(smoke_model)
+    learned = evaluate("hybrid", SMOKE, model=model, maps=30)
+    rand = evaluate("random", SMOKE, maps=30, seeds=range(3))
+    cov_learned = np.mean([r["coverage_pct"] for r in learned.records])
+    cov_random = np.mean([r["coverage_pct"] for r in rand.records])
+    assert cov_learned > cov_random + 3.0, (cov_learned, cov_random)
+
+
+def test_resume_in_process_equals_uninterrupted(tmp_path):
+    full, part = tmp_path / "full", tmp_path / "part"
+    tc = TrainConfig(episodes=600, checkpoint_every=100)
+    train("rl_only", 3, SMOKE, tc, full)
+    train("rl_only", 3, SMOKE, TrainConfig(episodes=300, checkpoint_every=100), part)
+    res = train("rl_only", 3, SMOKE, tc, part, resume=True)
+    assert res.resumed_from == 300
+    assert _files(part) == _files(full)
+
+
+def test_sigkill_then_resume_is_byte_identical(tmp_path):
+    args = ["train", "--method", "hybrid", "--preset", "smoke", "--seed", "1",
+            "--episodes", "6000", "--checkpoint-every", "100"]  # fmt: skip
+    ref = tmp_path / "ref"
+    assert main([*args, "--out", str(ref)]) == 0
+    victim = tmp_path / "killed"
+    proc = subprocess.Popen([EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 120
+    manifest = victim / "manifest.json"
+    while time.monotonic() < deadline:
+        if manifest.is_file():
+            try:
+                done = json.loads(manifest.read_text())["episodes_done"]
+            except ValueError:
+                done = 0
+            if done >= 500:
+                break
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    done = json.loads(manifest.read_text())["episodes_done"]
+    assert 500 <= done < 6000, done  # killed mid-run, a checkpoint left behind
+    assert main([*args, "--out", str(victim), "--resume"]) == 0
+    assert _files(victim) == _files(ref)
+
+
+def _cli(capsys, *argv):
+    code = main(list(argv))
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["train", "--method", "hybrid", "--episodes", "-3"], "--episodes"),
+        (["train", "--method", "genius"], "--method"),
+        (["train", "--method", "random"], "not a learned method"),
+        (["train", "--method", "hybrid", "--set", "q_sharing=pooled"], "q_sharing"),
+        (["evaluate", "--method", "hybrid"], "needs a trained model"),
+        (["evaluate", "--method", "genius"], "--method"),
+        (["evaluate", "--method", "hybrid", "--model", "/nonexistent"], "manifest.json"),
+        (["evaluate", "--method", "random", "--model", "/tmp"], "takes no model"),
+        (["evaluate", "--method", "random", "--maps", "0"], "--maps"),
+    ],
+)
+def test_cli_bad_input(capsys, tmp_path, argv, needle):
+    if "--out" not in argv:
+        argv = [*argv, "--out", str(tmp_path / "o")]
+    code, err = _cli(capsys, *argv)
+    assert code == 2 and err.startswith("stigmarl: error:") and err.count("\n") == 1, err
+    assert needle in err
+
+
+def test_cli_refuses_non_empty_out_and_keeps_it(capsys, tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    code, err = _cli(capsys, "train", "--method", "hybrid", "--preset", "smoke", "--out", str(out))
+    assert code == 2 and "not empty" in err
+    code, err = _cli(capsys, "evaluate", "--method", "random", "--preset", "smoke", "--out",
+                     str(out))  # fmt: skip
+    assert code == 2 and "not empty" in err
+    assert _files(out) == {"precious.txt": b"keep me"}
+    code, err = _cli(capsys, "train", "--method", "hybrid", "--preset", "smoke", "--out",
+                     str(tmp_path / "none"), "--resume")  # fmt: skip
+    assert code == 2 and "no checkpoint" in err
+
+
+def test_resume_with_other_settings_is_refused(capsys, tmp_path):
+    out = tmp_path / "o"
+    base = ["train", "--method", "hybrid", "--preset", "smoke", "--episodes", "50",
+            "--out", str(out)]  # fmt: skip
+    assert main(base) == 0
+    before = _files(out)
+    code, err = _cli(capsys, *base, "--resume", "--set", "learning_rate=0.5")
+    assert code == 2 and "learning_rate differs" in err
+    code, err = _cli(capsys, *base, "--resume", "--set", "n_drones=2")
+    assert code == 2 and "config hash differs" in err
+    assert _files(out) == before
+
+
+def test_mismatched_model_is_refused_with_the_difference(capsys, smoke_model, tmp_path):
+    code, err = _cli(capsys, "evaluate", "--method", "rl_only", "--model", str(smoke_model),
+                     "--out", str(tmp_path / "a"))  # fmt: skip
+    assert code == 2 and "trained for 'hybrid'" in err
+    base = ["evaluate", "--method", "hybrid", "--model", str(smoke_model), "--preset", "smoke"]
+    code, err = _cli(capsys, *base, "--set", "n_drones=2", "--out", str(tmp_path / "b"))
+    assert code == 2 and "drone count differs" in err
+    code, err = _cli(capsys, *base, "--set", "comm_radius=3", "--out", str(tmp_path / "c"))
+    assert code == 2 and "config hash differs" in err
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.mkdir()
+    for p in src.iterdir():
+        (dst / p.name).write_bytes(p.read_bytes())
+    return dst
+
+
+def test_truncated_corrupted_and_pickled_models_are_refused(smoke_model, tmp_path):
+    name = "model-0002000.npz"
+    bad = _copy(smoke_model, tmp_path / "trunc")
+    data = (bad / name).read_bytes()
+    (bad / name).write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelError, match="does not match its manifest"):
+        load_model(bad)
+    # a truncated file whose manifest was updated to match it: the reader itself refuses it
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["file_sha256"]["model"] = sha256_file(bad / name)
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="truncated or corrupted|not a valid"):
+        load_model(bad)
+    pick = _copy(smoke_model, tmp_path / "pickle")
+    np.savez(pick / name, table=np.array([0]), row=np.array([0]),
+             values=np.array([{"evil": 1}], dtype=object))  # fmt: skip
+    manifest = json.loads((pick / "manifest.json").read_text())
+    manifest["file_sha256"]["model"] = sha256_file(pick / name)
+    (pick / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="pickled"):
+        load_model(pick)
+    badjson = _copy(smoke_model, tmp_path / "json")
+    (badjson / "manifest.json").write_text("{not json")
+    with pytest.raises(ModelError, match="not valid JSON"):
+        load_model(badjson)
+    future = _copy(smoke_model, tmp_path / "future")
+    manifest = json.loads((future / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (future / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="format version 99"):
+        load_model(future)
+    tampered = _copy(smoke_model, tmp_path / "tampered")
+    arrays = dict(np.load(tampered / name, allow_pickle=False))
+    arrays["values"] = arrays["values"] + 1.0
+    save_npz(tampered / name, arrays)
+    manifest = json.loads((tampered / "manifest.json").read_text())
+    manifest["file_sha256"]["model"] = sha256_file(tampered / name)
+    (tampered / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="does not match its sha256"):
+        load_model(tampered)
+
+
+def test_evaluate_cli_outputs(capsys, smoke_model, tmp_path):
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--method", "hybrid", "--model", str(smoke_model), "--maps", "4",
+                 "--comm", "local", "--dropout", "0.5", "--out", str(out)]) == 0  # fmt: skip
+    lines = (out / "episodes.csv").read_text().splitlines()
+    assert lines[0].split(",") == list(RECORD_COLUMNS)
+    assert len(lines) == 5 and all(ln.startswith("hybrid,0,") for ln in lines[1:])
+    assert [ln.split(",")[2] for ln in lines[1:]] == ["0", "1", "2", "3"]
+    curves = np.load(out / "curves.npz", allow_pickle=False)["coverage"]
+    assert curves.shape == (4, SMOKE.max_steps)
+    assert json.loads((out / "config.json").read_text())["height"] == 12
+    cov = [float(ln.split(",")[5]) for ln in lines[1:]]
+    assert np.allclose(curves[:, -1], cov)
+
+
+def test_same_evaluation_maps_for_every_method():
+    a = evaluate("random", SMOKE, maps=3, seeds=[0, 1])
+    b = evaluate("stigmergy", SMOKE, maps=3)
+    assert [r["map_seed"] for r in a.records] == [0, 1, 2, 0, 1, 2]
+    assert [r["map_seed"] for r in b.records] == [0, 1, 2]
+    w0 = eval_world(SMOKE, 0, 1)
+    w1 = eval_world(SMOKE, 0, 1)
+    assert w0.to_text() == w1.to_text()
+    assert eval_world(SMOKE, 0, 2).to_text() != w0.to_text()
+
+
+def test_shared_q_table(tmp_path):
+    out = tmp_path / "shared"
+    train("no_density", 0, SMOKE, TrainConfig(episodes=200, q_sharing="shared"), out)
+    model = load_model(out)
+    assert model.q.shape == (1, 92_160, 5)
+    res = evaluate("no_density", SMOKE, model=model, maps=2)
+    assert len(res.records) == 2
