@@ -83,8 +83,8 @@ class Engine:
         self._victim_at = world.victim_index()
         self._n_free = int((world.kinds != OBSTACLE).sum())
         self.pos = np.array(world.starts, dtype=np.int64)
-        self.covered = np.zeros(world.shape, dtype=np.bool_)
-        self.detected = np.zeros(len(world.victims), dtype=np.bool_)
+        self._cover_step = np.full(world.shape, -1, dtype=np.int64)
+        self._detect_step = np.full(len(world.victims), -1, dtype=np.int64)
         self.t = 0
         for buf in (*self._bufs, self._delta):
             buf.fill(0.0)
@@ -96,9 +96,10 @@ class Engine:
         self._curve.fill(0.0)
         self._draw_links()
         fields, scratch = self._bufs[self._cur], self._bufs[1 - self._cur]
-        if post_move(self._kinds, self._victim_at, self.pos, 0, self.covered, self.detected,
-                     self._counters, fields, scratch, self._delta, self._link_u, self.links,
-                     self._ints, self.features, self.state_index, *self._args):  # fmt: skip
+        if post_move(self._kinds, self._victim_at, self.pos, 0, self._cover_step,
+                     self._detect_step, self._counters, fields, scratch, self._delta,
+                     self._link_u, self.links, self._ints, self.features, self.state_index,
+                     *self._args):  # fmt: skip
             self._cur = 1 - self._cur
         track_reset(self._counters, self._n_free, self._stats)
 
@@ -121,10 +122,10 @@ class Engine:
         self._draw_links()
         fields, scratch = self._bufs[self._cur], self._bufs[1 - self._cur]
         # the kernel checks the action range before it changes anything
-        if transition(self._kinds, self._victim_at, self.pos, acts, self.t + 1, self.covered,
-                      self.detected, self._counters, fields, scratch, self._delta, self._link_u,
-                      self.links, self._ints, self.reward_terms, self.rewards, self.features,
-                      self.state_index, *self._args):  # fmt: skip
+        if transition(self._kinds, self._victim_at, self.pos, acts, self.t + 1,
+                      self._cover_step, self._detect_step, self._counters, fields, scratch,
+                      self._delta, self._link_u, self.links, self._ints, self.reward_terms,
+                      self.rewards, self.features, self.state_index, *self._args):  # fmt: skip
             self._cur = 1 - self._cur
         self.t += 1
         track_step(self.t, self._ints, self.rewards, self._counters, self._n_free, self._stats,
@@ -147,6 +148,16 @@ class Engine:
         if self._all_cols:
             return self.features.astype(np.float32)
         return self.features.take(self._cols, axis=1).astype(np.float32)
+
+    @property
+    def covered(self) -> np.ndarray:
+        """``(H, W) bool`` cells covered so far (a new array)."""
+        return self._cover_step >= 0
+
+    @property
+    def detected(self) -> np.ndarray:
+        """``(V,) bool`` victims detected so far (a new array)."""
+        return self._detect_step >= 0
 
     @property
     def step_flags(self) -> np.ndarray:

@@ -102,8 +102,8 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
     scratch = np.zeros((n_maps, 4, h, w))
     delta = np.zeros((n_maps, 4, h, w))
     pos = starts.copy()
-    covered = np.zeros((h, w), dtype=np.bool_)
-    detected = np.zeros(victim_at.max() + 1 if victim_at.size else 0, dtype=np.bool_)
+    cover_step = np.full((h, w), -1, dtype=np.int64)
+    detect_step = np.full(victim_at.max() + 1 if victim_at.size else 0, -1, dtype=np.int64)
     n_pairs = n * (n - 1) // 2
     link_u = np.zeros(n_pairs)
     links = np.zeros((n, n), dtype=np.bool_)
@@ -116,7 +116,7 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
     actions = np.zeros(n, dtype=np.int64)
     # frontier: what each drone knows is covered (global: the ground truth itself)
     frontier = policy == FRONTIER
-    known = np.zeros((n if local and frontier else 0, h, w), dtype=np.bool_)
+    known = np.zeros((n if local else 1, h, w) if frontier else (0, h, w), dtype=np.bool_)
     known_prev = np.zeros_like(known)
     bfs = np.zeros((3, h * w if frontier else 0), dtype=np.int64)
     labels = label_components(kinds) if frontier else np.zeros((0, 0), dtype=np.int64)
@@ -126,11 +126,12 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
     if local:
         for p in range(n_pairs):
             link_u[p] = comm_rng.random()
-    if post_move(kinds, victim_at, pos, 0, covered, detected, counters, fields, scratch, delta,
+    if post_move(kinds, victim_at, pos, 0, cover_step, detect_step, counters, fields, scratch,
+                 delta,
                  link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
                  dens_edges, weights):  # fmt: skip
         fields, scratch = scratch, fields
-    if known.shape[0]:
+    if frontier and local:
         update_known(known, pos, rs, links, known_prev)
     track_reset(counters, n_free, stats)
     if tracing:
@@ -139,11 +140,11 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
         if policy == RANDOM:
             random_actions(n, policy_rng, actions)
         elif policy == FRONTIER:
-            if local:
-                frontier_actions(kinds, labels, known, pos, policy_rng, bfs, marks, actions)
-            else:
-                frontier_actions(kinds, labels, covered.reshape(1, h, w), pos, policy_rng, bfs,
-                                 marks, actions)  # fmt: skip
+            if not local:  # global comm: a perfect shared coverage map (the ground truth)
+                for r in range(h):
+                    for c in range(w):
+                        known[0, r, c] = cover_step[r, c] >= 0
+            frontier_actions(kinds, labels, known, pos, policy_rng, bfs, marks, actions)
         elif policy == STIGMERGY:
             stigmergy_actions(kinds, fields, pos, policy_rng, actions)
         elif learn:
@@ -154,11 +155,11 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
         if local:
             for p in range(n_pairs):
                 link_u[p] = comm_rng.random()
-        if transition(kinds, victim_at, pos, actions, t, covered, detected, counters, fields,
-                      scratch, delta, link_u, links, ints, terms, rewards, feats, state, fp, ip,
-                      keep, diff, cov_edges, vic_edges, dens_edges, weights):  # fmt: skip
+        if transition(kinds, victim_at, pos, actions, t, cover_step, detect_step, counters,
+                      fields, scratch, delta, link_u, links, ints, terms, rewards, feats, state,
+                      fp, ip, keep, diff, cov_edges, vic_edges, dens_edges, weights):  # fmt: skip
             fields, scratch = scratch, fields
-        if known.shape[0]:
+        if frontier and local:
             update_known(known, pos, rs, links, known_prev)
         if learn:
             q_update(q, touched, prev_state, actions, rewards, state, t == max_steps,

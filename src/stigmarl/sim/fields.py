@@ -32,30 +32,48 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
         diff: ``(4,)`` ``D_k``.
     """
     n_maps, n_layers, h, w = src.shape
-    for m in range(n_maps):
-        for k in range(n_layers):
-            d = diff[k]
-            a = keep[k] - 4.0 * d
+    hw = h * w
+    flat_src = src.reshape(n_maps * n_layers, hw)
+    flat_dst = dst.reshape(n_maps * n_layers, hw)
+    for q in range(n_maps * n_layers):
+        d = diff[q % n_layers]
+        a = keep[q % n_layers] - 4.0 * d
+        s = flat_src[q]
+        o = flat_dst[q]
+        if h >= 3 and w >= 2:
+            # Bulk: rows 1 .. h-2 as one long loop over shifted views (no per-row overhead,
+            # vectorised); their first and last cells wrap across rows and are redone below.
+            n_mid = hw - 2 * w
+            mid = s[w : hw - w]
+            up = s[0:n_mid]
+            down = s[2 * w : hw]
+            left = s[w - 1 : hw - w - 1]
+            right = s[w + 1 : hw - w + 1]
+            out = o[w : hw - w]
+            for i in range(n_mid):
+                out[i] = a * mid[i] + d * ((up[i] + down[i]) + (left[i] + right[i]))
+            for r in range(1, h - 1):
+                _edge_cell(s, o, r, 0, h, w, a, d)
+                _edge_cell(s, o, r, w - 1, h, w, a, d)
+            for c in range(w):
+                _edge_cell(s, o, 0, c, h, w, a, d)
+                _edge_cell(s, o, h - 1, c, h, w, a, d)
+        else:
             for r in range(h):
-                rn = r - 1 if r > 0 else r
-                rs = r + 1 if r < h - 1 else r
-                if w == 1:
-                    x = src[m, k, r, 0]
-                    dst[m, k, r, 0] = a * x + d * ((src[m, k, rn, 0] + src[m, k, rs, 0]) + (x + x))
-                    continue
-                x = src[m, k, r, 0]
-                dst[m, k, r, 0] = a * x + d * (
-                    (src[m, k, rn, 0] + src[m, k, rs, 0]) + (x + src[m, k, r, 1])
-                )
-                for c in range(1, w - 1):
-                    dst[m, k, r, c] = a * src[m, k, r, c] + d * (
-                        (src[m, k, rn, c] + src[m, k, rs, c])
-                        + (src[m, k, r, c - 1] + src[m, k, r, c + 1])
-                    )
-                x = src[m, k, r, w - 1]
-                dst[m, k, r, w - 1] = a * x + d * (
-                    (src[m, k, rn, w - 1] + src[m, k, rs, w - 1]) + (src[m, k, r, w - 2] + x)
-                )
+                for c in range(w):
+                    _edge_cell(s, o, r, c, h, w, a, d)
+
+
+@njit(cache=True, inline="always")
+def _edge_cell(s, o, r, c, h, w, a, d):
+    """One cell of :func:`diffuse` with out-of-grid neighbours replaced by the cell."""
+    i = r * w + c
+    x = s[i]
+    north = s[i - w] if r > 0 else x
+    south = s[i + w] if r < h - 1 else x
+    west = s[i - 1] if c > 0 else x
+    east = s[i + 1] if c < w - 1 else x
+    o[i] = a * x + d * ((north + south) + (west + east))
 
 
 @njit(cache=True)

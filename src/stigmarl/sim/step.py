@@ -79,9 +79,15 @@ def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarr
 
 
 @njit(cache=True, inline="always")
-def _sense(kinds, victim_at, pos, covered, detected, delta, fp, rs, local, ints):
-    """Credit each drone with the new cells and victims of its window (against the state at
-    the start of the step) and collect its coverage, victim and risk deposits."""
+def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, fp, rs, local,
+           ints):  # fmt: skip
+    """Sense, credit and mark in one pass over the drones' windows (§3, §11 step 3).
+
+    ``cover_step`` / ``detect_step`` hold the step at which a cell / victim was first seen
+    (-1: not yet). A drone is credited with a cell or victim that was unseen at the start of
+    the step: unseen now, or first seen by an earlier drone in this same step (``== t``).
+    Its coverage, victim and risk deposits are collected into ``delta``.
+    """
     h, w = kinds.shape
     dep_cov = fp[FP_DEP_COV]
     dep_vic = fp[FP_DEP_VIC]
@@ -96,34 +102,27 @@ def _sense(kinds, victim_at, pos, covered, detected, delta, fp, rs, local, ints)
             for cc in range(max(0, c - rs), min(w, c + rs + 1)):
                 kind = kinds[rr, cc]
                 delta[m, 0, rr, cc] += dep_cov
-                if kind != OBSTACLE and not covered[rr, cc]:
-                    n_cells += 1
+                if kind != OBSTACLE:
+                    seen = cover_step[rr, cc]
+                    if seen < 0:
+                        cover_step[rr, cc] = t
+                        counters[C_COVERED] += 1
+                        n_cells += 1
+                    elif seen == t:
+                        n_cells += 1
                 v = victim_at[rr, cc]
-                if v >= 0 and not detected[v]:
-                    n_vic += 1
-                    delta[m, 1, rr, cc] += dep_vic
+                if v >= 0:
+                    found = detect_step[v]
+                    if found < 0 or found == t:
+                        if found < 0:
+                            detect_step[v] = t
+                            counters[C_DETECTED] += 1
+                        n_vic += 1
+                        delta[m, 1, rr, cc] += dep_vic
                 if kind == HAZARD:
                     delta[m, 2, rr, cc] += dep_risk
         ints[i, I_NEW_CELLS] = n_cells
         ints[i, I_NEW_VICTIMS] = n_vic
-
-
-@njit(cache=True, inline="always")
-def _mark(kinds, victim_at, pos, covered, detected, counters, rs):
-    """Mark every window cell covered and every victim in a window detected."""
-    h, w = kinds.shape
-    for i in range(pos.shape[0]):
-        r = pos[i, 0]
-        c = pos[i, 1]
-        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
-            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
-                if kinds[rr, cc] != OBSTACLE and not covered[rr, cc]:
-                    covered[rr, cc] = True
-                    counters[C_COVERED] += 1
-                v = victim_at[rr, cc]
-                if v >= 0 and not detected[v]:
-                    detected[v] = True
-                    counters[C_DETECTED] += 1
 
 
 @njit(cache=True, inline="always")
@@ -181,7 +180,7 @@ def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
 
 
 @njit(cache=True, inline="always")
-def post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scratch, delta,
+def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, fields, scratch, delta,
               link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
               dens_edges, weights) -> bool:  # fmt: skip
     """§11 steps 3–5 and 7–9 at the current positions (reset runs exactly this).
@@ -192,8 +191,8 @@ def post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scr
     n = pos.shape[0]
     rs = ip[IP_RS]
     local = ip[IP_LOCAL] == 1
-    _sense(kinds, victim_at, pos, covered, detected, delta, fp, rs, local, ints)
-    _mark(kinds, victim_at, pos, covered, detected, counters, rs)
+    _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, fp, rs, local,
+           ints)  # fmt: skip
     _links(pos, link_u, fp, local, links, ints)
     for i in range(n):
         m = i if local else 0
@@ -227,17 +226,18 @@ def _rewards(actions, ints, fp, rs, terms, rewards):
 
 
 @njit(cache=True, inline="always")
-def transition(kinds, victim_at, pos, actions, t, covered, detected, counters, fields, scratch,
-               delta, link_u, links, ints, terms, rewards, feats, state, fp, ip, keep, diff,
-               cov_edges, vic_edges, dens_edges, weights) -> bool:  # fmt: skip
+def transition(kinds, victim_at, pos, actions, t, cover_step, detect_step, counters, fields,
+               scratch, delta, link_u, links, ints, terms, rewards, feats, state, fp, ip, keep,
+               diff, cov_edges, vic_edges, dens_edges, weights) -> bool:  # fmt: skip
     """One full step (§11) from the state after ``t - 1`` steps to the state after ``t``.
 
-    Updates ``pos``, ``covered``, ``detected``, ``counters`` and the fields in place and fills
-    ``ints``, ``terms``, ``rewards``, ``feats`` and ``state``. Returns like :func:`post_move`.
+    Updates ``pos``, ``cover_step``, ``detect_step``, ``counters`` and the fields in place;
+    fills ``ints``, ``terms``, ``rewards``, ``feats`` and ``state``. Returns like
+    :func:`post_move`.
     """
     move(kinds, pos, actions, ints)
-    swapped = post_move(kinds, victim_at, pos, t, covered, detected, counters, fields, scratch,
-                        delta, link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges,
-                        vic_edges, dens_edges, weights)  # fmt: skip
+    swapped = post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, fields,
+                        scratch, delta, link_u, links, ints, feats, state, fp, ip, keep, diff,
+                        cov_edges, vic_edges, dens_edges, weights)  # fmt: skip
     _rewards(actions, ints, fp, ip[IP_RS], terms, rewards)
     return swapped
