@@ -123,7 +123,9 @@ class FrontierPolicy(Policy):
     and take one :func:`~stigmarl.policies.kernels.update_known` per call, exactly as the
     compiled loop updates them once after reset and once after every step. So in ``local``
     comm :meth:`act` raises ``RuntimeError`` when it is called twice in one step, when a step
-    was skipped, or when the first call of an episode comes after step 0.
+    was skipped, or when the first call of an episode comes after step 0. (A repeated call
+    at step 0 cannot be told from a new reset on the same map: it restarts the records, which
+    is harmless to them, but it draws from the policy stream again.)
     """
 
     name = "frontier"
@@ -141,7 +143,6 @@ class FrontierPolicy(Policy):
         self._known = np.zeros((n if self._local else 0, h, w), dtype=np.bool_)
         self._known_prev = np.zeros_like(self._known)
         self._world: Any = None
-        self._covered: np.ndarray | None = None
         self._kinds = np.zeros((h, w), dtype=np.int8)
         self._labels = np.zeros((h, w), dtype=np.int64)
         self._t = -1
@@ -158,13 +159,9 @@ class FrontierPolicy(Policy):
         return self._known.copy()
 
     def _new_episode(self, engine: Engine) -> bool:
-        # the engine replaces ``covered`` on every reset; t back at 0 and a new world are
-        # checked too, so a reset is seen even if that ever changes
-        return (
-            engine.world is not self._world
-            or engine.covered is not self._covered
-            or (engine.t == 0 and self._t != 0)
-        )
+        # a reset puts the engine back at step 0 (a map-file config reuses its World object,
+        # so the world alone does not tell); a new world is a new episode whatever the step
+        return engine.t == 0 or engine.world is not self._world
 
     def _sync(self, engine: Engine) -> None:
         """Start a new episode's labels (and local records), or advance the records a step."""
@@ -176,7 +173,6 @@ class FrontierPolicy(Policy):
                     "it must be called right after env.reset() (step 0) and after every step"
                 )
             self._world = engine.world
-            self._covered = engine.covered
             self._kinds = np.ascontiguousarray(engine.world.kinds)
             self._labels = label_components(self._kinds)
             if self._local:

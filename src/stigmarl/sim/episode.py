@@ -251,10 +251,9 @@ def run_episode(
     elif learning is not None:
         raise ValueError("learning: only policy 'q' learns")
     if q is None:
-        q = np.zeros((1, 1, 5))
-    unused = np.random.default_rng(0)  # stands in for streams a mode never draws from
+        q = _NO_Q
     if learning is None:
-        learning = Learning(0.0, 0.0, 0.0, unused, np.zeros((1, 1), dtype=np.bool_), False)
+        learning = _NOT_LEARNING
     t_max = config.max_steps
     curve = np.zeros(t_max)
     stats = np.zeros(N_STATS)
@@ -264,7 +263,7 @@ def run_episode(
     n_free = int((world.kinds != OBSTACLE).sum())
     _episode(np.ascontiguousarray(world.kinds), world.victim_index(),
              np.ascontiguousarray(world.starts, dtype=np.int64), n_free, POLICY_CODES[policy],
-             policy_rng, learning.explore_rng, comm_rng or unused, *params.kernel_args(), q,
+             policy_rng, learning.explore_rng, comm_rng or _UNUSED_RNG, *params.kernel_args(), q,
              learning.touched, learning.active, learning.epsilon, learning.learning_rate,
              learning.discount, curve, stats, counters, trace_pos, trace_act)  # fmt: skip
     return EpisodeResult(
@@ -293,6 +292,12 @@ class Learning:
     explore_rng: np.random.Generator
     touched: np.ndarray
     active: bool = True
+
+
+# Stand-ins for what a mode never reads or draws from (the kernel's arguments are typed).
+_UNUSED_RNG = np.random.default_rng(0)
+_NO_Q = np.zeros((1, 1, 5))
+_NOT_LEARNING = Learning(0.0, 0.0, 0.0, _UNUSED_RNG, np.zeros((1, 1), dtype=np.bool_), False)
 
 
 def check_world(config: EnvConfig, world: World) -> None:
