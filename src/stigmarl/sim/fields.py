@@ -77,27 +77,37 @@ def _edge_cell(s, o, r, c, h, w, a, d):
 
 
 @njit(cache=True)
-def merge_max(src: np.ndarray, dst: np.ndarray, links: np.ndarray) -> None:
-    """Synchronous one-hop max-merge of local maps (SPEC §6).
+def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray) -> None:
+    """Synchronous one-hop max-merge of local maps, in place (SPEC §6).
 
-    ``dst[i] = max(src[i], src[j] for j linked to i)``, every map taken from ``src`` (before
-    the merge).
+    ``maps[i] = max(maps[i], maps[j] for j linked to i)``, every map taken from before the
+    merge: the pre-merge maps of drones with a link are first copied to ``spare``; drones
+    without a link are left alone (no copy at all when every link is down).
 
     Args:
-        src: ``(N, 4, H, W)`` maps after the field update.
-        dst: ``(N, 4, H, W)`` output, must not alias ``src``.
+        maps: ``(N, 4, H, W)`` maps after the field update; merged in place.
+        spare: ``(N, 4, H, W)`` work space, must not alias ``maps``.
         links: ``(N, N) bool`` links up this step.
     """
-    n = src.shape[0]
-    size = src[0].size
-    flat_src = src.reshape(n, size)
-    flat_dst = dst.reshape(n, size)
+    n = maps.shape[0]
+    size = maps[0].size
+    flat = maps.reshape(n, size)
+    before = spare.reshape(n, size)
+    linked = np.zeros(n, dtype=np.bool_)
     for i in range(n):
-        out = flat_dst[i]
-        out[:] = flat_src[i]
+        for j in range(n):
+            if links[i, j]:
+                linked[i] = True
+    for i in range(n):
+        if linked[i]:
+            before[i] = flat[i]
+    for i in range(n):
+        if not linked[i]:
+            continue
+        out = flat[i]
         for j in range(n):
             if j != i and links[i, j]:
-                other = flat_src[j]
+                other = before[j]
                 for q in range(size):
                     a = out[q]
                     b = other[q]

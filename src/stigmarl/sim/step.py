@@ -185,8 +185,8 @@ def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, field
               dens_edges, weights) -> bool:  # fmt: skip
     """§11 steps 3–5 and 7–9 at the current positions (reset runs exactly this).
 
-    Returns True when the new fields are in ``scratch`` (global comm) and False when they
-    are back in ``fields`` (local comm, after the merge); the caller swaps accordingly.
+    The new fields are left in ``scratch`` (``fields`` then holds scratch data): the caller
+    swaps the two. Returns True (kept as a flag so callers need not assume it).
     """
     n = pos.shape[0]
     rs = ip[IP_RS]
@@ -202,12 +202,9 @@ def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, field
     _apply_deposits(kinds, victim_at, pos, delta, scratch, rs, local)
     if local:
         merge_max(scratch, fields, links)
-        current = fields
-    else:
-        current = scratch
-    observe(current, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
+    observe(scratch, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
             dens_edges, weights, feats, state)  # fmt: skip
-    return not local
+    return True
 
 
 @njit(cache=True, inline="always")
