@@ -80,6 +80,17 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", type=Path, required=True, help="output folder")
     ev.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
 
+    rp = sub.add_parser("reproduce", help="run the paper protocol: tables, figures, report")
+    rp.add_argument("--preset", default="paper", help="paper, quick or smoke")
+    rp.add_argument("--config", type=Path, help="TOML file of env, training and protocol keys")
+    rp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one key (repeatable)")  # fmt: skip
+    rp.add_argument("--out", type=Path, help="output folder (default results/PRESET)")
+    rp.add_argument("--workers", type=int, help="parallel jobs (default: every core)")
+    rp.add_argument("--backend", default="local", choices=["local", "ray"])
+    rp.add_argument("--ray-address", help="HOST:PORT of a running Ray cluster (--backend ray)")
+    rp.add_argument("--resume", action="store_true", help="reuse the finished jobs in --out")
+
     show = sub.add_parser("config", help="print the resolved config as JSON")
     _add_config_args(show)
 
@@ -302,6 +313,45 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- reproduce
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from stigmarl.experiments.protocol import resolve_protocol
+    from stigmarl.experiments.runner import reproduce
+    from stigmarl.progress import Progress
+
+    protocol, env, tc = resolve_protocol(args.preset, args.config, args.overrides)
+    out = args.out or Path("results") / args.preset
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers: must be >= 1, got {args.workers}")
+    bar: Progress | None = None
+
+    def progress(done: int, total: int, label: str) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = Progress(total, f"reproduce {args.preset}", unit="job", initial=done)
+            return
+        bar.update(done - bar.done)
+
+    res = reproduce(protocol, env, tc, out, workers=args.workers, backend=args.backend,
+                    ray_address=args.ray_address, resume=args.resume, progress=progress,
+                    preset_name=args.preset)  # fmt: skip
+    if bar is not None:
+        bar.close()
+    if res.failed:
+        for f in res.failed:
+            print(f"stigmarl: {f['label']} [{f['key']}]: {f['status']}: {f.get('error', '')}",
+                  file=sys.stderr)  # fmt: skip
+        print(f"stigmarl: {len(res.failed)} of {res.jobs} jobs did not finish; the others are "
+              f"kept in {out}/jobs (fix and rerun with --resume)", file=sys.stderr)  # fmt: skip
+        return 1
+    ph = res.phases
+    print(f"reproduced '{args.preset}': {res.jobs} jobs ({res.reused} reused) in "
+          f"{ph['total_seconds']:.1f} s (train {ph['train_seconds']:.1f} s, evaluate "
+          f"{ph['evaluate_seconds']:.1f} s, analysis {ph['analysis_seconds']:.1f} s) -> "
+          f"{out}/report.md, report.html")  # fmt: skip
+    return 0
+
+
 # ---------------------------------------------------------------------- misc
 def _cmd_config(args: argparse.Namespace) -> int:
     sys.stdout.write(_config(args).to_json())
@@ -319,7 +369,7 @@ def _cmd_map(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"run": _cmd_run, "train": _cmd_train, "evaluate": _cmd_evaluate,
-             "config": _cmd_config, "map": _cmd_map}  # fmt: skip
+             "reproduce": _cmd_reproduce, "config": _cmd_config, "map": _cmd_map}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,185 @@
+"""Experiment presets and the job grid of the paper protocol (SPEC §10).
+
+A job is keyed by the sha256 of everything that determines its result (kind, method, seed,
+condition, the resolved env and training configs, the model it depends on, the package
+version), so a finished job's output can be reused safely, by ``--resume`` or by another run
+asking for the same thing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from stigmarl import __version__
+from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_overrides
+from stigmarl.config import resolve_config as resolve_env
+from stigmarl.evaluation import RULE_METHODS
+from stigmarl.training import LEARNED_METHODS, TrainConfig
+
+__all__ = ["PROTOCOLS", "Job", "Protocol", "build_jobs", "resolve_protocol"]
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """What ``reproduce`` runs (SPEC §10); the ``paper`` preset is the paper's protocol."""
+
+    env_preset: str = "paper"
+    """Env preset the runs start from (``--config`` / ``--set`` keys apply on top)."""
+    seeds: int = 5
+    """Training seeds per learned method (and policy seeds per rule-based method)."""
+    episodes: int = 5000
+    """Training episodes per run."""
+    maps: int = 30
+    """Evaluation maps."""
+    eval_seed: int = 0
+    """Root seed of the evaluation maps and run streams."""
+    dropouts: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+    """Link failure probabilities of the local-comm sweep."""
+    dropout_methods: tuple[str, ...] = ("hybrid", "rl_only")
+    """Methods evaluated in the dropout sweep."""
+    learned: tuple[str, ...] = LEARNED_METHODS
+    """Learned methods to train and evaluate."""
+    rules: tuple[str, ...] = RULE_METHODS
+    """Rule-based methods to evaluate."""
+
+    def __post_init__(self) -> None:
+        if self.env_preset not in PRESETS:
+            raise ConfigError(f"env_preset: unknown preset {self.env_preset!r}")
+        for key in ("seeds", "episodes", "maps"):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"{key}: must be an integer >= 1, got {v!r}")
+        if not isinstance(self.eval_seed, int) or self.eval_seed < 0:
+            raise ConfigError(f"eval_seed: must be a non-negative integer, got {self.eval_seed!r}")
+        drops = tuple(float(d) for d in self.dropouts)
+        if any(not 0.0 <= d <= 1.0 for d in drops) or len(set(drops)) != len(drops):
+            raise ConfigError(f"dropouts: need distinct values in [0, 1], got {self.dropouts!r}")
+        object.__setattr__(self, "dropouts", drops)
+        for key, allowed in (("learned", LEARNED_METHODS), ("rules", RULE_METHODS),
+                             ("dropout_methods", LEARNED_METHODS)):  # fmt: skip
+            bad = [m for m in getattr(self, key) if m not in allowed]
+            if bad:
+                raise ConfigError(f"{key}: unknown method {bad[0]!r}")
+            object.__setattr__(self, key, tuple(getattr(self, key)))
+        missing = [m for m in self.dropout_methods if m not in self.learned]
+        if missing:
+            raise ConfigError(f"dropout_methods: {missing[0]!r} is not among the learned methods")
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        """Config keys of the protocol."""
+        return tuple(f.name for f in fields(cls))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict."""
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+                for f in fields(self)}  # fmt: skip
+
+
+PROTOCOLS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # same structure, fewer seeds/episodes/maps: about a minute on two cores
+    "quick": {"seeds": 2, "episodes": 300, "maps": 10},
+    # seconds; used by the tests
+    "smoke": {"env_preset": "smoke", "seeds": 2, "episodes": 60, "maps": 3,
+              "dropouts": (0.0, 0.5, 1.0)},  # fmt: skip
+}
+
+
+def resolve_protocol(
+    preset: str = "paper",
+    config_file: str | None = None,
+    overrides: list[str] | Mapping[str, Any] | None = None,
+) -> tuple[Protocol, EnvConfig, TrainConfig]:
+    """Protocol, env config and training config from a preset, a TOML file and overrides.
+
+    Keys are routed by name: protocol keys (``seeds``, ``maps``, ``dropouts``, ...), training
+    keys (``learning_rate``, ...; ``episodes`` belongs to the protocol) and env keys.
+    """
+    if preset not in PROTOCOLS:
+        raise ConfigError(f"preset: unknown preset {preset!r} (choose from "
+                          f"{', '.join(PROTOCOLS)})")  # fmt: skip
+    values: dict[str, Any] = {}
+    if config_file is not None:
+        values.update(load_config(config_file))
+    if overrides:
+        values.update(overrides if isinstance(overrides, Mapping) else parse_overrides(overrides))
+    proto_vals = dict(PROTOCOLS[preset])
+    train_vals: dict[str, Any] = {}
+    env_vals: dict[str, Any] = {}
+    if "preset" in values:
+        raise ConfigError("preset: set the preset with --preset, not in the config file")
+    for key, v in values.items():
+        if key in Protocol.keys():
+            proto_vals[key] = v
+        elif key in TrainConfig.keys():
+            train_vals[key] = v
+        else:
+            env_vals[key] = v
+    try:
+        protocol = Protocol(**proto_vals)
+    except TypeError as exc:  # pragma: no cover - keys are routed above
+        raise ConfigError(str(exc)) from None
+    env = resolve_env(protocol.env_preset, None, env_vals)
+    train_vals["episodes"] = protocol.episodes
+    return protocol, env, TrainConfig(**train_vals)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work: train one method/seed, or evaluate one method/seed/condition."""
+
+    kind: str
+    method: str
+    seed: int
+    comm: str = "global"
+    dropout: float = 0.0
+    depends: tuple[str, ...] = ()
+    spec: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
+    key: str = ""
+
+    @property
+    def label(self) -> str:
+        """Human-readable name, e.g. ``eval hybrid seed 2 local 0.5``."""
+        cond = "" if self.kind == "train" else f" {self.comm}" + \
+            (f" {self.dropout:g}" if self.comm == "local" else "")  # fmt: skip
+        return f"{self.kind} {self.method} seed {self.seed}{cond}"
+
+
+def _key(spec: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[Job]:
+    """Every job of the protocol, training jobs first, in a fixed order."""
+    base = {"stigmarl": __version__, "env": json.loads(env.to_json())}
+    jobs: list[Job] = []
+    train_key: dict[tuple[str, int], str] = {}
+    for method in protocol.learned:
+        for seed in range(protocol.seeds):
+            spec = {**base, "kind": "train", "method": method, "seed": seed,
+                    "train": train.to_dict()}  # fmt: skip
+            key = _key(spec)
+            train_key[method, seed] = key
+            jobs.append(Job("train", method, seed, spec=spec, key=key))
+    ev = {**base, "kind": "eval", "maps": protocol.maps, "eval_seed": protocol.eval_seed}
+
+    def add_eval(method: str, seed: int, comm: str, dropout: float) -> None:
+        model = train_key.get((method, seed))
+        spec = {**ev, "method": method, "seed": seed, "comm": comm, "dropout": dropout,
+                "model": model}  # fmt: skip
+        jobs.append(Job("eval", method, seed, comm, dropout, (model,) if model else (),
+                        spec=spec, key=_key(spec)))  # fmt: skip
+
+    for method in (*protocol.rules, *protocol.learned):
+        for seed in range(protocol.seeds):
+            add_eval(method, seed, "global", 0.0)
+    for method in protocol.dropout_methods:
+        for dropout in protocol.dropouts:
+            for seed in range(protocol.seeds):
+                add_eval(method, seed, "local", dropout)
+    return jobs
