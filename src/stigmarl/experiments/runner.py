@@ -67,8 +67,6 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
         return json.loads(done.read_text())
     start = time.perf_counter()
     try:
-        if os.environ.get("STIGMARL_FAIL_JOB") == key:  # test hook: a job that fails
-            raise RuntimeError(f"job {key} failed on purpose (STIGMARL_FAIL_JOB)")
         env = _env_from_spec(spec)
         if spec["kind"] == "train":
             model_dir = folder / "model"
@@ -116,7 +114,8 @@ class _LocalBackend:
 
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
         self.workers = workers
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method))
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method),
+                                         initializer=_die_with_parent)  # fmt: skip
 
     def submit(self, spec, key, jobs_dir):
         return self._pool.submit(execute, spec, key, jobs_dir)
@@ -135,6 +134,21 @@ class _LocalBackend:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _die_with_parent() -> None:
+    """Linux: end a worker when the runner dies (even by SIGKILL), so no orphan keeps writing
+    into the run folder while a resumed run works there."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - exotic libc
+            pass
+        if os.getppid() == 1:  # the runner died before prctl took effect
+            os._exit(1)
+
+
 class _RayBackend:
     """The same jobs as Ray tasks, on a running cluster or a local Ray instance."""
 
@@ -151,8 +165,8 @@ class _RayBackend:
             kwargs["address"] = address
         else:
             kwargs["num_cpus"] = workers
-        src = str(Path(__file__).resolve().parents[2])
-        kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": src, **_passthrough_env()}}
+        src = str(Path(__file__).resolve().parents[2])  # importable even when not installed
+        kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": src}}
         try:
             ray.init(**kwargs)
         except Exception as exc:  # noqa: BLE001 - Ray raises many kinds; one line for the user
@@ -174,10 +188,6 @@ class _RayBackend:
 
     def close(self) -> None:
         self._ray.shutdown()
-
-
-def _passthrough_env() -> dict[str, str]:
-    return {k: v for k, v in os.environ.items() if k.startswith("STIGMARL_")}
 
 
 def _check_reachable(address: str) -> None:
