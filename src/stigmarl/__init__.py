@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-from stigmarl.config import ConfigError, EnvConfig, preset, resolve_config
-from stigmarl.env import StigmergyEnv, parallel_env
-
 __version__ = "0.1.0"
+
+from stigmarl import _jitcache  # noqa: E402
+
+_jitcache.configure()  # before any kernel module is imported
+
+from stigmarl.config import ConfigError, EnvConfig, preset, resolve_config  # noqa: E402
+from stigmarl.env import StigmergyEnv, parallel_env  # noqa: E402
 
 __all__ = [
     "ConfigError",

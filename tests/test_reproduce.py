@@ -1,0 +1,217 @@
+"""``stigmarl reproduce``: end to end on the smoke protocol, byte-identical outputs across
+worker counts, backends and a SIGKILL + resume, failed jobs, and refused input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stigmarl.cli import main
+from stigmarl.experiments import reproduce, resolve_protocol
+
+EXE = str(Path(sys.executable).with_name("stigmarl"))
+VARYING = {"run_info.json", "done.json"}  # wall times and machine: allowed to differ
+FIGURES = ("fig2_training_reward", "fig3_coverage_over_time", "fig4_benchmark",
+           "fig5_ablation", "fig6_dropout")  # fmt: skip
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    """Every output file's bytes; the report is cut before its run-metadata section."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if not p.is_file() or p.name in VARYING:
+            continue
+        data = p.read_bytes()
+        if p.name in ("report.md", "report.html"):
+            cut = data.find(b"Run metadata")
+            assert cut > 0, f"{p.name} has no Run metadata section"
+            data = data[:cut]
+        out[str(p.relative_to(folder))] = data
+    return out
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rep") / "smoke"
+    assert main(["reproduce", "--preset", "smoke", "--workers", "2", "--out", str(out)]) == 0
+    return out
+
+
+def test_smoke_outputs_exist_and_parse(smoke_run):
+    manifest = json.loads((smoke_run / "manifest.json").read_text())
+    jobs = manifest["jobs"]
+    # smoke: 4 learned x 2 seeds train; 7 methods x 2 seeds eval; 2 x 3 dropouts x 2 seeds
+    assert len(jobs) == 8 + 14 + 12
+    assert all(j["status"] == "done" and j["outputs"] for j in jobs)
+    from stigmarl.io import sha256_file
+
+    for j in jobs:
+        for rel, digest in j["sha256"].items():
+            assert sha256_file(smoke_run / rel) == digest
+    with (smoke_run / "episodes.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == (14 + 12) * 3  # 3 maps per evaluation job
+    assert {r["method"] for r in rows} == {"random", "frontier", "stigmergy", "rl_only",
+                                           "hybrid", "no_gradient", "no_density"}  # fmt: skip
+    curves = np.load(smoke_run / "curves.npz", allow_pickle=False)["coverage"]
+    assert curves.shape == (len(rows), 60)
+    assert np.allclose(curves[:, -1], [float(r["coverage_pct"]) for r in rows])
+    logs = sorted(p.name for p in (smoke_run / "training").iterdir())
+    assert len(logs) == 8 and "hybrid-seed0.csv" in logs
+    info = json.loads((smoke_run / "run_info.json").read_text())
+    assert {"train_seconds", "evaluate_seconds", "analysis_seconds"} <= set(info["wall_time"])
+
+
+def test_smoke_tables(smoke_run):
+    tables = smoke_run / "tables"
+    for name in ("table4.csv", "table5.csv", "table6.csv", "welch.csv"):
+        with (tables / name).open() as fh:
+            rows = list(csv.DictReader(fh))
+        assert rows, name
+    with (tables / "table4.csv").open() as fh:
+        t4 = list(csv.DictReader(fh))
+    assert [r["method"] for r in t4] == ["random", "frontier", "stigmergy", "rl_only", "hybrid"]
+    with (tables / "welch.csv").open() as fh:
+        welch = list(csv.DictReader(fh))
+    others = {r["other"] if "other" in r else r["method"] for r in welch}
+    assert len(others) == 6
+
+
+def test_smoke_figures_are_valid_images(smoke_run):
+    import matplotlib.image as mpimg
+
+    for name in FIGURES:
+        png = smoke_run / "figures" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        img = mpimg.imread(png)
+        assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+        root = ET.parse(smoke_run / "figures" / f"{name}.svg").getroot()
+        assert root.tag.endswith("svg")
+
+
+def test_smoke_report(smoke_run):
+    md = (smoke_run / "report.md").read_text()
+    html = (smoke_run / "report.html").read_text()
+    for text in (md, html):
+        assert "Table 4" in text and "Table 5" in text and "Table 6" in text
+        assert "Welch" in text and "Run metadata" in text
+        assert "99.2" in text  # the paper's inconsistency about Table 5 is stated
+    assert "data:image/png;base64," in html
+
+
+def test_workers_one_equals_two(smoke_run, tmp_path):
+    out = tmp_path / "w1"
+    assert main(["reproduce", "--preset", "smoke", "--workers", "1", "--out", str(out)]) == 0
+    assert _snapshot(out) == _snapshot(smoke_run)
+
+
+def test_ray_backend_equals_local(smoke_run, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    assert main(["reproduce", "--preset", "smoke", "--workers", "2", "--backend", "ray",
+                 "--out", str(out)]) == 0  # fmt: skip
+    assert _snapshot(out) == _snapshot(smoke_run)
+
+
+def test_sigkill_then_resume_is_byte_identical(tmp_path):
+    args = ["reproduce", "--preset", "smoke", "--set", "episodes=600", "--workers", "2"]
+    ref = tmp_path / "ref"
+    assert main([*args, "--out", str(ref)]) == 0
+    victim = tmp_path / "victim"
+    proc = subprocess.Popen([EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if len(list((victim / "jobs").glob("*/done.json"))) >= 4 if victim.is_dir() else False:
+            break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    finished = len(list((victim / "jobs").glob("*/done.json")))
+    assert 4 <= finished < 34, finished
+    assert not (victim / "report.md").exists()
+    time.sleep(0.5)  # the workers die with the runner
+    assert main([*args, "--out", str(victim), "--resume"]) == 0
+    assert _snapshot(victim) == _snapshot(ref)
+
+
+def test_failed_job_is_reported_and_the_rest_kept(tmp_path, monkeypatch, capsys):
+    import stigmarl.experiments.runner as runner
+
+    real_train = runner.train
+
+    def flaky(method, *args, **kwargs):
+        if method == "no_density":
+            raise RuntimeError("simulated crash in no_density training")
+        return real_train(method, *args, **kwargs)
+
+    monkeypatch.setattr(runner, "train", flaky)  # forked workers inherit the patch
+    protocol, env, tc = resolve_protocol("smoke")
+    res = reproduce(protocol, env, tc, tmp_path / "f", workers=1)
+    failed = {f["label"]: f for f in res.failed}
+    assert "train no_density seed 0" in failed
+    assert failed["train no_density seed 0"]["status"] == "failed"
+    assert failed["eval no_density seed 0 global"]["status"] == "skipped"
+    manifest = json.loads((tmp_path / "f" / "manifest.json").read_text())
+    by_status: dict[str, int] = {}
+    for j in manifest["jobs"]:
+        by_status[j["status"]] = by_status.get(j["status"], 0) + 1
+        if j["status"] == "failed":
+            assert "simulated crash" in j["error"] and "Traceback" in j["traceback"]
+            assert j["key"]
+    assert by_status == {"done": 30, "failed": 2, "skipped": 2}
+    assert "simulated crash" in capsys.readouterr().err
+    assert not (tmp_path / "f" / "report.md").exists()
+    # the finished jobs are reused when the run is resumed
+    monkeypatch.setattr(runner, "train", real_train)
+    res = reproduce(protocol, env, tc, tmp_path / "f", workers=1, resume=True)
+    assert res.reused == 30 and not res.failed
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--preset", "gigantic"], "preset"),
+        (["--preset", "smoke", "--set", "bogus_key=3"], "bogus_key"),
+        (["--preset", "smoke", "--set", "seeds=0"], "seeds"),
+        (["--preset", "smoke", "--backend", "ray", "--ray-address", "127.0.0.1:1"],
+         "--ray-address"),
+        (["--preset", "smoke", "--ray-address", "127.0.0.1:6379"], "--backend ray"),
+        (["--preset", "smoke", "--workers", "0"], "--workers"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(tmp_path, capsys, extra, needle):
+    out = tmp_path / "o"
+    code = main(["reproduce", *extra, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("stigmarl: error:") and err.count("\n") == 1, err
+    assert needle in err
+
+
+def test_non_empty_out_without_resume_is_refused(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    code = main(["reproduce", "--preset", "smoke", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "not empty" in err and err.count("\n") == 1
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+    code = main(["reproduce", "--preset", "smoke", "--out", str(tmp_path / "new"), "--resume"])
+    assert code == 2 and "no manifest" in capsys.readouterr().err
+
+
+def test_resume_of_another_protocol_is_refused(smoke_run, capsys):
+    code = main(["reproduce", "--preset", "smoke", "--set", "maps=2", "--out", str(smoke_run),
+                 "--resume"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "another protocol" in err
