@@ -3,7 +3,6 @@ compiled decision kernels on hand-built scenes with exact expected actions."""
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from collections import deque
@@ -611,21 +610,9 @@ def test_per_drone_q_update_touches_only_each_drones_table() -> None:
 
 
 # ---------------------------------------------------------------------- epsilon schedule (§8)
-def _epsilon(episode: int, decay: float = 0.9996, minimum: float = 0.05) -> float:
-    return max(minimum, decay**episode)
-
-
-@pytest.mark.skipif(importlib.util.find_spec("stigmarl.training") is not None,
-                    reason="stigmarl.training exists: its epsilon() is tested instead")  # fmt: skip
-def test_epsilon_schedule_formula() -> None:
-    assert _epsilon(0) == 1.0
-    assert round(_epsilon(5000), 4) == 0.1353
-    assert _epsilon(10_000) == 0.05
-    assert min(_epsilon(e) for e in range(0, 20_001, 7)) == 0.05
-
-
 def test_training_epsilon_schedule() -> None:
-    training = pytest.importorskip("stigmarl.training")
+    from stigmarl import training
+
     assert training.epsilon(0, 0.9996, 0.05) == 1.0
     assert round(training.epsilon(5000, 0.9996, 0.05), 4) == 0.1353
     assert training.epsilon(10_000, 0.9996, 0.05) == 0.05
