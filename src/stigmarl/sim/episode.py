@@ -25,7 +25,7 @@ from stigmarl.policies.kernels import (
     update_known,
 )
 from stigmarl.sim.maps import OBSTACLE, World
-from stigmarl.sim.params import IP_LOCAL, IP_MAX_STEPS, IP_RS, Params, pack
+from stigmarl.sim.params import IP_LIVE_LAYERS, IP_LOCAL, IP_MAX_STEPS, IP_RS, Params, pack
 from stigmarl.sim.step import (
     C_COVERED,
     C_DETECTED,
@@ -218,6 +218,7 @@ def run_episode(
     learning: Learning | None = None,
     trace: bool = False,
     params: Params | None = None,
+    all_layers: bool = False,
 ) -> EpisodeResult:
     """Simulate one whole episode in compiled code and return its metrics and curve.
 
@@ -232,12 +233,19 @@ def run_episode(
         learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
         trace: also return the positions and actions of every step.
         params: pre-packed parameters (saves packing when running many episodes).
+        all_layers: also compute the comm layer, which no built-in decision and no metric
+            reads (off by default; the results are the same either way).
     """
     if policy not in POLICY_CODES:
         names = ", ".join(POLICY_CODES)
         raise ValueError(f"policy: unknown policy {policy!r} (choose from {names})")
     if params is None:
         params = pack(config, features, comm, dropout)
+    args = list(params.kernel_args())
+    # No built-in decision (stigmergy: tau_v, tau_c, tau_r; Q states: Table 3, no tau_m) and no
+    # metric reads the comm layer, so this path does not compute it; results are identical.
+    args[1] = args[1].copy()
+    args[1][IP_LIVE_LAYERS] = 4 if all_layers else 3
     if comm == "local" and comm_rng is None:
         raise ValueError("comm_rng: local comm needs a generator for the link draws")
     check_world(config, world)
@@ -263,7 +271,7 @@ def run_episode(
     n_free = int((world.kinds != OBSTACLE).sum())
     _episode(np.ascontiguousarray(world.kinds), world.victim_index(),
              np.ascontiguousarray(world.starts, dtype=np.int64), n_free, POLICY_CODES[policy],
-             policy_rng, learning.explore_rng, comm_rng or _UNUSED_RNG, *params.kernel_args(), q,
+             policy_rng, learning.explore_rng, comm_rng or _UNUSED_RNG, *args, q,
              learning.touched, learning.active, learning.epsilon, learning.learning_rate,
              learning.discount, curve, stats, counters, trace_pos, trace_act)  # fmt: skip
     return EpisodeResult(

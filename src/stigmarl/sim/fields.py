@@ -14,7 +14,8 @@ __all__ = ["diffuse", "merge_max"]
 
 
 @njit(cache=True)
-def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray) -> None:
+def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray,
+            live: int = 4) -> None:  # fmt: skip
     """``dst = (1 - rho) * src + D * lap(src)`` per map and layer (Eq. 1 without deposits).
 
     ``lap`` sums ``src[n] - src[cell]`` over the in-grid 4-neighbours (closed, no-flux edge).
@@ -30,12 +31,15 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
         dst: ``(M, 4, H, W)`` output, must not alias ``src``.
         keep: ``(4,)`` ``1 - rho_k``.
         diff: ``(4,)`` ``D_k``.
+        live: update layers ``0 .. live - 1`` only (the others are left as they are).
     """
     n_maps, n_layers, h, w = src.shape
     hw = h * w
     flat_src = src.reshape(n_maps * n_layers, hw)
     flat_dst = dst.reshape(n_maps * n_layers, hw)
     for q in range(n_maps * n_layers):
+        if q % n_layers >= live:
+            continue
         d = diff[q % n_layers]
         a = keep[q % n_layers] - 4.0 * d
         s = flat_src[q]
@@ -77,7 +81,7 @@ def _edge_cell(s, o, r, c, h, w, a, d):
 
 
 @njit(cache=True)
-def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray) -> None:
+def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int = 4) -> None:
     """Synchronous one-hop max-merge of local maps, in place (SPEC §6).
 
     ``maps[i] = max(maps[i], maps[j] for j linked to i)``, every map taken from before the
@@ -88,11 +92,12 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray) -> None:
         maps: ``(N, 4, H, W)`` maps after the field update; merged in place.
         spare: ``(N, 4, H, W)`` work space, must not alias ``maps``.
         links: ``(N, N) bool`` links up this step.
+        live: merge layers ``0 .. live - 1`` only.
     """
     n = maps.shape[0]
-    size = maps[0].size
-    flat = maps.reshape(n, size)
-    before = spare.reshape(n, size)
+    flat = maps.reshape(n, maps[0].size)
+    before = spare.reshape(n, maps[0].size)
+    size = live * maps.shape[2] * maps.shape[3]  # layers are contiguous within a map
     linked = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         for j in range(n):
@@ -100,7 +105,7 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray) -> None:
                 linked[i] = True
     for i in range(n):
         if linked[i]:
-            before[i] = flat[i]
+            before[i, :size] = flat[i, :size]
     for i in range(n):
         if not linked[i]:
             continue

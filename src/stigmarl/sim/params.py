@@ -59,8 +59,8 @@ FP_W_VICTIM, FP_W_CELLS, FP_W_NEIGH, FP_W_ENERGY = 8, 9, 10, 11
 FP_E_MOVE, FP_E_HOVER, FP_W_COLL, FP_W_HAZ = 12, 13, 14, 15
 N_FP = 16
 # indices into Params.ip
-IP_RS, IP_CONE, IP_MAX_STEPS, IP_BATT_BINS, IP_LOCAL = 0, 1, 2, 3, 4
-N_IP = 5
+IP_RS, IP_CONE, IP_MAX_STEPS, IP_BATT_BINS, IP_LOCAL, IP_LIVE_LAYERS = 0, 1, 2, 3, 4, 5
+N_IP = 6
 
 
 def check_mode(features: str, comm: str, dropout: float) -> None:
@@ -168,6 +168,7 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: str = "global",
     ip[IP_MAX_STEPS] = config.max_steps
     ip[IP_BATT_BINS] = config.battery_bins
     ip[IP_LOCAL] = 1 if comm == "local" else 0
+    ip[IP_LIVE_LAYERS] = 4  # the whole-episode path may drop the comm layer (run_episode)
     cols, factors = FEATURE_SETS[features]
     radix = _radix(config)
     place = 1

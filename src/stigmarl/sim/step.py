@@ -28,6 +28,7 @@ from stigmarl.sim.params import (
     FP_W_HAZ,
     FP_W_NEIGH,
     FP_W_VICTIM,
+    IP_LIVE_LAYERS,
     IP_LOCAL,
     IP_RS,
 )
@@ -185,6 +186,9 @@ def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, field
               dens_edges, weights) -> bool:  # fmt: skip
     """§11 steps 3–5 and 7–9 at the current positions (reset runs exactly this).
 
+    ``ip[IP_LIVE_LAYERS] == 3`` skips the comm layer (its deposits, update and merge): the
+    whole-episode path does so because no built-in decision and no metric reads it.
+
     The new fields are left in ``scratch`` (``fields`` then holds scratch data): the caller
     swaps the two. Returns True (kept as a flag so callers need not assume it).
     """
@@ -194,14 +198,16 @@ def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, field
     _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, fp, rs, local,
            ints)  # fmt: skip
     _links(pos, link_u, fp, local, links, ints)
-    for i in range(n):
-        m = i if local else 0
-        share = ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
-        delta[m, 3, pos[i, 0], pos[i, 1]] += share
-    diffuse(fields, scratch, keep, diff)
+    live = ip[IP_LIVE_LAYERS]
+    if live > 3:
+        for i in range(n):
+            m = i if local else 0
+            share = ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
+            delta[m, 3, pos[i, 0], pos[i, 1]] += share
+    diffuse(fields, scratch, keep, diff, live)
     _apply_deposits(kinds, victim_at, pos, delta, scratch, rs, local)
     if local:
-        merge_max(scratch, fields, links)
+        merge_max(scratch, fields, links, live)
     observe(scratch, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
             dens_edges, weights, feats, state)  # fmt: skip
     return True
