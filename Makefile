@@ -3,28 +3,36 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.stigmarl-installed
+BASE := $(VENV)/.stigmarl-base
+DEV := $(VENV)/.stigmarl-dev
+RESULTS ?= results/paper
 
 .PHONY: reproduce test lint bench clean
 
-$(STAMP): pyproject.toml
+# the package and its runtime dependencies
+$(BASE): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "stigmarl needs Python >= 3.11")'
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(BASE)
 
-## reproduce: the main job (until the experiment runner exists: one evaluation episode of
-## every available method on the paper map, with its metrics)
-reproduce: $(STAMP)
-	$(BIN)/stigmarl run --method all --preset paper --seed 0
+# plus the test tools and the optional Ray backend (tested against a local Ray instance)
+$(DEV): $(BASE)
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
+	touch $(DEV)
+
+## reproduce: the main job, the paper reproduction (SPEC §10) into $(RESULTS); run again, it
+## reuses every finished job (--resume) and rewrites nothing that is already there
+reproduce: $(BASE)
+	$(BIN)/stigmarl reproduce --preset paper --out $(RESULTS) $(if $(wildcard $(RESULTS)/manifest.json),--resume,)
 
 ## test: lint and the full test suite
-test: $(STAMP)
+test: $(DEV)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q
 
-bench: $(STAMP)
+bench: $(DEV)
 	$(BIN)/python benchmarks/bench_sim.py
 
 clean:
