@@ -22,8 +22,8 @@ $(DEV): $(BASE)
 	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
 	touch $(DEV)
 
-## reproduce: the main job, the paper reproduction (SPEC §10) into $(RESULTS); run again, it
-## reuses every finished job (--resume) and rewrites nothing that is already there
+## reproduce: the main job, the paper reproduction (SPEC §10) into $(RESULTS); run again (or
+## after a crash), it reuses every finished job (--resume) and redoes only the rest
 reproduce: $(BASE)
 	$(BIN)/stigmarl reproduce --preset paper --out $(RESULTS) $(if $(wildcard $(RESULTS)/manifest.json),--resume,)
 
