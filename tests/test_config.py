@@ -184,7 +184,11 @@ ERROR_CASES = [
     pytest.param({"exclusion_size": 8}, "exclusion_size", id="zone-even"),
     pytest.param({"start_size": 11}, "start_size", id="start-larger-than-zone"),
     pytest.param({"n_drones": 50}, "n_drones", id="more-drones-than-starts"),
-    pytest.param({"diffusion": (0.25, 0.05, 0.06, 0.07)}, "diffusion", id="4D-equals-1"),
+    pytest.param(
+        {"evaporation": (0.0, 0.02, 0.03, 0.04), "diffusion": (0.25, 0.05, 0.06, 0.07)},
+        "diffusion",
+        id="4D-equals-1",
+    ),
     pytest.param({"diffusion": (0.08, 0.05, 0.06, 0.3)}, "diffusion", id="4D-above-1"),
     pytest.param({"diffusion": (-0.01, 0.05, 0.06, 0.07)}, "diffusion", id="D-negative"),
     pytest.param({"evaporation": (1.0, 0.02, 0.03, 0.04)}, "evaporation", id="rho-equals-1"),

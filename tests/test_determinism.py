@@ -169,20 +169,7 @@ def test_bad_actions_raise(engine_cls, bad) -> None:
         eng.step(bad)
 
 
-@pytest.mark.parametrize(
-    "engine_cls",
-    [
-        pytest.param(
-            Engine,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="Engine.step casts actions into an int64 buffer: 4.9 becomes 4 and a "
-                "scalar is broadcast to every drone; ReferenceEngine rejects both",
-            ),
-        ),
-        ReferenceEngine,
-    ],
-)
+@pytest.mark.parametrize("engine_cls", [Engine, ReferenceEngine])
 @pytest.mark.parametrize("bad", [[4.9, 0, 0], 2], ids=["float", "scalar"])
 def test_non_integer_actions_raise(engine_cls, bad) -> None:
     eng = engine_cls(SMOKE)

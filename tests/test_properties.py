@@ -127,7 +127,8 @@ def test_metrics_are_in_range(case: dict) -> None:
 def field_arrays(max_side: int = 8):
     shapes = st.tuples(st.integers(1, 2), st.just(4), st.integers(1, max_side),
                        st.integers(1, max_side))  # fmt: skip
-    values = st.floats(0.0, 1e3, allow_nan=False, allow_infinity=False)
+    # no subnormals: their rounding is not relative, and pheromone never gets that small
+    values = st.one_of(st.just(0.0), st.floats(1e-100, 1e3))
     return hnp.arrays(np.float64, shapes, elements=values)
 
 

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from conftest import empty_rows, scene
 from stigmarl.config import EnvConfig, preset
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.episode import run_episode
@@ -154,3 +155,27 @@ def test_random_policy_is_uniform() -> None:
     counts = np.bincount(res.actions.ravel(), minlength=5)
     assert counts.sum() == 5000
     assert (counts > 850).all() and (counts < 1150).all()  # expected 1000 each, sd ~ 28
+
+
+# ---------------------------------------------------------------------- exact ties
+SYMMETRIC_SCENES = [
+    # (rows, hover steps): every drone's surroundings are mirror-symmetric, so in exact
+    # arithmetic its four coverage cones tie and Table 3 takes the first direction
+    pytest.param(empty_rows(9, 9, drones=[(4, 4)]), 60, id="one-drone-9x9"),
+    pytest.param(empty_rows(11, 11, drones=[(4, 4), (4, 6), (6, 4), (6, 6)]), 5, id="four-drones"),
+]
+
+
+@pytest.mark.parametrize(("rows", "steps"), SYMMETRIC_SCENES)
+def test_symmetric_scene_state_index(rows, steps: int) -> None:
+    world, cfg = scene(rows, max_steps=steps)
+    fast, ref = Engine(cfg), ReferenceEngine(cfg)
+    fast.reset(world, np.random.default_rng(0))
+    ref.reset(world, np.random.default_rng(0))
+    for t in range(steps):
+        fast.step([4] * cfg.n_drones)
+        ref.step([4] * cfg.n_drones)
+        # ties are decided by the last bit, so the engines must round identically
+        np.testing.assert_array_equal(fast.fields, ref.fields)
+        np.testing.assert_array_equal(fast.features, ref.features)
+        np.testing.assert_array_equal(fast.state_index, ref.state_index, err_msg=f"step {t + 1}")

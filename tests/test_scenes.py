@@ -12,6 +12,7 @@ import inspect
 
 import numpy as np
 import pytest
+
 from conftest import (
     COMM,
     COVERAGE,
@@ -27,7 +28,6 @@ from conftest import (
     started,
     window_mask,
 )
-
 from stigmarl.config import EnvConfig
 from stigmarl.sim.features import discretise
 from stigmarl.sim.maps import generate_world
@@ -350,8 +350,10 @@ DISCRETE_CASES = (
         pytest.param(dict(c=(100, 100, 0.4, 0.4)), 0, "coverage_dir", W, id="c-W"),
         pytest.param(dict(c=(0.0,) * 4), 0, "coverage_dir", N, id="c-all-zero"),
     ]
-    + [pytest.param({}, k, "density", b, id=f"neigh={k}")
-       for k, b in [(0, 0), (1, 1), (2, 1), (3, 2), (9, 2)]]  # fmt: skip
+    + [
+        pytest.param({}, k, "density", b, id=f"neigh={k}")
+        for k, b in [(0, 0), (1, 1), (2, 1), (3, 2), (9, 2)]
+    ]  # fmt: skip
 )
 
 
@@ -606,8 +608,10 @@ def test_non_square_moves(engine_cls, shape, start, new_by_action) -> None:
         dr, dc = STEPS[action]
         np.testing.assert_array_equal(eng.pos, [[start[0] + dr, start[1] + dc]])
         np.testing.assert_array_equal(eng.new_cells, [new])
-        np.testing.assert_array_equal(eng.covered, window_mask(shape, *start)
-                                      | window_mask(shape, start[0] + dr, start[1] + dc))
+        np.testing.assert_array_equal(
+            eng.covered,
+            window_mask(shape, *start) | window_mask(shape, start[0] + dr, start[1] + dc),
+        )
         assert eng.metrics()["coverage_pct"] == pytest.approx((25 + new) / 45 * 100)
 
 

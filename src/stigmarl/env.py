@@ -26,7 +26,7 @@ Episode End:
 Arguments:
     ``config`` (an :class:`~stigmarl.config.EnvConfig` or a preset name), ``features``,
     ``comm`` (``global`` or ``local``), ``dropout`` (local link failure probability),
-    ``render_mode`` (``None``, ``ansi`` or ``rgb_array``).
+    ``render_mode`` (``None``, ``ansi``, ``rgb_array`` or ``human``).
 
 Version History:
     v0: first release.
@@ -69,7 +69,7 @@ class StigmergyEnv(ParallelEnv):
 
     metadata = {
         "name": "stigmarl_v0",
-        "render_modes": ["ansi", "rgb_array"],
+        "render_modes": ["ansi", "rgb_array", "human"],
         "is_parallelizable": True,
         "render_fps": 10,
     }
@@ -87,9 +87,11 @@ class StigmergyEnv(ParallelEnv):
             raise TypeError(f"config: expected an EnvConfig or a preset name, got {config!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
-                f"render_mode: unknown mode {render_mode!r} (choose from None, ansi, rgb_array)"
+                f"render_mode: unknown mode {render_mode!r} "
+                "(choose from None, ansi, rgb_array, human)"
             )
         self.render_mode = render_mode
+        self._window: Any = None  # render_mode="human": a stigmarl.render.HumanWindow
         self._engine = Engine(self.config, features, comm, dropout)
         self.features = features
         self.comm = comm
@@ -240,10 +242,12 @@ class StigmergyEnv(ParallelEnv):
         return self._engine
 
     def render(self) -> str | np.ndarray | None:
-        """``ansi``: a text grid; ``rgb_array``: an image of the world and the four layers."""
+        """``ansi``: a text grid; ``rgb_array``: the labelled frame of the world and the four
+        layers (:func:`stigmarl.render.engine_frame`); ``human``: that frame in a window
+        (returns ``None``; raises :class:`stigmarl.render.DisplayError` without a display)."""
         if self.render_mode is None:
             return None
-        from stigmarl.render import render_ansi, render_rgb
+        from stigmarl.render import HumanWindow, engine_frame, render_ansi
 
         eng = self._engine
         if eng.world is None:
@@ -251,12 +255,19 @@ class StigmergyEnv(ParallelEnv):
         world = eng.world
         if self.render_mode == "ansi":
             return render_ansi(world.kinds, world.victims, eng.detected, eng.covered, eng.pos)
-        return render_rgb(world.kinds, world.victims, eng.detected, eng.covered, eng.pos,
-                          eng.fields.max(axis=0), sensing_radius=self.config.sensing_radius,
-                          comm_links=eng.links)  # fmt: skip
+        frame = engine_frame(eng)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._window is None:
+            self._window = HumanWindow(self.metadata["name"], self.metadata["render_fps"])
+        self._window.show(frame)
+        return None
 
     def close(self) -> None:
-        """Nothing to release."""
+        """Close the ``human`` window, if one is open."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
 
 
 def parallel_env(

@@ -11,12 +11,22 @@ Two renderers share the same inputs:
 :func:`render_ansi` returns plain ASCII (no escape codes, safe to write to files).
 :func:`render_rgb` returns an ``(H_px, W_px, 3) uint8`` image built with numpy only: the world
 panel, optionally followed by four pheromone heat-map panels (:func:`layer_panels`).
+:func:`render_frame` (what ``render_mode="rgb_array"`` returns) adds labels in a built-in 5 x 7
+bitmap font, an optional caption and a colour bar with its maximum under each layer;
+:class:`HumanWindow` shows frames in a matplotlib window (``render_mode="human"``) and raises
+:class:`DisplayError` with a one-line reason where no window can be opened.
 
 Colours are fixed module constants (:data:`COLORS`, :data:`HEAT_STOPS`) so images are
 reproducible and comparable between runs.
 """
 
 from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -27,11 +37,25 @@ __all__ = [
     "ANSI_LEGEND",
     "COLORS",
     "HEAT_STOPS",
+    "LAYER_NAMES",
+    "DisplayError",
+    "FrameLayout",
+    "HumanWindow",
+    "check_display",
     "colormap",
+    "default_cell_px",
+    "draw_text",
+    "engine_frame",
+    "format_scale",
+    "frame_layout",
     "layer_panels",
+    "layer_scales",
     "panel_gap",
     "render_ansi",
+    "render_frame",
     "render_rgb",
+    "text_mask",
+    "text_width",
 ]
 
 #: RGB colours (0-255) of the world panel.
@@ -47,7 +71,8 @@ __all__ = [
 #: - ``drone``: drone disc (blue), centred, smaller than the cell so its corners keep the cell's
 #:   colour;
 #: - ``sensing``: 1-px outline of each drone's ``(2 r_s + 1)^2`` window, clipped to the grid;
-#: - ``comm_link``: 1-px line between the centres of two linked drones (purple).
+#: - ``comm_link``: 1-px line between the centres of two linked drones (purple);
+#: - ``text``: labels, caption and colour-bar texts of :func:`render_frame` (near black).
 COLORS: dict[str, tuple[int, int, int]] = {
     "background": (255, 255, 255),
     "free": (246, 246, 242),
@@ -60,6 +85,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "drone": (25, 60, 210),
     "sensing": (90, 130, 200),
     "comm_link": (150, 50, 190),
+    "text": (20, 20, 20),
 }
 
 #: Heat-map colormap: five equally spaced stops (at 0, 0.25, 0.5, 0.75, 1) sampled from
@@ -213,33 +239,65 @@ def _blocks(cell_rgb: np.ndarray, cell_px: int, out: np.ndarray | None = None) -
     return out
 
 
-def _layer_cells(fields: np.ndarray) -> np.ndarray:
-    """``(4, H, W, 3) uint8`` per-cell heat colours of the layers (see :func:`layer_panels`)."""
+def layer_scales(fields: np.ndarray, scales: np.ndarray | None = None) -> np.ndarray:
+    """``(4,) float64`` top of each layer's colour scale.
+
+    ``scales`` (``(4,)``, e.g. the maximum of each layer over a whole episode, so that the frames
+    of a replay are comparable) is used where it is positive; elsewhere (and when ``scales`` is
+    ``None``) the layer's current maximum; 1.0 for a layer that is nowhere positive.
+    """
     fields = np.asarray(fields, dtype=np.float64)
     if fields.ndim != 3 or fields.shape[0] != _N_LAYERS:
         raise ValueError(f"fields must have shape (4, H, W), got {fields.shape}")
     clean = np.nan_to_num(fields, nan=0.0, posinf=0.0, neginf=0.0)
     vmax = clean.reshape(_N_LAYERS, -1).max(axis=1, initial=0.0)
-    scale = np.where(vmax > 0.0, vmax, 1.0)[:, None, None]
-    return colormap(clean / scale)
+    if scales is not None:
+        given = np.asarray(scales, dtype=np.float64).reshape(-1)
+        if given.shape != (_N_LAYERS,):
+            raise ValueError(f"scales must have 4 entries (one per layer), got {given.shape}")
+        vmax = np.where(np.isfinite(given) & (given > 0.0), given, vmax)
+    return np.where(vmax > 0.0, vmax, 1.0)
 
 
-def layer_panels(fields: np.ndarray, cell_px: int = 12) -> list[np.ndarray]:
+def _quantise(x: np.ndarray, levels: int | None) -> np.ndarray:
+    """Round ``x`` in ``[0, 1]`` to ``levels`` equally spaced values (``None``: unchanged)."""
+    if levels is None:
+        return x
+    if int(levels) < 2:
+        raise ValueError(f"heat_levels must be >= 2, got {levels}")
+    n = int(levels) - 1
+    return np.rint(np.clip(x, 0.0, 1.0) * n) / n
+
+
+def _layer_cells(
+    fields: np.ndarray, scales: np.ndarray | None = None, levels: int | None = None
+) -> np.ndarray:
+    """``(4, H, W, 3) uint8`` per-cell heat colours of the layers (see :func:`layer_panels`)."""
+    top = layer_scales(fields, scales)
+    clean = np.nan_to_num(np.asarray(fields, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return colormap(_quantise(np.clip(clean / top[:, None, None], 0.0, 1.0), levels))
+
+
+def layer_panels(
+    fields: np.ndarray, cell_px: int = 12, *, scales: np.ndarray | None = None
+) -> list[np.ndarray]:
     """Heat maps of the four pheromone layers.
 
     Each layer has its own colour scale: 0 (and any negative value) maps to the first
-    :data:`HEAT_STOPS` colour, the layer's current maximum to the last. A layer whose maximum is
-    not positive is drawn entirely in the first colour.
+    :data:`HEAT_STOPS` colour, the top of the scale (see :func:`layer_scales`: ``scales`` if
+    given, else the layer's current maximum) to the last; values above the top are clipped. A
+    layer whose maximum is not positive is drawn entirely in the first colour.
 
     Args:
         fields: ``(4, H, W) float64`` layers in SPEC §4 order (coverage, victim, risk, comm).
         cell_px: side in pixels of one cell's block.
+        scales: optional ``(4,)`` fixed top of each layer's scale (a replay's episode maximum).
 
     Returns:
         A list of 4 ``(H*cell_px, W*cell_px, 3) uint8`` panels, in layer order.
     """
     cell_px = _check_cell_px(cell_px)
-    rgb = _layer_cells(fields)
+    rgb = _layer_cells(fields, scales)
     return [_blocks(rgb[k], cell_px) for k in range(_N_LAYERS)]
 
 
@@ -348,8 +406,10 @@ def render_rgb(
     cell_px: int = 12,
     sensing_radius: int = 2,
     comm_links: np.ndarray | None = None,
+    scales: np.ndarray | None = None,
+    heat_levels: int | None = None,
 ) -> np.ndarray:
-    """Render the scene as an RGB image.
+    """Render the scene as an RGB image (no labels; :func:`render_frame` adds them).
 
     The world panel has one ``cell_px x cell_px`` block per cell, drawn in this order: cell
     colour (free / covered free / obstacle / hazard / covered hazard), victim markers (a
@@ -375,6 +435,10 @@ def render_rgb(
             disables the outlines.
         comm_links: optional ``(N, N) bool``; a line is drawn for each pair ``i < j`` with
             ``comm_links[i, j]`` or ``comm_links[j, i]`` (the diagonal is ignored).
+        scales: optional ``(4,)`` fixed top of each layer's colour scale (see
+            :func:`layer_scales`); default: each layer's current maximum.
+        heat_levels: optional number of distinct heat colours (values are rounded to
+            ``heat_levels`` equally spaced steps of the scale; used for GIF palettes).
 
     Returns:
         ``(H*cell_px, W_px, 3) uint8`` with ``W_px = W*cell_px`` without fields and
@@ -406,7 +470,7 @@ def render_rgb(
             raise ValueError(f"fields has shape {fields.shape}, expected {(_N_LAYERS, h, w)}")
         gap = panel_gap(cell_px)
         out = np.empty((h * cell_px, pw + _N_LAYERS * (gap + pw), 3), dtype=np.uint8)
-        heat = _layer_cells(fields)
+        heat = _layer_cells(fields, scales, heat_levels)
         for k in range(_N_LAYERS):
             x0 = pw + gap + k * (gap + pw)
             # Fill only the gaps (broadcasting a colour over the whole image is slow).
@@ -441,3 +505,376 @@ def render_rgb(
         _paint_blocks(world, pos, _disc(cell_px), _rgb("drone"), cell_px)
 
     return out
+
+
+# --------------------------------------------------------------------------- bitmap font
+#: Names of the four pheromone layers, in SPEC §4 order (the heat-map labels).
+LAYER_NAMES = ("coverage", "victim", "risk", "comm")
+
+#: A 5 x 7 bitmap font (``#`` ink), lower case only: upper-case letters are drawn with the
+#: lower-case glyphs and any other missing character as ``?``. Glyphs are 5 px wide and sit
+#: 1 px apart.
+_FONT_ROWS: dict[str, tuple[str, ...]] = {
+    "a": (".....", ".....", ".###.", "....#", ".####", "#...#", ".####"),
+    "b": ("#....", "#....", "#.##.", "##..#", "#...#", "#...#", "####."),
+    "c": (".....", ".....", ".###.", "#....", "#....", "#...#", ".###."),
+    "d": ("....#", "....#", ".##.#", "#..##", "#...#", "#...#", ".####"),
+    "e": (".....", ".....", ".###.", "#...#", "#####", "#....", ".###."),
+    "f": ("..##.", ".#..#", ".#...", "###..", ".#...", ".#...", ".#..."),
+    "g": (".....", ".....", ".####", "#...#", ".####", "....#", ".###."),
+    "h": ("#....", "#....", "#.##.", "##..#", "#...#", "#...#", "#...#"),
+    "i": ("..#..", ".....", ".##..", "..#..", "..#..", "..#..", ".###."),
+    "j": ("...#.", ".....", "..##.", "...#.", "...#.", "#..#.", ".##.."),
+    "k": ("#....", "#....", "#..#.", "#.#..", "##...", "#.#..", "#..#."),
+    "l": (".##..", "..#..", "..#..", "..#..", "..#..", "..#..", ".###."),
+    "m": (".....", ".....", "##.#.", "#.#.#", "#.#.#", "#...#", "#...#"),
+    "n": (".....", ".....", "#.##.", "##..#", "#...#", "#...#", "#...#"),
+    "o": (".....", ".....", ".###.", "#...#", "#...#", "#...#", ".###."),
+    "p": (".....", ".....", "####.", "#...#", "####.", "#....", "#...."),
+    "q": (".....", ".....", ".####", "#...#", ".####", "....#", "....#"),
+    "r": (".....", ".....", "#.##.", "##..#", "#....", "#....", "#...."),
+    "s": (".....", ".....", ".####", "#....", ".###.", "....#", "####."),
+    "t": (".#...", ".#...", "###..", ".#...", ".#...", ".#..#", "..##."),
+    "u": (".....", ".....", "#...#", "#...#", "#...#", "#..##", ".##.#"),
+    "v": (".....", ".....", "#...#", "#...#", "#...#", ".#.#.", "..#.."),
+    "w": (".....", ".....", "#...#", "#...#", "#.#.#", "#.#.#", ".#.#."),
+    "x": (".....", ".....", "#...#", ".#.#.", "..#..", ".#.#.", "#...#"),
+    "y": (".....", ".....", "#...#", "#...#", ".####", "....#", ".###."),
+    "z": (".....", ".....", "#####", "...#.", "..#..", ".#...", "#####"),
+    "0": (".###.", "#...#", "#..##", "#.#.#", "##..#", "#...#", ".###."),
+    "1": ("..#..", ".##..", "..#..", "..#..", "..#..", "..#..", ".###."),
+    "2": (".###.", "#...#", "....#", "...#.", "..#..", ".#...", "#####"),
+    "3": ("#####", "...#.", "..#..", "...#.", "....#", "#...#", ".###."),
+    "4": ("...#.", "..##.", ".#.#.", "#..#.", "#####", "...#.", "...#."),
+    "5": ("#####", "#....", "####.", "....#", "....#", "#...#", ".###."),
+    "6": ("..##.", ".#...", "#....", "####.", "#...#", "#...#", ".###."),
+    "7": ("#####", "....#", "...#.", "..#..", ".#...", ".#...", ".#..."),
+    "8": (".###.", "#...#", "#...#", ".###.", "#...#", "#...#", ".###."),
+    "9": (".###.", "#...#", "#...#", ".####", "....#", "...#.", ".##.."),
+    " ": (".....",) * 7,
+    ".": (".....", ".....", ".....", ".....", ".....", ".##..", ".##.."),
+    ",": (".....", ".....", ".....", ".....", ".##..", "..#..", ".#..."),
+    "-": (".....", ".....", ".....", "#####", ".....", ".....", "....."),
+    "+": (".....", "..#..", "..#..", "#####", "..#..", "..#..", "....."),
+    "%": ("##...", "##..#", "...#.", "..#..", ".#...", "#..##", "...##"),
+    "/": (".....", "....#", "...#.", "..#..", ".#...", "#....", "....."),
+    ":": (".....", ".##..", ".##..", ".....", ".##..", ".##..", "....."),
+    "(": ("...#.", "..#..", ".#...", ".#...", ".#...", "..#..", "...#."),
+    ")": (".#...", "..#..", "...#.", "...#.", "...#.", "..#..", ".#..."),
+    "=": (".....", ".....", "#####", ".....", "#####", ".....", "....."),
+    "_": (".....", ".....", ".....", ".....", ".....", ".....", "#####"),
+    "?": (".###.", "#...#", "....#", "...#.", "..#..", ".....", "..#.."),
+}
+_GLYPH_W, _GLYPH_H = 5, 7
+_GLYPHS: dict[str, np.ndarray] = {
+    ch: np.array([[c == "#" for c in row] for row in rows], dtype=bool)
+    for ch, rows in _FONT_ROWS.items()
+}
+
+
+@lru_cache(maxsize=1024)
+def _text_mask_cached(text: str, scale: int) -> np.ndarray:
+    if not text:
+        return np.zeros((_GLYPH_H * scale, 0), dtype=bool)
+    glyphs = [_GLYPHS.get(ch.lower(), _GLYPHS["?"]) for ch in text]
+    sep = np.zeros((_GLYPH_H, 1), dtype=bool)
+    parts: list[np.ndarray] = []
+    for i, g in enumerate(glyphs):
+        if i:
+            parts.append(sep)
+        parts.append(g)
+    mask = np.concatenate(parts, axis=1)
+    mask = np.repeat(np.repeat(mask, scale, axis=0), scale, axis=1)
+    mask.flags.writeable = False
+    return mask
+
+
+def text_mask(text: str, scale: int = 1) -> np.ndarray:
+    """``(7*scale, (6*len(text) - 1)*scale) bool`` ink of ``text`` in the built-in 5 x 7 font."""
+    scale = int(scale)
+    if scale < 1:
+        raise ValueError(f"scale must be >= 1, got {scale}")
+    return _text_mask_cached(str(text), scale)
+
+
+def text_width(text: str, scale: int = 1) -> int:
+    """Width in pixels of ``text`` drawn by :func:`draw_text`."""
+    return max(0, (6 * len(text) - 1) * int(scale))
+
+
+def draw_text(
+    img: np.ndarray,
+    text: str,
+    y: int,
+    x: int,
+    color: tuple[int, int, int] | np.ndarray,
+    scale: int = 1,
+    x_max: int | None = None,
+) -> None:
+    """Draw ``text`` with its top-left corner at pixel ``(y, x)``, in place, clipped to the image
+    (and to columns ``< x_max`` when given)."""
+    mask = text_mask(text, scale)
+    h, w = img.shape[:2]
+    right = w if x_max is None else min(w, int(x_max))
+    y0, x0 = max(0, y), max(0, x)
+    y1, x1 = min(h, y + mask.shape[0]), min(right, x + mask.shape[1])
+    if y1 <= y0 or x1 <= x0:
+        return
+    sub = mask[y0 - y : y1 - y, x0 - x : x1 - x]
+    img[y0:y1, x0:x1][sub] = np.asarray(color, dtype=np.uint8)
+
+
+def format_scale(value: float) -> str:
+    """Short text of a colour-scale maximum: 3 significant digits, exponent when needed."""
+    v = float(value)
+    if v == 0.0 or not np.isfinite(v):
+        return "0"
+    if 0.01 <= abs(v) < 1000.0:
+        text = f"{v:.3g}"
+        return text if "e" not in text else f"{v:.2e}"
+    return f"{v:.2e}"
+
+
+# --------------------------------------------------------------------------- labelled frames
+@dataclass(frozen=True)
+class FrameLayout:
+    """Pixel geometry of a :func:`render_frame` image.
+
+    Attributes:
+        height, width: image size.
+        text_scale: pixel size of one font dot (labels are ``7 * text_scale`` px high).
+        caption_y: top row of the caption (``-1`` without a caption).
+        label_y: top row of the panel labels.
+        panel_y: top row of the five panels (world, then the four layers).
+        panel_x: left column of each of the five panels.
+        panel_h, panel_w: size of one panel.
+        bar_y, bar_h: top row and height of the colour bars under the four layer panels.
+        scale_y: top row of the colour-bar texts (``0`` and the scale maximum).
+    """
+
+    height: int
+    width: int
+    text_scale: int
+    caption_y: int
+    label_y: int
+    panel_y: int
+    panel_x: tuple[int, ...]
+    panel_h: int
+    panel_w: int
+    bar_y: int
+    bar_h: int
+    scale_y: int
+
+
+def frame_layout(
+    grid_shape: tuple[int, int], cell_px: int = 12, caption: bool = False
+) -> FrameLayout:
+    """The :class:`FrameLayout` of :func:`render_frame` for a grid of ``grid_shape`` cells.
+
+    Rows, top to bottom: optional caption, panel labels, the five panels of :func:`render_rgb`
+    (shifted right by a margin of ``2 * text_scale`` px, the same margin on the right), a colour
+    bar under each layer panel, and the texts of the bars (``0`` left, the maximum right). The
+    text scale is 1 for panels narrower than 240 px, else 2.
+    """
+    cell_px = _check_cell_px(cell_px)
+    h, w = int(grid_shape[0]), int(grid_shape[1])
+    ph, pw = h * cell_px, w * cell_px
+    s = 1 if pw < 240 else 2
+    pad, th = 2 * s, _GLYPH_H * s
+    y = 0
+    caption_y = -1
+    if caption:
+        caption_y = y + pad
+        y = caption_y + th
+    label_y = y + pad
+    panel_y = label_y + th + pad
+    bar_y = panel_y + ph + pad
+    bar_h = 4 * s
+    scale_y = bar_y + bar_h + pad
+    height = scale_y + th + pad
+    gap = panel_gap(cell_px)
+    margin = pad
+    xs = (margin, *(margin + pw + gap + k * (gap + pw) for k in range(_N_LAYERS)))
+    width = 2 * margin + pw + _N_LAYERS * (gap + pw)
+    return FrameLayout(height=height, width=width, text_scale=s,
+                       caption_y=caption_y, label_y=label_y, panel_y=panel_y, panel_x=xs,
+                       panel_h=ph, panel_w=pw, bar_y=bar_y, bar_h=bar_h,
+                       scale_y=scale_y)  # fmt: skip
+
+
+def render_frame(
+    kinds: np.ndarray,
+    victims: np.ndarray,
+    detected: np.ndarray,
+    covered: np.ndarray,
+    pos: np.ndarray,
+    fields: np.ndarray,
+    *,
+    cell_px: int = 12,
+    sensing_radius: int = 2,
+    comm_links: np.ndarray | None = None,
+    scales: np.ndarray | None = None,
+    caption: str | None = None,
+    heat_levels: int | None = None,
+) -> np.ndarray:
+    """The full labelled frame: the world and the four pheromone layers as labelled heat maps.
+
+    The panels are those of :func:`render_rgb` (same arguments); above them the labels
+    ``world``, ``coverage``, ``victim``, ``risk``, ``comm`` in the built-in font, an optional
+    ``caption`` line on top, and under each layer panel its colour bar (the :data:`HEAT_STOPS`
+    ramp from 0 on the left to the top of the scale on the right) with the texts ``0`` and
+    ``max <value>``. ``scales`` fixes the top of each layer's scale (a replay passes the
+    episode maximum, so that its frames are comparable); without it each layer uses its
+    current maximum. Geometry: :func:`frame_layout`.
+
+    Returns:
+        ``(layout.height, layout.width, 3) uint8``.
+    """
+    kinds = np.asarray(kinds)
+    if kinds.ndim != 2:
+        raise ValueError(f"kinds must be 2-D (H, W), got shape {kinds.shape}")
+    fields = np.asarray(fields, dtype=np.float64)
+    lay = frame_layout(kinds.shape, cell_px, caption is not None)
+    top = layer_scales(fields, scales)
+    out = np.empty((lay.height, lay.width, 3), dtype=np.uint8)
+    out[...] = _rgb("background")
+    x0 = lay.panel_x[0]
+    out[lay.panel_y : lay.panel_y + lay.panel_h, x0 : lay.width - x0] = render_rgb(
+        kinds, victims, detected, covered, pos, fields, cell_px=cell_px,
+        sensing_radius=sensing_radius, comm_links=comm_links, scales=top,
+        heat_levels=heat_levels,
+    )  # fmt: skip
+    s, ink = lay.text_scale, _rgb("text")
+    if caption is not None:
+        draw_text(out, caption, lay.caption_y, x0, ink, s)
+    names = ("world", *LAYER_NAMES)
+    for px, name in zip(lay.panel_x, names, strict=True):
+        draw_text(out, name, lay.label_y, px, ink, s, x_max=px + lay.panel_w)
+    ramp = colormap(_quantise(np.linspace(0.0, 1.0, lay.panel_w), heat_levels))
+    for k in range(_N_LAYERS):
+        x0 = lay.panel_x[k + 1]
+        out[lay.bar_y : lay.bar_y + lay.bar_h, x0 : x0 + lay.panel_w] = ramp[None]
+        inset = 2 * s  # keeps the texts of neighbouring bars apart
+        draw_text(out, "0", lay.scale_y, x0 + inset, ink, s)
+        label = f"max {format_scale(top[k])}"
+        right = x0 + lay.panel_w - inset
+        lx = max(x0 + inset + text_width("0 ", s), right - text_width(label, s))
+        draw_text(out, label, lay.scale_y, lx, ink, s, x_max=right)
+    return out
+
+
+def engine_frame(
+    engine: Any,
+    *,
+    cell_px: int | None = None,
+    scales: np.ndarray | None = None,
+    caption: bool = True,
+) -> np.ndarray:
+    """:func:`render_frame` of a live :class:`~stigmarl.sim.engine.Engine` (after ``reset``).
+
+    The layers are the shared map (global comm) or the element-wise maximum of the drones'
+    maps (local comm); the comm links drawn are those of the last step; each layer's scale is
+    its current maximum unless ``scales`` is given. ``cell_px`` defaults to
+    :func:`default_cell_px` of the grid.
+    """
+    world = engine.world
+    if world is None:
+        raise RuntimeError("render() before reset()")
+    cfg = engine.config
+    if cell_px is None:
+        cell_px = default_cell_px(world.shape)
+    text = None
+    if caption:
+        cov = engine.n_covered / max(1, int((world.kinds != OBSTACLE).sum())) * 100.0
+        text = (f"step {engine.t}/{cfg.max_steps}  coverage {cov:.1f}%  "
+                f"victims {engine.n_detected}/{len(world.victims)}")  # fmt: skip
+    return render_frame(world.kinds, world.victims, engine.detected, engine.covered, engine.pos,
+                        engine.fields.max(axis=0), cell_px=cell_px,
+                        sensing_radius=cfg.sensing_radius, comm_links=engine.links,
+                        scales=scales, caption=text)  # fmt: skip
+
+
+def default_cell_px(grid_shape: tuple[int, int], panel_px: int = 480) -> int:
+    """Cell size giving a panel about ``panel_px`` wide: ``clip(panel_px // max(H, W), 1, 12)``."""
+    return int(np.clip(panel_px // max(1, max(grid_shape)), 1, 12))
+
+
+# --------------------------------------------------------------------------- human mode
+class DisplayError(RuntimeError):
+    """``render_mode="human"`` cannot open a window here (no display, no interactive backend)."""
+
+
+_NON_INTERACTIVE = {"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"}
+
+
+def check_display(environ: dict[str, str] | None = None, platform: str | None = None) -> None:
+    """Raise :class:`DisplayError` (a one-line reason) when no window can be shown.
+
+    On Linux and the BSDs a display needs ``DISPLAY`` (X11) or ``WAYLAND_DISPLAY``; macOS and
+    Windows always have one.
+    """
+    env = os.environ if environ is None else environ
+    plat = sys.platform if platform is None else platform
+    if plat.startswith(("linux", "freebsd", "openbsd", "netbsd")) and not (
+        env.get("DISPLAY") or env.get("WAYLAND_DISPLAY")
+    ):
+        raise DisplayError(
+            "render_mode='human' needs a display (DISPLAY is not set); use 'rgb_array' or 'ansi'"
+        )
+
+
+class HumanWindow:
+    """A matplotlib window showing frames (``render_mode="human"``).
+
+    Nothing is imported or opened until the first :meth:`show`, which raises
+    :class:`DisplayError` when there is no display or matplotlib has no interactive backend.
+    """
+
+    def __init__(self, title: str = "stigmarl", fps: float = 10.0) -> None:
+        self.title = title
+        self.fps = float(fps)
+        self._fig: Any = None
+        self._im: Any = None
+        self._plt: Any = None
+
+    def _open(self, frame: np.ndarray) -> None:
+        check_display()
+        import matplotlib
+
+        backend = str(matplotlib.get_backend())
+        if backend.lower() in _NON_INTERACTIVE:
+            raise DisplayError(
+                f"render_mode='human' needs an interactive matplotlib backend, but the backend "
+                f"is {backend!r} (install tkinter or set MPLBACKEND); use 'rgb_array' or 'ansi'"
+            )
+        import matplotlib.pyplot as plt
+
+        self._plt = plt
+        h, w = frame.shape[:2]
+        dpi = 100.0
+        self._fig = plt.figure(self.title, figsize=(w / dpi, h / dpi), dpi=dpi)
+        ax = self._fig.add_axes((0.0, 0.0, 1.0, 1.0))
+        ax.set_axis_off()
+        self._im = ax.imshow(frame, interpolation="nearest")
+        plt.show(block=False)
+
+    def show(self, frame: np.ndarray) -> None:
+        """Draw ``frame`` (``(H, W, 3) uint8``) and let the window's event loop run briefly."""
+        plt = self._plt
+        if self._fig is None or not plt.fignum_exists(self._fig.number):
+            self._fig = None
+            self._open(frame)
+            plt = self._plt
+        elif self._im.get_array().shape != frame.shape:
+            self._im.remove()
+            self._im = self._fig.axes[0].imshow(frame, interpolation="nearest")
+        else:
+            self._im.set_data(frame)
+        self._fig.canvas.draw_idle()
+        plt.pause(1.0 / self.fps)
+
+    def close(self) -> None:
+        """Close the window (if one was opened)."""
+        if self._fig is not None and self._plt is not None:
+            self._plt.close(self._fig)
+        self._fig = self._im = None

@@ -110,12 +110,10 @@ class Engine:
         if self.t >= self.config.max_steps:
             raise RuntimeError(f"episode is over: all {self.config.max_steps} steps are done")
         acts = self._actions
-        try:
-            acts[:] = actions
-        except (ValueError, TypeError):
-            raise ValueError(
-                f"actions: expected {len(acts)} integers in 0..4, got {actions!r}"
-            ) from None
+        given = np.asarray(actions)
+        if given.shape != acts.shape or given.dtype.kind not in "iub":
+            raise ValueError(f"actions: expected {len(acts)} integers in 0..4, got {actions!r}")
+        acts[:] = given
         if self.comm == "local" and (acts.min() < 0 or acts.max() > 4):
             # checked before the link draws so a refused step leaves the comm stream alone
             raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")

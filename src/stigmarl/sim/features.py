@@ -31,12 +31,10 @@ def _clip(v: float, hi: float) -> float:
 
 
 @njit(cache=True, inline="always")
-def _ring_row(fields, m, rr, c, k, w):
-    """Sums of the victim and coverage layers over row ``rr``, cols ``c-k+1..c+k-1``."""
+def _ring_row(fields, m, rr, c, k, w, sv, sc):
+    """Add row ``rr``, cols ``c-k+1..c+k-1`` (ascending) to the running sums ``sv``, ``sc``."""
     lo = max(0, c - k + 1)
     hi = min(w - 1, c + k - 1)
-    sv = 0.0
-    sc = 0.0
     for cc in range(lo, hi + 1):
         sv += fields[m, 1, rr, cc]
         sc += fields[m, 0, rr, cc]
@@ -44,12 +42,10 @@ def _ring_row(fields, m, rr, c, k, w):
 
 
 @njit(cache=True, inline="always")
-def _ring_col(fields, m, r, cc, k, h):
-    """Sums of the victim and coverage layers over col ``cc``, rows ``r-k+1..r+k-1``."""
+def _ring_col(fields, m, r, cc, k, h, sv, sc):
+    """Add col ``cc``, rows ``r-k+1..r+k-1`` (ascending) to the running sums ``sv``, ``sc``."""
     lo = max(0, r - k + 1)
     hi = min(h - 1, r + k - 1)
-    sv = 0.0
-    sc = 0.0
     for rr in range(lo, hi + 1):
         sv += fields[m, 1, rr, cc]
         sc += fields[m, 0, rr, cc]
@@ -62,9 +58,11 @@ def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
     """Victim and coverage means over the depth-``depth`` cone from ``(r, c)`` towards ``d``.
 
     ``d`` is 0 N, 1 S, 2 W, 3 E. Ring ``k`` (1..depth) holds the ``2k - 1`` cells at distance
-    ``k`` along ``d``, centred on the drone's row/column; cells are summed ring by ring, each
-    ring in ascending order of the perpendicular offset. Out-of-grid cells are skipped; a cone
-    with no in-grid cell has victim mean 0 and coverage mean ``tau_max`` (SPEC §5).
+    ``k`` along ``d``, centred on the drone's row/column; the cells are added one by one into
+    one running sum, ring by ring, each ring in ascending order of the perpendicular offset
+    (the reference's order, so sums and hence direction ties agree bit for bit). Out-of-grid
+    cells are skipped; a cone with no in-grid cell has victim mean 0 and coverage mean
+    ``tau_max`` (SPEC §5).
 
     Returns:
         ``(victim_mean, coverage_mean)`` read from map ``m`` of ``fields (M, 4, H, W)``.
@@ -79,14 +77,12 @@ def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
             rr = r - k if d == 0 else r + k
             if rr < 0 or rr >= h:
                 break  # further rings are further out of the grid
-            a, b, n = _ring_row(fields, m, rr, c, k, w)
+            sv, sc, n = _ring_row(fields, m, rr, c, k, w, sv, sc)
         else:
             cc = c - k if d == 2 else c + k
             if cc < 0 or cc >= w:
                 break
-            a, b, n = _ring_col(fields, m, r, cc, k, h)
-        sv += a
-        sc += b
+            sv, sc, n = _ring_col(fields, m, r, cc, k, h, sv, sc)
         count += n
     if count == 0:
         return 0.0, tau_max

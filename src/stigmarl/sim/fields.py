@@ -18,13 +18,12 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
             live: int = 4) -> None:  # fmt: skip
     """``dst = (1 - rho) * src + D * lap(src)`` per map and layer (Eq. 1 without deposits).
 
-    ``lap`` sums ``src[n] - src[cell]`` over the in-grid 4-neighbours (closed, no-flux edge).
-    It is evaluated as ``(1 - rho - 4 D) * x + D * (n + s + w + e)`` with an out-of-grid
-    neighbour replaced by the cell itself (its difference is 0): the same value, with 7
-    floating-point operations per cell instead of 10. It differs from the literal form by
-    rounding only (about 1e-16 relative per step; the reference tests allow 1e-12). Both
-    coefficients are non-negative (the config requires ``rho + 4 D <= 1``), so the update
-    never makes a value negative, and with ``rho = 0`` it conserves each layer's total.
+    ``lap`` sums ``src[n] - src[cell]`` over the in-grid 4-neighbours in the order N, S, W, E
+    (closed, no-flux edge). An out-of-grid neighbour is replaced by the cell itself: its
+    difference is exactly 0.0, so the sum is bit-identical to skipping it, and the whole
+    update rounds exactly like the literal per-cell expression (as the reference does). Exact
+    agreement matters beyond 1e-16: the Table 3 directions break ties by "first of N, S, W,
+    E", so a last-bit difference in a symmetric scene would change a state.
 
     Args:
         src: ``(M, 4, H, W)`` fields before the step.
@@ -41,7 +40,7 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
         if q % n_layers >= live:
             continue
         d = diff[q % n_layers]
-        a = keep[q % n_layers] - 4.0 * d
+        a = keep[q % n_layers]
         s = flat_src[q]
         o = flat_dst[q]
         if h >= 3 and w >= 2:
@@ -55,7 +54,9 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
             right = s[w + 1 : hw - w + 1]
             out = o[w : hw - w]
             for i in range(n_mid):
-                out[i] = a * mid[i] + d * ((up[i] + down[i]) + (left[i] + right[i]))
+                x = mid[i]
+                out[i] = a * x + d * ((((up[i] - x) + (down[i] - x)) + (left[i] - x))
+                                      + (right[i] - x))  # fmt: skip
             for r in range(1, h - 1):
                 _edge_cell(s, o, r, 0, h, w, a, d)
                 _edge_cell(s, o, r, w - 1, h, w, a, d)
@@ -77,7 +78,7 @@ def _edge_cell(s, o, r, c, h, w, a, d):
     south = s[i + w] if r < h - 1 else x
     west = s[i - 1] if c > 0 else x
     east = s[i + 1] if c < w - 1 else x
-    o[i] = a * x + d * ((north + south) + (west + east))
+    o[i] = a * x + d * ((((north - x) + (south - x)) + (west - x)) + (east - x))
 
 
 @njit(cache=True)
