@@ -27,18 +27,18 @@ def _worlds(cfg, n):
     return [generate_world(cfg, stream(0, "eval_maps", k)) for k in range(n)]
 
 
-def bench_compiled(cfg, worlds, comm, dropout, repeats, all_layers=False):
+def bench_compiled(cfg, worlds, comm, dropout, repeats, full_state=False):
     params = pack(cfg, "hybrid", comm, dropout)
     run_episode(cfg, worlds[0], policy_rng=stream(0, "policy", 0), comm_rng=stream(0, "comm", 0),
                 comm=comm, dropout=dropout, params=params,
-                all_layers=all_layers)  # fmt: skip  # warm-up (cache load)
+                full_state=full_state)  # fmt: skip  # warm-up (cache load)
     times = []
     for rep in range(repeats):
         for k, world in enumerate(worlds):
             t0 = time.perf_counter()
             run_episode(cfg, world, policy_rng=stream(rep, "policy", k),
                         comm_rng=stream(rep, "comm", k), comm=comm, dropout=dropout,
-                        params=params, all_layers=all_layers)  # fmt: skip
+                        params=params, full_state=full_state)  # fmt: skip
             times.append(time.perf_counter() - t0)
     return np.array(times)
 
@@ -88,26 +88,28 @@ def main() -> None:
     print(f"paper config: {cfg.height}x{cfg.width}, {cfg.n_drones} drones, {cfg.max_steps} steps,"
           " random actions\n")  # fmt: skip
 
-    glob = bench_compiled(cfg, worlds, "global", 0.0, args.repeats)
-    med = float(np.median(glob))
-    print(f"compiled episode, global comm : median {med * 1e3:7.2f} ms  (min "
-          f"{glob.min() * 1e3:.2f})  {1 / med:8.1f} episodes/s  {agent_steps / med:12,.0f} "
-          f"agent-steps/s   target <= 5 ms: {'met' if med <= 5e-3 else 'NOT met'}")  # fmt: skip
-    print("    (the whole-episode path as training and experiments run it: it skips the comm "
-          "layer, which no decision or metric reads)")  # fmt: skip
-    full = bench_compiled(cfg, worlds, "global", 0.0, max(1, args.repeats // 2), all_layers=True)
+    full = bench_compiled(cfg, worlds, "global", 0.0, args.repeats, full_state=True)
     fmed = float(np.median(full))
-    print(f"  same, all four layers       : median {fmed * 1e3:7.2f} ms  {1 / fmed:8.1f} "
-          f"episodes/s  {agent_steps / fmed:12,.0f} agent-steps/s")  # fmt: skip
-    loc = bench_compiled(cfg, worlds[: max(2, args.episodes // 4)], "local", 0.25, 1)
+    print(f"compiled episode, global comm : median {fmed * 1e3:7.2f} ms  (min "
+          f"{full.min() * 1e3:.2f})  {1 / fmed:8.1f} episodes/s  {agent_steps / fmed:12,.0f} "
+          f"agent-steps/s   target <= 5 ms: {'met' if fmed <= 5e-3 else 'NOT met'}")  # fmt: skip
+    print("    (full state: all four layers and every drone's observation and Table 3 state, "
+          "every step)")  # fmt: skip
+    lazy = bench_compiled(cfg, worlds, "global", 0.0, max(1, args.repeats // 2))
+    lmed_g = float(np.median(lazy))
+    print(f"  as run for method 'random'  : median {lmed_g * 1e3:7.2f} ms  {1 / lmed_g:8.1f} "
+          "episodes/s  (computes only what the method reads: no comm layer, no "
+          "observations)")  # fmt: skip
+    loc = bench_compiled(cfg, worlds[: max(2, args.episodes // 4)], "local", 0.25, 1,
+                         full_state=True)  # fmt: skip
     lmed = float(np.median(loc))
     print(f"compiled episode, local comm  : median {lmed * 1e3:7.2f} ms  "
-          f"{1 / lmed:8.1f} episodes/s  (dropout 0.25, one map per drone)")  # fmt: skip
+          f"{1 / lmed:8.1f} episodes/s  (dropout 0.25, one map per drone, full state)")  # fmt: skip
     ref = bench_reference(cfg, worlds[: args.reference_episodes])
     rmed = float(np.median(ref))
     ratio = rmed / fmed
     print(f"reference episode, global     : median {rmed * 1e3:7.1f} ms  "
-          f"{1 / rmed:8.2f} episodes/s   speed-up of the all-layers compiled episode "
+          f"{1 / rmed:8.2f} episodes/s   speed-up of the full-state compiled episode "
           f"{ratio:5.0f}x   target >= 100x: {'met' if ratio >= 100 else 'NOT met'}")  # fmt: skip
     rate = bench_env(cfg, args.env_episodes)
     verdict = "met" if rate >= 20_000 else "NOT met"

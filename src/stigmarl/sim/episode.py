@@ -25,7 +25,17 @@ from stigmarl.policies.kernels import (
     update_known,
 )
 from stigmarl.sim.maps import OBSTACLE, World
-from stigmarl.sim.params import IP_LIVE_LAYERS, IP_LOCAL, IP_MAX_STEPS, IP_RS, Params, pack
+from stigmarl.sim.params import (
+    IP_LIVE_LAYERS,
+    IP_LOCAL,
+    IP_MAX_STEPS,
+    IP_OBSERVE,
+    IP_RS,
+    OBSERVE_NO_CONES,
+    OBSERVE_NONE,
+    Params,
+    pack,
+)
 from stigmarl.sim.step import (
     C_COVERED,
     C_DETECTED,
@@ -218,7 +228,7 @@ def run_episode(
     learning: Learning | None = None,
     trace: bool = False,
     params: Params | None = None,
-    all_layers: bool = False,
+    full_state: bool = False,
 ) -> EpisodeResult:
     """Simulate one whole episode in compiled code and return its metrics and curve.
 
@@ -233,8 +243,8 @@ def run_episode(
         learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
         trace: also return the positions and actions of every step.
         params: pre-packed parameters (saves packing when running many episodes).
-        all_layers: also compute the comm layer, which no built-in decision and no metric
-            reads (off by default; the results are the same either way).
+        full_state: compute everything the env would (the comm layer and every observation),
+            not only what the method reads; the results are the same either way.
     """
     if policy not in POLICY_CODES:
         names = ", ".join(POLICY_CODES)
@@ -242,10 +252,16 @@ def run_episode(
     if params is None:
         params = pack(config, features, comm, dropout)
     args = list(params.kernel_args())
-    # No built-in decision (stigmergy: tau_v, tau_c, tau_r; Q states: Table 3, no tau_m) and no
-    # metric reads the comm layer, so this path does not compute it; results are identical.
-    args[1] = args[1].copy()
-    args[1][IP_LIVE_LAYERS] = 4 if all_layers else 3
+    # Compute only what the method reads: no decision (stigmergy: tau_v, tau_c, tau_r; Q:
+    # Table 3 states, no tau_m) and no metric reads the comm layer; rule-based methods read no
+    # observation; rl_only / no_gradient states need no cone. The results are identical.
+    args[1] = ip = args[1].copy()
+    if not full_state:
+        ip[IP_LIVE_LAYERS] = 3
+        if policy != "q":
+            ip[IP_OBSERVE] = OBSERVE_NONE
+        elif 5 not in params.factors and 6 not in params.factors:
+            ip[IP_OBSERVE] = OBSERVE_NO_CONES
     if comm == "local" and comm_rng is None:
         raise ValueError("comm_rng: local comm needs a generator for the link draws")
     check_world(config, world)

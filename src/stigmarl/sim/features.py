@@ -16,6 +16,8 @@ from stigmarl.sim.params import (
     IP_CONE,
     IP_LOCAL,
     IP_MAX_STEPS,
+    IP_OBSERVE,
+    OBSERVE_ALL,
 )
 
 __all__ = ["blocked", "cone_means", "discretise", "observe"]
@@ -177,6 +179,10 @@ def observe(
 ) -> None:
     """Fill every drone's 18 features (Eq. 2) and Table 3 state index.
 
+    With ``ip[IP_OBSERVE] == OBSERVE_NO_CONES`` the cone means (features 5–12) are not
+    computed (left as they were): feature sets without the victim and coverage directions
+    (``rl_only``, ``no_gradient``) do not need them for their state.
+
     Args:
         fields: ``(M, 4, H, W)`` current maps; drone ``i`` reads map ``i`` in local comm.
         kinds: ``(H, W)`` cell kinds.
@@ -195,6 +201,7 @@ def observe(
     depth = ip[IP_CONE]
     max_steps = ip[IP_MAX_STEPS]
     local = ip[IP_LOCAL] == 1
+    cones = ip[IP_OBSERVE] == OBSERVE_ALL
     b_norm = (max_steps - t) / max_steps
     for i in range(n):
         m = i if local else 0
@@ -204,10 +211,11 @@ def observe(
         for k in range(4):
             f[k] = _clip(fields[m, k, r, c], tau_max)
         f[4] = b_norm
-        for d in range(4):
-            v_mean, c_mean = cone_means(fields, m, r, c, d, depth, tau_max)
-            f[5 + d] = _clip(v_mean, tau_max)
-            f[9 + d] = _clip(c_mean, tau_max)
+        if cones:
+            for d in range(4):
+                v_mean, c_mean = cone_means(fields, m, r, c, d, depth, tau_max)
+                f[5 + d] = _clip(v_mean, tau_max)
+                f[9 + d] = _clip(c_mean, tau_max)
         f[13] = n_neigh[i] / (n - 1) if n > 1 else 0.0
         for d in range(4):
             f[14 + d] = 1.0 if blocked(kinds, r, c, d) else 0.0

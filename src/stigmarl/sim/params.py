@@ -60,7 +60,10 @@ FP_E_MOVE, FP_E_HOVER, FP_W_COLL, FP_W_HAZ = 12, 13, 14, 15
 N_FP = 16
 # indices into Params.ip
 IP_RS, IP_CONE, IP_MAX_STEPS, IP_BATT_BINS, IP_LOCAL, IP_LIVE_LAYERS = 0, 1, 2, 3, 4, 5
-N_IP = 6
+IP_OBSERVE = 6
+N_IP = 7
+# IP_OBSERVE levels: what the post-move part computes of the observations
+OBSERVE_NONE, OBSERVE_NO_CONES, OBSERVE_ALL = 0, 1, 2
 
 
 def check_mode(features: str, comm: str, dropout: float) -> None:
@@ -169,6 +172,7 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: str = "global",
     ip[IP_BATT_BINS] = config.battery_bins
     ip[IP_LOCAL] = 1 if comm == "local" else 0
     ip[IP_LIVE_LAYERS] = 4  # the whole-episode path may drop the comm layer (run_episode)
+    ip[IP_OBSERVE] = OBSERVE_ALL  # ... and the observations its method does not read
     cols, factors = FEATURE_SETS[features]
     radix = _radix(config)
     place = 1

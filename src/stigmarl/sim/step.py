@@ -30,7 +30,9 @@ from stigmarl.sim.params import (
     FP_W_VICTIM,
     IP_LIVE_LAYERS,
     IP_LOCAL,
+    IP_OBSERVE,
     IP_RS,
+    OBSERVE_NONE,
 )
 
 __all__ = ["I_COLLIDED", "I_ENTERED", "I_NEW_CELLS", "I_NEW_VICTIMS", "I_NEIGH", "I_LINKS",
@@ -186,8 +188,10 @@ def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, field
               dens_edges, weights) -> bool:  # fmt: skip
     """§11 steps 3–5 and 7–9 at the current positions (reset runs exactly this).
 
-    ``ip[IP_LIVE_LAYERS] == 3`` skips the comm layer (its deposits, update and merge): the
-    whole-episode path does so because no built-in decision and no metric reads it.
+    ``ip[IP_LIVE_LAYERS] == 3`` skips the comm layer (its deposits, update and merge) and
+    ``ip[IP_OBSERVE]`` limits the observations: the whole-episode path computes only what the
+    running method reads (no decision and no metric reads the comm layer; rule-based methods
+    read no observation); the env computes everything.
 
     The new fields are left in ``scratch`` (``fields`` then holds scratch data): the caller
     swaps the two. Returns True (kept as a flag so callers need not assume it).
@@ -208,8 +212,9 @@ def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, field
     _apply_deposits(kinds, victim_at, pos, delta, scratch, rs, local)
     if local:
         merge_max(scratch, fields, links, live)
-    observe(scratch, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
-            dens_edges, weights, feats, state)  # fmt: skip
+    if ip[IP_OBSERVE] != OBSERVE_NONE:
+        observe(scratch, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
+                dens_edges, weights, feats, state)  # fmt: skip
     return True
 
 
