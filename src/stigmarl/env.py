@@ -100,6 +100,8 @@ class StigmergyEnv(ParallelEnv):
         self.possible_agents = [f"drone_{i}" for i in range(n)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._all_true = dict.fromkeys(self.possible_agents, True)  # copied for each step
+        self._all_false = dict.fromkeys(self.possible_agents, False)
         cols = feature_columns(features)
         high = np.array(
             [self.config.tau_max if FEATURE_NAMES[c] in _PHEROMONE_FEATURES else 1.0 for c in cols],
@@ -164,8 +166,8 @@ class StigmergyEnv(ParallelEnv):
         done = self._engine.t >= self.config.max_steps
         agents = self.possible_agents
         rewards = dict(zip(agents, self._engine.rewards.tolist(), strict=False))
-        terminations = dict.fromkeys(agents, done)
-        truncations = dict.fromkeys(agents, False)
+        terminations = (self._all_true if done else self._all_false).copy()
+        truncations = self._all_false.copy()
         obs, infos = self._observations(), self._infos()
         if done:
             self.agents = []

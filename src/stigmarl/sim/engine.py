@@ -16,7 +16,7 @@ from stigmarl.sim.episode import (
     check_world,
     metrics_from_stats,
     track_reset,
-    track_step,
+    tracked_step,
 )
 from stigmarl.sim.maps import OBSTACLE, World
 from stigmarl.sim.params import pack
@@ -29,7 +29,6 @@ from stigmarl.sim.step import (
     I_NEW_VICTIMS,
     N_INTS,
     post_move,
-    transition,
 )
 
 __all__ = ["Engine"]
@@ -109,25 +108,24 @@ class Engine:
             raise RuntimeError("step() before reset()")
         if self.t >= self.config.max_steps:
             raise RuntimeError(f"episode is over: all {self.config.max_steps} steps are done")
-        acts = self._actions
-        given = np.asarray(actions)
-        if given.shape != acts.shape or given.dtype.kind not in "iub":
-            raise ValueError(f"actions: expected {len(acts)} integers in 0..4, got {actions!r}")
-        acts[:] = given
+        acts = np.asarray(actions)
+        if acts.shape != self._actions.shape or acts.dtype.kind not in "iub":
+            raise ValueError(f"actions: expected {self.config.n_drones} integers in 0..4, "
+                             f"got {actions!r}")  # fmt: skip
+        acts = np.ascontiguousarray(acts, dtype=np.int64)  # no copy for a list of ints
         if self.comm == "local" and (acts.min() < 0 or acts.max() > 4):
             # checked before the link draws so a refused step leaves the comm stream alone
             raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")
         self._draw_links()
         fields, scratch = self._bufs[self._cur], self._bufs[1 - self._cur]
         # the kernel checks the action range before it changes anything
-        if transition(self._kinds, self._victim_at, self.pos, acts, self.t + 1,
-                      self._cover_step, self._detect_step, self._counters, fields, scratch,
-                      self._delta, self._link_u, self.links, self._ints, self.reward_terms,
-                      self.rewards, self.features, self.state_index, *self._args):  # fmt: skip
+        if tracked_step(self._kinds, self._victim_at, self.pos, acts, self.t + 1,
+                        self._cover_step, self._detect_step, self._counters, fields, scratch,
+                        self._delta, self._link_u, self.links, self._ints, self.reward_terms,
+                        self.rewards, self.features, self.state_index, *self._args, self._n_free,
+                        self._stats, self._curve):  # fmt: skip
             self._cur = 1 - self._cur
         self.t += 1
-        track_step(self.t, self._ints, self.rewards, self._counters, self._n_free, self._stats,
-                   self._curve)  # fmt: skip
 
     def _draw_links(self) -> None:
         # local comm: one U[0, 1) draw per drone pair (i < j) per step, in pair order (§6, §11)

@@ -90,6 +90,21 @@ def track_step(t, ints, rewards, counters, n_free, stats, curve):
 
 
 @njit(cache=True)
+def tracked_step(kinds, victim_at, pos, actions, t, cover_step, detect_step, counters, fields,
+                 scratch, delta, link_u, links, ints, terms, rewards, feats, state, fp, ip, keep,
+                 diff, cov_edges, vic_edges, dens_edges, weights, n_free, stats,
+                 curve) -> bool:  # fmt: skip
+    """:func:`~stigmarl.sim.step.transition` then :func:`track_step`, in one compiled call
+    (the step-at-a-time env pays the call overhead once)."""
+    swapped = transition(kinds, victim_at, pos, actions, t, cover_step, detect_step, counters,
+                         fields, scratch, delta, link_u, links, ints, terms, rewards, feats,
+                         state, fp, ip, keep, diff, cov_edges, vic_edges, dens_edges,
+                         weights)  # fmt: skip
+    track_step(t, ints, rewards, counters, n_free, stats, curve)
+    return swapped
+
+
+@njit(cache=True)
 def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, comm_rng, fp, ip,
              keep, diff, cov_edges, vic_edges, dens_edges, weights, q, touched, learn, epsilon,
              learning_rate, discount, curve, stats, counters, trace_pos,
