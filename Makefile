@@ -7,7 +7,7 @@ BASE := $(VENV)/.stigmarl-base
 DEV := $(VENV)/.stigmarl-dev
 RESULTS ?= results/paper
 
-.PHONY: reproduce test lint bench clean
+.PHONY: reproduce test browser lint bench clean
 
 # the package and its runtime dependencies
 $(BASE): pyproject.toml
@@ -27,8 +27,21 @@ $(DEV): $(BASE)
 reproduce: $(BASE)
 	$(BIN)/stigmarl reproduce --preset paper --out $(RESULTS) $(if $(wildcard $(RESULTS)/manifest.json),--resume,)
 
+## browser: Debian's chromium and chromium-driver for the HTML viewer's browser test, installed
+## with apt-get when missing (only as root with apt-get; never a browser download of its own)
+browser:
+	@if [ -x /usr/bin/chromium ] && [ -x /usr/bin/chromedriver ]; then :; \
+	elif command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+		echo "installing Debian chromium and chromium-driver (HTML viewer test)"; \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+			chromium chromium-driver >/dev/null; } \
+			|| echo "warning: apt-get could not install chromium; the browser test will skip"; \
+	else \
+		echo "note: no /usr/bin/chromium and no root apt-get here; the browser test will skip"; \
+	fi
+
 ## test: lint and the full test suite
-test: $(DEV)
+test: $(DEV) browser
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q
 

@@ -9,11 +9,23 @@ from stigmarl.render import (
     ANSI_LEGEND,
     COLORS,
     HEAT_STOPS,
+    LAYER_NAMES,
+    DisplayError,
+    HumanWindow,
+    check_display,
     colormap,
+    default_cell_px,
+    engine_frame,
+    format_scale,
+    frame_layout,
     layer_panels,
+    layer_scales,
     panel_gap,
     render_ansi,
+    render_frame,
     render_rgb,
+    text_mask,
+    text_width,
 )
 from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE
 
@@ -354,3 +366,174 @@ def test_render_rgb_paper_size_map_with_links() -> None:
     img = render_rgb(kinds, victims, detected, covered, pos, fields, comm_links=links)
     assert img.dtype == np.uint8
     assert img.shape == (h * 12, w * 12 + 4 * (panel_gap(12) + w * 12), 3)
+
+
+# --------------------------------------------------------------------------- labelled frames
+def _frame_scene(**kw):
+    s = _scene()
+    fields = np.zeros((4, 9, 10))
+    fields[0, 4, 4] = 2.0
+    fields[1, 8, 4] = 1.5
+    return render_frame(**s, fields=fields, cell_px=CP, **kw), frame_layout((9, 10), CP)
+
+
+def test_frame_shape_dtype_and_layout() -> None:
+    img, lay = _frame_scene()
+    assert img.dtype == np.uint8
+    assert img.shape == (lay.height, lay.width, 3)
+    pw = 10 * CP
+    assert lay.panel_w == pw and lay.panel_h == 9 * CP
+    assert lay.width == 2 * lay.panel_x[0] + pw + 4 * (panel_gap(CP) + pw)
+    with_caption = render_frame(**_scene(), fields=np.zeros((4, 9, 10)), cell_px=CP, caption="x")
+    assert with_caption.shape[0] > img.shape[0]
+
+
+def test_frame_panels_are_the_rgb_panels() -> None:
+    s = _scene()
+    fields = np.random.default_rng(3).random((4, 9, 10))
+    img = render_frame(**s, fields=fields, cell_px=CP)
+    lay = frame_layout((9, 10), CP)
+    raw = render_rgb(**s, fields=fields, cell_px=CP)
+    x0 = lay.panel_x[0]
+    band = img[lay.panel_y : lay.panel_y + lay.panel_h, x0 : x0 + raw.shape[1]]
+    assert np.array_equal(band, raw)
+
+
+def test_frame_world_pixels() -> None:
+    img, lay = _frame_scene()
+    y0, x0 = lay.panel_y, lay.panel_x[0]
+
+    def at(r: int, c: int) -> tuple[int, int, int]:
+        y, x = _center(r, c)
+        return _px(img, (y0 + y, x0 + x))
+
+    assert at(0, 0) == COLORS["obstacle"]
+    assert at(0, 9) == COLORS["victim"]
+    assert at(8, 4) == COLORS["victim_found"]
+    assert at(0, 9) != at(8, 4)
+    assert at(4, 3) == COLORS["drone"]
+
+
+def test_frame_labels_are_drawn() -> None:
+    img, lay = _frame_scene()
+    s = lay.text_scale
+    names = ("world", *LAYER_NAMES)
+    assert LAYER_NAMES == ("coverage", "victim", "risk", "comm")
+    for x0, name in zip(lay.panel_x, names, strict=True):
+        mask = text_mask(name, s)
+        band = img[lay.label_y : lay.label_y + mask.shape[0], x0 : x0 + mask.shape[1]]
+        # exactly the glyph pixels are ink, the rest is background
+        assert (band[mask] == COLORS["text"]).all(), name
+        assert (band[~mask] == COLORS["background"]).all(), name
+    # label pixels differ from a plain (unlabelled) panel row: the label band is not blank
+    band = img[lay.label_y : lay.label_y + text_mask("x", s).shape[0]]
+    assert (band == COLORS["text"]).all(axis=2).sum() > 100
+
+
+def test_frame_colour_bars_and_scale_text() -> None:
+    img, lay = _frame_scene()
+    for k in range(4):
+        x0 = lay.panel_x[k + 1]
+        bar = img[lay.bar_y, x0 : x0 + lay.panel_w]
+        assert tuple(bar[0]) == tuple(HEAT_STOPS[0].astype(np.uint8))
+        assert tuple(bar[-1]) == tuple(HEAT_STOPS[-1].astype(np.uint8))
+        th = text_mask("0", lay.text_scale).shape[0]
+        texts = img[lay.scale_y : lay.scale_y + th, x0 : x0 + lay.panel_w]
+        assert (texts == COLORS["text"]).all(axis=2).any()
+    # the coverage scale text says "max 2" (current maximum): compare with the mask
+    label = "max " + format_scale(2.0)
+    mask = text_mask(label, lay.text_scale)
+    right = lay.panel_x[1] + lay.panel_w - 2 * lay.text_scale
+    band = img[lay.scale_y : lay.scale_y + mask.shape[0], right - mask.shape[1] : right]
+    assert np.array_equal((band == COLORS["text"]).all(axis=2), mask)
+
+
+def test_frame_shared_scale() -> None:
+    s = _scene()
+    fields = np.zeros((4, 9, 10))
+    fields[0, 4, 4] = 1.0
+    lay = frame_layout((9, 10), CP)
+    y, x = _center(4, 4)
+    y += lay.panel_y
+    x += lay.panel_x[1]
+    own = render_frame(**s, fields=fields, cell_px=CP)
+    assert _px(own, (y, x)) == tuple(int(v) for v in HEAT_STOPS[-1])
+    shared = render_frame(**s, fields=fields, cell_px=CP, scales=np.array([2.0, 1, 1, 1]))
+    assert _px(shared, (y, x)) == tuple(int(v) for v in HEAT_STOPS[2])  # half the scale
+    # values above a fixed scale clip to the top colour
+    clipped = render_frame(**s, fields=fields, cell_px=CP, scales=np.array([0.5, 1, 1, 1]))
+    assert _px(clipped, (y, x)) == tuple(int(v) for v in HEAT_STOPS[-1])
+    np.testing.assert_array_equal(layer_scales(fields, None), [1.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="scales"):
+        render_frame(**s, fields=fields, scales=np.ones(3))
+
+
+def test_font_covers_labels_digits_and_scale_texts() -> None:
+    for text in ("world coverage victim risk comm", "0123456789", "max 1.23e+03 -4.5%",
+                 "step 10/500  victims 3/20  rl_only (x=1):"):  # fmt: skip
+        for ch in text:
+            assert not np.array_equal(text_mask(ch), text_mask("?")) or ch == "?", ch
+    assert text_mask("ab", 2).shape == (18, 22)
+    assert text_width("ab", 2) == 22
+    assert format_scale(0.0) == "0" and format_scale(12.345) == "12.3"
+    assert format_scale(12345.0) == "1.23e+04" and format_scale(0.001) == "1.00e-03"
+    # distinct glyphs for the letters and digits
+    glyphs = {text_mask(c).tobytes() for c in "abcdefghijklmnopqrstuvwxyz0123456789"}
+    assert len(glyphs) == 36
+
+
+def test_heat_levels_quantise_colours() -> None:
+    s = _scene()
+    fields = np.random.default_rng(0).random((4, 9, 10))
+    img = render_rgb(**s, fields=fields, cell_px=2, heat_levels=8)
+    heat = img[:, 10 * 2 + panel_gap(2) :]
+    allowed = {tuple(c) for c in colormap(np.arange(8) / 7)} | {COLORS["background"]}
+    assert {tuple(c) for c in heat.reshape(-1, 3)} <= allowed
+
+
+def test_env_rgb_array_is_the_labelled_frame() -> None:
+    import stigmarl
+
+    env = stigmarl.parallel_env("smoke", render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    lay = frame_layout((12, 12), default_cell_px((12, 12)), caption=True)
+    assert img.shape == (lay.height, lay.width, 3) and img.dtype == np.uint8
+    assert np.array_equal(img, engine_frame(env.engine))
+    assert "human" in env.metadata["render_modes"]
+
+
+# --------------------------------------------------------------------------- human mode
+def test_human_mode_without_display_says_so(monkeypatch) -> None:
+    import stigmarl
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = stigmarl.parallel_env("smoke", render_mode="human")
+    env.reset(seed=0)
+    with pytest.raises(DisplayError) as info:
+        env.render()
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert msg == (
+        "render_mode='human' needs a display (DISPLAY is not set); use 'rgb_array' or 'ansi'"
+    )
+    env.close()
+
+
+def test_check_display_rules() -> None:
+    check_display({"DISPLAY": ":0"}, "linux")
+    check_display({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
+    check_display({}, "darwin")
+    check_display({}, "win32")
+    with pytest.raises(DisplayError, match="needs a display"):
+        check_display({}, "linux")
+
+
+def test_human_window_refuses_a_non_interactive_backend(monkeypatch) -> None:
+    import matplotlib
+
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr(matplotlib, "get_backend", lambda: "agg")
+    with pytest.raises(DisplayError, match="interactive matplotlib backend"):
+        HumanWindow().show(np.zeros((4, 4, 3), dtype=np.uint8))

@@ -91,6 +91,34 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--ray-address", help="HOST:PORT of a running Ray cluster (--backend ray)")
     rp.add_argument("--resume", action="store_true", help="reuse the finished jobs in --out")
 
+    rl = sub.add_parser("replay", help="re-simulate one evaluation run as a GIF, MP4 or HTML "
+                        "replay (and an .npz record)")  # fmt: skip
+    rl.add_argument("--method", required=True, help=", ".join(METHODS))
+    rl.add_argument("--model", type=Path, help="trained model folder (learned methods)")
+    rl.add_argument("--map-seed", type=int, default=0,
+                    help="evaluation map index, 0 .. MAPS - 1 (default 0)")  # fmt: skip
+    rl.add_argument("--maps", type=int, default=30,
+                    help="evaluation maps of the run's protocol (30): the range of "
+                    "--map-seed")  # fmt: skip
+    rl.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
+    rl.add_argument("--train-seed", type=int,
+                    help="the run's seed: policy seed of a rule-based method (default 0); a "
+                    "learned method's is its model's training seed")  # fmt: skip
+    _add_config_args(rl, preset_default=None)
+    _add_comm_args(rl, features=False)
+    rl.add_argument("--every", type=int,
+                    help="keep the fields (and GIF/MP4 frames) every K steps (default: by "
+                    "format: mp4 1, gif max_steps/250, html by size)")  # fmt: skip
+    rl.add_argument("--cell-px", type=int, help="GIF/MP4 pixels per cell (default by grid)")
+    rl.add_argument("--fps", type=float, help="GIF/MP4 frames per second (gif 10, mp4 20)")
+    rl.add_argument("--fields-dtype", default="uint8", choices=["uint8", "float32"],
+                    help="fields in the .npz record (default uint8 on the per-layer "
+                    "scale)")  # fmt: skip
+    rl.add_argument("--out", type=Path, required=True,
+                    help="FILE.gif, FILE.mp4 or FILE.html; the record goes to "
+                    "FILE.npz")  # fmt: skip
+    rl.add_argument("--force", action="store_true", help="overwrite existing output files")
+
     show = sub.add_parser("config", help="print the resolved config as JSON")
     _add_config_args(show)
 
@@ -352,6 +380,93 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- replay
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from stigmarl import replay as rp
+    from stigmarl.evaluation import METHODS
+    from stigmarl.progress import Progress
+    from stigmarl.training import LEARNED_METHODS, load_model
+
+    out: Path = args.out
+    fmt = rp.FORMATS.get(out.suffix.lower())
+    if fmt is None:
+        raise UsageError(f"--out: unknown extension {out.suffix or '(none)'!r} of {out} "
+                         "(choose .gif, .mp4 or .html)")  # fmt: skip
+    if args.method not in METHODS:
+        raise UsageError(f"--method: unknown method {args.method!r} "
+                         f"(choose from {', '.join(METHODS)})")  # fmt: skip
+    _check_comm(args)
+    if args.maps < 1:
+        raise UsageError(f"--maps: must be >= 1, got {args.maps}")
+    if not 0 <= args.map_seed < args.maps:
+        raise UsageError(f"--map-seed: {args.map_seed} is out of range: the evaluation maps "
+                         f"are 0 .. {args.maps - 1} (--maps {args.maps})")  # fmt: skip
+    if args.seed < 0:
+        raise UsageError(f"--seed: must be non-negative, got {args.seed}")
+    if args.train_seed is not None and args.train_seed < 0:
+        raise UsageError(f"--train-seed: must be non-negative, got {args.train_seed}")
+    for flag, value in (("--every", args.every), ("--cell-px", args.cell_px)):
+        if value is not None and value < 1:
+            raise UsageError(f"{flag}: must be >= 1, got {value}")
+    if args.fps is not None and not args.fps > 0:
+        raise UsageError(f"--fps: must be > 0, got {args.fps}")
+    if (args.cell_px is not None or args.fps is not None) and fmt == "html":
+        raise UsageError("--cell-px and --fps are for .gif and .mp4 output")
+    model = None
+    if args.method in LEARNED_METHODS:
+        if args.model is None:
+            raise UsageError(f"--model: method {args.method!r} needs a trained model folder")
+        model = load_model(args.model)
+    elif args.model is not None:
+        raise UsageError(f"--model: method {args.method!r} is rule-based and takes no model")
+    given = args.preset is not None or args.config is not None or args.overrides
+    if model is not None and not given:
+        cfg = EnvConfig(**model.manifest["config"])
+    else:
+        cfg = _config(args)
+    spec = rp.make_spec(args.method, cfg, model=model, map_seed=args.map_seed,
+                        eval_seed=args.seed, train_seed=args.train_seed, comm=args.comm,
+                        dropout=args.dropout, maps=args.maps)  # fmt: skip
+    record = rp.record_path(out)
+    if not args.force:
+        for path in (out, record):
+            if path.exists():
+                raise UsageError(f"--out: {path} exists (use --force to overwrite it)")
+    for path in (out, record):
+        if path.exists() and not path.is_file():
+            raise UsageError(f"--out: {path} exists and is not a file")
+    every = args.every if args.every is not None else rp.auto_every(cfg, fmt)
+
+    start = time.perf_counter()
+    bar = Progress(cfg.max_steps, f"replay {args.method}", unit="step")
+    episode = rp.simulate(spec, every, on_step=lambda t: bar.update())
+    bar.close()
+    if fmt == "html":
+        rp.write_html(episode, out)
+    else:
+        frames = Progress(len(episode.field_steps), f"write {out.name}", unit="frame")
+        writer = rp.write_gif if fmt == "gif" else rp.write_mp4
+        kwargs: dict[str, Any] = {"cell_px": args.cell_px}
+        if args.fps is not None:
+            kwargs["fps"] = args.fps
+        writer(episode, out, on_frame=lambda i: frames.update(), **kwargs)
+        frames.close()
+    rp.save_record(episode, record, fields_dtype=args.fields_dtype)
+    wall = time.perf_counter() - start
+    m = episode.metrics
+    comm = "global comm" if args.comm == "global" else f"local comm, dropout {args.dropout}"
+    print(f"replayed {args.method} (map {spec.map_seed}, train seed {spec.train_seed}, eval seed "
+          f"{spec.eval_seed}, {comm}): {cfg.max_steps} steps, coverage {m['coverage_pct']:.2f} "
+          f"%, victims {m['victims_pct']:.1f} %; fields every {every} steps -> {out} "
+          f"({_size(out)}), {record} ({_size(record)}) in {wall:.1f} s")  # fmt: skip
+    return 0
+
+
+def _size(path: Path) -> str:
+    n = path.stat().st_size
+    return f"{n / 1e6:.2f} MB" if n >= 100_000 else f"{n / 1e3:.1f} kB"
+
+
 # ---------------------------------------------------------------------- misc
 def _cmd_config(args: argparse.Namespace) -> int:
     sys.stdout.write(_config(args).to_json())
@@ -369,7 +484,8 @@ def _cmd_map(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"run": _cmd_run, "train": _cmd_train, "evaluate": _cmd_evaluate,
-             "reproduce": _cmd_reproduce, "config": _cmd_config, "map": _cmd_map}  # fmt: skip
+             "reproduce": _cmd_reproduce, "replay": _cmd_replay, "config": _cmd_config,
+             "map": _cmd_map}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -12,7 +12,8 @@ Two renderers share the same inputs:
 :func:`render_rgb` returns an ``(H_px, W_px, 3) uint8`` image built with numpy only: the world
 panel, optionally followed by four pheromone heat-map panels (:func:`layer_panels`).
 :func:`render_frame` (what ``render_mode="rgb_array"`` returns) adds labels in a built-in 5 x 7
-bitmap font, an optional caption and a colour bar with its maximum under each layer;
+bitmap font (with descenders), an optional caption and a colour bar with its maximum under each
+layer;
 :class:`HumanWindow` shows frames in a matplotlib window (``render_mode="human"``) and raises
 :class:`DisplayError` with a one-line reason where no window can be opened.
 
@@ -511,9 +512,9 @@ def render_rgb(
 #: Names of the four pheromone layers, in SPEC §4 order (the heat-map labels).
 LAYER_NAMES = ("coverage", "victim", "risk", "comm")
 
-#: A 5 x 7 bitmap font (``#`` ink), lower case only: upper-case letters are drawn with the
-#: lower-case glyphs and any other missing character as ``?``. Glyphs are 5 px wide and sit
-#: 1 px apart.
+#: A 5 x 7 bitmap font (``#`` ink) with 2 rows of descenders (g, j, p, q, y, comma), so 5 x 9
+#: cells; lower case only: upper-case letters are drawn with the lower-case glyphs and any other
+#: missing character as ``?``. Glyphs are 5 px wide and sit 1 px apart.
 _FONT_ROWS: dict[str, tuple[str, ...]] = {
     "a": (".....", ".....", ".###.", "....#", ".####", "#...#", ".####"),
     "b": ("#....", "#....", "#.##.", "##..#", "#...#", "#...#", "####."),
@@ -521,17 +522,17 @@ _FONT_ROWS: dict[str, tuple[str, ...]] = {
     "d": ("....#", "....#", ".##.#", "#..##", "#...#", "#...#", ".####"),
     "e": (".....", ".....", ".###.", "#...#", "#####", "#....", ".###."),
     "f": ("..##.", ".#..#", ".#...", "###..", ".#...", ".#...", ".#..."),
-    "g": (".....", ".....", ".####", "#...#", ".####", "....#", ".###."),
+    "g": (".....", ".....", ".####", "#...#", "#...#", "#...#", ".####", "....#", ".###."),
     "h": ("#....", "#....", "#.##.", "##..#", "#...#", "#...#", "#...#"),
     "i": ("..#..", ".....", ".##..", "..#..", "..#..", "..#..", ".###."),
-    "j": ("...#.", ".....", "..##.", "...#.", "...#.", "#..#.", ".##.."),
+    "j": ("...#.", ".....", "..##.", "...#.", "...#.", "...#.", "...#.", "#..#.", ".##.."),
     "k": ("#....", "#....", "#..#.", "#.#..", "##...", "#.#..", "#..#."),
     "l": (".##..", "..#..", "..#..", "..#..", "..#..", "..#..", ".###."),
     "m": (".....", ".....", "##.#.", "#.#.#", "#.#.#", "#...#", "#...#"),
     "n": (".....", ".....", "#.##.", "##..#", "#...#", "#...#", "#...#"),
     "o": (".....", ".....", ".###.", "#...#", "#...#", "#...#", ".###."),
-    "p": (".....", ".....", "####.", "#...#", "####.", "#....", "#...."),
-    "q": (".....", ".....", ".####", "#...#", ".####", "....#", "....#"),
+    "p": (".....", ".....", "####.", "#...#", "#...#", "#...#", "####.", "#....", "#...."),
+    "q": (".....", ".....", ".####", "#...#", "#...#", "#...#", ".####", "....#", "....#"),
     "r": (".....", ".....", "#.##.", "##..#", "#....", "#....", "#...."),
     "s": (".....", ".....", ".####", "#....", ".###.", "....#", "####."),
     "t": (".#...", ".#...", "###..", ".#...", ".#...", ".#..#", "..##."),
@@ -539,7 +540,7 @@ _FONT_ROWS: dict[str, tuple[str, ...]] = {
     "v": (".....", ".....", "#...#", "#...#", "#...#", ".#.#.", "..#.."),
     "w": (".....", ".....", "#...#", "#...#", "#.#.#", "#.#.#", ".#.#."),
     "x": (".....", ".....", "#...#", ".#.#.", "..#..", ".#.#.", "#...#"),
-    "y": (".....", ".....", "#...#", "#...#", ".####", "....#", ".###."),
+    "y": (".....", ".....", "#...#", "#...#", "#...#", "#...#", ".####", "....#", ".###."),
     "z": (".....", ".....", "#####", "...#.", "..#..", ".#...", "#####"),
     "0": (".###.", "#...#", "#..##", "#.#.#", "##..#", "#...#", ".###."),
     "1": ("..#..", ".##..", "..#..", "..#..", "..#..", "..#..", ".###."),
@@ -553,7 +554,7 @@ _FONT_ROWS: dict[str, tuple[str, ...]] = {
     "9": (".###.", "#...#", "#...#", ".####", "....#", "...#.", ".##.."),
     " ": (".....",) * 7,
     ".": (".....", ".....", ".....", ".....", ".....", ".##..", ".##.."),
-    ",": (".....", ".....", ".....", ".....", ".##..", "..#..", ".#..."),
+    ",": (".....", ".....", ".....", ".....", ".....", ".##..", ".##..", "..#..", ".#..."),
     "-": (".....", ".....", ".....", "#####", ".....", ".....", "....."),
     "+": (".....", "..#..", "..#..", "#####", "..#..", "..#..", "....."),
     "%": ("##...", "##..#", "...#.", "..#..", ".#...", "#..##", "...##"),
@@ -565,11 +566,12 @@ _FONT_ROWS: dict[str, tuple[str, ...]] = {
     "_": (".....", ".....", ".....", ".....", ".....", ".....", "#####"),
     "?": (".###.", "#...#", "....#", "...#.", "..#..", ".....", "..#.."),
 }
-_GLYPH_W, _GLYPH_H = 5, 7
+_GLYPH_W, _GLYPH_H = 5, 9
 _GLYPHS: dict[str, np.ndarray] = {
-    ch: np.array([[c == "#" for c in row] for row in rows], dtype=bool)
+    ch: np.array([[c == "#" for c in row] for row in rows + (".....",) * (9 - len(rows))],
+                 dtype=bool)
     for ch, rows in _FONT_ROWS.items()
-}
+}  # fmt: skip
 
 
 @lru_cache(maxsize=1024)
@@ -590,7 +592,7 @@ def _text_mask_cached(text: str, scale: int) -> np.ndarray:
 
 
 def text_mask(text: str, scale: int = 1) -> np.ndarray:
-    """``(7*scale, (6*len(text) - 1)*scale) bool`` ink of ``text`` in the built-in 5 x 7 font."""
+    """``(9*scale, (6*len(text) - 1)*scale) bool`` ink of ``text`` in the built-in 5 x 9 font."""
     scale = int(scale)
     if scale < 1:
         raise ValueError(f"scale must be >= 1, got {scale}")
@@ -642,7 +644,7 @@ class FrameLayout:
 
     Attributes:
         height, width: image size.
-        text_scale: pixel size of one font dot (labels are ``7 * text_scale`` px high).
+        text_scale: pixel size of one font dot (texts are ``9 * text_scale`` px high).
         caption_y: top row of the caption (``-1`` without a caption).
         label_y: top row of the panel labels.
         panel_y: top row of the five panels (world, then the four layers).

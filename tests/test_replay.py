@@ -1,0 +1,346 @@
+"""Replays (stigmarl.replay, ``stigmarl replay``): exact re-simulation of evaluation runs, the
+.npz record, GIF / MP4 / HTML outputs, and one-line errors with exit code 2 on bad input."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import json
+import re
+import time
+import zlib
+from pathlib import Path
+
+import imageio.v2 as iio
+import numpy as np
+import pytest
+
+from stigmarl.cli import main
+from stigmarl.config import EnvConfig, preset
+from stigmarl.evaluation import eval_world, evaluate
+from stigmarl.io import sha256_file
+from stigmarl.render import frame_layout
+from stigmarl.replay import (
+    GIF_HEAT_LEVELS,
+    RECORD_KEYS,
+    auto_every,
+    html_data,
+    html_text,
+    load_record,
+    make_spec,
+    quantise_fields,
+    replay_frames,
+    save_record,
+    simulate,
+    write_gif,
+    write_mp4,
+)
+from stigmarl.seeding import stream
+from stigmarl.sim.episode import run_episode
+from stigmarl.training import ModelError, TrainConfig, load_model, train
+
+SMOKE = preset("smoke")
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> dict[str, Path]:
+    """Two small trained models on the smoke preset: hybrid (seed 3) and rl_only (seed 1)."""
+    root = tmp_path_factory.mktemp("models")
+    out = {}
+    for method, seed in (("hybrid", 3), ("rl_only", 1)):
+        out[method] = root / method
+        train(method, seed, SMOKE, TrainConfig(episodes=40, checkpoint_every=40), out[method])
+    return out
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# ---------------------------------------------------------------------- exactness
+@pytest.mark.parametrize(
+    "method,comm,dropout,seed",
+    [
+        ("random", "global", 0.0, 0),
+        ("frontier", "global", 0.0, 1),
+        ("stigmergy", "global", 0.0, 2),
+        ("frontier", "local", 0.5, 0),
+        ("stigmergy", "local", 0.25, 1),
+    ],
+)
+def test_replay_is_the_evaluation_run(method, comm, dropout, seed) -> None:
+    ev = evaluate(method, SMOKE, maps=3, eval_seed=5, seeds=[seed], comm=comm, dropout=dropout)
+    for k in range(3):
+        spec = make_spec(method, SMOKE, map_seed=k, eval_seed=5, train_seed=seed, comm=comm,
+                         dropout=dropout)  # fmt: skip
+        ep = simulate(spec)
+        assert ep.metrics == ev.records[k]
+        assert ep.coverage[1:].tobytes() == ev.curves[k].tobytes()
+        assert ep.coverage[-1] == ev.records[k]["coverage_pct"]
+        res = run_episode(SMOKE, eval_world(SMOKE, 5, k), method,
+                          policy_rng=stream(5, "policy", seed, k),
+                          comm_rng=stream(5, "comm", seed, k), comm=comm, dropout=dropout,
+                          trace=True)  # fmt: skip
+        np.testing.assert_array_equal(ep.positions, res.positions)
+        np.testing.assert_array_equal(ep.actions, res.actions)
+
+
+@pytest.mark.parametrize("method", ["hybrid", "rl_only"])
+def test_learned_replay_is_the_evaluation_run(models, method) -> None:
+    model = load_model(models[method])
+    ev = evaluate(method, SMOKE, model=model, maps=2, eval_seed=0)
+    for k in range(2):
+        ep = simulate(make_spec(method, SMOKE, model=model, map_seed=k))
+        assert ep.spec.train_seed == model.train_seed
+        assert ep.metrics == ev.records[k]
+        assert ep.coverage[1:].tobytes() == ev.curves[k].tobytes()
+
+
+def test_episode_views_are_consistent() -> None:
+    ep = simulate(make_spec("frontier", SMOKE, map_seed=1), every=7)
+    T = SMOKE.max_steps
+    assert ep.field_steps.tolist() == [*range(0, T + 1, 7), T]
+    assert ep.fields.shape == (len(ep.field_steps), 4, 12, 12) and ep.fields.dtype == np.float32
+    found = ep.victims_found()
+    assert found.shape == (T + 1,) and (np.diff(found) >= 0).all()
+    assert found[-1] / len(ep.world.victims) * 100.0 == ep.metrics["victims_pct"]
+    n_free = int((ep.world.kinds != 1).sum())
+    for t in (0, 10, T):
+        assert ep.covered(t).sum() / n_free * 100.0 == pytest.approx(ep.coverage[t], abs=1e-12)
+    # the field scale is the maximum over every step, not only the kept ones
+    kept_max = ep.fields.reshape(len(ep.fields), 4, -1).max(axis=(0, 2))
+    assert (ep.field_max.astype(np.float32) >= kept_max).all()
+    assert ep.field_max[1] > kept_max[1]  # here a victim-layer peak falls between kept steps
+    # link matrix: the pairs within comm radius at the start positions (global comm)
+    p = ep.positions[0]
+    d = np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(-1))
+    within = np.triu(d <= SMOKE.comm_radius, k=1)
+    np.testing.assert_array_equal(ep.link_matrix(0), within)
+
+
+def test_auto_every() -> None:
+    paper, large = preset("paper"), preset("large")
+    assert auto_every(paper, "html") == 1 and auto_every(large, "html") == 1
+    assert auto_every(paper, "mp4") == 1 and auto_every(large, "mp4") == 1
+    assert auto_every(paper, "gif") == 2 and auto_every(large, "gif") == 4
+    assert auto_every(SMOKE, "gif") == 1
+    huge = EnvConfig(height=200, width=200, max_steps=1000)
+    k = auto_every(huge, "html")
+    assert k == 4  # 251 kept steps x 4 x 200 x 200 <= 48e6 cells, 3 would be 335
+    with pytest.raises(ValueError, match="format"):
+        auto_every(paper, "png")
+
+
+# ---------------------------------------------------------------------- the record
+def test_record_contents_and_determinism(tmp_path) -> None:
+    ep = simulate(make_spec("stigmergy", SMOKE, map_seed=2, eval_seed=1, train_seed=4,
+                            comm="local", dropout=0.5), every=3)  # fmt: skip
+    a = save_record(ep, tmp_path / "a.npz")
+    b = save_record(simulate(ep.spec, every=3), tmp_path / "b.npz")
+    assert sha256_file(a) == sha256_file(b)  # same run, same bytes
+    rec = load_record(a)
+    assert set(RECORD_KEYS) <= set(rec)
+    T, n, v = SMOKE.max_steps, SMOKE.n_drones, SMOKE.n_victims
+    assert rec["positions"].shape == (T + 1, n, 2) and rec["positions"].dtype == np.int16
+    assert rec["actions"].shape == (T, n) and rec["actions"].dtype == np.int8
+    assert rec["detected"].shape == (T + 1, v) and rec["detected"].dtype == bool
+    assert rec["coverage_pct"].shape == (T + 1,)
+    assert rec["links"].shape == (T + 1, n * (n - 1) // 2)
+    assert rec["fields"].dtype == np.uint8 and rec["fields"].shape[1:] == (4, 12, 12)
+    np.testing.assert_array_equal(rec["field_steps"], ep.field_steps)
+    np.testing.assert_array_equal(rec["fields"], quantise_fields(ep.fields, ep.field_max))
+    assert np.abs(rec["fields_float"] - ep.fields).max() <= ep.field_max.max() / 255 * 0.51
+    assert rec["method"] == "stigmergy" and rec["comm"] == "local" and rec["dropout"] == 0.5
+    assert (rec["eval_seed"], rec["train_seed"], rec["map_seed"], rec["every"]) == (1, 4, 2, 3)
+    assert rec["meta"]["metrics"] == ep.metrics
+    assert EnvConfig(**rec["config"]) == SMOKE
+    assert rec["meta"]["streams"]["policy"] == "stream(1, 'policy', 4, 2)"
+    assert rec["detected"][-1].sum() == rec["victims_found"][-1]
+    f32 = load_record(save_record(ep, tmp_path / "c.npz", fields_dtype="float32"))
+    assert f32["fields"].dtype == np.float32
+    np.testing.assert_array_equal(f32["fields"], ep.fields)
+
+
+# ---------------------------------------------------------------------- GIF / MP4
+def test_gif_decodes_with_the_expected_frames(tmp_path) -> None:
+    ep = simulate(make_spec("frontier", SMOKE, map_seed=0), every=4)
+    path = write_gif(ep, tmp_path / "r.gif", cell_px=6, fps=10)
+    frames = iio.mimread(path)
+    lay = frame_layout((12, 12), 6, caption=True)
+    assert len(frames) == len(ep.field_steps) == 16
+    assert all(f.shape[:2] == (lay.height, lay.width) for f in frames)
+    # the first decoded frame is the first rendered frame (fixed palette: exact colours)
+    first = next(replay_frames(ep, 6, GIF_HEAT_LEVELS))
+    np.testing.assert_array_equal(frames[0][..., :3], first)
+
+
+def test_mp4_decodes_with_the_expected_frames(tmp_path) -> None:
+    ep = simulate(make_spec("stigmergy", SMOKE, map_seed=1))
+    path = write_mp4(ep, tmp_path / "r.mp4", cell_px=5, fps=20)
+    lay = frame_layout((12, 12), 5, caption=True)
+    even = (lay.height + lay.height % 2, lay.width + lay.width % 2)
+    with iio.get_reader(path, format="FFMPEG") as reader:
+        assert reader.count_frames() == SMOKE.max_steps + 1
+        assert tuple(reader.get_meta_data()["size"]) == (even[1], even[0])
+        frame = reader.get_data(0)
+    assert frame.shape == (*even, 3)
+    # lossy, but close to the rendered first frame
+    first = next(replay_frames(ep, 5)).astype(float)
+    assert np.abs(frame[: lay.height, : lay.width].astype(float) - first).mean() < 12
+
+
+# ---------------------------------------------------------------------- HTML
+def _page_data(text: str) -> dict:
+    m = re.search(r'<script type="application/json" id="replay-data">(.*?)</script>', text, re.S)
+    assert m is not None
+    return json.loads(m.group(1))
+
+
+def _array(spec: dict) -> np.ndarray:
+    raw = zlib.decompress(base64.b64decode(spec["zlib"]))
+    return np.frombuffer(raw, dtype=np.dtype(spec["dtype"]).newbyteorder("<")).reshape(
+        spec["shape"]
+    )
+
+
+def test_html_is_self_contained_and_carries_the_run() -> None:
+    ep = simulate(make_spec("frontier", SMOKE, map_seed=2, comm="local", dropout=0.5))
+    text = html_text(ep)
+    for needle in ("http://", "https://", "<script src", "<link", "@import", "url("):
+        assert needle not in text, needle
+    data = _page_data(text)
+    assert data == json.loads(json.dumps(html_data(ep)))
+    assert data["coverage"] == ep.coverage.tolist()
+    assert data["meta"]["metrics"] == ep.metrics
+    arr = {k: _array(v) for k, v in data["arrays"].items()}
+    np.testing.assert_array_equal(arr["positions"], ep.positions)
+    np.testing.assert_array_equal(arr["actions"], ep.actions)
+    np.testing.assert_array_equal(arr["covered_step"], ep.covered_step)
+    np.testing.assert_array_equal(arr["victim_step"], ep.victim_step)
+    np.testing.assert_array_equal(arr["fields"], quantise_fields(ep.fields, ep.field_max))
+    bits = np.unpackbits(arr["links"], axis=1, bitorder="little")[:, : ep.links.shape[1]]
+    np.testing.assert_array_equal(bits.astype(bool), ep.links)
+
+
+# ---------------------------------------------------------------------- command line
+@pytest.mark.parametrize("ext", ["html", "gif", "mp4"])
+def test_cli_replay_writes_file_and_record(capsys, tmp_path, ext) -> None:
+    out = tmp_path / f"run.{ext}"
+    code, stdout, err = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
+                             "--map-seed", "1", "--seed", "2", "--out", out)  # fmt: skip
+    assert code == 0 and err == ""
+    assert out.is_file() and (tmp_path / "run.npz").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, "run.npz"])
+    assert "replayed frontier" in stdout and str(out) in stdout
+    rec = load_record(tmp_path / "run.npz")
+    ev = evaluate("frontier", SMOKE, maps=2, eval_seed=2)
+    assert rec["meta"]["metrics"] == ev.records[1]
+    # an existing output is refused without --force, kept byte for byte
+    before = out.read_bytes()
+    code, _, err = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
+                        "--out", out)  # fmt: skip
+    assert code == 2 and "exists" in err and err.count("\n") == 1
+    assert out.read_bytes() == before
+    code, _, _ = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
+                      "--map-seed", "1", "--seed", "2", "--out", out, "--force")  # fmt: skip
+    assert code == 0
+
+
+def test_cli_replay_of_a_learned_model_matches_evaluate_csv(capsys, tmp_path, models) -> None:
+    ev_dir = tmp_path / "ev"
+    code, _, _ = _run(capsys, "evaluate", "--method", "hybrid", "--model", models["hybrid"],
+                      "--maps", "3", "--out", ev_dir)  # fmt: skip
+    assert code == 0
+    rows = list(csv.DictReader((ev_dir / "episodes.csv").open()))
+    out = tmp_path / "h.html"
+    code, _, err = _run(capsys, "replay", "--method", "hybrid", "--model", models["hybrid"],
+                        "--map-seed", "2", "--out", out)  # fmt: skip
+    assert code == 0, err
+    rec = load_record(tmp_path / "h.npz")
+    assert rec["train_seed"] == 3
+    assert rec["coverage_pct"][-1] == float(rows[2]["coverage_pct"])
+    assert repr(rec["meta"]["metrics"]["team_return"]) == rows[2]["team_return"]
+
+
+def _bad_cases(models: dict[str, Path]) -> list[tuple[list, str]]:
+    h, r = str(models["hybrid"]), str(models["rl_only"])
+    return [
+        (["--method", "frontier", "--preset", "smoke", "--out", "{out}/r.png"], "extension"),
+        (["--method", "frontier", "--preset", "smoke", "--out", "{out}/r"], "extension"),
+        (["--method", "planner", "--preset", "smoke", "--out", "{out}/r.gif"], "method"),
+        (["--method", "frontier", "--preset", "smoke", "--map-seed", "30", "--out",
+          "{out}/r.gif"], "out of range"),
+        (["--method", "frontier", "--preset", "smoke", "--map-seed", "-1", "--out",
+          "{out}/r.gif"], "out of range"),
+        (["--method", "frontier", "--preset", "smoke", "--maps", "3", "--map-seed", "3",
+          "--out", "{out}/r.gif"], "0 .. 2"),
+        (["--method", "hybrid", "--preset", "smoke", "--out", "{out}/r.html"], "needs a trained"),
+        (["--method", "frontier", "--model", h, "--out", "{out}/r.html"], "takes no model"),
+        (["--method", "rl_only", "--model", h, "--out", "{out}/r.html"], "trained for 'hybrid'"),
+        (["--method", "hybrid", "--model", r, "--out", "{out}/r.html"], "trained for 'rl_only'"),
+        (["--method", "hybrid", "--model", h, "--preset", "paper", "--out", "{out}/r.html"],
+         "differs"),
+        (["--method", "hybrid", "--model", h, "--preset", "smoke", "--set", "n_drones=4",
+          "--out", "{out}/r.html"], "differs"),
+        (["--method", "hybrid", "--model", h, "--train-seed", "0", "--out", "{out}/r.html"],
+         "seed 3"),
+        (["--method", "hybrid", "--model", "{out}/nothing", "--out", "{out}/r.html"],
+         "manifest"),
+        (["--method", "frontier", "--preset", "smoke", "--dropout", "0.5", "--out",
+          "{out}/r.gif"], "--comm local"),
+        (["--method", "frontier", "--preset", "smoke", "--every", "0", "--out", "{out}/r.gif"],
+         "--every"),
+        (["--method", "frontier", "--preset", "smoke", "--seed", "-2", "--out", "{out}/r.gif"],
+         "--seed"),
+        (["--method", "frontier", "--preset", "smoke", "--fps", "10", "--out", "{out}/r.html"],
+         "--fps"),
+        (["--method", "frontier", "--preset", "tiny", "--out", "{out}/r.gif"], "preset"),
+        (["--method", "frontier", "--preset", "smoke", "--set", "episodes=3", "--out",
+          "{out}/r.gif"], "training key"),
+    ]  # fmt: skip
+
+
+def test_cli_bad_input_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, models) -> None:
+    for i, (argv, needle) in enumerate(_bad_cases(models)):
+        out = tmp_path / f"case{i}"
+        out.mkdir()
+        args = [a.replace("{out}", str(out)) for a in argv]
+        code, stdout, err = _run(capsys, "replay", *args)
+        assert code == 2, (args, err)
+        assert err.startswith("stigmarl: error: ") and err.count("\n") == 1, (args, err)
+        assert needle in err, (args, err)
+        assert list(out.iterdir()) == [], args  # nothing written
+
+
+def test_make_spec_errors_are_value_errors(models) -> None:
+    model = load_model(models["hybrid"])
+    with pytest.raises(ValueError, match="out of range"):
+        make_spec("frontier", SMOKE, map_seed=30)
+    with pytest.raises(ModelError, match="needs a trained model"):
+        make_spec("hybrid", SMOKE)
+    with pytest.raises(ModelError, match="config hash"):
+        make_spec("hybrid", EnvConfig(**{**SMOKE.to_dict(), "max_steps": 61}),
+                  model=model)  # fmt: skip
+    assert make_spec("hybrid", SMOKE, model=model, train_seed=3).train_seed == 3
+
+
+# ---------------------------------------------------------------------- paper size
+def test_paper_config_replay_size_and_time(capsys, tmp_path) -> None:
+    """Writes the paper-config HTML replay and prints its size and time (time not asserted)."""
+    rows = []
+    for ext in ("html", "gif"):
+        out = tmp_path / f"paper.{ext}"
+        start = time.perf_counter()
+        code, _, err = _run(capsys, "replay", "--method", "frontier", "--preset", "paper",
+                            "--map-seed", "0", "--out", out, "--force")  # fmt: skip
+        wall = time.perf_counter() - start
+        assert code == 0, err
+        size = out.stat().st_size
+        assert size < 20e6
+        record = (tmp_path / "paper.npz").stat().st_size
+        rows.append(f"paper {ext}: {size / 1e6:.2f} MB, record {record / 1e6:.2f} MB, "
+                    f"{wall:.1f} s")  # fmt: skip
+    with capsys.disabled():
+        print("\n" + "\n".join(rows))

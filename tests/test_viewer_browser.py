@@ -1,0 +1,205 @@
+"""The HTML replay viewer in a real browser: Debian's headless Chromium driven by Selenium
+through the system ChromeDriver (``make test`` installs both with apt-get when missing).
+
+Skips only when the Chromium binary is absent; a missing ChromeDriver next to an installed
+Chromium is a failure, not a skip.
+"""
+
+from __future__ import annotations
+
+import csv
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from stigmarl.cli import main
+
+CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists()
+                                        else None)  # fmt: skip
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None,
+    reason="no chromium binary (Debian package 'chromium'; `make test` installs it with apt-get "
+    "as root, together with 'chromium-driver')",
+)
+
+MAP, SEED = 1, 1  # evaluation map and policy seed replayed (of --maps 3 --seeds 2)
+
+
+def _wait(predicate, timeout: float = 20.0, step: float = 0.05):
+    end = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value or time.monotonic() > end:
+            return value
+        time.sleep(step)
+
+
+@pytest.fixture(scope="module")
+def driver(tmp_path_factory):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    assert Path(CHROMEDRIVER).exists(), (
+        f"chromium is installed but chromedriver is not ({CHROMEDRIVER}); install Debian's "
+        "'chromium-driver'"
+    )
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    profile = tmp_path_factory.mktemp("chromium-profile")
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                "--no-first-run", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage",
+                "--window-size=1400,1000", f"--user-data-dir={profile}"):  # fmt: skip
+        opts.add_argument(arg)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    drv = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
+    drv.set_page_load_timeout(60)
+    yield drv
+    drv.quit()
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> dict:
+    """``evaluate`` of random on 3 smoke maps x 2 policy seeds (local comm, dropout 0.25), and
+    the HTML replay of the run (policy seed 1, map 1), whose coverage ends below 100 %."""
+    root = tmp_path_factory.mktemp("viewer")
+    args = ["--method", "random", "--preset", "smoke", "--comm", "local", "--dropout", "0.25"]
+    ev = ["evaluate", *args, "--maps", "3", "--seeds", "2", "--out", str(root / "ev")]
+    assert main(ev) == 0
+    rows = list(csv.DictReader((root / "ev" / "episodes.csv").open()))
+    (row,) = [r for r in rows if (int(r["train_seed"]), int(r["map_seed"])) == (SEED, MAP)]
+    assert float(row["coverage_pct"]) < 100.0  # a final value that says something
+    html = root / "run.html"
+    assert main(["replay", *args, "--maps", "3", "--map-seed", str(MAP), "--train-seed",
+                 str(SEED), "--out", str(html)]) == 0  # fmt: skip
+    return {"html": html, "row": row}
+
+
+def _open(driver, path: Path) -> None:
+    driver.get(path.resolve().as_uri())
+    ok = _wait(lambda: driver.execute_script(
+        "return !!(window.viewer && (window.viewer.ready || window.viewer.error))"))  # fmt: skip
+    assert ok, "the viewer did not start"
+    assert driver.execute_script("return window.viewer.error") is None
+
+
+def _errors(driver) -> list:
+    return [e for e in driver.get_log("browser") if e.get("level") in ("SEVERE", "ERROR")]
+
+
+def _state(driver) -> dict:
+    return driver.execute_script("return window.viewer.state()")
+
+
+def _canvas(driver) -> str:
+    return driver.execute_script("return document.getElementById('view').toDataURL()")
+
+
+def test_page_loads_without_console_errors(driver, smoke_run) -> None:
+    driver.get_log("browser")  # drop anything logged before
+    _open(driver, smoke_run["html"])
+    assert _errors(driver) == []
+    state = _state(driver)
+    assert state["step"] == 0 and state["maxStep"] == 60 and state["nVictims"] == 4
+    assert len(state["positions"]) == 3 and state["actions"] == [None, None, None]
+    assert driver.find_element("id", "step").text == "0 / 60"
+    assert driver.title.startswith(f"stigmarl replay: random, map {MAP}, seed {SEED}")
+
+
+def test_play_advances_the_step_counter(driver, smoke_run) -> None:
+    _open(driver, smoke_run["html"])
+    driver.find_element("id", "play").click()
+    assert _wait(lambda: _state(driver)["step"] > 0, timeout=10)
+    text = driver.find_element("id", "step").text
+    assert int(text.split(" / ")[0]) > 0
+    driver.find_element("id", "play").click()  # pause
+    paused = _state(driver)
+    assert paused["playing"] is False
+    time.sleep(0.3)
+    assert _state(driver)["step"] == paused["step"]
+    # step buttons move one step and show each drone's action in that step
+    driver.find_element("id", "next").click()
+    after = _state(driver)
+    assert after["step"] == paused["step"] + 1
+    assert all(a in ("N", "S", "W", "E", "HOVER") for a in after["actions"])
+    assert _errors(driver) == []
+
+
+def test_scrub_to_the_last_step_shows_the_episodes_csv_coverage(driver, smoke_run) -> None:
+    from selenium.webdriver.common.keys import Keys
+
+    _open(driver, smoke_run["html"])
+    scrub = driver.find_element("id", "scrub")
+    scrub.click()
+    scrub.send_keys(Keys.END)  # the range input's own keyboard scrubbing to its maximum
+    assert _wait(lambda: _state(driver)["step"] == 60, timeout=5)
+    state = _state(driver)
+    want = float(smoke_run["row"]["coverage_pct"])
+    assert state["coverage"] == want
+    assert driver.find_element("id", "coverage").text == f"{want:.2f} %"
+    found = round(float(smoke_run["row"]["victims_pct"]) * 4 / 100)
+    assert state["victimsFound"] == found
+    assert driver.find_element("id", "victims").text == f"{found} / 4"
+    # and scrubbing back
+    scrub.send_keys(Keys.HOME)
+    assert _wait(lambda: _state(driver)["step"] == 0, timeout=5)
+
+
+def test_layer_switch_and_toggles_change_the_canvas(driver, smoke_run) -> None:
+    from selenium.webdriver.support.ui import Select
+
+    _open(driver, smoke_run["html"])
+    # a step with at least one comm link up (local comm, dropout 0.25)
+    t = driver.execute_script(
+        "for (let t = 30; t <= 60; t++) if (window.viewer.linkCount(t) > 0) return t; return -1;"
+    )
+    assert t >= 0
+    driver.execute_script(f"window.viewer.seek({t})")
+    assert _state(driver)["linkCount"] > 0
+    before = _canvas(driver)
+    Select(driver.find_element("id", "layer")).select_by_value("victim")
+    assert _state(driver)["layer"] == "victim"
+    victim = _canvas(driver)
+    assert victim != before
+    Select(driver.find_element("id", "layer")).select_by_value("comm")
+    assert _canvas(driver) not in (before, victim)
+    Select(driver.find_element("id", "layer")).select_by_value("coverage")
+    assert _canvas(driver) == before  # drawing is a pure function of the state
+    driver.find_element("id", "sensing").click()
+    assert _state(driver)["sensing"] is False
+    no_sensing = _canvas(driver)
+    assert no_sensing != before
+    driver.find_element("id", "links").click()
+    assert _state(driver)["links"] is False
+    assert _canvas(driver) != no_sensing
+    driver.find_element("id", "sensing").click()
+    driver.find_element("id", "links").click()
+    assert _canvas(driver) == before
+    assert _errors(driver) == []
+
+
+def test_large_preset_replay_opens(driver, tmp_path) -> None:
+    """The large preset (100 x 100, 50 drones, 1,000 steps) opens and plays; sizes printed."""
+    out = tmp_path / "large.html"
+    start = time.perf_counter()
+    assert main(["replay", "--method", "stigmergy", "--preset", "large", "--out", str(out)]) == 0
+    written = time.perf_counter() - start
+    start = time.perf_counter()
+    _open(driver, out)
+    opened = time.perf_counter() - start
+    state = _state(driver)
+    assert state["maxStep"] == 1000 and len(state["positions"]) == 50
+    draw = driver.execute_script(
+        "const t0 = performance.now();"
+        "for (let t = 0; t < 200; t++) window.viewer.seek(t * 5);"
+        "return (performance.now() - t0) / 200;"
+    )
+    driver.execute_script("window.viewer.seek(1000)")
+    assert _state(driver)["step"] == 1000
+    assert _errors(driver) == []
+    print(f"\nlarge html: {out.stat().st_size / 1e6:.2f} MB, written in {written:.1f} s, opened "
+          f"in {opened:.1f} s, {draw:.1f} ms per drawn step")  # fmt: skip
