@@ -300,17 +300,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------- evaluate
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from stigmarl.evaluation import METHODS, evaluate
-    from stigmarl.progress import Progress
+def _model_and_config(args: argparse.Namespace):
+    """The trained model a learned ``--method`` needs (else None) and the env config: the
+    model's own unless --preset, --config or --set is given."""
     from stigmarl.training import LEARNED_METHODS, load_model
 
-    if args.method not in METHODS:
-        raise UsageError(f"--method: unknown method {args.method!r} "
-                         f"(choose from {', '.join(METHODS)})")  # fmt: skip
-    if args.maps < 1 or args.seeds < 1 or args.seed < 0:
-        raise UsageError("--maps and --seeds must be >= 1, --seed non-negative")
-    _check_comm(args)
     model = None
     if args.method in LEARNED_METHODS:
         if args.model is None:
@@ -320,9 +314,21 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise UsageError(f"--model: method {args.method!r} is rule-based and takes no model")
     given = args.preset is not None or args.config is not None or args.overrides
     if model is not None and not given:
-        cfg = EnvConfig(**model.manifest["config"])
-    else:
-        cfg = _config(args)
+        return model, EnvConfig(**model.manifest["config"])
+    return model, _config(args)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from stigmarl.evaluation import METHODS, evaluate
+    from stigmarl.progress import Progress
+
+    if args.method not in METHODS:
+        raise UsageError(f"--method: unknown method {args.method!r} "
+                         f"(choose from {', '.join(METHODS)})")  # fmt: skip
+    if args.maps < 1 or args.seeds < 1 or args.seed < 0:
+        raise UsageError("--maps and --seeds must be >= 1, --seed non-negative")
+    _check_comm(args)
+    model, cfg = _model_and_config(args)
     _check_out(args.out, args.force)
     n_runs = args.maps * (1 if model is not None else args.seeds)
     bar = Progress(n_runs, f"evaluate {args.method}", unit="run")
@@ -385,7 +391,6 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from stigmarl import replay as rp
     from stigmarl.evaluation import METHODS
     from stigmarl.progress import Progress
-    from stigmarl.training import LEARNED_METHODS, load_model
 
     out: Path = args.out
     fmt = rp.FORMATS.get(out.suffix.lower())
@@ -412,18 +417,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError(f"--fps: must be > 0, got {args.fps}")
     if (args.cell_px is not None or args.fps is not None) and fmt == "html":
         raise UsageError("--cell-px and --fps are for .gif and .mp4 output")
-    model = None
-    if args.method in LEARNED_METHODS:
-        if args.model is None:
-            raise UsageError(f"--model: method {args.method!r} needs a trained model folder")
-        model = load_model(args.model)
-    elif args.model is not None:
-        raise UsageError(f"--model: method {args.method!r} is rule-based and takes no model")
-    given = args.preset is not None or args.config is not None or args.overrides
-    if model is not None and not given:
-        cfg = EnvConfig(**model.manifest["config"])
-    else:
-        cfg = _config(args)
+    model, cfg = _model_and_config(args)
     spec = rp.make_spec(args.method, cfg, model=model, map_seed=args.map_seed,
                         eval_seed=args.seed, train_seed=args.train_seed, comm=args.comm,
                         dropout=args.dropout, maps=args.maps)  # fmt: skip
