@@ -174,8 +174,7 @@ class StigmergyEnv(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def _observations(self) -> dict[str, np.ndarray]:
-        obs = self._engine.obs
-        return {a: obs[i] for i, a in enumerate(self.possible_agents)}
+        return dict(zip(self.possible_agents, self._engine.obs, strict=False))  # row views
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         eng = self._engine
