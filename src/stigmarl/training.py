@@ -412,8 +412,6 @@ def train(
         done = e + 1
         if done % tc.checkpoint_every == 0 or done == tc.episodes:
             _checkpoint(out, method, seed, config, tc, done, n_tables, q, touched, rows)
-    if start_ep == tc.episodes and not rows:
-        raise ModelError("--resume: nothing to do")
     last = rows[-100:]
     final = {
         "team_return": float(np.mean([r[2] for r in last])),
