@@ -123,10 +123,7 @@ def evaluate(
     if method in LEARNED_METHODS:
         if model is None:
             raise ConfigError(f"model: method {method!r} needs a trained model (--model DIR)")
-        if model.method != method:
-            raise ConfigError(f"model: the model was trained for {model.method!r}, "
-                              f"not {method!r}")  # fmt: skip
-        model.check_env(config, method)
+        model.check_for(method, config)
         run_seeds: Iterable[int] = [model.train_seed]
         policy, features, q = "q", method, model.q
     else:

@@ -173,10 +173,7 @@ def make_spec(
     if method in LEARNED_METHODS:
         if model is None:
             raise ModelError(f"model: method {method!r} needs a trained model (--model DIR)")
-        if model.method != method:
-            raise ModelError(f"model: the model was trained for {model.method!r}, "
-                             f"not {method!r}")  # fmt: skip
-        model.check_env(config, method)
+        model.check_for(method, config)
         if train_seed is not None and int(train_seed) != model.train_seed:
             raise ModelError(f"train seed: the model was trained with seed {model.train_seed}, "
                              f"not {train_seed}")  # fmt: skip

@@ -154,6 +154,12 @@ class QModel:
         """Root seed of the training run."""
         return int(self.manifest["seed"])
 
+    def check_for(self, method: str, config: EnvConfig) -> None:
+        """Raise :class:`ModelError` unless the model was trained for ``method`` on ``config``."""
+        if self.method != method:
+            raise ModelError(f"model: the model was trained for {self.method!r}, not {method!r}")
+        self.check_env(config, method)
+
     def check_env(self, config: EnvConfig, features: str | None = None) -> None:
         """Raise :class:`ModelError` naming what differs between the model and an env."""
         m = self.manifest
