@@ -159,10 +159,9 @@ def _split_config(args: argparse.Namespace) -> tuple[EnvConfig, dict[str, Any]]:
         for key in [k for k in source if k in train_keys]:
             train_values[key] = source.pop(key)
     preset = file_values.pop("preset", None) or args.preset or "paper"
-    env_values = {**PRESETS.get(preset, {}), **file_values, **overrides}
     if preset not in PRESETS:
         raise ConfigError(f"preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-    return _resolve_env("paper", None, env_values), train_values
+    return _resolve_env(preset, None, {**file_values, **overrides}), train_values
 
 
 def _config(args: argparse.Namespace) -> EnvConfig:
@@ -177,6 +176,15 @@ def _check_out(out: Path, force: bool) -> None:
         raise UsageError(f"--out: {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise UsageError(f"--out: {out} is not empty (use --force to overwrite its files)")
+    _make_folder(out)
+
+
+def _make_folder(folder: Path) -> None:
+    """Create ``folder`` now, so a bad location fails before any work is done."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out: cannot create {folder}: {exc.strerror or exc}") from None
 
 
 # ---------------------------------------------------------------------- run
@@ -314,7 +322,7 @@ def _model_and_config(args: argparse.Namespace):
         raise UsageError(f"--model: method {args.method!r} is rule-based and takes no model")
     given = args.preset is not None or args.config is not None or args.overrides
     if model is not None and not given:
-        return model, EnvConfig(**model.manifest["config"])
+        return model, model.env_config()
     return model, _config(args)
 
 
@@ -429,6 +437,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     for path in (out, record):
         if path.exists() and not path.is_file():
             raise UsageError(f"--out: {path} exists and is not a file")
+    _make_folder(out.parent)
     every = args.every if args.every is not None else rp.auto_every(cfg, fmt)
 
     start = time.perf_counter()
@@ -488,6 +497,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _COMMANDS[args.command](args)
     except (ConfigError, UsageError, ValueError) as exc:
+        print(f"stigmarl: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that cannot be read or written: one line, not a traceback
         print(f"stigmarl: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -125,14 +125,26 @@ class EnvConfig:
     """Penalty for entering a hazard cell."""
 
     _map_cache: Any = field(default=None, init=False, repr=False, compare=False, hash=False)
+    _map_sha256: str | None = field(default=None, init=False, repr=False, compare=False,
+                                    hash=False)  # fmt: skip
 
     def __post_init__(self) -> None:
         _check_types(self)
         if self.map_file is not None:
-            from stigmarl.sim.maps import load_map_file  # local: maps imports config
+            from stigmarl.sim.maps import parse_map_text  # local: maps imports config
 
-            world = load_map_file(self.map_file)
+            path = Path(self.map_file).expanduser().resolve()
+            try:
+                data = path.read_bytes()
+                text = data.decode("utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ConfigError(f"map_file: cannot read {self.map_file}: {exc}") from None
+            world = parse_map_text(text, source=str(path))
+            # the absolute path, so the config means the same from any folder or worker; the
+            # hash covers the content (read once, with the world it describes), not the path
+            object.__setattr__(self, "map_file", str(path))
             object.__setattr__(self, "_map_cache", world)
+            object.__setattr__(self, "_map_sha256", hashlib.sha256(data).hexdigest())
             h, w = world.kinds.shape
             object.__setattr__(self, "height", h)
             object.__setattr__(self, "width", w)
@@ -164,12 +176,15 @@ class EnvConfig:
         """Canonical JSON text of the resolved config (sorted keys)."""
         d = self.to_dict()
         if self.map_file is not None:
-            d["map_sha256"] = hashlib.sha256(Path(self.map_file).read_bytes()).hexdigest()
+            d["map_sha256"] = self._map_sha256
         return json.dumps(d, indent=2, sort_keys=True) + "\n"
 
     def config_hash(self) -> str:
-        """sha256 of the canonical JSON (includes the map file's content hash)."""
-        return hashlib.sha256(self.to_json().encode()).hexdigest()
+        """sha256 of the canonical JSON, with a map file counted by its content (not its
+        path), so a model trained on a map is recognised wherever the file lies."""
+        d = json.loads(self.to_json())
+        d.pop("map_file", None)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def save_json(self, path: str | Path) -> Path:
         """Write the resolved config as JSON (atomically) and return the path."""
@@ -407,8 +422,10 @@ def resolve_config(
                 f"preset: unknown preset {name!r} (choose from {', '.join(PRESETS)})"
             )
         values = dict(PRESETS[name])
+    given: set[str] = set()  # keys set explicitly (file, overrides), not by a preset
     if config_file is not None:
         data = load_config(config_file)
+        given.update(k for k in data if k != "preset")
         pname = data.pop("preset", None)
         if pname is not None:
             if pname not in PRESETS:
@@ -420,9 +437,21 @@ def resolve_config(
     if overrides is not None:
         if not isinstance(overrides, Mapping):
             overrides = parse_overrides(overrides)
+        given.update(overrides)
         values.update(overrides)
+    explicit = {k: v for k, v in values.items() if k in _MAP_KEYS and k in given}
     if values.get("map_file") is not None:
         # The map file defines these; drop inherited preset values so they cannot conflict.
-        for key in ("height", "width", "n_drones", "n_victims", "n_obstacles", "n_hazards"):
+        for key in _MAP_KEYS:
             values.pop(key, None)
-    return _build(values)
+    cfg = _build(values)
+    if cfg.map_file is not None:
+        for key, v in explicit.items():
+            if v != getattr(cfg, key):
+                raise ConfigError(f"{key}: {v!r} conflicts with map_file {cfg.map_file} "
+                                  f"(the map has {getattr(cfg, key)})")  # fmt: skip
+    return cfg
+
+
+_MAP_KEYS = ("height", "width", "n_drones", "n_victims", "n_obstacles", "n_hazards")
+"""Keys a map file defines."""

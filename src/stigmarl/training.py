@@ -149,6 +149,13 @@ class QModel:
         """Feature set of the method."""
         return self.method
 
+    def env_config(self) -> EnvConfig:
+        """The env config the model was trained with (raises :class:`ModelError`)."""
+        try:
+            return EnvConfig(**self.manifest["config"])
+        except (ConfigError, TypeError) as exc:
+            raise ModelError(f"model: its manifest's config is not valid: {exc}") from None
+
     @property
     def train_seed(self) -> int:
         """Root seed of the training run."""
@@ -227,7 +234,9 @@ def load_model(folder: str | Path) -> QModel:
     n_tables, n_st = int(manifest["n_tables"]), int(manifest["n_states"])
     table, row, values = arrays["table"], arrays["row"], arrays["values"]
     if values.shape != (len(row), N_ACTIONS) or len(table) != len(row) \
-            or (len(row) and (table.max() >= n_tables or row.max() >= n_st)):  # fmt: skip
+            or table.dtype.kind != "i" or row.dtype.kind != "i" or values.dtype.kind != "f" \
+            or (len(row) and (table.min() < 0 or row.min() < 0 or table.max() >= n_tables
+                              or row.max() >= n_st)):  # fmt: skip
         raise ModelError(f"model: {path} arrays do not fit {n_tables} tables of {n_st} states")
     q = np.full((n_tables, n_st, N_ACTIONS), float(manifest["train_config"]["q_init"]))
     touched = np.zeros((n_tables, n_st), dtype=np.bool_)
@@ -249,13 +258,30 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"model: format version {manifest.get('format_version')!r} is not "
                          f"supported (this stigmarl reads version {FORMAT_VERSION})")  # fmt: skip
-    required = ("method", "features", "n_actions", "n_drones", "n_tables", "n_states",
-                "config_hash", "seed", "episodes_done", "model_file", "file_sha256",
-                "array_sha256", "train_config", "log_sha256")  # fmt: skip
-    missing = [k for k in required if k not in manifest]
+    missing = [k for k in _MANIFEST_TYPES if k not in manifest]
     if missing:
         raise ModelError(f"model: {path} lacks {', '.join(missing)}")
+    for key, typ in _MANIFEST_TYPES.items():
+        v = manifest[key]
+        if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
+            raise ModelError(f"model: {path}: {key} must be a {typ.__name__}, got {v!r:.60}")
+    for key, sub in (("file_sha256", "model"), ("train_config", "q_init")):
+        if sub not in manifest[key]:
+            raise ModelError(f"model: {path}: {key} lacks {sub!r}")
+    q_init = manifest["train_config"]["q_init"]
+    if isinstance(q_init, bool) or not isinstance(q_init, int | float):
+        raise ModelError(f"model: {path}: train_config.q_init must be a number")
+    if manifest["n_tables"] < 1 or manifest["n_states"] < 1:
+        raise ModelError(f"model: {path}: n_tables and n_states must be >= 1")
     return manifest
+
+
+_MANIFEST_TYPES: dict[str, type] = {
+    "method": str, "features": str, "n_actions": int, "n_drones": int, "n_tables": int,
+    "n_states": int, "config": dict, "config_hash": str, "seed": int, "episodes_done": int,
+    "model_file": str, "file_sha256": dict, "array_sha256": dict, "train_config": dict,
+    "log_sha256": str,
+}  # fmt: skip
 
 
 # ---------------------------------------------------------------------- training

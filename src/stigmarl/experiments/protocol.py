@@ -55,16 +55,25 @@ class Protocol:
                 raise ConfigError(f"{key}: must be an integer >= 1, got {v!r}")
         if not isinstance(self.eval_seed, int) or self.eval_seed < 0:
             raise ConfigError(f"eval_seed: must be a non-negative integer, got {self.eval_seed!r}")
-        drops = tuple(float(d) for d in self.dropouts)
+        try:
+            drops = tuple(float(d) for d in self.dropouts)
+        except (TypeError, ValueError):
+            raise ConfigError(f"dropouts: expected a list of numbers, got {self.dropouts!r}") \
+                from None  # fmt: skip
         if any(not 0.0 <= d <= 1.0 for d in drops) or len(set(drops)) != len(drops):
             raise ConfigError(f"dropouts: need distinct values in [0, 1], got {self.dropouts!r}")
         object.__setattr__(self, "dropouts", drops)
         for key, allowed in (("learned", LEARNED_METHODS), ("rules", RULE_METHODS),
                              ("dropout_methods", LEARNED_METHODS)):  # fmt: skip
-            bad = [m for m in getattr(self, key) if m not in allowed]
+            value = getattr(self, key)
+            if isinstance(value, str) or not isinstance(value, list | tuple):
+                raise ConfigError(f"{key}: expected a list of method names, got {value!r}")
+            bad = [m for m in value if m not in allowed]
             if bad:
                 raise ConfigError(f"{key}: unknown method {bad[0]!r}")
-            object.__setattr__(self, key, tuple(getattr(self, key)))
+            if len(set(value)) != len(value):
+                raise ConfigError(f"{key}: a method is listed twice in {list(value)!r}")
+            object.__setattr__(self, key, tuple(value))
         missing = [m for m in self.dropout_methods if m not in self.learned]
         if missing:
             raise ConfigError(f"dropout_methods: {missing[0]!r} is not among the learned methods")

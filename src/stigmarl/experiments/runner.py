@@ -70,10 +70,14 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
         env = _env_from_spec(spec)
         if spec["kind"] == "train":
             model_dir = folder / "model"
+            for stale in model_dir.glob(".*.tmp"):  # a write cut short by a kill
+                stale.unlink()
             resume = (model_dir / "manifest.json").is_file()
             train(spec["method"], spec["seed"], env, TrainConfig(**spec["train"]), model_dir,
                   resume=resume, force=True)  # fmt: skip
-            outputs = sorted(f"model/{p.name}" for p in model_dir.iterdir())
+            model_file = json.loads((model_dir / "manifest.json").read_text())["model_file"]
+            names = ("config.json", "manifest.json", "train_log.csv", model_file)
+            outputs = sorted(f"model/{name}" for name in names)
         else:
             model = None
             if spec["model"] is not None:
@@ -130,8 +134,14 @@ class _LocalBackend:
     def result(self, fut) -> dict[str, Any]:
         return fut.result()
 
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+    def close(self, abort: bool = False) -> None:
+        # on an error or Ctrl-C do not wait for running jobs: the workers die with the runner
+        self._pool.shutdown(wait=not abort, cancel_futures=True)
+
+    def restart(self) -> None:
+        """A fresh pool after a worker died (the old one is broken for good)."""
+        self.close(abort=True)
+        self.__init__(self.workers)
 
 
 def _die_with_parent() -> None:
@@ -174,7 +184,9 @@ class _RayBackend:
             raise RunError(f"--ray-address: cannot start or join Ray ({type(exc).__name__}: "
                            f"{first})") from None  # fmt: skip
         self._remote = ray.remote(num_cpus=1)(execute)
-        self.workers = workers
+        # jobs in flight: a cluster's CPUs when joining one, else --workers
+        cpus = int(ray.cluster_resources().get("CPU", workers)) if address else workers
+        self.workers = max(workers, cpus)
 
     def submit(self, spec, key, jobs_dir):
         return self._remote.remote(spec, key, jobs_dir)
@@ -186,8 +198,11 @@ class _RayBackend:
     def result(self, fut) -> dict[str, Any]:
         return self._ray.get(fut)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         self._ray.shutdown()
+
+    def restart(self) -> None:  # pragma: no cover - Ray restarts its own workers
+        pass
 
 
 def _check_reachable(address: str) -> None:
@@ -317,8 +332,10 @@ def reproduce(
         try:
             _schedule(be, todo, status, jobs_dir, out, protocol, env, train_config, jobs,
                       progress, phase_end, started)  # fmt: skip
-        finally:
-            be.close()
+        except BaseException:
+            be.close(abort=True)
+            raise
+        be.close()
     failed = [dict(status[j.key], label=j.label) for j in jobs
               if status[j.key]["status"] in ("failed", "skipped")]  # fmt: skip
     phases = {"train_seconds": phase_end.get("train", 0.0),
@@ -340,9 +357,18 @@ def _dumps(obj: Any) -> str:
 
 def _schedule(be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress, phase_end,
               started) -> None:  # fmt: skip
-    """Submit jobs as their dependencies finish; record each outcome in the manifest."""
+    """Submit jobs as their dependencies finish; record each outcome in the manifest.
+
+    At most ``be.workers`` jobs are in flight, so a job is only lost with the worker that
+    runs it. When a worker dies (a broken pool: an OOM kill, a crash in compiled code) the
+    jobs that were running are re-run one at a time on a fresh pool: a job that breaks it
+    then is the one at fault and is marked failed; the others finish.
+    """
+    from concurrent.futures.process import BrokenProcessPool
+
     waiting = list(todo)
     running: dict[Any, Job] = {}
+    suspects: list[Job] = []  # were running when a worker died; re-run alone
     n_done = len(status)
 
     def ready(job: Job) -> bool:
@@ -351,31 +377,57 @@ def _schedule(be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress
     def blocked(job: Job) -> bool:
         return any(status.get(d, {}).get("status") in ("failed", "skipped") for d in job.depends)
 
-    while waiting or running:
+    def finish(job: Job, rec: dict[str, Any]) -> None:
+        nonlocal n_done
+        status[job.key] = rec
+        n_done += 1
+        if rec["status"] == "failed":
+            print(f"stigmarl: job {job.key} ({job.label}) failed: {rec['error']}\n"
+                  f"{rec.get('traceback', '')}", file=sys.stderr, end="")  # fmt: skip
+        left = [j for j in waiting + suspects + list(running.values()) if j.kind == job.kind]
+        if not left:
+            phase_end[job.kind] = time.perf_counter() - started
+        if progress is not None:
+            progress(n_done, len(jobs), job.label)
+
+    while waiting or running or suspects:
         for job in [j for j in waiting if blocked(j)]:
             waiting.remove(job)
-            status[job.key] = {"key": job.key, "status": "skipped",
-                               "error": "a job it depends on failed"}  # fmt: skip
-            n_done += 1
-        for job in [j for j in waiting if ready(j)]:
-            waiting.remove(job)
-            running[be.submit(job.spec, job.key, str(jobs_dir))] = job
+            finish(job, {"key": job.key, "status": "skipped",
+                         "error": "a job it depends on failed"})  # fmt: skip
+        if suspects:
+            if not running:
+                job = suspects.pop(0)
+                running[be.submit(job.spec, job.key, str(jobs_dir))] = job
+        else:
+            for job in [j for j in waiting if ready(j)][: max(0, be.workers - len(running))]:
+                waiting.remove(job)
+                running[be.submit(job.spec, job.key, str(jobs_dir))] = job
         if not running:
             continue
+        alone = len(running) == 1
         finished, _ = be.wait(list(running))
+        broken = False
         for fut in finished:
             job = running.pop(fut)
-            rec = be.result(fut)
-            status[job.key] = rec
-            n_done += 1
-            if rec["status"] == "failed":
-                print(f"stigmarl: job {job.key} ({job.label}) failed: {rec['error']}\n"
-                      f"{rec['traceback']}", file=sys.stderr, end="")  # fmt: skip
-            kind_left = [j for j in list(waiting) + list(running.values()) if j.kind == job.kind]
-            if not kind_left:
-                phase_end[job.kind] = time.perf_counter() - started
-            if progress is not None:
-                progress(n_done, len(jobs), job.label)
+            try:
+                rec = be.result(fut)
+            except BrokenProcessPool as exc:
+                broken = True
+                if not alone:  # which of the running jobs killed its worker is unknown
+                    suspects.append(job)
+                    continue
+                rec = {"key": job.key, "status": "failed",
+                       "error": f"its worker died ({type(exc).__name__}: {exc})"}  # fmt: skip
+            except Exception as exc:  # noqa: BLE001 - e.g. a Ray worker crash for this task
+                rec = {"key": job.key, "status": "failed",
+                       "error": f"its worker died ({type(exc).__name__}: {exc})",
+                       "traceback": traceback.format_exc()}  # fmt: skip
+            finish(job, rec)
+        if broken:  # every job still on the broken pool is lost with it
+            suspects.extend(running.values())
+            running.clear()
+            be.restart()
         atomic_write_text(out / "manifest.json",
                           _dumps(_manifest(protocol, env, tc, jobs, status)))  # fmt: skip
 
