@@ -245,6 +245,10 @@ def _check_types(cfg: EnvConfig) -> None:
             raise AssertionError(f"unhandled config type {typ} for {name}")
 
 
+MAX_CELLS = 4_000_000
+"""Largest grid accepted (2,000 x 2,000): each local-comm drone keeps 4 float64 layers."""
+
+
 def _require(ok: bool, key: str, reason: str) -> None:
     if not ok:
         raise ConfigError(f"{key}: {reason}")
@@ -253,7 +257,13 @@ def _require(ok: bool, key: str, reason: str) -> None:
 def _check_values(c: EnvConfig) -> None:
     _require(c.height >= 1, "height", f"must be >= 1, got {c.height}")
     _require(c.width >= 1, "width", f"must be >= 1, got {c.width}")
+    _require(
+        c.height * c.width <= MAX_CELLS,
+        "height",
+        f"a {c.height} x {c.width} grid exceeds {MAX_CELLS:,} cells (the memory of one run)",
+    )
     _require(c.n_drones >= 1, "n_drones", f"must be >= 1, got {c.n_drones}")
+    _require(c.n_drones <= 4096, "n_drones", f"must be <= 4096, got {c.n_drones}")
     for key in ("n_victims", "n_obstacles", "n_hazards"):
         _require(getattr(c, key) >= 0, key, f"must be >= 0, got {getattr(c, key)}")
     _require(c.max_steps >= 1, "max_steps", f"must be >= 1, got {c.max_steps}")
