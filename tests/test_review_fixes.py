@@ -149,3 +149,27 @@ def test_explicit_keys_that_contradict_the_map_are_refused(tmp_path):
     (tmp_path / "c.toml").write_text('preset = "smoke"\nn_drones = 4\nmap_file = "scene.txt"\n')
     with pytest.raises(ConfigError, match="^n_drones: 4 conflicts"):
         resolve_config(config_file=tmp_path / "c.toml")
+
+
+def test_resume_removes_temp_files_left_by_a_kill(tmp_path):
+    protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10", "maps=1"])
+    out = tmp_path / "run"
+    reproduce(protocol, env, tc, out, workers=1)
+    before = {p.relative_to(out) for p in out.rglob("*") if p.is_file()}
+    (out / ".manifest.json.k1ll3d.tmp").write_text("{")  # a kill during the manifest write
+    job = next(p for p in (out / "jobs").iterdir() if (p / "model").is_dir())
+    (job / "model" / ".train_log.csv.x.tmp").write_text("episode")
+    reproduce(protocol, env, tc, out, workers=1, resume=True)
+    after = {p.relative_to(out) for p in out.rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_train_resume_removes_temp_files_left_by_a_kill(tmp_path):
+    out = tmp_path / "t"
+    cfg = resolve_config("smoke")
+    train("hybrid", 0, cfg, TrainConfig(episodes=4, checkpoint_every=2), out)
+    (out / ".model-0000006.npz.zzz.tmp").write_bytes(b"PK")
+    train("hybrid", 0, cfg, TrainConfig(episodes=6, checkpoint_every=2), out, resume=True)
+    assert not list(out.glob(".*.tmp"))
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["config.json", "manifest.json", "model-0000006.npz", "train_log.csv"]

@@ -16,6 +16,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "load_npz",
+    "remove_stale_temps",
     "save_npz",
     "sha256_array",
     "sha256_file",
@@ -55,6 +56,21 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
     finally:
         os.close(dir_fd)
     return path
+
+
+def remove_stale_temps(folder: Path, recursive: bool = False) -> int:
+    """Delete the temp files of atomic writes cut short by a crash (``.NAME.*.tmp``).
+
+    Returns how many were removed. Call it only when no other writer uses the folder.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    pattern = "**/.*.tmp" if recursive else ".*.tmp"
+    stale = [p for p in folder.glob(pattern) if p.is_file()]
+    for p in stale:
+        p.unlink()
+    return len(stale)
 
 
 def atomic_write_text(path: Path, text: str) -> Path:

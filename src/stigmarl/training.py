@@ -36,7 +36,14 @@ import numpy as np
 
 from stigmarl import __version__
 from stigmarl.config import ConfigError, EnvConfig
-from stigmarl.io import atomic_write_text, load_npz, save_npz, sha256_array, sha256_file
+from stigmarl.io import (
+    atomic_write_text,
+    load_npz,
+    remove_stale_temps,
+    save_npz,
+    sha256_array,
+    sha256_file,
+)
 from stigmarl.seeding import stream
 from stigmarl.sim.episode import Learning, run_episode
 from stigmarl.sim.maps import world_for
@@ -416,6 +423,7 @@ def train(
     start_ep = 0
     rows: list[tuple] = []
     if resume:
+        remove_stale_temps(out)  # writes cut short when the run was killed
         manifest = _read_manifest(out)
         _check_resume(manifest, method, seed, config, train_config)
         model = load_model(out)

@@ -36,7 +36,14 @@ from stigmarl import __version__
 from stigmarl.config import EnvConfig
 from stigmarl.evaluation import RECORD_COLUMNS, EvalResult, evaluate
 from stigmarl.experiments.protocol import Job, Protocol, build_jobs
-from stigmarl.io import atomic_write_bytes, atomic_write_text, load_npz, save_npz, sha256_file
+from stigmarl.io import (
+    atomic_write_bytes,
+    atomic_write_text,
+    load_npz,
+    remove_stale_temps,
+    save_npz,
+    sha256_file,
+)
 from stigmarl.training import TrainConfig, load_model, train
 
 __all__ = ["ReproduceResult", "execute", "reproduce"]
@@ -70,8 +77,7 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
         env = _env_from_spec(spec)
         if spec["kind"] == "train":
             model_dir = folder / "model"
-            for stale in model_dir.glob(".*.tmp"):  # a write cut short by a kill
-                stale.unlink()
+            remove_stale_temps(model_dir)  # a write cut short by a kill
             resume = (model_dir / "manifest.json").is_file()
             train(spec["method"], spec["seed"], env, TrainConfig(**spec["train"]), model_dir,
                   resume=resume, force=True)  # fmt: skip
@@ -311,6 +317,8 @@ def reproduce(
         raise RunError(f"--workers: must be >= 1, got {workers}")
     jobs = build_jobs(protocol, env, train_config)
     _prepare(out, resume, [j.key for j in jobs])
+    if resume:
+        remove_stale_temps(out, recursive=True)  # writes cut short when the run was killed
     jobs_dir = out / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
