@@ -169,6 +169,7 @@ def test_train_resume_removes_temp_files_left_by_a_kill(tmp_path):
     cfg = resolve_config("smoke")
     train("hybrid", 0, cfg, TrainConfig(episodes=4, checkpoint_every=2), out)
     (out / ".model-0000006.npz.zzz.tmp").write_bytes(b"PK")
+    (out / "model-0000002.npz").write_bytes(b"an older checkpoint not yet deleted")
     train("hybrid", 0, cfg, TrainConfig(episodes=6, checkpoint_every=2), out, resume=True)
     assert not list(out.glob(".*.tmp"))
     names = sorted(p.name for p in out.iterdir())

@@ -427,6 +427,9 @@ def train(
         manifest = _read_manifest(out)
         _check_resume(manifest, method, seed, config, train_config)
         model = load_model(out)
+        for old in out.glob("model-*.npz"):  # a kill between manifest and clean-up
+            if old.name != manifest["model_file"]:
+                old.unlink()
         q, touched = model.q, model.touched
         start_ep = int(manifest["episodes_done"])
         rows = _read_log_prefix(out / "train_log.csv", start_ep, manifest["log_sha256"])
