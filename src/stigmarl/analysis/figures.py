@@ -246,6 +246,21 @@ def _global_methods(records: Sequence[dict], methods: Sequence[str]) -> list[str
     return [m for m in methods if select(records, m, comm="global")]
 
 
+def _bar_figure(records: Sequence[dict], methods: Sequence[str], metrics: Sequence[str],
+                paper: dict, paper_label: str, width: float, title: str) -> Figure:  # fmt: skip
+    """One bar panel per metric for ``methods``, the paper's values as markers."""
+    with figure_style():
+        fig, axes = _new_figure(width, 4.6, ncols=len(metrics))
+        for ax, metric in zip(axes, metrics, strict=True):
+            _bars(ax, records, methods, metric, paper, paper_label if ax is axes[0] else None)
+            panel_title, ylabel = _BAR_PANELS[metric]
+            ax.set_title(panel_title)
+            ax.set_ylabel(ylabel)
+        fig.legend(loc="outside upper right")
+        fig.suptitle(title)
+    return fig
+
+
 def fig4_benchmark(records: Sequence[dict]) -> Figure | None:
     """Fig. 4: benchmark bars, three panels (coverage %, victims %, first-victim step).
 
@@ -255,24 +270,9 @@ def fig4_benchmark(records: Sequence[dict]) -> Figure | None:
     methods = _global_methods(records, TABLE4_METHODS)
     if not methods:
         return None
-    with figure_style():
-        fig, axes = _new_figure(13.0, 4.6, ncols=3)
-        for ax, metric in zip(axes, ("coverage_pct", "victims_pct", "first_victim_step"),
-                              strict=True):  # fmt: skip
-            _bars(
-                ax,
-                records,
-                methods,
-                metric,
-                PAPER_TABLE4,
-                "paper (Table 4)" if ax is axes[0] else None,
-            )
-            title, ylabel = _BAR_PANELS[metric]
-            ax.set_title(title)
-            ax.set_ylabel(ylabel)
-        fig.legend(loc="outside upper right")
-        fig.suptitle("Fig. 4 — Benchmark comparison (global comm, mean ± 1 std over runs)")
-    return fig
+    title = "Fig. 4 — Benchmark comparison (global comm, mean ± 1 std over runs)"
+    return _bar_figure(records, methods, ("coverage_pct", "victims_pct", "first_victim_step"),
+                       PAPER_TABLE4, "paper (Table 4)", 13.0, title)  # fmt: skip
 
 
 def fig5_ablation(records: Sequence[dict]) -> Figure | None:
@@ -283,23 +283,9 @@ def fig5_ablation(records: Sequence[dict]) -> Figure | None:
     methods = _global_methods(records, TABLE5_METHODS)
     if not methods:
         return None
-    with figure_style():
-        fig, axes = _new_figure(9.0, 4.6, ncols=2)
-        for ax, metric in zip(axes, ("coverage_pct", "victims_pct"), strict=True):
-            _bars(
-                ax,
-                records,
-                methods,
-                metric,
-                PAPER_TABLE5,
-                "paper (Table 5)" if ax is axes[0] else None,
-            )
-            title, ylabel = _BAR_PANELS[metric]
-            ax.set_title(title)
-            ax.set_ylabel(ylabel)
-        fig.legend(loc="outside upper right")
-        fig.suptitle("Fig. 5 — Ablation study (global comm, mean ± 1 std over runs)")
-    return fig
+    return _bar_figure(records, methods, ("coverage_pct", "victims_pct"), PAPER_TABLE5,
+                       "paper (Table 5)", 9.0,
+                       "Fig. 5 — Ablation study (global comm, mean ± 1 std over runs)")  # fmt: skip
 
 
 def fig6_dropout(records: Sequence[dict]) -> Figure | None:
