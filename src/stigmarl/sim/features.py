@@ -92,6 +92,43 @@ def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
 
 
 @njit(cache=True, inline="always")
+def _interior_cones(flat, vic, cov, w, depth, f):
+    """The eight cone means of a drone at least ``depth`` cells from every edge, into ``f``.
+
+    ``flat`` is the fields array flattened; ``vic`` / ``cov`` are the flat indices of the
+    drone's cell in its map's victim / coverage layer. All four cones are then whole
+    (``depth**2`` cells each), so one pass over the rings fills eight running sums side by
+    side; each sum takes its cells in the same order as :func:`cone_means` (ring by ring,
+    ascending perpendicular offset), so the means are bit-identical to it, only faster.
+    """
+    vn = vs = vw = ve = 0.0
+    cn = cs = cw = ce = 0.0
+    for k in range(1, depth + 1):
+        for j in range(1 - k, k):
+            o = j - k * w
+            vn += flat[vic + o]
+            cn += flat[cov + o]
+            o = j + k * w
+            vs += flat[vic + o]
+            cs += flat[cov + o]
+            o = j * w - k
+            vw += flat[vic + o]
+            cw += flat[cov + o]
+            o = j * w + k
+            ve += flat[vic + o]
+            ce += flat[cov + o]
+    count = depth * depth
+    f[5] = vn / count
+    f[6] = vs / count
+    f[7] = vw / count
+    f[8] = ve / count
+    f[9] = cn / count
+    f[10] = cs / count
+    f[11] = cw / count
+    f[12] = ce / count
+
+
+@njit(cache=True, inline="always")
 def blocked(kinds: np.ndarray, r: int, c: int, d: int) -> bool:
     """Whether a move from ``(r, c)`` in direction ``d`` (0 N, 1 S, 2 W, 3 E) is blocked
     by the grid edge or an obstacle."""
@@ -110,8 +147,7 @@ def _bin(value: float, edges: np.ndarray) -> int:
     """Number of edges ``<= value`` (a value equal to an edge goes into the higher bin)."""
     b = 0
     for e in edges:
-        if value >= e:
-            b += 1
+        b += 1 if value >= e else 0  # branch-free: these compares are unpredictable
     return b
 
 
@@ -122,19 +158,25 @@ def _state_index(f, n_neigh, risk_thr, vdir_thr, bins, cov_edges, vic_edges, den
     risk = 1 if f[2] > risk_thr else 0
     battery = min(bins - 1, int(math.floor(bins * f[4])))
     obstacles = int(f[14]) + 2 * int(f[15]) + 4 * int(f[16]) + 8 * int(f[17])
+    # argmax / argmin, first on ties, written as selects (no data-dependent branches)
     best = 0
+    top = f[5]
     for d in range(1, 4):
-        if f[5 + d] > f[5 + best]:
-            best = d
-    victim_dir = best if f[5 + best] > vdir_thr else 4
+        v = f[5 + d]
+        more = v > top
+        best = d if more else best
+        top = v if more else top
+    victim_dir = best if top > vdir_thr else 4
     coverage_dir = 0
+    low = f[9]
     for d in range(1, 4):
-        if f[9 + d] < f[9 + coverage_dir]:
-            coverage_dir = d
+        v = f[9 + d]
+        less = v < low
+        coverage_dir = d if less else coverage_dir
+        low = v if less else low
     density = 0
     for e in dens_edges:
-        if n_neigh >= e:
-            density += 1
+        density += 1 if n_neigh >= e else 0
     return (tc * wt[0] + tv * wt[1] + risk * wt[2] + battery * wt[3] + obstacles * wt[4]
             + victim_dir * wt[5] + coverage_dir * wt[6] + density * wt[7])  # fmt: skip
 
@@ -194,6 +236,10 @@ def observe(
         state: ``(N,) int64`` output.
     """
     n = pos.shape[0]
+    n_layers = fields.shape[1]
+    h = fields.shape[2]
+    w = fields.shape[3]
+    flat = fields.reshape(fields.size)
     tau_max = fp[FP_TAU_MAX]
     risk_thr = fp[FP_RISK_THR]
     vdir_thr = fp[FP_VDIR_THR]
@@ -211,7 +257,12 @@ def observe(
         for k in range(4):
             f[k] = _clip(fields[m, k, r, c], tau_max)
         f[4] = b_norm
-        if cones:
+        if cones and depth <= r < h - depth and depth <= c < w - depth:
+            cell = (m * n_layers * h + r) * w + c
+            _interior_cones(flat, cell + h * w, cell, w, depth, f)
+            for q in range(5, 13):
+                f[q] = _clip(f[q], tau_max)
+        elif cones:
             for d in range(4):
                 v_mean, c_mean = cone_means(fields, m, r, c, d, depth, tau_max)
                 f[5 + d] = _clip(v_mean, tau_max)

@@ -57,16 +57,47 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
                 x = mid[i]
                 out[i] = a * x + d * ((((up[i] - x) + (down[i] - x)) + (left[i] - x))
                                       + (right[i] - x))  # fmt: skip
-            for r in range(1, h - 1):
-                _edge_cell(s, o, r, 0, h, w, a, d)
-                _edge_cell(s, o, r, w - 1, h, w, a, d)
-            for c in range(w):
-                _edge_cell(s, o, 0, c, h, w, a, d)
-                _edge_cell(s, o, h - 1, c, h, w, a, d)
+            _edges(s, o, h, w, a, d)
         else:
             for r in range(h):
                 for c in range(w):
                     _edge_cell(s, o, r, c, h, w, a, d)
+
+
+@njit(cache=True, inline="always")
+def _edges(s, o, h, w, a, d):
+    """The edge cells of one layer (``h >= 3``, ``w >= 2``), each with its out-of-grid
+    neighbour replaced by the cell itself, as in :func:`_edge_cell` but branch-free: the top
+    and bottom rows as vectorisable loops, then the side columns, then the corners."""
+    hw = h * w
+    last = hw - w  # first cell of the bottom row
+    n_in = w - 2
+    x0 = s[1 : w - 1]
+    dn0 = s[w + 1 : 2 * w - 1]
+    lf0 = s[0 : w - 2]
+    rt0 = s[2:w]
+    o0 = o[1 : w - 1]
+    for c in range(n_in):
+        x = x0[c]
+        o0[c] = a * x + d * ((((x - x) + (dn0[c] - x)) + (lf0[c] - x)) + (rt0[c] - x))
+    x1 = s[last + 1 : hw - 1]
+    up1 = s[last - w + 1 : last - 1]
+    lf1 = s[last : hw - 2]
+    rt1 = s[last + 2 : hw]
+    o1 = o[last + 1 : hw - 1]
+    for c in range(n_in):
+        x = x1[c]
+        o1[c] = a * x + d * ((((up1[c] - x) + (x - x)) + (lf1[c] - x)) + (rt1[c] - x))
+    for r in range(1, h - 1):
+        i = r * w
+        x = s[i]
+        o[i] = a * x + d * ((((s[i - w] - x) + (s[i + w] - x)) + (x - x)) + (s[i + 1] - x))
+        i += w - 1
+        x = s[i]
+        o[i] = a * x + d * ((((s[i - w] - x) + (s[i + w] - x)) + (s[i - 1] - x)) + (x - x))
+    for r in (0, h - 1):
+        for c in (0, w - 1):
+            _edge_cell(s, o, r, c, h, w, a, d)
 
 
 @njit(cache=True, inline="always")
