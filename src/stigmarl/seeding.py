@@ -18,12 +18,18 @@ STREAMS = ("train_maps", "eval_maps", "exploration", "policy", "comm", "env")
 
 def stream(seed: int, name: str, *keys: int) -> np.random.Generator:
     """The generator of stream ``name`` (and sub-stream ``keys``) under root ``seed``."""
-    if name not in STREAMS:
+    index = _INDEX.get(name)
+    if index is None:
         raise ValueError(f"stream: unknown stream {name!r} (choose from {', '.join(STREAMS)})")
-    if int(seed) < 0 or any(int(k) < 0 for k in keys):
+    seed = int(seed)
+    keys = tuple(map(int, keys))
+    if seed < 0 or (keys and min(keys) < 0):
         raise ValueError(f"stream: seed and keys must be non-negative, got {seed}, {keys}")
-    ss = np.random.SeedSequence(int(seed), spawn_key=(STREAMS.index(name), *map(int, keys)))
+    ss = np.random.SeedSequence(seed, spawn_key=(index, *keys))
     return np.random.Generator(np.random.PCG64(ss))
+
+
+_INDEX = {name: i for i, name in enumerate(STREAMS)}
 
 
 def env_streams(seed: int | None) -> tuple[np.random.Generator, np.random.Generator]:

@@ -26,13 +26,9 @@ from stigmarl.policies.kernels import (
 )
 from stigmarl.sim.maps import OBSTACLE, World
 from stigmarl.sim.params import (
-    IP_LIVE_LAYERS,
     IP_LOCAL,
     IP_MAX_STEPS,
-    IP_OBSERVE,
     IP_RS,
-    OBSERVE_NO_CONES,
-    OBSERVE_NONE,
     Params,
     pack,
 )
@@ -105,7 +101,7 @@ def tracked_step(kinds, victim_at, pos, actions, t, cover_step, detect_step, cou
 
 
 @njit(cache=True)
-def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, comm_rng, fp, ip,
+def _episode(kinds, victims, starts, policy, policy_rng, explore_rng, comm_rng, fp, ip,
              keep, diff, cov_edges, vic_edges, dens_edges, weights, q, touched, learn, epsilon,
              learning_rate, discount, curve, stats, counters, trace_pos,
              trace_act):  # fmt: skip
@@ -119,6 +115,13 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
     """
     h, w = kinds.shape
     n = starts.shape[0]
+    victim_at = np.full((h, w), -1, dtype=np.int64)  # as World.victim_index()
+    for k in range(victims.shape[0]):
+        victim_at[victims[k, 0], victims[k, 1]] = k
+    n_free = 0
+    for r in range(h):
+        for c in range(w):
+            n_free += 1 if kinds[r, c] != OBSTACLE else 0
     local = ip[IP_LOCAL] == 1
     n_maps = n if local else 1
     max_steps = ip[IP_MAX_STEPS]
@@ -128,7 +131,7 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
     delta = np.zeros((n_maps, 4, h, w))
     pos = starts.copy()
     cover_step = np.full((h, w), -1, dtype=np.int64)
-    detect_step = np.full(victim_at.max() + 1 if victim_at.size else 0, -1, dtype=np.int64)
+    detect_step = np.full(victims.shape[0], -1, dtype=np.int64)
     n_pairs = n * (n - 1) // 2
     link_u = np.zeros(n_pairs)
     links = np.zeros((n, n), dtype=np.bool_)
@@ -193,6 +196,7 @@ def _episode(kinds, victim_at, starts, n_free, policy, policy_rng, explore_rng, 
         if tracing:
             trace_pos[t] = pos
             trace_act[t - 1] = actions
+    return n_free
 
 
 def metrics_from_stats(stats: np.ndarray, counters: np.ndarray, n_free: int, n_victims: int,
@@ -261,7 +265,8 @@ def run_episode(
         full_state: compute everything the env would (the comm layer and every observation),
             not only what the method reads; the results are the same either way.
     """
-    if policy not in POLICY_CODES:
+    code = POLICY_CODES.get(policy)
+    if code is None:
         names = ", ".join(POLICY_CODES)
         raise ValueError(f"policy: unknown policy {policy!r} (choose from {names})")
     if params is None:
@@ -270,19 +275,14 @@ def run_episode(
     # Compute only what the method reads: no decision (stigmergy: tau_v, tau_c, tau_r; Q:
     # Table 3 states, no tau_m) and no metric reads the comm layer; rule-based methods read no
     # observation; rl_only / no_gradient states need no cone. The results are identical.
-    args[1] = ip = args[1].copy()
     if not full_state:
-        ip[IP_LIVE_LAYERS] = 3
-        if policy != "q":
-            ip[IP_OBSERVE] = OBSERVE_NONE
-        elif 5 not in params.factors and 6 not in params.factors:
-            ip[IP_OBSERVE] = OBSERVE_NO_CONES
+        args[1] = params.lazy_ip(code == Q_TABLE)
     if comm == "local" and comm_rng is None:
         raise ValueError("comm_rng: local comm needs a generator for the link draws")
     check_world(config, world)
     n = world.starts.shape[0]
-    if policy == "q":
-        n_states = int(np.prod([params.radix[f] for f in params.factors]))
+    if code == Q_TABLE:
+        n_states = params.n_states
         if q is None or q.ndim != 3 or q.shape[0] not in (1, n) or q.shape[1:] != (n_states, 5):
             got = None if q is None else q.shape
             raise ValueError(f"q: policy 'q' needs Q-tables of shape (1 or {n}, {n_states}, 5), "
@@ -299,12 +299,13 @@ def run_episode(
     counters = np.zeros(2, dtype=np.int64)
     trace_pos = np.zeros((t_max + 1 if trace else 0, n, 2), dtype=np.int64)
     trace_act = np.zeros((t_max if trace else 0, n), dtype=np.int64)
-    n_free = int((world.kinds != OBSTACLE).sum())
-    _episode(np.ascontiguousarray(world.kinds), world.victim_index(),
-             np.ascontiguousarray(world.starts, dtype=np.int64), n_free, POLICY_CODES[policy],
-             policy_rng, learning.explore_rng, comm_rng or _UNUSED_RNG, *args, q,
-             learning.touched, learning.active, learning.epsilon, learning.learning_rate,
-             learning.discount, curve, stats, counters, trace_pos, trace_act)  # fmt: skip
+    n_free = _episode(np.ascontiguousarray(world.kinds),
+                      np.ascontiguousarray(world.victims, dtype=np.int64),
+                      np.ascontiguousarray(world.starts, dtype=np.int64), code, policy_rng,
+                      learning.explore_rng, comm_rng or _UNUSED_RNG, *args, q, learning.touched,
+                      learning.active, learning.epsilon, learning.learning_rate,
+                      learning.discount, curve, stats, counters, trace_pos,
+                      trace_act)  # fmt: skip
     return EpisodeResult(
         metrics=metrics_from_stats(stats, counters, n_free, len(world.victims), t_max),
         coverage_curve=curve,

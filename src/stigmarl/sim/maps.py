@@ -5,6 +5,7 @@ A :class:`World` is the static part of an episode: cell kinds, victim cells and 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -76,23 +77,38 @@ def generate_world(config: EnvConfig, rng: np.random.Generator) -> World:
     victims); drones start on distinct cells of the central start square.
     """
     h, w = config.height, config.width
-    zone = np.zeros((h, w), dtype=bool)
-    zone[np.ix_(_central(h, config.exclusion_size), _central(w, config.exclusion_size))] = True
-    candidates = np.flatnonzero(~zone.ravel())
+    candidates, start_cells = _cells(h, w, config.exclusion_size, config.start_size)
     n_obj = config.n_obstacles + config.n_hazards + config.n_victims
     picked = rng.choice(candidates, size=n_obj, replace=False)
     kinds = np.zeros(h * w, dtype=np.int8)
     kinds[picked[: config.n_obstacles]] = OBSTACLE
     kinds[picked[config.n_obstacles : config.n_obstacles + config.n_hazards]] = HAZARD
     victim_flat = picked[config.n_obstacles + config.n_hazards :]
-    rows, cols = _central(h, config.start_size), _central(w, config.start_size)
-    start_cells = (rows[:, None] * w + cols[None, :]).ravel()
     start_flat = rng.choice(start_cells, size=config.n_drones, replace=False)
-    return World(
-        kinds=kinds.reshape(h, w),
-        victims=np.stack(np.divmod(victim_flat.astype(np.int64), w), axis=1),
-        starts=np.stack(np.divmod(start_flat.astype(np.int64), w), axis=1),
-    )
+    return World(kinds=kinds.reshape(h, w), victims=_rows_cols(victim_flat, w),
+                 starts=_rows_cols(start_flat, w))  # fmt: skip
+
+
+def _rows_cols(flat: np.ndarray, w: int) -> np.ndarray:
+    """``(n, 2) int64`` (row, col) of flat cell indices."""
+    out = np.empty((flat.shape[0], 2), dtype=np.int64)
+    np.floor_divide(flat, w, out=out[:, 0])
+    np.remainder(flat, w, out=out[:, 1])
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def _cells(h: int, w: int, exclusion: int, start: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices of the cells outside the exclusion zone and of the start square
+    (computed once per grid: training draws a world every episode). Read-only."""
+    zone = np.zeros((h, w), dtype=bool)
+    zone[np.ix_(_central(h, exclusion), _central(w, exclusion))] = True
+    candidates = np.flatnonzero(~zone.ravel())
+    rows, cols = _central(h, start), _central(w, start)
+    start_cells = (rows[:, None] * w + cols[None, :]).ravel()
+    candidates.flags.writeable = False
+    start_cells.flags.writeable = False
+    return candidates, start_cells
 
 
 def world_for(config: EnvConfig, rng: np.random.Generator) -> World:

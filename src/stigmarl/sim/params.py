@@ -6,6 +6,7 @@ The compiled kernels take plain arrays, not objects; :class:`Params` holds them,
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,6 +136,27 @@ class Params:
     factors: np.ndarray
     weights: np.ndarray
     cols: np.ndarray
+
+    @functools.cached_property
+    def n_states(self) -> int:
+        """Number of Table 3 states of the feature set."""
+        return int(np.prod(self.radix[self.factors], dtype=np.int64))
+
+    def lazy_ip(self, q_policy: bool) -> np.ndarray:
+        """``ip`` for the whole-episode path, computing only what the method reads: no
+        decision and no metric reads the comm layer; rule-based methods read no observation;
+        Q states without the victim and coverage directions need no cone."""
+        key = "_lazy_ip_q" if q_policy else "_lazy_ip_rules"
+        ip = self.__dict__.get(key)
+        if ip is None:
+            ip = self.ip.copy()
+            ip[IP_LIVE_LAYERS] = 3
+            if not q_policy:
+                ip[IP_OBSERVE] = OBSERVE_NONE
+            elif 5 not in self.factors and 6 not in self.factors:
+                ip[IP_OBSERVE] = OBSERVE_NO_CONES
+            self.__dict__[key] = ip  # (writable: a read-only array would compile anew)
+        return ip
 
     def kernel_args(self) -> tuple[np.ndarray, ...]:
         """The arrays in the order the kernels take them."""
