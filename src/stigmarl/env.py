@@ -46,6 +46,8 @@ from stigmarl.sim.engine import Engine
 from stigmarl.sim.maps import HAZARD, OBSTACLE, world_for
 from stigmarl.sim.params import FEATURE_NAMES, feature_columns
 
+_BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
+
 __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
 
 REWARD_TERMS = ("victim", "new_cells", "neighbour", "energy", "collision", "hazard")
@@ -184,8 +186,8 @@ class StigmergyEnv(ParallelEnv):
             self.possible_agents,
             eng.state_index.tolist(),
             eng.reward_terms.tolist(),
-            eng.step_flags.tolist(),
-            strict=True,
+            eng.step_flag_ints.tolist(),
+            strict=False,  # all of length n_drones
         ):
             out[agent] = {
                 "state_index": state,
@@ -197,8 +199,8 @@ class StigmergyEnv(ParallelEnv):
                     "collision": coll,
                     "hazard": haz,
                 },
-                "collided": collided,
-                "entered_hazard": entered,
+                "collided": _BOOL[collided],
+                "entered_hazard": _BOOL[entered],
             }
         return out
 

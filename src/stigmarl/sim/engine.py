@@ -161,6 +161,11 @@ class Engine:
         return self._ints[:, :2].astype(bool)
 
     @property
+    def step_flag_ints(self) -> np.ndarray:
+        """``(N, 2) int64`` the same flags as 0/1 (a view: read it before the next step)."""
+        return self._ints[:, :2]
+
+    @property
     def collided(self) -> np.ndarray:
         """``(N,) bool`` collisions of the last step."""
         return self._ints[:, I_COLLIDED].astype(bool)
