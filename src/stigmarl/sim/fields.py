@@ -138,14 +138,51 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int 
     for i in range(n):
         if linked[i]:
             before[i, :size] = flat[i, :size]
+    # Drones with the same closed neighbourhood (themselves and their links, as a bit mask;
+    # up to 63 drones) get the same merged map: computed once, copied to the others.
+    group = np.full(n, -1, dtype=np.int64)
+    if n <= 63:
+        masks = np.zeros(n, dtype=np.int64)
+        for i in range(n):
+            if linked[i]:
+                m = np.int64(1) << i
+                for j in range(n):
+                    if links[i, j]:
+                        m |= np.int64(1) << j
+                masks[i] = m
+                for p in range(i):
+                    if linked[p] and masks[p] == m:
+                        group[i] = p
+                        break
+    tmp = np.empty(size)
     for i in range(n):
         if not linked[i]:
             continue
-        out = flat[i]
+        if group[i] >= 0:
+            flat[i, :size] = flat[group[i], :size]
+            continue
+        # Each pass writes max(a, b) into an array that is neither a nor b, alternating
+        # between the map and ``tmp`` so that the last pass lands in the map: an in-place
+        # ``out = max(out, b)`` compiles to masked stores, several times slower here. (max is
+        # exact, so the order of the passes does not change any bit.)
+        k = 0
         for j in range(n):
             if j != i and links[i, j]:
-                other = before[j]
-                for q in range(size):
-                    a = out[q]
-                    b = other[q]
-                    out[q] = b if b > a else a
+                k += 1
+        into_map = k % 2 == 1
+        a = before[i]
+        for j in range(n):
+            if j != i and links[i, j]:
+                dst = flat[i] if into_map else tmp
+                _max_into(dst, a, before[j], size)
+                a = dst
+                into_map = not into_map
+
+
+@njit(cache=True, inline="always")
+def _max_into(dst, a, b, size):
+    """``dst[:size] = max(a, b)`` element-wise (no aliasing between ``dst`` and a source)."""
+    for q in range(size):
+        x = a[q]
+        y = b[q]
+        dst[q] = y if y > x else x

@@ -1,0 +1,106 @@
+"""The kernels' fast paths agree bit for bit with their plain forms.
+
+Interior cones (one pass, eight sums) against :func:`cone_means` ring by ring; the grouped,
+ping-pong max-merge against a direct numpy one-hop merge; the vectorised field edges against
+the per-cell form on many grid shapes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stigmarl.config import preset
+from stigmarl.sim.features import cone_means, observe
+from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
+from stigmarl.sim.maps import OBSTACLE
+from stigmarl.sim.params import IP_CONE, IP_OBSERVE, OBSERVE_ALL, pack
+
+
+def _naive_merge(maps, links, live):
+    before = maps.copy()
+    out = maps.copy()
+    for i in range(maps.shape[0]):
+        for j in range(maps.shape[0]):
+            if j != i and links[i, j]:
+                out[i, :live] = np.maximum(out[i, :live], before[j, :live])
+    return out
+
+
+@pytest.mark.parametrize("n", [2, 5, 10, 70])
+@pytest.mark.parametrize("kind", ["random", "clique", "two_cliques", "none"])
+def test_merge_max_matches_direct_one_hop_merge(n, kind):
+    rng = np.random.default_rng(n)
+    maps = rng.random((n, 4, 7, 9)) * rng.integers(0, 2, size=(n, 4, 7, 9))  # ties at 0.0
+    if kind == "random":
+        links = rng.random((n, n)) < 0.4
+        links = links | links.T
+    elif kind == "clique":
+        links = np.ones((n, n), dtype=bool)
+    elif kind == "two_cliques":
+        half = np.arange(n) < n // 2
+        links = half[:, None] == half[None, :]
+    else:
+        links = np.zeros((n, n), dtype=bool)
+    np.fill_diagonal(links, False)
+    for live in (3, 4):
+        got = maps.copy()
+        merge_max(got, np.zeros_like(maps), links, live)
+        want = _naive_merge(maps, links, live)
+        assert got.tobytes() == want.tobytes()
+
+
+def _naive_diffuse(src, keep, diff):
+    out = np.empty_like(src)
+    _, _, h, w = src.shape
+    for m in range(src.shape[0]):
+        for k in range(src.shape[1]):
+            s = src[m, k].ravel()
+            o = out[m, k].reshape(-1)
+            for r in range(h):
+                for c in range(w):
+                    _edge_cell.py_func(s, o, r, c, h, w, keep[k], diff[k])
+    return out
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 5), (2, 2), (3, 2), (3, 3), (4, 7), (9, 4),
+                                   (12, 12), (30, 45)])  # fmt: skip
+def test_diffuse_matches_per_cell_form(shape):
+    rng = np.random.default_rng(shape[0] * 100 + shape[1])
+    src = rng.random((2, 4, *shape)) * rng.integers(0, 2, size=(2, 4, *shape))
+    keep = np.array([0.95, 0.98, 0.97, 0.96])
+    diff = np.array([0.08, 0.05, 0.06, 0.07])
+    got = np.zeros_like(src)
+    diffuse(src, got, keep, diff, 4)
+    assert got.tobytes() == _naive_diffuse(src, keep, diff).tobytes()
+
+
+def test_interior_cones_equal_ring_by_ring_cones():
+    """Every drone position on a 12 x 15 grid (edge and interior), depth 1..4."""
+    cfg = preset("smoke")
+    params = pack(cfg, "hybrid")
+    fp, ip = params.fp, params.ip
+    rest = (params.cov_edges, params.vic_edges, params.dens_edges, params.weights)
+    rng = np.random.default_rng(7)
+    h, w = 12, 15
+    fields = rng.random((1, 4, h, w)) * 3.0
+    fields[0, :, 4:7, 5:8] = 0.5  # equal values: ties between directions
+    kinds = np.zeros((h, w), dtype=np.int8)
+    kinds[rng.random((h, w)) < 0.1] = OBSTACLE
+    cells = np.array([(r, c) for r in range(h) for c in range(w)], dtype=np.int64)
+    for depth in (1, 2, 3, 4):
+        ip2 = ip.copy()
+        ip2[IP_CONE] = depth
+        ip2[IP_OBSERVE] = OBSERVE_ALL
+        for start in range(0, len(cells), 9):
+            pos = cells[start : start + 9]
+            n = len(pos)
+            feats = np.zeros((n, 18))
+            state = np.zeros(n, dtype=np.int64)
+            observe(fields, kinds, pos, 3, np.zeros(n, dtype=np.int64), fp, ip2, *rest, feats,
+                    state)  # fmt: skip
+            for i, (r, c) in enumerate(pos):
+                for d in range(4):
+                    v, cm = cone_means(fields, 0, r, c, d, depth, cfg.tau_max)
+                    assert feats[i, 5 + d] == min(v, cfg.tau_max)
+                    assert feats[i, 9 + d] == min(cm, cfg.tau_max)
