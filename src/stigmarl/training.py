@@ -204,13 +204,30 @@ def _model_name(episodes_done: int) -> str:
     return f"model-{episodes_done:07d}.npz"
 
 
-def _log_text(rows: list[tuple]) -> str:
+def _log_text(rows: list[tuple], header: bool = True) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(LOG_COLUMNS)
+    if header:
+        writer.writerow(LOG_COLUMNS)
     for e, eps, ret, cov, vic in rows:
         writer.writerow((e, repr(eps), repr(ret), repr(cov), repr(vic)))
     return buf.getvalue()
+
+
+class _LogText:
+    """The CSV text of the first ``done`` log rows, rendered once per row (a checkpoint then
+    costs the new rows only, not the whole log again)."""
+
+    def __init__(self) -> None:
+        self._parts = [_log_text([])]
+        self._rendered = 0
+
+    def upto(self, rows: list[tuple], done: int) -> str:
+        if done < self._rendered:
+            raise ValueError("log: rows are only ever appended")
+        self._parts.append(_log_text(rows[self._rendered : done], header=False))
+        self._rendered = done
+        return "".join(self._parts)
 
 
 def load_model(folder: str | Path) -> QModel:
@@ -438,6 +455,7 @@ def train(
         touched = np.zeros((n_tables, n_st), dtype=np.bool_)
         out.mkdir(parents=True, exist_ok=True)
     config.save_json(out / "config.json")
+    log = _LogText()
     t0 = time.perf_counter()
     tc = train_config
     for e in range(start_ep, tc.episodes):
@@ -454,7 +472,8 @@ def train(
             on_episode(e, row)
         done = e + 1
         if done % tc.checkpoint_every == 0 or done == tc.episodes:
-            _checkpoint(out, method, seed, config, tc, done, n_tables, q, touched, rows)
+            _checkpoint(out, method, seed, config, tc, done, n_tables, q, touched,
+                        log.upto(rows, done))  # fmt: skip
     last = rows[-100:]
     final = {
         "team_return": float(np.mean([r[2] for r in last])),
@@ -467,11 +486,10 @@ def train(
 
 def _checkpoint(out: Path, method: str, seed: int, cfg: EnvConfig, tc: TrainConfig, done: int,
                 n_tables: int, q: np.ndarray, touched: np.ndarray,
-                rows: list[tuple]) -> None:  # fmt: skip
+                log: str) -> None:  # fmt: skip
     arrays = _compact(q, touched)
     name = _model_name(done)
     save_npz(out / name, arrays)
-    log = _log_text(rows[:done])
     atomic_write_text(out / "train_log.csv", log)
     manifest = _manifest(method, seed, cfg, tc, done, n_tables, name, sha256_file(out / name),
                          arrays, hashlib.sha256(log.encode()).hexdigest())  # fmt: skip
