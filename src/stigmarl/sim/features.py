@@ -101,22 +101,24 @@ def _interior_cones(flat, vic, cov, w, depth, f):
     side; each sum takes its cells in the same order as :func:`cone_means` (ring by ring,
     ascending perpendicular offset), so the means are bit-identical to it, only faster.
     """
+    # (indices as uint64: they are never negative here, and numba then skips its
+    # negative-index wrap-around on every load)
     vn = vs = vw = ve = 0.0
     cn = cs = cw = ce = 0.0
     for k in range(1, depth + 1):
         for j in range(1 - k, k):
             o = j - k * w
-            vn += flat[vic + o]
-            cn += flat[cov + o]
+            vn += flat[np.uint64(vic + o)]
+            cn += flat[np.uint64(cov + o)]
             o = j + k * w
-            vs += flat[vic + o]
-            cs += flat[cov + o]
+            vs += flat[np.uint64(vic + o)]
+            cs += flat[np.uint64(cov + o)]
             o = j * w - k
-            vw += flat[vic + o]
-            cw += flat[cov + o]
+            vw += flat[np.uint64(vic + o)]
+            cw += flat[np.uint64(cov + o)]
             o = j * w + k
-            ve += flat[vic + o]
-            ce += flat[cov + o]
+            ve += flat[np.uint64(vic + o)]
+            ce += flat[np.uint64(cov + o)]
     count = depth * depth
     f[5] = vn / count
     f[6] = vs / count
@@ -133,13 +135,14 @@ def blocked(kinds: np.ndarray, r: int, c: int, d: int) -> bool:
     """Whether a move from ``(r, c)`` in direction ``d`` (0 N, 1 S, 2 W, 3 E) is blocked
     by the grid edge or an obstacle."""
     h, w = kinds.shape
+    # (uint64 indices: in the grid here, and numba then skips its negative-index wrap-around)
     if d == 0:
-        return r == 0 or kinds[r - 1, c] == OBSTACLE
+        return r == 0 or kinds[np.uint64(r - 1), np.uint64(c)] == OBSTACLE
     if d == 1:
-        return r == h - 1 or kinds[r + 1, c] == OBSTACLE
+        return r == h - 1 or kinds[np.uint64(r + 1), np.uint64(c)] == OBSTACLE
     if d == 2:
-        return c == 0 or kinds[r, c - 1] == OBSTACLE
-    return c == w - 1 or kinds[r, c + 1] == OBSTACLE
+        return c == 0 or kinds[np.uint64(r), np.uint64(c - 1)] == OBSTACLE
+    return c == w - 1 or kinds[np.uint64(r), np.uint64(c + 1)] == OBSTACLE
 
 
 @njit(cache=True, inline="always")
@@ -203,7 +206,7 @@ def discretise(
                         cov_edges, vic_edges, dens_edges, weights)  # fmt: skip
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def observe(
     fields: np.ndarray,
     kinds: np.ndarray,
@@ -254,11 +257,11 @@ def observe(
         r = pos[i, 0]
         c = pos[i, 1]
         f = feats[i]
+        cell = (m * n_layers * h + r) * w + c  # flat index in layer 0 of the drone's map
         for k in range(4):
-            f[k] = _clip(fields[m, k, r, c], tau_max)
+            f[k] = _clip(flat[np.uint64(cell + k * h * w)], tau_max)
         f[4] = b_norm
         if cones and depth <= r < h - depth and depth <= c < w - depth:
-            cell = (m * n_layers * h + r) * w + c
             _interior_cones(flat, cell + h * w, cell, w, depth, f)
             for q in range(5, 13):
                 f[q] = _clip(f[q], tau_max)

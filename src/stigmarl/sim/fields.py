@@ -88,13 +88,17 @@ def _edges(s, o, h, w, a, d):
     for c in range(n_in):
         x = x1[c]
         o1[c] = a * x + d * ((((up1[c] - x) + (x - x)) + (lf1[c] - x)) + (rt1[c] - x))
+    # side columns: scalar, indices as uint64 (never negative; numba then skips the
+    # negative-index wrap-around, which otherwise costs more than the arithmetic)
+    uw = np.uint64(w)
+    one = np.uint64(1)
     for r in range(1, h - 1):
-        i = r * w
+        i = np.uint64(r) * uw
         x = s[i]
-        o[i] = a * x + d * ((((s[i - w] - x) + (s[i + w] - x)) + (x - x)) + (s[i + 1] - x))
-        i += w - 1
+        o[i] = a * x + d * ((((s[i - uw] - x) + (s[i + uw] - x)) + (x - x)) + (s[i + one] - x))
+        i += uw - one
         x = s[i]
-        o[i] = a * x + d * ((((s[i - w] - x) + (s[i + w] - x)) + (s[i - 1] - x)) + (x - x))
+        o[i] = a * x + d * ((((s[i - uw] - x) + (s[i + uw] - x)) + (s[i - one] - x)) + (x - x))
     for r in (0, h - 1):
         for c in (0, w - 1):
             _edge_cell(s, o, r, c, h, w, a, d)

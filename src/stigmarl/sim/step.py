@@ -96,13 +96,15 @@ def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, f
     dep_vic = fp[FP_DEP_VIC]
     dep_risk = fp[FP_DEP_RISK]
     for i in range(pos.shape[0]):
-        m = i if local else 0
+        m = np.uint64(i if local else 0)
         r = pos[i, 0]
         c = pos[i, 1]
         n_cells = 0
         n_vic = 0
-        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
-            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
+        for row in range(max(0, r - rs), min(h, r + rs + 1)):
+            rr = np.uint64(row)  # (uint64 indices: no negative-index wrap-around)
+            for col in range(max(0, c - rs), min(w, c + rs + 1)):
+                cc = np.uint64(col)
                 kind = kinds[rr, cc]
                 delta[m, 0, rr, cc] += dep_cov
                 if kind != OBSTACLE:
@@ -165,11 +167,13 @@ def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
     """
     h, w = kinds.shape
     for i in range(pos.shape[0]):
-        m = i if local else 0
+        m = np.uint64(i if local else 0)
         r = pos[i, 0]
         c = pos[i, 1]
-        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
-            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
+        for row in range(max(0, r - rs), min(h, r + rs + 1)):
+            rr = np.uint64(row)  # (uint64 indices: no negative-index wrap-around)
+            for col in range(max(0, c - rs), min(w, c + rs + 1)):
+                cc = np.uint64(col)
                 dst[m, 0, rr, cc] += delta[m, 0, rr, cc]
                 delta[m, 0, rr, cc] = 0.0
                 if victim_at[rr, cc] >= 0:
