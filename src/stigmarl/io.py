@@ -78,8 +78,10 @@ def atomic_write_text(path: Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+def save_npz(path: Path, arrays: dict[str, np.ndarray], compress: bool = True) -> Path:
     """Write ``arrays`` as a deflate-compressed ``.npz`` whose bytes depend only on the data.
+
+    ``compress=False`` stores the members uncompressed (same reader, faster to write).
 
     ``numpy.savez`` stamps each member with the current time; here every member gets a fixed
     date, so the same arrays always give the same file (byte-identical resume). The write is
@@ -88,7 +90,8 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
     buf = io.BytesIO()
     # level 1: float64 tables barely compress further (2.62 vs 2.50 MB for a paper model)
     # and it is twice as fast as the default, which matters at every training checkpoint
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(buf, "w", compression=method, compresslevel=1) as zf:
         for name, arr in arrays.items():
             arr = np.ascontiguousarray(arr)
             if arr.dtype.hasobject:
@@ -96,7 +99,7 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
             member = io.BytesIO()
             np.lib.format.write_array(member, arr, allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
+            info.compress_type = method
             info.external_attr = 0o644 << 16
             zf.writestr(info, member.getvalue(), compresslevel=1)
     return atomic_write_bytes(path, buf.getvalue())

@@ -489,7 +489,9 @@ def _checkpoint(out: Path, method: str, seed: int, cfg: EnvConfig, tc: TrainConf
                 log: str) -> None:  # fmt: skip
     arrays = _compact(q, touched)
     name = _model_name(done)
-    save_npz(out / name, arrays)
+    # Intermediate checkpoints only guard against a crash: stored uncompressed (writing one
+    # is then ~10x cheaper); the final model is compressed (a few MB for the paper config).
+    save_npz(out / name, arrays, compress=done == tc.episodes)
     atomic_write_text(out / "train_log.csv", log)
     manifest = _manifest(method, seed, cfg, tc, done, n_tables, name, sha256_file(out / name),
                          arrays, hashlib.sha256(log.encode()).hexdigest())  # fmt: skip
