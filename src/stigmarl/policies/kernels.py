@@ -156,6 +156,16 @@ def frontier_actions(kinds: np.ndarray, labels: np.ndarray, known: np.ndarray,
     """
     h, w = kinds.shape
     per_drone = known.shape[0] > 1
+    # One shared record (global comm): count its unknown cells per component once, so a
+    # drone whose component is all known hovers without scanning the grid (late in an
+    # episode that scan is most of the cost). Per-drone records are scanned as they are.
+    left = np.zeros(0 if per_drone else h * w, dtype=np.int64)
+    if not per_drone:
+        for r in range(h):
+            for c in range(w):
+                lab = labels[r, c]
+                if lab >= 0 and not known[0, r, c]:
+                    left[lab] += 1
     for i in range(pos.shape[0]):
         m = i if per_drone else 0
         r0 = pos[i, 0]
@@ -163,7 +173,7 @@ def frontier_actions(kinds: np.ndarray, labels: np.ndarray, known: np.ndarray,
         comp = labels[r0, c0]
         u = rng.random()
         target = -1
-        for d in range(1, h + w - 1):
+        for d in range(1, h + w - 1 if per_drone or left[comp] > 0 else 1):
             k = 0
             for phase in range(2):  # count the ring's candidates, then pick one
                 j = _pick(u, k) if phase == 1 else 0
