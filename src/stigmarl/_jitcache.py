@@ -14,7 +14,7 @@ from pathlib import Path
 
 _KERNEL_FILES = (
     "sim/fields.py", "sim/features.py", "sim/step.py", "sim/episode.py", "sim/maps.py",
-    "sim/params.py", "policies/kernels.py",
+    "sim/params.py", "policies/kernels.py", "seeding.py",
 )  # fmt: skip
 
 

@@ -268,19 +268,24 @@ def stigmergy_actions(kinds: np.ndarray, fields: np.ndarray, pos: np.ndarray,
 
 
 @njit(cache=True, inline="always")
-def _greedy(row: np.ndarray, u: float) -> int:
-    """Argmax of ``row (5,)`` with a uniform tie-break ``floor(u k)`` among the k best."""
-    top = row[0]
+def _greedy(q: np.ndarray, t: int, s: int, u: float) -> int:
+    """Argmax of row ``q[t, s] (5,)`` with a uniform tie-break ``floor(u k)`` among the k best.
+
+    (Indexed in place, no row view, with uint64 indices: this runs for every drone at every
+    step of training and evaluation.)
+    """
+    tt = np.uint64(t)
+    ss = np.uint64(s)
+    top = q[tt, ss, 0]
     for a in range(1, 5):
-        if row[a] > top:
-            top = row[a]
+        v = q[tt, ss, a]
+        top = v if v > top else top
     k = 0
     for a in range(5):
-        if row[a] == top:
-            k += 1
+        k += 1 if q[tt, ss, a] == top else 0
     j = _pick(u, k)
     for a in range(5):
-        if row[a] == top:
+        if q[tt, ss, a] == top:
             if j == 0:
                 return a
             j -= 1
@@ -293,7 +298,7 @@ def greedy_actions(q: np.ndarray, state: np.ndarray, rng: np.random.Generator,
     """Greedy Q actions; ``q (T, S, 5)``, drone ``i`` uses table ``i`` (or 0 when shared)."""
     shared = q.shape[0] == 1
     for i in range(state.shape[0]):
-        actions[i] = _greedy(q[0 if shared else i, state[i]], rng.random())
+        actions[i] = _greedy(q, 0 if shared else i, state[i], rng.random())
 
 
 @njit(cache=True)
@@ -306,7 +311,7 @@ def epsilon_greedy_actions(q: np.ndarray, state: np.ndarray, epsilon: float,
         if explore_rng.random() < epsilon:
             actions[i] = min(int(explore_rng.random() * 5.0), HOVER)
         else:
-            actions[i] = _greedy(q[0 if shared else i, state[i]], policy_rng.random())
+            actions[i] = _greedy(q, 0 if shared else i, state[i], policy_rng.random())
 
 
 @njit(cache=True)
@@ -321,16 +326,16 @@ def q_update(q: np.ndarray, touched: np.ndarray, prev_state: np.ndarray, actions
     """
     shared = q.shape[0] == 1
     for i in range(state.shape[0]):
-        tb = 0 if shared else i
-        s = prev_state[i]
-        a = actions[i]
+        tb = np.uint64(0 if shared else i)  # (uint64 indices: no wrap-around checks)
+        s = np.uint64(prev_state[i])
+        a = np.uint64(actions[i])
         target = rewards[i]
         if not last:
-            row = q[tb, state[i]]
-            best = row[0]
+            nxt = np.uint64(state[i])
+            best = q[tb, nxt, 0]
             for b in range(1, 5):
-                if row[b] > best:
-                    best = row[b]
+                v = q[tb, nxt, b]
+                best = v if v > best else best
             target += discount * best
         q[tb, s, a] += learning_rate * (target - q[tb, s, a])
         touched[tb, s] = True

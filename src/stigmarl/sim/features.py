@@ -131,6 +131,44 @@ def _interior_cones(flat, vic, cov, w, depth, f):
 
 
 @njit(cache=True, inline="always")
+def _edge_cones(flat, vic, cov, r, c, h, w, depth, tau_max, f):
+    """The eight cone means of a drone near an edge, into ``f``: :func:`cone_means` for each
+    direction in turn (same cells, same order, same results), on flat uint64 indices."""
+    for d in range(4):
+        sv = 0.0
+        sc = 0.0
+        count = 0
+        for k in range(1, depth + 1):
+            if d < 2:
+                rr = r - k if d == 0 else r + k
+                if rr < 0 or rr >= h:
+                    break
+                lo = max(0, c - k + 1)
+                hi = min(w - 1, c + k - 1)
+                base = rr * w
+                step = 1
+            else:
+                cc = c - k if d == 2 else c + k
+                if cc < 0 or cc >= w:
+                    break
+                lo = max(0, r - k + 1)
+                hi = min(h - 1, r + k - 1)
+                base = cc
+                step = w
+            for j in range(lo, hi + 1):
+                o = np.uint64(base + j * step)
+                sv += flat[np.uint64(vic) + o]
+                sc += flat[np.uint64(cov) + o]
+            count += hi - lo + 1
+        if count == 0:
+            f[5 + d] = 0.0
+            f[9 + d] = tau_max
+        else:
+            f[5 + d] = sv / count
+            f[9 + d] = sc / count
+
+
+@njit(cache=True, inline="always")
 def blocked(kinds: np.ndarray, r: int, c: int, d: int) -> bool:
     """Whether a move from ``(r, c)`` in direction ``d`` (0 N, 1 S, 2 W, 3 E) is blocked
     by the grid edge or an obstacle."""
@@ -261,15 +299,14 @@ def observe(
         for k in range(4):
             f[k] = _clip(flat[np.uint64(cell + k * h * w)], tau_max)
         f[4] = b_norm
-        if cones and depth <= r < h - depth and depth <= c < w - depth:
-            _interior_cones(flat, cell + h * w, cell, w, depth, f)
+        if cones:
+            layer0 = cell - r * w - c  # flat index of the map's layer 0, cell (0, 0)
+            if depth <= r < h - depth and depth <= c < w - depth:
+                _interior_cones(flat, cell + h * w, cell, w, depth, f)
+            else:
+                _edge_cones(flat, layer0 + h * w, layer0, r, c, h, w, depth, tau_max, f)
             for q in range(5, 13):
                 f[q] = _clip(f[q], tau_max)
-        elif cones:
-            for d in range(4):
-                v_mean, c_mean = cone_means(fields, m, r, c, d, depth, tau_max)
-                f[5 + d] = _clip(v_mean, tau_max)
-                f[9 + d] = _clip(c_mean, tau_max)
         f[13] = n_neigh[i] / (n - 1) if n > 1 else 0.0
         for d in range(4):
             f[14 + d] = 1.0 if blocked(kinds, r, c, d) else 0.0
