@@ -59,6 +59,10 @@ def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
                tau_max: float) -> tuple[float, float]:  # fmt: skip
     """Victim and coverage means over the depth-``depth`` cone from ``(r, c)`` towards ``d``.
 
+    The plain form of the cones (one direction at a time); :func:`observe` computes the same
+    sums, in the same order, with the faster ``_interior_cones`` / ``_edge_cones`` (tested
+    equal in ``tests/test_fast_paths.py``).
+
     ``d`` is 0 N, 1 S, 2 W, 3 E. Ring ``k`` (1..depth) holds the ``2k - 1`` cells at distance
     ``k`` along ``d``, centred on the drone's row/column; the cells are added one by one into
     one running sum, ring by ring, each ring in ascending order of the perpendicular offset
