@@ -104,3 +104,14 @@ def test_interior_cones_equal_ring_by_ring_cones():
                     v, cm = cone_means(fields, 0, r, c, d, depth, cfg.tau_max)
                     assert feats[i, 5 + d] == min(v, cfg.tau_max)
                     assert feats[i, 9 + d] == min(cm, cfg.tau_max)
+
+
+def test_lone_windows_are_those_no_other_window_overlaps():
+    from stigmarl.sim.step import _lone_windows
+
+    # radius 2: windows of drones 4 rows apart share a row; 5 apart do not
+    pos = np.array([[10, 10], [14, 10], [19, 10], [30, 30], [34, 34], [0, 0]], dtype=np.int64)
+    assert _lone_windows(pos, 2, False).tolist() == [False, False, True, False, False, True]
+    assert _lone_windows(pos, 2, True).all()  # local comm: every drone writes its own map
+    same_cell = np.array([[5, 5], [5, 5]], dtype=np.int64)
+    assert not _lone_windows(same_cell, 0, False).any()

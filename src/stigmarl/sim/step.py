@@ -82,14 +82,17 @@ def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarr
 
 
 @njit(cache=True, inline="always")
-def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, fp, rs, local,
-           ints):  # fmt: skip
+def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, dst, direct, fp,
+           rs, local, ints):  # fmt: skip
     """Sense, credit and mark in one pass over the drones' windows (§3, §11 step 3).
 
     ``cover_step`` / ``detect_step`` hold the step at which a cell / victim was first seen
     (-1: not yet). A drone is credited with a cell or victim that was unseen at the start of
     the step: unseen now, or first seen by an earlier drone in this same step (``== t``).
-    Its coverage, victim and risk deposits are collected into ``delta``.
+    Its coverage, victim and risk deposits are collected into ``delta``, or, for a drone
+    with ``direct[i]`` (no other drone deposits on its window's cells this step), added
+    straight into the updated fields ``dst``: that cell's deposit total is then this one
+    deposit, so ``dst + deposit`` is bit-identical to adding the collected total.
     """
     h, w = kinds.shape
     dep_cov = fp[FP_DEP_COV]
@@ -101,12 +104,13 @@ def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, f
         c = pos[i, 1]
         n_cells = 0
         n_vic = 0
+        tgt = dst if direct[i] else delta
         for row in range(max(0, r - rs), min(h, r + rs + 1)):
             rr = np.uint64(row)  # (uint64 indices: no negative-index wrap-around)
             for col in range(max(0, c - rs), min(w, c + rs + 1)):
                 cc = np.uint64(col)
                 kind = kinds[rr, cc]
-                delta[m, 0, rr, cc] += dep_cov
+                tgt[m, 0, rr, cc] += dep_cov
                 if kind != OBSTACLE:
                     seen = cover_step[rr, cc]
                     if seen < 0:
@@ -123,9 +127,9 @@ def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, f
                             detect_step[v] = t
                             counters[C_DETECTED] += 1
                         n_vic += 1
-                        delta[m, 1, rr, cc] += dep_vic
+                        tgt[m, 1, rr, cc] += dep_vic
                 if kind == HAZARD:
-                    delta[m, 2, rr, cc] += dep_risk
+                    tgt[m, 2, rr, cc] += dep_risk
         ints[i, I_NEW_CELLS] = n_cells
         ints[i, I_NEW_VICTIMS] = n_vic
 
@@ -159,7 +163,7 @@ def _links(pos, link_u, fp, local, links, ints):
 
 
 @njit(cache=True, inline="always")
-def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
+def _apply_deposits(kinds, victim_at, pos, delta, dst, direct, rs, local):
     """Add the collected deposits into the updated fields and clear them from ``delta``.
 
     Only cells a drone touched can hold a deposit; each is added once (a second visit finds
@@ -167,6 +171,8 @@ def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
     """
     h, w = kinds.shape
     for i in range(pos.shape[0]):
+        if direct[i]:
+            continue  # its deposits are in dst already
         m = np.uint64(i if local else 0)
         r = pos[i, 0]
         c = pos[i, 1]
@@ -187,6 +193,23 @@ def _apply_deposits(kinds, victim_at, pos, delta, dst, rs, local):
 
 
 @njit(cache=True, inline="always")
+def _lone_windows(pos, rs, local):
+    """``(N,) bool``: no other drone deposits on any cell of drone ``i``'s window this step
+    (local comm: always, each drone writes only its own map; global comm: when no other
+    drone's window overlaps it, since every deposit lands inside its drone's window)."""
+    n = pos.shape[0]
+    out = np.ones(n, dtype=np.bool_)
+    if not local:
+        span = 2 * rs
+        for i in range(n):
+            for j in range(i + 1, n):
+                if abs(pos[i, 0] - pos[j, 0]) <= span and abs(pos[i, 1] - pos[j, 1]) <= span:
+                    out[i] = False
+                    out[j] = False
+    return out
+
+
+@njit(cache=True, inline="always")
 def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, fields, scratch, delta,
               link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
               dens_edges, weights) -> bool:  # fmt: skip
@@ -203,17 +226,22 @@ def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, field
     n = pos.shape[0]
     rs = ip[IP_RS]
     local = ip[IP_LOCAL] == 1
-    _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, fp, rs, local,
-           ints)  # fmt: skip
-    _links(pos, link_u, fp, local, links, ints)
     live = ip[IP_LIVE_LAYERS]
+    # Eq. (1) first (it reads only the old fields), then the deposits: straight into the new
+    # fields for a drone that alone deposits on its window's cells (always in local comm:
+    # each drone writes its own map), through ``delta`` for overlapping windows.
+    diffuse(fields, scratch, keep, diff, live)
+    direct = _lone_windows(pos, rs, local)
+    _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, scratch, direct,
+           fp, rs, local, ints)  # fmt: skip
+    _links(pos, link_u, fp, local, links, ints)
     if live > 3:
         for i in range(n):
             m = i if local else 0
             share = ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
-            delta[m, 3, pos[i, 0], pos[i, 1]] += share
-    diffuse(fields, scratch, keep, diff, live)
-    _apply_deposits(kinds, victim_at, pos, delta, scratch, rs, local)
+            tgt = scratch if direct[i] else delta
+            tgt[m, 3, pos[i, 0], pos[i, 1]] += share
+    _apply_deposits(kinds, victim_at, pos, delta, scratch, direct, rs, local)
     if local:
         merge_max(scratch, fields, links, live)
     if ip[IP_OBSERVE] != OBSERVE_NONE:
