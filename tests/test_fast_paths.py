@@ -115,3 +115,26 @@ def test_lone_windows_are_those_no_other_window_overlaps():
     assert _lone_windows(pos, 2, True).all()  # local comm: every drone writes its own map
     same_cell = np.array([[5, 5], [5, 5]], dtype=np.int64)
     assert not _lone_windows(same_cell, 0, False).any()
+
+
+def test_run_episode_refuses_cells_off_the_grid():
+    from stigmarl.seeding import stream
+    from stigmarl.sim.episode import run_episode
+    from stigmarl.sim.maps import World, generate_world
+
+    cfg = preset("smoke")
+    w = generate_world(cfg, stream(0, "eval_maps", 0))
+    bad_victims = World(w.kinds, np.array([[0, 0], [0, cfg.width]]), w.starts)
+    bad_starts = World(w.kinds, w.victims, np.vstack([w.starts[:-1], [[-1, 2]]]))
+    for world in (bad_victims, bad_starts):
+        with pytest.raises(ValueError, match="off the"):
+            run_episode(cfg, world, policy_rng=stream(0, "policy", 0))
+
+
+def test_lazy_ip_follows_an_edited_ip():
+    params = pack(preset("smoke"), "hybrid")
+    first = params.lazy_ip(True)
+    assert params.lazy_ip(True) is first  # cached
+    params.ip[IP_CONE] += 1
+    again = params.lazy_ip(True)
+    assert again[IP_CONE] == params.ip[IP_CONE]

@@ -74,3 +74,9 @@ def test_stream_generators_copy_and_pickle() -> None:
     for clone in (copy.deepcopy(gen), pickle.loads(pickle.dumps(gen))):
         assert clone.random(5).tolist() == copy.deepcopy(gen).random(5).tolist()
     assert pickle.loads(pickle.dumps(gen)).bit_generator.seed_seq.spawn_key == (3, 9)
+
+
+def test_stream_name_must_be_a_known_string() -> None:
+    for bad in ("nope", ["env"], 3):
+        with pytest.raises(ValueError, match="unknown stream"):
+            stream(0, bad)

@@ -19,8 +19,13 @@ STREAMS = ("train_maps", "eval_maps", "exploration", "policy", "comm", "env")
 
 
 def stream(seed: int, name: str, *keys: int) -> np.random.Generator:
-    """The generator of stream ``name`` (and sub-stream ``keys``) under root ``seed``."""
-    index = _INDEX.get(name)
+    """The generator of stream ``name`` (and sub-stream ``keys``) under root ``seed``.
+
+    It is ``Generator(PCG64(SeedSequence(seed, spawn_key=(STREAMS.index(name), *keys))))``;
+    for 32-bit seeds and keys its ``bit_generator.seed_seq`` is a faster stand-in for that
+    ``SeedSequence`` (same state, same ``spawn``), not a ``SeedSequence`` instance.
+    """
+    index = _INDEX.get(name) if isinstance(name, str) else None
     if index is None:
         raise ValueError(f"stream: unknown stream {name!r} (choose from {', '.join(STREAMS)})")
     seed = int(seed)

@@ -341,7 +341,8 @@ _NOT_LEARNING = Learning(0.0, 0.0, 0.0, _UNUSED_RNG, np.zeros((1, 1), dtype=np.b
 
 
 def check_world(config: EnvConfig, world: World) -> None:
-    """Raise ``ValueError`` when ``world`` does not fit ``config`` (size, drone count)."""
+    """Raise ``ValueError`` when ``world`` does not fit ``config`` (size, drone count) or
+    places a victim or a drone start off the grid (the kernels index without bounds checks)."""
     h, w = world.shape
     if (h, w) != (config.height, config.width):
         raise ValueError(f"world: {h} x {w} map does not match the {config.height} x "
@@ -349,3 +350,9 @@ def check_world(config: EnvConfig, world: World) -> None:
     if world.starts.shape[0] != config.n_drones:
         raise ValueError(f"world: {world.starts.shape[0]} drone starts, config has "
                          f"{config.n_drones} drones")  # fmt: skip
+    for name, cells in (("victims", world.victims), ("starts", world.starts)):
+        if cells.ndim != 2 or cells.shape[1] != 2:
+            raise ValueError(f"world: {name} must be an (n, 2) array of (row, col), got shape "
+                             f"{cells.shape}")  # fmt: skip
+        if cells.size and (cells.min() < 0 or cells[:, 0].max() >= h or cells[:, 1].max() >= w):
+            raise ValueError(f"world: {name} has a cell off the {h} x {w} grid")

@@ -147,15 +147,17 @@ class Params:
         decision and no metric reads the comm layer; rule-based methods read no observation;
         Q states without the victim and coverage directions need no cone."""
         key = "_lazy_ip_q" if q_policy else "_lazy_ip_rules"
-        ip = self.__dict__.get(key)
-        if ip is None:
-            ip = self.ip.copy()
-            ip[IP_LIVE_LAYERS] = 3
-            if not q_policy:
-                ip[IP_OBSERVE] = OBSERVE_NONE
-            elif 5 not in self.factors and 6 not in self.factors:
-                ip[IP_OBSERVE] = OBSERVE_NO_CONES
-            self.__dict__[key] = ip  # (writable: a read-only array would compile anew)
+        cached = self.__dict__.get(key)
+        source = self.ip.tobytes()  # (re-derived if someone edited ``ip`` in place)
+        if cached is not None and cached[0] == source:
+            return cached[1]
+        ip = self.ip.copy()
+        ip[IP_LIVE_LAYERS] = 3
+        if not q_policy:
+            ip[IP_OBSERVE] = OBSERVE_NONE
+        elif 5 not in self.factors and 6 not in self.factors:
+            ip[IP_OBSERVE] = OBSERVE_NO_CONES
+        self.__dict__[key] = (source, ip)  # (writable: a read-only array would compile anew)
         return ip
 
     def kernel_args(self) -> tuple[np.ndarray, ...]:
