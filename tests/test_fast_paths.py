@@ -11,10 +11,13 @@ import numpy as np
 import pytest
 
 from stigmarl.config import preset
+from stigmarl.seeding import stream
+from stigmarl.sim.episode import run_episode
 from stigmarl.sim.features import cone_means, observe
 from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
-from stigmarl.sim.maps import OBSTACLE
+from stigmarl.sim.maps import OBSTACLE, World, generate_world
 from stigmarl.sim.params import IP_CONE, IP_OBSERVE, OBSERVE_ALL, pack
+from stigmarl.sim.step import _lone_windows
 
 
 def _naive_merge(maps, links, live):
@@ -107,8 +110,6 @@ def test_interior_cones_equal_ring_by_ring_cones():
 
 
 def test_lone_windows_are_those_no_other_window_overlaps():
-    from stigmarl.sim.step import _lone_windows
-
     # radius 2: windows of drones 4 rows apart share a row; 5 apart do not
     pos = np.array([[10, 10], [14, 10], [19, 10], [30, 30], [34, 34], [0, 0]], dtype=np.int64)
     assert _lone_windows(pos, 2, False).tolist() == [False, False, True, False, False, True]
@@ -118,10 +119,6 @@ def test_lone_windows_are_those_no_other_window_overlaps():
 
 
 def test_run_episode_refuses_cells_off_the_grid():
-    from stigmarl.seeding import stream
-    from stigmarl.sim.episode import run_episode
-    from stigmarl.sim.maps import World, generate_world
-
     cfg = preset("smoke")
     w = generate_world(cfg, stream(0, "eval_maps", 0))
     bad_victims = World(w.kinds, np.array([[0, 0], [0, cfg.width]]), w.starts)

@@ -91,7 +91,7 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray], compress: bool = True) -
     # level 1: float64 tables barely compress further (2.62 vs 2.50 MB for a paper model)
     # and it is twice as fast as the default, which matters at every training checkpoint
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    with zipfile.ZipFile(buf, "w", compression=method, compresslevel=1) as zf:
+    with zipfile.ZipFile(buf, "w", compression=method) as zf:
         for name, arr in arrays.items():
             arr = np.ascontiguousarray(arr)
             if arr.dtype.hasobject:

@@ -66,7 +66,7 @@ class _StreamSeed(ISpawnableSeedSequence):
         return self._real
 
     def generate_state(self, n_words, dtype=np.uint32):  # noqa: ANN001, ANN201 - numpy's API
-        if self._real is None and n_words == 4 and np.dtype(dtype) == np.uint64:
+        if n_words == 4 and np.dtype(dtype) == np.uint64:
             words = np.zeros(4 + len(self._spawn_key), dtype=np.uint32)  # entropy padded to 4
             words[0] = self._entropy
             words[4:] = self._spawn_key
