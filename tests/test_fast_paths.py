@@ -66,9 +66,12 @@ def _naive_diffuse(src, keep, diff):
     return out
 
 
-@pytest.mark.parametrize("shape", [(1, 1), (1, 5), (2, 2), (3, 2), (3, 3), (4, 7), (9, 4),
-                                   (12, 12), (30, 45)])  # fmt: skip
+@pytest.mark.parametrize("shape", [(1, 1), (1, 5), (2, 2), (3, 2), (3, 3), (9, 4), (2, 5), (4, 7),
+                                   (5, 8), (3, 9), (12, 12), (13, 17), (40, 40), (30, 45),
+                                   (7, 100)])  # fmt: skip
 def test_diffuse_matches_per_cell_form(shape):
+    """The vector strips (``w >= 5``: one strip, overlapping strips, many strips) and the
+    per-cell path for narrow grids, byte for byte against the literal per-cell update."""
     rng = np.random.default_rng(shape[0] * 100 + shape[1])
     src = rng.random((2, 4, *shape)) * rng.integers(0, 2, size=(2, 4, *shape))
     keep = np.array([0.95, 0.98, 0.97, 0.96])

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from stigmarl.sim._simd import vadd, vdup_hi, vload, vmid, vmul, vsplat, vstore, vsub, vzero
+
 __all__ = ["diffuse", "merge_max"]
 
 
@@ -43,21 +45,8 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
         a = keep[q % n_layers]
         s = flat_src[q]
         o = flat_dst[q]
-        if h >= 3 and w >= 2:
-            # Bulk: rows 1 .. h-2 as one long loop over shifted views (no per-row overhead,
-            # vectorised); their first and last cells wrap across rows and are redone below.
-            n_mid = hw - 2 * w
-            mid = s[w : hw - w]
-            up = s[0:n_mid]
-            down = s[2 * w : hw]
-            left = s[w - 1 : hw - w - 1]
-            right = s[w + 1 : hw - w + 1]
-            out = o[w : hw - w]
-            for i in range(n_mid):
-                x = mid[i]
-                out[i] = a * x + d * ((((up[i] - x) + (down[i] - x)) + (left[i] - x))
-                                      + (right[i] - x))  # fmt: skip
-            _edges(s, o, h, w, a, d)
+        if h >= 2 and w >= 5:
+            _strips(s, o, h, w, a, d)
         else:
             for r in range(h):
                 for c in range(w):
@@ -65,43 +54,67 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
 
 
 @njit(cache=True, inline="always")
-def _edges(s, o, h, w, a, d):
-    """The edge cells of one layer (``h >= 3``, ``w >= 2``), each with its out-of-grid
-    neighbour replaced by the cell itself, as in :func:`_edge_cell` but branch-free: the top
-    and bottom rows as vectorisable loops, then the side columns, then the corners."""
-    hw = h * w
-    last = hw - w  # first cell of the bottom row
-    n_in = w - 2
-    x0 = s[1 : w - 1]
-    dn0 = s[w + 1 : 2 * w - 1]
-    lf0 = s[0 : w - 2]
-    rt0 = s[2:w]
-    o0 = o[1 : w - 1]
-    for c in range(n_in):
-        x = x0[c]
-        o0[c] = a * x + d * ((((x - x) + (dn0[c] - x)) + (lf0[c] - x)) + (rt0[c] - x))
-    x1 = s[last + 1 : hw - 1]
-    up1 = s[last - w + 1 : last - 1]
-    lf1 = s[last : hw - 2]
-    rt1 = s[last + 2 : hw]
-    o1 = o[last + 1 : hw - 1]
-    for c in range(n_in):
-        x = x1[c]
-        o1[c] = a * x + d * ((((up1[c] - x) + (x - x)) + (lf1[c] - x)) + (rt1[c] - x))
-    # side columns: scalar, indices as uint64 (never negative; numba then skips the
-    # negative-index wrap-around, which otherwise costs more than the arithmetic)
+def _strips(s, o, h, w, a, d):
+    """One layer (``h >= 2``, ``w >= 5``) in vertical strips four columns wide.
+
+    Each strip runs down the rows with two-lane vectors, keeping the current row and its
+    south differences in registers. The north difference of a cell is minus the south
+    difference of the cell above, and its west difference minus the east difference of the
+    cell to its west: IEEE subtraction is sign-symmetric (``y - x == -(x - y)``), so
+    ``((N + S) + W) + E`` is formed from the same values in the same order with 6 additions
+    per cell instead of 8. The one possible difference, ``-0.0`` where the literal form has
+    ``+0.0`` (``y == x``), changes at most the sign of a zero sum, and ``a * x + d * sum`` is
+    then the same: ``a * x`` is never ``-0.0`` (fields hold no negative zero). Out-of-grid
+    neighbours enter as a ``+0.0`` difference, as in :func:`_edge_cell`. The last strip ends at
+    the last column, overlapping the one before when ``w`` is not a multiple of four (it
+    rewrites those cells with the same values).
+    """
+    va = vsplat(a)
+    vd = vsplat(d)
     uw = np.uint64(w)
+    _strip(s, o, h, uw, np.uint64(0), True, False, va, vd)
+    c = 4
+    while c + 4 < w:
+        _strip(s, o, h, uw, np.uint64(c), False, False, va, vd)
+        c += 4
+    _strip(s, o, h, uw, np.uint64(w - 4), False, True, va, vd)
+
+
+@njit(cache=True, inline="always")
+def _strip(s, o, h, uw, c, first, last, va, vd):
+    """Columns ``c .. c + 3`` of every row (``first``: ``c`` is column 0; ``last``: column
+    ``c + 3`` is the last one). Row 0 has no north neighbour (difference +0.0)."""
+    x0 = vload(s, c)
+    x1 = vload(s, c + np.uint64(2))
+    p0 = vzero()
+    p1 = vzero()
+    i = c
+    for _ in range(h - 1):
+        x0, x1, p0, p1 = _strip_row(s, o, i, uw, x0, x1, p0, p1, first, last, False, va, vd)
+        i += uw
+    _strip_row(s, o, i, uw, x0, x1, p0, p1, first, last, True, va, vd)
+
+
+@njit(cache=True, inline="always")
+def _strip_row(s, o, i, uw, x0, x1, p0, p1, first, last, bottom, va, vd):
+    """Cells ``i .. i + 3`` (values ``x0``, ``x1``; ``p0``, ``p1`` the south differences of
+    the row above). Returns the row below and this row's south differences (``bottom``: the
+    last row, whose south difference is ``x - x``)."""
     one = np.uint64(1)
-    for r in range(1, h - 1):
-        i = np.uint64(r) * uw
-        x = s[i]
-        o[i] = a * x + d * ((((s[i - uw] - x) + (s[i + uw] - x)) + (x - x)) + (s[i + one] - x))
-        i += uw - one
-        x = s[i]
-        o[i] = a * x + d * ((((s[i - uw] - x) + (s[i + uw] - x)) + (s[i - one] - x)) + (x - x))
-    for r in (0, h - 1):
-        for c in (0, w - 1):
-            _edge_cell(s, o, r, c, h, w, a, d)
+    two = np.uint64(2)
+    e0 = vsub(vload(s, i + one), x0)  # east differences of cells i, i + 1
+    # minus the west differences: [x[i] - x[i - 1], x[i + 1] - x[i]] (column 0: no west)
+    wn = vmid(vzero(), e0) if first else vsub(x0, vload(s, i - one))
+    n0 = x0 if bottom else vload(s, i + uw)
+    d0 = vsub(n0, x0)
+    vstore(o, i, vadd(vmul(va, x0), vmul(vd, vadd(vsub(vsub(d0, p0), wn), e0))))
+    i1 = i + two
+    # the last column's east difference is x - x
+    e1 = vsub(vdup_hi(x1), x1) if last else vsub(vload(s, i1 + one), x1)
+    n1 = x1 if bottom else vload(s, i1 + uw)
+    d1 = vsub(n1, x1)
+    vstore(o, i1, vadd(vmul(va, x1), vmul(vd, vadd(vsub(vsub(d1, p1), vmid(e0, e1)), e1))))
+    return n0, n1, d0, d1
 
 
 @njit(cache=True, inline="always")
