@@ -12,6 +12,7 @@ import pytest
 
 from stigmarl.config import preset
 from stigmarl.seeding import stream
+from stigmarl.sim.engine import Engine
 from stigmarl.sim.episode import run_episode
 from stigmarl.sim.features import cone_means, observe
 from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
@@ -121,14 +122,21 @@ def test_lone_windows_are_those_no_other_window_overlaps():
     assert not _lone_windows(same_cell, 0, False).any()
 
 
-def test_run_episode_refuses_cells_off_the_grid():
-    cfg = preset("smoke")
+@pytest.mark.parametrize("which", ["victims", "starts"])
+@pytest.mark.parametrize("cell", [(0, 12), (12, 0), (-1, 2), (3, -1)])
+def test_run_episode_and_engine_refuse_cells_off_the_grid(which, cell):
+    """run_episode leaves the range test to the kernel (which returns before touching any
+    array); the Engine uses check_world's own test. Both name the offending array."""
+    cfg = preset("smoke")  # 12 x 12
     w = generate_world(cfg, stream(0, "eval_maps", 0))
-    bad_victims = World(w.kinds, np.array([[0, 0], [0, cfg.width]]), w.starts)
-    bad_starts = World(w.kinds, w.victims, np.vstack([w.starts[:-1], [[-1, 2]]]))
-    for world in (bad_victims, bad_starts):
-        with pytest.raises(ValueError, match="off the"):
-            run_episode(cfg, world, policy_rng=stream(0, "policy", 0))
+    if which == "victims":
+        world = World(w.kinds, np.vstack([w.victims[:-1], [cell]]), w.starts)
+    else:
+        world = World(w.kinds, w.victims, np.vstack([w.starts[:-1], [cell]]))
+    with pytest.raises(ValueError, match=f"{which} has a cell off the 12 x 12 grid"):
+        run_episode(cfg, world, policy_rng=stream(0, "policy", 0))
+    with pytest.raises(ValueError, match=f"{which} has a cell off the 12 x 12 grid"):
+        Engine(cfg).reset(world, stream(0, "comm", 0))
 
 
 def test_lazy_ip_follows_an_edited_ip():

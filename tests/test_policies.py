@@ -34,6 +34,7 @@ from stigmarl.seeding import env_streams
 from stigmarl.sim.episode import POLICY_CODES, run_episode
 from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE
 from stigmarl.sim.params import n_states
+from stigmarl.sim.pcg64 import read_state, write_state
 
 SMOKE = preset("smoke")
 PAPER = EnvConfig()
@@ -41,6 +42,16 @@ N, S, W, E, HOVER = 0, 1, 2, 3, 4
 COVERAGE, VICTIM, RISK = 0, 1, 2
 COMMS = [pytest.param("global", 0.0, id="global"), pytest.param("local", 0.3, id="local")]
 LR, DISCOUNT = 0.18, 0.93
+
+
+def call(kernel, *args):
+    """Call a policy kernel with each Generator replaced by its PCG64 state array, as
+    run_episode and the policy objects do, and the state written back after."""
+    swapped = [(a, *read_state(a)) if isinstance(a, np.random.Generator) else None for a in args]
+    kernel(*[a if sw is None else sw[1] for a, sw in zip(args, swapped, strict=True)])
+    for sw in swapped:
+        if sw is not None:
+            write_state(*sw)
 
 
 # ---------------------------------------------------------------------- helpers
@@ -282,9 +293,9 @@ def frontier(kinds: np.ndarray, known: np.ndarray, pos: np.ndarray,
     """``frontier_actions`` with fresh work space."""
     h, w = kinds.shape
     actions = np.full(pos.shape[0], -1, dtype=np.int64)
-    frontier_actions(kinds, label_components(kinds), known, pos, rng or np.random.default_rng(0),
-                     np.zeros((3, h * w), dtype=np.int64), np.zeros(1, dtype=np.int64),
-                     actions)  # fmt: skip
+    call(frontier_actions, kinds, label_components(kinds), known, pos,
+         rng or np.random.default_rng(0), np.zeros((3, h * w), dtype=np.int64),
+         np.zeros(1, dtype=np.int64), actions)  # fmt: skip
     return actions.tolist()
 
 
@@ -424,8 +435,8 @@ def stigmergy(kinds: np.ndarray, fields: np.ndarray, pos: Sequence[tuple[int, in
               rng: np.random.Generator | None = None) -> list[int]:  # fmt: skip
     """``stigmergy_actions`` on hand-set fields."""
     actions = np.full(len(pos), -1, dtype=np.int64)
-    stigmergy_actions(kinds, fields, np.array(pos, dtype=np.int64), rng or np.random.default_rng(0),
-                      actions)  # fmt: skip
+    call(stigmergy_actions, kinds, fields, np.array(pos, dtype=np.int64),
+         rng or np.random.default_rng(0), actions)  # fmt: skip
     return actions.tolist()
 
 
@@ -498,7 +509,7 @@ def test_stigmergy_reads_each_drones_own_map_in_local_comm() -> None:
 # ---------------------------------------------------------------------- kernel scenes: Q-tables
 def test_random_actions_are_floor_5u() -> None:
     actions = np.zeros(6, dtype=np.int64)
-    random_actions(6, np.random.default_rng(3), actions)
+    call(random_actions, 6, np.random.default_rng(3), actions)
     assert actions.tolist() == np.floor(5 * np.random.default_rng(3).random(6)).astype(int).tolist()
 
 
@@ -510,7 +521,7 @@ def test_greedy_takes_the_argmax_and_breaks_ties_by_floor_u_k() -> None:
     for seed in range(20):
         u = np.random.default_rng(seed).random(3)
         actions = np.full(3, -1, dtype=np.int64)
-        greedy_actions(q, np.array([0, 1, 2]), np.random.default_rng(seed), actions)
+        call(greedy_actions, q, np.array([0, 1, 2]), np.random.default_rng(seed), actions)
         assert actions.tolist() == [(2, 3)[int(2 * u[0])], 0, int(5 * u[2])]
 
 
@@ -519,9 +530,9 @@ def test_greedy_uses_table_i_per_drone_or_table_0_shared() -> None:
     q[0, 0, HOVER] = 1.0
     q[1, 0, N] = 1.0
     actions = np.zeros(2, dtype=np.int64)
-    greedy_actions(q, np.array([0, 0]), np.random.default_rng(0), actions)
+    call(greedy_actions, q, np.array([0, 0]), np.random.default_rng(0), actions)
     assert actions.tolist() == [HOVER, N]
-    greedy_actions(q[:1], np.array([0, 0]), np.random.default_rng(0), actions)
+    call(greedy_actions, q[:1], np.array([0, 0]), np.random.default_rng(0), actions)
     assert actions.tolist() == [HOVER, HOVER]
 
 
@@ -530,10 +541,10 @@ def test_epsilon_zero_is_greedy_and_draws_once_per_drone_for_exploration() -> No
     q[0, :, 1] = q[0].max(axis=1)  # every row has a tie at least
     state = np.array([0, 1, 2, 3])
     greedy = np.zeros(4, dtype=np.int64)
-    greedy_actions(q, state, np.random.default_rng(5), greedy)
+    call(greedy_actions, q, state, np.random.default_rng(5), greedy)
     explore, policy = np.random.default_rng(7), np.random.default_rng(5)
     actions = np.zeros(4, dtype=np.int64)
-    epsilon_greedy_actions(q, state, 0.0, explore, policy, actions)
+    call(epsilon_greedy_actions, q, state, 0.0, explore, policy, actions)
     assert actions.tolist() == greedy.tolist()
     assert explore.random() == np.random.default_rng(7).random(5)[4]
     assert policy.random() == np.random.default_rng(5).random(5)[4]
@@ -544,7 +555,7 @@ def test_epsilon_one_takes_floor_5u_of_the_second_exploration_draw() -> None:
     q[0, 0, N] = 9.0  # greedy would always say N
     explore, policy = np.random.default_rng(3), np.random.default_rng(5)
     actions = np.zeros(3, dtype=np.int64)
-    epsilon_greedy_actions(q, np.zeros(3, dtype=np.int64), 1.0, explore, policy, actions)
+    call(epsilon_greedy_actions, q, np.zeros(3, dtype=np.int64), 1.0, explore, policy, actions)
     u = np.random.default_rng(3).random(6)
     assert actions.tolist() == [int(5 * u[1]), int(5 * u[3]), int(5 * u[5])]
     assert policy.random() == np.random.default_rng(5).random()  # the policy stream untouched
@@ -555,7 +566,7 @@ def test_epsilon_greedy_draws_in_the_documented_order() -> None:
     for seed in range(10):
         explore, policy = np.random.default_rng(seed), np.random.default_rng(seed + 100)
         actions = np.zeros(8, dtype=np.int64)
-        epsilon_greedy_actions(q, np.zeros(8, dtype=np.int64), 0.5, explore, policy, actions)
+        call(epsilon_greedy_actions, q, np.zeros(8, dtype=np.int64), 0.5, explore, policy, actions)
         e, p = np.random.default_rng(seed), np.random.default_rng(seed + 100)
         expected = [int(5 * e.random()) if e.random() < 0.5 else int(5 * p.random())
                     for _ in range(8)]  # fmt: skip

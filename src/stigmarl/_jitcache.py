@@ -13,8 +13,8 @@ import os
 from pathlib import Path
 
 _KERNEL_FILES = (
-    "sim/_simd.py", "sim/fields.py", "sim/features.py", "sim/step.py", "sim/episode.py",
-    "sim/maps.py", "sim/params.py", "policies/kernels.py", "seeding.py",
+    "sim/_simd.py", "sim/pcg64.py", "sim/fields.py", "sim/features.py", "sim/step.py",
+    "sim/episode.py", "sim/maps.py", "sim/params.py", "policies/kernels.py", "seeding.py",
 )  # fmt: skip
 
 

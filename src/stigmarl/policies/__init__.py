@@ -20,6 +20,8 @@ imports the env, the engine or the episode loop at import time.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -33,6 +35,7 @@ from stigmarl.policies.kernels import (
     update_known,
 )
 from stigmarl.sim.params import n_states
+from stigmarl.sim.pcg64 import read_state, write_state
 
 if TYPE_CHECKING:
     from stigmarl.env import StigmergyEnv
@@ -65,7 +68,8 @@ class Policy:
     Attributes:
         name: the method name (SPEC §8), one of :data:`POLICY_NAMES`.
         env: the env the policy reads (positions, maps, coverage through ``env.engine``).
-        rng: the policy stream (actions, tie-breaks, noise); drawn from in drone order.
+        rng: the policy stream (actions, tie-breaks, noise); drawn from in drone order. A
+            numpy Generator on PCG64 (``np.random.default_rng``, :func:`stigmarl.seeding.stream`).
     """
 
     name: str = ""
@@ -73,6 +77,7 @@ class Policy:
     def __init__(self, env: StigmergyEnv, rng: np.random.Generator) -> None:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
+        read_state(rng, "rng")  # the kernels draw PCG64 (raises ValueError for another one)
         self.env = env
         self.rng = rng
         self._agents = list(env.possible_agents)
@@ -103,6 +108,13 @@ class Policy:
         """Fill ``actions (N,) int64`` for all drones (one compiled step's draws)."""
         raise NotImplementedError
 
+    @contextmanager
+    def _stream(self) -> Iterator[np.ndarray]:
+        """``self.rng``'s PCG64 state for a kernel, written back into ``self.rng`` after."""
+        st, saved = read_state(self.rng, "rng")
+        yield st
+        write_state(self.rng, st, saved)
+
 
 class RandomPolicy(Policy):
     """``random`` (SPEC §8): uniform over the 5 actions, ``floor(5 u)`` with one draw per drone."""
@@ -111,7 +123,8 @@ class RandomPolicy(Policy):
 
     def _decide(self, engine: Engine, observations: dict[str, Any],
                 infos: dict[str, dict[str, Any]], actions: np.ndarray) -> None:  # fmt: skip
-        random_actions(actions.shape[0], self.rng, actions)
+        with self._stream() as st:
+            random_actions(actions.shape[0], st, actions)
 
 
 class FrontierPolicy(Policy):
@@ -195,8 +208,9 @@ class FrontierPolicy(Policy):
                 infos: dict[str, dict[str, Any]], actions: np.ndarray) -> None:  # fmt: skip
         self._sync(engine)
         known = self._known if self._local else engine.covered[None]
-        frontier_actions(self._kinds, self._labels, known, engine.pos, self.rng, self._bfs,
-                         self._marks, actions)  # fmt: skip
+        with self._stream() as st:
+            frontier_actions(self._kinds, self._labels, known, engine.pos, st, self._bfs,
+                             self._marks, actions)  # fmt: skip
 
 
 class StigmergyPolicy(Policy):
@@ -219,7 +233,8 @@ class StigmergyPolicy(Policy):
         if engine.world is not self._world:
             self._world = engine.world
             self._kinds = np.ascontiguousarray(engine.world.kinds)
-        stigmergy_actions(self._kinds, engine.fields, engine.pos, self.rng, actions)
+        with self._stream() as st:
+            stigmergy_actions(self._kinds, engine.fields, engine.pos, st, actions)
 
 
 class QPolicy(Policy):
@@ -266,7 +281,8 @@ class QPolicy(Policy):
             ) from None
         if state.min() < 0 or state.max() >= self._n_states:
             raise ValueError(f"infos: state_index outside 0..{self._n_states - 1}: {state}")
-        greedy_actions(self.q, state, self.rng, actions)
+        with self._stream() as st:
+            greedy_actions(self.q, state, st, actions)
 
 
 def make_policy(name: str, env: StigmergyEnv, rng: np.random.Generator,

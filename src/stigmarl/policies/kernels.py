@@ -1,8 +1,10 @@
 """Compiled per-step decision rules of every method of SPEC §8.
 
 Each function fills ``actions (N,) int64`` for all drones from plain arrays and draws from the
-generator it is given, in a fixed order, so the compiled episode loop and the Python policy
-objects (:mod:`stigmarl.policies`) give the same actions for the same streams:
+stream it is given, in a fixed order, so the compiled episode loop and the Python policy
+objects (:mod:`stigmarl.policies`) give the same actions for the same streams. A stream is the
+``(4,) uint64`` PCG64 state of a generator (:func:`stigmarl.sim.pcg64.read_state`; a draw is
+``Generator.random()``, bit for bit):
 
 - ``random``: one draw per drone, ``floor(5 u)``.
 - ``frontier``: one draw per drone (the tie-break among equally near targets).
@@ -18,6 +20,7 @@ import numpy as np
 from numba import njit
 
 from stigmarl.sim.maps import OBSTACLE
+from stigmarl.sim.pcg64 import next_double
 
 __all__ = [
     "STIGMERGY_WEIGHTS",
@@ -40,10 +43,10 @@ STIGMERGY_WEIGHTS = (3.0, -2.0, -1.5, -2.0, 0.05)
 
 
 @njit(cache=True)
-def random_actions(n: int, rng: np.random.Generator, actions: np.ndarray) -> None:
+def random_actions(n: int, rng: np.ndarray, actions: np.ndarray) -> None:
     """Uniform actions: ``floor(5 u)`` with one ``u ~ U[0, 1)`` per drone."""
     for i in range(n):
-        actions[i] = min(int(rng.random() * 5.0), HOVER)
+        actions[i] = min(int(next_double(rng) * 5.0), HOVER)
 
 
 @njit(cache=True, inline="always")
@@ -134,7 +137,7 @@ def _first_step(kinds: np.ndarray, start: int, target: int, scratch: np.ndarray,
 
 @njit(cache=True)
 def frontier_actions(kinds: np.ndarray, labels: np.ndarray, known: np.ndarray,
-                     pos: np.ndarray, rng: np.random.Generator, scratch: np.ndarray,
+                     pos: np.ndarray, rng: np.ndarray, scratch: np.ndarray,
                      marks: np.ndarray, actions: np.ndarray) -> None:  # fmt: skip
     """Frontier exploration (SPEC §8): one step towards the nearest uncovered reachable cell.
 
@@ -171,7 +174,7 @@ def frontier_actions(kinds: np.ndarray, labels: np.ndarray, known: np.ndarray,
         r0 = pos[i, 0]
         c0 = pos[i, 1]
         comp = labels[r0, c0]
-        u = rng.random()
+        u = next_double(rng)
         target = -1
         for d in range(1, h + w - 1 if per_drone or left[comp] > 0 else 1):
             k = 0
@@ -230,7 +233,7 @@ def update_known(known: np.ndarray, pos: np.ndarray, rs: int, links: np.ndarray,
 
 @njit(cache=True)
 def stigmergy_actions(kinds: np.ndarray, fields: np.ndarray, pos: np.ndarray,
-                      rng: np.random.Generator, actions: np.ndarray) -> None:  # fmt: skip
+                      rng: np.ndarray, actions: np.ndarray) -> None:  # fmt: skip
     """Stigmergy-only rule (SPEC §8) on each drone's map.
 
     Score of each valid move (in grid, not an obstacle) on its target cell:
@@ -250,7 +253,7 @@ def stigmergy_actions(kinds: np.ndarray, fields: np.ndarray, pos: np.ndarray,
         best = HOVER
         best_score = 0.0
         for d in range(4):
-            noise = -half + 2.0 * half * rng.random()
+            noise = -half + 2.0 * half * next_double(rng)
             rr = pos[i, 0] + _DR[d]
             cc = pos[i, 1] + _DC[d]
             if rr < 0 or rr >= h or cc < 0 or cc >= w or kinds[rr, cc] == OBSTACLE:
@@ -293,25 +296,25 @@ def _greedy(q: np.ndarray, t: int, s: int, u: float) -> int:
 
 
 @njit(cache=True)
-def greedy_actions(q: np.ndarray, state: np.ndarray, rng: np.random.Generator,
+def greedy_actions(q: np.ndarray, state: np.ndarray, rng: np.ndarray,
                    actions: np.ndarray) -> None:  # fmt: skip
     """Greedy Q actions; ``q (T, S, 5)``, drone ``i`` uses table ``i`` (or 0 when shared)."""
     shared = q.shape[0] == 1
     for i in range(state.shape[0]):
-        actions[i] = _greedy(q, 0 if shared else i, state[i], rng.random())
+        actions[i] = _greedy(q, 0 if shared else i, state[i], next_double(rng))
 
 
 @njit(cache=True)
 def epsilon_greedy_actions(q: np.ndarray, state: np.ndarray, epsilon: float,
-                           explore_rng: np.random.Generator, policy_rng: np.random.Generator,
+                           explore_rng: np.ndarray, policy_rng: np.ndarray,
                            actions: np.ndarray) -> None:  # fmt: skip
     """Epsilon-greedy Q actions for training (see the module docstring for the draws)."""
     shared = q.shape[0] == 1
     for i in range(state.shape[0]):
-        if explore_rng.random() < epsilon:
-            actions[i] = min(int(explore_rng.random() * 5.0), HOVER)
+        if next_double(explore_rng) < epsilon:
+            actions[i] = min(int(next_double(explore_rng) * 5.0), HOVER)
         else:
-            actions[i] = _greedy(q, 0 if shared else i, state[i], policy_rng.random())
+            actions[i] = _greedy(q, 0 if shared else i, state[i], next_double(policy_rng))
 
 
 @njit(cache=True)

@@ -32,6 +32,7 @@ from stigmarl.sim.params import (
     Params,
     pack,
 )
+from stigmarl.sim.pcg64 import next_double, read_state, write_state
 from stigmarl.sim.step import (
     C_COVERED,
     C_DETECTED,
@@ -107,14 +108,25 @@ def _episode(kinds, victims, starts, policy, policy_rng, explore_rng, comm_rng, 
              trace_act):  # fmt: skip
     """Reset, then ``max_steps`` steps of ``policy``; fills ``curve``, ``stats``, ``counters``.
 
-    ``policy`` is a :data:`POLICY_CODES` value. With ``policy = Q_TABLE``, ``q (T, S, 5)``
-    holds the tables (drone ``i`` uses table ``i``, or 0 when ``T == 1``); with ``learn`` the
-    drones act epsilon-greedily and ``q`` / ``touched (T, S)`` are updated in place after
-    every step (training), else they act greedily (evaluation). ``trace_pos (T + 1, N, 2)``
-    and ``trace_act (T, N)`` record the trajectory when their first dimension is non-zero.
+    ``policy`` is a :data:`POLICY_CODES` value; ``policy_rng``, ``explore_rng`` and
+    ``comm_rng`` are ``(4,) uint64`` PCG64 states (:mod:`stigmarl.sim.pcg64`). With ``policy
+    = Q_TABLE``, ``q (T, S, 5)`` holds the tables (drone ``i`` uses table ``i``, or 0 when ``T
+    == 1``); with ``learn`` the drones act epsilon-greedily and ``q`` / ``touched (T, S)`` are
+    updated in place after every step (training), else they act greedily (evaluation).
+    ``trace_pos (T + 1, N, 2)`` and ``trace_act (T, N)`` record the trajectory when their
+    first dimension is non-zero.
+    Returns the number of free cells, or -1 / -2 (and does nothing) when a victim / a drone
+    start is off the grid.
     """
     h, w = kinds.shape
     n = starts.shape[0]
+    # off-grid cells (run_episode leaves this check to the kernel): -1 victims, -2 starts
+    for k in range(victims.shape[0]):
+        if victims[k, 0] < 0 or victims[k, 0] >= h or victims[k, 1] < 0 or victims[k, 1] >= w:
+            return -1
+    for k in range(n):
+        if starts[k, 0] < 0 or starts[k, 0] >= h or starts[k, 1] < 0 or starts[k, 1] >= w:
+            return -2
     victim_at = np.full((h, w), -1, dtype=np.int64)  # as World.victim_index()
     for k in range(victims.shape[0]):
         victim_at[victims[k, 0], victims[k, 1]] = k
@@ -153,7 +165,7 @@ def _episode(kinds, victims, starts, policy, policy_rng, explore_rng, comm_rng, 
     counters[:] = 0
     if local:
         for p in range(n_pairs):
-            link_u[p] = comm_rng.random()
+            link_u[p] = next_double(comm_rng)
     if post_move(kinds, victim_at, pos, 0, cover_step, detect_step, counters, fields, scratch,
                  delta,
                  link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
@@ -182,7 +194,7 @@ def _episode(kinds, victims, starts, policy, policy_rng, explore_rng, comm_rng, 
         prev_state[:] = state
         if local:
             for p in range(n_pairs):
-                link_u[p] = comm_rng.random()
+                link_u[p] = next_double(comm_rng)
         if transition(kinds, victim_at, pos, actions, t, cover_step, detect_step, counters,
                       fields, scratch, delta, link_u, links, ints, terms, rewards, feats, state,
                       fp, ip, keep, diff, cov_edges, vic_edges, dens_edges, weights):  # fmt: skip
@@ -256,7 +268,9 @@ def run_episode(
         world: the map (see :func:`~stigmarl.sim.maps.generate_world`).
         policy: ``random``, ``frontier``, ``stigmergy`` or ``q`` (SPEC §8).
         policy_rng: stream of the policy's draws (actions, tie-breaks, noise).
-        comm_rng: stream of the link draws; required for ``comm="local"``.
+        comm_rng: stream of the link draws; required for ``comm="local"``. Both are numpy
+            Generators on PCG64 (``np.random.default_rng``, :func:`stigmarl.seeding.stream`);
+            they advance by the draws made, as if drawn from directly.
         features, comm, dropout: observation feature set and comm mode (SPEC §5, §6).
         q: ``(T, S, 5) float64`` Q-tables for ``policy="q"`` (``T`` = drones, or 1 shared).
         learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
@@ -279,7 +293,7 @@ def run_episode(
         args[1] = params.lazy_ip(code == Q_TABLE)
     if comm == "local" and comm_rng is None:
         raise ValueError("comm_rng: local comm needs a generator for the link draws")
-    check_world(config, world)
+    check_world(config, world, cell_ranges=False)  # the kernel checks the ranges
     n = world.starts.shape[0]
     if code == Q_TABLE:
         n_states = params.n_states
@@ -299,13 +313,27 @@ def run_episode(
     counters = np.zeros(2, dtype=np.int64)
     trace_pos = np.zeros((t_max + 1 if trace else 0, n, 2), dtype=np.int64)
     trace_act = np.zeros((t_max if trace else 0, n), dtype=np.int64)
+    # the generators' PCG64 states go in as plain arrays (a Generator argument costs ~20 us
+    # per call) and come back into the generators after the episode
+    streams = [(policy_rng, *read_state(policy_rng, "policy_rng"))]
+    explore = comm_state = _NO_STREAM
+    if learning.active:
+        streams.append((learning.explore_rng, *read_state(learning.explore_rng,
+                                                          "learning.explore_rng")))  # fmt: skip
+        explore = streams[-1][1]
+    if comm == "local":
+        streams.append((comm_rng, *read_state(comm_rng, "comm_rng")))
+        comm_state = streams[-1][1]
     n_free = _episode(np.ascontiguousarray(world.kinds),
                       np.ascontiguousarray(world.victims, dtype=np.int64),
-                      np.ascontiguousarray(world.starts, dtype=np.int64), code, policy_rng,
-                      learning.explore_rng, comm_rng or _UNUSED_RNG, *args, q, learning.touched,
-                      learning.active, learning.epsilon, learning.learning_rate,
-                      learning.discount, curve, stats, counters, trace_pos,
-                      trace_act)  # fmt: skip
+                      np.ascontiguousarray(world.starts, dtype=np.int64), code, streams[0][1],
+                      explore, comm_state, *args, q, learning.touched, learning.active,
+                      learning.epsilon, learning.learning_rate, learning.discount, curve, stats,
+                      counters, trace_pos, trace_act)  # fmt: skip
+    for rng, st, saved in streams:
+        write_state(rng, st, saved)
+    if n_free < 0:
+        raise _off_grid("victims" if n_free == -1 else "starts", *world.shape)
     return EpisodeResult(
         metrics=metrics_from_stats(stats, counters, n_free, len(world.victims), t_max),
         coverage_curve=curve,
@@ -335,14 +363,18 @@ class Learning:
 
 
 # Stand-ins for what a mode never reads or draws from (the kernel's arguments are typed).
-_UNUSED_RNG = np.random.default_rng(0)
+_NO_STREAM = np.zeros(4, dtype=np.uint64)
 _NO_Q = np.zeros((1, 1, 5))
-_NOT_LEARNING = Learning(0.0, 0.0, 0.0, _UNUSED_RNG, np.zeros((1, 1), dtype=np.bool_), False)
+_NOT_LEARNING = Learning(0.0, 0.0, 0.0, np.random.default_rng(0),
+                         np.zeros((1, 1), dtype=np.bool_), False)  # fmt: skip
 
 
-def check_world(config: EnvConfig, world: World) -> None:
+def check_world(config: EnvConfig, world: World, *, cell_ranges: bool = True) -> None:
     """Raise ``ValueError`` when ``world`` does not fit ``config`` (size, drone count) or
-    places a victim or a drone start off the grid (the kernels index without bounds checks)."""
+    places a victim or a drone start off the grid (the kernels index without bounds checks).
+
+    ``cell_ranges=False`` skips the off-grid test, for a caller whose kernel makes it.
+    """
     h, w = world.shape
     if (h, w) != (config.height, config.width):
         raise ValueError(f"world: {h} x {w} map does not match the {config.height} x "
@@ -354,5 +386,11 @@ def check_world(config: EnvConfig, world: World) -> None:
         if cells.ndim != 2 or cells.shape[1] != 2:
             raise ValueError(f"world: {name} must be an (n, 2) array of (row, col), got shape "
                              f"{cells.shape}")  # fmt: skip
-        if cells.size and (cells.min() < 0 or cells[:, 0].max() >= h or cells[:, 1].max() >= w):
-            raise ValueError(f"world: {name} has a cell off the {h} x {w} grid")
+        if not cell_ranges or not cells.size:
+            continue
+        if cells.min() < 0 or cells[:, 0].max() >= h or cells[:, 1].max() >= w:
+            raise _off_grid(name, h, w)
+
+
+def _off_grid(name: str, h: int, w: int) -> ValueError:
+    return ValueError(f"world: {name} has a cell off the {h} x {w} grid")
