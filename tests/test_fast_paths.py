@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stigmarl.config import preset
+from stigmarl.config import EnvConfig, preset
 from stigmarl.seeding import stream
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.episode import run_episode
@@ -18,6 +18,7 @@ from stigmarl.sim.features import cone_means, observe
 from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
 from stigmarl.sim.maps import OBSTACLE, World, generate_world
 from stigmarl.sim.params import IP_CONE, IP_OBSERVE, OBSERVE_ALL, pack
+from stigmarl.sim.reference import ReferenceEngine
 from stigmarl.sim.step import _lone_windows
 
 
@@ -120,6 +121,31 @@ def test_lone_windows_are_those_no_other_window_overlaps():
     assert _lone_windows(pos, 2, True).all()  # local comm: every drone writes its own map
     same_cell = np.array([[5, 5], [5, 5]], dtype=np.int64)
     assert not _lone_windows(same_cell, 0, False).any()
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2, 3])
+@pytest.mark.parametrize("comm", ["global", "local"])
+def test_crowded_deposits_equal_the_reference_exactly(radius, comm):
+    """Ten drones on a 9 x 11 grid with many victims and hazards: windows overlap on most
+    cells and drones share cells, so most deposits are totals of several drones (collected,
+    then added once). Fields must equal the reference's literal delta sums bit for bit."""
+    cfg = EnvConfig(height=9, width=11, n_drones=10, n_victims=25, n_hazards=20, n_obstacles=4,
+                    sensing_radius=radius, exclusion_size=5, start_size=5,
+                    max_steps=30)  # fmt: skip
+    for seed in range(3):
+        world = generate_world(cfg, stream(seed, "eval_maps", 0))
+        dropout = 0.3 if comm == "local" else 0.0
+        fast = Engine(cfg, comm=comm, dropout=dropout)
+        ref = ReferenceEngine(cfg, comm=comm, dropout=dropout)
+        fast.reset(world, stream(seed, "comm", 0))
+        ref.reset(world, stream(seed, "comm", 0))
+        actions = stream(seed, "policy", 0).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+        for t in range(cfg.max_steps + 1):
+            assert fast.fields.tobytes() == ref.fields.tobytes(), f"step {t}"
+            assert (fast.pos == ref.pos).all()
+            if t < cfg.max_steps:
+                fast.step(actions[t])
+                ref.step(actions[t])
 
 
 @pytest.mark.parametrize("which", ["victims", "starts"])
