@@ -96,8 +96,9 @@ def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
 
 
 @njit(cache=True, inline="always")
-def _interior_cones(flat, vic, cov, w, depth, f):
-    """The eight cone means of a drone at least ``depth`` cells from every edge, into ``f``.
+def _interior_cones(flat, vic, cov, w, depth, f, i):
+    """The eight cone means of a drone at least ``depth`` cells from every edge, into
+    ``f[i, 5:13]``.
 
     ``flat`` is the fields array flattened; ``vic`` / ``cov`` are the flat indices of the
     drone's cell in its map's victim / coverage layer. All four cones are then whole
@@ -124,20 +125,21 @@ def _interior_cones(flat, vic, cov, w, depth, f):
             ve += flat[np.uint64(vic + o)]
             ce += flat[np.uint64(cov + o)]
     count = depth * depth
-    f[5] = vn / count
-    f[6] = vs / count
-    f[7] = vw / count
-    f[8] = ve / count
-    f[9] = cn / count
-    f[10] = cs / count
-    f[11] = cw / count
-    f[12] = ce / count
+    f[i, 5] = vn / count
+    f[i, 6] = vs / count
+    f[i, 7] = vw / count
+    f[i, 8] = ve / count
+    f[i, 9] = cn / count
+    f[i, 10] = cs / count
+    f[i, 11] = cw / count
+    f[i, 12] = ce / count
 
 
 @njit(cache=True, inline="always")
-def _edge_cones(flat, vic, cov, r, c, h, w, depth, tau_max, f):
-    """The eight cone means of a drone near an edge, into ``f``: :func:`cone_means` for each
-    direction in turn (same cells, same order, same results), on flat uint64 indices."""
+def _edge_cones(flat, vic, cov, r, c, h, w, depth, tau_max, f, i):
+    """The eight cone means of a drone near an edge, into ``f[i, 5:13]``: :func:`cone_means`
+    for each direction in turn (same cells, same order, same results), on flat uint64
+    indices."""
     for d in range(4):
         sv = 0.0
         sc = 0.0
@@ -165,11 +167,11 @@ def _edge_cones(flat, vic, cov, r, c, h, w, depth, tau_max, f):
                 sc += flat[np.uint64(cov) + o]
             count += hi - lo + 1
         if count == 0:
-            f[5 + d] = 0.0
-            f[9 + d] = tau_max
+            f[i, 5 + d] = 0.0
+            f[i, 9 + d] = tau_max
         else:
-            f[5 + d] = sv / count
-            f[9 + d] = sc / count
+            f[i, 5 + d] = sv / count
+            f[i, 9 + d] = sc / count
 
 
 @njit(cache=True, inline="always")
@@ -197,25 +199,25 @@ def _bin(value: float, edges: np.ndarray) -> int:
 
 
 @njit(cache=True, inline="always")
-def _state_index(f, n_neigh, risk_thr, vdir_thr, bins, cov_edges, vic_edges, dens_edges, wt):
-    tc = _bin(f[0], cov_edges)
-    tv = _bin(f[1], vic_edges)
-    risk = 1 if f[2] > risk_thr else 0
-    battery = min(bins - 1, int(math.floor(bins * f[4])))
-    obstacles = int(f[14]) + 2 * int(f[15]) + 4 * int(f[16]) + 8 * int(f[17])
+def _state_index(f, i, n_neigh, risk_thr, vdir_thr, bins, cov_edges, vic_edges, dens_edges, wt):
+    tc = _bin(f[i, 0], cov_edges)
+    tv = _bin(f[i, 1], vic_edges)
+    risk = 1 if f[i, 2] > risk_thr else 0
+    battery = min(bins - 1, int(math.floor(bins * f[i, 4])))
+    obstacles = int(f[i, 14]) + 2 * int(f[i, 15]) + 4 * int(f[i, 16]) + 8 * int(f[i, 17])
     # argmax / argmin, first on ties, written as selects (no data-dependent branches)
     best = 0
-    top = f[5]
+    top = f[i, 5]
     for d in range(1, 4):
-        v = f[5 + d]
+        v = f[i, 5 + d]
         more = v > top
         best = d if more else best
         top = v if more else top
     victim_dir = best if top > vdir_thr else 4
     coverage_dir = 0
-    low = f[9]
+    low = f[i, 9]
     for d in range(1, 4):
-        v = f[9 + d]
+        v = f[i, 9 + d]
         less = v < low
         coverage_dir = d if less else coverage_dir
         low = v if less else low
@@ -244,8 +246,9 @@ def discretise(
     (argmin of c_*, first on ties), neighbour-density bin of the neighbour count; combined
     with ``weights`` (``Params.weights``: each factor's place value, 0 if absent).
     """
-    return _state_index(f, n_neigh, fp[FP_RISK_THR], fp[FP_VDIR_THR], ip[IP_BATT_BINS],
-                        cov_edges, vic_edges, dens_edges, weights)  # fmt: skip
+    return _state_index(f.reshape((1, f.shape[0])), 0, n_neigh, fp[FP_RISK_THR],
+                        fp[FP_VDIR_THR], ip[IP_BATT_BINS], cov_edges, vic_edges, dens_edges,
+                        weights)  # fmt: skip
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -294,25 +297,25 @@ def observe(
     local = ip[IP_LOCAL] == 1
     cones = ip[IP_OBSERVE] == OBSERVE_ALL
     b_norm = (max_steps - t) / max_steps
+    f = feats  # rows indexed in place: a row view per drone costs more than its use here
     for i in range(n):
         m = i if local else 0
         r = pos[i, 0]
         c = pos[i, 1]
-        f = feats[i]
         cell = (m * n_layers * h + r) * w + c  # flat index in layer 0 of the drone's map
         for k in range(4):
-            f[k] = _clip(flat[np.uint64(cell + k * h * w)], tau_max)
-        f[4] = b_norm
+            f[i, k] = _clip(flat[np.uint64(cell + k * h * w)], tau_max)
+        f[i, 4] = b_norm
         if cones:
             layer0 = cell - r * w - c  # flat index of the map's layer 0, cell (0, 0)
             if depth <= r < h - depth and depth <= c < w - depth:
-                _interior_cones(flat, cell + h * w, cell, w, depth, f)
+                _interior_cones(flat, cell + h * w, cell, w, depth, f, i)
             else:
-                _edge_cones(flat, layer0 + h * w, layer0, r, c, h, w, depth, tau_max, f)
+                _edge_cones(flat, layer0 + h * w, layer0, r, c, h, w, depth, tau_max, f, i)
             for q in range(5, 13):
-                f[q] = _clip(f[q], tau_max)
-        f[13] = n_neigh[i] / (n - 1) if n > 1 else 0.0
+                f[i, q] = _clip(f[i, q], tau_max)
+        f[i, 13] = n_neigh[i] / (n - 1) if n > 1 else 0.0
         for d in range(4):
-            f[14 + d] = 1.0 if blocked(kinds, r, c, d) else 0.0
-        state[i] = _state_index(f, n_neigh[i], risk_thr, vdir_thr, bins, cov_edges, vic_edges,
-                                dens_edges, weights)  # fmt: skip
+            f[i, 14 + d] = 1.0 if blocked(kinds, r, c, d) else 0.0
+        state[i] = _state_index(f, i, n_neigh[i], risk_thr, vdir_thr, bins, cov_edges,
+                                vic_edges, dens_edges, weights)  # fmt: skip
