@@ -291,7 +291,8 @@ def run_episode(
     # observation; rl_only / no_gradient states need no cone. The results are identical.
     if not full_state:
         args[1] = params.lazy_ip(code == Q_TABLE)
-    if comm == "local" and comm_rng is None:
+    local = params.ip[IP_LOCAL] == 1  # (what the kernel does, whatever ``comm`` says)
+    if local and comm_rng is None:
         raise ValueError("comm_rng: local comm needs a generator for the link draws")
     check_world(config, world, cell_ranges=False)  # the kernel checks the ranges
     n = world.starts.shape[0]
@@ -316,12 +317,12 @@ def run_episode(
     # the generators' PCG64 states go in as plain arrays (a Generator argument costs ~20 us
     # per call) and come back into the generators after the episode
     streams = [(policy_rng, *read_state(policy_rng, "policy_rng"))]
-    explore = comm_state = _NO_STREAM
+    explore = comm_state = np.zeros(4, dtype=np.uint64)  # (never drawn from)
     if learning.active:
         streams.append((learning.explore_rng, *read_state(learning.explore_rng,
                                                           "learning.explore_rng")))  # fmt: skip
         explore = streams[-1][1]
-    if comm == "local":
+    if local:
         streams.append((comm_rng, *read_state(comm_rng, "comm_rng")))
         comm_state = streams[-1][1]
     n_free = _episode(np.ascontiguousarray(world.kinds),
@@ -363,7 +364,6 @@ class Learning:
 
 
 # Stand-ins for what a mode never reads or draws from (the kernel's arguments are typed).
-_NO_STREAM = np.zeros(4, dtype=np.uint64)
 _NO_Q = np.zeros((1, 1, 5))
 _NOT_LEARNING = Learning(0.0, 0.0, 0.0, np.random.default_rng(0),
                          np.zeros((1, 1), dtype=np.bool_), False)  # fmt: skip
