@@ -14,7 +14,9 @@ from numba import njit
 import stigmarl
 from stigmarl.config import preset
 from stigmarl.policies import make_policy
+from stigmarl.policies.kernels import random_actions
 from stigmarl.seeding import stream
+from stigmarl.sim.engine import Engine
 from stigmarl.sim.episode import run_episode
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.pcg64 import next_double, read_state, write_state
@@ -69,6 +71,36 @@ def test_run_episode_advances_its_generators_as_drawing_directly() -> None:
     a = run_episode(cfg, world, policy_rng=rng).metrics
     b = run_episode(cfg, world, policy_rng=ref_policy).metrics
     assert a == b
+
+
+def test_one_generator_passed_as_two_streams_draws_as_one() -> None:
+    """policy_rng is comm_rng: the draws interleave in the generator as the kernel makes them
+    (n_pairs at reset, then per step n random actions and n_pairs link draws)."""
+    cfg = preset("smoke")
+    world = generate_world(cfg, stream(0, "eval_maps", 0))
+    g = np.random.default_rng(5)
+    run_episode(cfg, world, policy_rng=g, comm_rng=g, comm="local", dropout=0.3)
+    n, steps = cfg.n_drones, cfg.max_steps
+    ref = np.random.default_rng(5)
+    ref.random(n * (n - 1) // 2 + steps * (n + n * (n - 1) // 2))
+    assert g.bit_generator.state == ref.bit_generator.state
+    # the same episode stepped by the Engine, which draws its links from the generator
+    # itself, with the random actions drawn from it in between
+    h = np.random.default_rng(5)
+    fast = run_episode(cfg, world, policy_rng=h, comm_rng=h, comm="local", dropout=0.3,
+                       trace=True)  # fmt: skip
+    g2 = np.random.default_rng(5)
+    eng = Engine(cfg, comm="local", dropout=0.3)
+    eng.reset(world, g2)
+    actions = np.zeros(n, dtype=np.int64)
+    for t in range(steps):
+        st, saved = read_state(g2)
+        random_actions(n, st, actions)
+        write_state(g2, st, saved)
+        assert actions.tolist() == fast.actions[t].tolist(), f"step {t}"
+        eng.step(actions)
+    assert eng.metrics()["coverage_pct"] == fast.metrics["coverage_pct"]
+    assert g2.bit_generator.state == h.bit_generator.state
 
 
 def test_other_bit_generators_are_refused() -> None:

@@ -746,3 +746,15 @@ def test_full_coverage_at_reset_gives_steps_to_90_zero(engine_cls) -> None:
     m = started(engine_cls, world, cfg).metrics()
     assert (m["coverage_pct"], m["steps_to_90_coverage"], m["first_victim_step"]) == (100.0, 0, 0)
     assert len(m["coverage_curve"]) == 0
+
+
+def test_discretise_takes_a_strided_feature_vector() -> None:
+    """A column of a feature matrix (not contiguous) gives the same state as its copy."""
+    cfg = EnvConfig()
+    rows = np.stack([vec(tau_c=0.3, tau_v=2.0, v=(0.1, 0.9, 0.2, 0.0), w=(1, 0, 0, 1)),
+                     vec(tau_c=5.0, b=0.2, c=(0.5, 0.1, 0.4, 0.3))])  # fmt: skip
+    for k in range(2):
+        col = np.ascontiguousarray(rows.T)[:, k]  # (18,) with stride 2
+        assert not col.flags.c_contiguous
+        assert compiled_index(cfg, "hybrid", col, 2) == compiled_index(cfg, "hybrid",
+                                                                         col.copy(), 2)  # fmt: skip

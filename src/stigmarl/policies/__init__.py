@@ -112,8 +112,10 @@ class Policy:
     def _stream(self) -> Iterator[np.ndarray]:
         """``self.rng``'s PCG64 state for a kernel, written back into ``self.rng`` after."""
         st, saved = read_state(self.rng, "rng")
-        yield st
-        write_state(self.rng, st, saved)
+        try:
+            yield st
+        finally:
+            write_state(self.rng, st, saved)
 
 
 class RandomPolicy(Policy):

@@ -268,9 +268,10 @@ def run_episode(
         world: the map (see :func:`~stigmarl.sim.maps.generate_world`).
         policy: ``random``, ``frontier``, ``stigmergy`` or ``q`` (SPEC §8).
         policy_rng: stream of the policy's draws (actions, tie-breaks, noise).
-        comm_rng: stream of the link draws; required for ``comm="local"``. Both are numpy
-            Generators on PCG64 (``np.random.default_rng``, :func:`stigmarl.seeding.stream`);
-            they advance by the draws made, as if drawn from directly.
+        comm_rng: stream of the link draws; required in local comm (``comm="local"``, or
+            ``params`` packed for it). Both are numpy Generators on PCG64
+            (``np.random.default_rng``, :func:`stigmarl.seeding.stream`); they advance by the
+            draws made, as if drawn from directly (also when one generator is passed twice).
         features, comm, dropout: observation feature set and comm mode (SPEC §5, §6).
         q: ``(T, S, 5) float64`` Q-tables for ``policy="q"`` (``T`` = drones, or 1 shared).
         learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
@@ -314,25 +315,33 @@ def run_episode(
     counters = np.zeros(2, dtype=np.int64)
     trace_pos = np.zeros((t_max + 1 if trace else 0, n, 2), dtype=np.int64)
     trace_act = np.zeros((t_max if trace else 0, n), dtype=np.int64)
-    # the generators' PCG64 states go in as plain arrays (a Generator argument costs ~20 us
-    # per call) and come back into the generators after the episode
-    streams = [(policy_rng, *read_state(policy_rng, "policy_rng"))]
-    explore = comm_state = np.zeros(4, dtype=np.uint64)  # (never drawn from)
+    # The generators' PCG64 states go in as plain arrays (a Generator argument costs ~20 us
+    # per call) and back into the generators after the episode. One generator passed as two
+    # streams gets one state array, so its draws interleave as if drawn from directly.
+    states: dict[int, tuple[np.random.Generator, np.ndarray, dict]] = {}
+
+    def state_of(rng: np.random.Generator, name: str) -> np.ndarray:
+        if id(rng) not in states:
+            states[id(rng)] = (rng, *read_state(rng, name))
+        return states[id(rng)][1]
+
+    unused = np.zeros(4, dtype=np.uint64)  # (never drawn from)
+    policy_st = state_of(policy_rng, "policy_rng")
+    explore_st = comm_st = unused
     if learning.active:
-        streams.append((learning.explore_rng, *read_state(learning.explore_rng,
-                                                          "learning.explore_rng")))  # fmt: skip
-        explore = streams[-1][1]
+        explore_st = state_of(learning.explore_rng, "learning.explore_rng")
     if local:
-        streams.append((comm_rng, *read_state(comm_rng, "comm_rng")))
-        comm_state = streams[-1][1]
-    n_free = _episode(np.ascontiguousarray(world.kinds),
-                      np.ascontiguousarray(world.victims, dtype=np.int64),
-                      np.ascontiguousarray(world.starts, dtype=np.int64), code, streams[0][1],
-                      explore, comm_state, *args, q, learning.touched, learning.active,
-                      learning.epsilon, learning.learning_rate, learning.discount, curve, stats,
-                      counters, trace_pos, trace_act)  # fmt: skip
-    for rng, st, saved in streams:
-        write_state(rng, st, saved)
+        comm_st = state_of(comm_rng, "comm_rng")
+    try:
+        n_free = _episode(np.ascontiguousarray(world.kinds),
+                          np.ascontiguousarray(world.victims, dtype=np.int64),
+                          np.ascontiguousarray(world.starts, dtype=np.int64), code, policy_st,
+                          explore_st, comm_st, *args, q, learning.touched, learning.active,
+                          learning.epsilon, learning.learning_rate, learning.discount, curve,
+                          stats, counters, trace_pos, trace_act)  # fmt: skip
+    finally:
+        for rng, st, saved in states.values():
+            write_state(rng, st, saved)
     if n_free < 0:
         raise _off_grid("victims" if n_free == -1 else "starts", *world.shape)
     return EpisodeResult(

@@ -246,7 +246,8 @@ def discretise(
     (argmin of c_*, first on ties), neighbour-density bin of the neighbour count; combined
     with ``weights`` (``Params.weights``: each factor's place value, 0 if absent).
     """
-    return _state_index(f.reshape((1, f.shape[0])), 0, n_neigh, fp[FP_RISK_THR],
+    return _state_index(np.ascontiguousarray(f).reshape((1, f.shape[0])), 0, n_neigh,
+                        fp[FP_RISK_THR],
                         fp[FP_VDIR_THR], ip[IP_BATT_BINS], cov_edges, vic_edges, dens_edges,
                         weights)  # fmt: skip
 

@@ -40,13 +40,13 @@ def read_state(rng: np.random.Generator, name: str = "rng") -> tuple[np.ndarray,
     words = saved["state"]["state"].to_bytes(16, "little") + saved["state"]["inc"].to_bytes(
         16, "little"
     )
-    return np.frombuffer(bytearray(words), dtype=np.uint64), saved
+    return np.frombuffer(words, dtype="<u8").astype(np.uint64), saved  # (a native copy)
 
 
 def write_state(rng: np.random.Generator, st: np.ndarray, saved: dict) -> None:
     """Set ``rng``'s PCG64 state to ``st``; ``saved`` is the dict :func:`read_state` gave
     (its increment and buffered 32-bit draw are kept)."""
-    saved["state"]["state"] = int.from_bytes(st[:2].tobytes(), "little")
+    saved["state"]["state"] = int.from_bytes(st[:2].astype("<u8").tobytes(), "little")
     rng.bit_generator.state = saved
 
 
