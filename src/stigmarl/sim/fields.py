@@ -36,26 +36,27 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
     """
     n_maps, n_layers, h, w = src.shape
     hw = h * w
-    flat_src = src.reshape(n_maps * n_layers, hw)
-    flat_dst = dst.reshape(n_maps * n_layers, hw)
+    flat_src = src.reshape(src.size)  # layers addressed by offset (a row view costs more)
+    flat_dst = dst.reshape(dst.size)
     for q in range(n_maps * n_layers):
         if q % n_layers >= live:
             continue
         d = diff[q % n_layers]
         a = keep[q % n_layers]
-        s = flat_src[q]
-        o = flat_dst[q]
         if h >= 2 and w >= 5:
-            _strips(s, o, h, w, a, d)
+            _strips(flat_src, flat_dst, np.uint64(q * hw), h, w, a, d)
         else:
+            s = flat_src[q * hw : (q + 1) * hw]
+            o = flat_dst[q * hw : (q + 1) * hw]
             for r in range(h):
                 for c in range(w):
                     _edge_cell(s, o, r, c, h, w, a, d)
 
 
 @njit(cache=True, inline="always")
-def _strips(s, o, h, w, a, d):
-    """One layer (``h >= 2``, ``w >= 5``) in vertical strips four columns wide.
+def _strips(s, o, base, h, w, a, d):
+    """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in vertical strips four
+    columns wide.
 
     Each strip runs down the rows with two-lane vectors, keeping the current row and its
     south differences in registers. The north difference of a cell is minus the south
@@ -72,18 +73,19 @@ def _strips(s, o, h, w, a, d):
     va = vsplat(a)
     vd = vsplat(d)
     uw = np.uint64(w)
-    _strip(s, o, h, uw, np.uint64(0), True, False, va, vd)
+    _strip(s, o, h, uw, base, True, False, va, vd)
     c = 4
     while c + 4 < w:
-        _strip(s, o, h, uw, np.uint64(c), False, False, va, vd)
+        _strip(s, o, h, uw, base + np.uint64(c), False, False, va, vd)
         c += 4
-    _strip(s, o, h, uw, np.uint64(w - 4), False, True, va, vd)
+    _strip(s, o, h, uw, base + np.uint64(w - 4), False, True, va, vd)
 
 
 @njit(cache=True, inline="always")
 def _strip(s, o, h, uw, c, first, last, va, vd):
-    """Columns ``c .. c + 3`` of every row (``first``: ``c`` is column 0; ``last``: column
-    ``c + 3`` is the last one). Row 0 has no north neighbour (difference +0.0)."""
+    """Columns ``c .. c + 3`` of every row, ``c`` the flat index of the first one in row 0
+    (``first``: it is column 0; ``last``: column ``c + 3`` is the last one). Row 0 has no
+    north neighbour (difference +0.0)."""
     x0 = vload(s, c)
     x1 = vload(s, c + np.uint64(2))
     p0 = vzero()
