@@ -7,7 +7,7 @@ than a whole step of the simulation. The kernels therefore take the generator's 
 :func:`next_double`, which is ``Generator.random()`` bit for bit (numpy's PCG64: the 128-bit
 LCG step, then the XSL-RR output, then the top 53 bits as a double).
 :func:`read_state` reads the state from a generator and :func:`write_state` writes it back,
-so the generator then continues exactly as if numba had drawn from it (about 6 µs for the
+so the generator then continues exactly as if numba had drawn from it (about 10 µs for the
 pair). A test compares thousands of draws and the written-back state with numpy's own.
 """
 
