@@ -6,6 +6,7 @@
   values, written as CSV.
 - :mod:`stigmarl.analysis.figures`: Figs. 2–6 as byte-reproducible PNG and SVG.
 - :mod:`stigmarl.analysis.report`: ``report.md`` and a self-contained ``report.html``.
+- :mod:`stigmarl.analysis.document`: the generic block model and its Markdown / HTML writers.
 """
 
 from __future__ import annotations
