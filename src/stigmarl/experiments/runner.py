@@ -1,4 +1,4 @@
-"""Run the job grid on a local process pool or a Ray cluster, cache and resume, assemble.
+"""Run the job grid on a backend (:mod:`~stigmarl.experiments.backends`), cache, resume, assemble.
 
 Layout of the output folder::
 
@@ -35,6 +35,7 @@ import numpy as np
 from stigmarl import __version__
 from stigmarl.config import EnvConfig
 from stigmarl.evaluation import RECORD_COLUMNS, EvalResult, evaluate
+from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError
 from stigmarl.experiments.protocol import Job, Protocol, build_jobs
 from stigmarl.io import (
     atomic_write_bytes,
@@ -50,10 +51,6 @@ __all__ = ["ReproduceResult", "execute", "reproduce"]
 
 FORMAT = "stigmarl-reproduce"
 FORMAT_VERSION = 1
-
-
-class RunError(ValueError):
-    """Bad input to ``reproduce`` (existing folder, unreachable cluster, ...)."""
 
 
 # ---------------------------------------------------------------------- one job
@@ -108,121 +105,6 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
         return {"key": key, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
                 "traceback": traceback.format_exc(),
                 "wall_seconds": time.perf_counter() - start}  # fmt: skip
-
-
-# ---------------------------------------------------------------------- backends
-class _LocalBackend:
-    """A process pool over the machine's cores, one job per worker at a time.
-
-    Workers are forked where the platform can (no re-import of the caller's main module,
-    compiled kernels already loaded), spawned elsewhere.
-    """
-
-    def __init__(self, workers: int) -> None:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        self.workers = workers
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method),
-                                         initializer=_die_with_parent)  # fmt: skip
-
-    def submit(self, spec, key, jobs_dir):
-        return self._pool.submit(execute, spec, key, jobs_dir)
-
-    def wait(self, futures: list) -> tuple[list, list]:
-        from concurrent.futures import FIRST_COMPLETED
-        from concurrent.futures import wait as fwait
-
-        done, pending = fwait(futures, return_when=FIRST_COMPLETED)
-        return list(done), list(pending)
-
-    def result(self, fut) -> dict[str, Any]:
-        return fut.result()
-
-    def close(self, abort: bool = False) -> None:
-        # on an error or Ctrl-C do not wait for running jobs: the workers die with the runner
-        self._pool.shutdown(wait=not abort, cancel_futures=True)
-
-    def restart(self) -> None:
-        """A fresh pool after a worker died (the old one is broken for good)."""
-        self.close(abort=True)
-        self.__init__(self.workers)
-
-
-def _die_with_parent() -> None:
-    """Linux: end a worker when the runner dies (even by SIGKILL), so no orphan keeps writing
-    into the run folder while a resumed run works there."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import signal
-
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):  # pragma: no cover - exotic libc
-            pass
-        if os.getppid() == 1:  # the runner died before prctl took effect
-            os._exit(1)
-
-
-class _RayBackend:
-    """The same jobs as Ray tasks, on a running cluster or a local Ray instance."""
-
-    def __init__(self, workers: int, address: str | None) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise RunError("--backend ray needs Ray: pip install 'stigmarl[ray]'") from None
-        self._ray = ray
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
-                                  "configure_logging": False}  # fmt: skip
-        if address:
-            _check_reachable(address)
-            kwargs["address"] = address
-        else:
-            kwargs["num_cpus"] = workers
-        src = str(Path(__file__).resolve().parents[2])  # importable even when not installed
-        kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": src}}
-        try:
-            ray.init(**kwargs)
-        except Exception as exc:  # noqa: BLE001 - Ray raises many kinds; one line for the user
-            first = str(exc).splitlines()[0] if str(exc) else ""
-            raise RunError(f"--ray-address: cannot start or join Ray ({type(exc).__name__}: "
-                           f"{first})") from None  # fmt: skip
-        self._remote = ray.remote(num_cpus=1)(execute)
-        # jobs in flight: a cluster's CPUs when joining one, else --workers
-        cpus = int(ray.cluster_resources().get("CPU", workers)) if address else workers
-        self.workers = max(workers, cpus)
-
-    def submit(self, spec, key, jobs_dir):
-        return self._remote.remote(spec, key, jobs_dir)
-
-    def wait(self, futures: list) -> tuple[list, list]:
-        done, pending = self._ray.wait(futures, num_returns=1)
-        return done, pending
-
-    def result(self, fut) -> dict[str, Any]:
-        return self._ray.get(fut)
-
-    def close(self, abort: bool = False) -> None:
-        self._ray.shutdown()
-
-    def restart(self) -> None:  # pragma: no cover - Ray restarts its own workers
-        pass
-
-
-def _check_reachable(address: str) -> None:
-    """Fail fast, with one line, when a Ray address cannot be reached."""
-    import socket
-
-    host, _, port = address.replace("ray://", "").rpartition(":")
-    if not host or not port.isdigit():
-        raise RunError(f"--ray-address: {address!r} is not HOST:PORT")
-    try:
-        with socket.create_connection((host, int(port)), timeout=3):
-            pass
-    except OSError as exc:
-        raise RunError(f"--ray-address: cannot reach {address} ({exc.strerror or exc})") from None
 
 
 # ---------------------------------------------------------------------- the run
@@ -336,7 +218,8 @@ def reproduce(
     if progress is not None:
         progress(reused, len(jobs), "cached jobs")
     if todo:
-        be = _RayBackend(workers, ray_address) if backend == "ray" else _LocalBackend(workers)
+        be = (RayBackend(workers, ray_address, execute) if backend == "ray"
+              else LocalBackend(workers, execute))  # fmt: skip
         try:
             _schedule(be, todo, status, jobs_dir, out, protocol, env, train_config, jobs,
                       progress, phase_end, started)  # fmt: skip
@@ -516,4 +399,3 @@ def job_records(result_dir: str | Path) -> EvalResult:
     result_dir = Path(result_dir)
     return EvalResult(records=_read_records(result_dir / "episodes.csv"),
                       curves=load_npz(result_dir / "curves.npz")["coverage"])  # fmt: skip
-
