@@ -3,6 +3,8 @@
 Every parameter of the simulator lives in :class:`EnvConfig`, with the paper's values as
 defaults. A config is validated when it is built: an unknown key, a wrong type or an impossible
 value raises one :class:`ConfigError` naming the key and the reason.
+A ``map_file`` is read and parsed by :mod:`stigmarl.maploader`; this module never imports
+:mod:`stigmarl.sim`.
 """
 
 from __future__ import annotations
@@ -131,27 +133,9 @@ class EnvConfig:
     def __post_init__(self) -> None:
         _check_types(self)
         if self.map_file is not None:
-            from stigmarl.sim.maps import parse_map_text  # local: maps imports config
+            from stigmarl.maploader import read_map_file  # local: it imports this module
 
-            path = Path(self.map_file).expanduser().resolve()
-            try:
-                data = path.read_bytes()
-                text = data.decode("utf-8")
-            except (OSError, UnicodeDecodeError) as exc:
-                raise ConfigError(f"map_file: cannot read {self.map_file}: {exc}") from None
-            world = parse_map_text(text, source=str(path))
-            # the absolute path, so the config means the same from any folder or worker; the
-            # hash covers the content (read once, with the world it describes), not the path
-            object.__setattr__(self, "map_file", str(path))
-            object.__setattr__(self, "_map_cache", world)
-            object.__setattr__(self, "_map_sha256", hashlib.sha256(data).hexdigest())
-            h, w = world.kinds.shape
-            object.__setattr__(self, "height", h)
-            object.__setattr__(self, "width", w)
-            object.__setattr__(self, "n_drones", int(world.starts.shape[0]))
-            object.__setattr__(self, "n_victims", int(world.victims.shape[0]))
-            object.__setattr__(self, "n_obstacles", int((world.kinds == 1).sum()))
-            object.__setattr__(self, "n_hazards", int((world.kinds == 2).sum()))
+            _use_map(self, read_map_file(self.map_file))
         _check_values(self)
 
     # ------------------------------------------------------------------ helpers
@@ -196,6 +180,24 @@ class EnvConfig:
     def map_world(self) -> Any:
         """The :class:`~stigmarl.sim.maps.World` of ``map_file``, or ``None``."""
         return self._map_cache
+
+
+def _use_map(cfg: EnvConfig, loaded: Any) -> None:
+    """Take the size, counts and drone starts of ``cfg`` from its read map file
+    (a :class:`~stigmarl.maploader.MapFile`)."""
+    world = loaded.world
+    # the absolute path, so the config means the same from any folder or worker; the
+    # hash covers the content (read once, with the world it describes), not the path
+    object.__setattr__(cfg, "map_file", loaded.path)
+    object.__setattr__(cfg, "_map_cache", world)
+    object.__setattr__(cfg, "_map_sha256", loaded.sha256)
+    h, w = world.kinds.shape
+    object.__setattr__(cfg, "height", h)
+    object.__setattr__(cfg, "width", w)
+    object.__setattr__(cfg, "n_drones", int(world.starts.shape[0]))
+    object.__setattr__(cfg, "n_victims", int(world.victims.shape[0]))
+    object.__setattr__(cfg, "n_obstacles", int((world.kinds == 1).sum()))
+    object.__setattr__(cfg, "n_hazards", int((world.kinds == 2).sum()))
 
 
 # ---------------------------------------------------------------------- validation
