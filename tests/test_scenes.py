@@ -13,7 +13,12 @@ import inspect
 import numpy as np
 import pytest
 
-from conftest import (
+from stigmarl.config import EnvConfig
+from stigmarl.sim.features import discretise
+from stigmarl.sim.maps import generate_world
+from stigmarl.sim.params import FEATURE_SETS, n_states, pack
+from stigmarl.sim.reference import ReferenceEngine
+from tests.helpers import (
     COMM,
     COVERAGE,
     HOVER,
@@ -28,11 +33,6 @@ from conftest import (
     started,
     window_mask,
 )
-from stigmarl.config import EnvConfig
-from stigmarl.sim.features import discretise
-from stigmarl.sim.maps import generate_world
-from stigmarl.sim.params import FEATURE_SETS, n_states, pack
-from stigmarl.sim.reference import ReferenceEngine
 
 CONE = 3.2 / 9  # a full 9-cell cone whose first two rings (4 cells) hold 0.8 each
 STEPS = {N: (-1, 0), S: (1, 0), W: (0, -1), E: (0, 1), HOVER: (0, 0)}

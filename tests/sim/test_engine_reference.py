@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from conftest import empty_rows, scene
 from stigmarl.config import EnvConfig, preset
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.episode import run_episode
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import FEATURE_SETS
 from stigmarl.sim.reference import ReferenceEngine
+from tests.helpers import empty_rows, scene
 
 EXACT = ("pos", "covered", "detected", "state_index", "links", "collided", "entered_hazard",
          "new_cells", "new_victims", "obs")  # fmt: skip

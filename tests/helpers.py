@@ -1,0 +1,96 @@
+"""Shared test helpers: hand-built scenes, the engines under test and the SPEC constants.
+
+Import them as ``from tests.helpers import ...`` (``tests`` is a package; ``tests/conftest.py``
+holds only the hypothesis profile and the fixtures).
+
+The hand-built scene tests (``tests/sim/test_step.py``, ``test_features.py``, ``test_fields.py``,
+``test_episode.py``) have exact expected values worked out by hand from SPEC with the paper's
+parameters: ``r_s = 2`` (5 x 5 window), deposits 0.8 / 1.5 / 1.0,
+``rho = (0.05, 0.02, 0.03, 0.04)``, ``D = (0.08, 0.05, 0.06, 0.07)``, cones of 1 + 3 + 5 cells,
+``r_c = 6``, ``tau_max = 100``. After ``reset`` the fields are exactly the deposits (Eq. 1 on
+all-zero fields).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from stigmarl.config import EnvConfig
+from stigmarl.sim.engine import Engine
+from stigmarl.sim.maps import HAZARD, OBSTACLE, World, parse_map_text
+from stigmarl.sim.reference import ReferenceEngine
+
+ENGINES = (Engine, ReferenceEngine)
+"""Both engine classes: every hand-built scene runs through the compiled one and the oracle."""
+
+N, S, W, E, HOVER = 0, 1, 2, 3, 4
+"""Actions (SPEC §2)."""
+
+COVERAGE, VICTIM, RISK, COMM = 0, 1, 2, 3
+"""Pheromone layers (SPEC §4)."""
+
+
+def world_from_rows(rows: Sequence[str]) -> World:
+    """A :class:`World` from text rows (``.`` free, ``#`` obstacle, ``~`` hazard, ``V``, ``D``)."""
+    return parse_map_text("\n".join(rows) + "\n")
+
+
+def config_for(world: World, max_steps: int = 20, **overrides: object) -> EnvConfig:
+    """A generation-valid config whose size and counts match ``world``.
+
+    The start square is the smallest odd square holding the drones and the exclusion zone is
+    the same size, so the generation-fit checks (§1) pass for small hand-built scenes.
+    """
+    h, w = world.shape
+    n = int(world.starts.shape[0])
+    side = math.isqrt(n - 1) + 1  # smallest side with side**2 >= n
+    side += 1 - side % 2  # odd
+    values: dict[str, object] = {
+        "height": h,
+        "width": w,
+        "n_drones": n,
+        "n_victims": int(world.victims.shape[0]),
+        "n_obstacles": int((world.kinds == OBSTACLE).sum()),
+        "n_hazards": int((world.kinds == HAZARD).sum()),
+        "exclusion_size": side,
+        "start_size": side,
+        "max_steps": max_steps,
+    }
+    values.update(overrides)
+    return EnvConfig(**values)
+
+
+def scene(rows: Sequence[str], max_steps: int = 20, **overrides: object) -> tuple[World, EnvConfig]:
+    """The world of ``rows`` and a config matching it."""
+    world = world_from_rows(rows)
+    return world, config_for(world, max_steps=max_steps, **overrides)
+
+
+def empty_rows(height: int, width: int, drones: Sequence[tuple[int, int]] = (),
+               victims: Sequence[tuple[int, int]] = (), obstacles: Sequence[tuple[int, int]] = (),
+               hazards: Sequence[tuple[int, int]] = ()) -> list[str]:  # fmt: skip
+    """Text rows of a free ``height x width`` grid with the given cells marked."""
+    grid = [["."] * width for _ in range(height)]
+    for cells, ch in ((obstacles, "#"), (hazards, "~"), (victims, "V"), (drones, "D")):
+        for r, c in cells:
+            grid[r][c] = ch
+    return ["".join(row) for row in grid]
+
+
+def started(engine_cls: type, world: World, config: EnvConfig, comm: str = "global",
+            dropout: float = 0.0, features: str = "hybrid", comm_seed: int = 0):  # fmt: skip
+    """An engine of ``engine_cls`` reset on ``world``."""
+    engine = engine_cls(config, features=features, comm=comm, dropout=dropout)
+    engine.reset(world, np.random.default_rng(comm_seed))
+    return engine
+
+
+def window_mask(shape: tuple[int, int], r: int, c: int, radius: int = 2) -> np.ndarray:
+    """``(H, W) bool``: the in-grid cells within Chebyshev ``radius`` of ``(r, c)``."""
+    mask = np.zeros(shape, dtype=bool)
+    mask[max(0, r - radius) : r + radius + 1, max(0, c - radius) : c + radius + 1] = True
+    return mask
+
