@@ -94,3 +94,71 @@ def window_mask(shape: tuple[int, int], r: int, c: int, radius: int = 2) -> np.n
     mask[max(0, r - radius) : r + radius + 1, max(0, c - radius) : c + radius + 1] = True
     return mask
 
+
+# ====================================================================== hand-built scenes
+CONE = 3.2 / 9  # a full 9-cell cone whose first two rings (4 cells) hold 0.8 each
+
+
+STEPS = {N: (-1, 0), S: (1, 0), W: (0, -1), E: (0, 1), HOVER: (0, 0)}
+
+
+# Table 3 radices in order: tau_c, tau_v, risk, battery, obstacles, victim_dir, coverage_dir,
+# density.
+RADICES = (6, 6, 2, 4, 16, 5, 4, 3)
+
+
+FACTORS = ("tau_c", "tau_v", "risk", "battery", "obstacles", "victim_dir", "coverage_dir",
+           "density")  # fmt: skip
+
+
+NONE = 4  # victim direction "none"
+
+
+def mixed_radix(values: dict[str, int], names: tuple[str, ...] = FACTORS) -> int:
+    """State index of the factor ``values`` over ``names`` (first most significant)."""
+    index = 0
+    for name in names:
+        index = index * RADICES[FACTORS.index(name)] + values[name]
+    return index
+
+
+def decode(index: int) -> dict[str, int]:
+    """Hybrid state index back to its eight Table 3 factors."""
+    out = {}
+    for name, radix in zip(reversed(FACTORS), reversed(RADICES), strict=True):
+        index, out[name] = divmod(index, radix)
+    assert index == 0
+    return out
+
+
+def terms(victim=0.0, cells=0.0, neigh=0.0, energy=0.0, coll=0.0, haz=0.0) -> list[float]:
+    """Expected ``reward_terms`` row: signed contributions in SPEC §7 order."""
+    return [victim, cells, neigh, energy, coll, haz]
+
+
+MOVE, HOVER_COST = -0.1, -0.05  # energy terms: 0.1 * 1.0 and 0.1 * 0.5
+
+
+def assert_terms(engine, expected_rows) -> None:
+    expected = np.array(expected_rows, dtype=float)
+    np.testing.assert_allclose(engine.reward_terms, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(engine.rewards, expected.sum(axis=1), rtol=1e-12, atol=1e-12)
+
+
+def center_scene(**marks):
+    """9 x 9 free grid, one drone at (4, 4), other cells as given."""
+    return scene(empty_rows(9, 9, drones=[(4, 4)], **marks))
+
+
+LINE = empty_rows(3, 13, drones=[(0, 0), (0, 6), (0, 12)])  # 0-1 and 1-2 at 6.0, 0-2 at 12.0
+
+
+LINE_LINKS = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=bool)
+
+
+def own_map(drone: tuple[int, int], comm: float) -> np.ndarray:
+    """``(4, 3, 13)`` the reset deposits of one drone of the ``LINE`` scene."""
+    out = np.zeros((4, 3, 13))
+    out[COVERAGE] = 0.8 * window_mask((3, 13), *drone)
+    out[COMM][drone] = comm
+    return out
