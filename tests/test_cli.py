@@ -104,3 +104,16 @@ def test_console_script_argparse_error_exit_2():
     proc = subprocess.run([str(exe), "run", "--preset", "smoke", "--json"], capture_output=True,
                           text=True, check=False)  # fmt: skip
     assert proc.returncode == 0 and json.loads(proc.stdout)["method"] == "random"
+
+
+# ---------------------------------------------------------------------- unwritable --out
+@pytest.mark.parametrize("command", ["evaluate", "replay", "run"])
+def test_unwritable_out_is_one_line_exit_2(tmp_path, capsys, command):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    out = blocker / ("x.gif" if command == "replay" else "o")
+    argv = [command, "--method", "random", "--preset", "smoke", "--out", str(out)]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("stigmarl: error: --out") and err.count("\n") == 1
+    assert blocker.read_text() == "not a folder"

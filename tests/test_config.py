@@ -453,3 +453,36 @@ def test_config_hash_follows_map_content(tmp_path: Path) -> None:
     write(path, TINY_MAP.replace("D.V.#", "DV..#"))  # same size and counts, victim moved
     h2 = EnvConfig(map_file=str(path)).config_hash()
     assert h1 != h2
+
+
+# ---------------------------------------------------------------------- map paths
+SCENE = "D..#V\n.~...\n..D..\n"
+
+
+def test_map_file_hash_does_not_depend_on_the_path_spelling(tmp_path, monkeypatch):
+    (tmp_path / "scene.txt").write_text(SCENE)
+    monkeypatch.chdir(tmp_path)
+    rel = resolve_config("smoke", overrides=["map_file=scene.txt"])
+    absolute = resolve_config("smoke", overrides=[f"map_file={tmp_path / 'scene.txt'}"])
+    assert rel.config_hash() == absolute.config_hash()
+    assert Path(rel.map_file).is_absolute() and rel.map_file == absolute.map_file
+    other = tmp_path / "copy"
+    other.mkdir()
+    (other / "scene.txt").write_text(SCENE)
+    moved = resolve_config("smoke", overrides=[f"map_file={other / 'scene.txt'}"])
+    assert moved.config_hash() == rel.config_hash()  # same content, another place
+    (other / "scene.txt").write_text(SCENE.replace("V", "."))
+    changed = resolve_config("smoke", overrides=[f"map_file={other / 'scene.txt'}"])
+    assert changed.config_hash() != rel.config_hash()
+
+
+def test_explicit_keys_that_contradict_the_map_are_refused(tmp_path):
+    (tmp_path / "scene.txt").write_text(SCENE)
+    path = str(tmp_path / "scene.txt")
+    with pytest.raises(ConfigError, match="^n_drones: 7 conflicts with map_file"):
+        resolve_config("smoke", overrides=[f"map_file={path}", "n_drones=7"])
+    ok = resolve_config("smoke", overrides=[f"map_file={path}", "n_drones=2"])
+    assert ok.n_drones == 2 and ok.height == 3  # the preset's 12 x 12 gives way to the map
+    (tmp_path / "c.toml").write_text('preset = "smoke"\nn_drones = 4\nmap_file = "scene.txt"\n')
+    with pytest.raises(ConfigError, match="^n_drones: 4 conflicts"):
+        resolve_config(config_file=tmp_path / "c.toml")

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from stigmarl.cli import main
-from stigmarl.config import ConfigError, preset
+from stigmarl.config import ConfigError, preset, resolve_config
 from stigmarl.evaluation import RECORD_COLUMNS, eval_world, evaluate
 from stigmarl.io import save_npz, sha256_file
 from stigmarl.training import ModelError, TrainConfig, epsilon, load_model, train
@@ -271,3 +271,59 @@ def test_shared_q_table(tmp_path):
     assert model.q.shape == (1, 92_160, 5)
     res = evaluate("no_density", SMOKE, model=model, maps=2)
     assert len(res.records) == 2
+
+
+# ---------------------------------------------------------------------- bad models
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("m") / "model"
+    train("hybrid", 0, resolve_config("smoke"), TrainConfig(episodes=5), out)
+    return out
+
+
+@pytest.mark.parametrize(
+    "edit,needle",
+    [
+        ({"file_sha256": []}, "file_sha256 must be a dict"),
+        ({"array_sha256": "x"}, "array_sha256 must be a dict"),
+        ({"train_config": {}}, "train_config lacks 'q_init'"),
+        ({"n_tables": "abc"}, "n_tables must be a int"),
+        ({"seed": True}, "seed must be a int"),
+    ],
+)
+def test_malformed_manifest_is_a_model_error(model_dir, tmp_path, edit, needle):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for p in model_dir.iterdir():
+        (bad / p.name).write_bytes(p.read_bytes())
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest.update(edit)
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match=needle):
+        load_model(bad)
+
+
+def test_manifest_with_a_bad_config_is_one_line_exit_2(model_dir, tmp_path, capsys):
+    bad = tmp_path / "badcfg"
+    bad.mkdir()
+    for p in model_dir.iterdir():
+        (bad / p.name).write_bytes(p.read_bytes())
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["config"]["warp_drive"] = 1
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    code = main(["evaluate", "--method", "hybrid", "--model", str(bad), "--out",
+                 str(tmp_path / "o")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "config is not valid" in err and err.count("\n") == 1
+
+
+def test_train_resume_removes_temp_files_left_by_a_kill(tmp_path):
+    out = tmp_path / "t"
+    cfg = resolve_config("smoke")
+    train("hybrid", 0, cfg, TrainConfig(episodes=4, checkpoint_every=2), out)
+    (out / ".model-0000006.npz.zzz.tmp").write_bytes(b"PK")
+    (out / "model-0000002.npz").write_bytes(b"an older checkpoint not yet deleted")
+    train("hybrid", 0, cfg, TrainConfig(episodes=6, checkpoint_every=2), out, resume=True)
+    assert not list(out.glob(".*.tmp"))
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["config.json", "manifest.json", "model-0000006.npz", "train_log.csv"]

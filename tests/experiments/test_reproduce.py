@@ -215,3 +215,56 @@ def test_resume_of_another_protocol_is_refused(smoke_run, capsys):
                  "--resume"])  # fmt: skip
     err = capsys.readouterr().err
     assert code == 2 and "another protocol" in err
+
+
+# ---------------------------------------------------------------------- dead workers
+def test_a_worker_that_dies_fails_its_job_and_the_rest_finish(tmp_path, monkeypatch):
+    import stigmarl.experiments.runner as runner
+
+    protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=20", "maps=2"])
+    victim = next(j.key for j in runner.build_jobs(protocol, env, tc)
+                  if j.label == "eval frontier seed 1 global")  # fmt: skip
+    real = runner.evaluate
+
+    def crashing(method, *args, seeds=None, **kwargs):
+        if method == "frontier" and seeds == [1]:
+            os._exit(137)  # the worker process dies, as on an OOM kill
+        return real(method, *args, seeds=seeds, **kwargs)
+
+    monkeypatch.setattr(runner, "evaluate", crashing)  # forked workers inherit the patch
+    res = reproduce(protocol, env, tc, tmp_path / "run", workers=1)
+    assert [f["label"] for f in res.failed] == ["eval frontier seed 1 global"]
+    assert "worker died" in res.failed[0]["error"]
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    statuses = {j["key"]: j["status"] for j in manifest["jobs"]}
+    assert statuses.pop(victim) == "failed"
+    assert set(statuses.values()) == {"done"}
+
+
+def test_training_job_outputs_ignore_an_interrupted_write(tmp_path):
+    from stigmarl.experiments.runner import execute
+
+    protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10"])
+    job = next(j for j in __import__("stigmarl.experiments.protocol", fromlist=["x"])
+               .build_jobs(protocol, env, tc) if j.kind == "train")  # fmt: skip
+    model_dir = tmp_path / job.key / "model"
+    model_dir.mkdir(parents=True)
+    (model_dir / ".model-0000010.npz.abc123.tmp").write_bytes(b"half a file")
+    rec = execute(job.spec, job.key, str(tmp_path))
+    assert rec["status"] == "done"
+    assert rec["outputs"] == ["model/config.json", "model/manifest.json",
+                              "model/model-0000010.npz", "model/train_log.csv"]  # fmt: skip
+    assert not list(model_dir.glob(".*.tmp"))
+
+
+def test_resume_removes_temp_files_left_by_a_kill(tmp_path):
+    protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10", "maps=1"])
+    out = tmp_path / "run"
+    reproduce(protocol, env, tc, out, workers=1)
+    before = {p.relative_to(out) for p in out.rglob("*") if p.is_file()}
+    (out / ".manifest.json.k1ll3d.tmp").write_text("{")  # a kill during the manifest write
+    job = next(p for p in (out / "jobs").iterdir() if (p / "model").is_dir())
+    (job / "model" / ".train_log.csv.x.tmp").write_text("episode")
+    reproduce(protocol, env, tc, out, workers=1, resume=True)
+    after = {p.relative_to(out) for p in out.rglob("*") if p.is_file()}
+    assert after == before
