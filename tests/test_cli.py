@@ -96,6 +96,7 @@ def test_map_file_from_toml_and_map_command(capsys, tmp_path):
     assert code == 0 and json.loads(out)["victims_pct"] == 100.0  # V is 2 cells from D
 
 
+@pytest.mark.slow
 def test_console_script_argparse_error_exit_2():
     exe = Path(sys.executable).with_name("stigmarl")
     proc = subprocess.run([str(exe), "run", "--comm", "carrier-pigeon"], capture_output=True,

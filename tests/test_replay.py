@@ -327,6 +327,7 @@ def test_make_spec_errors_are_value_errors(models) -> None:
 
 
 # ---------------------------------------------------------------------- paper size
+@pytest.mark.slow
 def test_paper_config_replay_size_and_time(capsys, tmp_path) -> None:
     """Writes the paper-config HTML replay and prints its size and time (time not asserted)."""
     rows = []

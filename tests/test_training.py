@@ -71,6 +71,7 @@ def test_training_output_layout_and_compact_model(smoke_model):
     assert (smoke_model / "model-0002000.npz").stat().st_size < full_size / 50
 
 
+@pytest.mark.slow
 def test_training_is_deterministic(tmp_path, smoke_model):
     out = tmp_path / "again"
     train("hybrid", 0, SMOKE, TrainConfig(episodes=2000, checkpoint_every=400), out)
@@ -86,6 +87,7 @@ def test_learning_beats_random_on_smoke(smoke_model):
     assert cov_learned > cov_random + 3.0, (cov_learned, cov_random)
 
 
+@pytest.mark.slow
 def test_resume_in_process_equals_uninterrupted(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
     tc = TrainConfig(episodes=600, checkpoint_every=100)
@@ -96,6 +98,7 @@ def test_resume_in_process_equals_uninterrupted(tmp_path):
     assert _files(part) == _files(full)
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_byte_identical(tmp_path):
     args = ["train", "--method", "hybrid", "--preset", "smoke", "--seed", "1",
             "--episodes", "6000", "--checkpoint-every", "100"]  # fmt: skip

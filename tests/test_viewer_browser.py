@@ -20,11 +20,14 @@ CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/ch
                                         else None)  # fmt: skip
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None,
-    reason="no chromium binary (Debian package 'chromium'; `make test` installs it with apt-get "
-    "as root, together with 'chromium-driver')",
-)
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        CHROMIUM is None,
+        reason="no chromium binary (Debian package 'chromium'; `make test` installs it with "
+        "apt-get as root, together with 'chromium-driver')",
+    ),
+]
 
 MAP, SEED = 1, 1  # evaluation map and policy seed replayed (of --maps 3 --seeds 2)
 

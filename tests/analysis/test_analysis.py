@@ -402,6 +402,7 @@ def _png_size(data: bytes) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
+@pytest.mark.slow
 def test_figures_are_valid_png_and_svg(report_dir) -> None:
     out, _ = report_dir
     for name in FIGURES:
@@ -470,6 +471,7 @@ class _Tags(HTMLParser):
         self.tags.append((tag, dict(attrs)))
 
 
+@pytest.mark.slow
 def test_report_files_and_contents(report_dir) -> None:
     out, paths = report_dir
     names = [p.relative_to(out).as_posix() for p in paths]
@@ -505,6 +507,7 @@ def test_report_files_and_contents(report_dir) -> None:
     assert "98.9 ± 2.7" in html_text and "test-host" in html_text
 
 
+@pytest.mark.slow
 def test_report_html_is_self_contained(report_dir) -> None:
     out, _ = report_dir
     text = (out / "report.html").read_text()
@@ -538,6 +541,7 @@ write_report(sys.argv[2], *make_dataset())
 """
 
 
+@pytest.mark.slow
 def test_report_is_byte_identical_for_identical_inputs(tmp_path: Path, report_dir) -> None:
     out, paths = report_dir
     # a fresh process with another hash seed (set/dict-order or id randomness would show)
@@ -557,6 +561,7 @@ def test_report_is_byte_identical_for_identical_inputs(tmp_path: Path, report_di
         assert (out / rel).read_bytes() == (other / rel).read_bytes(), rel
 
 
+@pytest.mark.slow
 def test_only_metadata_section_depends_on_meta(tmp_path: Path, data, report_dir) -> None:
     out, _ = report_dir
     records, curves, logs, meta = data
@@ -574,6 +579,7 @@ def test_only_metadata_section_depends_on_meta(tmp_path: Path, data, report_dir)
             assert p.read_bytes() == (tmp_path / sub / p.name).read_bytes()
 
 
+@pytest.mark.slow
 def test_report_with_missing_methods_and_no_sweep(tmp_path: Path) -> None:
     records, curves, logs, meta = make_dataset(methods=("random", "hybrid"), dropouts=())
     paths = write_report(tmp_path, records, curves, logs, meta)

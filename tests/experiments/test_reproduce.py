@@ -47,6 +47,7 @@ def smoke_run(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_smoke_outputs_exist_and_parse(smoke_run):
     manifest = json.loads((smoke_run / "manifest.json").read_text())
     jobs = manifest["jobs"]
@@ -72,6 +73,7 @@ def test_smoke_outputs_exist_and_parse(smoke_run):
     assert {"train_seconds", "evaluate_seconds", "analysis_seconds"} <= set(info["wall_time"])
 
 
+@pytest.mark.slow
 def test_smoke_tables(smoke_run):
     tables = smoke_run / "tables"
     for name in ("table4.csv", "table5.csv", "table6.csv", "welch.csv"):
@@ -87,6 +89,7 @@ def test_smoke_tables(smoke_run):
     assert len(others) == 6
 
 
+@pytest.mark.slow
 def test_smoke_figures_are_valid_images(smoke_run):
     import matplotlib.image as mpimg
 
@@ -99,6 +102,7 @@ def test_smoke_figures_are_valid_images(smoke_run):
         assert root.tag.endswith("svg")
 
 
+@pytest.mark.slow
 def test_smoke_report(smoke_run):
     md = (smoke_run / "report.md").read_text()
     html = (smoke_run / "report.html").read_text()
@@ -109,12 +113,14 @@ def test_smoke_report(smoke_run):
     assert "data:image/png;base64," in html
 
 
+@pytest.mark.slow
 def test_workers_one_equals_two(smoke_run, tmp_path):
     out = tmp_path / "w1"
     assert main(["reproduce", "--preset", "smoke", "--workers", "1", "--out", str(out)]) == 0
     assert _snapshot(out) == _snapshot(smoke_run)
 
 
+@pytest.mark.slow
 def test_ray_backend_equals_local(smoke_run, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "ray"
@@ -123,6 +129,7 @@ def test_ray_backend_equals_local(smoke_run, tmp_path):
     assert _snapshot(out) == _snapshot(smoke_run)
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_byte_identical(tmp_path):
     args = ["reproduce", "--preset", "smoke", "--set", "episodes=600", "--workers", "2"]
     ref = tmp_path / "ref"
@@ -145,6 +152,7 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     assert _snapshot(victim) == _snapshot(ref)
 
 
+@pytest.mark.slow
 def test_failed_job_is_reported_and_the_rest_kept(tmp_path, monkeypatch, capsys):
     import stigmarl.experiments.runner as runner
 
@@ -210,6 +218,7 @@ def test_non_empty_out_without_resume_is_refused(tmp_path, capsys):
     assert code == 2 and "no manifest" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_resume_of_another_protocol_is_refused(smoke_run, capsys):
     code = main(["reproduce", "--preset", "smoke", "--set", "maps=2", "--out", str(smoke_run),
                  "--resume"])  # fmt: skip
@@ -218,6 +227,7 @@ def test_resume_of_another_protocol_is_refused(smoke_run, capsys):
 
 
 # ---------------------------------------------------------------------- dead workers
+@pytest.mark.slow
 def test_a_worker_that_dies_fails_its_job_and_the_rest_finish(tmp_path, monkeypatch):
     import stigmarl.experiments.runner as runner
 
@@ -257,6 +267,7 @@ def test_training_job_outputs_ignore_an_interrupted_write(tmp_path):
     assert not list(model_dir.glob(".*.tmp"))
 
 
+@pytest.mark.slow
 def test_resume_removes_temp_files_left_by_a_kill(tmp_path):
     protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10", "maps=1"])
     out = tmp_path / "run"

@@ -266,6 +266,7 @@ def test_local_frontier_refuses_calls_out_of_step() -> None:
     assert policy.act(obs, infos) == make_policy("frontier", env, rng).act(obs, infos)
 
 
+@pytest.mark.slow
 def test_policies_import_without_the_env() -> None:
     # the env imports sim, which imports the kernels, which runs stigmarl/policies/__init__.py:
     # importing the env there would be circular

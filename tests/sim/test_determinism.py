@@ -46,6 +46,7 @@ def random_actions(cfg: EnvConfig, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("comm", "dropout"), [("global", 0.0), ("local", 0.5)])
 def test_engine_runs_are_bit_identical(comm: str, dropout: float) -> None:
     world = generate_world(PAPER, np.random.default_rng(1))

@@ -67,16 +67,19 @@ WIDE = EnvConfig(height=30, width=45, n_obstacles=90, n_hazards=30, n_victims=12
 SMOKE = preset("smoke")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_paper_global(seed: int) -> None:
     compare(PAPER, seed)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("seed", "dropout"), [(0, 0.3), (1, 0.3), (2, 0.0)])
 def test_paper_local(seed: int, dropout: float) -> None:
     compare(PAPER, seed, comm="local", dropout=dropout)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("comm", "dropout"), [("global", 0.0), ("local", 0.5)])
 def test_non_square(comm: str, dropout: float) -> None:
     compare(WIDE, 3, comm=comm, dropout=dropout)
