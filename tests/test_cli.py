@@ -96,6 +96,7 @@ def test_map_file_from_toml_and_map_command(capsys, tmp_path):
     assert code == 0 and json.loads(out)["victims_pct"] == 100.0  # V is 2 cells from D
 
 
+@pytest.mark.slow
 def test_console_script_argparse_error_exit_2():
     exe = Path(sys.executable).with_name("stigmarl")
     proc = subprocess.run([str(exe), "run", "--comm", "carrier-pigeon"], capture_output=True,
@@ -104,3 +105,16 @@ def test_console_script_argparse_error_exit_2():
     proc = subprocess.run([str(exe), "run", "--preset", "smoke", "--json"], capture_output=True,
                           text=True, check=False)  # fmt: skip
     assert proc.returncode == 0 and json.loads(proc.stdout)["method"] == "random"
+
+
+# ---------------------------------------------------------------------- unwritable --out
+@pytest.mark.parametrize("command", ["evaluate", "replay", "run"])
+def test_unwritable_out_is_one_line_exit_2(tmp_path, capsys, command):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    out = blocker / ("x.gif" if command == "replay" else "o")
+    argv = [command, "--method", "random", "--preset", "smoke", "--out", str(out)]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("stigmarl: error: --out") and err.count("\n") == 1
+    assert blocker.read_text() == "not a folder"
