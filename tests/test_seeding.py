@@ -1,8 +1,8 @@
-"""``stream()`` gives exactly numpy's ``Generator(PCG64(SeedSequence(seed, spawn_key)))``.
+"""``stream()`` is numpy's ``Generator(PCG64(SeedSequence(seed, spawn_key)))``, and stays so.
 
-``stream`` seeds PCG64 from a compiled copy of numpy's SeedSequence mixing (it is built three
-times per training episode); these tests hold it to numpy's own on many seeds and keys, and
-check that the rest of the SeedSequence interface behaves like numpy's.
+The pinned states below were recorded from the code before ``stream`` went back to building a
+plain ``SeedSequence`` (it used a compiled copy of numpy's mixing until then): a change of
+any of them means every map, trajectory and result of an older run would change.
 """
 
 from __future__ import annotations
@@ -13,59 +13,67 @@ import pickle
 import numpy as np
 import pytest
 
-from stigmarl.seeding import STREAMS, _StreamSeed, stream
+from stigmarl.seeding import STREAMS, env_streams, stream
 
 
 def numpy_stream(seed: int, name: str, *keys: int) -> np.random.Generator:
+    """The documented construction, written out."""
     ss = np.random.SeedSequence(seed, spawn_key=(STREAMS.index(name), *keys))
     return np.random.Generator(np.random.PCG64(ss))
 
 
-SEEDS = [0, 1, 2, 5, 99, 4242, 2**16, 2**31 - 1, 2**31, 2**32 - 1]
-KEYS = [(), (0,), (1,), (17,), (4999,), (123456,), (2**32 - 1,), (0, 0), (3, 4), (7, 0, 9)]
+# (seed, name, keys, PCG64 state, PCG64 inc, first three integers(0, 2**63))
+PINNED = [
+    (0, "train_maps", (), 209726722718981422394759158150246685477,
+     273096372282096494456322297521699537235,
+     [8697063857760222071, 2917695245530671819, 6662434433182091798]),
+    (1, "eval_maps", (3,), 135993557799213135670975341018867203504,
+     199006816434791381849385498820036034313,
+     [7092600585746957172, 4398271094242789266, 2194247594004511729]),
+    (42, "exploration", (7, 11), 272437336865967352868160456790541069892,
+     98339110939002906555221113986520343879,
+     [649537417993933497, 3177820530359973499, 3026442654819108541]),
+    (2**32 - 1, "policy", (2**32 - 1,), 111696618047388135172335670407951980971,
+     144409999558754884921946455874289189739,
+     [4247340941705226275, 3380901664678009811, 325797681621361696]),
+    (2**40 + 3, "comm", (), 271343962072289175570903804605608836854,
+     16063462161933851591313567121611861451,
+     [7577776612628009846, 3409555473504191974, 6855832068454707259]),
+    (123456789, "env", (0, 0, 5), 175515852984668019722433937038180422131,
+     106080749797826772207565985537034509287,
+     [8213376364251171410, 601944561288469144, 133612577094168487]),
+    (7, "policy", (2**33 + 1,), 93229882573392053797310881737505312798,
+     33270692167830198315485320939891943767,
+     [7827720461934245086, 841095374694550242, 4359030561038423570]),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("seed", "name", "keys", "state", "inc", "first"), PINNED)
+def test_stream_states_are_pinned(seed: int, name: str, keys: tuple[int, ...], state: int,
+                                  inc: int, first: list[int]) -> None:  # fmt: skip
+    for gen in (stream(seed, name, *keys), numpy_stream(seed, name, *keys)):
+        assert gen.bit_generator.state["state"] == {"state": state, "inc": inc}
+        assert gen.integers(0, 2**63, 3).tolist() == first
+
+
+SEEDS = [0, 1, 5, 4242, 2**31, 2**32 - 1, 2**40 + 3]
+KEYS = [(), (0,), (17,), (2**32 - 1,), (3, 4), (7, 0, 9), (2**33 + 1, 2)]
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-def test_stream_equals_numpy_seedsequence(seed: int) -> None:
+def test_stream_is_numpy_seedsequence(seed: int) -> None:
     for name in STREAMS:
         for keys in KEYS:
             ours = stream(seed, name, *keys)
-            assert isinstance(ours.bit_generator.seed_seq, _StreamSeed)
+            assert isinstance(ours.bit_generator.seed_seq, np.random.SeedSequence)
+            assert ours.bit_generator.seed_seq.spawn_key == (STREAMS.index(name), *keys)
             assert ours.bit_generator.state == numpy_stream(seed, name, *keys).bit_generator.state
 
 
-def test_stream_equals_numpy_on_random_inputs() -> None:
-    rng = np.random.default_rng(0)
-    for _ in range(300):
-        seed = int(rng.integers(0, 2**32))
-        keys = tuple(int(k) for k in rng.integers(0, 2**32, size=int(rng.integers(0, 4))))
-        name = STREAMS[int(rng.integers(len(STREAMS)))]
-        assert stream(seed, name, *keys).random(3).tolist() == \
-            numpy_stream(seed, name, *keys).random(3).tolist()  # fmt: skip
-
-
-@pytest.mark.parametrize(("seed", "keys"), [(2**32, (1,)), (2**40 + 3, ()), (5, (2**32,)),
-                                            (1, (2**33 + 1, 2))])  # fmt: skip
-def test_wide_seeds_and_keys_use_numpy_seedsequence(seed: int, keys: tuple[int, ...]) -> None:
-    ours = stream(seed, "policy", *keys)
-    assert isinstance(ours.bit_generator.seed_seq, np.random.SeedSequence)
-    assert ours.random(4).tolist() == numpy_stream(seed, "policy", *keys).random(4).tolist()
-
-
-def test_stream_seed_sequence_interface_is_numpys() -> None:
-    ours = stream(3, "exploration", 11).bit_generator.seed_seq
-    real = np.random.SeedSequence(3, spawn_key=(STREAMS.index("exploration"), 11))
-    assert ours.entropy == real.entropy
-    assert ours.spawn_key == real.spawn_key
-    assert ours.state == real.state
-    assert ours.generate_state(6).tolist() == real.generate_state(6).tolist()
-    assert ours.generate_state(4, np.uint64).tolist() == real.generate_state(4, np.uint64).tolist()
-    assert [c.spawn_key for c in ours.spawn(2)] == [c.spawn_key for c in real.spawn(2)]
-    # spawning from the generator gives numpy's children (and counts them like numpy)
-    gen, ref = stream(8, "comm", 2), numpy_stream(8, "comm", 2)
-    for _ in range(2):
-        for a, b in zip(gen.spawn(2), ref.spawn(2), strict=True):
-            assert a.random() == b.random()
+def test_streams_are_distinct() -> None:
+    firsts = {stream(3, name, *keys).integers(0, 2**63) for name in STREAMS
+              for keys in [(), (0,), (1,), (0, 0)]}  # fmt: skip
+    assert len(firsts) == 4 * len(STREAMS)
 
 
 def test_stream_generators_copy_and_pickle() -> None:
@@ -80,3 +88,16 @@ def test_stream_name_must_be_a_known_string() -> None:
     for bad in ("nope", ["env"], 3):
         with pytest.raises(ValueError, match="unknown stream"):
             stream(0, bad)
+
+
+@pytest.mark.parametrize(("seed", "keys"), [(-1, ()), (0, (-1,)), (5, (2, -3))])
+def test_stream_seed_and_keys_must_be_non_negative(seed: int, keys: tuple[int, ...]) -> None:
+    with pytest.raises(ValueError, match="non-negative"):
+        stream(seed, "env", *keys)
+
+
+def test_env_streams_spawn_from_the_seed() -> None:
+    maps, comm = env_streams(11)
+    ref_maps, ref_comm = np.random.SeedSequence(11).spawn(2)
+    assert maps.bit_generator.state == np.random.PCG64(ref_maps).state
+    assert comm.bit_generator.state == np.random.PCG64(ref_comm).state

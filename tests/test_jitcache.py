@@ -1,0 +1,99 @@
+"""The numba cache folder is keyed by the kernel sources, which ``_jitcache`` finds itself."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numba
+import pytest
+
+import stigmarl
+from stigmarl import _jitcache
+from stigmarl._jitcache import kernel_files, source_digest
+
+PACKAGE = Path(stigmarl.__file__).resolve().parent
+
+
+def _write(root: Path, rel: str, text: str) -> None:
+    path = root / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+@pytest.fixture
+def fake(tmp_path: Path) -> Path:
+    """A small package: two kernel modules, what they import, and unrelated modules."""
+    root = tmp_path / "fakepkg"
+    _write(root, "__init__.py", "")
+    _write(root, "consts.py", "WALL = 1\n")
+    _write(root, "sub/__init__.py", "")
+    _write(root, "sub/kern.py", "import numpy as np\nfrom numba import njit\n\n"
+                                "from fakepkg.consts import WALL\nfrom .helpers import (\n"
+                                "    twice,\n)\n")  # fmt: skip
+    _write(root, "sub/helpers.py", "from fakepkg import leaf\n\ndef twice(x):\n    return 2 * x\n")
+    _write(root, "leaf.py", "X = 0\n")
+    _write(root, "other.py", "import os\n\ndef f():\n    import numba  # not at module level\n"
+                             "    return numba, 'numba'\n")  # fmt: skip
+    _write(root, "simd.py", "from numba.extending import intrinsic\n")
+    return root
+
+
+def test_finds_numba_modules_and_what_they_import(fake: Path) -> None:
+    # (``from fakepkg import leaf`` reads the package's ``__init__`` and its module ``leaf``)
+    assert kernel_files(fake) == ["__init__.py", "consts.py", "leaf.py", "simd.py",
+                                  "sub/helpers.py", "sub/kern.py"]  # fmt: skip
+
+
+def test_a_new_kernel_file_is_found_and_changes_the_digest(fake: Path) -> None:
+    before = source_digest(fake)
+    _write(fake, "sub/new.py", "import numba\n")
+    assert "sub/new.py" in kernel_files(fake)
+    assert source_digest(fake) != before
+
+
+def test_digest_follows_kernel_sources_only(fake: Path) -> None:
+    before = source_digest(fake)
+    assert source_digest(fake) == before
+    _write(fake, "other.py", "import os\n# edited\n")  # not a kernel file
+    assert source_digest(fake) == before
+    _write(fake, "leaf.py", "X = 1\n")  # a constant a kernel module imports (transitively)
+    assert source_digest(fake) != before
+
+
+def test_digest_covers_relative_paths(fake: Path) -> None:
+    before = source_digest(fake)
+    (fake / "simd.py").rename(fake / "simd2.py")  # same content, another path
+    assert source_digest(fake) != before
+
+
+def test_unreadable_or_empty_package_gives_none(fake: Path, tmp_path: Path) -> None:
+    (fake / "broken.py").mkdir()  # reading it fails
+    assert kernel_files(fake) is None
+    assert source_digest(fake) is None
+    empty = tmp_path / "empty"
+    _write(empty, "a.py", "import os\n")
+    assert kernel_files(empty) is None
+
+
+def test_the_package_kernel_files() -> None:
+    files = kernel_files(PACKAGE)
+    for rel in ("sim/fields.py", "sim/features.py", "sim/step.py", "sim/episode.py",
+                "sim/_simd.py", "sim/pcg64.py", "policies/kernels.py",  # import numba
+                "sim/maps.py", "sim/params.py"):  # their constants are compiled in
+        assert rel in files
+    for rel in ("cli.py", "env.py", "_jitcache.py", "experiments/runner.py"):
+        assert rel not in files
+
+
+def test_configure_uses_the_digest(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "unset")
+    _jitcache.configure()
+    folder = tmp_path / "stigmarl" / f"numba-{source_digest(PACKAGE)[:16]}"
+    assert numba.config.CACHE_DIR == str(folder)
+    assert folder.is_dir()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "unset")
+    _jitcache.configure()  # an explicit NUMBA_CACHE_DIR is left alone
+    assert numba.config.CACHE_DIR == "unset"
