@@ -16,8 +16,9 @@ import numpy as np
 
 import stigmarl
 from stigmarl.config import preset
+from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
-from stigmarl.sim.episode import run_episode
+from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import pack
 from stigmarl.sim.reference import ReferenceEngine
@@ -28,17 +29,18 @@ def _worlds(cfg, n):
 
 
 def bench_compiled(cfg, worlds, comm, dropout, repeats, full_state=False):
-    params = pack(cfg, "hybrid", comm, dropout)
+    comm = Comm(comm, dropout)
+    params = pack(cfg, "hybrid", comm)
     run_episode(cfg, worlds[0], policy_rng=stream(0, "policy", 0), comm_rng=stream(0, "comm", 0),
-                comm=comm, dropout=dropout, params=params,
+                comm=comm, params=params,
                 full_state=full_state)  # fmt: skip  # warm-up (cache load)
     times = []
     for rep in range(repeats):
         for k, world in enumerate(worlds):
             t0 = time.perf_counter()
             run_episode(cfg, world, policy_rng=stream(rep, "policy", k),
-                        comm_rng=stream(rep, "comm", k), comm=comm, dropout=dropout,
-                        params=params, full_state=full_state)  # fmt: skip
+                        comm_rng=stream(rep, "comm", k), comm=comm, params=params,
+                        full_state=full_state)  # fmt: skip
             times.append(time.perf_counter() - t0)
     return np.array(times)
 

@@ -118,3 +118,26 @@ def test_unwritable_out_is_one_line_exit_2(tmp_path, capsys, command):
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("stigmarl: error: --out") and err.count("\n") == 1
     assert blocker.read_text() == "not a folder"
+
+
+def test_run_is_evaluates_run_on_every_map(capsys):
+    """`run --map-index k` is the run (policy seed 0, map k) of `evaluate`, and `--method all`
+    gives each method the numbers it has alone (one helper makes a run's streams)."""
+    from stigmarl.config import preset
+    from stigmarl.evaluation import evaluate
+
+    def run(*args: str) -> list[dict]:
+        assert main(["run", "--preset", "smoke", "--json", *args]) == 0
+        return [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+
+    cfg = preset("smoke")
+    rows = {r["map_seed"]: r for r in evaluate("random", cfg, maps=3).records}
+    for k in (0, 2):
+        (got,) = run("--method", "random", "--map-index", str(k))
+        assert got["coverage_pct"] == rows[k]["coverage_pct"]
+        assert got["team_return"] == rows[k]["team_return"]
+    together = run("--method", "all", "--map-index", "2")
+    assert [r["method"] for r in together] == ["random", "frontier", "stigmergy"]
+    for row in together:
+        (alone,) = run("--method", row["method"], "--map-index", "2")
+        assert alone == row

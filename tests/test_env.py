@@ -12,8 +12,8 @@ from pettingzoo.utils.conversions import parallel_to_aec
 import stigmarl
 from stigmarl.config import preset
 from stigmarl.env import REWARD_TERMS, STATE_CHANNELS
+from stigmarl.rollout import run_episode
 from stigmarl.seeding import env_streams
-from stigmarl.sim.episode import run_episode
 from stigmarl.sim.params import FEATURE_SETS
 
 FEATURES = list(FEATURE_SETS)

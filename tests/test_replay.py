@@ -35,8 +35,8 @@ from stigmarl.replay import (
     write_gif,
     write_mp4,
 )
+from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
-from stigmarl.sim.episode import run_episode
 from stigmarl.training import ModelError, TrainConfig, load_model, train
 
 SMOKE = preset("smoke")

@@ -36,8 +36,9 @@ class UsageError(Exception):
 
 # ---------------------------------------------------------------------- parser
 def _parser() -> argparse.ArgumentParser:
-    from stigmarl.evaluation import METHODS, RULE_METHODS
-    from stigmarl.training import LEARNED_METHODS
+    from stigmarl.methods import learned_methods, method_names, rule_methods
+
+    METHODS, RULE_METHODS, LEARNED_METHODS = method_names(), rule_methods(), learned_methods()
 
     p = argparse.ArgumentParser(
         prog="stigmarl",
@@ -53,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     run.add_argument("--map-index", type=int, default=0,
                      help="evaluation map index under the seed (default 0)")  # fmt: skip
-    _add_comm_args(run)
+    _add_comm_args(run, features=False)
     run.add_argument("--out", type=Path, help="write config.json, metrics.json, curves.csv here")
     run.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
     run.add_argument("--json", action="store_true", help="print metrics as JSON lines")
@@ -189,17 +190,18 @@ def _make_folder(folder: Path) -> None:
 
 # ---------------------------------------------------------------------- run
 def _cmd_run(args: argparse.Namespace) -> int:
-    from stigmarl.evaluation import RULE_METHODS, eval_world
-    from stigmarl.sim.episode import run_episode
+    from stigmarl.evaluation import eval_world, run_streams
+    from stigmarl.methods import rule_methods
+    from stigmarl.rollout import run_episode
 
     cfg = _config(args)
     if args.method == "all":
-        methods = list(RULE_METHODS)
-    elif args.method in RULE_METHODS:
+        methods = list(rule_methods())
+    elif args.method in rule_methods():
         methods = [args.method]
     else:
         raise UsageError(f"--method: {args.method!r} is not a rule-based method (available: "
-                         f"{', '.join(RULE_METHODS)}, all; learned methods: train, then "
+                         f"{', '.join(rule_methods())}, all; learned methods: train, then "
                          "evaluate)")  # fmt: skip
     _check_comm(args)
     if args.seed < 0 or args.map_index < 0:
@@ -208,14 +210,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         _check_out(args.out, args.force)
     world = eval_world(cfg, args.seed, args.map_index)
     rows = []
-    for m, method in enumerate(methods):
+    for method in methods:
         start = time.perf_counter()
-        res = run_episode(
-            cfg, world, method,
-            policy_rng=stream(args.seed, "policy", args.map_index, m),
-            comm_rng=stream(args.seed, "comm", args.map_index, m),
-            features=args.features, comm=args.comm, dropout=args.dropout,
-        )  # fmt: skip
+        # the streams of evaluate's run (policy seed 0, this map): the same episode
+        policy_rng, comm_rng = run_streams(args.seed, 0, args.map_index)
+        res = run_episode(cfg, world, method, policy_rng=policy_rng, comm_rng=comm_rng,
+                          comm=args.comm, dropout=args.dropout)  # fmt: skip
         wall = time.perf_counter() - start
         row = {"method": method, "seed": args.seed, "map_index": args.map_index,
                "comm": args.comm, "dropout": args.dropout, **res.metrics}  # fmt: skip
@@ -267,8 +267,11 @@ def _print_rows(rows, as_json: bool) -> None:
 
 # ---------------------------------------------------------------------- train
 def _cmd_train(args: argparse.Namespace) -> int:
+    from stigmarl.methods import learned_methods
     from stigmarl.progress import Progress
-    from stigmarl.training import LEARNED_METHODS, TrainConfig, train
+    from stigmarl.training import TrainConfig, train
+
+    LEARNED_METHODS = learned_methods()
 
     if args.method not in LEARNED_METHODS:
         raise UsageError(f"--method: {args.method!r} is not a learned method "
@@ -311,10 +314,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _model_and_config(args: argparse.Namespace):
     """The trained model a learned ``--method`` needs (else None) and the env config: the
     model's own unless --preset, --config or --set is given."""
-    from stigmarl.training import LEARNED_METHODS, load_model
+    from stigmarl.methods import learned_methods
+    from stigmarl.training import load_model
 
     model = None
-    if args.method in LEARNED_METHODS:
+    if args.method in learned_methods():
         if args.model is None:
             raise UsageError(f"--model: method {args.method!r} needs a trained model folder")
         model = load_model(args.model)

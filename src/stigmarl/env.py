@@ -42,25 +42,20 @@ from pettingzoo import ParallelEnv
 
 from stigmarl.config import EnvConfig, preset
 from stigmarl.seeding import env_streams
+from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.maps import HAZARD, OBSTACLE, world_for
-from stigmarl.sim.params import FEATURE_NAMES, feature_columns
+from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, feature_columns
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
 
 __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
-
-REWARD_TERMS = ("victim", "new_cells", "neighbour", "energy", "collision", "hazard")
-"""Names of the Eq. (3) reward components, in ``infos[agent]["reward_terms"]``."""
 
 STATE_CHANNELS = (
     "coverage", "victim", "risk", "comm", "obstacle", "hazard", "covered",
     "victim_unfound", "victim_found", "drones", "battery",
 )  # fmt: skip
 """Channels of :meth:`StigmergyEnv.state`, a ``(11, H, W) float32`` array."""
-
-_PHEROMONE_FEATURES = {"tau_c", "tau_v", "tau_r", "tau_m", "v_N", "v_S", "v_W", "v_E",
-                       "c_N", "c_S", "c_W", "c_E"}  # fmt: skip
 
 
 class StigmergyEnv(ParallelEnv):
@@ -80,8 +75,8 @@ class StigmergyEnv(ParallelEnv):
         self,
         config: EnvConfig | str = "paper",
         features: str = "hybrid",
-        comm: str = "global",
-        dropout: float = 0.0,
+        comm: Comm | str = "global",
+        dropout: float | None = None,
         render_mode: str | None = None,
     ) -> None:
         self.config = preset(config) if isinstance(config, str) else config
@@ -96,8 +91,9 @@ class StigmergyEnv(ParallelEnv):
         self._window: Any = None  # render_mode="human": a stigmarl.render.HumanWindow
         self._engine = Engine(self.config, features, comm, dropout)
         self.features = features
-        self.comm = comm
-        self.dropout = float(dropout)
+        self.comm_value = self._engine.comm_value
+        self.comm = self.comm_value.mode
+        self.dropout = self.comm_value.dropout
         n = self.config.n_drones
         self.possible_agents = [f"drone_{i}" for i in range(n)]
         self.agents: list[str] = []
@@ -106,7 +102,7 @@ class StigmergyEnv(ParallelEnv):
         self._all_false = dict.fromkeys(self.possible_agents, False)
         cols = feature_columns(features)
         high = np.array(
-            [self.config.tau_max if FEATURE_NAMES[c] in _PHEROMONE_FEATURES else 1.0 for c in cols],
+            [self.config.tau_max if FEATURE_NAMES[c] in PHEROMONE_FEATURES else 1.0 for c in cols],
             dtype=np.float32,
         )
         obs_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float32)
@@ -181,8 +177,7 @@ class StigmergyEnv(ParallelEnv):
     def _infos(self) -> dict[str, dict[str, Any]]:
         eng = self._engine
         out = {}
-        # a literal dict per agent: the fastest way to build these in CPython
-        for agent, state, (vic, cells, neigh, energy, coll, haz), (collided, entered) in zip(
+        for agent, state, terms, (collided, entered) in zip(
             self.possible_agents,
             eng.state_index.tolist(),
             eng.reward_terms.tolist(),
@@ -191,14 +186,7 @@ class StigmergyEnv(ParallelEnv):
         ):
             out[agent] = {
                 "state_index": state,
-                "reward_terms": {
-                    "victim": vic,
-                    "new_cells": cells,
-                    "neighbour": neigh,
-                    "energy": energy,
-                    "collision": coll,
-                    "hazard": haz,
-                },
+                "reward_terms": dict(zip(REWARD_TERMS, terms, strict=True)),
                 "collided": _BOOL[collided],
                 "entered_hazard": _BOOL[entered],
             }
@@ -276,8 +264,8 @@ class StigmergyEnv(ParallelEnv):
 def parallel_env(
     config: EnvConfig | str = "paper",
     features: str = "hybrid",
-    comm: str = "global",
-    dropout: float = 0.0,
+    comm: Comm | str = "global",
+    dropout: float | None = None,
     render_mode: str | None = None,
 ) -> StigmergyEnv:
     """Create the PettingZoo ``ParallelEnv`` (see :class:`StigmergyEnv`)."""

@@ -20,10 +20,12 @@ import numpy as np
 
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.io import atomic_write_text, save_npz
+from stigmarl.methods import get_method, method_names
+from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
-from stigmarl.sim.episode import run_episode
+from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import world_for
-from stigmarl.sim.params import COMM_MODES, pack
+from stigmarl.sim.params import pack
 from stigmarl.training import LEARNED_METHODS, QModel
 
 __all__ = [
@@ -33,11 +35,14 @@ __all__ = [
     "EvalResult",
     "eval_world",
     "evaluate",
+    "run_streams",
 ]
 
 RULE_METHODS = ("random", "frontier", "stigmergy")
-"""Methods that need no trained model (SPEC §8)."""
+"""The paper's methods that need no trained model (SPEC §8); the registry
+(:mod:`stigmarl.methods`) lists every registered method."""
 METHODS = RULE_METHODS + LEARNED_METHODS
+"""The paper's methods."""
 RECORD_COLUMNS = (
     "method", "train_seed", "map_seed", "comm", "dropout",
     "coverage_pct", "victims_pct", "first_victim_step", "first_victim_found",
@@ -49,6 +54,13 @@ RECORD_COLUMNS = (
 def eval_world(config: EnvConfig, eval_seed: int, k: int):
     """Evaluation map ``k`` under ``eval_seed``."""
     return world_for(config, stream(eval_seed, "eval_maps", k))
+
+
+def run_streams(eval_seed: int, run_seed: int, map_index: int):
+    """The ``(policy, comm)`` generators of evaluation run ``(run_seed, map_index)``: the one
+    place ``evaluate``, ``run`` and ``replay`` get a run's streams from."""
+    return (stream(eval_seed, "policy", run_seed, map_index),
+            stream(eval_seed, "comm", run_seed, map_index))  # fmt: skip
 
 
 @dataclass
@@ -112,38 +124,42 @@ def evaluate(
         comm, dropout: comm mode of the evaluation (SPEC §6).
         on_run: called with each record as it finishes (progress bars).
     """
-    if method not in METHODS:
-        raise ConfigError(f"method: unknown method {method!r} (choose from {', '.join(METHODS)})")
+    if method not in method_names():
+        raise ConfigError(f"method: unknown method {method!r} "
+                          f"(choose from {', '.join(method_names())})")  # fmt: skip
+    row = get_method(method)
     if maps < 1:
         raise ConfigError(f"maps: must be >= 1, got {maps}")
-    if comm not in COMM_MODES:
-        raise ConfigError(f"comm: unknown comm mode {comm!r} (choose from global, local)")
+    try:
+        comm_value = Comm.of(comm, dropout)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     if eval_seed < 0:
         raise ConfigError(f"seed: must be non-negative, got {eval_seed}")
-    if method in LEARNED_METHODS:
+    if row.learned:
         if model is None:
             raise ConfigError(f"model: method {method!r} needs a trained model (--model DIR)")
         model.check_for(method, config)
         run_seeds: Iterable[int] = [model.train_seed]
-        policy, features, q = "q", method, model.q
+        features, q = row.features, model.q
     else:
         if model is not None:
             raise ConfigError(f"model: method {method!r} takes no model")
         run_seeds = [0] if seeds is None else list(seeds)
         if any(s < 0 for s in run_seeds):
             raise ConfigError("seeds: policy seeds must be non-negative")
-        policy, features, q = method, "hybrid", None
-    params = pack(config, features, comm, dropout)
+        features, q = "hybrid", None
+    params = pack(config, features, comm_value)
     records: list[dict] = []
     curves = []
     for s in run_seeds:
         for k in range(maps):
-            res = run_episode(config, eval_world(config, eval_seed, k), policy,
-                              policy_rng=stream(eval_seed, "policy", s, k),
-                              comm_rng=stream(eval_seed, "comm", s, k), features=features,
-                              comm=comm, dropout=dropout, q=q, params=params)  # fmt: skip
-            rec = {"method": method, "train_seed": s, "map_seed": k, "comm": comm,
-                   "dropout": float(dropout), **res.metrics}  # fmt: skip
+            policy_rng, comm_rng = run_streams(eval_seed, s, k)
+            res = run_episode(config, eval_world(config, eval_seed, k), row,
+                              policy_rng=policy_rng, comm_rng=comm_rng, comm=comm_value, q=q,
+                              params=params)  # fmt: skip
+            rec = {"method": method, "train_seed": s, "map_seed": k, "comm": comm_value.mode,
+                   "dropout": comm_value.dropout, **res.metrics}  # fmt: skip
             records.append(rec)
             curves.append(res.coverage_curve)
             if on_run is not None:

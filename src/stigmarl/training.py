@@ -49,8 +49,9 @@ from stigmarl.checkpoints import (
 )
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.io import remove_stale_temps
+from stigmarl.methods import get_method, learned_methods
+from stigmarl.rollout import Learning, run_episode
 from stigmarl.seeding import stream
-from stigmarl.sim.episode import Learning, run_episode
 from stigmarl.sim.maps import world_for
 from stigmarl.sim.params import n_states, pack
 
@@ -66,7 +67,8 @@ __all__ = [
 ]
 
 LEARNED_METHODS = ("hybrid", "rl_only", "no_gradient", "no_density")
-"""Learned methods; each uses the feature set of the same name (SPEC §5, §8)."""
+"""The paper's learned methods (each uses the feature set of the same name, SPEC §5, §8);
+:func:`stigmarl.methods.learned_methods` lists every registered one."""
 
 
 @dataclass(frozen=True)
@@ -167,17 +169,18 @@ def train(
     """
     import time
 
-    if method not in LEARNED_METHODS:
+    if method not in learned_methods():
         raise ConfigError(f"method: {method!r} is not a learned method "
-                          f"(choose from {', '.join(LEARNED_METHODS)})")  # fmt: skip
+                          f"(choose from {', '.join(learned_methods())})")  # fmt: skip
     if seed < 0:
         raise ConfigError(f"seed: must be non-negative, got {seed}")
     out = Path(out)
     prepare_out(out, resume, force)
-    params = pack(config, method, "global", 0.0)
+    features = get_method(method).features
+    params = pack(config, features, "global")
     n = config.n_drones
     n_tables = 1 if train_config.q_sharing == "shared" else n
-    n_st = n_states(config, method)
+    n_st = n_states(config, features)
     start_ep = 0
     rows: list[tuple] = []
     if resume:
@@ -204,8 +207,8 @@ def train(
         world = world_for(config, stream(seed, "train_maps", e))
         learning = Learning(eps, tc.learning_rate, tc.discount, stream(seed, "exploration", e),
                             touched)  # fmt: skip
-        res = run_episode(config, world, "q", policy_rng=stream(seed, "policy", e),
-                          features=method, q=q, learning=learning, params=params)  # fmt: skip
+        res = run_episode(config, world, method, policy_rng=stream(seed, "policy", e),
+                          q=q, learning=learning, params=params)  # fmt: skip
         m = res.metrics
         row = (e, eps, m["team_return"], m["coverage_pct"], m["victims_pct"])
         rows.append(row)

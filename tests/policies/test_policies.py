@@ -14,13 +14,8 @@ import pytest
 
 from stigmarl.config import EnvConfig, preset
 from stigmarl.env import StigmergyEnv
-from stigmarl.policies import (
-    POLICY_NAMES,
-    FrontierPolicy,
-    Policy,
-    QPolicy,
-    make_policy,
-)
+from stigmarl.methods import get_method, learned_methods, method_names, rule_methods
+from stigmarl.policies import Policy, make_policy
 from stigmarl.policies.kernels import (
     epsilon_greedy_actions,
     frontier_actions,
@@ -30,8 +25,8 @@ from stigmarl.policies.kernels import (
     random_actions,
     stigmergy_actions,
 )
+from stigmarl.rollout import run_episode
 from stigmarl.seeding import env_streams
-from stigmarl.sim.episode import POLICY_CODES, run_episode
 from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE
 from stigmarl.sim.params import n_states
 from stigmarl.sim.pcg64 import read_state, write_state
@@ -91,10 +86,11 @@ def assert_same_episode(env: StigmergyEnv, result, positions: np.ndarray,
 
 def compare_with_compiled(config: EnvConfig, name: str, comm: str, dropout: float,
                           seeds: Sequence[int] = (5,), policy_seed: int = 21,
-                          features: str = "hybrid", q: np.ndarray | None = None,
-                          ) -> None:  # fmt: skip
+                          q: np.ndarray | None = None) -> None:  # fmt: skip
     """One policy object and one policy stream over successive ``reset(seed=s)`` episodes,
-    against ``run_episode`` on the same worlds with the same (continued) policy stream."""
+    against ``run_episode`` on the same worlds with the same (continued) policy stream; the
+    env observes the method's feature set (a learned method's), else the default one."""
+    features = get_method(name).features or "hybrid"
     env = StigmergyEnv(config, features=features, comm=comm, dropout=dropout)
     policy_rng = np.random.default_rng(policy_seed)
     compiled = []
@@ -107,7 +103,6 @@ def compare_with_compiled(config: EnvConfig, name: str, comm: str, dropout: floa
                 name,
                 policy_rng=policy_rng,
                 comm_rng=env_streams(s)[1],
-                features=features,
                 comm=comm,
                 dropout=dropout,
                 q=q,
@@ -143,11 +138,12 @@ def test_rule_based_policy_equals_compiled_loop_paper(name: str, comm: str, drop
 def test_q_policy_equals_compiled_loop(features: str, shared: bool, comm: str,
                                        dropout: float) -> None:  # fmt: skip
     q = q_tables(SMOKE, features, 1 if shared else SMOKE.n_drones)
-    compare_with_compiled(SMOKE, "q", comm, dropout, seeds=(5, 6), features=features, q=q)
+    # the learned method of a feature set is named after it (old policy="q", features=F)
+    compare_with_compiled(SMOKE, features, comm, dropout, seeds=(5, 6), q=q)
 
 
 @pytest.mark.parametrize(("comm", "dropout"), COMMS)
-@pytest.mark.parametrize("name", ["frontier", "stigmergy", "q"])
+@pytest.mark.parametrize("name", ["frontier", "stigmergy", "hybrid"])
 def test_policy_equals_compiled_loop_on_a_reused_map_world(tmp_path: Path, name: str, comm: str,
                                                            dropout: float) -> None:  # fmt: skip
     # A map-file config gives the very same World object every episode and reset() without a
@@ -157,7 +153,7 @@ def test_policy_equals_compiled_loop_on_a_reused_map_world(tmp_path: Path, name:
         "..~.D..V..\n....D.....\n.#......#.\n..........\n"
     )
     config = SMOKE.replace(map_file=str(tmp_path / "scene.txt"), max_steps=40)
-    q = q_tables(config, "hybrid", 1) if name == "q" else None
+    q = q_tables(config, "hybrid", 1) if name == "hybrid" else None
     env = StigmergyEnv(config, comm=comm, dropout=dropout)
     comm_rng = env_streams(8)[1]
     policy_rng = np.random.default_rng(2)
@@ -189,37 +185,60 @@ def test_local_frontier_records_without_links_are_each_drones_own_windows() -> N
     env = StigmergyEnv(SMOKE, comm="local", dropout=1.0)
     obs, infos = env.reset(seed=3)
     policy = make_policy("frontier", env, np.random.default_rng(0))
-    assert isinstance(policy, FrontierPolicy)
+    assert isinstance(policy, Policy) and policy.method is get_method("frontier")
     rs = SMOKE.sensing_radius
     seen = np.zeros((SMOKE.n_drones, SMOKE.height, SMOKE.width), dtype=bool)
     for _ in range(25):
         acts = policy.act(obs, infos)
         for i, (r, c) in enumerate(env.engine.pos):
             seen[i, max(0, r - rs) : r + rs + 1, max(0, c - rs) : c + rs + 1] = True
-        np.testing.assert_array_equal(policy.known, seen)
+        np.testing.assert_array_equal(policy.memory.known, seen)
         obs, _, _, _, infos = env.step(acts)
-    assert not (policy.known == policy.known[0]).all()  # the drones' records differ
+    assert not (policy.memory.known == policy.memory.known[0]).all()  # the drones' records differ
 
 
 def test_global_frontier_knows_the_ground_truth() -> None:
     env = StigmergyEnv(SMOKE)
     obs, infos = env.reset(seed=3)
     policy = make_policy("frontier", env, np.random.default_rng(0))
+    # the one shared record is the ground truth, refreshed at every decision (not a lagging
+    # record of its own): each act() decides on the cells covered at that step
     for _ in range(5):
-        obs, _, _, _, infos = env.step(policy.act(obs, infos))
-    np.testing.assert_array_equal(policy.known, env.engine.covered[None])
+        acts = policy.act(obs, infos)
+        assert policy.memory.known.shape == (1, SMOKE.height, SMOKE.width)
+        np.testing.assert_array_equal(policy.memory.known, env.engine.covered[None])
+        obs, _, _, _, infos = env.step(acts)
+    policy.act(obs, infos)
+    np.testing.assert_array_equal(policy.memory.known, env.engine.covered[None])
 
 
 # ---------------------------------------------------------------------- policy API
 def test_policy_names_match_the_compiled_loop() -> None:
-    assert POLICY_NAMES == tuple(POLICY_CODES)
+    # one registry names the methods of both paths: every name makes a policy object, and
+    # the compiled loop refuses the same unknown names
+    names = method_names()
+    assert names == ("random", "frontier", "stigmergy", "hybrid", "rl_only", "no_gradient",
+                     "no_density")  # fmt: skip
+    assert names == rule_methods() + learned_methods()
+    for name in names:
+        method = get_method(name)
+        assert method.name == name
+        features = method.features or "hybrid"
+        env = StigmergyEnv(SMOKE, features=features)
+        q = q_tables(SMOKE, features, 1) if method.learned else None
+        policy = make_policy(name, env, np.random.default_rng(0), q=q)
+        assert policy.name == name and policy.method is method
+    env = StigmergyEnv(SMOKE)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="unknown method 'q'"):
+        run_episode(SMOKE, env.engine.world, "q", policy_rng=np.random.default_rng(0))
 
 
 def test_unknown_policy_name_lists_the_names() -> None:
     env = StigmergyEnv(SMOKE)
-    with pytest.raises(ValueError, match="unknown policy 'greedy'") as info:
+    with pytest.raises(ValueError, match="unknown method 'greedy'") as info:
         make_policy("greedy", env, np.random.default_rng(0))
-    for name in POLICY_NAMES:
+    for name in method_names():
         assert name in str(info.value)
 
 
@@ -227,13 +246,22 @@ def test_q_policy_needs_tables_of_the_env_feature_set() -> None:
     env = StigmergyEnv(SMOKE, features="rl_only")
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="needs Q-tables"):
-        make_policy("q", env, rng)
+        make_policy("rl_only", env, rng)
     hybrid = np.zeros((1, n_states(SMOKE, "hybrid"), 5))
-    with pytest.raises(ValueError, match=r"\(1 or 3, 4608, 5\)"):
-        QPolicy(env, hybrid, rng)
+    with pytest.raises(ValueError, match=r"q: method 'rl_only' .*needs Q-tables of shape "
+                                         r"\(1 or 3, 4608, 5\)"):  # fmt: skip
+        make_policy("rl_only", env, rng, q=hybrid)
     with pytest.raises(ValueError, match="shape"):
-        QPolicy(env, np.zeros((2, 4608, 5)), rng)  # neither shared nor one per drone
-    assert QPolicy(env, np.zeros((3, 4608, 5)), rng).q.shape == (3, 4608, 5)
+        make_policy("rl_only", env, rng, q=np.zeros((2, 4608, 5)))  # neither shared nor per drone
+    assert make_policy("rl_only", env, rng, q=np.zeros((3, 4608, 5))).q.shape == (3, 4608, 5)
+    # a learned method on an env of another feature set is refused, whatever the tables
+    with pytest.raises(ValueError, match="features: method 'hybrid'"):
+        make_policy("hybrid", env, rng, q=hybrid)
+    # the compiled loop refuses the same shapes with the same message
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"q: method 'rl_only' needs Q-tables of shape "
+                                         r"\(1 or 3, 4608, 5\), got \(1, \d+, 5\)"):  # fmt: skip
+        run_episode(SMOKE, env.engine.world, "rl_only", policy_rng=rng, q=hybrid)
 
 
 def test_policy_needs_a_generator_and_a_reset_env() -> None:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from stigmarl.config import EnvConfig, preset
+from stigmarl.rollout import run_episode
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.episode import run_episode
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.reference import ReferenceEngine
 

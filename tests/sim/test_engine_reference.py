@@ -12,8 +12,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from stigmarl.config import EnvConfig, preset
+from stigmarl.rollout import run_episode
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.episode import run_episode
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import FEATURE_SETS
 from stigmarl.sim.reference import ReferenceEngine

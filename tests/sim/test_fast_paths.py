@@ -7,18 +7,28 @@ the per-cell form on many grid shapes.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from stigmarl.config import EnvConfig, preset
+from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.episode import run_episode
 from stigmarl.sim.features import cone_means, observe
 from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
 from stigmarl.sim.maps import OBSTACLE, World, generate_world
-from stigmarl.sim.params import IP_CONE, IP_OBSERVE, OBSERVE_ALL, pack
+from stigmarl.sim.params import (
+    COMM,
+    OBSERVE_ALL,
+    OBSERVE_NO_CONES,
+    OBSERVE_NONE,
+    KernelParams,
+    pack,
+)
 from stigmarl.sim.reference import ReferenceEngine
+from stigmarl.sim.state import I_NEIGH, current_fields, new_state
 from stigmarl.sim.step import _lone_windows
 
 
@@ -87,8 +97,6 @@ def test_interior_cones_equal_ring_by_ring_cones():
     """Every drone position on a 12 x 15 grid (edge and interior), depth 1..4."""
     cfg = preset("smoke")
     params = pack(cfg, "hybrid")
-    fp, ip = params.fp, params.ip
-    rest = (params.cov_edges, params.vic_edges, params.dens_edges, params.weights)
     rng = np.random.default_rng(7)
     h, w = 12, 15
     fields = rng.random((1, 4, h, w)) * 3.0
@@ -96,17 +104,18 @@ def test_interior_cones_equal_ring_by_ring_cones():
     kinds = np.zeros((h, w), dtype=np.int8)
     kinds[rng.random((h, w)) < 0.1] = OBSTACLE
     cells = np.array([(r, c) for r in range(h) for c in range(w)], dtype=np.int64)
+    no_victims = np.zeros((0, 2), dtype=np.int64)
     for depth in (1, 2, 3, 4):
-        ip2 = ip.copy()
-        ip2[IP_CONE] = depth
-        ip2[IP_OBSERVE] = OBSERVE_ALL
+        kp = params.kernel._replace(cone_depth=depth, observe=OBSERVE_ALL)
         for start in range(0, len(cells), 9):
             pos = cells[start : start + 9]
             n = len(pos)
-            feats = np.zeros((n, 18))
-            state = np.zeros(n, dtype=np.int64)
-            observe(fields, kinds, pos, 3, np.zeros(n, dtype=np.int64), fp, ip2, *rest, feats,
-                    state)  # fmt: skip
+            st = new_state(kp, World(kinds, no_victims, pos), np.zeros(4, np.uint64))
+            current_fields(st)[:] = fields
+            st.ints[:, I_NEIGH] = 0
+            observe(st, kp, 3)
+            feats = st.feats
+            assert feats.shape == (n, 18)
             for i, (r, c) in enumerate(pos):
                 for d in range(4):
                     v, cm = cone_means(fields, 0, r, c, d, depth, cfg.tau_max)
@@ -165,10 +174,41 @@ def test_run_episode_and_engine_refuse_cells_off_the_grid(which, cell):
         Engine(cfg).reset(world, stream(0, "comm", 0))
 
 
-def test_lazy_ip_follows_an_edited_ip():
+def test_lazy_follows_the_kernel_params_it_is_built_from():
+    """``lazy`` changes only what the post-move part computes (no comm layer; the
+    observation level the method needs) and reads everything else from ``params.kernel``:
+    kernel params edited before the call (a new cone depth) or in place (an array) follow."""
     params = pack(preset("smoke"), "hybrid")
-    first = params.lazy_ip(True)
-    assert params.lazy_ip(True) is first  # cached
-    params.ip[IP_CONE] += 1
-    again = params.lazy_ip(True)
-    assert again[IP_CONE] == params.ip[IP_CONE]
+    first = params.lazy(True)
+    assert params.lazy(True) == first  # deterministic
+    assert (first.live_layers, first.observe) == (COMM, OBSERVE_ALL)
+    assert (params.kernel.live_layers, params.kernel.observe) == (4, OBSERVE_ALL)  # untouched
+    for name in KernelParams._fields:
+        if name not in ("live_layers", "observe"):
+            assert getattr(first, name) is getattr(params.kernel, name), name
+    edited = dataclasses.replace(
+        params, kernel=params.kernel._replace(cone_depth=params.kernel.cone_depth + 1)
+    )
+    again = edited.lazy(True)
+    assert again.cone_depth == edited.kernel.cone_depth == params.kernel.cone_depth + 1
+    params.kernel.keep[0] = 0.5  # an in-place edit of a kernel array is seen by lazy
+    assert params.lazy(True).keep[0] == 0.5
+    assert params.lazy(False).observe == OBSERVE_NONE
+    # Q states without the victim and coverage directions need no cones
+    assert pack(preset("smoke"), "rl_only").lazy(True).observe == OBSERVE_NO_CONES
+    assert pack(preset("smoke"), "no_gradient").lazy(True).observe == OBSERVE_NO_CONES
+    assert pack(preset("smoke"), "no_density").lazy(True).observe == OBSERVE_ALL
+
+
+def test_run_episode_refuses_params_packed_for_another_run():
+    from stigmarl.sim.comm import Comm
+
+    cfg = preset("smoke")
+    world = generate_world(cfg, stream(0, "eval_maps", 0))
+    params = pack(cfg, "hybrid", Comm("local", 0.25))
+    with pytest.raises(ValueError, match="params: packed for"):
+        run_episode(cfg, world, "random", policy_rng=stream(0, "policy", 0), params=params)
+    q = np.zeros((1, pack(cfg, "rl_only").n_states, 5))
+    with pytest.raises(ValueError, match="params: packed for"):
+        run_episode(cfg, world, "rl_only", policy_rng=stream(0, "policy", 0), q=q,
+                    params=pack(cfg, "hybrid"))  # fmt: skip

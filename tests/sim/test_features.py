@@ -7,15 +7,13 @@ Every expected number is worked out by hand from SPEC with the paper's parameter
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 import pytest
 
 from stigmarl.config import EnvConfig
 from stigmarl.sim.features import discretise
 from stigmarl.sim.maps import generate_world
-from stigmarl.sim.params import FEATURE_SETS, n_states, pack
+from stigmarl.sim.params import FEATURE_SETS, feature_columns, n_states, pack
 from stigmarl.sim.reference import ReferenceEngine
 from tests.helpers import (
     CONE,
@@ -183,11 +181,8 @@ def vec(tau_c=0.0, tau_v=0.0, tau_r=0.0, b=1.0, v=(0.0,) * 4, c=(1.0,) * 4, w=(0
 
 
 def compiled_index(cfg: EnvConfig, features: str, f: np.ndarray, n_neigh: int) -> int:
-    # discretise(f, n_neigh, <Params arrays by name>): look the arrays up by parameter name so
-    # the test follows kernel-signature refactors (e.g. radix/factors -> weights)
-    p = pack(cfg, features)
-    names = list(inspect.signature(discretise.py_func).parameters)[2:]
-    return int(discretise(f, n_neigh, *(getattr(p, name) for name in names)))
+    # discretise(f, n_neigh, p): p is the named KernelParams the step kernels read
+    return int(discretise(f, n_neigh, pack(cfg, features).kernel))
 
 
 def reference_index(cfg: EnvConfig, features: str, f: np.ndarray, n_neigh: int) -> int:
@@ -273,7 +268,7 @@ def test_state_index_per_feature_set(engine_cls, features: str, expected: int) -
     world, cfg = center_scene(victims=[(2, 4)])
     eng = started(engine_cls, world, cfg, features=features)
     assert int(eng.state_index[0]) == expected
-    cols = list(FEATURE_SETS[features][0])
+    cols = list(feature_columns(features))  # FEATURE_SETS holds names; these are columns
     assert eng.obs.shape == (1, len(cols))
     np.testing.assert_array_equal(eng.obs, eng.features[:, cols].astype(np.float32))
 

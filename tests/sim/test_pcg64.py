@@ -15,9 +15,9 @@ import stigmarl
 from stigmarl.config import preset
 from stigmarl.policies import make_policy
 from stigmarl.policies.kernels import random_actions
+from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.episode import run_episode
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.pcg64 import next_double, read_state, write_state
 

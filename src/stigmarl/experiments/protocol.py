@@ -18,6 +18,7 @@ from stigmarl import __version__
 from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_overrides
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RULE_METHODS
+from stigmarl.methods import learned_methods, rule_methods
 from stigmarl.training import LEARNED_METHODS, TrainConfig
 
 __all__ = ["PROTOCOLS", "Job", "Protocol", "build_jobs", "resolve_protocol"]
@@ -63,8 +64,9 @@ class Protocol:
         if any(not 0.0 <= d <= 1.0 for d in drops) or len(set(drops)) != len(drops):
             raise ConfigError(f"dropouts: need distinct values in [0, 1], got {self.dropouts!r}")
         object.__setattr__(self, "dropouts", drops)
-        for key, allowed in (("learned", LEARNED_METHODS), ("rules", RULE_METHODS),
-                             ("dropout_methods", LEARNED_METHODS)):  # fmt: skip
+        learned, rules = learned_methods(), rule_methods()  # every registered method
+        for key, allowed in (("learned", learned), ("rules", rules),
+                             ("dropout_methods", learned)):  # fmt: skip
             value = getattr(self, key)
             if isinstance(value, str) or not isinstance(value, list | tuple):
                 raise ConfigError(f"{key}: expected a list of method names, got {value!r}")

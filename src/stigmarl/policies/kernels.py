@@ -1,8 +1,11 @@
 """Compiled per-step decision rules of every method of SPEC §8.
 
-Each function fills ``actions (N,) int64`` for all drones from plain arrays and draws from the
-stream it is given, in a fixed order, so the compiled episode loop and the Python policy
-objects (:mod:`stigmarl.policies`) give the same actions for the same streams. A stream is the
+The ``*_decide`` and ``*_after`` kernels at the end are each method's pair in the fixed
+signatures of :mod:`stigmarl.policies.memory`, as the registry (:mod:`stigmarl.methods`) names
+them; they call the array-level rules above. Each rule fills ``actions (N,) int64`` for all
+drones and draws from the stream it is given, in a fixed order, so the compiled episode loop
+and the Python policy objects (:mod:`stigmarl.policies`) give the same actions for the same
+streams. A stream is the
 ``(4,) uint64`` PCG64 state of a generator (:func:`stigmarl.sim.pcg64.read_state`; a draw is
 ``Generator.random()``, bit for bit):
 
@@ -19,11 +22,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from stigmarl.policies.memory import decision_kernel, hook_kernel
 from stigmarl.sim.maps import OBSTACLE
 from stigmarl.sim.pcg64 import next_double
+from stigmarl.sim.state import current_fields
 
 __all__ = [
     "STIGMERGY_WEIGHTS",
+    "frontier_after",
+    "frontier_decide",
+    "no_after",
+    "q_after",
+    "q_decide",
+    "random_decide",
+    "stigmergy_decide",
     "epsilon_greedy_actions",
     "frontier_actions",
     "greedy_actions",
@@ -342,3 +354,62 @@ def q_update(q: np.ndarray, touched: np.ndarray, prev_state: np.ndarray, actions
             target += discount * best
         q[tb, s, a] += learning_rate * (target - q[tb, s, a])
         touched[tb, s] = True
+
+
+# ---------------------------------------------------------------- the methods' kernel pairs
+@hook_kernel
+def no_after(st, p, mem, actions, t):
+    """The hook of a method that keeps nothing across steps."""
+
+
+@decision_kernel
+def random_decide(st, p, mem, actions):
+    """``random``: :func:`random_actions` on the policy stream."""
+    random_actions(actions.shape[0], mem.rng, actions)
+
+
+@decision_kernel
+def frontier_decide(st, p, mem, actions):
+    """``frontier``: :func:`frontier_actions` on what the drones know (global comm: the
+    ground truth, copied from ``st.cover_step`` each step; local: their own records)."""
+    if not p.local:
+        h, w = st.kinds.shape
+        for r in range(h):
+            for c in range(w):
+                mem.known[0, r, c] = st.cover_step[r, c] >= 0
+    frontier_actions(st.kinds, mem.labels, mem.known, st.pos, mem.rng, mem.work, mem.marks,
+                     actions)  # fmt: skip
+
+
+@hook_kernel
+def frontier_after(st, p, mem, actions, t):
+    """``frontier`` in local comm: each drone's record takes its window and is OR-merged over
+    the links that are up (:func:`update_known`), after the reset and every step."""
+    if p.local:
+        update_known(mem.known, st.pos, p.sensing_radius, st.links, mem.known_prev)
+
+
+@decision_kernel
+def stigmergy_decide(st, p, mem, actions):
+    """``stigmergy``: :func:`stigmergy_actions` on each drone's map."""
+    stigmergy_actions(st.kinds, current_fields(st), st.pos, mem.rng, actions)
+
+
+@decision_kernel
+def q_decide(st, p, mem, actions):
+    """Tabular Q: greedy on ``mem.q`` (evaluation), or epsilon-greedy while learning; keeps
+    the states the actions were taken in for :func:`q_after`."""
+    if mem.learning:
+        epsilon_greedy_actions(mem.q, st.state_index, mem.epsilon, mem.explore_rng, mem.rng,
+                               actions)  # fmt: skip
+    else:
+        greedy_actions(mem.q, st.state_index, mem.rng, actions)
+    mem.prev_state[:] = st.state_index
+
+
+@hook_kernel
+def q_after(st, p, mem, actions, t):
+    """Tabular Q while learning: :func:`q_update` after every step (none at reset)."""
+    if mem.learning and t > 0:
+        q_update(mem.q, mem.touched, mem.prev_state, actions, st.rewards, st.state_index,
+                 t == p.max_steps, mem.learning_rate, mem.discount)  # fmt: skip

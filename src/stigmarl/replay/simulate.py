@@ -13,10 +13,9 @@ import numpy as np
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.env import StigmergyEnv
 from stigmarl.policies import make_policy
-from stigmarl.seeding import stream
 from stigmarl.sim.maps import OBSTACLE, World
 from stigmarl.sim.params import COMM_MODES
-from stigmarl.training import LEARNED_METHODS, ModelError, QModel
+from stigmarl.training import ModelError, QModel
 
 __all__ = [
     "FORMATS",
@@ -91,10 +90,11 @@ def make_spec(
     0 in global comm. Raises :class:`~stigmarl.config.ConfigError` or
     :class:`~stigmarl.training.ModelError` (both ``ValueError``) with a one-line reason.
     """
-    from stigmarl.evaluation import METHODS
+    from stigmarl.methods import get_method, method_names
 
-    if method not in METHODS:
-        raise ConfigError(f"method: unknown method {method!r} (choose from {', '.join(METHODS)})")
+    if method not in method_names():
+        raise ConfigError(f"method: unknown method {method!r} "
+                          f"(choose from {', '.join(method_names())})")  # fmt: skip
     if comm not in COMM_MODES:
         raise ConfigError(f"comm: unknown comm mode {comm!r} (choose from global, local)")
     dropout = float(dropout)
@@ -109,7 +109,7 @@ def make_spec(
                           f"0 .. {int(maps) - 1} (--maps {int(maps)})")  # fmt: skip
     if int(eval_seed) < 0:
         raise ConfigError(f"seed: must be non-negative, got {eval_seed}")
-    if method in LEARNED_METHODS:
+    if get_method(method).learned:
         if model is None:
             raise ModelError(f"model: method {method!r} needs a trained model (--model DIR)")
         model.check_for(method, config)
@@ -246,18 +246,17 @@ def simulate(
     if every < 1:
         raise ConfigError(f"every: must be >= 1, got {every}")
     cfg = spec.config
-    learned = spec.method in LEARNED_METHODS
-    features = spec.method if learned else "hybrid"
-    from stigmarl.evaluation import eval_world
+    from stigmarl.evaluation import eval_world, run_streams
+    from stigmarl.methods import get_method
 
+    meth = get_method(spec.method)
+    features = meth.features or "hybrid"
     start = time.perf_counter()
     env = _ReplayEnv(cfg, features, spec.comm, spec.dropout)
     world = eval_world(cfg, spec.eval_seed, spec.map_seed)
-    s, k = spec.train_seed, spec.map_seed
-    obs, infos = env.reset_to(world, stream(spec.eval_seed, "comm", s, k))
-    policy = make_policy("q" if learned else spec.method, env,
-                         stream(spec.eval_seed, "policy", s, k),
-                         q=spec.model.q if learned else None)  # fmt: skip
+    policy_rng, comm_rng = run_streams(spec.eval_seed, spec.train_seed, spec.map_seed)
+    obs, infos = env.reset_to(world, comm_rng)
+    policy = make_policy(meth, env, policy_rng, q=spec.model.q if meth.learned else None)
     eng = env.engine
     T, n = cfg.max_steps, cfg.n_drones
     h, w = world.shape
@@ -304,7 +303,8 @@ def simulate(
     metrics = env.metrics()
     curve = metrics.pop("coverage_curve")
     coverage = np.concatenate([[cov0], curve])
-    row = {"method": spec.method, "train_seed": s, "map_seed": k, "comm": spec.comm,
+    row = {"method": spec.method, "train_seed": spec.train_seed, "map_seed": spec.map_seed,
+           "comm": spec.comm,
            "dropout": float(spec.dropout), **metrics}  # fmt: skip
     return Episode(spec=spec, world=world, positions=positions, actions=actions,
                    rewards=rewards, coverage=coverage, victim_step=victim_step,

@@ -27,6 +27,11 @@ def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray
     agreement matters beyond 1e-16: the Table 3 directions break ties by "first of N, S, W,
     E", so a last-bit difference in a symmetric scene would change a state.
 
+    The ``_simd.py`` strips pay: A/B against the per-cell ``_edge_cell`` form on every cell,
+    interleaved in one run on the start commit of the architecture issue (busy host): 5.0 vs
+    11.2 us per 4-layer update of the paper grid (-53 %), 4.8 vs 8.2 ms per paper
+    ``stigmergy`` episode (-42 %; local comm 28 vs 46 ms).
+
     Args:
         src: ``(M, 4, H, W)`` fields before the step.
         dst: ``(M, 4, H, W)`` output, must not alias ``src``.
@@ -134,6 +139,11 @@ def _edge_cell(s, o, r, c, h, w, a, d):
 @njit(cache=True)
 def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int = 4) -> None:
     """Synchronous one-hop max-merge of local maps, in place (SPEC §6).
+
+    Measured, not yet acted on: in the same A/B run the grouping of drones with equal
+    neighbourhoods gained 1.5 % per local-comm ``stigmergy`` episode (within the noise; another
+    run +1.3 %), and a plain in-place per-pair max was faster than these passes (34.6 vs 44.4
+    us per merge of 10 maps); replacing this body with the plain loop is the next step.
 
     ``maps[i] = max(maps[i], maps[j] for j linked to i)``, every map taken from before the
     merge: the pre-merge maps of drones with a link are first copied to ``spare``; drones

@@ -1,34 +1,46 @@
-"""Feature sets and the packing of an :class:`~stigmarl.config.EnvConfig` into kernel arrays.
+"""The vocabulary of the simulator (actions, layers, features, Table 3 factors, reward terms),
+the feature sets, and the packing of an :class:`~stigmarl.config.EnvConfig` into the named
+parameters the compiled kernels read.
 
-The compiled kernels take plain arrays, not objects; :class:`Params` holds them, built once per
-(config, feature set, comm mode, dropout).
+Every table a kernel indexes is named here once: a feature's column is its position in
+:data:`FEATURE_NAMES`, a reward term's column its position in :data:`REWARD_TERMS`, a factor's
+slot its position in :data:`FACTOR_NAMES`. The kernels use the ``F_*``, ``R_*`` and ``K_*``
+constants derived below, so adding a name means editing the table and the one kernel line
+that computes it.
 """
 
 from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from stigmarl.config import EnvConfig
+from stigmarl.sim.comm import COMM_MODES, Comm
 
 __all__ = [
     "ACTION_NAMES",
+    "COMM_MODES",
     "FACTOR_NAMES",
     "FEATURE_NAMES",
     "FEATURE_SETS",
-    "COMM_MODES",
+    "LAYER_NAMES",
+    "REWARD_TERMS",
+    "FeatureSet",
+    "KernelParams",
     "Params",
-    "check_mode",
+    "check_features",
     "feature_columns",
     "n_states",
     "pack",
 ]
 
 ACTION_NAMES = ("N", "S", "W", "E", "HOVER")
-COVERAGE, VICTIM, RISK, COMM = 0, 1, 2, 3
 LAYER_NAMES = ("coverage", "victim", "risk", "comm")
+COVERAGE, VICTIM, RISK, COMM = (LAYER_NAMES.index(n) for n in LAYER_NAMES)
+N_LAYERS = len(LAYER_NAMES)
 
 FEATURE_NAMES = (
     "tau_c", "tau_v", "tau_r", "tau_m", "b_norm",
@@ -37,183 +49,226 @@ FEATURE_NAMES = (
     "rho_neigh",
     "w_N", "w_S", "w_W", "w_E",
 )  # fmt: skip
-"""The 18 continuous features of Eq. (2) / SPEC §5, in order."""
+"""The continuous features of Eq. (2) / SPEC §5, in order (their column in every array)."""
+N_FEATURES = len(FEATURE_NAMES)
+F_TAU = FEATURE_NAMES.index("tau_c")  # the four layer values at the drone's cell, in layer order
+F_BATTERY = FEATURE_NAMES.index("b_norm")
+F_VICTIM_DIR = FEATURE_NAMES.index("v_N")  # victim cone means, N S W E
+F_COVER_DIR = FEATURE_NAMES.index("c_N")  # coverage cone means, N S W E
+F_DENSITY = FEATURE_NAMES.index("rho_neigh")
+F_BLOCKED = FEATURE_NAMES.index("w_N")  # blocked flags, N S W E
+PHEROMONE_FEATURES = FEATURE_NAMES[F_TAU : F_TAU + 4] + FEATURE_NAMES[F_VICTIM_DIR : F_DENSITY]
+"""Features that read pheromone values (in ``[0, tau_max]``); the others are in ``[0, 1]``."""
 
 FACTOR_NAMES = (
     "tau_c", "tau_v", "risk", "battery", "obstacles", "victim_dir", "coverage_dir", "density",
 )  # fmt: skip
 """The discrete factors of Table 3, most significant first."""
+K_TAU_C, K_TAU_V, K_RISK, K_BATTERY, K_OBSTACLES, K_VICTIM_DIR, K_COVER_DIR, K_DENSITY = (
+    FACTOR_NAMES.index(n) for n in FACTOR_NAMES
+)
+N_FACTORS = len(FACTOR_NAMES)
 
-# feature set -> (continuous columns, Table 3 factors)
-FEATURE_SETS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
-    "hybrid": (tuple(range(18)), tuple(range(8))),
-    "rl_only": ((0, 1, 2, 3, 4, 14, 15, 16, 17), (0, 1, 2, 3, 4)),
-    "no_gradient": ((0, 1, 2, 3, 4, 13, 14, 15, 16, 17), (0, 1, 2, 3, 4, 7)),
-    "no_density": (tuple(c for c in range(18) if c != 13), tuple(range(7))),
+REWARD_TERMS = ("victim", "new_cells", "neighbour", "energy", "collision", "hazard")
+"""The weighted terms of Eq. (3), in the order they are summed (their column in every array)."""
+R_VICTIM, R_CELLS, R_NEIGHBOUR, R_ENERGY, R_COLLISION, R_HAZARD = (
+    REWARD_TERMS.index(n) for n in REWARD_TERMS
+)
+N_REWARD_TERMS = len(REWARD_TERMS)
+
+
+class FeatureSet(NamedTuple):
+    """What a learner observes: continuous feature names and Table 3 factor names."""
+
+    columns: tuple[str, ...]
+    factors: tuple[str, ...]
+
+
+_NO_GRADIENT_DROP = ("v_N", "v_S", "v_W", "v_E", "c_N", "c_S", "c_W", "c_E")
+FEATURE_SETS: dict[str, FeatureSet] = {
+    "hybrid": FeatureSet(FEATURE_NAMES, FACTOR_NAMES),
+    "rl_only": FeatureSet(
+        tuple(f for f in FEATURE_NAMES if f not in (*_NO_GRADIENT_DROP, "rho_neigh")),
+        ("tau_c", "tau_v", "risk", "battery", "obstacles"),
+    ),
+    "no_gradient": FeatureSet(
+        tuple(f for f in FEATURE_NAMES if f not in _NO_GRADIENT_DROP),
+        ("tau_c", "tau_v", "risk", "battery", "obstacles", "density"),
+    ),
+    "no_density": FeatureSet(
+        tuple(f for f in FEATURE_NAMES if f != "rho_neigh"),
+        tuple(f for f in FACTOR_NAMES if f != "density"),
+    ),
 }
-COMM_MODES = ("global", "local")
+"""Feature set name -> :class:`FeatureSet` (names in the order of the full tables)."""
 
-# indices into Params.fp
-FP_DEP_COV, FP_DEP_VIC, FP_DEP_RISK = 0, 1, 2
-FP_COMM_RADIUS, FP_TAU_MAX, FP_RISK_THR, FP_VDIR_THR, FP_DROPOUT = 3, 4, 5, 6, 7
-FP_W_VICTIM, FP_W_CELLS, FP_W_NEIGH, FP_W_ENERGY = 8, 9, 10, 11
-FP_E_MOVE, FP_E_HOVER, FP_W_COLL, FP_W_HAZ = 12, 13, 14, 15
-N_FP = 16
-# indices into Params.ip
-IP_RS, IP_CONE, IP_MAX_STEPS, IP_BATT_BINS, IP_LOCAL, IP_LIVE_LAYERS = 0, 1, 2, 3, 4, 5
-IP_OBSERVE = 6
-N_IP = 7
-# IP_OBSERVE levels: what the post-move part computes of the observations
+# what the post-move part computes of the observations (KernelParams.observe)
 OBSERVE_NONE, OBSERVE_NO_CONES, OBSERVE_ALL = 0, 1, 2
 
 
-def check_mode(features: str, comm: str, dropout: float) -> None:
-    """Raise ``ValueError`` for an unknown feature set or comm mode, or a bad dropout."""
+def check_features(features: str) -> None:
+    """Raise ``ValueError`` for an unknown feature set name."""
     if features not in FEATURE_SETS:
         raise ValueError(
             f"features: unknown feature set {features!r} (choose from {', '.join(FEATURE_SETS)})"
         )
-    if comm not in COMM_MODES:
-        raise ValueError(f"comm: unknown comm mode {comm!r} (choose from global, local)")
-    if not 0.0 <= float(dropout) <= 1.0:
-        raise ValueError(f"dropout: must be in [0, 1], got {dropout}")
-    if comm == "global" and dropout != 0.0:
-        raise ValueError("dropout: link dropout needs comm='local' (global comm has no links)")
 
 
 def feature_columns(features: str) -> tuple[int, ...]:
-    """Columns of the 18-feature vector that the feature set observes."""
-    return FEATURE_SETS[features][0]
+    """Columns (into :data:`FEATURE_NAMES`) that the feature set observes, in order."""
+    check_features(features)
+    return tuple(FEATURE_NAMES.index(f) for f in FEATURE_SETS[features].columns)
+
+
+def _factor_slots(features: str) -> tuple[int, ...]:
+    return tuple(FACTOR_NAMES.index(f) for f in FEATURE_SETS[features].factors)
 
 
 def _radix(config: EnvConfig) -> np.ndarray:
-    return np.array(
-        [
-            len(config.coverage_bin_edges) + 1,
-            len(config.victim_bin_edges) + 1,
-            2,
-            config.battery_bins,
-            16,
-            5,
-            4,
-            len(config.density_bin_edges) + 1,
-        ],
-        dtype=np.int64,
-    )
+    """Number of values of each Table 3 factor, in :data:`FACTOR_NAMES` order."""
+    sizes = {
+        "tau_c": len(config.coverage_bin_edges) + 1,
+        "tau_v": len(config.victim_bin_edges) + 1,
+        "risk": 2,
+        "battery": config.battery_bins,
+        "obstacles": 16,  # four blocked bits
+        "victim_dir": 5,  # N, S, W, E, none
+        "coverage_dir": 4,
+        "density": len(config.density_bin_edges) + 1,
+    }
+    return np.array([sizes[f] for f in FACTOR_NAMES], dtype=np.int64)
 
 
 def n_states(config: EnvConfig, features: str) -> int:
     """Number of Table 3 states of a feature set (paper: 276,480 for hybrid)."""
+    check_features(features)
     radix = _radix(config)
-    return int(np.prod([radix[f] for f in FEATURE_SETS[features][1]], dtype=np.int64))
+    return int(np.prod([radix[f] for f in _factor_slots(features)], dtype=np.int64))
+
+
+class KernelParams(NamedTuple):
+    """The parameters every compiled kernel reads, by name (fixed during an episode)."""
+
+    # deposits and Eq. (1), SPEC §4
+    deposit_coverage: float
+    deposit_victim: float
+    deposit_risk: float
+    keep: np.ndarray  # (4,) float64: 1 - rho_k per layer
+    diffusion: np.ndarray  # (4,) float64: D_k per layer
+    # sensing and communication, SPEC §3, §6
+    sensing_radius: int
+    comm_radius: float
+    local: bool  # one map per drone, links drawn each step
+    link_up: float  # probability that a link within comm_radius is up (1 - dropout)
+    # observation and Table 3, SPEC §5
+    tau_max: float
+    risk_threshold: float
+    victim_dir_threshold: float
+    cone_depth: int
+    max_steps: int
+    battery_bins: int
+    cov_edges: np.ndarray  # float64 tau_c bin edges
+    vic_edges: np.ndarray  # float64 tau_v bin edges
+    dens_edges: np.ndarray  # int64 neighbour-count bin edges
+    weights: np.ndarray  # (N_FACTORS,) int64 place value of each factor (0: not in the set)
+    # reward, Eq. (3), SPEC §7
+    reward_victim: float
+    reward_new_cells: float
+    reward_neighbour: float
+    reward_energy: float
+    energy_move: float
+    energy_hover: float
+    reward_collision: float
+    reward_hazard: float
+    # what the post-move part computes: layers 0 .. live_layers - 1, and OBSERVE_* level
+    live_layers: int
+    observe: int
 
 
 @dataclass(frozen=True)
 class Params:
-    """Kernel-ready arrays of one (config, feature set, comm mode, dropout).
+    """A config packed for one feature set and one :class:`~stigmarl.sim.comm.Comm`.
 
     Attributes:
-        fp: ``(N_FP,) float64`` scalar parameters (see the ``FP_*`` indices).
-        ip: ``(N_IP,) int64`` integer parameters (see the ``IP_*`` indices).
-        keep: ``(4,) float64`` ``1 - rho_k`` per layer (Eq. 1).
-        diff: ``(4,) float64`` ``D_k`` per layer.
-        cov_edges, vic_edges: ``float64`` bin edges of tau_c and tau_v (Table 3).
-        dens_edges: ``int64`` neighbour-count bin edges.
-        radix: ``(8,) int64`` number of values of each Table 3 factor.
-        factors: ``int64`` the factors of the feature set, most significant first.
-        weights: ``(8,) int64`` place value of each factor in the state index (0 if absent).
-        cols: ``int64`` the continuous feature columns of the feature set.
+        kernel: what the kernels read (everything computed, as the env needs).
+        features: the feature set name; ``comm``: the communication value.
+        cols: ``int64`` the observed feature columns; ``factors``: ``int64`` factor slots.
+        radix: ``(N_FACTORS,) int64`` number of values of each Table 3 factor.
     """
 
-    fp: np.ndarray
-    ip: np.ndarray
-    keep: np.ndarray
-    diff: np.ndarray
-    cov_edges: np.ndarray
-    vic_edges: np.ndarray
-    dens_edges: np.ndarray
-    radix: np.ndarray
-    factors: np.ndarray
-    weights: np.ndarray
+    kernel: KernelParams
+    features: str
+    comm: Comm
     cols: np.ndarray
+    factors: np.ndarray
+    radix: np.ndarray
 
     @functools.cached_property
     def n_states(self) -> int:
         """Number of Table 3 states of the feature set."""
         return int(np.prod(self.radix[self.factors], dtype=np.int64))
 
-    def lazy_ip(self, q_policy: bool) -> np.ndarray:
-        """``ip`` for the whole-episode path, computing only what the method reads: no
-        decision and no metric reads the comm layer; rule-based methods read no observation;
-        Q states without the victim and coverage directions need no cone."""
-        key = "_lazy_ip_q" if q_policy else "_lazy_ip_rules"
-        cached = self.__dict__.get(key)
-        source = self.ip.tobytes()  # (re-derived if someone edited ``ip`` in place)
-        if cached is not None and cached[0] == source:
-            return cached[1]
-        ip = self.ip.copy()
-        ip[IP_LIVE_LAYERS] = 3
-        if not q_policy:
-            ip[IP_OBSERVE] = OBSERVE_NONE
-        elif 5 not in self.factors and 6 not in self.factors:
-            ip[IP_OBSERVE] = OBSERVE_NO_CONES
-        self.__dict__[key] = (source, ip)  # (writable: a read-only array would compile anew)
-        return ip
-
-    def kernel_args(self) -> tuple[np.ndarray, ...]:
-        """The arrays in the order the kernels take them."""
-        return (
-            self.fp, self.ip, self.keep, self.diff, self.cov_edges, self.vic_edges,
-            self.dens_edges, self.weights,
-        )  # fmt: skip
+    def lazy(self, observes: bool) -> KernelParams:
+        """The kernel parameters for the whole-episode path, computing only what a method
+        reads: no decision and no metric reads the comm layer; a method that reads no
+        observation (``observes=False``) gets none; Q states without the victim and
+        coverage directions need no cone. The results are identical."""
+        if not observes:
+            level = OBSERVE_NONE
+        elif K_VICTIM_DIR in self.factors or K_COVER_DIR in self.factors:
+            level = OBSERVE_ALL
+        else:
+            level = OBSERVE_NO_CONES
+        return self.kernel._replace(live_layers=COMM, observe=level)
 
 
-def pack(config: EnvConfig, features: str = "hybrid", comm: str = "global",
-         dropout: float = 0.0) -> Params:  # fmt: skip
-    """Pack a config and a mode into :class:`Params`."""
-    check_mode(features, comm, dropout)
-    fp = np.zeros(N_FP, dtype=np.float64)
-    fp[FP_DEP_COV] = config.deposit_coverage
-    fp[FP_DEP_VIC] = config.deposit_victim
-    fp[FP_DEP_RISK] = config.deposit_risk
-    fp[FP_COMM_RADIUS] = config.comm_radius
-    fp[FP_TAU_MAX] = config.tau_max
-    fp[FP_RISK_THR] = config.risk_threshold
-    fp[FP_VDIR_THR] = config.victim_dir_threshold
-    fp[FP_DROPOUT] = dropout
-    fp[FP_W_VICTIM] = config.reward_victim
-    fp[FP_W_CELLS] = config.reward_new_cells
-    fp[FP_W_NEIGH] = config.reward_neighbour
-    fp[FP_W_ENERGY] = config.reward_energy
-    fp[FP_E_MOVE] = config.energy_move
-    fp[FP_E_HOVER] = config.energy_hover
-    fp[FP_W_COLL] = config.reward_collision
-    fp[FP_W_HAZ] = config.reward_hazard
-    ip = np.zeros(N_IP, dtype=np.int64)
-    ip[IP_RS] = config.sensing_radius
-    ip[IP_CONE] = config.cone_depth
-    ip[IP_MAX_STEPS] = config.max_steps
-    ip[IP_BATT_BINS] = config.battery_bins
-    ip[IP_LOCAL] = 1 if comm == "local" else 0
-    ip[IP_LIVE_LAYERS] = 4  # the whole-episode path may drop the comm layer (run_episode)
-    ip[IP_OBSERVE] = OBSERVE_ALL  # ... and the observations its method does not read
-    cols, factors = FEATURE_SETS[features]
+def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global") -> Params:
+    """Pack a config, a feature set and a comm value into :class:`Params`."""
+    check_features(features)
+    comm = Comm.of(comm)
+    factors = _factor_slots(features)
     radix = _radix(config)
     place = 1
-    weights = np.zeros(8, dtype=np.int64)
+    weights = np.zeros(N_FACTORS, dtype=np.int64)
     for f in reversed(factors):  # mixed radix, first factor most significant
         weights[f] = place
         place *= int(radix[f])
-    return Params(
-        fp=fp,
-        ip=ip,
+    kernel = KernelParams(
+        deposit_coverage=float(config.deposit_coverage),
+        deposit_victim=float(config.deposit_victim),
+        deposit_risk=float(config.deposit_risk),
         keep=np.array([1.0 - r for r in config.evaporation], dtype=np.float64),
-        diff=np.array(config.diffusion, dtype=np.float64),
+        diffusion=np.array(config.diffusion, dtype=np.float64),
+        sensing_radius=int(config.sensing_radius),
+        comm_radius=float(config.comm_radius),
+        local=comm.local,
+        link_up=1.0 - comm.dropout,
+        tau_max=float(config.tau_max),
+        risk_threshold=float(config.risk_threshold),
+        victim_dir_threshold=float(config.victim_dir_threshold),
+        cone_depth=int(config.cone_depth),
+        max_steps=int(config.max_steps),
+        battery_bins=int(config.battery_bins),
         cov_edges=np.array(config.coverage_bin_edges, dtype=np.float64),
         vic_edges=np.array(config.victim_bin_edges, dtype=np.float64),
         dens_edges=np.array(config.density_bin_edges, dtype=np.int64),
-        radix=radix,
-        factors=np.array(factors, dtype=np.int64),
         weights=weights,
-        cols=np.array(cols, dtype=np.int64),
+        reward_victim=float(config.reward_victim),
+        reward_new_cells=float(config.reward_new_cells),
+        reward_neighbour=float(config.reward_neighbour),
+        reward_energy=float(config.reward_energy),
+        energy_move=float(config.energy_move),
+        energy_hover=float(config.energy_hover),
+        reward_collision=float(config.reward_collision),
+        reward_hazard=float(config.reward_hazard),
+        live_layers=N_LAYERS,
+        observe=OBSERVE_ALL,
+    )
+    return Params(
+        kernel=kernel,
+        features=features,
+        comm=comm,
+        cols=np.array(feature_columns(features), dtype=np.int64),
+        factors=np.array(factors, dtype=np.int64),
+        radix=radix,
     )

@@ -1,7 +1,8 @@
 """One transition of the world, compiled (SPEC §2–§7 in the order of §11).
 
-All functions take and fill plain arrays. Per-drone integer results of a step live in one
-``ints (N, N_INTS) int64`` array with the ``I_*`` columns below.
+Kernels read the episode :class:`~stigmarl.sim.state.State` and the named
+:class:`~stigmarl.sim.params.KernelParams`, and update the state's arrays in place. Per-drone
+integer results of a step live in ``State.ints (N, N_INTS)`` with the ``I_*`` columns.
 """
 
 from __future__ import annotations
@@ -15,32 +16,35 @@ from stigmarl.sim.features import observe
 from stigmarl.sim.fields import diffuse, merge_max
 from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.params import (
-    FP_COMM_RADIUS,
-    FP_DEP_COV,
-    FP_DEP_RISK,
-    FP_DEP_VIC,
-    FP_DROPOUT,
-    FP_E_HOVER,
-    FP_E_MOVE,
-    FP_W_CELLS,
-    FP_W_COLL,
-    FP_W_ENERGY,
-    FP_W_HAZ,
-    FP_W_NEIGH,
-    FP_W_VICTIM,
-    IP_LIVE_LAYERS,
-    IP_LOCAL,
-    IP_OBSERVE,
-    IP_RS,
+    COMM,
+    COVERAGE,
     OBSERVE_NONE,
+    R_CELLS,
+    R_COLLISION,
+    R_ENERGY,
+    R_HAZARD,
+    R_NEIGHBOUR,
+    R_VICTIM,
+    RISK,
+    VICTIM,
+    KernelParams,
+)
+from stigmarl.sim.pcg64 import next_double
+from stigmarl.sim.state import (
+    C_COVERED,
+    C_DETECTED,
+    I_COLLIDED,
+    I_ENTERED,
+    I_LINKS,
+    I_NEIGH,
+    I_NEW_CELLS,
+    I_NEW_VICTIMS,
+    N_INTS,
+    State,
 )
 
 __all__ = ["I_COLLIDED", "I_ENTERED", "I_NEW_CELLS", "I_NEW_VICTIMS", "I_NEIGH", "I_LINKS",
-           "N_INTS", "move", "post_move", "transition"]  # fmt: skip
-
-I_COLLIDED, I_ENTERED, I_NEW_CELLS, I_NEW_VICTIMS, I_NEIGH, I_LINKS = 0, 1, 2, 3, 4, 5
-N_INTS = 6
-C_COVERED, C_DETECTED = 0, 1  # columns of the ``counters`` array
+           "N_INTS", "draw_links", "move", "post_move", "transition"]  # fmt: skip
 
 _MOVE_DR = np.array([-1, 1, 0, 0, 0], dtype=np.int64)
 _MOVE_DC = np.array([0, 0, -1, 1, 0], dtype=np.int64)
@@ -82,35 +86,42 @@ def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarr
 
 
 @njit(cache=True, inline="always")
-def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, dst, direct, fp,
-           rs, local, ints):  # fmt: skip
+def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarray) -> None:
     """Sense, credit and mark in one pass over the drones' windows (§3, §11 step 3).
 
     ``cover_step`` / ``detect_step`` hold the step at which a cell / victim was first seen
     (-1: not yet). A drone is credited with a cell or victim that was unseen at the start of
     the step: unseen now, or first seen by an earlier drone in this same step (``== t``).
-    Its coverage, victim and risk deposits are collected into ``delta``, or, for a drone
+    Its coverage, victim and risk deposits are collected into ``st.delta``, or, for a drone
     with ``direct[i]`` (no other drone deposits on its window's cells this step), added
     straight into the updated fields ``dst``: that cell's deposit total is then this one
     deposit, so ``dst + deposit`` is bit-identical to adding the collected total.
     """
+    kinds = st.kinds
+    victim_at = st.victim_at
+    pos = st.pos
+    cover_step = st.cover_step
+    detect_step = st.detect_step
+    counters = st.counters
+    ints = st.ints
     h, w = kinds.shape
-    dep_cov = fp[FP_DEP_COV]
-    dep_vic = fp[FP_DEP_VIC]
-    dep_risk = fp[FP_DEP_RISK]
+    rs = p.sensing_radius
+    dep_cov = p.deposit_coverage
+    dep_vic = p.deposit_victim
+    dep_risk = p.deposit_risk
     for i in range(pos.shape[0]):
-        m = np.uint64(i if local else 0)
+        m = np.uint64(i if p.local else 0)
         r = pos[i, 0]
         c = pos[i, 1]
         n_cells = 0
         n_vic = 0
-        tgt = dst if direct[i] else delta
+        tgt = dst if direct[i] else st.delta
         for row in range(max(0, r - rs), min(h, r + rs + 1)):
             rr = np.uint64(row)  # (uint64 indices: no negative-index wrap-around)
             for col in range(max(0, c - rs), min(w, c + rs + 1)):
                 cc = np.uint64(col)
                 kind = kinds[rr, cc]
-                tgt[m, 0, rr, cc] += dep_cov
+                tgt[m, COVERAGE, rr, cc] += dep_cov
                 if kind != OBSTACLE:
                     seen = cover_step[rr, cc]
                     if seen < 0:
@@ -127,31 +138,43 @@ def _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, d
                             detect_step[v] = t
                             counters[C_DETECTED] += 1
                         n_vic += 1
-                        tgt[m, 1, rr, cc] += dep_vic
+                        tgt[m, VICTIM, rr, cc] += dep_vic
                 if kind == HAZARD:
-                    tgt[m, 2, rr, cc] += dep_risk
+                    tgt[m, RISK, rr, cc] += dep_risk
         ints[i, I_NEW_CELLS] = n_cells
         ints[i, I_NEW_VICTIMS] = n_vic
 
 
+@njit(cache=True)
+def draw_links(st: State, p: KernelParams) -> None:
+    """Local comm: one ``U[0, 1)`` draw per drone pair ``(i, j)``, ``i < j``, in pair order,
+    from ``st.comm_rng``, every step (at reset too) whether or not the pair is in range, so
+    the comm stream's use does not depend on the positions (§6, §11). Global comm: none."""
+    if p.local:
+        for q in range(st.link_u.shape[0]):
+            st.link_u[q] = next_double(st.comm_rng)
+
+
 @njit(cache=True, inline="always")
-def _links(pos, link_u, fp, local, links, ints):
-    """Neighbours within r_c (physical) and links up (local: one draw per pair, §6)."""
+def _links(st: State, p: KernelParams) -> None:
+    """Neighbours within r_c (physical) and links up (local: from this step's draws, §6)."""
+    pos = st.pos
+    links = st.links
+    ints = st.ints
+    link_u = st.link_u
     n = pos.shape[0]
-    radius = fp[FP_COMM_RADIUS]
-    up_prob = 1.0 - fp[FP_DROPOUT]
     for i in range(n):
         ints[i, I_NEIGH] = 0
         ints[i, I_LINKS] = 0
         links[i, i] = False
-    p = 0
+    q = 0
     for i in range(n):
         for j in range(i + 1, n):
             dr = pos[i, 0] - pos[j, 0]
             dc = pos[i, 1] - pos[j, 1]
-            within = math.sqrt(dr * dr + dc * dc) <= radius
-            up = within and (not local or link_u[p] < up_prob)
-            p += 1
+            within = math.sqrt(dr * dr + dc * dc) <= p.comm_radius
+            up = within and (not p.local or link_u[q] < p.link_up)
+            q += 1
             links[i, j] = up
             links[j, i] = up
             if within:
@@ -163,37 +186,42 @@ def _links(pos, link_u, fp, local, links, ints):
 
 
 @njit(cache=True, inline="always")
-def _apply_deposits(kinds, victim_at, pos, delta, dst, direct, rs, local):
-    """Add the collected deposits into the updated fields and clear them from ``delta``.
+def _apply_deposits(st: State, p: KernelParams, dst: np.ndarray, direct: np.ndarray) -> None:
+    """Add the collected deposits into the updated fields and clear them from ``st.delta``.
 
     Only cells a drone touched can hold a deposit; each is added once (a second visit finds
     zero) so a cell's deposits are summed first, then added: ``(Eq. 1 part) + delta``.
     """
+    kinds = st.kinds
+    victim_at = st.victim_at
+    pos = st.pos
+    delta = st.delta
+    rs = p.sensing_radius
     h, w = kinds.shape
     for i in range(pos.shape[0]):
         if direct[i]:
             continue  # its deposits are in dst already
-        m = np.uint64(i if local else 0)
+        m = np.uint64(i if p.local else 0)
         r = pos[i, 0]
         c = pos[i, 1]
         for row in range(max(0, r - rs), min(h, r + rs + 1)):
             rr = np.uint64(row)  # (uint64 indices: no negative-index wrap-around)
             for col in range(max(0, c - rs), min(w, c + rs + 1)):
                 cc = np.uint64(col)
-                dst[m, 0, rr, cc] += delta[m, 0, rr, cc]
-                delta[m, 0, rr, cc] = 0.0
+                dst[m, COVERAGE, rr, cc] += delta[m, COVERAGE, rr, cc]
+                delta[m, COVERAGE, rr, cc] = 0.0
                 if victim_at[rr, cc] >= 0:
-                    dst[m, 1, rr, cc] += delta[m, 1, rr, cc]
-                    delta[m, 1, rr, cc] = 0.0
+                    dst[m, VICTIM, rr, cc] += delta[m, VICTIM, rr, cc]
+                    delta[m, VICTIM, rr, cc] = 0.0
                 if kinds[rr, cc] == HAZARD:
-                    dst[m, 2, rr, cc] += delta[m, 2, rr, cc]
-                    delta[m, 2, rr, cc] = 0.0
-        dst[m, 3, r, c] += delta[m, 3, r, c]
-        delta[m, 3, r, c] = 0.0
+                    dst[m, RISK, rr, cc] += delta[m, RISK, rr, cc]
+                    delta[m, RISK, rr, cc] = 0.0
+        dst[m, COMM, r, c] += delta[m, COMM, r, c]
+        delta[m, COMM, r, c] = 0.0
 
 
 @njit(cache=True, inline="always")
-def _lone_windows(pos, rs, local):
+def _lone_windows(pos: np.ndarray, rs: int, local: bool) -> np.ndarray:
     """``(N,) bool``: no other drone deposits on any cell of drone ``i``'s window this step
     (local comm: always, each drone writes only its own map; global comm: when no other
     drone's window overlaps it, since every deposit lands inside its drone's window)."""
@@ -210,74 +238,71 @@ def _lone_windows(pos, rs, local):
 
 
 @njit(cache=True, inline="always")
-def post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, fields, scratch, delta,
-              link_u, links, ints, feats, state, fp, ip, keep, diff, cov_edges, vic_edges,
-              dens_edges, weights) -> bool:  # fmt: skip
+def post_move(st: State, p: KernelParams, t: int) -> None:
     """§11 steps 3–5 and 7–9 at the current positions (reset runs exactly this).
 
-    ``ip[IP_LIVE_LAYERS] == 3`` skips the comm layer (its deposits, update and merge) and
-    ``ip[IP_OBSERVE]`` limits the observations: the whole-episode path computes only what the
+    ``p.live_layers == 3`` skips the comm layer (its deposits, update and merge) and
+    ``p.observe`` limits the observations: the whole-episode path computes only what the
     running method reads (no decision and no metric reads the comm layer; rule-based methods
     read no observation); the env computes everything.
 
-    The new fields are left in ``scratch`` (``fields`` then holds scratch data): the caller
-    swaps the two. Returns True (kept as a flag so callers need not assume it).
+    The next fields are written into the spare buffer, which then becomes the current one
+    (``st.cur`` flips; the old buffer is scratch space for the next step).
     """
-    n = pos.shape[0]
-    rs = ip[IP_RS]
-    local = ip[IP_LOCAL] == 1
-    live = ip[IP_LIVE_LAYERS]
+    n = st.pos.shape[0]
+    c = st.cur[0]
+    fields = st.bufs[c]
+    nxt = st.bufs[1 - c]
+    live = p.live_layers
     # Eq. (1) first (it reads only the old fields), then the deposits: straight into the new
     # fields for a drone that alone deposits on its window's cells (always in local comm:
     # each drone writes its own map), through ``delta`` for overlapping windows.
-    diffuse(fields, scratch, keep, diff, live)
-    direct = _lone_windows(pos, rs, local)
-    _sense(kinds, victim_at, pos, t, cover_step, detect_step, counters, delta, scratch, direct,
-           fp, rs, local, ints)  # fmt: skip
-    _links(pos, link_u, fp, local, links, ints)
-    if live > 3:
+    diffuse(fields, nxt, p.keep, p.diffusion, live)
+    direct = _lone_windows(st.pos, p.sensing_radius, p.local)
+    _sense(st, p, t, nxt, direct)
+    _links(st, p)
+    if live > COMM:
         for i in range(n):
-            m = i if local else 0
-            share = ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
-            tgt = scratch if direct[i] else delta
-            tgt[m, 3, pos[i, 0], pos[i, 1]] += share
-    _apply_deposits(kinds, victim_at, pos, delta, scratch, direct, rs, local)
-    if local:
-        merge_max(scratch, fields, links, live)
-    if ip[IP_OBSERVE] != OBSERVE_NONE:
-        observe(scratch, kinds, pos, t, ints[:, I_NEIGH], fp, ip, cov_edges, vic_edges,
-                dens_edges, weights, feats, state)  # fmt: skip
-    return True
+            m = i if p.local else 0
+            share = st.ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
+            tgt = nxt if direct[i] else st.delta
+            tgt[m, COMM, st.pos[i, 0], st.pos[i, 1]] += share
+    _apply_deposits(st, p, nxt, direct)
+    if p.local:
+        merge_max(nxt, fields, st.links, live)
+    st.cur[0] = 1 - c
+    if p.observe != OBSERVE_NONE:
+        observe(st, p, t)
 
 
 @njit(cache=True, inline="always")
-def _rewards(actions, ints, fp, rs, terms, rewards):
-    """Eq. (3) per drone: the six weighted terms and their sum."""
+def _rewards(st: State, p: KernelParams, actions: np.ndarray) -> None:
+    """Eq. (3) per drone: the weighted terms (REWARD_TERMS) and their sum, in that order."""
+    ints = st.ints
+    terms = st.terms
+    rs = p.sensing_radius
     for i in range(actions.shape[0]):
-        energy = fp[FP_E_HOVER] if actions[i] == HOVER else fp[FP_E_MOVE]
-        terms[i, 0] = fp[FP_W_VICTIM] * ints[i, I_NEW_VICTIMS]
-        terms[i, 1] = fp[FP_W_CELLS] * ints[i, I_NEW_CELLS] / (2 * rs + 1)
-        terms[i, 2] = fp[FP_W_NEIGH] * (1.0 if ints[i, I_NEIGH] > 0 else 0.0)
-        terms[i, 3] = -(fp[FP_W_ENERGY] * energy)
-        terms[i, 4] = -(fp[FP_W_COLL] * ints[i, I_COLLIDED])
-        terms[i, 5] = -(fp[FP_W_HAZ] * ints[i, I_ENTERED])
-        total = terms[i, 0] + terms[i, 1] + terms[i, 2]
-        rewards[i] = total + terms[i, 3] + terms[i, 4] + terms[i, 5]
+        energy = p.energy_hover if actions[i] == HOVER else p.energy_move
+        terms[i, R_VICTIM] = p.reward_victim * ints[i, I_NEW_VICTIMS]
+        terms[i, R_CELLS] = p.reward_new_cells * ints[i, I_NEW_CELLS] / (2 * rs + 1)
+        terms[i, R_NEIGHBOUR] = p.reward_neighbour * (1.0 if ints[i, I_NEIGH] > 0 else 0.0)
+        terms[i, R_ENERGY] = -(p.reward_energy * energy)
+        terms[i, R_COLLISION] = -(p.reward_collision * ints[i, I_COLLIDED])
+        terms[i, R_HAZARD] = -(p.reward_hazard * ints[i, I_ENTERED])
+        total = terms[i, 0]
+        for k in range(1, terms.shape[1]):  # summed in REWARD_TERMS order
+            total += terms[i, k]
+        st.rewards[i] = total
 
 
 @njit(cache=True, inline="always")
-def transition(kinds, victim_at, pos, actions, t, cover_step, detect_step, counters, fields,
-               scratch, delta, link_u, links, ints, terms, rewards, feats, state, fp, ip, keep,
-               diff, cov_edges, vic_edges, dens_edges, weights) -> bool:  # fmt: skip
+def transition(st: State, p: KernelParams, actions: np.ndarray, t: int) -> None:
     """One full step (§11) from the state after ``t - 1`` steps to the state after ``t``.
 
-    Updates ``pos``, ``cover_step``, ``detect_step``, ``counters`` and the fields in place;
-    fills ``ints``, ``terms``, ``rewards``, ``feats`` and ``state``. Returns like
-    :func:`post_move`.
+    Draws this step's links (local comm), moves, then runs :func:`post_move` and the
+    rewards: updates ``st`` in place.
     """
-    move(kinds, pos, actions, ints)
-    swapped = post_move(kinds, victim_at, pos, t, cover_step, detect_step, counters, fields,
-                        scratch, delta, link_u, links, ints, feats, state, fp, ip, keep, diff,
-                        cov_edges, vic_edges, dens_edges, weights)  # fmt: skip
-    _rewards(actions, ints, fp, ip[IP_RS], terms, rewards)
-    return swapped
+    draw_links(st, p)
+    move(st.kinds, st.pos, actions, st.ints)
+    post_move(st, p, t)
+    _rewards(st, p, actions)

@@ -1,0 +1,204 @@
+"""The method registry: every method named once, with everything the package needs of it.
+
+A row (:class:`Method`) gives a method's kind (``rule`` or ``learned``), its compiled decision
+kernel and after-step hook (:mod:`stigmarl.policies.memory` signatures), its label and colour
+for tables and figures, the random streams it draws, what it observes, and how its
+:class:`~stigmarl.policies.memory.Memory` is sized. Evaluation, training, the Python policy
+objects, the command line, ``reproduce``'s protocol, the tables, figures and the report all
+read this table; a method registered with :func:`register_method` (from any module, see
+``examples/custom_method.py``) works everywhere a built-in one does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from stigmarl.policies.kernels import (
+    frontier_after,
+    frontier_decide,
+    label_components,
+    q_after,
+    q_decide,
+    random_decide,
+    stigmergy_decide,
+)
+from stigmarl.policies.memory import Memory, new_memory
+from stigmarl.sim.maps import World
+from stigmarl.sim.params import FEATURE_SETS, KernelParams
+
+__all__ = [
+    "KINDS",
+    "Method",
+    "get_method",
+    "learned_methods",
+    "method_names",
+    "register_method",
+    "rule_methods",
+]
+
+KINDS = ("rule", "learned")
+
+MemoryFn = Callable[[KernelParams, World, np.ndarray], Memory]
+
+
+def rule_memory(p: KernelParams, world: World, rng: np.ndarray) -> Memory:
+    """The memory of a method that keeps nothing but its policy stream."""
+    return new_memory(world.starts.shape[0], rng)
+
+
+def frontier_memory(p: KernelParams, world: World, rng: np.ndarray) -> Memory:
+    """``frontier``: component labels, the known-covered records (one shared in global comm,
+    one per drone in local comm) and the BFS work space."""
+    kinds = np.ascontiguousarray(world.kinds)
+    h, w = kinds.shape
+    n = world.starts.shape[0]
+    known = np.zeros((n if p.local else 1, h, w), dtype=np.bool_)
+    return new_memory(
+        n,
+        rng,
+        known=known,
+        known_prev=np.zeros_like(known),
+        labels=label_components(kinds),
+        work=np.zeros((3, h * w), dtype=np.int64),
+    )
+
+
+@dataclass(frozen=True)
+class Method:
+    """One registry row.
+
+    Attributes:
+        name: the method's name in every command, file and column (``method``).
+        kind: ``rule`` (runs as it is) or ``learned`` (needs a trained model).
+        decide: compiled ``decide(st, p, mem, actions)`` (:func:`~stigmarl.policies.memory.
+            decision_kernel`).
+        after: compiled ``after(st, p, mem, actions, t)`` (:func:`~stigmarl.policies.memory.
+            hook_kernel`), after the reset and every step; None if the method has none.
+        label: display name in tables, figures and the report.
+        colour: matplotlib colour of its lines in figures.
+        streams: the named random streams its kernels draw from (``policy``; learned methods
+            also ``exploration`` while training), as :func:`stigmarl.seeding.stream` names.
+        features: the feature set a learned method observes (its Table 3 states); None for a
+            rule-based method.
+        observes: its decisions read the observations (features / Table 3 states), so the
+            whole-episode path must compute them.
+        memory: ``memory(p, world, rng) -> Memory`` sizes its memory at the start of an
+            episode (``rng``: the ``(4,) uint64`` policy stream state).
+        tracks_steps: its memory advances once per step (the hook does work), so a Python
+            policy object must be called exactly once per env step.
+        description: one line for ``--help`` and the README.
+    """
+
+    name: str
+    kind: str
+    decide: Callable
+    label: str
+    colour: str
+    after: Callable | None = None
+    streams: tuple[str, ...] = ("policy",)
+    features: str | None = None
+    observes: bool = False
+    memory: MemoryFn = rule_memory
+    tracks_steps: bool = False
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
+            raise ValueError(f"method: name must be letters, digits, '_' or '-', got {self.name!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"method {self.name}: kind must be 'rule' or 'learned', got "
+                             f"{self.kind!r}")  # fmt: skip
+        if self.kind == "learned":
+            if self.features not in FEATURE_SETS:
+                raise ValueError(f"method {self.name}: a learned method needs a feature set "
+                                 f"(one of {', '.join(FEATURE_SETS)})")  # fmt: skip
+        elif self.features is not None:
+            raise ValueError(f"method {self.name}: a rule-based method has no feature set")
+        for hook in ("decide", "after"):
+            fn = getattr(self, hook)
+            if fn is None and hook == "after":
+                continue
+            if not hasattr(fn, "signatures"):
+                raise ValueError(f"method {self.name}: {hook} must be a compiled kernel "
+                                 f"(decision_kernel / hook_kernel)")  # fmt: skip
+
+    @property
+    def learned(self) -> bool:
+        """Whether the method needs a trained model."""
+        return self.kind == "learned"
+
+
+_REGISTRY: dict[str, Method] = {}
+
+
+def register_method(method: Method, *, replace: bool = False) -> Method:
+    """Add ``method`` to the registry (``replace=True`` to redefine a name) and return it."""
+    if not isinstance(method, Method):
+        raise ValueError(f"method: expected a Method, got {type(method).__name__}")
+    if method.name in _REGISTRY and not replace:
+        raise ValueError(f"method: {method.name!r} is already registered")
+    _REGISTRY[method.name] = method
+    return method
+
+
+def get_method(name: str | Method) -> Method:
+    """The registry row of ``name`` (a Method is returned as it is)."""
+    if isinstance(name, Method):
+        return name
+    try:
+        return _REGISTRY[name]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"method: unknown method {name!r} (choose from {', '.join(_REGISTRY)})"
+        ) from None
+
+
+def method_names() -> tuple[str, ...]:
+    """Every registered method, in registration order (the order of tables and figures)."""
+    return tuple(_REGISTRY)
+
+
+def rule_methods() -> tuple[str, ...]:
+    """The registered rule-based methods."""
+    return tuple(m.name for m in _REGISTRY.values() if not m.learned)
+
+
+def learned_methods() -> tuple[str, ...]:
+    """The registered learned methods."""
+    return tuple(m.name for m in _REGISTRY.values() if m.learned)
+
+
+def _q_method(name: str, label: str, colour: str, description: str) -> Method:
+    return Method(
+        name=name,
+        kind="learned",
+        decide=q_decide,
+        after=q_after,
+        label=label,
+        colour=colour,
+        streams=("policy", "exploration"),
+        features=name,
+        observes=True,
+        description=description,
+    )
+
+
+for _m in (
+    Method("random", "rule", random_decide, "Random walk", "#7f7f7f",
+           description="uniform over the five actions"),
+    Method("frontier", "rule", frontier_decide, "Frontier search", "#ff7f0e",
+           after=frontier_after, memory=frontier_memory, tracks_steps=True,
+           description="BFS step towards the nearest cell not known as covered"),
+    Method("stigmergy", "rule", stigmergy_decide, "Stigmergy only", "#2ca02c",
+           description="best-scoring move on the pheromone map"),
+    _q_method("hybrid", "Hybrid", "#1f77b4", "tabular Q with directional gradients"),
+    _q_method("rl_only", "RL-only", "#d62728", "tabular Q on the pheromone values only"),
+    _q_method("no_gradient", "No directional gradients", "#9467bd",
+              "hybrid without the cone gradients"),
+    _q_method("no_density", "No neighbour density", "#8c564b",
+              "hybrid without the neighbour density"),
+):  # fmt: skip
+    register_method(_m)

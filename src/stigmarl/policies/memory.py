@@ -1,0 +1,165 @@
+"""What a method's compiled kernels receive: the :class:`Memory` and the two kernel signatures.
+
+Every method is a pair of compiled functions with fixed signatures,
+
+- ``decide(st, p, mem, actions)``: fill ``actions (N,) int64`` from the episode state ``st``
+  (:class:`~stigmarl.sim.state.State`), the parameters ``p``
+  (:class:`~stigmarl.sim.params.KernelParams`) and the method's own ``mem``;
+- ``after(st, p, mem, actions, t)``: called once after the reset (``t = 0``) and once after
+  every step ``t`` (learning updates, per-drone records),
+
+so that one compiled, cached episode loop (:func:`stigmarl.rollout.rollout`) runs any method
+through numba first-class function types. Decorate them with :func:`decision_kernel` and
+:func:`hook_kernel`. A method keeps whatever it needs across steps in the :class:`Memory`
+slots it sizes when an episode starts (the built-in methods use the slots named after them;
+a new method may use any slot).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit, typeof, types
+from numba.core.types.function_type import WrapperAddressProtocol
+from numba.experimental.function_type import _get_wrapper_address
+
+from stigmarl.config import preset
+from stigmarl.sim.maps import World
+from stigmarl.sim.params import KernelParams, pack
+from stigmarl.sim.state import State, new_state
+
+__all__ = [
+    "AFTER_SIGNATURE",
+    "DECIDE_SIGNATURE",
+    "Memory",
+    "decision_kernel",
+    "hook_kernel",
+    "new_memory",
+]
+
+
+class Memory(NamedTuple):
+    """A method's own arrays for one episode (N drones, T tables, S states; unused: empty)."""
+
+    rng: np.ndarray  # (4,) uint64 PCG64 state of the policy stream
+    explore_rng: np.ndarray  # (4,) uint64 PCG64 state of the exploration stream (learning)
+    q: np.ndarray  # (T, S, 5) float64 Q-tables (learned methods)
+    touched: np.ndarray  # (T, S) bool Q rows updated while learning
+    prev_state: np.ndarray  # (N,) int64 Table 3 states before the step (learning)
+    learning: bool  # epsilon-greedy with Q updates (training) instead of greedy
+    epsilon: float  # exploration probability of this episode (learning)
+    learning_rate: float  # Q-learning step size (learning)
+    discount: float  # Q-learning discount (learning)
+    known: np.ndarray  # (K, H, W) bool cells known as covered (frontier: 1 map, or N local)
+    known_prev: np.ndarray  # (K, H, W) bool work space (frontier, local comm)
+    labels: np.ndarray  # (H, W) int64 connected component of each free cell (frontier)
+    work: np.ndarray  # (3, C) int64 work space (frontier: BFS queue, marks, parents)
+    marks: np.ndarray  # (1,) int64 counter of BFS marks (frontier)
+
+
+def new_memory(n: int, rng: np.ndarray, **slots: np.ndarray | bool | float) -> Memory:
+    """A memory whose named ``slots`` are given and the others empty (of the right types).
+
+    ``rng`` is the ``(4,) uint64`` PCG64 state of the policy stream (held, not copied).
+    """
+    empty = {
+        "rng": rng,
+        "explore_rng": np.zeros(4, dtype=np.uint64),
+        "q": np.zeros((1, 1, 5)),
+        "touched": np.zeros((1, 1), dtype=np.bool_),
+        "prev_state": np.zeros(n, dtype=np.int64),
+        "learning": False,
+        "epsilon": 0.0,
+        "learning_rate": 0.0,
+        "discount": 0.0,
+        "known": np.zeros((0, 0, 0), dtype=np.bool_),
+        "known_prev": np.zeros((0, 0, 0), dtype=np.bool_),
+        "labels": np.zeros((0, 0), dtype=np.int64),
+        "work": np.zeros((3, 0), dtype=np.int64),
+        "marks": np.zeros(1, dtype=np.int64),
+    }
+    unknown = set(slots) - set(empty)
+    if unknown:
+        raise ValueError(f"memory: unknown slot(s) {', '.join(sorted(unknown))}")
+    empty.update(slots)
+    return Memory(**empty)
+
+
+def _example_types() -> tuple[types.Type, types.Type, types.Type]:
+    cfg = preset("smoke")
+    p = pack(cfg, "hybrid", "global").kernel
+    world = World(
+        kinds=np.zeros((cfg.height, cfg.width), dtype=np.int8),
+        victims=np.zeros((1, 2), dtype=np.int64),
+        starts=np.zeros((cfg.n_drones, 2), dtype=np.int64),
+    )
+    st = new_state(p, world, np.zeros(4, dtype=np.uint64))
+    mem = new_memory(cfg.n_drones, np.zeros(4, dtype=np.uint64))
+    return typeof(st), typeof(p), typeof(mem)
+
+
+STATE_TYPE, PARAMS_TYPE, MEMORY_TYPE = _example_types()
+_ACTIONS = types.int64[::1]
+DECIDE_SIGNATURE = types.void(STATE_TYPE, PARAMS_TYPE, MEMORY_TYPE, _ACTIONS)
+"""``decide(st: State, p: KernelParams, mem: Memory, actions: int64[:]) -> None``."""
+AFTER_SIGNATURE = types.void(STATE_TYPE, PARAMS_TYPE, MEMORY_TYPE, _ACTIONS, types.int64)
+"""``after(st: State, p: KernelParams, mem: Memory, actions: int64[:], t: int) -> None``."""
+
+
+def decision_kernel(fn: Callable) -> Callable:
+    """Compile ``fn(st, p, mem, actions)`` as a decision kernel (cached on disk)."""
+    return njit(DECIDE_SIGNATURE, cache=True)(fn)
+
+
+def hook_kernel(fn: Callable) -> Callable:
+    """Compile ``fn(st, p, mem, actions, t)`` as an after-step hook (cached on disk)."""
+    return njit(AFTER_SIGNATURE, cache=True)(fn)
+
+
+class FunctionRef(WrapperAddressProtocol):
+    """A compiled kernel as a numba first-class function value of a fixed signature.
+
+    Passing the dispatcher itself to the compiled loop makes numba resolve its address on
+    every call from Python (about 270 us measured here, against about 50 us for this
+    reference, whose address is looked up once).
+    """
+
+    def __init__(self, kernel: Callable, signature: types.Signature) -> None:
+        self._signature = signature
+        self._address = _get_wrapper_address(kernel, signature)  # numba's own lookup, once
+
+    def __wrapper_address__(self) -> int:
+        return self._address
+
+    def signature(self) -> types.Signature:
+        return self._signature
+
+
+_REFS: dict[int, tuple[Callable, FunctionRef]] = {}
+
+
+def function_ref(kernel: Callable, signature: types.Signature) -> FunctionRef:
+    """The (cached) :class:`FunctionRef` of a kernel compiled for ``signature``."""
+    hit = _REFS.get(id(kernel))
+    if hit is None or hit[0] is not kernel:
+        if not hasattr(kernel, "signatures") or signature.args not in kernel.signatures:
+            raise ValueError(f"kernel: {getattr(kernel, '__name__', kernel)!r} is not compiled "
+                             f"for {signature} (use decision_kernel / hook_kernel)")  # fmt: skip
+        hit = (kernel, FunctionRef(kernel, signature))
+        _REFS[id(kernel)] = hit
+    return hit[1]
+
+
+def _check_types(st: State, p: KernelParams, mem: Memory) -> None:
+    """Raise ``ValueError`` naming the first field whose type the kernels were not compiled
+    for (e.g. a read-only or non-contiguous array)."""
+    for value, expected, what in ((st, STATE_TYPE, "state"), (p, PARAMS_TYPE, "params"),
+                                  (mem, MEMORY_TYPE, "memory")):  # fmt: skip
+        got = typeof(value)
+        if got != expected:
+            for name, g, e in zip(value._fields, got.types, expected.types, strict=True):
+                if g != e:
+                    raise ValueError(f"{what}.{name}: expected {e}, got {g}")
+            raise ValueError(f"{what}: expected {expected}, got {got}")

@@ -1,0 +1,220 @@
+"""Whole episodes in compiled code: any registered method on the simulator.
+
+:func:`run_episode` is the fast path that training, evaluation, ``run`` and experiments use:
+one call simulates ``max_steps`` steps of a method (a :mod:`stigmarl.methods` row) and returns
+the §10 metrics and the coverage curve. The loop itself, :func:`rollout`, is compiled once
+(and cached) for every method: it takes the method's decision kernel and hook as numba
+first-class functions of fixed signatures (:mod:`stigmarl.policies.memory`), so a method
+defined outside the package runs in it at full speed without recompiling the loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, types
+
+from stigmarl.config import EnvConfig
+from stigmarl.methods import Method, get_method
+from stigmarl.policies.kernels import no_after
+from stigmarl.policies.memory import (
+    AFTER_SIGNATURE,
+    DECIDE_SIGNATURE,
+    MEMORY_TYPE,
+    PARAMS_TYPE,
+    STATE_TYPE,
+    Memory,
+    _check_types,
+    function_ref,
+)
+from stigmarl.sim.comm import Comm
+from stigmarl.sim.episode import EpisodeResult, check_world, metrics, reset, tracked_step
+from stigmarl.sim.maps import World
+from stigmarl.sim.params import KernelParams, Params, pack
+from stigmarl.sim.pcg64 import read_state, write_state
+from stigmarl.sim.state import State, new_state
+
+__all__ = ["EpisodeResult", "Learning", "rollout", "run_episode"]
+
+_ROLLOUT_SIGNATURE = types.void(
+    types.FunctionType(DECIDE_SIGNATURE),
+    types.FunctionType(AFTER_SIGNATURE),
+    types.boolean,
+    STATE_TYPE,
+    PARAMS_TYPE,
+    MEMORY_TYPE,
+    types.int64[:, :, ::1],
+    types.int64[:, ::1],
+)
+
+
+@njit(_ROLLOUT_SIGNATURE, cache=True)
+def rollout(decide, after, has_after, st, p, mem, trace_pos, trace_act):
+    """Reset, then ``p.max_steps`` steps: ``decide``, the step, and ``after`` (only when
+    ``has_after``: each call through a function pointer costs about 0.5 us here, most of it
+    passing the state, parameter and memory tuples).
+
+    ``trace_pos (T + 1, N, 2)`` and ``trace_act (T, N)`` record the trajectory when their
+    first dimension is non-zero.
+    """
+    n = st.pos.shape[0]
+    actions = np.zeros(n, dtype=np.int64)
+    tracing = trace_pos.shape[0] > 0
+    reset(st, p)
+    if has_after:
+        after(st, p, mem, actions, 0)
+    if tracing:
+        trace_pos[0] = st.pos
+    for t in range(1, p.max_steps + 1):
+        decide(st, p, mem, actions)
+        tracked_step(st, p, actions, t)
+        if has_after:
+            after(st, p, mem, actions, t)
+        if tracing:
+            trace_pos[t] = st.pos
+            trace_act[t - 1] = actions
+
+
+@dataclass(frozen=True)
+class Learning:
+    """What a training episode needs besides the Q-tables (SPEC §8).
+
+    Attributes:
+        epsilon: exploration probability of this episode.
+        learning_rate, discount: Q-learning step size and discount.
+        explore_rng: stream of the exploration draws.
+        touched: ``(T, S) bool`` marks of updated rows, updated in place.
+    """
+
+    epsilon: float
+    learning_rate: float
+    discount: float
+    explore_rng: np.random.Generator
+    touched: np.ndarray
+
+
+def run_episode(
+    config: EnvConfig,
+    world: World,
+    method: str | Method = "random",
+    *,
+    policy_rng: np.random.Generator,
+    comm_rng: np.random.Generator | None = None,
+    comm: Comm | str = "global",
+    dropout: float | None = None,
+    q: np.ndarray | None = None,
+    learning: Learning | None = None,
+    trace: bool = False,
+    params: Params | None = None,
+    full_state: bool = False,
+) -> EpisodeResult:
+    """Simulate one whole episode of ``method`` in compiled code; its metrics and curve.
+
+    Args:
+        config: the world's parameters.
+        world: the map (see :func:`~stigmarl.sim.maps.generate_world`).
+        method: a registered method name or row (:mod:`stigmarl.methods`).
+        policy_rng: stream of the policy's draws (actions, tie-breaks, noise).
+        comm_rng: stream of the link draws; required in local comm. Both are numpy
+            Generators on PCG64 (``np.random.default_rng``, :func:`stigmarl.seeding.stream`);
+            they advance by the draws made, as if drawn from directly (also when one
+            generator is passed twice).
+        comm, dropout: the communication setting (a :class:`~stigmarl.sim.comm.Comm`, or a
+            mode name and its dropout), SPEC §6.
+        q: ``(T, S, 5) float64`` Q-tables of a learned method (``T`` = drones, or 1 shared).
+        learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
+        trace: also return the positions and actions of every step.
+        params: pre-packed parameters (saves packing when running many episodes); must have
+            been packed for the method's feature set and for ``comm``.
+        full_state: compute everything the env would (the comm layer and every observation),
+            not only what the method reads; the results are the same either way.
+    """
+    m = get_method(method)
+    comm_value = Comm.of(comm, dropout)
+    features = m.features or "hybrid"
+    if params is None:
+        params = pack(config, features, comm_value)
+    elif params.comm != comm_value or (m.learned and params.features != features):
+        raise ValueError(
+            f"params: packed for features={params.features!r}, comm={params.comm}, but the "
+            f"run has method {m.name!r} (features={features!r}), comm={comm_value}"
+        )
+    # Compute only what the method reads: no decision (stigmergy: tau_v, tau_c, tau_r; Q:
+    # Table 3 states, no tau_m) and no metric reads the comm layer; rule-based methods read no
+    # observation; rl_only / no_gradient states need no cone. The results are identical.
+    kp: KernelParams = params.kernel if full_state else params.lazy(m.observes)
+    if kp.local and comm_rng is None:
+        raise ValueError("comm_rng: local comm needs a generator for the link draws")
+    check_world(config, world)
+    n = world.starts.shape[0]
+    if m.learned:
+        n_states = params.n_states
+        if q is None or q.ndim != 3 or q.shape[0] not in (1, n) or q.shape[1:] != (n_states, 5):
+            got = None if q is None else q.shape
+            raise ValueError(f"q: method {m.name!r} needs Q-tables of shape (1 or {n}, "
+                             f"{n_states}, 5), got {got}")  # fmt: skip
+    elif learning is not None:
+        raise ValueError(f"learning: only a learned method learns, not {m.name!r}")
+    # The generators' PCG64 states go in as plain arrays (a Generator argument costs ~20 us
+    # per call) and back into the generators after the episode. One generator passed as two
+    # streams gets one state array, so its draws interleave as if drawn from directly.
+    states: dict[int, tuple[np.random.Generator, np.ndarray, dict]] = {}
+
+    def state_of(rng: np.random.Generator, name: str) -> np.ndarray:
+        if id(rng) not in states:
+            states[id(rng)] = (rng, *read_state(rng, name))
+        return states[id(rng)][1]
+
+    policy_st = state_of(policy_rng, "policy_rng")
+    comm_st = state_of(comm_rng, "comm_rng") if kp.local else np.zeros(4, dtype=np.uint64)
+    st = new_state(kp, world, comm_st)
+    mem = m.memory(kp, world, policy_st)
+    if m.learned:
+        mem = _with_q(mem, q, learning, state_of)
+    t_max = config.max_steps
+    trace_pos = np.zeros((t_max + 1 if trace else 0, n, 2), dtype=np.int64)
+    trace_act = np.zeros((t_max if trace else 0, n), dtype=np.int64)
+    try:
+        _run(m, st, kp, mem, trace_pos, trace_act)
+    finally:
+        for rng, arr, saved in states.values():
+            write_state(rng, arr, saved)
+    return EpisodeResult(
+        metrics=metrics(st, t_max),
+        coverage_curve=st.curve,
+        positions=trace_pos if trace else None,
+        actions=trace_act if trace else None,
+    )
+
+
+def _with_q(mem: Memory, q: np.ndarray, learning: Learning | None, state_of) -> Memory:  # noqa: ANN001
+    """The memory of a learned method with its tables (and the learning settings)."""
+    if not (q.dtype == np.float64 and q.flags.c_contiguous and q.flags.writeable):
+        raise ValueError("q: Q-tables must be a writable C-contiguous float64 array")
+    if learning is None:
+        return mem._replace(q=q)
+    touched = learning.touched
+    if touched.dtype != np.bool_ or touched.shape != q.shape[:2]:
+        raise ValueError(f"learning.touched: expected a bool array of shape {q.shape[:2]}, "
+                         f"got {touched.dtype} {touched.shape}")  # fmt: skip
+    return mem._replace(
+        q=q,
+        touched=touched,
+        learning=True,
+        epsilon=float(learning.epsilon),
+        learning_rate=float(learning.learning_rate),
+        discount=float(learning.discount),
+        explore_rng=state_of(learning.explore_rng, "learning.explore_rng"),
+    )
+
+
+def _run(m: Method, st: State, kp: KernelParams, mem: Memory, trace_pos: np.ndarray,
+         trace_act: np.ndarray) -> None:  # fmt: skip
+    try:
+        decide = function_ref(m.decide, DECIDE_SIGNATURE)
+        after = function_ref(no_after if m.after is None else m.after, AFTER_SIGNATURE)
+        rollout(decide, after, m.after is not None, st, kp, mem, trace_pos, trace_act)
+    except TypeError:
+        _check_types(st, kp, mem)  # names the offending field, else re-raise
+        raise

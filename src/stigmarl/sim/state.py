@@ -1,0 +1,102 @@
+"""The episode state: one NamedTuple of arrays that every compiled kernel reads and updates.
+
+The tuple itself never changes during an episode (numba passes it by value); the arrays in it
+are updated in place. The pheromone fields live in a pair of buffers, ``bufs[cur[0]]`` being
+the current one: :func:`~stigmarl.sim.step.post_move` writes the next fields into the other
+buffer and flips ``cur`` itself, so no caller swaps anything.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from stigmarl.sim.maps import OBSTACLE, World
+from stigmarl.sim.params import N_FEATURES, N_LAYERS, N_REWARD_TERMS, KernelParams
+
+__all__ = [
+    "C_COVERED",
+    "C_DETECTED",
+    "C_FREE",
+    "N_INTS",
+    "N_STATS",
+    "State",
+    "current_fields",
+    "new_state",
+]
+
+# columns of State.ints: per-drone integer results of the last step
+I_COLLIDED, I_ENTERED, I_NEW_CELLS, I_NEW_VICTIMS, I_NEIGH, I_LINKS = range(6)
+N_INTS = 6
+# entries of State.counters
+C_COVERED, C_DETECTED, C_FREE = range(3)
+# entries of State.stats: the running §10 statistics
+S_COLLISIONS, S_HAZARD, S_RETURN, S_FIRST_VICTIM, S_STEPS_90 = range(5)
+N_STATS = 5
+
+
+class State(NamedTuple):
+    """Everything that changes during one episode (N drones, V victims, M maps, T steps)."""
+
+    kinds: np.ndarray  # (H, W) int8 cell kinds (static)
+    victim_at: np.ndarray  # (H, W) int64 index of the victim on a cell, -1 none (static)
+    pos: np.ndarray  # (N, 2) int64 drone cells (row, col)
+    cover_step: np.ndarray  # (H, W) int64 step a cell was first sensed, -1 not yet
+    detect_step: np.ndarray  # (V,) int64 step a victim was first detected, -1 not yet
+    counters: np.ndarray  # (3,) int64 covered cells, detected victims, free cells (C_*)
+    bufs: np.ndarray  # (2, M, 4, H, W) float64 pheromone fields: current and next
+    cur: np.ndarray  # (1,) int64 which of bufs holds the current fields
+    delta: np.ndarray  # (M, 4, H, W) float64 deposits of this step (zero elsewhere)
+    link_u: np.ndarray  # (P,) float64 this step's link draws, one per pair i < j
+    links: np.ndarray  # (N, N) bool links up this step
+    ints: np.ndarray  # (N, N_INTS) int64 per-drone results of the last step (I_*)
+    terms: np.ndarray  # (N, R) float64 reward terms of the last step (REWARD_TERMS)
+    rewards: np.ndarray  # (N,) float64 rewards of the last step
+    feats: np.ndarray  # (N, F) float64 features (FEATURE_NAMES)
+    state_index: np.ndarray  # (N,) int64 Table 3 state of each drone
+    stats: np.ndarray  # (N_STATS,) float64 running §10 statistics (S_*)
+    curve: np.ndarray  # (T,) float64 coverage % after each step
+    comm_rng: np.ndarray  # (4,) uint64 PCG64 state of the link draws (local comm)
+
+
+@njit(cache=True, inline="always")
+def current_fields(st: State) -> np.ndarray:
+    """``(M, 4, H, W)`` the current pheromone map(s)."""
+    return st.bufs[st.cur[0]]
+
+
+def new_state(p: KernelParams, world: World, comm_rng: np.ndarray) -> State:
+    """A zeroed state on ``world`` before reset (the caller runs the reset step).
+
+    ``comm_rng`` is the ``(4,) uint64`` PCG64 state of the link draws (held, not copied).
+    The world must fit (see :func:`~stigmarl.sim.engine.check_world`).
+    """
+    kinds = np.ascontiguousarray(world.kinds)
+    h, w = kinds.shape
+    n = world.starts.shape[0]
+    n_maps = n if p.local else 1
+    counters = np.zeros(3, dtype=np.int64)
+    counters[C_FREE] = int(np.count_nonzero(kinds != OBSTACLE))
+    return State(
+        kinds=kinds,
+        victim_at=world.victim_index(),
+        pos=np.array(world.starts, dtype=np.int64),
+        cover_step=np.full((h, w), -1, dtype=np.int64),
+        detect_step=np.full(world.victims.shape[0], -1, dtype=np.int64),
+        counters=counters,
+        bufs=np.zeros((2, n_maps, N_LAYERS, h, w)),
+        cur=np.zeros(1, dtype=np.int64),
+        delta=np.zeros((n_maps, N_LAYERS, h, w)),
+        link_u=np.zeros(n * (n - 1) // 2),
+        links=np.zeros((n, n), dtype=np.bool_),
+        ints=np.zeros((n, N_INTS), dtype=np.int64),
+        terms=np.zeros((n, N_REWARD_TERMS)),
+        rewards=np.zeros(n),
+        feats=np.zeros((n, N_FEATURES)),
+        state_index=np.zeros(n, dtype=np.int64),
+        stats=np.zeros(N_STATS),
+        curve=np.zeros(p.max_steps),
+        comm_rng=comm_rng,
+    )

@@ -1,0 +1,74 @@
+"""The shipped examples run, and a method defined outside the package works like a built-in."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import stigmarl
+from stigmarl.evaluation import eval_world, evaluate, run_streams
+from stigmarl.methods import get_method, rule_methods
+from stigmarl.policies import make_policy
+from stigmarl.rollout import run_episode
+from stigmarl.seeding import env_streams
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_custom_method_example_writes_its_episodes(tmp_path, capsys):
+    example = _load("custom_method")
+    assert example.main(["--maps", "3", "--seeds", "2", "--out", str(tmp_path)]) == 0
+    with open(tmp_path / "episodes.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6
+    assert {r["method"] for r in rows} == {"victim_scent"}
+    assert "victim_scent" in rule_methods()
+    assert "victim_scent:" in capsys.readouterr().out
+    # the rows are the compiled episodes of the registered method, run by run
+    cfg = stigmarl.preset("smoke")
+    for r in rows:
+        s, k = int(r["train_seed"]), int(r["map_seed"])
+        policy_rng, comm_rng = run_streams(0, s, k)
+        res = run_episode(cfg, eval_world(cfg, 0, k), "victim_scent", policy_rng=policy_rng,
+                          comm_rng=comm_rng)  # fmt: skip
+        assert float(r["coverage_pct"]) == res.metrics["coverage_pct"]
+
+
+def test_custom_method_policy_object_matches_the_compiled_loop():
+    example = _load("custom_method")
+    example.register()
+    cfg = stigmarl.preset("smoke")
+    for comm, dropout in (("global", 0.0), ("local", 0.3)):
+        env = stigmarl.parallel_env(cfg, comm=comm, dropout=dropout)
+        obs, infos = env.reset(seed=4)
+        policy = make_policy("victim_scent", env, np.random.default_rng(9))
+        positions = [env.engine.pos.copy()]
+        while env.agents:
+            obs, _, _, _, infos = env.step(policy.act(obs, infos))
+            positions.append(env.engine.pos.copy())
+        res = run_episode(cfg, env.engine.world, get_method("victim_scent"),
+                          policy_rng=np.random.default_rng(9), comm_rng=env_streams(4)[1],
+                          comm=comm, dropout=dropout, trace=True)  # fmt: skip
+        np.testing.assert_array_equal(np.array(positions), res.positions)
+        assert env.metrics()["coverage_pct"] == res.metrics["coverage_pct"]
+
+
+def test_registered_method_is_evaluated_like_a_builtin():
+    _load("custom_method").register()
+    cfg = stigmarl.preset("smoke")
+    a = evaluate("victim_scent", cfg, maps=2, comm="local", dropout=0.5)
+    b = evaluate("victim_scent", cfg, maps=2, comm="local", dropout=0.5)
+    assert a.csv_text() == b.csv_text()
+    assert {r["comm"] for r in a.records} == {"local"}
