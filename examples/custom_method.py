@@ -35,8 +35,11 @@ _DC = (0, 0, -1, 1)
 
 
 @decision_kernel
-def victim_scent_decide(st, p, mem, actions):
+def victim_scent_decide(ctx, actions):
     """Strongest victim pheromone among the valid neighbours, else the least covered."""
+    st = ctx.state  # the episode State (positions, cell kinds, fields, ...)
+    p = ctx.params  # the named KernelParams
+    mem = ctx.memory  # this method's Memory: the policy stream is mem.rng
     fields = current_fields(st)
     h, w = st.kinds.shape
     for i in range(st.pos.shape[0]):

@@ -48,6 +48,11 @@ from stigmarl.sim.maps import HAZARD, OBSTACLE, world_for
 from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, feature_columns
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
+# one term row -> {name: value} in REWARD_TERMS order, as a literal dict built from the names
+# (CPython builds a literal dict about twice as fast as dict(zip(...)); this runs per agent-step)
+_terms_dict = eval(  # (the source is made from the REWARD_TERMS constants only)
+    "lambda t: {" + ", ".join(f"{name!r}: t[{k}]" for k, name in enumerate(REWARD_TERMS)) + "}"
+)
 
 __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
 
@@ -186,7 +191,7 @@ class StigmergyEnv(ParallelEnv):
         ):
             out[agent] = {
                 "state_index": state,
-                "reward_terms": dict(zip(REWARD_TERMS, terms, strict=True)),
+                "reward_terms": _terms_dict(terms),
                 "collided": _BOOL[collided],
                 "entered_hazard": _BOOL[entered],
             }

@@ -73,9 +73,9 @@ class Method:
     Attributes:
         name: the method's name in every command, file and column (``method``).
         kind: ``rule`` (runs as it is) or ``learned`` (needs a trained model).
-        decide: compiled ``decide(st, p, mem, actions)`` (:func:`~stigmarl.policies.memory.
+        decide: compiled ``decide(ctx, actions)`` (:func:`~stigmarl.policies.memory.
             decision_kernel`).
-        after: compiled ``after(st, p, mem, actions, t)`` (:func:`~stigmarl.policies.memory.
+        after: compiled ``after(ctx, actions, t)`` (:func:`~stigmarl.policies.memory.
             hook_kernel`), after the reset and every step; None if the method has none.
         label: display name in tables, figures and the report.
         colour: matplotlib colour of its lines in figures.

@@ -22,18 +22,17 @@ from stigmarl.policies.memory import (
     AFTER_SIGNATURE,
     DECIDE_SIGNATURE,
     MEMORY_TYPE,
-    PARAMS_TYPE,
-    STATE_TYPE,
     Memory,
     _check_types,
     function_ref,
+    new_context,
 )
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.episode import EpisodeResult, check_world, metrics, reset, tracked_step
 from stigmarl.sim.maps import World
 from stigmarl.sim.params import KernelParams, Params, pack
 from stigmarl.sim.pcg64 import read_state, write_state
-from stigmarl.sim.state import State, new_state
+from stigmarl.sim.state import PARAMS_TYPE, STATE_TYPE, State, new_state
 
 __all__ = ["EpisodeResult", "Learning", "rollout", "run_episode"]
 
@@ -52,8 +51,8 @@ _ROLLOUT_SIGNATURE = types.void(
 @njit(_ROLLOUT_SIGNATURE, cache=True)
 def rollout(decide, after, has_after, st, p, mem, trace_pos, trace_act):
     """Reset, then ``p.max_steps`` steps: ``decide``, the step, and ``after`` (only when
-    ``has_after``: each call through a function pointer costs about 0.5 us here, most of it
-    passing the state, parameter and memory tuples).
+    ``has_after``), the kernels reading the episode through one
+    :class:`~stigmarl.policies.memory.Context`.
 
     ``trace_pos (T + 1, N, 2)`` and ``trace_act (T, N)`` record the trajectory when their
     first dimension is non-zero.
@@ -61,16 +60,17 @@ def rollout(decide, after, has_after, st, p, mem, trace_pos, trace_act):
     n = st.pos.shape[0]
     actions = np.zeros(n, dtype=np.int64)
     tracing = trace_pos.shape[0] > 0
+    ctx = new_context(st, p, mem)
     reset(st, p)
     if has_after:
-        after(st, p, mem, actions, 0)
+        after(ctx, actions, 0)
     if tracing:
         trace_pos[0] = st.pos
     for t in range(1, p.max_steps + 1):
-        decide(st, p, mem, actions)
+        decide(ctx, actions)
         tracked_step(st, p, actions, t)
         if has_after:
-            after(st, p, mem, actions, t)
+            after(ctx, actions, t)
         if tracing:
             trace_pos[t] = st.pos
             trace_act[t - 1] = actions

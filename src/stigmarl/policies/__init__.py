@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stigmarl.policies.memory import Memory
+from stigmarl.policies.memory import Context, Memory, new_context
 from stigmarl.sim.params import n_states
 from stigmarl.sim.pcg64 import read_state, write_state
 
@@ -66,6 +66,7 @@ class Policy:
         self._index = {a: i for i, a in enumerate(self._agents)}
         self._actions = np.zeros(len(self._agents), dtype=np.int64)
         self._mem: Memory | None = None
+        self._ctx: Context | None = None
         self._world: Any = None
         self._t = -1
 
@@ -86,11 +87,11 @@ class Policy:
             return {}
         self._sync(engine)
         st, saved = read_state(self.rng, "rng")
-        mem = self._mem._replace(rng=st)
+        self._mem.rng[:] = st  # the context holds this array: draw from the generator's state
         try:
-            self.method.decide(engine.state, engine.kernel_params, mem, self._actions)
+            self.method.decide(self._ctx, self._actions)
         finally:
-            write_state(self.rng, st, saved)
+            write_state(self.rng, self._mem.rng, saved)
         acts = self._actions.tolist()
         return {a: acts[self._index[a]] for a in self.env.agents}
 
@@ -123,6 +124,7 @@ class Policy:
             if self.q is not None:
                 mem = mem._replace(q=self.q)
             self._mem = mem
+            self._ctx = new_context(engine.state, engine.kernel_params, mem)
         elif strict and t != self._t + 1:
             if t == self._t:
                 raise RuntimeError(
@@ -135,7 +137,7 @@ class Policy:
             )
         self._t = t
         if self.method.after is not None:
-            self.method.after(engine.state, engine.kernel_params, self._mem, self._actions, t)
+            self.method.after(self._ctx, self._actions, t)
 
 
 def _check_q(method: Method, env: StigmergyEnv, q: np.ndarray) -> np.ndarray:

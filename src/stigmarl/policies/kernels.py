@@ -358,21 +358,23 @@ def q_update(q: np.ndarray, touched: np.ndarray, prev_state: np.ndarray, actions
 
 # ---------------------------------------------------------------- the methods' kernel pairs
 @hook_kernel
-def no_after(st, p, mem, actions, t):
-    """The hook of a method that keeps nothing across steps."""
+def no_after(ctx, actions, t):
+    """The hook of a method that keeps nothing across steps (never called by the loop)."""
 
 
 @decision_kernel
-def random_decide(st, p, mem, actions):
+def random_decide(ctx, actions):
     """``random``: :func:`random_actions` on the policy stream."""
-    random_actions(actions.shape[0], mem.rng, actions)
+    random_actions(actions.shape[0], ctx.memory.rng, actions)
 
 
 @decision_kernel
-def frontier_decide(st, p, mem, actions):
+def frontier_decide(ctx, actions):
     """``frontier``: :func:`frontier_actions` on what the drones know (global comm: the
     ground truth, copied from ``st.cover_step`` each step; local: their own records)."""
-    if not p.local:
+    st = ctx.state
+    mem = ctx.memory
+    if not ctx.params.local:
         h, w = st.kinds.shape
         for r in range(h):
             for c in range(w):
@@ -382,23 +384,29 @@ def frontier_decide(st, p, mem, actions):
 
 
 @hook_kernel
-def frontier_after(st, p, mem, actions, t):
+def frontier_after(ctx, actions, t):
     """``frontier`` in local comm: each drone's record takes its window and is OR-merged over
     the links that are up (:func:`update_known`), after the reset and every step."""
+    p = ctx.params
     if p.local:
+        st = ctx.state
+        mem = ctx.memory
         update_known(mem.known, st.pos, p.sensing_radius, st.links, mem.known_prev)
 
 
 @decision_kernel
-def stigmergy_decide(st, p, mem, actions):
+def stigmergy_decide(ctx, actions):
     """``stigmergy``: :func:`stigmergy_actions` on each drone's map."""
-    stigmergy_actions(st.kinds, current_fields(st), st.pos, mem.rng, actions)
+    st = ctx.state
+    stigmergy_actions(st.kinds, current_fields(st), st.pos, ctx.memory.rng, actions)
 
 
 @decision_kernel
-def q_decide(st, p, mem, actions):
+def q_decide(ctx, actions):
     """Tabular Q: greedy on ``mem.q`` (evaluation), or epsilon-greedy while learning; keeps
     the states the actions were taken in for :func:`q_after`."""
+    st = ctx.state
+    mem = ctx.memory
     if mem.learning:
         epsilon_greedy_actions(mem.q, st.state_index, mem.epsilon, mem.explore_rng, mem.rng,
                                actions)  # fmt: skip
@@ -408,8 +416,11 @@ def q_decide(st, p, mem, actions):
 
 
 @hook_kernel
-def q_after(st, p, mem, actions, t):
+def q_after(ctx, actions, t):
     """Tabular Q while learning: :func:`q_update` after every step (none at reset)."""
+    mem = ctx.memory
     if mem.learning and t > 0:
-        q_update(mem.q, mem.touched, mem.prev_state, actions, st.rewards, st.state_index,
-                 t == p.max_steps, mem.learning_rate, mem.discount)  # fmt: skip
+        st = ctx.state
+        last = t == ctx.params.max_steps
+        q_update(mem.q, mem.touched, mem.prev_state, actions, st.rewards, st.state_index, last,
+                 mem.learning_rate, mem.discount)  # fmt: skip

@@ -1,18 +1,24 @@
-"""What a method's compiled kernels receive: the :class:`Memory` and the two kernel signatures.
+"""What a method's compiled kernels receive: the :class:`Context`, the :class:`Memory` and the
+two kernel signatures.
 
 Every method is a pair of compiled functions with fixed signatures,
 
-- ``decide(st, p, mem, actions)``: fill ``actions (N,) int64`` from the episode state ``st``
-  (:class:`~stigmarl.sim.state.State`), the parameters ``p``
-  (:class:`~stigmarl.sim.params.KernelParams`) and the method's own ``mem``;
-- ``after(st, p, mem, actions, t)``: called once after the reset (``t = 0``) and once after
-  every step ``t`` (learning updates, per-drone records),
+- ``decide(ctx, actions)``: fill ``actions (N,) int64`` from ``ctx.state`` (the episode
+  :class:`~stigmarl.sim.state.State`), ``ctx.params`` (the named
+  :class:`~stigmarl.sim.params.KernelParams`) and ``ctx.memory`` (the method's own
+  :class:`Memory`);
+- ``after(ctx, actions, t)``: called once after the reset (``t = 0``) and once after every step
+  ``t`` (learning updates, per-drone records),
 
 so that one compiled, cached episode loop (:func:`stigmarl.rollout.rollout`) runs any method
 through numba first-class function types. Decorate them with :func:`decision_kernel` and
 :func:`hook_kernel`. A method keeps whatever it needs across steps in the :class:`Memory`
 slots it sizes when an episode starts (the built-in methods use the slots named after them;
 a new method may use any slot).
+
+The context is a numba structref, i.e. a reference: a call through a function pointer then
+passes one pointer. Passing the three tuples instead, by value, cost about 0.5 us per call
+here (measured: 2.74 vs 2.30 ms per paper episode of ``random``, one call per step).
 """
 
 from __future__ import annotations
@@ -23,19 +29,21 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, typeof, types
 from numba.core.types.function_type import WrapperAddressProtocol
+from numba.experimental import structref
 from numba.experimental.function_type import _get_wrapper_address
 
-from stigmarl.config import preset
-from stigmarl.sim.maps import World
-from stigmarl.sim.params import KernelParams, pack
-from stigmarl.sim.state import State, new_state
+from stigmarl.sim.params import KernelParams
+from stigmarl.sim.state import PARAMS_TYPE, STATE_TYPE, State
 
 __all__ = [
     "AFTER_SIGNATURE",
+    "CONTEXT_TYPE",
     "DECIDE_SIGNATURE",
+    "Context",
     "Memory",
     "decision_kernel",
     "hook_kernel",
+    "new_context",
     "new_memory",
 ]
 
@@ -87,34 +95,52 @@ def new_memory(n: int, rng: np.ndarray, **slots: np.ndarray | bool | float) -> M
     return Memory(**empty)
 
 
-def _example_types() -> tuple[types.Type, types.Type, types.Type]:
-    cfg = preset("smoke")
-    p = pack(cfg, "hybrid", "global").kernel
-    world = World(
-        kinds=np.zeros((cfg.height, cfg.width), dtype=np.int8),
-        victims=np.zeros((1, 2), dtype=np.int64),
-        starts=np.zeros((cfg.n_drones, 2), dtype=np.int64),
-    )
-    st = new_state(p, world, np.zeros(4, dtype=np.uint64))
-    mem = new_memory(cfg.n_drones, np.zeros(4, dtype=np.uint64))
-    return typeof(st), typeof(p), typeof(mem)
+MEMORY_TYPE = typeof(new_memory(1, np.zeros(4, dtype=np.uint64)))
 
 
-STATE_TYPE, PARAMS_TYPE, MEMORY_TYPE = _example_types()
+@structref.register
+class ContextType(types.StructRef):
+    """numba type of :class:`Context`."""
+
+    def preprocess_fields(self, fields):  # noqa: ANN001, ANN201 - numba's hook
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class Context(structref.StructRefProxy):
+    """What a method's kernels read, by reference: ``state``, ``params`` and ``memory``
+    (made by :func:`new_context`)."""
+
+
+structref.define_proxy(Context, ContextType, ["state", "params", "memory"])
+CONTEXT_TYPE = ContextType(
+    [("state", STATE_TYPE), ("params", PARAMS_TYPE), ("memory", MEMORY_TYPE)]
+)
+
+
+@njit(cache=True)
+def new_context(st: State, p: KernelParams, mem: Memory) -> Context:
+    """The :class:`Context` of an episode (the same arrays, not copies)."""
+    ctx = structref.new(CONTEXT_TYPE)
+    ctx.state = st
+    ctx.params = p
+    ctx.memory = mem
+    return ctx
+
+
 _ACTIONS = types.int64[::1]
-DECIDE_SIGNATURE = types.void(STATE_TYPE, PARAMS_TYPE, MEMORY_TYPE, _ACTIONS)
-"""``decide(st: State, p: KernelParams, mem: Memory, actions: int64[:]) -> None``."""
-AFTER_SIGNATURE = types.void(STATE_TYPE, PARAMS_TYPE, MEMORY_TYPE, _ACTIONS, types.int64)
-"""``after(st: State, p: KernelParams, mem: Memory, actions: int64[:], t: int) -> None``."""
+DECIDE_SIGNATURE = types.void(CONTEXT_TYPE, _ACTIONS)
+"""``decide(ctx: Context, actions: int64[:]) -> None``."""
+AFTER_SIGNATURE = types.void(CONTEXT_TYPE, _ACTIONS, types.int64)
+"""``after(ctx: Context, actions: int64[:], t: int) -> None``."""
 
 
 def decision_kernel(fn: Callable) -> Callable:
-    """Compile ``fn(st, p, mem, actions)`` as a decision kernel (cached on disk)."""
+    """Compile ``fn(ctx, actions)`` as a decision kernel (cached on disk)."""
     return njit(DECIDE_SIGNATURE, cache=True)(fn)
 
 
 def hook_kernel(fn: Callable) -> Callable:
-    """Compile ``fn(st, p, mem, actions, t)`` as an after-step hook (cached on disk)."""
+    """Compile ``fn(ctx, actions, t)`` as an after-step hook (cached on disk)."""
     return njit(AFTER_SIGNATURE, cache=True)(fn)
 
 
@@ -155,8 +181,8 @@ def function_ref(kernel: Callable, signature: types.Signature) -> FunctionRef:
 def _check_types(st: State, p: KernelParams, mem: Memory) -> None:
     """Raise ``ValueError`` naming the first field whose type the kernels were not compiled
     for (e.g. a read-only or non-contiguous array)."""
-    for value, expected, what in ((st, STATE_TYPE, "state"), (p, PARAMS_TYPE, "params"),
-                                  (mem, MEMORY_TYPE, "memory")):  # fmt: skip
+    checks = ((st, STATE_TYPE, "state"), (p, PARAMS_TYPE, "params"), (mem, MEMORY_TYPE, "memory"))
+    for value, expected, what in checks:
         got = typeof(value)
         if got != expected:
             for name, g, e in zip(value._fields, got.types, expected.types, strict=True):

@@ -12,7 +12,7 @@ import numpy as np
 
 from stigmarl.config import EnvConfig
 from stigmarl.sim.comm import Comm
-from stigmarl.sim.episode import check_world, metrics, reset, tracked_step
+from stigmarl.sim.episode import check_world, context_step, metrics, reset
 from stigmarl.sim.maps import World
 from stigmarl.sim.params import N_FEATURES, pack
 from stigmarl.sim.pcg64 import read_state, write_state
@@ -26,6 +26,7 @@ from stigmarl.sim.state import (
     State,
     current_fields,
     new_state,
+    step_context,
 )
 
 __all__ = ["Engine"]
@@ -73,6 +74,7 @@ class Engine:
         self._comm_rng = comm_rng
         self._comm_saved = saved
         self.state = new_state(self.kernel_params, world, st_rng)
+        self._ctx = step_context(self.state, self.kernel_params)
         self.t = 0
         reset(self.state, self.kernel_params)
         self._sync_comm_rng()
@@ -95,7 +97,7 @@ class Engine:
             st_rng, self._comm_saved = read_state(self._comm_rng, "comm_rng")  # shared stream)
             self.state.comm_rng[:] = st_rng
         # the kernel checks the action range before it changes anything else
-        tracked_step(self.state, self.kernel_params, acts, self.t + 1)
+        context_step(self._ctx, acts, self.t + 1)
         self.t += 1
         self._sync_comm_rng()
 

@@ -27,12 +27,14 @@ from stigmarl.sim.state import (
     S_RETURN,
     S_STEPS_90,
     State,
+    StepContext,
 )
 from stigmarl.sim.step import draw_links, post_move, transition
 
 __all__ = [
     "EpisodeResult",
     "check_world",
+    "context_step",
     "metrics",
     "reset",
     "tracked_step",
@@ -76,6 +78,13 @@ def tracked_step(st: State, p: KernelParams, actions: np.ndarray, t: int) -> Non
         stats[S_FIRST_VICTIM] = t
     if stats[S_STEPS_90] < 0 and cov >= 90.0:
         stats[S_STEPS_90] = t
+
+
+@njit(cache=True)
+def context_step(ctx: StepContext, actions: np.ndarray, t: int) -> None:
+    """:func:`tracked_step` on a :class:`~stigmarl.sim.state.StepContext` (the Engine's
+    per-step call from Python: one reference to unbox instead of every array)."""
+    tracked_step(ctx.state, ctx.params, actions, t)
 
 
 def metrics(st: State, max_steps: int) -> dict[str, float | int | bool]:

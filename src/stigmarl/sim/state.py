@@ -1,9 +1,15 @@
 """The episode state: one NamedTuple of arrays that every compiled kernel reads and updates.
 
-The tuple itself never changes during an episode (numba passes it by value); the arrays in it
-are updated in place. The pheromone fields live in a pair of buffers, ``bufs[cur[0]]`` being
-the current one: :func:`~stigmarl.sim.step.post_move` writes the next fields into the other
-buffer and flips ``cur`` itself, so no caller swaps anything.
+The tuple itself never changes during an episode; the arrays in it are updated in place. The
+pheromone fields live in a pair of buffers, ``bufs[cur[0]]`` being the current one:
+:func:`~stigmarl.sim.step.post_move` writes the next fields into the other buffer and flips
+``cur`` itself, so no caller swaps anything.
+
+numba passes a NamedTuple by value, field by field: cheap inside compiled code, where calls are
+inlined, but each call from Python unboxes every field and each call through a function
+pointer copies them all. :class:`StepContext` holds the state and the parameters by reference
+(a numba structref) for those two boundaries: the step-at-a-time
+:class:`~stigmarl.sim.engine.Engine` calls the compiled step with it.
 """
 
 from __future__ import annotations
@@ -11,10 +17,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, typeof, types
+from numba.experimental import structref
 
+from stigmarl.config import preset
 from stigmarl.sim.maps import OBSTACLE, World
-from stigmarl.sim.params import N_FEATURES, N_LAYERS, N_REWARD_TERMS, KernelParams
+from stigmarl.sim.params import N_FEATURES, N_LAYERS, N_REWARD_TERMS, KernelParams, pack
 
 __all__ = [
     "C_COVERED",
@@ -22,9 +30,14 @@ __all__ = [
     "C_FREE",
     "N_INTS",
     "N_STATS",
+    "PARAMS_TYPE",
+    "STATE_TYPE",
+    "STEP_CONTEXT_TYPE",
     "State",
+    "StepContext",
     "current_fields",
     "new_state",
+    "step_context",
 ]
 
 # columns of State.ints: per-drone integer results of the last step
@@ -100,3 +113,44 @@ def new_state(p: KernelParams, world: World, comm_rng: np.ndarray) -> State:
         curve=np.zeros(p.max_steps),
         comm_rng=comm_rng,
     )
+
+
+def _example_types() -> tuple[types.Type, types.Type]:
+    """numba types of a State and a KernelParams (the same for every config and world)."""
+    cfg = preset("smoke")
+    p = pack(cfg).kernel
+    world = World(
+        kinds=np.zeros((cfg.height, cfg.width), dtype=np.int8),
+        victims=np.zeros((1, 2), dtype=np.int64),
+        starts=np.zeros((cfg.n_drones, 2), dtype=np.int64),
+    )
+    return typeof(new_state(p, world, np.zeros(4, dtype=np.uint64))), typeof(p)
+
+
+STATE_TYPE, PARAMS_TYPE = _example_types()
+
+
+@structref.register
+class StepContextType(types.StructRef):
+    """numba type of :class:`StepContext`."""
+
+    def preprocess_fields(self, fields):  # noqa: ANN001, ANN201 - numba's hook
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class StepContext(structref.StructRefProxy):
+    """An episode's :class:`State` and :class:`~stigmarl.sim.params.KernelParams` by
+    reference, for compiled calls from Python (made by :func:`step_context`)."""
+
+
+structref.define_proxy(StepContext, StepContextType, ["state", "params"])
+STEP_CONTEXT_TYPE = StepContextType([("state", STATE_TYPE), ("params", PARAMS_TYPE)])
+
+
+@njit(cache=True)
+def step_context(st: State, p: KernelParams) -> StepContext:
+    """The :class:`StepContext` of ``st`` and ``p`` (the same arrays, not copies)."""
+    ctx = structref.new(STEP_CONTEXT_TYPE)
+    ctx.state = st
+    ctx.params = p
+    return ctx

@@ -145,7 +145,7 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
         ints[i, I_NEW_VICTIMS] = n_vic
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def draw_links(st: State, p: KernelParams) -> None:
     """Local comm: one ``U[0, 1)`` draw per drone pair ``(i, j)``, ``i < j``, in pair order,
     from ``st.comm_rng``, every step (at reset too) whether or not the pair is in range, so
