@@ -24,7 +24,7 @@ STEP = 40
 
 
 def main() -> None:
-    spec = make_spec("stigmergy", preset("paper"), map_seed=0)
+    spec = make_spec("stigmergy", preset("paper"), map_index=0)
     ep = simulate(spec, every=STEP)  # kept steps 0, STEP, 2 STEP, ...
     frame = list(replay_frames(ep, cell_px=6))[1]
     Image.fromarray(frame).save(DOCS / "frame.png", optimize=True)

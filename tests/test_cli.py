@@ -131,7 +131,7 @@ def test_run_is_evaluates_run_on_every_map(capsys):
         return [json.loads(line) for line in capsys.readouterr().out.splitlines()]
 
     cfg = preset("smoke")
-    rows = {r["map_seed"]: r for r in evaluate("random", cfg, maps=3).records}
+    rows = {r["map_index"]: r for r in evaluate("random", cfg, maps=3).records}
     for k in (0, 2):
         (got,) = run("--method", "random", "--map-index", str(k))
         assert got["coverage_pct"] == rows[k]["coverage_pct"]
@@ -141,3 +141,28 @@ def test_run_is_evaluates_run_on_every_map(capsys):
     for row in together:
         (alone,) = run("--method", row["method"], "--map-index", "2")
         assert alone == row
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--comm", "carrier-pigeon"], "--comm: unknown comm mode 'carrier-pigeon'"),
+        (["--comm", "local", "--dropout", "lots"], "--dropout: must be a number in [0, 1]"),
+        (["--comm", "local", "--dropout", "nan"], "--dropout: must be in [0, 1]"),
+        (["--comm", "local", "--dropout", "-0.1"], "--dropout: must be in [0, 1]"),
+        (["--dropout", "0.25"], "--dropout: link dropout needs comm='local'"),
+    ],
+)
+@pytest.mark.parametrize("command", ["run", "evaluate", "replay"])
+def test_bad_comm_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, command, argv,
+                                                        needle):  # fmt: skip
+    """--comm and --dropout become one validated Comm before a command starts."""
+    out = tmp_path / "out"
+    extra = {"run": ["--out", str(out)],
+             "evaluate": ["--method", "random", "--out", str(out)],
+             "replay": ["--method", "random", "--out", str(out / "r.gif")]}[command]  # fmt: skip
+    code, stdout, err = _run(capsys, command, "--preset", "smoke", *argv, *extra)
+    assert code == 2 and stdout == ""
+    assert err.startswith("stigmarl: error: ") and err.count("\n") == 1
+    assert needle in err
+    assert not out.exists()

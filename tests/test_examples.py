@@ -39,7 +39,7 @@ def test_custom_method_example_writes_its_episodes(tmp_path, capsys):
     # the rows are the compiled episodes of the registered method, run by run
     cfg = stigmarl.preset("smoke")
     for r in rows:
-        s, k = int(r["train_seed"]), int(r["map_seed"])
+        s, k = int(r["run_seed"]), int(r["map_index"])
         policy_rng, comm_rng = run_streams(0, s, k)
         res = run_episode(cfg, eval_world(cfg, 0, k), "victim_scent", policy_rng=policy_rng,
                           comm_rng=comm_rng)  # fmt: skip

@@ -73,7 +73,7 @@ def _run(capsys, *argv):
 def test_replay_is_the_evaluation_run(method, comm, dropout, seed) -> None:
     ev = evaluate(method, SMOKE, maps=3, eval_seed=5, seeds=[seed], comm=comm, dropout=dropout)
     for k in range(3):
-        spec = make_spec(method, SMOKE, map_seed=k, eval_seed=5, train_seed=seed, comm=comm,
+        spec = make_spec(method, SMOKE, map_index=k, eval_seed=5, run_seed=seed, comm=comm,
                          dropout=dropout)  # fmt: skip
         ep = simulate(spec)
         assert ep.metrics == ev.records[k]
@@ -92,14 +92,14 @@ def test_learned_replay_is_the_evaluation_run(models, method) -> None:
     model = load_model(models[method])
     ev = evaluate(method, SMOKE, model=model, maps=2, eval_seed=0)
     for k in range(2):
-        ep = simulate(make_spec(method, SMOKE, model=model, map_seed=k))
-        assert ep.spec.train_seed == model.train_seed
+        ep = simulate(make_spec(method, SMOKE, model=model, map_index=k))
+        assert ep.spec.run_seed == model.run_seed
         assert ep.metrics == ev.records[k]
         assert ep.coverage[1:].tobytes() == ev.curves[k].tobytes()
 
 
 def test_episode_views_are_consistent() -> None:
-    ep = simulate(make_spec("frontier", SMOKE, map_seed=1), every=7)
+    ep = simulate(make_spec("frontier", SMOKE, map_index=1), every=7)
     T = SMOKE.max_steps
     assert ep.field_steps.tolist() == [*range(0, T + 1, 7), T]
     assert ep.fields.shape == (len(ep.field_steps), 4, 12, 12) and ep.fields.dtype == np.float32
@@ -135,7 +135,7 @@ def test_auto_every() -> None:
 
 # ---------------------------------------------------------------------- the record
 def test_record_contents_and_determinism(tmp_path) -> None:
-    ep = simulate(make_spec("stigmergy", SMOKE, map_seed=2, eval_seed=1, train_seed=4,
+    ep = simulate(make_spec("stigmergy", SMOKE, map_index=2, eval_seed=1, run_seed=4,
                             comm="local", dropout=0.5), every=3)  # fmt: skip
     a = save_record(ep, tmp_path / "a.npz")
     b = save_record(simulate(ep.spec, every=3), tmp_path / "b.npz")
@@ -153,7 +153,7 @@ def test_record_contents_and_determinism(tmp_path) -> None:
     np.testing.assert_array_equal(rec["fields"], quantise_fields(ep.fields, ep.field_max))
     assert np.abs(rec["fields_float"] - ep.fields).max() <= ep.field_max.max() / 255 * 0.51
     assert rec["method"] == "stigmergy" and rec["comm"] == "local" and rec["dropout"] == 0.5
-    assert (rec["eval_seed"], rec["train_seed"], rec["map_seed"], rec["every"]) == (1, 4, 2, 3)
+    assert (rec["eval_seed"], rec["run_seed"], rec["map_index"], rec["every"]) == (1, 4, 2, 3)
     assert rec["meta"]["metrics"] == ep.metrics
     assert EnvConfig(**rec["config"]) == SMOKE
     assert rec["meta"]["streams"]["policy"] == "stream(1, 'policy', 4, 2)"
@@ -165,7 +165,7 @@ def test_record_contents_and_determinism(tmp_path) -> None:
 
 # ---------------------------------------------------------------------- GIF / MP4
 def test_gif_decodes_with_the_expected_frames(tmp_path) -> None:
-    ep = simulate(make_spec("frontier", SMOKE, map_seed=0), every=4)
+    ep = simulate(make_spec("frontier", SMOKE, map_index=0), every=4)
     path = write_gif(ep, tmp_path / "r.gif", cell_px=6, fps=10)
     frames = iio.mimread(path)
     lay = frame_layout((12, 12), 6, caption=True)
@@ -177,7 +177,7 @@ def test_gif_decodes_with_the_expected_frames(tmp_path) -> None:
 
 
 def test_mp4_decodes_with_the_expected_frames(tmp_path) -> None:
-    ep = simulate(make_spec("stigmergy", SMOKE, map_seed=1))
+    ep = simulate(make_spec("stigmergy", SMOKE, map_index=1))
     path = write_mp4(ep, tmp_path / "r.mp4", cell_px=5, fps=20)
     lay = frame_layout((12, 12), 5, caption=True)
     even = (lay.height + lay.height % 2, lay.width + lay.width % 2)
@@ -206,7 +206,7 @@ def _array(spec: dict) -> np.ndarray:
 
 
 def test_html_is_self_contained_and_carries_the_run() -> None:
-    ep = simulate(make_spec("frontier", SMOKE, map_seed=2, comm="local", dropout=0.5))
+    ep = simulate(make_spec("frontier", SMOKE, map_index=2, comm="local", dropout=0.5))
     text = html_text(ep)
     for needle in ("http://", "https://", "<script src", "<link", "@import", "url("):
         assert needle not in text, needle
@@ -229,7 +229,7 @@ def test_html_is_self_contained_and_carries_the_run() -> None:
 def test_cli_replay_writes_file_and_record(capsys, tmp_path, ext) -> None:
     out = tmp_path / f"run.{ext}"
     code, stdout, err = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
-                             "--map-seed", "1", "--seed", "2", "--out", out)  # fmt: skip
+                             "--map-index", "1", "--seed", "2", "--out", out)  # fmt: skip
     assert code == 0 and err == ""
     assert out.is_file() and (tmp_path / "run.npz").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, "run.npz"])
@@ -244,7 +244,7 @@ def test_cli_replay_writes_file_and_record(capsys, tmp_path, ext) -> None:
     assert code == 2 and "exists" in err and err.count("\n") == 1
     assert out.read_bytes() == before
     code, _, _ = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
-                      "--map-seed", "1", "--seed", "2", "--out", out, "--force")  # fmt: skip
+                      "--map-index", "1", "--seed", "2", "--out", out, "--force")  # fmt: skip
     assert code == 0
 
 
@@ -256,10 +256,10 @@ def test_cli_replay_of_a_learned_model_matches_evaluate_csv(capsys, tmp_path, mo
     rows = list(csv.DictReader((ev_dir / "episodes.csv").open()))
     out = tmp_path / "h.html"
     code, _, err = _run(capsys, "replay", "--method", "hybrid", "--model", models["hybrid"],
-                        "--map-seed", "2", "--out", out)  # fmt: skip
+                        "--map-index", "2", "--out", out)  # fmt: skip
     assert code == 0, err
     rec = load_record(tmp_path / "h.npz")
-    assert rec["train_seed"] == 3
+    assert rec["run_seed"] == 3
     assert rec["coverage_pct"][-1] == float(rows[2]["coverage_pct"])
     assert repr(rec["meta"]["metrics"]["team_return"]) == rows[2]["team_return"]
 
@@ -270,11 +270,11 @@ def _bad_cases(models: dict[str, Path]) -> list[tuple[list, str]]:
         (["--method", "frontier", "--preset", "smoke", "--out", "{out}/r.png"], "extension"),
         (["--method", "frontier", "--preset", "smoke", "--out", "{out}/r"], "extension"),
         (["--method", "planner", "--preset", "smoke", "--out", "{out}/r.gif"], "method"),
-        (["--method", "frontier", "--preset", "smoke", "--map-seed", "30", "--out",
+        (["--method", "frontier", "--preset", "smoke", "--map-index", "30", "--out",
           "{out}/r.gif"], "out of range"),
-        (["--method", "frontier", "--preset", "smoke", "--map-seed", "-1", "--out",
+        (["--method", "frontier", "--preset", "smoke", "--map-index", "-1", "--out",
           "{out}/r.gif"], "out of range"),
-        (["--method", "frontier", "--preset", "smoke", "--maps", "3", "--map-seed", "3",
+        (["--method", "frontier", "--preset", "smoke", "--maps", "3", "--map-index", "3",
           "--out", "{out}/r.gif"], "0 .. 2"),
         (["--method", "hybrid", "--preset", "smoke", "--out", "{out}/r.html"], "needs a trained"),
         (["--method", "frontier", "--model", h, "--out", "{out}/r.html"], "takes no model"),
@@ -284,12 +284,12 @@ def _bad_cases(models: dict[str, Path]) -> list[tuple[list, str]]:
          "differs"),
         (["--method", "hybrid", "--model", h, "--preset", "smoke", "--set", "n_drones=4",
           "--out", "{out}/r.html"], "differs"),
-        (["--method", "hybrid", "--model", h, "--train-seed", "0", "--out", "{out}/r.html"],
+        (["--method", "hybrid", "--model", h, "--run-seed", "0", "--out", "{out}/r.html"],
          "seed 3"),
         (["--method", "hybrid", "--model", "{out}/nothing", "--out", "{out}/r.html"],
          "manifest"),
         (["--method", "frontier", "--preset", "smoke", "--dropout", "0.5", "--out",
-          "{out}/r.gif"], "--comm local"),
+          "{out}/r.gif"], "--dropout: link dropout needs comm='local'"),
         (["--method", "frontier", "--preset", "smoke", "--every", "0", "--out", "{out}/r.gif"],
          "--every"),
         (["--method", "frontier", "--preset", "smoke", "--seed", "-2", "--out", "{out}/r.gif"],
@@ -317,13 +317,13 @@ def test_cli_bad_input_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, m
 def test_make_spec_errors_are_value_errors(models) -> None:
     model = load_model(models["hybrid"])
     with pytest.raises(ValueError, match="out of range"):
-        make_spec("frontier", SMOKE, map_seed=30)
+        make_spec("frontier", SMOKE, map_index=30)
     with pytest.raises(ModelError, match="needs a trained model"):
         make_spec("hybrid", SMOKE)
     with pytest.raises(ModelError, match="config hash"):
         make_spec("hybrid", EnvConfig(**{**SMOKE.to_dict(), "max_steps": 61}),
                   model=model)  # fmt: skip
-    assert make_spec("hybrid", SMOKE, model=model, train_seed=3).train_seed == 3
+    assert make_spec("hybrid", SMOKE, model=model, run_seed=3).run_seed == 3
 
 
 # ---------------------------------------------------------------------- paper size
@@ -335,7 +335,7 @@ def test_paper_config_replay_size_and_time(capsys, tmp_path) -> None:
         out = tmp_path / f"paper.{ext}"
         start = time.perf_counter()
         code, _, err = _run(capsys, "replay", "--method", "frontier", "--preset", "paper",
-                            "--map-seed", "0", "--out", out, "--force")  # fmt: skip
+                            "--map-index", "0", "--out", out, "--force")  # fmt: skip
         wall = time.perf_counter() - start
         assert code == 0, err
         size = out.stat().st_size

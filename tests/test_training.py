@@ -247,6 +247,8 @@ def test_evaluate_cli_outputs(capsys, smoke_model, tmp_path):
                  "--comm", "local", "--dropout", "0.5", "--out", str(out)]) == 0  # fmt: skip
     lines = (out / "episodes.csv").read_text().splitlines()
     assert lines[0].split(",") == list(RECORD_COLUMNS)
+    # renamed from train_seed, map_seed: one name per concept
+    assert lines[0].startswith("method,run_seed,map_index,comm,dropout,coverage_pct,")
     assert len(lines) == 5 and all(ln.startswith("hybrid,0,") for ln in lines[1:])
     assert [ln.split(",")[2] for ln in lines[1:]] == ["0", "1", "2", "3"]
     curves = np.load(out / "curves.npz", allow_pickle=False)["coverage"]
@@ -259,8 +261,8 @@ def test_evaluate_cli_outputs(capsys, smoke_model, tmp_path):
 def test_same_evaluation_maps_for_every_method():
     a = evaluate("random", SMOKE, maps=3, seeds=[0, 1])
     b = evaluate("stigmergy", SMOKE, maps=3)
-    assert [r["map_seed"] for r in a.records] == [0, 1, 2, 0, 1, 2]
-    assert [r["map_seed"] for r in b.records] == [0, 1, 2]
+    assert [r["map_index"] for r in a.records] == [0, 1, 2, 0, 1, 2]
+    assert [r["map_index"] for r in b.records] == [0, 1, 2]
     w0 = eval_world(SMOKE, 0, 1)
     w1 = eval_world(SMOKE, 0, 1)
     assert w0.to_text() == w1.to_text()

@@ -74,10 +74,10 @@ def smoke_run(tmp_path_factory) -> dict:
     ev = ["evaluate", *args, "--maps", "3", "--seeds", "2", "--out", str(root / "ev")]
     assert main(ev) == 0
     rows = list(csv.DictReader((root / "ev" / "episodes.csv").open()))
-    (row,) = [r for r in rows if (int(r["train_seed"]), int(r["map_seed"])) == (SEED, MAP)]
+    (row,) = [r for r in rows if (int(r["run_seed"]), int(r["map_index"])) == (SEED, MAP)]
     assert float(row["coverage_pct"]) < 100.0  # a final value that says something
     html = root / "run.html"
-    assert main(["replay", *args, "--maps", "3", "--map-seed", str(MAP), "--train-seed",
+    assert main(["replay", *args, "--maps", "3", "--map-index", str(MAP), "--run-seed",
                  str(SEED), "--out", str(html)]) == 0  # fmt: skip
     return {"html": html, "row": row}
 

@@ -75,8 +75,8 @@ class QModel:
             raise ModelError(f"model: its manifest's config is not valid: {exc}") from None
 
     @property
-    def train_seed(self) -> int:
-        """Root seed of the training run."""
+    def run_seed(self) -> int:
+        """Root seed of the training run (the run seed of the model's evaluation runs)."""
         return int(self.manifest["seed"])
 
     def check_for(self, method: str, config: EnvConfig) -> None:

@@ -19,8 +19,8 @@ from stigmarl import __version__
 from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_overrides
 from stigmarl.config import resolve_config as _resolve_env
 from stigmarl.seeding import stream
+from stigmarl.sim.comm import COMM_MODES, Comm
 from stigmarl.sim.maps import generate_world
-from stigmarl.sim.params import COMM_MODES, FEATURE_SETS
 
 __all__ = ["main"]
 
@@ -54,14 +54,16 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     run.add_argument("--map-index", type=int, default=0,
                      help="evaluation map index under the seed (default 0)")  # fmt: skip
-    _add_comm_args(run, features=False)
+    _add_comm_args(run)
     run.add_argument("--out", type=Path, help="write config.json, metrics.json, curves.csv here")
     run.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
     run.add_argument("--json", action="store_true", help="print metrics as JSON lines")
 
     tr = sub.add_parser("train", help="train tabular Q-learning (SPEC §8) with checkpoints")
     tr.add_argument("--method", required=True, help=", ".join(LEARNED_METHODS))
-    tr.add_argument("--seed", type=int, default=0, help="root seed of the run (default 0)")
+    tr.add_argument("--seed", type=int, default=0,
+                    help="root seed of the run: the run seed (run_seed) of the trained model's "
+                    "evaluation runs (default 0)")  # fmt: skip
     tr.add_argument("--episodes", type=int, help="training episodes (default 5000)")
     tr.add_argument("--checkpoint-every", type=int, help="episodes between checkpoints (500)")
     _add_config_args(tr)
@@ -75,9 +77,11 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--maps", type=int, default=30, help="evaluation maps (default 30)")
     ev.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
     ev.add_argument("--seeds", type=int, default=1,
-                    help="policy seeds of a rule-based method (default 1)")  # fmt: skip
+                    help="number of run seeds (policy seeds 0 .. N - 1) of a rule-based method "
+                    "(default 1); a learned method's run seed is its model's training "
+                    "seed")  # fmt: skip
     _add_config_args(ev, preset_default=None)
-    _add_comm_args(ev, features=False)
+    _add_comm_args(ev)
     ev.add_argument("--out", type=Path, required=True, help="output folder")
     ev.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
 
@@ -96,17 +100,17 @@ def _parser() -> argparse.ArgumentParser:
                         "replay (and an .npz record)")  # fmt: skip
     rl.add_argument("--method", required=True, help=", ".join(METHODS))
     rl.add_argument("--model", type=Path, help="trained model folder (learned methods)")
-    rl.add_argument("--map-seed", type=int, default=0,
+    rl.add_argument("--map-index", type=int, default=0,
                     help="evaluation map index, 0 .. MAPS - 1 (default 0)")  # fmt: skip
     rl.add_argument("--maps", type=int, default=30,
                     help="evaluation maps of the run's protocol (30): the range of "
-                    "--map-seed")  # fmt: skip
+                    "--map-index")  # fmt: skip
     rl.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
-    rl.add_argument("--train-seed", type=int,
+    rl.add_argument("--run-seed", type=int,
                     help="the run's seed: policy seed of a rule-based method (default 0); a "
                     "learned method's is its model's training seed")  # fmt: skip
     _add_config_args(rl, preset_default=None)
-    _add_comm_args(rl, features=False)
+    _add_comm_args(rl)
     rl.add_argument("--every", type=int,
                     help="keep the fields (and GIF/MP4 frames) every K steps (default: by "
                     "format: mp4 1, gif max_steps/250, html by size)")  # fmt: skip
@@ -137,12 +141,24 @@ def _add_config_args(p: argparse.ArgumentParser, preset_default: str | None = "p
                    help="override one config key (repeatable)")  # fmt: skip
 
 
-def _add_comm_args(p: argparse.ArgumentParser, features: bool = True) -> None:
-    if features:
-        p.add_argument("--features", default="hybrid", choices=list(FEATURE_SETS))
-    p.add_argument("--comm", default="global", choices=list(COMM_MODES))
-    p.add_argument("--dropout", type=float, default=0.0,
-                   help="local-comm link failure probability in [0, 1]")  # fmt: skip
+def _add_comm_args(p: argparse.ArgumentParser) -> None:
+    # validated together into one Comm by _parse_comm (one line and exit 2 when bad)
+    p.add_argument("--comm", default="global", help=f"{' or '.join(COMM_MODES)} (default global)")
+    p.add_argument("--dropout", default="0",
+                   help="local-comm link failure probability in [0, 1] (default 0)")  # fmt: skip
+
+
+def _parse_comm(args: argparse.Namespace) -> None:
+    """Replace ``--comm`` and ``--dropout`` by one :class:`Comm` in ``args.comm``."""
+    try:
+        dropout: object = float(args.dropout)
+    except ValueError:
+        dropout = args.dropout  # not a number: Comm says so
+    try:
+        args.comm = Comm(args.comm, dropout)
+    except ValueError as exc:
+        raise UsageError(f"--{exc}") from None  # "comm: ..." / "dropout: ..." name the flag
+    del args.dropout
 
 
 # ---------------------------------------------------------------------- config
@@ -203,7 +219,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"--method: {args.method!r} is not a rule-based method (available: "
                          f"{', '.join(rule_methods())}, all; learned methods: train, then "
                          "evaluate)")  # fmt: skip
-    _check_comm(args)
     if args.seed < 0 or args.map_index < 0:
         raise UsageError("--seed and --map-index must be non-negative")
     if args.out is not None:
@@ -215,22 +230,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         # the streams of evaluate's run (policy seed 0, this map): the same episode
         policy_rng, comm_rng = run_streams(args.seed, 0, args.map_index)
         res = run_episode(cfg, world, method, policy_rng=policy_rng, comm_rng=comm_rng,
-                          comm=args.comm, dropout=args.dropout)  # fmt: skip
+                          comm=args.comm)  # fmt: skip
         wall = time.perf_counter() - start
         row = {"method": method, "seed": args.seed, "map_index": args.map_index,
-               "comm": args.comm, "dropout": args.dropout, **res.metrics}  # fmt: skip
+               **args.comm.as_dict(), **res.metrics}  # fmt: skip
         rows.append((row, res.coverage_curve, wall))
     _print_rows(rows, as_json=args.json)
     if args.out is not None:
         _write_run(args.out, cfg, rows)
     return 0
-
-
-def _check_comm(args: argparse.Namespace) -> None:
-    if not 0.0 <= args.dropout <= 1.0:
-        raise UsageError(f"--dropout: must be in [0, 1], got {args.dropout}")
-    if args.comm == "global" and args.dropout != 0.0:
-        raise UsageError("--dropout: link dropout needs --comm local")
 
 
 def _write_run(out: Path, cfg: EnvConfig, rows) -> None:
@@ -339,13 +347,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                          f"(choose from {', '.join(METHODS)})")  # fmt: skip
     if args.maps < 1 or args.seeds < 1 or args.seed < 0:
         raise UsageError("--maps and --seeds must be >= 1, --seed non-negative")
-    _check_comm(args)
     model, cfg = _model_and_config(args)
     _check_out(args.out, args.force)
     n_runs = args.maps * (1 if model is not None else args.seeds)
     bar = Progress(n_runs, f"evaluate {args.method}", unit="run")
     result = evaluate(args.method, cfg, model=model, maps=args.maps, eval_seed=args.seed,
-                      seeds=range(args.seeds), comm=args.comm, dropout=args.dropout,
+                      seeds=range(args.seeds), comm=args.comm,
                       on_run=lambda rec: bar.update())  # fmt: skip
     bar.close()
     result.save(args.out)
@@ -353,7 +360,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     cov = [r["coverage_pct"] for r in result.records]
     vic = [r["victims_pct"] for r in result.records]
     print(f"evaluated {args.method} on {args.maps} maps ({len(result.records)} runs, "
-          f"{args.comm} comm{'' if args.comm == 'global' else f', dropout {args.dropout}'}): "
+          f"{_comm_text(args.comm)}): "
           f"coverage {sum(cov) / len(cov):.1f} %, victims {sum(vic) / len(vic):.1f} % "
           f"-> {args.out}/episodes.csv, curves.npz")  # fmt: skip
     return 0
@@ -412,16 +419,15 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.method not in METHODS:
         raise UsageError(f"--method: unknown method {args.method!r} "
                          f"(choose from {', '.join(METHODS)})")  # fmt: skip
-    _check_comm(args)
     if args.maps < 1:
         raise UsageError(f"--maps: must be >= 1, got {args.maps}")
-    if not 0 <= args.map_seed < args.maps:
-        raise UsageError(f"--map-seed: {args.map_seed} is out of range: the evaluation maps "
+    if not 0 <= args.map_index < args.maps:
+        raise UsageError(f"--map-index: {args.map_index} is out of range: the evaluation maps "
                          f"are 0 .. {args.maps - 1} (--maps {args.maps})")  # fmt: skip
     if args.seed < 0:
         raise UsageError(f"--seed: must be non-negative, got {args.seed}")
-    if args.train_seed is not None and args.train_seed < 0:
-        raise UsageError(f"--train-seed: must be non-negative, got {args.train_seed}")
+    if args.run_seed is not None and args.run_seed < 0:
+        raise UsageError(f"--run-seed: must be non-negative, got {args.run_seed}")
     for flag, value in (("--every", args.every), ("--cell-px", args.cell_px)):
         if value is not None and value < 1:
             raise UsageError(f"{flag}: must be >= 1, got {value}")
@@ -430,9 +436,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if (args.cell_px is not None or args.fps is not None) and fmt == "html":
         raise UsageError("--cell-px and --fps are for .gif and .mp4 output")
     model, cfg = _model_and_config(args)
-    spec = rp.make_spec(args.method, cfg, model=model, map_seed=args.map_seed,
-                        eval_seed=args.seed, train_seed=args.train_seed, comm=args.comm,
-                        dropout=args.dropout, maps=args.maps)  # fmt: skip
+    spec = rp.make_spec(args.method, cfg, model=model, map_index=args.map_index,
+                        eval_seed=args.seed, run_seed=args.run_seed, comm=args.comm,
+                        maps=args.maps)  # fmt: skip
     record = rp.record_path(out)
     if not args.force:
         for path in (out, record):
@@ -461,12 +467,15 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     rp.save_record(episode, record, fields_dtype=args.fields_dtype)
     wall = time.perf_counter() - start
     m = episode.metrics
-    comm = "global comm" if args.comm == "global" else f"local comm, dropout {args.dropout}"
-    print(f"replayed {args.method} (map {spec.map_seed}, train seed {spec.train_seed}, eval seed "
-          f"{spec.eval_seed}, {comm}): {cfg.max_steps} steps, coverage {m['coverage_pct']:.2f} "
-          f"%, victims {m['victims_pct']:.1f} %; fields every {every} steps -> {out} "
-          f"({_size(out)}), {record} ({_size(record)}) in {wall:.1f} s")  # fmt: skip
+    print(f"replayed {args.method} (map {spec.map_index}, run seed {spec.run_seed}, eval seed "
+          f"{spec.eval_seed}, {_comm_text(spec.comm)}): {cfg.max_steps} steps, coverage "
+          f"{m['coverage_pct']:.2f} %, victims {m['victims_pct']:.1f} %; fields every {every} "
+          f"steps -> {out} ({_size(out)}), {record} ({_size(record)}) in {wall:.1f} s")  # fmt: skip
     return 0
+
+
+def _comm_text(comm: Comm) -> str:
+    return "global comm" if not comm.local else f"local comm, dropout {comm.dropout}"
 
 
 def _size(path: Path) -> str:
@@ -499,6 +508,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``stigmarl`` command; returns the exit code."""
     args = _parser().parse_args(argv)
     try:
+        if hasattr(args, "comm"):
+            _parse_comm(args)
         return _COMMANDS[args.command](args)
     except (ConfigError, UsageError, ValueError) as exc:
         print(f"stigmarl: error: {exc}", file=sys.stderr)

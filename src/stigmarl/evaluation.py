@@ -1,11 +1,11 @@
 """The evaluation protocol of SPEC §9–§10: greedy policies on the fixed evaluation maps.
 
 Evaluation map ``k`` is ``world_for(config, stream(eval_seed, "eval_maps", k))``: the same maps
-for every method and training seed (paired comparison), from a stream disjoint from the
-training maps'. Run ``(train_seed s, map k)`` draws its policy tie-breaks / noise from
+for every method and run seed (paired comparison), from a stream disjoint from the training
+maps'. Run ``(run_seed s, map_index k)`` draws its policy tie-breaks / noise from
 ``stream(eval_seed, "policy", s, k)`` and its link failures from ``stream(eval_seed, "comm",
-s, k)``. For a learned method ``s`` is the model's training seed; for a rule-based one it is
-a policy seed (``0 .. n_seeds - 1``).
+s, k)``. For a learned method the run seed ``s`` is the model's training seed; for a
+rule-based one it is a policy seed (``0 .. seeds - 1``).
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from stigmarl.training import LEARNED_METHODS, QModel
 
 __all__ = [
     "METHODS",
+    "OLD_COLUMNS",
     "RECORD_COLUMNS",
     "RULE_METHODS",
     "EvalResult",
@@ -44,11 +45,14 @@ RULE_METHODS = ("random", "frontier", "stigmergy")
 METHODS = RULE_METHODS + LEARNED_METHODS
 """The paper's methods."""
 RECORD_COLUMNS = (
-    "method", "train_seed", "map_seed", "comm", "dropout",
+    "method", "run_seed", "map_index", "comm", "dropout",
     "coverage_pct", "victims_pct", "first_victim_step", "first_victim_found",
     "steps_to_90_coverage", "collisions", "hazard_entries", "team_return",
 )  # fmt: skip
-"""Columns of ``episodes.csv``, one row per run (SPEC §10)."""
+"""Columns of ``episodes.csv``, one row per run (SPEC §10). ``run_seed`` and ``map_index`` were
+named ``train_seed`` and ``map_seed`` in earlier files (:data:`OLD_COLUMNS`)."""
+OLD_COLUMNS = {"train_seed": "run_seed", "map_seed": "map_index"}
+"""Earlier names of renamed ``episodes.csv`` columns (old name -> current name)."""
 
 
 def eval_world(config: EnvConfig, eval_seed: int, k: int):
@@ -108,8 +112,8 @@ def evaluate(
     maps: int = 30,
     eval_seed: int = 0,
     seeds: Sequence[int] | None = None,
-    comm: str = "global",
-    dropout: float = 0.0,
+    comm: Comm | str = "global",
+    dropout: float | None = None,
     on_run: Callable[[dict], None] | None = None,
 ) -> EvalResult:
     """Run ``method`` greedily on evaluation maps ``0 .. maps - 1``.
@@ -119,9 +123,10 @@ def evaluate(
         config: env config (must match the model's).
         maps: number of evaluation maps.
         eval_seed: root seed of the evaluation maps and run streams.
-        seeds: policy seeds of a rule-based method (default ``[0]``); ignored for a learned
-            one, whose seed is the model's training seed.
-        comm, dropout: comm mode of the evaluation (SPEC §6).
+        seeds: the run seeds (policy seeds) of a rule-based method (default ``[0]``); ignored
+            for a learned one, whose run seed is the model's training seed.
+        comm: the comm setting of the evaluation (SPEC §6), a
+            :class:`~stigmarl.sim.comm.Comm` or a mode name with ``dropout`` (default 0).
         on_run: called with each record as it finishes (progress bars).
     """
     if method not in method_names():
@@ -140,7 +145,7 @@ def evaluate(
         if model is None:
             raise ConfigError(f"model: method {method!r} needs a trained model (--model DIR)")
         model.check_for(method, config)
-        run_seeds: Iterable[int] = [model.train_seed]
+        run_seeds: Iterable[int] = [model.run_seed]
         features, q = row.features, model.q
     else:
         if model is not None:
@@ -158,8 +163,8 @@ def evaluate(
             res = run_episode(config, eval_world(config, eval_seed, k), row,
                               policy_rng=policy_rng, comm_rng=comm_rng, comm=comm_value, q=q,
                               params=params)  # fmt: skip
-            rec = {"method": method, "train_seed": s, "map_seed": k, "comm": comm_value.mode,
-                   "dropout": comm_value.dropout, **res.metrics}  # fmt: skip
+            rec = {"method": method, "run_seed": s, "map_index": k, **comm_value.as_dict(),
+                   **res.metrics}  # fmt: skip
             records.append(rec)
             curves.append(res.coverage_curve)
             if on_run is not None:

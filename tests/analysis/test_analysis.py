@@ -70,8 +70,8 @@ def _run(rng: np.random.Generator, method: str, seed: int, k: int, comm: str, dr
     reached = np.nonzero(curve >= 90)[0]
     rec = {
         "method": method,
-        "train_seed": seed,
-        "map_seed": k,
+        "run_seed": seed,
+        "map_index": k,
         "comm": comm,
         "dropout": float(dropout),
         "coverage_pct": cov,
@@ -208,13 +208,13 @@ def test_degenerate_inputs_give_nan_not_errors() -> None:
 
 def test_seed_means_and_summary_by_hand() -> None:
     recs = [
-        {"method": "hybrid", "train_seed": 1, "comm": "global", "dropout": 0.0, "x": 10.0},
-        {"method": "hybrid", "train_seed": 0, "comm": "global", "dropout": 0.0, "x": 2.0},
-        {"method": "hybrid", "train_seed": 0, "comm": "global", "dropout": 0.0, "x": 4.0},
-        {"method": "hybrid", "train_seed": 1, "comm": "global", "dropout": 0.0, "x": 14.0},
-        {"method": "hybrid", "train_seed": 1, "comm": "global", "dropout": 0.0, "x": 12.0},
-        {"method": "hybrid", "train_seed": 0, "comm": "local", "dropout": 0.5, "x": 99.0},
-        {"method": "rl_only", "train_seed": 0, "comm": "global", "dropout": 0.0, "x": 50.0},
+        {"method": "hybrid", "run_seed": 1, "comm": "global", "dropout": 0.0, "x": 10.0},
+        {"method": "hybrid", "run_seed": 0, "comm": "global", "dropout": 0.0, "x": 2.0},
+        {"method": "hybrid", "run_seed": 0, "comm": "global", "dropout": 0.0, "x": 4.0},
+        {"method": "hybrid", "run_seed": 1, "comm": "global", "dropout": 0.0, "x": 14.0},
+        {"method": "hybrid", "run_seed": 1, "comm": "global", "dropout": 0.0, "x": 12.0},
+        {"method": "hybrid", "run_seed": 0, "comm": "local", "dropout": 0.5, "x": 99.0},
+        {"method": "rl_only", "run_seed": 0, "comm": "global", "dropout": 0.0, "x": 50.0},
     ]
     sm = stats.seed_means(recs, "hybrid", "x")
     assert sm == {0: 3.0, 1: 12.0}
@@ -601,3 +601,4 @@ def test_report_of_empty_inputs(tmp_path: Path) -> None:
     assert "No metadata was given." in md and "No training logs were given." in md
     assert [p.name for p in paths] == ["table4.csv", "table5.csv", "table6.csv", "welch.csv",
                                        "report.md", "report.html"]  # fmt: skip
+

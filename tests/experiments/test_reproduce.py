@@ -62,6 +62,7 @@ def test_smoke_outputs_exist_and_parse(smoke_run):
     with (smoke_run / "episodes.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == (14 + 12) * 3  # 3 maps per evaluation job
+    assert list(rows[0])[:5] == ["method", "run_seed", "map_index", "comm", "dropout"]
     assert {r["method"] for r in rows} == {"random", "frontier", "stigmergy", "rl_only",
                                            "hybrid", "no_gradient", "no_density"}  # fmt: skip
     curves = np.load(smoke_run / "curves.npz", allow_pickle=False)["coverage"]
@@ -279,3 +280,26 @@ def test_resume_removes_temp_files_left_by_a_kill(tmp_path):
     reproduce(protocol, env, tc, out, workers=1, resume=True)
     after = {p.relative_to(out) for p in out.rglob("*") if p.is_file()}
     assert after == before
+
+
+@pytest.mark.slow
+def test_resume_reads_job_outputs_with_the_old_column_names(tmp_path):
+    """Job folders written before the rename (``train_seed``, ``map_seed``) are reused by
+    ``--resume`` (same job keys) and give the same outputs."""
+    protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10", "maps=1"])
+    out = tmp_path / "run"
+    reproduce(protocol, env, tc, out, workers=1)
+    before = _snapshot(out)
+    for csv_file in (out / "jobs").glob("*/episodes.csv"):
+        text = csv_file.read_text()
+        assert text.startswith("method,run_seed,map_index,")
+        csv_file.write_text(text.replace("method,run_seed,map_index,",
+                                         "method,train_seed,map_seed,", 1))  # fmt: skip
+    res = reproduce(protocol, env, tc, out, workers=1, resume=True)
+    assert res.reused == res.jobs and not res.failed
+    after = _snapshot(out)
+    assert [k for k in after if not k.startswith("jobs/")] == \
+        [k for k in before if not k.startswith("jobs/")]  # fmt: skip
+    for k in after:
+        if not k.startswith("jobs/"):
+            assert after[k] == before[k], k

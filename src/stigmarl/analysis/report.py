@@ -133,8 +133,8 @@ def _intro(
     for r in records:
         key = (r["method"], r["comm"], float(r["dropout"]))
         g = groups.setdefault(key, {"seeds": set(), "maps": set()})
-        g["seeds"].add(int(r["train_seed"]))
-        g["maps"].add(int(r["map_seed"]))
+        g["seeds"].add(int(r["run_seed"]))
+        g["maps"].add(int(r["map_index"]))
         runs[key] = runs.get(key, 0) + 1
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
 

@@ -104,12 +104,13 @@ def seed_means(
     """Per-seed mean of ``metric`` over the selected runs (see :func:`select`).
 
     Returns:
-        ``{train_seed: mean over that seed's runs}``, keys in ascending order. For a rule-based
-        method the "train seed" is its policy seed. Empty if nothing is selected.
+        ``{run_seed: mean over that seed's runs}``, keys in ascending order (a learned method's
+        run seed is its training seed, a rule-based method's its policy seed). Empty if nothing
+        is selected.
     """
     groups: dict[int, list[float]] = {}
     for r in select(records, method, comm, dropout):
-        groups.setdefault(int(r["train_seed"]), []).append(_num(r[metric]))
+        groups.setdefault(int(r["run_seed"]), []).append(_num(r[metric]))
     return {s: float(np.mean(groups[s])) for s in sorted(groups)}
 
 

@@ -19,6 +19,7 @@ from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RULE_METHODS
 from stigmarl.methods import learned_methods, rule_methods
+from stigmarl.sim.comm import Comm
 from stigmarl.training import LEARNED_METHODS, TrainConfig
 
 __all__ = ["PROTOCOLS", "Job", "Protocol", "build_jobs", "resolve_protocol"]
@@ -142,13 +143,16 @@ def resolve_protocol(
 
 @dataclass(frozen=True)
 class Job:
-    """One unit of work: train one method/seed, or evaluate one method/seed/condition."""
+    """One unit of work: train one method/seed, or evaluate one method/seed/condition.
+
+    ``seed`` is the run seed (a learned method's training seed, a rule-based method's policy
+    seed); ``comm`` is the evaluation's comm setting (global for a training job). ``spec`` is
+    what the job's ``key`` hashes; it holds ``comm`` as :meth:`Comm.as_dict` fields."""
 
     kind: str
     method: str
     seed: int
-    comm: str = "global"
-    dropout: float = 0.0
+    comm: Comm = Comm()
     depends: tuple[str, ...] = ()
     spec: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
     key: str = ""
@@ -156,8 +160,8 @@ class Job:
     @property
     def label(self) -> str:
         """Human-readable name, e.g. ``eval hybrid seed 2 local 0.5``."""
-        cond = "" if self.kind == "train" else f" {self.comm}" + \
-            (f" {self.dropout:g}" if self.comm == "local" else "")  # fmt: skip
+        cond = "" if self.kind == "train" else f" {self.comm.mode}" + \
+            (f" {self.comm.dropout:g}" if self.comm.local else "")  # fmt: skip
         return f"{self.kind} {self.method} seed {self.seed}{cond}"
 
 
@@ -179,18 +183,18 @@ def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[J
             jobs.append(Job("train", method, seed, spec=spec, key=key))
     ev = {**base, "kind": "eval", "maps": protocol.maps, "eval_seed": protocol.eval_seed}
 
-    def add_eval(method: str, seed: int, comm: str, dropout: float) -> None:
+    def add_eval(method: str, seed: int, comm: Comm) -> None:
         model = train_key.get((method, seed))
-        spec = {**ev, "method": method, "seed": seed, "comm": comm, "dropout": dropout,
-                "model": model}  # fmt: skip
-        jobs.append(Job("eval", method, seed, comm, dropout, (model,) if model else (),
-                        spec=spec, key=_key(spec)))  # fmt: skip
+        # the key content of every version so far: "comm" (the mode) and "dropout" fields
+        spec = {**ev, "method": method, "seed": seed, **comm.as_dict(), "model": model}
+        jobs.append(Job("eval", method, seed, comm, (model,) if model else (), spec=spec,
+                        key=_key(spec)))  # fmt: skip
 
     for method in (*protocol.rules, *protocol.learned):
         for seed in range(protocol.seeds):
-            add_eval(method, seed, "global", 0.0)
+            add_eval(method, seed, Comm("global"))
     for method in protocol.dropout_methods:
         for dropout in protocol.dropouts:
             for seed in range(protocol.seeds):
-                add_eval(method, seed, "local", dropout)
+                add_eval(method, seed, Comm("local", dropout))
     return jobs

@@ -34,7 +34,7 @@ import numpy as np
 
 from stigmarl import __version__
 from stigmarl.config import EnvConfig
-from stigmarl.evaluation import RECORD_COLUMNS, EvalResult, evaluate
+from stigmarl.evaluation import OLD_COLUMNS, RECORD_COLUMNS, EvalResult, evaluate
 from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError
 from stigmarl.experiments.protocol import Job, Protocol, build_jobs
 from stigmarl.io import (
@@ -45,6 +45,7 @@ from stigmarl.io import (
     save_npz,
     sha256_file,
 )
+from stigmarl.sim.comm import Comm
 from stigmarl.training import TrainConfig, load_model, train
 
 __all__ = ["ReproduceResult", "execute", "reproduce"]
@@ -87,8 +88,8 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
                 model = load_model(Path(jobs_dir) / spec["model"] / "model")
             seeds = None if model is not None else [spec["seed"]]
             res = evaluate(spec["method"], env, model=model, maps=spec["maps"],
-                           eval_seed=spec["eval_seed"], seeds=seeds, comm=spec["comm"],
-                           dropout=spec["dropout"])  # fmt: skip
+                           eval_seed=spec["eval_seed"], seeds=seeds,
+                           comm=Comm(spec["comm"], spec["dropout"]))  # fmt: skip
             folder.mkdir(parents=True, exist_ok=True)
             res.save(folder)
             outputs = ["episodes.csv", "curves.npz"]
@@ -125,7 +126,7 @@ def _manifest(protocol: Protocol, env: EnvConfig, tc: TrainConfig, jobs: list[Jo
     for job in jobs:
         rec = status.get(job.key, {"status": "pending"})
         entry = {"key": job.key, "kind": job.kind, "method": job.method, "seed": job.seed,
-                 "comm": job.comm, "dropout": job.dropout, "depends": list(job.depends),
+                 **job.comm.as_dict(), "depends": list(job.depends),
                  "status": rec["status"]}  # fmt: skip
         if rec["status"] == "done":
             entry["outputs"] = [f"jobs/{job.key}/{o}" for o in rec["outputs"]]
@@ -324,11 +325,13 @@ def _schedule(be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress
 
 
 def _read_records(path: Path) -> list[dict[str, Any]]:
+    """The runs of an ``episodes.csv``, typed; the columns of earlier files (``train_seed``,
+    ``map_seed``, e.g. in the job folders of a run being resumed) under their current names."""
     rows = []
     with path.open(newline="") as fh:
         for rec in csv.DictReader(fh):
-            row: dict[str, Any] = dict(rec)
-            for k in ("train_seed", "map_seed", "first_victim_step", "steps_to_90_coverage",
+            row: dict[str, Any] = {OLD_COLUMNS.get(k, k): v for k, v in rec.items()}
+            for k in ("run_seed", "map_index", "first_victim_step", "steps_to_90_coverage",
                       "collisions", "hazard_entries"):  # fmt: skip
                 row[k] = int(row[k])
             for k in ("dropout", "coverage_pct", "victims_pct", "team_return"):

@@ -1,7 +1,7 @@
 """Replays: re-simulate one evaluation run exactly and write it as a GIF, an MP4 or an HTML viewer.
 
 A replay names an evaluation run of :func:`stigmarl.evaluation.evaluate` by (config, method,
-model, evaluation seed, training seed, map seed, comm, dropout) and re-simulates it step by step
+model, evaluation seed, run seed, map index, comm) and re-simulates it step by step
 through :class:`~stigmarl.env.StigmergyEnv` and :func:`~stigmarl.policies.make_policy`, with the
 streams evaluation uses: map ``eval_world(config, eval_seed, k)``, policy ``stream(eval_seed,
 "policy", s, k)``, comm ``stream(eval_seed, "comm", s, k)``, where ``s`` is the model's training

@@ -74,8 +74,8 @@ def html_text(ep: Episode) -> str:
     # inside <script type="application/json">: keep "</script>" and "<!--" out of the text
     data = data.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
     spec = ep.spec
-    title = (f"stigmarl replay: {spec.method}, map {spec.map_seed}, seed {spec.train_seed}, "
-             f"{spec.comm} comm")  # fmt: skip
+    title = (f"stigmarl replay: {spec.method}, map {spec.map_index}, seed {spec.run_seed}, "
+             f"{spec.comm.mode} comm")  # fmt: skip
     page = _template()
     for key, value in (("__TITLE__", html.escape(title)), ("__DATA__", data)):
         if key not in page:  # pragma: no cover - the template ships with the package

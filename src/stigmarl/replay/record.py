@@ -21,11 +21,11 @@ RECORD_KEYS = (
     "positions", "actions", "rewards", "coverage_pct", "victims_found", "detected",
     "victim_step", "covered_step", "links", "link_pairs", "field_steps", "fields",
     "field_scale", "kinds", "victims", "starts", "method", "comm", "dropout", "eval_seed",
-    "train_seed", "map_seed", "every", "config_json", "meta_json",
+    "run_seed", "map_index", "every", "config_json", "meta_json",
 )  # fmt: skip
 """Arrays of the ``.npz`` episode record (see :func:`save_record`)."""
 
-_SCALAR_KEYS = ("method", "comm", "dropout", "eval_seed", "train_seed", "map_seed", "every",
+_SCALAR_KEYS = ("method", "comm", "dropout", "eval_seed", "run_seed", "map_index", "every",
                 "config_json", "meta_json")  # fmt: skip
 
 
@@ -38,15 +38,14 @@ def _meta(ep: Episode) -> dict[str, Any]:
     spec, cfg = ep.spec, ep.spec.config
     return {
         "format": "stigmarl-replay",
-        "format_version": 1,
+        "format_version": 2,
         "stigmarl_version": __version__,
         "method": spec.method,
         "eval_seed": spec.eval_seed,
-        "train_seed": spec.train_seed,
-        "map_seed": spec.map_seed,
+        "run_seed": spec.run_seed,
+        "map_index": spec.map_index,
         "maps": spec.maps,
-        "comm": spec.comm,
-        "dropout": spec.dropout,
+        **spec.comm.as_dict(),
         "every": ep.every,
         "max_steps": cfg.max_steps,
         "height": cfg.height,
@@ -58,9 +57,9 @@ def _meta(ep: Episode) -> dict[str, Any]:
         "model_config_hash": None if spec.model is None else spec.model.manifest["config_hash"],
         "model_episodes": None if spec.model is None else spec.model.manifest["episodes_done"],
         "streams": {
-            "map": f"stream({spec.eval_seed}, 'eval_maps', {spec.map_seed})",
-            "policy": f"stream({spec.eval_seed}, 'policy', {spec.train_seed}, {spec.map_seed})",
-            "comm": f"stream({spec.eval_seed}, 'comm', {spec.train_seed}, {spec.map_seed})",
+            "map": f"stream({spec.eval_seed}, 'eval_maps', {spec.map_index})",
+            "policy": f"stream({spec.eval_seed}, 'policy', {spec.run_seed}, {spec.map_index})",
+            "comm": f"stream({spec.eval_seed}, 'comm', {spec.run_seed}, {spec.map_index})",
         },
         "layers": list(LAYER_NAMES),
         "field_scale": [float(v) for v in ep.field_max],
@@ -105,11 +104,11 @@ def _record_arrays(ep: Episode, fields_dtype: str = "uint8") -> dict[str, np.nda
         "victims": ep.world.victims.astype(np.int32).reshape(-1, 2),
         "starts": ep.world.starts.astype(np.int32),
         "method": np.array(spec.method),
-        "comm": np.array(spec.comm),
-        "dropout": np.array(float(spec.dropout)),
+        "comm": np.array(spec.comm.mode),
+        "dropout": np.array(spec.comm.dropout),
         "eval_seed": np.array(spec.eval_seed, dtype=np.int64),
-        "train_seed": np.array(spec.train_seed, dtype=np.int64),
-        "map_seed": np.array(spec.map_seed, dtype=np.int64),
+        "run_seed": np.array(spec.run_seed, dtype=np.int64),
+        "map_index": np.array(spec.map_index, dtype=np.int64),
         "every": np.array(ep.every, dtype=np.int64),
         "config_json": np.array(spec.config.to_json()),
         "meta_json": np.array(json.dumps(meta, sort_keys=True)),
@@ -128,7 +127,7 @@ def save_record(ep: Episode, path: str | Path, fields_dtype: str = "uint8") -> P
     coverage, victim, risk, comm; ``uint8`` on the per-layer scale ``field_scale (4,)``, value
     ``fields / 255 * field_scale``, or ``float32`` values with ``fields_dtype="float32"``),
     the world (``kinds``, ``victims``, ``starts``), the run's identity (``method``, ``comm``,
-    ``dropout``, ``eval_seed``, ``train_seed``, ``map_seed``, ``every``) and two JSON strings,
+    ``dropout``, ``eval_seed``, ``run_seed``, ``map_index``, ``every``) and two JSON strings,
     ``config_json`` (the resolved config) and ``meta_json`` (all of the above and the run's
     ``episodes.csv`` metrics). Read it with :func:`load_record` or ``numpy.load``.
     """

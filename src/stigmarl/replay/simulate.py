@@ -13,8 +13,8 @@ import numpy as np
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.env import StigmergyEnv
 from stigmarl.policies import make_policy
+from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import OBSTACLE, World
-from stigmarl.sim.params import COMM_MODES
 from stigmarl.training import ModelError, QModel
 
 __all__ = [
@@ -48,22 +48,21 @@ class ReplaySpec:
         method: a method of SPEC §8.
         config: the env config (a learned method's must match its model).
         model: the trained model of a learned method, ``None`` for a rule-based one.
-        map_seed: evaluation map index ``k`` (``0 <= k < maps``).
+        map_index: evaluation map index ``k`` (``0 <= k < maps``).
         eval_seed: root seed of the evaluation (maps and run streams).
-        train_seed: the run's seed ``s``: the model's training seed, or the policy seed of a
+        run_seed: the run's seed ``s``: the model's training seed, or the policy seed of a
             rule-based method.
-        comm, dropout: comm mode and link dropout (SPEC §6).
+        comm: the comm setting (SPEC §6).
         maps: number of evaluation maps of the protocol the run belongs to.
     """
 
     method: str
     config: EnvConfig
     model: QModel | None = None
-    map_seed: int = 0
+    map_index: int = 0
     eval_seed: int = 0
-    train_seed: int = 0
-    comm: str = "global"
-    dropout: float = 0.0
+    run_seed: int = 0
+    comm: Comm = Comm()
     maps: int = 30
 
 
@@ -72,22 +71,22 @@ def make_spec(
     config: EnvConfig,
     *,
     model: QModel | None = None,
-    map_seed: int = 0,
+    map_index: int = 0,
     eval_seed: int = 0,
-    train_seed: int | None = None,
-    comm: str = "global",
-    dropout: float = 0.0,
+    run_seed: int | None = None,
+    comm: Comm | str = "global",
+    dropout: float | None = None,
     maps: int = 30,
 ) -> ReplaySpec:
     """Validate a replay request and return its :class:`ReplaySpec`.
 
     Rules: ``method`` is known; a learned method has a model trained for that method whose
     config matches ``config`` (:meth:`QModel.check_env`), and its training seed is the run's
-    seed (``train_seed``, if given, must equal it); a rule-based method takes no model and its
-    ``train_seed`` (default 0) is a non-negative policy seed; the map seed is in
+    seed (``run_seed``, if given, must equal it); a rule-based method takes no model and its
+    ``run_seed`` (default 0) is a non-negative policy seed; ``map_index`` is in
     ``0 .. maps - 1``, the protocol's evaluation maps (``maps`` defaults to 30, the paper's);
-    seeds are non-negative; ``comm`` is ``global`` or ``local`` and ``dropout`` in ``[0, 1]``,
-    0 in global comm. Raises :class:`~stigmarl.config.ConfigError` or
+    seeds are non-negative; ``comm`` is a :class:`~stigmarl.sim.comm.Comm` or a mode name with
+    ``dropout`` (default 0). Raises :class:`~stigmarl.config.ConfigError` or
     :class:`~stigmarl.training.ModelError` (both ``ValueError``) with a one-line reason.
     """
     from stigmarl.methods import get_method, method_names
@@ -95,17 +94,14 @@ def make_spec(
     if method not in method_names():
         raise ConfigError(f"method: unknown method {method!r} "
                           f"(choose from {', '.join(method_names())})")  # fmt: skip
-    if comm not in COMM_MODES:
-        raise ConfigError(f"comm: unknown comm mode {comm!r} (choose from global, local)")
-    dropout = float(dropout)
-    if not 0.0 <= dropout <= 1.0:
-        raise ConfigError(f"dropout: must be in [0, 1], got {dropout}")
-    if comm == "global" and dropout != 0.0:
-        raise ConfigError("dropout: link dropout needs comm 'local'")
+    try:
+        comm_value = Comm.of(comm, dropout)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     if int(maps) < 1:
         raise ConfigError(f"maps: must be >= 1, got {maps}")
-    if not 0 <= int(map_seed) < int(maps):
-        raise ConfigError(f"map seed: {map_seed} is out of range: the evaluation maps are "
+    if not 0 <= int(map_index) < int(maps):
+        raise ConfigError(f"map_index: {map_index} is out of range: the evaluation maps are "
                           f"0 .. {int(maps) - 1} (--maps {int(maps)})")  # fmt: skip
     if int(eval_seed) < 0:
         raise ConfigError(f"seed: must be non-negative, got {eval_seed}")
@@ -113,18 +109,18 @@ def make_spec(
         if model is None:
             raise ModelError(f"model: method {method!r} needs a trained model (--model DIR)")
         model.check_for(method, config)
-        if train_seed is not None and int(train_seed) != model.train_seed:
-            raise ModelError(f"train seed: the model was trained with seed {model.train_seed}, "
-                             f"not {train_seed}")  # fmt: skip
-        seed = model.train_seed
+        if run_seed is not None and int(run_seed) != model.run_seed:
+            raise ModelError(f"run_seed: the model was trained with seed {model.run_seed}, "
+                             f"not {run_seed}")  # fmt: skip
+        seed = model.run_seed
     else:
         if model is not None:
             raise ModelError(f"model: method {method!r} is rule-based and takes no model")
-        seed = 0 if train_seed is None else int(train_seed)
+        seed = 0 if run_seed is None else int(run_seed)
         if seed < 0:
-            raise ConfigError(f"train seed: must be non-negative, got {seed}")
-    return ReplaySpec(method=method, config=config, model=model, map_seed=int(map_seed),
-                      eval_seed=int(eval_seed), train_seed=seed, comm=comm, dropout=dropout,
+            raise ConfigError(f"run_seed: must be non-negative, got {seed}")
+    return ReplaySpec(method=method, config=config, model=model, map_index=int(map_index),
+                      eval_seed=int(eval_seed), run_seed=seed, comm=comm_value,
                       maps=int(maps))  # fmt: skip
 
 
@@ -252,9 +248,9 @@ def simulate(
     meth = get_method(spec.method)
     features = meth.features or "hybrid"
     start = time.perf_counter()
-    env = _ReplayEnv(cfg, features, spec.comm, spec.dropout)
-    world = eval_world(cfg, spec.eval_seed, spec.map_seed)
-    policy_rng, comm_rng = run_streams(spec.eval_seed, spec.train_seed, spec.map_seed)
+    env = _ReplayEnv(cfg, features, spec.comm)
+    world = eval_world(cfg, spec.eval_seed, spec.map_index)
+    policy_rng, comm_rng = run_streams(spec.eval_seed, spec.run_seed, spec.map_index)
     obs, infos = env.reset_to(world, comm_rng)
     policy = make_policy(meth, env, policy_rng, q=spec.model.q if meth.learned else None)
     eng = env.engine
@@ -303,9 +299,8 @@ def simulate(
     metrics = env.metrics()
     curve = metrics.pop("coverage_curve")
     coverage = np.concatenate([[cov0], curve])
-    row = {"method": spec.method, "train_seed": spec.train_seed, "map_seed": spec.map_seed,
-           "comm": spec.comm,
-           "dropout": float(spec.dropout), **metrics}  # fmt: skip
+    row = {"method": spec.method, "run_seed": spec.run_seed, "map_index": spec.map_index,
+           **spec.comm.as_dict(), **metrics}  # fmt: skip
     return Episode(spec=spec, world=world, positions=positions, actions=actions,
                    rewards=rewards, coverage=coverage, victim_step=victim_step,
                    covered_step=covered_step,

@@ -36,7 +36,7 @@ def replay_frames(
     found = ep.victims_found()
     n_v = len(world.victims)
     for i, t in enumerate(ep.field_steps.tolist()):
-        caption = (f"{spec.method}  map {spec.map_seed}  step {t}/{ep.steps}  "
+        caption = (f"{spec.method}  map {spec.map_index}  step {t}/{ep.steps}  "
                    f"coverage {ep.coverage[t]:.1f}%  victims {int(found[t])}/{n_v}")  # fmt: skip
         yield render_frame(world.kinds, world.victims, ep.detected(t), ep.covered(t),
                            ep.positions[t], ep.fields[i], cell_px=cell_px,
