@@ -166,3 +166,22 @@ def test_bad_comm_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, comman
     assert err.startswith("stigmarl: error: ") and err.count("\n") == 1
     assert needle in err
     assert not out.exists()
+
+
+def test_evaluate_and_replay_take_a_newly_registered_method(capsys, tmp_path, monkeypatch):
+    import csv
+
+    from stigmarl import methods
+    from stigmarl.policies.kernels import random_decide
+
+    m = methods.Method("walker", "rule", random_decide, "Walker", "#123456")
+    monkeypatch.setitem(methods._REGISTRY, m.name, m)
+    code, _, err = _run(capsys, "evaluate", "--method", "walker", "--preset", "smoke",
+                        "--maps", "2", "--out", str(tmp_path / "ev"))  # fmt: skip
+    assert code == 0, err
+    rows = list(csv.DictReader((tmp_path / "ev" / "episodes.csv").open()))
+    assert [(r["method"], r["run_seed"], r["map_index"]) for r in rows] == [
+        ("walker", "0", "0"), ("walker", "0", "1")]  # fmt: skip
+    code, _, err = _run(capsys, "replay", "--method", "walker", "--preset", "smoke", "--maps",
+                        "2", "--map-index", "1", "--out", str(tmp_path / "w.html"))  # fmt: skip
+    assert code == 0, err

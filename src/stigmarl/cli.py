@@ -339,12 +339,13 @@ def _model_and_config(args: argparse.Namespace):
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from stigmarl.evaluation import METHODS, evaluate
+    from stigmarl.evaluation import evaluate
+    from stigmarl.methods import method_names
     from stigmarl.progress import Progress
 
-    if args.method not in METHODS:
+    if args.method not in method_names():
         raise UsageError(f"--method: unknown method {args.method!r} "
-                         f"(choose from {', '.join(METHODS)})")  # fmt: skip
+                         f"(choose from {', '.join(method_names())})")  # fmt: skip
     if args.maps < 1 or args.seeds < 1 or args.seed < 0:
         raise UsageError("--maps and --seeds must be >= 1, --seed non-negative")
     model, cfg = _model_and_config(args)
@@ -408,7 +409,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------- replay
 def _cmd_replay(args: argparse.Namespace) -> int:
     from stigmarl import replay as rp
-    from stigmarl.evaluation import METHODS
+    from stigmarl.methods import method_names
     from stigmarl.progress import Progress
 
     out: Path = args.out
@@ -416,9 +417,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if fmt is None:
         raise UsageError(f"--out: unknown extension {out.suffix or '(none)'!r} of {out} "
                          "(choose .gif, .mp4 or .html)")  # fmt: skip
-    if args.method not in METHODS:
+    if args.method not in method_names():
         raise UsageError(f"--method: unknown method {args.method!r} "
-                         f"(choose from {', '.join(METHODS)})")  # fmt: skip
+                         f"(choose from {', '.join(method_names())})")  # fmt: skip
     if args.maps < 1:
         raise UsageError(f"--maps: must be >= 1, got {args.maps}")
     if not 0 <= args.map_index < args.maps:

@@ -119,7 +119,8 @@ def evaluate(
     """Run ``method`` greedily on evaluation maps ``0 .. maps - 1``.
 
     Args:
-        method: one of :data:`METHODS`; a learned method needs ``model``.
+        method: a registered method (:func:`stigmarl.methods.method_names`); a learned
+            method needs ``model``.
         config: env config (must match the model's).
         maps: number of evaluation maps.
         eval_seed: root seed of the evaluation maps and run streams.

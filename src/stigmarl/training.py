@@ -158,7 +158,7 @@ def train(
     """Train the Q-tables of ``method`` and checkpoint them into ``out``.
 
     Args:
-        method: one of :data:`LEARNED_METHODS`.
+        method: a registered learned method (:func:`stigmarl.methods.learned_methods`).
         seed: root seed of the run (non-negative).
         config: env config (training uses ``global`` comm, SPEC §10).
         train_config: hyper-parameters.

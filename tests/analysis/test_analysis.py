@@ -602,3 +602,50 @@ def test_report_of_empty_inputs(tmp_path: Path) -> None:
     assert [p.name for p in paths] == ["table4.csv", "table5.csv", "table6.csv", "welch.csv",
                                        "report.md", "report.html"]  # fmt: skip
 
+
+# ----------------------------------------------------------------------------- the registry
+
+
+@pytest.fixture
+def sweeper(monkeypatch: pytest.MonkeyPatch) -> str:
+    """A rule-based method registered for one test only."""
+    from stigmarl import methods
+    from stigmarl.policies.kernels import random_decide
+
+    m = methods.Method("sweeper", "rule", random_decide, "Sweeper", "#123456")
+    monkeypatch.setitem(methods._REGISTRY, m.name, m)
+    return m.name
+
+
+def test_labels_colours_and_order_come_from_the_registry(sweeper) -> None:
+    from stigmarl.analysis.report import METHOD_ORDER
+    from stigmarl.analysis.tables import (
+        FALLBACK_COLOUR,
+        method_colour,
+        method_label,
+        method_order,
+    )
+
+    assert (method_label(sweeper), method_colour(sweeper)) == ("Sweeper", "#123456")
+    assert (method_label("hybrid"), method_colour("hybrid")) == ("Hybrid", "#1f77b4")
+    # a method read from an old CSV that is not registered: its name, the fallback colour
+    assert method_label("old_method") == "old_method"
+    assert method_colour("old_method") == FALLBACK_COLOUR
+    names = ["aaa_old", sweeper, *reversed(METHOD_ORDER)]
+    assert sorted(names, key=method_order(METHOD_ORDER)) == [*METHOD_ORDER, sweeper, "aaa_old"]
+    fig = fig2_training_reward({(sweeper, 0): np.arange(120.0), ("hybrid", 0): np.arange(120.0)})
+    lines = fig.axes[0].get_lines()
+    assert [ln.get_label() for ln in lines] == ["Hybrid (1 seed)", "Sweeper (1 seed)"]
+    assert [ln.get_color() for ln in lines] == ["#1f77b4", "#123456"]
+
+
+@pytest.mark.slow
+def test_report_labels_and_orders_a_registered_method(tmp_path: Path, sweeper) -> None:
+    records, curves, logs, meta = make_dataset(methods=("random", "hybrid"), dropouts=())
+    extra = [dict(r, method=name) for name in ("aaa_old", sweeper) for r in records[:2]]
+    write_report(tmp_path, records + extra, np.concatenate([curves, curves[:2], curves[:2]]),
+                 logs, meta)  # fmt: skip
+    md = (tmp_path / "report.md").read_text()
+    rows = [line.split("|")[1].strip() for line in md.splitlines()
+            if re.match(r"\| .* \| `\w+` \| global \|", line)]  # fmt: skip
+    assert rows == ["Random walk", "Hybrid", "Sweeper", "aaa_old"]

@@ -29,13 +29,15 @@ from matplotlib.figure import Figure
 
 from stigmarl.analysis.stats import moving_average, select, summary
 from stigmarl.analysis.tables import (
-    METHOD_LABELS,
     PAPER_TABLE4,
     PAPER_TABLE5,
     TABLE4_METHODS,
     TABLE5_METHODS,
     TABLE6_METHODS,
     local_dropouts,
+    method_colour,
+    method_label,
+    method_order,
     paper_table6,
 )
 from stigmarl.io import atomic_write_bytes
@@ -78,15 +80,7 @@ FIGURE_CAPTIONS = {
 """One-sentence caption of each figure (used by the report)."""
 
 LEARNED_ORDER = ("hybrid", "rl_only", "no_gradient", "no_density")
-COLORS = {
-    "random": "#7f7f7f",
-    "frontier": "#ff7f0e",
-    "stigmergy": "#2ca02c",
-    "rl_only": "#d62728",
-    "hybrid": "#1f77b4",
-    "no_gradient": "#9467bd",
-    "no_density": "#8c564b",
-}
+"""Order of the paper's learned methods in Fig. 2 (method colours and labels: the registry)."""
 DPI = 120
 PNG_METADATA = {"Software": None}
 SVG_METADATA = {"Date": None, "Creator": "stigmarl"}
@@ -98,10 +92,6 @@ def figure_style() -> Iterator[None]:
     """Matplotlib's default style plus a fixed SVG hash salt, for this block only."""
     with matplotlib.style.context("default"), matplotlib.rc_context(_RC):
         yield
-
-
-def _label(method: str) -> str:
-    return METHOD_LABELS.get(method, method)
 
 
 def _new_figure(width: float, height: float, ncols: int = 1) -> tuple[Figure, list[Axes]]:
@@ -122,8 +112,8 @@ def fig2_training_reward(train_logs: Mapping[tuple[str, int], np.ndarray]) -> Fi
     Args:
         train_logs: ``{(method, seed): (episodes,) team return per training episode}``.
             Learned methods are drawn in the order hybrid, rl_only, no_gradient, no_density,
-            then any others alphabetically. Seeds of one method with different numbers of
-            episodes are cut to the shortest.
+            then any others in registry order (unregistered ones by name). Seeds of one method
+            with different numbers of episodes are cut to the shortest.
 
     Returns:
         the figure, or ``None`` if there is no non-empty log. The window is
@@ -137,8 +127,7 @@ def fig2_training_reward(train_logs: Mapping[tuple[str, int], np.ndarray]) -> Fi
             by_method.setdefault(method, []).append(log)
     if not by_method:
         return None
-    order = [m for m in LEARNED_ORDER if m in by_method]
-    order += sorted(m for m in by_method if m not in LEARNED_ORDER)
+    order = sorted(by_method, key=method_order(LEARNED_ORDER))
     with figure_style():
         fig, (ax,) = _new_figure(7.5, 4.5)
         windows = set()
@@ -151,9 +140,9 @@ def fig2_training_reward(train_logs: Mapping[tuple[str, int], np.ndarray]) -> Fi
             x = np.arange(window, n + 1)
             mean = smooth.mean(axis=0)
             std = smooth.std(axis=0, ddof=1) if len(logs) > 1 else None
-            color = COLORS.get(method, "#17becf")
+            color = method_colour(method)
             seeds = f"{len(logs)} seed{'s' if len(logs) > 1 else ''}"
-            ax.plot(x, mean, color=color, linewidth=1.5, label=f"{_label(method)} ({seeds})")
+            ax.plot(x, mean, color=color, linewidth=1.5, label=f"{method_label(method)} ({seeds})")
             _band(ax, x, mean, std, color)
         ax.set_xlabel("training episode")
         ax.set_ylabel("team return (100-episode moving average)")
@@ -196,9 +185,9 @@ def fig3_coverage_over_time(records: Sequence[dict], curves: np.ndarray) -> Figu
         for method, c in present:
             mean = c.mean(axis=0)
             std = c.std(axis=0, ddof=1) if c.shape[0] > 1 else None
-            color = COLORS[method]
+            color = method_colour(method)
             ax.plot(x, mean, color=color, linewidth=1.5,
-                    label=f"{_label(method)} (n = {c.shape[0]})")  # fmt: skip
+                    label=f"{method_label(method)} (n = {c.shape[0]})")  # fmt: skip
             _band(ax, x, mean, std, color)
         ax.set_xlabel("step")
         ax.set_ylabel("area coverage (%)")
@@ -222,7 +211,7 @@ def _bars(
     stats = [summary(records, m, metric, comm="global") for m in methods]
     mean = np.array([s["mean_pooled"] for s in stats])
     std = np.array([s["std_pooled"] for s in stats])
-    ax.bar(x, mean, color=[COLORS.get(m, "#17becf") for m in methods], width=0.65)
+    ax.bar(x, mean, color=[method_colour(m) for m in methods], width=0.65)
     ok = np.isfinite(std)
     if ok.any():
         ax.errorbar(x[ok], mean[ok], yerr=std[ok], fmt="none", ecolor="black", capsize=4,
@@ -231,7 +220,7 @@ def _bars(
     if px:
         py = [paper[methods[i]][metric][0] for i in px]
         ax.scatter(x[px], py, marker="D", color="black", s=28, zorder=3, label=paper_label)
-    ax.set_xticks(x, [_label(m) for m in methods], rotation=25, ha="right")
+    ax.set_xticks(x, [method_label(m) for m in methods], rotation=25, ha="right")
     ax.grid(True, axis="y", alpha=0.3)
 
 
@@ -309,8 +298,8 @@ def fig6_dropout(records: Sequence[dict]) -> Figure | None:
             if not pts:
                 continue
             x, mean, std = (np.array(v) for v in zip(*pts, strict=True))
-            color = COLORS[method]
-            ax.plot(x, mean, color=color, marker="o", linewidth=1.5, label=_label(method))
+            color = method_colour(method)
+            ax.plot(x, mean, color=color, marker="o", linewidth=1.5, label=method_label(method))
             ok = np.isfinite(std)
             if ok.any():
                 ax.errorbar(x[ok], mean[ok], yerr=std[ok], fmt="none", ecolor=color, capsize=4)

@@ -33,7 +33,6 @@ from stigmarl.analysis.document import (
 )
 from stigmarl.analysis.figures import FIGURE_CAPTIONS, FIGURES, FigureSet, write_figures
 from stigmarl.analysis.tables import (
-    METHOD_LABELS,
     PAPER_TABLE4,
     PAPER_WELCH,
     TABLE4_METRICS,
@@ -41,6 +40,8 @@ from stigmarl.analysis.tables import (
     TABLE6_METHODS,
     TABLE6_METRICS,
     build_tables,
+    method_label,
+    method_order,
     write_tables,
 )
 from stigmarl.io import atomic_write_text
@@ -57,6 +58,7 @@ METRIC_LABELS = {
 }
 METHOD_ORDER = ("random", "frontier", "stigmergy", "rl_only", "hybrid", "no_gradient",
                 "no_density")  # fmt: skip
+"""The report's order of the paper's methods; other methods follow in registry order."""
 BOOTSTRAP_RESAMPLES = 2000
 
 
@@ -90,10 +92,6 @@ def _p(v: float) -> str:
     if math.isnan(v):
         return "n/a"
     return f"{v:.3g}"
-
-
-def _label(method: str) -> str:
-    return METHOD_LABELS.get(method, method)
 
 
 def _seed_list(seeds: Sequence[int]) -> str:
@@ -136,15 +134,15 @@ def _intro(
         g["seeds"].add(int(r["run_seed"]))
         g["maps"].add(int(r["map_index"]))
         runs[key] = runs.get(key, 0) + 1
-    rank = {m: i for i, m in enumerate(METHOD_ORDER)}
+    rank = method_order(METHOD_ORDER)
 
     def order(key: tuple[str, str, float]) -> tuple:
         method, comm, dropout = key
-        return (comm != "global", rank.get(method, len(rank)), method, dropout)
+        return (comm != "global", *rank(method), dropout)
 
     run_rows = tuple(
         (
-            _label(m),
+            method_label(m),
             f"`{m}`",
             comm,
             _num(100.0 * d, 0),
@@ -178,11 +176,11 @@ def _intro(
     by_method: dict[str, list[int]] = {}
     for (method, _seed), log in sorted(train_logs.items(), key=lambda kv: (kv[0][0], kv[0][1])):
         by_method.setdefault(method, []).append(int(np.asarray(log).size))
-    for method in sorted(by_method, key=lambda m: (rank.get(m, len(rank)), m)):
+    for method in sorted(by_method, key=rank):
         lens = by_method[method]
         eps = str(lens[0]) if min(lens) == max(lens) else f"{min(lens)}–{max(lens)}"
         training.append(
-            f"{_label(method)} (`{method}`): {len(lens)} training seed"
+            f"{method_label(method)} (`{method}`): {len(lens)} training seed"
             f"{'s' if len(lens) != 1 else ''} × {eps} episodes"
         )
     if training:
@@ -207,7 +205,7 @@ def _summary_table(rows: Sequence[dict], metrics: Sequence[str]) -> Table:
         for metric in metrics:
             out.append(
                 (
-                    _label(row["method"]),
+                    method_label(row["method"]),
                     METRIC_LABELS[metric],
                     f"{_pm(row[f'{metric}_mean_pooled'], row[f'{metric}_std_pooled'])} "
                     f"(n = {row['n_runs']})",
@@ -228,7 +226,7 @@ def _table4(rows: Sequence[dict]) -> list[Block]:
     missing = [m for m in PAPER_TABLE4 if m not in {r["method"] for r in rows}]
     blocks += [Para(_COLUMN_NOTE), _summary_table(rows, TABLE4_METRICS)]
     found = "; ".join(
-        f"{_label(r['method'])} {_num(r['first_victim_found_pct'], 1)} %" for r in rows
+        f"{method_label(r['method'])} {_num(r['first_victim_found_pct'], 1)} %" for r in rows
     )
     blocks.append(
         Para(
@@ -270,7 +268,8 @@ def _table6(rows: Sequence[dict]) -> list[Block]:
     out = []
     for row in rows:
         for meth in TABLE6_METHODS:
-            cells = [f"{_num(row['dropout_pct'], 0)} %", _label(meth), str(row[f"{meth}_n_runs"])]
+            cells = [f"{_num(row['dropout_pct'], 0)} %", method_label(meth),
+                     str(row[f"{meth}_n_runs"])]  # fmt: skip
             for metric in TABLE6_METRICS:
                 k = f"{meth}_{metric}"
                 cells += [
@@ -313,7 +312,7 @@ def _welch(rows: Sequence[dict], seed: int) -> list[Block]:
     )
     out = tuple(
         (
-            f"hybrid vs {_label(r['other'])}",
+            f"hybrid vs {method_label(r['other'])}",
             METRIC_LABELS[r["metric"]],
             _signed(r["mean_diff"]),
             f"[{_num(r['ci_low'])}, {_num(r['ci_high'])}]",

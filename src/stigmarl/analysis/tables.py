@@ -16,16 +16,17 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from stigmarl.analysis.stats import bootstrap_ci, cohens_d, pooled_values, summary, welch
 from stigmarl.io import atomic_write_text
+from stigmarl.methods import get_method, method_names
 
 __all__ = [
-    "METHOD_LABELS",
+    "FALLBACK_COLOUR",
     "PAPER_TABLE4",
     "PAPER_TABLE5",
     "PAPER_TABLE6",
@@ -46,6 +47,9 @@ __all__ = [
     "build_tables",
     "csv_text",
     "local_dropouts",
+    "method_colour",
+    "method_label",
+    "method_order",
     "paper_table6",
     "table4_rows",
     "table5_rows",
@@ -54,16 +58,35 @@ __all__ = [
     "write_tables",
 ]
 
-METHOD_LABELS = {
-    "random": "Random walk",
-    "frontier": "Frontier search",
-    "stigmergy": "Stigmergy only",
-    "rl_only": "RL-only",
-    "hybrid": "Hybrid",
-    "no_gradient": "No directional gradients",
-    "no_density": "No neighbour density",
-}
-"""Display names of the methods (the paper's row labels)."""
+FALLBACK_COLOUR = "#17becf"
+"""Colour of a method that is not registered (e.g. one read from an old ``episodes.csv``)."""
+
+
+def method_label(method: str) -> str:
+    """Display name of ``method``: its registry label (:mod:`stigmarl.methods`; the paper's
+    row labels for the paper's methods), or the name itself if it is not registered."""
+    try:
+        return get_method(method).label
+    except ValueError:
+        return method
+
+
+def method_colour(method: str) -> str:
+    """Figure colour of ``method``: its registry colour, or :data:`FALLBACK_COLOUR`."""
+    try:
+        return get_method(method).colour
+    except ValueError:
+        return FALLBACK_COLOUR
+
+
+def method_order(first: Sequence[str]) -> Callable[[str], tuple]:
+    """Sort key of method names: those in ``first`` in that order, then the other registered
+    methods in registry order, then unregistered ones by name."""
+    rank = {m: i for i, m in enumerate(first)}
+    for m in method_names():
+        rank.setdefault(m, len(rank))
+    return lambda m: (rank.get(m, len(rank)), m)
+
 
 TABLE4_METHODS = ("random", "frontier", "stigmergy", "rl_only", "hybrid")
 TABLE4_METRICS = ("coverage_pct", "victims_pct", "first_victim_step")
