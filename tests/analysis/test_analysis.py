@@ -70,8 +70,8 @@ def _run(rng: np.random.Generator, method: str, seed: int, k: int, comm: str, dr
     reached = np.nonzero(curve >= 90)[0]
     rec = {
         "method": method,
-        "train_seed": seed,
-        "map_seed": k,
+        "run_seed": seed,
+        "map_index": k,
         "comm": comm,
         "dropout": float(dropout),
         "coverage_pct": cov,
@@ -208,13 +208,13 @@ def test_degenerate_inputs_give_nan_not_errors() -> None:
 
 def test_seed_means_and_summary_by_hand() -> None:
     recs = [
-        {"method": "hybrid", "train_seed": 1, "comm": "global", "dropout": 0.0, "x": 10.0},
-        {"method": "hybrid", "train_seed": 0, "comm": "global", "dropout": 0.0, "x": 2.0},
-        {"method": "hybrid", "train_seed": 0, "comm": "global", "dropout": 0.0, "x": 4.0},
-        {"method": "hybrid", "train_seed": 1, "comm": "global", "dropout": 0.0, "x": 14.0},
-        {"method": "hybrid", "train_seed": 1, "comm": "global", "dropout": 0.0, "x": 12.0},
-        {"method": "hybrid", "train_seed": 0, "comm": "local", "dropout": 0.5, "x": 99.0},
-        {"method": "rl_only", "train_seed": 0, "comm": "global", "dropout": 0.0, "x": 50.0},
+        {"method": "hybrid", "run_seed": 1, "comm": "global", "dropout": 0.0, "x": 10.0},
+        {"method": "hybrid", "run_seed": 0, "comm": "global", "dropout": 0.0, "x": 2.0},
+        {"method": "hybrid", "run_seed": 0, "comm": "global", "dropout": 0.0, "x": 4.0},
+        {"method": "hybrid", "run_seed": 1, "comm": "global", "dropout": 0.0, "x": 14.0},
+        {"method": "hybrid", "run_seed": 1, "comm": "global", "dropout": 0.0, "x": 12.0},
+        {"method": "hybrid", "run_seed": 0, "comm": "local", "dropout": 0.5, "x": 99.0},
+        {"method": "rl_only", "run_seed": 0, "comm": "global", "dropout": 0.0, "x": 50.0},
     ]
     sm = stats.seed_means(recs, "hybrid", "x")
     assert sm == {0: 3.0, 1: 12.0}
@@ -601,3 +601,51 @@ def test_report_of_empty_inputs(tmp_path: Path) -> None:
     assert "No metadata was given." in md and "No training logs were given." in md
     assert [p.name for p in paths] == ["table4.csv", "table5.csv", "table6.csv", "welch.csv",
                                        "report.md", "report.html"]  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the registry
+
+
+@pytest.fixture
+def sweeper(monkeypatch: pytest.MonkeyPatch) -> str:
+    """A rule-based method registered for one test only."""
+    from stigmarl import methods
+    from stigmarl.policies.kernels import random_decide
+
+    m = methods.Method("sweeper", "rule", random_decide, "Sweeper", "#123456")
+    monkeypatch.setitem(methods._REGISTRY, m.name, m)
+    return m.name
+
+
+def test_labels_colours_and_order_come_from_the_registry(sweeper) -> None:
+    from stigmarl.analysis.report import METHOD_ORDER
+    from stigmarl.analysis.tables import (
+        FALLBACK_COLOUR,
+        method_colour,
+        method_label,
+        method_order,
+    )
+
+    assert (method_label(sweeper), method_colour(sweeper)) == ("Sweeper", "#123456")
+    assert (method_label("hybrid"), method_colour("hybrid")) == ("Hybrid", "#1f77b4")
+    # a method read from an old CSV that is not registered: its name, the fallback colour
+    assert method_label("old_method") == "old_method"
+    assert method_colour("old_method") == FALLBACK_COLOUR
+    names = ["aaa_old", sweeper, *reversed(METHOD_ORDER)]
+    assert sorted(names, key=method_order(METHOD_ORDER)) == [*METHOD_ORDER, sweeper, "aaa_old"]
+    fig = fig2_training_reward({(sweeper, 0): np.arange(120.0), ("hybrid", 0): np.arange(120.0)})
+    lines = fig.axes[0].get_lines()
+    assert [ln.get_label() for ln in lines] == ["Hybrid (1 seed)", "Sweeper (1 seed)"]
+    assert [ln.get_color() for ln in lines] == ["#1f77b4", "#123456"]
+
+
+@pytest.mark.slow
+def test_report_labels_and_orders_a_registered_method(tmp_path: Path, sweeper) -> None:
+    records, curves, logs, meta = make_dataset(methods=("random", "hybrid"), dropouts=())
+    extra = [dict(r, method=name) for name in ("aaa_old", sweeper) for r in records[:2]]
+    write_report(tmp_path, records + extra, np.concatenate([curves, curves[:2], curves[:2]]),
+                 logs, meta)  # fmt: skip
+    md = (tmp_path / "report.md").read_text()
+    rows = [line.split("|")[1].strip() for line in md.splitlines()
+            if re.match(r"\| .* \| `\w+` \| global \|", line)]  # fmt: skip
+    assert rows == ["Random walk", "Hybrid", "Sweeper", "aaa_old"]
