@@ -25,7 +25,8 @@ Episode End:
 
 Arguments:
     ``config`` (an :class:`~stigmarl.config.EnvConfig` or a preset name), ``features``,
-    ``comm`` (``global`` or ``local``), ``dropout`` (local link failure probability),
+    ``comm`` (a :class:`~stigmarl.sim.comm.Comm`, or ``global`` / ``local`` with ``dropout``,
+    the local link failure probability; ``env.comm`` is the Comm),
     ``render_mode`` (``None``, ``ansi``, ``rgb_array`` or ``human``).
 
 Version History:
@@ -96,9 +97,7 @@ class StigmergyEnv(ParallelEnv):
         self._window: Any = None  # render_mode="human": a stigmarl.render.HumanWindow
         self._engine = Engine(self.config, features, comm, dropout)
         self.features = features
-        self.comm_value = self._engine.comm_value
-        self.comm = self.comm_value.mode
-        self.dropout = self.comm_value.dropout
+        self.comm = self._engine.comm
         n = self.config.n_drones
         self.possible_agents = [f"drone_{i}" for i in range(n)]
         self.agents: list[str] = []
@@ -224,7 +223,7 @@ class StigmergyEnv(ParallelEnv):
     def fields(self) -> np.ndarray:
         """Read-only pheromone map(s): ``(4, H, W)`` in global comm, ``(N, 4, H, W)`` local."""
         f = self._engine.fields
-        view = (f[0] if self.comm == "global" else f).view()
+        view = (f[0] if not self.comm.local else f).view()
         view.flags.writeable = False
         return view
 

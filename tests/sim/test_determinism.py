@@ -21,14 +21,14 @@ def trajectory(cfg: EnvConfig, world, actions: np.ndarray, comm: str = "global",
     eng = engine or Engine(cfg, comm=comm, dropout=dropout)
     eng.reset(world, np.random.default_rng(comm_seed))
     record = {"fields": [eng.fields.copy()], "pos": [eng.pos.copy()], "rewards": [],
-              "links": [eng.links.copy()], "features": [eng.features.copy()]}  # fmt: skip
+              "links": [eng.links.copy()], "features": [eng.feature_values.copy()]}  # fmt: skip
     for a in actions:
         eng.step(a)
         record["fields"].append(eng.fields.copy())
         record["pos"].append(eng.pos.copy())
         record["rewards"].append(eng.rewards.copy())
         record["links"].append(eng.links.copy())
-        record["features"].append(eng.features.copy())
+        record["features"].append(eng.feature_values.copy())
     return {k: np.array(v) for k, v in record.items()}, eng.metrics()
 
 

@@ -21,7 +21,7 @@ from tests.helpers import empty_rows, scene
 
 EXACT = ("pos", "covered", "detected", "state_index", "links", "collided", "entered_hazard",
          "new_cells", "new_victims", "obs")  # fmt: skip
-CLOSE = ("fields", "features", "rewards", "reward_terms")
+CLOSE = ("fields", "feature_values", "rewards", "reward_terms")
 
 
 def assert_same_state(fast: Engine, ref: ReferenceEngine, t: int) -> None:
@@ -180,5 +180,5 @@ def test_symmetric_scene_state_index(rows, steps: int) -> None:
         ref.step([4] * cfg.n_drones)
         # ties are decided by the last bit, so the engines must round identically
         np.testing.assert_array_equal(fast.fields, ref.fields)
-        np.testing.assert_array_equal(fast.features, ref.features)
+        np.testing.assert_array_equal(fast.feature_values, ref.feature_values)
         np.testing.assert_array_equal(fast.state_index, ref.state_index, err_msg=f"step {t + 1}")

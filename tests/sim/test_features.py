@@ -37,7 +37,7 @@ from tests.helpers import (
 def test_features_of_a_centred_drone(engine_cls) -> None:
     world, cfg = center_scene(victims=[(2, 4)])
     eng = started(engine_cls, world, cfg)
-    f = eng.features[0]
+    f = eng.feature_values[0]
     assert f.dtype == np.float64
     expected = [0.8, 0.0, 0.0, 0.0, 1.0,  # tau_c, tau_v, tau_r, tau_m, b_norm
                 1.5 / 9, 0.0, 0.0, 0.0,  # victim cones: the victim is in the N cone's ring 2
@@ -49,7 +49,7 @@ def test_features_of_a_centred_drone(engine_cls) -> None:
     assert decode(141120) == dict(tau_c=3, tau_v=0, risk=0, battery=3, obstacles=0,
                                   victim_dir=N, coverage_dir=N, density=0)  # fmt: skip
     assert eng.obs.dtype == np.float32 and eng.obs.shape == (1, 18)
-    np.testing.assert_array_equal(eng.obs, eng.features.astype(np.float32))
+    np.testing.assert_array_equal(eng.obs, eng.feature_values.astype(np.float32))
 
 
 @pytest.mark.parametrize("direction", [N, S, W, E])
@@ -57,7 +57,7 @@ def test_victim_direction(engine_cls, direction: int) -> None:
     dr, dc = STEPS[direction]
     world, cfg = center_scene(victims=[(4 + 2 * dr, 4 + 2 * dc)])
     eng = started(engine_cls, world, cfg)
-    v = eng.features[0, 5:9]
+    v = eng.feature_values[0, 5:9]
     expected = np.zeros(4)
     expected[direction] = 1.5 / 9
     np.testing.assert_allclose(v, expected, rtol=1e-12, atol=0)
@@ -86,7 +86,7 @@ def test_victim_direction_threshold(engine_cls, deposit: float, expected_dir: in
     world, cfg = center_scene(victims=[(2, 4)])
     cfg = cfg.replace(deposit_victim=deposit)
     eng = started(engine_cls, world, cfg)
-    assert eng.features[0, 5] == pytest.approx(deposit / 9, rel=1e-12)
+    assert eng.feature_values[0, 5] == pytest.approx(deposit / 9, rel=1e-12)
     assert decode(int(eng.state_index[0]))["victim_dir"] == expected_dir
 
 
@@ -106,7 +106,7 @@ EDGE_CASES = [
 def test_edge_cones(engine_cls, h, w, drone, cones, cdir, bits, tau_max) -> None:
     world, cfg = scene(empty_rows(h, w, drones=[drone]), tau_max=tau_max)
     eng = started(engine_cls, world, cfg)
-    f = eng.features[0]
+    f = eng.feature_values[0]
     expected_c = [tau_max if c == "max" else c for c in cones]
     np.testing.assert_allclose(f[9:13], expected_c, rtol=1e-12, atol=0)
     np.testing.assert_array_equal(f[5:9], 0.0)  # no victim pheromone anywhere; empty cone: 0
@@ -120,7 +120,7 @@ def test_edge_cones(engine_cls, h, w, drone, cones, cdir, bits, tau_max) -> None
 def test_empty_cone_has_zero_victim_mean_next_to_a_victim(engine_cls) -> None:
     world, cfg = scene(empty_rows(9, 9, drones=[(0, 4)], victims=[(2, 4)]))
     eng = started(engine_cls, world, cfg)
-    np.testing.assert_allclose(eng.features[0, 5:9], [0.0, 1.5 / 9, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(eng.feature_values[0, 5:9], [0.0, 1.5 / 9, 0.0, 0.0], rtol=1e-12)
     assert decode(int(eng.state_index[0]))["victim_dir"] == S
 
 
@@ -132,7 +132,7 @@ def test_cones_on_a_non_square_grid(engine_cls, shape) -> None:
     # in 5 x 9 the window spans all rows: N / S cones lose ring 3 (4 cells, all 0.8)
     short, full = 0.8, CONE
     expected = [short, short, full, full] if h == 5 else [full, full, short, short]
-    np.testing.assert_allclose(eng.features[0, 9:13], expected, rtol=1e-12)
+    np.testing.assert_allclose(eng.feature_values[0, 9:13], expected, rtol=1e-12)
     assert decode(int(eng.state_index[0]))["coverage_dir"] == (W if h == 5 else N)
 
 
@@ -144,7 +144,7 @@ def test_cones_on_a_non_square_grid(engine_cls, shape) -> None:
 def test_obstacle_bits(engine_cls, obstacles, bits) -> None:
     world, cfg = center_scene(obstacles=obstacles)
     eng = started(engine_cls, world, cfg)
-    np.testing.assert_array_equal(eng.features[0, 14:18], [(bits >> d) & 1 for d in range(4)])
+    np.testing.assert_array_equal(eng.feature_values[0, 14:18], [(bits >> d) & 1 for d in range(4)])
     assert decode(int(eng.state_index[0]))["obstacles"] == bits
 
 
@@ -152,13 +152,13 @@ def test_features_are_clipped_to_tau_max(engine_cls) -> None:
     world, cfg = scene(empty_rows(9, 9, drones=[(4, 4)]), tau_max=0.5)
     eng = started(engine_cls, world, cfg)
     assert eng.fields[0, COVERAGE, 4, 4] == 0.8
-    assert eng.features[0, 0] == 0.5
-    np.testing.assert_allclose(eng.features[0, 9:13], CONE, rtol=1e-12)  # below 0.5
+    assert eng.feature_values[0, 0] == 0.5
+    np.testing.assert_allclose(eng.feature_values[0, 9:13], CONE, rtol=1e-12)  # below 0.5
     eng.step([HOVER])
     assert eng.fields[0, COVERAGE, 4, 4] == pytest.approx(1.56, rel=1e-12)
-    assert eng.features[0, 0] == 0.5
+    assert eng.feature_values[0, 0] == 0.5
     # the N cone now averages (1.56 + 3 * 1.496 + 5 * 0.064) / 9 = 0.7076, clipped to 0.5
-    np.testing.assert_array_equal(eng.features[0, 9:13], 0.5)
+    np.testing.assert_array_equal(eng.feature_values[0, 9:13], 0.5)
 
 
 def test_battery_feature(engine_cls) -> None:
@@ -168,7 +168,7 @@ def test_battery_feature(engine_cls) -> None:
     for t in range(9):
         if t:
             eng.step([HOVER])
-        assert eng.features[0, 4] == (8 - t) / 8
+        assert eng.feature_values[0, 4] == (8 - t) / 8
         assert decode(int(eng.state_index[0]))["battery"] == bins[t]
     with pytest.raises(RuntimeError):
         eng.step([HOVER])
@@ -270,7 +270,7 @@ def test_state_index_per_feature_set(engine_cls, features: str, expected: int) -
     assert int(eng.state_index[0]) == expected
     cols = list(feature_columns(features))  # FEATURE_SETS holds names; these are columns
     assert eng.obs.shape == (1, len(cols))
-    np.testing.assert_array_equal(eng.obs, eng.features[:, cols].astype(np.float32))
+    np.testing.assert_array_equal(eng.obs, eng.feature_values[:, cols].astype(np.float32))
 
 
 @pytest.mark.parametrize("features", sorted(FEATURE_SETS))

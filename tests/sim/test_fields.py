@@ -78,4 +78,4 @@ def test_local_mode_merges_one_hop(engine_cls) -> None:
     np.testing.assert_array_equal(eng.fields[2], np.maximum(own[1], own[2]))
     # drone 0 reads its own map: drone 2's window is two hops away and not in it yet
     assert eng.fields[0, COVERAGE, 0, 12] == 0.0
-    np.testing.assert_array_equal(eng.features[:, 3], [0.5, 1.0, 0.5])
+    np.testing.assert_array_equal(eng.feature_values[:, 3], [0.5, 1.0, 0.5])

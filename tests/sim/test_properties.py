@@ -65,7 +65,7 @@ def test_fields_stay_finite_and_non_negative(case: dict) -> None:
     def check(eng, _covered, _detected):
         assert np.isfinite(eng.fields).all()
         assert (eng.fields >= 0.0).all()
-        f = eng.features
+        f = eng.feature_values
         assert np.isfinite(f).all()
         assert ((f[:, :4] >= 0) & (f[:, :4] <= tau_max)).all()
         assert ((f[:, 5:13] >= 0) & (f[:, 5:13] <= tau_max)).all()

@@ -150,8 +150,8 @@ def test_neighbour_bonus_and_density(engine_cls, other, within: bool) -> None:
     world, cfg = scene(empty_rows(8, 8, drones=[(0, 0), other]))
     eng = started(engine_cls, world, cfg)
     np.testing.assert_array_equal(eng.links, [[False, within], [within, False]])
-    np.testing.assert_array_equal(eng.features[:, 13], [float(within)] * 2)  # 1 / (N - 1)
-    np.testing.assert_array_equal(eng.features[:, 3], [float(within)] * 2)  # comm: 1 / (N - 1)
+    np.testing.assert_array_equal(eng.feature_values[:, 13], [float(within)] * 2)  # 1 / (N - 1)
+    np.testing.assert_array_equal(eng.feature_values[:, 3], [float(within)] * 2)  # comm: 1/(N-1)
     eng.step([HOVER, HOVER])
     bonus = 0.3 if within else 0.0
     assert_terms(eng, [terms(neigh=bonus, energy=HOVER_COST)] * 2)
@@ -296,8 +296,8 @@ def test_comm_deposit_is_links_over_n_minus_1(engine_cls) -> None:
     comm = np.zeros((3, 13))
     comm[0, 0], comm[0, 6], comm[0, 12] = 0.5, 1.0, 0.5
     np.testing.assert_array_equal(eng.fields[0, COMM], comm)
-    np.testing.assert_array_equal(eng.features[:, 3], [0.5, 1.0, 0.5])  # tau_m
-    np.testing.assert_array_equal(eng.features[:, 13], [0.5, 1.0, 0.5])  # rho_neigh
+    np.testing.assert_array_equal(eng.feature_values[:, 3], [0.5, 1.0, 0.5])  # tau_m
+    np.testing.assert_array_equal(eng.feature_values[:, 13], [0.5, 1.0, 0.5])  # rho_neigh
     assert [decode(int(s))["density"] for s in eng.state_index] == [1, 1, 1]
 
 
@@ -308,7 +308,7 @@ def test_local_mode_without_links(engine_cls) -> None:
     for i, drone in enumerate([(0, 0), (0, 6), (0, 12)]):
         np.testing.assert_array_equal(eng.fields[i], own_map(drone, 0.0))
     # density and the neighbour bonus use physical positions and ignore dropout
-    np.testing.assert_array_equal(eng.features[:, 13], [0.5, 1.0, 0.5])
+    np.testing.assert_array_equal(eng.feature_values[:, 13], [0.5, 1.0, 0.5])
     eng.step([HOVER] * 3)
     assert_terms(eng, [terms(neigh=0.3, energy=HOVER_COST)] * 3)
     np.testing.assert_array_equal(eng.links, np.zeros((3, 3), dtype=bool))
@@ -324,7 +324,7 @@ def test_dropout_one_never_links(engine_cls) -> None:
         eng.step(rng.integers(0, 5, size=cfg.n_drones))
         assert not eng.links.any()
         np.testing.assert_array_equal(eng.fields[:, COMM], 0.0)
-        np.testing.assert_array_equal(eng.features[:, 3], 0.0)
+        np.testing.assert_array_equal(eng.feature_values[:, 3], 0.0)
 
 
 def test_local_links_follow_the_comm_stream(engine_cls) -> None:

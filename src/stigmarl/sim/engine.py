@@ -38,18 +38,16 @@ class Engine:
     Attributes after :meth:`reset` and each :meth:`step` (views; copy to keep):
         t: steps done; ``state``: the :class:`~stigmarl.sim.state.State`; ``pos (N, 2)``;
         ``covered (H, W) bool``; ``detected (V,) bool``; ``fields (M, 4, H, W)``;
-        ``features (N, F) float64``; ``obs (N, F') float32``; ``state_index (N,)``;
+        ``feature_values (N, F) float64``; ``obs (N, F') float32``; ``state_index (N,)``;
         ``rewards (N,)``; ``reward_terms (N, R)``; ``links (N, N)``.
     """
 
     def __init__(self, config: EnvConfig, features: str = "hybrid",
                  comm: Comm | str = "global", dropout: float | None = None) -> None:  # fmt: skip
         self.config = config
-        self.feature_set = features
-        self.comm_value = Comm.of(comm, dropout)
-        self.comm = self.comm_value.mode
-        self.dropout = self.comm_value.dropout
-        self.params = pack(config, features, self.comm_value)
+        self.features = features
+        self.comm = Comm.of(comm, dropout)
+        self.params = pack(config, features, self.comm)
         self.kernel_params = self.params.kernel
         self._cols = self.params.cols
         self._all_cols = len(self._cols) == N_FEATURES
@@ -90,10 +88,10 @@ class Engine:
             raise ValueError(f"actions: expected {self.config.n_drones} integers in 0..4, "
                              f"got {actions!r}")  # fmt: skip
         acts = np.ascontiguousarray(acts, dtype=np.int64)  # no copy for a list of ints
-        if self.comm_value.local and (acts.min() < 0 or acts.max() > 4):
+        if self.comm.local and (acts.min() < 0 or acts.max() > 4):
             # checked before the link draws so a refused step leaves the comm stream alone
             raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")
-        if self.comm_value.local:  # the generator may have been drawn from since (one
+        if self.comm.local:  # the generator may have been drawn from since (one
             st_rng, self._comm_saved = read_state(self._comm_rng, "comm_rng")  # shared stream)
             self.state.comm_rng[:] = st_rng
         # the kernel checks the action range before it changes anything else
@@ -103,7 +101,7 @@ class Engine:
 
     def _sync_comm_rng(self) -> None:
         # local comm draws from the state's copy; keep the generator in step with it
-        if self.comm_value.local:
+        if self.comm.local:
             write_state(self._comm_rng, self.state.comm_rng, self._comm_saved)
 
     # ------------------------------------------------------------------ views
@@ -118,7 +116,7 @@ class Engine:
         return self.state.pos
 
     @property
-    def features(self) -> np.ndarray:
+    def feature_values(self) -> np.ndarray:
         """``(N, F) float64`` every feature of FEATURE_NAMES."""
         return self.state.feats
 
@@ -146,8 +144,8 @@ class Engine:
     def obs(self) -> np.ndarray:
         """``(N, F') float32`` observations of the feature set (a new array)."""
         if self._all_cols:
-            return self.features.astype(np.float32)
-        return self.features.take(self._cols, axis=1).astype(np.float32)
+            return self.feature_values.astype(np.float32)
+        return self.feature_values.take(self._cols, axis=1).astype(np.float32)
 
     @property
     def covered(self) -> np.ndarray:

@@ -144,7 +144,7 @@ class ReferenceEngine:
             raise ValueError(f"dropout: must satisfy 0 <= dropout <= 1, got {dropout!r}")
 
         self.config = config
-        self.feature_set = features
+        self.features = features
         self.comm = comm
         self.dropout = dropout
         self.columns = list(FEATURE_COLUMNS[features])
@@ -471,7 +471,7 @@ class ReferenceEngine:
         self.covered = np.array(self._covered, dtype=bool).reshape(self.height, self.width)
         self.detected = np.array(self._detected, dtype=bool).reshape(len(self.victim_cells))
         self.fields = self._fields.copy()
-        self.features = feats
+        self.feature_values = feats
         self.obs = feats[:, self.columns].astype(np.float32)
         self.state_index = states
         self.rewards = rewards
