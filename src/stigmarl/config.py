@@ -19,6 +19,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from stigmarl.errors import ConfigError
+
 __all__ = [
     "ConfigError",
     "EnvConfig",
@@ -28,13 +30,6 @@ __all__ = [
     "preset",
     "resolve_config",
 ]
-
-
-class ConfigError(ValueError):
-    """A configuration value is unknown, of the wrong type or impossible.
-
-    The message always starts with the offending key, so the CLI can print it as one line.
-    """
 
 
 Quad = tuple[float, float, float, float]

@@ -12,7 +12,7 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from stigmarl.config import ConfigError
+from stigmarl.errors import ConfigError
 from stigmarl.sim.maps import World, parse_map_text
 
 __all__ = ["MapFile", "read_map_file"]

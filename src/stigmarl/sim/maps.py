@@ -1,4 +1,4 @@
-"""World generation from a map seed (SPEC §1) and text-map loading.
+"""World generation from a map seed (SPEC §1) and text-map parsing.
 
 A :class:`World` is the static part of an episode: cell kinds, victim cells and drone starts.
 """
@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from stigmarl.errors import ConfigError
 
 if TYPE_CHECKING:
     from stigmarl.config import EnvConfig
@@ -21,7 +22,6 @@ __all__ = [
     "OBSTACLE",
     "World",
     "generate_world",
-    "load_map_file",
     "parse_map_text",
     "world_for",
 ]
@@ -124,8 +124,6 @@ def parse_map_text(text: str, source: str = "<map>") -> World:
     Trailing blank lines and trailing whitespace (including ``\\r``) are ignored. Drones are
     numbered in row-major order of their ``D`` cells.
     """
-    from stigmarl.config import ConfigError
-
     lines = [ln.rstrip() for ln in text.splitlines()]
     while lines and not lines[-1]:
         lines.pop()
@@ -160,14 +158,3 @@ def parse_map_text(text: str, source: str = "<map>") -> World:
         starts=np.array(starts, dtype=np.int64).reshape(-1, 2),
     )
 
-
-def load_map_file(path: str | Path) -> World:
-    """Read and parse a text map file (see :func:`parse_map_text`)."""
-    from stigmarl.config import ConfigError
-
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"map_file: cannot read {p}: {exc}") from None
-    return parse_map_text(text, source=str(p))
