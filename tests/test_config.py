@@ -316,7 +316,7 @@ def test_missing_toml(tmp_path: Path) -> None:
 def test_map_file_defines_size_and_counts(tmp_path: Path) -> None:
     path = write(tmp_path / "tiny.txt", TINY_MAP)
     # inherited size / counts are overridden by the file; the 9 x 9 zone does not apply
-    cfg = EnvConfig(map_file=str(path), height=99, n_drones=7, max_steps=25)
+    cfg = EnvConfig.from_map_file(str(path), height=99, n_drones=7, max_steps=25)
     got = (cfg.height, cfg.width, cfg.n_drones, cfg.n_victims, cfg.n_obstacles, cfg.n_hazards)
     assert got == (3, 5, 2, 1, 2, 1)
     assert cfg.max_steps == 25
@@ -354,7 +354,7 @@ def test_bad_map_text(text: str, fragments: list[str]) -> None:
 def test_bad_map_file(tmp_path: Path, text: str, fragments: list[str]) -> None:
     path = write(tmp_path / "scene.txt", text)
     with pytest.raises(ConfigError) as exc:
-        EnvConfig(map_file=str(path))
+        EnvConfig.from_map_file(str(path))
     assert_names_key(exc, "map_file")
     assert str(path) in str(exc.value)
     for fragment in fragments:
@@ -363,7 +363,7 @@ def test_bad_map_file(tmp_path: Path, text: str, fragments: list[str]) -> None:
 
 def test_missing_map_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as exc:
-        EnvConfig(map_file=str(tmp_path / "nope.txt"))
+        EnvConfig.from_map_file(str(tmp_path / "nope.txt"))
     assert_names_key(exc, "map_file")
 
 
@@ -374,9 +374,7 @@ def test_map_text_tolerates_crlf_and_trailing_blank_lines() -> None:
 
 # ---------------------------------------------------------------------- JSON and hash
 def from_json(text: str) -> EnvConfig:
-    data = json.loads(text)
-    data.pop("map_sha256", None)
-    return EnvConfig(**data)
+    return EnvConfig.from_dict(json.loads(text))
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -388,10 +386,21 @@ def test_to_json_round_trips(name: str) -> None:
 
 
 def test_to_json_round_trips_with_map_file(tmp_path: Path) -> None:
-    cfg = EnvConfig(map_file=str(write(tmp_path / "tiny.txt", TINY_MAP)))
+    cfg = EnvConfig.from_map_file(str(write(tmp_path / "tiny.txt", TINY_MAP)))
     data = json.loads(cfg.to_json())
     assert len(data["map_sha256"]) == 64
     assert from_json(cfg.to_json()) == cfg
+    assert EnvConfig.from_dict(cfg.to_dict()) == cfg  # a model manifest's config
+
+
+def test_from_dict_refuses_a_map_file_changed_since_saving(tmp_path: Path) -> None:
+    path = write(tmp_path / "tiny.txt", TINY_MAP)
+    text = EnvConfig.from_map_file(path).to_json()
+    write(path, TINY_MAP.replace("D.V.#", "DV..#"))
+    with pytest.raises(ConfigError, match="^map_file: .* has changed since the config was saved"):
+        from_json(text)
+    with pytest.raises(ConfigError, match="^map_sha256: given without a map_file"):
+        EnvConfig.from_dict({"map_sha256": "0" * 64})
 
 
 def test_config_hash_is_stable() -> None:
@@ -449,9 +458,9 @@ def test_config_hash_changes_with_each_key(key: str, value: object) -> None:
 
 def test_config_hash_follows_map_content(tmp_path: Path) -> None:
     path = write(tmp_path / "tiny.txt", TINY_MAP)
-    h1 = EnvConfig(map_file=str(path)).config_hash()
+    h1 = EnvConfig.from_map_file(str(path)).config_hash()
     write(path, TINY_MAP.replace("D.V.#", "DV..#"))  # same size and counts, victim moved
-    h2 = EnvConfig(map_file=str(path)).config_hash()
+    h2 = EnvConfig.from_map_file(str(path)).config_hash()
     assert h1 != h2
 
 
@@ -486,3 +495,55 @@ def test_explicit_keys_that_contradict_the_map_are_refused(tmp_path):
     (tmp_path / "c.toml").write_text('preset = "smoke"\nn_drones = 4\nmap_file = "scene.txt"\n')
     with pytest.raises(ConfigError, match="^n_drones: 4 conflicts"):
         resolve_config(config_file=tmp_path / "c.toml")
+
+
+# ---------------------------------------------------------------------- no I/O when building
+def _refuse_io(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("EnvConfig opened a file")
+
+    import builtins
+    import io
+    import os
+
+    for owner, name in [(builtins, "open"), (io, "open"), (os, "open"), (Path, "open"),
+                        (Path, "read_bytes"), (Path, "read_text")]:  # fmt: skip
+        monkeypatch.setattr(owner, name, refuse)
+
+
+def test_building_a_config_opens_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    loaded = EnvConfig.from_map_file(write(tmp_path / "tiny.txt", TINY_MAP), max_steps=25)
+    _refuse_io(monkeypatch)
+    EnvConfig()
+    EnvConfig(height=20, width=20, n_obstacles=10)
+    preset("smoke").replace(max_steps=30)
+    moved = loaded.replace(max_steps=40, height=99)  # keeps its map: no file is read again
+    assert moved.map_world is loaded.map_world and moved.height == 3
+    assert moved.config_hash() != loaded.config_hash()
+    assert dataclasses.replace(loaded, tau_max=50.0).map_sha256 == loaded.map_sha256
+    assert resolve_config(loaded, overrides=["max_steps=7"]).map_world is loaded.map_world
+    # a path alone is not a map: the constructor refuses it rather than reading it
+    with pytest.raises(ConfigError, match=r"^map_file: EnvConfig does not read files"):
+        EnvConfig(map_file=str(tmp_path / "tiny.txt"))
+    with pytest.raises(ConfigError, match=r"^map_file: .* is not the map this config holds"):
+        loaded.replace(map_file=str(tmp_path / "other.txt"))
+
+
+def test_replace_map_file_none_drops_the_map(tmp_path: Path) -> None:
+    loaded = EnvConfig.from_map_file(write(tmp_path / "tiny.txt", TINY_MAP))
+    plain = loaded.replace(map_file=None, **SMOKE_VALUES)
+    assert plain.map_world is None and plain.map_sha256 is None
+    assert plain == preset("smoke")
+    assert "map_sha256" not in plain.to_json()
+
+
+def test_from_map_file_checks_its_arguments(tmp_path: Path) -> None:
+    path = write(tmp_path / "tiny.txt", TINY_MAP)
+    with pytest.raises(ConfigError, match="^colour: unknown key"):
+        EnvConfig.from_map_file(path, colour="red")
+    with pytest.raises(ConfigError, match="^map_file: "):
+        EnvConfig.from_map_file(path, map_file=str(path))
+    with pytest.raises(ConfigError, match="^map_file: expected a file path, got 3"):
+        EnvConfig.from_map_file(3)  # type: ignore[arg-type]
+    cfg = EnvConfig.from_map_file(path)
+    assert cfg.map_file == str(path.resolve()) and cfg.map_sha256 is not None

@@ -330,3 +330,18 @@ def test_train_resume_removes_temp_files_left_by_a_kill(tmp_path):
     assert not list(out.glob(".*.tmp"))
     names = sorted(p.name for p in out.iterdir())
     assert names == ["config.json", "manifest.json", "model-0000006.npz", "train_log.csv"]
+
+
+def test_a_model_trained_on_a_map_reloads_its_config(tmp_path):
+    (tmp_path / "scene.txt").write_text("D..#V\n.~...\n..D..\n")
+    cfg = resolve_config("smoke", overrides=[f"map_file={tmp_path / 'scene.txt'}"])
+    out = tmp_path / "model"
+    train("hybrid", 0, cfg, TrainConfig(episodes=3), out)
+    model = load_model(out)
+    again = model.env_config()  # the manifest holds the path: the map is read again
+    assert again == cfg and again.config_hash() == cfg.config_hash()
+    model.check_for("hybrid", again)
+    assert evaluate("hybrid", again, model=model, maps=1).records
+    from stigmarl.experiments.runner import _env_from_spec
+
+    assert _env_from_spec({"env": json.loads(cfg.to_json())}) == cfg

@@ -70,7 +70,7 @@ class QModel:
     def env_config(self) -> EnvConfig:
         """The env config the model was trained with (raises :class:`ModelError`)."""
         try:
-            return EnvConfig(**self.manifest["config"])
+            return EnvConfig.from_dict(self.manifest["config"])
         except (ConfigError, TypeError) as exc:
             raise ModelError(f"model: its manifest's config is not valid: {exc}") from None
 

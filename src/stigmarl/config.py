@@ -3,8 +3,12 @@
 Every parameter of the simulator lives in :class:`EnvConfig`, with the paper's values as
 defaults. A config is validated when it is built: an unknown key, a wrong type or an impossible
 value raises one :class:`ConfigError` naming the key and the reason.
-A ``map_file`` is read and parsed by :mod:`stigmarl.maploader`; this module never imports
-:mod:`stigmarl.sim`.
+
+Building an :class:`EnvConfig` never touches a file. A config with a text map holds the map
+itself (the parsed world and the sha256 of the file's bytes), with ``map_file`` as the
+absolute path it was read from; the map is read by :meth:`EnvConfig.from_map_file` (and
+through it by :func:`resolve_config` and :meth:`EnvConfig.from_dict`), using
+:mod:`stigmarl.maploader`. This module never imports :mod:`stigmarl.sim`.
 """
 
 from __future__ import annotations
@@ -17,9 +21,12 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from stigmarl.errors import ConfigError
+
+if TYPE_CHECKING:
+    from stigmarl.maploader import MapFile
 
 __all__ = [
     "ConfigError",
@@ -40,7 +47,10 @@ class EnvConfig:
     """Every parameter of the world, the pheromone fields, the observation and the reward.
 
     Defaults are the paper's values. Build a variant with :meth:`replace` or
-    :func:`resolve_config`; the object is immutable and validated on construction.
+    :func:`resolve_config`; the object is immutable and validated on construction, and
+    building it does no file I/O. A config with a text map comes from
+    :meth:`from_map_file` (or :func:`resolve_config` with a ``map_file`` key, or
+    :meth:`from_dict`): it holds the parsed map, and ``map_file`` records where it was read.
     """
 
     # §1 World
@@ -61,7 +71,8 @@ class EnvConfig:
     start_size: int = 7
     """Side of the central square the drones start in (odd, at most ``exclusion_size``)."""
     map_file: str | None = None
-    """Text map (SPEC §1); when set, size, objects and drone starts come from the file."""
+    """Text map (SPEC §1); when set, size, objects and drone starts come from the file.
+    Read by :meth:`EnvConfig.from_map_file`; the config keeps the absolute path."""
 
     # §2 Drones
     max_steps: int = 500
@@ -121,24 +132,70 @@ class EnvConfig:
     reward_hazard: float = 1.5
     """Penalty for entering a hazard cell."""
 
-    _map_cache: Any = field(default=None, init=False, repr=False, compare=False, hash=False)
-    _map_sha256: str | None = field(default=None, init=False, repr=False, compare=False,
-                                    hash=False)  # fmt: skip
+    _map: MapFile | None = field(default=None, repr=False, compare=False)
+    """The read map of ``map_file`` (set by :meth:`from_map_file`, kept by :meth:`replace`)."""
 
     def __post_init__(self) -> None:
         _check_types(self)
-        if self.map_file is not None:
-            from stigmarl.maploader import read_map_file  # local: it imports this module
-
-            _use_map(self, read_map_file(self.map_file))
+        if self._map is not None or self.map_file is not None:
+            _use_map(self)
         _check_values(self)
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_map_file(cls, path: str | Path, **keys: Any) -> EnvConfig:
+        """A config whose world is the text map at ``path`` (SPEC §1), with ``keys`` set.
+
+        Reads and parses the file (the one constructor that does I/O). The grid size, the
+        object counts and the drone starts come from the map; values given for them are
+        ignored (:func:`resolve_config` refuses ones that disagree instead). Raises
+        :class:`ConfigError` (key ``map_file``) when the file cannot be read or is not a
+        valid map.
+        """
+        if "map_file" in keys:
+            raise ConfigError("map_file: give the map as from_map_file's path argument")
+        unknown = [k for k in keys if k not in _FIELD_TYPES]
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown key")
+        if not isinstance(path, str | Path):
+            raise ConfigError(f"map_file: expected a file path, got {path!r}")
+        from stigmarl.maploader import read_map_file  # local: it imports stigmarl.sim.maps
+
+        loaded = read_map_file(str(path))
+        # the absolute path, so the config means the same from any folder or worker; the
+        # hash covers the content (read once, with the world it describes), not the path
+        return cls(**keys, map_file=loaded.path, _map=loaded)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> EnvConfig:
+        """The config of a dict of keys, as :meth:`to_dict` or the JSON of :meth:`to_json`
+        give (a saved ``config.json``, a model manifest's config).
+
+        A ``map_file`` is read again (:meth:`from_map_file`); a ``map_sha256``, which
+        :meth:`to_json` adds, must then match the file's content.
+        """
+        values = dict(values)
+        sha = values.pop("map_sha256", None)
+        cfg = _build(values)
+        if sha is not None and sha != cfg.map_sha256:
+            if cfg.map_file is None:
+                raise ConfigError("map_sha256: given without a map_file")
+            raise ConfigError(f"map_file: {cfg.map_file} has changed since the config was "
+                              f"saved (sha256 {cfg.map_sha256}, saved {sha})")  # fmt: skip
+        return cfg
 
     # ------------------------------------------------------------------ helpers
     def replace(self, **changes: Any) -> EnvConfig:
-        """A validated copy with some keys changed."""
+        """A validated copy with some keys changed (no file is read).
+
+        A config with a map keeps it; ``map_file=None`` drops it. A map is loaded with
+        :meth:`from_map_file` or :func:`resolve_config`, not here.
+        """
         unknown = [k for k in changes if k not in _FIELD_TYPES]
         if unknown:
             raise ConfigError(f"{unknown[0]}: unknown key")
+        if "map_file" in changes and changes["map_file"] is None:
+            changes["_map"] = None
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -154,8 +211,8 @@ class EnvConfig:
     def to_json(self) -> str:
         """Canonical JSON text of the resolved config (sorted keys)."""
         d = self.to_dict()
-        if self.map_file is not None:
-            d["map_sha256"] = self._map_sha256
+        if self._map is not None:
+            d["map_sha256"] = self._map.sha256
         return json.dumps(d, indent=2, sort_keys=True) + "\n"
 
     def config_hash(self) -> str:
@@ -174,18 +231,29 @@ class EnvConfig:
     @property
     def map_world(self) -> Any:
         """The :class:`~stigmarl.sim.maps.World` of ``map_file``, or ``None``."""
-        return self._map_cache
+        return None if self._map is None else self._map.world
+
+    @property
+    def map_sha256(self) -> str | None:
+        """Hex sha256 of the map file's bytes (what the config hash counts), or ``None``."""
+        return None if self._map is None else self._map.sha256
 
 
-def _use_map(cfg: EnvConfig, loaded: Any) -> None:
-    """Take the size, counts and drone starts of ``cfg`` from its read map file
-    (a :class:`~stigmarl.maploader.MapFile`)."""
+def _use_map(cfg: EnvConfig) -> None:
+    """Check that ``cfg`` holds the map of its ``map_file`` and take the size, counts and
+    drone starts from it (no I/O: the map was read by :meth:`EnvConfig.from_map_file`)."""
+    loaded = cfg._map
+    if loaded is None:
+        raise ConfigError(
+            f"map_file: EnvConfig does not read files; load {cfg.map_file} with "
+            "EnvConfig.from_map_file(path, ...) or resolve_config(overrides={'map_file': ...})"
+        )
+    if cfg.map_file != loaded.path:
+        raise ConfigError(
+            f"map_file: {cfg.map_file} is not the map this config holds ({loaded.path}); "
+            "load another map with EnvConfig.from_map_file(path, ...)"
+        )
     world = loaded.world
-    # the absolute path, so the config means the same from any folder or worker; the
-    # hash covers the content (read once, with the world it describes), not the path
-    object.__setattr__(cfg, "map_file", loaded.path)
-    object.__setattr__(cfg, "_map_cache", world)
-    object.__setattr__(cfg, "_map_sha256", loaded.sha256)
     h, w = world.kinds.shape
     object.__setattr__(cfg, "height", h)
     object.__setattr__(cfg, "width", w)
@@ -362,14 +430,19 @@ def preset(name: str) -> EnvConfig:
     return EnvConfig(**PRESETS[name])
 
 
-def _build(values: Mapping[str, Any]) -> EnvConfig:
+def _build(values: Mapping[str, Any], base_map: MapFile | None = None) -> EnvConfig:
+    """The config of ``values``; a ``map_file`` is read, unless it is the file ``base_map``
+    was read from (then that map is kept)."""
     for key in values:
         if key not in _FIELD_TYPES:
             raise ConfigError(f"{key}: unknown key")
-    try:
+    rest = dict(values)
+    map_file = rest.pop("map_file", None)
+    if map_file is None:
         return EnvConfig(**values)
-    except TypeError as exc:  # pragma: no cover - unknown keys are caught above
-        raise ConfigError(str(exc)) from None
+    if base_map is not None and map_file == base_map.path:
+        return EnvConfig(**rest, map_file=map_file, _map=base_map)
+    return EnvConfig.from_map_file(map_file, **rest)
 
 
 def load_config(path: str | Path) -> dict[str, Any]:
@@ -419,9 +492,14 @@ def resolve_config(
     """Build a config from a preset (or config), then a TOML file, then single-key overrides.
 
     ``overrides`` is a mapping or an iterable of ``key=value`` strings. Later sources win.
+    A ``map_file`` is read here (:meth:`EnvConfig.from_map_file`), unless it is the one of a
+    ``base`` config, whose map is then kept as it is. Size and count keys given explicitly
+    (in the file or the overrides) must agree with the map.
     """
+    base_map = None
     if isinstance(base, EnvConfig):
         values = {k: getattr(base, k) for k in _FIELD_TYPES}
+        base_map = base._map
     else:
         name = base or "paper"
         if name not in PRESETS:
@@ -451,7 +529,7 @@ def resolve_config(
         # The map file defines these; drop inherited preset values so they cannot conflict.
         for key in _MAP_KEYS:
             values.pop(key, None)
-    cfg = _build(values)
+    cfg = _build(values, base_map)
     if cfg.map_file is not None:
         for key, v in explicit.items():
             if v != getattr(cfg, key):

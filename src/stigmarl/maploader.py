@@ -1,9 +1,10 @@
 """Reading the text-map file of a config: its absolute path, the sha256 of its bytes and the
 parsed :class:`~stigmarl.sim.maps.World`.
 
-:mod:`stigmarl.config` does no file I/O of its own for ``map_file`` and does not import
-:mod:`stigmarl.sim.maps`: it calls :func:`read_map_file` (imported when a config has a map
-file) and keeps what it returns. The parsing itself is :func:`stigmarl.sim.maps.parse_map_text`.
+:meth:`stigmarl.config.EnvConfig.from_map_file` calls :func:`read_map_file` (imported
+there, so :mod:`stigmarl.config` does not import :mod:`stigmarl.sim.maps`) and the config
+keeps the :class:`MapFile` it returns; building an ``EnvConfig`` reads no file. The parsing
+itself is :func:`stigmarl.sim.maps.parse_map_text`.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ class MapFile:
 def read_map_file(map_file: str) -> MapFile:
     """Read and parse ``map_file`` (read once: the hash and the world come from the same bytes).
 
-    Raises :class:`~stigmarl.config.ConfigError` (key ``map_file``) when the file cannot be read
+    Raises :class:`~stigmarl.errors.ConfigError` (key ``map_file``) when the file cannot be read
     or decoded as UTF-8, or is not a valid map.
     """
     path = Path(map_file).expanduser().resolve()

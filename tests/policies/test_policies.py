@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stigmarl.config import EnvConfig, preset
+from stigmarl.config import EnvConfig, preset, resolve_config
 from stigmarl.env import StigmergyEnv
 from stigmarl.methods import get_method, learned_methods, method_names, rule_methods
 from stigmarl.policies import Policy, make_policy
@@ -152,7 +152,8 @@ def test_policy_equals_compiled_loop_on_a_reused_map_world(tmp_path: Path, name:
         "..........\n.#..V...#.\n.#......#.\n....D.....\n"
         "..~.D..V..\n....D.....\n.#......#.\n..........\n"
     )
-    config = SMOKE.replace(map_file=str(tmp_path / "scene.txt"), max_steps=40)
+    config = resolve_config(SMOKE, overrides={"map_file": str(tmp_path / "scene.txt"),
+                                              "max_steps": 40})  # fmt: skip
     q = q_tables(config, "hybrid", 1) if name == "hybrid" else None
     env = StigmergyEnv(config, comm=comm, dropout=dropout)
     comm_rng = env_streams(8)[1]

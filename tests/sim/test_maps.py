@@ -210,7 +210,7 @@ def test_to_text_round_trips_a_generated_world(seed: int) -> None:
 def test_world_for_prefers_the_map_file(tmp_path) -> None:
     path = tmp_path / "scene.txt"
     path.write_text("\n".join(SCENE) + "\n")
-    cfg = EnvConfig(map_file=str(path))
+    cfg = EnvConfig.from_map_file(str(path))
     world = world_for(cfg, np.random.default_rng(0))
     assert world is cfg.map_world
     assert world.to_text() == path.read_text()

@@ -56,7 +56,7 @@ FORMAT_VERSION = 1
 # ---------------------------------------------------------------------- one job
 def _env_from_spec(spec: dict[str, Any]) -> EnvConfig:
     values = {k: v for k, v in spec["env"].items() if k != "map_sha256"}
-    return EnvConfig(**values)
+    return EnvConfig.from_dict(values)
 
 
 def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
