@@ -71,8 +71,7 @@ class EnvConfig:
     start_size: int = 7
     """Side of the central square the drones start in (odd, at most ``exclusion_size``)."""
     map_file: str | None = None
-    """Text map (SPEC §1); when set, size, objects and drone starts come from the file.
-    Read by :meth:`EnvConfig.from_map_file`; the config keeps the absolute path."""
+    """Text map (SPEC §1), read by ``from_map_file``: size, objects and starts come from it."""
 
     # §2 Drones
     max_steps: int = 500
