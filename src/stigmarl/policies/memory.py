@@ -155,6 +155,9 @@ class FunctionRef(WrapperAddressProtocol):
     def __init__(self, kernel: Callable, signature: types.Signature) -> None:
         self._signature = signature
         self._address = _get_wrapper_address(kernel, signature)  # numba's own lookup, once
+        # numba's typeof reads this attribute first: without it, every call from Python
+        # builds the FunctionType anew (about 20 us per argument here)
+        self._numba_type_ = types.FunctionType(signature)
 
     def __wrapper_address__(self) -> int:
         return self._address
