@@ -375,12 +375,10 @@ def frontier_decide(ctx, actions):
     st = ctx.state
     mem = ctx.memory
     if not ctx.params.local:
-        known = mem.known  # (read out of the tuples once, not per cell)
-        cover_step = st.cover_step
-        h, w = cover_step.shape
+        h, w = st.kinds.shape
         for r in range(h):
             for c in range(w):
-                known[0, r, c] = cover_step[r, c] >= 0
+                mem.known[0, r, c] = st.cover_step[r, c] >= 0
     frontier_actions(st.kinds, mem.labels, mem.known, st.pos, mem.rng, mem.work, mem.marks,
                      actions)  # fmt: skip
 

@@ -66,13 +66,11 @@ def tracked_step(st: State, p: KernelParams, actions: np.ndarray, t: int) -> Non
     entries and rewards to the statistics and record its coverage %."""
     transition(st, p, actions, t)
     stats = st.stats
-    ints = st.ints
-    rewards = st.rewards
     step_return = 0.0
-    for i in range(ints.shape[0]):
-        stats[S_COLLISIONS] += ints[i, I_COLLIDED]
-        stats[S_HAZARD] += ints[i, I_ENTERED]
-        step_return += rewards[i]
+    for i in range(st.ints.shape[0]):
+        stats[S_COLLISIONS] += st.ints[i, I_COLLIDED]
+        stats[S_HAZARD] += st.ints[i, I_ENTERED]
+        step_return += st.rewards[i]
     stats[S_RETURN] += step_return
     cov = _coverage_pct(st)
     st.curve[t - 1] = cov

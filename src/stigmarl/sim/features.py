@@ -217,13 +217,12 @@ def _bin(value: float, edges: np.ndarray) -> int:
 
 
 @njit(cache=True, inline="always")
-def _state_index(f, i, n_neigh, p, wt, cov_edges, vic_edges, dens_edges):  # noqa: ANN001, ANN202
-    """Table 3 state of row ``i`` of ``f``: each factor times its place value (``wt``:
-    ``p.weights``; the edge arrays are ``p``'s, passed in so a caller's loop over the drones
-    reads them out of ``p`` once)."""
+def _state_index(f: np.ndarray, i: int, n_neigh: int, p: KernelParams) -> int:
+    """Table 3 state of row ``i`` of ``f``: each factor times its place value."""
+    wt = p.weights
     bins = p.battery_bins
-    tc = _bin(f[i, F_TAU], cov_edges)
-    tv = _bin(f[i, F_TAU + VICTIM], vic_edges)
+    tc = _bin(f[i, F_TAU], p.cov_edges)
+    tv = _bin(f[i, F_TAU + VICTIM], p.vic_edges)
     risk = 1 if f[i, F_TAU + RISK] > p.risk_threshold else 0
     battery = min(bins - 1, int(math.floor(bins * f[i, F_BATTERY])))
     obstacles = 0
@@ -246,7 +245,7 @@ def _state_index(f, i, n_neigh, p, wt, cov_edges, vic_edges, dens_edges):  # noq
         coverage_dir = d if less else coverage_dir
         low = v if less else low
     density = 0
-    for e in dens_edges:
+    for e in p.dens_edges:
         density += 1 if n_neigh >= e else 0
     return (
         tc * wt[K_TAU_C]
@@ -269,8 +268,7 @@ def discretise(f: np.ndarray, n_neigh: int, p: KernelParams) -> int:
     (argmin of c_*, first on ties), neighbour-density bin of the neighbour count; combined
     with ``p.weights`` (each factor's place value, 0 if absent from the feature set).
     """
-    row = np.ascontiguousarray(f).reshape((1, f.shape[0]))
-    return _state_index(row, 0, n_neigh, p, p.weights, p.cov_edges, p.vic_edges, p.dens_edges)
+    return _state_index(np.ascontiguousarray(f).reshape((1, f.shape[0])), 0, n_neigh, p)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -296,9 +294,6 @@ def observe(st: State, p: KernelParams, t: int) -> None:
     cones = p.observe == OBSERVE_ALL
     b_norm = (p.max_steps - t) / p.max_steps
     f = st.feats  # rows indexed in place: a row view per drone costs more than its use here
-    ints = st.ints
-    state_index = st.state_index
-    weights, cov_edges, vic_edges, dens_edges = p.weights, p.cov_edges, p.vic_edges, p.dens_edges
     for i in range(n):
         m = i if p.local else 0
         r = pos[i, 0]
@@ -316,9 +311,8 @@ def observe(st: State, p: KernelParams, t: int) -> None:
             for d in range(4):
                 f[i, F_VICTIM_DIR + d] = _clip(f[i, F_VICTIM_DIR + d], tau_max)
                 f[i, F_COVER_DIR + d] = _clip(f[i, F_COVER_DIR + d], tau_max)
-        n_neigh = ints[i, I_NEIGH]
+        n_neigh = st.ints[i, I_NEIGH]
         f[i, F_DENSITY] = n_neigh / (n - 1) if n > 1 else 0.0
         for d in range(4):
             f[i, F_BLOCKED + d] = 1.0 if blocked(kinds, r, c, d) else 0.0
-        state_index[i] = _state_index(f, i, n_neigh, p, weights, cov_edges, vic_edges,
-                                      dens_edges)  # fmt: skip
+        st.state_index[i] = _state_index(f, i, n_neigh, p)

@@ -104,7 +104,6 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
     detect_step = st.detect_step
     counters = st.counters
     ints = st.ints
-    delta = st.delta
     h, w = kinds.shape
     rs = p.sensing_radius
     dep_cov = p.deposit_coverage
@@ -116,7 +115,7 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
         c = pos[i, 1]
         n_cells = 0
         n_vic = 0
-        tgt = dst if direct[i] else delta
+        tgt = dst if direct[i] else st.delta
         for row in range(max(0, r - rs), min(h, r + rs + 1)):
             rr = np.uint64(row)  # (uint64 indices: no negative-index wrap-around)
             for col in range(max(0, c - rs), min(w, c + rs + 1)):
@@ -152,10 +151,8 @@ def draw_links(st: State, p: KernelParams) -> None:
     from ``st.comm_rng``, every step (at reset too) whether or not the pair is in range, so
     the comm stream's use does not depend on the positions (§6, §11). Global comm: none."""
     if p.local:
-        link_u = st.link_u
-        rng = st.comm_rng
-        for q in range(link_u.shape[0]):
-            link_u[q] = next_double(rng)
+        for q in range(st.link_u.shape[0]):
+            st.link_u[q] = next_double(st.comm_rng)
 
 
 @njit(cache=True, inline="always")
@@ -252,12 +249,7 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     The next fields are written into the spare buffer, which then becomes the current one
     (``st.cur`` flips; the old buffer is scratch space for the next step).
     """
-    # (arrays are read out of the tuples once, before any loop: each read out of a tuple
-    # takes a reference, and references taken in a loop cost an atomic update each time)
-    pos = st.pos
-    ints = st.ints
-    delta = st.delta
-    n = pos.shape[0]
+    n = st.pos.shape[0]
     c = st.cur[0]
     fields = st.bufs[c]
     nxt = st.bufs[1 - c]
@@ -266,15 +258,15 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     # fields for a drone that alone deposits on its window's cells (always in local comm:
     # each drone writes its own map), through ``delta`` for overlapping windows.
     diffuse(fields, nxt, p.keep, p.diffusion, live)
-    direct = _lone_windows(pos, p.sensing_radius, p.local)
+    direct = _lone_windows(st.pos, p.sensing_radius, p.local)
     _sense(st, p, t, nxt, direct)
     _links(st, p)
     if live > COMM:
         for i in range(n):
             m = i if p.local else 0
-            share = ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
-            tgt = nxt if direct[i] else delta
-            tgt[m, COMM, pos[i, 0], pos[i, 1]] += share
+            share = st.ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
+            tgt = nxt if direct[i] else st.delta
+            tgt[m, COMM, st.pos[i, 0], st.pos[i, 1]] += share
     _apply_deposits(st, p, nxt, direct)
     if p.local:
         merge_max(nxt, fields, st.links, live)
@@ -285,30 +277,22 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
 
 @njit(cache=True, inline="always")
 def _rewards(st: State, p: KernelParams, actions: np.ndarray) -> None:
-    """Eq. (3) per drone: the weighted terms (REWARD_TERMS) and their sum, in that order.
-
-    (Each term is kept in a local and the sum is written out: summing the stored row in a
-    loop cost about 30 ns more per drone-step here, 0.16 ms per paper episode.)
-    """
+    """Eq. (3) per drone: the weighted terms (REWARD_TERMS) and their sum, in that order."""
     ints = st.ints
     terms = st.terms
-    rewards = st.rewards
-    cells_norm = 2 * p.sensing_radius + 1
+    rs = p.sensing_radius
     for i in range(actions.shape[0]):
         energy = p.energy_hover if actions[i] == HOVER else p.energy_move
-        victim = p.reward_victim * ints[i, I_NEW_VICTIMS]
-        cells = p.reward_new_cells * ints[i, I_NEW_CELLS] / cells_norm
-        neighbour = p.reward_neighbour * (1.0 if ints[i, I_NEIGH] > 0 else 0.0)
-        spent = -(p.reward_energy * energy)
-        collision = -(p.reward_collision * ints[i, I_COLLIDED])
-        hazard = -(p.reward_hazard * ints[i, I_ENTERED])
-        terms[i, R_VICTIM] = victim
-        terms[i, R_CELLS] = cells
-        terms[i, R_NEIGHBOUR] = neighbour
-        terms[i, R_ENERGY] = spent
-        terms[i, R_COLLISION] = collision
-        terms[i, R_HAZARD] = hazard
-        rewards[i] = victim + cells + neighbour + spent + collision + hazard  # REWARD_TERMS order
+        terms[i, R_VICTIM] = p.reward_victim * ints[i, I_NEW_VICTIMS]
+        terms[i, R_CELLS] = p.reward_new_cells * ints[i, I_NEW_CELLS] / (2 * rs + 1)
+        terms[i, R_NEIGHBOUR] = p.reward_neighbour * (1.0 if ints[i, I_NEIGH] > 0 else 0.0)
+        terms[i, R_ENERGY] = -(p.reward_energy * energy)
+        terms[i, R_COLLISION] = -(p.reward_collision * ints[i, I_COLLIDED])
+        terms[i, R_HAZARD] = -(p.reward_hazard * ints[i, I_ENTERED])
+        total = terms[i, 0]
+        for k in range(1, terms.shape[1]):  # summed in REWARD_TERMS order
+            total += terms[i, k]
+        st.rewards[i] = total
 
 
 @njit(cache=True, inline="always")
