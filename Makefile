@@ -40,9 +40,10 @@ browser:
 		echo "note: no /usr/bin/chromium and no root apt-get here; the browser test will skip"; \
 	fi
 
-## test: lint and the full test suite
+## test: lint, the formatting check and the full test suite
 test: $(DEV) browser
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks docs examples
+	$(BIN)/ruff format --check src tests benchmarks docs examples
 	$(BIN)/python -m pytest -q
 
 bench: $(DEV)

@@ -31,16 +31,28 @@ def _worlds(cfg, n):
 def bench_compiled(cfg, worlds, comm, dropout, repeats, full_state=False):
     comm = Comm(comm, dropout)
     params = pack(cfg, "hybrid", comm)
-    run_episode(cfg, worlds[0], policy_rng=stream(0, "policy", 0), comm_rng=stream(0, "comm", 0),
-                comm=comm, params=params,
-                full_state=full_state)  # fmt: skip  # warm-up (cache load)
+    run_episode(
+        cfg,
+        worlds[0],
+        policy_rng=stream(0, "policy", 0),
+        comm_rng=stream(0, "comm", 0),
+        comm=comm,
+        params=params,
+        full_state=full_state,
+    )  # warm-up (cache load)
     times = []
     for rep in range(repeats):
         for k, world in enumerate(worlds):
             t0 = time.perf_counter()
-            run_episode(cfg, world, policy_rng=stream(rep, "policy", k),
-                        comm_rng=stream(rep, "comm", k), comm=comm, params=params,
-                        full_state=full_state)  # fmt: skip
+            run_episode(
+                cfg,
+                world,
+                policy_rng=stream(rep, "policy", k),
+                comm_rng=stream(rep, "comm", k),
+                comm=comm,
+                params=params,
+                full_state=full_state,
+            )
             times.append(time.perf_counter() - t0)
     return np.array(times)
 
@@ -85,38 +97,55 @@ def main() -> None:
     cfg = preset("paper")
     worlds = _worlds(cfg, args.episodes)
     agent_steps = cfg.max_steps * cfg.n_drones
-    print(f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
-          f"{platform.machine()} | {os.cpu_count()} cores (single-threaded run)")  # fmt: skip
-    print(f"paper config: {cfg.height}x{cfg.width}, {cfg.n_drones} drones, {cfg.max_steps} steps,"
-          " random actions\n")  # fmt: skip
+    print(
+        f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
+        f"{platform.machine()} | {os.cpu_count()} cores (single-threaded run)"
+    )
+    print(
+        f"paper config: {cfg.height}x{cfg.width}, {cfg.n_drones} drones, {cfg.max_steps} steps,"
+        " random actions\n"
+    )
 
     full = bench_compiled(cfg, worlds, "global", 0.0, args.repeats, full_state=True)
     fmed = float(np.median(full))
-    print(f"compiled episode, global comm : median {fmed * 1e3:7.2f} ms  (min "
-          f"{full.min() * 1e3:.2f})  {1 / fmed:8.1f} episodes/s  {agent_steps / fmed:12,.0f} "
-          f"agent-steps/s   target <= 5 ms: {'met' if fmed <= 5e-3 else 'NOT met'}")  # fmt: skip
-    print("    (full state: all four layers and every drone's observation and Table 3 state, "
-          "every step)")  # fmt: skip
+    print(
+        f"compiled episode, global comm : median {fmed * 1e3:7.2f} ms  (min "
+        f"{full.min() * 1e3:.2f})  {1 / fmed:8.1f} episodes/s  {agent_steps / fmed:12,.0f} "
+        f"agent-steps/s   target <= 5 ms: {'met' if fmed <= 5e-3 else 'NOT met'}"
+    )
+    print(
+        "    (full state: all four layers and every drone's observation and Table 3 state, "
+        "every step)"
+    )
     lazy = bench_compiled(cfg, worlds, "global", 0.0, max(1, args.repeats // 2))
     lmed_g = float(np.median(lazy))
-    print(f"  as run for method 'random'  : median {lmed_g * 1e3:7.2f} ms  {1 / lmed_g:8.1f} "
-          "episodes/s  (computes only what the method reads: no comm layer, no "
-          "observations)")  # fmt: skip
-    loc = bench_compiled(cfg, worlds[: max(2, args.episodes // 4)], "local", 0.25, 1,
-                         full_state=True)  # fmt: skip
+    print(
+        f"  as run for method 'random'  : median {lmed_g * 1e3:7.2f} ms  {1 / lmed_g:8.1f} "
+        "episodes/s  (computes only what the method reads: no comm layer, no "
+        "observations)"
+    )
+    loc = bench_compiled(
+        cfg, worlds[: max(2, args.episodes // 4)], "local", 0.25, 1, full_state=True
+    )
     lmed = float(np.median(loc))
-    print(f"compiled episode, local comm  : median {lmed * 1e3:7.2f} ms  "
-          f"{1 / lmed:8.1f} episodes/s  (dropout 0.25, one map per drone, full state)")  # fmt: skip
+    print(
+        f"compiled episode, local comm  : median {lmed * 1e3:7.2f} ms  "
+        f"{1 / lmed:8.1f} episodes/s  (dropout 0.25, one map per drone, full state)"
+    )
     ref = bench_reference(cfg, worlds[: args.reference_episodes])
     rmed = float(np.median(ref))
     ratio = rmed / fmed
-    print(f"reference episode, global     : median {rmed * 1e3:7.1f} ms  "
-          f"{1 / rmed:8.2f} episodes/s   speed-up of the full-state compiled episode "
-          f"{ratio:5.0f}x   target >= 100x: {'met' if ratio >= 100 else 'NOT met'}")  # fmt: skip
+    print(
+        f"reference episode, global     : median {rmed * 1e3:7.1f} ms  "
+        f"{1 / rmed:8.2f} episodes/s   speed-up of the full-state compiled episode "
+        f"{ratio:5.0f}x   target >= 100x: {'met' if ratio >= 100 else 'NOT met'}"
+    )
     rate = bench_env(cfg, args.env_episodes)
     verdict = "met" if rate >= 20_000 else "NOT met"
-    print(f"PettingZoo parallel API       : {rate:10,.0f} env steps/s "
-          f"({rate * cfg.n_drones:,.0f} agent-steps/s)   target >= 20,000: {verdict}")  # fmt: skip
+    print(
+        f"PettingZoo parallel API       : {rate:10,.0f} env steps/s "
+        f"({rate * cfg.n_drones:,.0f} agent-steps/s)   target >= 20,000: {verdict}"
+    )
 
 
 if __name__ == "__main__":

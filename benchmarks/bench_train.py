@@ -65,23 +65,29 @@ def main() -> None:
         wall = time.perf_counter() - t0
         rate = args.episodes / wall
         proj = 5000 / rate
-        print(f"compiled training, hybrid, paper: {rate:7.1f} episodes/s "
-              f"({args.episodes} episodes in {wall:.1f} s); projected 5,000-episode run "
-              f"{proj:.1f} s   target <= 30 s: {'met' if proj <= 30 else 'NOT met'}")  # fmt: skip
+        print(
+            f"compiled training, hybrid, paper: {rate:7.1f} episodes/s "
+            f"({args.episodes} episodes in {wall:.1f} s); projected 5,000-episode run "
+            f"{proj:.1f} s   target <= 30 s: {'met' if proj <= 30 else 'NOT met'}"
+        )
         q = np.full((cfg.n_drones, 276_480, 5), 2.0)
         t0 = time.perf_counter()
         for e in range(args.reference_episodes):
             reference_training_episode(cfg, q, e)
         ref_rate = args.reference_episodes / (time.perf_counter() - t0)
-        print(f"plain-Python training over the reference engine: {ref_rate:7.3f} episodes/s; "
-              f"compiled is {rate / ref_rate:.0f}x faster")  # fmt: skip
+        print(
+            f"plain-Python training over the reference engine: {ref_rate:7.3f} episodes/s; "
+            f"compiled is {rate / ref_rate:.0f}x faster"
+        )
         if args.full:
             t0 = time.perf_counter()
             train("hybrid", 1, cfg, TrainConfig(episodes=5000), tmp / "full")
             full = time.perf_counter() - t0
             size = sum(p.stat().st_size for p in (tmp / "full").glob("model-*.npz"))
-            print(f"full 5,000-episode hybrid run: {full:.1f} s, model file {size / 1e6:.1f} MB"
-                  f"   target <= 30 s: {'met' if full <= 30 else 'NOT met'}")  # fmt: skip
+            print(
+                f"full 5,000-episode hybrid run: {full:.1f} s, model file {size / 1e6:.1f} MB"
+                f"   target <= 30 s: {'met' if full <= 30 else 'NOT met'}"
+            )
         models = {}
         for m in LEARNED_METHODS:
             train(m, 0, cfg, TrainConfig(episodes=20), tmp / f"eval-{m}")
@@ -91,8 +97,7 @@ def main() -> None:
             for comm, dropout in (("global", 0.0), ("local", 0.5)):
                 evaluate(m, cfg, model=models.get(m), maps=1, comm=comm, dropout=dropout)
                 t0 = time.perf_counter()
-                evaluate(m, cfg, model=models.get(m), maps=args.maps, comm=comm,
-                         dropout=dropout)  # fmt: skip
+                evaluate(m, cfg, model=models.get(m), maps=args.maps, comm=comm, dropout=dropout)
                 r = args.maps / (time.perf_counter() - t0)
                 print(f"  {m:<12} {comm:<6} comm: {r:7.1f} runs/s")
 

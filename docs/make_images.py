@@ -36,10 +36,18 @@ def main() -> None:
         page = write_html(simulate(spec), Path(tmp) / "run.html")
         opts = webdriver.ChromeOptions()
         opts.binary_location = "/usr/bin/chromium"
-        for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                    "--no-first-run", "--disable-background-networking",
-                    "--disable-component-update", "--disable-sync", "--window-size=1560,900",
-                    f"--user-data-dir={tmp}/profile"):  # fmt: skip
+        for arg in (
+            "--headless=new",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--window-size=1560,900",
+            f"--user-data-dir={tmp}/profile",
+        ):
             opts.add_argument(arg)
         drv = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
         try:

@@ -69,9 +69,14 @@ def scene(rows: Sequence[str], max_steps: int = 20, **overrides: object) -> tupl
     return world, config_for(world, max_steps=max_steps, **overrides)
 
 
-def empty_rows(height: int, width: int, drones: Sequence[tuple[int, int]] = (),
-               victims: Sequence[tuple[int, int]] = (), obstacles: Sequence[tuple[int, int]] = (),
-               hazards: Sequence[tuple[int, int]] = ()) -> list[str]:  # fmt: skip
+def empty_rows(
+    height: int,
+    width: int,
+    drones: Sequence[tuple[int, int]] = (),
+    victims: Sequence[tuple[int, int]] = (),
+    obstacles: Sequence[tuple[int, int]] = (),
+    hazards: Sequence[tuple[int, int]] = (),
+) -> list[str]:
     """Text rows of a free ``height x width`` grid with the given cells marked."""
     grid = [["."] * width for _ in range(height)]
     for cells, ch in ((obstacles, "#"), (hazards, "~"), (victims, "V"), (drones, "D")):
@@ -80,8 +85,15 @@ def empty_rows(height: int, width: int, drones: Sequence[tuple[int, int]] = (),
     return ["".join(row) for row in grid]
 
 
-def started(engine_cls: type, world: World, config: EnvConfig, comm: str = "global",
-            dropout: float = 0.0, features: str = "hybrid", comm_seed: int = 0):  # fmt: skip
+def started(
+    engine_cls: type,
+    world: World,
+    config: EnvConfig,
+    comm: str = "global",
+    dropout: float = 0.0,
+    features: str = "hybrid",
+    comm_seed: int = 0,
+):
     """An engine of ``engine_cls`` reset on ``world``."""
     engine = engine_cls(config, features=features, comm=comm, dropout=dropout)
     engine.reset(world, np.random.default_rng(comm_seed))
@@ -107,8 +119,16 @@ STEPS = {N: (-1, 0), S: (1, 0), W: (0, -1), E: (0, 1), HOVER: (0, 0)}
 RADICES = (6, 6, 2, 4, 16, 5, 4, 3)
 
 
-FACTORS = ("tau_c", "tau_v", "risk", "battery", "obstacles", "victim_dir", "coverage_dir",
-           "density")  # fmt: skip
+FACTORS = (
+    "tau_c",
+    "tau_v",
+    "risk",
+    "battery",
+    "obstacles",
+    "victim_dir",
+    "coverage_dir",
+    "density",
+)
 
 
 NONE = 4  # victim direction "none"
@@ -162,3 +182,12 @@ def own_map(drone: tuple[int, int], comm: float) -> np.ndarray:
     out[COVERAGE] = 0.8 * window_mask((3, 13), *drone)
     out[COMM][drone] = comm
     return out
+
+
+def argv(*parts: object) -> list[str]:
+    """A command line: every ``str`` part split at whitespace, any other part (a path) one word.
+
+    ``argv("replay --method frontier --out", tmp_path / "r.gif")`` is
+    ``["replay", "--method", "frontier", "--out", str(tmp_path / "r.gif")]``.
+    """
+    return [w for p in parts for w in (p.split() if isinstance(p, str) else [str(p)])]

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from stigmarl.cli import main
+from tests.helpers import argv
 
 
 def _run(capsys, *argv):
@@ -21,14 +22,20 @@ def _run(capsys, *argv):
 def test_run_prints_every_metric(capsys):
     code, out, err = _run(capsys, "run", "--preset", "smoke", "--method", "all")
     assert code == 0 and err == ""
-    for key in ("coverage_pct", "victims_pct", "first_victim_step", "steps_to_90_coverage",
-                "collisions", "hazard_entries", "team_return"):  # fmt: skip
+    for key in (
+        "coverage_pct",
+        "victims_pct",
+        "first_victim_step",
+        "steps_to_90_coverage",
+        "collisions",
+        "hazard_entries",
+        "team_return",
+    ):
         assert key in out
 
 
 def test_run_json_is_deterministic(capsys):
-    args = ("run", "--preset", "smoke", "--json", "--seed", "3", "--comm", "local",
-            "--dropout", "0.5")  # fmt: skip
+    args = argv("run --preset smoke --json --seed 3 --comm local --dropout 0.5")
     _, first, _ = _run(capsys, *args)
     _, second, _ = _run(capsys, *args)
     assert first == second
@@ -39,8 +46,9 @@ def test_run_json_is_deterministic(capsys):
 
 def test_run_out_writes_config_metrics_curves_and_refuses_to_overwrite(capsys, tmp_path):
     out = tmp_path / "run"
-    code, _, _ = _run(capsys, "run", "--preset", "smoke", "--out", str(out), "--set",
-                      "max_steps=25")  # fmt: skip
+    code, _, _ = _run(
+        capsys, "run", "--preset", "smoke", "--out", str(out), "--set", "max_steps=25"
+    )
     assert code == 0
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["max_steps"] == 25 and cfg["height"] == 12
@@ -99,11 +107,16 @@ def test_map_file_from_toml_and_map_command(capsys, tmp_path):
 @pytest.mark.slow
 def test_console_script_argparse_error_exit_2():
     exe = Path(sys.executable).with_name("stigmarl")
-    proc = subprocess.run([str(exe), "run", "--comm", "carrier-pigeon"], capture_output=True,
-                          text=True, check=False)  # fmt: skip
+    proc = subprocess.run(
+        [str(exe), "run", "--comm", "carrier-pigeon"], capture_output=True, text=True, check=False
+    )
     assert proc.returncode == 2 and "--comm" in proc.stderr
-    proc = subprocess.run([str(exe), "run", "--preset", "smoke", "--json"], capture_output=True,
-                          text=True, check=False)  # fmt: skip
+    proc = subprocess.run(
+        [str(exe), "run", "--preset", "smoke", "--json"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert proc.returncode == 0 and json.loads(proc.stdout)["method"] == "random"
 
 
@@ -154,13 +167,14 @@ def test_run_is_evaluates_run_on_every_map(capsys):
     ],
 )
 @pytest.mark.parametrize("command", ["run", "evaluate", "replay"])
-def test_bad_comm_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, command, argv,
-                                                        needle):  # fmt: skip
+def test_bad_comm_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, command, argv, needle):
     """--comm and --dropout become one validated Comm before a command starts."""
     out = tmp_path / "out"
-    extra = {"run": ["--out", str(out)],
-             "evaluate": ["--method", "random", "--out", str(out)],
-             "replay": ["--method", "random", "--out", str(out / "r.gif")]}[command]  # fmt: skip
+    extra = {
+        "run": ["--out", str(out)],
+        "evaluate": ["--method", "random", "--out", str(out)],
+        "replay": ["--method", "random", "--out", str(out / "r.gif")],
+    }[command]
     code, stdout, err = _run(capsys, command, "--preset", "smoke", *argv, *extra)
     assert code == 2 and stdout == ""
     assert err.startswith("stigmarl: error: ") and err.count("\n") == 1
@@ -176,12 +190,20 @@ def test_evaluate_and_replay_take_a_newly_registered_method(capsys, tmp_path, mo
 
     m = methods.Method("walker", "rule", random_decide, "Walker", "#123456")
     monkeypatch.setitem(methods._REGISTRY, m.name, m)
-    code, _, err = _run(capsys, "evaluate", "--method", "walker", "--preset", "smoke",
-                        "--maps", "2", "--out", str(tmp_path / "ev"))  # fmt: skip
+    code, _, err = _run(
+        capsys, *argv("evaluate --method walker --preset smoke --maps 2 --out", tmp_path / "ev")
+    )
     assert code == 0, err
     rows = list(csv.DictReader((tmp_path / "ev" / "episodes.csv").open()))
     assert [(r["method"], r["run_seed"], r["map_index"]) for r in rows] == [
-        ("walker", "0", "0"), ("walker", "0", "1")]  # fmt: skip
-    code, _, err = _run(capsys, "replay", "--method", "walker", "--preset", "smoke", "--maps",
-                        "2", "--map-index", "1", "--out", str(tmp_path / "w.html"))  # fmt: skip
+        ("walker", "0", "0"),
+        ("walker", "0", "1"),
+    ]
+    code, _, err = _run(
+        capsys,
+        *argv(
+            "replay --method walker --preset smoke --maps 2 --map-index 1 --out",
+            tmp_path / "w.html",
+        ),
+    )
     assert code == 0, err

@@ -506,8 +506,14 @@ def _refuse_io(monkeypatch: pytest.MonkeyPatch) -> None:
     import io
     import os
 
-    for owner, name in [(builtins, "open"), (io, "open"), (os, "open"), (Path, "open"),
-                        (Path, "read_bytes"), (Path, "read_text")]:  # fmt: skip
+    for owner, name in [
+        (builtins, "open"),
+        (io, "open"),
+        (os, "open"),
+        (Path, "open"),
+        (Path, "read_bytes"),
+        (Path, "read_text"),
+    ]:
         monkeypatch.setattr(owner, name, refuse)
 
 

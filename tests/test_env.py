@@ -126,8 +126,16 @@ def test_env_and_compiled_episode_give_the_same_trajectory(comm, dropout):
     env.reset(seed=21)
     world = env.engine.world
     _, comm_rng = env_streams(21)
-    res = run_episode(cfg, world, "random", policy_rng=np.random.default_rng(4),
-                      comm_rng=comm_rng, comm=comm, dropout=dropout, trace=True)  # fmt: skip
+    res = run_episode(
+        cfg,
+        world,
+        "random",
+        policy_rng=np.random.default_rng(4),
+        comm_rng=comm_rng,
+        comm=comm,
+        dropout=dropout,
+        trace=True,
+    )
     env.reset(seed=21)
     assert np.array_equal(env.engine.pos, res.positions[0])
     for t, row in enumerate(res.actions, start=1):

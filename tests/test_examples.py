@@ -41,8 +41,9 @@ def test_custom_method_example_writes_its_episodes(tmp_path, capsys):
     for r in rows:
         s, k = int(r["run_seed"]), int(r["map_index"])
         policy_rng, comm_rng = run_streams(0, s, k)
-        res = run_episode(cfg, eval_world(cfg, 0, k), "victim_scent", policy_rng=policy_rng,
-                          comm_rng=comm_rng)  # fmt: skip
+        res = run_episode(
+            cfg, eval_world(cfg, 0, k), "victim_scent", policy_rng=policy_rng, comm_rng=comm_rng
+        )
         assert float(r["coverage_pct"]) == res.metrics["coverage_pct"]
 
 
@@ -58,9 +59,16 @@ def test_custom_method_policy_object_matches_the_compiled_loop():
         while env.agents:
             obs, _, _, _, infos = env.step(policy.act(obs, infos))
             positions.append(env.engine.pos.copy())
-        res = run_episode(cfg, env.engine.world, get_method("victim_scent"),
-                          policy_rng=np.random.default_rng(9), comm_rng=env_streams(4)[1],
-                          comm=comm, dropout=dropout, trace=True)  # fmt: skip
+        res = run_episode(
+            cfg,
+            env.engine.world,
+            get_method("victim_scent"),
+            policy_rng=np.random.default_rng(9),
+            comm_rng=env_streams(4)[1],
+            comm=comm,
+            dropout=dropout,
+            trace=True,
+        )
         np.testing.assert_array_equal(np.array(positions), res.positions)
         assert env.metrics()["coverage_pct"] == res.metrics["coverage_pct"]
 

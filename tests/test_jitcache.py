@@ -27,21 +27,35 @@ def fake(tmp_path: Path) -> Path:
     _write(root, "__init__.py", "")
     _write(root, "consts.py", "WALL = 1\n")
     _write(root, "sub/__init__.py", "")
-    _write(root, "sub/kern.py", "import numpy as np\nfrom numba import njit\n\n"
-                                "from fakepkg.consts import WALL\nfrom .helpers import (\n"
-                                "    twice,\n)\n")  # fmt: skip
+    _write(
+        root,
+        "sub/kern.py",
+        "import numpy as np\nfrom numba import njit\n\n"
+        "from fakepkg.consts import WALL\nfrom .helpers import (\n"
+        "    twice,\n)\n",
+    )
     _write(root, "sub/helpers.py", "from fakepkg import leaf\n\ndef twice(x):\n    return 2 * x\n")
     _write(root, "leaf.py", "X = 0\n")
-    _write(root, "other.py", "import os\n\ndef f():\n    import numba  # not at module level\n"
-                             "    return numba, 'numba'\n")  # fmt: skip
+    _write(
+        root,
+        "other.py",
+        "import os\n\ndef f():\n    import numba  # not at module level\n"
+        "    return numba, 'numba'\n",
+    )
     _write(root, "simd.py", "from numba.extending import intrinsic\n")
     return root
 
 
 def test_finds_numba_modules_and_what_they_import(fake: Path) -> None:
     # (``from fakepkg import leaf`` reads the package's ``__init__`` and its module ``leaf``)
-    assert kernel_files(fake) == ["__init__.py", "consts.py", "leaf.py", "simd.py",
-                                  "sub/helpers.py", "sub/kern.py"]  # fmt: skip
+    assert kernel_files(fake) == [
+        "__init__.py",
+        "consts.py",
+        "leaf.py",
+        "simd.py",
+        "sub/helpers.py",
+        "sub/kern.py",
+    ]
 
 
 def test_a_new_kernel_file_is_found_and_changes_the_digest(fake: Path) -> None:
@@ -77,9 +91,17 @@ def test_unreadable_or_empty_package_gives_none(fake: Path, tmp_path: Path) -> N
 
 def test_the_package_kernel_files() -> None:
     files = kernel_files(PACKAGE)
-    for rel in ("sim/fields.py", "sim/features.py", "sim/step.py", "sim/episode.py",
-                "sim/_simd.py", "sim/pcg64.py", "policies/kernels.py",  # import numba
-                "sim/maps.py", "sim/params.py"):  # their constants are compiled in
+    for rel in (
+        "sim/fields.py",
+        "sim/features.py",
+        "sim/step.py",
+        "sim/episode.py",
+        "sim/_simd.py",
+        "sim/pcg64.py",
+        "policies/kernels.py",  # import numba
+        "sim/maps.py",
+        "sim/params.py",
+    ):  # their constants are compiled in
         assert rel in files
     for rel in ("cli.py", "env.py", "_jitcache.py", "experiments/runner.py"):
         assert rel not in files

@@ -469,8 +469,12 @@ def test_frame_shared_scale() -> None:
 
 
 def test_font_covers_labels_digits_and_scale_texts() -> None:
-    for text in ("world coverage victim risk comm", "0123456789", "max 1.23e+03 -4.5%",
-                 "step 10/500  victims 3/20  rl_only (x=1):"):  # fmt: skip
+    for text in (
+        "world coverage victim risk comm",
+        "0123456789",
+        "max 1.23e+03 -4.5%",
+        "step 10/500  victims 3/20  rl_only (x=1):",
+    ):
         for ch in text:
             assert not np.array_equal(text_mask(ch), text_mask("?")) or ch == "?", ch
     assert text_mask("ab", 2).shape == (18, 22)

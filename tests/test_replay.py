@@ -38,6 +38,7 @@ from stigmarl.replay import (
 from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
 from stigmarl.training import ModelError, TrainConfig, load_model, train
+from tests.helpers import argv
 
 SMOKE = preset("smoke")
 
@@ -73,16 +74,23 @@ def _run(capsys, *argv):
 def test_replay_is_the_evaluation_run(method, comm, dropout, seed) -> None:
     ev = evaluate(method, SMOKE, maps=3, eval_seed=5, seeds=[seed], comm=comm, dropout=dropout)
     for k in range(3):
-        spec = make_spec(method, SMOKE, map_index=k, eval_seed=5, run_seed=seed, comm=comm,
-                         dropout=dropout)  # fmt: skip
+        spec = make_spec(
+            method, SMOKE, map_index=k, eval_seed=5, run_seed=seed, comm=comm, dropout=dropout
+        )
         ep = simulate(spec)
         assert ep.metrics == ev.records[k]
         assert ep.coverage[1:].tobytes() == ev.curves[k].tobytes()
         assert ep.coverage[-1] == ev.records[k]["coverage_pct"]
-        res = run_episode(SMOKE, eval_world(SMOKE, 5, k), method,
-                          policy_rng=stream(5, "policy", seed, k),
-                          comm_rng=stream(5, "comm", seed, k), comm=comm, dropout=dropout,
-                          trace=True)  # fmt: skip
+        res = run_episode(
+            SMOKE,
+            eval_world(SMOKE, 5, k),
+            method,
+            policy_rng=stream(5, "policy", seed, k),
+            comm_rng=stream(5, "comm", seed, k),
+            comm=comm,
+            dropout=dropout,
+            trace=True,
+        )
         np.testing.assert_array_equal(ep.positions, res.positions)
         np.testing.assert_array_equal(ep.actions, res.actions)
 
@@ -135,8 +143,12 @@ def test_auto_every() -> None:
 
 # ---------------------------------------------------------------------- the record
 def test_record_contents_and_determinism(tmp_path) -> None:
-    ep = simulate(make_spec("stigmergy", SMOKE, map_index=2, eval_seed=1, run_seed=4,
-                            comm="local", dropout=0.5), every=3)  # fmt: skip
+    ep = simulate(
+        make_spec(
+            "stigmergy", SMOKE, map_index=2, eval_seed=1, run_seed=4, comm="local", dropout=0.5
+        ),
+        every=3,
+    )
     a = save_record(ep, tmp_path / "a.npz")
     b = save_record(simulate(ep.spec, every=3), tmp_path / "b.npz")
     assert sha256_file(a) == sha256_file(b)  # same run, same bytes
@@ -228,8 +240,9 @@ def test_html_is_self_contained_and_carries_the_run() -> None:
 @pytest.mark.parametrize("ext", ["html", "gif", "mp4"])
 def test_cli_replay_writes_file_and_record(capsys, tmp_path, ext) -> None:
     out = tmp_path / f"run.{ext}"
-    code, stdout, err = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
-                             "--map-index", "1", "--seed", "2", "--out", out)  # fmt: skip
+    code, stdout, err = _run(
+        capsys, *argv("replay --method frontier --preset smoke --map-index 1 --seed 2 --out", out)
+    )
     assert code == 0 and err == ""
     assert out.is_file() and (tmp_path / "run.npz").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, "run.npz"])
@@ -239,24 +252,31 @@ def test_cli_replay_writes_file_and_record(capsys, tmp_path, ext) -> None:
     assert rec["meta"]["metrics"] == ev.records[1]
     # an existing output is refused without --force, kept byte for byte
     before = out.read_bytes()
-    code, _, err = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
-                        "--out", out)  # fmt: skip
+    code, _, err = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke", "--out", out)
     assert code == 2 and "exists" in err and err.count("\n") == 1
     assert out.read_bytes() == before
-    code, _, _ = _run(capsys, "replay", "--method", "frontier", "--preset", "smoke",
-                      "--map-index", "1", "--seed", "2", "--out", out, "--force")  # fmt: skip
+    code, _, _ = _run(
+        capsys,
+        *argv(
+            "replay --method frontier --preset smoke --map-index 1 --seed 2 --out", out, "--force"
+        ),
+    )
     assert code == 0
 
 
 def test_cli_replay_of_a_learned_model_matches_evaluate_csv(capsys, tmp_path, models) -> None:
     ev_dir = tmp_path / "ev"
-    code, _, _ = _run(capsys, "evaluate", "--method", "hybrid", "--model", models["hybrid"],
-                      "--maps", "3", "--out", ev_dir)  # fmt: skip
+    code, _, _ = _run(
+        capsys,
+        *argv("evaluate --method hybrid --model", models["hybrid"], "--maps 3 --out", ev_dir),
+    )
     assert code == 0
     rows = list(csv.DictReader((ev_dir / "episodes.csv").open()))
     out = tmp_path / "h.html"
-    code, _, err = _run(capsys, "replay", "--method", "hybrid", "--model", models["hybrid"],
-                        "--map-index", "2", "--out", out)  # fmt: skip
+    code, _, err = _run(
+        capsys,
+        *argv("replay --method hybrid --model", models["hybrid"], "--map-index 2 --out", out),
+    )
     assert code == 0, err
     rec = load_record(tmp_path / "h.npz")
     assert rec["run_seed"] == 3
@@ -264,49 +284,41 @@ def test_cli_replay_of_a_learned_model_matches_evaluate_csv(capsys, tmp_path, mo
     assert repr(rec["meta"]["metrics"]["team_return"]) == rows[2]["team_return"]
 
 
-def _bad_cases(models: dict[str, Path]) -> list[tuple[list, str]]:
-    h, r = str(models["hybrid"]), str(models["rl_only"])
+def _bad_cases(models: dict[str, Path]) -> list[tuple[list[str], str]]:
+    h, r = models["hybrid"], models["rl_only"]
+    gif, html = "--out {out}/r.gif", "--out {out}/r.html"
     return [
-        (["--method", "frontier", "--preset", "smoke", "--out", "{out}/r.png"], "extension"),
-        (["--method", "frontier", "--preset", "smoke", "--out", "{out}/r"], "extension"),
-        (["--method", "planner", "--preset", "smoke", "--out", "{out}/r.gif"], "method"),
-        (["--method", "frontier", "--preset", "smoke", "--map-index", "30", "--out",
-          "{out}/r.gif"], "out of range"),
-        (["--method", "frontier", "--preset", "smoke", "--map-index", "-1", "--out",
-          "{out}/r.gif"], "out of range"),
-        (["--method", "frontier", "--preset", "smoke", "--maps", "3", "--map-index", "3",
-          "--out", "{out}/r.gif"], "0 .. 2"),
-        (["--method", "hybrid", "--preset", "smoke", "--out", "{out}/r.html"], "needs a trained"),
-        (["--method", "frontier", "--model", h, "--out", "{out}/r.html"], "takes no model"),
-        (["--method", "rl_only", "--model", h, "--out", "{out}/r.html"], "trained for 'hybrid'"),
-        (["--method", "hybrid", "--model", r, "--out", "{out}/r.html"], "trained for 'rl_only'"),
-        (["--method", "hybrid", "--model", h, "--preset", "paper", "--out", "{out}/r.html"],
-         "differs"),
-        (["--method", "hybrid", "--model", h, "--preset", "smoke", "--set", "n_drones=4",
-          "--out", "{out}/r.html"], "differs"),
-        (["--method", "hybrid", "--model", h, "--run-seed", "0", "--out", "{out}/r.html"],
-         "seed 3"),
-        (["--method", "hybrid", "--model", "{out}/nothing", "--out", "{out}/r.html"],
-         "manifest"),
-        (["--method", "frontier", "--preset", "smoke", "--dropout", "0.5", "--out",
-          "{out}/r.gif"], "--dropout: link dropout needs comm='local'"),
-        (["--method", "frontier", "--preset", "smoke", "--every", "0", "--out", "{out}/r.gif"],
-         "--every"),
-        (["--method", "frontier", "--preset", "smoke", "--seed", "-2", "--out", "{out}/r.gif"],
-         "--seed"),
-        (["--method", "frontier", "--preset", "smoke", "--fps", "10", "--out", "{out}/r.html"],
-         "--fps"),
-        (["--method", "frontier", "--preset", "tiny", "--out", "{out}/r.gif"], "preset"),
-        (["--method", "frontier", "--preset", "smoke", "--set", "episodes=3", "--out",
-          "{out}/r.gif"], "training key"),
-    ]  # fmt: skip
+        (argv("--method frontier --preset smoke --out {out}/r.png"), "extension"),
+        (argv("--method frontier --preset smoke --out {out}/r"), "extension"),
+        (argv("--method planner --preset smoke", gif), "method"),
+        (argv("--method frontier --preset smoke --map-index 30", gif), "out of range"),
+        (argv("--method frontier --preset smoke --map-index -1", gif), "out of range"),
+        (argv("--method frontier --preset smoke --maps 3 --map-index 3", gif), "0 .. 2"),
+        (argv("--method hybrid --preset smoke", html), "needs a trained"),
+        (argv("--method frontier --model", h, html), "takes no model"),
+        (argv("--method rl_only --model", h, html), "trained for 'hybrid'"),
+        (argv("--method hybrid --model", r, html), "trained for 'rl_only'"),
+        (argv("--method hybrid --model", h, "--preset paper", html), "differs"),
+        (argv("--method hybrid --model", h, "--preset smoke --set n_drones=4", html), "differs"),
+        (argv("--method hybrid --model", h, "--run-seed 0", html), "seed 3"),
+        (argv("--method hybrid --model {out}/nothing", html), "manifest"),
+        (
+            argv("--method frontier --preset smoke --dropout 0.5", gif),
+            "--dropout: link dropout needs comm='local'",
+        ),
+        (argv("--method frontier --preset smoke --every 0", gif), "--every"),
+        (argv("--method frontier --preset smoke --seed -2", gif), "--seed"),
+        (argv("--method frontier --preset smoke --fps 10", html), "--fps"),
+        (argv("--method frontier --preset tiny", gif), "preset"),
+        (argv("--method frontier --preset smoke --set episodes=3", gif), "training key"),
+    ]
 
 
 def test_cli_bad_input_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, models) -> None:
-    for i, (argv, needle) in enumerate(_bad_cases(models)):
+    for i, (words, needle) in enumerate(_bad_cases(models)):
         out = tmp_path / f"case{i}"
         out.mkdir()
-        args = [a.replace("{out}", str(out)) for a in argv]
+        args = [a.replace("{out}", str(out)) for a in words]
         code, stdout, err = _run(capsys, "replay", *args)
         assert code == 2, (args, err)
         assert err.startswith("stigmarl: error: ") and err.count("\n") == 1, (args, err)
@@ -321,8 +333,7 @@ def test_make_spec_errors_are_value_errors(models) -> None:
     with pytest.raises(ModelError, match="needs a trained model"):
         make_spec("hybrid", SMOKE)
     with pytest.raises(ModelError, match="config hash"):
-        make_spec("hybrid", EnvConfig(**{**SMOKE.to_dict(), "max_steps": 61}),
-                  model=model)  # fmt: skip
+        make_spec("hybrid", EnvConfig(**{**SMOKE.to_dict(), "max_steps": 61}), model=model)
     assert make_spec("hybrid", SMOKE, model=model, run_seed=3).run_seed == 3
 
 
@@ -334,14 +345,15 @@ def test_paper_config_replay_size_and_time(capsys, tmp_path) -> None:
     for ext in ("html", "gif"):
         out = tmp_path / f"paper.{ext}"
         start = time.perf_counter()
-        code, _, err = _run(capsys, "replay", "--method", "frontier", "--preset", "paper",
-                            "--map-index", "0", "--out", out, "--force")  # fmt: skip
+        code, _, err = _run(
+            capsys,
+            *argv("replay --method frontier --preset paper --map-index 0 --out", out, "--force"),
+        )
         wall = time.perf_counter() - start
         assert code == 0, err
         size = out.stat().st_size
         assert size < 20e6
         record = (tmp_path / "paper.npz").stat().st_size
-        rows.append(f"paper {ext}: {size / 1e6:.2f} MB, record {record / 1e6:.2f} MB, "
-                    f"{wall:.1f} s")  # fmt: skip
+        rows.append(f"paper {ext}: {size / 1e6:.2f} MB, record {record / 1e6:.2f} MB, {wall:.1f} s")
     with capsys.disabled():
         print("\n" + "\n".join(rows))

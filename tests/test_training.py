@@ -18,6 +18,7 @@ from stigmarl.config import ConfigError, preset, resolve_config
 from stigmarl.evaluation import RECORD_COLUMNS, eval_world, evaluate
 from stigmarl.io import save_npz, sha256_file
 from stigmarl.training import ModelError, TrainConfig, epsilon, load_model, train
+from tests.helpers import argv
 
 SMOKE = preset("smoke")
 EXE = str(Path(sys.executable).with_name("stigmarl"))
@@ -36,10 +37,15 @@ def test_epsilon_schedule():
 
 @pytest.mark.parametrize(
     "kwargs,key",
-    [({"episodes": 0}, "episodes"), ({"learning_rate": 0.0}, "learning_rate"),
-     ({"discount": 1.5}, "discount"), ({"q_sharing": "pooled"}, "q_sharing"),
-     ({"episodes": 2.5}, "episodes"), ({"checkpoint_every": 0}, "checkpoint_every")],
-)  # fmt: skip
+    [
+        ({"episodes": 0}, "episodes"),
+        ({"learning_rate": 0.0}, "learning_rate"),
+        ({"discount": 1.5}, "discount"),
+        ({"q_sharing": "pooled"}, "q_sharing"),
+        ({"episodes": 2.5}, "episodes"),
+        ({"checkpoint_every": 0}, "checkpoint_every"),
+    ],
+)
 def test_train_config_validation(kwargs, key):
     with pytest.raises(ConfigError, match=f"^{key}:"):
         TrainConfig(**kwargs)
@@ -100,13 +106,15 @@ def test_resume_in_process_equals_uninterrupted(tmp_path):
 
 @pytest.mark.slow
 def test_sigkill_then_resume_is_byte_identical(tmp_path):
-    args = ["train", "--method", "hybrid", "--preset", "smoke", "--seed", "1",
-            "--episodes", "6000", "--checkpoint-every", "100"]  # fmt: skip
+    args = argv(
+        "train --method hybrid --preset smoke --seed 1 --episodes 6000 --checkpoint-every 100"
+    )
     ref = tmp_path / "ref"
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "killed"
-    proc = subprocess.Popen([EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.monotonic() + 120
     manifest = victim / "manifest.json"
     while time.monotonic() < deadline:
@@ -159,19 +167,20 @@ def test_cli_refuses_non_empty_out_and_keeps_it(capsys, tmp_path):
     (out / "precious.txt").write_text("keep me")
     code, err = _cli(capsys, "train", "--method", "hybrid", "--preset", "smoke", "--out", str(out))
     assert code == 2 and "not empty" in err
-    code, err = _cli(capsys, "evaluate", "--method", "random", "--preset", "smoke", "--out",
-                     str(out))  # fmt: skip
+    code, err = _cli(
+        capsys, "evaluate", "--method", "random", "--preset", "smoke", "--out", str(out)
+    )
     assert code == 2 and "not empty" in err
     assert _files(out) == {"precious.txt": b"keep me"}
-    code, err = _cli(capsys, "train", "--method", "hybrid", "--preset", "smoke", "--out",
-                     str(tmp_path / "none"), "--resume")  # fmt: skip
+    code, err = _cli(
+        capsys, *argv("train --method hybrid --preset smoke --out", tmp_path / "none", "--resume")
+    )
     assert code == 2 and "no checkpoint" in err
 
 
 def test_resume_with_other_settings_is_refused(capsys, tmp_path):
     out = tmp_path / "o"
-    base = ["train", "--method", "hybrid", "--preset", "smoke", "--episodes", "50",
-            "--out", str(out)]  # fmt: skip
+    base = argv("train --method hybrid --preset smoke --episodes 50 --out", out)
     assert main(base) == 0
     before = _files(out)
     code, err = _cli(capsys, *base, "--resume", "--set", "learning_rate=0.5")
@@ -182,8 +191,9 @@ def test_resume_with_other_settings_is_refused(capsys, tmp_path):
 
 
 def test_mismatched_model_is_refused_with_the_difference(capsys, smoke_model, tmp_path):
-    code, err = _cli(capsys, "evaluate", "--method", "rl_only", "--model", str(smoke_model),
-                     "--out", str(tmp_path / "a"))  # fmt: skip
+    code, err = _cli(
+        capsys, *argv("evaluate --method rl_only --model", smoke_model, "--out", tmp_path / "a")
+    )
     assert code == 2 and "trained for 'hybrid'" in err
     base = ["evaluate", "--method", "hybrid", "--model", str(smoke_model), "--preset", "smoke"]
     code, err = _cli(capsys, *base, "--set", "n_drones=2", "--out", str(tmp_path / "b"))
@@ -213,8 +223,12 @@ def test_truncated_corrupted_and_pickled_models_are_refused(smoke_model, tmp_pat
     with pytest.raises(ModelError, match="truncated or corrupted|not a valid"):
         load_model(bad)
     pick = _copy(smoke_model, tmp_path / "pickle")
-    np.savez(pick / name, table=np.array([0]), row=np.array([0]),
-             values=np.array([{"evil": 1}], dtype=object))  # fmt: skip
+    np.savez(
+        pick / name,
+        table=np.array([0]),
+        row=np.array([0]),
+        values=np.array([{"evil": 1}], dtype=object),
+    )
     manifest = json.loads((pick / "manifest.json").read_text())
     manifest["file_sha256"]["model"] = sha256_file(pick / name)
     (pick / "manifest.json").write_text(json.dumps(manifest))
@@ -243,8 +257,17 @@ def test_truncated_corrupted_and_pickled_models_are_refused(smoke_model, tmp_pat
 
 def test_evaluate_cli_outputs(capsys, smoke_model, tmp_path):
     out = tmp_path / "ev"
-    assert main(["evaluate", "--method", "hybrid", "--model", str(smoke_model), "--maps", "4",
-                 "--comm", "local", "--dropout", "0.5", "--out", str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            argv(
+                "evaluate --method hybrid --model",
+                smoke_model,
+                "--maps 4 --comm local --dropout 0.5 --out",
+                out,
+            )
+        )
+        == 0
+    )
     lines = (out / "episodes.csv").read_text().splitlines()
     assert lines[0].split(",") == list(RECORD_COLUMNS)
     # renamed from train_seed, map_seed: one name per concept
@@ -316,8 +339,9 @@ def test_manifest_with_a_bad_config_is_one_line_exit_2(model_dir, tmp_path, caps
     manifest = json.loads((bad / "manifest.json").read_text())
     manifest["config"]["warp_drive"] = 1
     (bad / "manifest.json").write_text(json.dumps(manifest))
-    code = main(["evaluate", "--method", "hybrid", "--model", str(bad), "--out",
-                 str(tmp_path / "o")])  # fmt: skip
+    code = main(
+        ["evaluate", "--method", "hybrid", "--model", str(bad), "--out", str(tmp_path / "o")]
+    )
     err = capsys.readouterr().err
     assert code == 2 and "config is not valid" in err and err.count("\n") == 1
 

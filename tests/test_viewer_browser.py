@@ -15,9 +15,11 @@ from pathlib import Path
 import pytest
 
 from stigmarl.cli import main
+from tests.helpers import argv
 
-CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists()
-                                        else None)  # fmt: skip
+CHROMIUM = shutil.which("chromium") or (
+    "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
+)
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 
 pytestmark = [
@@ -53,10 +55,19 @@ def driver(tmp_path_factory):
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
     profile = tmp_path_factory.mktemp("chromium-profile")
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                "--no-first-run", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage",
-                "--window-size=1400,1000", f"--user-data-dir={profile}"):  # fmt: skip
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        "--window-size=1400,1000",
+        f"--user-data-dir={profile}",
+    ):
         opts.add_argument(arg)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     drv = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
@@ -77,15 +88,22 @@ def smoke_run(tmp_path_factory) -> dict:
     (row,) = [r for r in rows if (int(r["run_seed"]), int(r["map_index"])) == (SEED, MAP)]
     assert float(row["coverage_pct"]) < 100.0  # a final value that says something
     html = root / "run.html"
-    assert main(["replay", *args, "--maps", "3", "--map-index", str(MAP), "--run-seed",
-                 str(SEED), "--out", str(html)]) == 0  # fmt: skip
+    assert (
+        main(
+            ["replay", *args, *argv("--maps 3 --map-index", MAP, "--run-seed", SEED, "--out", html)]
+        )
+        == 0
+    )
     return {"html": html, "row": row}
 
 
 def _open(driver, path: Path) -> None:
     driver.get(path.resolve().as_uri())
-    ok = _wait(lambda: driver.execute_script(
-        "return !!(window.viewer && (window.viewer.ready || window.viewer.error))"))  # fmt: skip
+    ok = _wait(
+        lambda: driver.execute_script(
+            "return !!(window.viewer && (window.viewer.ready || window.viewer.error))"
+        )
+    )
     assert ok, "the viewer did not start"
     assert driver.execute_script("return window.viewer.error") is None
 
@@ -204,5 +222,7 @@ def test_large_preset_replay_opens(driver, tmp_path) -> None:
     driver.execute_script("window.viewer.seek(1000)")
     assert _state(driver)["step"] == 1000
     assert _errors(driver) == []
-    print(f"\nlarge html: {out.stat().st_size / 1e6:.2f} MB, written in {written:.1f} s, opened "
-          f"in {opened:.1f} s, {draw:.1f} ms per drawn step")  # fmt: skip
+    print(
+        f"\nlarge html: {out.stat().st_size / 1e6:.2f} MB, written in {written:.1f} s, opened "
+        f"in {opened:.1f} s, {draw:.1f} ms per drawn step"
+    )

@@ -20,8 +20,9 @@ import re
 from pathlib import Path
 
 _NUMBA_IMPORT = re.compile(rb"^(?:from[ \t]+numba[ \t.]|import[ \t]+numba\b)", re.MULTILINE)
-_FROM_IMPORT = re.compile(rb"^from[ \t]+(\.*[\w.]*)[ \t]+import[ \t]*(\([^)]*\)|[^\n]*)",
-                          re.MULTILINE)  # fmt: skip
+_FROM_IMPORT = re.compile(
+    rb"^from[ \t]+(\.*[\w.]*)[ \t]+import[ \t]*(\([^)]*\)|[^\n]*)", re.MULTILINE
+)
 
 
 def kernel_files(root: Path) -> list[str] | None:
@@ -36,8 +37,9 @@ def kernel_files(root: Path) -> list[str] | None:
         sources = {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*.py")}
     except OSError:
         return None
-    todo = [rel for rel, text in sources.items()
-            if b"numba" in text and _NUMBA_IMPORT.search(text)]  # (the regex alone: 1 ms)
+    todo = [
+        rel for rel, text in sources.items() if b"numba" in text and _NUMBA_IMPORT.search(text)
+    ]  # (the regex alone: 1 ms)
     found = set(todo)
     while todo:
         rel = todo.pop()

@@ -98,8 +98,9 @@ class QModel:
         ]
         for what, have, need in checks:
             if have != need:
-                raise ModelError(f"model: {what} differs: the model has {have!r}, "
-                                 f"the env needs {need!r}")  # fmt: skip
+                raise ModelError(
+                    f"model: {what} differs: the model has {have!r}, the env needs {need!r}"
+                )
 
 
 def _compact(q: np.ndarray, touched: np.ndarray) -> dict[str, np.ndarray]:
@@ -168,10 +169,17 @@ def load_model(folder: str | Path) -> QModel:
             raise ModelError(f"model: array {name!r} of {path} does not match its sha256")
     n_tables, n_st = int(manifest["n_tables"]), int(manifest["n_states"])
     table, row, values = arrays["table"], arrays["row"], arrays["values"]
-    if values.shape != (len(row), N_ACTIONS) or len(table) != len(row) \
-            or table.dtype.kind != "i" or row.dtype.kind != "i" or values.dtype.kind != "f" \
-            or (len(row) and (table.min() < 0 or row.min() < 0 or table.max() >= n_tables
-                              or row.max() >= n_st)):  # fmt: skip
+    if (
+        values.shape != (len(row), N_ACTIONS)
+        or len(table) != len(row)
+        or table.dtype.kind != "i"
+        or row.dtype.kind != "i"
+        or values.dtype.kind != "f"
+        or (
+            len(row)
+            and (table.min() < 0 or row.min() < 0 or table.max() >= n_tables or row.max() >= n_st)
+        )
+    ):
         raise ModelError(f"model: {path} arrays do not fit {n_tables} tables of {n_st} states")
     q = np.full((n_tables, n_st, N_ACTIONS), float(manifest["train_config"]["q_init"]))
     touched = np.zeros((n_tables, n_st), dtype=np.bool_)
@@ -191,8 +199,10 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ModelError(f"model: {path} is not a stigmarl Q-table manifest")
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise ModelError(f"model: format version {manifest.get('format_version')!r} is not "
-                         f"supported (this stigmarl reads version {FORMAT_VERSION})")  # fmt: skip
+        raise ModelError(
+            f"model: format version {manifest.get('format_version')!r} is not "
+            f"supported (this stigmarl reads version {FORMAT_VERSION})"
+        )
     missing = [k for k in _MANIFEST_TYPES if k not in manifest]
     if missing:
         raise ModelError(f"model: {path} lacks {', '.join(missing)}")
@@ -212,16 +222,36 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
 
 
 _MANIFEST_TYPES: dict[str, type] = {
-    "method": str, "features": str, "n_actions": int, "n_drones": int, "n_tables": int,
-    "n_states": int, "config": dict, "config_hash": str, "seed": int, "episodes_done": int,
-    "model_file": str, "file_sha256": dict, "array_sha256": dict, "train_config": dict,
+    "method": str,
+    "features": str,
+    "n_actions": int,
+    "n_drones": int,
+    "n_tables": int,
+    "n_states": int,
+    "config": dict,
+    "config_hash": str,
+    "seed": int,
+    "episodes_done": int,
+    "model_file": str,
+    "file_sha256": dict,
+    "array_sha256": dict,
+    "train_config": dict,
     "log_sha256": str,
-}  # fmt: skip
+}
 
 
-def _manifest(method: str, seed: int, cfg: EnvConfig, tc: TrainConfig, done: int,
-              n_tables: int, model_file: str, file_sha: str, arrays: Mapping[str, np.ndarray],
-              log_sha: str) -> dict[str, Any]:  # fmt: skip
+def _manifest(
+    method: str,
+    seed: int,
+    cfg: EnvConfig,
+    tc: TrainConfig,
+    done: int,
+    n_tables: int,
+    model_file: str,
+    file_sha: str,
+    arrays: Mapping[str, np.ndarray],
+    log_sha: str,
+) -> dict[str, Any]:
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -253,8 +283,9 @@ def _manifest(method: str, seed: int, cfg: EnvConfig, tc: TrainConfig, done: int
     }
 
 
-def _check_resume(manifest: dict[str, Any], method: str, seed: int, cfg: EnvConfig,
-                  tc: TrainConfig) -> None:  # fmt: skip
+def _check_resume(
+    manifest: dict[str, Any], method: str, seed: int, cfg: EnvConfig, tc: TrainConfig
+) -> None:
     checks = [
         ("method", manifest["method"], method),
         ("seed", manifest["seed"], seed),
@@ -267,11 +298,14 @@ def _check_resume(manifest: dict[str, Any], method: str, seed: int, cfg: EnvConf
             checks.append((key, saved.get(key), now[key]))
     for what, have, need in checks:
         if have != need:
-            raise ModelError(f"--resume: {what} differs from the checkpoint "
-                             f"(checkpoint {have!r}, now {need!r})")  # fmt: skip
+            raise ModelError(
+                f"--resume: {what} differs from the checkpoint (checkpoint {have!r}, now {need!r})"
+            )
     if manifest["episodes_done"] > tc.episodes:
-        raise ModelError(f"--resume: the checkpoint already has {manifest['episodes_done']} "
-                         f"episodes, more than --episodes {tc.episodes}")  # fmt: skip
+        raise ModelError(
+            f"--resume: the checkpoint already has {manifest['episodes_done']} "
+            f"episodes, more than --episodes {tc.episodes}"
+        )
 
 
 def _read_log_prefix(path: Path, done: int, expected_sha: str) -> list[tuple]:
@@ -296,21 +330,41 @@ def prepare_out(out: Path, resume: bool, force: bool) -> None:
             raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
         return
     if out.is_dir() and any(out.iterdir()) and not force:
-        raise ModelError(f"--out: {out} is not empty (use --resume to continue or --force "
-                         "to start over)")  # fmt: skip
+        raise ModelError(
+            f"--out: {out} is not empty (use --resume to continue or --force to start over)"
+        )
 
 
-def _checkpoint(out: Path, method: str, seed: int, cfg: EnvConfig, tc: TrainConfig, done: int,
-                n_tables: int, q: np.ndarray, touched: np.ndarray,
-                log: str) -> None:  # fmt: skip
+def _checkpoint(
+    out: Path,
+    method: str,
+    seed: int,
+    cfg: EnvConfig,
+    tc: TrainConfig,
+    done: int,
+    n_tables: int,
+    q: np.ndarray,
+    touched: np.ndarray,
+    log: str,
+) -> None:
     arrays = _compact(q, touched)
     name = _model_name(done)
     # Intermediate checkpoints only guard against a crash: stored uncompressed (writing one
     # is then ~10x cheaper); the final model is compressed (a few MB for the paper config).
     save_npz(out / name, arrays, compress=done == tc.episodes)
     atomic_write_text(out / "train_log.csv", log)
-    manifest = _manifest(method, seed, cfg, tc, done, n_tables, name, sha256_file(out / name),
-                         arrays, hashlib.sha256(log.encode()).hexdigest())  # fmt: skip
+    manifest = _manifest(
+        method,
+        seed,
+        cfg,
+        tc,
+        done,
+        n_tables,
+        name,
+        sha256_file(out / name),
+        arrays,
+        hashlib.sha256(log.encode()).hexdigest(),
+    )
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     for old in out.glob("model-*.npz"):
         if old.name != name:

@@ -25,9 +25,15 @@ from stigmarl.sim.maps import generate_world
 __all__ = ["main"]
 
 METRIC_ORDER = (
-    "coverage_pct", "victims_pct", "first_victim_step", "first_victim_found",
-    "steps_to_90_coverage", "collisions", "hazard_entries", "team_return",
-)  # fmt: skip
+    "coverage_pct",
+    "victims_pct",
+    "first_victim_step",
+    "first_victim_found",
+    "steps_to_90_coverage",
+    "collisions",
+    "hazard_entries",
+    "team_return",
+)
 
 
 class UsageError(Exception):
@@ -48,12 +54,12 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser("run", help="one episode of rule-based methods on an evaluation map")
-    run.add_argument("--method", default="random",
-                     help=f"{', '.join(RULE_METHODS)} or 'all'")  # fmt: skip
+    run.add_argument("--method", default="random", help=f"{', '.join(RULE_METHODS)} or 'all'")
     _add_config_args(run)
     run.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
-    run.add_argument("--map-index", type=int, default=0,
-                     help="evaluation map index under the seed (default 0)")  # fmt: skip
+    run.add_argument(
+        "--map-index", type=int, default=0, help="evaluation map index under the seed (default 0)"
+    )
     _add_comm_args(run)
     run.add_argument("--out", type=Path, help="write config.json, metrics.json, curves.csv here")
     run.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
@@ -61,9 +67,13 @@ def _parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train tabular Q-learning (SPEC §8) with checkpoints")
     tr.add_argument("--method", required=True, help=", ".join(LEARNED_METHODS))
-    tr.add_argument("--seed", type=int, default=0,
-                    help="root seed of the run: the run seed (run_seed) of the trained model's "
-                    "evaluation runs (default 0)")  # fmt: skip
+    tr.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="root seed of the run: the run seed (run_seed) of the trained model's "
+        "evaluation runs (default 0)",
+    )
     tr.add_argument("--episodes", type=int, help="training episodes (default 5000)")
     tr.add_argument("--checkpoint-every", type=int, help="episodes between checkpoints (500)")
     _add_config_args(tr)
@@ -76,10 +86,14 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--model", type=Path, help="trained model folder (learned methods)")
     ev.add_argument("--maps", type=int, default=30, help="evaluation maps (default 30)")
     ev.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
-    ev.add_argument("--seeds", type=int, default=1,
-                    help="number of run seeds (policy seeds 0 .. N - 1) of a rule-based method "
-                    "(default 1); a learned method's run seed is its model's training "
-                    "seed")  # fmt: skip
+    ev.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="number of run seeds (policy seeds 0 .. N - 1) of a rule-based method "
+        "(default 1); a learned method's run seed is its model's training "
+        "seed",
+    )
     _add_config_args(ev, preset_default=None)
     _add_comm_args(ev)
     ev.add_argument("--out", type=Path, required=True, help="output folder")
@@ -88,40 +102,64 @@ def _parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("reproduce", help="run the paper protocol: tables, figures, report")
     rp.add_argument("--preset", default="paper", help="paper, quick or smoke")
     rp.add_argument("--config", type=Path, help="TOML file of env, training and protocol keys")
-    rp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override one key (repeatable)")  # fmt: skip
+    rp.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one key (repeatable)",
+    )
     rp.add_argument("--out", type=Path, help="output folder (default results/PRESET)")
     rp.add_argument("--workers", type=int, help="parallel jobs (default: every core)")
     rp.add_argument("--backend", default="local", choices=["local", "ray"])
     rp.add_argument("--ray-address", help="HOST:PORT of a running Ray cluster (--backend ray)")
     rp.add_argument("--resume", action="store_true", help="reuse the finished jobs in --out")
 
-    rl = sub.add_parser("replay", help="re-simulate one evaluation run as a GIF, MP4 or HTML "
-                        "replay (and an .npz record)")  # fmt: skip
+    rl = sub.add_parser(
+        "replay",
+        help="re-simulate one evaluation run as a GIF, MP4 or HTML replay (and an .npz record)",
+    )
     rl.add_argument("--method", required=True, help=", ".join(METHODS))
     rl.add_argument("--model", type=Path, help="trained model folder (learned methods)")
-    rl.add_argument("--map-index", type=int, default=0,
-                    help="evaluation map index, 0 .. MAPS - 1 (default 0)")  # fmt: skip
-    rl.add_argument("--maps", type=int, default=30,
-                    help="evaluation maps of the run's protocol (30): the range of "
-                    "--map-index")  # fmt: skip
+    rl.add_argument(
+        "--map-index", type=int, default=0, help="evaluation map index, 0 .. MAPS - 1 (default 0)"
+    )
+    rl.add_argument(
+        "--maps",
+        type=int,
+        default=30,
+        help="evaluation maps of the run's protocol (30): the range of --map-index",
+    )
     rl.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
-    rl.add_argument("--run-seed", type=int,
-                    help="the run's seed: policy seed of a rule-based method (default 0); a "
-                    "learned method's is its model's training seed")  # fmt: skip
+    rl.add_argument(
+        "--run-seed",
+        type=int,
+        help="the run's seed: policy seed of a rule-based method (default 0); a "
+        "learned method's is its model's training seed",
+    )
     _add_config_args(rl, preset_default=None)
     _add_comm_args(rl)
-    rl.add_argument("--every", type=int,
-                    help="keep the fields (and GIF/MP4 frames) every K steps (default: by "
-                    "format: mp4 1, gif max_steps/250, html by size)")  # fmt: skip
+    rl.add_argument(
+        "--every",
+        type=int,
+        help="keep the fields (and GIF/MP4 frames) every K steps (default: by "
+        "format: mp4 1, gif max_steps/250, html by size)",
+    )
     rl.add_argument("--cell-px", type=int, help="GIF/MP4 pixels per cell (default by grid)")
     rl.add_argument("--fps", type=float, help="GIF/MP4 frames per second (gif 10, mp4 20)")
-    rl.add_argument("--fields-dtype", default="uint8", choices=["uint8", "float32"],
-                    help="fields in the .npz record (default uint8 on the per-layer "
-                    "scale)")  # fmt: skip
-    rl.add_argument("--out", type=Path, required=True,
-                    help="FILE.gif, FILE.mp4 or FILE.html; the record goes to "
-                    "FILE.npz")  # fmt: skip
+    rl.add_argument(
+        "--fields-dtype",
+        default="uint8",
+        choices=["uint8", "float32"],
+        help="fields in the .npz record (default uint8 on the per-layer scale)",
+    )
+    rl.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="FILE.gif, FILE.mp4 or FILE.html; the record goes to FILE.npz",
+    )
     rl.add_argument("--force", action="store_true", help="overwrite existing output files")
 
     show = sub.add_parser("config", help="print the resolved config as JSON")
@@ -137,15 +175,22 @@ def _parser() -> argparse.ArgumentParser:
 def _add_config_args(p: argparse.ArgumentParser, preset_default: str | None = "paper") -> None:
     p.add_argument("--preset", default=preset_default, help=f"one of {', '.join(PRESETS)}")
     p.add_argument("--config", type=Path, help="TOML file of config keys")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one config key (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config key (repeatable)",
+    )
 
 
 def _add_comm_args(p: argparse.ArgumentParser) -> None:
     # validated together into one Comm by _parse_comm (one line and exit 2 when bad)
     p.add_argument("--comm", default="global", help=f"{' or '.join(COMM_MODES)} (default global)")
-    p.add_argument("--dropout", default="0",
-                   help="local-comm link failure probability in [0, 1] (default 0)")  # fmt: skip
+    p.add_argument(
+        "--dropout", default="0", help="local-comm link failure probability in [0, 1] (default 0)"
+    )
 
 
 def _parse_comm(args: argparse.Namespace) -> None:
@@ -216,9 +261,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     elif args.method in rule_methods():
         methods = [args.method]
     else:
-        raise UsageError(f"--method: {args.method!r} is not a rule-based method (available: "
-                         f"{', '.join(rule_methods())}, all; learned methods: train, then "
-                         "evaluate)")  # fmt: skip
+        raise UsageError(
+            f"--method: {args.method!r} is not a rule-based method (available: "
+            f"{', '.join(rule_methods())}, all; learned methods: train, then "
+            "evaluate)"
+        )
     if args.seed < 0 or args.map_index < 0:
         raise UsageError("--seed and --map-index must be non-negative")
     if args.out is not None:
@@ -229,11 +276,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         # the streams of evaluate's run (policy seed 0, this map): the same episode
         policy_rng, comm_rng = run_streams(args.seed, 0, args.map_index)
-        res = run_episode(cfg, world, method, policy_rng=policy_rng, comm_rng=comm_rng,
-                          comm=args.comm)  # fmt: skip
+        res = run_episode(
+            cfg, world, method, policy_rng=policy_rng, comm_rng=comm_rng, comm=args.comm
+        )
         wall = time.perf_counter() - start
-        row = {"method": method, "seed": args.seed, "map_index": args.map_index,
-               **args.comm.as_dict(), **res.metrics}  # fmt: skip
+        row = {
+            "method": method,
+            "seed": args.seed,
+            "map_index": args.map_index,
+            **args.comm.as_dict(),
+            **res.metrics,
+        }
         rows.append((row, res.coverage_curve, wall))
     _print_rows(rows, as_json=args.json)
     if args.out is not None:
@@ -246,8 +299,7 @@ def _write_run(out: Path, cfg: EnvConfig, rows) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     cfg.save_json(out / "config.json")
-    atomic_write_text(out / "metrics.json",
-                      json.dumps([r for r, _, _ in rows], indent=2) + "\n")  # fmt: skip
+    atomic_write_text(out / "metrics.json", json.dumps([r for r, _, _ in rows], indent=2) + "\n")
     lines = ["method,step,coverage_pct"]
     for row, curve, _ in rows:
         lines += [f"{row['method']},{t + 1},{v!r}" for t, v in enumerate(curve.tolist())]
@@ -265,8 +317,10 @@ def _print_rows(rows, as_json: bool) -> None:
             print(json.dumps(row))
         return
     for row, _, wall in rows:
-        print(f"{row['method']} (seed {row['seed']}, map {row['map_index']}, {row['comm']} comm"
-              f"{_dropout_text(row)}, {wall * 1e3:.1f} ms)")  # fmt: skip
+        print(
+            f"{row['method']} (seed {row['seed']}, map {row['map_index']}, {row['comm']} comm"
+            f"{_dropout_text(row)}, {wall * 1e3:.1f} ms)"
+        )
         for key in METRIC_ORDER:
             v = row[key]
             text = f"{v:.2f}" if isinstance(v, float) else str(v)
@@ -282,8 +336,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     LEARNED_METHODS = learned_methods()
 
     if args.method not in LEARNED_METHODS:
-        raise UsageError(f"--method: {args.method!r} is not a learned method "
-                         f"(choose from {', '.join(LEARNED_METHODS)})")  # fmt: skip
+        raise UsageError(
+            f"--method: {args.method!r} is not a learned method "
+            f"(choose from {', '.join(LEARNED_METHODS)})"
+        )
     if args.seed < 0:
         raise UsageError(f"--seed: must be non-negative, got {args.seed}")
     cfg, train_values = _split_config(args)
@@ -304,17 +360,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
             bar.done = bar._start_done = e
         bar.update()
 
-    res = train(args.method, args.seed, cfg, tc, args.out, resume=args.resume, force=args.force,
-                on_episode=on_episode)  # fmt: skip
+    res = train(
+        args.method,
+        args.seed,
+        cfg,
+        tc,
+        args.out,
+        resume=args.resume,
+        force=args.force,
+        on_episode=on_episode,
+    )
     bar.close()
     ran = res.episodes_done - res.resumed_from
     rate = ran / res.wall_seconds if res.wall_seconds > 0 else float("inf")
     resumed = f" (resumed at {res.resumed_from})" if res.resumed_from else ""
     f = res.final
-    print(f"trained {args.method} seed {args.seed}: {res.episodes_done} episodes{resumed} in "
-          f"{res.wall_seconds:.1f} s ({rate:.0f} episodes/s); last 100 episodes: coverage "
-          f"{f['coverage_pct']:.1f} %, victims {f['victims_pct']:.1f} %, team return "
-          f"{f['team_return']:.1f} -> {res.out}")  # fmt: skip
+    print(
+        f"trained {args.method} seed {args.seed}: {res.episodes_done} episodes{resumed} in "
+        f"{res.wall_seconds:.1f} s ({rate:.0f} episodes/s); last 100 episodes: coverage "
+        f"{f['coverage_pct']:.1f} %, victims {f['victims_pct']:.1f} %, team return "
+        f"{f['team_return']:.1f} -> {res.out}"
+    )
     return 0
 
 
@@ -344,26 +410,36 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from stigmarl.progress import Progress
 
     if args.method not in method_names():
-        raise UsageError(f"--method: unknown method {args.method!r} "
-                         f"(choose from {', '.join(method_names())})")  # fmt: skip
+        raise UsageError(
+            f"--method: unknown method {args.method!r} (choose from {', '.join(method_names())})"
+        )
     if args.maps < 1 or args.seeds < 1 or args.seed < 0:
         raise UsageError("--maps and --seeds must be >= 1, --seed non-negative")
     model, cfg = _model_and_config(args)
     _check_out(args.out, args.force)
     n_runs = args.maps * (1 if model is not None else args.seeds)
     bar = Progress(n_runs, f"evaluate {args.method}", unit="run")
-    result = evaluate(args.method, cfg, model=model, maps=args.maps, eval_seed=args.seed,
-                      seeds=range(args.seeds), comm=args.comm,
-                      on_run=lambda rec: bar.update())  # fmt: skip
+    result = evaluate(
+        args.method,
+        cfg,
+        model=model,
+        maps=args.maps,
+        eval_seed=args.seed,
+        seeds=range(args.seeds),
+        comm=args.comm,
+        on_run=lambda rec: bar.update(),
+    )
     bar.close()
     result.save(args.out)
     cfg.save_json(args.out / "config.json")
     cov = [r["coverage_pct"] for r in result.records]
     vic = [r["victims_pct"] for r in result.records]
-    print(f"evaluated {args.method} on {args.maps} maps ({len(result.records)} runs, "
-          f"{_comm_text(args.comm)}): "
-          f"coverage {sum(cov) / len(cov):.1f} %, victims {sum(vic) / len(vic):.1f} % "
-          f"-> {args.out}/episodes.csv, curves.npz")  # fmt: skip
+    print(
+        f"evaluated {args.method} on {args.maps} maps ({len(result.records)} runs, "
+        f"{_comm_text(args.comm)}): "
+        f"coverage {sum(cov) / len(cov):.1f} %, victims {sum(vic) / len(vic):.1f} % "
+        f"-> {args.out}/episodes.csv, curves.npz"
+    )
     return 0
 
 
@@ -386,23 +462,39 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             return
         bar.update(done - bar.done)
 
-    res = reproduce(protocol, env, tc, out, workers=args.workers, backend=args.backend,
-                    ray_address=args.ray_address, resume=args.resume, progress=progress,
-                    preset_name=args.preset)  # fmt: skip
+    res = reproduce(
+        protocol,
+        env,
+        tc,
+        out,
+        workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        resume=args.resume,
+        progress=progress,
+        preset_name=args.preset,
+    )
     if bar is not None:
         bar.close()
     if res.failed:
         for f in res.failed:
-            print(f"stigmarl: {f['label']} [{f['key']}]: {f['status']}: {f.get('error', '')}",
-                  file=sys.stderr)  # fmt: skip
-        print(f"stigmarl: {len(res.failed)} of {res.jobs} jobs did not finish; the others are "
-              f"kept in {out}/jobs (fix and rerun with --resume)", file=sys.stderr)  # fmt: skip
+            print(
+                f"stigmarl: {f['label']} [{f['key']}]: {f['status']}: {f.get('error', '')}",
+                file=sys.stderr,
+            )
+        print(
+            f"stigmarl: {len(res.failed)} of {res.jobs} jobs did not finish; the others are "
+            f"kept in {out}/jobs (fix and rerun with --resume)",
+            file=sys.stderr,
+        )
         return 1
     ph = res.phases
-    print(f"reproduced '{args.preset}': {res.jobs} jobs ({res.reused} reused) in "
-          f"{ph['total_seconds']:.1f} s (train {ph['train_seconds']:.1f} s, evaluate "
-          f"{ph['evaluate_seconds']:.1f} s, analysis {ph['analysis_seconds']:.1f} s) -> "
-          f"{out}/report.md, report.html")  # fmt: skip
+    print(
+        f"reproduced '{args.preset}': {res.jobs} jobs ({res.reused} reused) in "
+        f"{ph['total_seconds']:.1f} s (train {ph['train_seconds']:.1f} s, evaluate "
+        f"{ph['evaluate_seconds']:.1f} s, analysis {ph['analysis_seconds']:.1f} s) -> "
+        f"{out}/report.md, report.html"
+    )
     return 0
 
 
@@ -415,16 +507,21 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     out: Path = args.out
     fmt = rp.FORMATS.get(out.suffix.lower())
     if fmt is None:
-        raise UsageError(f"--out: unknown extension {out.suffix or '(none)'!r} of {out} "
-                         "(choose .gif, .mp4 or .html)")  # fmt: skip
+        raise UsageError(
+            f"--out: unknown extension {out.suffix or '(none)'!r} of {out} "
+            "(choose .gif, .mp4 or .html)"
+        )
     if args.method not in method_names():
-        raise UsageError(f"--method: unknown method {args.method!r} "
-                         f"(choose from {', '.join(method_names())})")  # fmt: skip
+        raise UsageError(
+            f"--method: unknown method {args.method!r} (choose from {', '.join(method_names())})"
+        )
     if args.maps < 1:
         raise UsageError(f"--maps: must be >= 1, got {args.maps}")
     if not 0 <= args.map_index < args.maps:
-        raise UsageError(f"--map-index: {args.map_index} is out of range: the evaluation maps "
-                         f"are 0 .. {args.maps - 1} (--maps {args.maps})")  # fmt: skip
+        raise UsageError(
+            f"--map-index: {args.map_index} is out of range: the evaluation maps "
+            f"are 0 .. {args.maps - 1} (--maps {args.maps})"
+        )
     if args.seed < 0:
         raise UsageError(f"--seed: must be non-negative, got {args.seed}")
     if args.run_seed is not None and args.run_seed < 0:
@@ -437,9 +534,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if (args.cell_px is not None or args.fps is not None) and fmt == "html":
         raise UsageError("--cell-px and --fps are for .gif and .mp4 output")
     model, cfg = _model_and_config(args)
-    spec = rp.make_spec(args.method, cfg, model=model, map_index=args.map_index,
-                        eval_seed=args.seed, run_seed=args.run_seed, comm=args.comm,
-                        maps=args.maps)  # fmt: skip
+    spec = rp.make_spec(
+        args.method,
+        cfg,
+        model=model,
+        map_index=args.map_index,
+        eval_seed=args.seed,
+        run_seed=args.run_seed,
+        comm=args.comm,
+        maps=args.maps,
+    )
     record = rp.record_path(out)
     if not args.force:
         for path in (out, record):
@@ -468,10 +572,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     rp.save_record(episode, record, fields_dtype=args.fields_dtype)
     wall = time.perf_counter() - start
     m = episode.metrics
-    print(f"replayed {args.method} (map {spec.map_index}, run seed {spec.run_seed}, eval seed "
-          f"{spec.eval_seed}, {_comm_text(spec.comm)}): {cfg.max_steps} steps, coverage "
-          f"{m['coverage_pct']:.2f} %, victims {m['victims_pct']:.1f} %; fields every {every} "
-          f"steps -> {out} ({_size(out)}), {record} ({_size(record)}) in {wall:.1f} s")  # fmt: skip
+    print(
+        f"replayed {args.method} (map {spec.map_index}, run seed {spec.run_seed}, eval seed "
+        f"{spec.eval_seed}, {_comm_text(spec.comm)}): {cfg.max_steps} steps, coverage "
+        f"{m['coverage_pct']:.2f} %, victims {m['victims_pct']:.1f} %; fields every {every} "
+        f"steps -> {out} ({_size(out)}), {record} ({_size(record)}) in {wall:.1f} s"
+    )
     return 0
 
 
@@ -500,9 +606,15 @@ def _cmd_map(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"run": _cmd_run, "train": _cmd_train, "evaluate": _cmd_evaluate,
-             "reproduce": _cmd_reproduce, "replay": _cmd_replay, "config": _cmd_config,
-             "map": _cmd_map}  # fmt: skip
+_COMMANDS = {
+    "run": _cmd_run,
+    "train": _cmd_train,
+    "evaluate": _cmd_evaluate,
+    "reproduce": _cmd_reproduce,
+    "replay": _cmd_replay,
+    "config": _cmd_config,
+    "map": _cmd_map,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -179,8 +179,10 @@ class EnvConfig:
         if sha is not None and sha != cfg.map_sha256:
             if cfg.map_file is None:
                 raise ConfigError("map_sha256: given without a map_file")
-            raise ConfigError(f"map_file: {cfg.map_file} has changed since the config was "
-                              f"saved (sha256 {cfg.map_sha256}, saved {sha})")  # fmt: skip
+            raise ConfigError(
+                f"map_file: {cfg.map_file} has changed since the config was "
+                f"saved (sha256 {cfg.map_sha256}, saved {sha})"
+            )
         return cfg
 
     # ------------------------------------------------------------------ helpers
@@ -369,8 +371,7 @@ def _check_generation_fits(c: EnvConfig) -> None:
     _require(
         c.exclusion_size <= min(c.height, c.width),
         "exclusion_size",
-        f"{c.exclusion_size} x {c.exclusion_size} zone does not fit a "
-        f"{c.height} x {c.width} grid",
+        f"{c.exclusion_size} x {c.exclusion_size} zone does not fit a {c.height} x {c.width} grid",
     )
     _require(
         c.start_size <= c.exclusion_size,
@@ -502,9 +503,7 @@ def resolve_config(
     else:
         name = base or "paper"
         if name not in PRESETS:
-            raise ConfigError(
-                f"preset: unknown preset {name!r} (choose from {', '.join(PRESETS)})"
-            )
+            raise ConfigError(f"preset: unknown preset {name!r} (choose from {', '.join(PRESETS)})")
         values = dict(PRESETS[name])
     given: set[str] = set()  # keys set explicitly (file, overrides), not by a preset
     if config_file is not None:
@@ -532,8 +531,10 @@ def resolve_config(
     if cfg.map_file is not None:
         for key, v in explicit.items():
             if v != getattr(cfg, key):
-                raise ConfigError(f"{key}: {v!r} conflicts with map_file {cfg.map_file} "
-                                  f"(the map has {getattr(cfg, key)})")  # fmt: skip
+                raise ConfigError(
+                    f"{key}: {v!r} conflicts with map_file {cfg.map_file} "
+                    f"(the map has {getattr(cfg, key)})"
+                )
     return cfg
 
 

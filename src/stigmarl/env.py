@@ -58,9 +58,18 @@ _terms_dict = eval(  # (the source is made from the REWARD_TERMS constants only)
 __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
 
 STATE_CHANNELS = (
-    "coverage", "victim", "risk", "comm", "obstacle", "hazard", "covered",
-    "victim_unfound", "victim_found", "drones", "battery",
-)  # fmt: skip
+    "coverage",
+    "victim",
+    "risk",
+    "comm",
+    "obstacle",
+    "hazard",
+    "covered",
+    "victim_unfound",
+    "victim_found",
+    "drones",
+    "battery",
+)
 """Channels of :meth:`StigmergyEnv.state`, a ``(11, H, W) float32`` array."""
 
 
@@ -117,8 +126,9 @@ class StigmergyEnv(ParallelEnv):
         state_high = np.ones((len(STATE_CHANNELS), h, w), dtype=np.float32)
         state_high[:4] = self.config.tau_max
         state_high[STATE_CHANNELS.index("drones")] = n
-        self.state_space = spaces.Box(low=np.zeros_like(state_high), high=state_high,
-                                      dtype=np.float32)  # fmt: skip
+        self.state_space = spaces.Box(
+            low=np.zeros_like(state_high), high=state_high, dtype=np.float32
+        )
         self._map_rng: np.random.Generator | None = None
         self._comm_rng: np.random.Generator | None = None
 

@@ -45,10 +45,20 @@ RULE_METHODS = ("random", "frontier", "stigmergy")
 METHODS = RULE_METHODS + LEARNED_METHODS
 """The paper's methods."""
 RECORD_COLUMNS = (
-    "method", "run_seed", "map_index", "comm", "dropout",
-    "coverage_pct", "victims_pct", "first_victim_step", "first_victim_found",
-    "steps_to_90_coverage", "collisions", "hazard_entries", "team_return",
-)  # fmt: skip
+    "method",
+    "run_seed",
+    "map_index",
+    "comm",
+    "dropout",
+    "coverage_pct",
+    "victims_pct",
+    "first_victim_step",
+    "first_victim_found",
+    "steps_to_90_coverage",
+    "collisions",
+    "hazard_entries",
+    "team_return",
+)
 """Columns of ``episodes.csv``, one row per run (SPEC §10). ``run_seed`` and ``map_index`` were
 named ``train_seed`` and ``map_seed`` in earlier files (:data:`OLD_COLUMNS`)."""
 OLD_COLUMNS = {"train_seed": "run_seed", "map_seed": "map_index"}
@@ -63,8 +73,10 @@ def eval_world(config: EnvConfig, eval_seed: int, k: int):
 def run_streams(eval_seed: int, run_seed: int, map_index: int):
     """The ``(policy, comm)`` generators of evaluation run ``(run_seed, map_index)``: the one
     place ``evaluate``, ``run`` and ``replay`` get a run's streams from."""
-    return (stream(eval_seed, "policy", run_seed, map_index),
-            stream(eval_seed, "comm", run_seed, map_index))  # fmt: skip
+    return (
+        stream(eval_seed, "policy", run_seed, map_index),
+        stream(eval_seed, "comm", run_seed, map_index),
+    )
 
 
 @dataclass
@@ -83,8 +95,9 @@ class EvalResult:
     def extend(self, other: EvalResult) -> None:
         """Append another result's runs."""
         self.records.extend(other.records)
-        self.curves = np.concatenate([self.curves, other.curves]) if len(self.curves) \
-            else other.curves  # fmt: skip
+        self.curves = (
+            np.concatenate([self.curves, other.curves]) if len(self.curves) else other.curves
+        )
 
     def csv_text(self) -> str:
         """``episodes.csv`` content (floats written exactly, with ``repr``)."""
@@ -92,16 +105,19 @@ class EvalResult:
         writer = csv.writer(buf, lineterminator="\n")
         writer.writerow(RECORD_COLUMNS)
         for rec in self.records:
-            writer.writerow([repr(v) if isinstance(v, float) else v
-                             for v in (rec[c] for c in RECORD_COLUMNS)])  # fmt: skip
+            writer.writerow(
+                [repr(v) if isinstance(v, float) else v for v in (rec[c] for c in RECORD_COLUMNS)]
+            )
         return buf.getvalue()
 
     def save(self, out: str | Path) -> list[Path]:
         """Write ``episodes.csv`` and ``curves.npz`` (``coverage`` ``(runs, steps)``)."""
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        return [atomic_write_text(out / "episodes.csv", self.csv_text()),
-                save_npz(out / "curves.npz", {"coverage": self.curves})]  # fmt: skip
+        return [
+            atomic_write_text(out / "episodes.csv", self.csv_text()),
+            save_npz(out / "curves.npz", {"coverage": self.curves}),
+        ]
 
 
 def evaluate(
@@ -131,8 +147,9 @@ def evaluate(
         on_run: called with each record as it finishes (progress bars).
     """
     if method not in method_names():
-        raise ConfigError(f"method: unknown method {method!r} "
-                          f"(choose from {', '.join(method_names())})")  # fmt: skip
+        raise ConfigError(
+            f"method: unknown method {method!r} (choose from {', '.join(method_names())})"
+        )
     row = get_method(method)
     if maps < 1:
         raise ConfigError(f"maps: must be >= 1, got {maps}")
@@ -161,11 +178,23 @@ def evaluate(
     for s in run_seeds:
         for k in range(maps):
             policy_rng, comm_rng = run_streams(eval_seed, s, k)
-            res = run_episode(config, eval_world(config, eval_seed, k), row,
-                              policy_rng=policy_rng, comm_rng=comm_rng, comm=comm_value, q=q,
-                              params=params)  # fmt: skip
-            rec = {"method": method, "run_seed": s, "map_index": k, **comm_value.as_dict(),
-                   **res.metrics}  # fmt: skip
+            res = run_episode(
+                config,
+                eval_world(config, eval_seed, k),
+                row,
+                policy_rng=policy_rng,
+                comm_rng=comm_rng,
+                comm=comm_value,
+                q=q,
+                params=params,
+            )
+            rec = {
+                "method": method,
+                "run_seed": s,
+                "map_index": k,
+                **comm_value.as_dict(),
+                **res.metrics,
+            }
             records.append(rec)
             curves.append(res.coverage_curve)
             if on_run is not None:

@@ -109,12 +109,15 @@ class Method:
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
             raise ValueError(f"method: name must be letters, digits, '_' or '-', got {self.name!r}")
         if self.kind not in KINDS:
-            raise ValueError(f"method {self.name}: kind must be 'rule' or 'learned', got "
-                             f"{self.kind!r}")  # fmt: skip
+            raise ValueError(
+                f"method {self.name}: kind must be 'rule' or 'learned', got {self.kind!r}"
+            )
         if self.kind == "learned":
             if self.features not in FEATURE_SETS:
-                raise ValueError(f"method {self.name}: a learned method needs a feature set "
-                                 f"(one of {', '.join(FEATURE_SETS)})")  # fmt: skip
+                raise ValueError(
+                    f"method {self.name}: a learned method needs a feature set "
+                    f"(one of {', '.join(FEATURE_SETS)})"
+                )
         elif self.features is not None:
             raise ValueError(f"method {self.name}: a rule-based method has no feature set")
         for hook in ("decide", "after"):
@@ -122,8 +125,10 @@ class Method:
             if fn is None and hook == "after":
                 continue
             if not hasattr(fn, "signatures"):
-                raise ValueError(f"method {self.name}: {hook} must be a compiled kernel "
-                                 f"(decision_kernel / hook_kernel)")  # fmt: skip
+                raise ValueError(
+                    f"method {self.name}: {hook} must be a compiled kernel "
+                    f"(decision_kernel / hook_kernel)"
+                )
 
     @property
     def learned(self) -> bool:
@@ -187,18 +192,40 @@ def _q_method(name: str, label: str, colour: str, description: str) -> Method:
 
 
 for _m in (
-    Method("random", "rule", random_decide, "Random walk", "#7f7f7f",
-           description="uniform over the five actions"),
-    Method("frontier", "rule", frontier_decide, "Frontier search", "#ff7f0e",
-           after=frontier_after, memory=frontier_memory, tracks_steps=True,
-           description="BFS step towards the nearest cell not known as covered"),
-    Method("stigmergy", "rule", stigmergy_decide, "Stigmergy only", "#2ca02c",
-           description="best-scoring move on the pheromone map"),
+    Method(
+        "random",
+        "rule",
+        random_decide,
+        "Random walk",
+        "#7f7f7f",
+        description="uniform over the five actions",
+    ),
+    Method(
+        "frontier",
+        "rule",
+        frontier_decide,
+        "Frontier search",
+        "#ff7f0e",
+        after=frontier_after,
+        memory=frontier_memory,
+        tracks_steps=True,
+        description="BFS step towards the nearest cell not known as covered",
+    ),
+    Method(
+        "stigmergy",
+        "rule",
+        stigmergy_decide,
+        "Stigmergy only",
+        "#2ca02c",
+        description="best-scoring move on the pheromone map",
+    ),
     _q_method("hybrid", "Hybrid", "#1f77b4", "tabular Q with directional gradients"),
     _q_method("rl_only", "RL-only", "#d62728", "tabular Q on the pheromone values only"),
-    _q_method("no_gradient", "No directional gradients", "#9467bd",
-              "hybrid without the cone gradients"),
-    _q_method("no_density", "No neighbour density", "#8c564b",
-              "hybrid without the neighbour density"),
-):  # fmt: skip
+    _q_method(
+        "no_gradient", "No directional gradients", "#9467bd", "hybrid without the cone gradients"
+    ),
+    _q_method(
+        "no_density", "No neighbour density", "#8c564b", "hybrid without the neighbour density"
+    ),
+):
     register_method(_m)

@@ -23,8 +23,16 @@ class Progress:
     terminal, at most ten times a second; draws nothing when it is not (logs and CI stay clean).
     """
 
-    def __init__(self, total: int, desc: str, *, unit: str = "it", stream: TextIO | None = None,
-                 enabled: bool | None = None, initial: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        total: int,
+        desc: str,
+        *,
+        unit: str = "it",
+        stream: TextIO | None = None,
+        enabled: bool | None = None,
+        initial: int = 0,
+    ) -> None:
         self.total = max(0, int(total))
         self.desc = desc
         self.unit = unit
@@ -54,8 +62,10 @@ class Progress:
         width = 24
         filled = int(width * self.done / self.total) if self.total else width
         bar = "#" * filled + "." * (width - filled)
-        self.stream.write(f"\r{self.desc}  {self.done}/{self.total} [{bar}] "
-                          f"{rate:.1f} {self.unit}/s ETA {_clock(left)}  ")  # fmt: skip
+        self.stream.write(
+            f"\r{self.desc}  {self.done}/{self.total} [{bar}] "
+            f"{rate:.1f} {self.unit}/s ETA {_clock(left)}  "
+        )
         self.stream.flush()
 
     def close(self) -> None:

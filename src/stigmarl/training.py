@@ -170,8 +170,10 @@ def train(
     import time
 
     if method not in learned_methods():
-        raise ConfigError(f"method: {method!r} is not a learned method "
-                          f"(choose from {', '.join(learned_methods())})")  # fmt: skip
+        raise ConfigError(
+            f"method: {method!r} is not a learned method "
+            f"(choose from {', '.join(learned_methods())})"
+        )
     if seed < 0:
         raise ConfigError(f"seed: must be non-negative, got {seed}")
     out = Path(out)
@@ -205,10 +207,18 @@ def train(
     for e in range(start_ep, tc.episodes):
         eps = epsilon(e, tc.epsilon_decay, tc.epsilon_min)
         world = world_for(config, stream(seed, "train_maps", e))
-        learning = Learning(eps, tc.learning_rate, tc.discount, stream(seed, "exploration", e),
-                            touched)  # fmt: skip
-        res = run_episode(config, world, method, policy_rng=stream(seed, "policy", e),
-                          q=q, learning=learning, params=params)  # fmt: skip
+        learning = Learning(
+            eps, tc.learning_rate, tc.discount, stream(seed, "exploration", e), touched
+        )
+        res = run_episode(
+            config,
+            world,
+            method,
+            policy_rng=stream(seed, "policy", e),
+            q=q,
+            learning=learning,
+            params=params,
+        )
         m = res.metrics
         row = (e, eps, m["team_return"], m["coverage_pct"], m["victims_pct"])
         rows.append(row)
@@ -216,13 +226,19 @@ def train(
             on_episode(e, row)
         done = e + 1
         if done % tc.checkpoint_every == 0 or done == tc.episodes:
-            _checkpoint(out, method, seed, config, tc, done, n_tables, q, touched,
-                        log.upto(rows, done))  # fmt: skip
+            _checkpoint(
+                out, method, seed, config, tc, done, n_tables, q, touched, log.upto(rows, done)
+            )
     last = rows[-100:]
     final = {
         "team_return": float(np.mean([r[2] for r in last])),
         "coverage_pct": float(np.mean([r[3] for r in last])),
         "victims_pct": float(np.mean([r[4] for r in last])),
     }
-    return TrainResult(out=out, episodes_done=tc.episodes, resumed_from=start_ep,
-                       wall_seconds=time.perf_counter() - t0, final=final)  # fmt: skip
+    return TrainResult(
+        out=out,
+        episodes_done=tc.episodes,
+        resumed_from=start_ep,
+        wall_seconds=time.perf_counter() - t0,
+        final=final,
+    )

@@ -40,8 +40,7 @@ from stigmarl.analysis.tables import (
 from stigmarl.evaluation import RECORD_COLUMNS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-ALL_METHODS = ("random", "frontier", "stigmergy", "rl_only", "hybrid", "no_gradient",
-               "no_density")  # fmt: skip
+ALL_METHODS = ("random", "frontier", "stigmergy", "rl_only", "hybrid", "no_gradient", "no_density")
 LEARNED = ("hybrid", "rl_only", "no_gradient", "no_density")
 # (coverage mean, coverage sd, victims mean, victims sd, mean first-victim step) per method
 PROFILE = {
@@ -58,8 +57,15 @@ PROFILE = {
 # ----------------------------------------------------------------------------- synthetic data
 
 
-def _run(rng: np.random.Generator, method: str, seed: int, k: int, comm: str, dropout: float,
-         max_steps: int) -> tuple[dict, np.ndarray]:  # fmt: skip
+def _run(
+    rng: np.random.Generator,
+    method: str,
+    seed: int,
+    k: int,
+    comm: str,
+    dropout: float,
+    max_steps: int,
+) -> tuple[dict, np.ndarray]:
     cov_m, cov_s, vic_m, vic_s, fv = PROFILE[method]
     cov = float(np.clip(rng.normal(cov_m - 5 * dropout, cov_s), 1.0, 100.0))
     vic = float(5 * np.round(np.clip(rng.normal(vic_m, vic_s), 0, 100) / 5))
@@ -87,9 +93,15 @@ def _run(rng: np.random.Generator, method: str, seed: int, k: int, comm: str, dr
     return rec, curve
 
 
-def make_dataset(methods: tuple[str, ...] = ALL_METHODS, seeds: tuple[int, ...] = (0, 1),
-                 maps: int = 4, dropouts: tuple[float, ...] = (0.0, 0.5, 1.0),
-                 max_steps: int = 60, episodes: int = 250, seed: int = 7):  # fmt: skip
+def make_dataset(
+    methods: tuple[str, ...] = ALL_METHODS,
+    seeds: tuple[int, ...] = (0, 1),
+    maps: int = 4,
+    dropouts: tuple[float, ...] = (0.0, 0.5, 1.0),
+    max_steps: int = 60,
+    episodes: int = 250,
+    seed: int = 7,
+):
     """Records, curves and training logs shaped like the runner's (all methods × seeds × maps
     global, plus hybrid/rl_only local at ``dropouts``)."""
     rng = np.random.default_rng(seed)
@@ -256,20 +268,30 @@ def test_paper_reference_values_match_spec() -> None:
     for line in spec_t4.splitlines():
         name, *v = line.split()
         v = [float(x) for x in v]
-        t4[name] = {"coverage_pct": (v[0], v[1]), "victims_pct": (v[2], v[3]),
-                    "first_victim_step": (v[4], v[5])}  # fmt: skip
+        t4[name] = {
+            "coverage_pct": (v[0], v[1]),
+            "victims_pct": (v[2], v[3]),
+            "first_victim_step": (v[4], v[5]),
+        }
     assert t4 == PAPER_TABLE4
     assert PAPER_TABLE5 == {
         "hybrid": {"coverage_pct": (98.9, 2.7), "victims_pct": (93.3, 7.1)},
         "no_gradient": {"coverage_pct": (82.3, 3.0), "victims_pct": (71.7, 3.5)},
         "no_density": {"coverage_pct": (99.2, 0.5), "victims_pct": (94.3, 2.2)},
     }
-    spec_t6 = {0.0: (99.3, 93.7, 84.4, 73.7), 0.25: (99.0, 93.3, 84.6, 73.3),
-               0.5: (99.3, 93.6, 85.0, 73.9), 0.75: (98.9, 93.2, 84.9, 74.6),
-               1.0: (99.1, 91.8, 87.5, 76.9)}  # fmt: skip
+    spec_t6 = {
+        0.0: (99.3, 93.7, 84.4, 73.7),
+        0.25: (99.0, 93.3, 84.6, 73.3),
+        0.5: (99.3, 93.6, 85.0, 73.9),
+        0.75: (98.9, 93.2, 84.9, 74.6),
+        1.0: (99.1, 91.8, 87.5, 76.9),
+    }
     for d, (hc, hv, rc, rv) in spec_t6.items():
-        got = tuple(paper_table6(d, m, k) for m in ("hybrid", "rl_only")
-                    for k in ("coverage_pct", "victims_pct"))  # fmt: skip
+        got = tuple(
+            paper_table6(d, m, k)
+            for m in ("hybrid", "rl_only")
+            for k in ("coverage_pct", "victims_pct")
+        )
         assert got == (hc, hv, rc, rv), d
     assert paper_table6(0.3, "hybrid", "coverage_pct") is None
     assert PAPER_WELCH == {
@@ -360,8 +382,12 @@ def test_write_tables_csv(tmp_path: Path, data) -> None:
     records = data[0]
     paths = write_tables(tmp_path, records)
     assert [p.name for p in paths] == ["table4.csv", "table5.csv", "table6.csv", "welch.csv"]
-    expected = {"table4.csv": (TABLE4_COLUMNS, 5), "table5.csv": (TABLE5_COLUMNS, 3),
-                "table6.csv": (TABLE6_COLUMNS, 3), "welch.csv": (WELCH_COLUMNS, 12)}  # fmt: skip
+    expected = {
+        "table4.csv": (TABLE4_COLUMNS, 5),
+        "table5.csv": (TABLE5_COLUMNS, 3),
+        "table6.csv": (TABLE6_COLUMNS, 3),
+        "welch.csv": (WELCH_COLUMNS, 12),
+    }
     tables = build_tables(records)
     for p in paths:
         with p.open(newline="") as fh:
@@ -429,9 +455,11 @@ def test_figures_skip_absent_data(tmp_path: Path) -> None:
     assert list(figs.written) == ["fig3_coverage_over_time", "fig4_benchmark"]
     assert not (tmp_path / "figures" / "fig6_dropout.png").exists()
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == [
-        "fig3_coverage_over_time.png", "fig3_coverage_over_time.svg",
-        "fig4_benchmark.png", "fig4_benchmark.svg",
-    ]  # fmt: skip
+        "fig3_coverage_over_time.png",
+        "fig3_coverage_over_time.svg",
+        "fig4_benchmark.png",
+        "fig4_benchmark.svg",
+    ]
 
 
 def test_fig2_moving_average_window_and_seed_mean() -> None:
@@ -475,15 +503,25 @@ class _Tags(HTMLParser):
 def test_report_files_and_contents(report_dir) -> None:
     out, paths = report_dir
     names = [p.relative_to(out).as_posix() for p in paths]
-    assert names[:4] == ["tables/table4.csv", "tables/table5.csv", "tables/table6.csv",
-                         "tables/welch.csv"]  # fmt: skip
+    assert names[:4] == [
+        "tables/table4.csv",
+        "tables/table5.csv",
+        "tables/table6.csv",
+        "tables/welch.csv",
+    ]
     assert names[-2:] == ["report.md", "report.html"]
     assert len(names) == 4 + 2 * len(FIGURES) + 2
     assert all(p.is_file() for p in paths)
     md = (out / "report.md").read_text()
-    for heading in ("## Table 4", "## Table 5", "## Table 6", "## Welch tests",
-                    "## Known inconsistencies", "## About these numbers",
-                    f"## {METADATA_HEADING}"):  # fmt: skip
+    for heading in (
+        "## Table 4",
+        "## Table 5",
+        "## Table 6",
+        "## Welch tests",
+        "## Known inconsistencies",
+        "## About these numbers",
+        f"## {METADATA_HEADING}",
+    ):
         assert heading in md
     # ours beside the paper's: paper values and a signed difference
     assert "98.9 ± 2.7" in md and "82.3 ± 3.0" in md and "| 99.3 |" in md
@@ -547,8 +585,11 @@ def test_report_is_byte_identical_for_identical_inputs(tmp_path: Path, report_di
     # a fresh process with another hash seed (set/dict-order or id randomness would show)
     env = {**os.environ, "PYTHONHASHSEED": "12345"}
     other = tmp_path / "b"
-    subprocess.run([sys.executable, "-c", _SUBPROCESS_REPORT, str(Path(__file__).parent),
-                    str(other)], check=True, env=env)  # fmt: skip
+    subprocess.run(
+        [sys.executable, "-c", _SUBPROCESS_REPORT, str(Path(__file__).parent), str(other)],
+        check=True,
+        env=env,
+    )
     files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(out) for p in paths)
     assert files == sorted(p.relative_to(other) for p in other.rglob("*") if p.is_file())
@@ -599,8 +640,14 @@ def test_report_of_empty_inputs(tmp_path: Path) -> None:
     paths = write_report(tmp_path, [], np.zeros((0, 0)), {}, {})
     md = (tmp_path / "report.md").read_text()
     assert "No metadata was given." in md and "No training logs were given." in md
-    assert [p.name for p in paths] == ["table4.csv", "table5.csv", "table6.csv", "welch.csv",
-                                       "report.md", "report.html"]  # fmt: skip
+    assert [p.name for p in paths] == [
+        "table4.csv",
+        "table5.csv",
+        "table6.csv",
+        "welch.csv",
+        "report.md",
+        "report.html",
+    ]
 
 
 # ----------------------------------------------------------------------------- the registry
@@ -643,9 +690,13 @@ def test_labels_colours_and_order_come_from_the_registry(sweeper) -> None:
 def test_report_labels_and_orders_a_registered_method(tmp_path: Path, sweeper) -> None:
     records, curves, logs, meta = make_dataset(methods=("random", "hybrid"), dropouts=())
     extra = [dict(r, method=name) for name in ("aaa_old", sweeper) for r in records[:2]]
-    write_report(tmp_path, records + extra, np.concatenate([curves, curves[:2], curves[:2]]),
-                 logs, meta)  # fmt: skip
+    write_report(
+        tmp_path, records + extra, np.concatenate([curves, curves[:2], curves[:2]]), logs, meta
+    )
     md = (tmp_path / "report.md").read_text()
-    rows = [line.split("|")[1].strip() for line in md.splitlines()
-            if re.match(r"\| .* \| `\w+` \| global \|", line)]  # fmt: skip
+    rows = [
+        line.split("|")[1].strip()
+        for line in md.splitlines()
+        if re.match(r"\| .* \| `\w+` \| global \|", line)
+    ]
     assert rows == ["Random walk", "Hybrid", "Sweeper", "aaa_old"]

@@ -18,11 +18,17 @@ import pytest
 
 from stigmarl.cli import main
 from stigmarl.experiments import reproduce, resolve_protocol
+from tests.helpers import argv
 
 EXE = str(Path(sys.executable).with_name("stigmarl"))
 VARYING = {"run_info.json", "done.json"}  # wall times and machine: allowed to differ
-FIGURES = ("fig2_training_reward", "fig3_coverage_over_time", "fig4_benchmark",
-           "fig5_ablation", "fig6_dropout")  # fmt: skip
+FIGURES = (
+    "fig2_training_reward",
+    "fig3_coverage_over_time",
+    "fig4_benchmark",
+    "fig5_ablation",
+    "fig6_dropout",
+)
 
 
 def _snapshot(folder: Path) -> dict[str, bytes]:
@@ -63,8 +69,15 @@ def test_smoke_outputs_exist_and_parse(smoke_run):
         rows = list(csv.DictReader(fh))
     assert len(rows) == (14 + 12) * 3  # 3 maps per evaluation job
     assert list(rows[0])[:5] == ["method", "run_seed", "map_index", "comm", "dropout"]
-    assert {r["method"] for r in rows} == {"random", "frontier", "stigmergy", "rl_only",
-                                           "hybrid", "no_gradient", "no_density"}  # fmt: skip
+    assert {r["method"] for r in rows} == {
+        "random",
+        "frontier",
+        "stigmergy",
+        "rl_only",
+        "hybrid",
+        "no_gradient",
+        "no_density",
+    }
     curves = np.load(smoke_run / "curves.npz", allow_pickle=False)["coverage"]
     assert curves.shape == (len(rows), 60)
     assert np.allclose(curves[:, -1], [float(r["coverage_pct"]) for r in rows])
@@ -125,8 +138,7 @@ def test_workers_one_equals_two(smoke_run, tmp_path):
 def test_ray_backend_equals_local(smoke_run, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "ray"
-    assert main(["reproduce", "--preset", "smoke", "--workers", "2", "--backend", "ray",
-                 "--out", str(out)]) == 0  # fmt: skip
+    assert main(argv("reproduce --preset smoke --workers 2 --backend ray --out", out)) == 0
     assert _snapshot(out) == _snapshot(smoke_run)
 
 
@@ -136,8 +148,9 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     ref = tmp_path / "ref"
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "victim"
-    proc = subprocess.Popen([EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if len(list((victim / "jobs").glob("*/done.json"))) >= 4 if victim.is_dir() else False:
@@ -193,8 +206,10 @@ def test_failed_job_is_reported_and_the_rest_kept(tmp_path, monkeypatch, capsys)
         (["--preset", "gigantic"], "preset"),
         (["--preset", "smoke", "--set", "bogus_key=3"], "bogus_key"),
         (["--preset", "smoke", "--set", "seeds=0"], "seeds"),
-        (["--preset", "smoke", "--backend", "ray", "--ray-address", "127.0.0.1:1"],
-         "--ray-address"),
+        (
+            ["--preset", "smoke", "--backend", "ray", "--ray-address", "127.0.0.1:1"],
+            "--ray-address",
+        ),
         (["--preset", "smoke", "--ray-address", "127.0.0.1:6379"], "--backend ray"),
         (["--preset", "smoke", "--workers", "0"], "--workers"),
     ],
@@ -221,8 +236,9 @@ def test_non_empty_out_without_resume_is_refused(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_resume_of_another_protocol_is_refused(smoke_run, capsys):
-    code = main(["reproduce", "--preset", "smoke", "--set", "maps=2", "--out", str(smoke_run),
-                 "--resume"])  # fmt: skip
+    code = main(
+        ["reproduce", "--preset", "smoke", "--set", "maps=2", "--out", str(smoke_run), "--resume"]
+    )
     err = capsys.readouterr().err
     assert code == 2 and "another protocol" in err
 
@@ -233,8 +249,11 @@ def test_a_worker_that_dies_fails_its_job_and_the_rest_finish(tmp_path, monkeypa
     import stigmarl.experiments.runner as runner
 
     protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=20", "maps=2"])
-    victim = next(j.key for j in runner.build_jobs(protocol, env, tc)
-                  if j.label == "eval frontier seed 1 global")  # fmt: skip
+    victim = next(
+        j.key
+        for j in runner.build_jobs(protocol, env, tc)
+        if j.label == "eval frontier seed 1 global"
+    )
     real = runner.evaluate
 
     def crashing(method, *args, seeds=None, **kwargs):
@@ -256,15 +275,24 @@ def test_training_job_outputs_ignore_an_interrupted_write(tmp_path):
     from stigmarl.experiments.runner import execute
 
     protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10"])
-    job = next(j for j in __import__("stigmarl.experiments.protocol", fromlist=["x"])
-               .build_jobs(protocol, env, tc) if j.kind == "train")  # fmt: skip
+    job = next(
+        j
+        for j in __import__("stigmarl.experiments.protocol", fromlist=["x"]).build_jobs(
+            protocol, env, tc
+        )
+        if j.kind == "train"
+    )
     model_dir = tmp_path / job.key / "model"
     model_dir.mkdir(parents=True)
     (model_dir / ".model-0000010.npz.abc123.tmp").write_bytes(b"half a file")
     rec = execute(job.spec, job.key, str(tmp_path))
     assert rec["status"] == "done"
-    assert rec["outputs"] == ["model/config.json", "model/manifest.json",
-                              "model/model-0000010.npz", "model/train_log.csv"]  # fmt: skip
+    assert rec["outputs"] == [
+        "model/config.json",
+        "model/manifest.json",
+        "model/model-0000010.npz",
+        "model/train_log.csv",
+    ]
     assert not list(model_dir.glob(".*.tmp"))
 
 
@@ -293,13 +321,15 @@ def test_resume_reads_job_outputs_with_the_old_column_names(tmp_path):
     for csv_file in (out / "jobs").glob("*/episodes.csv"):
         text = csv_file.read_text()
         assert text.startswith("method,run_seed,map_index,")
-        csv_file.write_text(text.replace("method,run_seed,map_index,",
-                                         "method,train_seed,map_seed,", 1))  # fmt: skip
+        csv_file.write_text(
+            text.replace("method,run_seed,map_index,", "method,train_seed,map_seed,", 1)
+        )
     res = reproduce(protocol, env, tc, out, workers=1, resume=True)
     assert res.reused == res.jobs and not res.failed
     after = _snapshot(out)
-    assert [k for k in after if not k.startswith("jobs/")] == \
-        [k for k in before if not k.startswith("jobs/")]  # fmt: skip
+    assert [k for k in after if not k.startswith("jobs/")] == [
+        k for k in before if not k.startswith("jobs/")
+    ]
     for k in after:
         if not k.startswith("jobs/"):
             assert after[k] == before[k], k

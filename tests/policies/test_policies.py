@@ -71,8 +71,9 @@ def drive(env: StigmergyEnv, policy: Policy, obs: dict, infos: dict) -> tuple[np
     return np.array(positions), np.array(actions, dtype=np.int64)
 
 
-def assert_same_episode(env: StigmergyEnv, result, positions: np.ndarray,
-                        actions: np.ndarray) -> None:  # fmt: skip
+def assert_same_episode(
+    env: StigmergyEnv, result, positions: np.ndarray, actions: np.ndarray
+) -> None:
     """The env-driven episode equals the compiled one step by step and in its metrics."""
     for t in range(positions.shape[0]):
         np.testing.assert_array_equal(positions[t], result.positions[t], err_msg=f"step {t}")
@@ -84,9 +85,15 @@ def assert_same_episode(env: StigmergyEnv, result, positions: np.ndarray,
     assert (actions != HOVER).any()  # the drones did something: not a vacuous match
 
 
-def compare_with_compiled(config: EnvConfig, name: str, comm: str, dropout: float,
-                          seeds: Sequence[int] = (5,), policy_seed: int = 21,
-                          q: np.ndarray | None = None) -> None:  # fmt: skip
+def compare_with_compiled(
+    config: EnvConfig,
+    name: str,
+    comm: str,
+    dropout: float,
+    seeds: Sequence[int] = (5,),
+    policy_seed: int = 21,
+    q: np.ndarray | None = None,
+) -> None:
     """One policy object and one policy stream over successive ``reset(seed=s)`` episodes,
     against ``run_episode`` on the same worlds with the same (continued) policy stream; the
     env observes the method's feature set (a learned method's), else the default one."""
@@ -107,7 +114,7 @@ def compare_with_compiled(config: EnvConfig, name: str, comm: str, dropout: floa
                 dropout=dropout,
                 q=q,
                 trace=True,
-            )  # fmt: skip
+            )
         )
     policy = make_policy(name, env, np.random.default_rng(policy_seed), q=q)
     assert policy.name == name
@@ -135,8 +142,9 @@ def test_rule_based_policy_equals_compiled_loop_paper(name: str, comm: str, drop
     [("hybrid", False), ("rl_only", True), ("no_gradient", False)],
     ids=["hybrid-per-drone", "rl_only-shared", "no_gradient-per-drone"],
 )
-def test_q_policy_equals_compiled_loop(features: str, shared: bool, comm: str,
-                                       dropout: float) -> None:  # fmt: skip
+def test_q_policy_equals_compiled_loop(
+    features: str, shared: bool, comm: str, dropout: float
+) -> None:
     q = q_tables(SMOKE, features, 1 if shared else SMOKE.n_drones)
     # the learned method of a feature set is named after it (old policy="q", features=F)
     compare_with_compiled(SMOKE, features, comm, dropout, seeds=(5, 6), q=q)
@@ -144,16 +152,18 @@ def test_q_policy_equals_compiled_loop(features: str, shared: bool, comm: str,
 
 @pytest.mark.parametrize(("comm", "dropout"), COMMS)
 @pytest.mark.parametrize("name", ["frontier", "stigmergy", "hybrid"])
-def test_policy_equals_compiled_loop_on_a_reused_map_world(tmp_path: Path, name: str, comm: str,
-                                                           dropout: float) -> None:  # fmt: skip
+def test_policy_equals_compiled_loop_on_a_reused_map_world(
+    tmp_path: Path, name: str, comm: str, dropout: float
+) -> None:
     # A map-file config gives the very same World object every episode and reset() without a
     # seed continues the comm stream: the policy must still see each new episode (step 0).
     (tmp_path / "scene.txt").write_text(
         "..........\n.#..V...#.\n.#......#.\n....D.....\n"
         "..~.D..V..\n....D.....\n.#......#.\n..........\n"
     )
-    config = resolve_config(SMOKE, overrides={"map_file": str(tmp_path / "scene.txt"),
-                                              "max_steps": 40})  # fmt: skip
+    config = resolve_config(
+        SMOKE, overrides={"map_file": str(tmp_path / "scene.txt"), "max_steps": 40}
+    )
     q = q_tables(config, "hybrid", 1) if name == "hybrid" else None
     env = StigmergyEnv(config, comm=comm, dropout=dropout)
     comm_rng = env_streams(8)[1]
@@ -169,7 +179,7 @@ def test_policy_equals_compiled_loop_on_a_reused_map_world(tmp_path: Path, name:
             dropout=dropout,
             q=q,
             trace=True,
-        )  # fmt: skip
+        )
         for _ in range(3)
     ]
     policy = make_policy(name, env, np.random.default_rng(2), q=q)
@@ -218,8 +228,15 @@ def test_policy_names_match_the_compiled_loop() -> None:
     # one registry names the methods of both paths: every name makes a policy object, and
     # the compiled loop refuses the same unknown names
     names = method_names()
-    assert names == ("random", "frontier", "stigmergy", "hybrid", "rl_only", "no_gradient",
-                     "no_density")  # fmt: skip
+    assert names == (
+        "random",
+        "frontier",
+        "stigmergy",
+        "hybrid",
+        "rl_only",
+        "no_gradient",
+        "no_density",
+    )
     assert names == rule_methods() + learned_methods()
     for name in names:
         method = get_method(name)
@@ -249,8 +266,11 @@ def test_q_policy_needs_tables_of_the_env_feature_set() -> None:
     with pytest.raises(ValueError, match="needs Q-tables"):
         make_policy("rl_only", env, rng)
     hybrid = np.zeros((1, n_states(SMOKE, "hybrid"), 5))
-    with pytest.raises(ValueError, match=r"q: method 'rl_only' .*needs Q-tables of shape "
-                                         r"\(1 or 3, 4608, 5\)"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"q: method 'rl_only' .*needs Q-tables of shape "
+        r"\(1 or 3, 4608, 5\)",
+    ):
         make_policy("rl_only", env, rng, q=hybrid)
     with pytest.raises(ValueError, match="shape"):
         make_policy("rl_only", env, rng, q=np.zeros((2, 4608, 5)))  # neither shared nor per drone
@@ -260,8 +280,11 @@ def test_q_policy_needs_tables_of_the_env_feature_set() -> None:
         make_policy("hybrid", env, rng, q=hybrid)
     # the compiled loop refuses the same shapes with the same message
     env.reset(seed=0)
-    with pytest.raises(ValueError, match=r"q: method 'rl_only' needs Q-tables of shape "
-                                         r"\(1 or 3, 4608, 5\), got \(1, \d+, 5\)"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"q: method 'rl_only' needs Q-tables of shape "
+        r"\(1 or 3, 4608, 5\), got \(1, \d+, 5\)",
+    ):
         run_episode(SMOKE, env.engine.world, "rl_only", policy_rng=rng, q=hybrid)
 
 
@@ -300,8 +323,7 @@ def test_policies_import_without_the_env() -> None:
     # the env imports sim, which imports the kernels, which runs stigmarl/policies/__init__.py:
     # importing the env there would be circular
     code = "import stigmarl.policies as p; print(p.make_policy.__name__)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=False)  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "make_policy"
 
@@ -310,22 +332,34 @@ def test_policies_import_without_the_env() -> None:
 def frontier_scene(rows: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Kinds, known ``(1, H, W)`` and drone positions from rows: ``.`` covered free cell,
     ``u`` uncovered free cell, ``#`` obstacle, ``D`` a drone (covered), row-major order."""
-    kinds = np.array([[OBSTACLE if ch == "#" else FREE for ch in row] for row in rows],
-                     dtype=np.int8)  # fmt: skip
+    kinds = np.array(
+        [[OBSTACLE if ch == "#" else FREE for ch in row] for row in rows], dtype=np.int8
+    )
     known = np.array([[ch != "u" for ch in row] for row in rows], dtype=np.bool_)[None]
-    pos = np.array([(r, c) for r, row in enumerate(rows) for c, ch in enumerate(row) if ch == "D"],
-                   dtype=np.int64)  # fmt: skip
+    pos = np.array(
+        [(r, c) for r, row in enumerate(rows) for c, ch in enumerate(row) if ch == "D"],
+        dtype=np.int64,
+    )
     return kinds, known, pos
 
 
-def frontier(kinds: np.ndarray, known: np.ndarray, pos: np.ndarray,
-             rng: np.random.Generator | None = None) -> list[int]:  # fmt: skip
+def frontier(
+    kinds: np.ndarray, known: np.ndarray, pos: np.ndarray, rng: np.random.Generator | None = None
+) -> list[int]:
     """``frontier_actions`` with fresh work space."""
     h, w = kinds.shape
     actions = np.full(pos.shape[0], -1, dtype=np.int64)
-    call(frontier_actions, kinds, label_components(kinds), known, pos,
-         rng or np.random.default_rng(0), np.zeros((3, h * w), dtype=np.int64),
-         np.zeros(1, dtype=np.int64), actions)  # fmt: skip
+    call(
+        frontier_actions,
+        kinds,
+        label_components(kinds),
+        known,
+        pos,
+        rng or np.random.default_rng(0),
+        np.zeros((3, h * w), dtype=np.int64),
+        np.zeros(1, dtype=np.int64),
+        actions,
+    )
     return actions.tolist()
 
 
@@ -399,8 +433,9 @@ def test_frontier_draws_once_per_drone_and_reads_its_own_record() -> None:
 
 
 # an independent, plain-Python frontier: full BFS with a dict of parents
-def reference_frontier(kinds: np.ndarray, known: np.ndarray, pos: np.ndarray,
-                       rng: np.random.Generator) -> tuple[list[int], list[int]]:  # fmt: skip
+def reference_frontier(
+    kinds: np.ndarray, known: np.ndarray, pos: np.ndarray, rng: np.random.Generator
+) -> tuple[list[int], list[int]]:
     """Actions and the number of tied nearest candidates (0: none) of every drone."""
     h, w = kinds.shape
     steps = {(-1, 0): N, (1, 0): S, (0, -1): W, (0, 1): E}
@@ -414,8 +449,12 @@ def reference_frontier(kinds: np.ndarray, known: np.ndarray, pos: np.ndarray,
             r, c = queue.popleft()
             for dr, dc in steps:
                 nxt = (r + dr, c + dc)
-                if (0 <= nxt[0] < h and 0 <= nxt[1] < w and kinds[nxt] != OBSTACLE
-                        and nxt not in parent):  # fmt: skip
+                if (
+                    0 <= nxt[0] < h
+                    and 0 <= nxt[1] < w
+                    and kinds[nxt] != OBSTACLE
+                    and nxt not in parent
+                ):
                     parent[nxt] = (r, c)
                     queue.append(nxt)
         candidates = [cell for cell in parent if not record[cell]]
@@ -461,12 +500,22 @@ def test_frontier_kernel_equals_a_plain_python_frontier_on_random_scenes() -> No
 
 
 # ---------------------------------------------------------------------- kernel scenes: stigmergy
-def stigmergy(kinds: np.ndarray, fields: np.ndarray, pos: Sequence[tuple[int, int]],
-              rng: np.random.Generator | None = None) -> list[int]:  # fmt: skip
+def stigmergy(
+    kinds: np.ndarray,
+    fields: np.ndarray,
+    pos: Sequence[tuple[int, int]],
+    rng: np.random.Generator | None = None,
+) -> list[int]:
     """``stigmergy_actions`` on hand-set fields."""
     actions = np.full(len(pos), -1, dtype=np.int64)
-    call(stigmergy_actions, kinds, fields, np.array(pos, dtype=np.int64),
-         rng or np.random.default_rng(0), actions)  # fmt: skip
+    call(
+        stigmergy_actions,
+        kinds,
+        fields,
+        np.array(pos, dtype=np.int64),
+        rng or np.random.default_rng(0),
+        actions,
+    )
     return actions.tolist()
 
 
@@ -598,18 +647,34 @@ def test_epsilon_greedy_draws_in_the_documented_order() -> None:
         actions = np.zeros(8, dtype=np.int64)
         call(epsilon_greedy_actions, q, np.zeros(8, dtype=np.int64), 0.5, explore, policy, actions)
         e, p = np.random.default_rng(seed), np.random.default_rng(seed + 100)
-        expected = [int(5 * e.random()) if e.random() < 0.5 else int(5 * p.random())
-                    for _ in range(8)]  # fmt: skip
+        expected = [
+            int(5 * e.random()) if e.random() < 0.5 else int(5 * p.random()) for _ in range(8)
+        ]
         assert actions.tolist() == expected
         assert explore.random() == e.random() and policy.random() == p.random()
 
 
-def update(q: np.ndarray, prev_state: list[int], actions: list[int], rewards: list[float],
-           state: list[int], last: bool = False) -> np.ndarray:  # fmt: skip
+def update(
+    q: np.ndarray,
+    prev_state: list[int],
+    actions: list[int],
+    rewards: list[float],
+    state: list[int],
+    last: bool = False,
+) -> np.ndarray:
     """``q_update`` in place; returns the touched marks."""
     touched = np.zeros(q.shape[:2], dtype=np.bool_)
-    q_update(q, touched, np.array(prev_state), np.array(actions), np.array(rewards),
-             np.array(state), last, LR, DISCOUNT)  # fmt: skip
+    q_update(
+        q,
+        touched,
+        np.array(prev_state),
+        np.array(actions),
+        np.array(rewards),
+        np.array(state),
+        last,
+        LR,
+        DISCOUNT,
+    )
     return touched
 
 

@@ -15,13 +15,25 @@ PAPER = EnvConfig()
 SMOKE = preset("smoke")
 
 
-def trajectory(cfg: EnvConfig, world, actions: np.ndarray, comm: str = "global",
-               dropout: float = 0.0, comm_seed: int = 7, engine: Engine | None = None):  # fmt: skip
+def trajectory(
+    cfg: EnvConfig,
+    world,
+    actions: np.ndarray,
+    comm: str = "global",
+    dropout: float = 0.0,
+    comm_seed: int = 7,
+    engine: Engine | None = None,
+):
     """Every step's fields, positions, rewards and links, and the final metrics."""
     eng = engine or Engine(cfg, comm=comm, dropout=dropout)
     eng.reset(world, np.random.default_rng(comm_seed))
-    record = {"fields": [eng.fields.copy()], "pos": [eng.pos.copy()], "rewards": [],
-              "links": [eng.links.copy()], "features": [eng.feature_values.copy()]}  # fmt: skip
+    record = {
+        "fields": [eng.fields.copy()],
+        "pos": [eng.pos.copy()],
+        "rewards": [],
+        "links": [eng.links.copy()],
+        "features": [eng.feature_values.copy()],
+    }
     for a in actions:
         eng.step(a)
         record["fields"].append(eng.fields.copy())
@@ -70,15 +82,30 @@ def test_half_run_engine_reset_equals_a_fresh_one() -> None:
     world = generate_world(SMOKE, np.random.default_rng(8))
     eng = Engine(SMOKE)
     trajectory(SMOKE, world, random_actions(SMOKE, 9)[:17], engine=eng)
-    assert_identical(trajectory(SMOKE, world, random_actions(SMOKE, 10), engine=eng),
-                     trajectory(SMOKE, world, random_actions(SMOKE, 10)))  # fmt: skip
+    assert_identical(
+        trajectory(SMOKE, world, random_actions(SMOKE, 10), engine=eng),
+        trajectory(SMOKE, world, random_actions(SMOKE, 10)),
+    )
 
 
-def episode(cfg: EnvConfig, world, policy_seed: int, comm_seed: int = 3, comm: str = "global",
-            dropout: float = 0.0):  # fmt: skip
-    return run_episode(cfg, world, "random", policy_rng=np.random.default_rng(policy_seed),
-                       comm_rng=np.random.default_rng(comm_seed), comm=comm, dropout=dropout,
-                       trace=True)  # fmt: skip
+def episode(
+    cfg: EnvConfig,
+    world,
+    policy_seed: int,
+    comm_seed: int = 3,
+    comm: str = "global",
+    dropout: float = 0.0,
+):
+    return run_episode(
+        cfg,
+        world,
+        "random",
+        policy_rng=np.random.default_rng(policy_seed),
+        comm_rng=np.random.default_rng(comm_seed),
+        comm=comm,
+        dropout=dropout,
+        trace=True,
+    )
 
 
 @pytest.mark.parametrize(("comm", "dropout"), [("global", 0.0), ("local", 0.5)])
@@ -114,8 +141,10 @@ def test_different_comm_seeds_change_local_links_only() -> None:
 def test_global_comm_ignores_the_comm_stream() -> None:
     world = generate_world(PAPER, np.random.default_rng(1))
     actions = random_actions(PAPER, 2)
-    assert_identical(trajectory(PAPER, world, actions, comm_seed=1),
-                     trajectory(PAPER, world, actions, comm_seed=2))  # fmt: skip
+    assert_identical(
+        trajectory(PAPER, world, actions, comm_seed=1),
+        trajectory(PAPER, world, actions, comm_seed=2),
+    )
     a, b = episode(PAPER, world, 5, comm_seed=1), episode(PAPER, world, 5, comm_seed=2)
     assert a.metrics == b.metrics
     np.testing.assert_array_equal(a.positions, b.positions)

@@ -19,18 +19,34 @@ from stigmarl.sim.params import FEATURE_SETS
 from stigmarl.sim.reference import ReferenceEngine
 from tests.helpers import empty_rows, scene
 
-EXACT = ("pos", "covered", "detected", "state_index", "links", "collided", "entered_hazard",
-         "new_cells", "new_victims", "obs")  # fmt: skip
+EXACT = (
+    "pos",
+    "covered",
+    "detected",
+    "state_index",
+    "links",
+    "collided",
+    "entered_hazard",
+    "new_cells",
+    "new_victims",
+    "obs",
+)
 CLOSE = ("fields", "feature_values", "rewards", "reward_terms")
 
 
 def assert_same_state(fast: Engine, ref: ReferenceEngine, t: int) -> None:
     for name in EXACT:
-        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name),
-                                      err_msg=f"{name} at step {t}")  # fmt: skip
+        np.testing.assert_array_equal(
+            getattr(fast, name), getattr(ref, name), err_msg=f"{name} at step {t}"
+        )
     for name in CLOSE:
-        np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=1e-12, atol=0,
-                                   err_msg=f"{name} at step {t}")  # fmt: skip
+        np.testing.assert_allclose(
+            getattr(fast, name),
+            getattr(ref, name),
+            rtol=1e-12,
+            atol=0,
+            err_msg=f"{name} at step {t}",
+        )
 
 
 def assert_same_metrics(fast: dict, ref: dict) -> None:
@@ -42,8 +58,9 @@ def assert_same_metrics(fast: dict, ref: dict) -> None:
         assert type(fast[key]) is type(ref[key]), key
 
 
-def compare(cfg: EnvConfig, seed: int, features: str = "hybrid", comm: str = "global",
-            dropout: float = 0.0) -> None:  # fmt: skip
+def compare(
+    cfg: EnvConfig, seed: int, features: str = "hybrid", comm: str = "global", dropout: float = 0.0
+) -> None:
     """One episode of random actions through both engines, compared after every step."""
     map_seed, comm_seed, action_seed = np.random.SeedSequence(seed).spawn(3)
     world = generate_world(cfg, np.random.default_rng(map_seed))
@@ -106,15 +123,21 @@ def odd_configs(draw: st.DrawFn) -> EnvConfig:
     n_obs = draw(st.integers(0, n_obj))
     n_haz = draw(st.integers(0, n_obj - n_obs))
     return EnvConfig(
-        height=h, width=w, n_drones=n_drones, n_obstacles=n_obs, n_hazards=n_haz,
-        n_victims=n_obj - n_obs - n_haz, exclusion_size=side, start_size=side,
+        height=h,
+        width=w,
+        n_drones=n_drones,
+        n_obstacles=n_obs,
+        n_hazards=n_haz,
+        n_victims=n_obj - n_obs - n_haz,
+        exclusion_size=side,
+        start_size=side,
         max_steps=draw(st.integers(1, 25)),
         sensing_radius=draw(st.integers(0, 3)),
         cone_depth=draw(st.integers(1, 4)),
         comm_radius=draw(st.sampled_from([0.0, 1.0, 1.5, 3.0, 6.0])),
         tau_max=draw(st.sampled_from([0.5, 2.0, 100.0])),
         battery_bins=draw(st.integers(1, 5)),
-    )  # fmt: skip
+    )
 
 
 @given(
@@ -134,9 +157,16 @@ def test_random_small_configs(cfg: EnvConfig, seed: int, features: str, mode) ->
 )
 def test_run_episode_matches_stepping_the_engine(cfg: EnvConfig, comm: str, dropout: float):
     world = generate_world(cfg, np.random.default_rng(11))
-    res = run_episode(cfg, world, "random", policy_rng=np.random.default_rng(12),
-                      comm_rng=np.random.default_rng(13), comm=comm, dropout=dropout,
-                      trace=True)  # fmt: skip
+    res = run_episode(
+        cfg,
+        world,
+        "random",
+        policy_rng=np.random.default_rng(12),
+        comm_rng=np.random.default_rng(13),
+        comm=comm,
+        dropout=dropout,
+        trace=True,
+    )
     t_max, n = cfg.max_steps, cfg.n_drones
     assert res.positions.shape == (t_max + 1, n, 2)
     assert res.actions.shape == (t_max, n)

@@ -78,9 +78,26 @@ def _naive_diffuse(src, keep, diff):
     return out
 
 
-@pytest.mark.parametrize("shape", [(1, 1), (1, 5), (2, 2), (3, 2), (3, 3), (9, 4), (2, 5), (4, 7),
-                                   (5, 8), (3, 9), (12, 12), (13, 17), (40, 40), (30, 45),
-                                   (7, 100)])  # fmt: skip
+@pytest.mark.parametrize(
+    "shape",
+    [
+        (1, 1),
+        (1, 5),
+        (2, 2),
+        (3, 2),
+        (3, 3),
+        (9, 4),
+        (2, 5),
+        (4, 7),
+        (5, 8),
+        (3, 9),
+        (12, 12),
+        (13, 17),
+        (40, 40),
+        (30, 45),
+        (7, 100),
+    ],
+)
 def test_diffuse_matches_per_cell_form(shape):
     """The vector strips (``w >= 5``: one strip, overlapping strips, many strips) and the
     per-cell path for narrow grids, byte for byte against the literal per-cell update."""
@@ -138,9 +155,18 @@ def test_crowded_deposits_equal_the_reference_exactly(radius, comm):
     """Ten drones on a 9 x 11 grid with many victims and hazards: windows overlap on most
     cells and drones share cells, so most deposits are totals of several drones (collected,
     then added once). Fields must equal the reference's literal delta sums bit for bit."""
-    cfg = EnvConfig(height=9, width=11, n_drones=10, n_victims=25, n_hazards=20, n_obstacles=4,
-                    sensing_radius=radius, exclusion_size=5, start_size=5,
-                    max_steps=30)  # fmt: skip
+    cfg = EnvConfig(
+        height=9,
+        width=11,
+        n_drones=10,
+        n_victims=25,
+        n_hazards=20,
+        n_obstacles=4,
+        sensing_radius=radius,
+        exclusion_size=5,
+        start_size=5,
+        max_steps=30,
+    )
     for seed in range(3):
         world = generate_world(cfg, stream(seed, "eval_maps", 0))
         dropout = 0.3 if comm == "local" else 0.0
@@ -210,5 +236,11 @@ def test_run_episode_refuses_params_packed_for_another_run():
         run_episode(cfg, world, "random", policy_rng=stream(0, "policy", 0), params=params)
     q = np.zeros((1, pack(cfg, "rl_only").n_states, 5))
     with pytest.raises(ValueError, match="params: packed for"):
-        run_episode(cfg, world, "rl_only", policy_rng=stream(0, "policy", 0), q=q,
-                    params=pack(cfg, "hybrid"))  # fmt: skip
+        run_episode(
+            cfg,
+            world,
+            "rl_only",
+            policy_rng=stream(0, "policy", 0),
+            q=q,
+            params=pack(cfg, "hybrid"),
+        )

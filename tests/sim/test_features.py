@@ -39,15 +39,32 @@ def test_features_of_a_centred_drone(engine_cls) -> None:
     eng = started(engine_cls, world, cfg)
     f = eng.feature_values[0]
     assert f.dtype == np.float64
-    expected = [0.8, 0.0, 0.0, 0.0, 1.0,  # tau_c, tau_v, tau_r, tau_m, b_norm
-                1.5 / 9, 0.0, 0.0, 0.0,  # victim cones: the victim is in the N cone's ring 2
-                CONE, CONE, CONE, CONE,  # coverage cones: rings 1-2 inside the window
-                0.0, 0.0, 0.0, 0.0, 0.0]  # fmt: skip
+    expected = [
+        0.8,
+        0.0,
+        0.0,
+        0.0,
+        1.0,  # tau_c, tau_v, tau_r, tau_m, b_norm
+        1.5 / 9,
+        0.0,
+        0.0,
+        0.0,  # victim cones: the victim is in the N cone's ring 2
+        CONE,
+        CONE,
+        CONE,
+        CONE,  # coverage cones: rings 1-2 inside the window
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ]
     np.testing.assert_allclose(f, expected, rtol=1e-12, atol=0)
     # tau_c 0.8 -> bin 3; battery 1.0 -> 3; victim N; coverage ties -> N; no neighbours
     assert eng.state_index[0] == 141120
-    assert decode(141120) == dict(tau_c=3, tau_v=0, risk=0, battery=3, obstacles=0,
-                                  victim_dir=N, coverage_dir=N, density=0)  # fmt: skip
+    assert decode(141120) == dict(
+        tau_c=3, tau_v=0, risk=0, battery=3, obstacles=0, victim_dir=N, coverage_dir=N, density=0
+    )
     assert eng.obs.dtype == np.float32 and eng.obs.shape == (1, 18)
     np.testing.assert_array_equal(eng.obs, eng.feature_values.astype(np.float32))
 
@@ -138,9 +155,15 @@ def test_cones_on_a_non_square_grid(engine_cls, shape) -> None:
 
 @pytest.mark.parametrize(
     ("obstacles", "bits"),
-    [([(3, 4)], 1), ([(5, 4)], 2), ([(4, 3)], 4), ([(4, 5)], 8),
-     ([(3, 4), (5, 4), (4, 3), (4, 5)], 15), ([(3, 3), (5, 5)], 0)],
-)  # fmt: skip
+    [
+        ([(3, 4)], 1),
+        ([(5, 4)], 2),
+        ([(4, 3)], 4),
+        ([(4, 5)], 8),
+        ([(3, 4), (5, 4), (4, 3), (4, 5)], 15),
+        ([(3, 3), (5, 5)], 0),
+    ],
+)
 def test_obstacle_bits(engine_cls, obstacles, bits) -> None:
     world, cfg = center_scene(obstacles=obstacles)
     eng = started(engine_cls, world, cfg)
@@ -194,12 +217,25 @@ def index_of(request):
     return request.param
 
 
-BASE = dict(tau_c=0, tau_v=0, risk=0, battery=3, obstacles=0, victim_dir=NONE, coverage_dir=N,
-            density=0)  # fmt: skip
+BASE = dict(
+    tau_c=0, tau_v=0, risk=0, battery=3, obstacles=0, victim_dir=NONE, coverage_dir=N, density=0
+)
 
 
-BIN_VALUES = [(0.0, 0), (0.0099, 0), (0.01, 1), (0.05, 1), (0.1, 2), (0.4999, 2), (0.5, 3),
-              (1.4999, 3), (1.5, 4), (3.9999, 4), (4.0, 5), (100.0, 5)]  # fmt: skip
+BIN_VALUES = [
+    (0.0, 0),
+    (0.0099, 0),
+    (0.01, 1),
+    (0.05, 1),
+    (0.1, 2),
+    (0.4999, 2),
+    (0.5, 3),
+    (1.4999, 3),
+    (1.5, 4),
+    (3.9999, 4),
+    (4.0, 5),
+    (100.0, 5),
+]
 
 
 DISCRETE_CASES = (
@@ -230,7 +266,7 @@ DISCRETE_CASES = (
     + [
         pytest.param({}, k, "density", b, id=f"neigh={k}")
         for k, b in [(0, 0), (1, 1), (2, 1), (3, 2), (9, 2)]
-    ]  # fmt: skip
+    ]
 )
 
 
@@ -275,8 +311,9 @@ def test_state_index_per_feature_set(engine_cls, features: str, expected: int) -
 
 @pytest.mark.parametrize("features", sorted(FEATURE_SETS))
 def test_state_index_in_range_over_an_episode(engine_cls, features: str) -> None:
-    cfg = EnvConfig(height=12, width=12, n_drones=3, n_victims=4, n_obstacles=10, n_hazards=4,
-                    max_steps=60)  # fmt: skip
+    cfg = EnvConfig(
+        height=12, width=12, n_drones=3, n_victims=4, n_obstacles=10, n_hazards=4, max_steps=60
+    )
     world = generate_world(cfg, np.random.default_rng(1))
     eng = started(engine_cls, world, cfg, features=features)
     rng = np.random.default_rng(2)
@@ -289,10 +326,13 @@ def test_state_index_in_range_over_an_episode(engine_cls, features: str) -> None
 def test_discretise_takes_a_strided_feature_vector() -> None:
     """A column of a feature matrix (not contiguous) gives the same state as its copy."""
     cfg = EnvConfig()
-    rows = np.stack([vec(tau_c=0.3, tau_v=2.0, v=(0.1, 0.9, 0.2, 0.0), w=(1, 0, 0, 1)),
-                     vec(tau_c=5.0, b=0.2, c=(0.5, 0.1, 0.4, 0.3))])  # fmt: skip
+    rows = np.stack(
+        [
+            vec(tau_c=0.3, tau_v=2.0, v=(0.1, 0.9, 0.2, 0.0), w=(1, 0, 0, 1)),
+            vec(tau_c=5.0, b=0.2, c=(0.5, 0.1, 0.4, 0.3)),
+        ]
+    )
     for k in range(2):
         col = np.ascontiguousarray(rows.T)[:, k]  # (18,) with stride 2
         assert not col.flags.c_contiguous
-        assert compiled_index(cfg, "hybrid", col, 2) == compiled_index(cfg, "hybrid",
-                                                                         col.copy(), 2)  # fmt: skip
+        assert compiled_index(cfg, "hybrid", col, 2) == compiled_index(cfg, "hybrid", col.copy(), 2)

@@ -28,8 +28,14 @@ def cells(array: np.ndarray) -> list[tuple[int, int]]:
     return [(int(r), int(c)) for r, c in array]
 
 
-def check_world(cfg: EnvConfig, world: World, zone_rows: set[int], zone_cols: set[int],
-                start_rows: set[int], start_cols: set[int]) -> None:  # fmt: skip
+def check_world(
+    cfg: EnvConfig,
+    world: World,
+    zone_rows: set[int],
+    zone_cols: set[int],
+    start_rows: set[int],
+    start_cols: set[int],
+) -> None:
     """Every §1 invariant of a generated world, with the zone and start bands given."""
     h, w = cfg.height, cfg.width
     kinds = world.kinds
@@ -68,8 +74,13 @@ GEOMETRIES = [
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_generation_invariants(h, w, zr, zc, sr, sc, seed) -> None:
     n_obj = min(250, h * w - 81)
-    cfg = EnvConfig(height=h, width=w, n_obstacles=n_obj * 18 // 25, n_hazards=n_obj // 5,
-                    n_victims=n_obj - n_obj * 18 // 25 - n_obj // 5)  # fmt: skip
+    cfg = EnvConfig(
+        height=h,
+        width=w,
+        n_obstacles=n_obj * 18 // 25,
+        n_hazards=n_obj // 5,
+        n_victims=n_obj - n_obj * 18 // 25 - n_obj // 5,
+    )
     world = generate_world(cfg, np.random.default_rng(seed))
     check_world(cfg, world, band(*zr), band(*zc), band(*sr), band(*sc))
 
@@ -145,9 +156,16 @@ def small_configs(draw: st.DrawFn) -> EnvConfig:
     n_obs = draw(st.integers(0, n_obj))
     n_haz = draw(st.integers(0, n_obj - n_obs))
     n_drones = draw(st.integers(1, start * start))
-    return EnvConfig(height=h, width=w, n_drones=n_drones, n_obstacles=n_obs, n_hazards=n_haz,
-                     n_victims=n_obj - n_obs - n_haz, exclusion_size=exclusion,
-                     start_size=start)  # fmt: skip
+    return EnvConfig(
+        height=h,
+        width=w,
+        n_drones=n_drones,
+        n_obstacles=n_obs,
+        n_hazards=n_haz,
+        n_victims=n_obj - n_obs - n_haz,
+        exclusion_size=exclusion,
+        start_size=start,
+    )
 
 
 @given(cfg=small_configs(), seed=st.integers(0, 2**32 - 1))
@@ -157,9 +175,14 @@ def test_generation_property(cfg: EnvConfig, seed: int) -> None:
         return band(c - n // 2, c + n // 2)
 
     world = generate_world(cfg, np.random.default_rng(seed))
-    check_world(cfg, world, central(cfg.height, cfg.exclusion_size),
-                central(cfg.width, cfg.exclusion_size), central(cfg.height, cfg.start_size),
-                central(cfg.width, cfg.start_size))  # fmt: skip
+    check_world(
+        cfg,
+        world,
+        central(cfg.height, cfg.exclusion_size),
+        central(cfg.width, cfg.exclusion_size),
+        central(cfg.height, cfg.start_size),
+        central(cfg.width, cfg.start_size),
+    )
     again = generate_world(cfg, np.random.default_rng(seed))
     np.testing.assert_array_equal(world.kinds, again.kinds)
     np.testing.assert_array_equal(world.victims, again.victims)
@@ -178,10 +201,12 @@ def test_parse_map_text() -> None:
     world = parse_map_text("\n".join(SCENE))
     np.testing.assert_array_equal(
         world.kinds,
-        [[FREE, FREE, FREE, FREE, OBSTACLE],
-         [FREE, FREE, FREE, HAZARD, FREE],
-         [HAZARD, FREE, FREE, FREE, FREE]],
-    )  # fmt: skip
+        [
+            [FREE, FREE, FREE, FREE, OBSTACLE],
+            [FREE, FREE, FREE, HAZARD, FREE],
+            [HAZARD, FREE, FREE, FREE, FREE],
+        ],
+    )
     # drones and victims are numbered in row-major order
     assert cells(world.starts) == [(0, 1), (1, 0), (1, 4), (2, 2)]
     assert cells(world.victims) == [(1, 2), (2, 4)]

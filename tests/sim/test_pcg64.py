@@ -87,8 +87,7 @@ def test_one_generator_passed_as_two_streams_draws_as_one() -> None:
     # the same episode stepped by the Engine, which draws its links from the generator
     # itself, with the random actions drawn from it in between
     h = np.random.default_rng(5)
-    fast = run_episode(cfg, world, policy_rng=h, comm_rng=h, comm="local", dropout=0.3,
-                       trace=True)  # fmt: skip
+    fast = run_episode(cfg, world, policy_rng=h, comm_rng=h, comm="local", dropout=0.3, trace=True)
     g2 = np.random.default_rng(5)
     eng = Engine(cfg, comm="local", dropout=0.3)
     eng.reset(world, g2)
@@ -110,8 +109,7 @@ def test_other_bit_generators_are_refused() -> None:
     with pytest.raises(ValueError, match="policy_rng: needs a numpy Generator on PCG64.*MT19937"):
         run_episode(cfg, world, policy_rng=mt)
     with pytest.raises(ValueError, match="comm_rng: needs a numpy Generator on PCG64"):
-        run_episode(cfg, world, policy_rng=np.random.default_rng(0), comm_rng=mt,
-                    comm="local")  # fmt: skip
+        run_episode(cfg, world, policy_rng=np.random.default_rng(0), comm_rng=mt, comm="local")
     env = stigmarl.parallel_env("smoke")
     with pytest.raises(ValueError, match="rng: needs a numpy Generator on PCG64"):
         make_policy("random", env, np.random.Generator(np.random.PCG64DXSM(0)))

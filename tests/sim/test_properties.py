@@ -125,8 +125,9 @@ def test_metrics_are_in_range(case: dict) -> None:
 
 # ---------------------------------------------------------------------- the field update alone
 def field_arrays(max_side: int = 8):
-    shapes = st.tuples(st.integers(1, 2), st.just(4), st.integers(1, max_side),
-                       st.integers(1, max_side))  # fmt: skip
+    shapes = st.tuples(
+        st.integers(1, 2), st.just(4), st.integers(1, max_side), st.integers(1, max_side)
+    )
     # no subnormals: their rounding is not relative, and pheromone never gets that small
     values = st.one_of(st.just(0.0), st.floats(1e-100, 1e3))
     return hnp.arrays(np.float64, shapes, elements=values)
@@ -152,8 +153,9 @@ def test_evaporation_scales_each_layer_total(src, keep, diff) -> None:
     diffuse(src, dst, np.array(keep), np.array(diff))
     assert (dst >= 0.0).all()
     expected = src.sum(axis=(2, 3)) * np.array(keep)
-    np.testing.assert_allclose(dst.sum(axis=(2, 3)), expected, rtol=1e-9,
-                               atol=1e-9 * max(1.0, expected.max()))  # fmt: skip
+    np.testing.assert_allclose(
+        dst.sum(axis=(2, 3)), expected, rtol=1e-9, atol=1e-9 * max(1.0, expected.max())
+    )
 
 
 @given(

@@ -77,10 +77,19 @@ def test_coverage_counts_non_obstacle_cells(engine_cls) -> None:
 
 @pytest.mark.parametrize(
     ("offset", "seen"),
-    [((2, 2), True), ((-2, -2), True), ((-2, 0), True), ((0, 2), True), ((2, -1), True),
-     ((3, 0), False), ((0, -3), False), ((3, 3), False), ((-3, 2), False),
-     ((2, 3), False)],
-)  # fmt: skip
+    [
+        ((2, 2), True),
+        ((-2, -2), True),
+        ((-2, 0), True),
+        ((0, 2), True),
+        ((2, -1), True),
+        ((3, 0), False),
+        ((0, -3), False),
+        ((3, 3), False),
+        ((-3, 2), False),
+        ((2, 3), False),
+    ],
+)
 def test_detection_window_edge(engine_cls, offset, seen: bool) -> None:
     world, cfg = center_scene(victims=[(4 + offset[0], 4 + offset[1])])
     eng = started(engine_cls, world, cfg)
@@ -160,9 +169,15 @@ def test_neighbour_bonus_and_density(engine_cls, other, within: bool) -> None:
 
 @pytest.mark.parametrize(
     ("drone", "obstacles", "action"),
-    [((4, 4), [(3, 4)], N), ((4, 4), [(4, 5)], E), ((0, 4), [], N), ((8, 4), [], S),
-     ((4, 0), [], W), ((4, 8), [], E)],
-)  # fmt: skip
+    [
+        ((4, 4), [(3, 4)], N),
+        ((4, 4), [(4, 5)], E),
+        ((0, 4), [], N),
+        ((8, 4), [], S),
+        ((4, 0), [], W),
+        ((4, 8), [], E),
+    ],
+)
 def test_blocked_move_is_a_collision(engine_cls, drone, obstacles, action) -> None:
     world, cfg = scene(empty_rows(9, 9, drones=[drone], obstacles=obstacles))
     eng = started(engine_cls, world, cfg)
@@ -315,8 +330,9 @@ def test_local_mode_without_links(engine_cls) -> None:
 
 
 def test_dropout_one_never_links(engine_cls) -> None:
-    cfg = EnvConfig(height=12, width=12, n_drones=6, n_victims=4, n_obstacles=10, n_hazards=4,
-                    max_steps=40)  # fmt: skip
+    cfg = EnvConfig(
+        height=12, width=12, n_drones=6, n_victims=4, n_obstacles=10, n_hazards=4, max_steps=40
+    )
     world = generate_world(cfg, np.random.default_rng(4))
     eng = started(engine_cls, world, cfg, comm="local", dropout=1.0)
     rng = np.random.default_rng(5)

@@ -75,8 +75,10 @@ def render_markdown(blocks: Sequence[Block]) -> str:
         elif isinstance(b, Items):
             parts.append("\n".join(f"- {_md_inline(i)}" for i in b.items))
         elif isinstance(b, Table):
-            lines = ["| " + " | ".join(_md_cell(h) for h in b.headers) + " |",
-                     "| " + " | ".join("---" for _ in b.headers) + " |"]  # fmt: skip
+            lines = [
+                "| " + " | ".join(_md_cell(h) for h in b.headers) + " |",
+                "| " + " | ".join("---" for _ in b.headers) + " |",
+            ]
             lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in b.rows]
             parts.append("\n".join(lines))
         elif isinstance(b, Fig):
@@ -136,16 +138,18 @@ def render_html(blocks: Sequence[Block]) -> str:
         elif isinstance(b, Para):
             parts.append(f"<p>{_html_inline(b.text)}</p>")
         elif isinstance(b, Items):
-            parts.append("<ul>\n" + "\n".join(f"<li>{_html_inline(i)}</li>" for i in b.items)
-                         + "\n</ul>")  # fmt: skip
+            parts.append(
+                "<ul>\n" + "\n".join(f"<li>{_html_inline(i)}</li>" for i in b.items) + "\n</ul>"
+            )
         elif isinstance(b, Table):
             head = "".join(f"<th>{_html_inline(h)}</th>" for h in b.headers)
             body = "\n".join(
                 "<tr>" + "".join(f"<td>{_html_inline(c)}</td>" for c in row) + "</tr>"
                 for row in b.rows
             )
-            parts.append(f"<table>\n<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n"
-                         "</tbody>\n</table>")  # fmt: skip
+            parts.append(
+                f"<table>\n<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody>\n</table>"
+            )
         elif isinstance(b, Fig):
             data = base64.b64encode(b.png).decode("ascii")
             parts.append(

@@ -186,8 +186,13 @@ def fig3_coverage_over_time(records: Sequence[dict], curves: np.ndarray) -> Figu
             mean = c.mean(axis=0)
             std = c.std(axis=0, ddof=1) if c.shape[0] > 1 else None
             color = method_colour(method)
-            ax.plot(x, mean, color=color, linewidth=1.5,
-                    label=f"{method_label(method)} (n = {c.shape[0]})")  # fmt: skip
+            ax.plot(
+                x,
+                mean,
+                color=color,
+                linewidth=1.5,
+                label=f"{method_label(method)} (n = {c.shape[0]})",
+            )
             _band(ax, x, mean, std, color)
         ax.set_xlabel("step")
         ax.set_ylabel("area coverage (%)")
@@ -214,8 +219,9 @@ def _bars(
     ax.bar(x, mean, color=[method_colour(m) for m in methods], width=0.65)
     ok = np.isfinite(std)
     if ok.any():
-        ax.errorbar(x[ok], mean[ok], yerr=std[ok], fmt="none", ecolor="black", capsize=4,
-                    linewidth=1)  # fmt: skip
+        ax.errorbar(
+            x[ok], mean[ok], yerr=std[ok], fmt="none", ecolor="black", capsize=4, linewidth=1
+        )
     px = [i for i, m in enumerate(methods) if metric in paper.get(m, {})]
     if px:
         py = [paper[methods[i]][metric][0] for i in px]
@@ -235,8 +241,15 @@ def _global_methods(records: Sequence[dict], methods: Sequence[str]) -> list[str
     return [m for m in methods if select(records, m, comm="global")]
 
 
-def _bar_figure(records: Sequence[dict], methods: Sequence[str], metrics: Sequence[str],
-                paper: dict, paper_label: str, width: float, title: str) -> Figure:  # fmt: skip
+def _bar_figure(
+    records: Sequence[dict],
+    methods: Sequence[str],
+    metrics: Sequence[str],
+    paper: dict,
+    paper_label: str,
+    width: float,
+    title: str,
+) -> Figure:
     """One bar panel per metric for ``methods``, the paper's values as markers."""
     with figure_style():
         fig, axes = _new_figure(width, 4.6, ncols=len(metrics))
@@ -260,8 +273,15 @@ def fig4_benchmark(records: Sequence[dict]) -> Figure | None:
     if not methods:
         return None
     title = "Fig. 4 — Benchmark comparison (global comm, mean ± 1 std over runs)"
-    return _bar_figure(records, methods, ("coverage_pct", "victims_pct", "first_victim_step"),
-                       PAPER_TABLE4, "paper (Table 4)", 13.0, title)  # fmt: skip
+    return _bar_figure(
+        records,
+        methods,
+        ("coverage_pct", "victims_pct", "first_victim_step"),
+        PAPER_TABLE4,
+        "paper (Table 4)",
+        13.0,
+        title,
+    )
 
 
 def fig5_ablation(records: Sequence[dict]) -> Figure | None:
@@ -272,9 +292,15 @@ def fig5_ablation(records: Sequence[dict]) -> Figure | None:
     methods = _global_methods(records, TABLE5_METHODS)
     if not methods:
         return None
-    return _bar_figure(records, methods, ("coverage_pct", "victims_pct"), PAPER_TABLE5,
-                       "paper (Table 5)", 9.0,
-                       "Fig. 5 — Ablation study (global comm, mean ± 1 std over runs)")  # fmt: skip
+    return _bar_figure(
+        records,
+        methods,
+        ("coverage_pct", "victims_pct"),
+        PAPER_TABLE5,
+        "paper (Table 5)",
+        9.0,
+        "Fig. 5 — Ablation study (global comm, mean ± 1 std over runs)",
+    )
 
 
 def fig6_dropout(records: Sequence[dict]) -> Figure | None:
@@ -308,8 +334,15 @@ def fig6_dropout(records: Sequence[dict]) -> Figure | None:
             if paper:
                 px, py = zip(*paper, strict=True)
                 ax.plot(px, py, linestyle="--", color=color, linewidth=1, alpha=0.7)
-                ax.scatter(px, py, marker="D", color="black", s=22, zorder=3,
-                           label=None if paper_drawn else "paper (Table 6)")  # fmt: skip
+                ax.scatter(
+                    px,
+                    py,
+                    marker="D",
+                    color="black",
+                    s=22,
+                    zorder=3,
+                    label=None if paper_drawn else "paper (Table 6)",
+                )
                 paper_drawn = True
         ax.set_xticks([100.0 * d for d in dropouts])
         ax.set_xlabel("link failure probability (%)")

@@ -56,8 +56,7 @@ METRIC_LABELS = {
     "victims_pct": "Victims (%)",
     "first_victim_step": "1st victim (steps)",
 }
-METHOD_ORDER = ("random", "frontier", "stigmergy", "rl_only", "hybrid", "no_gradient",
-                "no_density")  # fmt: skip
+METHOD_ORDER = ("random", "frontier", "stigmergy", "rl_only", "hybrid", "no_gradient", "no_density")
 """The report's order of the paper's methods; other methods follow in registry order."""
 BOOTSTRAP_RESAMPLES = 2000
 
@@ -244,8 +243,9 @@ def _table5(rows: Sequence[dict]) -> list[Block]:
     if not rows:
         return blocks + [Para("No global-comm runs of hybrid, no_gradient or no_density.")]
     blocks += [Para(_COLUMN_NOTE), _summary_table(rows, TABLE5_METRICS)]
-    missing = [m for m in ("hybrid", "no_gradient", "no_density")
-               if m not in {r["method"] for r in rows}]  # fmt: skip
+    missing = [
+        m for m in ("hybrid", "no_gradient", "no_density") if m not in {r["method"] for r in rows}
+    ]
     if missing:
         blocks.append(Para("Not in the data (skipped): " + ", ".join(f"`{m}`" for m in missing)))
     return blocks
@@ -268,8 +268,11 @@ def _table6(rows: Sequence[dict]) -> list[Block]:
     out = []
     for row in rows:
         for meth in TABLE6_METHODS:
-            cells = [f"{_num(row['dropout_pct'], 0)} %", method_label(meth),
-                     str(row[f"{meth}_n_runs"])]  # fmt: skip
+            cells = [
+                f"{_num(row['dropout_pct'], 0)} %",
+                method_label(meth),
+                str(row[f"{meth}_n_runs"]),
+            ]
             for metric in TABLE6_METRICS:
                 k = f"{meth}_{metric}"
                 cells += [
@@ -327,8 +330,20 @@ def _welch(rows: Sequence[dict], seed: int) -> list[Block]:
         )
         for r in rows
     )
-    headers = ("Comparison", "Metric", "Δ mean", "95 % CI", "t", "df", "p", "Cohen's d",
-               "n (hybrid / other)", "Paper t", "Paper df", "Paper d")  # fmt: skip
+    headers = (
+        "Comparison",
+        "Metric",
+        "Δ mean",
+        "95 % CI",
+        "t",
+        "df",
+        "p",
+        "Cohen's d",
+        "n (hybrid / other)",
+        "Paper t",
+        "Paper df",
+        "Paper d",
+    )
     blocks.append(Table(headers, out))
     return blocks
 

@@ -98,17 +98,32 @@ WELCH_OTHERS = ("random", "frontier", "stigmergy", "rl_only", "no_gradient", "no
 WELCH_METRICS = ("coverage_pct", "victims_pct")
 
 PAPER_TABLE4: dict[str, dict[str, tuple[float, float]]] = {
-    "random": {"coverage_pct": (80.5, 8.2), "victims_pct": (69.9, 13.1),
-               "first_victim_step": (10.0, 12.3)},
-    "frontier": {"coverage_pct": (85.8, 12.9), "victims_pct": (77.8, 17.4),
-                 "first_victim_step": (2.7, 0.2)},
-    "stigmergy": {"coverage_pct": (86.5, 11.7), "victims_pct": (77.7, 11.2),
-                  "first_victim_step": (2.8, 0.3)},
-    "rl_only": {"coverage_pct": (81.8, 10.8), "victims_pct": (71.7, 14.3),
-                "first_victim_step": (5.8, 1.4)},
-    "hybrid": {"coverage_pct": (98.9, 2.7), "victims_pct": (93.3, 7.1),
-               "first_victim_step": (3.2, 0.0)},
-}  # fmt: skip
+    "random": {
+        "coverage_pct": (80.5, 8.2),
+        "victims_pct": (69.9, 13.1),
+        "first_victim_step": (10.0, 12.3),
+    },
+    "frontier": {
+        "coverage_pct": (85.8, 12.9),
+        "victims_pct": (77.8, 17.4),
+        "first_victim_step": (2.7, 0.2),
+    },
+    "stigmergy": {
+        "coverage_pct": (86.5, 11.7),
+        "victims_pct": (77.7, 11.2),
+        "first_victim_step": (2.8, 0.3),
+    },
+    "rl_only": {
+        "coverage_pct": (81.8, 10.8),
+        "victims_pct": (71.7, 14.3),
+        "first_victim_step": (5.8, 1.4),
+    },
+    "hybrid": {
+        "coverage_pct": (98.9, 2.7),
+        "victims_pct": (93.3, 7.1),
+        "first_victim_step": (3.2, 0.0),
+    },
+}
 """Paper Table 4: ``{method: {metric: (mean, std)}}``."""
 
 PAPER_TABLE5: dict[str, dict[str, tuple[float, float]]] = {
@@ -119,17 +134,27 @@ PAPER_TABLE5: dict[str, dict[str, tuple[float, float]]] = {
 """Paper Table 5: ``{method: {metric: (mean, std)}}``."""
 
 PAPER_TABLE6: dict[float, dict[str, dict[str, float]]] = {
-    0.0: {"hybrid": {"coverage_pct": 99.3, "victims_pct": 93.7},
-          "rl_only": {"coverage_pct": 84.4, "victims_pct": 73.7}},
-    0.25: {"hybrid": {"coverage_pct": 99.0, "victims_pct": 93.3},
-           "rl_only": {"coverage_pct": 84.6, "victims_pct": 73.3}},
-    0.5: {"hybrid": {"coverage_pct": 99.3, "victims_pct": 93.6},
-          "rl_only": {"coverage_pct": 85.0, "victims_pct": 73.9}},
-    0.75: {"hybrid": {"coverage_pct": 98.9, "victims_pct": 93.2},
-           "rl_only": {"coverage_pct": 84.9, "victims_pct": 74.6}},
-    1.0: {"hybrid": {"coverage_pct": 99.1, "victims_pct": 91.8},
-          "rl_only": {"coverage_pct": 87.5, "victims_pct": 76.9}},
-}  # fmt: skip
+    0.0: {
+        "hybrid": {"coverage_pct": 99.3, "victims_pct": 93.7},
+        "rl_only": {"coverage_pct": 84.4, "victims_pct": 73.7},
+    },
+    0.25: {
+        "hybrid": {"coverage_pct": 99.0, "victims_pct": 93.3},
+        "rl_only": {"coverage_pct": 84.6, "victims_pct": 73.3},
+    },
+    0.5: {
+        "hybrid": {"coverage_pct": 99.3, "victims_pct": 93.6},
+        "rl_only": {"coverage_pct": 85.0, "victims_pct": 73.9},
+    },
+    0.75: {
+        "hybrid": {"coverage_pct": 98.9, "victims_pct": 93.2},
+        "rl_only": {"coverage_pct": 84.9, "victims_pct": 74.6},
+    },
+    1.0: {
+        "hybrid": {"coverage_pct": 99.1, "victims_pct": 91.8},
+        "rl_only": {"coverage_pct": 87.5, "victims_pct": 76.9},
+    },
+}
 """Paper Table 6 (means only; the paper gives no std): ``{dropout: {method: {metric: mean}}}``."""
 
 PAPER_WELCH: dict[tuple[str, str], dict[str, float]] = {

@@ -38,8 +38,9 @@ class LocalBackend:
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
         self.workers = workers
         self._task = task
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method),
-                                         initializer=_die_with_parent)  # fmt: skip
+        self._pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context(method), initializer=_die_with_parent
+        )
 
     def submit(self, spec, key, jobs_dir):
         return self._pool.submit(self._task, spec, key, jobs_dir)
@@ -88,8 +89,11 @@ class RayBackend:
         except ImportError:
             raise RunError("--backend ray needs Ray: pip install 'stigmarl[ray]'") from None
         self._ray = ray
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
-                                  "configure_logging": False}  # fmt: skip
+        kwargs: dict[str, Any] = {
+            "include_dashboard": False,
+            "log_to_driver": False,
+            "configure_logging": False,
+        }
         if address:
             _check_reachable(address)
             kwargs["address"] = address
@@ -101,8 +105,9 @@ class RayBackend:
             ray.init(**kwargs)
         except Exception as exc:  # noqa: BLE001 - Ray raises many kinds; one line for the user
             first = str(exc).splitlines()[0] if str(exc) else ""
-            raise RunError(f"--ray-address: cannot start or join Ray ({type(exc).__name__}: "
-                           f"{first})") from None  # fmt: skip
+            raise RunError(
+                f"--ray-address: cannot start or join Ray ({type(exc).__name__}: {first})"
+            ) from None
         self._remote = ray.remote(num_cpus=1)(task)
         # jobs in flight: a cluster's CPUs when joining one, else --workers
         cpus = int(ray.cluster_resources().get("CPU", workers)) if address else workers

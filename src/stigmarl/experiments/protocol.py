@@ -60,14 +60,14 @@ class Protocol:
         try:
             drops = tuple(float(d) for d in self.dropouts)
         except (TypeError, ValueError):
-            raise ConfigError(f"dropouts: expected a list of numbers, got {self.dropouts!r}") \
-                from None  # fmt: skip
+            raise ConfigError(
+                f"dropouts: expected a list of numbers, got {self.dropouts!r}"
+            ) from None
         if any(not 0.0 <= d <= 1.0 for d in drops) or len(set(drops)) != len(drops):
             raise ConfigError(f"dropouts: need distinct values in [0, 1], got {self.dropouts!r}")
         object.__setattr__(self, "dropouts", drops)
         learned, rules = learned_methods(), rule_methods()  # every registered method
-        for key, allowed in (("learned", learned), ("rules", rules),
-                             ("dropout_methods", learned)):  # fmt: skip
+        for key, allowed in (("learned", learned), ("rules", rules), ("dropout_methods", learned)):
             value = getattr(self, key)
             if isinstance(value, str) or not isinstance(value, list | tuple):
                 raise ConfigError(f"{key}: expected a list of method names, got {value!r}")
@@ -88,8 +88,10 @@ class Protocol:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict."""
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-                for f in fields(self)}  # fmt: skip
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+            for f in fields(self)
+        }
 
 
 PROTOCOLS: dict[str, dict[str, Any]] = {
@@ -97,8 +99,13 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
     # same structure, fewer seeds/episodes/maps: about a minute on two cores
     "quick": {"seeds": 2, "episodes": 300, "maps": 10},
     # seconds; used by the tests
-    "smoke": {"env_preset": "smoke", "seeds": 2, "episodes": 60, "maps": 3,
-              "dropouts": (0.0, 0.5, 1.0)},  # fmt: skip
+    "smoke": {
+        "env_preset": "smoke",
+        "seeds": 2,
+        "episodes": 60,
+        "maps": 3,
+        "dropouts": (0.0, 0.5, 1.0),
+    },
 }
 
 
@@ -113,8 +120,7 @@ def resolve_protocol(
     keys (``learning_rate``, ...; ``episodes`` belongs to the protocol) and env keys.
     """
     if preset not in PROTOCOLS:
-        raise ConfigError(f"preset: unknown preset {preset!r} (choose from "
-                          f"{', '.join(PROTOCOLS)})")  # fmt: skip
+        raise ConfigError(f"preset: unknown preset {preset!r} (choose from {', '.join(PROTOCOLS)})")
     values: dict[str, Any] = {}
     if config_file is not None:
         values.update(load_config(config_file))
@@ -160,8 +166,11 @@ class Job:
     @property
     def label(self) -> str:
         """Human-readable name, e.g. ``eval hybrid seed 2 local 0.5``."""
-        cond = "" if self.kind == "train" else f" {self.comm.mode}" + \
-            (f" {self.comm.dropout:g}" if self.comm.local else "")  # fmt: skip
+        cond = (
+            ""
+            if self.kind == "train"
+            else f" {self.comm.mode}" + (f" {self.comm.dropout:g}" if self.comm.local else "")
+        )
         return f"{self.kind} {self.method} seed {self.seed}{cond}"
 
 
@@ -176,8 +185,13 @@ def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[J
     train_key: dict[tuple[str, int], str] = {}
     for method in protocol.learned:
         for seed in range(protocol.seeds):
-            spec = {**base, "kind": "train", "method": method, "seed": seed,
-                    "train": train.to_dict()}  # fmt: skip
+            spec = {
+                **base,
+                "kind": "train",
+                "method": method,
+                "seed": seed,
+                "train": train.to_dict(),
+            }
             key = _key(spec)
             train_key[method, seed] = key
             jobs.append(Job("train", method, seed, spec=spec, key=key))
@@ -187,8 +201,9 @@ def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[J
         model = train_key.get((method, seed))
         # the key content of every version so far: "comm" (the mode) and "dropout" fields
         spec = {**ev, "method": method, "seed": seed, **comm.as_dict(), "model": model}
-        jobs.append(Job("eval", method, seed, comm, (model,) if model else (), spec=spec,
-                        key=_key(spec)))  # fmt: skip
+        jobs.append(
+            Job("eval", method, seed, comm, (model,) if model else (), spec=spec, key=_key(spec))
+        )
 
     for method in (*protocol.rules, *protocol.learned):
         for seed in range(protocol.seeds):

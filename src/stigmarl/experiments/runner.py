@@ -77,8 +77,15 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
             model_dir = folder / "model"
             remove_stale_temps(model_dir)  # a write cut short by a kill
             resume = (model_dir / "manifest.json").is_file()
-            train(spec["method"], spec["seed"], env, TrainConfig(**spec["train"]), model_dir,
-                  resume=resume, force=True)  # fmt: skip
+            train(
+                spec["method"],
+                spec["seed"],
+                env,
+                TrainConfig(**spec["train"]),
+                model_dir,
+                resume=resume,
+                force=True,
+            )
             model_file = json.loads((model_dir / "manifest.json").read_text())["model_file"]
             names = ("config.json", "manifest.json", "train_log.csv", model_file)
             outputs = sorted(f"model/{name}" for name in names)
@@ -87,9 +94,15 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
             if spec["model"] is not None:
                 model = load_model(Path(jobs_dir) / spec["model"] / "model")
             seeds = None if model is not None else [spec["seed"]]
-            res = evaluate(spec["method"], env, model=model, maps=spec["maps"],
-                           eval_seed=spec["eval_seed"], seeds=seeds,
-                           comm=Comm(spec["comm"], spec["dropout"]))  # fmt: skip
+            res = evaluate(
+                spec["method"],
+                env,
+                model=model,
+                maps=spec["maps"],
+                eval_seed=spec["eval_seed"],
+                seeds=seeds,
+                comm=Comm(spec["comm"], spec["dropout"]),
+            )
             folder.mkdir(parents=True, exist_ok=True)
             res.save(folder)
             outputs = ["episodes.csv", "curves.npz"]
@@ -103,9 +116,13 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
         atomic_write_text(done, json.dumps(record, indent=2, sort_keys=True) + "\n")
         return record
     except Exception as exc:  # noqa: BLE001 - reported with its traceback, never raised
-        return {"key": key, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc(),
-                "wall_seconds": time.perf_counter() - start}  # fmt: skip
+        return {
+            "key": key,
+            "status": "failed",
+            "error": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(),
+            "wall_seconds": time.perf_counter() - start,
+        }
 
 
 # ---------------------------------------------------------------------- the run
@@ -120,14 +137,25 @@ class ReproduceResult:
     phases: dict[str, float]
 
 
-def _manifest(protocol: Protocol, env: EnvConfig, tc: TrainConfig, jobs: list[Job],
-              status: dict[str, dict[str, Any]]) -> dict[str, Any]:  # fmt: skip
+def _manifest(
+    protocol: Protocol,
+    env: EnvConfig,
+    tc: TrainConfig,
+    jobs: list[Job],
+    status: dict[str, dict[str, Any]],
+) -> dict[str, Any]:
     entries = []
     for job in jobs:
         rec = status.get(job.key, {"status": "pending"})
-        entry = {"key": job.key, "kind": job.kind, "method": job.method, "seed": job.seed,
-                 **job.comm.as_dict(), "depends": list(job.depends),
-                 "status": rec["status"]}  # fmt: skip
+        entry = {
+            "key": job.key,
+            "kind": job.kind,
+            "method": job.method,
+            "seed": job.seed,
+            **job.comm.as_dict(),
+            "depends": list(job.depends),
+            "status": rec["status"],
+        }
         if rec["status"] == "done":
             entry["outputs"] = [f"jobs/{job.key}/{o}" for o in rec["outputs"]]
             entry["sha256"] = {f"jobs/{job.key}/{o}": h for o, h in rec["sha256"].items()}
@@ -164,8 +192,9 @@ def _prepare(out: Path, resume: bool, keys: list[str]) -> None:
         raise RunError(f"--resume: {manifest} is not valid JSON") from None
     old_keys = [j.get("key") for j in old.get("jobs", [])]
     if old.get("format") != FORMAT or old_keys != keys:
-        raise RunError(f"--resume: {out} holds a run of another protocol or config "
-                       "(its job keys differ)")  # fmt: skip
+        raise RunError(
+            f"--resume: {out} holds a run of another protocol or config (its job keys differ)"
+        )
 
 
 def reproduce(
@@ -212,30 +241,62 @@ def reproduce(
         if done.is_file():
             status[job.key] = json.loads(done.read_text())
             reused += 1
-    atomic_write_text(out / "manifest.json", _dumps(_manifest(protocol, env, train_config, jobs,
-                                                              status)))  # fmt: skip
+    atomic_write_text(
+        out / "manifest.json", _dumps(_manifest(protocol, env, train_config, jobs, status))
+    )
     phase_end: dict[str, float] = {}
     todo = [j for j in jobs if j.key not in status]
     if progress is not None:
         progress(reused, len(jobs), "cached jobs")
     if todo:
-        be = (RayBackend(workers, ray_address, execute) if backend == "ray"
-              else LocalBackend(workers, execute))  # fmt: skip
+        be = (
+            RayBackend(workers, ray_address, execute)
+            if backend == "ray"
+            else LocalBackend(workers, execute)
+        )
         try:
-            _schedule(be, todo, status, jobs_dir, out, protocol, env, train_config, jobs,
-                      progress, phase_end, started)  # fmt: skip
+            _schedule(
+                be,
+                todo,
+                status,
+                jobs_dir,
+                out,
+                protocol,
+                env,
+                train_config,
+                jobs,
+                progress,
+                phase_end,
+                started,
+            )
         except BaseException:
             be.close(abort=True)
             raise
         be.close()
-    failed = [dict(status[j.key], label=j.label) for j in jobs
-              if status[j.key]["status"] in ("failed", "skipped")]  # fmt: skip
-    phases = {"train_seconds": phase_end.get("train", 0.0),
-              "evaluate_seconds": phase_end.get("eval", 0.0)}  # fmt: skip
+    failed = [
+        dict(status[j.key], label=j.label)
+        for j in jobs
+        if status[j.key]["status"] in ("failed", "skipped")
+    ]
+    phases = {
+        "train_seconds": phase_end.get("train", 0.0),
+        "evaluate_seconds": phase_end.get("eval", 0.0),
+    }
     if not failed:
         t0 = time.perf_counter()
-        meta = _assemble(out, jobs, jobs_dir, protocol, env, train_config, preset_name, phases,
-                         workers, backend, reused)  # fmt: skip
+        meta = _assemble(
+            out,
+            jobs,
+            jobs_dir,
+            protocol,
+            env,
+            train_config,
+            preset_name,
+            phases,
+            workers,
+            backend,
+            reused,
+        )
         phases["analysis_seconds"] = time.perf_counter() - t0
         phases["total_seconds"] = time.perf_counter() - started
         meta["wall_time"] = phases
@@ -247,8 +308,9 @@ def _dumps(obj: Any) -> str:
     return json.dumps(obj, indent=2, sort_keys=True) + "\n"
 
 
-def _schedule(be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress, phase_end,
-              started) -> None:  # fmt: skip
+def _schedule(
+    be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress, phase_end, started
+) -> None:
     """Submit jobs as their dependencies finish; record each outcome in the manifest.
 
     At most ``be.workers`` jobs are in flight, so a job is only lost with the worker that
@@ -274,8 +336,12 @@ def _schedule(be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress
         status[job.key] = rec
         n_done += 1
         if rec["status"] == "failed":
-            print(f"stigmarl: job {job.key} ({job.label}) failed: {rec['error']}\n"
-                  f"{rec.get('traceback', '')}", file=sys.stderr, end="")  # fmt: skip
+            print(
+                f"stigmarl: job {job.key} ({job.label}) failed: {rec['error']}\n"
+                f"{rec.get('traceback', '')}",
+                file=sys.stderr,
+                end="",
+            )
         left = [j for j in waiting + suspects + list(running.values()) if j.kind == job.kind]
         if not left:
             phase_end[job.kind] = time.perf_counter() - started
@@ -285,8 +351,9 @@ def _schedule(be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress
     while waiting or running or suspects:
         for job in [j for j in waiting if blocked(j)]:
             waiting.remove(job)
-            finish(job, {"key": job.key, "status": "skipped",
-                         "error": "a job it depends on failed"})  # fmt: skip
+            finish(
+                job, {"key": job.key, "status": "skipped", "error": "a job it depends on failed"}
+            )
         if suspects:
             if not running:
                 job = suspects.pop(0)
@@ -309,19 +376,24 @@ def _schedule(be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress
                 if not alone:  # which of the running jobs killed its worker is unknown
                     suspects.append(job)
                     continue
-                rec = {"key": job.key, "status": "failed",
-                       "error": f"its worker died ({type(exc).__name__}: {exc})"}  # fmt: skip
+                rec = {
+                    "key": job.key,
+                    "status": "failed",
+                    "error": f"its worker died ({type(exc).__name__}: {exc})",
+                }
             except Exception as exc:  # noqa: BLE001 - e.g. a Ray worker crash for this task
-                rec = {"key": job.key, "status": "failed",
-                       "error": f"its worker died ({type(exc).__name__}: {exc})",
-                       "traceback": traceback.format_exc()}  # fmt: skip
+                rec = {
+                    "key": job.key,
+                    "status": "failed",
+                    "error": f"its worker died ({type(exc).__name__}: {exc})",
+                    "traceback": traceback.format_exc(),
+                }
             finish(job, rec)
         if broken:  # every job still on the broken pool is lost with it
             suspects.extend(running.values())
             running.clear()
             be.restart()
-        atomic_write_text(out / "manifest.json",
-                          _dumps(_manifest(protocol, env, tc, jobs, status)))  # fmt: skip
+        atomic_write_text(out / "manifest.json", _dumps(_manifest(protocol, env, tc, jobs, status)))
 
 
 def _read_records(path: Path) -> list[dict[str, Any]]:
@@ -331,8 +403,14 @@ def _read_records(path: Path) -> list[dict[str, Any]]:
     with path.open(newline="") as fh:
         for rec in csv.DictReader(fh):
             row: dict[str, Any] = {OLD_COLUMNS.get(k, k): v for k, v in rec.items()}
-            for k in ("run_seed", "map_index", "first_victim_step", "steps_to_90_coverage",
-                      "collisions", "hazard_entries"):  # fmt: skip
+            for k in (
+                "run_seed",
+                "map_index",
+                "first_victim_step",
+                "steps_to_90_coverage",
+                "collisions",
+                "hazard_entries",
+            ):
                 row[k] = int(row[k])
             for k in ("dropout", "coverage_pct", "victims_pct", "team_return"):
                 row[k] = float(row[k])
@@ -341,8 +419,9 @@ def _read_records(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def _assemble(out, jobs, jobs_dir, protocol, env, tc, preset_name, phases, workers, backend,
-              reused) -> dict[str, Any]:  # fmt: skip
+def _assemble(
+    out, jobs, jobs_dir, protocol, env, tc, preset_name, phases, workers, backend, reused
+) -> dict[str, Any]:
     """Write episodes.csv, curves.npz, training logs and the analysis outputs."""
     records: list[dict[str, Any]] = []
     curves: list[np.ndarray] = []
@@ -388,8 +467,11 @@ def _metadata(protocol, env, tc, preset_name, workers, backend, n_jobs, reused) 
         "config_hash": env.config_hash(),
         "train_config": tc.to_dict(),
         "versions": versions,
-        "machine": {"platform": platform.platform(), "processor": platform.machine(),
-                    "cpus": os.cpu_count()},  # fmt: skip
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.machine(),
+            "cpus": os.cpu_count(),
+        },
         "backend": backend,
         "workers": workers,
         "jobs": n_jobs,
@@ -400,5 +482,7 @@ def _metadata(protocol, env, tc, preset_name, workers, backend, n_jobs, reused) 
 def job_records(result_dir: str | Path) -> EvalResult:
     """Read a finished run's ``episodes.csv`` and ``curves.npz`` back as an EvalResult."""
     result_dir = Path(result_dir)
-    return EvalResult(records=_read_records(result_dir / "episodes.csv"),
-                      curves=load_npz(result_dir / "curves.npz")["coverage"])  # fmt: skip
+    return EvalResult(
+        records=_read_records(result_dir / "episodes.csv"),
+        curves=load_npz(result_dir / "curves.npz")["coverage"],
+    )

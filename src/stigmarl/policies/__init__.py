@@ -52,8 +52,13 @@ class Policy:
         q: the Q-tables of a learned method (else None).
     """
 
-    def __init__(self, method: Method, env: StigmergyEnv, rng: np.random.Generator,
-                 q: np.ndarray | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        method: Method,
+        env: StigmergyEnv,
+        rng: np.random.Generator,
+        q: np.ndarray | None = None,
+    ) -> None:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
         read_state(rng, "rng")  # the kernels draw PCG64 (raises ValueError for another one)
@@ -154,8 +159,9 @@ def _check_q(method: Method, env: StigmergyEnv, q: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.float64)
 
 
-def make_policy(name: str | Method, env: StigmergyEnv, rng: np.random.Generator,
-                q: np.ndarray | None = None) -> Policy:  # fmt: skip
+def make_policy(
+    name: str | Method, env: StigmergyEnv, rng: np.random.Generator, q: np.ndarray | None = None
+) -> Policy:
     """The policy of method ``name`` (a registered name or row) for ``env``.
 
     Args:
@@ -175,7 +181,9 @@ def make_policy(name: str | Method, env: StigmergyEnv, rng: np.random.Generator,
         if q is None:
             raise ValueError(f"q: method {method.name!r} needs Q-tables (pass q=...)")
         if env.features != method.features:
-            raise ValueError(f"features: method {method.name!r} observes "
-                             f"{method.features!r}, the env {env.features!r}")  # fmt: skip
+            raise ValueError(
+                f"features: method {method.name!r} observes "
+                f"{method.features!r}, the env {env.features!r}"
+            )
         return Policy(method, env, rng, q)
     return Policy(method, env, rng)

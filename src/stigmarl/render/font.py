@@ -64,10 +64,11 @@ _FONT_ROWS: dict[str, tuple[str, ...]] = {
 }
 _GLYPH_W, _GLYPH_H = 5, 9
 _GLYPHS: dict[str, np.ndarray] = {
-    ch: np.array([[c == "#" for c in row] for row in rows + (".....",) * (9 - len(rows))],
-                 dtype=bool)
+    ch: np.array(
+        [[c == "#" for c in row] for row in rows + (".....",) * (9 - len(rows))], dtype=bool
+    )
     for ch, rows in _FONT_ROWS.items()
-}  # fmt: skip
+}
 
 
 @lru_cache(maxsize=1024)

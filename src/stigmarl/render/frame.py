@@ -109,10 +109,20 @@ def frame_layout(
     margin = pad
     xs = (margin, *(margin + pw + gap + k * (gap + pw) for k in range(_N_LAYERS)))
     width = 2 * margin + pw + _N_LAYERS * (gap + pw)
-    return FrameLayout(height=height, width=width, text_scale=s,
-                       caption_y=caption_y, label_y=label_y, panel_y=panel_y, panel_x=xs,
-                       panel_h=ph, panel_w=pw, bar_y=bar_y, bar_h=bar_h,
-                       scale_y=scale_y)  # fmt: skip
+    return FrameLayout(
+        height=height,
+        width=width,
+        text_scale=s,
+        caption_y=caption_y,
+        label_y=label_y,
+        panel_y=panel_y,
+        panel_x=xs,
+        panel_h=ph,
+        panel_w=pw,
+        bar_y=bar_y,
+        bar_h=bar_h,
+        scale_y=scale_y,
+    )
 
 
 def render_frame(
@@ -153,10 +163,18 @@ def render_frame(
     out[...] = _rgb("background")
     x0 = lay.panel_x[0]
     out[lay.panel_y : lay.panel_y + lay.panel_h, x0 : lay.width - x0] = render_rgb(
-        kinds, victims, detected, covered, pos, fields, cell_px=cell_px,
-        sensing_radius=sensing_radius, comm_links=comm_links, scales=top,
+        kinds,
+        victims,
+        detected,
+        covered,
+        pos,
+        fields,
+        cell_px=cell_px,
+        sensing_radius=sensing_radius,
+        comm_links=comm_links,
+        scales=top,
         heat_levels=heat_levels,
-    )  # fmt: skip
+    )
     s, ink = lay.text_scale, _rgb("text")
     if caption is not None:
         draw_text(out, caption, lay.caption_y, x0, ink, s)
@@ -199,12 +217,23 @@ def engine_frame(
     text = None
     if caption:
         cov = engine.n_covered / max(1, int((world.kinds != OBSTACLE).sum())) * 100.0
-        text = (f"step {engine.t}/{cfg.max_steps}  coverage {cov:.1f}%  "
-                f"victims {engine.n_detected}/{len(world.victims)}")  # fmt: skip
-    return render_frame(world.kinds, world.victims, engine.detected, engine.covered, engine.pos,
-                        engine.fields.max(axis=0), cell_px=cell_px,
-                        sensing_radius=cfg.sensing_radius, comm_links=engine.links,
-                        scales=scales, caption=text)  # fmt: skip
+        text = (
+            f"step {engine.t}/{cfg.max_steps}  coverage {cov:.1f}%  "
+            f"victims {engine.n_detected}/{len(world.victims)}"
+        )
+    return render_frame(
+        world.kinds,
+        world.victims,
+        engine.detected,
+        engine.covered,
+        engine.pos,
+        engine.fields.max(axis=0),
+        cell_px=cell_px,
+        sensing_radius=cfg.sensing_radius,
+        comm_links=engine.links,
+        scales=scales,
+        caption=text,
+    )
 
 
 def default_cell_px(grid_shape: tuple[int, int], panel_px: int = 480) -> int:

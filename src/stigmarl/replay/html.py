@@ -27,11 +27,19 @@ def _b64(arr: np.ndarray) -> dict[str, Any]:
     arr = np.ascontiguousarray(arr)
     raw = arr.astype(arr.dtype.newbyteorder("<"), copy=False).tobytes()
     return {
-        "dtype": {"u1": "uint8", "i1": "int8", "u2": "uint16", "i2": "int16", "i4": "int32",
-                  "u4": "uint32", "f4": "float32", "f8": "float64"}[arr.dtype.str[1:]],
+        "dtype": {
+            "u1": "uint8",
+            "i1": "int8",
+            "u2": "uint16",
+            "i2": "int16",
+            "i4": "int32",
+            "u4": "uint32",
+            "f4": "float32",
+            "f8": "float64",
+        }[arr.dtype.str[1:]],
         "shape": list(arr.shape),
         "zlib": base64.b64encode(zlib.compress(raw, 6)).decode("ascii"),
-    }  # fmt: skip
+    }
 
 
 def html_data(ep: Episode) -> dict[str, Any]:
@@ -39,8 +47,11 @@ def html_data(ep: Episode) -> dict[str, Any]:
     world = ep.world
     h, w = world.shape
     pos_dtype = np.uint8 if max(h, w) <= 256 else np.uint16
-    packed = np.packbits(ep.links, axis=1, bitorder="little") if ep.links.shape[1] \
-        else np.zeros((ep.steps + 1, 0), dtype=np.uint8)  # fmt: skip
+    packed = (
+        np.packbits(ep.links, axis=1, bitorder="little")
+        if ep.links.shape[1]
+        else np.zeros((ep.steps + 1, 0), dtype=np.uint8)
+    )
     meta = _meta(ep)
     meta["actions"] = list(ACTION_NAMES)
     meta["colors"] = {k: list(v) for k, v in COLORS.items()}
@@ -74,8 +85,10 @@ def html_text(ep: Episode) -> str:
     # inside <script type="application/json">: keep "</script>" and "<!--" out of the text
     data = data.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
     spec = ep.spec
-    title = (f"stigmarl replay: {spec.method}, map {spec.map_index}, seed {spec.run_seed}, "
-             f"{spec.comm.mode} comm")  # fmt: skip
+    title = (
+        f"stigmarl replay: {spec.method}, map {spec.map_index}, seed {spec.run_seed}, "
+        f"{spec.comm.mode} comm"
+    )
     page = _template()
     for key, value in (("__TITLE__", html.escape(title)), ("__DATA__", data)):
         if key not in page:  # pragma: no cover - the template ships with the package

@@ -18,15 +18,45 @@ from stigmarl.replay.simulate import Episode
 __all__ = ["RECORD_KEYS", "load_record", "quantise_fields", "record_path", "save_record"]
 
 RECORD_KEYS = (
-    "positions", "actions", "rewards", "coverage_pct", "victims_found", "detected",
-    "victim_step", "covered_step", "links", "link_pairs", "field_steps", "fields",
-    "field_scale", "kinds", "victims", "starts", "method", "comm", "dropout", "eval_seed",
-    "run_seed", "map_index", "every", "config_json", "meta_json",
-)  # fmt: skip
+    "positions",
+    "actions",
+    "rewards",
+    "coverage_pct",
+    "victims_found",
+    "detected",
+    "victim_step",
+    "covered_step",
+    "links",
+    "link_pairs",
+    "field_steps",
+    "fields",
+    "field_scale",
+    "kinds",
+    "victims",
+    "starts",
+    "method",
+    "comm",
+    "dropout",
+    "eval_seed",
+    "run_seed",
+    "map_index",
+    "every",
+    "config_json",
+    "meta_json",
+)
 """Arrays of the ``.npz`` episode record (see :func:`save_record`)."""
 
-_SCALAR_KEYS = ("method", "comm", "dropout", "eval_seed", "run_seed", "map_index", "every",
-                "config_json", "meta_json")  # fmt: skip
+_SCALAR_KEYS = (
+    "method",
+    "comm",
+    "dropout",
+    "eval_seed",
+    "run_seed",
+    "map_index",
+    "every",
+    "config_json",
+    "meta_json",
+)
 
 
 def record_path(out: str | Path) -> Path:

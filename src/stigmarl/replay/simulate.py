@@ -92,8 +92,9 @@ def make_spec(
     from stigmarl.methods import get_method, method_names
 
     if method not in method_names():
-        raise ConfigError(f"method: unknown method {method!r} "
-                          f"(choose from {', '.join(method_names())})")  # fmt: skip
+        raise ConfigError(
+            f"method: unknown method {method!r} (choose from {', '.join(method_names())})"
+        )
     try:
         comm_value = Comm.of(comm, dropout)
     except ValueError as exc:
@@ -101,8 +102,10 @@ def make_spec(
     if int(maps) < 1:
         raise ConfigError(f"maps: must be >= 1, got {maps}")
     if not 0 <= int(map_index) < int(maps):
-        raise ConfigError(f"map_index: {map_index} is out of range: the evaluation maps are "
-                          f"0 .. {int(maps) - 1} (--maps {int(maps)})")  # fmt: skip
+        raise ConfigError(
+            f"map_index: {map_index} is out of range: the evaluation maps are "
+            f"0 .. {int(maps) - 1} (--maps {int(maps)})"
+        )
     if int(eval_seed) < 0:
         raise ConfigError(f"seed: must be non-negative, got {eval_seed}")
     if get_method(method).learned:
@@ -110,8 +113,9 @@ def make_spec(
             raise ModelError(f"model: method {method!r} needs a trained model (--model DIR)")
         model.check_for(method, config)
         if run_seed is not None and int(run_seed) != model.run_seed:
-            raise ModelError(f"run_seed: the model was trained with seed {model.run_seed}, "
-                             f"not {run_seed}")  # fmt: skip
+            raise ModelError(
+                f"run_seed: the model was trained with seed {model.run_seed}, not {run_seed}"
+            )
         seed = model.run_seed
     else:
         if model is not None:
@@ -119,9 +123,16 @@ def make_spec(
         seed = 0 if run_seed is None else int(run_seed)
         if seed < 0:
             raise ConfigError(f"run_seed: must be non-negative, got {seed}")
-    return ReplaySpec(method=method, config=config, model=model, map_index=int(map_index),
-                      eval_seed=int(eval_seed), run_seed=seed, comm=comm_value,
-                      maps=int(maps))  # fmt: skip
+    return ReplaySpec(
+        method=method,
+        config=config,
+        model=model,
+        map_index=int(map_index),
+        eval_seed=int(eval_seed),
+        run_seed=seed,
+        comm=comm_value,
+        maps=int(maps),
+    )
 
 
 @dataclass
@@ -299,12 +310,28 @@ def simulate(
     metrics = env.metrics()
     curve = metrics.pop("coverage_curve")
     coverage = np.concatenate([[cov0], curve])
-    row = {"method": spec.method, "run_seed": spec.run_seed, "map_index": spec.map_index,
-           **spec.comm.as_dict(), **metrics}  # fmt: skip
-    return Episode(spec=spec, world=world, positions=positions, actions=actions,
-                   rewards=rewards, coverage=coverage, victim_step=victim_step,
-                   covered_step=covered_step,
-                   link_pairs=np.stack(iu, axis=1).astype(np.int64).reshape(-1, 2),
-                   links=links, field_steps=np.array(kept, dtype=np.int64), fields=fields,
-                   field_max=field_max, metrics=row, every=every,
-                   seconds=time.perf_counter() - start)  # fmt: skip
+    row = {
+        "method": spec.method,
+        "run_seed": spec.run_seed,
+        "map_index": spec.map_index,
+        **spec.comm.as_dict(),
+        **metrics,
+    }
+    return Episode(
+        spec=spec,
+        world=world,
+        positions=positions,
+        actions=actions,
+        rewards=rewards,
+        coverage=coverage,
+        victim_step=victim_step,
+        covered_step=covered_step,
+        link_pairs=np.stack(iu, axis=1).astype(np.int64).reshape(-1, 2),
+        links=links,
+        field_steps=np.array(kept, dtype=np.int64),
+        fields=fields,
+        field_max=field_max,
+        metrics=row,
+        every=every,
+        seconds=time.perf_counter() - start,
+    )

@@ -36,13 +36,24 @@ def replay_frames(
     found = ep.victims_found()
     n_v = len(world.victims)
     for i, t in enumerate(ep.field_steps.tolist()):
-        caption = (f"{spec.method}  map {spec.map_index}  step {t}/{ep.steps}  "
-                   f"coverage {ep.coverage[t]:.1f}%  victims {int(found[t])}/{n_v}")  # fmt: skip
-        yield render_frame(world.kinds, world.victims, ep.detected(t), ep.covered(t),
-                           ep.positions[t], ep.fields[i], cell_px=cell_px,
-                           sensing_radius=radius, comm_links=ep.link_matrix(t),
-                           scales=ep.field_max, caption=caption,
-                           heat_levels=heat_levels)  # fmt: skip
+        caption = (
+            f"{spec.method}  map {spec.map_index}  step {t}/{ep.steps}  "
+            f"coverage {ep.coverage[t]:.1f}%  victims {int(found[t])}/{n_v}"
+        )
+        yield render_frame(
+            world.kinds,
+            world.victims,
+            ep.detected(t),
+            ep.covered(t),
+            ep.positions[t],
+            ep.fields[i],
+            cell_px=cell_px,
+            sensing_radius=radius,
+            comm_links=ep.link_matrix(t),
+            scales=ep.field_max,
+            caption=caption,
+            heat_levels=heat_levels,
+        )
         if on_frame is not None:
             on_frame(i + 1)
 
@@ -72,8 +83,14 @@ def _gif_palette(levels: int) -> np.ndarray:
     return pal
 
 
-def write_gif(ep: Episode, path: str | Path, *, cell_px: int | None = None, fps: float = 10.0,
-              on_frame: Callable[[int], None] | None = None) -> Path:  # fmt: skip
+def write_gif(
+    ep: Episode,
+    path: str | Path,
+    *,
+    cell_px: int | None = None,
+    fps: float = 10.0,
+    on_frame: Callable[[int], None] | None = None,
+) -> Path:
     """One frame per kept step, looping; one fixed palette (:data:`GIF_HEAT_LEVELS` heat
     colours), so frames are not re-quantised and the heat colours mean the same in every
     frame. ``fps`` is frames per second (GIF delays are whole centiseconds)."""
@@ -92,8 +109,15 @@ def write_gif(ep: Episode, path: str | Path, *, cell_px: int | None = None, fps:
     tmp = _temp_beside(path)
     try:
         duration = max(20, int(round(1000.0 / fps / 10.0)) * 10)
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                       duration=duration, loop=0, optimize=False)  # fmt: skip
+        images[0].save(
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=duration,
+            loop=0,
+            optimize=False,
+        )
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -101,8 +125,14 @@ def write_gif(ep: Episode, path: str | Path, *, cell_px: int | None = None, fps:
     return path
 
 
-def write_mp4(ep: Episode, path: str | Path, *, cell_px: int | None = None, fps: float = 20.0,
-              on_frame: Callable[[int], None] | None = None) -> Path:  # fmt: skip
+def write_mp4(
+    ep: Episode,
+    path: str | Path,
+    *,
+    cell_px: int | None = None,
+    fps: float = 20.0,
+    on_frame: Callable[[int], None] | None = None,
+) -> Path:
     """H.264 (``yuv420p``) video, one frame per kept step, through the ffmpeg binary of
     ``imageio-ffmpeg``; frames are padded with background to even width and height."""
     import imageio_ffmpeg
@@ -120,10 +150,16 @@ def write_mp4(ep: Episode, path: str | Path, *, cell_px: int | None = None, fps:
     tmp = _temp_beside(path)
     try:
         writer = imageio_ffmpeg.write_frames(
-            str(tmp), (pw, ph), fps=fps, codec="libx264", quality=7, macro_block_size=1,
-            pix_fmt_out="yuv420p", output_params=["-movflags", "+faststart"],
+            str(tmp),
+            (pw, ph),
+            fps=fps,
+            codec="libx264",
+            quality=7,
+            macro_block_size=1,
+            pix_fmt_out="yuv420p",
+            output_params=["-movflags", "+faststart"],
             ffmpeg_log_level="error",
-        )  # fmt: skip
+        )
         writer.send(None)
         try:
             for frame in itertools.chain([first], frames):

@@ -42,8 +42,12 @@ class _F64x2Model(models.PrimitiveModel):
 
 
 def _check_array(arr) -> None:
-    if not (isinstance(arr, types.Array) and arr.dtype == types.float64 and arr.ndim == 1
-            and arr.layout == "C"):  # fmt: skip
+    if not (
+        isinstance(arr, types.Array)
+        and arr.dtype == types.float64
+        and arr.ndim == 1
+        and arr.layout == "C"
+    ):
         raise errors.TypingError(f"a 1-D C-contiguous float64 array is needed, got {arr}")
 
 
@@ -73,8 +77,7 @@ def vstore(typingctx, arr, i, v):
         raise errors.TypingError(f"vstore(array, integer, F64x2) needed, got ({i}, {v})")
 
     def codegen(context, builder, sig, args):
-        builder.store(args[2], _pointer(context, builder, sig.args[0], args[0], args[1]),
-                      align=8)  # fmt: skip
+        builder.store(args[2], _pointer(context, builder, sig.args[0], args[0], args[1]), align=8)
         return context.get_dummy_value()
 
     return types.none(arr, i, v), codegen
@@ -107,8 +110,9 @@ def vsplat(typingctx, x):
         raise errors.TypingError(f"a float64 is needed, got {x}")
 
     def codegen(context, builder, sig, args):
-        v = builder.insert_element(ir.Constant(_LLVM_VEC, ir.Undefined), args[0],
-                                   ir.Constant(ir.IntType(32), 0))  # fmt: skip
+        v = builder.insert_element(
+            ir.Constant(_LLVM_VEC, ir.Undefined), args[0], ir.Constant(ir.IntType(32), 0)
+        )
         return builder.shuffle_vector(v, v, ir.Constant(_I32x2, [0, 0]))
 
     return f64x2(x), codegen

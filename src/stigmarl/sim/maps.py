@@ -85,8 +85,11 @@ def generate_world(config: EnvConfig, rng: np.random.Generator) -> World:
     kinds[picked[config.n_obstacles : config.n_obstacles + config.n_hazards]] = HAZARD
     victim_flat = picked[config.n_obstacles + config.n_hazards :]
     start_flat = rng.choice(start_cells, size=config.n_drones, replace=False)
-    return World(kinds=kinds.reshape(h, w), victims=_rows_cols(victim_flat, w),
-                 starts=_rows_cols(start_flat, w))  # fmt: skip
+    return World(
+        kinds=kinds.reshape(h, w),
+        victims=_rows_cols(victim_flat, w),
+        starts=_rows_cols(start_flat, w),
+    )
 
 
 def _rows_cols(flat: np.ndarray, w: int) -> np.ndarray:
@@ -157,4 +160,3 @@ def parse_map_text(text: str, source: str = "<map>") -> World:
         victims=np.array(victims, dtype=np.int64).reshape(-1, 2),
         starts=np.array(starts, dtype=np.int64).reshape(-1, 2),
     )
-

@@ -43,12 +43,12 @@ COVERAGE, VICTIM, RISK, COMM = (LAYER_NAMES.index(n) for n in LAYER_NAMES)
 N_LAYERS = len(LAYER_NAMES)
 
 FEATURE_NAMES = (
-    "tau_c", "tau_v", "tau_r", "tau_m", "b_norm",
-    "v_N", "v_S", "v_W", "v_E",
-    "c_N", "c_S", "c_W", "c_E",
-    "rho_neigh",
-    "w_N", "w_S", "w_W", "w_E",
-)  # fmt: skip
+    ("tau_c", "tau_v", "tau_r", "tau_m", "b_norm")
+    + ("v_N", "v_S", "v_W", "v_E")
+    + ("c_N", "c_S", "c_W", "c_E")
+    + ("rho_neigh",)
+    + ("w_N", "w_S", "w_W", "w_E")
+)
 """The continuous features of Eq. (2) / SPEC §5, in order (their column in every array)."""
 N_FEATURES = len(FEATURE_NAMES)
 F_TAU = FEATURE_NAMES.index("tau_c")  # the four layer values at the drone's cell, in layer order
@@ -57,12 +57,19 @@ F_VICTIM_DIR = FEATURE_NAMES.index("v_N")  # victim cone means, N S W E
 F_COVER_DIR = FEATURE_NAMES.index("c_N")  # coverage cone means, N S W E
 F_DENSITY = FEATURE_NAMES.index("rho_neigh")
 F_BLOCKED = FEATURE_NAMES.index("w_N")  # blocked flags, N S W E
-PHEROMONE_FEATURES = FEATURE_NAMES[F_TAU : F_TAU + 4] + FEATURE_NAMES[F_VICTIM_DIR : F_DENSITY]
+PHEROMONE_FEATURES = FEATURE_NAMES[F_TAU : F_TAU + 4] + FEATURE_NAMES[F_VICTIM_DIR:F_DENSITY]
 """Features that read pheromone values (in ``[0, tau_max]``); the others are in ``[0, 1]``."""
 
 FACTOR_NAMES = (
-    "tau_c", "tau_v", "risk", "battery", "obstacles", "victim_dir", "coverage_dir", "density",
-)  # fmt: skip
+    "tau_c",
+    "tau_v",
+    "risk",
+    "battery",
+    "obstacles",
+    "victim_dir",
+    "coverage_dir",
+    "density",
+)
 """The discrete factors of Table 3, most significant first."""
 K_TAU_C, K_TAU_V, K_RISK, K_BATTERY, K_OBSTACLES, K_VICTIM_DIR, K_COVER_DIR, K_DENSITY = (
     FACTOR_NAMES.index(n) for n in FACTOR_NAMES

@@ -34,8 +34,10 @@ def read_state(rng: np.random.Generator, name: str = "rng") -> tuple[np.ndarray,
     bg = getattr(rng, "bit_generator", None)
     if not isinstance(rng, np.random.Generator) or not isinstance(bg, np.random.PCG64):
         got = type(rng).__name__ if bg is None else f"a Generator on {type(bg).__name__}"
-        raise ValueError(f"{name}: needs a numpy Generator on PCG64 (as np.random.default_rng "
-                         f"and stigmarl.seeding.stream make), got {got}")  # fmt: skip
+        raise ValueError(
+            f"{name}: needs a numpy Generator on PCG64 (as np.random.default_rng "
+            f"and stigmarl.seeding.stream make), got {got}"
+        )
     saved = bg.state
     words = saved["state"]["state"].to_bytes(16, "little") + saved["state"]["inc"].to_bytes(
         16, "little"
@@ -63,11 +65,13 @@ def _lcg_step(typingctx, hi, lo, inc_hi, inc_lo):
         sixty_four = ir.Constant(i128, 64)
 
         def join(h, lw):
-            return builder.or_(builder.shl(builder.zext(h, i128), sixty_four),
-                               builder.zext(lw, i128))  # fmt: skip
+            return builder.or_(
+                builder.shl(builder.zext(h, i128), sixty_four), builder.zext(lw, i128)
+            )
 
-        s = builder.add(builder.mul(join(args[0], args[1]), ir.Constant(i128, _MULT)),
-                        join(args[2], args[3]))  # fmt: skip
+        s = builder.add(
+            builder.mul(join(args[0], args[1]), ir.Constant(i128, _MULT)), join(args[2], args[3])
+        )
         new_hi = builder.trunc(builder.lshr(s, sixty_four), i64)
         new_lo = builder.trunc(s, i64)
         return context.make_tuple(builder, ret, [new_hi, new_lo])
