@@ -8,8 +8,6 @@ import re
 import tokenize
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "stigmarl"
 CHECKED = [ROOT / d for d in ("src", "tests", "benchmarks", "docs", "examples")]
@@ -51,7 +49,6 @@ def test_style_helpers() -> None:
     assert _SKIP.search("x = 1  # fmt" + ": skip") and not _SKIP.search("# fmt: off")
 
 
-@pytest.mark.xfail(strict=False, reason="sim kernels formatted in the next commit")
 def test_no_fmt_skip_comments() -> None:
     found = []
     for path in _sources(CHECKED):
@@ -64,7 +61,6 @@ def test_no_fmt_skip_comments() -> None:
     assert found == []
 
 
-@pytest.mark.xfail(strict=False, reason="sim kernels formatted in the next commit")
 def test_kernel_signatures_are_short() -> None:
     long = []
     for path in _sources([PACKAGE]):

@@ -32,6 +32,7 @@ from stigmarl.sim.params import FEATURE_SETS, KernelParams
 __all__ = [
     "KINDS",
     "Method",
+    "check_q_tables",
     "get_method",
     "learned_methods",
     "method_names",
@@ -134,6 +135,21 @@ class Method:
     def learned(self) -> bool:
         """Whether the method needs a trained model."""
         return self.kind == "learned"
+
+
+def check_q_tables(method: Method, q: np.ndarray | None, n_drones: int, n_states: int) -> None:
+    """Raise ``ValueError`` unless ``q`` is a float array of Q-tables of shape ``(1 or
+    n_drones, n_states, 5)`` for the learned ``method`` (the one check of a method's tables,
+    made by :func:`~stigmarl.rollout.run_episode` and by the policy objects)."""
+    shape = None if q is None else np.shape(q)
+    want = (n_states, 5)
+    if shape is None or len(shape) != 3 or shape[0] not in (1, n_drones) or shape[1:] != want:
+        raise ValueError(
+            f"q: method {method.name!r} needs Q-tables of shape (1 or {n_drones}, {n_states}, "
+            f"5), got {shape}"
+        )
+    if not np.issubdtype(np.asarray(q).dtype, np.floating):
+        raise ValueError(f"q: Q-tables must hold floats, got dtype {np.asarray(q).dtype}")
 
 
 _REGISTRY: dict[str, Method] = {}

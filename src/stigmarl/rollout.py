@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, types
 
 from stigmarl.config import EnvConfig
-from stigmarl.methods import Method, get_method
+from stigmarl.methods import Method, check_q_tables, get_method
 from stigmarl.policies.kernels import no_after
 from stigmarl.policies.memory import (
     AFTER_SIGNATURE,
@@ -149,11 +149,7 @@ def run_episode(
     check_world(config, world)
     n = world.starts.shape[0]
     if m.learned:
-        n_states = params.n_states
-        if q is None or q.ndim != 3 or q.shape[0] not in (1, n) or q.shape[1:] != (n_states, 5):
-            got = None if q is None else q.shape
-            raise ValueError(f"q: method {m.name!r} needs Q-tables of shape (1 or {n}, "
-                             f"{n_states}, 5), got {got}")  # fmt: skip
+        check_q_tables(m, q, n, params.n_states)
     elif learning is not None:
         raise ValueError(f"learning: only a learned method learns, not {m.name!r}")
     # The generators' PCG64 states go in as plain arrays (a Generator argument costs ~20 us
@@ -196,8 +192,10 @@ def _with_q(mem: Memory, q: np.ndarray, learning: Learning | None, state_of) -> 
         return mem._replace(q=q)
     touched = learning.touched
     if touched.dtype != np.bool_ or touched.shape != q.shape[:2]:
-        raise ValueError(f"learning.touched: expected a bool array of shape {q.shape[:2]}, "
-                         f"got {touched.dtype} {touched.shape}")  # fmt: skip
+        raise ValueError(
+            f"learning.touched: expected a bool array of shape {q.shape[:2]}, "
+            f"got {touched.dtype} {touched.shape}"
+        )
     return mem._replace(
         q=q,
         touched=touched,
@@ -209,8 +207,14 @@ def _with_q(mem: Memory, q: np.ndarray, learning: Learning | None, state_of) -> 
     )
 
 
-def _run(m: Method, st: State, kp: KernelParams, mem: Memory, trace_pos: np.ndarray,
-         trace_act: np.ndarray) -> None:  # fmt: skip
+def _run(
+    m: Method,
+    st: State,
+    kp: KernelParams,
+    mem: Memory,
+    trace_pos: np.ndarray,
+    trace_act: np.ndarray,
+) -> None:
     try:
         decide = function_ref(m.decide, DECIDE_SIGNATURE)
         after = function_ref(no_after if m.after is None else m.after, AFTER_SIGNATURE)

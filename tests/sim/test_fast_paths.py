@@ -244,3 +244,22 @@ def test_run_episode_refuses_params_packed_for_another_run():
             q=q,
             params=pack(cfg, "hybrid"),
         )
+
+
+def test_post_move_leaves_the_new_fields_current():
+    """post_move writes the next fields into the spare buffer and flips ``cur`` itself: the
+    caller swaps nothing, and the current fields are the updated ones."""
+    from stigmarl.sim.step import post_move
+
+    cfg = preset("smoke")
+    world = generate_world(cfg, stream(0, "eval_maps", 0))
+    kp = pack(cfg, "hybrid").kernel
+    st = new_state(kp, world, np.zeros(4, dtype=np.uint64))
+    before = current_fields(st).copy()
+    post_move(st, kp, 0)
+    assert st.cur[0] == 1
+    after = current_fields(st)
+    assert after is not None and not np.array_equal(after, before)
+    assert np.array_equal(st.bufs[0], before)  # (global comm: the old buffer is not written)
+    post_move(st, kp, 0)
+    assert st.cur[0] == 0

@@ -146,17 +146,10 @@ class Policy:
 
 
 def _check_q(method: Method, env: StigmergyEnv, q: np.ndarray) -> np.ndarray:
-    n = len(env.possible_agents)
-    s = n_states(env.config, env.features)
-    arr = np.asarray(q)
-    if arr.ndim != 3 or arr.shape[0] not in (1, n) or arr.shape[1:] != (s, 5):
-        raise ValueError(
-            f"q: method {method.name!r} with feature set {env.features!r} needs Q-tables of "
-            f"shape (1 or {n}, {s}, 5), got {arr.shape}"
-        )
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise ValueError(f"q: Q-tables must hold floats, got dtype {arr.dtype}")
-    return np.ascontiguousarray(arr, dtype=np.float64)
+    from stigmarl.methods import check_q_tables
+
+    check_q_tables(method, q, len(env.possible_agents), n_states(env.config, env.features))
+    return np.ascontiguousarray(q, dtype=np.float64)
 
 
 def make_policy(

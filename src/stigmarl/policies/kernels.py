@@ -103,8 +103,12 @@ def label_components(kinds: np.ndarray) -> np.ndarray:
                 for k in range(4):
                     rr = r + _DR[k]
                     cc = c + _DC[k]
-                    if 0 <= rr < h and 0 <= cc < w and labels[rr, cc] < 0 \
-                            and kinds[rr, cc] != OBSTACLE:  # fmt: skip
+                    if (
+                        0 <= rr < h
+                        and 0 <= cc < w
+                        and labels[rr, cc] < 0
+                        and kinds[rr, cc] != OBSTACLE
+                    ):
                         labels[rr, cc] = n_labels
                         queue[tail] = rr * w + cc
                         tail += 1
@@ -113,8 +117,9 @@ def label_components(kinds: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _first_step(kinds: np.ndarray, start: int, target: int, scratch: np.ndarray,
-                marks: np.ndarray) -> int:  # fmt: skip
+def _first_step(
+    kinds: np.ndarray, start: int, target: int, scratch: np.ndarray, marks: np.ndarray
+) -> int:
     """First move of the breadth-first (N, S, W, E order) shortest path start -> target."""
     h, w = kinds.shape
     queue = scratch[0]
@@ -148,9 +153,16 @@ def _first_step(kinds: np.ndarray, start: int, target: int, scratch: np.ndarray,
 
 
 @njit(cache=True)
-def frontier_actions(kinds: np.ndarray, labels: np.ndarray, known: np.ndarray,
-                     pos: np.ndarray, rng: np.ndarray, scratch: np.ndarray,
-                     marks: np.ndarray, actions: np.ndarray) -> None:  # fmt: skip
+def frontier_actions(
+    kinds: np.ndarray,
+    labels: np.ndarray,
+    known: np.ndarray,
+    pos: np.ndarray,
+    rng: np.ndarray,
+    scratch: np.ndarray,
+    marks: np.ndarray,
+    actions: np.ndarray,
+) -> None:
     """Frontier exploration (SPEC §8): one step towards the nearest uncovered reachable cell.
 
     For each drone, the target is the nearest cell by Manhattan distance among the cells it
@@ -216,8 +228,9 @@ def frontier_actions(kinds: np.ndarray, labels: np.ndarray, known: np.ndarray,
 
 
 @njit(cache=True)
-def update_known(known: np.ndarray, pos: np.ndarray, rs: int, links: np.ndarray,
-                 previous: np.ndarray) -> None:  # fmt: skip
+def update_known(
+    known: np.ndarray, pos: np.ndarray, rs: int, links: np.ndarray, previous: np.ndarray
+) -> None:
     """Local-comm frontier records (SPEC §8): add each drone's window, then OR-merge one hop.
 
     ``known (N, H, W) bool``: drone ``i``'s record becomes its own record (with its current
@@ -244,8 +257,9 @@ def update_known(known: np.ndarray, pos: np.ndarray, rs: int, links: np.ndarray,
 
 
 @njit(cache=True)
-def stigmergy_actions(kinds: np.ndarray, fields: np.ndarray, pos: np.ndarray,
-                      rng: np.ndarray, actions: np.ndarray) -> None:  # fmt: skip
+def stigmergy_actions(
+    kinds: np.ndarray, fields: np.ndarray, pos: np.ndarray, rng: np.ndarray, actions: np.ndarray
+) -> None:
     """Stigmergy-only rule (SPEC §8) on each drone's map.
 
     Score of each valid move (in grid, not an obstacle) on its target cell:
@@ -274,8 +288,13 @@ def stigmergy_actions(kinds: np.ndarray, fields: np.ndarray, pos: np.ndarray,
             for j in range(n):
                 if j != i and pos[j, 0] == rr and pos[j, 1] == cc:
                     crowd += 1
-            score = (wv * fields[m, 1, rr, cc] + wc * fields[m, 0, rr, cc]
-                     + wr * fields[m, 2, rr, cc] + wcrowd * crowd + noise)  # fmt: skip
+            score = (
+                wv * fields[m, 1, rr, cc]
+                + wc * fields[m, 0, rr, cc]
+                + wr * fields[m, 2, rr, cc]
+                + wcrowd * crowd
+                + noise
+            )
             if best == HOVER or score > best_score:
                 best = d
                 best_score = score
@@ -308,8 +327,7 @@ def _greedy(q: np.ndarray, t: int, s: int, u: float) -> int:
 
 
 @njit(cache=True)
-def greedy_actions(q: np.ndarray, state: np.ndarray, rng: np.ndarray,
-                   actions: np.ndarray) -> None:  # fmt: skip
+def greedy_actions(q: np.ndarray, state: np.ndarray, rng: np.ndarray, actions: np.ndarray) -> None:
     """Greedy Q actions; ``q (T, S, 5)``, drone ``i`` uses table ``i`` (or 0 when shared)."""
     shared = q.shape[0] == 1
     for i in range(state.shape[0]):
@@ -317,9 +335,14 @@ def greedy_actions(q: np.ndarray, state: np.ndarray, rng: np.ndarray,
 
 
 @njit(cache=True)
-def epsilon_greedy_actions(q: np.ndarray, state: np.ndarray, epsilon: float,
-                           explore_rng: np.ndarray, policy_rng: np.ndarray,
-                           actions: np.ndarray) -> None:  # fmt: skip
+def epsilon_greedy_actions(
+    q: np.ndarray,
+    state: np.ndarray,
+    epsilon: float,
+    explore_rng: np.ndarray,
+    policy_rng: np.ndarray,
+    actions: np.ndarray,
+) -> None:
     """Epsilon-greedy Q actions for training (see the module docstring for the draws)."""
     shared = q.shape[0] == 1
     for i in range(state.shape[0]):
@@ -330,9 +353,17 @@ def epsilon_greedy_actions(q: np.ndarray, state: np.ndarray, epsilon: float,
 
 
 @njit(cache=True)
-def q_update(q: np.ndarray, touched: np.ndarray, prev_state: np.ndarray, actions: np.ndarray,
-             rewards: np.ndarray, state: np.ndarray, last: bool, learning_rate: float,
-             discount: float) -> None:  # fmt: skip
+def q_update(
+    q: np.ndarray,
+    touched: np.ndarray,
+    prev_state: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    state: np.ndarray,
+    last: bool,
+    learning_rate: float,
+    discount: float,
+) -> None:
     """One tabular Q-learning update per drone, in drone order (SPEC §8).
 
     ``target = r + discount * max_a Q(s', a)``, or ``r`` alone at the last step;
@@ -379,8 +410,7 @@ def frontier_decide(ctx, actions):
         for r in range(h):
             for c in range(w):
                 mem.known[0, r, c] = st.cover_step[r, c] >= 0
-    frontier_actions(st.kinds, mem.labels, mem.known, st.pos, mem.rng, mem.work, mem.marks,
-                     actions)  # fmt: skip
+    frontier_actions(st.kinds, mem.labels, mem.known, st.pos, mem.rng, mem.work, mem.marks, actions)
 
 
 @hook_kernel
@@ -408,8 +438,9 @@ def q_decide(ctx, actions):
     st = ctx.state
     mem = ctx.memory
     if mem.learning:
-        epsilon_greedy_actions(mem.q, st.state_index, mem.epsilon, mem.explore_rng, mem.rng,
-                               actions)  # fmt: skip
+        epsilon_greedy_actions(
+            mem.q, st.state_index, mem.epsilon, mem.explore_rng, mem.rng, actions
+        )
     else:
         greedy_actions(mem.q, st.state_index, mem.rng, actions)
     mem.prev_state[:] = st.state_index
@@ -422,5 +453,14 @@ def q_after(ctx, actions, t):
     if mem.learning and t > 0:
         st = ctx.state
         last = t == ctx.params.max_steps
-        q_update(mem.q, mem.touched, mem.prev_state, actions, st.rewards, st.state_index, last,
-                 mem.learning_rate, mem.discount)  # fmt: skip
+        q_update(
+            mem.q,
+            mem.touched,
+            mem.prev_state,
+            actions,
+            st.rewards,
+            st.state_index,
+            last,
+            mem.learning_rate,
+            mem.discount,
+        )

@@ -174,8 +174,10 @@ def function_ref(kernel: Callable, signature: types.Signature) -> FunctionRef:
     hit = _REFS.get(id(kernel))
     if hit is None or hit[0] is not kernel:
         if not hasattr(kernel, "signatures") or signature.args not in kernel.signatures:
-            raise ValueError(f"kernel: {getattr(kernel, '__name__', kernel)!r} is not compiled "
-                             f"for {signature} (use decision_kernel / hook_kernel)")  # fmt: skip
+            raise ValueError(
+                f"kernel: {getattr(kernel, '__name__', kernel)!r} is not compiled "
+                f"for {signature} (use decision_kernel / hook_kernel)"
+            )
         hit = (kernel, FunctionRef(kernel, signature))
         _REFS[id(kernel)] = hit
     return hit[1]

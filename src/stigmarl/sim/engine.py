@@ -42,8 +42,13 @@ class Engine:
         ``rewards (N,)``; ``reward_terms (N, R)``; ``links (N, N)``.
     """
 
-    def __init__(self, config: EnvConfig, features: str = "hybrid",
-                 comm: Comm | str = "global", dropout: float | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        config: EnvConfig,
+        features: str = "hybrid",
+        comm: Comm | str = "global",
+        dropout: float | None = None,
+    ) -> None:
         self.config = config
         self.features = features
         self.comm = Comm.of(comm, dropout)
@@ -85,8 +90,9 @@ class Engine:
             raise RuntimeError(f"episode is over: all {self.config.max_steps} steps are done")
         acts = np.asarray(actions)
         if acts.shape != self._actions.shape or acts.dtype.kind not in "iub":
-            raise ValueError(f"actions: expected {self.config.n_drones} integers in 0..4, "
-                             f"got {actions!r}")  # fmt: skip
+            raise ValueError(
+                f"actions: expected {self.config.n_drones} integers in 0..4, got {actions!r}"
+            )
         acts = np.ascontiguousarray(acts, dtype=np.int64)  # no copy for a list of ints
         if self.comm.local and (acts.min() < 0 or acts.max() > 4):
             # checked before the link draws so a refused step leaves the comm stream alone

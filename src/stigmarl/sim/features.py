@@ -70,8 +70,9 @@ def _ring_col(fields, m, r, cc, k, h, sv, sc):
 
 
 @njit(cache=True, error_model="numpy")
-def cone_means(fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int,
-               tau_max: float) -> tuple[float, float]:  # fmt: skip
+def cone_means(
+    fields: np.ndarray, m: int, r: int, c: int, d: int, depth: int, tau_max: float
+) -> tuple[float, float]:
     """Victim and coverage means over the depth-``depth`` cone from ``(r, c)`` towards ``d``.
 
     The plain form of the cones (one direction at a time); :func:`observe` computes the same
@@ -153,11 +154,12 @@ def _interior_cones(flat, vic, cov, w, depth, f, i):
 
 
 @njit(cache=True, inline="always")
-def _edge_cones(flat, vic, cov, r, c, h, w, depth, tau_max, f, i):
-    """The eight cone means of a drone near an edge, into ``f`` (as
-    :func:`_interior_cones`): :func:`cone_means`
-    for each direction in turn (same cells, same order, same results), on flat uint64
-    indices."""
+def _edge_cones(flat, vic, cov, cell, shape, depth, tau_max, f, i):
+    """The eight cone means of a drone at ``cell`` ``(r, c)`` near an edge of a grid of
+    ``shape`` ``(h, w)``, into ``f`` (as :func:`_interior_cones`): :func:`cone_means` for each
+    direction in turn (same cells, same order, same results), on flat uint64 indices."""
+    r, c = cell
+    h, w = shape
     for d in range(4):
         sv = 0.0
         sc = 0.0
@@ -307,7 +309,7 @@ def observe(st: State, p: KernelParams, t: int) -> None:
             if depth <= r < h - depth and depth <= c < w - depth:
                 _interior_cones(flat, cell + h * w, cell, w, depth, f, i)
             else:
-                _edge_cones(flat, layer0 + h * w, layer0, r, c, h, w, depth, tau_max, f, i)
+                _edge_cones(flat, layer0 + h * w, layer0, (r, c), (h, w), depth, tau_max, f, i)
             for d in range(4):
                 f[i, F_VICTIM_DIR + d] = _clip(f[i, F_VICTIM_DIR + d], tau_max)
                 f[i, F_COVER_DIR + d] = _clip(f[i, F_COVER_DIR + d], tau_max)

@@ -16,8 +16,9 @@ __all__ = ["diffuse", "merge_max"]
 
 
 @njit(cache=True)
-def diffuse(src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray,
-            live: int = 4) -> None:  # fmt: skip
+def diffuse(
+    src: np.ndarray, dst: np.ndarray, keep: np.ndarray, diff: np.ndarray, live: int = 4
+) -> None:
     """``dst = (1 - rho) * src + D * lap(src)`` per map and layer (Eq. 1 without deposits).
 
     ``lap`` sums ``src[n] - src[cell]`` over the in-grid 4-neighbours in the order N, S, W, E
@@ -91,22 +92,27 @@ def _strip(s, o, h, uw, c, first, last, va, vd):
     """Columns ``c .. c + 3`` of every row, ``c`` the flat index of the first one in row 0
     (``first``: it is column 0; ``last``: column ``c + 3`` is the last one). Row 0 has no
     north neighbour (difference +0.0)."""
-    x0 = vload(s, c)
-    x1 = vload(s, c + np.uint64(2))
-    p0 = vzero()
-    p1 = vzero()
+    row = (vload(s, c), vload(s, c + np.uint64(2)))
+    south = (vzero(), vzero())
+    coef = (va, vd)
     i = c
     for _ in range(h - 1):
-        x0, x1, p0, p1 = _strip_row(s, o, i, uw, x0, x1, p0, p1, first, last, False, va, vd)
+        row, south = _strip_row(s, o, i, uw, row, south, (first, last, False), coef)
         i += uw
-    _strip_row(s, o, i, uw, x0, x1, p0, p1, first, last, True, va, vd)
+    _strip_row(s, o, i, uw, row, south, (first, last, True), coef)
 
 
 @njit(cache=True, inline="always")
-def _strip_row(s, o, i, uw, x0, x1, p0, p1, first, last, bottom, va, vd):
-    """Cells ``i .. i + 3`` (values ``x0``, ``x1``; ``p0``, ``p1`` the south differences of
-    the row above). Returns the row below and this row's south differences (``bottom``: the
-    last row, whose south difference is ``x - x``)."""
+def _strip_row(s, o, i, uw, row, south, sides, coef):
+    """Cells ``i .. i + 3``: ``row`` their values ``(x0, x1)``, ``south`` the south
+    differences ``(p0, p1)`` of the row above, ``sides`` ``(first, last, bottom)`` (column 0
+    is cell ``i``; the last column is cell ``i + 3``; this is the last row, whose south
+    difference is ``x - x``), ``coef`` the splatted ``(1 - rho, D)``. Returns the row below
+    and this row's south differences, as the next call's ``row`` and ``south``."""
+    x0, x1 = row
+    p0, p1 = south
+    first, last, bottom = sides
+    va, vd = coef
     one = np.uint64(1)
     two = np.uint64(2)
     e0 = vsub(vload(s, i + one), x0)  # east differences of cells i, i + 1
@@ -121,7 +127,7 @@ def _strip_row(s, o, i, uw, x0, x1, p0, p1, first, last, bottom, va, vd):
     n1 = x1 if bottom else vload(s, i1 + uw)
     d1 = vsub(n1, x1)
     vstore(o, i1, vadd(vmul(va, x1), vmul(vd, vadd(vsub(vsub(d1, p1), vmid(e0, e1)), e1))))
-    return n0, n1, d0, d1
+    return (n0, n1), (d0, d1)
 
 
 @njit(cache=True, inline="always")
@@ -140,14 +146,17 @@ def _edge_cell(s, o, r, c, h, w, a, d):
 def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int = 4) -> None:
     """Synchronous one-hop max-merge of local maps, in place (SPEC §6).
 
-    Measured, not yet acted on: in the same A/B run the grouping of drones with equal
-    neighbourhoods gained 1.5 % per local-comm ``stigmergy`` episode (within the noise; another
-    run +1.3 %), and a plain in-place per-pair max was faster than these passes (34.6 vs 44.4
-    us per merge of 10 maps); replacing this body with the plain loop is the next step.
-
     ``maps[i] = max(maps[i], maps[j] for j linked to i)``, every map taken from before the
     merge: the pre-merge maps of drones with a link are first copied to ``spare``; drones
-    without a link are left alone (no copy at all when every link is down).
+    without a link are left alone (no copy at all when every link is down). The maximum is
+    exact, so the order of the linked maps does not change any bit.
+
+    This is the plain per-pair loop. It replaced a version that merged drones with equal
+    neighbourhoods once and wrote each pass into a fresh array (to avoid masked stores),
+    which did not pay: interleaved in one run here, 57-61 vs 67-69 us per merge of 10 paper
+    maps (random links, half of them up; bit-identical results); an earlier A/B of the same
+    two forms gave 34.6 vs 44.4 us per merge and 22.8 vs 24.7 ms per local-comm
+    ``stigmergy`` episode (dropout 0.25).
 
     Args:
         maps: ``(N, 4, H, W)`` maps after the field update; merged in place.
@@ -167,51 +176,14 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int 
     for i in range(n):
         if linked[i]:
             before[i, :size] = flat[i, :size]
-    # Drones with the same closed neighbourhood (themselves and their links, as a bit mask;
-    # up to 63 drones) get the same merged map: computed once, copied to the others.
-    group = np.full(n, -1, dtype=np.int64)
-    if n <= 63:
-        masks = np.zeros(n, dtype=np.int64)
-        for i in range(n):
-            if linked[i]:
-                m = np.int64(1) << i
-                for j in range(n):
-                    if links[i, j]:
-                        m |= np.int64(1) << j
-                masks[i] = m
-                for p in range(i):
-                    if linked[p] and masks[p] == m:
-                        group[i] = p
-                        break
-    tmp = np.empty(size)
     for i in range(n):
         if not linked[i]:
             continue
-        if group[i] >= 0:
-            flat[i, :size] = flat[group[i], :size]
-            continue
-        # Each pass writes max(a, b) into an array that is neither a nor b, alternating
-        # between the map and ``tmp`` so that the last pass lands in the map: an in-place
-        # ``out = max(out, b)`` compiles to masked stores, several times slower here. (max is
-        # exact, so the order of the passes does not change any bit.)
-        k = 0
+        mine = flat[i]
         for j in range(n):
             if j != i and links[i, j]:
-                k += 1
-        into_map = k % 2 == 1
-        a = before[i]
-        for j in range(n):
-            if j != i and links[i, j]:
-                dst = flat[i] if into_map else tmp
-                _max_into(dst, a, before[j], size)
-                a = dst
-                into_map = not into_map
-
-
-@njit(cache=True, inline="always")
-def _max_into(dst, a, b, size):
-    """``dst[:size] = max(a, b)`` element-wise (no aliasing between ``dst`` and a source)."""
-    for q in range(size):
-        x = a[q]
-        y = b[q]
-        dst[q] = y if y > x else x
+                theirs = before[j]
+                for q in range(size):
+                    x = mine[q]
+                    y = theirs[q]
+                    mine[q] = y if y > x else x

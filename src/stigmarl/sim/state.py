@@ -40,9 +40,10 @@ __all__ = [
     "step_context",
 ]
 
-# columns of State.ints: per-drone integer results of the last step
-I_COLLIDED, I_ENTERED, I_NEW_CELLS, I_NEW_VICTIMS, I_NEIGH, I_LINKS = range(6)
-N_INTS = 6
+INT_COLUMNS = ("collided", "entered_hazard", "new_cells", "new_victims", "neighbours", "links")
+"""Columns of ``State.ints``: per-drone integer results of the last step (``I_*``)."""
+I_COLLIDED, I_ENTERED, I_NEW_CELLS, I_NEW_VICTIMS, I_NEIGH, I_LINKS = range(len(INT_COLUMNS))
+N_INTS = len(INT_COLUMNS)
 # entries of State.counters
 C_COVERED, C_DETECTED, C_FREE = range(3)
 # entries of State.stats: the running §10 statistics

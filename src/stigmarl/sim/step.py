@@ -43,8 +43,19 @@ from stigmarl.sim.state import (
     State,
 )
 
-__all__ = ["I_COLLIDED", "I_ENTERED", "I_NEW_CELLS", "I_NEW_VICTIMS", "I_NEIGH", "I_LINKS",
-           "N_INTS", "draw_links", "move", "post_move", "transition"]  # fmt: skip
+__all__ = [
+    "I_COLLIDED",
+    "I_ENTERED",
+    "I_NEW_CELLS",
+    "I_NEW_VICTIMS",
+    "I_NEIGH",
+    "I_LINKS",
+    "N_INTS",
+    "draw_links",
+    "move",
+    "post_move",
+    "transition",
+]
 
 _MOVE_DR = np.array([-1, 1, 0, 0, 0], dtype=np.int64)
 _MOVE_DC = np.array([0, 0, -1, 1, 0], dtype=np.int64)
