@@ -77,9 +77,9 @@ def cone_means(
 
     The plain form of the cones (one direction at a time); :func:`observe` computes the same
     sums, in the same order, with the faster ``_interior_cones`` / ``_edge_cones`` (tested
-    equal in ``tests/sim/test_fast_paths.py``). A/B on the start commit of the architecture
-    issue, interleaved in one run (busy host): 0.78 vs 1.60 us per observe call of 10 drones
-    (-52 %), 3.22 vs 3.54 ms per paper Q episode (-11 %), so the fast path stays.
+    equal in ``tests/sim/test_fast_paths.py``). A/B in ``benchmarks/ab_fast_paths.py``
+    (12 interleaved rounds, busy host): 1.00 vs 1.77 us per observe call of 10 drones
+    (-43 %), 4.09 vs 4.44 ms per paper ``hybrid`` episode (-10 %), so the fast path stays.
 
     ``d`` is 0 N, 1 S, 2 W, 3 E. Ring ``k`` (1..depth) holds the ``2k - 1`` cells at distance
     ``k`` along ``d``, centred on the drone's row/column; the cells are added one by one into

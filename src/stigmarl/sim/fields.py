@@ -28,10 +28,10 @@ def diffuse(
     agreement matters beyond 1e-16: the Table 3 directions break ties by "first of N, S, W,
     E", so a last-bit difference in a symmetric scene would change a state.
 
-    The ``_simd.py`` strips pay: A/B against the per-cell ``_edge_cell`` form on every cell,
-    interleaved in one run on the start commit of the architecture issue (busy host): 5.0 vs
-    11.2 us per 4-layer update of the paper grid (-53 %), 4.8 vs 8.2 ms per paper
-    ``stigmergy`` episode (-42 %; local comm 28 vs 46 ms).
+    The ``_simd.py`` strips pay: A/B against the per-cell ``_edge_cell`` form on every cell
+    in ``benchmarks/ab_fast_paths.py`` (12 interleaved rounds, busy host): 3.8 vs 8.6 us per
+    4-layer update of the paper grid (-57 %; 52 vs 89 us for 10 local maps), 3.6 vs 5.5 ms per
+    paper ``stigmergy`` episode (-35 %; local comm, dropout 0.25, 28 vs 53 ms).
 
     Args:
         src: ``(M, 4, H, W)`` fields before the step.
@@ -153,10 +153,10 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int 
 
     This is the plain per-pair loop. It replaced a version that merged drones with equal
     neighbourhoods once and wrote each pass into a fresh array (to avoid masked stores),
-    which did not pay: interleaved in one run here, 57-61 vs 67-69 us per merge of 10 paper
-    maps (random links, half of them up; bit-identical results); an earlier A/B of the same
-    two forms gave 34.6 vs 44.4 us per merge and 22.8 vs 24.7 ms per local-comm
-    ``stigmergy`` episode (dropout 0.25).
+    which did not pay: in ``benchmarks/ab_fast_paths.py`` (12 interleaved rounds, busy host)
+    34.1 vs 36.7 us per merge of 10 paper maps (-8 %) and 25.1 vs 29.4 ms per local-comm
+    ``stigmergy`` episode, dropout 0.25 (-4 %), both within the noise; 57-61 vs 67-69 us in
+    a separate run with random links. Bit-identical either way.
 
     Args:
         maps: ``(N, 4, H, W)`` maps after the field update; merged in place.
