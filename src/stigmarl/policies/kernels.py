@@ -435,32 +435,32 @@ def stigmergy_decide(ctx, actions):
 def q_decide(ctx, actions):
     """Tabular Q: greedy on ``mem.q`` (evaluation), or epsilon-greedy while learning; keeps
     the states the actions were taken in for :func:`q_after`."""
-    st = ctx.state
-    mem = ctx.memory
-    if mem.learning:
+    if ctx.memory.learning:
         epsilon_greedy_actions(
-            mem.q, st.state_index, mem.epsilon, mem.explore_rng, mem.rng, actions
+            ctx.memory.q,
+            ctx.state.state_index,
+            ctx.memory.epsilon,
+            ctx.memory.explore_rng,
+            ctx.memory.rng,
+            actions,
         )
     else:
-        greedy_actions(mem.q, st.state_index, mem.rng, actions)
-    mem.prev_state[:] = st.state_index
+        greedy_actions(ctx.memory.q, ctx.state.state_index, ctx.memory.rng, actions)
+    ctx.memory.prev_state[:] = ctx.state.state_index
 
 
 @hook_kernel
 def q_after(ctx, actions, t):
     """Tabular Q while learning: :func:`q_update` after every step (none at reset)."""
-    mem = ctx.memory
-    if mem.learning and t > 0:
-        st = ctx.state
-        last = t == ctx.params.max_steps
+    if t > 0 and ctx.memory.learning:
         q_update(
-            mem.q,
-            mem.touched,
-            mem.prev_state,
+            ctx.memory.q,
+            ctx.memory.touched,
+            ctx.memory.prev_state,
             actions,
-            st.rewards,
-            st.state_index,
-            last,
-            mem.learning_rate,
-            mem.discount,
+            ctx.state.rewards,
+            ctx.state.state_index,
+            t == ctx.params.max_steps,
+            ctx.memory.learning_rate,
+            ctx.memory.discount,
         )

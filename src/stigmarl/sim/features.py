@@ -219,13 +219,18 @@ def _bin(value: float, edges: np.ndarray) -> int:
 
 
 @njit(cache=True, inline="always")
-def _state_index(f: np.ndarray, i: int, n_neigh: int, p: KernelParams) -> int:
-    """Table 3 state of row ``i`` of ``f``: each factor times its place value."""
-    wt = p.weights
-    bins = p.battery_bins
-    tc = _bin(f[i, F_TAU], p.cov_edges)
-    tv = _bin(f[i, F_TAU + VICTIM], p.vic_edges)
-    risk = 1 if f[i, F_TAU + RISK] > p.risk_threshold else 0
+def _state_index(f, i, n_neigh, limits, wt, cov_edges, vic_edges, dens_edges):  # noqa: ANN001, ANN202
+    """Table 3 state of row ``i`` of ``f``: each factor times its place value.
+
+    ``limits`` is ``(risk_threshold, victim_dir_threshold, battery_bins)``, ``wt`` the place
+    values and the edges those of ``KernelParams``, passed as plain values: this runs for
+    every drone at every step, and handing it the whole ``KernelParams`` measured slower
+    here (every array in a tuple is reference-counted where the tuple is passed).
+    """
+    risk_threshold, victim_dir_threshold, bins = limits
+    tc = _bin(f[i, F_TAU], cov_edges)
+    tv = _bin(f[i, F_TAU + VICTIM], vic_edges)
+    risk = 1 if f[i, F_TAU + RISK] > risk_threshold else 0
     battery = min(bins - 1, int(math.floor(bins * f[i, F_BATTERY])))
     obstacles = 0
     for d in range(4):
@@ -238,7 +243,7 @@ def _state_index(f: np.ndarray, i: int, n_neigh: int, p: KernelParams) -> int:
         more = v > top
         best = d if more else best
         top = v if more else top
-    victim_dir = best if top > p.victim_dir_threshold else 4
+    victim_dir = best if top > victim_dir_threshold else 4
     coverage_dir = 0
     low = f[i, F_COVER_DIR]
     for d in range(1, 4):
@@ -247,7 +252,7 @@ def _state_index(f: np.ndarray, i: int, n_neigh: int, p: KernelParams) -> int:
         coverage_dir = d if less else coverage_dir
         low = v if less else low
     density = 0
-    for e in p.dens_edges:
+    for e in dens_edges:
         density += 1 if n_neigh >= e else 0
     return (
         tc * wt[K_TAU_C]
@@ -270,7 +275,9 @@ def discretise(f: np.ndarray, n_neigh: int, p: KernelParams) -> int:
     (argmin of c_*, first on ties), neighbour-density bin of the neighbour count; combined
     with ``p.weights`` (each factor's place value, 0 if absent from the feature set).
     """
-    return _state_index(np.ascontiguousarray(f).reshape((1, f.shape[0])), 0, n_neigh, p)
+    row = np.ascontiguousarray(f).reshape((1, f.shape[0]))
+    limits = (p.risk_threshold, p.victim_dir_threshold, p.battery_bins)
+    return _state_index(row, 0, n_neigh, limits, p.weights, p.cov_edges, p.vic_edges, p.dens_edges)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -296,6 +303,8 @@ def observe(st: State, p: KernelParams, t: int) -> None:
     cones = p.observe == OBSERVE_ALL
     b_norm = (p.max_steps - t) / p.max_steps
     f = st.feats  # rows indexed in place: a row view per drone costs more than its use here
+    limits = (p.risk_threshold, p.victim_dir_threshold, p.battery_bins)
+    weights, cov_edges, vic_edges, dens_edges = p.weights, p.cov_edges, p.vic_edges, p.dens_edges
     for i in range(n):
         m = i if p.local else 0
         r = pos[i, 0]
@@ -317,4 +326,6 @@ def observe(st: State, p: KernelParams, t: int) -> None:
         f[i, F_DENSITY] = n_neigh / (n - 1) if n > 1 else 0.0
         for d in range(4):
             f[i, F_BLOCKED + d] = 1.0 if blocked(kinds, r, c, d) else 0.0
-        st.state_index[i] = _state_index(f, i, n_neigh, p)
+        st.state_index[i] = _state_index(
+            f, i, n_neigh, limits, weights, cov_edges, vic_edges, dens_edges
+        )
