@@ -5,7 +5,7 @@ one call simulates ``max_steps`` steps of a method (a :mod:`stigmarl.methods` ro
 the §10 metrics and the coverage curve. The loop itself, :func:`rollout`, is compiled once
 (and cached) for every method: it takes the method's decision kernel and hook as numba
 first-class functions of fixed signatures (:mod:`stigmarl.policies.memory`), so a method
-defined outside the package runs in it at full speed without recompiling the loop.
+defined outside the package runs in it like a built-in one, without recompiling the loop.
 """
 
 from __future__ import annotations

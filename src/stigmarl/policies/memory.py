@@ -18,7 +18,11 @@ a new method may use any slot).
 
 The context is a numba structref, i.e. a reference: a call through a function pointer then
 passes one pointer. Passing the three tuples instead, by value, cost about 0.5 us per call
-here (measured: 2.74 vs 2.30 ms per paper episode of ``random``, one call per step).
+here (a paper episode with a do-nothing kernel took 2.60 ms against 2.36 ms with no call at
+all, 500 calls); through the context a call costs about 20 ns. Inside a kernel, read what you
+need straight out of the context where you use it (``ctx.memory.q``, ``ctx.state.pos``):
+copying a whole tuple out (``mem = ctx.memory``) and keeping it across branches costs a
+reference-count update per array in it, which measured up to 1.4 us per call here.
 """
 
 from __future__ import annotations
