@@ -24,17 +24,6 @@ from stigmarl.sim.maps import generate_world
 
 __all__ = ["main"]
 
-METRIC_ORDER = (
-    "coverage_pct",
-    "victims_pct",
-    "first_victim_step",
-    "first_victim_found",
-    "steps_to_90_coverage",
-    "collisions",
-    "hazard_entries",
-    "team_return",
-)
-
 
 class UsageError(Exception):
     """Bad command-line input; reported as one line with exit code 2."""
@@ -312,6 +301,8 @@ def _dropout_text(row: dict) -> str:
 
 
 def _print_rows(rows, as_json: bool) -> None:
+    from stigmarl.sim.episode import METRIC_NAMES
+
     if as_json:
         for row, _, _ in rows:
             print(json.dumps(row))
@@ -321,7 +312,7 @@ def _print_rows(rows, as_json: bool) -> None:
             f"{row['method']} (seed {row['seed']}, map {row['map_index']}, {row['comm']} comm"
             f"{_dropout_text(row)}, {wall * 1e3:.1f} ms)"
         )
-        for key in METRIC_ORDER:
+        for key in METRIC_NAMES:
             v = row[key]
             text = f"{v:.2f}" if isinstance(v, float) else str(v)
             print(f"  {key:<22} {text}")

@@ -24,6 +24,7 @@ from stigmarl.methods import get_method, method_names
 from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
 from stigmarl.sim.comm import Comm
+from stigmarl.sim.episode import METRIC_NAMES
 from stigmarl.sim.maps import world_for
 from stigmarl.sim.params import pack
 from stigmarl.training import LEARNED_METHODS, QModel
@@ -44,21 +45,7 @@ RULE_METHODS = ("random", "frontier", "stigmergy")
 (:mod:`stigmarl.methods`) lists every registered method."""
 METHODS = RULE_METHODS + LEARNED_METHODS
 """The paper's methods."""
-RECORD_COLUMNS = (
-    "method",
-    "run_seed",
-    "map_index",
-    "comm",
-    "dropout",
-    "coverage_pct",
-    "victims_pct",
-    "first_victim_step",
-    "first_victim_found",
-    "steps_to_90_coverage",
-    "collisions",
-    "hazard_entries",
-    "team_return",
-)
+RECORD_COLUMNS = ("method", "run_seed", "map_index", "comm", "dropout", *METRIC_NAMES)
 """Columns of ``episodes.csv``, one row per run (SPEC §10). ``run_seed`` and ``map_index`` were
 named ``train_seed`` and ``map_seed`` in earlier files (:data:`OLD_COLUMNS`)."""
 OLD_COLUMNS = {"train_seed": "run_seed", "map_seed": "map_index"}

@@ -32,6 +32,7 @@ from stigmarl.sim.state import (
 from stigmarl.sim.step import draw_links, post_move, transition
 
 __all__ = [
+    "METRIC_NAMES",
     "EpisodeResult",
     "check_world",
     "context_step",
@@ -87,22 +88,36 @@ def context_step(ctx: StepContext, actions: np.ndarray, t: int) -> None:
     tracked_step(ctx.state, ctx.params, actions, t)
 
 
+METRIC_NAMES = (
+    "coverage_pct",
+    "victims_pct",
+    "first_victim_step",
+    "first_victim_found",
+    "steps_to_90_coverage",
+    "collisions",
+    "hazard_entries",
+    "team_return",
+)
+"""The §10 per-run metrics, in the order of every record and table that lists them."""
+
+
 def metrics(st: State, max_steps: int) -> dict[str, float | int | bool]:
-    """The §10 per-run record from the state's running statistics."""
+    """The §10 per-run record (:data:`METRIC_NAMES`) from the state's running statistics."""
     stats, counters = st.stats, st.counters
     n_victims = st.detect_step.shape[0]
     first = int(stats[S_FIRST_VICTIM])
     s90 = int(stats[S_STEPS_90])
-    return {
-        "coverage_pct": int(counters[C_COVERED]) / int(counters[C_FREE]) * 100.0,
-        "victims_pct": int(counters[C_DETECTED]) / n_victims * 100.0 if n_victims else 0.0,
-        "first_victim_step": first if first >= 0 else max_steps,
-        "first_victim_found": first >= 0,
-        "steps_to_90_coverage": s90 if s90 >= 0 else max_steps,
-        "collisions": int(stats[S_COLLISIONS]),
-        "hazard_entries": int(stats[S_HAZARD]),
-        "team_return": float(stats[S_RETURN]),
-    }
+    values = (
+        int(counters[C_COVERED]) / int(counters[C_FREE]) * 100.0,
+        int(counters[C_DETECTED]) / n_victims * 100.0 if n_victims else 0.0,
+        first if first >= 0 else max_steps,
+        first >= 0,
+        s90 if s90 >= 0 else max_steps,
+        int(stats[S_COLLISIONS]),
+        int(stats[S_HAZARD]),
+        float(stats[S_RETURN]),
+    )
+    return dict(zip(METRIC_NAMES, values, strict=True))
 
 
 @dataclass(frozen=True)
