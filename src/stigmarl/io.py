@@ -2,18 +2,26 @@
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import io
 import os
 import tempfile
 import zipfile
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 __all__ = [
+    "LOCK_NAME",
+    "FolderInUse",
     "atomic_write_bytes",
+    "folder_lock",
+    "is_empty_folder",
     "atomic_write_text",
     "load_npz",
     "remove_stale_temps",
@@ -61,7 +69,8 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
 def remove_stale_temps(folder: Path, recursive: bool = False) -> int:
     """Delete the temp files of atomic writes cut short by a crash (``.NAME.*.tmp``).
 
-    Returns how many were removed. Call it only when no other writer uses the folder.
+    Returns how many were removed. Call it only under the folder's :func:`folder_lock`,
+    so that no other writer's temp file is taken for a stale one.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -71,6 +80,78 @@ def remove_stale_temps(folder: Path, recursive: bool = False) -> int:
     for p in stale:
         p.unlink()
     return len(stale)
+
+
+LOCK_NAME = ".stigmarl.lock"
+"""The lock file a writer holds inside its output folder (see :func:`folder_lock`)."""
+
+
+class FolderInUse(ValueError):
+    """Another process holds the lock of an output folder."""
+
+
+def is_empty_folder(folder: Path) -> bool:
+    """``folder`` is a folder holding nothing but (at most) its lock file."""
+    folder = Path(folder)
+    return folder.is_dir() and all(p.name == LOCK_NAME for p in folder.iterdir())
+
+
+@contextmanager
+def folder_lock(folder: Path, flag: str = "--out", lock_name: str = LOCK_NAME) -> Iterator[Path]:
+    """Hold an exclusive lock on ``folder`` (created if missing) for the ``with`` block.
+
+    One writer per output folder: the lock is an ``fcntl.flock`` on ``folder/lock_name``,
+    held until the block ends or the process dies (the OS releases it, so a ``kill -9``
+    never leaves a stale lock). A second writer gets :class:`FolderInUse`, ``"<flag>: DIR
+    is in use by process PID"``, and touches nothing. The lock file holds the holder's PID
+    while held and is removed on release; a folder this call created is removed again if
+    the block leaves it empty (a refused command leaves no empty folder behind).
+
+    Why our own: no library in the dependency set locks a folder; ``flock`` is the OS's.
+    """
+    folder = Path(folder)
+    created = [f for f in (folder, *folder.parents) if not f.exists()]  # deepest first
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot create {folder}: {exc.strerror or exc}") from None
+    if not folder.is_dir():
+        raise ValueError(f"{flag}: {folder} exists and is not a folder")
+    path = folder / lock_name
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = os.read(fd, 32).decode("ascii", "replace").strip() or "unknown"
+            os.close(fd)
+            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise FolderInUse(f"{flag}: {folder} is in use by process {holder}") from None
+            raise
+        # the holder before us may have removed the file between our open and our lock:
+        # then we hold a lock on a file nobody else will see; start again on the new one
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(path))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield path
+    finally:
+        try:
+            os.unlink(path)  # while still locked: a waiting opener re-checks the inode
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+        for made in created:
+            try:
+                made.rmdir()  # only succeeds if the block left it empty
+            except OSError:
+                break
 
 
 def atomic_write_text(path: Path, text: str) -> Path:
