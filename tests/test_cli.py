@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -207,3 +208,162 @@ def test_evaluate_and_replay_take_a_newly_registered_method(capsys, tmp_path, mo
         ),
     )
     assert code == 0, err
+
+
+# ---------------------------------------------------------------------- the one error path
+@pytest.mark.parametrize(
+    "words,needle",
+    [
+        ("", "the following arguments are required: COMMAND"),
+        ("fly", "COMMAND: invalid choice: 'fly'"),
+        ("run --bogus", "unrecognized arguments: --bogus"),
+        ("train --method hybrid --out {out} --episodes abc", "--episodes: expected an integer"),
+        ("train --method hybrid --out {out} --episodes 0", "--episodes: must be >= 1"),
+        ("reproduce --backend bogus --out {out}", "--backend: invalid choice: 'bogus'"),
+        ("reproduce --workers 100000 --out {out}", "--workers: must be <= 1,024"),
+        ("evaluate --method random --seeds 100000000000000000000 --out {out}", "--seeds: must be"),
+        ("evaluate --method random --seed 1" + "0" * 30 + " --out {out}", "--seed: must be <="),
+        ("evaluate --method random --maps 1e3 --out {out}", "--maps: expected an integer"),
+        ("run --map-index " + "9" * 5000, "--map-index: expected an integer, got '999"),
+        (
+            "evaluate --method random --preset smoke --maps 100000 --seeds 10000 --out {out}",
+            "--maps: 1_000_000_000 runs of 60 steps need 480.0 GB of coverage curves",
+        ),
+    ],
+)
+def test_flag_errors_are_one_line_exit_2_and_write_nothing(capsys, tmp_path, words, needle):
+    out = tmp_path / "out"
+    code, _, err = _run(capsys, *words.replace("{out}", str(out)).split())
+    assert code == 2
+    assert err.startswith("stigmarl: error: ") and err.count("\n") == 1, err
+    assert needle in err, err
+    assert not out.exists()  # refused before anything was created
+
+
+def test_out_that_cannot_be_a_folder_names_it(capsys, tmp_path):
+    dangling = tmp_path / "link"
+    dangling.symlink_to(tmp_path / "nowhere")
+    for out, needle in [
+        (Path("/proc/stigmarl-x"), "--out: cannot create /proc/stigmarl-x"),
+        (dangling, f"--out: {dangling} is a symbolic link to nothing"),
+    ]:
+        code, _, err = _run(capsys, "run", "--preset", "smoke", "--out", str(out))
+        assert code == 2 and err.count("\n") == 1 and needle in err, err
+    assert not (tmp_path / "nowhere").exists()
+
+
+def test_an_os_error_names_its_file_and_a_memory_error_is_one_line(capsys, monkeypatch):
+    import errno
+
+    from stigmarl import cli
+
+    def full_disk(args):
+        raise OSError(errno.ENOSPC, "No space left on device", "/data/out/episodes.csv")
+
+    def too_big(args):
+        raise MemoryError()
+
+    for command, expected in [
+        (full_disk, "stigmarl: error: /data/out/episodes.csv: No space left on device\n"),
+        (too_big, "stigmarl: error: out of memory: the config needs more memory than"),
+    ]:
+        monkeypatch.setitem(cli._COMMANDS, "config", command)
+        code, _, err = _run(capsys, "config")
+        assert code == 2 and err.startswith(expected) and err.count("\n") == 1, err
+
+
+def test_an_internal_error_is_one_line_naming_its_saved_traceback(capsys, monkeypatch):
+    from stigmarl import cli
+
+    def broken(args):
+        raise RuntimeError("a bug\nover two lines")
+
+    monkeypatch.setitem(cli._COMMANDS, "config", broken)
+    code, _, err = _run(capsys, "config")
+    assert code == 1 and err.count("\n") == 1, err
+    assert err.startswith("stigmarl: internal error: RuntimeError: a bug; over two lines (")
+    saved = Path(err.split("full traceback in ")[1].split(";")[0])
+    text = saved.read_text()
+    saved.unlink()
+    assert "Traceback (most recent call last)" in text and "RuntimeError: a bug" in text
+
+
+# ---------------------------------------------------------------------- one writer per --out
+_HOLD = (
+    "import sys, time\n"
+    "from stigmarl.io import folder_lock\n"
+    "with folder_lock(sys.argv[1], lock_name=sys.argv[2]):\n"
+    "    print('locked', flush=True)\n"
+    "    time.sleep(60)\n"
+)
+
+
+@pytest.fixture
+def held(tmp_path):
+    """Another process holding the lock of a folder (or of one file in it) while the test runs."""
+    procs = []
+
+    def hold(folder: Path, lock_name: str = ".stigmarl.lock") -> int:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _HOLD, str(folder), lock_name],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        procs.append(proc)
+        assert proc.stdout.readline() == "locked\n"
+        return proc.pid
+
+    yield hold
+    for proc in procs:
+        proc.kill()
+        proc.wait()
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize(
+    "command,lock_name",
+    [
+        ("run --preset smoke --force --out {out}", ".stigmarl.lock"),
+        ("evaluate --method random --preset smoke --maps 1 --force --out {out}", ".stigmarl.lock"),
+        ("replay --method random --preset smoke --force --out {out}/r.html", ".r.html.lock"),
+    ],
+)
+def test_a_second_writer_is_refused_and_touches_nothing(capsys, tmp_path, held, command, lock_name):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "kept.txt").write_text("earlier results")
+    pid = held(out, lock_name)
+    before = _tree(out)
+    code, _, err = _run(capsys, *command.replace("{out}", str(out)).split())
+    target = out / "r.html" if command.startswith("replay") else out
+    assert code == 2
+    assert err == f"stigmarl: error: --out: {target} is in use by process {pid}\n"
+    assert _tree(out) == before
+
+
+def test_the_lock_is_released_when_its_holder_is_killed(capsys, tmp_path, held):
+    out = tmp_path / "out"
+    held(out)
+    subprocess.run(["pkill", "-9", "-f", "from stigmarl.io import folder_lock"], check=False)
+    time.sleep(0.2)
+    code, _, err = _run(capsys, "run", "--preset", "smoke", "--force", "--out", str(out))
+    assert code == 0, err
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "curves.csv", "metrics.json"]
+
+
+def test_a_refused_evaluate_leaves_no_empty_out_behind(capsys, tmp_path):
+    from stigmarl.config import preset
+    from stigmarl.training import TrainConfig, train
+
+    model = tmp_path / "model"
+    train("hybrid", 0, preset("smoke"), TrainConfig(episodes=2, checkpoint_every=2), model)
+    out = tmp_path / "new" / "out"
+    # refused by evaluate itself, after the --out lock made the folder: the model's config
+    # is not the one asked for
+    words = f"evaluate --method hybrid --model {model} --preset smoke --set n_drones=4"
+    code, _, err = _run(capsys, *words.split(), "--out", str(out))
+    assert code == 2 and err.count("\n") == 1 and "differs" in err, err
+    assert not (tmp_path / "new").exists()

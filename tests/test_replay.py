@@ -292,7 +292,7 @@ def _bad_cases(models: dict[str, Path]) -> list[tuple[list[str], str]]:
         (argv("--method frontier --preset smoke --out {out}/r"), "extension"),
         (argv("--method planner --preset smoke", gif), "method"),
         (argv("--method frontier --preset smoke --map-index 30", gif), "out of range"),
-        (argv("--method frontier --preset smoke --map-index -1", gif), "out of range"),
+        (argv("--method frontier --preset smoke --map-index -1", gif), "non-negative"),
         (argv("--method frontier --preset smoke --maps 3 --map-index 3", gif), "0 .. 2"),
         (argv("--method hybrid --preset smoke", html), "needs a trained"),
         (argv("--method frontier --model", h, html), "takes no model"),
@@ -309,6 +309,19 @@ def _bad_cases(models: dict[str, Path]) -> list[tuple[list[str], str]]:
         (argv("--method frontier --preset smoke --every 0", gif), "--every"),
         (argv("--method frontier --preset smoke --seed -2", gif), "--seed"),
         (argv("--method frontier --preset smoke --fps 10", html), "--fps"),
+        # issue 14: bounded frame sizes and frame rates, refused before any work
+        (argv("--method frontier --preset smoke --cell-px 100000", gif), "--cell-px: must be <="),
+        (argv("--method frontier --preset paper --cell-px 64", gif), "--cell-px: 64 px per cell"),
+        (argv("--method frontier --preset smoke --fps inf", gif), "--fps: must be a finite"),
+        (argv("--method frontier --preset smoke --fps nan", gif), "--fps: must be a finite"),
+        (argv("--method frontier --preset smoke --fps 1e-300", "--out {out}/r.mp4"), "--fps"),
+        (argv("--method frontier --preset smoke --fps 60", gif), "GIF takes 0.1 .. 50"),
+        (argv("--method frontier --preset smoke --fps abc", gif), "--fps: expected a number"),
+        (argv("--method frontier --preset smoke --every abc", gif), "--every: expected an int"),
+        (
+            argv("--method frontier --preset large --set max_steps=100000 --every 1", html),
+            "--every: keeping 100_001 of 100_000 steps needs",
+        ),
         (argv("--method frontier --preset tiny", gif), "preset"),
         (argv("--method frontier --preset smoke --set episodes=3", gif), "training key"),
     ]

@@ -1,23 +1,31 @@
 """The ``stigmarl`` command.
 
-Bad input (an unknown key, a bad value, a malformed map file, a missing or mismatched model)
-ends with one line on stderr, ``stigmarl: error: ...``, and exit code 2; nothing already
-written is overwritten.
+Bad input (an unknown key, a bad value, a malformed map file, a missing or mismatched model,
+a file that cannot be read or written) ends with one line on stderr, ``stigmarl: error:
+<what>: <reason>``, and exit code 2; nothing already written is overwritten. Every integer
+flag has a range (:data:`FLAG_RANGES`). An unexpected internal error prints one line and the
+file its full traceback was written to, and exits 1. ``train``, ``evaluate``, ``reproduce``,
+``replay`` and ``run --out`` hold a lock on their output (:func:`stigmarl.io.folder_lock`): a
+second writer is refused.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import tempfile
 import time
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from stigmarl import __version__
 from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_overrides
 from stigmarl.config import resolve_config as _resolve_env
+from stigmarl.io import folder_lock, is_empty_folder
 from stigmarl.seeding import stream
 from stigmarl.sim.comm import COMM_MODES, Comm
 from stigmarl.sim.maps import generate_world
@@ -29,13 +37,78 @@ class UsageError(Exception):
     """Bad command-line input; reported as one line with exit code 2."""
 
 
+MAX_SEED = 2**63 - 1
+"""Largest root or run seed (numpy's SeedSequence takes any; this keeps seeds 64-bit)."""
+
+FLAG_RANGES: dict[str, tuple[int, int]] = {
+    "--seed": (0, MAX_SEED),
+    "--run-seed": (0, MAX_SEED),
+    "--map-index": (0, 10**9),
+    "--maps": (1, 100_000),
+    "--seeds": (1, 10_000),
+    "--episodes": (1, 10**8),
+    "--checkpoint-every": (1, 10**8),
+    "--workers": (1, 1024),
+    "--every": (1, 10**9),
+    "--cell-px": (1, 64),
+}
+"""The range of every integer flag (inclusive); a value outside is one line and exit 2.
+Flags whose sensible bound depends on the config (runs x steps, frame size) are checked
+again once the config is known."""
+
+MAX_CURVE_BYTES = 4 * 2**30
+"""Largest coverage-curve table an evaluation may keep (runs x steps float64)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line (``--flag: reason``), not a usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(message.removeprefix("argument "))
+
+
+def _int_flag(flag: str):
+    lo, hi = FLAG_RANGES[flag]
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {_short(text)}") from None
+        if value < lo:
+            bound = "non-negative" if lo == 0 else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
+        if value > hi:
+            raise argparse.ArgumentTypeError(f"must be <= {hi:,}, got {_short(value)}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _fps(text: str) -> float:
+    # the range depends on the format (stigmarl.replay.check_fps, once --out is known)
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {_short(text)}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {value}")
+    return value
+
+
+def _short(value: object, limit: int = 40) -> str:
+    text = repr(value) if isinstance(value, str) else str(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 # ---------------------------------------------------------------------- parser
 def _parser() -> argparse.ArgumentParser:
     from stigmarl.methods import learned_methods, method_names, rule_methods
 
     METHODS, RULE_METHODS, LEARNED_METHODS = method_names(), rule_methods(), learned_methods()
 
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="stigmarl",
         description="Swarm-drone search and rescue with virtual pheromones and MARL.",
     )
@@ -45,9 +118,12 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="one episode of rule-based methods on an evaluation map")
     run.add_argument("--method", default="random", help=f"{', '.join(RULE_METHODS)} or 'all'")
     _add_config_args(run)
-    run.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    run.add_argument("--seed", type=_int_flag("--seed"), default=0, help="root seed (default 0)")
     run.add_argument(
-        "--map-index", type=int, default=0, help="evaluation map index under the seed (default 0)"
+        "--map-index",
+        type=_int_flag("--map-index"),
+        default=0,
+        help="evaluation map index under the seed (default 0)",
     )
     _add_comm_args(run)
     run.add_argument("--out", type=Path, help="write config.json, metrics.json, curves.csv here")
@@ -58,13 +134,19 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--method", required=True, help=", ".join(LEARNED_METHODS))
     tr.add_argument(
         "--seed",
-        type=int,
+        type=_int_flag("--seed"),
         default=0,
         help="root seed of the run: the run seed (run_seed) of the trained model's "
         "evaluation runs (default 0)",
     )
-    tr.add_argument("--episodes", type=int, help="training episodes (default 5000)")
-    tr.add_argument("--checkpoint-every", type=int, help="episodes between checkpoints (500)")
+    tr.add_argument(
+        "--episodes", type=_int_flag("--episodes"), help="training episodes (default 5000)"
+    )
+    tr.add_argument(
+        "--checkpoint-every",
+        type=_int_flag("--checkpoint-every"),
+        help="episodes between checkpoints (500)",
+    )
     _add_config_args(tr)
     tr.add_argument("--out", type=Path, required=True, help="output folder")
     tr.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
@@ -73,11 +155,15 @@ def _parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="greedy evaluation on the evaluation maps (SPEC §10)")
     ev.add_argument("--method", required=True, help=", ".join(METHODS))
     ev.add_argument("--model", type=Path, help="trained model folder (learned methods)")
-    ev.add_argument("--maps", type=int, default=30, help="evaluation maps (default 30)")
-    ev.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
+    ev.add_argument(
+        "--maps", type=_int_flag("--maps"), default=30, help="evaluation maps (default 30)"
+    )
+    ev.add_argument(
+        "--seed", type=_int_flag("--seed"), default=0, help="root seed of the evaluation (0)"
+    )
     ev.add_argument(
         "--seeds",
-        type=int,
+        type=_int_flag("--seeds"),
         default=1,
         help="number of run seeds (policy seeds 0 .. N - 1) of a rule-based method "
         "(default 1); a learned method's run seed is its model's training "
@@ -100,7 +186,9 @@ def _parser() -> argparse.ArgumentParser:
         help="override one key (repeatable)",
     )
     rp.add_argument("--out", type=Path, help="output folder (default results/PRESET)")
-    rp.add_argument("--workers", type=int, help="parallel jobs (default: every core)")
+    rp.add_argument(
+        "--workers", type=_int_flag("--workers"), help="parallel jobs (default: every core)"
+    )
     rp.add_argument("--backend", default="local", choices=["local", "ray"])
     rp.add_argument("--ray-address", help="HOST:PORT of a running Ray cluster (--backend ray)")
     rp.add_argument("--resume", action="store_true", help="reuse the finished jobs in --out")
@@ -112,18 +200,23 @@ def _parser() -> argparse.ArgumentParser:
     rl.add_argument("--method", required=True, help=", ".join(METHODS))
     rl.add_argument("--model", type=Path, help="trained model folder (learned methods)")
     rl.add_argument(
-        "--map-index", type=int, default=0, help="evaluation map index, 0 .. MAPS - 1 (default 0)"
+        "--map-index",
+        type=_int_flag("--map-index"),
+        default=0,
+        help="evaluation map index, 0 .. MAPS - 1 (default 0)",
     )
     rl.add_argument(
         "--maps",
-        type=int,
+        type=_int_flag("--maps"),
         default=30,
         help="evaluation maps of the run's protocol (30): the range of --map-index",
     )
-    rl.add_argument("--seed", type=int, default=0, help="root seed of the evaluation (0)")
+    rl.add_argument(
+        "--seed", type=_int_flag("--seed"), default=0, help="root seed of the evaluation (0)"
+    )
     rl.add_argument(
         "--run-seed",
-        type=int,
+        type=_int_flag("--run-seed"),
         help="the run's seed: policy seed of a rule-based method (default 0); a "
         "learned method's is its model's training seed",
     )
@@ -131,12 +224,14 @@ def _parser() -> argparse.ArgumentParser:
     _add_comm_args(rl)
     rl.add_argument(
         "--every",
-        type=int,
+        type=_int_flag("--every"),
         help="keep the fields (and GIF/MP4 frames) every K steps (default: by "
         "format: mp4 1, gif max_steps/250, html by size)",
     )
-    rl.add_argument("--cell-px", type=int, help="GIF/MP4 pixels per cell (default by grid)")
-    rl.add_argument("--fps", type=float, help="GIF/MP4 frames per second (gif 10, mp4 20)")
+    rl.add_argument(
+        "--cell-px", type=_int_flag("--cell-px"), help="GIF/MP4 pixels per cell (default by grid)"
+    )
+    rl.add_argument("--fps", type=_fps, help="GIF/MP4 frames per second (gif 10, mp4 20)")
     rl.add_argument(
         "--fields-dtype",
         default="uint8",
@@ -156,8 +251,8 @@ def _parser() -> argparse.ArgumentParser:
 
     mp = sub.add_parser("map", help="print a generated (or the configured) map as text")
     _add_config_args(mp)
-    mp.add_argument("--seed", type=int, default=0)
-    mp.add_argument("--map-index", type=int, default=0)
+    mp.add_argument("--seed", type=_int_flag("--seed"), default=0)
+    mp.add_argument("--map-index", type=_int_flag("--map-index"), default=0)
     return p
 
 
@@ -223,26 +318,14 @@ def _config(args: argparse.Namespace) -> EnvConfig:
 
 
 def _check_out(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out: {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
+    """Refuse a non-empty ``--out`` (held under :func:`folder_lock`, which created it)."""
+    if not is_empty_folder(out) and not force:
         raise UsageError(f"--out: {out} is not empty (use --force to overwrite its files)")
-    _make_folder(out)
-
-
-def _make_folder(folder: Path) -> None:
-    """Create ``folder`` now, so a bad location fails before any work is done."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"--out: cannot create {folder}: {exc.strerror or exc}") from None
 
 
 # ---------------------------------------------------------------------- run
 def _cmd_run(args: argparse.Namespace) -> int:
-    from stigmarl.evaluation import eval_world, run_streams
     from stigmarl.methods import rule_methods
-    from stigmarl.rollout import run_episode
 
     cfg = _config(args)
     if args.method == "all":
@@ -255,10 +338,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"{', '.join(rule_methods())}, all; learned methods: train, then "
             "evaluate)"
         )
-    if args.seed < 0 or args.map_index < 0:
-        raise UsageError("--seed and --map-index must be non-negative")
-    if args.out is not None:
+    if args.out is None:
+        return _run_methods(args, cfg, methods)
+    with folder_lock(args.out):
         _check_out(args.out, args.force)
+        return _run_methods(args, cfg, methods)
+
+
+def _run_methods(args: argparse.Namespace, cfg: EnvConfig, methods: list[str]) -> int:
+    from stigmarl.evaluation import eval_world, run_streams
+    from stigmarl.rollout import run_episode
+
     world = eval_world(cfg, args.seed, args.map_index)
     rows = []
     for method in methods:
@@ -331,12 +421,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             f"--method: {args.method!r} is not a learned method "
             f"(choose from {', '.join(LEARNED_METHODS)})"
         )
-    if args.seed < 0:
-        raise UsageError(f"--seed: must be non-negative, got {args.seed}")
     cfg, train_values = _split_config(args)
     if args.episodes is not None:
-        if args.episodes < 1:
-            raise UsageError(f"--episodes: must be >= 1, got {args.episodes}")
         train_values["episodes"] = args.episodes
     if args.checkpoint_every is not None:
         train_values["checkpoint_every"] = args.checkpoint_every
@@ -396,19 +482,33 @@ def _model_and_config(args: argparse.Namespace):
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from stigmarl.evaluation import evaluate
     from stigmarl.methods import method_names
-    from stigmarl.progress import Progress
 
     if args.method not in method_names():
         raise UsageError(
             f"--method: unknown method {args.method!r} (choose from {', '.join(method_names())})"
         )
-    if args.maps < 1 or args.seeds < 1 or args.seed < 0:
-        raise UsageError("--maps and --seeds must be >= 1, --seed non-negative")
     model, cfg = _model_and_config(args)
-    _check_out(args.out, args.force)
     n_runs = args.maps * (1 if model is not None else args.seeds)
+    curve_bytes = n_runs * cfg.max_steps * 8
+    if curve_bytes > MAX_CURVE_BYTES:
+        raise UsageError(
+            f"--maps: {n_runs:_} runs of {cfg.max_steps:_} steps need {_gb(curve_bytes)} of "
+            f"coverage curves (limit {_gb(MAX_CURVE_BYTES)}); use fewer --maps or --seeds"
+        )
+    with folder_lock(args.out):
+        _check_out(args.out, args.force)
+        return _evaluate_into(args, model, cfg, n_runs)
+
+
+def _gb(n_bytes: int) -> str:
+    return f"{n_bytes / 1e9:.1f} GB"
+
+
+def _evaluate_into(args: argparse.Namespace, model, cfg: EnvConfig, n_runs: int) -> int:
+    from stigmarl.evaluation import evaluate
+    from stigmarl.progress import Progress
+
     bar = Progress(n_runs, f"evaluate {args.method}", unit="run")
     result = evaluate(
         args.method,
@@ -442,8 +542,6 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     protocol, env, tc = resolve_protocol(args.preset, args.config, args.overrides)
     out = args.out or Path("results") / args.preset
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers: must be >= 1, got {args.workers}")
     bar: Progress | None = None
 
     def progress(done: int, total: int, label: str) -> None:
@@ -493,7 +591,6 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 def _cmd_replay(args: argparse.Namespace) -> int:
     from stigmarl import replay as rp
     from stigmarl.methods import method_names
-    from stigmarl.progress import Progress
 
     out: Path = args.out
     fmt = rp.FORMATS.get(out.suffix.lower())
@@ -506,24 +603,15 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--method: unknown method {args.method!r} (choose from {', '.join(method_names())})"
         )
-    if args.maps < 1:
-        raise UsageError(f"--maps: must be >= 1, got {args.maps}")
-    if not 0 <= args.map_index < args.maps:
+    if not args.map_index < args.maps:
         raise UsageError(
             f"--map-index: {args.map_index} is out of range: the evaluation maps "
             f"are 0 .. {args.maps - 1} (--maps {args.maps})"
         )
-    if args.seed < 0:
-        raise UsageError(f"--seed: must be non-negative, got {args.seed}")
-    if args.run_seed is not None and args.run_seed < 0:
-        raise UsageError(f"--run-seed: must be non-negative, got {args.run_seed}")
-    for flag, value in (("--every", args.every), ("--cell-px", args.cell_px)):
-        if value is not None and value < 1:
-            raise UsageError(f"{flag}: must be >= 1, got {value}")
-    if args.fps is not None and not args.fps > 0:
-        raise UsageError(f"--fps: must be > 0, got {args.fps}")
     if (args.cell_px is not None or args.fps is not None) and fmt == "html":
         raise UsageError("--cell-px and --fps are for .gif and .mp4 output")
+    if args.fps is not None:
+        rp.check_fps(fmt, args.fps)
     model, cfg = _model_and_config(args)
     spec = rp.make_spec(
         args.method,
@@ -535,6 +623,18 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         comm=args.comm,
         maps=args.maps,
     )
+    every = args.every if args.every is not None else rp.auto_every(cfg, fmt)
+    rp.check_replay_size((cfg.height, cfg.width), cfg.max_steps, fmt, every, args.cell_px)
+    with folder_lock(out.parent, lock_name=f".{out.name}.lock", target=out):
+        return _replay_into(args, spec, fmt, every)
+
+
+def _replay_into(args: argparse.Namespace, spec, fmt: str, every: int) -> int:
+    from stigmarl import replay as rp
+    from stigmarl.progress import Progress
+
+    out: Path = args.out
+    cfg = spec.config
     record = rp.record_path(out)
     if not args.force:
         for path in (out, record):
@@ -543,9 +643,6 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     for path in (out, record):
         if path.exists() and not path.is_file():
             raise UsageError(f"--out: {path} exists and is not a file")
-    _make_folder(out.parent)
-    every = args.every if args.every is not None else rp.auto_every(cfg, fmt)
-
     start = time.perf_counter()
     bar = Progress(cfg.max_steps, f"replay {args.method}", unit="step")
     episode = rp.simulate(spec, every, on_step=lambda t: bar.update())
@@ -609,21 +706,67 @@ _COMMANDS = {
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``stigmarl`` command; returns the exit code."""
-    args = _parser().parse_args(argv)
+    """Entry point of the ``stigmarl`` command; returns the exit code.
+
+    The one error path: bad input of any kind (:func:`error_line`) is one line on stderr and
+    exit 2; anything else is an internal error: one line naming the file its traceback went
+    to, exit 1.
+    """
     try:
+        args = _parser().parse_args(argv)
         if hasattr(args, "comm"):
             _parse_comm(args)
         return _COMMANDS[args.command](args)
-    except (ConfigError, UsageError, ValueError) as exc:
-        print(f"stigmarl: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a file that cannot be read or written: one line, not a traceback
-        print(f"stigmarl: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("stigmarl: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - the one place every error becomes one line
+        line = error_line(exc)
+        if line is not None:
+            print(f"stigmarl: error: {line}", file=sys.stderr)
+            return 2
+        print(f"stigmarl: internal error: {_one_line(exc)} ({_save_traceback()})", file=sys.stderr)
+        return 1
+
+
+def error_line(exc: BaseException) -> str | None:
+    """The one line (``<what>: <reason>``) for an error caused by bad input, else ``None``.
+
+    Bad input: a usage or config error, any ``ValueError`` (the Python API's bad-input error,
+    decode errors included), an ``OSError`` (named by its file) and a ``MemoryError`` (a
+    config too large for this machine).
+    """
+    if isinstance(exc, OSError):
+        reason = exc.strerror or _one_line(exc)
+        return f"{exc.filename}: {reason}" if exc.filename is not None else reason
+    if isinstance(exc, MemoryError):
+        return "out of memory: the config needs more memory than this machine has free"
+    if isinstance(exc, UnicodeDecodeError):
+        return f"not UTF-8 text ({exc.reason} at byte {exc.start})"
+    if isinstance(exc, ConfigError | UsageError | ValueError):
+        return _one_line(exc)
+    return None
+
+
+def _one_line(exc: BaseException) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    text = "; ".join(lines) or type(exc).__name__
+    return (
+        text
+        if isinstance(exc, ConfigError | UsageError | ValueError | OSError)
+        else (f"{type(exc).__name__}: {text}")
+    )
+
+
+def _save_traceback() -> str:
+    """Write the current exception's traceback to a temp file; say where."""
+    try:
+        fd, path = tempfile.mkstemp(prefix="stigmarl-traceback-", suffix=".txt")
+        with open(fd, "w", encoding="utf-8") as fh:
+            fh.write(traceback.format_exc())
+    except OSError:
+        return "its traceback could not be saved"
+    return f"full traceback in {path}; please report it"
 
 
 if __name__ == "__main__":  # pragma: no cover

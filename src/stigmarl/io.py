@@ -52,11 +52,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError) and exc.filename is None:  # e.g. ENOSPC from write()
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
         raise
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
@@ -97,7 +99,9 @@ def is_empty_folder(folder: Path) -> bool:
 
 
 @contextmanager
-def folder_lock(folder: Path, flag: str = "--out", lock_name: str = LOCK_NAME) -> Iterator[Path]:
+def folder_lock(
+    folder: Path, flag: str = "--out", lock_name: str = LOCK_NAME, target: Path | None = None
+) -> Iterator[Path]:
     """Hold an exclusive lock on ``folder`` (created if missing) for the ``with`` block.
 
     One writer per output folder: the lock is an ``fcntl.flock`` on ``folder/lock_name``,
@@ -107,26 +111,35 @@ def folder_lock(folder: Path, flag: str = "--out", lock_name: str = LOCK_NAME) -
     while held and is removed on release; a folder this call created is removed again if
     the block leaves it empty (a refused command leaves no empty folder behind).
 
+    A single output file (a replay) locks its folder's ``.<name>.lock`` instead: pass that
+    ``lock_name`` and the file as ``target`` (named in the messages).
+
     Why our own: no library in the dependency set locks a folder; ``flock`` is the OS's.
     """
     folder = Path(folder)
+    named = target if target is not None else folder
+    if folder.is_symlink() and not folder.exists():
+        raise ValueError(f"{flag}: {folder} is a symbolic link to nothing")
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{flag}: {folder} exists and is not a folder")
     created = [f for f in (folder, *folder.parents) if not f.exists()]  # deepest first
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise OSError(exc.errno, f"cannot create {folder}: {exc.strerror or exc}") from None
-    if not folder.is_dir():
-        raise ValueError(f"{flag}: {folder} exists and is not a folder")
+        raise ValueError(f"{flag}: cannot create {folder}: {exc.strerror or exc}") from None
     path = folder / lock_name
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise ValueError(f"{flag}: cannot write in {folder}: {exc.strerror or exc}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
             holder = os.read(fd, 32).decode("ascii", "replace").strip() or "unknown"
             os.close(fd)
             if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise FolderInUse(f"{flag}: {folder} is in use by process {holder}") from None
+                raise FolderInUse(f"{flag}: {named} is in use by process {holder}") from None
             raise
         # the holder before us may have removed the file between our open and our lock:
         # then we hold a lock on a file nobody else will see; start again on the new one

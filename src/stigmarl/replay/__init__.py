@@ -45,17 +45,28 @@ from stigmarl.replay.simulate import (
     simulate,
 )
 from stigmarl.replay.simulate import GIF_MAX_FRAMES as GIF_MAX_FRAMES
-from stigmarl.replay.video import GIF_HEAT_LEVELS, replay_frames, write_gif, write_mp4
+from stigmarl.replay.video import (
+    FPS_LIMITS,
+    GIF_HEAT_LEVELS,
+    check_fps,
+    check_replay_size,
+    replay_frames,
+    write_gif,
+    write_mp4,
+)
 
 __all__ = [
     "ACTION_NAMES",
     "FORMATS",
+    "FPS_LIMITS",
     "GIF_HEAT_LEVELS",
     "HTML_FIELD_BUDGET",
     "RECORD_KEYS",
     "Episode",
     "ReplaySpec",
     "auto_every",
+    "check_fps",
+    "check_replay_size",
     "load_record",
     "make_spec",
     "record_path",

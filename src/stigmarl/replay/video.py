@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import itertools
 import os
+import subprocess
 import tempfile
 from collections.abc import Callable
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -13,15 +16,79 @@ import numpy as np
 from stigmarl.render import COLORS, colormap, render_frame
 from stigmarl.replay.simulate import Episode
 
-__all__ = ["GIF_HEAT_LEVELS", "replay_frames", "write_gif", "write_mp4"]
+__all__ = [
+    "GIF_HEAT_LEVELS",
+    "MAX_FRAME_SIDE",
+    "MAX_REPLAY_BYTES",
+    "FPS_LIMITS",
+    "check_fps",
+    "check_replay_size",
+    "replay_frames",
+    "write_gif",
+    "write_mp4",
+]
 
 GIF_HEAT_LEVELS = 32
 """Distinct heat colours in a GIF (one fixed 256-colour palette for every frame)."""
 
 
+FPS_LIMITS = {"gif": (0.1, 50.0), "mp4": (0.1, 120.0)}
+"""Frames per second a replay takes, by format: a GIF's delays are whole centiseconds and at
+least 2 (viewers slow shorter ones down), so it plays at most 50."""
+
+_FFMPEG_ARGS = (
+    "-y -f rawvideo -vcodec rawvideo -s {w}x{h} -pix_fmt rgb24 -r {rate} -i - -an "
+    "-vcodec libx264 -pix_fmt yuv420p -crf 15 -v error -movflags +faststart"
+)
+"""The ffmpeg command of :func:`write_mp4` (before the output path): raw RGB frames on stdin."""
+
+MAX_FRAME_SIDE = 8192
+"""Largest frame width or height in pixels (H.264's largest level is 8192 x 4320)."""
+
+MAX_REPLAY_BYTES = 4 * 2**30
+"""Largest memory a replay may hold: its kept fields (float32) plus, for a GIF, every frame
+(one byte a pixel) until the file is written."""
+
+
 def _default_video_cell_px(grid_shape: tuple[int, int], fmt: str) -> int:
     panel = 200 if fmt == "gif" else 240
     return int(np.clip(panel // max(grid_shape), 1, 12))
+
+
+def check_fps(fmt: str, fps: float) -> None:
+    """Refuse (``ValueError``, ``--fps: ...``) a frame rate outside :data:`FPS_LIMITS`."""
+    lo, hi = FPS_LIMITS[fmt]
+    if not lo <= fps <= hi:  # also refuses nan and inf
+        raise ValueError(
+            f"--fps: a {fmt.upper()} takes {lo:g} .. {hi:g} frames per second, got {fps}"
+        )
+
+
+def check_replay_size(
+    grid_shape: tuple[int, int], steps: int, fmt: str, every: int, cell_px: int | None
+) -> None:
+    """Refuse (``ValueError`` naming the flag) a replay whose frames or memory are too large,
+    before anything is simulated."""
+    from stigmarl.render import frame_layout
+
+    h, w = grid_shape
+    kept = -(-steps // every) + 1
+    need = kept * 4 * h * w * 4
+    if fmt != "html":
+        px = cell_px if cell_px is not None else _default_video_cell_px(grid_shape, fmt)
+        lay = frame_layout(grid_shape, px, caption=True)
+        if max(lay.width, lay.height) > MAX_FRAME_SIDE:
+            raise ValueError(
+                f"--cell-px: {px} px per cell makes {lay.width} x {lay.height} px frames "
+                f"(at most {MAX_FRAME_SIDE} px a side)"
+            )
+        if fmt == "gif":
+            need += kept * lay.width * lay.height
+    if need > MAX_REPLAY_BYTES:
+        raise ValueError(
+            f"--every: keeping {kept:_} of {steps:_} steps needs {need / 1e9:.1f} GB "
+            f"(limit {MAX_REPLAY_BYTES / 1e9:.1f} GB); use a larger --every"
+        )
 
 
 def replay_frames(
@@ -93,10 +160,12 @@ def write_gif(
 ) -> Path:
     """One frame per kept step, looping; one fixed palette (:data:`GIF_HEAT_LEVELS` heat
     colours), so frames are not re-quantised and the heat colours mean the same in every
-    frame. ``fps`` is frames per second (GIF delays are whole centiseconds)."""
+    frame. ``fps`` is frames per second (:data:`FPS_LIMITS`: GIF delays are whole
+    centiseconds, at least 2)."""
     from PIL import Image
 
     path = Path(path)
+    check_fps("gif", fps)
     if cell_px is None:
         cell_px = _default_video_cell_px(ep.world.shape, "gif")
     pal = _gif_palette(GIF_HEAT_LEVELS)
@@ -134,10 +203,17 @@ def write_mp4(
     on_frame: Callable[[int], None] | None = None,
 ) -> Path:
     """H.264 (``yuv420p``) video, one frame per kept step, through the ffmpeg binary of
-    ``imageio-ffmpeg``; frames are padded with background to even width and height."""
+    ``imageio-ffmpeg``; frames are padded with background to even width and height.
+
+    ffmpeg's output is captured: a failure is one ``OSError`` naming the file and ffmpeg's
+    last line. Why our own pipe: ``imageio_ffmpeg.write_frames`` lets ffmpeg write straight to
+    our stderr; the command is the one it builds for these arguments (crf 15 is its
+    ``quality=7``), so the files are the same.
+    """
     import imageio_ffmpeg
 
     path = Path(path)
+    check_fps("mp4", fps)
     if cell_px is None:
         cell_px = _default_video_cell_px(ep.world.shape, "mp4")
     frames = replay_frames(ep, cell_px, None, on_frame)
@@ -147,26 +223,30 @@ def write_mp4(
     bg = np.array(COLORS["background"], dtype=np.uint8)
     canvas = np.empty((ph, pw, 3), dtype=np.uint8)
     canvas[...] = bg
+    rate = Fraction(fps).limit_denominator()
+    cmd = [imageio_ffmpeg.get_ffmpeg_exe(), *_FFMPEG_ARGS.format(w=pw, h=ph, rate=rate).split()]
     tmp = _temp_beside(path)
     try:
-        writer = imageio_ffmpeg.write_frames(
-            str(tmp),
-            (pw, ph),
-            fps=fps,
-            codec="libx264",
-            quality=7,
-            macro_block_size=1,
-            pix_fmt_out="yuv420p",
-            output_params=["-movflags", "+faststart"],
-            ffmpeg_log_level="error",
-        )
-        writer.send(None)
-        try:
-            for frame in itertools.chain([first], frames):
-                canvas[:h, :w] = frame
-                writer.send(canvas.tobytes())
-        finally:
-            writer.close()
+        with tempfile.TemporaryFile() as log:
+            proc = subprocess.Popen(
+                [*cmd, str(tmp)], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=log
+            )
+            try:
+                for frame in itertools.chain([first], frames):
+                    canvas[:h, :w] = frame
+                    proc.stdin.write(canvas.tobytes())
+                proc.stdin.close()
+            except BrokenPipeError:
+                pass  # ffmpeg stopped early: its return code and last line say why
+            finally:
+                if proc.poll() is None and not proc.stdin.closed:
+                    proc.stdin.close()
+                code = proc.wait()
+            if code != 0:
+                log.seek(0)
+                lines = log.read().decode("utf-8", "replace").strip().splitlines()
+                last = lines[-1].strip() if lines else f"exit code {code}"
+                raise OSError(errno.EIO, f"ffmpeg failed: {last}", str(path))
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
