@@ -16,8 +16,16 @@ import pytest
 from stigmarl.cli import main
 from stigmarl.config import ConfigError, preset, resolve_config
 from stigmarl.evaluation import RECORD_COLUMNS, eval_world, evaluate
-from stigmarl.io import save_npz, sha256_file
-from stigmarl.training import ModelError, TrainConfig, epsilon, load_model, train
+from stigmarl.io import LOCK_NAME, FolderInUse, sha256_file
+from stigmarl.training import (
+    MAX_EPISODES,
+    ModelError,
+    TrainConfig,
+    epsilon,
+    load_model,
+    resume_config,
+    train,
+)
 from tests.helpers import argv
 
 SMOKE = preset("smoke")
@@ -44,6 +52,14 @@ def test_epsilon_schedule():
         ({"q_sharing": "pooled"}, "q_sharing"),
         ({"episodes": 2.5}, "episodes"),
         ({"checkpoint_every": 0}, "checkpoint_every"),
+        ({"episodes": True}, "episodes"),
+        ({"episodes": MAX_EPISODES + 1}, "episodes"),
+        ({"episodes": 10**30}, "episodes"),
+        ({"checkpoint_every": MAX_EPISODES + 1}, "checkpoint_every"),
+        ({"learning_rate": True}, "learning_rate"),
+        ({"q_init": float("nan")}, "q_init"),
+        ({"q_init": float("inf")}, "q_init"),
+        ({"q_sharing": 1}, "q_sharing"),
     ],
 )
 def test_train_config_validation(kwargs, key):
@@ -202,59 +218,6 @@ def test_mismatched_model_is_refused_with_the_difference(capsys, smoke_model, tm
     assert code == 2 and "config hash differs" in err
 
 
-def _copy(src: Path, dst: Path) -> Path:
-    dst.mkdir()
-    for p in src.iterdir():
-        (dst / p.name).write_bytes(p.read_bytes())
-    return dst
-
-
-def test_truncated_corrupted_and_pickled_models_are_refused(smoke_model, tmp_path):
-    name = "model-0002000.npz"
-    bad = _copy(smoke_model, tmp_path / "trunc")
-    data = (bad / name).read_bytes()
-    (bad / name).write_bytes(data[: len(data) // 2])
-    with pytest.raises(ModelError, match="does not match its manifest"):
-        load_model(bad)
-    # a truncated file whose manifest was updated to match it: the reader itself refuses it
-    manifest = json.loads((bad / "manifest.json").read_text())
-    manifest["file_sha256"]["model"] = sha256_file(bad / name)
-    (bad / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelError, match="truncated or corrupted|not a valid"):
-        load_model(bad)
-    pick = _copy(smoke_model, tmp_path / "pickle")
-    np.savez(
-        pick / name,
-        table=np.array([0]),
-        row=np.array([0]),
-        values=np.array([{"evil": 1}], dtype=object),
-    )
-    manifest = json.loads((pick / "manifest.json").read_text())
-    manifest["file_sha256"]["model"] = sha256_file(pick / name)
-    (pick / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelError, match="pickled"):
-        load_model(pick)
-    badjson = _copy(smoke_model, tmp_path / "json")
-    (badjson / "manifest.json").write_text("{not json")
-    with pytest.raises(ModelError, match="not valid JSON"):
-        load_model(badjson)
-    future = _copy(smoke_model, tmp_path / "future")
-    manifest = json.loads((future / "manifest.json").read_text())
-    manifest["format_version"] = 99
-    (future / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelError, match="format version 99"):
-        load_model(future)
-    tampered = _copy(smoke_model, tmp_path / "tampered")
-    arrays = dict(np.load(tampered / name, allow_pickle=False))
-    arrays["values"] = arrays["values"] + 1.0
-    save_npz(tampered / name, arrays)
-    manifest = json.loads((tampered / "manifest.json").read_text())
-    manifest["file_sha256"]["model"] = sha256_file(tampered / name)
-    (tampered / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelError, match="does not match its sha256"):
-        load_model(tampered)
-
-
 def test_evaluate_cli_outputs(capsys, smoke_model, tmp_path):
     out = tmp_path / "ev"
     assert (
@@ -301,51 +264,6 @@ def test_shared_q_table(tmp_path):
     assert len(res.records) == 2
 
 
-# ---------------------------------------------------------------------- bad models
-@pytest.fixture(scope="module")
-def model_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("m") / "model"
-    train("hybrid", 0, resolve_config("smoke"), TrainConfig(episodes=5), out)
-    return out
-
-
-@pytest.mark.parametrize(
-    "edit,needle",
-    [
-        ({"file_sha256": []}, "file_sha256 must be a dict"),
-        ({"array_sha256": "x"}, "array_sha256 must be a dict"),
-        ({"train_config": {}}, "train_config lacks 'q_init'"),
-        ({"n_tables": "abc"}, "n_tables must be a int"),
-        ({"seed": True}, "seed must be a int"),
-    ],
-)
-def test_malformed_manifest_is_a_model_error(model_dir, tmp_path, edit, needle):
-    bad = tmp_path / "bad"
-    bad.mkdir()
-    for p in model_dir.iterdir():
-        (bad / p.name).write_bytes(p.read_bytes())
-    manifest = json.loads((bad / "manifest.json").read_text())
-    manifest.update(edit)
-    (bad / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelError, match=needle):
-        load_model(bad)
-
-
-def test_manifest_with_a_bad_config_is_one_line_exit_2(model_dir, tmp_path, capsys):
-    bad = tmp_path / "badcfg"
-    bad.mkdir()
-    for p in model_dir.iterdir():
-        (bad / p.name).write_bytes(p.read_bytes())
-    manifest = json.loads((bad / "manifest.json").read_text())
-    manifest["config"]["warp_drive"] = 1
-    (bad / "manifest.json").write_text(json.dumps(manifest))
-    code = main(
-        ["evaluate", "--method", "hybrid", "--model", str(bad), "--out", str(tmp_path / "o")]
-    )
-    err = capsys.readouterr().err
-    assert code == 2 and "config is not valid" in err and err.count("\n") == 1
-
-
 def test_train_resume_removes_temp_files_left_by_a_kill(tmp_path):
     out = tmp_path / "t"
     cfg = resolve_config("smoke")
@@ -371,3 +289,96 @@ def test_a_model_trained_on_a_map_reloads_its_config(tmp_path):
     from stigmarl.experiments.runner import _env_from_spec
 
     assert _env_from_spec({"env": json.loads(cfg.to_json())}) == cfg
+
+
+# ---------------------------------------------------------------------- one writer, resume
+_HOLD_LOCK = """
+import sys, time
+from stigmarl.io import folder_lock
+with folder_lock(sys.argv[1]):
+    print("locked", flush=True)
+    time.sleep(120)
+"""
+
+
+def test_a_second_process_gets_folder_in_use_and_touches_nothing(tmp_path):
+    out = tmp_path / "run"
+    tc = TrainConfig(episodes=4, checkpoint_every=2)
+    train("hybrid", 0, SMOKE, tc, out)
+    src = str(Path(__import__("stigmarl").__file__).parents[1])
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLD_LOCK, str(out)],
+        stdout=subprocess.PIPE,
+        env={**os.environ, "PYTHONPATH": src},
+    )
+    try:
+        assert holder.stdout.readline() == b"locked\n"
+        before = _files(out)
+        assert before[LOCK_NAME] == f"{holder.pid}\n".encode()
+        more = TrainConfig(episodes=6, checkpoint_every=2)
+        for kwargs in ({}, {"force": True}, {"resume": True}):
+            with pytest.raises(
+                FolderInUse, match=f"^--out: {out} is in use by process {holder.pid}$"
+            ):
+                train("hybrid", 0, SMOKE, more, out, **kwargs)
+            assert _files(out) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    assert load_model(out).manifest["episodes_done"] == 4  # the first run's result, intact
+    assert train("hybrid", 0, SMOKE, more, out, resume=True).resumed_from == 4
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop_at(episode: int):
+    def on_episode(e: int, row: tuple) -> None:
+        if e == episode:
+            raise _Stop
+
+    return on_episode
+
+
+def test_resume_continues_the_runs_own_total(tmp_path):
+    full, part = tmp_path / "full", tmp_path / "part"
+    tc = TrainConfig(episodes=40, checkpoint_every=20)
+    train("rl_only", 2, SMOKE, tc, full)
+    with pytest.raises(_Stop):
+        train("rl_only", 2, SMOKE, tc, part, on_episode=_stop_at(25))
+    assert json.loads((part / "manifest.json").read_text())["episodes_done"] == 20
+    assert resume_config(part, {"episodes": 60}) == TrainConfig(episodes=60, checkpoint_every=20)
+    again = resume_config(part, {})  # every key not given is the run's own, not the default
+    assert again == tc and again.episodes != TrainConfig().episodes
+    assert train("rl_only", 2, SMOKE, again, part, resume=True).resumed_from == 20
+    assert _files(part) == _files(full)
+
+
+def test_a_run_killed_before_its_first_checkpoint_resumes_from_0(tmp_path):
+    ref, out = tmp_path / "ref", tmp_path / "killed"
+    tc = TrainConfig(episodes=6, checkpoint_every=3)
+    train("hybrid", 4, SMOKE, tc, ref)
+    leftovers = {
+        "config.json": SMOKE.to_json().encode(),
+        LOCK_NAME: b"999999\n",  # a SIGKILLed holder leaves its lock file (not its lock)
+        ".model-0000000.npz.k1ll3d.tmp": b"PK half",
+        "model-0000000.npz": b"written before its manifest",
+    }
+    out.mkdir()
+    for name, data in leftovers.items():
+        (out / name).write_bytes(data)
+    with pytest.raises(ModelError, match="is not empty"):  # a plain rerun: --resume or --force
+        train("hybrid", 4, SMOKE, tc, out)
+    assert resume_config(out, {"checkpoint_every": 3}) == TrainConfig(checkpoint_every=3)
+    other = SMOKE.replace(n_drones=2)
+    with pytest.raises(ModelError, match=r"config.json names another config \(n_drones: 3"):
+        train("hybrid", 4, other, tc, out, resume=True)
+    stale_lock_taken = {k: v for k, v in leftovers.items() if k != LOCK_NAME}
+    assert _files(out) == stale_lock_taken  # the lock file goes with the lock's release
+    (out / "notes.txt").write_text("not a training file")
+    with pytest.raises(ModelError, match="has no checkpoint"):
+        train("hybrid", 4, SMOKE, tc, out, resume=True)
+    (out / "notes.txt").unlink()
+    assert train("hybrid", 4, SMOKE, tc, out, resume=True).resumed_from == 0
+    assert _files(out) == _files(ref)

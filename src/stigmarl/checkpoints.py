@@ -2,6 +2,13 @@
 loading and verifying a trained model (:func:`load_model`, :class:`QModel`, :class:`ModelError`).
 
 The folder layout and the crash-safe write order are described in :mod:`stigmarl.training`.
+
+A manifest is trusted only after it verifies: it carries ``manifest_sha256``, the sha256 of
+the canonical JSON of every other field (:func:`manifest_sha256`), checked right after its
+format and version and before any other field is used (a ``map_file`` in its config is only
+read after that, by :meth:`QModel.env_config`). Its values are then checked on their own
+(sizes bounded by :data:`MAX_Q_BYTES`, ``q_init`` finite, the train config valid), and the
+``.npy`` headers of the model file are checked against them before any array is read.
 """
 
 from __future__ import annotations
@@ -10,6 +17,8 @@ import csv
 import hashlib
 import io
 import json
+import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +28,16 @@ import numpy as np
 
 from stigmarl import __version__
 from stigmarl.config import ConfigError, EnvConfig
-from stigmarl.io import atomic_write_text, load_npz, save_npz, sha256_array, sha256_file
+from stigmarl.io import (
+    LOCK_NAME,
+    atomic_write_text,
+    is_empty_folder,
+    load_npz,
+    remove_stale_temps,
+    save_npz,
+    sha256_array,
+    sha256_file,
+)
 from stigmarl.sim.params import n_states
 
 if TYPE_CHECKING:
@@ -29,15 +47,23 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "LOG_COLUMNS",
+    "MAX_Q_BYTES",
     "N_ACTIONS",
     "ModelError",
     "QModel",
+    "check_q_size",
     "load_model",
-    "prepare_out",
+    "manifest_sha256",
+    "start_run",
 ]
 
 FORMAT = "stigmarl-qtable"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the manifest carries ``manifest_sha256``. Version 1 folders (no such hash) are refused:
+retrain them (their content cannot be told from a tampered one)."""
+MAX_Q_BYTES = 2 * 2**30
+"""Largest Q-tables (``n_tables x n_states x 5`` float64) training allocates or a model may
+declare: 2 GiB, 60x the paper's 3 x 276,480 x 5 (33 MB)."""
 LOG_COLUMNS = ("episode", "epsilon", "team_return", "coverage_pct", "victims_pct")
 N_ACTIONS = 5
 
@@ -142,53 +168,109 @@ class _LogText:
         return "".join(self._parts)
 
 
+def check_q_size(n_tables: int, n_st: int, where: str) -> None:
+    """Raise :class:`ModelError` (``"<where>: ..."``) when Q-tables of ``n_tables`` x ``n_st``
+    states would exceed :data:`MAX_Q_BYTES`, saying how much memory they would need."""
+    need = n_tables * n_st * N_ACTIONS * 8
+    if need > MAX_Q_BYTES:
+        raise ModelError(
+            f"{where}: {n_tables} tables x {n_st} states x {N_ACTIONS} actions of float64 would "
+            f"need {need / 2**30:.3g} GiB, more than the {MAX_Q_BYTES / 2**30:g} GiB limit"
+        )
+
+
+def manifest_sha256(manifest: Mapping[str, Any]) -> str:
+    """sha256 of the canonical JSON (sorted keys, no spaces) of every field but
+    ``manifest_sha256`` itself: what a manifest's ``manifest_sha256`` must be."""
+    rest = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return hashlib.sha256(
+        json.dumps(rest, sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()
+
+
 def load_model(folder: str | Path) -> QModel:
     """Load and verify a model folder written by :func:`train`.
 
-    Checks the manifest's format and version, the model file's sha256 and every array's
-    sha256, and reads the arrays with ``allow_pickle=False``. Raises :class:`ModelError`.
+    Checks the manifest (format, version, its own sha256, then its values), the model
+    file's sha256, its ``.npy`` headers against the manifest, every array's sha256, and
+    reads the arrays with ``allow_pickle=False``. Raises :class:`ModelError`.
     """
     folder = Path(folder)
-    manifest = _read_manifest(folder)
-    fname = manifest.get("model_file")
-    if not isinstance(fname, str) or "/" in fname or not fname.endswith(".npz"):
-        raise ModelError(f"model: {folder}/manifest.json names no valid model file")
-    path = folder / fname
+    return _load_q(folder, _read_manifest(folder))
+
+
+def _load_q(folder: Path, manifest: dict[str, Any]) -> QModel:
+    """The model of a verified ``manifest`` (:func:`_read_manifest`)."""
+    path = folder / manifest["model_file"]
     if not path.is_file():
         raise ModelError(f"model: {path} is missing")
     if sha256_file(path) != manifest["file_sha256"]["model"]:
         raise ModelError(f"model: {path} does not match its manifest (corrupted or replaced)")
+    n_tables, n_st = manifest["n_tables"], manifest["n_states"]
+    k = manifest["rows_stored"]
+    _check_npy_headers(
+        path,
+        {
+            "table": ((k,), np.int64),
+            "row": ((k,), np.int64),
+            "values": ((k, N_ACTIONS), np.float64),
+        },
+    )
     try:
         arrays = load_npz(path)
     except ValueError as exc:
         raise ModelError(f"model: {exc}") from None
     for name in ("table", "row", "values"):
-        if name not in arrays:
-            raise ModelError(f"model: {path} has no array {name!r}")
         if sha256_array(arrays[name]) != manifest["array_sha256"].get(name):
             raise ModelError(f"model: array {name!r} of {path} does not match its sha256")
-    n_tables, n_st = int(manifest["n_tables"]), int(manifest["n_states"])
     table, row, values = arrays["table"], arrays["row"], arrays["values"]
-    if (
-        values.shape != (len(row), N_ACTIONS)
-        or len(table) != len(row)
-        or table.dtype.kind != "i"
-        or row.dtype.kind != "i"
-        or values.dtype.kind != "f"
-        or (
-            len(row)
-            and (table.min() < 0 or row.min() < 0 or table.max() >= n_tables or row.max() >= n_st)
-        )
-    ):
+    if k and (table.min() < 0 or row.min() < 0 or table.max() >= n_tables or row.max() >= n_st):
         raise ModelError(f"model: {path} arrays do not fit {n_tables} tables of {n_st} states")
     q = np.full((n_tables, n_st, N_ACTIONS), float(manifest["train_config"]["q_init"]))
     touched = np.zeros((n_tables, n_st), dtype=np.bool_)
     q[table, row] = values
     touched[table, row] = True
-    return QModel(method=str(manifest["method"]), q=q, touched=touched, manifest=manifest)
+    return QModel(method=manifest["method"], q=q, touched=touched, manifest=manifest)
+
+
+def _check_npy_headers(path: Path, want: Mapping[str, tuple[tuple[int, ...], type]]) -> None:
+    """Raise :class:`ModelError` unless the ``.npz`` at ``path`` holds exactly the arrays of
+    ``want`` (name -> shape, dtype), judged from their ``.npy`` headers alone (no data read)."""
+    fmt = np.lib.format
+    readers = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = sorted(zf.namelist())
+            expected = sorted(f"{name}.npy" for name in want)
+            if names != expected:
+                raise ModelError(
+                    f"model: {path} holds {', '.join(names) or 'nothing'}, "
+                    f"expected {', '.join(expected)}"
+                )
+            headers = {}
+            for name in want:
+                with zf.open(f"{name}.npy") as fh:
+                    version = fmt.read_magic(fh)
+                    if version not in readers:
+                        raise ModelError(f"model: {path}: {name}.npy has .npy version {version}")
+                    headers[name] = readers[version](fh)
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as exc:
+        if isinstance(exc, ModelError):
+            raise
+        raise ModelError(f"model: {path}: truncated or corrupted ({exc})") from None
+    if any(dtype.hasobject for _, _, dtype in headers.values()):
+        raise ModelError(f"model: {path}: refused, it holds pickled objects")
+    for name, (shape, dtype) in want.items():
+        have_shape, _, have_dtype = headers[name]
+        if have_shape != shape or have_dtype != np.dtype(dtype):
+            raise ModelError(
+                f"model: {path}: {name} is {have_dtype} of shape {have_shape}, the "
+                f"manifest needs {np.dtype(dtype)} of shape {shape}"
+            )
 
 
 def _read_manifest(folder: Path) -> dict[str, Any]:
+    """The manifest of ``folder``, verified (format, version, its sha256, then its values)."""
     path = folder / "manifest.json"
     if not path.is_file():
         raise ModelError(f"model: {folder} has no manifest.json (not a trained model folder)")
@@ -200,24 +282,12 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
         raise ModelError(f"model: {path} is not a stigmarl Q-table manifest")
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ModelError(
-            f"model: format version {manifest.get('format_version')!r} is not "
-            f"supported (this stigmarl reads version {FORMAT_VERSION})"
+            f"model: {path}: format version {manifest.get('format_version')!r} is not "
+            f"supported (this stigmarl reads version {FORMAT_VERSION}; retrain the model)"
         )
-    missing = [k for k in _MANIFEST_TYPES if k not in manifest]
-    if missing:
-        raise ModelError(f"model: {path} lacks {', '.join(missing)}")
-    for key, typ in _MANIFEST_TYPES.items():
-        v = manifest[key]
-        if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
-            raise ModelError(f"model: {path}: {key} must be a {typ.__name__}, got {v!r:.60}")
-    for key, sub in (("file_sha256", "model"), ("train_config", "q_init")):
-        if sub not in manifest[key]:
-            raise ModelError(f"model: {path}: {key} lacks {sub!r}")
-    q_init = manifest["train_config"]["q_init"]
-    if isinstance(q_init, bool) or not isinstance(q_init, int | float):
-        raise ModelError(f"model: {path}: train_config.q_init must be a number")
-    if manifest["n_tables"] < 1 or manifest["n_states"] < 1:
-        raise ModelError(f"model: {path}: n_tables and n_states must be >= 1")
+    if manifest.get("manifest_sha256") != manifest_sha256(manifest):
+        raise ModelError(f"model: {path} does not match its manifest_sha256 (edited or corrupted)")
+    _check_manifest_values(path, manifest)
     return manifest
 
 
@@ -237,7 +307,53 @@ _MANIFEST_TYPES: dict[str, type] = {
     "array_sha256": dict,
     "train_config": dict,
     "log_sha256": str,
+    "rows_stored": int,
 }
+
+
+def _check_manifest_values(path: Path, manifest: dict[str, Any]) -> None:
+    """Types and ranges of a manifest's fields (whether or not its hash matched)."""
+    from stigmarl.training import TrainConfig  # local: training imports this module
+
+    missing = [k for k in _MANIFEST_TYPES if k not in manifest]
+    if missing:
+        raise ModelError(f"model: {path} lacks {', '.join(missing)}")
+    for key, typ in _MANIFEST_TYPES.items():
+        v = manifest[key]
+        if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
+            raise ModelError(f"model: {path}: {key} must be a {typ.__name__}, got {v!r:.60}")
+    if not isinstance(manifest["file_sha256"].get("model"), str):
+        raise ModelError(f"model: {path}: file_sha256 lacks 'model'")
+    if "q_init" not in manifest["train_config"]:
+        raise ModelError(f"model: {path}: train_config lacks 'q_init'")
+    try:
+        tc = TrainConfig(**manifest["train_config"])
+    except (ConfigError, TypeError) as exc:
+        raise ModelError(f"model: {path}: train_config: {exc}") from None
+    fname = manifest["model_file"]
+    if (
+        "/" in fname
+        or "\\" in fname
+        or not fname.startswith("model-")
+        or not fname.endswith(".npz")
+    ):
+        raise ModelError(f"model: {path}: model_file {fname!r:.60} is not a model file name")
+    n_tables, n_st, n_drones = manifest["n_tables"], manifest["n_states"], manifest["n_drones"]
+    if manifest["n_actions"] != N_ACTIONS:
+        raise ModelError(
+            f"model: {path}: n_actions must be {N_ACTIONS}, got {manifest['n_actions']}"
+        )
+    if n_drones < 1 or n_st < 1 or n_tables < 1:
+        raise ModelError(f"model: {path}: n_drones, n_tables and n_states must be >= 1")
+    check_q_size(n_tables, n_st, f"model: {path}")  # before any check that may print them
+    if n_tables not in (1, n_drones):
+        raise ModelError(f"model: {path}: n_tables must be 1 or n_drones ({n_drones})")
+    if not 0 <= manifest["rows_stored"] <= n_tables * n_st:
+        raise ModelError(f"model: {path}: rows_stored must be in [0, n_tables x n_states]")
+    if not 0 <= manifest["episodes_done"] <= tc.episodes:
+        raise ModelError(f"model: {path}: episodes_done must be in [0, train_config.episodes]")
+    if manifest["seed"] < 0:
+        raise ModelError(f"model: {path}: seed must be non-negative")
 
 
 def _manifest(
@@ -252,7 +368,7 @@ def _manifest(
     arrays: Mapping[str, np.ndarray],
     log_sha: str,
 ) -> dict[str, Any]:
-    return {
+    manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "stigmarl_version": __version__,
@@ -281,15 +397,24 @@ def _manifest(
         "log_sha256": log_sha,
         "rows_stored": int(len(arrays["row"])),
     }
+    manifest["manifest_sha256"] = manifest_sha256(manifest)
+    return manifest
 
 
 def _check_resume(
-    manifest: dict[str, Any], method: str, seed: int, cfg: EnvConfig, tc: TrainConfig
+    manifest: dict[str, Any],
+    method: str,
+    seed: int,
+    cfg: EnvConfig,
+    tc: TrainConfig,
+    n_tables: int,
 ) -> None:
     checks = [
         ("method", manifest["method"], method),
         ("seed", manifest["seed"], seed),
         ("config hash", manifest["config_hash"], cfg.config_hash()),
+        ("table count", manifest["n_tables"], n_tables),
+        ("state count", manifest["n_states"], n_states(cfg, method)),
     ]
     saved = dict(manifest["train_config"])
     now = tc.to_dict()
@@ -321,18 +446,96 @@ def _read_log_prefix(path: Path, done: int, expected_sha: str) -> list[tuple]:
     return rows
 
 
-def prepare_out(out: Path, resume: bool, force: bool) -> None:
-    """Refuse a non-empty ``out`` unless resuming or forced (raises ``ModelError``)."""
-    if out.exists() and not out.is_dir():
-        raise ModelError(f"--out: {out} exists and is not a folder")
-    if resume:
-        if not (out / "manifest.json").is_file():
-            raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
+def _is_run_file(p: Path) -> bool:
+    """A file training writes into its folder (the lock, temp files of atomic writes too)."""
+    name = p.name
+    return (
+        name in ("config.json", "train_log.csv", "manifest.json", LOCK_NAME)
+        or (name.startswith("model-") and name.endswith(".npz"))
+        or (name.startswith(".") and name.endswith(".tmp"))
+    )
+
+
+def _remove_run_files(out: Path) -> None:
+    """Delete what a run left in ``out`` (the manifest first: the folder then holds no
+    checkpoint at any moment of the clean-up), keeping the lock and any other file."""
+    (out / "manifest.json").unlink(missing_ok=True)
+    remove_stale_temps(out)
+    for p in [*out.glob("model-*.npz"), out / "train_log.csv"]:
+        p.unlink(missing_ok=True)
+
+
+def _check_saved_config(out: Path, cfg: EnvConfig) -> None:
+    """Refuse a ``config.json`` left in ``out`` that is not ``cfg`` (its path to a map file
+    aside, as in :meth:`EnvConfig.config_hash`); no file it names is read."""
+    path = out / "config.json"
+    if not path.is_file():
         return
-    if out.is_dir() and any(out.iterdir()) and not force:
+    try:
+        saved = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ModelError(f"--resume: {path} is not valid JSON ({exc})") from None
+    if not isinstance(saved, dict):
+        raise ModelError(f"--resume: {path} is not a config")
+    now = json.loads(cfg.to_json())
+    for key in sorted(set(saved) | set(now)):
+        if key != "map_file" and saved.get(key) != now.get(key):
+            raise ModelError(
+                f"--resume: {path} names another config ({key}: {saved.get(key)!r:.60} there, "
+                f"{now.get(key)!r:.60} now)"
+            )
+
+
+def start_run(
+    out: Path,
+    method: str,
+    seed: int,
+    cfg: EnvConfig,
+    tc: TrainConfig,
+    n_tables: int,
+    resume: bool,
+    force: bool,
+) -> tuple[np.ndarray, np.ndarray, list[tuple]]:
+    """Check and tidy ``out`` for a run and return its ``(q, touched, log rows)`` so far.
+
+    Call it under the folder's :func:`~stigmarl.io.folder_lock`. ``resume`` continues the
+    checkpoint in ``out``; a folder with no checkpoint yet (a run killed before its first
+    one: nothing but ``config.json``, temp files, the lock, or a log or model written
+    before the manifest) starts again at episode 0, if its ``config.json`` is ``cfg``.
+    ``force`` deletes what an earlier run left (its files only) and starts over. Otherwise
+    ``out`` must be empty (its lock aside). Raises :class:`ModelError`.
+    """
+    n_st = n_states(cfg, method)
+    fresh = (
+        np.full((n_tables, n_st, N_ACTIONS), tc.q_init),
+        np.zeros((n_tables, n_st), dtype=np.bool_),
+        [],
+    )
+    if resume and (out / "manifest.json").is_file():
+        manifest = _read_manifest(out)
+        _check_resume(manifest, method, seed, cfg, tc, n_tables)
+        remove_stale_temps(out)  # writes cut short when the run was killed
+        model = _load_q(out, manifest)
+        for old in out.glob("model-*.npz"):  # a kill between manifest and clean-up
+            if old.name != manifest["model_file"]:
+                old.unlink()
+        rows = _read_log_prefix(
+            out / "train_log.csv", manifest["episodes_done"], manifest["log_sha256"]
+        )
+        return model.q, model.touched, rows
+    if resume:
+        if not all(_is_run_file(p) for p in out.iterdir()):
+            raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
+        _check_saved_config(out, cfg)
+        _remove_run_files(out)
+        return fresh
+    if force:
+        _remove_run_files(out)
+    elif not is_empty_folder(out):
         raise ModelError(
             f"--out: {out} is not empty (use --resume to continue or --force to start over)"
         )
+    return fresh
 
 
 def _checkpoint(

@@ -9,14 +9,22 @@ run would be, and ends with byte-identical tables, log and manifest.
 Output folder::
 
     manifest.json          commit point of the last checkpoint (format, method, config and
-                           its hash, seed, episodes done, sha256 of every array and file)
+                           its hash, seed, episodes done, sha256 of every array and file, and
+                           its own sha256)
     model-0005000.npz      Q-tables: only the rows training touched (table, row, values)
     train_log.csv          episode, epsilon, team_return, coverage_pct, victims_pct
     config.json            the resolved env config
+    .stigmarl.lock         while a run writes the folder (:func:`stigmarl.io.folder_lock`)
+
+One run writes a folder at a time: :func:`train` holds the folder's lock from its first
+check to its last checkpoint, and a second run into it gets
+:class:`~stigmarl.io.FolderInUse` and touches nothing.
 
 A checkpoint writes the model under a new name, then the log, then the manifest, each
 atomically (temp file, fsync, rename), and only then deletes the previous model: a crash at
-any moment leaves the last good checkpoint readable.
+any moment leaves the last good checkpoint readable. A new run writes checkpoint 0 (no rows,
+the header-only log) before its first episode, so its manifest records the run's settings,
+``episodes`` among them, from the start; :func:`resume_config` reads that total back.
 The folder's writing and reading (checkpoints, resume checks, :func:`load_model`) is in
 :mod:`stigmarl.checkpoints`.
 """
@@ -25,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -36,19 +44,17 @@ from stigmarl.checkpoints import FORMAT as FORMAT
 from stigmarl.checkpoints import FORMAT_VERSION as FORMAT_VERSION
 from stigmarl.checkpoints import (
     LOG_COLUMNS,
-    N_ACTIONS,
     ModelError,
     QModel,
-    _check_resume,
     _checkpoint,
     _LogText,
-    _read_log_prefix,
     _read_manifest,
+    check_q_size,
     load_model,
-    prepare_out,
+    start_run,
 )
 from stigmarl.config import ConfigError, EnvConfig
-from stigmarl.io import remove_stale_temps
+from stigmarl.io import folder_lock
 from stigmarl.methods import get_method, learned_methods
 from stigmarl.rollout import Learning, run_episode
 from stigmarl.seeding import stream
@@ -60,15 +66,21 @@ __all__ = [
     "LOG_COLUMNS",
     "ModelError",
     "QModel",
+    "MAX_EPISODES",
     "TrainConfig",
     "epsilon",
     "load_model",
+    "resume_config",
     "train",
 ]
 
 LEARNED_METHODS = ("hybrid", "rl_only", "no_gradient", "no_density")
 """The paper's learned methods (each uses the feature set of the same name, SPEC §5, §8);
 :func:`stigmarl.methods.learned_methods` lists every registered one."""
+
+MAX_EPISODES = 10**7
+"""Most training episodes (and episodes between checkpoints) a run may ask for: 10**7, 2000x
+the paper's 5000 (some 10 hours at today's speed)."""
 
 
 @dataclass(frozen=True)
@@ -97,14 +109,17 @@ class TrainConfig:
             v = getattr(self, f.name)
             if f.type == "int" and (not isinstance(v, int) or isinstance(v, bool)):
                 raise ConfigError(f"{f.name}: expected an integer, got {v!r}")
+            if f.type == "str" and not isinstance(v, str):
+                raise ConfigError(f"{f.name}: expected a string, got {v!r}")
             if f.type == "float":
                 if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                     raise ConfigError(f"{f.name}: expected a finite number, got {v!r}")
                 object.__setattr__(self, f.name, float(v))
-        if self.episodes < 1:
-            raise ConfigError(f"episodes: must be >= 1, got {self.episodes}")
-        if self.checkpoint_every < 1:
-            raise ConfigError(f"checkpoint_every: must be >= 1, got {self.checkpoint_every}")
+        for key in ("episodes", "checkpoint_every"):
+            if not 1 <= getattr(self, key) <= MAX_EPISODES:
+                raise ConfigError(
+                    f"{key}: must be in [1, {MAX_EPISODES}], got {getattr(self, key)}"
+                )
         if not 0.0 < self.learning_rate <= 1.0:
             raise ConfigError(f"learning_rate: must be in (0, 1], got {self.learning_rate}")
         if not 0.0 <= self.discount <= 1.0:
@@ -144,6 +159,20 @@ class TrainResult:
     final: dict[str, float]
 
 
+def resume_config(out: str | Path, values: Mapping[str, Any]) -> TrainConfig:
+    """The :class:`TrainConfig` to resume the run in ``out`` with: the keys the caller gave
+    (``values``), and for every other key the run's own (its checkpoint's ``train_config``),
+    not the default: ``episodes`` not given continues the run's recorded total.
+
+    A folder with no checkpoint (no ``manifest.json``) recorded nothing: the defaults apply.
+    :func:`train` reads the checkpoint again, under the folder's lock, and refuses a given
+    key that differs from it (``episodes`` aside, which may extend the run).
+    """
+    if (Path(out) / "manifest.json").is_file():
+        values = {**_read_manifest(Path(out))["train_config"], **values}
+    return TrainConfig(**values)
+
+
 def train(
     method: str,
     seed: int,
@@ -161,10 +190,13 @@ def train(
         method: a registered learned method (:func:`stigmarl.methods.learned_methods`).
         seed: root seed of the run (non-negative).
         config: env config (training uses ``global`` comm, SPEC §10).
-        train_config: hyper-parameters.
-        out: output folder (see the module docstring).
-        resume: continue from the checkpoint in ``out``.
-        force: start over in a non-empty ``out``.
+        train_config: hyper-parameters (to resume with the run's own total, build it with
+            :func:`resume_config`).
+        out: output folder (see the module docstring); locked for the whole run (a second
+            run into it gets :class:`~stigmarl.io.FolderInUse`).
+        resume: continue from the checkpoint in ``out`` (from episode 0 if the run was
+            killed before its first checkpoint, see :func:`stigmarl.checkpoints.start_run`).
+        force: start over in a non-empty ``out`` (deleting the earlier run's files).
         on_episode: called with (episode, log row) after each episode (progress bars).
     """
     import time
@@ -174,61 +206,53 @@ def train(
             f"method: {method!r} is not a learned method "
             f"(choose from {', '.join(learned_methods())})"
         )
-    if seed < 0:
-        raise ConfigError(f"seed: must be non-negative, got {seed}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
     out = Path(out)
-    prepare_out(out, resume, force)
+    if out.exists() and not out.is_dir():
+        raise ModelError(f"--out: {out} exists and is not a folder")
+    if resume and not out.is_dir():
+        raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
     features = get_method(method).features
-    params = pack(config, features, "global")
     n = config.n_drones
     n_tables = 1 if train_config.q_sharing == "shared" else n
-    n_st = n_states(config, features)
-    start_ep = 0
-    rows: list[tuple] = []
-    if resume:
-        remove_stale_temps(out)  # writes cut short when the run was killed
-        manifest = _read_manifest(out)
-        _check_resume(manifest, method, seed, config, train_config)
-        model = load_model(out)
-        for old in out.glob("model-*.npz"):  # a kill between manifest and clean-up
-            if old.name != manifest["model_file"]:
-                old.unlink()
-        q, touched = model.q, model.touched
-        start_ep = int(manifest["episodes_done"])
-        rows = _read_log_prefix(out / "train_log.csv", start_ep, manifest["log_sha256"])
-    else:
-        q = np.full((n_tables, n_st, N_ACTIONS), train_config.q_init)
-        touched = np.zeros((n_tables, n_st), dtype=np.bool_)
-        out.mkdir(parents=True, exist_ok=True)
-    config.save_json(out / "config.json")
-    log = _LogText()
-    t0 = time.perf_counter()
+    check_q_size(n_tables, n_states(config, features), "train")
+    params = pack(config, features, "global")
     tc = train_config
-    for e in range(start_ep, tc.episodes):
-        eps = epsilon(e, tc.epsilon_decay, tc.epsilon_min)
-        world = world_for(config, stream(seed, "train_maps", e))
-        learning = Learning(
-            eps, tc.learning_rate, tc.discount, stream(seed, "exploration", e), touched
-        )
-        res = run_episode(
-            config,
-            world,
-            method,
-            policy_rng=stream(seed, "policy", e),
-            q=q,
-            learning=learning,
-            params=params,
-        )
-        m = res.metrics
-        row = (e, eps, m["team_return"], m["coverage_pct"], m["victims_pct"])
-        rows.append(row)
-        if on_episode is not None:
-            on_episode(e, row)
-        done = e + 1
-        if done % tc.checkpoint_every == 0 or done == tc.episodes:
-            _checkpoint(
-                out, method, seed, config, tc, done, n_tables, q, touched, log.upto(rows, done)
+    with folder_lock(out):
+        q, touched, rows = start_run(out, method, seed, config, tc, n_tables, resume, force)
+        start_ep = len(rows)
+        config.save_json(out / "config.json")
+        log = _LogText()
+        if start_ep == 0:  # checkpoint 0: the run's settings are on record from the start
+            _checkpoint(out, method, seed, config, tc, 0, n_tables, q, touched, log.upto(rows, 0))
+        t0 = time.perf_counter()
+        for e in range(start_ep, tc.episodes):
+            eps = epsilon(e, tc.epsilon_decay, tc.epsilon_min)
+            world = world_for(config, stream(seed, "train_maps", e))
+            learning = Learning(
+                eps, tc.learning_rate, tc.discount, stream(seed, "exploration", e), touched
             )
+            res = run_episode(
+                config,
+                world,
+                method,
+                policy_rng=stream(seed, "policy", e),
+                q=q,
+                learning=learning,
+                params=params,
+            )
+            m = res.metrics
+            row = (e, eps, m["team_return"], m["coverage_pct"], m["victims_pct"])
+            rows.append(row)
+            if on_episode is not None:
+                on_episode(e, row)
+            done = e + 1
+            if done % tc.checkpoint_every == 0 or done == tc.episodes:
+                _checkpoint(
+                    out, method, seed, config, tc, done, n_tables, q, touched, log.upto(rows, done)
+                )
+        wall = time.perf_counter() - t0
     last = rows[-100:]
     final = {
         "team_return": float(np.mean([r[2] for r in last])),
@@ -239,6 +263,6 @@ def train(
         out=out,
         episodes_done=tc.episodes,
         resumed_from=start_ep,
-        wall_seconds=time.perf_counter() - t0,
+        wall_seconds=wall,
         final=final,
     )
