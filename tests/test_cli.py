@@ -367,3 +367,14 @@ def test_a_refused_evaluate_leaves_no_empty_out_behind(capsys, tmp_path):
     code, _, err = _run(capsys, *words.split(), "--out", str(out))
     assert code == 2 and err.count("\n") == 1 and "differs" in err, err
     assert not (tmp_path / "new").exists()
+
+
+def test_train_resume_without_episodes_keeps_the_runs_own_total(capsys, tmp_path):
+    out = str(tmp_path / "m")
+    base = ["train", "--method", "hybrid", "--preset", "smoke", "--out", out]
+    code, text, err = _run(capsys, *base, "--episodes", "6", "--checkpoint-every", "3")
+    assert code == 0, err
+    code, text, err = _run(capsys, *base, "--resume")  # not the default 5,000
+    assert code == 0, err
+    assert "6 episodes (resumed at 6)" in text
+    assert json.loads((tmp_path / "m" / "manifest.json").read_text())["episodes_done"] == 6

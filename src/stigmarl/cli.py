@@ -412,7 +412,7 @@ def _print_rows(rows, as_json: bool) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     from stigmarl.methods import learned_methods
     from stigmarl.progress import Progress
-    from stigmarl.training import TrainConfig, train
+    from stigmarl.training import TrainConfig, resume_config, train
 
     LEARNED_METHODS = learned_methods()
 
@@ -429,7 +429,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     unknown = [k for k in train_values if k not in TrainConfig.keys()]
     if unknown:  # pragma: no cover - routing only sends known keys here
         raise UsageError(f"{unknown[0]}: unknown training key")
-    tc = TrainConfig(**train_values)
+    # a resumed run keeps its own recorded settings (total included) unless given here
+    tc = resume_config(args.out, train_values) if args.resume else TrainConfig(**train_values)
     bar = Progress(tc.episodes, f"train {args.method} seed {args.seed}", unit="ep")
 
     def on_episode(e: int, row: tuple) -> None:
