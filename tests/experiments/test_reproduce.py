@@ -18,10 +18,11 @@ import pytest
 
 from stigmarl.cli import main
 from stigmarl.experiments import reproduce, resolve_protocol
+from stigmarl.io import sha256_file
 from tests.helpers import argv
 
 EXE = str(Path(sys.executable).with_name("stigmarl"))
-VARYING = {"run_info.json", "done.json"}  # wall times and machine: allowed to differ
+VARYING = {"run_info.json"}  # wall times and machine: allowed to differ
 FIGURES = (
     "fig2_training_reward",
     "fig3_coverage_over_time",
@@ -31,7 +32,7 @@ FIGURES = (
 )
 
 
-def _snapshot(folder: Path) -> dict[str, bytes]:
+def snapshot(folder: Path) -> dict[str, bytes]:
     """Every output file's bytes; the report is cut before its run-metadata section."""
     out = {}
     for p in sorted(folder.rglob("*")):
@@ -60,8 +61,6 @@ def test_smoke_outputs_exist_and_parse(smoke_run):
     # smoke: 4 learned x 2 seeds train; 7 methods x 2 seeds eval; 2 x 3 dropouts x 2 seeds
     assert len(jobs) == 8 + 14 + 12
     assert all(j["status"] == "done" and j["outputs"] for j in jobs)
-    from stigmarl.io import sha256_file
-
     for j in jobs:
         for rel, digest in j["sha256"].items():
             assert sha256_file(smoke_run / rel) == digest
@@ -131,7 +130,7 @@ def test_smoke_report(smoke_run):
 def test_workers_one_equals_two(smoke_run, tmp_path):
     out = tmp_path / "w1"
     assert main(["reproduce", "--preset", "smoke", "--workers", "1", "--out", str(out)]) == 0
-    assert _snapshot(out) == _snapshot(smoke_run)
+    assert snapshot(out) == snapshot(smoke_run)
 
 
 @pytest.mark.slow
@@ -139,7 +138,7 @@ def test_ray_backend_equals_local(smoke_run, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "ray"
     assert main(argv("reproduce --preset smoke --workers 2 --backend ray --out", out)) == 0
-    assert _snapshot(out) == _snapshot(smoke_run)
+    assert snapshot(out) == snapshot(smoke_run)
 
 
 @pytest.mark.slow
@@ -163,7 +162,7 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     assert not (victim / "report.md").exists()
     time.sleep(0.5)  # the workers die with the runner
     assert main([*args, "--out", str(victim), "--resume"]) == 0
-    assert _snapshot(victim) == _snapshot(ref)
+    assert snapshot(victim) == snapshot(ref)
 
 
 @pytest.mark.slow
@@ -317,19 +316,26 @@ def test_resume_reads_job_outputs_with_the_old_column_names(tmp_path):
     protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10", "maps=1"])
     out = tmp_path / "run"
     reproduce(protocol, env, tc, out, workers=1)
-    before = _snapshot(out)
+    before = snapshot(out)
     for csv_file in (out / "jobs").glob("*/episodes.csv"):
         text = csv_file.read_text()
         assert text.startswith("method,run_seed,map_index,")
         csv_file.write_text(
             text.replace("method,run_seed,map_index,", "method,train_seed,map_seed,", 1)
         )
+        # as that version wrote it: done.json holds the sha256 of the file with the old names
+        done = csv_file.with_name("done.json")
+        rec = json.loads(done.read_text())
+        rec["sha256"]["episodes.csv"] = sha256_file(csv_file)
+        done.write_text(json.dumps(rec))
     res = reproduce(protocol, env, tc, out, workers=1, resume=True)
     assert res.reused == res.jobs and not res.failed
-    after = _snapshot(out)
-    assert [k for k in after if not k.startswith("jobs/")] == [
-        k for k in before if not k.startswith("jobs/")
-    ]
+    after = snapshot(out)
+
+    def derived(name: str) -> bool:  # the manifest lists the job files' sha256: not derived
+        return not name.startswith("jobs/") and name != "manifest.json"
+
+    assert [k for k in after if derived(k)] == [k for k in before if derived(k)]
     for k in after:
-        if not k.startswith("jobs/"):
+        if derived(k):
             assert after[k] == before[k], k

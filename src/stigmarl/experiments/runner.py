@@ -8,11 +8,19 @@ Layout of the output folder::
     curves.npz         ``coverage`` (runs, steps), row-aligned with episodes.csv
     training/          one training log per learned method and seed
     tables/ figures/ report.md report.html      (stigmarl.analysis)
-    run_info.json      machine, versions and wall time per phase (differs between runs)
+    run_info.json      machine, versions, wall time per phase and per job run (differs
+                       between runs)
+    .stigmarl.lock     held while a run works in the folder (io.folder_lock; removed after)
 
 Everything but ``run_info.json`` and the report's final "Run metadata" section is
 byte-identical between runs of the same protocol, whatever the backend or the number of
 workers, and between an uninterrupted run and one killed and resumed.
+
+A finished job is reused only after :func:`verify_job`: its ``done.json`` is well formed
+and every output it lists still has the sha256 recorded there. A job that fails the check
+runs again from a clean folder, and so does every job that depends on it (the evaluations
+of a model trained again); stderr gets one line per such job. ``verify_only`` reports them
+without changing anything.
 """
 
 from __future__ import annotations
@@ -22,13 +30,14 @@ import io
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -40,6 +49,8 @@ from stigmarl.experiments.protocol import Job, Protocol, build_jobs
 from stigmarl.io import (
     atomic_write_bytes,
     atomic_write_text,
+    folder_lock,
+    is_empty_folder,
     load_npz,
     remove_stale_temps,
     save_npz,
@@ -48,7 +59,7 @@ from stigmarl.io import (
 from stigmarl.sim.comm import Comm
 from stigmarl.training import TrainConfig, load_model, train
 
-__all__ = ["ReproduceResult", "execute", "reproduce"]
+__all__ = ["Damaged", "ReproduceResult", "execute", "reproduce", "verify_job"]
 
 FORMAT = "stigmarl-reproduce"
 FORMAT_VERSION = 1
@@ -60,18 +71,99 @@ def _env_from_spec(spec: dict[str, Any]) -> EnvConfig:
     return EnvConfig.from_dict(values)
 
 
+DONE_KEYS = ("key", "status", "outputs", "sha256")
+"""What every ``done.json`` holds (older versions also wrote ``wall_seconds``)."""
+
+
+def verify_job(folder: str | Path) -> tuple[dict[str, Any] | None, str | None]:
+    """Check a job folder's ``done.json`` and the outputs it lists.
+
+    Returns ``(record, None)`` for a finished job that can be reused; ``(None, reason)`` for
+    one that cannot: a damaged ``done.json`` (not JSON, not an object, a key missing, a
+    status other than ``done``, another job's key, sha256 entries that do not match its
+    outputs) or an output missing or changed since; ``reason`` is one line naming the file
+    as ``jobs/<key>/...``. ``(None, None)`` for a job that never finished (no ``done.json``).
+    """
+    folder = Path(folder)
+    done = folder / "done.json"
+    where = f"jobs/{folder.name}"
+    if not done.is_file():
+        return None, None
+    try:
+        rec = json.loads(done.read_text())
+    except ValueError:  # also bytes that are not UTF-8
+        return None, f"{where}/done.json is not valid JSON"
+    if not isinstance(rec, dict):
+        return None, f"{where}/done.json is not a JSON object"
+    missing = [k for k in DONE_KEYS if k not in rec]
+    if missing:
+        return None, f"{where}/done.json has no {', '.join(missing)}"
+    if rec["status"] != "done":
+        return None, f"{where}/done.json has status {rec['status']!r}, not 'done'"
+    if rec["key"] != folder.name:
+        return None, f"{where}/done.json is the record of job {rec['key']!r}"
+    outputs, digests = rec["outputs"], rec["sha256"]
+    if (
+        not isinstance(outputs, list)
+        or not outputs
+        or not all(isinstance(o, str) and o for o in outputs)
+    ):
+        return None, f"{where}/done.json: outputs is not a list of file names"
+    if any(Path(o).is_absolute() or ".." in Path(o).parts for o in outputs):
+        return None, f"{where}/done.json lists an output outside its job folder"
+    if (
+        not isinstance(digests, dict)
+        or set(digests) != set(outputs)
+        or not all(isinstance(h, str) for h in digests.values())
+    ):
+        return None, f"{where}/done.json: its sha256 entries do not match its outputs"
+    for name in outputs:
+        path = folder / name
+        if not path.is_file():
+            return None, f"{where}/{name} is missing"
+        if sha256_file(path) != digests[name]:
+            return None, f"{where}/{name} does not match its sha256 in done.json"
+    return rec, None
+
+
+def _discard(folder: Path) -> None:
+    """Delete a job folder so that its job runs again from scratch; ``done.json`` goes last,
+    so a kill part way leaves a job that still fails :func:`verify_job`."""
+    done = folder / "done.json"
+    for child in folder.iterdir():
+        if child == done:
+            continue
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+    done.unlink(missing_ok=True)
+    folder.rmdir()
+
+
+def _rerun_line(job: str, reason: str) -> str:
+    return f"stigmarl: {job}: {reason}; running it again"
+
+
 def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
     """Run one job (in a worker process) and return its status record.
 
     Never raises: a failure is returned as ``{"status": "failed", "error", "traceback"}``.
-    A job whose ``done.json`` exists is not run again.
+    A job whose ``done.json`` passes :func:`verify_job` is not run again; one that fails it
+    runs again in a clean folder (the runner has done that already for the jobs it submits).
+    The record of a job run here has its ``wall_seconds``; ``done.json`` does not (it is
+    byte-identical between runs).
     """
     folder = Path(jobs_dir) / key
     done = folder / "done.json"
-    if done.is_file():
-        return json.loads(done.read_text())
+    record, damage = verify_job(folder)
+    if record is not None:
+        return record
     start = time.perf_counter()
     try:
+        if damage is not None:
+            print(_rerun_line(f"job {key}", damage), file=sys.stderr)
+            _discard(folder)
         env = _env_from_spec(spec)
         if spec["kind"] == "train":
             model_dir = folder / "model"
@@ -111,10 +203,9 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
             "status": "done",
             "outputs": outputs,
             "sha256": {o: sha256_file(folder / o) for o in outputs},
-            "wall_seconds": time.perf_counter() - start,
         }
-        atomic_write_text(done, json.dumps(record, indent=2, sort_keys=True) + "\n")
-        return record
+        atomic_write_text(done, _dumps(record))
+        return {**record, "wall_seconds": time.perf_counter() - start}
     except Exception as exc:  # noqa: BLE001 - reported with its traceback, never raised
         return {
             "key": key,
@@ -126,6 +217,14 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- the run
+class Damaged(NamedTuple):
+    """A finished job that cannot be reused, and why (see :func:`verify_job`)."""
+
+    key: str
+    label: str
+    reason: str
+
+
 @dataclass(frozen=True)
 class ReproduceResult:
     """Outcome of :func:`reproduce`."""
@@ -133,8 +232,12 @@ class ReproduceResult:
     out: Path
     jobs: int
     reused: int
+    """Finished jobs reused (with ``verify_only``: that a resume would reuse)."""
     failed: list[dict[str, Any]]
     phases: dict[str, float]
+    damaged: list[Damaged]
+    """Finished jobs found unusable, in job order: run again (with ``verify_only``: that a
+    resume would run again). A job whose dependency runs again is listed with that reason."""
 
 
 def _manifest(
@@ -177,10 +280,9 @@ def _manifest(
 
 
 def _prepare(out: Path, resume: bool, keys: list[str]) -> None:
-    if out.exists() and not out.is_dir():
-        raise RunError(f"--out: {out} exists and is not a folder")
+    """Refuse an output folder that is not new (or, with ``resume``, not a run of ``keys``)."""
     if not resume:
-        if out.is_dir() and any(out.iterdir()):
+        if not is_empty_folder(out):  # the folder holds our own lock file
             raise RunError(f"--out: {out} is not empty (use --resume to continue that run)")
         return
     manifest = out / "manifest.json"
@@ -190,11 +292,34 @@ def _prepare(out: Path, resume: bool, keys: list[str]) -> None:
         old = json.loads(manifest.read_text())
     except ValueError:
         raise RunError(f"--resume: {manifest} is not valid JSON") from None
-    old_keys = [j.get("key") for j in old.get("jobs", [])]
-    if old.get("format") != FORMAT or old_keys != keys:
+    jobs = old.get("jobs", []) if isinstance(old, dict) else []
+    old_keys = [j.get("key") if isinstance(j, dict) else None for j in jobs]
+    if not isinstance(old, dict) or old.get("format") != FORMAT or old_keys != keys:
         raise RunError(
             f"--resume: {out} holds a run of another protocol or config (its job keys differ)"
         )
+
+
+def _check_jobs(jobs: list[Job], jobs_dir: Path) -> tuple[dict[str, dict[str, Any]], list[Damaged]]:
+    """The records of the finished jobs that can be reused, and the finished ones that cannot.
+
+    A job is reused when it passes :func:`verify_job` and every job it depends on is reused
+    (the evaluations of a model that is trained again run again too).
+    """
+    label = {j.key: j.label for j in jobs}
+    status: dict[str, dict[str, Any]] = {}
+    damaged: list[Damaged] = []
+    for job in jobs:  # training jobs come first: a dependency is decided before its dependants
+        record, reason = verify_job(jobs_dir / job.key)
+        if record is not None:
+            stale = [d for d in job.depends if d not in status]
+            if not stale:
+                status[job.key] = record
+                continue
+            reason = f"it depends on job {stale[0]} ({label[stale[0]]}), which runs again"
+        if reason is not None:
+            damaged.append(Damaged(job.key, job.label, reason))
+    return status, damaged
 
 
 def reproduce(
@@ -207,16 +332,27 @@ def reproduce(
     backend: str = "local",
     ray_address: str | None = None,
     resume: bool = False,
+    verify_only: bool = False,
     progress: Callable[[int, int, str], None] | None = None,
     preset_name: str = "custom",
 ) -> ReproduceResult:
     """Run (or resume) the protocol into ``out`` and write every output (module docstring).
 
+    The whole call holds ``out``'s :func:`~stigmarl.io.folder_lock`: a second run on the
+    same folder gets :class:`~stigmarl.io.FolderInUse` and changes nothing.
+
     Args:
         workers: parallel jobs (default: every core).
         backend: ``local`` (process pool) or ``ray``.
         ray_address: a running Ray cluster (``HOST:PORT``); default a local Ray instance.
-        resume: reuse the finished jobs of an earlier run in ``out``.
+        resume: reuse the finished jobs of an earlier run in ``out`` that pass
+            :func:`verify_job`; the others (and their dependants) run again.
+        verify_only: with ``resume``, only check the finished jobs: the result's ``damaged``
+            lists those a resume would run again, ``reused`` counts the others, and nothing
+            in ``out`` changes (no job runs, no file is written or removed; the lock file
+            is gone again after the call). The top-level outputs (episodes.csv, curves.npz,
+            training/, tables/, figures/, the report) are not checked: nothing records their
+            sha256, and every resume that finishes writes them again from the jobs.
         progress: called with (done, total, label) as jobs finish.
     """
     out = Path(out)
@@ -224,23 +360,61 @@ def reproduce(
         raise RunError(f"--backend: unknown backend {backend!r} (choose from local, ray)")
     if ray_address and backend != "ray":
         raise RunError("--ray-address: needs --backend ray")
+    if verify_only and not resume:
+        raise RunError("--verify-only: needs --resume (it checks the run in --out)")
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise RunError(f"--workers: must be >= 1, got {workers}")
+    if out.exists() and not out.is_dir():
+        raise RunError(f"--out: {out} exists and is not a folder")
     jobs = build_jobs(protocol, env, train_config)
-    _prepare(out, resume, [j.key for j in jobs])
+    with folder_lock(out):
+        _prepare(out, resume, [j.key for j in jobs])
+        if verify_only:
+            status, damaged = _check_jobs(jobs, out / "jobs")
+            return ReproduceResult(
+                out=out, jobs=len(jobs), reused=len(status), failed=[], phases={}, damaged=damaged
+            )
+        return _run(
+            out,
+            jobs,
+            protocol,
+            env,
+            train_config,
+            workers=workers,
+            backend=backend,
+            ray_address=ray_address,
+            resume=resume,
+            progress=progress,
+            preset_name=preset_name,
+        )
+
+
+def _run(
+    out,
+    jobs,
+    protocol,
+    env,
+    train_config,
+    *,
+    workers,
+    backend,
+    ray_address,
+    resume,
+    progress,
+    preset_name,
+) -> ReproduceResult:
+    """The body of :func:`reproduce`, under the folder's lock."""
     if resume:
         remove_stale_temps(out, recursive=True)  # writes cut short when the run was killed
     jobs_dir = out / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    status: dict[str, dict[str, Any]] = {}
-    reused = 0
-    for job in jobs:
-        done = jobs_dir / job.key / "done.json"
-        if done.is_file():
-            status[job.key] = json.loads(done.read_text())
-            reused += 1
+    status, damaged = _check_jobs(jobs, jobs_dir)
+    for d in damaged:
+        print(_rerun_line(f"job {d.key} ({d.label})", d.reason), file=sys.stderr)
+        _discard(jobs_dir / d.key)
+    reused = len(status)
     atomic_write_text(
         out / "manifest.json", _dumps(_manifest(protocol, env, train_config, jobs, status))
     )
@@ -300,8 +474,14 @@ def reproduce(
         phases["analysis_seconds"] = time.perf_counter() - t0
         phases["total_seconds"] = time.perf_counter() - started
         meta["wall_time"] = phases
+        # wall time of each job run by this call (done.json holds none: it is byte-identical)
+        meta["job_seconds"] = {
+            j.label: status[j.key]["wall_seconds"] for j in todo if "wall_seconds" in status[j.key]
+        }
         atomic_write_text(out / "run_info.json", _dumps(meta))
-    return ReproduceResult(out=out, jobs=len(jobs), reused=reused, failed=failed, phases=phases)
+    return ReproduceResult(
+        out=out, jobs=len(jobs), reused=reused, failed=failed, phases=phases, damaged=damaged
+    )
 
 
 def _dumps(obj: Any) -> str:
