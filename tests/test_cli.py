@@ -378,3 +378,31 @@ def test_train_resume_without_episodes_keeps_the_runs_own_total(capsys, tmp_path
     assert code == 0, err
     assert "6 episodes (resumed at 6)" in text
     assert json.loads((tmp_path / "m" / "manifest.json").read_text())["episodes_done"] == 6
+
+
+def test_reproduce_verify_only_lists_damaged_jobs_and_changes_nothing(capsys, tmp_path):
+    out = tmp_path / "run"
+    keys = "seeds=1 maps=1 episodes=4 learned=['hybrid'] dropout_methods=['hybrid'] "
+    keys += "rules=['random'] dropouts=[0.0]"
+    words = ["reproduce", "--preset", "smoke", "--workers", "1", "--out", str(out)]
+    for key in keys.split():
+        words += ["--set", key]
+    code, _, err = _run(capsys, *words)
+    assert code == 0, err
+    manifest = json.loads((out / "manifest.json").read_text())
+    job = next(j for j in manifest["jobs"] if j["kind"] == "eval" and j["method"] == "random")
+    csv_path = out / "jobs" / job["key"] / "episodes.csv"
+    csv_path.write_text(csv_path.read_text().replace(",", ";", 1))
+    before = _tree(out)
+    code, text, err = _run(capsys, *words, "--resume", "--verify-only")
+    assert code == 1
+    assert err == (
+        f"stigmarl: job {job['key']} (eval random seed 0 global): jobs/{job['key']}/episodes.csv "
+        "does not match its sha256 in done.json\n"
+    )
+    assert (
+        text == f"verified {out}: 3 of 4 jobs intact, 1 damaged, 0 not finished (nothing changed)\n"
+    )
+    assert _tree(out) == before
+    code, _, err = _run(capsys, *words, "--verify-only")
+    assert code == 2 and err.startswith("stigmarl: error: --verify-only: needs --resume"), err

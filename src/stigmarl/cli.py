@@ -191,7 +191,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--backend", default="local", choices=["local", "ray"])
     rp.add_argument("--ray-address", help="HOST:PORT of a running Ray cluster (--backend ray)")
-    rp.add_argument("--resume", action="store_true", help="reuse the finished jobs in --out")
+    rp.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse the finished jobs in --out (each checked against the sha256 in its "
+        "done.json; a damaged one runs again)",
+    )
+    rp.add_argument(
+        "--verify-only",
+        action="store_true",
+        help="with --resume: check every finished job against the sha256 in its done.json, "
+        "list the damaged ones and change nothing",
+    )
 
     rl = sub.add_parser(
         "replay",
@@ -563,9 +574,19 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         resume=args.resume,
         progress=progress,
         preset_name=args.preset,
+        verify_only=args.verify_only,
     )
     if bar is not None:
         bar.close()
+    if args.verify_only:
+        for d in res.damaged:
+            print(f"stigmarl: job {d.key} ({d.label}): {d.reason}", file=sys.stderr)
+        unfinished = res.jobs - res.reused - len(res.damaged)
+        print(
+            f"verified {out}: {res.reused} of {res.jobs} jobs intact, {len(res.damaged)} "
+            f"damaged, {unfinished} not finished (nothing changed)"
+        )
+        return 1 if res.damaged else 0
     if res.failed:
         for f in res.failed:
             print(
