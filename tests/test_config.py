@@ -9,12 +9,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from stigmarl.config import (
+    INT_RANGES,
+    MAX_BATTERY_BINS,
+    MAX_CONFIG_BYTES,
+    MAX_RADIUS,
+    MAX_STEPS,
+    MEMORY_LIMIT,
     PRESETS,
     ConfigError,
     EnvConfig,
+    check_fits,
     load_config,
+    memory_estimate,
     parse_overrides,
     preset,
     resolve_config,
@@ -254,6 +264,203 @@ def test_exact_fit_is_accepted() -> None:
         cfg.replace(n_victims=11)
 
 
+# ---------------------------------------------------------------------- bounds and memory
+def test_every_integer_key_has_a_range() -> None:
+    ints = {f.name for f in dataclasses.fields(EnvConfig) if f.type == "int"}
+    assert set(INT_RANGES) == ints
+
+
+BIG = 10**400  # an int no float holds
+BOUND_CASES = [
+    # (override, exact message); the issue's cases first
+    pytest.param(
+        "max_steps=99999999999999999999",
+        "max_steps: must be <= 10,000,000, got 99999999999999999999",
+        id="max_steps-huge",
+    ),
+    pytest.param(
+        "max_steps=1000000000000",
+        "max_steps: must be <= 10,000,000, got 1000000000000",
+        id="max_steps-1e12",
+    ),
+    pytest.param(
+        "battery_bins=1000000000000",
+        "battery_bins: must be <= 1,000, got 1000000000000",
+        id="battery_bins-1e12",
+    ),
+    pytest.param("n_drones=4097", "n_drones: must be <= 4,096, got 4097", id="n_drones"),
+    pytest.param("height=4000001", "height: must be <= 4,000,000, got 4000001", id="height"),
+    pytest.param(
+        "width=100001",
+        "width: a 40 x 100001 grid exceeds 4,000,000 cells (the memory of one run)",
+        id="area-names-the-longer-side",
+    ),
+    pytest.param(
+        "n_victims=10000000", "n_victims: must be <= 4,000,000, got 10000000", id="n_victims"
+    ),
+    pytest.param(
+        "start_size=100000000000000000000",
+        "start_size: must be <= 4,000,000, got 100000000000000000000",
+        id="start_size",
+    ),
+    pytest.param("sensing_radius=2001", "sensing_radius: must be <= 2,000, got 2001", id="rs"),
+    pytest.param("cone_depth=1000000", "cone_depth: must be <= 2,000, got 1000000", id="cone"),
+    pytest.param(
+        "coverage_bin_edges=[" + ", ".join(str(k) for k in range(1, 102)) + "]",
+        "coverage_bin_edges: at most 100 edges, got 101",
+        id="edges-count",
+    ),
+    pytest.param(
+        "density_bin_edges=[1, 100000000000000000000]",
+        "density_bin_edges: edges are neighbour counts in 0..4096, got [1, 100000000000000000000]",
+        id="density-edge",
+    ),
+    # one table over the state space of 1,000 battery bins and 60 coverage bins
+    pytest.param(
+        "coverage_bin_edges=[" + ", ".join(str(k) for k in range(1, 60)) + "]",
+        "battery_bins: a Q-table of 691,200,000 states needs about 28.3 GB of Q-tables "
+        "(limit 8.0 GB)",
+        id="q-table-too-large",
+    ),
+]
+
+
+@pytest.mark.parametrize(("item", "message"), BOUND_CASES)
+def test_values_beyond_their_bound_are_refused(item: str, message: str) -> None:
+    overrides = [item, "battery_bins=1000"] if "Q-table" in message else [item]
+    with pytest.raises(ConfigError) as exc:
+        resolve_config(overrides=overrides)
+    assert str(exc.value) == message
+
+
+TYPE_CASES = [
+    # (keys, key named): values of a wrong type that were taken before
+    pytest.param({"evaporation": b"\0\0\0\0"}, "evaporation", id="bytes-as-a-list"),
+    pytest.param({"diffusion": {0.1, 0.0, 0.01, 0.02}}, "diffusion", id="set-as-a-list"),
+    pytest.param({"coverage_bin_edges": {0.5: 1}}, "coverage_bin_edges", id="dict-as-a-list"),
+    pytest.param({"tau_max": BIG}, "tau_max", id="int-beyond-float"),
+    pytest.param({"victim_bin_edges": [0.5, BIG]}, "victim_bin_edges", id="edge-beyond-float"),
+    pytest.param({"density_bin_edges": [True, 3]}, "density_bin_edges", id="bool-edge"),
+    pytest.param({"coverage_bin_edges": [False, 1.0]}, "coverage_bin_edges", id="bool-edge-f"),
+]
+
+
+@pytest.mark.parametrize(("values", "key"), TYPE_CASES)
+def test_values_of_a_wrong_type_are_refused(values: dict, key: str) -> None:
+    with pytest.raises(ConfigError, match=rf"^{key}: expected a list of |^{key}: expected a fin"):
+        EnvConfig(**values)
+
+
+def test_long_values_are_shortened_in_messages() -> None:
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig(height="x" * 100_000)
+    assert str(exc.value).startswith("height: expected an integer, got 'xxx")
+    assert len(str(exc.value)) < 100
+
+
+@pytest.mark.parametrize(
+    "keys",
+    [
+        {"max_steps": MAX_STEPS},
+        {"battery_bins": MAX_BATTERY_BINS},
+        {"sensing_radius": MAX_RADIUS, "cone_depth": MAX_RADIUS},
+        {"height": 2000, "width": 2000, "n_drones": 441, "start_size": 21, "exclusion_size": 21},
+    ],
+    ids=["max_steps", "battery_bins", "radii", "largest-grid"],
+)
+def test_values_at_their_bound_are_accepted(keys: dict) -> None:
+    assert EnvConfig(**keys).to_dict().items() >= keys.items()
+
+
+ISSUE_GRID = {"height": 2000, "width": 2000, "n_drones": 441, "start_size": 21}
+
+
+def test_local_comm_beyond_the_memory_limit_is_refused() -> None:
+    cfg = EnvConfig(**ISSUE_GRID, exclusion_size=21)  # global comm fits
+    check_fits(cfg)
+    with pytest.raises(ConfigError) as exc:
+        check_fits(cfg, local=True)
+    assert str(exc.value) == (
+        "n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about 169.3 GB "
+        "of pheromone maps (limit 8.0 GB)"
+    )
+
+
+def test_q_tables_per_drone_beyond_the_limit_name_n_drones() -> None:
+    cfg = EnvConfig(height=1000, width=1000, n_drones=49, battery_bins=100)
+    check_fits(cfg, q_tables=1)
+    with pytest.raises(ConfigError) as exc:
+        check_fits(cfg, q_tables=49)
+    assert str(exc.value) == (
+        "n_drones: 49 Q-tables of 6,912,000 states need about 13.9 GB of Q-tables (limit 8.0 GB)"
+    )
+
+
+def test_a_sum_beyond_the_limit_is_refused_with_the_total() -> None:
+    cfg = preset("smoke")
+    parts = memory_estimate(cfg, local=True, q_tables=3)
+    limit = max(parts.values())  # the largest part fits exactly, the sum does not
+    need = r"3 Q-tables of 276,480 states need about 34\.0 MB of Q-tables, 3[45]\.\d MB in all"
+    with pytest.raises(ConfigError, match=rf"^n_drones: {need} \(limit 34\.0 MB\)$"):
+        check_fits(cfg, local=True, q_tables=3, limit=limit)
+    check_fits(cfg, local=True, q_tables=3, limit=sum(parts.values()))
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_fit_local_comm_with_a_table_per_drone(name: str) -> None:
+    cfg = preset(name)
+    check_fits(cfg, local=True, q_tables=cfg.n_drones)
+    assert sum(memory_estimate(cfg, local=True, q_tables=cfg.n_drones).values()) < MEMORY_LIMIT
+
+
+@pytest.mark.parametrize("local", [False, True])
+def test_memory_estimate_counts_what_a_run_allocates(local: bool) -> None:
+    from stigmarl.sim.maps import generate_world
+    from stigmarl.sim.params import n_states, pack
+    from stigmarl.sim.state import new_state
+
+    cfg = preset("smoke")
+    world = generate_world(cfg, np.random.default_rng(0))
+    st_ = new_state(pack(cfg, comm="local" if local else "global").kernel, world, np.zeros(4))
+    parts = memory_estimate(cfg, local=local, q_tables=2)
+    assert parts["pheromone maps"] == st_.bufs.nbytes + st_.delta.nbytes
+    assert parts["grid arrays"] == st_.kinds.nbytes + st_.victim_at.nbytes + st_.cover_step.nbytes
+    assert parts["coverage curve"] == st_.curve.nbytes
+    q = np.zeros((2, n_states(cfg, "hybrid"), 5))
+    assert parts["Q-tables"] == q.nbytes + q[..., 0].astype(bool).nbytes
+    drones = st_.links.nbytes + st_.link_u.nbytes + st_.ints.nbytes + st_.terms.nbytes
+    drones += st_.rewards.nbytes + st_.feats.nbytes + st_.state_index.nbytes + st_.pos.nbytes
+    assert drones <= parts["drone arrays"]
+
+
+CONFIG_VALUES = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(),
+    st.integers(-(10**30), 10**30),
+    st.floats(),
+    st.text(max_size=5),
+    st.binary(max_size=5),
+    st.lists(st.one_of(st.integers(-10, 10**20), st.floats(), st.booleans()), max_size=6),
+    st.tuples(st.floats(0, 0.3), st.floats(0, 0.3), st.floats(0, 0.3), st.floats(0, 0.3)),
+)
+KEYS = sorted(PAPER_VALUES)
+
+
+@given(values=st.dictionaries(st.sampled_from(KEYS), CONFIG_VALUES, max_size=3))
+def test_any_values_give_a_config_or_one_config_error(values: dict) -> None:
+    try:
+        cfg = EnvConfig(**values)
+    except ConfigError as exc:
+        key = str(exc).partition(":")[0]
+        assert key in PAPER_VALUES, str(exc)
+        if len(values) == 1 and "expected" in str(exc):  # a type error names its own key
+            assert key in values, str(exc)
+    else:
+        assert EnvConfig.from_dict(cfg.to_dict()) == cfg
+        check_fits(cfg, q_tables=1)
+
+
 # ---------------------------------------------------------------------- TOML
 def write(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -312,6 +519,30 @@ def test_missing_toml(tmp_path: Path) -> None:
     assert_names_key(exc, "config")
 
 
+def test_a_toml_file_that_is_not_utf8_is_refused_in_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe secret = 1\n")
+    with pytest.raises(ConfigError) as exc:
+        resolve_config(config_file=path)
+    assert str(exc.value) == f"config: {path}: not a UTF-8 TOML file"
+
+
+def test_a_toml_path_that_is_no_regular_file_or_too_large_is_not_read(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as exc:
+        load_config(tmp_path)
+    assert str(exc.value) == f"config: {tmp_path}: not a regular file"
+    big = write(tmp_path / "big.toml", "# padding\n" * (MAX_CONFIG_BYTES // 10 + 1))
+    with pytest.raises(ConfigError) as exc:
+        load_config(big)
+    assert str(exc.value) == f"config: {big}: larger than 1,000,000 bytes"
+
+
+@pytest.mark.parametrize("text", ['preset = ["smoke"]\n', "preset = {a = 1}\n"])
+def test_a_preset_that_is_not_a_name_is_refused(tmp_path: Path, text: str) -> None:
+    with pytest.raises(ConfigError, match="^preset: unknown preset"):
+        resolve_config(config_file=write(tmp_path / "p.toml", text))
+
+
 # ---------------------------------------------------------------------- map files
 def test_map_file_defines_size_and_counts(tmp_path: Path) -> None:
     path = write(tmp_path / "tiny.txt", TINY_MAP)
@@ -365,6 +596,54 @@ def test_missing_map_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as exc:
         EnvConfig.from_map_file(str(tmp_path / "nope.txt"))
     assert_names_key(exc, "map_file")
+
+
+SECRET = "hunter2"
+NOT_TEXT_MAPS = [
+    # (bytes, the problem the message names)
+    pytest.param(b"\x89PNG\r\n\x1a\n\xff" + SECRET.encode(), "not UTF-8 text", id="binary"),
+    pytest.param(b"D.\n" + SECRET.encode() + b"\xe9\n", "not UTF-8 text", id="latin-1"),
+    pytest.param(b"D..\n.\x00" + SECRET.encode() + b"\n", "it has NUL bytes", id="nul"),
+]
+
+
+@pytest.mark.parametrize(("data", "problem"), NOT_TEXT_MAPS)
+def test_a_map_file_that_is_not_text_is_refused_without_its_content(
+    tmp_path: Path, data: bytes, problem: str
+) -> None:
+    path = tmp_path / "scene.txt"
+    path.write_bytes(data)
+    with pytest.raises(ConfigError) as exc:
+        resolve_config(overrides={"map_file": str(path)})
+    assert str(exc.value) == f"map_file: {path.resolve()}: not a text map file ({problem})"
+
+
+def test_a_map_path_that_is_a_folder_is_not_read(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig.from_map_file(tmp_path)
+    assert str(exc.value) == (
+        f"map_file: {tmp_path.resolve()}: not a text map file (not a regular file)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("char", "named"),
+    [("\u00e9", "non-ASCII character"), ("\x07", "control character"), ("\u200b", "non-ASCII")],
+)
+def test_a_bad_map_character_outside_printable_ascii_is_named_not_echoed(
+    char: str, named: str
+) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_map_text(f"D.{char}\n", source="scene.txt")
+    assert named in str(exc.value) and char not in str(exc.value)
+    assert str(exc.value).startswith("map_file: scene.txt line 1 column 3: unexpected ")
+
+
+def test_a_map_path_with_a_line_break_gives_a_one_line_message(tmp_path: Path) -> None:
+    path = write(tmp_path / "two\nlines.txt", "D.X\n")
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig.from_map_file(path)
+    assert "\n" not in str(exc.value) and "\\n" in str(exc.value)
 
 
 def test_map_text_tolerates_crlf_and_trailing_blank_lines() -> None:

@@ -2,13 +2,17 @@
 
 Every parameter of the simulator lives in :class:`EnvConfig`, with the paper's values as
 defaults. A config is validated when it is built: an unknown key, a wrong type or an impossible
-value raises one :class:`ConfigError` naming the key and the reason.
+value raises one :class:`ConfigError` naming the key and the reason. Every integer key has
+an upper bound (the ``MAX_*`` constants below, with :data:`INT_RANGES`), and a config is
+refused when one run of it would need more than :data:`MEMORY_LIMIT` bytes
+(:func:`memory_estimate`, :func:`check_fits`).
 
 Building an :class:`EnvConfig` never touches a file. A config with a text map holds the map
 itself (the parsed world and the sha256 of the file's bytes), with ``map_file`` as the
 absolute path it was read from; the map is read by :meth:`EnvConfig.from_map_file` (and
 through it by :func:`resolve_config` and :meth:`EnvConfig.from_dict`), using
-:mod:`stigmarl.maploader`. This module never imports :mod:`stigmarl.sim`.
+:mod:`stigmarl.maploader`. This module imports :mod:`stigmarl.sim` only inside functions:
+the map loader, and :func:`stigmarl.sim.params.n_states` for the size of a Q-table.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import reprlib
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
@@ -29,10 +34,25 @@ if TYPE_CHECKING:
     from stigmarl.maploader import MapFile
 
 __all__ = [
+    "INT_RANGES",
+    "MAX_BATTERY_BINS",
+    "MAX_BIN_EDGES",
+    "MAX_CELLS",
+    "MAX_CONFIG_BYTES",
+    "MAX_DRONES",
+    "MAX_EPISODES",
+    "MAX_EVAL_MAPS",
+    "MAX_RADIUS",
+    "MAX_RUN_SEEDS",
+    "MAX_SEED",
+    "MAX_STEPS",
+    "MEMORY_LIMIT",
+    "PRESETS",
     "ConfigError",
     "EnvConfig",
-    "PRESETS",
+    "check_fits",
     "load_config",
+    "memory_estimate",
     "parse_overrides",
     "preset",
     "resolve_config",
@@ -274,8 +294,19 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_real(v: Any) -> bool:
-    return (isinstance(v, int | float)) and not isinstance(v, bool)
+def _is_finite(v: Any) -> bool:
+    """A number (not a bool) that is a finite float (an int too large for one is not)."""
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _shown(v: Any) -> str:
+    """``repr(v)``, shortened (a message stays one short line whatever the value)."""
+    return reprlib.repr(v)
 
 
 def _check_types(cfg: EnvConfig) -> None:
@@ -283,24 +314,24 @@ def _check_types(cfg: EnvConfig) -> None:
         v = getattr(cfg, name)
         if typ == "int":
             if not _is_int(v):
-                raise ConfigError(f"{name}: expected an integer, got {v!r}")
+                raise ConfigError(f"{name}: expected an integer, got {_shown(v)}")
         elif typ == "float":
-            if not _is_real(v) or not math.isfinite(v):
-                raise ConfigError(f"{name}: expected a finite number, got {v!r}")
+            if not _is_finite(v):
+                raise ConfigError(f"{name}: expected a finite number, got {_shown(v)}")
             object.__setattr__(cfg, name, float(v))
         elif typ == "str | None":
             if v is not None and not isinstance(v, str | Path):
-                raise ConfigError(f"{name}: expected a file path, got {v!r}")
+                raise ConfigError(f"{name}: expected a file path, got {_shown(v)}")
             if isinstance(v, Path):
                 object.__setattr__(cfg, name, str(v))
         elif typ in ("Quad", "tuple[float, ...]", "tuple[int, ...]"):
-            if isinstance(v, str) or not isinstance(v, Iterable):
-                raise ConfigError(f"{name}: expected a list of numbers, got {v!r}")
+            if not isinstance(v, list | tuple):
+                raise ConfigError(f"{name}: expected a list of numbers, got {_shown(v)}")
             items = list(v)
-            check = _is_int if typ == "tuple[int, ...]" else _is_real
-            if not all(check(x) for x in items) or not all(math.isfinite(x) for x in items):
+            check = _is_int if typ == "tuple[int, ...]" else _is_finite
+            if not all(check(x) for x in items):
                 kind = "integers" if typ == "tuple[int, ...]" else "finite numbers"
-                raise ConfigError(f"{name}: expected a list of {kind}, got {v!r}")
+                raise ConfigError(f"{name}: expected a list of {kind}, got {_shown(v)}")
             if typ == "Quad" and len(items) != 4:
                 raise ConfigError(
                     f"{name}: expected 4 values (coverage, victim, risk, comm), got {len(items)}"
@@ -311,8 +342,147 @@ def _check_types(cfg: EnvConfig) -> None:
             raise AssertionError(f"unhandled config type {typ} for {name}")
 
 
+# ---------------------------------------------------------------------- bounds
+# Every integer key has a range (INT_RANGES); the upper bounds come from memory and sense, and
+# keep every count well inside int64, the integers of the compiled kernels.
 MAX_CELLS = 4_000_000
-"""Largest grid accepted (2,000 x 2,000): each local-comm drone keeps 4 float64 layers."""
+"""Largest grid (2,000 x 2,000, or any shape of that area); also bounds a side and a count."""
+MAX_DRONES = 4096
+"""Most drones: local comm keeps an N x N link matrix and one pheromone map per drone."""
+MAX_STEPS = 10_000_000
+"""Longest episode: the coverage curve keeps one float64 per step (80 MB at the bound)."""
+MAX_RADIUS = 2_000
+"""Largest sensing radius and cone depth: the side of the largest square grid (a window or
+cone reaching beyond every grid adds nothing)."""
+MAX_BATTERY_BINS = 1_000
+"""Most battery bins: each bin adds a copy of the rest of the Table 3 state space to every
+Q-table (69,120 states per bin with the default edges, about 2.8 MB per table)."""
+MAX_BIN_EDGES = 100
+"""Most edges in a bin-edge list (each edge adds a value to a Table 3 factor)."""
+MAX_SEED = 2**63 - 1
+"""Largest root seed (it fits an int64 in every file and array that records it)."""
+MAX_RUN_SEEDS = 1_000
+"""Most training / policy seeds per method in a protocol (``seeds``)."""
+MAX_EVAL_MAPS = 100_000
+"""Most evaluation maps in a protocol (``maps``)."""
+MAX_EPISODES = 10_000_000
+"""Most training episodes in a protocol (``episodes``)."""
+MAX_CONFIG_BYTES = 1_000_000
+"""Largest TOML config file read (a config is a few dozen lines)."""
+
+INT_RANGES: dict[str, tuple[int, int]] = {
+    "height": (1, MAX_CELLS),
+    "width": (1, MAX_CELLS),
+    "n_drones": (1, MAX_DRONES),
+    "n_victims": (0, MAX_CELLS),
+    "n_obstacles": (0, MAX_CELLS),
+    "n_hazards": (0, MAX_CELLS),
+    "exclusion_size": (1, MAX_CELLS),
+    "start_size": (1, MAX_CELLS),
+    "max_steps": (1, MAX_STEPS),
+    "sensing_radius": (0, MAX_RADIUS),
+    "cone_depth": (1, MAX_RADIUS),
+    "battery_bins": (1, MAX_BATTERY_BINS),
+}
+"""Inclusive ``(lowest, highest)`` value of every integer key of :class:`EnvConfig`."""
+
+MEMORY_LIMIT = 8 * 10**9
+"""Bytes one run may need (:func:`memory_estimate`): 8 GB. A fixed figure, not a share of
+this machine's memory, so a config accepted on one machine is accepted on every one; a
+protocol running several jobs at once needs it once per worker."""
+
+_F64 = 8  # bytes of a float64 / int64
+
+
+def memory_estimate(cfg: EnvConfig, *, local: bool = False, q_tables: int = 0) -> dict[str, int]:
+    """Bytes one run of ``cfg`` allocates, by part, before it allocates any of it.
+
+    The parts are the arrays of an episode's state (:func:`stigmarl.sim.state.new_state`)
+    and the Q-tables of a learned method. ``local`` is local comm (one pheromone map per
+    drone, :class:`~stigmarl.sim.comm.Comm`); ``q_tables`` is the number of Q-tables (0 for a
+    rule-based method, one per drone or one shared for a learned method), each counted over
+    the full Table 3 state space (the ``hybrid`` features, the largest). A new array of a run
+    (e.g. the rings of delayed maps) is one more entry here.
+    """
+    from stigmarl.sim.params import ACTION_NAMES, N_LAYERS
+
+    cells = cfg.height * cfg.width
+    n = cfg.n_drones
+    maps = n if local else 1
+    return {
+        # State.bufs (current and next fields) and State.delta: 3 maps of 4 float64 layers
+        "pheromone maps": 3 * maps * N_LAYERS * cells * _F64,
+        # kinds (int8), victim_at and cover_step (int64)
+        "grid arrays": cells * (1 + 2 * _F64),
+        # links (bool) and link draws (float64) per pair; the per-drone rows (features,
+        # reward terms, results: fewer than 64 numbers each)
+        "drone arrays": n * n + n * (n - 1) // 2 * _F64 + n * 64 * _F64,
+        "coverage curve": cfg.max_steps * _F64,
+        # Q values (float64 per action) and the touched flag of every state
+        "Q-tables": q_tables * _q_states(cfg) * (len(ACTION_NAMES) * _F64 + 1),
+    }
+
+
+def _q_states(cfg: EnvConfig) -> int:
+    """States of a Q-table over the full Table 3 state space (the ``hybrid`` features)."""
+    from stigmarl.sim.params import n_states
+
+    return n_states(cfg, "hybrid")
+
+
+def check_fits(
+    cfg: EnvConfig, *, local: bool = False, q_tables: int = 0, limit: int = MEMORY_LIMIT
+) -> None:
+    """Raise :class:`ConfigError` when one run of ``cfg`` would need more than ``limit``
+    bytes (:func:`memory_estimate`, same arguments), naming the key of its largest part.
+
+    Every :class:`EnvConfig` fits global comm with one Q-table (checked when it is built);
+    call this before a run in local comm or with one Q-table per drone.
+    """
+    parts = memory_estimate(cfg, local=local, q_tables=q_tables)
+    total = sum(parts.values())
+    if total <= limit:
+        return
+    part = max(parts, key=lambda k: parts[k])
+    key, who = _memory_culprit(cfg, part, local, q_tables, limit)
+    need = f"about {_size(parts[part])} of {part}"
+    if parts[part] <= limit:  # the largest part alone fits: the sum does not
+        need += f", {_size(total)} in all"
+    raise ConfigError(f"{key}: {who} {need} (limit {_size(limit)})")
+
+
+def _memory_culprit(
+    cfg: EnvConfig, part: str, local: bool, q_tables: int, limit: int
+) -> tuple[str, str]:
+    """The key to name and the words for what needs the memory of ``part`` (with the verb)."""
+    grid = f"a {cfg.height} x {cfg.width} grid"
+    if part == "pheromone maps" and local:
+        return "n_drones", f"local comm on {grid} with {cfg.n_drones} drones needs"
+    if part in ("pheromone maps", "grid arrays"):
+        return _longer_side(cfg), f"{grid} needs"
+    if part == "drone arrays":
+        return "n_drones", f"{cfg.n_drones} drones need"
+    if part == "coverage curve":
+        return "max_steps", f"an episode of {cfg.max_steps:,} steps needs"
+    # one table too large: its state space (battery_bins the likeliest cause); else too many
+    one_table = memory_estimate(cfg, q_tables=1)["Q-tables"]
+    key = "battery_bins" if one_table > limit or q_tables == 1 else "n_drones"
+    tables = "a Q-table" if q_tables == 1 else f"{q_tables} Q-tables"
+    verb = "needs" if q_tables == 1 else "need"
+    return key, f"{tables} of {_q_states(cfg):,} states {verb}"
+
+
+def _size(n_bytes: int) -> str:
+    """``n_bytes`` in GB, MB or kB (powers of ten), one decimal."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6)):
+        if n_bytes >= scale:
+            return f"{n_bytes / scale:.1f} {unit}"
+    return f"{n_bytes / 1e3:.1f} kB"
+
+
+def _longer_side(c: EnvConfig) -> str:
+    """The key of the grid's longer side (``height`` on a tie), named for its size."""
+    return "width" if c.width > c.height else "height"
 
 
 def _require(ok: bool, key: str, reason: str) -> None:
@@ -321,23 +491,17 @@ def _require(ok: bool, key: str, reason: str) -> None:
 
 
 def _check_values(c: EnvConfig) -> None:
-    _require(c.height >= 1, "height", f"must be >= 1, got {c.height}")
-    _require(c.width >= 1, "width", f"must be >= 1, got {c.width}")
+    for key, (low, high) in INT_RANGES.items():
+        v = getattr(c, key)
+        _require(v >= low, key, f"must be >= {low}, got {v}")
+        _require(v <= high, key, f"must be <= {high:,}, got {v}")
     _require(
         c.height * c.width <= MAX_CELLS,
-        "height",
+        _longer_side(c),
         f"a {c.height} x {c.width} grid exceeds {MAX_CELLS:,} cells (the memory of one run)",
     )
-    _require(c.n_drones >= 1, "n_drones", f"must be >= 1, got {c.n_drones}")
-    _require(c.n_drones <= 4096, "n_drones", f"must be <= 4096, got {c.n_drones}")
-    for key in ("n_victims", "n_obstacles", "n_hazards"):
-        _require(getattr(c, key) >= 0, key, f"must be >= 0, got {getattr(c, key)}")
-    _require(c.max_steps >= 1, "max_steps", f"must be >= 1, got {c.max_steps}")
-    _require(c.sensing_radius >= 0, "sensing_radius", f"must be >= 0, got {c.sensing_radius}")
     _require(c.comm_radius >= 0, "comm_radius", f"must be >= 0, got {c.comm_radius}")
-    _require(c.cone_depth >= 1, "cone_depth", f"must be >= 1, got {c.cone_depth}")
     _require(c.tau_max > 0, "tau_max", f"must be > 0, got {c.tau_max}")
-    _require(c.battery_bins >= 1, "battery_bins", f"must be >= 1, got {c.battery_bins}")
     for key in ("deposit_coverage", "deposit_victim", "deposit_risk"):
         _require(getattr(c, key) >= 0, key, f"must be >= 0, got {getattr(c, key)}")
     for key in ("energy_move", "energy_hover"):
@@ -356,12 +520,21 @@ def _check_values(c: EnvConfig) -> None:
         edges = getattr(c, key)
         _require(len(edges) >= 1, key, "needs at least one edge")
         _require(
+            len(edges) <= MAX_BIN_EDGES, key, f"at most {MAX_BIN_EDGES} edges, got {len(edges)}"
+        )
+        _require(
             all(a < b for a, b in zip(edges, edges[1:], strict=False)),
             key,
-            f"edges must be strictly increasing, got {list(edges)}",
+            f"edges must be strictly increasing, got {_shown(list(edges))}",
         )
+    _require(
+        all(0 <= e <= MAX_DRONES for e in c.density_bin_edges),
+        "density_bin_edges",
+        f"edges are neighbour counts in 0..{MAX_DRONES}, got {_shown(list(c.density_bin_edges))}",
+    )
     if c.map_file is None:
         _check_generation_fits(c)
+    check_fits(c, q_tables=1)
 
 
 def _check_generation_fits(c: EnvConfig) -> None:
@@ -450,13 +623,21 @@ def load_config(path: str | Path) -> dict[str, Any]:
 
     The file holds top-level ``key = value`` pairs of :class:`EnvConfig`, optionally with
     ``preset = "smoke"`` to start from a preset. A relative ``map_file`` is taken relative to
-    the TOML file's folder.
+    the TOML file's folder. A file that is not UTF-8 text is refused without quoting it.
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        if p.exists() and not p.is_file():  # a folder, a pipe or a device: never read
+            raise ConfigError(f"config: {p}: not a regular file")
+        if p.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config: {p}: larger than {MAX_CONFIG_BYTES:,} bytes")
+        data_bytes = p.read_bytes()
     except OSError as exc:
         raise ConfigError(f"config: cannot read {p}: {exc.strerror or exc}") from None
+    try:
+        text = data_bytes.decode("utf-8")
+    except UnicodeDecodeError:  # (its message would quote the file's bytes)
+        raise ConfigError(f"config: {p}: not a UTF-8 TOML file") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -511,7 +692,7 @@ def resolve_config(
         given.update(k for k in data if k != "preset")
         pname = data.pop("preset", None)
         if pname is not None:
-            if pname not in PRESETS:
+            if not isinstance(pname, str) or pname not in PRESETS:
                 raise ConfigError(
                     f"preset: unknown preset {pname!r} (choose from {', '.join(PRESETS)})"
                 )
