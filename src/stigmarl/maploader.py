@@ -16,7 +16,7 @@ from pathlib import Path
 from stigmarl.errors import ConfigError
 from stigmarl.sim.maps import World, parse_map_text
 
-__all__ = ["MapFile", "read_map_file"]
+__all__ = ["MAX_MAP_BYTES", "MapFile", "read_map_file"]
 
 
 @dataclass(frozen=True)
@@ -35,17 +35,42 @@ class MapFile:
     sha256: str
 
 
+MAX_MAP_BYTES = 64_000_000
+"""Largest map file read: the largest grid (``stigmarl.config.MAX_CELLS`` cells) with room
+for line ends and trailing blanks."""
+
+
 def read_map_file(map_file: str) -> MapFile:
     """Read and parse ``map_file`` (read once: the hash and the world come from the same bytes).
 
-    Raises :class:`~stigmarl.errors.ConfigError` (key ``map_file``) when the file cannot be read
-    or decoded as UTF-8, or is not a valid map.
+    Raises :class:`~stigmarl.errors.ConfigError` (key ``map_file``) when the file cannot be read,
+    is not a text map file (not a regular file, too large, not UTF-8, NUL bytes) or is not a
+    valid map. A message quotes the path and the problem, never the file's bytes.
     """
     path = Path(map_file).expanduser().resolve()
+    shown = _printable(str(path))
     try:
+        if path.exists() and not path.is_file():  # a folder, a pipe or a device: never read
+            raise ConfigError(f"map_file: {shown}: not a text map file (not a regular file)")
+        size = path.stat().st_size
+        if size > MAX_MAP_BYTES:
+            raise ConfigError(
+                f"map_file: {shown}: not a text map file ({size:,} bytes, "
+                f"at most {MAX_MAP_BYTES:,})"
+            )
         data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"map_file: cannot read {shown}: {exc.strerror or exc}") from None
+    try:
         text = data.decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"map_file: cannot read {map_file}: {exc}") from None
-    world = parse_map_text(text, source=str(path))
+    except UnicodeDecodeError:  # (its message would quote the file's bytes)
+        raise ConfigError(f"map_file: {shown}: not a text map file (not UTF-8 text)") from None
+    if "\0" in text:
+        raise ConfigError(f"map_file: {shown}: not a text map file (it has NUL bytes)")
+    world = parse_map_text(text, source=shown)
     return MapFile(path=str(path), world=world, sha256=hashlib.sha256(data).hexdigest())
+
+
+def _printable(text: str) -> str:
+    """``text`` as it is when printable, else its escaped repr (a message stays one line)."""
+    return text if text.isprintable() else repr(text)

@@ -121,6 +121,14 @@ def world_for(config: EnvConfig, rng: np.random.Generator) -> World:
     return generate_world(config, rng)
 
 
+def _describe(ch: str) -> str:
+    """A bad map character for a message: quoted when it is printable ASCII, else only named
+    (a message never echoes the rest of what may not be a map at all)."""
+    if ch.isascii() and ch.isprintable():
+        return f"character {ch!r}"
+    return "non-ASCII character" if not ch.isascii() else "control character"
+
+
 def parse_map_text(text: str, source: str = "<map>") -> World:
     """Parse a text map: ``.`` free, ``#`` obstacle, ``~`` hazard, ``V`` victim, ``D`` start.
 
@@ -145,8 +153,8 @@ def parse_map_text(text: str, source: str = "<map>") -> World:
         for c, ch in enumerate(line):
             if ch not in _CHARS:
                 raise ConfigError(
-                    f"map_file: {source} line {r + 1} column {c + 1}: unexpected character "
-                    f"{ch!r} (allowed: . # ~ V D)"
+                    f"map_file: {source} line {r + 1} column {c + 1}: unexpected "
+                    f"{_describe(ch)} (allowed: . # ~ V D)"
                 )
             kinds[r, c] = _CHARS[ch]
             if ch == "V":
