@@ -23,6 +23,64 @@ def test_protocol_lists_are_checked(override, key):
         resolve_protocol("smoke", overrides=[override])
 
 
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        # the issue's cases: a bool is not a number
+        (
+            "eval_seed=true",
+            "eval_seed: must be an integer in 0..9,223,372,036,854,775,807, got True",
+        ),
+        ("dropouts=[true,false]", "dropouts: expected a list of numbers, got [True, False]"),
+        ("eval_seed=-1", "eval_seed: must be an integer in 0..9,223,372,036,854,775,807, got -1"),
+        (
+            "eval_seed=9223372036854775808",
+            "eval_seed: must be an integer in 0..9,223,372,036,854,775,807, "
+            "got 9223372036854775808",
+        ),
+        ("seeds=1001", "seeds: must be an integer in 1..1,000, got 1001"),
+        ("maps=100001", "maps: must be an integer in 1..100,000, got 100001"),
+        ("maps=true", "maps: must be an integer in 1..100,000, got True"),
+        ("episodes=10000001", "episodes: must be an integer in 1..10,000,000, got 10000001"),
+        ('dropouts="0"', "dropouts: expected a list of numbers, got '0'"),
+        ('env_preset=["smoke"]', "env_preset: unknown preset ['smoke']"),
+    ],
+)
+def test_protocol_numbers_are_bounded_and_never_bools(override, message):
+    with pytest.raises(ConfigError) as exc:
+        resolve_protocol("smoke", overrides=[override])
+    assert str(exc.value) == message
+
+
+ISSUE_GRID = ["height=2000", "width=2000", "n_drones=441", "start_size=21", "exclusion_size=21"]
+
+
+def test_a_protocol_whose_dropout_sweep_does_not_fit_is_refused():
+    with pytest.raises(ConfigError) as exc:
+        resolve_protocol("smoke", overrides=ISSUE_GRID)
+    assert str(exc.value) == (
+        "n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about 169.3 GB "
+        "of pheromone maps (limit 8.0 GB)"
+    )
+    # without the sweep every job runs global comm, which fits (with a Q-table per drone)
+    protocol, env, _ = resolve_protocol("smoke", overrides=[*ISSUE_GRID, "dropouts=[]"])
+    assert (protocol.dropouts, env.n_drones) == ((), 441)
+
+
+def test_a_q_table_per_drone_counts_against_the_limit():
+    grid = ["height=1000", "width=1000", "n_drones=49", "battery_bins=100", "dropouts=[]"]
+    with pytest.raises(ConfigError, match="^n_drones: 49 Q-tables of 6,912,000 states need"):
+        resolve_protocol("smoke", overrides=grid)
+    resolve_protocol("smoke", overrides=[*grid, "q_sharing=shared"])
+    resolve_protocol("smoke", overrides=[*grid, "learned=[]", "dropout_methods=[]"])
+
+
+@pytest.mark.parametrize("preset", ["smoke", "quick", "paper"])
+def test_protocol_presets_and_the_large_env_are_accepted(preset):
+    resolve_protocol(preset)
+    resolve_protocol(preset, overrides={"env_preset": "large"})
+
+
 # sha256 of the newline-joined job keys: a results folder of an earlier version resumes only
 # while these stay (the keys hash "comm" and "dropout" as separate fields, as before Comm)
 JOB_KEYS_SHA256 = {

@@ -15,14 +15,25 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from stigmarl import __version__
-from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_overrides
+from stigmarl.config import (
+    MAX_EPISODES,
+    MAX_EVAL_MAPS,
+    MAX_RUN_SEEDS,
+    MAX_SEED,
+    PRESETS,
+    ConfigError,
+    EnvConfig,
+    check_fits,
+    load_config,
+    parse_overrides,
+)
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RULE_METHODS
 from stigmarl.methods import learned_methods, rule_methods
 from stigmarl.sim.comm import Comm
 from stigmarl.training import LEARNED_METHODS, TrainConfig
 
-__all__ = ["PROTOCOLS", "Job", "Protocol", "build_jobs", "resolve_protocol"]
+__all__ = ["PROTOCOLS", "Job", "Protocol", "build_jobs", "check_protocol_fits", "resolve_protocol"]
 
 
 @dataclass(frozen=True)
@@ -49,20 +60,17 @@ class Protocol:
     """Rule-based methods to evaluate."""
 
     def __post_init__(self) -> None:
-        if self.env_preset not in PRESETS:
+        if not isinstance(self.env_preset, str) or self.env_preset not in PRESETS:
             raise ConfigError(f"env_preset: unknown preset {self.env_preset!r}")
-        for key in ("seeds", "episodes", "maps"):
+        for key, (low, high) in _INT_RANGES.items():
             v = getattr(self, key)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"{key}: must be an integer >= 1, got {v!r}")
-        if not isinstance(self.eval_seed, int) or self.eval_seed < 0:
-            raise ConfigError(f"eval_seed: must be a non-negative integer, got {self.eval_seed!r}")
-        try:
-            drops = tuple(float(d) for d in self.dropouts)
-        except (TypeError, ValueError):
-            raise ConfigError(
-                f"dropouts: expected a list of numbers, got {self.dropouts!r}"
-            ) from None
+            if not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high:
+                raise ConfigError(f"{key}: must be an integer in {low}..{high:,}, got {v!r}")
+        if not isinstance(self.dropouts, list | tuple) or not all(
+            isinstance(d, int | float) and not isinstance(d, bool) for d in self.dropouts
+        ):
+            raise ConfigError(f"dropouts: expected a list of numbers, got {self.dropouts!r}")
+        drops = tuple(float(d) for d in self.dropouts)
         if any(not 0.0 <= d <= 1.0 for d in drops) or len(set(drops)) != len(drops):
             raise ConfigError(f"dropouts: need distinct values in [0, 1], got {self.dropouts!r}")
         object.__setattr__(self, "dropouts", drops)
@@ -92,6 +100,15 @@ class Protocol:
             f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
             for f in fields(self)
         }
+
+
+_INT_RANGES = {
+    "seeds": (1, MAX_RUN_SEEDS),
+    "episodes": (1, MAX_EPISODES),
+    "maps": (1, MAX_EVAL_MAPS),
+    "eval_seed": (0, MAX_SEED),
+}
+"""Inclusive ``(lowest, highest)`` value of every integer key of :class:`Protocol`."""
 
 
 PROTOCOLS: dict[str, dict[str, Any]] = {
@@ -144,7 +161,21 @@ def resolve_protocol(
         raise ConfigError(str(exc)) from None
     env = resolve_env(protocol.env_preset, None, env_vals)
     train_vals["episodes"] = protocol.episodes
-    return protocol, env, TrainConfig(**train_vals)
+    train = TrainConfig(**train_vals)
+    check_protocol_fits(protocol, env, train)
+    return protocol, env, train
+
+
+def check_protocol_fits(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> None:
+    """Raise :class:`ConfigError` when one job of the protocol would need more memory than
+    :data:`~stigmarl.config.MEMORY_LIMIT` (:func:`~stigmarl.config.check_fits`): the dropout
+    sweep runs local comm, and a learned method holds its Q-tables (one per drone unless
+    ``q_sharing`` is ``shared``). The limit is per job; workers run one job each."""
+    local = bool(protocol.dropouts and protocol.dropout_methods)
+    q_tables = 0
+    if protocol.learned:
+        q_tables = 1 if train.q_sharing == "shared" else env.n_drones
+    check_fits(env, local=local, q_tables=q_tables)
 
 
 @dataclass(frozen=True)
