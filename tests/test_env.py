@@ -221,3 +221,92 @@ def test_refused_step_leaves_the_episode_unchanged(comm, dropout):
         obs, *_ = env.step(dict(zip(env.possible_agents, row.tolist(), strict=True)))
         trace.append(np.stack([obs[a] for a in env.possible_agents]))
     assert np.array_equal(np.stack(trace), clean[0])
+
+
+@pytest.mark.parametrize("seed", [True, False, -1, 1.5, "3", 2**63, np.float64(1.0), [1]])
+def test_reset_refuses_a_seed_that_is_not_a_non_negative_integer(seed):
+    env = stigmarl.parallel_env("smoke")
+    with pytest.raises(ValueError, match="^seed: expected None or an integer in 0.."):
+        env.reset(seed=seed)
+
+
+@pytest.mark.parametrize("seed", [np.int64(11), np.uint32(11), np.int8(11)])
+def test_reset_takes_numpy_integer_seeds(seed):
+    env = stigmarl.parallel_env("smoke")
+    env.reset(seed=11)
+    first = env.engine.world.to_text()
+    env.reset(seed=seed)
+    assert env.engine.world.to_text() == first
+
+
+BAD_ACTIONS = [
+    # (action of drone_1, shown as)
+    pytest.param(True, "True", id="True"),
+    pytest.param(False, "False", id="False"),
+    pytest.param(np.True_, "np.True_", id="numpy-bool"),
+    pytest.param(1.0, "1.0", id="float"),
+    pytest.param(np.float64(2.0), "np.float64(2.0)", id="numpy-float"),
+    pytest.param(5, "5", id="above-range"),
+    pytest.param(-1, "-1", id="below-range"),
+    pytest.param(np.int64(7), "np.int64(7)", id="numpy-int-above-range"),
+    pytest.param(2**70, repr(2**70), id="beyond-int64"),
+    pytest.param("1", "'1'", id="str"),
+    pytest.param(None, "None", id="None"),
+    pytest.param([1], "[1]", id="list"),
+]
+
+
+@pytest.mark.parametrize(("action", "shown"), BAD_ACTIONS)
+@pytest.mark.parametrize("comm", ["global", "local"])
+def test_step_refuses_an_action_that_is_not_an_integer_in_range(comm, action, shown):
+    env = stigmarl.parallel_env("smoke", comm=comm)
+    env.reset(seed=0)
+    with pytest.raises(ValueError) as exc:
+        env.step({"drone_0": 0, "drone_1": action, "drone_2": 4})
+    assert str(exc.value) == (
+        f"actions['drone_1']: must be an integer in 0..4 (N, S, W, E, HOVER), got {shown}"
+    )
+    assert env.engine.t == 0
+
+
+BAD_KEYS = [
+    pytest.param({"drone_3": 0}, "'drone_3'", id="unknown-name"),
+    pytest.param({0: 0}, "0", id="int-key"),
+    pytest.param({("drone_0",): 0}, "('drone_0',)", id="tuple-key"),
+    pytest.param({b"drone_0": 0}, "b'drone_0'", id="bytes-key"),
+]
+
+
+@pytest.mark.parametrize(("extra", "shown"), BAD_KEYS)
+def test_step_refuses_a_key_that_is_not_an_agent(extra, shown):
+    env = stigmarl.parallel_env("smoke")
+    env.reset(seed=0)
+    actions = {a: 0 for a in env.agents}
+    for acts in ({**actions, **extra}, {"drone_0": 0, "drone_1": 0, **extra}):  # extra, instead
+        with pytest.raises(ValueError) as exc:
+            env.step(acts)
+        assert str(exc.value) == (
+            f"actions: unknown agent {shown} (the agents are drone_0 .. drone_2)"
+        )
+    with pytest.raises(ValueError, match="^actions: expected a dict"):
+        env.step([0, 0, 0])
+    assert env.engine.t == 0
+
+
+def test_step_takes_numpy_integer_actions():
+    plan = np.random.default_rng(3).integers(0, 5, size=(30, 3))
+    plain = _episode_trace(stigmarl.parallel_env("smoke"), 4, plan)
+    env = stigmarl.parallel_env("smoke")
+    obs, _ = env.reset(seed=4)
+    for k, row in enumerate(plan):
+        kind = (np.int64, np.uint8, np.int32)[k % 3]
+        obs, *_ = env.step({a: kind(v) for a, v in zip(env.possible_agents, row, strict=True)})
+    assert np.array_equal(env.fields, plain[2])
+
+
+def test_local_comm_beyond_the_memory_limit_is_refused_before_allocating():
+    cfg = stigmarl.EnvConfig(
+        height=2000, width=2000, n_drones=441, start_size=21, exclusion_size=21
+    )
+    with pytest.raises(stigmarl.ConfigError, match="^n_drones: local comm on a 2000 x 2000"):
+        stigmarl.parallel_env(cfg, comm="local")

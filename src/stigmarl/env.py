@@ -35,13 +35,15 @@ Version History:
 
 from __future__ import annotations
 
-from typing import Any
+import reprlib
+from collections.abc import Mapping
+from typing import Any, NoReturn
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from stigmarl.config import EnvConfig, preset
+from stigmarl.config import MAX_SEED, EnvConfig, check_fits, preset
 from stigmarl.seeding import env_streams
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
@@ -56,6 +58,14 @@ _terms_dict = eval(  # (the source is made from the REWARD_TERMS constants only)
 )
 
 __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
+
+N_ACTIONS = 5
+"""Actions ``0 N, 1 S, 2 W, 3 E, 4 HOVER``."""
+_ACTIONS = frozenset(range(N_ACTIONS))
+_INT_TYPES = frozenset(
+    (int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64)
+)
+"""Types of an action that need no closer look (the step's fast check)."""
 
 STATE_CHANNELS = (
     "coverage",
@@ -104,7 +114,9 @@ class StigmergyEnv(ParallelEnv):
             )
         self.render_mode = render_mode
         self._window: Any = None  # render_mode="human": a stigmarl.render.HumanWindow
-        self._engine = Engine(self.config, features, comm, dropout)
+        comm = Comm.of(comm, dropout)
+        check_fits(self.config, local=comm.local)  # before the engine allocates the maps
+        self._engine = Engine(self.config, features, comm)
         self.features = features
         self.comm = self._engine.comm
         n = self.config.n_drones
@@ -119,7 +131,7 @@ class StigmergyEnv(ParallelEnv):
             dtype=np.float32,
         )
         obs_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float32)
-        act_space = spaces.Discrete(5)
+        act_space = spaces.Discrete(N_ACTIONS)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: act_space for a in self.possible_agents}
         h, w = self.config.height, self.config.width
@@ -148,8 +160,17 @@ class StigmergyEnv(ParallelEnv):
         """Start an episode on a new map.
 
         ``seed`` re-creates the env's random streams (map, comm links); without it the
-        streams continue, so successive resets give new maps (Gymnasium's contract).
+        streams continue, so successive resets give new maps (Gymnasium's contract). A seed
+        is ``None`` or an integer in ``0..MAX_SEED`` (numpy integers too; not a bool).
         """
+        if seed is not None and not (
+            isinstance(seed, int | np.integer)
+            and not isinstance(seed, bool)
+            and 0 <= seed <= MAX_SEED
+        ):
+            raise ValueError(
+                f"seed: expected None or an integer in 0..{MAX_SEED}, got {reprlib.repr(seed)}"
+            )
         if seed is not None or self._map_rng is None:
             self._map_rng, self._comm_rng = env_streams(seed)
         world = world_for(self.config, self._map_rng)
@@ -166,14 +187,26 @@ class StigmergyEnv(ParallelEnv):
         dict[str, bool],
         dict[str, dict[str, Any]],
     ]:
-        """Move every drone at once; ``actions`` maps each live agent to ``0..4``."""
+        """Move every drone at once; ``actions`` maps each live agent to ``0..4``.
+
+        Raises ``KeyError`` for a missing agent, ``ValueError`` naming the agent for an
+        unknown one or an action that is not an integer in ``0..4`` (a bool or a float is
+        not; numpy integers are), before anything changes.
+        """
         if not self.agents:
             raise RuntimeError("step() needs a live episode: call reset() first")
+        if type(actions) is not dict and not isinstance(actions, Mapping):  # (dict: fast)
+            raise ValueError(f"actions: expected a dict of agent -> action, got {type(actions)}")
         try:
-            acts = [actions[a] for a in self.possible_agents]
+            acts: list[Any] | None = [actions[a] for a in self.possible_agents]
         except KeyError:
-            missing = [a for a in self.agents if a not in actions]
-            raise KeyError(f"actions: no action for {', '.join(missing)}") from None
+            acts = None
+        if acts is None or len(actions) != len(acts):  # (all agents there: the rest are not)
+            self._refuse_agents(actions)
+        # one pass over the types and one over the values (a bool is an int equal to 0 or 1,
+        # so the type pass comes first); anything unusual gets the closer look
+        if not (_INT_TYPES.issuperset(map(type, acts)) and _ACTIONS.issuperset(acts)):
+            self._check_actions(acts)
         self._engine.step(acts)
         done = self._engine.t >= self.config.max_steps
         agents = self.possible_agents
@@ -184,6 +217,26 @@ class StigmergyEnv(ParallelEnv):
         if done:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
+
+    def _refuse_agents(self, actions: Mapping[Any, Any]) -> NoReturn:
+        """Raise for the first key of ``actions`` that is not an agent, else for a missing one."""
+        unknown = [k for k in actions if not (isinstance(k, str) and k in self._index)]
+        if unknown:
+            raise ValueError(
+                f"actions: unknown agent {reprlib.repr(unknown[0])} "
+                f"(the agents are {self.possible_agents[0]} .. {self.possible_agents[-1]})"
+            )
+        missing = [a for a in self.agents if a not in actions]
+        raise KeyError(f"actions: no action for {', '.join(missing)}")
+
+    def _check_actions(self, acts: list[Any]) -> None:
+        """Raise for the first action that is not an integer in ``0..4`` (by agent)."""
+        for agent, a in zip(self.possible_agents, acts, strict=True):
+            if not isinstance(a, int | np.integer) or isinstance(a, bool) or not 0 <= a < N_ACTIONS:
+                raise ValueError(
+                    f"actions[{agent!r}]: must be an integer in 0..4 (N, S, W, E, HOVER), "
+                    f"got {reprlib.repr(a)}"
+                )
 
     def _observations(self) -> dict[str, np.ndarray]:
         return dict(zip(self.possible_agents, self._engine.obs, strict=False))  # row views
