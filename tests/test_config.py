@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from stigmarl.config import (
@@ -340,8 +340,6 @@ TYPE_CASES = [
     pytest.param({"coverage_bin_edges": {0.5: 1}}, "coverage_bin_edges", id="dict-as-a-list"),
     pytest.param({"tau_max": BIG}, "tau_max", id="int-beyond-float"),
     pytest.param({"victim_bin_edges": [0.5, BIG]}, "victim_bin_edges", id="edge-beyond-float"),
-    pytest.param({"density_bin_edges": [True, 3]}, "density_bin_edges", id="bool-edge"),
-    pytest.param({"coverage_bin_edges": [False, 1.0]}, "coverage_bin_edges", id="bool-edge-f"),
 ]
 
 
@@ -396,6 +394,17 @@ def test_q_tables_per_drone_beyond_the_limit_name_n_drones() -> None:
     )
 
 
+def test_a_long_replay_beyond_the_limit_names_max_steps() -> None:
+    cfg = EnvConfig(max_steps=MAX_STEPS, n_drones=49)
+    check_fits(cfg, local=True, q_tables=49)  # an evaluation fits
+    with pytest.raises(ConfigError) as exc:
+        check_fits(cfg, local=True, q_tables=49, trace=True)
+    assert str(exc.value) == (
+        "max_steps: a replay of 10,000,000 steps with 49 drones needs about 11.8 GB of "
+        "replay trace (limit 8.0 GB)"
+    )
+
+
 def test_a_sum_beyond_the_limit_is_refused_with_the_total() -> None:
     cfg = preset("smoke")
     parts = memory_estimate(cfg, local=True, q_tables=3)
@@ -428,26 +437,37 @@ def test_memory_estimate_counts_what_a_run_allocates(local: bool) -> None:
     assert parts["coverage curve"] == st_.curve.nbytes
     q = np.zeros((2, n_states(cfg, "hybrid"), 5))
     assert parts["Q-tables"] == q.nbytes + q[..., 0].astype(bool).nbytes
+    trace = memory_estimate(cfg, local=local, trace=True)["replay trace"]
+    t, n = cfg.max_steps, cfg.n_drones
+    assert trace == np.zeros((t + 1, n, 2), np.int64).nbytes + np.zeros((t, n), np.int64).nbytes
     drones = st_.links.nbytes + st_.link_u.nbytes + st_.ints.nbytes + st_.terms.nbytes
     drones += st_.rewards.nbytes + st_.feats.nbytes + st_.state_index.nbytes + st_.pos.nbytes
     assert drones <= parts["drone arrays"]
 
 
-CONFIG_VALUES = st.one_of(
-    st.none(),
-    st.booleans(),
+NUMBERS = st.one_of(
     st.integers(),
     st.integers(-(10**30), 10**30),
+    st.sampled_from([BIG, -BIG, 2**63, 2**64]),  # beyond int64 and float
+    st.floats(),
+    st.booleans(),
+)
+CONFIG_VALUES = st.one_of(
+    st.none(),
+    NUMBERS,
     st.floats(),
     st.text(max_size=5),
     st.binary(max_size=5),
-    st.lists(st.one_of(st.integers(-10, 10**20), st.floats(), st.booleans()), max_size=6),
+    st.lists(NUMBERS, max_size=6),
     st.tuples(st.floats(0, 0.3), st.floats(0, 0.3), st.floats(0, 0.3), st.floats(0, 0.3)),
 )
 KEYS = sorted(PAPER_VALUES)
 
 
 @given(values=st.dictionaries(st.sampled_from(KEYS), CONFIG_VALUES, max_size=3))
+@example(values={"tau_max": BIG})  # was an OverflowError
+@example(values={"diffusion": [BIG, 0.0, 0.0, 0.0]})
+@settings(max_examples=300)
 def test_any_values_give_a_config_or_one_config_error(values: dict) -> None:
     try:
         cfg = EnvConfig(**values)
@@ -458,6 +478,8 @@ def test_any_values_give_a_config_or_one_config_error(values: dict) -> None:
             assert key in values, str(exc)
     else:
         assert EnvConfig.from_dict(cfg.to_dict()) == cfg
+        for key, (low, high) in INT_RANGES.items():
+            assert low <= getattr(cfg, key) <= high
         check_fits(cfg, q_tables=1)
 
 

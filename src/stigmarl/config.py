@@ -394,15 +394,19 @@ protocol running several jobs at once needs it once per worker."""
 _F64 = 8  # bytes of a float64 / int64
 
 
-def memory_estimate(cfg: EnvConfig, *, local: bool = False, q_tables: int = 0) -> dict[str, int]:
+def memory_estimate(
+    cfg: EnvConfig, *, local: bool = False, q_tables: int = 0, trace: bool = False
+) -> dict[str, int]:
     """Bytes one run of ``cfg`` allocates, by part, before it allocates any of it.
 
     The parts are the arrays of an episode's state (:func:`stigmarl.sim.state.new_state`)
     and the Q-tables of a learned method. ``local`` is local comm (one pheromone map per
     drone, :class:`~stigmarl.sim.comm.Comm`); ``q_tables`` is the number of Q-tables (0 for a
     rule-based method, one per drone or one shared for a learned method), each counted over
-    the full Table 3 state space (the ``hybrid`` features, the largest). A new array of a run
-    (e.g. the rings of delayed maps) is one more entry here.
+    the full Table 3 state space (the ``hybrid`` features, the largest); ``trace`` counts
+    the positions and actions of every step that a replay records
+    (:func:`stigmarl.rollout.run_episode` with ``trace=True``). A new array of a run (e.g.
+    the rings of delayed maps) is one more entry here.
     """
     from stigmarl.sim.params import ACTION_NAMES, N_LAYERS
 
@@ -420,6 +424,8 @@ def memory_estimate(cfg: EnvConfig, *, local: bool = False, q_tables: int = 0) -
         "coverage curve": cfg.max_steps * _F64,
         # Q values (float64 per action) and the touched flag of every state
         "Q-tables": q_tables * _q_states(cfg) * (len(ACTION_NAMES) * _F64 + 1),
+        # int64 (row, col) of every drone after each step and the start, and its actions
+        "replay trace": ((cfg.max_steps + 1) * 2 + cfg.max_steps) * n * _F64 if trace else 0,
     }
 
 
@@ -431,7 +437,12 @@ def _q_states(cfg: EnvConfig) -> int:
 
 
 def check_fits(
-    cfg: EnvConfig, *, local: bool = False, q_tables: int = 0, limit: int = MEMORY_LIMIT
+    cfg: EnvConfig,
+    *,
+    local: bool = False,
+    q_tables: int = 0,
+    trace: bool = False,
+    limit: int = MEMORY_LIMIT,
 ) -> None:
     """Raise :class:`ConfigError` when one run of ``cfg`` would need more than ``limit``
     bytes (:func:`memory_estimate`, same arguments), naming the key of its largest part.
@@ -439,7 +450,7 @@ def check_fits(
     Every :class:`EnvConfig` fits global comm with one Q-table (checked when it is built);
     call this before a run in local comm or with one Q-table per drone.
     """
-    parts = memory_estimate(cfg, local=local, q_tables=q_tables)
+    parts = memory_estimate(cfg, local=local, q_tables=q_tables, trace=trace)
     total = sum(parts.values())
     if total <= limit:
         return
@@ -464,6 +475,8 @@ def _memory_culprit(
         return "n_drones", f"{cfg.n_drones} drones need"
     if part == "coverage curve":
         return "max_steps", f"an episode of {cfg.max_steps:,} steps needs"
+    if part == "replay trace":
+        return "max_steps", f"a replay of {cfg.max_steps:,} steps with {cfg.n_drones} drones needs"
     # one table too large: its state space (battery_bins the likeliest cause); else too many
     one_table = memory_estimate(cfg, q_tables=1)["Q-tables"]
     key = "battery_bins" if one_table > limit or q_tables == 1 else "n_drones"
