@@ -352,8 +352,8 @@ MAX_DRONES = 4096
 MAX_STEPS = 10_000_000
 """Longest episode: the coverage curve keeps one float64 per step (80 MB at the bound)."""
 MAX_RADIUS = 2_000
-"""Largest sensing radius and cone depth: the side of the largest square grid (a window or
-cone reaching beyond every grid adds nothing)."""
+"""Largest sensing radius and cone depth: the side of the largest square grid (a window of
+that radius already spans 16 million cells, for each drone at each step)."""
 MAX_BATTERY_BINS = 1_000
 """Most battery bins: each bin adds a copy of the rest of the Table 3 state space to every
 Q-table (69,120 states per bin with the default edges, about 2.8 MB per table)."""
