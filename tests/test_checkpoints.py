@@ -15,7 +15,7 @@ import pytest
 from stigmarl import maploader
 from stigmarl.checkpoints import MAX_Q_BYTES, ModelError, load_model, manifest_sha256
 from stigmarl.cli import main
-from stigmarl.config import preset, resolve_config
+from stigmarl.config import MEMORY_LIMIT, preset, resolve_config
 from stigmarl.io import save_npz, sha256_file
 from stigmarl.training import TrainConfig, train
 
@@ -127,9 +127,9 @@ GIB = 2**30
             "n_states",
             10**15,
             "3 tables x 1000000000000000 states x 5 actions of float64 would "
-            "need 1.12e\\+08 GiB, more than the 2 GiB limit",
+            "need 1.2e\\+08 GB, more than the 8 GB limit",
         ),
-        ("n_tables", 2**70, "would need 1.22e\\+19 GiB, more than the 2 GiB limit"),
+        ("n_tables", 2**70, "would need 1.31e\\+19 GB, more than the 8 GB limit"),
         ("n_tables", 2, "n_tables must be 1 or n_drones"),
         ("n_states", 0, "must be >= 1"),
         ("n_actions", 4, "n_actions must be 5"),
@@ -152,7 +152,7 @@ def test_manifest_values_are_checked(model_dir, tmp_path, key, value, needle):
     with pytest.raises(ModelError, match=needle) as info:
         load_model(bad)
     assert "\n" not in str(info.value)
-    assert MAX_Q_BYTES == 2 * GIB
+    assert MAX_Q_BYTES == MEMORY_LIMIT
 
 
 K = None

@@ -226,8 +226,8 @@ def test_evaluate_and_replay_take_a_newly_registered_method(capsys, tmp_path, mo
         ("evaluate --method random --maps 1e3 --out {out}", "--maps: expected an integer"),
         ("run --map-index " + "9" * 5000, "--map-index: expected an integer, got '999"),
         (
-            "evaluate --method random --preset smoke --maps 100000 --seeds 10000 --out {out}",
-            "--maps: 1_000_000_000 runs of 60 steps need 480.0 GB of coverage curves",
+            "evaluate --method random --preset smoke --maps 100000 --seeds 1000 --out {out}",
+            "--maps: 100_000_000 runs of 60 steps need 48.0 GB of coverage curves",
         ),
     ],
 )

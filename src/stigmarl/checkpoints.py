@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stigmarl import __version__
-from stigmarl.config import ConfigError, EnvConfig
+from stigmarl.config import MEMORY_LIMIT, ConfigError, EnvConfig
 from stigmarl.io import (
     LOCK_NAME,
     atomic_write_text,
@@ -61,9 +61,10 @@ FORMAT = "stigmarl-qtable"
 FORMAT_VERSION = 2
 """2: the manifest carries ``manifest_sha256``. Version 1 folders (no such hash) are refused:
 retrain them (their content cannot be told from a tampered one)."""
-MAX_Q_BYTES = 2 * 2**30
+MAX_Q_BYTES = MEMORY_LIMIT
 """Largest Q-tables (``n_tables x n_states x 5`` float64) training allocates or a model may
-declare: 2 GiB, 60x the paper's 3 x 276,480 x 5 (33 MB)."""
+declare: the memory limit of one run (:data:`stigmarl.config.MEMORY_LIMIT`, 8 GB; the paper's
+tables, 3 x 276,480 x 5, take 33 MB)."""
 LOG_COLUMNS = ("episode", "epsilon", "team_return", "coverage_pct", "victims_pct")
 N_ACTIONS = 5
 
@@ -175,7 +176,7 @@ def check_q_size(n_tables: int, n_st: int, where: str) -> None:
     if need > MAX_Q_BYTES:
         raise ModelError(
             f"{where}: {n_tables} tables x {n_st} states x {N_ACTIONS} actions of float64 would "
-            f"need {need / 2**30:.3g} GiB, more than the {MAX_Q_BYTES / 2**30:g} GiB limit"
+            f"need {need / 1e9:.3g} GB, more than the {MAX_Q_BYTES / 1e9:g} GB limit"
         )
 
 

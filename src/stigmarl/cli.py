@@ -23,7 +23,18 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from stigmarl import __version__
-from stigmarl.config import PRESETS, ConfigError, EnvConfig, load_config, parse_overrides
+from stigmarl.config import (
+    MAX_EPISODES,
+    MAX_EVAL_MAPS,
+    MAX_RUN_SEEDS,
+    MAX_SEED,
+    PRESETS,
+    ConfigError,
+    EnvConfig,
+    check_fits,
+    load_config,
+    parse_overrides,
+)
 from stigmarl.config import resolve_config as _resolve_env
 from stigmarl.io import folder_lock, is_empty_folder
 from stigmarl.seeding import stream
@@ -37,17 +48,14 @@ class UsageError(Exception):
     """Bad command-line input; reported as one line with exit code 2."""
 
 
-MAX_SEED = 2**63 - 1
-"""Largest root or run seed (numpy's SeedSequence takes any; this keeps seeds 64-bit)."""
-
 FLAG_RANGES: dict[str, tuple[int, int]] = {
     "--seed": (0, MAX_SEED),
     "--run-seed": (0, MAX_SEED),
-    "--map-index": (0, 10**9),
-    "--maps": (1, 100_000),
-    "--seeds": (1, 10_000),
-    "--episodes": (1, 10**8),
-    "--checkpoint-every": (1, 10**8),
+    "--map-index": (0, MAX_EVAL_MAPS - 1),
+    "--maps": (1, MAX_EVAL_MAPS),
+    "--seeds": (1, MAX_RUN_SEEDS),
+    "--episodes": (1, MAX_EPISODES),
+    "--checkpoint-every": (1, MAX_EPISODES),
     "--workers": (1, 1024),
     "--every": (1, 10**9),
     "--cell-px": (1, 64),
@@ -349,6 +357,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"{', '.join(rule_methods())}, all; learned methods: train, then "
             "evaluate)"
         )
+    check_fits(cfg, local=args.comm.local)
     if args.out is None:
         return _run_methods(args, cfg, methods)
     with folder_lock(args.out):
@@ -442,6 +451,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise UsageError(f"{unknown[0]}: unknown training key")
     # a resumed run keeps its own recorded settings (total included) unless given here
     tc = resume_config(args.out, train_values) if args.resume else TrainConfig(**train_values)
+    check_fits(cfg, q_tables=1 if tc.q_sharing == "shared" else cfg.n_drones)
     bar = Progress(tc.episodes, f"train {args.method} seed {args.seed}", unit="ep")
 
     def on_episode(e: int, row: tuple) -> None:
@@ -501,6 +511,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             f"--method: unknown method {args.method!r} (choose from {', '.join(method_names())})"
         )
     model, cfg = _model_and_config(args)
+    check_fits(cfg, local=args.comm.local, q_tables=_q_tables(model))
     n_runs = args.maps * (1 if model is not None else args.seeds)
     curve_bytes = n_runs * cfg.max_steps * 8
     if curve_bytes > MAX_CURVE_BYTES:
@@ -511,6 +522,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     with folder_lock(args.out):
         _check_out(args.out, args.force)
         return _evaluate_into(args, model, cfg, n_runs)
+
+
+def _q_tables(model) -> int:
+    """Q-tables a run of ``model`` holds (0 for a rule-based method)."""
+    return 0 if model is None else int(model.q.shape[0])
 
 
 def _gb(n_bytes: int) -> str:
@@ -645,6 +661,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         comm=args.comm,
         maps=args.maps,
     )
+    check_fits(cfg, local=args.comm.local, q_tables=_q_tables(model), trace=True)
     every = args.every if args.every is not None else rp.auto_every(cfg, fmt)
     rp.check_replay_size((cfg.height, cfg.width), cfg.max_steps, fmt, every, args.cell_px)
     with folder_lock(out.parent, lock_name=f".{out.name}.lock", target=out):

@@ -53,7 +53,7 @@ from stigmarl.checkpoints import (
     load_model,
     start_run,
 )
-from stigmarl.config import ConfigError, EnvConfig
+from stigmarl.config import MAX_EPISODES, ConfigError, EnvConfig
 from stigmarl.io import folder_lock
 from stigmarl.methods import get_method, learned_methods
 from stigmarl.rollout import Learning, run_episode
@@ -77,10 +77,6 @@ __all__ = [
 LEARNED_METHODS = ("hybrid", "rl_only", "no_gradient", "no_density")
 """The paper's learned methods (each uses the feature set of the same name, SPEC §5, §8);
 :func:`stigmarl.methods.learned_methods` lists every registered one."""
-
-MAX_EPISODES = 10**7
-"""Most training episodes (and episodes between checkpoints) a run may ask for: 10**7, 2000x
-the paper's 5000 (some 10 hours at today's speed)."""
 
 
 @dataclass(frozen=True)
