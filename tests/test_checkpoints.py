@@ -248,3 +248,16 @@ def test_manifest_with_a_bad_config_is_one_line_exit_2(model_dir, tmp_path, caps
     )
     err = capsys.readouterr().err
     assert code == 2 and "config is not valid" in err and err.count("\n") == 1
+
+
+def test_a_binary_training_log_is_refused_on_resume_in_one_line(tmp_path, capsys):
+    out = tmp_path / "run"
+    train("hybrid", 0, SMOKE, TrainConfig(episodes=2, checkpoint_every=2), out)
+    (out / "train_log.csv").write_bytes(b"\xff\xfe\x00garbage\x9c\n" * 3)
+    before = _files(out)
+    words = ["train", "--method", "hybrid", "--preset", "smoke", "--out", str(out)]
+    code = main([*words, "--resume", "--episodes", "4"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err == f"stigmarl: error: --resume: {out}/train_log.csv does not match the checkpoint\n"
+    assert _files(out) == before

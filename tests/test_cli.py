@@ -226,6 +226,17 @@ def test_evaluate_and_replay_take_a_newly_registered_method(capsys, tmp_path, mo
         ("evaluate --method random --maps 1e3 --out {out}", "--maps: expected an integer"),
         ("run --map-index " + "9" * 5000, "--map-index: expected an integer, got '999"),
         (
+            "run --comm local --set height=2000 --set width=2000 --set n_drones=441 "
+            "--set start_size=21 --set exclusion_size=21",
+            "n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about",
+        ),
+        ("run --set max_steps=99999999999999999999", "max_steps: "),
+        ("run --set max_steps=1000000000000", "max_steps: "),
+        ("train --method hybrid --set battery_bins=1000000000000 --out {out}", "battery_bins: "),
+        ("reproduce --set eval_seed=true --out {out}", "eval_seed: "),
+        ("reproduce --set dropouts=[true,false] --out {out}", "dropouts: "),
+        ("replay --method random --fps inf --out {out}/r.mp4", "--fps: must be a finite"),
+        (
             "evaluate --method random --preset smoke --maps 100000 --seeds 1000 --out {out}",
             "--maps: 100_000_000 runs of 60 steps need 48.0 GB of coverage curves",
         ),

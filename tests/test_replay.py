@@ -188,6 +188,23 @@ def test_gif_decodes_with_the_expected_frames(tmp_path) -> None:
     np.testing.assert_array_equal(frames[0][..., :3], first)
 
 
+def test_an_ffmpeg_failure_is_one_error_with_its_last_line(tmp_path, monkeypatch, capfd) -> None:
+    from stigmarl.replay import video
+
+    ep = simulate(make_spec("random", SMOKE))
+    monkeypatch.setattr(video, "_FFMPEG_ARGS", video._FFMPEG_ARGS.replace("libx264", "nonesuch"))
+    target = tmp_path / "r.mp4"
+    with pytest.raises(OSError) as info:
+        write_mp4(ep, target, cell_px=2)
+    assert info.value.filename == str(target)
+    # ffmpeg says more (the unknown encoder's name, then the failure); its last line is kept
+    # (here "Error opening output files: Encoder not found"; the words depend on its version)
+    reason = info.value.strerror
+    assert reason.startswith("ffmpeg failed: ") and len(reason) > 20 and "\n" not in reason
+    assert capfd.readouterr().err == ""  # ffmpeg's own output was captured, not shown
+    assert list(tmp_path.iterdir()) == []  # no temp file left
+
+
 def test_mp4_decodes_with_the_expected_frames(tmp_path) -> None:
     ep = simulate(make_spec("stigmergy", SMOKE, map_index=1))
     path = write_mp4(ep, tmp_path / "r.mp4", cell_px=5, fps=20)

@@ -437,10 +437,11 @@ def _check_resume(
 def _read_log_prefix(path: Path, done: int, expected_sha: str) -> list[tuple]:
     if not path.is_file():
         raise ModelError(f"--resume: {path} is missing")
-    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
-    text = "".join(lines[: done + 1])
-    if hashlib.sha256(text.encode()).hexdigest() != expected_sha:
+    # bytes first: a damaged (even binary) log fails the hash, never the decoding
+    prefix = b"".join(path.read_bytes().splitlines(keepends=True)[: done + 1])
+    if hashlib.sha256(prefix).hexdigest() != expected_sha:
         raise ModelError(f"--resume: {path} does not match the checkpoint")
+    text = prefix.decode("utf-8")  # what training wrote: ASCII
     rows = []
     for rec in list(csv.reader(io.StringIO(text)))[1:]:
         rows.append((int(rec[0]), float(rec[1]), float(rec[2]), float(rec[3]), float(rec[4])))
