@@ -1,0 +1,118 @@
+"""Compiled kernels of :mod:`stigmarl.vector`: reset, step and read out ``B`` worlds in one call.
+
+Each world is one :class:`~stigmarl.sim.state.StepContext` (its
+:class:`~stigmarl.sim.state.State` and :class:`~stigmarl.sim.params.KernelParams` by
+reference) in a ``numba.typed.List``; a kernel loops over the worlds and runs on each the very
+:func:`~stigmarl.sim.episode.reset` / :func:`~stigmarl.sim.episode.tracked_step` that the
+PettingZoo env's :class:`~stigmarl.sim.engine.Engine` runs, then copies what a learner reads
+into batched arrays. (A separate module from :mod:`stigmarl.vector` so that editing the Python
+class does not change the numba cache key, :mod:`stigmarl._jitcache`.)
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit, typed
+
+from stigmarl.sim.episode import reset, tracked_step
+from stigmarl.sim.maps import HAZARD, OBSTACLE
+from stigmarl.sim.state import I_COLLIDED, I_ENTERED, STEP_CONTEXT_TYPE, current_fields
+
+__all__ = ["BatchOut", "global_states", "new_world_list", "reset_all", "step_all"]
+
+
+class BatchOut(NamedTuple):
+    """The arrays a batched reset or step fills (``B`` worlds, ``N`` drones, ``F`` observed
+    features, ``R`` reward terms). A reset fills ``obs`` and ``state_index`` only."""
+
+    cols: np.ndarray  # (F,) int64 observed columns of State.feats (the feature set)
+    obs: np.ndarray  # (B, N, F) float32 observations
+    state_index: np.ndarray  # (B, N) int64 Table 3 states
+    rewards: np.ndarray  # (B, N) float64 rewards of the step
+    terms: np.ndarray  # (B, N, R) float64 reward terms of the step (REWARD_TERMS)
+    flags: np.ndarray  # (B, N, 2) bool collided, entered_hazard in the step
+
+
+def new_world_list() -> typed.List:
+    """An empty ``numba.typed.List`` of :class:`~stigmarl.sim.state.StepContext` (one per
+    world, appended by the caller), as the kernels below take it."""
+    return typed.List.empty_list(STEP_CONTEXT_TYPE)
+
+
+@njit(cache=True, inline="always")
+def _read_obs(st, b, out) -> None:
+    """World ``b``'s observations (``State.feats`` columns ``out.cols``, cast to float32, as
+    :attr:`Engine.obs <stigmarl.sim.engine.Engine.obs>` casts) and Table 3 states."""
+    feats = st.feats
+    cols = out.cols
+    for i in range(feats.shape[0]):
+        for k in range(cols.shape[0]):
+            out.obs[b, i, k] = np.float32(feats[i, cols[k]])
+        out.state_index[b, i] = st.state_index[i]
+
+
+@njit(cache=True)
+def reset_all(ctxs, out) -> None:
+    """The reset step (:func:`~stigmarl.sim.episode.reset`) of every world on its fresh state;
+    fills ``out.obs`` and ``out.state_index``."""
+    for b in range(len(ctxs)):
+        ctx = ctxs[b]
+        st = ctx.state
+        reset(st, ctx.params)
+        _read_obs(st, b, out)
+
+
+@njit(cache=True)
+def step_all(ctxs, actions, t, out) -> None:
+    """Step ``t`` of every world: ``actions (B, N) int64`` in ``0..4`` (checked by the
+    caller), :func:`~stigmarl.sim.episode.tracked_step` on world ``b`` with row ``b``; fills
+    every array of ``out``."""
+    for b in range(len(ctxs)):
+        ctx = ctxs[b]
+        st = ctx.state
+        tracked_step(st, ctx.params, actions[b], t)
+        _read_obs(st, b, out)
+        for i in range(st.rewards.shape[0]):
+            out.rewards[b, i] = st.rewards[i]
+            for k in range(st.terms.shape[1]):
+                out.terms[b, i, k] = st.terms[i, k]
+            out.flags[b, i, 0] = st.ints[i, I_COLLIDED] != 0
+            out.flags[b, i, 1] = st.ints[i, I_ENTERED] != 0
+
+
+@njit(cache=True)
+def global_states(ctxs, t, out) -> None:
+    """Every world's global state after ``t`` steps into ``out (B, 11, H, W) float32``
+    (zeros on entry), channel for channel as :meth:`stigmarl.env.StigmergyEnv.state`:
+    the four layers (maximum over the drones' maps, clipped to ``[0, tau_max]``), obstacle,
+    hazard, covered, victim unfound, victim found, drone count, battery left."""
+    for b in range(len(ctxs)):
+        ctx = ctxs[b]
+        st = ctx.state
+        p = ctx.params
+        fields = current_fields(st)
+        n_maps, n_layers, h, w = fields.shape
+        for layer in range(n_layers):
+            for r in range(h):
+                for c in range(w):
+                    v = fields[0, layer, r, c]
+                    for m in range(1, n_maps):
+                        v = max(v, fields[m, layer, r, c])
+                    out[b, layer, r, c] = np.float32(min(max(v, 0.0), p.tau_max))
+        battery = np.float32((p.max_steps - t) / p.max_steps)
+        for r in range(h):
+            for c in range(w):
+                kind = st.kinds[r, c]
+                out[b, 4, r, c] = kind == OBSTACLE
+                out[b, 5, r, c] = kind == HAZARD
+                out[b, 6, r, c] = st.cover_step[r, c] >= 0
+                v = st.victim_at[r, c]
+                if v >= 0:
+                    found = st.detect_step[v] >= 0
+                    out[b, 7, r, c] = not found
+                    out[b, 8, r, c] = found
+                out[b, 10, r, c] = battery
+        for i in range(st.pos.shape[0]):
+            out[b, 9, st.pos[i, 0], st.pos[i, 1]] += 1.0

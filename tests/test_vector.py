@@ -1,0 +1,273 @@
+"""The batched vector env: B worlds that are B PettingZoo envs, step for step, in arrays."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import stigmarl
+from stigmarl.config import preset
+from stigmarl.env import REWARD_TERMS, STATE_CHANNELS
+from stigmarl.seeding import stream
+from stigmarl.sim.comm import Comm
+from stigmarl.sim.params import FEATURE_SETS
+from stigmarl.vector import VectorEnv, vector_env, world_seeds
+
+COMMS = [Comm("global"), Comm("local", 0.35)]
+COMM_IDS = ["global", "local"]
+
+
+def _plan(seed, steps, num_envs, n_drones):
+    return np.random.default_rng(seed).integers(0, 5, size=(steps, num_envs, n_drones))
+
+
+def _pz_step(env, row):
+    """One PettingZoo step with the (N,) action row: obs (N, F), rewards, terms, states."""
+    obs, rewards, terms, truncs, infos = env.step(
+        dict(zip(env.possible_agents, row.tolist(), strict=True))
+    )
+    agents = env.possible_agents
+    return (
+        np.stack([obs[a] for a in agents]),
+        np.array([rewards[a] for a in agents]),
+        np.array([[infos[a]["reward_terms"][k] for k in REWARD_TERMS] for a in agents]),
+        np.array([infos[a]["state_index"] for a in agents]),
+        np.array([[infos[a]["collided"], infos[a]["entered_hazard"]] for a in agents]),
+        all(terms.values()),
+        any(truncs.values()),
+    )
+
+
+def _stack_obs(obs, agents):
+    return np.stack([obs[a] for a in agents])
+
+
+@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
+@pytest.mark.parametrize("features", list(FEATURE_SETS))
+def test_each_world_is_a_pettingzoo_env_step_for_step_across_an_auto_reset(features, comm):
+    cfg = preset("smoke")
+    b_envs = 3
+    vec = vector_env(cfg, num_envs=b_envs, features=features, comm=comm, seed=7)
+    pzs = [stigmarl.parallel_env(cfg, features=features, comm=comm) for _ in range(b_envs)]
+    obs, info = vec.reset()
+    for b, env in enumerate(pzs):
+        o, i = env.reset(seed=int(vec.world_seeds[b]))
+        assert np.array_equal(obs[b], _stack_obs(o, env.possible_agents))
+        assert info["state_index"][b].tolist() == [i[a]["state_index"] for a in env.agents]
+    assert np.array_equal(vec.state(), np.stack([env.state() for env in pzs]))
+    steps = 2 * cfg.max_steps + 3  # two auto-resets
+    for t, acts in enumerate(_plan(1, steps, b_envs, cfg.n_drones), start=1):
+        res = vec.step(acts)
+        last = t % cfg.max_steps == 0
+        assert res.terminated.tolist() == [last] * b_envs and not res.truncated.any()
+        assert ("final_obs" in res.info) is last and ("final_state_index" in res.info) is last
+        for b, env in enumerate(pzs):
+            o, rew, terms, states, flags, done, trunc = _pz_step(env, acts[b])
+            assert done is last and not trunc
+            got_obs = res.info["final_obs"] if last else res.obs
+            got_states = res.info["final_state_index"] if last else res.info["state_index"]
+            assert np.array_equal(got_obs[b], o), (t, b)
+            assert np.array_equal(res.rewards[b], rew), (t, b)
+            assert np.array_equal(res.info["reward_terms"][b], terms), (t, b)
+            assert np.array_equal(got_states[b], states), (t, b)
+            assert np.array_equal(res.info["collided"][b], flags[:, 0])
+            assert np.array_equal(res.info["entered_hazard"][b], flags[:, 1])
+            if last:  # the vector world has started its next episode: so does the env
+                o, i = env.reset()
+                assert np.array_equal(res.obs[b], _stack_obs(o, env.possible_agents)), (t, b)
+                assert res.info["state_index"][b].tolist() == [
+                    i[a]["state_index"] for a in env.agents
+                ]
+        if t % 20 == 0 or last:
+            assert np.array_equal(vec.state(), np.stack([env.state() for env in pzs])), t
+    assert vec.episode == 2 and vec.t == 3
+
+
+@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
+def test_paper_config_worlds_match_pettingzoo_envs_over_an_episode_end(comm):
+    cfg = preset("paper")
+    vec = vector_env(cfg, num_envs=2, comm=comm, seed=3)
+    pzs = [stigmarl.parallel_env(cfg, comm=comm) for _ in range(2)]
+    vec.reset()
+    for b, env in enumerate(pzs):
+        env.reset(seed=int(vec.world_seeds[b]))
+    for t, acts in enumerate(_plan(2, cfg.max_steps + 2, 2, cfg.n_drones), start=1):
+        res = vec.step(acts)
+        for b, env in enumerate(pzs):
+            o, rew = _pz_step(env, acts[b])[:2]
+            final = res.info["final_obs"] if t == cfg.max_steps else res.obs
+            assert np.array_equal(final[b], o) and np.array_equal(res.rewards[b], rew), (t, b)
+            if t == cfg.max_steps:
+                env.reset()
+    assert np.array_equal(vec.state(), np.stack([env.state() for env in pzs]))
+
+
+def test_world_b_runs_the_same_episodes_whatever_num_envs():
+    cfg = preset("smoke")
+    small = vector_env(cfg, num_envs=2, comm="local", dropout=0.5, seed=4)
+    big = vector_env(cfg, num_envs=5, comm="local", dropout=0.5, seed=4)
+    assert np.array_equal(big.world_seeds[:2], small.world_seeds)
+    o_small, _ = small.reset()
+    o_big, _ = big.reset()
+    assert np.array_equal(o_big[:2], o_small)
+    plan = _plan(3, cfg.max_steps + 10, 5, cfg.n_drones)
+    for acts in plan:
+        a = small.step(acts[:2])
+        b = big.step(acts)
+        assert np.array_equal(b.obs[:2], a.obs)
+        assert np.array_equal(b.rewards[:2], a.rewards)
+    assert np.array_equal(big.state()[:2], small.state())
+
+
+def test_world_seeds_come_from_the_vector_env_stream():
+    seeds = world_seeds(12, 3)
+    assert seeds.dtype == np.int64 and len(set(seeds.tolist())) == 3
+    for b in range(3):
+        assert seeds[b] == stream(12, "vector_env", b).integers(0, 2**63 - 1, endpoint=True)
+    assert world_seeds(12, 5)[:3].tolist() == seeds.tolist()
+    assert world_seeds(13, 3).tolist() != seeds.tolist()
+
+
+def _trajectory(env, plan, reset=True):
+    """Everything the env returns over ``plan`` (after a reset, unless ``reset=False``)."""
+    out = [env.reset()[0]] if reset else []
+    for acts in plan:
+        res = env.step(acts)
+        out += [res.obs, res.rewards, res.info["reward_terms"], res.info["state_index"]]
+    return out + [env.state()]
+
+
+@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
+def test_same_seed_is_bit_identical_and_another_seed_differs(comm):
+    cfg = preset("smoke")
+    plan = _plan(5, cfg.max_steps + 5, 2, cfg.n_drones)
+    a = _trajectory(vector_env(cfg, num_envs=2, comm=comm, seed=9), plan)
+    b = _trajectory(vector_env(cfg, num_envs=2, comm=comm, seed=9), plan)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    c = _trajectory(vector_env(cfg, num_envs=2, comm=comm, seed=10), plan)
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_reset_seed_restarts_and_reset_without_seed_starts_the_next_episodes():
+    cfg = preset("smoke")
+    env = vector_env(cfg, num_envs=2, seed=5)
+    first, _ = env.reset()
+    second, _ = env.reset()  # the streams continue: the worlds' next maps
+    assert env.episode == 1 and not np.array_equal(first, second)
+    again, _ = env.reset(seed=5)
+    assert env.episode == 0 and np.array_equal(again, first)
+    other = vector_env(cfg, num_envs=2, seed=6)
+    obs6, _ = env.reset(seed=6)
+    assert env.seed == 6 and np.array_equal(env.world_seeds, other.world_seeds)
+    assert np.array_equal(obs6, other.reset()[0])
+    # an auto-reset starts the same next episodes as reset() does
+    env.reset(seed=5)
+    for acts in _plan(0, cfg.max_steps, 2, cfg.n_drones):
+        res = env.step(acts)
+    assert res.terminated.all() and np.array_equal(res.obs, second)
+
+
+def test_shapes_dtypes_and_spaces():
+    cfg = preset("smoke")
+    env = vector_env(cfg, num_envs=4, features="no_gradient")
+    b, n, f = 4, cfg.n_drones, 10
+    assert (env.num_envs, env.n_drones, env.n_features) == (b, n, f)
+    obs, info = env.reset()
+    assert obs.shape == (b, n, f) and obs.dtype == np.float32
+    assert info["state_index"].shape == (b, n) and info["state_index"].dtype == np.int64
+    assert env.observation_space.contains(obs)
+    assert env.single_observation_space.shape == (f,) and env.single_action_space.n == 5
+    res = env.step(env.action_space.sample())
+    assert env.observation_space.contains(res.obs)
+    assert res.rewards.shape == (b, n) and res.rewards.dtype == np.float64
+    assert res.terminated.shape == res.truncated.shape == (b,)
+    assert res.terminated.dtype == res.truncated.dtype == np.bool_
+    assert res.info["reward_terms"].shape == (b, n, len(REWARD_TERMS))
+    assert np.allclose(res.info["reward_terms"].sum(axis=2), res.rewards)
+    assert res.info["collided"].shape == (b, n) and res.info["collided"].dtype == np.bool_
+    state = env.state()
+    assert state.shape == (b, len(STATE_CHANNELS), cfg.height, cfg.width)
+    assert state.dtype == np.float32 and env.state_space.contains(state)
+
+
+def test_returned_arrays_are_not_overwritten_by_later_steps():
+    cfg = preset("smoke")
+    env = vector_env(cfg, num_envs=2)
+    obs, info = env.reset()
+    kept = [obs.copy(), info["state_index"].copy()]
+    res = env.step(np.full((2, cfg.n_drones), 1))
+    kept_res = [res.obs.copy(), res.rewards.copy(), res.info["reward_terms"].copy()]
+    for acts in _plan(6, 5, 2, cfg.n_drones):
+        env.step(acts)
+    assert np.array_equal(obs, kept[0]) and np.array_equal(info["state_index"], kept[1])
+    assert all(
+        np.array_equal(x, y)
+        for x, y in zip([res.obs, res.rewards, res.info["reward_terms"]], kept_res, strict=True)
+    )
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"num_envs": 0}, "num_envs"),
+        ({"num_envs": -3}, "num_envs"),
+        ({"num_envs": True}, "num_envs"),
+        ({"num_envs": 2.0}, "num_envs"),
+        ({"num_envs": 10**7, "comm": "local"}, "num_envs"),  # beyond the memory limit
+        ({"features": "raw"}, "features"),
+        ({"seed": -1}, "seed"),
+        ({"seed": True}, "seed"),
+        ({"seed": 1.5}, "seed"),
+        ({"comm": "mesh"}, "comm"),
+        ({"dropout": 0.2}, "dropout"),  # global comm has no links
+        ({"comm": "local", "dropout": 1.5}, "dropout"),
+        ({"config": 3}, "config"),
+    ],
+)
+def test_bad_arguments_are_refused_naming_the_argument(kwargs, message):
+    kwargs = {"config": "smoke", **kwargs}
+    with pytest.raises(ValueError, match=message):
+        vector_env(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "actions,message",
+    [
+        (np.zeros((2, 2), dtype=np.int64), r"expected shape \(2, 3\)"),
+        (np.zeros((3, 2), dtype=np.int64), r"expected shape \(2, 3\)"),
+        (np.zeros(6, dtype=np.int64), r"expected shape \(2, 3\)"),
+        (np.zeros((2, 3)), "dtype float64"),
+        (np.zeros((2, 3), dtype=bool), "dtype bool"),
+        ([[0, 1, 2], [3, 4, 5]], r"actions\[1, 2\].*got 5"),
+        (np.array([[0, -1, 0], [0, 0, 0]], dtype=np.int8), r"actions\[0, 1\].*got -1"),
+        (np.full((2, 3), 2**40, dtype=np.uint64), r"actions\[0, 0\]"),
+    ],
+)
+@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
+def test_a_refused_step_changes_nothing(comm, actions, message):
+    cfg = preset("smoke")
+    plan = _plan(8, 4, 2, cfg.n_drones)
+    fresh = _trajectory(vector_env(cfg, num_envs=2, comm=comm, seed=1), plan)
+    env = vector_env(cfg, num_envs=2, comm=comm, seed=1)
+    obs, _ = env.reset()
+    with pytest.raises(ValueError, match=message):
+        env.step(actions)
+    assert env.t == 0
+    got = [obs, *_trajectory(env, plan, reset=False)]
+    assert all(np.array_equal(x, y) for x, y in zip(got, fresh, strict=True))
+
+
+def test_step_and_state_before_reset_raise():
+    env = vector_env("smoke", num_envs=2)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((2, 3), dtype=np.int64))
+    with pytest.raises(RuntimeError, match="reset"):
+        env.state()
+
+
+def test_vector_env_takes_a_comm_value_and_a_config():
+    cfg = preset("smoke")
+    env = vector_env(cfg, num_envs=1, comm=Comm("local", 0.25))
+    assert isinstance(env, VectorEnv) and env.comm == Comm("local", 0.25)
+    assert env.config is cfg and env.features == "hybrid"
+    assert vector_env("smoke").num_envs == 1
