@@ -28,6 +28,11 @@ its seed ``world_seeds[b]`` is drawn from stream ``vector_env`` key ``b`` of the
 (:func:`stigmarl.seeding.stream`), and world ``b`` is exactly the PettingZoo env
 ``parallel_env(config, features, comm, dropout)`` after ``reset(seed=world_seeds[b])``, with a
 ``reset()`` (no seed: the map and link streams continue) at each episode end.
+
+Where the time goes: one compiled call per ``reset`` / ``step`` runs every world's
+transition (the :class:`~stigmarl.sim.engine.Engine`'s, :mod:`stigmarl._vector_kernels`) and
+fills the batched arrays; only an episode start works per world in Python (drawing the map,
+allocating the state). One core; the worlds run one after another.
 """
 
 from __future__ import annotations
