@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 import stigmarl
-from stigmarl.config import preset
+from stigmarl.config import EnvConfig, preset
 from stigmarl.env import REWARD_TERMS, STATE_CHANNELS
 from stigmarl.seeding import stream
 from stigmarl.sim.comm import Comm
+from stigmarl.sim.maps import HAZARD, OBSTACLE, generate_world
 from stigmarl.sim.params import FEATURE_SETS
 from stigmarl.vector import VectorEnv, vector_env, world_seeds
 
@@ -42,24 +43,22 @@ def _stack_obs(obs, agents):
     return np.stack([obs[a] for a in agents])
 
 
-@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
-@pytest.mark.parametrize("features", list(FEATURE_SETS))
-def test_each_world_is_a_pettingzoo_env_step_for_step_across_an_auto_reset(features, comm):
-    cfg = preset("smoke")
-    b_envs = 3
-    vec = vector_env(cfg, num_envs=b_envs, features=features, comm=comm, seed=7)
-    pzs = [stigmarl.parallel_env(cfg, features=features, comm=comm) for _ in range(b_envs)]
+def _assert_worlds_are_pettingzoo_envs(vec, steps, plan_seed):
+    """Drive ``vec`` and one PettingZoo env per world (reset with the world's seed, and
+    reset again at each episode end) with the same random actions for ``steps`` steps;
+    every observation, reward, reward term, state index, flag and global state agrees."""
+    cfg, n_envs = vec.config, vec.num_envs
+    pzs = [stigmarl.parallel_env(cfg, features=vec.features, comm=vec.comm) for _ in range(n_envs)]
     obs, info = vec.reset()
     for b, env in enumerate(pzs):
         o, i = env.reset(seed=int(vec.world_seeds[b]))
         assert np.array_equal(obs[b], _stack_obs(o, env.possible_agents))
         assert info["state_index"][b].tolist() == [i[a]["state_index"] for a in env.agents]
     assert np.array_equal(vec.state(), np.stack([env.state() for env in pzs]))
-    steps = 2 * cfg.max_steps + 3  # two auto-resets
-    for t, acts in enumerate(_plan(1, steps, b_envs, cfg.n_drones), start=1):
+    for t, acts in enumerate(_plan(plan_seed, steps, n_envs, cfg.n_drones), start=1):
         res = vec.step(acts)
         last = t % cfg.max_steps == 0
-        assert res.terminated.tolist() == [last] * b_envs and not res.truncated.any()
+        assert res.terminated.tolist() == [last] * n_envs and not res.truncated.any()
         assert ("final_obs" in res.info) is last and ("final_state_index" in res.info) is last
         for b, env in enumerate(pzs):
             o, rew, terms, states, flags, done, trunc = _pz_step(env, acts[b])
@@ -80,26 +79,40 @@ def test_each_world_is_a_pettingzoo_env_step_for_step_across_an_auto_reset(featu
                 ]
         if t % 20 == 0 or last:
             assert np.array_equal(vec.state(), np.stack([env.state() for env in pzs])), t
-    assert vec.episode == 2 and vec.t == 3
+    assert vec.episode == steps // cfg.max_steps and vec.t == steps % cfg.max_steps
 
 
 @pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
-def test_paper_config_worlds_match_pettingzoo_envs_over_an_episode_end(comm):
+@pytest.mark.parametrize("features", list(FEATURE_SETS))
+def test_each_world_is_a_pettingzoo_env_step_for_step_across_an_auto_reset(features, comm):
+    cfg = preset("smoke")
+    vec = vector_env(cfg, num_envs=3, features=features, comm=comm, seed=7)
+    _assert_worlds_are_pettingzoo_envs(vec, 2 * cfg.max_steps + 3, plan_seed=1)  # 2 resets
+
+
+@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
+def test_paper_config_worlds_are_pettingzoo_envs_over_an_episode_end(comm):
     cfg = preset("paper")
     vec = vector_env(cfg, num_envs=2, comm=comm, seed=3)
-    pzs = [stigmarl.parallel_env(cfg, comm=comm) for _ in range(2)]
-    vec.reset()
-    for b, env in enumerate(pzs):
-        env.reset(seed=int(vec.world_seeds[b]))
-    for t, acts in enumerate(_plan(2, cfg.max_steps + 2, 2, cfg.n_drones), start=1):
-        res = vec.step(acts)
-        for b, env in enumerate(pzs):
-            o, rew = _pz_step(env, acts[b])[:2]
-            final = res.info["final_obs"] if t == cfg.max_steps else res.obs
-            assert np.array_equal(final[b], o) and np.array_equal(res.rewards[b], rew), (t, b)
-            if t == cfg.max_steps:
-                env.reset()
-    assert np.array_equal(vec.state(), np.stack([env.state() for env in pzs]))
+    _assert_worlds_are_pettingzoo_envs(vec, cfg.max_steps + 2, plan_seed=2)
+
+
+def test_a_map_file_config_gives_every_world_that_map_and_its_own_link_draws(tmp_path):
+    smoke = preset("smoke")
+    world = generate_world(smoke, stream(0, "eval_maps", 0))
+    path = tmp_path / "scene.txt"
+    path.write_text(world.to_text())
+    cfg = EnvConfig.from_map_file(path, max_steps=25)
+    vec = vector_env(cfg, num_envs=2, comm="local", dropout=0.5, seed=2)
+    _assert_worlds_are_pettingzoo_envs(vec, 2 * cfg.max_steps + 1, plan_seed=4)
+    obstacle, hazard = STATE_CHANNELS.index("obstacle"), STATE_CHANNELS.index("hazard")
+    vec.reset(seed=2)
+    for b in range(2):
+        assert np.array_equal(vec.state()[b, obstacle], world.kinds == OBSTACLE)
+        assert np.array_equal(vec.state()[b, hazard], world.kinds == HAZARD)
+    same = np.repeat(_plan(5, cfg.max_steps, 1, cfg.n_drones), 2, axis=1)  # both worlds
+    differ = [not np.array_equal(res.obs[0], res.obs[1]) for res in map(vec.step, same)]
+    assert any(differ)  # the same map and actions, other link draws
 
 
 def test_world_b_runs_the_same_episodes_whatever_num_envs():
