@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -22,7 +22,7 @@ from stigmarl.methods import learned_methods, rule_methods
 from stigmarl.sim.comm import Comm
 from stigmarl.training import LEARNED_METHODS, TrainConfig
 
-__all__ = ["PROTOCOLS", "Job", "Protocol", "build_jobs", "resolve_protocol"]
+__all__ = ["PROTOCOLS", "Job", "Protocol", "build_jobs", "plan_jobs", "resolve_protocol"]
 
 
 @dataclass(frozen=True)
@@ -180,11 +180,40 @@ def _key(spec: Mapping[str, Any]) -> str:
 
 def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[Job]:
     """Every job of the protocol, training jobs first, in a fixed order."""
+    evals = [(m, Comm("global")) for m in (*protocol.rules, *protocol.learned)]
+    evals += [(m, Comm("local", d)) for m in protocol.dropout_methods for d in protocol.dropouts]
+    return plan_jobs(
+        env,
+        train,
+        learned=protocol.learned,
+        seeds=protocol.seeds,
+        maps=protocol.maps,
+        eval_seed=protocol.eval_seed,
+        evals=evals,
+    )
+
+
+def plan_jobs(
+    env: EnvConfig,
+    train: TrainConfig,
+    *,
+    learned: Sequence[str],
+    seeds: int,
+    maps: int,
+    eval_seed: int,
+    evals: Sequence[tuple[str, Comm]],
+) -> list[Job]:
+    """The jobs of one env and training config: a training job per ``learned`` method and
+    seed, then an evaluation job per ``(method, comm)`` of ``evals`` and seed, in that order.
+
+    A job's key hashes only what can change its result: a rule-based method's evaluation
+    does not hash ``train``, so it has the same key under any training config.
+    """
     base = {"stigmarl": __version__, "env": json.loads(env.to_json())}
     jobs: list[Job] = []
     train_key: dict[tuple[str, int], str] = {}
-    for method in protocol.learned:
-        for seed in range(protocol.seeds):
+    for method in learned:
+        for seed in range(seeds):
             spec = {
                 **base,
                 "kind": "train",
@@ -195,21 +224,15 @@ def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[J
             key = _key(spec)
             train_key[method, seed] = key
             jobs.append(Job("train", method, seed, spec=spec, key=key))
-    ev = {**base, "kind": "eval", "maps": protocol.maps, "eval_seed": protocol.eval_seed}
-
-    def add_eval(method: str, seed: int, comm: Comm) -> None:
-        model = train_key.get((method, seed))
-        # the key content of every version so far: "comm" (the mode) and "dropout" fields
-        spec = {**ev, "method": method, "seed": seed, **comm.as_dict(), "model": model}
-        jobs.append(
-            Job("eval", method, seed, comm, (model,) if model else (), spec=spec, key=_key(spec))
-        )
-
-    for method in (*protocol.rules, *protocol.learned):
-        for seed in range(protocol.seeds):
-            add_eval(method, seed, Comm("global"))
-    for method in protocol.dropout_methods:
-        for dropout in protocol.dropouts:
-            for seed in range(protocol.seeds):
-                add_eval(method, seed, Comm("local", dropout))
+    ev = {**base, "kind": "eval", "maps": maps, "eval_seed": eval_seed}
+    for method, comm in evals:
+        for seed in range(seeds):
+            model = train_key.get((method, seed))
+            # the key content of every version so far: "comm" (the mode) and "dropout" fields
+            spec = {**ev, "method": method, "seed": seed, **comm.as_dict(), "model": model}
+            jobs.append(
+                Job(
+                    "eval", method, seed, comm, (model,) if model else (), spec=spec, key=_key(spec)
+                )
+            )
     return jobs

@@ -35,7 +35,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -59,7 +59,16 @@ from stigmarl.io import (
 from stigmarl.sim.comm import Comm
 from stigmarl.training import TrainConfig, load_model, train
 
-__all__ = ["Damaged", "ReproduceResult", "execute", "reproduce", "verify_job"]
+__all__ = [
+    "Damaged",
+    "JobRun",
+    "ReproduceResult",
+    "RunOptions",
+    "execute",
+    "reproduce",
+    "run_jobs",
+    "verify_job",
+]
 
 FORMAT = "stigmarl-reproduce"
 FORMAT_VERSION = 1
@@ -226,6 +235,59 @@ class Damaged(NamedTuple):
 
 
 @dataclass(frozen=True)
+class RunOptions:
+    """How :func:`run_jobs` runs a job graph (the command's flags)."""
+
+    workers: int | None = None
+    """Parallel jobs (default: every core)."""
+    backend: str = "local"
+    """``local`` (process pool) or ``ray``."""
+    ray_address: str | None = None
+    """A running Ray cluster (``HOST:PORT``); default a local Ray instance."""
+    resume: bool = False
+    """Reuse the finished jobs of an earlier run in the folder that pass :func:`verify_job`;
+    the others (and their dependants) run again."""
+    verify_only: bool = False
+    """With ``resume``, only check the finished jobs and change nothing."""
+    progress: Callable[[int, int, str], None] | None = None
+    """Called with (done, total, label) as jobs finish."""
+
+    def checked(self) -> RunOptions:
+        """These options with ``workers`` filled in; :class:`RunError` for a bad flag."""
+        if self.backend not in ("local", "ray"):
+            raise RunError(f"--backend: unknown backend {self.backend!r} (choose from local, ray)")
+        if self.ray_address and self.backend != "ray":
+            raise RunError("--ray-address: needs --backend ray")
+        if self.verify_only and not self.resume:
+            raise RunError("--verify-only: needs --resume (it checks the run in --out)")
+        workers = self.workers or os.cpu_count() or 1
+        if workers < 1:
+            raise RunError(f"--workers: must be >= 1, got {workers}")
+        return replace(self, workers=workers)
+
+
+@dataclass(frozen=True)
+class JobRun:
+    """Outcome of :func:`run_jobs`."""
+
+    jobs: list[Job]
+    status: dict[str, dict[str, Any]]
+    """Each job's record by key (``done.json`` content, or a failed / skipped record)."""
+    reused: int
+    """Finished jobs reused (with ``verify_only``: that a resume would reuse)."""
+    failed: list[dict[str, Any]]
+    """Failed and skipped jobs' records with their ``label``, in job order."""
+    damaged: list[Damaged]
+    """Finished jobs found unusable, in job order (see :class:`ReproduceResult`)."""
+    phases: dict[str, float]
+    """``train_seconds`` and ``evaluate_seconds``: when the last job of each kind finished."""
+    job_seconds: dict[str, float]
+    """Wall time of each job run by this call, by label."""
+    started: float
+    """``time.perf_counter()`` at the start of the run."""
+
+
+@dataclass(frozen=True)
 class ReproduceResult:
     """Outcome of :func:`reproduce`."""
 
@@ -240,13 +302,8 @@ class ReproduceResult:
     resume would run again). A job whose dependency runs again is listed with that reason."""
 
 
-def _manifest(
-    protocol: Protocol,
-    env: EnvConfig,
-    tc: TrainConfig,
-    jobs: list[Job],
-    status: dict[str, dict[str, Any]],
-) -> dict[str, Any]:
+def _manifest(header: dict[str, Any], jobs: list[Job], status: dict[str, dict[str, Any]]) -> dict:
+    """``manifest.json``: the run's ``header`` fields and every job's entry."""
     entries = []
     for job in jobs:
         rec = status.get(job.key, {"status": "pending"})
@@ -267,6 +324,10 @@ def _manifest(
             if "traceback" in rec:
                 entry["traceback"] = rec["traceback"]
         entries.append(entry)
+    return {**header, "jobs": entries}
+
+
+def _reproduce_header(protocol: Protocol, env: EnvConfig, tc: TrainConfig) -> dict[str, Any]:
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -275,12 +336,16 @@ def _manifest(
         "config": env.to_dict(),
         "config_hash": env.config_hash(),
         "train_config": tc.to_dict(),
-        "jobs": entries,
     }
 
 
-def _prepare(out: Path, resume: bool, keys: list[str]) -> None:
-    """Refuse an output folder that is not new (or, with ``resume``, not a run of ``keys``)."""
+IDENTITY_KEYS = ("format", "study_hash")
+"""Header fields that must agree for ``--resume`` to continue a run (absent = equal)."""
+
+
+def _prepare(out: Path, resume: bool, keys: list[str], header: dict[str, Any]) -> None:
+    """Refuse an output folder that is not new (or, with ``resume``, not a run of ``keys``
+    with the same :data:`IDENTITY_KEYS` in its manifest as ``header``)."""
     if not resume:
         if not is_empty_folder(out):  # the folder holds our own lock file
             raise RunError(f"--out: {out} is not empty (use --resume to continue that run)")
@@ -292,9 +357,13 @@ def _prepare(out: Path, resume: bool, keys: list[str]) -> None:
         old = json.loads(manifest.read_text())
     except ValueError:
         raise RunError(f"--resume: {manifest} is not valid JSON") from None
+    if isinstance(old, dict) and "study_hash" in header and old.get("format") == header["format"]:
+        if old.get("study_hash") != header["study_hash"]:
+            raise RunError(f"--out: {out} holds another study (its study_hash differs)")
     jobs = old.get("jobs", []) if isinstance(old, dict) else []
     old_keys = [j.get("key") if isinstance(j, dict) else None for j in jobs]
-    if not isinstance(old, dict) or old.get("format") != FORMAT or old_keys != keys:
+    same = isinstance(old, dict) and all(old.get(k) == header.get(k) for k in IDENTITY_KEYS)
+    if not same or old_keys != keys:
         raise RunError(
             f"--resume: {out} holds a run of another protocol or config (its job keys differ)"
         )
@@ -320,6 +389,40 @@ def _check_jobs(jobs: list[Job], jobs_dir: Path) -> tuple[dict[str, dict[str, An
         if reason is not None:
             damaged.append(Damaged(job.key, job.label, reason))
     return status, damaged
+
+
+def run_jobs(
+    jobs: list[Job],
+    out: str | Path,
+    header: dict[str, Any],
+    options: RunOptions,
+    assemble: Callable[[JobRun], None] | None = None,
+) -> JobRun:
+    """Run (or resume) a job graph into ``out/jobs`` under ``out``'s lock; the one runner of
+    :func:`reproduce` and :func:`stigmarl.experiments.study.run_study`.
+
+    ``jobs`` come in dependency order (a job after the jobs it depends on), keys unique.
+    ``manifest.json`` holds ``header`` and every job's state, rewritten as jobs finish. The
+    whole call holds ``out``'s :func:`~stigmarl.io.folder_lock`: a second run on the same
+    folder gets :class:`~stigmarl.io.FolderInUse` and changes nothing. With ``resume``, the
+    earlier run's manifest must have the same :data:`IDENTITY_KEYS` and job keys; stale
+    temporary files are removed and damaged jobs run again (one stderr line each). When
+    every job is done, ``assemble(run)`` writes the run's own outputs, still under the lock.
+    With ``options.verify_only`` nothing is run, written or removed.
+    """
+    out = Path(out)
+    options = options.checked()
+    if out.exists() and not out.is_dir():
+        raise RunError(f"--out: {out} exists and is not a folder")
+    with folder_lock(out):
+        _prepare(out, options.resume, [j.key for j in jobs], header)
+        if options.verify_only:
+            status, damaged = _check_jobs(jobs, out / "jobs")
+            return JobRun(jobs, status, len(status), [], damaged, {}, {}, time.perf_counter())
+        run = _run(out, jobs, header, options)
+        if not run.failed and assemble is not None:
+            assemble(run)
+        return run
 
 
 def reproduce(
@@ -356,56 +459,47 @@ def reproduce(
         progress: called with (done, total, label) as jobs finish.
     """
     out = Path(out)
-    if backend not in ("local", "ray"):
-        raise RunError(f"--backend: unknown backend {backend!r} (choose from local, ray)")
-    if ray_address and backend != "ray":
-        raise RunError("--ray-address: needs --backend ray")
-    if verify_only and not resume:
-        raise RunError("--verify-only: needs --resume (it checks the run in --out)")
-    workers = workers or os.cpu_count() or 1
-    if workers < 1:
-        raise RunError(f"--workers: must be >= 1, got {workers}")
-    if out.exists() and not out.is_dir():
-        raise RunError(f"--out: {out} exists and is not a folder")
+    options = RunOptions(workers, backend, ray_address, resume, verify_only, progress).checked()
     jobs = build_jobs(protocol, env, train_config)
-    with folder_lock(out):
-        _prepare(out, resume, [j.key for j in jobs])
-        if verify_only:
-            status, damaged = _check_jobs(jobs, out / "jobs")
-            return ReproduceResult(
-                out=out, jobs=len(jobs), reused=len(status), failed=[], phases={}, damaged=damaged
-            )
-        return _run(
+    phases: dict[str, float] = {}
+
+    def assemble(run: JobRun) -> None:
+        phases.update(run.phases)
+        t0 = time.perf_counter()
+        meta = _assemble(
             out,
             jobs,
+            out / "jobs",
             protocol,
             env,
             train_config,
-            workers=workers,
-            backend=backend,
-            ray_address=ray_address,
-            resume=resume,
-            progress=progress,
-            preset_name=preset_name,
+            preset_name,
+            phases,
+            options.workers,
+            backend,
+            run.reused,
         )
+        phases["analysis_seconds"] = time.perf_counter() - t0
+        phases["total_seconds"] = time.perf_counter() - run.started
+        meta["wall_time"] = phases
+        # wall time of each job run by this call (done.json holds none: it is byte-identical)
+        meta["job_seconds"] = run.job_seconds
+        atomic_write_text(out / "run_info.json", _dumps(meta))
+
+    run = run_jobs(jobs, out, _reproduce_header(protocol, env, train_config), options, assemble)
+    return ReproduceResult(
+        out=out,
+        jobs=len(jobs),
+        reused=run.reused,
+        failed=run.failed,
+        phases=phases or run.phases,
+        damaged=run.damaged,
+    )
 
 
-def _run(
-    out,
-    jobs,
-    protocol,
-    env,
-    train_config,
-    *,
-    workers,
-    backend,
-    ray_address,
-    resume,
-    progress,
-    preset_name,
-) -> ReproduceResult:
-    """The body of :func:`reproduce`, under the folder's lock."""
-    if resume:
+def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions) -> JobRun:
+    """The body of :func:`run_jobs`, under the folder's lock."""
+    if options.resume:
         remove_stale_temps(out, recursive=True)  # writes cut short when the run was killed
     jobs_dir = out / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
@@ -415,33 +509,20 @@ def _run(
         print(_rerun_line(f"job {d.key} ({d.label})", d.reason), file=sys.stderr)
         _discard(jobs_dir / d.key)
     reused = len(status)
-    atomic_write_text(
-        out / "manifest.json", _dumps(_manifest(protocol, env, train_config, jobs, status))
-    )
+    atomic_write_text(out / "manifest.json", _dumps(_manifest(header, jobs, status)))
     phase_end: dict[str, float] = {}
     todo = [j for j in jobs if j.key not in status]
-    if progress is not None:
-        progress(reused, len(jobs), "cached jobs")
+    if options.progress is not None:
+        options.progress(reused, len(jobs), "cached jobs")
     if todo:
         be = (
-            RayBackend(workers, ray_address, execute)
-            if backend == "ray"
-            else LocalBackend(workers, execute)
+            RayBackend(options.workers, options.ray_address, execute)
+            if options.backend == "ray"
+            else LocalBackend(options.workers, execute)
         )
         try:
             _schedule(
-                be,
-                todo,
-                status,
-                jobs_dir,
-                out,
-                protocol,
-                env,
-                train_config,
-                jobs,
-                progress,
-                phase_end,
-                started,
+                be, todo, status, jobs_dir, out, header, jobs, options.progress, phase_end, started
             )
         except BaseException:
             be.close(abort=True)
@@ -456,41 +537,17 @@ def _run(
         "train_seconds": phase_end.get("train", 0.0),
         "evaluate_seconds": phase_end.get("eval", 0.0),
     }
-    if not failed:
-        t0 = time.perf_counter()
-        meta = _assemble(
-            out,
-            jobs,
-            jobs_dir,
-            protocol,
-            env,
-            train_config,
-            preset_name,
-            phases,
-            workers,
-            backend,
-            reused,
-        )
-        phases["analysis_seconds"] = time.perf_counter() - t0
-        phases["total_seconds"] = time.perf_counter() - started
-        meta["wall_time"] = phases
-        # wall time of each job run by this call (done.json holds none: it is byte-identical)
-        meta["job_seconds"] = {
-            j.label: status[j.key]["wall_seconds"] for j in todo if "wall_seconds" in status[j.key]
-        }
-        atomic_write_text(out / "run_info.json", _dumps(meta))
-    return ReproduceResult(
-        out=out, jobs=len(jobs), reused=reused, failed=failed, phases=phases, damaged=damaged
-    )
+    job_seconds = {
+        j.label: status[j.key]["wall_seconds"] for j in todo if "wall_seconds" in status[j.key]
+    }
+    return JobRun(jobs, status, reused, failed, damaged, phases, job_seconds, started)
 
 
 def _dumps(obj: Any) -> str:
     return json.dumps(obj, indent=2, sort_keys=True) + "\n"
 
 
-def _schedule(
-    be, todo, status, jobs_dir, out, protocol, env, tc, jobs, progress, phase_end, started
-) -> None:
+def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end, started) -> None:
     """Submit jobs as their dependencies finish; record each outcome in the manifest.
 
     At most ``be.workers`` jobs are in flight, so a job is only lost with the worker that
@@ -573,7 +630,7 @@ def _schedule(
             suspects.extend(running.values())
             running.clear()
             be.restart()
-        atomic_write_text(out / "manifest.json", _dumps(_manifest(protocol, env, tc, jobs, status)))
+        atomic_write_text(out / "manifest.json", _dumps(_manifest(header, jobs, status)))
 
 
 def _read_records(path: Path) -> list[dict[str, Any]]:
