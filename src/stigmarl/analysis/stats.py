@@ -25,13 +25,18 @@ import numpy as np
 from scipy import stats as _st
 
 __all__ = [
+    "STATISTICS",
     "bootstrap_ci",
     "cohens_d",
+    "holm",
+    "iqm",
     "moving_average",
     "pooled_values",
     "sample_std",
     "seed_means",
     "select",
+    "stratified_bootstrap_ci",
+    "stratified_diff_ci",
     "summary",
     "welch",
 ]
@@ -258,3 +263,120 @@ def moving_average(x: Sequence[float] | np.ndarray, window: int) -> np.ndarray:
     if not 1 <= window <= v.size:
         raise ValueError(f"window: must be in 1..{v.size}, got {window}")
     return np.lib.stride_tricks.sliding_window_view(v, window).mean(axis=1)
+
+
+# ------------------------------------------------------------ across-seed reporting (rliable)
+def iqm(values: Sequence[float] | np.ndarray) -> float:
+    """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)``, the mean of the values left
+    after cutting ``floor(0.25 n)`` of the smallest and as many of the largest (rliable's
+    definition); NaN for no values."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    return float(_st.trim_mean(x, 0.25)) if x.size else NAN
+
+
+def _std_rows(x: np.ndarray) -> np.ndarray:
+    if x.shape[-1] < 2:
+        return np.full(x.shape[:-1], NAN)
+    return np.std(x, ddof=1, axis=-1)
+
+
+STATISTICS = {
+    "mean": lambda x: np.mean(x, axis=-1),
+    "std": _std_rows,
+    "iqm": lambda x: _st.trim_mean(x, 0.25, axis=-1),
+}
+"""The summary statistics, each applied along the last axis of a ``(resamples, n)`` array."""
+
+
+def _stratified_resamples(
+    values: np.ndarray, strata: Sequence, rng: np.random.Generator, n_resamples: int
+) -> np.ndarray:
+    """``(n_resamples, n)``: each row resamples ``values`` with replacement within each
+    stratum (strata in sorted order; per stratum of ``n_k`` values one
+    ``rng.integers(0, n_k, size=(n_resamples, n_k))`` draw) and pools the strata."""
+    labels = np.asarray(strata)
+    parts = []
+    for label in sorted(set(labels.tolist())):
+        members = values[labels == label]
+        draws = rng.integers(0, members.size, size=(n_resamples, members.size))
+        parts.append(members[draws])
+    return np.concatenate(parts, axis=1)
+
+
+def _percentile_ci(stat: np.ndarray, confidence: float) -> tuple[float, float]:
+    stat = stat[np.isfinite(stat)]
+    if not stat.size:
+        return NAN, NAN
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(stat, [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
+def stratified_bootstrap_ci(
+    values: Sequence[float] | np.ndarray,
+    strata: Sequence,
+    statistic: str = "mean",
+    seed: int = 0,
+    n_resamples: int = 2000,
+    confidence: float = 0.95,
+) -> tuple[float, float]:
+    """Percentile CI of ``statistic`` (a :data:`STATISTICS` name) by stratified bootstrap.
+
+    rliable's stratified bootstrap: each resample draws, within every stratum (e.g. an
+    evaluation map), as many values as it holds, with replacement, and pools them; the
+    statistic of each pooled resample gives the bootstrap distribution, and the interval is
+    its ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` percentiles (``np.percentile``,
+    linear). The generator is ``np.random.default_rng(seed)``, so the same input and seed
+    give the same interval. ``(nan, nan)`` for no values (or a statistic undefined on every
+    resample, e.g. ``std`` of one value).
+    """
+    x = np.asarray(values, dtype=np.float64).ravel()
+    if not x.size:
+        return NAN, NAN
+    rng = np.random.default_rng(seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        stat = STATISTICS[statistic](_stratified_resamples(x, strata, rng, n_resamples))
+    return _percentile_ci(np.asarray(stat, dtype=np.float64), confidence)
+
+
+def stratified_diff_ci(
+    a: Sequence[float] | np.ndarray,
+    strata_a: Sequence,
+    b: Sequence[float] | np.ndarray,
+    strata_b: Sequence,
+    seed: int = 0,
+    n_resamples: int = 2000,
+    confidence: float = 0.95,
+) -> tuple[float, float]:
+    """Percentile CI of ``mean(a) - mean(b)``: ``a`` and ``b`` resampled independently, each
+    stratified as in :func:`stratified_bootstrap_ci` (``a`` drawn first, then ``b``, from one
+    ``np.random.default_rng(seed)``); ``(nan, nan)`` if either is empty."""
+    x = np.asarray(a, dtype=np.float64).ravel()
+    y = np.asarray(b, dtype=np.float64).ravel()
+    if not x.size or not y.size:
+        return NAN, NAN
+    rng = np.random.default_rng(seed)
+    ra = _stratified_resamples(x, strata_a, rng, n_resamples)
+    rb = _stratified_resamples(y, strata_b, rng, n_resamples)
+    return _percentile_ci(ra.mean(axis=1) - rb.mean(axis=1), confidence)
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm–Bonferroni adjusted p-values, in input order (SciPy has no Holm correction:
+    ``scipy.stats.false_discovery_control`` is Benjamini–Hochberg/Yekutieli only).
+
+    With the ``m`` finite p-values sorted ascending, ``p_(1) <= ... <= p_(m)``, the adjusted
+    ``p~_(i) = max_{j <= i} min(1, (m - j + 1) p_(j))``; NaN stays NaN and is not counted
+    in ``m``.
+    """
+    p = np.asarray(pvalues, dtype=np.float64)
+    out = np.full(p.shape, NAN)
+    finite = np.flatnonzero(np.isfinite(p))
+    order = finite[np.argsort(p[finite], kind="stable")]
+    m = order.size
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return [float(v) for v in out]

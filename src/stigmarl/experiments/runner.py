@@ -282,7 +282,7 @@ class JobRun:
     phases: dict[str, float]
     """``train_seconds`` and ``evaluate_seconds``: when the last job of each kind finished."""
     job_seconds: dict[str, float]
-    """Wall time of each job run by this call, by label."""
+    """Wall time of each job run by this call, by key."""
     started: float
     """``time.perf_counter()`` at the start of the run."""
 
@@ -483,7 +483,9 @@ def reproduce(
         phases["total_seconds"] = time.perf_counter() - run.started
         meta["wall_time"] = phases
         # wall time of each job run by this call (done.json holds none: it is byte-identical)
-        meta["job_seconds"] = run.job_seconds
+        meta["job_seconds"] = {
+            j.label: run.job_seconds[j.key] for j in jobs if j.key in run.job_seconds
+        }
         atomic_write_text(out / "run_info.json", _dumps(meta))
 
     run = run_jobs(jobs, out, _reproduce_header(protocol, env, train_config), options, assemble)
@@ -538,7 +540,7 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         "evaluate_seconds": phase_end.get("eval", 0.0),
     }
     job_seconds = {
-        j.label: status[j.key]["wall_seconds"] for j in todo if "wall_seconds" in status[j.key]
+        j.key: status[j.key]["wall_seconds"] for j in todo if "wall_seconds" in status[j.key]
     }
     return JobRun(jobs, status, reused, failed, damaged, phases, job_seconds, started)
 

@@ -1,0 +1,353 @@
+"""A study's statistics, figures and report (``summary.csv``, ``comparisons.csv``,
+``figures/``, ``report.md``, ``report.html``), from its ``episodes.csv`` rows.
+
+Statistics, per condition, method and metric, over the pooled runs (every seed on every
+evaluation map):
+
+- ``n``, ``mean``, ``std`` (sample, ``ddof=1``), ``iqm`` (:func:`~stigmarl.analysis.stats.iqm`),
+  each with a 95 % stratified-bootstrap percentile CI
+  (:func:`~stigmarl.analysis.stats.stratified_bootstrap_ci`): the strata are the evaluation
+  maps, so a resample redraws, for every map, that map's runs (one per seed) with replacement,
+  and pools the maps. :data:`BOOTSTRAP_RESAMPLES` resamples from
+  ``np.random.default_rng(BOOTSTRAP_SEED)``, a fresh generator for every interval.
+- Every method against the study's reference in the same condition: Welch's t, df and p
+  (:func:`~stigmarl.analysis.stats.welch` on the pooled runs), ``p_holm`` (Holm's correction
+  over every comparison of the study, all conditions and metrics together), Cohen's d, and
+  the stratified-bootstrap CI of ``mean(method) - mean(reference)``
+  (:func:`~stigmarl.analysis.stats.stratified_diff_ci`). The maps are shared, so the samples
+  are not truly independent; like the reproduction report, we treat them as independent.
+
+Numbers in the CSV files are ``repr`` of Python floats (``nan`` when undefined).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from stigmarl.analysis.document import (
+    Block,
+    Fig,
+    Heading,
+    Items,
+    Para,
+    Table,
+    render_html,
+    render_markdown,
+)
+from stigmarl.analysis.figures import render_figure
+from stigmarl.analysis.stats import (
+    STATISTICS,
+    cohens_d,
+    holm,
+    stratified_bootstrap_ci,
+    stratified_diff_ci,
+    welch,
+)
+from stigmarl.io import atomic_write_bytes, atomic_write_text
+from stigmarl.methods import get_method
+
+if TYPE_CHECKING:
+    from stigmarl.experiments.study import Study
+
+__all__ = ["comparison_rows", "summary_rows", "write_study_analysis"]
+
+BOOTSTRAP_SEED = 0
+BOOTSTRAP_RESAMPLES = 2000
+CONFIDENCE = 0.95
+
+METRIC_LABELS = {
+    "coverage_pct": "Coverage (%)",
+    "victims_pct": "Victims found (%)",
+    "first_victim_step": "Time to first victim (steps)",
+    "first_victim_found": "First victim found (fraction)",
+    "steps_to_90_coverage": "Steps to 90 % coverage",
+    "collisions": "Collisions",
+    "hazard_entries": "Hazard entries",
+    "team_return": "Team return",
+}
+
+
+def _values(rows: Sequence[dict], metric: str) -> tuple[np.ndarray, list[int]]:
+    return (
+        np.array([float(r[metric]) for r in rows], dtype=np.float64),
+        [int(r["map_index"]) for r in rows],
+    )
+
+
+def _groups(records: Sequence[dict]) -> dict[tuple[str, str], list[dict]]:
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["condition"], r["method"]), []).append(r)
+    return groups
+
+
+def _head(study: Study, cond_id: str) -> dict[str, Any]:
+    cond = next(c for c in study.conditions if c.id == cond_id)
+    return {"condition": cond.id, **cond.values, **cond.comm.as_dict()}
+
+
+def summary_rows(study: Study, records: Sequence[dict]) -> list[dict[str, Any]]:
+    """One row per condition x method x metric (module docstring)."""
+    groups = _groups(records)
+    rows = []
+    for cond in study.conditions:
+        for method in study.methods:
+            runs = groups.get((cond.id, method), [])
+            for metric in study.metrics:
+                x, maps = _values(runs, metric)
+                row = {**_head(study, cond.id), "method": method, "metric": metric, "n": x.size}
+                for name, fn in STATISTICS.items():
+                    row[name] = float(fn(x[None, :])[0]) if x.size else float("nan")
+                    lo, hi = stratified_bootstrap_ci(
+                        x, maps, name, BOOTSTRAP_SEED, BOOTSTRAP_RESAMPLES, CONFIDENCE
+                    )
+                    row[f"{name}_ci_low"], row[f"{name}_ci_high"] = lo, hi
+                rows.append(row)
+    return rows
+
+
+def comparison_rows(study: Study, records: Sequence[dict]) -> list[dict[str, Any]]:
+    """Every method against the reference, per condition and metric (module docstring)."""
+    groups = _groups(records)
+    rows = []
+    for cond in study.conditions:
+        ref = groups.get((cond.id, study.reference), [])
+        for method in study.methods:
+            if method == study.reference:
+                continue
+            runs = groups.get((cond.id, method), [])
+            for metric in study.metrics:
+                x, mx = _values(runs, metric)
+                y, my = _values(ref, metric)
+                lo, hi = stratified_diff_ci(
+                    x, mx, y, my, BOOTSTRAP_SEED, BOOTSTRAP_RESAMPLES, CONFIDENCE
+                )
+                diff = float(x.mean() - y.mean()) if x.size and y.size else float("nan")
+                rows.append(
+                    {
+                        **_head(study, cond.id),
+                        "method": method,
+                        "reference": study.reference,
+                        "metric": metric,
+                        "n": x.size,
+                        "n_reference": y.size,
+                        "mean_diff": diff,
+                        "diff_ci_low": lo,
+                        "diff_ci_high": hi,
+                        **welch(x, y),
+                        "cohens_d": cohens_d(x, y),
+                    }
+                )
+    for row, adjusted in zip(rows, holm([r["p"] for r in rows]), strict=True):
+        row["p_holm"] = adjusted
+    return rows
+
+
+def _csv(rows: Sequence[dict], columns: Sequence[str]) -> str:
+    import csv
+
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(columns)
+    for r in rows:
+        writer.writerow(
+            [
+                repr(float(v))
+                if isinstance(v, float)
+                else v
+                if isinstance(v, str)
+                else json.dumps(v)
+                for v in (r[c] for c in columns)
+            ]
+        )
+    return text.getvalue()
+
+
+# ---------------------------------------------------------------------- figures
+def _axis_values(study: Study, key: str) -> list[Any]:
+    values: list[Any] = []
+    for cond in study.conditions:
+        if cond.values[key] not in values:
+            values.append(cond.values[key])
+    return values
+
+
+def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "mean"):
+    """Each metric (rows) against ``key``'s values (an axis, ``Study.axes``), one panel per
+    combination of the other axes and the comm condition that occurs (columns), one line per
+    method with its ``stat`` and CI band."""
+    others = [k for k in study.axes if k != key]
+    panels = list(
+        dict.fromkeys(
+            (*(c.values[k] for k in others), (c.comm.mode, c.comm.dropout))
+            for c in study.conditions
+        )
+    )
+    xs = _axis_values(study, key)
+    numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in xs)
+    pos = np.array(xs if numeric else range(len(xs)), dtype=np.float64)
+    fig = Figure(figsize=(3.4 * len(panels), 2.6 * len(study.metrics)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(study.metrics), len(panels), squeeze=False)
+    index = {(r["condition"], r["method"], r["metric"]): r for r in summary}
+    for col, panel in enumerate(panels):
+        *fixed, (mode, dropout) = panel
+        conds = {}
+        for cond in study.conditions:
+            same = all(cond.values[k] == v for k, v in zip(others, fixed, strict=True))
+            if same and (cond.comm.mode, cond.comm.dropout) == (mode, dropout):
+                conds[xs.index(cond.values[key])] = cond.id
+        title = ", ".join([*(f"{k}={v}" for k, v in zip(others, fixed, strict=True)), mode])
+        for row, metric in enumerate(study.metrics):
+            ax = axes[row][col]
+            for method in study.methods:
+                m = get_method(method)
+                pts = [(pos[i], index[conds[i], method, metric]) for i in sorted(conds)]
+                x = np.array([p for p, _ in pts])
+                y = np.array([r[stat] for _, r in pts])
+                lo = np.array([r[f"{stat}_ci_low"] for _, r in pts])
+                hi = np.array([r[f"{stat}_ci_high"] for _, r in pts])
+                ax.plot(x, y, marker="o", color=m.colour, label=m.label)
+                ax.fill_between(x, lo, hi, color=m.colour, alpha=0.2, linewidth=0)
+            ax.set_xticks(pos, [str(v) for v in xs])
+            ax.set_xlabel(key)
+            if col == 0:
+                ax.set_ylabel(METRIC_LABELS.get(metric, metric))
+            if row == 0:
+                ax.set_title(title, fontsize=9)
+    axes[0][0].legend(fontsize=7)
+    return fig
+
+
+# ---------------------------------------------------------------------- report
+def _fmt(v: float, nd: int = 2) -> str:
+    return "—" if not np.isfinite(v) else f"{v:.{nd}f}"
+
+
+def _ci(r: Mapping, name: str) -> str:
+    return f"{_fmt(r[name])} [{_fmt(r[name + '_ci_low'])}, {_fmt(r[name + '_ci_high'])}]"
+
+
+def _p(v: float) -> str:
+    return "—" if not np.isfinite(v) else ("< 0.001" if v < 0.001 else f"{v:.3f}")
+
+
+def _blocks(study, summary, comparisons, figs, meta) -> list[Block]:
+    blocks: list[Block] = [
+        Heading(f"stigmarl — study {study.name}", level=1),
+        Para(
+            f"{len(study.conditions)} conditions x {len(study.methods)} methods, "
+            f"{study.spec['seeds']} seeds x {study.spec['maps']} evaluation maps per method and "
+            f"condition (eval seed {study.spec['eval_seed']}), preset `{study.spec['preset']}`; "
+            f"{meta['jobs']} distinct jobs (a job that several conditions share runs once)."
+        ),
+        Para(
+            "Per condition and method: mean, sample std and interquartile mean (IQM, "
+            "`scipy.stats.trim_mean(x, 0.25)`) over the pooled runs, each with a 95 % "
+            "stratified-bootstrap percentile CI (strata: evaluation maps; within each map the "
+            f"runs are resampled with replacement, maps pooled; {BOOTSTRAP_RESAMPLES} "
+            f"resamples, seed {BOOTSTRAP_SEED}). Comparisons: each method minus the reference "
+            f"`{study.reference}`, Welch's t-test (`scipy.stats.ttest_ind`, `equal_var=False`) "
+            "with p Holm-corrected over every comparison of the study, Cohen's d (pooled SD), "
+            "and the stratified-bootstrap CI of the mean difference."
+        ),
+        Heading("Conditions"),
+        Table(
+            ("Condition", *study.factors, "comm"),
+            tuple(
+                (c.id, *(str(v) for v in c.values.values()), str(c.comm)) for c in study.conditions
+            ),
+        ),
+    ]
+    for metric in study.metrics:
+        blocks.append(Heading(f"Summary — {METRIC_LABELS.get(metric, metric)}"))
+        blocks.append(
+            Table(
+                ("Condition", "Method", "n", "Mean [95 % CI]", "IQM [95 % CI]", "Std"),
+                tuple(
+                    (
+                        r["condition"],
+                        get_method(r["method"]).label,
+                        str(r["n"]),
+                        _ci(r, "mean"),
+                        _ci(r, "iqm"),
+                        _fmt(r["std"]),
+                    )
+                    for r in summary
+                    if r["metric"] == metric
+                ),
+            )
+        )
+    blocks.append(Heading(f"Comparisons with {get_method(study.reference).label}"))
+    blocks.append(
+        Table(
+            ("Condition", "Method", "Metric", "Δ mean [95 % CI]", "t", "df", "p", "p (Holm)", "d"),
+            tuple(
+                (
+                    r["condition"],
+                    get_method(r["method"]).label,
+                    r["metric"],
+                    f"{_fmt(r['mean_diff'])} [{_fmt(r['diff_ci_low'])}, {_fmt(r['diff_ci_high'])}]",
+                    _fmt(r["t"]),
+                    _fmt(r["df"], 1),
+                    _p(r["p"]),
+                    _p(r["p_holm"]),
+                    _fmt(r["cohens_d"]),
+                )
+                for r in comparisons
+            ),
+        )
+    )
+    blocks.append(Heading("Figures"))
+    for name, (caption, png) in figs.items():
+        blocks.append(Fig(name, caption, png))
+    if not figs:
+        blocks.append(Para("No figures: the study varies no key."))
+    blocks.append(Heading("Run metadata"))
+    blocks.append(Items(tuple(f"{k}: {v}" for k, v in meta.items())))
+    return blocks
+
+
+SUMMARY_STATS = tuple(f"{s}{suffix}" for s in STATISTICS for suffix in ("", "_ci_low", "_ci_high"))
+
+
+def write_study_analysis(
+    out: str | Path, study: Study, records: Sequence[dict], meta: Mapping[str, Any]
+) -> None:
+    """Write ``summary.csv``, ``comparisons.csv``, ``figures/by_<key>.png|svg`` (one per
+    axis) and ``report.md`` / ``report.html`` under ``out``."""
+    out = Path(out)
+    head = ("condition", *study.factors, "comm", "dropout")
+    summary = summary_rows(study, records)
+    comparisons = comparison_rows(study, records)
+    atomic_write_text(
+        out / "summary.csv", _csv(summary, (*head, "method", "metric", "n", *SUMMARY_STATS))
+    )
+    comp_cols = (*head, "method", "reference", "metric", "n", "n_reference", "mean_diff")
+    comp_cols += ("diff_ci_low", "diff_ci_high", "t", "df", "p", "p_holm", "cohens_d")
+    atomic_write_text(out / "comparisons.csv", _csv(comparisons, comp_cols))
+    figs: dict[str, tuple[str, bytes]] = {}
+    for key in study.axes:
+        fig = factor_figure(study, summary, key)
+        png, svg = render_figure(fig)
+        fig.clear()
+        name = f"by_{key}"
+        atomic_write_bytes(out / "figures" / f"{name}.png", png)
+        atomic_write_bytes(out / "figures" / f"{name}.svg", svg)
+        caption = (
+            f"Each metric against {key}: mean over the pooled runs with its 95 % "
+            "stratified-bootstrap CI band, one line per method; one panel per value of the "
+            "other factors."
+        )
+        figs[name] = (caption, png)
+    blocks = _blocks(study, summary, comparisons, figs, dict(meta))
+    atomic_write_text(out / "report.md", render_markdown(blocks))
+    atomic_write_text(out / "report.html", render_html(blocks))

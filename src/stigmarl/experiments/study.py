@@ -1,0 +1,551 @@
+"""Studies: a research question as one declarative TOML file, run on the job runner.
+
+A study file (``studies/*.toml``)::
+
+    preset = "paper"                 # env preset of the base config
+    methods = ["frontier", "hybrid"] # registered methods, in the order of tables and figures
+    reference = "frontier"           # every other method is compared with this one
+    seeds = 3                        # run seeds (training seeds of learned methods)
+    maps = 10                        # evaluation maps
+    eval_seed = 0                    # root seed of the evaluation maps and run streams
+    episodes = 300                   # training episodes (a grid may vary it)
+    comm = [{ comm = "global" }]     # comm conditions: tables of comm (and dropout, local)
+    metrics = ["coverage_pct"]       # metrics of summary.csv, comparisons.csv, figures
+    [base]                           # env and training keys on top of the preset
+    [grid]                           # config key -> list of values: Cartesian product
+    [[conditions]]                   # explicit conditions (tables of config keys)
+
+Only ``methods`` and ``reference`` are required. A study's config conditions are every
+explicit condition crossed with every grid point (without ``[[conditions]]``: the grid points;
+without ``[grid]``: the explicit conditions; without both: the base alone); each is crossed
+with every ``comm`` entry. Grid and condition values override ``[base]``. A *factor* is a
+key that a grid or the explicit conditions set; ``episodes.csv`` has a column per factor.
+Figures are drawn against each grid key and the first key of the explicit conditions.
+
+Jobs come from :func:`~stigmarl.experiments.protocol.plan_jobs`, one set per condition; a
+job's key hashes only what can change its result, so a job two conditions share (a
+rule-based method under a grid of training keys) has one key and runs once.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import itertools
+import json
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from stigmarl import __version__
+from stigmarl.config import PRESETS, ConfigError, EnvConfig
+from stigmarl.config import resolve_config as resolve_env
+from stigmarl.evaluation import RECORD_COLUMNS
+from stigmarl.experiments.protocol import Job, plan_jobs
+from stigmarl.experiments.runner import (
+    JobRun,
+    RunOptions,
+    _check_jobs,
+    _dumps,
+    _read_records,
+    run_jobs,
+)
+from stigmarl.io import atomic_write_text
+from stigmarl.methods import get_method, method_names
+from stigmarl.sim.comm import Comm
+from stigmarl.sim.episode import METRIC_NAMES
+from stigmarl.training import TrainConfig
+
+__all__ = ["Condition", "Study", "StudyResult", "load_study", "parse_study", "run_study"]
+
+FORMAT = "stigmarl-study"
+FORMAT_VERSION = 1
+DEFAULT_METRICS = ("coverage_pct", "victims_pct", "steps_to_90_coverage")
+
+_ENV_KEYS = frozenset(EnvConfig.__dataclass_fields__) - {"_map"}
+_TRAIN_KEYS = frozenset(TrainConfig.keys())
+CONFIG_KEYS = _ENV_KEYS | _TRAIN_KEYS
+"""Keys a grid or a condition may set: every env and training key."""
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One condition: its factor values, comm setting, configs and evaluation jobs."""
+
+    id: str
+    values: dict[str, Any]
+    """Factor key -> value (``Study.factors`` order)."""
+    comm: Comm
+    env: EnvConfig
+    train: TrainConfig
+    evals: tuple[Job, ...]
+    """Its evaluation jobs, method-major then seed."""
+
+    @property
+    def label(self) -> str:
+        """E.g. ``n_drones=5, height=20, global``."""
+        parts = [f"{k}={v}" for k, v in self.values.items()]
+        return ", ".join([*parts, str(self.comm)])
+
+
+@dataclass(frozen=True)
+class Study:
+    """A parsed, validated study file (module docstring)."""
+
+    name: str
+    spec: dict[str, Any]
+    """The normalised file content (every key, defaults filled in); ``study_hash`` hashes it."""
+    factors: tuple[str, ...]
+    conditions: tuple[Condition, ...]
+    jobs: tuple[Job, ...]
+    """Every distinct job, training jobs first."""
+
+    @property
+    def axes(self) -> tuple[str, ...]:
+        """The factors figures are drawn against: every grid key, and the first key of the
+        explicit conditions (which stands for them: their other keys vary with it)."""
+        explicit = self.spec["conditions"]
+        return (*self.spec["grid"], *list(explicit[0])[:1]) if explicit else (*self.spec["grid"],)
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        return tuple(self.spec["methods"])
+
+    @property
+    def reference(self) -> str:
+        return self.spec["reference"]
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        return tuple(self.spec["metrics"])
+
+    @property
+    def study_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.spec, sort_keys=True).encode()).hexdigest()[:24]
+
+    def header(self) -> dict[str, Any]:
+        """The manifest fields of this study (the runner adds the jobs)."""
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "stigmarl_version": __version__,
+            "study": self.spec,
+            "study_hash": self.study_hash,
+            "conditions": [
+                {
+                    "id": c.id,
+                    "values": c.values,
+                    **c.comm.as_dict(),
+                    "jobs": [j.key for j in c.evals],
+                }
+                for c in self.conditions
+            ],
+        }
+
+
+# ---------------------------------------------------------------------- parsing
+def _fail(key: str, reason: str) -> ConfigError:
+    return ConfigError(f"{key}: {reason}")
+
+
+def _int(data: dict, key: str, default: int, low: int) -> int:
+    v = data.get(key, default)
+    if not isinstance(v, int) or isinstance(v, bool) or v < low:
+        raise _fail(key, f"must be an integer >= {low}, got {v!r}")
+    return v
+
+
+def _names(data: dict, key: str, allowed: tuple[str, ...], default: Any = None) -> list[str]:
+    v = data.get(key, default)
+    if v is None:
+        raise _fail(key, "is required (a list of names)")
+    if isinstance(v, str) or not isinstance(v, list) or not v:
+        raise _fail(key, f"expected a non-empty list of names, got {v!r}")
+    bad = [m for m in v if m not in allowed]
+    if bad:
+        raise _fail(key, f"unknown name {bad[0]!r} (choose from {', '.join(allowed)})")
+    if len(set(v)) != len(v):
+        raise _fail(key, f"a name is listed twice in {v!r}")
+    return list(v)
+
+
+def _config_table(table: Any, where: str, allow_episodes: bool = True) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise _fail(where, f"expected a table of config keys, got {table!r}")
+    for key in table:
+        if key not in CONFIG_KEYS or (key == "episodes" and not allow_episodes):
+            reason = (
+                "set it with the top-level episodes key"
+                if key == "episodes"
+                else "unknown key (not an env or training key)"
+            )
+            raise _fail(f"{where}.{key}", reason)
+    return dict(table)
+
+
+def _comms(data: dict) -> list[Comm]:
+    raw = data.get("comm", [{"comm": "global"}])
+    if not isinstance(raw, list) or not raw:
+        raise _fail("comm", f"expected a non-empty list of tables, got {raw!r}")
+    out = []
+    for i, entry in enumerate(raw):
+        if not isinstance(entry, dict) or "comm" not in entry:
+            raise _fail(f"comm[{i}]", f"expected a table with comm (and dropout), got {entry!r}")
+        extra = set(entry) - {"comm", "dropout"}
+        if extra:
+            raise _fail(f"comm[{i}].{sorted(extra)[0]}", "unknown key (comm, dropout)")
+        try:
+            out.append(Comm.of(entry["comm"], entry.get("dropout")))
+        except ValueError as exc:
+            raise _fail(f"comm[{i}]", str(exc)) from None
+    if len(set(out)) != len(out):
+        raise _fail("comm", "a comm condition is listed twice")
+    return out
+
+
+TOP_KEYS = (
+    "preset",
+    "methods",
+    "reference",
+    "seeds",
+    "maps",
+    "eval_seed",
+    "episodes",
+    "comm",
+    "metrics",
+    "base",
+    "grid",
+    "conditions",
+)
+"""Every key a study file may hold."""
+
+
+def parse_study(data: dict[str, Any], name: str = "study") -> Study:
+    """Validate a study file's content and build its conditions and jobs.
+
+    Raises :class:`ConfigError` with one line, ``<key>: <reason>``, for the first problem.
+    """
+    for key in data:
+        if key not in TOP_KEYS:
+            raise _fail(key, f"unknown key (choose from {', '.join(TOP_KEYS)})")
+    preset = data.get("preset", "paper")
+    if preset not in PRESETS:
+        raise _fail("preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    methods = _names(data, "methods", method_names())
+    reference = data.get("reference")
+    if reference not in methods:
+        raise _fail("reference", f"{reference!r} is not among the methods ({', '.join(methods)})")
+    learned = [m for m in methods if get_method(m).learned]
+    base = _config_table(data.get("base", {}), "base", allow_episodes=False)
+    grid = _config_table(data.get("grid", {}), "grid")
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise _fail(f"grid.{key}", f"expected a non-empty list of values, got {values!r}")
+        if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
+            raise _fail(f"grid.{key}", f"a value is listed twice in {values!r}")
+    explicit = data.get("conditions", [])
+    if not isinstance(explicit, list):
+        raise _fail("conditions", f"expected a list of tables, got {explicit!r}")
+    explicit = [_config_table(c, f"conditions[{i}]") for i, c in enumerate(explicit)]
+    for i, cond in enumerate(explicit):
+        if not cond:
+            raise _fail(f"conditions[{i}]", "an empty condition (set at least one key)")
+        if set(cond) != set(explicit[0]):
+            raise _fail(
+                f"conditions[{i}]",
+                f"sets {', '.join(sorted(cond))} but conditions[0] sets "
+                f"{', '.join(sorted(explicit[0]))} (every condition sets the same keys)",
+            )
+        both = sorted(set(cond) & set(grid))
+        if both:
+            raise _fail(f"conditions[{i}].{both[0]}", "also a grid key (set it in one place)")
+    cond_keys = list(explicit[0]) if explicit else []
+    for where, key in [("grid", k) for k in grid] + [("conditions", k) for k in cond_keys]:
+        if key in _TRAIN_KEYS and not learned:
+            raise _fail(
+                f"{where}.{key}",
+                f"a training key, and no method of the study is learned "
+                f"(methods: {', '.join(methods)}); it changes nothing",
+            )
+    metrics = _names(data, "metrics", METRIC_NAMES, list(DEFAULT_METRICS))
+    spec = {
+        "preset": preset,
+        "methods": methods,
+        "reference": reference,
+        "seeds": _int(data, "seeds", 3, 1),
+        "maps": _int(data, "maps", 10, 1),
+        "eval_seed": _int(data, "eval_seed", 0, 0),
+        "episodes": _int(data, "episodes", TrainConfig().episodes, 1),
+        "comm": [c.as_dict() for c in _comms(data)],
+        "metrics": metrics,
+        "base": base,
+        "grid": grid,
+        "conditions": explicit,
+    }
+    factors = (*grid, *cond_keys)
+    points = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())]
+    config_points = [{**c, **p} for c in (explicit or [{}]) for p in points]
+    comms = [Comm.of(c["comm"], c["dropout"]) for c in spec["comm"]]
+    n = len(config_points) * len(comms)
+    width = len(str(n - 1))
+    conditions: list[Condition] = []
+    planned: list[Job] = []
+    for point in config_points:
+        values = {k: point[k] for k in factors}
+        env, tc = _configs(spec, point, values)
+        for comm in comms:
+            evals = plan_jobs(
+                env,
+                tc,
+                learned=learned,
+                seeds=spec["seeds"],
+                maps=spec["maps"],
+                eval_seed=spec["eval_seed"],
+                evals=[(m, comm) for m in methods],
+            )
+            planned.extend(evals)
+            conditions.append(
+                Condition(
+                    f"c{len(conditions):0{width}d}",
+                    values,
+                    comm,
+                    env,
+                    tc,
+                    tuple(j for j in evals if j.kind == "eval"),
+                )
+            )
+    return Study(name, spec, factors, tuple(conditions), _distinct(planned))
+
+
+def _configs(spec: dict, point: dict, values: dict) -> tuple[EnvConfig, TrainConfig]:
+    """The env and training configs of one condition (its type errors name the condition)."""
+    merged = {"episodes": spec["episodes"], **spec["base"], **point}
+    env_vals = {k: v for k, v in merged.items() if k in _ENV_KEYS}
+    train_vals = {k: v for k, v in merged.items() if k in _TRAIN_KEYS}
+    where = ", ".join(f"{k}={v!r}" for k, v in values.items()) or "the base"
+    try:
+        return resolve_env(spec["preset"], None, env_vals), TrainConfig(**train_vals)
+    except (ConfigError, ValueError) as exc:
+        raise ConfigError(f"{exc} (in the condition {where})") from None
+
+
+def _distinct(jobs: list[Job]) -> tuple[Job, ...]:
+    """Each job once (the first of equal keys), training jobs first, order kept."""
+    seen: dict[str, Job] = {}
+    for job in [j for j in jobs if j.kind == "train"] + [j for j in jobs if j.kind != "train"]:
+        seen.setdefault(job.key, job)
+    return tuple(seen.values())
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study file (:func:`parse_study`); its name is the file's stem."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"study: cannot read {p}: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"study: {p} is not valid TOML: {exc}") from None
+    return parse_study(data, p.stem)
+
+
+# ---------------------------------------------------------------------- running
+@dataclass(frozen=True)
+class StudyResult:
+    """Outcome of :func:`run_study`."""
+
+    out: Path
+    jobs: int
+    reused: int
+    failed: list[dict[str, Any]]
+    seconds: float
+
+
+def _cell(v: Any) -> str:
+    return v if isinstance(v, str) else json.dumps(v)
+
+
+def episode_columns(study: Study) -> tuple[str, ...]:
+    """Columns of a study's ``episodes.csv``."""
+    return ("condition", *study.factors, *RECORD_COLUMNS)
+
+
+def _write_episodes(study: Study, out: Path) -> list[dict[str, Any]]:
+    """Write ``episodes.csv`` (every condition's runs, condition order) and return its rows."""
+    text = io.StringIO()
+    text.write(",".join(episode_columns(study)) + "\n")
+    records: list[dict[str, Any]] = []
+    for cond in study.conditions:
+        prefix = io.StringIO()
+        csv.writer(prefix, lineterminator="").writerow(
+            [cond.id, *(_cell(v) for v in cond.values.values())]
+        )
+        for job in cond.evals:
+            path = out / "jobs" / job.key / "episodes.csv"
+            for line in path.read_text().splitlines()[1:]:
+                text.write(f"{prefix.getvalue()},{line}\n")
+            records.extend(
+                {"condition": cond.id, **cond.values, **rec} for rec in _read_records(path)
+            )
+    atomic_write_text(out / "episodes.csv", text.getvalue())
+    return records
+
+
+TIMING_COLUMNS = (
+    "key",
+    "kind",
+    "method",
+    "cells",
+    "drones",
+    "steps",
+    "episodes",
+    "seconds",
+    "seconds_per_episode",
+)
+
+
+def _write_timing(study: Study, out: Path, run: JobRun) -> None:
+    """``timing.csv``: wall seconds of each job this call ran (reused jobs have no row); not
+    one of the byte-identical outputs."""
+    env_of = {j.key: c.env for c in study.conditions for j in c.evals}
+    train_of: dict[str, TrainConfig] = {}
+    for cond in study.conditions:
+        for job in cond.evals:
+            for dep in job.depends:
+                env_of[dep], train_of[dep] = cond.env, cond.train
+    lines = [",".join(TIMING_COLUMNS)]
+    for job in study.jobs:
+        if job.key not in run.job_seconds:
+            continue
+        env = env_of[job.key]
+        episodes = train_of[job.key].episodes if job.kind == "train" else study.spec["maps"]
+        sec = run.job_seconds[job.key]
+        row = (job.key, job.kind, job.method, env.height * env.width, env.n_drones)
+        row += (env.max_steps, episodes, f"{sec:.4f}", f"{sec / episodes:.6f}")
+        lines.append(",".join(str(v) for v in row))
+    atomic_write_text(out / "timing.csv", "\n".join(lines) + "\n")
+
+
+def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult:
+    """Run (or resume) ``study`` into ``out``: the jobs (:func:`~stigmarl.experiments.runner.
+    run_jobs`), then ``episodes.csv``, ``summary.csv``, ``comparisons.csv``, the figures and
+    the report (:mod:`stigmarl.analysis.study`), and ``timing.csv`` / ``run_info.json``.
+
+    Everything but ``timing.csv``, ``run_info.json`` and the report's "Run metadata" section
+    is byte-identical whatever the workers, the backend or the resumes.
+    """
+    from stigmarl.analysis.study import write_study_analysis
+
+    out = Path(out)
+
+    def assemble(run: JobRun) -> None:
+        t0 = time.perf_counter()
+        records = _write_episodes(study, out)
+        meta = {  # the report's metadata: the same in every run of the study
+            "study": study.name,
+            "study_hash": study.study_hash,
+            "stigmarl": __version__,
+            "jobs": len(study.jobs),
+        }
+        write_study_analysis(out, study, records, meta)
+        _write_timing(study, out, run)
+        meta["jobs_reused"] = run.reused
+        meta["backend"] = options.backend
+        meta["workers"] = options.workers or "every core"
+        meta["wall_time"] = {
+            **run.phases,
+            "analysis_seconds": time.perf_counter() - t0,
+            "total_seconds": time.perf_counter() - run.started,
+        }
+        atomic_write_text(out / "run_info.json", _dumps(meta))
+
+    start = time.perf_counter()
+    run = run_jobs(list(study.jobs), out, study.header(), options, assemble)
+    return StudyResult(out, len(study.jobs), run.reused, run.failed, time.perf_counter() - start)
+
+
+# ---------------------------------------------------------------------- dry run
+CALIBRATION_STEPS = 20
+"""Steps of each calibration episode (the estimate scales them to ``max_steps``)."""
+
+
+@dataclass(frozen=True)
+class DryRun:
+    """What :func:`dry_run` found: job counts and an estimated CPU time."""
+
+    jobs: int
+    cached: int
+    cpu_seconds: float
+    """Estimated single-core seconds of the jobs that would run."""
+    per_condition: dict[str, int] = field(default_factory=dict)
+    """New jobs per condition id (a shared job counts for its first condition)."""
+
+
+def _episode_seconds(method: str, env: EnvConfig) -> tuple[float, float]:
+    """``(fixed, per_episode)`` estimated seconds of a job of ``method`` on ``env``: a run of
+    one ``CALIBRATION_STEPS``-step episode takes ``fixed + e`` and one of two ``fixed + 2 e``
+    (a training run for a learned method, whose ``e`` also stands for its evaluation
+    episodes); ``e`` is scaled to ``max_steps``. A first, untimed run compiles the kernels."""
+    import tempfile
+
+    from stigmarl.evaluation import evaluate
+    from stigmarl.training import train
+
+    short = env.replace(max_steps=min(env.max_steps, CALIBRATION_STEPS))
+
+    def timed(episodes: int) -> float:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            if get_method(method).learned:
+                tc = TrainConfig(episodes=episodes, checkpoint_every=episodes)
+                train(method, 0, short, tc, Path(tmp) / "m", force=True)
+            else:
+                evaluate(method, short, maps=episodes, seeds=[0])
+            return time.perf_counter() - t0
+
+    timed(1)  # compiles the kernels of a first call
+    one = timed(1)
+    per_episode = max(0.0, timed(2) - one)
+    return max(0.0, one - per_episode), per_episode * env.max_steps / short.max_steps
+
+
+def dry_run(
+    study: Study,
+    out: str | Path,
+    calibrate: Callable[[str, EnvConfig], tuple[float, float]] = _episode_seconds,
+) -> DryRun:
+    """Count the jobs ``out`` already holds (:func:`~stigmarl.experiments.runner.verify_job`)
+    and estimate the CPU time of the rest from ``calibrate(method, env)``, ``(fixed,
+    per_episode)`` seconds (once per method and distinct env config): a job costs ``fixed``
+    plus ``per_episode`` times its episodes (``episodes`` to train, ``maps`` to evaluate).
+    Runs no job and changes nothing."""
+    out = Path(out)
+    status, _ = _check_jobs(list(study.jobs), out / "jobs") if (out / "jobs").is_dir() else ({}, [])
+    env_of: dict[str, tuple[EnvConfig, TrainConfig]] = {}
+    first: dict[str, str] = {}
+    for cond in study.conditions:
+        for job in cond.evals:
+            for key in (job.key, *job.depends):
+                env_of.setdefault(key, (cond.env, cond.train))
+                first.setdefault(key, cond.id)
+    cost: dict[tuple[str, str], tuple[float, float]] = {}
+    seconds = 0.0
+    per_condition = {c.id: 0 for c in study.conditions}
+    for job in study.jobs:
+        if job.key in status:
+            continue
+        env, tc = env_of[job.key]
+        probe = (job.method, env.config_hash())
+        if probe not in cost:
+            cost[probe] = calibrate(job.method, env)
+        episodes = tc.episodes if job.kind == "train" else study.spec["maps"]
+        fixed, per_episode = cost[probe]
+        seconds += fixed + per_episode * episodes
+        per_condition[first[job.key]] += 1
+    return DryRun(len(study.jobs), len(status), seconds, per_condition)
