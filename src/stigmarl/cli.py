@@ -204,6 +204,24 @@ def _parser() -> argparse.ArgumentParser:
         "list the damaged ones and change nothing",
     )
 
+    st = sub.add_parser("study", help="run a study file: a grid of conditions, statistics, report")
+    st.add_argument("file", type=Path, help="study TOML file (see studies/)")
+    st.add_argument("--out", type=Path, help="output folder (default results/studies/STEM)")
+    st.add_argument(
+        "--workers", type=_int_flag("--workers"), help="parallel jobs (default: every core)"
+    )
+    st.add_argument("--backend", default="local", choices=["local", "ray"])
+    st.add_argument("--ray-address", help="HOST:PORT of a running Ray cluster (--backend ray)")
+    st.add_argument(
+        "--resume", action="store_true", help="reuse the finished (verified) jobs in --out"
+    )
+    st.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the conditions, the jobs (new and cached) and an estimated CPU time; "
+        "run nothing",
+    )
+
     rl = sub.add_parser(
         "replay",
         help="re-simulate one evaluation run as a GIF, MP4 or HTML replay (and an .npz record)",
@@ -609,6 +627,61 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- study
+def _cmd_study(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from stigmarl.experiments.runner import RunOptions
+    from stigmarl.experiments.study import check_out, dry_run, load_study, run_study
+    from stigmarl.progress import Progress
+
+    study = load_study(args.file)
+    out = args.out or Path("results") / "studies" / args.file.stem
+    options = RunOptions(args.workers, args.backend, args.ray_address, args.resume).checked()
+    check_out(study, out)
+    if args.dry_run:
+        plan = dry_run(study, out)
+        for cond in study.conditions:
+            print(f"{cond.id}: {cond.label} ({plan.per_condition[cond.id]} new jobs)")
+        new = plan.jobs - plan.cached
+        print(
+            f"{len(study.conditions)} conditions, {plan.jobs} distinct jobs ({new} new, "
+            f"{plan.cached} cached in {out}); estimated CPU time {plan.cpu_seconds:.1f} s "
+            f"(about {plan.cpu_seconds / options.workers:.1f} s on {options.workers} workers); "
+            "nothing run"
+        )
+        return 0
+    bar: Progress | None = None
+
+    def progress(done: int, total: int, label: str) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = Progress(total, f"study {study.name}", unit="job", initial=done)
+            return
+        bar.update(done - bar.done)
+
+    res = run_study(study, out, dataclasses.replace(options, progress=progress))
+    if bar is not None:
+        bar.close()
+    if res.failed:
+        for f in res.failed:
+            print(
+                f"stigmarl: {f['label']} [{f['key']}]: {f['status']}: {f.get('error', '')}",
+                file=sys.stderr,
+            )
+        print(
+            f"stigmarl: {len(res.failed)} of {res.jobs} jobs did not finish; the others are "
+            f"kept in {out}/jobs (fix and rerun with --resume)",
+            file=sys.stderr,
+        )
+        return 1
+    print(
+        f"study '{study.name}': {len(study.conditions)} conditions, {res.jobs} jobs "
+        f"({res.reused} reused) in {res.seconds:.1f} s -> {out}/report.md, report.html"
+    )
+    return 0
+
+
 # ---------------------------------------------------------------------- replay
 def _cmd_replay(args: argparse.Namespace) -> int:
     from stigmarl import replay as rp
@@ -722,6 +795,7 @@ _COMMANDS = {
     "evaluate": _cmd_evaluate,
     "reproduce": _cmd_reproduce,
     "replay": _cmd_replay,
+    "study": _cmd_study,
     "config": _cmd_config,
     "map": _cmd_map,
 }

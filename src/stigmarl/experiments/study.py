@@ -60,7 +60,17 @@ from stigmarl.sim.comm import Comm
 from stigmarl.sim.episode import METRIC_NAMES
 from stigmarl.training import TrainConfig
 
-__all__ = ["Condition", "Study", "StudyResult", "load_study", "parse_study", "run_study"]
+__all__ = [
+    "Condition",
+    "DryRun",
+    "Study",
+    "StudyResult",
+    "check_out",
+    "dry_run",
+    "load_study",
+    "parse_study",
+    "run_study",
+]
 
 FORMAT = "stigmarl-study"
 FORMAT_VERSION = 1
@@ -432,6 +442,25 @@ def _write_timing(study: Study, out: Path, run: JobRun) -> None:
     atomic_write_text(out / "timing.csv", "\n".join(lines) + "\n")
 
 
+def check_out(study: Study, out: str | Path) -> None:
+    """:class:`ConfigError` if ``out`` holds a study whose hash differs from ``study``'s (or
+    a run that is not a study); nothing is read but its ``manifest.json``."""
+    manifest = Path(out) / "manifest.json"
+    if not manifest.is_file():
+        return
+    try:
+        old = json.loads(manifest.read_text())
+    except ValueError:
+        raise ConfigError(f"--out: {manifest} is not valid JSON") from None
+    if not isinstance(old, dict) or old.get("format") != FORMAT:
+        raise ConfigError(f"--out: {out} holds a run that is not a study")
+    if old.get("study_hash") != study.study_hash:
+        raise ConfigError(
+            f"--out: {out} holds another study (study_hash {old.get('study_hash')}, "
+            f"this one {study.study_hash})"
+        )
+
+
 def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult:
     """Run (or resume) ``study`` into ``out``: the jobs (:func:`~stigmarl.experiments.runner.
     run_jobs`), then ``episodes.csv``, ``summary.csv``, ``comparisons.csv``, the figures and
@@ -443,6 +472,7 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
     from stigmarl.analysis.study import write_study_analysis
 
     out = Path(out)
+    check_out(study, out)
 
     def assemble(run: JobRun) -> None:
         t0 = time.perf_counter()

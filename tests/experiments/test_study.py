@@ -1,0 +1,183 @@
+"""``stigmarl study``: parsing and its one-line errors, shared jobs, and the quick scaling
+study end to end (1 vs 2 workers byte for byte, resume after a lost job, dry run)."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+
+import pytest
+
+from stigmarl.cli import main
+from stigmarl.config import ConfigError
+from stigmarl.experiments.study import load_study, parse_study
+
+ROOT = Path(__file__).resolve().parents[2]
+QUICK = ROOT / "studies" / "scaling-quick.toml"
+VARYING = {"run_info.json", "timing.csv"}  # wall times: allowed to differ
+
+BASE = {"preset": "smoke", "methods": ["random", "hybrid"], "reference": "random"}
+BASE |= {"seeds": 2, "maps": 2, "episodes": 5}
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name not in VARYING
+    }
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"colour": 1}, "colour: unknown key"),
+        ({"grid": {"bogus": [1]}}, "grid.bogus: unknown key"),
+        ({"grid": {"n_drones": []}}, "grid.n_drones: expected a non-empty list"),
+        ({"grid": {"n_drones": 3}}, "grid.n_drones: expected a non-empty list"),
+        ({"grid": {"n_drones": ["three"]}}, "n_drones: "),
+        ({"grid": {"learning_rate": [0.1, "x"]}}, "learning_rate: expected a finite number"),
+        ({"reference": "frontier"}, "reference: 'frontier' is not among the methods"),
+        ({"methods": ["random", "nope"]}, "methods: unknown name 'nope'"),
+        ({"base": {"episodes": 3}}, "base.episodes: set it with the top-level episodes key"),
+        ({"comm": [{"comm": "global", "dropout": 0.5}]}, "comm[0]: dropout"),
+        ({"seeds": 0}, "seeds: must be an integer >= 1"),
+        (
+            {"grid": {"n_drones": [2, 3]}, "conditions": [{"n_drones": 2}]},
+            "conditions[0].n_drones: also a grid key",
+        ),
+    ],
+)
+def test_bad_study_is_one_config_error(change, needle) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_study({**BASE, **change})
+    assert needle in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_training_grid_key_needs_a_learned_method() -> None:
+    data = {**BASE, "methods": ["random", "frontier"], "grid": {"learning_rate": [0.1, 0.2]}}
+    with pytest.raises(ConfigError, match=r"grid.learning_rate: a training key, and no method"):
+        parse_study(data)
+
+
+def test_wrong_type_names_the_condition() -> None:
+    with pytest.raises(ConfigError, match=r"^n_drones: .*\(in the condition n_drones='x'\)$"):
+        parse_study({**BASE, "grid": {"n_drones": [2, "x"]}})
+
+
+def test_conditions_are_explicit_x_grid_x_comm() -> None:
+    data = {
+        **BASE,
+        "grid": {"n_drones": [2, 3]},
+        "conditions": [{"height": 12, "width": 12}, {"height": 14, "width": 14}],
+        "comm": [{"comm": "global"}, {"comm": "local", "dropout": 0.5}],
+    }
+    study = parse_study(data)
+    assert study.factors == ("n_drones", "height", "width")
+    assert study.axes == ("n_drones", "height")
+    got = [(c.values["height"], c.values["n_drones"], str(c.comm)) for c in study.conditions]
+    assert got[:3] == [(12, 2, "global"), (12, 2, "local (dropout 0.5)"), (12, 3, "global")]
+    assert len(got) == 8 and len(set(got)) == 8
+    assert study.conditions[-1].env.height == 14 and study.conditions[-1].env.n_drones == 3
+
+
+def test_a_job_no_grid_key_can_change_is_shared() -> None:
+    study = parse_study({**BASE, "grid": {"learning_rate": [0.1, 0.2, 0.3]}})
+    per_condition = [{j.method: [] for j in c.evals} for c in study.conditions]
+    for c, by_method in zip(study.conditions, per_condition, strict=True):
+        for j in c.evals:
+            by_method[j.method].append(j.key)
+    # the random walk reads no training key: one set of jobs, shared by the three conditions
+    assert per_condition[0]["random"] == per_condition[1]["random"] == per_condition[2]["random"]
+    assert len({k for p in per_condition for k in p["hybrid"]}) == 3 * 2
+    kinds = [j.kind for j in study.jobs]
+    assert kinds == ["train"] * 6 + ["eval"] * (2 + 6)  # 2 random evals once, 6 hybrid evals
+    assert len({j.key for j in study.jobs}) == len(study.jobs)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("study") / "w2"
+    assert main(["study", str(QUICK), "--out", str(out), "--workers", "2"]) == 0
+    return out
+
+
+def test_quick_study_outputs(quick_run: Path) -> None:
+    study = load_study(QUICK)
+    for name in ("episodes.csv", "summary.csv", "comparisons.csv", "report.md", "report.html"):
+        assert (quick_run / name).is_file()
+    rows = list(csv.DictReader((quick_run / "episodes.csv").open()))
+    n_runs = len(study.conditions) * len(study.methods) * 2 * 2  # seeds x maps
+    assert len(rows) == n_runs
+    assert list(rows[0])[:7] == ["condition", *study.factors]
+    summary = list(csv.DictReader((quick_run / "summary.csv").open()))
+    assert len(summary) == len(study.conditions) * len(study.methods) * len(study.metrics)
+    assert all(
+        float(r["mean_ci_low"]) <= float(r["mean"]) <= float(r["mean_ci_high"]) for r in summary
+    )
+    comps = list(csv.DictReader((quick_run / "comparisons.csv").open()))
+    assert {r["reference"] for r in comps} == {"frontier"}
+    assert len(comps) == len(study.conditions) * 3 * len(study.metrics)
+    assert sorted(p.name for p in (quick_run / "figures").iterdir()) == [
+        "by_height.png",
+        "by_height.svg",
+        "by_n_drones.png",
+        "by_n_drones.svg",
+    ]
+    assert len(list((quick_run / "jobs").iterdir())) == len(study.jobs)
+    timing = list(csv.DictReader((quick_run / "timing.csv").open()))
+    assert len(timing) == len(study.jobs) and all(float(r["seconds"]) > 0 for r in timing)
+
+
+def test_one_and_two_workers_agree_byte_for_byte(quick_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "w1"
+    assert main(["study", str(QUICK), "--out", str(out), "--workers", "1"]) == 0
+    assert snapshot(out) == snapshot(quick_run)
+
+
+def test_resume_after_a_lost_job_gives_the_same_outputs(quick_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "resumed"
+    shutil.copytree(quick_run, out)
+    study = load_study(QUICK)
+    victim = out / "jobs" / next(j.key for j in study.jobs if j.method == "frontier")
+    (victim / "done.json").unlink()
+    (out / "summary.csv").unlink()
+    assert main(["study", str(QUICK), "--out", str(out), "--resume", "--workers", "1"]) == 0
+    assert snapshot(out) == snapshot(quick_run)
+    timing = list(csv.DictReader((out / "timing.csv").open()))
+    assert [r["key"] for r in timing] == [victim.name]  # only the lost job ran again
+
+
+def test_dry_run_counts_and_runs_nothing(quick_run: Path, tmp_path: Path, capsys) -> None:
+    fresh = tmp_path / "never"
+    assert main(["study", str(QUICK), "--out", str(fresh), "--dry-run"]) == 0
+    assert not fresh.exists()
+    out = capsys.readouterr().out
+    assert "4 conditions, 40 distinct jobs (40 new, 0 cached" in out
+    assert "c3: n_drones=3, height=16" in out
+    before = snapshot(quick_run)
+    assert main(["study", str(QUICK), "--out", str(quick_run), "--dry-run"]) == 0
+    assert "(0 new, 40 cached" in capsys.readouterr().out
+    assert snapshot(quick_run) == before
+
+
+def test_out_holding_another_study_is_refused(quick_run: Path, tmp_path: Path, capsys) -> None:
+    other = tmp_path / "other.toml"
+    other.write_text(QUICK.read_text().replace("maps = 2", "maps = 1"))
+    before = snapshot(quick_run)
+    assert main(["study", str(other), "--out", str(quick_run), "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("stigmarl: error: --out:") and "holds another study" in err
+    assert "\n" not in err
+    assert snapshot(quick_run) == before
+
+
+def test_bad_study_file_is_one_line_exit_2(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('methods = ["random"]\nreference = "random"\n[grid]\nn_drones = []\n')
+    assert main(["study", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err == "stigmarl: error: grid.n_drones: expected a non-empty list of values, got []\n"
+    assert not (tmp_path / "o").exists()
