@@ -501,8 +501,11 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
 
 
 # ---------------------------------------------------------------------- dry run
-CALIBRATION_STEPS = 20
+CALIBRATION_STEPS = 50
 """Steps of each calibration episode (the estimate scales them to ``max_steps``)."""
+CALIBRATION_TRIALS = 3
+CALIBRATION_MIN_SECONDS = 0.2
+"""Timed runs of each length; the fastest counts (other load on the machine only adds)."""
 
 
 @dataclass(frozen=True)
@@ -518,10 +521,14 @@ class DryRun:
 
 
 def _episode_seconds(method: str, env: EnvConfig) -> tuple[float, float]:
-    """``(fixed, per_episode)`` estimated seconds of a job of ``method`` on ``env``: a run of
-    one ``CALIBRATION_STEPS``-step episode takes ``fixed + e`` and one of two ``fixed + 2 e``
-    (a training run for a learned method, whose ``e`` also stands for its evaluation
-    episodes); ``e`` is scaled to ``max_steps``. A first, untimed run compiles the kernels."""
+    """``(fixed, per_episode)`` estimated seconds of a job of ``method`` on ``env``.
+
+    A run of ``n`` ``CALIBRATION_STEPS``-step episodes (training episodes for a learned
+    method, whose ``per_episode`` also stands for its evaluation episodes) is taken to cost
+    ``fixed + n e``: ``e`` is the difference between runs of ``1 + k`` and of 1 episodes over
+    ``k``, with ``k`` = 4, 16, 64 until the difference exceeds ``CALIBRATION_MIN_SECONDS``
+    (short runs drown in timer noise), each run the fastest of ``CALIBRATION_TRIALS``; ``e``
+    is scaled to ``max_steps``. A first, untimed run compiles the kernels."""
     import tempfile
 
     from stigmarl.evaluation import evaluate
@@ -530,18 +537,25 @@ def _episode_seconds(method: str, env: EnvConfig) -> tuple[float, float]:
     short = env.replace(max_steps=min(env.max_steps, CALIBRATION_STEPS))
 
     def timed(episodes: int) -> float:
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            if get_method(method).learned:
-                tc = TrainConfig(episodes=episodes, checkpoint_every=episodes)
-                train(method, 0, short, tc, Path(tmp) / "m", force=True)
-            else:
-                evaluate(method, short, maps=episodes, seeds=[0])
-            return time.perf_counter() - t0
+        best = float("inf")
+        for _ in range(CALIBRATION_TRIALS):
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                if get_method(method).learned:
+                    tc = TrainConfig(episodes=episodes, checkpoint_every=episodes)
+                    train(method, 0, short, tc, Path(tmp) / "m", force=True)
+                else:
+                    evaluate(method, short, maps=episodes, seeds=[0])
+                best = min(best, time.perf_counter() - t0)
+        return best
 
     timed(1)  # compiles the kernels of a first call
     one = timed(1)
-    per_episode = max(0.0, timed(2) - one)
+    for k in (4, 16, 64):
+        extra = timed(1 + k) - one
+        if extra > CALIBRATION_MIN_SECONDS:
+            break
+    per_episode = max(0.0, extra) / k
     return max(0.0, one - per_episode), per_episode * env.max_steps / short.max_steps
 
 
