@@ -9,7 +9,11 @@ evaluation map):
   (:func:`~stigmarl.analysis.stats.stratified_bootstrap_ci`): the strata are the evaluation
   maps, so a resample redraws, for every map, that map's runs (one per seed) with replacement,
   and pools the maps. :data:`BOOTSTRAP_RESAMPLES` resamples from
-  ``np.random.default_rng(BOOTSTRAP_SEED)``, a fresh generator for every interval.
+  ``np.random.default_rng(BOOTSTRAP_SEED)``, a fresh generator for every interval. As in
+  rliable (maps in the role of its tasks), the interval is conditional on the study's set of
+  evaluation maps: it measures the spread over run seeds only, so a method whose runs on a
+  map do not depend on the seed gets a zero-width interval; more maps, not this interval,
+  answer how far the numbers generalise to other maps.
 - Every method against the study's reference in the same condition: Welch's t, df and p
   (:func:`~stigmarl.analysis.stats.welch` on the pooled runs), ``p_holm`` (Holm's correction
   over every comparison of the study, all conditions and metrics together), Cohen's d, and
@@ -254,7 +258,10 @@ def _blocks(study, summary, comparisons, figs, meta) -> list[Block]:
             "`scipy.stats.trim_mean(x, 0.25)`) over the pooled runs, each with a 95 % "
             "stratified-bootstrap percentile CI (strata: evaluation maps; within each map the "
             f"runs are resampled with replacement, maps pooled; {BOOTSTRAP_RESAMPLES} "
-            f"resamples, seed {BOOTSTRAP_SEED}). Comparisons: each method minus the reference "
+            f"resamples, seed {BOOTSTRAP_SEED}). The maps are fixed, like rliable's tasks: an "
+            "interval shows the spread over run seeds on these maps (zero width for a method "
+            "whose runs do not depend on the seed), not over other maps. Comparisons: each "
+            "method minus the reference "
             f"`{study.reference}`, Welch's t-test (`scipy.stats.ttest_ind`, `equal_var=False`) "
             "with p Holm-corrected over every comparison of the study, Cohen's d (pooled SD), "
             "and the stratified-bootstrap CI of the mean difference."
