@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from stigmarl.analysis.stats import holm, iqm, stratified_bootstrap_ci, stratified_diff_ci
+from stigmarl.analysis.study import cost_fit
 
 
 def test_iqm_hand_values() -> None:
@@ -64,3 +65,10 @@ def test_stratified_diff_ci() -> None:
     lo, hi = stratified_diff_ci([0, 4, 1, 5], [0, 0, 1, 1], [0, 0, 0, 0], [0, 0, 1, 1], seed=3)
     assert lo < 2.5 < hi
     assert all(math.isnan(v) for v in stratified_diff_ci([], [], [1], [0]))
+
+
+def test_cost_fit_recovers_a_power_law() -> None:
+    work = [10.0, 100.0, 1000.0]
+    exponent, prefactor = cost_fit(work, [3.0 * w**1.5 for w in work])
+    assert exponent == pytest.approx(1.5) and prefactor == pytest.approx(3.0)
+    assert all(math.isnan(v) for v in cost_fit([5.0, 5.0], [1.0, 2.0]))

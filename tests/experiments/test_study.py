@@ -15,7 +15,7 @@ from stigmarl.experiments.study import load_study, parse_study
 
 ROOT = Path(__file__).resolve().parents[2]
 QUICK = ROOT / "studies" / "scaling-quick.toml"
-VARYING = {"run_info.json", "timing.csv"}  # wall times: allowed to differ
+VARYING = {"run_info.json", "timing.csv", "timing.png"}  # wall times: allowed to differ
 
 BASE = {"preset": "smoke", "methods": ["random", "hybrid"], "reference": "random"}
 BASE |= {"seeds": 2, "maps": 2, "episodes": 5}
@@ -129,6 +129,7 @@ def test_quick_study_outputs(quick_run: Path) -> None:
     assert len(list((quick_run / "jobs").iterdir())) == len(study.jobs)
     timing = list(csv.DictReader((quick_run / "timing.csv").open()))
     assert len(timing) == len(study.jobs) and all(float(r["seconds"]) > 0 for r in timing)
+    assert (quick_run / "timing.png").read_bytes().startswith(b"\x89PNG")
 
 
 def test_one_and_two_workers_agree_byte_for_byte(quick_run: Path, tmp_path: Path) -> None:

@@ -358,3 +358,51 @@ def write_study_analysis(
     blocks = _blocks(study, summary, comparisons, figs, dict(meta))
     atomic_write_text(out / "report.md", render_markdown(blocks))
     atomic_write_text(out / "report.html", render_html(blocks))
+
+
+def cost_fit(work: Sequence[float], seconds: Sequence[float]) -> tuple[float, float]:
+    """``(exponent, prefactor)`` of the least-squares line ``log s = b log w + log a`` through
+    the points with ``w, s > 0`` (``np.polyfit`` of degree 1 on the logs); NaN for fewer than
+    two distinct ``w``."""
+    w = np.asarray(work, dtype=np.float64)
+    s = np.asarray(seconds, dtype=np.float64)
+    keep = (w > 0) & (s > 0)
+    if np.unique(w[keep]).size < 2:
+        return float("nan"), float("nan")
+    slope, intercept = np.polyfit(np.log(w[keep]), np.log(s[keep]), 1)
+    return float(slope), float(np.exp(intercept))
+
+
+def write_timing_figure(out: str | Path, rows: Sequence[Mapping[str, Any]]) -> float:
+    """``timing.png``: seconds per evaluation episode against cells x drones x steps, log-log,
+    one colour per method, with the fitted line of every method together; returns the fitted
+    exponent (NaN when it cannot be fitted, and then no figure). ``rows`` are ``timing.csv``
+    rows; the figure, like that file, differs between runs."""
+    evals = [r for r in rows if r["kind"] == "eval"]
+    work = [r["cells"] * r["drones"] * r["steps"] for r in evals]
+    secs = [r["seconds_per_episode"] for r in evals]
+    exponent, prefactor = cost_fit(work, secs)
+    path = Path(out) / "timing.png"
+    if not np.isfinite(exponent):
+        path.unlink(missing_ok=True)
+        return exponent
+    fig = Figure(figsize=(5.0, 3.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for method in dict.fromkeys(r["method"] for r in evals):
+        m = get_method(method)
+        pts = [(w, s) for w, s, r in zip(work, secs, evals, strict=True) if r["method"] == method]
+        ax.scatter([p[0] for p in pts], [p[1] for p in pts], s=12, color=m.colour, label=m.label)
+    line = np.array([min(work), max(work)], dtype=np.float64)
+    ax.plot(
+        line, prefactor * line**exponent, color="black", lw=1, label=f"fit: exponent {exponent:.2f}"
+    )
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("cells x drones x steps")
+    ax.set_ylabel("seconds per evaluation episode")
+    ax.legend(fontsize=7)
+    png, _ = render_figure(fig)
+    fig.clear()
+    atomic_write_bytes(path, png)
+    return exponent

@@ -420,26 +420,32 @@ TIMING_COLUMNS = (
 )
 
 
-def _write_timing(study: Study, out: Path, run: JobRun) -> None:
-    """``timing.csv``: wall seconds of each job this call ran (reused jobs have no row); not
-    one of the byte-identical outputs."""
+def _write_timing(study: Study, out: Path, run: JobRun) -> float:
+    """``timing.csv``: wall seconds of each job this call ran (reused jobs have no row), and
+    ``timing.png`` (:func:`~stigmarl.analysis.study.write_timing_figure`); returns the fitted
+    cost exponent. Neither file is one of the byte-identical outputs."""
+    from stigmarl.analysis.study import write_timing_figure
+
     env_of = {j.key: c.env for c in study.conditions for j in c.evals}
     train_of: dict[str, TrainConfig] = {}
     for cond in study.conditions:
         for job in cond.evals:
             for dep in job.depends:
                 env_of[dep], train_of[dep] = cond.env, cond.train
-    lines = [",".join(TIMING_COLUMNS)]
+    rows = []
     for job in study.jobs:
         if job.key not in run.job_seconds:
             continue
         env = env_of[job.key]
         episodes = train_of[job.key].episodes if job.kind == "train" else study.spec["maps"]
         sec = run.job_seconds[job.key]
-        row = (job.key, job.kind, job.method, env.height * env.width, env.n_drones)
-        row += (env.max_steps, episodes, f"{sec:.4f}", f"{sec / episodes:.6f}")
-        lines.append(",".join(str(v) for v in row))
+        values = (job.key, job.kind, job.method, env.height * env.width, env.n_drones)
+        values += (env.max_steps, episodes, sec, sec / episodes)
+        rows.append(dict(zip(TIMING_COLUMNS, values, strict=True)))
+    lines = [",".join(TIMING_COLUMNS)]
+    lines += [",".join(str(r[c]) for c in TIMING_COLUMNS) for r in rows]
     atomic_write_text(out / "timing.csv", "\n".join(lines) + "\n")
+    return write_timing_figure(out, rows)
 
 
 def check_out(study: Study, out: str | Path) -> None:
@@ -466,8 +472,9 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
     run_jobs`), then ``episodes.csv``, ``summary.csv``, ``comparisons.csv``, the figures and
     the report (:mod:`stigmarl.analysis.study`), and ``timing.csv`` / ``run_info.json``.
 
-    Everything but ``timing.csv``, ``run_info.json`` and the report's "Run metadata" section
-    is byte-identical whatever the workers, the backend or the resumes.
+    Everything but ``timing.csv``, ``timing.png`` and ``run_info.json`` is byte-identical
+    whatever the workers, the backend or the resumes (the report's metadata holds only what
+    the study fixes).
     """
     from stigmarl.analysis.study import write_study_analysis
 
@@ -484,7 +491,7 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
             "jobs": len(study.jobs),
         }
         write_study_analysis(out, study, records, meta)
-        _write_timing(study, out, run)
+        meta["cost_exponent"] = _write_timing(study, out, run)
         meta["jobs_reused"] = run.reused
         meta["backend"] = options.backend
         meta["workers"] = options.workers or "every core"
