@@ -120,11 +120,13 @@ def test_quick_study_outputs(quick_run: Path) -> None:
     comps = list(csv.DictReader((quick_run / "comparisons.csv").open()))
     assert {r["reference"] for r in comps} == {"frontier"}
     assert len(comps) == len(study.conditions) * 3 * len(study.metrics)
+    heat = [f"heatmap_{m}.{ext}" for m in sorted(study.metrics) for ext in ("png", "svg")]
     assert sorted(p.name for p in (quick_run / "figures").iterdir()) == [
         "by_height.png",
         "by_height.svg",
         "by_n_drones.png",
         "by_n_drones.svg",
+        *heat,
     ]
     assert len(list((quick_run / "jobs").iterdir())) == len(study.jobs)
     timing = list(csv.DictReader((quick_run / "timing.csv").open()))

@@ -231,6 +231,47 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
     return fig
 
 
+def heatmap_figure(study: Study, summary: Sequence[dict], metric: str):
+    """For a study with two axes: ``metric``'s mean over the grid of the two axes' values, one
+    panel per method (columns) and comm condition (rows), the value written in each cell."""
+    kx, ky = study.axes
+    xs, ys = _axis_values(study, kx), _axis_values(study, ky)
+    comms = list(dict.fromkeys(c.comm for c in study.conditions))
+    index = {(r["condition"], r["method"], r["metric"]): r for r in summary}
+    fig = Figure(
+        figsize=(2.2 + 0.55 * len(xs) * len(study.methods), 0.6 + 0.5 * len(ys) * len(comms)),
+        layout="constrained",
+    )
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(comms), len(study.methods), squeeze=False)
+    values = [r["mean"] for r in summary if r["metric"] == metric and np.isfinite(r["mean"])]
+    lo, hi = (min(values), max(values)) if values else (0.0, 1.0)
+    image = None
+    for row, comm in enumerate(comms):
+        for col, method in enumerate(study.methods):
+            grid = np.full((len(ys), len(xs)), np.nan)
+            for cond in study.conditions:
+                if cond.comm == comm:
+                    i, j = ys.index(cond.values[ky]), xs.index(cond.values[kx])
+                    grid[i, j] = index[cond.id, method, metric]["mean"]
+            ax = axes[row][col]
+            image = ax.imshow(grid, origin="lower", cmap="viridis", vmin=lo, vmax=hi, aspect="auto")
+            for (i, j), v in np.ndenumerate(grid):
+                if np.isfinite(v):
+                    light = hi > lo and (v - lo) / (hi - lo) > 0.6  # viridis is light there
+                    colour = "black" if light else "white"
+                    ax.text(j, i, f"{v:.0f}", ha="center", va="center", fontsize=6, color=colour)
+            ax.set_xticks(range(len(xs)), [str(v) for v in xs], fontsize=7)
+            ax.set_yticks(range(len(ys)), [str(v) for v in ys], fontsize=7)
+            ax.set_xlabel(kx, fontsize=7)
+            if col == 0:
+                ax.set_ylabel(f"{ky} ({comm})" if len(comms) > 1 else ky, fontsize=7)
+            if row == 0:
+                ax.set_title(get_method(method).label, fontsize=8)
+    fig.colorbar(image, ax=axes, label=METRIC_LABELS.get(metric, metric), shrink=0.8)
+    return fig
+
+
 # ---------------------------------------------------------------------- report
 def _fmt(v: float, nd: int = 2) -> str:
     return "—" if not np.isfinite(v) else f"{v:.{nd}f}"
@@ -330,7 +371,8 @@ def write_study_analysis(
     out: str | Path, study: Study, records: Sequence[dict], meta: Mapping[str, Any]
 ) -> None:
     """Write ``summary.csv``, ``comparisons.csv``, ``figures/by_<key>.png|svg`` (one per
-    axis) and ``report.md`` / ``report.html`` under ``out``."""
+    axis; with two axes also ``figures/heatmap_<metric>.png|svg``) and ``report.md`` /
+    ``report.html`` under ``out``."""
     out = Path(out)
     head = ("condition", *study.factors, "comm", "dropout")
     summary = summary_rows(study, records)
@@ -355,6 +397,19 @@ def write_study_analysis(
             "other factors."
         )
         figs[name] = (caption, png)
+    if len(study.axes) == 2:
+        for metric in study.metrics:
+            fig = heatmap_figure(study, summary, metric)
+            png, svg = render_figure(fig)
+            fig.clear()
+            name = f"heatmap_{metric}"
+            atomic_write_bytes(out / "figures" / f"{name}.png", png)
+            atomic_write_bytes(out / "figures" / f"{name}.svg", svg)
+            caption = (
+                f"{METRIC_LABELS.get(metric, metric)}: mean over the pooled runs for every "
+                f"{study.axes[0]} x {study.axes[1]} condition, one panel per method."
+            )
+            figs[name] = (caption, png)
     blocks = _blocks(study, summary, comparisons, figs, dict(meta))
     atomic_write_text(out / "report.md", render_markdown(blocks))
     atomic_write_text(out / "report.html", render_html(blocks))
