@@ -15,12 +15,25 @@ A study file (``studies/*.toml``)::
     [grid]                           # config key -> list of values: Cartesian product
     [[conditions]]                   # explicit conditions (tables of config keys)
 
-Only ``methods`` and ``reference`` are required. A study's config conditions are every
+Only ``methods`` and ``reference`` are required; the defaults are ``preset = "paper"``,
+``seeds = 3``, ``maps = 10``, ``eval_seed = 0``, ``episodes = 5000`` (the paper's),
+``comm = [{ comm = "global" }]`` and the metrics ``coverage_pct``, ``victims_pct``,
+``steps_to_90_coverage``. A ``comm`` entry is a table ``{ comm = "global" }`` or
+``{ comm = "local", dropout = 0.25 }``. A study's config conditions are every
 explicit condition crossed with every grid point (without ``[[conditions]]``: the grid points;
 without ``[grid]``: the explicit conditions; without both: the base alone); each is crossed
 with every ``comm`` entry. Grid and condition values override ``[base]``. A *factor* is a
 key that a grid or the explicit conditions set; ``episodes.csv`` has a column per factor.
 Figures are drawn against each grid key and the first key of the explicit conditions.
+Refused, with one line ``<key>: <reason>`` (:class:`~stigmarl.config.ConfigError`): an
+unknown key anywhere, an empty or repeated grid list, a value of the wrong type (found by
+building every condition's config), a reference not among the methods, a training key in
+the grid or the conditions when no method of the study is learned.
+
+The output folder: ``manifest.json`` (the study, its ``study_hash``, the conditions and their
+job keys, every job's state), ``jobs/<key>/``, ``episodes.csv``, ``summary.csv``,
+``comparisons.csv``, ``figures/``, ``report.md``, ``report.html`` (all byte-identical between
+runs), and ``timing.csv``, ``timing.png``, ``run_info.json`` (wall times; they differ).
 
 Jobs come from :func:`~stigmarl.experiments.protocol.plan_jobs`, one set per condition; a
 job's key hashes only what can change its result, so a job two conditions share (a
