@@ -184,3 +184,25 @@ def test_bad_study_file_is_one_line_exit_2(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert err == "stigmarl: error: grid.n_drones: expected a non-empty list of values, got []\n"
     assert not (tmp_path / "o").exists()
+
+
+def test_a_shared_job_runs_once_and_serves_every_condition(tmp_path: Path) -> None:
+    from stigmarl.experiments.runner import RunOptions
+    from stigmarl.experiments.study import run_study
+
+    data = {**BASE, "seeds": 1, "maps": 1, "episodes": 2, "grid": {"learning_rate": [0.1, 0.2]}}
+    study = parse_study(data)
+    run_study(study, tmp_path / "o", RunOptions(workers=1))
+    timing = list(csv.DictReader((tmp_path / "o" / "timing.csv").open()))
+    ran = sorted((r["kind"], r["method"]) for r in timing)
+    assert (
+        ran
+        == [("eval", "hybrid"), ("eval", "hybrid"), ("eval", "random")] + [("train", "hybrid")] * 2
+    )
+    rows = list(csv.DictReader((tmp_path / "o" / "episodes.csv").open()))
+    walk = [r for r in rows if r["method"] == "random"]
+    assert [r["learning_rate"] for r in walk] == ["0.1", "0.2"]
+    drop = ("condition", "learning_rate")
+    assert {k: v for k, v in walk[0].items() if k not in drop} == {
+        k: v for k, v in walk[1].items() if k not in drop
+    }
