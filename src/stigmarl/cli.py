@@ -5,8 +5,8 @@ a file that cannot be read or written) ends with one line on stderr, ``stigmarl:
 <what>: <reason>``, and exit code 2; nothing already written is overwritten. Every integer
 flag has a range (:data:`FLAG_RANGES`). An unexpected internal error prints one line and the
 file its full traceback was written to, and exits 1. ``train``, ``evaluate``, ``reproduce``,
-``replay`` and ``run --out`` hold a lock on their output (:func:`stigmarl.io.folder_lock`): a
-second writer is refused.
+``study``, ``replay`` and ``run --out`` hold a lock on their output
+(:func:`stigmarl.io.folder_lock`): a second writer is refused.
 """
 
 from __future__ import annotations
@@ -210,6 +210,24 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with --resume: check every finished job against the sha256 in its done.json, "
         "list the damaged ones and change nothing",
+    )
+
+    st = sub.add_parser("study", help="run a study file: a grid of conditions, statistics, report")
+    st.add_argument("file", type=Path, help="study TOML file (see studies/)")
+    st.add_argument("--out", type=Path, help="output folder (default results/studies/STEM)")
+    st.add_argument(
+        "--workers", type=_int_flag("--workers"), help="parallel jobs (default: every core)"
+    )
+    st.add_argument("--backend", default="local", choices=["local", "ray"])
+    st.add_argument("--ray-address", help="HOST:PORT of a running Ray cluster (--backend ray)")
+    st.add_argument(
+        "--resume", action="store_true", help="reuse the finished (verified) jobs in --out"
+    )
+    st.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the conditions, the jobs (new and cached) and an estimated CPU time; "
+        "run nothing",
     )
 
     rl = sub.add_parser(
@@ -604,23 +622,73 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         )
         return 1 if res.damaged else 0
     if res.failed:
-        for f in res.failed:
-            print(
-                f"stigmarl: {f['label']} [{f['key']}]: {f['status']}: {f.get('error', '')}",
-                file=sys.stderr,
-            )
-        print(
-            f"stigmarl: {len(res.failed)} of {res.jobs} jobs did not finish; the others are "
-            f"kept in {out}/jobs (fix and rerun with --resume)",
-            file=sys.stderr,
-        )
-        return 1
+        return _report_failed(res.failed, res.jobs, out)
     ph = res.phases
     print(
         f"reproduced '{args.preset}': {res.jobs} jobs ({res.reused} reused) in "
         f"{ph['total_seconds']:.1f} s (train {ph['train_seconds']:.1f} s, evaluate "
         f"{ph['evaluate_seconds']:.1f} s, analysis {ph['analysis_seconds']:.1f} s) -> "
         f"{out}/report.md, report.html"
+    )
+    return 0
+
+
+def _report_failed(failed: list[dict[str, Any]], jobs: int, out: Path) -> int:
+    """Name every job that did not finish (a job failure, not bad input: exit 1)."""
+    for f in failed:
+        print(
+            f"stigmarl: {f['label']} [{f['key']}]: {f['status']}: {f.get('error', '')}",
+            file=sys.stderr,
+        )
+    print(
+        f"stigmarl: {len(failed)} of {jobs} jobs did not finish; the others are "
+        f"kept in {out}/jobs (fix and rerun with --resume)",
+        file=sys.stderr,
+    )
+    return 1
+
+
+# ---------------------------------------------------------------------- study
+def _cmd_study(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from stigmarl.experiments.runner import RunOptions
+    from stigmarl.experiments.study import check_out, dry_run, load_study, run_study
+    from stigmarl.progress import Progress
+
+    study = load_study(args.file)
+    out = args.out or Path("results") / "studies" / args.file.stem
+    options = RunOptions(args.workers, args.backend, args.ray_address, args.resume).checked()
+    check_out(study, out)
+    if args.dry_run:
+        plan = dry_run(study, out)
+        for cond in study.conditions:
+            print(f"{cond.id}: {cond.label} ({plan.per_condition[cond.id]} new jobs)")
+        new = plan.jobs - plan.cached
+        print(
+            f"{len(study.conditions)} conditions, {plan.jobs} distinct jobs ({new} new, "
+            f"{plan.cached} cached in {out}); estimated CPU time {plan.cpu_seconds:.1f} s "
+            f"(about {plan.cpu_seconds / options.workers:.1f} s on {options.workers} workers); "
+            "nothing run"
+        )
+        return 0
+    bar: Progress | None = None
+
+    def progress(done: int, total: int, label: str) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = Progress(total, f"study {study.name}", unit="job", initial=done)
+            return
+        bar.update(done - bar.done)
+
+    res = run_study(study, out, dataclasses.replace(options, progress=progress))
+    if bar is not None:
+        bar.close()
+    if res.failed:
+        return _report_failed(res.failed, res.jobs, out)
+    print(
+        f"study '{study.name}': {len(study.conditions)} conditions, {res.jobs} jobs "
+        f"({res.reused} reused) in {res.seconds:.1f} s -> {out}/report.md, report.html"
     )
     return 0
 
@@ -739,6 +807,7 @@ _COMMANDS = {
     "evaluate": _cmd_evaluate,
     "reproduce": _cmd_reproduce,
     "replay": _cmd_replay,
+    "study": _cmd_study,
     "config": _cmd_config,
     "map": _cmd_map,
 }
