@@ -584,19 +584,10 @@ def _evaluate_into(args: argparse.Namespace, model, cfg: EnvConfig, n_runs: int)
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from stigmarl.experiments.protocol import resolve_protocol
     from stigmarl.experiments.runner import reproduce
-    from stigmarl.progress import Progress
 
     protocol, env, tc = resolve_protocol(args.preset, args.config, args.overrides)
     out = args.out or Path("results") / args.preset
-    bar: Progress | None = None
-
-    def progress(done: int, total: int, label: str) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = Progress(total, f"reproduce {args.preset}", unit="job", initial=done)
-            return
-        bar.update(done - bar.done)
-
+    progress = _JobProgress(f"reproduce {args.preset}")
     res = reproduce(
         protocol,
         env,
@@ -610,8 +601,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         preset_name=args.preset,
         verify_only=args.verify_only,
     )
-    if bar is not None:
-        bar.close()
+    progress.close()
     if args.verify_only:
         for d in res.damaged:
             print(f"stigmarl: job {d.key} ({d.label}): {d.reason}", file=sys.stderr)
@@ -631,6 +621,27 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         f"{out}/report.md, report.html"
     )
     return 0
+
+
+class _JobProgress:
+    """The runner's ``progress(done, total, label)`` callback as a progress bar of jobs (made at
+    the first call, which reports the cached jobs)."""
+
+    def __init__(self, desc: str) -> None:
+        self.desc = desc
+        self.bar = None
+
+    def __call__(self, done: int, total: int, label: str) -> None:
+        from stigmarl.progress import Progress
+
+        if self.bar is None:
+            self.bar = Progress(total, self.desc, unit="job", initial=done)
+        else:
+            self.bar.update(done - self.bar.done)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _report_failed(failed: list[dict[str, Any]], jobs: int, out: Path) -> int:
@@ -654,7 +665,6 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
     from stigmarl.experiments.runner import RunOptions
     from stigmarl.experiments.study import check_out, dry_run, load_study, run_study
-    from stigmarl.progress import Progress
 
     study = load_study(args.file)
     out = args.out or Path("results") / "studies" / args.file.stem
@@ -672,18 +682,9 @@ def _cmd_study(args: argparse.Namespace) -> int:
             "nothing run"
         )
         return 0
-    bar: Progress | None = None
-
-    def progress(done: int, total: int, label: str) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = Progress(total, f"study {study.name}", unit="job", initial=done)
-            return
-        bar.update(done - bar.done)
-
+    progress = _JobProgress(f"study {study.name}")
     res = run_study(study, out, dataclasses.replace(options, progress=progress))
-    if bar is not None:
-        bar.close()
+    progress.close()
     if res.failed:
         return _report_failed(res.failed, res.jobs, out)
     print(
