@@ -173,8 +173,12 @@ def _rebound(func, overrides):
 
 
 def _rejit(dispatcher, *signature, **overrides):
-    """``dispatcher`` compiled anew (same options, not cached) with ``overrides`` globals."""
-    options = {k: v for k, v in dispatcher.targetoptions.items() if k != "nopython"}
+    """``dispatcher`` compiled anew (same options, not cached) with ``overrides`` globals.
+
+    Always with numba's runtime (``_nrt`` dropped): the B variants may allocate (the former
+    merge does), so A and B are compiled alike, both with reference counting."""
+    skip = ("nopython", "_nrt")
+    options = {k: v for k, v in dispatcher.targetoptions.items() if k not in skip}
     return njit(*signature, **options)(_rebound(dispatcher.py_func, overrides))
 
 
@@ -186,9 +190,8 @@ def episode_runner(**kernels):
     transition = _rejit(step.transition, post_move=post_move)
     reset = _rejit(episode.reset, post_move=post_move)
     tracked = _rejit(episode.tracked_step, transition=transition)
-    loop = _rejit(
-        rollout_mod.rollout, rollout_mod._ROLLOUT_SIGNATURE, reset=reset, tracked_step=tracked
-    )
+    steps = _rejit(rollout_mod._steps, reset=reset, tracked_step=tracked)
+    loop = _rejit(rollout_mod.rollout, rollout_mod._ROLLOUT_SIGNATURE, _steps=steps)
     run = _rebound(rollout_mod._run, {"rollout": loop})
     return _rebound(run_episode, {"_run": run})
 

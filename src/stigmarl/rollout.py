@@ -48,6 +48,43 @@ _ROLLOUT_SIGNATURE = types.void(
 )
 
 
+@njit(cache=True, inline="always")
+def _record(dst: np.ndarray, src: np.ndarray) -> None:
+    """``dst[...] = src``, element by element (an array assignment needs numba's runtime)."""
+    flat = dst.reshape(dst.size)
+    for k, x in enumerate(src.reshape(src.size)):
+        flat[k] = x
+
+
+@njit(cache=True, _nrt=False)
+def _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act):
+    """The loop of :func:`rollout`, compiled without reference counting.
+
+    It allocates nothing and every array it reads is held by its caller, so numba's
+    reference counting (an update per array of the State and KernelParams tuples, wherever
+    the inlined step kernels take them apart) is pure overhead here; without it the step
+    kernels may not allocate (``State.lone`` is their one scratch array) nor assign whole
+    arrays (:func:`_record`). Measured against the same loop with reference counting
+    (c52bdad), 5 interleaved rounds of 100 paper episodes, random actions, busy host,
+    median (min): full state 3.89 (3.61) vs 4.20 (3.96) ms, lazy 2.82 (2.62) vs 3.15
+    (2.91) ms; 557494d 3.78 (3.59) and 2.69 (2.54) ms.
+    """
+    tracing = trace_pos.shape[0] > 0
+    reset(st, p)
+    if has_after:
+        after(ctx, actions, 0)
+    if tracing:
+        _record(trace_pos[0], st.pos)
+    for t in range(1, p.max_steps + 1):
+        decide(ctx, actions)
+        tracked_step(st, p, actions, t)
+        if has_after:
+            after(ctx, actions, t)
+        if tracing:
+            _record(trace_pos[t], st.pos)
+            _record(trace_act[t - 1], actions)
+
+
 @njit(_ROLLOUT_SIGNATURE, cache=True)
 def rollout(decide, after, has_after, st, p, mem, trace_pos, trace_act):
     """Reset, then ``p.max_steps`` steps: ``decide``, the step, and ``after`` (only when
@@ -57,23 +94,9 @@ def rollout(decide, after, has_after, st, p, mem, trace_pos, trace_act):
     ``trace_pos (T + 1, N, 2)`` and ``trace_act (T, N)`` record the trajectory when their
     first dimension is non-zero.
     """
-    n = st.pos.shape[0]
-    actions = np.zeros(n, dtype=np.int64)
-    tracing = trace_pos.shape[0] > 0
+    actions = np.zeros(st.pos.shape[0], dtype=np.int64)
     ctx = new_context(st, p, mem)
-    reset(st, p)
-    if has_after:
-        after(ctx, actions, 0)
-    if tracing:
-        trace_pos[0] = st.pos
-    for t in range(1, p.max_steps + 1):
-        decide(ctx, actions)
-        tracked_step(st, p, actions, t)
-        if has_after:
-            after(ctx, actions, t)
-        if tracing:
-            trace_pos[t] = st.pos
-            trace_act[t - 1] = actions
+    _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act)
 
 
 @dataclass(frozen=True)

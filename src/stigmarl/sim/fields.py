@@ -168,17 +168,13 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int 
     flat = maps.reshape(n, maps[0].size)
     before = spare.reshape(n, maps[0].size)
     size = live * maps.shape[2] * maps.shape[3]  # layers are contiguous within a map
-    linked = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         for j in range(n):
-            if links[i, j]:
-                linked[i] = True
+            if links[i, j]:  # (linked: its map is read by the others)
+                for q in range(size):
+                    before[i, q] = flat[i, q]
+                break
     for i in range(n):
-        if linked[i]:
-            before[i, :size] = flat[i, :size]
-    for i in range(n):
-        if not linked[i]:
-            continue
         mine = flat[i]
         for j in range(n):
             if j != i and links[i, j]:

@@ -65,6 +65,7 @@ class State(NamedTuple):
     delta: np.ndarray  # (M, 4, H, W) float64 deposits of this step (zero elsewhere)
     link_u: np.ndarray  # (P,) float64 this step's link draws, one per pair i < j
     links: np.ndarray  # (N, N) bool links up this step
+    lone: np.ndarray  # (N,) bool no other drone deposits on drone i's window this step
     ints: np.ndarray  # (N, N_INTS) int64 per-drone results of the last step (I_*)
     terms: np.ndarray  # (N, R) float64 reward terms of the last step (REWARD_TERMS)
     rewards: np.ndarray  # (N,) float64 rewards of the last step
@@ -105,6 +106,7 @@ def new_state(p: KernelParams, world: World, comm_rng: np.ndarray) -> State:
         delta=np.zeros((n_maps, N_LAYERS, h, w)),
         link_u=np.zeros(n * (n - 1) // 2),
         links=np.zeros((n, n), dtype=np.bool_),
+        lone=np.zeros(n, dtype=np.bool_),
         ints=np.zeros((n, N_INTS), dtype=np.int64),
         terms=np.zeros((n, N_REWARD_TERMS)),
         rewards=np.zeros(n),

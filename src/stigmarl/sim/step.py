@@ -232,12 +232,13 @@ def _apply_deposits(st: State, p: KernelParams, dst: np.ndarray, direct: np.ndar
 
 
 @njit(cache=True, inline="always")
-def _lone_windows(pos: np.ndarray, rs: int, local: bool) -> np.ndarray:
-    """``(N,) bool``: no other drone deposits on any cell of drone ``i``'s window this step
-    (local comm: always, each drone writes only its own map; global comm: when no other
+def _mark_lone_windows(pos: np.ndarray, rs: int, local: bool, out: np.ndarray) -> None:
+    """``out (N,) bool``: no other drone deposits on any cell of drone ``i``'s window this
+    step (local comm: always, each drone writes only its own map; global comm: when no other
     drone's window overlaps it, since every deposit lands inside its drone's window)."""
     n = pos.shape[0]
-    out = np.ones(n, dtype=np.bool_)
+    for i in range(n):
+        out[i] = True
     if not local:
         span = 2 * rs
         for i in range(n):
@@ -245,6 +246,13 @@ def _lone_windows(pos: np.ndarray, rs: int, local: bool) -> np.ndarray:
                 if abs(pos[i, 0] - pos[j, 0]) <= span and abs(pos[i, 1] - pos[j, 1]) <= span:
                     out[i] = False
                     out[j] = False
+
+
+@njit(cache=True)
+def _lone_windows(pos: np.ndarray, rs: int, local: bool) -> np.ndarray:
+    """:func:`_mark_lone_windows` into a new ``(N,) bool`` array."""
+    out = np.empty(pos.shape[0], dtype=np.bool_)
+    _mark_lone_windows(pos, rs, local, out)
     return out
 
 
@@ -269,7 +277,8 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     # fields for a drone that alone deposits on its window's cells (always in local comm:
     # each drone writes its own map), through ``delta`` for overlapping windows.
     diffuse(fields, nxt, p.keep, p.diffusion, live)
-    direct = _lone_windows(st.pos, p.sensing_radius, p.local)
+    direct = st.lone
+    _mark_lone_windows(st.pos, p.sensing_radius, p.local, direct)
     _sense(st, p, t, nxt, direct)
     _links(st, p)
     if live > COMM:
