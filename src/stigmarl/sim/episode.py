@@ -155,5 +155,7 @@ def check_world(config: EnvConfig, world: World) -> None:
             raise ValueError(
                 f"world: {name} must be an (n, 2) array of (row, col), got shape {cells.shape}"
             )
-        if cells.size and (cells.min() < 0 or cells[:, 0].max() >= h or cells[:, 1].max() >= w):
+        # (a loop over the few cells as Python numbers: about 1 us, against about 10 us for
+        # the numpy reductions, a per-episode cost)
+        if not all(0 <= r < h and 0 <= c < w for r, c in cells.tolist()):
             raise ValueError(f"world: {name} has a cell off the {h} x {w} grid")
