@@ -19,12 +19,12 @@ from stigmarl.config import EnvConfig
 from stigmarl.methods import Method, check_q_tables, get_method
 from stigmarl.policies.kernels import no_after
 from stigmarl.policies.memory import (
-    AFTER_SIGNATURE,
-    DECIDE_SIGNATURE,
     MEMORY_TYPE,
     Memory,
     _check_types,
-    function_ref,
+    after_at,
+    decide_at,
+    kernel_addresses,
     new_context,
 )
 from stigmarl.sim.comm import Comm
@@ -37,8 +37,7 @@ from stigmarl.sim.state import PARAMS_TYPE, STATE_TYPE, State, new_state
 __all__ = ["EpisodeResult", "Learning", "rollout", "run_episode"]
 
 _ROLLOUT_SIGNATURE = types.void(
-    types.FunctionType(DECIDE_SIGNATURE),
-    types.FunctionType(AFTER_SIGNATURE),
+    types.intp[::1],
     types.boolean,
     STATE_TYPE,
     PARAMS_TYPE,
@@ -86,14 +85,17 @@ def _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act):
 
 
 @njit(_ROLLOUT_SIGNATURE, cache=True)
-def rollout(decide, after, has_after, st, p, mem, trace_pos, trace_act):
-    """Reset, then ``p.max_steps`` steps: ``decide``, the step, and ``after`` (only when
-    ``has_after``), the kernels reading the episode through one
+def rollout(kernels, has_after, st, p, mem, trace_pos, trace_act):
+    """Reset, then ``p.max_steps`` steps: the method's decision kernel, the step, and its hook
+    (only when ``has_after``), the kernels reading the episode through one
     :class:`~stigmarl.policies.memory.Context`.
 
-    ``trace_pos (T + 1, N, 2)`` and ``trace_act (T, N)`` record the trajectory when their
-    first dimension is non-zero.
+    ``kernels`` are the addresses of the method's two kernels
+    (:func:`~stigmarl.policies.memory.kernel_addresses`). ``trace_pos (T + 1, N, 2)`` and
+    ``trace_act (T, N)`` record the trajectory when their first dimension is non-zero.
     """
+    decide = decide_at(kernels[0], kernels[1])
+    after = after_at(kernels[2], kernels[3])
     actions = np.zeros(st.pos.shape[0], dtype=np.int64)
     ctx = new_context(st, p, mem)
     _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act)
@@ -239,9 +241,8 @@ def _run(
     trace_act: np.ndarray,
 ) -> None:
     try:
-        decide = function_ref(m.decide, DECIDE_SIGNATURE)
-        after = function_ref(no_after if m.after is None else m.after, AFTER_SIGNATURE)
-        rollout(decide, after, m.after is not None, st, kp, mem, trace_pos, trace_act)
+        kernels = kernel_addresses(m.decide, no_after if m.after is None else m.after)
+        rollout(kernels, m.after is not None, st, kp, mem, trace_pos, trace_act)
     except TypeError:
         _check_types(st, kp, mem)  # names the offending field, else re-raise
         raise

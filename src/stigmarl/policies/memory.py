@@ -31,10 +31,12 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
+from llvmlite import ir
 from numba import njit, typeof, types
-from numba.core.types.function_type import WrapperAddressProtocol
+from numba.core import cgutils
+from numba.core.extending import intrinsic
 from numba.experimental import structref
-from numba.experimental.function_type import _get_wrapper_address
+from numba.experimental.function_type import _get_jit_address, _get_wrapper_address
 
 from stigmarl.sim.params import KernelParams
 from stigmarl.sim.state import PARAMS_TYPE, STATE_TYPE, State
@@ -45,8 +47,11 @@ __all__ = [
     "DECIDE_SIGNATURE",
     "Context",
     "Memory",
+    "after_at",
+    "decide_at",
     "decision_kernel",
     "hook_kernel",
+    "kernel_addresses",
     "new_context",
     "new_memory",
 ]
@@ -148,43 +153,60 @@ def hook_kernel(fn: Callable) -> Callable:
     return njit(AFTER_SIGNATURE, cache=True)(fn)
 
 
-class FunctionRef(WrapperAddressProtocol):
-    """A compiled kernel as a numba first-class function value of a fixed signature.
+def _function_at(signature: types.Signature) -> Callable:
+    """An intrinsic ``f(c_addr, jit_addr)``: the first-class function value of
+    ``signature`` at those addresses (as numba's unboxing of a function argument builds it)."""
+    fn_type = types.FunctionType(signature)
 
-    Passing the dispatcher itself to the compiled loop makes numba resolve its address on
-    every call from Python (about 270 us measured here, against about 50 us for this
-    reference, whose address is looked up once).
+    @intrinsic
+    def function_at(typingctx, c_addr, jit_addr):  # noqa: ANN001, ANN202, ARG001
+        def codegen(context, builder, sig, args):  # noqa: ANN001, ANN202, ARG001
+            voidptr = context.get_value_type(types.voidptr)
+            fn = cgutils.create_struct_proxy(fn_type)(context, builder)
+            fn.c_addr = builder.inttoptr(args[0], voidptr)
+            fn.py_addr = ir.Constant(voidptr, None)
+            fn.jit_addr = builder.inttoptr(args[1], voidptr)
+            return fn._getvalue()
+
+        return fn_type(types.intp, types.intp), codegen
+
+    return function_at
+
+
+decide_at = _function_at(DECIDE_SIGNATURE)
+"""In compiled code, ``decide_at(c_addr, jit_addr)``: the decision kernel at the addresses
+of :func:`kernel_addresses`."""
+after_at = _function_at(AFTER_SIGNATURE)
+"""In compiled code, the hook at the addresses of :func:`kernel_addresses`."""
+
+_ADDRESSES: dict[tuple[int, int], tuple[Callable, Callable, np.ndarray]] = {}
+
+
+def kernel_addresses(decide: Callable, after: Callable) -> np.ndarray:
+    """``(4,) intp`` the (cached) addresses of a method's compiled kernels: ``decide``'s C
+    wrapper and its numba entry, then ``after``'s, for :data:`decide_at` / :data:`after_at`.
+
+    The compiled loop takes its kernels as these plain numbers rather than as function
+    arguments, which numba resolves in Python on every call (two Python calls per function
+    argument, about 10 us per episode here).
     """
-
-    def __init__(self, kernel: Callable, signature: types.Signature) -> None:
-        self._signature = signature
-        self._address = _get_wrapper_address(kernel, signature)  # numba's own lookup, once
-        # numba's typeof reads this attribute first: without it, every call from Python
-        # builds the FunctionType anew (about 20 us per argument here)
-        self._numba_type_ = types.FunctionType(signature)
-
-    def __wrapper_address__(self) -> int:
-        return self._address
-
-    def signature(self) -> types.Signature:
-        return self._signature
-
-
-_REFS: dict[int, tuple[Callable, FunctionRef]] = {}
-
-
-def function_ref(kernel: Callable, signature: types.Signature) -> FunctionRef:
-    """The (cached) :class:`FunctionRef` of a kernel compiled for ``signature``."""
-    hit = _REFS.get(id(kernel))
-    if hit is None or hit[0] is not kernel:
-        if not hasattr(kernel, "signatures") or signature.args not in kernel.signatures:
-            raise ValueError(
-                f"kernel: {getattr(kernel, '__name__', kernel)!r} is not compiled "
-                f"for {signature} (use decision_kernel / hook_kernel)"
-            )
-        hit = (kernel, FunctionRef(kernel, signature))
-        _REFS[id(kernel)] = hit
-    return hit[1]
+    key = (id(decide), id(after))
+    hit = _ADDRESSES.get(key)
+    if hit is None or hit[0] is not decide or hit[1] is not after:
+        addresses = []
+        for kernel, signature in ((decide, DECIDE_SIGNATURE), (after, AFTER_SIGNATURE)):
+            if not hasattr(kernel, "signatures") or signature.args not in kernel.signatures:
+                raise ValueError(
+                    f"kernel: {getattr(kernel, '__name__', kernel)!r} is not compiled "
+                    f"for {signature} (use decision_kernel / hook_kernel)"
+                )
+            addresses += [
+                _get_wrapper_address(kernel, signature),  # numba's own lookups
+                _get_jit_address(kernel, signature),
+            ]
+        hit = (decide, after, np.array(addresses, dtype=np.intp))
+        _ADDRESSES[key] = hit
+    return hit[2]
 
 
 def _check_types(st: State, p: KernelParams, mem: Memory) -> None:
