@@ -188,7 +188,8 @@ def kernel_addresses(decide: Callable, after: Callable) -> np.ndarray:
 
     The compiled loop takes its kernels as these plain numbers rather than as function
     arguments, which numba resolves in Python on every call (two Python calls per function
-    argument, about 10 us per episode here).
+    argument): a one-step paper episode (``random``) took 156 against 180 us that way
+    (10th percentiles, 4 interleaved rounds of 3,000, busy host).
     """
     key = (id(decide), id(after))
     hit = _ADDRESSES.get(key)

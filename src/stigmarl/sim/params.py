@@ -220,13 +220,19 @@ class Params:
         reads: no decision and no metric reads the comm layer; a method that reads no
         observation (``observes=False``) gets none; Q states without the victim and
         coverage directions need no cone. The results are identical."""
-        if not observes:
-            level = OBSERVE_NONE
-        elif K_VICTIM_DIR in self.factors or K_COVER_DIR in self.factors:
-            level = OBSERVE_ALL
-        else:
-            level = OBSERVE_NO_CONES
-        return self.kernel._replace(live_layers=COMM, observe=level)
+        return self._lazy_observing if observes else self._lazy_blind
+
+    # (made once: run_episode asks for one every episode, and making it took about 5 us)
+    @functools.cached_property
+    def _lazy_blind(self) -> KernelParams:
+        return self.kernel._replace(live_layers=COMM, observe=OBSERVE_NONE)
+
+    @functools.cached_property
+    def _lazy_observing(self) -> KernelParams:
+        cones = K_VICTIM_DIR in self.factors or K_COVER_DIR in self.factors
+        return self.kernel._replace(
+            live_layers=COMM, observe=OBSERVE_ALL if cones else OBSERVE_NO_CONES
+        )
 
 
 def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global") -> Params:
