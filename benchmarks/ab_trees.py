@@ -1,0 +1,172 @@
+"""Interleaved A/B of whole source trees (e.g. an old commit against this one), same run.
+
+Each round starts one worker process per tree (``PYTHONPATH=<tree>/src``), the order rotating
+round by round, and each worker times, on the paper config: the compiled episode of
+``random`` with the full state and as run (lazy), a local-comm full-state episode (dropout
+0.25), a Q-learning episode of ``hybrid`` (``run_episode`` with learning), ``train`` of
+``hybrid`` (per episode, from its progress callback) and the PettingZoo API (per env step).
+The summary gives, per tree, the minimum and the median over rounds of each worker's 10th
+percentile and median (on a busy host the 10th percentile is the steadier figure).
+
+The worker runs on the old API too (``stigmarl.sim.episode.run_episode``, commit 557494d),
+so a tree exported with ``git archive <commit> src | tar -x -C <dir>`` can be compared.
+Run: ``.venv/bin/python benchmarks/ab_trees.py old=<dir> new=. [--rounds N] [--what ...]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+MEASURES = ("full", "lazy", "local", "qlearn", "train", "env")
+
+
+def _spread(ts: list[float] | np.ndarray) -> list[float]:
+    ts = np.asarray(ts)
+    return [float(ts.min()), float(np.percentile(ts, 10)), float(np.median(ts))]
+
+
+def worker(what: list[str]) -> dict:
+    """Time the measures of ``what`` in this process (the tree on ``sys.path``)."""
+    from stigmarl.config import preset
+    from stigmarl.seeding import stream
+    from stigmarl.sim.maps import generate_world
+    from stigmarl.sim.params import pack
+
+    try:
+        from stigmarl.rollout import Learning, run_episode
+        from stigmarl.sim.comm import Comm
+
+        new = True
+    except ImportError:  # the API of 557494d
+        from stigmarl.sim.episode import Learning, run_episode
+
+        new = False
+    cfg = preset("paper")
+    worlds = [generate_world(cfg, stream(0, "eval_maps", k)) for k in range(20)]
+
+    def packed(comm: str = "global", dropout: float = 0.0):  # noqa: ANN202
+        return (
+            pack(cfg, "hybrid", Comm(comm, dropout)) if new else pack(cfg, "hybrid", comm, dropout)
+        )
+
+    def episodes(
+        full: bool, comm: str = "global", dropout: float = 0.0, reps: int = 5, nw: int = 20
+    ):  # noqa: ANN202, E501
+        params = packed(comm, dropout)
+        kw = {"comm": Comm(comm, dropout)} if new else {"comm": comm, "dropout": dropout}
+        ts = []
+        for rep in range(reps + 1):  # (the first: warm-up)
+            for k, world in enumerate(worlds[:nw]):
+                gens = {"policy_rng": stream(rep, "policy", k), "comm_rng": stream(rep, "comm", k)}
+                t0 = time.perf_counter()
+                run_episode(cfg, world, params=params, full_state=full, **gens, **kw)
+                if rep:
+                    ts.append((time.perf_counter() - t0) * 1e3)
+        return _spread(ts)
+
+    out: dict = {}
+    if "full" in what:
+        out["full ms"] = episodes(True)
+    if "lazy" in what:
+        out["lazy ms"] = episodes(False)
+    if "local" in what:
+        out["local ms"] = episodes(True, "local", 0.25, reps=3, nw=8)
+    if "qlearn" in what:
+        params = packed()
+        q = np.zeros((cfg.n_drones, params.n_states, 5))
+        touched = np.zeros(q.shape[:2], dtype=np.bool_)
+        ts = []
+        for e in range(101):
+            learning = Learning(0.5, 0.18, 0.93, stream(0, "exploration", e), touched)
+            kw = {"q": q, "learning": learning, "params": params}
+            method = {"method": "hybrid"} if new else {"policy": "q", "features": "hybrid"}
+            t0 = time.perf_counter()
+            run_episode(cfg, worlds[e % 20], policy_rng=stream(0, "policy", e), **method, **kw)
+            if e:
+                ts.append((time.perf_counter() - t0) * 1e3)
+        out["qlearn ms"] = _spread(ts)
+    if "train" in what:
+        from stigmarl.training import TrainConfig, train
+
+        with tempfile.TemporaryDirectory() as tmp:
+            train("hybrid", 0, cfg, TrainConfig(episodes=2), Path(tmp) / "warm")
+            stamps: list[float] = []
+            train(
+                "hybrid",
+                0,
+                cfg,
+                TrainConfig(episodes=300),
+                Path(tmp) / "run",
+                on_episode=lambda e, row: stamps.append(time.perf_counter()),
+            )
+        out["train ms/episode"] = _spread(np.diff(stamps) * 1e3)
+    if "env" in what:
+        import stigmarl
+
+        env = stigmarl.parallel_env(cfg)
+        plan = np.random.default_rng(0).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+        acts = [dict(zip(env.possible_agents, row.tolist(), strict=True)) for row in plan]
+        env.reset(seed=0)
+        env.step(acts[0])
+        ts = []
+        for ep in range(12):
+            env.reset(seed=ep)
+            for k in range(0, len(acts), 50):
+                t0 = time.perf_counter()
+                for a in acts[k : k + 50]:
+                    env.step(a)
+                ts.append((time.perf_counter() - t0) / 50 * 1e6)
+        out["env us/step"] = _spread(ts)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("trees", nargs="*", help="name=path of a tree holding src/stigmarl")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--what", default=",".join(MEASURES), help="comma-separated measures")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        print("RESULT " + json.dumps(worker(args.what.split(","))))
+        return
+    trees = dict(t.split("=", 1) for t in args.trees)
+    names = list(trees)
+    results: dict[str, dict[str, list]] = {n: {} for n in names}
+    for r in range(args.rounds):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        for name in order:
+            env = dict(os.environ, PYTHONPATH=str(Path(trees[name]).resolve() / "src"))
+            cmd = [sys.executable, __file__, "--worker", "--what", args.what]
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+            if not lines:
+                print(f"round {r} {name}: failed\n{proc.stderr[-2000:]}", flush=True)
+                continue
+            got = json.loads(lines[0][7:])
+            print(f"round {r} {name}: {got}", flush=True)
+            for k, v in got.items():
+                results[name].setdefault(k, []).append(v)
+    print(f"\n{'measure':<18} {'tree':<8} {'min':>9} {'p10 (median of rounds)':>24} {'median':>9}")
+    for k in results[names[0]]:
+        for name in names:
+            v = results[name].get(k)
+            if v:
+                lo = min(x[0] for x in v)
+                p10 = statistics.median(x[1] for x in v)
+                med = statistics.median(x[2] for x in v)
+                print(f"{k:<18} {name:<8} {lo:9.3f} {p10:24.3f} {med:9.3f}")
+
+
+if __name__ == "__main__":
+    main()
