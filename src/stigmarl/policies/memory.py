@@ -11,7 +11,9 @@ Every method is a pair of compiled functions with fixed signatures,
   ``t`` (learning updates, per-drone records),
 
 so that one compiled, cached episode loop (:func:`stigmarl.rollout.rollout`) runs any method
-through numba first-class function types. Decorate them with :func:`decision_kernel` and
+through numba first-class function types (it takes the kernels' addresses,
+:func:`kernel_addresses`, and calls their numba entries, so an exception raised in a kernel
+reaches the caller). Decorate them with :func:`decision_kernel` and
 :func:`hook_kernel`. A method keeps whatever it needs across steps in the :class:`Memory`
 slots it sizes when an episode starts (the built-in methods use the slots named after them;
 a new method may use any slot).
