@@ -81,7 +81,10 @@ def observe_plain(st, p, t):
         f[i, sp.F_DENSITY] = n_neigh / (n - 1) if n > 1 else 0.0
         for d in range(4):
             f[i, sp.F_BLOCKED + d] = 1.0 if blocked(st.kinds, r, c, d) else 0.0
-        st.state_index[i] = _state_index(f, i, n_neigh, p)
+        limits = (p.risk_threshold, p.victim_dir_threshold, p.battery_bins)
+        st.state_index[i] = _state_index(
+            f, i, n_neigh, limits, p.weights, p.cov_edges, p.vic_edges, p.dens_edges
+        )
 
 
 @njit

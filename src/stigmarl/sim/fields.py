@@ -156,7 +156,10 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int 
     which did not pay: in ``benchmarks/ab_fast_paths.py`` (12 interleaved rounds, busy host)
     34.1 vs 36.7 us per merge of 10 paper maps (-8 %) and 25.1 vs 29.4 ms per local-comm
     ``stigmergy`` episode, dropout 0.25 (-4 %), both within the noise; 57-61 vs 67-69 us in
-    a separate run with random links. Bit-identical either way.
+    a separate run with random links. Bit-identical either way. A later 2-round rerun of the
+    same A/B (on the ``_nrt=False`` loop's branch, its B compiled with reference counting)
+    measured the reverse: 58.3 vs 41.9 us per merge (+39 %) and 36.9 vs 30.6 ms per local
+    episode (+21 %, spread +11 .. +30 %); to be settled with more rounds.
 
     Args:
         maps: ``(N, 4, H, W)`` maps after the field update; merged in place.
