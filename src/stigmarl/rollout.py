@@ -19,12 +19,12 @@ from stigmarl.config import EnvConfig
 from stigmarl.methods import Method, check_q_tables, get_method
 from stigmarl.policies.kernels import no_after
 from stigmarl.policies.memory import (
-    AFTER_SIGNATURE,
-    DECIDE_SIGNATURE,
     MEMORY_TYPE,
     Memory,
     _check_types,
-    function_ref,
+    after_at,
+    decide_at,
+    kernel_addresses,
     new_context,
 )
 from stigmarl.sim.comm import Comm
@@ -37,8 +37,7 @@ from stigmarl.sim.state import PARAMS_TYPE, STATE_TYPE, State, new_state
 __all__ = ["EpisodeResult", "Learning", "rollout", "run_episode"]
 
 _ROLLOUT_SIGNATURE = types.void(
-    types.FunctionType(DECIDE_SIGNATURE),
-    types.FunctionType(AFTER_SIGNATURE),
+    types.intp[::1],
     types.boolean,
     STATE_TYPE,
     PARAMS_TYPE,
@@ -48,32 +47,58 @@ _ROLLOUT_SIGNATURE = types.void(
 )
 
 
-@njit(_ROLLOUT_SIGNATURE, cache=True)
-def rollout(decide, after, has_after, st, p, mem, trace_pos, trace_act):
-    """Reset, then ``p.max_steps`` steps: ``decide``, the step, and ``after`` (only when
-    ``has_after``), the kernels reading the episode through one
-    :class:`~stigmarl.policies.memory.Context`.
+@njit(cache=True, inline="always")
+def _record(dst: np.ndarray, src: np.ndarray) -> None:
+    """``dst[...] = src``, element by element (an array assignment needs numba's runtime)."""
+    flat = dst.reshape(dst.size)
+    for k, x in enumerate(src.reshape(src.size)):
+        flat[k] = x
 
-    ``trace_pos (T + 1, N, 2)`` and ``trace_act (T, N)`` record the trajectory when their
-    first dimension is non-zero.
+
+@njit(cache=True, _nrt=False)
+def _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act):
+    """The loop of :func:`rollout`, compiled without reference counting.
+
+    It allocates nothing and every array it reads is held by its caller, so numba's
+    reference counting (an update per array of the State and KernelParams tuples, wherever
+    the inlined step kernels take them apart) is pure overhead here; without it the step
+    kernels may not allocate (``State.lone`` is their one scratch array) nor assign whole
+    arrays (:func:`_record`). Measured against the same loop with reference counting
+    (c52bdad), 5 interleaved rounds of 100 paper episodes, random actions, busy host,
+    median (min): full state 3.89 (3.61) vs 4.20 (3.96) ms, lazy 2.82 (2.62) vs 3.15
+    (2.91) ms; 557494d 3.78 (3.59) and 2.69 (2.54) ms.
     """
-    n = st.pos.shape[0]
-    actions = np.zeros(n, dtype=np.int64)
     tracing = trace_pos.shape[0] > 0
-    ctx = new_context(st, p, mem)
     reset(st, p)
     if has_after:
         after(ctx, actions, 0)
     if tracing:
-        trace_pos[0] = st.pos
+        _record(trace_pos[0], st.pos)
     for t in range(1, p.max_steps + 1):
         decide(ctx, actions)
         tracked_step(st, p, actions, t)
         if has_after:
             after(ctx, actions, t)
         if tracing:
-            trace_pos[t] = st.pos
-            trace_act[t - 1] = actions
+            _record(trace_pos[t], st.pos)
+            _record(trace_act[t - 1], actions)
+
+
+@njit(_ROLLOUT_SIGNATURE, cache=True)
+def rollout(kernels, has_after, st, p, mem, trace_pos, trace_act):
+    """Reset, then ``p.max_steps`` steps: the method's decision kernel, the step, and its hook
+    (only when ``has_after``), the kernels reading the episode through one
+    :class:`~stigmarl.policies.memory.Context`.
+
+    ``kernels`` are the addresses of the method's two kernels
+    (:func:`~stigmarl.policies.memory.kernel_addresses`). ``trace_pos (T + 1, N, 2)`` and
+    ``trace_act (T, N)`` record the trajectory when their first dimension is non-zero.
+    """
+    decide = decide_at(kernels[0], kernels[1])
+    after = after_at(kernels[2], kernels[3])
+    actions = np.zeros(st.pos.shape[0], dtype=np.int64)
+    ctx = new_context(st, p, mem)
+    _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act)
 
 
 @dataclass(frozen=True)
@@ -216,9 +241,8 @@ def _run(
     trace_act: np.ndarray,
 ) -> None:
     try:
-        decide = function_ref(m.decide, DECIDE_SIGNATURE)
-        after = function_ref(no_after if m.after is None else m.after, AFTER_SIGNATURE)
-        rollout(decide, after, m.after is not None, st, kp, mem, trace_pos, trace_act)
+        kernels = kernel_addresses(m.decide, no_after if m.after is None else m.after)
+        rollout(kernels, m.after is not None, st, kp, mem, trace_pos, trace_act)
     except TypeError:
         _check_types(st, kp, mem)  # names the offending field, else re-raise
         raise
