@@ -9,10 +9,9 @@ a. observation cones: ``features.observe`` (``_interior_cones`` / ``_edge_cones`
 b. Eq. (1) strips: ``fields.diffuse`` (the ``_simd.py`` strips) against the per-cell form
    (``_edge_cell`` on every cell); per 4-layer call (1 map and 10 maps) and per ``stigmergy``
    episode (global and local comm).
-c. merge: the current plain per-pair ``fields.merge_max`` against the former grouped form
-   (drones with the same neighbourhood merged once, passes alternating between the map and a
-   scratch array; commit 557494d); per call (10 maps, real link patterns) and per local-comm
-   ``stigmergy`` episode, dropout 0.25.
+c. merge: ``fields.merge_max`` (drones with the same neighbourhood merged once, passes
+   alternating between the map and a work array) against the plain per-pair loop; per call
+   (10 maps, real link patterns) and per local-comm ``stigmergy`` episode, dropout 0.25.
 
 For whole episodes, ``run_episode`` runs a rebuilt loop: ``step.post_move``,
 ``step.transition``, ``episode.reset``, ``episode.tracked_step`` and ``rollout.rollout`` are
@@ -104,64 +103,29 @@ def diffuse_per_cell(src, dst, keep, diff, live=4):
                 _edge_cell(s, o, r, c, h, w, keep[q % n_layers], diff[q % n_layers])
 
 
-@njit(inline="always")
-def _max_into(dst, a, b, size):
-    """``dst[:size] = max(a, b)`` element-wise (no aliasing between ``dst`` and a source)."""
-    for q in range(size):
-        x = a[q]
-        y = b[q]
-        dst[q] = y if y > x else x
-
-
 @njit
-def merge_grouped(maps, spare, links, live=4):
-    """The former ``fields.merge_max`` (557494d): drones with the same closed neighbourhood
-    share one merged map; each pass writes into an array that is neither source."""
+def merge_plain(maps, spare, links, live, work, ids):
+    """The plain per-pair max-merge (``work`` and ``ids`` unused): every linked drone's map
+    against every neighbour's pre-merge map, in place."""
     n = maps.shape[0]
     flat = maps.reshape(n, maps[0].size)
     before = spare.reshape(n, maps[0].size)
     size = live * maps.shape[2] * maps.shape[3]
-    linked = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         for j in range(n):
             if links[i, j]:
-                linked[i] = True
+                for q in range(size):
+                    before[i, q] = flat[i, q]
+                break
     for i in range(n):
-        if linked[i]:
-            before[i, :size] = flat[i, :size]
-    group = np.full(n, -1, dtype=np.int64)
-    if n <= 63:
-        masks = np.zeros(n, dtype=np.int64)
-        for i in range(n):
-            if linked[i]:
-                m = np.int64(1) << i
-                for j in range(n):
-                    if links[i, j]:
-                        m |= np.int64(1) << j
-                masks[i] = m
-                for g in range(i):
-                    if linked[g] and masks[g] == m:
-                        group[i] = g
-                        break
-    tmp = np.empty(size)
-    for i in range(n):
-        if not linked[i]:
-            continue
-        if group[i] >= 0:
-            flat[i, :size] = flat[group[i], :size]
-            continue
-        k = 0
+        mine = flat[i]
         for j in range(n):
             if j != i and links[i, j]:
-                k += 1
-        into_map = k % 2 == 1
-        a = before[i]
-        for j in range(n):
-            if j != i and links[i, j]:
-                dst = flat[i] if into_map else tmp
-                _max_into(dst, a, before[j], size)
-                a = dst
-                into_map = not into_map
+                theirs = before[j]
+                for q in range(size):
+                    x = mine[q]
+                    y = theirs[q]
+                    mine[q] = y if y > x else x
 
 
 # ------------------------------------------------------------------------- rebuilding
@@ -213,9 +177,11 @@ def call_loop(kernel, shape):
                 kernel(fields_k[k], dst, keep, diff, live)
 
     def merge_loop(reps, maps, spare, links_k, live):
+        work = np.zeros(maps[0].size)
+        ids = np.zeros((2, maps.shape[0]), dtype=np.int64)
         for _ in range(reps):
             for k in range(links_k.shape[0]):
-                kernel(maps, spare, links_k[k], live)
+                kernel(maps, spare, links_k[k], live, work, ids)
 
     return njit({"observe": observe_loop, "diffuse": diffuse_loop, "merge": merge_loop}[shape])
 
@@ -382,7 +348,7 @@ def call_inputs(cfg, world, q0, k, kp, obs, dif, mer):
             maps, spare = l_fields_k[k].copy(), np.zeros_like(l_fields_k[k])
             loop(1, maps, spare, links_k[k : k + 1], 4)
             got.append(maps.tobytes())
-        assert got[0] == got[1], "merge: the grouped form differs"
+        assert got[0] == got[1], "merge: the plain form differs"
     return obs_snaps, t_k, interior, g_fields_k, l_fields_k, links_k
 
 
@@ -410,11 +376,11 @@ def main() -> None:
         "A": episode_runner(),
         "cones": episode_runner(observe=observe_plain),
         "cells": episode_runner(diffuse=diffuse_per_cell),
-        "grouped": episode_runner(merge_max=merge_grouped),
+        "plain": episode_runner(merge_max=merge_plain),
     }
     obs = call_loop(observe, "observe"), call_loop(observe_plain, "observe")
     dif = call_loop(diffuse, "diffuse"), call_loop(diffuse_per_cell, "diffuse")
-    mer = call_loop(merge_max, "merge"), call_loop(merge_grouped, "merge")
+    mer = call_loop(merge_max, "merge"), call_loop(merge_plain, "merge")
     worlds = [generate_world(cfg, stream(0, "eval_maps", k)) for k in range(args.episodes)]
     g_comm, l_comm = Comm("global"), Comm("local", 0.25)
     g_params, l_params = pack(cfg, "hybrid", g_comm), pack(cfg, "hybrid", l_comm)
@@ -424,7 +390,7 @@ def main() -> None:
         "cones": ("hybrid", g_comm, g_params, q0, "cones"),
         "cells_g": ("stigmergy", g_comm, g_params, None, "cells"),
         "cells_l": ("stigmergy", l_comm, l_params, None, "cells"),
-        "merge": ("stigmergy", l_comm, l_params, None, "grouped"),
+        "merge": ("stigmergy", l_comm, l_params, None, "plain"),
     }
     for method, comm, params, q, b in settings.values():
         pair = {"A": runners["A"], b: runners[b]}
@@ -472,7 +438,7 @@ def main() -> None:
     report("'stigmergy' episode, local 0.25", "ms", episodes("cells_l"))
     up = links_k.sum((1, 2)) // 2
     print(
-        f"c. merge_max, B: the former grouped form ({ns} states of a local 'stigmergy' "
+        f"c. merge_max, B: the plain per-pair loop ({ns} states of a local 'stigmergy' "
         f"episode, dropout 0.25, {up.min()}..{up.max()} links up)"
     )
     maps, spare = l_fields_k[0].copy(), np.zeros_like(l_fields_k[0])

@@ -379,7 +379,7 @@ def test_local_comm_beyond_the_memory_limit_is_refused() -> None:
     with pytest.raises(ConfigError) as exc:
         check_fits(cfg, local=True)
     assert str(exc.value) == (
-        "n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about 169.3 GB "
+        "n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about 169.5 GB "
         "of pheromone maps (limit 8.0 GB)"
     )
 
@@ -432,7 +432,7 @@ def test_memory_estimate_counts_what_a_run_allocates(local: bool) -> None:
     world = generate_world(cfg, np.random.default_rng(0))
     st_ = new_state(pack(cfg, comm="local" if local else "global").kernel, world, np.zeros(4))
     parts = memory_estimate(cfg, local=local, q_tables=2)
-    assert parts["pheromone maps"] == st_.bufs.nbytes + st_.delta.nbytes
+    assert parts["pheromone maps"] == st_.bufs.nbytes + st_.delta.nbytes + st_.merge_work.nbytes
     assert parts["grid arrays"] == st_.kinds.nbytes + st_.victim_at.nbytes + st_.cover_step.nbytes
     assert parts["coverage curve"] == st_.curve.nbytes
     q = np.zeros((2, n_states(cfg, "hybrid"), 5))
@@ -442,6 +442,7 @@ def test_memory_estimate_counts_what_a_run_allocates(local: bool) -> None:
     assert trace == np.zeros((t + 1, n, 2), np.int64).nbytes + np.zeros((t, n), np.int64).nbytes
     drones = st_.links.nbytes + st_.link_u.nbytes + st_.ints.nbytes + st_.terms.nbytes
     drones += st_.rewards.nbytes + st_.feats.nbytes + st_.state_index.nbytes + st_.pos.nbytes
+    drones += st_.lone.nbytes + st_.merge_ids.nbytes
     assert drones <= parts["drone arrays"]
 
 

@@ -414,8 +414,9 @@ def memory_estimate(
     n = cfg.n_drones
     maps = n if local else 1
     return {
-        # State.bufs (current and next fields) and State.delta: 3 maps of 4 float64 layers
-        "pheromone maps": 3 * maps * N_LAYERS * cells * _F64,
+        # State.bufs (current and next fields) and State.delta: 3 maps of 4 float64 layers;
+        # in local comm one more, the merge's work map (State.merge_work)
+        "pheromone maps": (3 * maps + local) * N_LAYERS * cells * _F64,
         # kinds (int8), victim_at and cover_step (int64)
         "grid arrays": cells * (1 + 2 * _F64),
         # links (bool) and link draws (float64) per pair; the per-drone rows (features,

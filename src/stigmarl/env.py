@@ -51,11 +51,35 @@ from stigmarl.sim.maps import HAZARD, OBSTACLE, world_for
 from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, feature_columns
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
-# one term row -> {name: value} in REWARD_TERMS order, as a literal dict built from the names
-# (CPython builds a literal dict about twice as fast as dict(zip(...)); this runs per agent-step)
-_terms_dict = eval(  # (the source is made from the REWARD_TERMS constants only)
-    "lambda t: {" + ", ".join(f"{name!r}: t[{k}]" for k, name in enumerate(REWARD_TERMS)) + "}"
-)
+
+
+def _infos_builder():
+    """``build(agents, states, terms, flags) -> infos``, its loop written out from the
+    REWARD_TERMS names: one literal dict per agent, the fastest way to build these in
+    CPython (this runs every agent-step; a helper call per agent cost about 1 us a step of
+    10 drones here)."""
+    names = [f"t{k}" for k in range(len(REWARD_TERMS))]
+    terms = ", ".join(f"{name!r}: {v}" for name, v in zip(REWARD_TERMS, names, strict=True))
+    source = (
+        "def build(agents, states, terms, flags):\n"
+        "    out = {}\n"
+        f"    for agent, state, ({', '.join(names)},), (collided, entered) in zip(\n"
+        "        agents, states, terms, flags\n"
+        "    ):\n"
+        "        out[agent] = {\n"
+        "            'state_index': state,\n"
+        f"            'reward_terms': {{{terms}}},\n"
+        "            'collided': _BOOL[collided],\n"
+        "            'entered_hazard': _BOOL[entered],\n"
+        "        }\n"
+        "    return out\n"
+    )
+    namespace = {"_BOOL": _BOOL}
+    exec(source, namespace)  # (the source is made from the REWARD_TERMS constants only)
+    return namespace["build"]
+
+
+_build_infos = _infos_builder()
 
 __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
 
@@ -243,21 +267,12 @@ class StigmergyEnv(ParallelEnv):
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         eng = self._engine
-        out = {}
-        for agent, state, terms, (collided, entered) in zip(
+        return _build_infos(
             self.possible_agents,
             eng.state_index.tolist(),
             eng.reward_terms.tolist(),
             eng.step_flag_ints.tolist(),
-            strict=False,  # all of length n_drones
-        ):
-            out[agent] = {
-                "state_index": state,
-                "reward_terms": _terms_dict(terms),
-                "collided": _BOOL[collided],
-                "entered_hazard": _BOOL[entered],
-            }
-        return out
+        )
 
     def state(self) -> np.ndarray:
         """Global state for centralised training: ``(11, H, W) float32`` (see STATE_CHANNELS).

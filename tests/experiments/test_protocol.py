@@ -59,7 +59,7 @@ def test_a_protocol_whose_dropout_sweep_does_not_fit_is_refused():
     with pytest.raises(ConfigError) as exc:
         resolve_protocol("smoke", overrides=ISSUE_GRID)
     assert str(exc.value) == (
-        "n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about 169.3 GB "
+        "n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about 169.5 GB "
         "of pheromone maps (limit 8.0 GB)"
     )
     # without the sweep every job runs global comm, which fits (with a Q-table per drone)

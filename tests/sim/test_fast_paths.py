@@ -60,7 +60,8 @@ def test_merge_max_matches_direct_one_hop_merge(n, kind):
     np.fill_diagonal(links, False)
     for live in (3, 4):
         got = maps.copy()
-        merge_max(got, np.zeros_like(maps), links, live)
+        work, ids = np.full(maps[0].size, np.nan), np.full((2, n), 7, dtype=np.int64)
+        merge_max(got, np.zeros_like(maps), links, live, work, ids)
         want = _naive_merge(maps, links, live)
         assert got.tobytes() == want.tobytes()
 

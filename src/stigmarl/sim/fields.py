@@ -143,7 +143,7 @@ def _edge_cell(s, o, r, c, h, w, a, d):
 
 
 @njit(cache=True)
-def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int = 4) -> None:
+def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work, ids) -> None:
     """Synchronous one-hop max-merge of local maps, in place (SPEC §6).
 
     ``maps[i] = max(maps[i], maps[j] for j linked to i)``, every map taken from before the
@@ -151,38 +151,75 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live: int 
     without a link are left alone (no copy at all when every link is down). The maximum is
     exact, so the order of the linked maps does not change any bit.
 
-    This is the plain per-pair loop. It replaced a version that merged drones with equal
-    neighbourhoods once and wrote each pass into a fresh array (to avoid masked stores),
-    which did not pay: in ``benchmarks/ab_fast_paths.py`` (12 interleaved rounds, busy host)
-    34.1 vs 36.7 us per merge of 10 paper maps (-8 %) and 25.1 vs 29.4 ms per local-comm
-    ``stigmergy`` episode, dropout 0.25 (-4 %), both within the noise; 57-61 vs 67-69 us in
-    a separate run with random links. Bit-identical either way. A later 2-round rerun of the
-    same A/B (on the ``_nrt=False`` loop's branch, its B compiled with reference counting)
-    measured the reverse: 58.3 vs 41.9 us per merge (+39 %) and 36.9 vs 30.6 ms per local
-    episode (+21 %, spread +11 .. +30 %); to be settled with more rounds.
+    Drones with the same closed neighbourhood (themselves and their links, as a bit mask; up
+    to 63 drones) get the same merged map: it is computed once and copied to the others. Each
+    pass writes ``max(a, b)`` into an array that is neither ``a`` nor ``b``, alternating
+    between the map and ``work`` so that the last pass lands in the map (an in-place
+    ``out = max(out, b)`` compiles to masked stores). Both work spaces live in the state, so
+    the step loop allocates nothing. Measured (``benchmarks/ab_trees.py``, paper config, a
+    full-state local-comm episode at dropout 0.25, 10th percentile, median of 4 interleaved
+    rounds, quiet host), in two runs each against commit 557494d: this form 36.9 ms against
+    39.4 ms; the plain per-pair loop it replaced (now B of ``benchmarks/ab_fast_paths.py``)
+    44.5 ms against 39.7 ms.
 
     Args:
         maps: ``(N, 4, H, W)`` maps after the field update; merged in place.
         spare: ``(N, 4, H, W)`` work space, must not alias ``maps``.
         links: ``(N, N) bool`` links up this step.
         live: merge layers ``0 .. live - 1`` only.
+        work: ``(>= live * H * W,) float64`` work space (``State.merge_work``).
+        ids: ``(2, N) int64`` work space (``State.merge_ids``): each drone's neighbourhood
+            mask (0: no link) and the first drone with the same one (-1: none).
     """
     n = maps.shape[0]
     flat = maps.reshape(n, maps[0].size)
     before = spare.reshape(n, maps[0].size)
     size = live * maps.shape[2] * maps.shape[3]  # layers are contiguous within a map
+    masks = ids[0]
+    group = ids[1]
     for i in range(n):
+        m = np.int64(0)
         for j in range(n):
-            if links[i, j]:  # (linked: its map is read by the others)
-                for q in range(size):
-                    before[i, q] = flat[i, q]
-                break
+            if links[i, j]:
+                m |= np.int64(1) << (j % 63)  # (beyond 63 drones: only used as a flag)
+        if m != 0:
+            m |= np.int64(1) << (i % 63)
+            for q in range(size):
+                before[i, q] = flat[i, q]
+        masks[i] = m
+        group[i] = -1
+        if n <= 63 and m != 0:
+            for k in range(i):
+                if masks[k] == m:
+                    group[i] = k
+                    break
     for i in range(n):
-        mine = flat[i]
+        if masks[i] == 0:
+            continue
+        if group[i] >= 0:
+            src = flat[group[i]]
+            mine = flat[i]
+            for q in range(size):
+                mine[q] = src[q]
+            continue
+        k = 0
         for j in range(n):
             if j != i and links[i, j]:
-                theirs = before[j]
-                for q in range(size):
-                    x = mine[q]
-                    y = theirs[q]
-                    mine[q] = y if y > x else x
+                k += 1
+        into_map = k % 2 == 1
+        a = before[i]
+        for j in range(n):
+            if j != i and links[i, j]:
+                dst = flat[i] if into_map else work
+                _max_into(dst, a, before[j], size)
+                a = dst
+                into_map = not into_map
+
+
+@njit(cache=True, inline="always")
+def _max_into(dst, a, b, size):
+    """``dst[:size] = max(a, b)`` element-wise (no aliasing between ``dst`` and a source)."""
+    for q in range(size):
+        x = a[q]
+        y = b[q]
+        dst[q] = y if y > x else x

@@ -66,6 +66,8 @@ class State(NamedTuple):
     link_u: np.ndarray  # (P,) float64 this step's link draws, one per pair i < j
     links: np.ndarray  # (N, N) bool links up this step
     lone: np.ndarray  # (N,) bool no other drone deposits on drone i's window this step
+    merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map ((0,) in global comm)
+    merge_ids: np.ndarray  # (2, N) int64 the local merge's neighbourhood masks and groups
     ints: np.ndarray  # (N, N_INTS) int64 per-drone results of the last step (I_*)
     terms: np.ndarray  # (N, R) float64 reward terms of the last step (REWARD_TERMS)
     rewards: np.ndarray  # (N,) float64 rewards of the last step
@@ -107,6 +109,8 @@ def new_state(p: KernelParams, world: World, comm_rng: np.ndarray) -> State:
         link_u=np.zeros(n * (n - 1) // 2),
         links=np.zeros((n, n), dtype=np.bool_),
         lone=np.zeros(n, dtype=np.bool_),
+        merge_work=np.zeros(N_LAYERS * h * w if p.local else 0),
+        merge_ids=np.zeros((2, n), dtype=np.int64),
         ints=np.zeros((n, N_INTS), dtype=np.int64),
         terms=np.zeros((n, N_REWARD_TERMS)),
         rewards=np.zeros(n),

@@ -289,7 +289,7 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
             tgt[m, COMM, st.pos[i, 0], st.pos[i, 1]] += share
     _apply_deposits(st, p, nxt, direct)
     if p.local:
-        merge_max(nxt, fields, st.links, live)
+        merge_max(nxt, fields, st.links, live, st.merge_work, st.merge_ids)
     st.cur[0] = 1 - c
     if p.observe != OBSERVE_NONE:
         observe(st, p, t)
