@@ -80,3 +80,22 @@ def test_registered_method_is_evaluated_like_a_builtin():
     b = evaluate("victim_scent", cfg, maps=2, comm="local", dropout=0.5)
     assert a.csv_text() == b.csv_text()
     assert {r["comm"] for r in a.records} == {"local"}
+
+
+def test_a_registered_method_runs_through_reproduce_on_local_workers(tmp_path):
+    """The local backend forks its workers, so a method registered before ``reproduce`` is
+    known to them: it is evaluated, tabled and reported like a built-in one."""
+    from stigmarl.experiments.protocol import resolve_protocol
+    from stigmarl.experiments.runner import reproduce
+
+    _load("custom_method").register()
+    keys = {"rules": ["random", "victim_scent"], "learned": ["hybrid"], "seeds": 1}
+    keys |= {"dropout_methods": ["hybrid"], "dropouts": [0.0], "episodes": 4, "maps": 2}
+    protocol, env, tc = resolve_protocol("smoke", None, keys)
+    res = reproduce(protocol, env, tc, tmp_path / "run", workers=2)
+    assert res.failed == []
+    with open(tmp_path / "run" / "episodes.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["method"] == "victim_scent"]
+    assert len(rows) == 2 and {r["map_index"] for r in rows} == {"0", "1"}
+    table = (tmp_path / "run" / "tables" / "table4.csv").read_text().splitlines()
+    assert any(line.startswith("victim_scent,") for line in table)
