@@ -267,15 +267,20 @@ def _summary_rows(
 
 
 def table4_rows(records: Sequence[dict]) -> list[dict]:
-    """Table 4 (benchmark, global comm): one row per method of :data:`TABLE4_METHODS` present.
+    """Table 4 (benchmark, global comm): one row per method of :data:`TABLE4_METHODS` present,
+    then one per other registered method present that no paper table holds (a method of a
+    user's own; its paper columns are empty).
 
     Args:
         records: run records (``RECORD_COLUMNS`` dicts).
 
     Returns:
-        rows with the keys of :data:`TABLE4_COLUMNS`, in the paper's row order.
+        rows with the keys of :data:`TABLE4_COLUMNS`, in the paper's row order, then in the
+        registry's.
     """
-    rows = _summary_rows(records, TABLE4_METHODS, TABLE4_METRICS, PAPER_TABLE4)
+    paper = (*TABLE4_METHODS, *TABLE5_METHODS)
+    methods = (*TABLE4_METHODS, *(m for m in method_names() if m not in paper))
+    rows = _summary_rows(records, methods, TABLE4_METRICS, PAPER_TABLE4)
     for row in rows:
         found = pooled_values(records, row["method"], "first_victim_found", "global")
         row["first_victim_found_pct"] = float(100.0 * np.mean(found)) if found.size else None
