@@ -382,3 +382,13 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_from_0(tmp_path):
     (out / "notes.txt").unlink()
     assert train("hybrid", 4, SMOKE, tc, out, resume=True).resumed_from == 0
     assert _files(out) == _files(ref)
+
+
+def test_a_folder_that_lost_its_manifest_is_not_restarted_over_its_training(tmp_path):
+    out = tmp_path / "run"
+    train("hybrid", 4, SMOKE, TrainConfig(episodes=6, checkpoint_every=3), out)
+    (out / "manifest.json").unlink()  # lost: the model and the log of 6 episodes remain
+    before = _files(out)
+    with pytest.raises(ModelError, match="has no checkpoint"):
+        train("hybrid", 4, SMOKE, TrainConfig(episodes=9, checkpoint_every=3), out, resume=True)
+    assert _files(out) == before

@@ -374,11 +374,11 @@ def _manifest(
         "format_version": FORMAT_VERSION,
         "stigmarl_version": __version__,
         "method": method,
-        "features": method,
+        "features": _features(method),
         "n_actions": N_ACTIONS,
         "n_drones": cfg.n_drones,
         "n_tables": n_tables,
-        "n_states": n_states(cfg, method),
+        "n_states": n_states(cfg, _features(method)),
         "config": cfg.to_dict(),
         "config_hash": cfg.config_hash(),
         "train_config": tc.to_dict(),
@@ -415,7 +415,7 @@ def _check_resume(
         ("seed", manifest["seed"], seed),
         ("config hash", manifest["config_hash"], cfg.config_hash()),
         ("table count", manifest["n_tables"], n_tables),
-        ("state count", manifest["n_states"], n_states(cfg, method)),
+        ("state count", manifest["n_states"], n_states(cfg, _features(method))),
     ]
     saved = dict(manifest["train_config"])
     now = tc.to_dict()
@@ -456,6 +456,28 @@ def _is_run_file(p: Path) -> bool:
         or (name.startswith("model-") and name.endswith(".npz"))
         or (name.startswith(".") and name.endswith(".tmp"))
     )
+
+
+def _features(method: str) -> str:
+    """The feature set of a learned method (its registry row)."""
+    from stigmarl.methods import get_method
+
+    return get_method(method).features
+
+
+def _never_checkpointed(out: Path) -> bool:
+    """``out`` holds only what a run writes before its first checkpoint commits: training's
+    own files, no model but checkpoint 0's and a log of no episode. (A folder with a later
+    model or logged episodes lost its manifest: it is not restarted over, which would delete
+    that training.)"""
+    for p in out.iterdir():
+        if not _is_run_file(p):
+            return False
+        if p.name.startswith("model-") and p.name != _model_name(0):
+            return False
+        if p.name == "train_log.csv" and len(p.read_bytes().splitlines()) > 1:
+            return False
+    return True
 
 
 def _remove_run_files(out: Path) -> None:
@@ -507,7 +529,7 @@ def start_run(
     ``force`` deletes what an earlier run left (its files only) and starts over. Otherwise
     ``out`` must be empty (its lock aside). Raises :class:`ModelError`.
     """
-    n_st = n_states(cfg, method)
+    n_st = n_states(cfg, _features(method))
     fresh = (
         np.full((n_tables, n_st, N_ACTIONS), tc.q_init),
         np.zeros((n_tables, n_st), dtype=np.bool_),
@@ -526,7 +548,7 @@ def start_run(
         )
         return model.q, model.touched, rows
     if resume:
-        if not all(_is_run_file(p) for p in out.iterdir()):
+        if not _never_checkpointed(out):
             raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
         _check_saved_config(out, cfg)
         _remove_run_files(out)

@@ -128,6 +128,26 @@ def folder_lock(
     except OSError as exc:
         raise ValueError(f"{flag}: cannot create {folder}: {exc.strerror or exc}") from None
     path = folder / lock_name
+    try:
+        fd = _lock_file(path, flag, folder, named)
+    except BaseException:
+        _remove_empty(created)
+        raise
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield path
+    finally:
+        try:
+            os.unlink(path)  # while still locked: a waiting opener re-checks the inode
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+        _remove_empty(created)
+
+
+def _lock_file(path: Path, flag: str, folder: Path, named: Path) -> int:
+    """Open and ``flock`` the lock file ``path``; its descriptor (see :func:`folder_lock`)."""
     while True:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
@@ -148,23 +168,17 @@ def folder_lock(
         except FileNotFoundError:
             same = False
         if same:
-            break
+            return fd
         os.close(fd)
-    try:
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        yield path
-    finally:
+
+
+def _remove_empty(created: list[Path]) -> None:
+    """Remove the folders :func:`folder_lock` made (deepest first) while they are empty."""
+    for made in created:
         try:
-            os.unlink(path)  # while still locked: a waiting opener re-checks the inode
-        except FileNotFoundError:
-            pass
-        os.close(fd)
-        for made in created:
-            try:
-                made.rmdir()  # only succeeds if the block left it empty
-            except OSError:
-                break
+            made.rmdir()  # only succeeds if it is empty
+        except OSError:
+            break
 
 
 def atomic_write_text(path: Path, text: str) -> Path:
