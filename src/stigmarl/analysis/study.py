@@ -385,12 +385,8 @@ def write_study_analysis(
     atomic_write_text(out / "comparisons.csv", _csv(comparisons, comp_cols))
     figs: dict[str, tuple[str, bytes]] = {}
     for key in study.axes:
-        fig = factor_figure(study, summary, key)
-        png, svg = render_figure(fig)
-        fig.clear()
         name = f"by_{key}"
-        atomic_write_bytes(out / "figures" / f"{name}.png", png)
-        atomic_write_bytes(out / "figures" / f"{name}.svg", svg)
+        png = _write_figure(factor_figure(study, summary, key), out / "figures", name)
         caption = (
             f"Each metric against {key}: mean over the pooled runs with its 95 % "
             "stratified-bootstrap CI band, one line per method; one panel per value of the "
@@ -399,12 +395,8 @@ def write_study_analysis(
         figs[name] = (caption, png)
     if len(study.axes) == 2:
         for metric in study.metrics:
-            fig = heatmap_figure(study, summary, metric)
-            png, svg = render_figure(fig)
-            fig.clear()
             name = f"heatmap_{metric}"
-            atomic_write_bytes(out / "figures" / f"{name}.png", png)
-            atomic_write_bytes(out / "figures" / f"{name}.svg", svg)
+            png = _write_figure(heatmap_figure(study, summary, metric), out / "figures", name)
             caption = (
                 f"{METRIC_LABELS.get(metric, metric)}: mean over the pooled runs for every "
                 f"{study.axes[0]} x {study.axes[1]} condition, one panel per method."
@@ -413,6 +405,15 @@ def write_study_analysis(
     blocks = _blocks(study, summary, comparisons, figs, dict(meta))
     atomic_write_text(out / "report.md", render_markdown(blocks))
     atomic_write_text(out / "report.html", render_html(blocks))
+
+
+def _write_figure(fig: Figure, folder: Path, name: str) -> bytes:
+    """Write ``fig`` as ``folder/name.png`` and ``.svg``; return the PNG's bytes."""
+    png, svg = render_figure(fig)
+    fig.clear()
+    atomic_write_bytes(folder / f"{name}.png", png)
+    atomic_write_bytes(folder / f"{name}.svg", svg)
+    return png
 
 
 def cost_fit(work: Sequence[float], seconds: Sequence[float]) -> tuple[float, float]:
