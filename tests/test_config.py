@@ -19,6 +19,8 @@ from stigmarl.config import (
     MAX_RADIUS,
     MAX_STEPS,
     MEMORY_LIMIT,
+    METHOD_OPTIONS,
+    OPTIONAL_KEYS,
     PRESETS,
     ConfigError,
     EnvConfig,
@@ -66,6 +68,10 @@ PAPER_VALUES = {
     "energy_hover": 0.5,
     "reward_collision": 2.0,
     "reward_hazard": 1.5,
+    # §8 method options: SPEC's readings
+    "eval_epsilon": 0.0,
+    "frontier_knowledge": "shared",
+    "random_hover": True,
 }
 
 SMOKE_VALUES = {
@@ -219,6 +225,12 @@ ERROR_CASES = [
     pytest.param({"tau_max": 0.0}, "tau_max", id="tau_max-zero"),
     pytest.param({"coverage_bin_edges": (0.5, 0.1)}, "coverage_bin_edges", id="edges-decreasing"),
     pytest.param({"victim_bin_edges": ()}, "victim_bin_edges", id="edges-empty"),
+    pytest.param({"eval_epsilon": 1.5}, "eval_epsilon", id="eval_epsilon-above-1"),
+    pytest.param({"eval_epsilon": -0.1}, "eval_epsilon", id="eval_epsilon-negative"),
+    pytest.param({"frontier_knowledge": "all"}, "frontier_knowledge", id="knowledge-unknown"),
+    pytest.param({"frontier_knowledge": 1}, "frontier_knowledge", id="knowledge-number"),
+    pytest.param({"random_hover": 1}, "random_hover", id="hover-number"),
+    pytest.param({"random_hover": "yes"}, "random_hover", id="hover-string"),
 ]
 
 
@@ -750,7 +762,8 @@ CHANGED_VALUES = {
 
 
 def test_changed_values_cover_every_key() -> None:
-    assert set(CHANGED_VALUES) == public_keys(EnvConfig()) - {"map_file"}
+    # the world's keys; the method options are left out of the hash (tested above)
+    assert set(CHANGED_VALUES) == public_keys(EnvConfig()) - {"map_file", *METHOD_OPTIONS}
 
 
 @pytest.mark.parametrize(("key", "value"), sorted(CHANGED_VALUES.items()))
@@ -855,3 +868,51 @@ def test_from_map_file_checks_its_arguments(tmp_path: Path) -> None:
         EnvConfig.from_map_file(3)  # type: ignore[arg-type]
     cfg = EnvConfig.from_map_file(path)
     assert cfg.map_file == str(path.resolve()) and cfg.map_sha256 is not None
+
+
+# ---------------------------------------------------------------------- optional keys
+# config_hash of each preset before any optional key existed (stigmarl 0.x, phase 1): a config
+# of SPEC's model keeps its hash, so models saved then still load
+PHASE1_HASHES = {
+    "paper": "f6b3eb2ea66c79263b8df5bb34775173e6438e4325511fb519431f0152bad90c",
+    "smoke": "32a7d43c53614f9798964bfa06ac95a2e3f1aeaf51a394cfb44e9079c078126a",
+    "large": "48547ade95a2646c9612c5ac7428f5965bc42a86f4134ad028ab35909183f974",
+}
+
+
+@pytest.mark.parametrize("name", sorted(PHASE1_HASHES))
+def test_optional_keys_at_their_defaults_leave_json_and_hash_as_before(name: str) -> None:
+    cfg = preset(name)
+    assert cfg.config_hash() == PHASE1_HASHES[name]
+    assert not set(cfg.to_dict()) & OPTIONAL_KEYS
+
+
+def test_a_set_optional_key_is_written_and_read_back() -> None:
+    cfg = EnvConfig(eval_epsilon=0.05, frontier_knowledge="own_visited", random_hover=False)
+    d = cfg.to_dict()
+    assert (d["eval_epsilon"], d["frontier_knowledge"], d["random_hover"]) == (
+        0.05,
+        "own_visited",
+        False,
+    )
+    assert EnvConfig.from_dict(json.loads(cfg.to_json())) == cfg
+
+
+def test_method_options_are_not_part_of_the_world_hash() -> None:
+    # a model trained under SPEC's readings is evaluated under any option
+    cfg = EnvConfig(eval_epsilon=0.1, frontier_knowledge="own_sensed", random_hover=False)
+    assert cfg.config_hash() == EnvConfig().config_hash()
+    assert cfg != EnvConfig()
+    assert set(METHOD_OPTIONS) <= OPTIONAL_KEYS
+
+
+@pytest.mark.parametrize(
+    ("item", "key", "value"),
+    [
+        ("random_hover=false", "random_hover", False),
+        ("frontier_knowledge=own_sensed", "frontier_knowledge", "own_sensed"),
+        ("eval_epsilon=0.05", "eval_epsilon", 0.05),
+    ],
+)
+def test_method_options_from_overrides(item: str, key: str, value: object) -> None:
+    assert getattr(resolve_config(overrides=[item]), key) == value

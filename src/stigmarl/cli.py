@@ -392,9 +392,9 @@ def _run_methods(args: argparse.Namespace, cfg: EnvConfig, methods: list[str]) -
     for method in methods:
         start = time.perf_counter()
         # the streams of evaluate's run (policy seed 0, this map): the same episode
-        policy_rng, comm_rng = run_streams(args.seed, 0, args.map_index)
+        streams = run_streams(args.seed, 0, args.map_index)
         res = run_episode(
-            cfg, world, method, policy_rng=policy_rng, comm_rng=comm_rng, comm=args.comm
+            cfg, world, method, policy_rng=streams.policy, comm_rng=streams.comm, comm=args.comm
         )
         wall = time.perf_counter() - start
         row = {

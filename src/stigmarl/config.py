@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     from stigmarl.maploader import MapFile
 
 __all__ = [
+    "CHOICES",
     "INT_RANGES",
     "MAX_BATTERY_BINS",
     "MAX_BIN_EDGES",
@@ -47,6 +48,8 @@ __all__ = [
     "MAX_SEED",
     "MAX_STEPS",
     "MEMORY_LIMIT",
+    "METHOD_OPTIONS",
+    "OPTIONAL_KEYS",
     "PRESETS",
     "ConfigError",
     "EnvConfig",
@@ -151,6 +154,17 @@ class EnvConfig:
     reward_hazard: float = 1.5
     """Penalty for entering a hazard cell."""
 
+    # §8 Method options (METHOD_OPTIONS): each read only by the methods whose registry rows
+    # name it (``Method.options``); the defaults are SPEC's readings
+    eval_epsilon: float = 0.0
+    """Learned methods act epsilon-greedily in evaluation with this epsilon (0: greedy)."""
+    frontier_knowledge: str = "shared"
+    """What ``frontier`` knows as covered: ``shared`` (every cell sensed by any drone; in
+    local comm, OR-merged over the links), ``own_sensed`` (the cells this drone has sensed) or
+    ``own_visited`` (the cells this drone has stood on)."""
+    random_hover: bool = True
+    """The random walk draws from the five actions (true) or from the four moves (false)."""
+
     _map: MapFile | None = field(default=None, repr=False, compare=False)
     """The read map of ``map_file`` (set by :meth:`from_map_file`, kept by :meth:`replace`)."""
 
@@ -220,12 +234,15 @@ class EnvConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready dict of every key (tuples become lists)."""
+        """Plain JSON-ready dict of every key (tuples become lists); a key of
+        :data:`OPTIONAL_KEYS` only when it differs from its default."""
         out: dict[str, Any] = {}
         for f in fields(self):
             if f.name.startswith("_"):
                 continue
             v = getattr(self, f.name)
+            if f.name in OPTIONAL_KEYS and v == f.default:
+                continue
             out[f.name] = list(v) if isinstance(v, tuple) else v
         return out
 
@@ -238,9 +255,13 @@ class EnvConfig:
 
     def config_hash(self) -> str:
         """sha256 of the canonical JSON, with a map file counted by its content (not its
-        path), so a model trained on a map is recognised wherever the file lies."""
+        path), so a model trained on a map is recognised wherever the file lies, and without
+        the :data:`METHOD_OPTIONS` (they change how a method acts, not the world it learns
+        in: a model is evaluated under any of them)."""
         d = json.loads(self.to_json())
         d.pop("map_file", None)
+        for key in METHOD_OPTIONS:
+            d.pop(key, None)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def save_json(self, path: str | Path) -> Path:
@@ -289,6 +310,23 @@ _FIELD_TYPES: dict[str, str] = {
     f.name: str(f.type) for f in fields(EnvConfig) if not f.name.startswith("_")
 }
 
+METHOD_OPTIONS = ("eval_epsilon", "frontier_knowledge", "random_hover")
+"""Keys that change how some methods act, not the world: each is read only by the methods
+whose registry rows list it (:attr:`stigmarl.methods.Method.options`), in evaluation. A job
+key hashes only the options its method reads (a training job none), and
+:meth:`EnvConfig.config_hash`, which a model is checked against, none."""
+
+OPTIONAL_KEYS = frozenset(METHOD_OPTIONS)
+"""Keys added beyond SPEC's model, each giving SPEC's behaviour at its default:
+:meth:`EnvConfig.to_dict` writes one only when it is set to something else, so a config of
+SPEC's model keeps its JSON text, its hash and its job keys as they were before the key
+existed (and a model saved before still loads)."""
+
+CHOICES: dict[str, tuple[str, ...]] = {
+    "frontier_knowledge": ("shared", "own_sensed", "own_visited"),
+}
+"""The allowed values of every string key (the first is the default)."""
+
 
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
@@ -319,6 +357,14 @@ def _check_types(cfg: EnvConfig) -> None:
             if not _is_finite(v):
                 raise ConfigError(f"{name}: expected a finite number, got {_shown(v)}")
             object.__setattr__(cfg, name, float(v))
+        elif typ == "bool":
+            if not isinstance(v, bool):
+                raise ConfigError(f"{name}: expected true or false, got {_shown(v)}")
+        elif typ == "str":
+            if v not in CHOICES[name]:
+                raise ConfigError(
+                    f"{name}: expected one of {', '.join(CHOICES[name])}, got {_shown(v)}"
+                )
         elif typ == "str | None":
             if v is not None and not isinstance(v, str | Path):
                 raise ConfigError(f"{name}: expected a file path, got {_shown(v)}")
@@ -520,6 +566,9 @@ def _check_values(c: EnvConfig) -> None:
         _require(getattr(c, key) >= 0, key, f"must be >= 0, got {getattr(c, key)}")
     for key in ("energy_move", "energy_hover"):
         _require(getattr(c, key) >= 0, key, f"must be >= 0, got {getattr(c, key)}")
+    _require(
+        0.0 <= c.eval_epsilon <= 1.0, "eval_epsilon", f"must be in [0, 1], got {c.eval_epsilon}"
+    )
     for k, rho in enumerate(c.evaporation):
         _require(0.0 <= rho < 1.0, "evaporation", f"layer {k}: need 0 <= rho < 1, got {rho}")
     for k, d in enumerate(c.diffusion):

@@ -3,9 +3,10 @@
 Evaluation map ``k`` is ``world_for(config, stream(eval_seed, "eval_maps", k))``: the same maps
 for every method and run seed (paired comparison), from a stream disjoint from the training
 maps'. Run ``(run_seed s, map_index k)`` draws its policy tie-breaks / noise from
-``stream(eval_seed, "policy", s, k)`` and its link failures from ``stream(eval_seed, "comm",
-s, k)``. For a learned method the run seed ``s`` is the model's training seed; for a
-rule-based one it is a policy seed (``0 .. seeds - 1``).
+``stream(eval_seed, "policy", s, k)``, its link failures from ``stream(eval_seed, "comm",
+s, k)`` and, for a learned method with ``eval_epsilon > 0``, its exploration from
+``stream(eval_seed, "eval_exploration", s, k)``. For a learned method the run seed ``s`` is
+the model's training seed; for a rule-based one it is a policy seed (``0 .. seeds - 1``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import io
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -35,6 +37,7 @@ __all__ = [
     "RECORD_COLUMNS",
     "RULE_METHODS",
     "EvalResult",
+    "RunStreams",
     "eval_world",
     "evaluate",
     "run_streams",
@@ -57,12 +60,21 @@ def eval_world(config: EnvConfig, eval_seed: int, k: int):
     return world_for(config, stream(eval_seed, "eval_maps", k))
 
 
-def run_streams(eval_seed: int, run_seed: int, map_index: int):
-    """The ``(policy, comm)`` generators of evaluation run ``(run_seed, map_index)``: the one
-    place ``evaluate``, ``run`` and ``replay`` get a run's streams from."""
-    return (
+class RunStreams(NamedTuple):
+    """The generators of one evaluation run."""
+
+    policy: np.random.Generator
+    comm: np.random.Generator
+    exploration: np.random.Generator
+
+
+def run_streams(eval_seed: int, run_seed: int, map_index: int) -> RunStreams:
+    """The generators of evaluation run ``(run_seed, map_index)``: the one place
+    ``evaluate``, ``run`` and ``replay`` get a run's streams from."""
+    return RunStreams(
         stream(eval_seed, "policy", run_seed, map_index),
         stream(eval_seed, "comm", run_seed, map_index),
+        stream(eval_seed, "eval_exploration", run_seed, map_index),
     )
 
 
@@ -119,7 +131,8 @@ def evaluate(
     dropout: float | None = None,
     on_run: Callable[[dict], None] | None = None,
 ) -> EvalResult:
-    """Run ``method`` greedily on evaluation maps ``0 .. maps - 1``.
+    """Run ``method`` on evaluation maps ``0 .. maps - 1`` (a learned method greedily, or
+    epsilon-greedily with the config's ``eval_epsilon``).
 
     Args:
         method: a registered method (:func:`stigmarl.methods.method_names`); a learned
@@ -164,13 +177,14 @@ def evaluate(
     curves = []
     for s in run_seeds:
         for k in range(maps):
-            policy_rng, comm_rng = run_streams(eval_seed, s, k)
+            streams = run_streams(eval_seed, s, k)
             res = run_episode(
                 config,
                 eval_world(config, eval_seed, k),
                 row,
-                policy_rng=policy_rng,
-                comm_rng=comm_rng,
+                policy_rng=streams.policy,
+                comm_rng=streams.comm,
+                explore_rng=streams.exploration,
                 comm=comm_value,
                 q=q,
                 params=params,

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stigmarl.config import METHOD_OPTIONS
 from stigmarl.policies.kernels import (
     frontier_after,
     frontier_decide,
@@ -27,7 +28,7 @@ from stigmarl.policies.kernels import (
 )
 from stigmarl.policies.memory import Memory, new_memory
 from stigmarl.sim.maps import World
-from stigmarl.sim.params import FEATURE_SETS, KernelParams
+from stigmarl.sim.params import FEATURE_SETS, KNOW_SHARED, KernelParams
 
 __all__ = [
     "KINDS",
@@ -51,12 +52,14 @@ def rule_memory(p: KernelParams, world: World, rng: np.ndarray) -> Memory:
 
 
 def frontier_memory(p: KernelParams, world: World, rng: np.ndarray) -> Memory:
-    """``frontier``: component labels, the known-covered records (one shared in global comm,
-    one per drone in local comm) and the BFS work space."""
+    """``frontier``: component labels, the known-covered records (one shared, the ground
+    truth, with ``frontier_knowledge = "shared"`` in global comm; else one per drone) and the
+    BFS work space."""
     kinds = np.ascontiguousarray(world.kinds)
     h, w = kinds.shape
     n = world.starts.shape[0]
-    known = np.zeros((n if p.local else 1, h, w), dtype=np.bool_)
+    own = p.local or p.frontier_knowledge != KNOW_SHARED
+    known = np.zeros((n if own else 1, h, w), dtype=np.bool_)
     return new_memory(
         n,
         rng,
@@ -90,6 +93,9 @@ class Method:
             episode (``rng``: the ``(4,) uint64`` policy stream state).
         tracks_steps: its memory advances once per step (the hook does work), so a Python
             policy object must be called exactly once per env step.
+        options: the method options (:data:`stigmarl.config.METHOD_OPTIONS`) its kernels
+            read, through :class:`~stigmarl.sim.params.KernelParams`; its evaluation job keys
+            hash these and no other option.
         description: one line for ``--help`` and the README.
     """
 
@@ -104,6 +110,7 @@ class Method:
     observes: bool = False
     memory: MemoryFn = rule_memory
     tracks_steps: bool = False
+    options: tuple[str, ...] = ()
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -121,6 +128,12 @@ class Method:
                 )
         elif self.features is not None:
             raise ValueError(f"method {self.name}: a rule-based method has no feature set")
+        bad = [o for o in self.options if o not in METHOD_OPTIONS]
+        if bad or isinstance(self.options, str):
+            raise ValueError(
+                f"method {self.name}: options must be a tuple of method options "
+                f"({', '.join(METHOD_OPTIONS)}), got {self.options!r}"
+            )
         for hook in ("decide", "after"):
             fn = getattr(self, hook)
             if fn is None and hook == "after":
@@ -203,6 +216,7 @@ def _q_method(name: str, label: str, colour: str, description: str) -> Method:
         streams=("policy", "exploration"),
         features=name,
         observes=True,
+        options=("eval_epsilon",),
         description=description,
     )
 
@@ -214,7 +228,8 @@ for _m in (
         random_decide,
         "Random walk",
         "#7f7f7f",
-        description="uniform over the five actions",
+        options=("random_hover",),
+        description="uniform over the five actions (the four moves without random_hover)",
     ),
     Method(
         "frontier",
@@ -225,6 +240,7 @@ for _m in (
         after=frontier_after,
         memory=frontier_memory,
         tracks_steps=True,
+        options=("frontier_knowledge",),
         description="BFS step towards the nearest cell not known as covered",
     ),
     Method(

@@ -130,6 +130,7 @@ def run_episode(
     dropout: float | None = None,
     q: np.ndarray | None = None,
     learning: Learning | None = None,
+    explore_rng: np.random.Generator | None = None,
     trace: bool = False,
     params: Params | None = None,
     full_state: bool = False,
@@ -149,6 +150,8 @@ def run_episode(
             mode name and its dropout), SPEC §6.
         q: ``(T, S, 5) float64`` Q-tables of a learned method (``T`` = drones, or 1 shared).
         learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
+        explore_rng: stream of a learned method's exploration draws in evaluation, when the
+            config's ``eval_epsilon`` is above 0 (then required; not drawn from otherwise).
         trace: also return the positions and actions of every step.
         params: pre-packed parameters (saves packing when running many episodes); must have
             been packed for the method's feature set and for ``comm``.
@@ -193,6 +196,12 @@ def run_episode(
     mem = m.memory(kp, world, policy_st)
     if m.learned:
         mem = _with_q(mem, q, learning, state_of)
+        if learning is None and kp.eval_epsilon > 0.0:
+            if explore_rng is None:
+                raise ValueError(
+                    "explore_rng: eval_epsilon > 0 needs a generator for the exploration draws"
+                )
+            mem = mem._replace(explore_rng=state_of(explore_rng, "explore_rng"))
     t_max = config.max_steps
     trace_pos = np.zeros((t_max + 1 if trace else 0, n, 2), dtype=np.int64)
     trace_act = np.zeros((t_max if trace else 0, n), dtype=np.int64)

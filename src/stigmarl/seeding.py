@@ -12,7 +12,16 @@ import numpy as np
 
 __all__ = ["STREAMS", "env_streams", "stream"]
 
-STREAMS = ("train_maps", "eval_maps", "exploration", "policy", "comm", "env", "vector_env")
+STREAMS = (
+    "train_maps",
+    "eval_maps",
+    "exploration",
+    "policy",
+    "comm",
+    "env",
+    "vector_env",
+    "eval_exploration",
+)
 """Names of the independent streams, in spawn-key order (append only: order is the key)."""
 
 

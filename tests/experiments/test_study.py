@@ -97,6 +97,48 @@ def test_a_job_no_grid_key_can_change_is_shared() -> None:
     assert len({j.key for j in study.jobs}) == len(study.jobs)
 
 
+@pytest.mark.parametrize(
+    ("key", "values", "reader"),
+    [
+        ("eval_epsilon", [0.0, 0.1], "hybrid"),
+        ("random_hover", [True, False], "random"),
+        ("frontier_knowledge", ["shared", "own_sensed", "own_visited"], "frontier"),
+    ],
+)
+def test_a_method_option_changes_only_the_jobs_of_the_methods_that_read_it(
+    key: str, values: list, reader: str
+) -> None:
+    methods = ["random", "frontier", "stigmergy", "hybrid"]
+    study = parse_study({**BASE, "methods": methods, "grid": {key: values}})
+    keys = {m: set() for m in methods}
+    for c in study.conditions:
+        assert getattr(c.env, key) == c.values[key]
+        for j in c.evals:
+            keys[j.method].add(j.key)
+    for m in methods:
+        assert len(keys[m]) == 2 * (len(values) if m == reader else 1), m
+    assert sum(j.kind == "train" for j in study.jobs) == 2  # training reads no option
+
+
+@pytest.mark.parametrize(
+    ("key", "values", "readers"),
+    [
+        ("eval_epsilon", [0.0, 0.1], "hybrid, rl_only, no_gradient, no_density"),
+        ("frontier_knowledge", ["shared", "own_sensed"], "frontier"),
+        ("random_hover", [True, False], "random"),
+    ],
+)
+def test_a_method_option_no_method_of_the_study_reads_is_refused(
+    key: str, values: list, readers: str
+) -> None:
+    data = {**BASE, "methods": ["stigmergy"], "reference": "stigmergy", "grid": {key: values}}
+    with pytest.raises(ConfigError) as info:
+        parse_study(data)
+    assert str(info.value) == (
+        f"grid.{key}: no method of the study reads it (read by: {readers}); it changes nothing"
+    )
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("study") / "w2"

@@ -723,3 +723,160 @@ def test_training_epsilon_schedule() -> None:
     assert round(training.epsilon(5000, 0.9996, 0.05), 4) == 0.1353
     assert training.epsilon(10_000, 0.9996, 0.05) == 0.05
     assert min(training.epsilon(e, 0.9996, 0.05) for e in range(0, 20_001, 7)) == 0.05
+
+
+# ---------------------------------------------------------------------- method options (§8)
+def test_random_without_hover_is_floor_4u_and_never_hovers() -> None:
+    actions = np.zeros(400, dtype=np.int64)
+    call(random_actions, 400, np.random.default_rng(3), actions, 4)
+    want = np.floor(4 * np.random.default_rng(3).random(400)).astype(int)
+    assert actions.tolist() == want.tolist()
+    assert set(actions.tolist()) == {N, S, W, E}
+
+
+@pytest.mark.parametrize("hover", [True, False])
+def test_random_hover_option_reaches_the_compiled_loop(hover: bool) -> None:
+    config = SMOKE.replace(random_hover=hover)
+    env = StigmergyEnv(config)
+    env.reset(seed=2)
+    res = run_episode(
+        config, env.engine.world, "random", policy_rng=np.random.default_rng(4), trace=True
+    )
+    u = np.random.default_rng(4).random(res.actions.size).reshape(res.actions.shape)
+    np.testing.assert_array_equal(res.actions, np.floor((5 if hover else 4) * u).astype(int))
+    compare_with_compiled(config, "random", "local", 0.3, seeds=(5, 6))
+
+
+def _frontier_records(config: EnvConfig, comm: str, steps: int = 25):
+    """Drive ``frontier`` over the env, yielding the env's engine and the policy's records
+    after each act()."""
+    env = StigmergyEnv(config, comm=comm, dropout=0.0 if comm == "global" else 0.2)
+    obs, infos = env.reset(seed=3)
+    policy = make_policy("frontier", env, np.random.default_rng(0))
+    for _ in range(steps):
+        acts = policy.act(obs, infos)
+        yield env.engine, policy.memory.known
+        obs, _, _, _, infos = env.step(acts)
+
+
+@pytest.mark.parametrize("comm", ["global", "local"])
+def test_frontier_own_visited_knows_exactly_the_cells_each_drone_stood_on(comm: str) -> None:
+    config = SMOKE.replace(frontier_knowledge="own_visited")
+    visited = np.zeros((SMOKE.n_drones, SMOKE.height, SMOKE.width), dtype=bool)
+    for engine, known in _frontier_records(config, comm):
+        visited[np.arange(SMOKE.n_drones), engine.pos[:, 0], engine.pos[:, 1]] = True
+        np.testing.assert_array_equal(known, visited)
+    assert visited.sum() > 2 * SMOKE.n_drones  # they moved
+
+
+@pytest.mark.parametrize("comm", ["global", "local"])
+def test_frontier_own_sensed_knows_exactly_each_drones_own_windows(comm: str) -> None:
+    # links are up (global comm; local with dropout 0.2), and still no record is shared
+    config = SMOKE.replace(frontier_knowledge="own_sensed")
+    rs = SMOKE.sensing_radius
+    seen = np.zeros((SMOKE.n_drones, SMOKE.height, SMOKE.width), dtype=bool)
+    for engine, known in _frontier_records(config, comm):
+        for i, (r, c) in enumerate(engine.pos):
+            seen[i, max(0, r - rs) : r + rs + 1, max(0, c - rs) : c + rs + 1] = True
+        np.testing.assert_array_equal(known, seen)
+    assert not (known == known[0]).all()
+
+
+@pytest.mark.parametrize("knowledge", ["own_sensed", "own_visited"])
+@pytest.mark.parametrize(("comm", "dropout"), COMMS)
+def test_frontier_knowledge_policy_equals_compiled_loop(
+    knowledge: str, comm: str, dropout: float
+) -> None:
+    config = SMOKE.replace(frontier_knowledge=knowledge)
+    compare_with_compiled(config, "frontier", comm, dropout, seeds=(5, 6))
+
+
+def test_frontier_knowledge_changes_the_episode() -> None:
+    # the three readings are three different policies on the same world and streams
+    env = StigmergyEnv(PAPER)
+    env.reset(seed=1)
+    curves = []
+    for knowledge in ("shared", "own_sensed", "own_visited"):
+        res = run_episode(
+            PAPER.replace(frontier_knowledge=knowledge),
+            env.engine.world,
+            "frontier",
+            policy_rng=np.random.default_rng(0),
+        )
+        curves.append(res.coverage_curve.tobytes())
+    assert len(set(curves)) == 3
+
+
+def _eval_run(config: EnvConfig, q: np.ndarray, explore_rng):
+    env = StigmergyEnv(config)
+    env.reset(seed=4)
+    return run_episode(
+        config,
+        env.engine.world,
+        "hybrid",
+        policy_rng=np.random.default_rng(1),
+        q=q,
+        explore_rng=explore_rng,
+        trace=True,
+    )
+
+
+def test_eval_epsilon_one_takes_floor_5u_of_every_second_exploration_draw() -> None:
+    config = SMOKE.replace(eval_epsilon=1.0)
+    q = q_tables(SMOKE, "hybrid", 1)
+    res = _eval_run(config, q, np.random.default_rng(9))
+    u = np.random.default_rng(9).random(2 * res.actions.size).reshape(*res.actions.shape, 2)
+    np.testing.assert_array_equal(res.actions, np.floor(5 * u[..., 1]).astype(int))
+
+
+def test_eval_epsilon_zero_is_greedy_and_never_draws_exploration() -> None:
+    q = q_tables(SMOKE, "hybrid", 1)
+    explore = np.random.default_rng(9)
+    before = explore.bit_generator.state
+    greedy = _eval_run(SMOKE, q, explore)
+    assert explore.bit_generator.state == before
+    assert greedy.actions.tobytes() == _eval_run(SMOKE, q, None).actions.tobytes()
+    some = _eval_run(SMOKE.replace(eval_epsilon=0.3), q, np.random.default_rng(9))
+    assert some.actions.tobytes() != greedy.actions.tobytes()
+
+
+def test_eval_epsilon_needs_an_exploration_stream() -> None:
+    q = q_tables(SMOKE, "hybrid", 1)
+    with pytest.raises(ValueError, match="explore_rng: eval_epsilon > 0"):
+        _eval_run(SMOKE.replace(eval_epsilon=0.1), q, None)
+    env = StigmergyEnv(SMOKE.replace(eval_epsilon=0.1))
+    with pytest.raises(ValueError, match="explore_rng"):
+        make_policy("hybrid", env, np.random.default_rng(0), q=q)
+
+
+@pytest.mark.parametrize(("comm", "dropout"), COMMS)
+def test_eval_epsilon_policy_equals_compiled_loop(comm: str, dropout: float) -> None:
+    config = SMOKE.replace(eval_epsilon=0.3)
+    q = q_tables(SMOKE, "hybrid", SMOKE.n_drones)
+    env = StigmergyEnv(config, comm=comm, dropout=dropout)
+    env.reset(seed=5)
+    result = run_episode(
+        config,
+        env.engine.world,
+        "hybrid",
+        policy_rng=np.random.default_rng(21),
+        comm_rng=env_streams(5)[1],
+        comm=comm,
+        dropout=dropout,
+        q=q,
+        explore_rng=np.random.default_rng(8),
+        trace=True,
+    )
+    policy = make_policy(
+        "hybrid", env, np.random.default_rng(21), q=q, explore_rng=np.random.default_rng(8)
+    )
+    obs, infos = env.reset(seed=5)
+    assert_same_episode(env, result, *drive(env, policy, obs, infos))
+
+
+def test_each_option_is_read_by_the_methods_that_name_it() -> None:
+    assert get_method("random").options == ("random_hover",)
+    assert get_method("frontier").options == ("frontier_knowledge",)
+    assert get_method("stigmergy").options == ()
+    for name in learned_methods():
+        assert get_method(name).options == ("eval_epsilon",)

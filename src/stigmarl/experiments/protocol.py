@@ -20,6 +20,7 @@ from stigmarl.config import (
     MAX_EVAL_MAPS,
     MAX_RUN_SEEDS,
     MAX_SEED,
+    METHOD_OPTIONS,
     PRESETS,
     ConfigError,
     EnvConfig,
@@ -29,7 +30,7 @@ from stigmarl.config import (
 )
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RULE_METHODS
-from stigmarl.methods import learned_methods, rule_methods
+from stigmarl.methods import get_method, learned_methods, rule_methods
 from stigmarl.sim.comm import Comm
 from stigmarl.training import LEARNED_METHODS, TrainConfig
 
@@ -246,9 +247,17 @@ def plan_jobs(
     seed, then an evaluation job per ``(method, comm)`` of ``evals`` and seed, in that order.
 
     A job's key hashes only what can change its result: a rule-based method's evaluation
-    does not hash ``train``, so it has the same key under any training config.
+    does not hash ``train``, so it has the same key under any training config, and a job
+    hashes only the method options (:data:`~stigmarl.config.METHOD_OPTIONS`) its method
+    reads in evaluation (a training job none), so the random walk has one key under any
+    ``eval_epsilon``.
     """
-    base = {"stigmarl": __version__, "env": json.loads(env.to_json())}
+    env_keys = json.loads(env.to_json())
+
+    def env_of(reads: Sequence[str]) -> dict[str, Any]:
+        return {k: v for k, v in env_keys.items() if k not in METHOD_OPTIONS or k in reads}
+
+    base = {"stigmarl": __version__, "env": env_of(())}
     jobs: list[Job] = []
     train_key: dict[tuple[str, int], str] = {}
     for method in learned:
@@ -265,10 +274,11 @@ def plan_jobs(
             jobs.append(Job("train", method, seed, spec=spec, key=key))
     ev = {**base, "kind": "eval", "maps": maps, "eval_seed": eval_seed}
     for method, comm in evals:
+        ev_env = {**ev, "env": env_of(get_method(method).options)}
         for seed in range(seeds):
             model = train_key.get((method, seed))
             # the key content of every version so far: "comm" (the mode) and "dropout" fields
-            spec = {**ev, "method": method, "seed": seed, **comm.as_dict(), "model": model}
+            spec = {**ev_env, "method": method, "seed": seed, **comm.as_dict(), "model": model}
             jobs.append(
                 Job(
                     "eval", method, seed, comm, (model,) if model else (), spec=spec, key=_key(spec)

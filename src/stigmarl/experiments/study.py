@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from stigmarl import __version__
-from stigmarl.config import PRESETS, ConfigError, EnvConfig
+from stigmarl.config import METHOD_OPTIONS, PRESETS, ConfigError, EnvConfig
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RECORD_COLUMNS
 from stigmarl.experiments.protocol import Job, plan_jobs
@@ -293,6 +293,13 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
                 f"{where}.{key}",
                 f"a training key, and no method of the study is learned "
                 f"(methods: {', '.join(methods)}); it changes nothing",
+            )
+        if key in METHOD_OPTIONS and not any(key in get_method(m).options for m in methods):
+            readers = [m for m in method_names() if key in get_method(m).options]
+            raise _fail(
+                f"{where}.{key}",
+                f"no method of the study reads it (read by: {', '.join(readers) or 'none'}); "
+                "it changes nothing",
             )
     metrics = _names(data, "metrics", METRIC_NAMES, list(DEFAULT_METRICS))
     spec = {

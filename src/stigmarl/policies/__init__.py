@@ -50,6 +50,8 @@ class Policy:
         rng: the policy stream (actions, tie-breaks, noise); drawn from in drone order. A
             numpy Generator on PCG64 (``np.random.default_rng``, :func:`stigmarl.seeding.stream`).
         q: the Q-tables of a learned method (else None).
+        explore_rng: the exploration stream of a learned method when the env's config has
+            ``eval_epsilon > 0`` (as ``run_episode``'s ``explore_rng``; else None).
     """
 
     def __init__(
@@ -58,10 +60,19 @@ class Policy:
         env: StigmergyEnv,
         rng: np.random.Generator,
         q: np.ndarray | None = None,
+        explore_rng: np.random.Generator | None = None,
     ) -> None:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
         read_state(rng, "rng")  # the kernels draw PCG64 (raises ValueError for another one)
+        explores = method.learned and env.config.eval_epsilon > 0.0
+        if explores:
+            if explore_rng is None:
+                raise ValueError(
+                    "explore_rng: eval_epsilon > 0 needs a generator for the exploration draws"
+                )
+            read_state(explore_rng, "explore_rng")
+        self.explore_rng = explore_rng if explores else None
         self.method = method
         self.name = method.name
         self.env = env
@@ -93,10 +104,15 @@ class Policy:
         self._sync(engine)
         st, saved = read_state(self.rng, "rng")
         self._mem.rng[:] = st  # the context holds this array: draw from the generator's state
+        if self.explore_rng is not None:
+            est, esaved = read_state(self.explore_rng, "explore_rng")
+            self._mem.explore_rng[:] = est
         try:
             self.method.decide(self._ctx, self._actions)
         finally:
             write_state(self.rng, self._mem.rng, saved)
+            if self.explore_rng is not None:
+                write_state(self.explore_rng, self._mem.explore_rng, esaved)
         acts = self._actions.tolist()
         return {a: acts[self._index[a]] for a in self.env.agents}
 
@@ -153,7 +169,11 @@ def _check_q(method: Method, env: StigmergyEnv, q: np.ndarray) -> np.ndarray:
 
 
 def make_policy(
-    name: str | Method, env: StigmergyEnv, rng: np.random.Generator, q: np.ndarray | None = None
+    name: str | Method,
+    env: StigmergyEnv,
+    rng: np.random.Generator,
+    q: np.ndarray | None = None,
+    explore_rng: np.random.Generator | None = None,
 ) -> Policy:
     """The policy of method ``name`` (a registered name or row) for ``env``.
 
@@ -166,6 +186,8 @@ def make_policy(
         q: ``(T, S, 5)`` Q-tables, required by a learned method (held by reference when
             already a C-contiguous float64 array, so in-place updates are seen); ignored by
             the rule-based methods, as in ``run_episode``.
+        explore_rng: a learned method's exploration stream, required when the env's config
+            has ``eval_epsilon > 0`` (``run_episode``'s ``explore_rng``).
     """
     from stigmarl.methods import get_method
 
@@ -178,5 +200,5 @@ def make_policy(
                 f"features: method {method.name!r} observes "
                 f"{method.features!r}, the env {env.features!r}"
             )
-        return Policy(method, env, rng, q)
+        return Policy(method, env, rng, q, explore_rng)
     return Policy(method, env, rng)

@@ -9,12 +9,16 @@ streams. A stream is the
 ``(4,) uint64`` PCG64 state of a generator (:func:`stigmarl.sim.pcg64.read_state`; a draw is
 ``Generator.random()``, bit for bit):
 
-- ``random``: one draw per drone, ``floor(5 u)``.
+- ``random``: one draw per drone, ``floor(5 u)`` (``floor(4 u)``, a move, when
+  ``random_hover`` is false).
 - ``frontier``: one draw per drone (the tie-break among equally near targets).
 - ``stigmergy``: four draws per drone (the noise of N, S, W, E, valid or not).
 - Q-table, greedy: one draw per drone (the tie-break among equal values).
 - Q-table, epsilon-greedy: one exploration draw per drone and, when it explores, a second one
-  for the action; otherwise the greedy tie-break draw from the policy stream.
+  for the action; otherwise the greedy tie-break draw from the policy stream. Training draws
+  the exploration from its ``exploration`` stream; an evaluation with ``eval_epsilon > 0``
+  from ``stream(eval_seed, "eval_exploration", run_seed, map_index)`` (greedy evaluation,
+  ``eval_epsilon = 0``, makes no exploration draw).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from numba import njit
 
 from stigmarl.policies.memory import decision_kernel, hook_kernel
 from stigmarl.sim.maps import OBSTACLE
+from stigmarl.sim.params import KNOW_OWN_SENSED, KNOW_OWN_VISITED, KNOW_SHARED
 from stigmarl.sim.pcg64 import next_double
 from stigmarl.sim.state import current_fields
 
@@ -37,6 +42,7 @@ __all__ = [
     "random_decide",
     "stigmergy_decide",
     "epsilon_greedy_actions",
+    "add_windows",
     "frontier_actions",
     "greedy_actions",
     "label_components",
@@ -55,10 +61,11 @@ STIGMERGY_WEIGHTS = (3.0, -2.0, -1.5, -2.0, 0.05)
 
 
 @njit(cache=True)
-def random_actions(n: int, rng: np.ndarray, actions: np.ndarray) -> None:
-    """Uniform actions: ``floor(5 u)`` with one ``u ~ U[0, 1)`` per drone."""
+def random_actions(n: int, rng: np.ndarray, actions: np.ndarray, k: int = 5) -> None:
+    """Uniform actions: ``floor(k u)`` with one ``u ~ U[0, 1)`` per drone, among the first
+    ``k`` actions (5: with HOVER; 4: the moves N, S, W, E)."""
     for i in range(n):
-        actions[i] = min(int(next_double(rng) * 5.0), HOVER)
+        actions[i] = min(int(next_double(rng) * k), k - 1)
 
 
 @njit(cache=True, inline="always")
@@ -228,6 +235,19 @@ def frontier_actions(
 
 
 @njit(cache=True)
+def add_windows(known: np.ndarray, pos: np.ndarray, rs: int) -> None:
+    """Mark each drone's sensing window (radius ``rs``) in its own record
+    ``known (N, H, W) bool`` (``rs = 0``: the cell it stands on)."""
+    n, h, w = known.shape
+    for i in range(n):
+        r = pos[i, 0]
+        c = pos[i, 1]
+        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
+            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
+                known[i, rr, cc] = True
+
+
+@njit(cache=True)
 def update_known(
     known: np.ndarray, pos: np.ndarray, rs: int, links: np.ndarray, previous: np.ndarray
 ) -> None:
@@ -238,12 +258,7 @@ def update_known(
     (like the pheromone maps). ``previous`` is ``(N, H, W) bool`` work space.
     """
     n, h, w = known.shape
-    for i in range(n):
-        r = pos[i, 0]
-        c = pos[i, 1]
-        for rr in range(max(0, r - rs), min(h, r + rs + 1)):
-            for cc in range(max(0, c - rs), min(w, c + rs + 1)):
-                known[i, rr, cc] = True
+    add_windows(known, pos, rs)
     previous[:] = known
     flat_known = known.reshape(n, h * w)
     flat_prev = previous.reshape(n, h * w)
@@ -395,17 +410,19 @@ def no_after(ctx, actions, t):
 
 @decision_kernel
 def random_decide(ctx, actions):
-    """``random``: :func:`random_actions` on the policy stream."""
-    random_actions(actions.shape[0], ctx.memory.rng, actions)
+    """``random``: :func:`random_actions` on the policy stream, among ``random_moves``
+    actions (``random_hover``)."""
+    random_actions(actions.shape[0], ctx.memory.rng, actions, ctx.params.random_moves)
 
 
 @decision_kernel
 def frontier_decide(ctx, actions):
-    """``frontier``: :func:`frontier_actions` on what the drones know (global comm: the
-    ground truth, copied from ``st.cover_step`` each step; local: their own records)."""
+    """``frontier``: :func:`frontier_actions` on what the drones know (``frontier_knowledge``
+    ``shared`` in global comm: the ground truth, copied from ``st.cover_step`` each step;
+    otherwise their own records, kept by :func:`frontier_after`)."""
     st = ctx.state
     mem = ctx.memory
-    if not ctx.params.local:
+    if ctx.params.frontier_knowledge == KNOW_SHARED and not ctx.params.local:
         h, w = st.kinds.shape
         for r in range(h):
             for c in range(w):
@@ -415,13 +432,20 @@ def frontier_decide(ctx, actions):
 
 @hook_kernel
 def frontier_after(ctx, actions, t):
-    """``frontier`` in local comm: each drone's record takes its window and is OR-merged over
-    the links that are up (:func:`update_known`), after the reset and every step."""
+    """``frontier``'s own records, after the reset and every step, by ``frontier_knowledge``:
+    ``shared`` in local comm: each drone's record takes its window and is OR-merged over the
+    links that are up (:func:`update_known`); ``own_sensed``: its window alone;
+    ``own_visited``: the cell it stands on alone (:func:`add_windows`)."""
     p = ctx.params
-    if p.local:
-        st = ctx.state
-        mem = ctx.memory
-        update_known(mem.known, st.pos, p.sensing_radius, st.links, mem.known_prev)
+    st = ctx.state
+    mem = ctx.memory
+    if p.frontier_knowledge == KNOW_SHARED:
+        if p.local:
+            update_known(mem.known, st.pos, p.sensing_radius, st.links, mem.known_prev)
+    elif p.frontier_knowledge == KNOW_OWN_SENSED:
+        add_windows(mem.known, st.pos, p.sensing_radius)
+    elif p.frontier_knowledge == KNOW_OWN_VISITED:
+        add_windows(mem.known, st.pos, 0)
 
 
 @decision_kernel
@@ -433,15 +457,17 @@ def stigmergy_decide(ctx, actions):
 
 @decision_kernel
 def q_decide(ctx, actions):
-    """Tabular Q: greedy on ``mem.q`` (evaluation), or epsilon-greedy while learning; keeps
-    the states the actions were taken in for :func:`q_after`."""
-    if ctx.memory.learning:
+    """Tabular Q: epsilon-greedy on ``mem.q`` while learning (``mem.epsilon``) and in an
+    evaluation with ``eval_epsilon > 0``, greedy otherwise; keeps the states the actions
+    were taken in for :func:`q_after`."""
+    mem = ctx.memory
+    if mem.learning or ctx.params.eval_epsilon > 0.0:
         epsilon_greedy_actions(
-            ctx.memory.q,
+            mem.q,
             ctx.state.state_index,
-            ctx.memory.epsilon,
-            ctx.memory.explore_rng,
-            ctx.memory.rng,
+            mem.epsilon if mem.learning else ctx.params.eval_epsilon,
+            mem.explore_rng,
+            mem.rng,
             actions,
         )
     else:

@@ -261,9 +261,15 @@ def simulate(
     start = time.perf_counter()
     env = _ReplayEnv(cfg, features, spec.comm)
     world = eval_world(cfg, spec.eval_seed, spec.map_index)
-    policy_rng, comm_rng = run_streams(spec.eval_seed, spec.run_seed, spec.map_index)
-    obs, infos = env.reset_to(world, comm_rng)
-    policy = make_policy(meth, env, policy_rng, q=spec.model.q if meth.learned else None)
+    streams = run_streams(spec.eval_seed, spec.run_seed, spec.map_index)
+    obs, infos = env.reset_to(world, streams.comm)
+    policy = make_policy(
+        meth,
+        env,
+        streams.policy,
+        q=spec.model.q if meth.learned else None,
+        explore_rng=streams.exploration,
+    )
     eng = env.engine
     T, n = cfg.max_steps, cfg.n_drones
     h, w = world.shape

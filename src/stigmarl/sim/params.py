@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from stigmarl.config import EnvConfig
+from stigmarl.config import CHOICES, EnvConfig
 from stigmarl.sim.comm import COMM_MODES, Comm
 
 __all__ = [
@@ -109,6 +109,10 @@ FEATURE_SETS: dict[str, FeatureSet] = {
 }
 """Feature set name -> :class:`FeatureSet` (names in the order of the full tables)."""
 
+KNOWLEDGE_NAMES = CHOICES["frontier_knowledge"]
+"""``frontier_knowledge`` values; a value's code in :class:`KernelParams` is its position."""
+KNOW_SHARED, KNOW_OWN_SENSED, KNOW_OWN_VISITED = (KNOWLEDGE_NAMES.index(n) for n in KNOWLEDGE_NAMES)
+
 # what the post-move part computes of the observations (KernelParams.observe)
 OBSERVE_NONE, OBSERVE_NO_CONES, OBSERVE_ALL = 0, 1, 2
 
@@ -187,6 +191,10 @@ class KernelParams(NamedTuple):
     energy_hover: float
     reward_collision: float
     reward_hazard: float
+    # method options (config.METHOD_OPTIONS), read by the methods that name them
+    eval_epsilon: float  # learned methods: exploration rate in evaluation (0: greedy)
+    frontier_knowledge: int  # frontier: KNOW_* code of what it knows as covered
+    random_moves: int  # random walk: draws among the first 5 (with HOVER) or 4 actions
     # what the post-move part computes: layers 0 .. live_layers - 1, and OBSERVE_* level
     live_layers: int
     observe: int
@@ -274,6 +282,9 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
         energy_hover=float(config.energy_hover),
         reward_collision=float(config.reward_collision),
         reward_hazard=float(config.reward_hazard),
+        eval_epsilon=float(config.eval_epsilon),
+        frontier_knowledge=KNOWLEDGE_NAMES.index(config.frontier_knowledge),
+        random_moves=5 if config.random_hover else 4,
         live_layers=N_LAYERS,
         observe=OBSERVE_ALL,
     )
