@@ -532,6 +532,9 @@ def test_report_files_and_contents(report_dir) -> None:
     assert "0 % dropout row" in md and "84.4" in md and "81.8" in md
     assert "18 vs 9" in md and "Eq. (2)" in md
     assert "tuned" in md
+    # the study that asks which readings move these numbers is named, with its command
+    assert "`stigmarl study studies/paper-sensitivity.toml`" in md
+    assert (Path(__file__).resolve().parents[2] / "studies" / "paper-sensitivity.toml").is_file()
     # metadata rendered (nested keys flattened) in the final section only
     meta_part = md.split(f"## {METADATA_HEADING}")[1]
     assert "`wall_time_s.train` | 12.5" in meta_part and "test-host" in meta_part

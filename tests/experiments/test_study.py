@@ -1,14 +1,23 @@
-"""``stigmarl study``: parsing and its one-line errors, shared jobs, and the quick scaling
-study end to end (1 vs 2 workers byte for byte, resume after a lost job, dry run)."""
+"""``stigmarl study``: parsing and its one-line errors, shared jobs, the quick scaling study
+end to end (1 vs 2 workers byte for byte, resume after a lost job, dry run), and the quick
+paper-sensitivity study (jobs a key cannot affect run once, the paper table and claim, resume
+after kill -9)."""
 
 from __future__ import annotations
 
 import csv
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from stigmarl.analysis.readings import read_keys
 from stigmarl.cli import main
 from stigmarl.config import ConfigError
 from stigmarl.experiments.study import load_study, parse_study
@@ -248,3 +257,142 @@ def test_a_shared_job_runs_once_and_serves_every_condition(tmp_path: Path) -> No
     assert {k: v for k, v in walk[0].items() if k not in drop} == {
         k: v for k, v in walk[1].items() if k not in drop
     }
+
+
+# ---------------------------------------------------------------------- the paper-sensitivity study
+SENSITIVITY = ROOT / "studies" / "paper-sensitivity-quick.toml"
+EXE = str(Path(sys.executable).with_name("stigmarl"))
+
+
+def test_every_shipped_study_parses_and_has_a_quick_variant() -> None:
+    studies = sorted(p for p in (ROOT / "studies").glob("*.toml") if "-quick" not in p.stem)
+    assert [p.stem for p in studies] == ["paper-sensitivity", "scaling"]
+    for path in studies:
+        full, quick = load_study(path), load_study(path.with_name(f"{path.stem}-quick.toml"))
+        assert full.spec["grid"].keys() == quick.spec["grid"].keys()
+        assert full.spec["methods"] == quick.spec["methods"]
+        assert full.spec.get("paper") == quick.spec.get("paper")
+        assert path.read_text().startswith("# ")  # the question, at the top
+
+
+def test_each_method_reads_only_its_keys() -> None:
+    study = load_study(SENSITIVITY)
+    learned = ("eval_epsilon", "q_sharing", "episodes")
+    assert {m: read_keys(study, m) for m in study.methods} == {
+        "random": ("random_hover",),
+        "frontier": ("frontier_knowledge",),
+        "stigmergy": (),
+        "rl_only": learned,
+        "hybrid": learned,
+    }
+    assert study.default_condition.id == "c00"
+
+
+@pytest.fixture(scope="module")
+def sensitivity_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sensitivity") / "w2"
+    assert main(["study", str(SENSITIVITY), "--out", str(out), "--workers", "2"]) == 0
+    return out
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader(path.open()))
+
+
+def test_sensitivity_jobs_a_key_cannot_affect_ran_once(sensitivity_run: Path) -> None:
+    ran: dict[tuple[str, str], int] = {}
+    for r in _rows(sensitivity_run / "timing.csv"):
+        ran[r["kind"], r["method"]] = ran.get((r["kind"], r["method"]), 0) + 1
+    # 2 seeds; learned: eval_epsilon 2 x q_sharing 2 x episodes 2 readings, 2 x 2 trainings
+    assert ran == {
+        ("train", "rl_only"): 8,
+        ("train", "hybrid"): 8,
+        ("eval", "random"): 4,
+        ("eval", "frontier"): 6,
+        ("eval", "stigmergy"): 2,
+        ("eval", "rl_only"): 16,
+        ("eval", "hybrid"): 16,
+    }
+
+
+def test_sensitivity_paper_table_is_default_and_nearest_reading(sensitivity_run: Path) -> None:
+    from stigmarl.analysis.tables import PAPER_TABLE4
+
+    study = load_study(SENSITIVITY)
+    summary = {
+        (r["condition"], r["method"], r["metric"]): r
+        for r in _rows(sensitivity_run / "summary.csv")
+    }
+    episodes = _rows(sensitivity_run / "episodes.csv")
+    rows = _rows(sensitivity_run / "paper.csv")
+    cells = [(m, k) for m in study.methods for k in study.metrics if k in PAPER_TABLE4[m]]
+    assert [(r["method"], r["metric"]) for r in rows] == cells
+    for r in rows:
+        m, k = r["method"], r["metric"]
+        assert float(r["paper_mean"]) == PAPER_TABLE4[m][k][0]
+        runs = [float(e[k]) for e in episodes if e["condition"] == "c00" and e["method"] == m]
+        assert float(r["default_mean"]) == pytest.approx(np.mean(runs), abs=1e-12)
+        gaps = {
+            c.id: float(summary[c.id, m, k]["mean"]) - PAPER_TABLE4[m][k][0]
+            for c in study.conditions
+        }
+        assert abs(float(r["nearest_gap"])) == min(abs(g) for g in gaps.values())
+        assert float(r["nearest_gap"]) == gaps[r["nearest_condition"]]
+        if r["nearest_reading"] != "default":
+            changed = dict(kv.split("=") for kv in r["nearest_reading"].split(", "))
+            assert set(changed) <= set(read_keys(study, m))
+    report = (sensitivity_run / "report.md").read_text()
+    assert report.index("## Against the paper") > report.index("## Run metadata")
+    assert (
+        "Under which readings, if any, does Hybrid beat Frontier search and Stigmergy only"
+        in report
+    )
+
+
+def test_sensitivity_claim_follows_the_comparisons(sensitivity_run: Path) -> None:
+    comps = {
+        (r["condition"], r["method"], r["metric"]): r
+        for r in _rows(sensitivity_run / "comparisons.csv")
+    }
+    claims = _rows(sensitivity_run / "paper_claim.csv")
+    assert len(claims) == len(load_study(SENSITIVITY).conditions)
+    for c in claims:
+        holds = True
+        for m in ("frontier", "stigmergy"):
+            for k in ("coverage_pct", "victims_pct"):
+                comp = comps[c["condition"], m, k]
+                lead = -float(comp["mean_diff"])
+                beaten = lead > 0 and float(comp["p_holm"]) < 0.05
+                assert float(c[f"{m}_{k}_diff"]) == lead
+                assert c[f"{m}_{k}_beaten"] == str(beaten).lower()
+                holds = holds and beaten
+        assert c["claim_holds"] == str(holds).lower()
+
+
+def test_sensitivity_one_and_two_workers_agree(sensitivity_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "w1"
+    assert main(["study", str(SENSITIVITY), "--out", str(out), "--workers", "1"]) == 0
+    assert snapshot(out) == snapshot(sensitivity_run)
+
+
+@pytest.mark.slow
+def test_sensitivity_resume_after_kill_9_is_byte_identical(
+    sensitivity_run: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [EXE, "study", str(SENSITIVITY), "--out", str(out), "--workers", "1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its workers too, like a machine that goes down
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(out.glob("jobs/*/done.json"))) < 20:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list(out.glob("jobs/*/done.json")))
+    assert 20 <= done < 60, done  # killed mid-run
+    assert not (out / "report.md").exists()
+    assert main(["study", str(SENSITIVITY), "--out", str(out), "--resume", "--workers", "2"]) == 0
+    assert snapshot(out) == snapshot(sensitivity_run)

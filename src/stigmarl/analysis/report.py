@@ -417,6 +417,16 @@ def _honesty() -> list[Block]:
             "were fixed before any comparison. Differences from the paper are reported as they "
             "are, not explained away."
         ),
+        Para(
+            "Which of the paper's unstated choices move which of these numbers (greedy or "
+            "epsilon-greedy evaluation, training length, what the frontier baseline knows, "
+            "whether the random walk hovers, shared or per-drone Q-tables) is the question of "
+            "the study `studies/paper-sensitivity.toml` in the stigmarl repository: "
+            "`stigmarl study studies/paper-sensitivity.toml` reports, for every Table 4 cell, "
+            "the paper's value, ours under these readings and the reading that lands nearest "
+            "the paper's, and whether hybrid beats frontier and stigmergy under any of them "
+            "(README, “Studies”)."
+        ),
     ]
 
 

@@ -47,6 +47,13 @@ from stigmarl.analysis.document import (
     render_markdown,
 )
 from stigmarl.analysis.figures import render_figure
+from stigmarl.analysis.readings import (
+    ALPHA,
+    PAPER_COLUMNS,
+    claim_columns,
+    claim_rows,
+    paper_rows,
+)
 from stigmarl.analysis.stats import (
     STATISTICS,
     cohens_d,
@@ -184,15 +191,40 @@ def _axis_values(study: Study, key: str) -> list[Any]:
     return values
 
 
+MAX_PANELS = 6
+"""Most panels of a factor figure (:func:`factor_figure`)."""
+
+
+def _sliced(study: Study, key: str) -> bool:
+    """Whether :func:`factor_figure` of ``key`` shows only the slice through the other axes'
+    defaults: one panel per combination of their values would be more than
+    :data:`MAX_PANELS`."""
+    others = [k for k in study.axes if k != key]
+    combos = {(*(c.values[k] for k in others), c.comm) for c in study.conditions}
+    return len(combos) > MAX_PANELS
+
+
+def _anchor(study: Study, key: str) -> Any:
+    """``key``'s default, if a condition takes it, else its first value."""
+    values = _axis_values(study, key)
+    return study.defaults.get(key) if study.defaults.get(key) in values else values[0]
+
+
 def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "mean"):
     """Each metric (rows) against ``key``'s values (an axis, ``Study.axes``), one panel per
     combination of the other axes and the comm condition that occurs (columns), one line per
-    method with its ``stat`` and CI band."""
+    method with its ``stat`` and CI band. With more combinations than :data:`MAX_PANELS`,
+    only the conditions whose other axes take their defaults (``Study.defaults``; an axis
+    without its default: its first value): one panel per comm condition."""
     others = [k for k in study.axes if k != key]
+    conditions = study.conditions
+    if _sliced(study, key):
+        conditions = tuple(
+            c for c in conditions if all(c.values[k] == _anchor(study, k) for k in others)
+        )
     panels = list(
         dict.fromkeys(
-            (*(c.values[k] for k in others), (c.comm.mode, c.comm.dropout))
-            for c in study.conditions
+            (*(c.values[k] for k in others), (c.comm.mode, c.comm.dropout)) for c in conditions
         )
     )
     xs = _axis_values(study, key)
@@ -205,7 +237,7 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
     for col, panel in enumerate(panels):
         *fixed, (mode, dropout) = panel
         conds = {}
-        for cond in study.conditions:
+        for cond in conditions:
             same = all(cond.values[k] == v for k, v in zip(others, fixed, strict=True))
             if same and (cond.comm.mode, cond.comm.dropout) == (mode, dropout):
                 conds[xs.index(cond.values[key])] = cond.id
@@ -285,7 +317,7 @@ def _p(v: float) -> str:
     return "—" if not np.isfinite(v) else ("< 0.001" if v < 0.001 else f"{v:.3f}")
 
 
-def _blocks(study, summary, comparisons, figs, meta) -> list[Block]:
+def _blocks(study, summary, comparisons, figs, meta, paper=None) -> list[Block]:
     blocks: list[Block] = [
         Heading(f"stigmarl — study {study.name}", level=1),
         Para(
@@ -315,6 +347,17 @@ def _blocks(study, summary, comparisons, figs, meta) -> list[Block]:
             ),
         ),
     ]
+    jobs = {(c.id, m): _method_jobs(c, m) for c in study.conditions for m in study.methods}
+    shown = _first_of_runs(summary, lambda r: (r["metric"], jobs[r["condition"], r["method"]]))
+    if len(shown) < len(summary):
+        blocks.append(
+            Para(
+                "A method's row is shown once per distinct set of runs, under the first "
+                "condition that has it: a condition that changes none of that method's jobs "
+                "(a key it does not read) repeats the same numbers. `summary.csv` and "
+                "`comparisons.csv` list every condition."
+            )
+        )
     for metric in study.metrics:
         blocks.append(Heading(f"Summary — {METRIC_LABELS.get(metric, metric)}"))
         blocks.append(
@@ -329,11 +372,16 @@ def _blocks(study, summary, comparisons, figs, meta) -> list[Block]:
                         _ci(r, "iqm"),
                         _fmt(r["std"]),
                     )
-                    for r in summary
+                    for r in shown
                     if r["metric"] == metric
                 ),
             )
         )
+    ref = study.reference
+    pairs = _first_of_runs(
+        comparisons,
+        lambda r: (r["metric"], jobs[r["condition"], r["method"]], jobs[r["condition"], ref]),
+    )
     blocks.append(Heading(f"Comparisons with {get_method(study.reference).label}"))
     blocks.append(
         Table(
@@ -350,7 +398,7 @@ def _blocks(study, summary, comparisons, figs, meta) -> list[Block]:
                     _p(r["p_holm"]),
                     _fmt(r["cohens_d"]),
                 )
-                for r in comparisons
+                for r in pairs
             ),
         )
     )
@@ -361,7 +409,116 @@ def _blocks(study, summary, comparisons, figs, meta) -> list[Block]:
         blocks.append(Para("No figures: the study varies no key."))
     blocks.append(Heading("Run metadata"))
     blocks.append(Items(tuple(f"{k}: {v}" for k, v in meta.items())))
+    if paper is not None:
+        blocks.extend(_paper_blocks(study, *paper))
     return blocks
+
+
+def _method_jobs(cond, method: str) -> tuple[str, ...]:  # noqa: ANN001
+    return tuple(j.key for j in cond.evals if j.method == method)
+
+
+def _first_of_runs(rows: Sequence[dict], runs_of) -> list[dict]:  # noqa: ANN001
+    """The rows whose ``runs_of(row)`` (the jobs behind the numbers) has not come before."""
+    seen: set = set()
+    out = []
+    for r in rows:
+        key = runs_of(r)
+        if key not in seen:
+            seen.add(key)
+            out.append(r)
+    return out
+
+
+def _paper_blocks(study: Study, rows: Sequence[dict], claims: Sequence[dict]) -> list[Block]:
+    """The report's last section: the paper table cell by cell, and the claim's answer."""
+    paper = study.spec["paper"]
+    ref = get_method(study.reference).label
+    default = study.default_condition
+    out: list[Block] = [
+        Heading("Against the paper"),
+        Para(
+            f"Every cell of the paper's {paper['table'].replace('table', 'Table ')} that this "
+            "study measures: the paper's mean (std), ours under the study's default reading "
+            f"(condition {default.id if default else '—'}: "
+            + ", ".join(f"{k}={v}" for k, v in study.defaults.items())
+            + ") and under the reading of that method whose mean lands nearest the paper's, "
+            "each with its 95 % CI (global comm; a reading names only the keys that change "
+            "the method's runs, and the ones that differ from the default). `paper.csv` "
+            "holds the same rows."
+        ),
+        Table(
+            (
+                "Method",
+                "Metric",
+                "Paper",
+                "Default reading",
+                "Nearest reading",
+                "Nearest [95 % CI]",
+            ),
+            tuple(
+                (
+                    get_method(r["method"]).label,
+                    METRIC_LABELS.get(r["metric"], r["metric"]),
+                    f"{r['paper_mean']:.1f} ({r['paper_std']:.1f})",
+                    _ci(
+                        {
+                            "m": r["default_mean"],
+                            "m_ci_low": r["default_ci_low"],
+                            "m_ci_high": r["default_ci_high"],
+                        },
+                        "m",
+                    ),
+                    r["nearest_reading"] or "—",
+                    _ci(
+                        {
+                            "m": r["nearest_mean"],
+                            "m_ci_low": r["nearest_ci_low"],
+                            "m_ci_high": r["nearest_ci_high"],
+                        },
+                        "m",
+                    ),
+                )
+                for r in rows
+            ),
+        ),
+    ]
+    beaten = " and ".join(get_method(m).label for m in paper["beats"])
+    metrics = " and ".join(METRIC_LABELS.get(m, m).lower() for m in paper["on"])
+    held = [c for c in claims if c["claim_holds"]]
+    ahead = [c for c in claims if c["smallest_margin"] > 0]
+
+    def reading(c: Mapping) -> str:
+        changed = [f"{k}={c[k]}" for k in study.factors if c[k] != study.defaults.get(k)]
+        return ", ".join(changed) or "the default reading"
+
+    question = (
+        f"Under which readings, if any, does {ref} beat {beaten} on {metrics}? "
+        f"(Beats: a higher mean, with Holm-corrected Welch p < {ALPHA} over every comparison "
+        "of the study.)"
+    )
+    if not claims:
+        answer = "The study has no global-comm condition."
+    elif held:
+        answer = (
+            f"In {len(held)} of the {len(claims)} global-comm conditions: "
+            + "; ".join(f"{c['condition']} ({reading(c)})" for c in held)
+            + "."
+        )
+    else:
+        best = max(claims, key=lambda c: c["smallest_margin"])
+        answer = (
+            f"Under none of the {len(claims)} global-comm conditions. The nearest is "
+            f"{best['condition']} ({reading(best)}), where {ref}'s smallest lead over them is "
+            f"{best['smallest_margin']:.2f} points (negative: behind)."
+        )
+    answer += (
+        f" Without the significance test, {ref}'s mean is above all of theirs on every one of "
+        f"these metrics in {len(ahead)} of the {len(claims)} conditions. `paper_claim.csv` "
+        "gives every condition's differences and p values."
+    )
+    out += [Para(question), Para(answer)]
+    return out
 
 
 SUMMARY_STATS = tuple(f"{s}{suffix}" for s in STATISTICS for suffix in ("", "_ci_low", "_ci_high"))
@@ -371,8 +528,9 @@ def write_study_analysis(
     out: str | Path, study: Study, records: Sequence[dict], meta: Mapping[str, Any]
 ) -> None:
     """Write ``summary.csv``, ``comparisons.csv``, ``figures/by_<key>.png|svg`` (one per
-    axis; with two axes also ``figures/heatmap_<metric>.png|svg``) and ``report.md`` /
-    ``report.html`` under ``out``."""
+    axis; with two axes also ``figures/heatmap_<metric>.png|svg``), with a ``[paper]``
+    section ``paper.csv`` and ``paper_claim.csv`` (:mod:`stigmarl.analysis.readings`), and
+    ``report.md`` / ``report.html`` under ``out``."""
     out = Path(out)
     head = ("condition", *study.factors, "comm", "dropout")
     summary = summary_rows(study, records)
@@ -387,10 +545,14 @@ def write_study_analysis(
     for key in study.axes:
         name = f"by_{key}"
         png = _write_figure(factor_figure(study, summary, key), out / "figures", name)
+        panels = (
+            "the other factors at their defaults"
+            if _sliced(study, key)
+            else "one panel per value of the other factors"
+        )
         caption = (
             f"Each metric against {key}: mean over the pooled runs with its 95 % "
-            "stratified-bootstrap CI band, one line per method; one panel per value of the "
-            "other factors."
+            f"stratified-bootstrap CI band, one line per method; {panels}."
         )
         figs[name] = (caption, png)
     if len(study.axes) == 2:
@@ -402,7 +564,14 @@ def write_study_analysis(
                 f"{study.axes[0]} x {study.axes[1]} condition, one panel per method."
             )
             figs[name] = (caption, png)
-    blocks = _blocks(study, summary, comparisons, figs, dict(meta))
+    paper = None
+    if "paper" in study.spec:
+        rows = paper_rows(study, summary)
+        claims = claim_rows(study, comparisons)
+        atomic_write_text(out / "paper.csv", _csv(rows, PAPER_COLUMNS))
+        atomic_write_text(out / "paper_claim.csv", _csv(claims, claim_columns(study)))
+        paper = (rows, claims)
+    blocks = _blocks(study, summary, comparisons, figs, dict(meta), paper)
     atomic_write_text(out / "report.md", render_markdown(blocks))
     atomic_write_text(out / "report.html", render_html(blocks))
 

@@ -126,6 +126,17 @@ class Study:
     conditions: tuple[Condition, ...]
     jobs: tuple[Job, ...]
     """Every distinct job, training jobs first."""
+    defaults: dict[str, Any] = field(default_factory=dict)
+    """Factor key -> its value in the base config (the preset, ``[base]`` and ``episodes``):
+    the reading a study is set against (SPEC's, for a key ``[base]`` does not set)."""
+
+    @property
+    def default_condition(self) -> Condition | None:
+        """The first condition whose factors all take their :attr:`defaults` (or None)."""
+        return next(
+            (c for c in self.conditions if all(c.values[k] == self.defaults[k] for k in c.values)),
+            None,
+        )
 
     @property
     def axes(self) -> tuple[str, ...]:
@@ -243,8 +254,35 @@ TOP_KEYS = (
     "base",
     "grid",
     "conditions",
+    "paper",
 )
 """Every key a study file may hold."""
+
+PAPER_TABLES = ("table4",)
+"""Paper tables a study's ``[paper]`` section may set its numbers against."""
+PAPER_KEYS = ("table", "beats", "on")
+
+
+def _paper(data: dict, methods: list[str], reference: str, metrics: list[str]) -> dict | None:
+    """The ``[paper]`` section: ``table`` (the paper table, :data:`PAPER_TABLES`), ``beats``
+    (methods the paper says the reference beats) and ``on`` (the metrics of that claim,
+    default coverage and victims found)."""
+    raw = data.get("paper")
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise _fail("paper", f"expected a table (table, beats, on), got {raw!r}")
+    for key in raw:
+        if key not in PAPER_KEYS:
+            raise _fail(f"paper.{key}", f"unknown key (choose from {', '.join(PAPER_KEYS)})")
+    table = raw.get("table")
+    if table not in PAPER_TABLES:
+        raise _fail("paper.table", f"expected one of {', '.join(PAPER_TABLES)}, got {table!r}")
+    others = [m for m in methods if m != reference]
+    named = {f"paper.{k}": v for k, v in raw.items()}
+    beats = _names(named, "paper.beats", tuple(others))
+    on = _names(named, "paper.on", tuple(metrics), ["coverage_pct", "victims_pct"])
+    return {"table": table, "beats": beats, "on": on}
 
 
 def parse_study(data: dict[str, Any], name: str = "study") -> Study:
@@ -302,6 +340,7 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
                 "it changes nothing",
             )
     metrics = _names(data, "metrics", METRIC_NAMES, list(DEFAULT_METRICS))
+    paper = _paper(data, methods, reference, metrics)
     spec = {
         "preset": preset,
         "methods": methods,
@@ -316,6 +355,8 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
         "grid": grid,
         "conditions": explicit,
     }
+    if paper is not None:  # (only when given: an older study keeps its study_hash)
+        spec["paper"] = paper
     factors = (*grid, *cond_keys)
     points = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())]
     config_points = [{**c, **p} for c in (explicit or [{}]) for p in points]
@@ -348,7 +389,9 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
                     tuple(j for j in evals if j.kind == "eval"),
                 )
             )
-    return Study(name, spec, factors, tuple(conditions), _distinct(planned))
+    base_env, base_train = _configs(spec, {}, {})
+    defaults = {k: getattr(base_env if k in _ENV_KEYS else base_train, k) for k in factors}
+    return Study(name, spec, factors, tuple(conditions), _distinct(planned), defaults)
 
 
 def _configs(spec: dict, point: dict, values: dict) -> tuple[EnvConfig, TrainConfig]:
