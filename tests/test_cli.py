@@ -210,6 +210,29 @@ def test_evaluate_and_replay_take_a_newly_registered_method(capsys, tmp_path, mo
     assert code == 0, err
 
 
+def test_evaluate_under_fault_models_records_their_metrics(capsys, tmp_path):
+    import csv
+
+    code, _, err = _run(
+        capsys,
+        "evaluate",
+        *argv("--method frontier --preset smoke --maps 3 --out", tmp_path / "ev"),
+        *argv("--set false_alarm_rate=0.01 --set failure_schedule=[[2,0]]"),
+    )
+    assert code == 0, err
+    rows = list(csv.DictReader((tmp_path / "ev" / "episodes.csv").open()))
+    assert list(rows[0])[-3:] == ["false_alarms", "drones_lost", "coverage_at_first_failure"]
+    assert [r["drones_lost"] for r in rows] == ["1", "1", "1"]
+    assert all(float(r["coverage_at_first_failure"]) > 0 for r in rows)
+    code, _, err = _run(
+        capsys,
+        *argv("evaluate --method random --preset smoke --maps 1 --out"),
+        str(tmp_path / "plain"),
+    )
+    header = (tmp_path / "plain" / "episodes.csv").read_text().splitlines()[0]
+    assert header.endswith(",team_return")  # SPEC's world: SPEC's columns
+
+
 # ---------------------------------------------------------------------- the one error path
 @pytest.mark.parametrize(
     "words,needle",

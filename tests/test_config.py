@@ -13,6 +13,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from stigmarl.config import (
+    FAULT_KEYS,
     INT_RANGES,
     MAX_BATTERY_BINS,
     MAX_CONFIG_BYTES,
@@ -72,6 +73,14 @@ PAPER_VALUES = {
     "eval_epsilon": 0.0,
     "frontier_knowledge": "shared",
     "random_hover": True,
+    # §12 fault and sensing models: all off
+    "detection_model": "perfect",
+    "pod_at_zero": 1.0,
+    "pod_range": 2.0,
+    "false_alarm_rate": 0.0,
+    "failure_rate": 0.0,
+    "hazard_failure_prob": 0.0,
+    "failure_schedule": (),
 }
 
 SMOKE_VALUES = {
@@ -231,6 +240,24 @@ ERROR_CASES = [
     pytest.param({"frontier_knowledge": 1}, "frontier_knowledge", id="knowledge-number"),
     pytest.param({"random_hover": 1}, "random_hover", id="hover-number"),
     pytest.param({"random_hover": "yes"}, "random_hover", id="hover-string"),
+    pytest.param({"detection_model": "radar"}, "detection_model", id="detection-unknown"),
+    pytest.param({"pod_range": 3.0}, "pod_range", id="pod-key-without-its-model"),
+    pytest.param({"pod_at_zero": 0.5}, "pod_at_zero", id="pod0-key-without-its-model"),
+    pytest.param(
+        {"detection_model": "exponential", "pod_range": 0.0}, "pod_range", id="pod-range-zero"
+    ),
+    pytest.param(
+        {"detection_model": "exponential", "pod_at_zero": 1.5}, "pod_at_zero", id="pod0-above-1"
+    ),
+    pytest.param({"false_alarm_rate": -0.1}, "false_alarm_rate", id="alarm-negative"),
+    pytest.param({"failure_rate": 1.1}, "failure_rate", id="failure-above-1"),
+    pytest.param({"hazard_failure_prob": 2}, "hazard_failure_prob", id="hazard-fail-above-1"),
+    pytest.param({"failure_schedule": [[0, 1]]}, "failure_schedule", id="schedule-step-0"),
+    pytest.param({"failure_schedule": [[501, 1]]}, "failure_schedule", id="schedule-past-end"),
+    pytest.param({"failure_schedule": [[3, 10]]}, "failure_schedule", id="schedule-no-drone"),
+    pytest.param({"failure_schedule": [[3, 1], [9, 1]]}, "failure_schedule", id="schedule-twice"),
+    pytest.param({"failure_schedule": [3, 1]}, "failure_schedule", id="schedule-not-pairs"),
+    pytest.param({"failure_schedule": [[3, 1.5]]}, "failure_schedule", id="schedule-float"),
 ]
 
 
@@ -762,8 +789,9 @@ CHANGED_VALUES = {
 
 
 def test_changed_values_cover_every_key() -> None:
-    # the world's keys; the method options are left out of the hash (tested above)
-    assert set(CHANGED_VALUES) == public_keys(EnvConfig()) - {"map_file", *METHOD_OPTIONS}
+    # the world's keys; the method options and fault keys are left out of the hash (above)
+    leave = {"map_file", *METHOD_OPTIONS, *FAULT_KEYS}
+    assert set(CHANGED_VALUES) == public_keys(EnvConfig()) - leave
 
 
 @pytest.mark.parametrize(("key", "value"), sorted(CHANGED_VALUES.items()))
@@ -896,6 +924,18 @@ def test_a_set_optional_key_is_written_and_read_back() -> None:
         False,
     )
     assert EnvConfig.from_dict(json.loads(cfg.to_json())) == cfg
+
+
+def test_fault_keys_are_not_part_of_the_world_hash() -> None:
+    # a model trained in SPEC's world is evaluated under any fault model
+    cfg = EnvConfig(detection_model="exponential", false_alarm_rate=0.1, failure_schedule=[[2, 0]])
+    assert cfg.config_hash() == EnvConfig().config_hash()
+    assert set(FAULT_KEYS) <= OPTIONAL_KEYS
+    assert EnvConfig.from_dict(json.loads(cfg.to_json())) == cfg
+    assert resolve_config(overrides=["failure_schedule=[[5, 2], [9, 0]]"]).failure_schedule == (
+        (5, 2),
+        (9, 0),
+    )
 
 
 def test_method_options_are_not_part_of_the_world_hash() -> None:

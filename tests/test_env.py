@@ -125,7 +125,7 @@ def test_env_and_compiled_episode_give_the_same_trajectory(comm, dropout):
     env = stigmarl.parallel_env(cfg, comm=comm, dropout=dropout)
     env.reset(seed=21)
     world = env.engine.world
-    _, comm_rng = env_streams(21)
+    comm_rng = env_streams(21).comm
     res = run_episode(
         cfg,
         world,
@@ -310,3 +310,76 @@ def test_local_comm_beyond_the_memory_limit_is_refused_before_allocating():
     )
     with pytest.raises(stigmarl.ConfigError, match="^n_drones: local comm on a 2000 x 2000"):
         stigmarl.parallel_env(cfg, comm="local")
+
+
+# ---------------------------------------------------------------------- fault models
+FAULTY = {
+    "detection_model": "exponential",
+    "pod_range": 1.5,
+    "false_alarm_rate": 0.02,
+    "failure_rate": 0.02,
+    "hazard_failure_prob": 0.5,
+}
+
+
+@pytest.mark.parametrize("comm", ["global", "local"])
+def test_pettingzoo_api_tests_pass_with_drone_failures(comm):
+    cfg = preset("smoke").replace(**FAULTY)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parallel_api_test(stigmarl.parallel_env(cfg, comm=comm), num_cycles=70)
+        api_test(parallel_to_aec(stigmarl.parallel_env(cfg, comm=comm)), num_cycles=70)
+
+
+def test_a_failed_drone_terminates_and_leaves_the_agents():
+    cfg = preset("smoke").replace(failure_schedule=[[4, 1]])
+    env = stigmarl.parallel_env(cfg)
+    env.reset(seed=3)
+    for t in range(1, 7):
+        live = list(env.agents)
+        obs, rewards, terms, truncs, infos = env.step(dict.fromkeys(live, 4))
+        assert set(obs) == set(rewards) == set(terms) == set(truncs) == set(infos) == set(live)
+        assert terms["drone_1"] == (t == 4) if "drone_1" in live else True
+        if t == 4:
+            assert rewards["drone_1"] == 0.0
+    assert env.agents == ["drone_0", "drone_2"]
+    with pytest.raises(ValueError, match="drone_1 has failed"):
+        env.step({"drone_0": 4, "drone_1": 4, "drone_2": 4})
+    assert env.metrics()["drones_lost"] == 1
+
+
+def test_env_with_every_fault_model_equals_the_compiled_episode():
+    cfg = preset("smoke").replace(**FAULTY, failure_schedule=[[9, 0]])
+    env = stigmarl.parallel_env(cfg)
+    env.reset(seed=8)
+    res = run_episode(
+        cfg,
+        env.engine.world,
+        "random",
+        policy_rng=np.random.default_rng(4),
+        fault_rngs=env_streams(8).faults,
+        trace=True,
+    )
+    env.reset(seed=8)
+    for t, row in enumerate(res.actions, start=1):
+        if not env.agents:
+            break
+        env.step({a: int(row[env.possible_agents.index(a)]) for a in env.agents})
+        assert np.array_equal(env.engine.pos, res.positions[t]), t
+    m = env.metrics()
+    curve = m.pop("coverage_curve")
+    assert m == res.metrics and m["drones_lost"] >= 1 and m["false_alarms"] > 0
+    assert curve.tobytes() == res.coverage_curve.tobytes()
+
+
+def test_when_every_drone_fails_the_episode_ends_and_the_curve_is_whole():
+    cfg = preset("smoke").replace(failure_schedule=[[5, 0], [5, 1], [6, 2]])
+    env = stigmarl.parallel_env(cfg)
+    env.reset(seed=1)
+    steps = 0
+    while env.agents:
+        env.step(dict.fromkeys(env.agents, 3))
+        steps += 1
+    assert steps == 6
+    curve = env.metrics()["coverage_curve"]
+    assert curve.shape == (cfg.max_steps,) and (curve[6:] == curve[5]).all()

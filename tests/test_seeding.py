@@ -13,7 +13,7 @@ import pickle
 import numpy as np
 import pytest
 
-from stigmarl.seeding import STREAMS, env_streams, stream
+from stigmarl.seeding import FAULT_STREAMS, STREAMS, env_streams, fault_streams, stream
 
 
 def numpy_stream(seed: int, name: str, *keys: int) -> np.random.Generator:
@@ -136,7 +136,16 @@ def test_stream_seed_and_keys_must_be_non_negative(seed: int, keys: tuple[int, .
 
 
 def test_env_streams_spawn_from_the_seed() -> None:
-    maps, comm = env_streams(11)
-    ref_maps, ref_comm = np.random.SeedSequence(11).spawn(2)
+    # maps and comm are children 0 and 1, as before the fault models; their streams follow
+    maps, comm, faults = env_streams(11)
+    ref_maps, ref_comm, *ref_faults = np.random.SeedSequence(11).spawn(2 + len(FAULT_STREAMS))
     assert maps.bit_generator.state == np.random.PCG64(ref_maps).state
     assert comm.bit_generator.state == np.random.PCG64(ref_comm).state
+    assert [f.bit_generator.state for f in faults] == [np.random.PCG64(r).state for r in ref_faults]
+    assert len(faults) == len(FAULT_STREAMS) == 3
+
+
+def test_fault_streams_are_named_streams() -> None:
+    got = [g.bit_generator.state for g in fault_streams(4, 2, 7)]
+    want = [stream(4, name, 2, 7).bit_generator.state for name in FAULT_STREAMS]
+    assert got == want and len({str(s) for s in got}) == 3

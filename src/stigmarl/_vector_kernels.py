@@ -33,6 +33,7 @@ class BatchOut(NamedTuple):
     rewards: np.ndarray  # (B, N) float64 rewards of the step
     terms: np.ndarray  # (B, N, R) float64 reward terms of the step (REWARD_TERMS)
     flags: np.ndarray  # (B, N, 2) bool collided, entered_hazard in the step
+    working: np.ndarray  # (B, N) bool the drone has not failed (a step's)
 
 
 def new_world_list() -> typed.List:
@@ -80,6 +81,7 @@ def step_all(ctxs, actions, t, out) -> None:
                 out.terms[b, i, k] = st.terms[i, k]
             out.flags[b, i, 0] = st.ints[i, I_COLLIDED] != 0
             out.flags[b, i, 1] = st.ints[i, I_ENTERED] != 0
+            out.working[b, i] = st.working[i]
 
 
 @njit(cache=True)

@@ -394,7 +394,13 @@ def _run_methods(args: argparse.Namespace, cfg: EnvConfig, methods: list[str]) -
         # the streams of evaluate's run (policy seed 0, this map): the same episode
         streams = run_streams(args.seed, 0, args.map_index)
         res = run_episode(
-            cfg, world, method, policy_rng=streams.policy, comm_rng=streams.comm, comm=args.comm
+            cfg,
+            world,
+            method,
+            policy_rng=streams.policy,
+            comm_rng=streams.comm,
+            comm=args.comm,
+            fault_rngs=streams.faults,
         )
         wall = time.perf_counter() - start
         row = {

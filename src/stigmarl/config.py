@@ -35,6 +35,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CHOICES",
+    "FAULT_KEYS",
     "INT_RANGES",
     "MAX_BATTERY_BINS",
     "MAX_BIN_EDGES",
@@ -165,6 +166,27 @@ class EnvConfig:
     random_hover: bool = True
     """The random walk draws from the five actions (true) or from the four moves (false)."""
 
+    # §12 Fault and sensing models (FAULT_KEYS): each off at its default, SPEC's world
+    detection_model: str = "perfect"
+    """``perfect`` (every victim in the sensing window is detected) or ``exponential`` (a
+    victim at Chebyshev distance d in the window is detected in a step with probability
+    ``pod_at_zero * exp(-d / pod_range)``, independently every step it is in view)."""
+    pod_at_zero: float = 1.0
+    """Exponential detection: the probability of detecting a victim on the drone's cell."""
+    pod_range: float = 2.0
+    """Exponential detection: the distance (cells) over which that probability falls by e."""
+    false_alarm_rate: float = 0.0
+    """Per step, each sensed free cell without a victim raises a false detection with this
+    probability: victim pheromone is deposited there, no reward is given."""
+    failure_rate: float = 0.0
+    """Per step, each working drone fails with this probability (after its move)."""
+    hazard_failure_prob: float = 0.0
+    """A drone that enters a hazard cell fails with this probability."""
+    failure_schedule: tuple[tuple[int, int], ...] = ()
+    """``[step, drone]`` pairs: the drone fails at that step (1 .. max_steps), after its
+    move. A failed drone stops for good: it no longer moves, senses, deposits, communicates
+    or counts as a neighbour, and earns no reward."""
+
     _map: MapFile | None = field(default=None, repr=False, compare=False)
     """The read map of ``map_file`` (set by :meth:`from_map_file`, kept by :meth:`replace`)."""
 
@@ -256,11 +278,12 @@ class EnvConfig:
     def config_hash(self) -> str:
         """sha256 of the canonical JSON, with a map file counted by its content (not its
         path), so a model trained on a map is recognised wherever the file lies, and without
-        the :data:`METHOD_OPTIONS` (they change how a method acts, not the world it learns
-        in: a model is evaluated under any of them)."""
+        the :data:`METHOD_OPTIONS` and :data:`FAULT_KEYS` (they change how a method acts and
+        the conditions it is evaluated under, not the world it learns in: a model is
+        evaluated under any of them)."""
         d = json.loads(self.to_json())
         d.pop("map_file", None)
-        for key in METHOD_OPTIONS:
+        for key in (*METHOD_OPTIONS, *FAULT_KEYS):
             d.pop(key, None)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
@@ -309,6 +332,7 @@ def _use_map(cfg: EnvConfig) -> None:
 _FIELD_TYPES: dict[str, str] = {
     f.name: str(f.type) for f in fields(EnvConfig) if not f.name.startswith("_")
 }
+_DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(EnvConfig)}
 
 METHOD_OPTIONS = ("eval_epsilon", "frontier_knowledge", "random_hover")
 """Keys that change how some methods act, not the world: each is read only by the methods
@@ -316,7 +340,22 @@ whose registry rows list it (:attr:`stigmarl.methods.Method.options`), in evalua
 key hashes only the options its method reads (a training job none), and
 :meth:`EnvConfig.config_hash`, which a model is checked against, none."""
 
-OPTIONAL_KEYS = frozenset(METHOD_OPTIONS)
+FAULT_KEYS = (
+    "detection_model",
+    "pod_at_zero",
+    "pod_range",
+    "false_alarm_rate",
+    "failure_rate",
+    "hazard_failure_prob",
+    "failure_schedule",
+)
+"""Keys of the fault and sensing models (README, "Fault and sensing models"): each is off at
+its default. They set the conditions a method is evaluated under, not what it learns from:
+:meth:`EnvConfig.config_hash` leaves them out (a model trained in SPEC's world is evaluated
+under any of them), and the training jobs of ``reproduce`` and of studies train without them
+(``stigmarl train --set ...`` trains under them)."""
+
+OPTIONAL_KEYS = frozenset(METHOD_OPTIONS) | frozenset(FAULT_KEYS)
 """Keys added beyond SPEC's model, each giving SPEC's behaviour at its default:
 :meth:`EnvConfig.to_dict` writes one only when it is set to something else, so a config of
 SPEC's model keeps its JSON text, its hash and its job keys as they were before the key
@@ -324,6 +363,7 @@ existed (and a model saved before still loads)."""
 
 CHOICES: dict[str, tuple[str, ...]] = {
     "frontier_knowledge": ("shared", "own_sensed", "own_visited"),
+    "detection_model": ("perfect", "exponential"),
 }
 """The allowed values of every string key (the first is the default)."""
 
@@ -384,6 +424,16 @@ def _check_types(cfg: EnvConfig) -> None:
                 )
             conv = int if typ == "tuple[int, ...]" else float
             object.__setattr__(cfg, name, tuple(conv(x) for x in items))
+        elif typ == "tuple[tuple[int, int], ...]":
+            ok = isinstance(v, list | tuple) and all(
+                isinstance(x, list | tuple) and len(x) == 2 and all(_is_int(y) for y in x)
+                for x in v
+            )
+            if not ok:
+                raise ConfigError(
+                    f"{name}: expected a list of [step, drone] pairs, got {_shown(v)}"
+                )
+            object.__setattr__(cfg, name, tuple((int(a), int(b)) for a, b in v))
         else:  # pragma: no cover - guards new fields with unhandled types
             raise AssertionError(f"unhandled config type {typ} for {name}")
 
@@ -566,9 +616,14 @@ def _check_values(c: EnvConfig) -> None:
         _require(getattr(c, key) >= 0, key, f"must be >= 0, got {getattr(c, key)}")
     for key in ("energy_move", "energy_hover"):
         _require(getattr(c, key) >= 0, key, f"must be >= 0, got {getattr(c, key)}")
+    for key in ("eval_epsilon", "pod_at_zero", "false_alarm_rate", "failure_rate"):
+        _require(0.0 <= getattr(c, key) <= 1.0, key, f"must be in [0, 1], got {getattr(c, key)}")
     _require(
-        0.0 <= c.eval_epsilon <= 1.0, "eval_epsilon", f"must be in [0, 1], got {c.eval_epsilon}"
+        0.0 <= c.hazard_failure_prob <= 1.0,
+        "hazard_failure_prob",
+        f"must be in [0, 1], got {c.hazard_failure_prob}",
     )
+    _check_fault_keys(c)
     for k, rho in enumerate(c.evaporation):
         _require(0.0 <= rho < 1.0, "evaporation", f"layer {k}: need 0 <= rho < 1, got {rho}")
     for k, d in enumerate(c.diffusion):
@@ -598,6 +653,34 @@ def _check_values(c: EnvConfig) -> None:
     if c.map_file is None:
         _check_generation_fits(c)
     check_fits(c, q_tables=1)
+
+
+def _check_fault_keys(c: EnvConfig) -> None:
+    """The fault keys with each other: a model's keys only with that model, a schedule of
+    drones and steps that exist."""
+    _require(c.pod_range > 0, "pod_range", f"must be > 0, got {c.pod_range}")
+    if c.detection_model != "exponential":
+        for key in ("pod_at_zero", "pod_range"):
+            _require(
+                getattr(c, key) == _DEFAULTS[key],
+                key,
+                f"read by detection_model = 'exponential' only (detection_model is "
+                f"{c.detection_model!r})",
+            )
+    seen: set[int] = set()
+    for step, drone in c.failure_schedule:
+        _require(
+            1 <= step <= c.max_steps,
+            "failure_schedule",
+            f"step {step} of [{step}, {drone}] is not one of the steps 1..{c.max_steps}",
+        )
+        _require(
+            0 <= drone < c.n_drones,
+            "failure_schedule",
+            f"drone {drone} of [{step}, {drone}] is not one of the drones 0..{c.n_drones - 1}",
+        )
+        _require(drone not in seen, "failure_schedule", f"drone {drone} is listed twice")
+        seen.add(drone)
 
 
 def _check_generation_fits(c: EnvConfig) -> None:

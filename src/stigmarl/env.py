@@ -21,7 +21,9 @@ Rewards:
 
 Episode End:
     All drones terminate together when the battery runs out (``max_steps`` steps); there
-    are no truncations.
+    are no truncations. With drone failures on (``failure_rate``, ``hazard_failure_prob``,
+    ``failure_schedule``), a drone that fails terminates in that step and leaves
+    ``env.agents``; the episode ends when none is left.
 
 Arguments:
     ``config`` (an :class:`~stigmarl.config.EnvConfig` or a preset name), ``features``,
@@ -48,6 +50,7 @@ from stigmarl.seeding import env_streams
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.maps import HAZARD, OBSTACLE, world_for
+from stigmarl.sim.metrics import failures_on
 from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, feature_columns
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
@@ -85,6 +88,7 @@ __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
 
 N_ACTIONS = 5
 """Actions ``0 N, 1 S, 2 W, 3 E, 4 HOVER``."""
+HOVER = 4
 _ACTIONS = frozenset(range(N_ACTIONS))
 _INT_TYPES = frozenset(
     (int, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64)
@@ -167,6 +171,8 @@ class StigmergyEnv(ParallelEnv):
         )
         self._map_rng: np.random.Generator | None = None
         self._comm_rng: np.random.Generator | None = None
+        self._fault_rngs: tuple[np.random.Generator, ...] = ()
+        self._fails = failures_on(self.config)  # then agents may leave during an episode
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Box:
@@ -196,9 +202,9 @@ class StigmergyEnv(ParallelEnv):
                 f"seed: expected None or an integer in 0..{MAX_SEED}, got {reprlib.repr(seed)}"
             )
         if seed is not None or self._map_rng is None:
-            self._map_rng, self._comm_rng = env_streams(seed)
+            self._map_rng, self._comm_rng, self._fault_rngs = env_streams(seed)
         world = world_for(self.config, self._map_rng)
-        self._engine.reset(world, self._comm_rng)
+        self._engine.reset(world, self._comm_rng, self._fault_rngs)
         self.agents = list(self.possible_agents)
         return self._observations(), self._infos()
 
@@ -221,6 +227,8 @@ class StigmergyEnv(ParallelEnv):
             raise RuntimeError("step() needs a live episode: call reset() first")
         if type(actions) is not dict and not isinstance(actions, Mapping):  # (dict: fast)
             raise ValueError(f"actions: expected a dict of agent -> action, got {type(actions)}")
+        if self._fails:
+            return self._step_with_failures(actions)
         try:
             acts: list[Any] | None = [actions[a] for a in self.possible_agents]
         except KeyError:
@@ -240,6 +248,35 @@ class StigmergyEnv(ParallelEnv):
         obs, infos = self._observations(), self._infos()
         if done:
             self.agents = []
+        return obs, rewards, terminations, truncations, infos
+
+    def _step_with_failures(self, actions: Mapping[Any, Any]) -> tuple[dict, ...]:
+        """:meth:`step` when drones can fail: actions for the live agents only (a failed
+        drone hovers, its action ignored); the agents that fail in this step terminate and
+        leave ``env.agents``, and the dicts hold the agents live at the start of the step."""
+        live = self.agents
+        if set(actions) != set(live) or len(actions) != len(live):
+            done_agents = [a for a in actions if a in self._index and a not in live]
+            if done_agents:
+                raise ValueError(
+                    f"actions: {done_agents[0]} has failed (terminated); give actions for "
+                    "env.agents only"
+                )
+            self._refuse_agents(actions)
+        acts = [actions.get(a, HOVER) for a in self.possible_agents]
+        self._check_actions(acts)
+        self._engine.step(acts)
+        done = self._engine.t >= self.config.max_steps
+        working = self._engine.working.tolist()
+        rewards_all = self._engine.rewards.tolist()
+        obs_all, infos_all = self._observations(), self._infos()
+        idx = self._index
+        rewards = {a: rewards_all[idx[a]] for a in live}
+        terminations = {a: done or not working[idx[a]] for a in live}
+        truncations = dict.fromkeys(live, False)
+        obs = {a: obs_all[a] for a in live}
+        infos = {a: infos_all[a] for a in live}
+        self.agents = [a for a in live if not terminations[a]]
         return obs, rewards, terminations, truncations, infos
 
     def _refuse_agents(self, actions: Mapping[Any, Any]) -> NoReturn:

@@ -24,10 +24,10 @@ from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.io import atomic_write_text, save_npz
 from stigmarl.methods import get_method, method_names
 from stigmarl.rollout import run_episode
-from stigmarl.seeding import stream
+from stigmarl.seeding import fault_streams, stream
 from stigmarl.sim.comm import Comm
-from stigmarl.sim.episode import METRIC_NAMES
 from stigmarl.sim.maps import world_for
+from stigmarl.sim.metrics import FAULT_METRICS, METRIC_NAMES
 from stigmarl.sim.params import pack
 from stigmarl.training import LEARNED_METHODS, QModel
 
@@ -40,6 +40,7 @@ __all__ = [
     "RunStreams",
     "eval_world",
     "evaluate",
+    "record_columns",
     "run_streams",
 ]
 
@@ -49,10 +50,18 @@ RULE_METHODS = ("random", "frontier", "stigmergy")
 METHODS = RULE_METHODS + LEARNED_METHODS
 """The paper's methods."""
 RECORD_COLUMNS = ("method", "run_seed", "map_index", "comm", "dropout", *METRIC_NAMES)
-"""Columns of ``episodes.csv``, one row per run (SPEC §10). ``run_seed`` and ``map_index`` were
+"""Columns of ``episodes.csv``, one row per run (SPEC §10), before the fault-model metrics of
+a run that has them (:func:`record_columns`). ``run_seed`` and ``map_index`` were
 named ``train_seed`` and ``map_seed`` in earlier files (:data:`OLD_COLUMNS`)."""
 OLD_COLUMNS = {"train_seed": "run_seed", "map_seed": "map_index"}
 """Earlier names of renamed ``episodes.csv`` columns (old name -> current name)."""
+
+
+def record_columns(records: Sequence[dict]) -> tuple[str, ...]:
+    """The columns of ``episodes.csv`` for ``records``: :data:`RECORD_COLUMNS`, then the
+    fault-model metrics (:data:`~stigmarl.sim.metrics.FAULT_METRICS`) that any record has."""
+    extra = [k for k in FAULT_METRICS if any(k in r for r in records)]
+    return (*RECORD_COLUMNS, *extra)
 
 
 def eval_world(config: EnvConfig, eval_seed: int, k: int):
@@ -66,6 +75,8 @@ class RunStreams(NamedTuple):
     policy: np.random.Generator
     comm: np.random.Generator
     exploration: np.random.Generator
+    faults: tuple[np.random.Generator, ...]
+    """One per :data:`~stigmarl.seeding.FAULT_STREAMS` name."""
 
 
 def run_streams(eval_seed: int, run_seed: int, map_index: int) -> RunStreams:
@@ -75,6 +86,7 @@ def run_streams(eval_seed: int, run_seed: int, map_index: int) -> RunStreams:
         stream(eval_seed, "policy", run_seed, map_index),
         stream(eval_seed, "comm", run_seed, map_index),
         stream(eval_seed, "eval_exploration", run_seed, map_index),
+        fault_streams(eval_seed, run_seed, map_index),
     )
 
 
@@ -99,13 +111,14 @@ class EvalResult:
         )
 
     def csv_text(self) -> str:
-        """``episodes.csv`` content (floats written exactly, with ``repr``)."""
+        """``episodes.csv`` content (floats written exactly, with ``repr``; None empty)."""
+        columns = record_columns(self.records)
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
-        writer.writerow(RECORD_COLUMNS)
+        writer.writerow(columns)
         for rec in self.records:
             writer.writerow(
-                [repr(v) if isinstance(v, float) else v for v in (rec[c] for c in RECORD_COLUMNS)]
+                [repr(v) if isinstance(v, float) else v for v in (rec[c] for c in columns)]
             )
         return buf.getvalue()
 
@@ -185,6 +198,7 @@ def evaluate(
                 policy_rng=streams.policy,
                 comm_rng=streams.comm,
                 explore_rng=streams.exploration,
+                fault_rngs=streams.faults,
                 comm=comm_value,
                 q=q,
                 params=params,

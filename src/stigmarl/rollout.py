@@ -10,6 +10,7 @@ defined outside the package runs in it like a built-in one, without recompiling 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,8 +29,17 @@ from stigmarl.policies.memory import (
     new_context,
 )
 from stigmarl.sim.comm import Comm
-from stigmarl.sim.episode import EpisodeResult, check_world, metrics, reset, tracked_step
+from stigmarl.sim.episode import (
+    EpisodeResult,
+    check_fault_rngs,
+    check_world,
+    fault_states,
+    metrics,
+    reset,
+    tracked_step,
+)
 from stigmarl.sim.maps import World
+from stigmarl.sim.metrics import metric_names
 from stigmarl.sim.params import KernelParams, Params, pack
 from stigmarl.sim.pcg64 import read_state, write_state
 from stigmarl.sim.state import PARAMS_TYPE, STATE_TYPE, State, new_state
@@ -131,6 +141,7 @@ def run_episode(
     q: np.ndarray | None = None,
     learning: Learning | None = None,
     explore_rng: np.random.Generator | None = None,
+    fault_rngs: Sequence[np.random.Generator] | None = None,
     trace: bool = False,
     params: Params | None = None,
     full_state: bool = False,
@@ -152,6 +163,10 @@ def run_episode(
         learning: train ``q`` in place during the episode (epsilon-greedy, SPEC §8).
         explore_rng: stream of a learned method's exploration draws in evaluation, when the
             config's ``eval_epsilon`` is above 0 (then required; not drawn from otherwise).
+        fault_rngs: the streams of the fault models, one generator per
+            :data:`~stigmarl.seeding.FAULT_STREAMS` name, distinct from the other streams;
+            required when the config switches on a model that draws (not drawn from
+            otherwise).
         trace: also return the positions and actions of every step.
         params: pre-packed parameters (saves packing when running many episodes); must have
             been packed for the method's feature set and for ``comm``.
@@ -192,7 +207,11 @@ def run_episode(
 
     policy_st = state_of(policy_rng, "policy_rng")
     comm_st = state_of(comm_rng, "comm_rng") if kp.local else np.zeros(4, dtype=np.uint64)
-    st = new_state(kp, world, comm_st)
+    faults = check_fault_rngs(config, fault_rngs)
+    if any(id(f) in states for f in faults) or len({id(f) for f in faults}) < len(faults):
+        raise ValueError("fault_rngs: each fault stream must be a generator of its own")
+    fault_st, fault_saved = fault_states(faults)
+    st = new_state(kp, world, comm_st, fault_st)
     mem = m.memory(kp, world, policy_st)
     if m.learned:
         mem = _with_q(mem, q, learning, state_of)
@@ -210,8 +229,10 @@ def run_episode(
     finally:
         for rng, arr, saved in states.values():
             write_state(rng, arr, saved)
+        for rng, row, saved in zip(faults, fault_st, fault_saved, strict=False):
+            write_state(rng, row, saved)
     return EpisodeResult(
-        metrics=metrics(st, t_max),
+        metrics=metrics(st, t_max, metric_names(config)),
         coverage_curve=st.curve,
         positions=trace_pos if trace else None,
         actions=trace_act if trace else None,

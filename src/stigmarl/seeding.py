@@ -8,9 +8,11 @@ backend.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-__all__ = ["STREAMS", "env_streams", "stream"]
+__all__ = ["FAULT_STREAMS", "STREAMS", "EnvStreams", "env_streams", "fault_streams", "stream"]
 
 STREAMS = (
     "train_maps",
@@ -21,6 +23,9 @@ STREAMS = (
     "env",
     "vector_env",
     "eval_exploration",
+    "detection",
+    "false_alarms",
+    "failures",
 )
 """Names of the independent streams, in spawn-key order (append only: order is the key)."""
 
@@ -41,12 +46,35 @@ def stream(seed: int, name: str, *keys: int) -> np.random.Generator:
 
 _INDEX = {name: i for i, name in enumerate(STREAMS)}
 
+FAULT_STREAMS = ("detection", "false_alarms", "failures")
+"""The streams of the fault and sensing models that draw (exponential detection, false
+alarms, drone failures), one per model, in the order every engine takes them."""
 
-def env_streams(seed: int | None) -> tuple[np.random.Generator, np.random.Generator]:
-    """The PettingZoo env's (map, comm) generators for ``reset(seed=...)``.
+
+def fault_streams(seed: int, *keys: int) -> tuple[np.random.Generator, ...]:
+    """The :data:`FAULT_STREAMS` generators under root ``seed`` and sub-stream ``keys``
+    (``stream(seed, name, *keys)`` for each)."""
+    return tuple(stream(seed, name, *keys) for name in FAULT_STREAMS)
+
+
+class EnvStreams(NamedTuple):
+    """The generators of a PettingZoo env episode (:func:`env_streams`)."""
+
+    maps: np.random.Generator
+    comm: np.random.Generator
+    faults: tuple[np.random.Generator, ...]
+    """One per :data:`FAULT_STREAMS` name, in that order."""
+
+
+def env_streams(seed: int | None) -> EnvStreams:
+    """The PettingZoo env's map, comm and fault-model generators for ``reset(seed=...)``:
+    the children 0, 1, 2, ... of ``SeedSequence(seed)``.
 
     ``None`` draws fresh OS entropy, as Gymnasium does.
     """
-    root = np.random.SeedSequence(seed)
-    maps, comm = root.spawn(2)
-    return np.random.Generator(np.random.PCG64(maps)), np.random.Generator(np.random.PCG64(comm))
+    maps, comm, *faults = np.random.SeedSequence(seed).spawn(2 + len(FAULT_STREAMS))
+
+    def gen(ss: np.random.SeedSequence) -> np.random.Generator:
+        return np.random.Generator(np.random.PCG64(ss))
+
+    return EnvStreams(gen(maps), gen(comm), tuple(gen(f) for f in faults))

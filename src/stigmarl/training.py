@@ -2,9 +2,10 @@
 
 A run is fully determined by (method, seed, env config, train config): every episode ``e``
 draws its map from ``stream(seed, "train_maps", e)``, its exploration from
-``stream(seed, "exploration", e)`` and its greedy tie-breaks from ``stream(seed, "policy", e)``,
-so a run resumed from a checkpoint after episode ``E`` continues exactly where an uninterrupted
-run would be, and ends with byte-identical tables, log and manifest.
+``stream(seed, "exploration", e)``, its greedy tie-breaks from ``stream(seed, "policy", e)``
+and, with a fault model on, its fault draws from ``fault_streams(seed, e)``, so a run resumed
+from a checkpoint after episode ``E`` continues exactly where an uninterrupted run would be,
+and ends with byte-identical tables, log and manifest.
 
 Output folder::
 
@@ -57,7 +58,8 @@ from stigmarl.config import MAX_EPISODES, ConfigError, EnvConfig
 from stigmarl.io import folder_lock
 from stigmarl.methods import get_method, learned_methods
 from stigmarl.rollout import Learning, run_episode
-from stigmarl.seeding import stream
+from stigmarl.seeding import fault_streams, stream
+from stigmarl.sim.episode import draws_faults
 from stigmarl.sim.maps import world_for
 from stigmarl.sim.params import n_states, pack
 
@@ -223,6 +225,7 @@ def train(
         if start_ep == 0:  # checkpoint 0: the run's settings are on record from the start
             _checkpoint(out, method, seed, config, tc, 0, n_tables, q, touched, log.upto(rows, 0))
         t0 = time.perf_counter()
+        faults = draws_faults(config)  # (making the streams costs ~3 % of an episode)
         for e in range(start_ep, tc.episodes):
             eps = epsilon(e, tc.epsilon_decay, tc.epsilon_min)
             world = world_for(config, stream(seed, "train_maps", e))
@@ -236,6 +239,7 @@ def train(
                 policy_rng=stream(seed, "policy", e),
                 q=q,
                 learning=learning,
+                fault_rngs=fault_streams(seed, e) if faults else None,
                 params=params,
             )
             m = res.metrics

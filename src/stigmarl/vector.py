@@ -8,7 +8,9 @@ config, feature set and comm setting in lockstep and speaks numpy arrays only (`
   ``info["state_index"] (B, N) int64`` (Table 3 states).
 - ``step(actions) -> VectorStep(obs, rewards, terminated, truncated, info)`` with
   ``actions (B, N)`` integers in ``0..4`` (N, S, W, E, HOVER): ``rewards (B, N) float64``,
-  ``terminated (B,) bool``, ``truncated (B,) bool`` (always False), and ``info`` with
+  ``terminated (B,) bool`` (``(B, N)`` with drone failures on: a drone that has failed is
+  terminated, and stays so until its world's episode ends), ``truncated`` of the same shape
+  (always False), and ``info`` with
   ``reward_terms (B, N, R) float64``, ``state_index (B, N) int64`` (the states of the returned
   ``obs``), ``collided`` and ``entered_hazard`` ``(B, N) bool``.
 - ``state() -> (B, 11, H, W) float32``: the global state of every world (the channels of
@@ -48,8 +50,9 @@ from stigmarl.config import MAX_SEED, MEMORY_LIMIT, EnvConfig, check_fits, memor
 from stigmarl.env import N_ACTIONS, STATE_CHANNELS
 from stigmarl.seeding import env_streams, stream
 from stigmarl.sim.comm import Comm
-from stigmarl.sim.episode import check_world
+from stigmarl.sim.episode import check_world, fault_states
 from stigmarl.sim.maps import world_for
+from stigmarl.sim.metrics import failures_on
 from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, pack
 from stigmarl.sim.pcg64 import read_state
 from stigmarl.sim.state import new_state, step_context
@@ -126,6 +129,7 @@ class VectorEnv:
         self.seed = _check_int("seed", seed, 0, MAX_SEED)
         self.comm = Comm.of(comm, dropout)
         self.params = pack(self.config, features, self.comm)  # (refuses unknown features)
+        self._fails = failures_on(self.config)
         self.features = features
         check_fits(self.config, local=self.comm.local)  # one world
         one = sum(memory_estimate(self.config, local=self.comm.local).values())
@@ -170,11 +174,12 @@ class VectorEnv:
         makes them for ``s = world_seeds[b]``."""
         self.seed = seed
         self.world_seeds = world_seeds(seed, self.num_envs)
-        self._map_rngs, self._comm_states = [], []
+        self._map_rngs, self._comm_states, self._fault_states = [], [], []
         for s in self.world_seeds.tolist():
-            map_rng, comm_rng = env_streams(s)
+            map_rng, comm_rng, faults = env_streams(s)
             self._map_rngs.append(map_rng)
             self._comm_states.append(read_state(comm_rng, "comm_rng")[0])
+            self._fault_states.append(fault_states(faults)[0])
 
     def _out(self, step: bool) -> BatchOut:
         """New output arrays (a reset fills only ``obs`` and ``state_index``)."""
@@ -187,6 +192,7 @@ class VectorEnv:
             rewards=np.empty(shape),
             terms=np.empty((*shape, len(REWARD_TERMS))),
             flags=np.empty((*shape, 2), dtype=np.bool_),
+            working=np.empty(shape, dtype=np.bool_),
         )
 
     def _new_episodes(self) -> BatchOut:
@@ -194,10 +200,12 @@ class VectorEnv:
         link-draw stream) and the compiled reset step of all; their first observations."""
         kp = self.params.kernel
         ctxs = new_world_list()
-        for map_rng, comm_state in zip(self._map_rngs, self._comm_states, strict=True):
+        for map_rng, comm_state, fault_state in zip(
+            self._map_rngs, self._comm_states, self._fault_states, strict=True
+        ):
             world = world_for(self.config, map_rng)
             check_world(self.config, world)
-            ctxs.append(step_context(new_state(kp, world, comm_state), kp))
+            ctxs.append(step_context(new_state(kp, world, comm_state, fault_state), kp))
         self._ctxs = ctxs
         self.t = 0
         self.episode += 1
@@ -246,8 +254,11 @@ class VectorEnv:
             first = self._new_episodes()
             obs = first.obs
             info["state_index"] = first.state_index
-        terminated = np.full(self.num_envs, last)
-        truncated = np.zeros(self.num_envs, dtype=np.bool_)
+        if self._fails:  # per drone: failed (in this step or before), or the episode's end
+            terminated = ~out.working | last
+        else:
+            terminated = np.full(self.num_envs, last)
+        truncated = np.zeros(terminated.shape, dtype=np.bool_)
         return VectorStep(obs, out.rewards, terminated, truncated, info)
 
     def _check_actions(self, actions: Any) -> np.ndarray:

@@ -104,3 +104,28 @@ def test_job_keys_are_those_of_earlier_versions(preset):
     assert local.comm == Comm("local", 0.0) and local.label == "eval hybrid seed 0 local 0"
     assert (local.spec["comm"], local.spec["dropout"]) == ("local", 0.0)
     assert {j.comm for j in jobs if j.kind == "train"} == {Comm()}
+
+
+def test_training_jobs_train_without_the_fault_models():
+    from stigmarl.experiments.protocol import build_jobs
+
+    clean = build_jobs(*resolve_protocol("smoke"))
+    faulty = build_jobs(*resolve_protocol("smoke", overrides=["failure_rate=0.01"]))
+    train = [j for j in clean if j.kind == "train"]
+    assert [j.key for j in train] == [j.key for j in faulty if j.kind == "train"]
+    assert all("failure_rate" not in j.spec["env"] for j in faulty if j.kind == "train")
+    evals = [j for j in faulty if j.kind == "eval"]
+    assert all(j.spec["env"]["failure_rate"] == 0.01 for j in evals)
+    assert not {j.key for j in evals} & {j.key for j in clean}
+
+
+def test_a_method_option_changes_only_the_keys_of_its_readers():
+    from stigmarl.experiments.protocol import build_jobs
+
+    base = {
+        (j.kind, j.method, j.seed, j.comm): j.key for j in build_jobs(*resolve_protocol("smoke"))
+    }
+    other = build_jobs(*resolve_protocol("smoke", overrides=["eval_epsilon=0.1"]))
+    for j in other:
+        same = j.kind == "train" or j.method in ("random", "frontier", "stigmergy")
+        assert (base[j.kind, j.method, j.seed, j.comm] == j.key) == same, j.label

@@ -16,6 +16,7 @@ from typing import Any
 
 from stigmarl import __version__
 from stigmarl.config import (
+    FAULT_KEYS,
     MAX_EPISODES,
     MAX_EVAL_MAPS,
     MAX_RUN_SEEDS,
@@ -250,14 +251,18 @@ def plan_jobs(
     does not hash ``train``, so it has the same key under any training config, and a job
     hashes only the method options (:data:`~stigmarl.config.METHOD_OPTIONS`) its method
     reads in evaluation (a training job none), so the random walk has one key under any
-    ``eval_epsilon``.
+    ``eval_epsilon``. Training jobs train without the fault models
+    (:data:`~stigmarl.config.FAULT_KEYS`); evaluation jobs run under them.
     """
     env_keys = json.loads(env.to_json())
 
     def env_of(reads: Sequence[str]) -> dict[str, Any]:
         return {k: v for k, v in env_keys.items() if k not in METHOD_OPTIONS or k in reads}
 
-    base = {"stigmarl": __version__, "env": env_of(())}
+    # training runs in the world without the fault models (config.FAULT_KEYS), as the
+    # paper trains before its dropout sweep: one model serves every fault condition
+    clean = {k: v for k, v in env_of(()).items() if k not in FAULT_KEYS}
+    base = {"stigmarl": __version__, "env": clean}
     jobs: list[Job] = []
     train_key: dict[tuple[str, int], str] = {}
     for method in learned:
@@ -274,7 +279,7 @@ def plan_jobs(
             jobs.append(Job("train", method, seed, spec=spec, key=key))
     ev = {**base, "kind": "eval", "maps": maps, "eval_seed": eval_seed}
     for method, comm in evals:
-        ev_env = {**ev, "env": env_of(get_method(method).options)}
+        ev_env = {**ev, "env": env_of(get_method(method).options)}  # (with the fault keys)
         for seed in range(seeds):
             model = train_key.get((method, seed))
             # the key content of every version so far: "comm" (the mode) and "dropout" fields

@@ -654,6 +654,12 @@ def _read_records(path: Path) -> list[dict[str, Any]]:
             for k in ("dropout", "coverage_pct", "victims_pct", "team_return"):
                 row[k] = float(row[k])
             row["first_victim_found"] = row["first_victim_found"] == "True"
+            for k in ("false_alarms", "drones_lost"):
+                if k in row:
+                    row[k] = int(row[k])
+            if "coverage_at_first_failure" in row:
+                v = row["coverage_at_first_failure"]
+                row["coverage_at_first_failure"] = float(v) if v else None
             rows.append(row)
     return rows
 
@@ -665,7 +671,7 @@ def _assemble(
     records: list[dict[str, Any]] = []
     curves: list[np.ndarray] = []
     text = io.StringIO()
-    text.write(",".join(RECORD_COLUMNS) + "\n")
+    header = None  # every evaluation of one protocol has the same columns (one env config)
     train_logs: dict[tuple[str, int], np.ndarray] = {}
     (out / "training").mkdir(exist_ok=True)
     for job in jobs:
@@ -677,9 +683,14 @@ def _assemble(
             train_logs[job.method, job.seed] = np.array([float(r["team_return"]) for r in rows])
             continue
         lines = (folder / "episodes.csv").read_text().splitlines(keepends=True)
+        if header is None:
+            header = lines[0]
+            text.write(header)
         text.write("".join(lines[1:]))
         records.extend(_read_records(folder / "episodes.csv"))
         curves.append(load_npz(folder / "curves.npz")["coverage"])
+    if header is None:
+        text.write(",".join(RECORD_COLUMNS) + "\n")
     atomic_write_text(out / "episodes.csv", text.getvalue())
     all_curves = np.concatenate(curves) if curves else np.zeros((0, env.max_steps))
     save_npz(out / "curves.npz", {"coverage": all_curves})

@@ -49,7 +49,7 @@ import itertools
 import json
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +70,7 @@ from stigmarl.experiments.runner import (
 from stigmarl.io import atomic_write_text
 from stigmarl.methods import get_method, method_names
 from stigmarl.sim.comm import Comm
-from stigmarl.sim.episode import METRIC_NAMES
+from stigmarl.sim.metrics import FAULT_METRICS, METRIC_NAMES
 from stigmarl.training import TrainConfig
 
 __all__ = [
@@ -444,15 +444,26 @@ def _cell(v: Any) -> str:
     return v if isinstance(v, str) else json.dumps(v)
 
 
-def episode_columns(study: Study) -> tuple[str, ...]:
-    """Columns of a study's ``episodes.csv``."""
-    return ("condition", *study.factors, *RECORD_COLUMNS)
+def episode_columns(study: Study, metrics: Sequence[str] = ()) -> tuple[str, ...]:
+    """Columns of a study's ``episodes.csv``: the condition, its factors, the run's
+    :data:`~stigmarl.evaluation.RECORD_COLUMNS`, and the fault-model ``metrics`` that any of
+    its conditions records."""
+    return ("condition", *study.factors, *RECORD_COLUMNS, *metrics)
 
 
 def _write_episodes(study: Study, out: Path) -> list[dict[str, Any]]:
-    """Write ``episodes.csv`` (every condition's runs, condition order) and return its rows."""
+    """Write ``episodes.csv`` (every condition's runs, condition order) and return its rows.
+    A condition without a fault metric another has leaves its cells empty."""
+    headers = {}
+    for cond in study.conditions:
+        for job in cond.evals:
+            path = out / "jobs" / job.key / "episodes.csv"
+            with path.open(newline="") as fh:
+                headers[job.key] = next(csv.reader(fh))
+    extra = [k for k in FAULT_METRICS if any(k in h for h in headers.values())]
+    run_columns = [*RECORD_COLUMNS, *extra]
     text = io.StringIO()
-    text.write(",".join(episode_columns(study)) + "\n")
+    text.write(",".join(episode_columns(study, extra)) + "\n")
     records: list[dict[str, Any]] = []
     for cond in study.conditions:
         prefix = io.StringIO()
@@ -461,8 +472,17 @@ def _write_episodes(study: Study, out: Path) -> list[dict[str, Any]]:
         )
         for job in cond.evals:
             path = out / "jobs" / job.key / "episodes.csv"
-            for line in path.read_text().splitlines()[1:]:
-                text.write(f"{prefix.getvalue()},{line}\n")
+            if headers[job.key] == run_columns:  # as it is
+                for line in path.read_text().splitlines()[1:]:
+                    text.write(f"{prefix.getvalue()},{line}\n")
+            else:
+                with path.open(newline="") as fh:
+                    for row in csv.DictReader(fh):
+                        line = io.StringIO()
+                        csv.writer(line, lineterminator="").writerow(
+                            [row.get(c, "") for c in run_columns]
+                        )
+                        text.write(f"{prefix.getvalue()},{line.getvalue()}\n")
             records.extend(
                 {"condition": cond.id, **cond.values, **rec} for rec in _read_records(path)
             )

@@ -8,12 +8,22 @@ and actions give the same trajectory through either. Its attributes follow the i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from stigmarl.config import EnvConfig
 from stigmarl.sim.comm import Comm
-from stigmarl.sim.episode import check_world, context_step, metrics, reset
+from stigmarl.sim.episode import (
+    check_fault_rngs,
+    check_world,
+    context_step,
+    fault_states,
+    metrics,
+    reset,
+)
 from stigmarl.sim.maps import World
+from stigmarl.sim.metrics import metric_names
 from stigmarl.sim.params import N_FEATURES, pack
 from stigmarl.sim.pcg64 import read_state, write_state
 from stigmarl.sim.state import (
@@ -62,21 +72,34 @@ class Engine:
         self._comm_rng: np.random.Generator | None = None
         self._comm_saved: dict | None = None
         self._actions = np.zeros(config.n_drones, dtype=np.int64)
+        self._metric_names = metric_names(config)
+        self._fault_rngs: tuple[np.random.Generator, ...] = ()
+        self._fault_saved: list[dict] = []
 
     # ------------------------------------------------------------------ episode
-    def reset(self, world: World, comm_rng: np.random.Generator) -> None:
+    def reset(
+        self,
+        world: World,
+        comm_rng: np.random.Generator,
+        fault_rngs: Sequence[np.random.Generator] | None = None,
+    ) -> None:
         """Place the drones on ``world.starts`` and run the post-move part of a step (§3).
 
-        ``comm_rng`` is the stream of the link draws (local comm), a numpy Generator on
-        PCG64; the compiled step draws from a copy of its state, written back into it after
-        every local-comm step.
+        ``comm_rng`` is the stream of the link draws (local comm), ``fault_rngs`` the streams
+        of the fault models (:data:`~stigmarl.seeding.FAULT_STREAMS` order; needed when one
+        that draws is on), numpy Generators on PCG64; the compiled step draws from copies of
+        their states, written back into them after every step that draws.
         """
         check_world(self.config, world)
+        faults = check_fault_rngs(self.config, fault_rngs)
         st_rng, saved = read_state(comm_rng, "comm_rng")
         self.world = world
         self._comm_rng = comm_rng
         self._comm_saved = saved
-        self.state = new_state(self.kernel_params, world, st_rng)
+        self._fault_rngs = faults
+        fault_st = fault_states(faults)
+        self.state = new_state(self.kernel_params, world, st_rng, fault_st[0])
+        self._fault_saved = fault_st[1]
         self._ctx = step_context(self.state, self.kernel_params)
         self.t = 0
         reset(self.state, self.kernel_params)
@@ -100,15 +123,23 @@ class Engine:
         if self.comm.local:  # the generator may have been drawn from since (one
             st_rng, self._comm_saved = read_state(self._comm_rng, "comm_rng")  # shared stream)
             self.state.comm_rng[:] = st_rng
+        if self._fault_rngs:
+            states, self._fault_saved = fault_states(self._fault_rngs)
+            self.state.fault_rng[:] = states
         # the kernel checks the action range before it changes anything else
         context_step(self._ctx, acts, self.t + 1)
         self.t += 1
         self._sync_comm_rng()
 
     def _sync_comm_rng(self) -> None:
-        # local comm draws from the state's copy; keep the generator in step with it
+        # local comm and the fault models draw from the state's copies; keep the generators
+        # in step with them
         if self.comm.local:
             write_state(self._comm_rng, self.state.comm_rng, self._comm_saved)
+        for rng, row, saved in zip(
+            self._fault_rngs, self.state.fault_rng, self._fault_saved, strict=False
+        ):
+            write_state(rng, row, saved)
 
     # ------------------------------------------------------------------ views
     @property
@@ -194,6 +225,19 @@ class Engine:
         return self.state.ints[:, I_NEW_VICTIMS].copy()
 
     @property
+    def working(self) -> np.ndarray:
+        """``(N,) bool`` drones that have not failed (a view)."""
+        return self.state.working
+
+    @property
+    def alarms(self) -> np.ndarray:
+        """``(K, 2) int64`` cells where a false alarm was raised in the last step (or at
+        reset), row-major."""
+        if self.state.alarm_step.size == 0:
+            return np.zeros((0, 2), dtype=np.int64)
+        return np.argwhere(self.state.alarm_step == self.t)
+
+    @property
     def n_covered(self) -> int:
         """Covered non-obstacle cells."""
         return int(self.state.counters[C_COVERED])
@@ -204,9 +248,16 @@ class Engine:
         return int(self.state.counters[C_DETECTED])
 
     def metrics(self) -> dict:
-        """The §10 per-run record so far, with ``coverage_curve`` up to step ``t``."""
+        """The §10 per-run record so far, with ``coverage_curve`` up to step ``t`` (every
+        step, once every drone has failed: the episode is over)."""
         if self.state is None:
             raise RuntimeError("metrics() before reset()")
-        out = metrics(self.state, self.config.max_steps)
-        out["coverage_curve"] = self.state.curve[: self.t].copy()
+        out = metrics(self.state, self.config.max_steps, self._metric_names)
+        curve = self.state.curve[: self.t].copy()
+        if not self.state.working.any():
+            # every drone has failed: nothing changes any more, so the rest of the curve is
+            # its last value (what the whole-episode loop records)
+            last = curve[-1] if self.t else self.n_covered / self.state.counters[2] * 100.0
+            curve = np.concatenate([curve, np.full(self.config.max_steps - self.t, last)])
+        out["coverage_curve"] = curve
         return out

@@ -7,23 +7,32 @@ whole-episode loop of :mod:`stigmarl.rollout` and the step-at-a-time
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from stigmarl.config import EnvConfig
+from stigmarl.seeding import FAULT_STREAMS
 from stigmarl.sim.maps import World
+from stigmarl.sim.metrics import METRIC_NAMES, failures_on
 from stigmarl.sim.params import KernelParams
+from stigmarl.sim.pcg64 import read_state
 from stigmarl.sim.state import (
     C_COVERED,
     C_DETECTED,
     C_FREE,
     I_COLLIDED,
     I_ENTERED,
+    N_FAULT_STREAMS,
     S_COLLISIONS,
+    S_COVERAGE_AT_FAILURE,
+    S_FALSE_ALARMS,
+    S_FIRST_FAILURE,
     S_FIRST_VICTIM,
     S_HAZARD,
+    S_LOST,
     S_RETURN,
     S_STEPS_90,
     State,
@@ -53,10 +62,11 @@ def reset(st: State, p: KernelParams) -> None:
     step 0, and the start of the §10 statistics (a victim or 90 % coverage at step 0)."""
     st.counters[C_COVERED] = 0
     st.counters[C_DETECTED] = 0
+    stats = st.stats
+    stats[:] = 0.0  # (the reset step's false alarms count)
+    stats[S_FIRST_FAILURE] = -1.0
     draw_links(st, p)
     post_move(st, p, 0)
-    stats = st.stats
-    stats[:] = 0.0
     stats[S_FIRST_VICTIM] = 0.0 if st.counters[C_DETECTED] > 0 else -1.0
     stats[S_STEPS_90] = 0.0 if _coverage_pct(st) >= 90.0 else -1.0
 
@@ -79,6 +89,9 @@ def tracked_step(st: State, p: KernelParams, actions: np.ndarray, t: int) -> Non
         stats[S_FIRST_VICTIM] = t
     if stats[S_STEPS_90] < 0 and cov >= 90.0:
         stats[S_STEPS_90] = t
+    if stats[S_FIRST_FAILURE] < 0 and stats[S_LOST] > 0:
+        stats[S_FIRST_FAILURE] = t
+        stats[S_COVERAGE_AT_FAILURE] = cov
 
 
 @njit(cache=True)
@@ -88,36 +101,31 @@ def context_step(ctx: StepContext, actions: np.ndarray, t: int) -> None:
     tracked_step(ctx.state, ctx.params, actions, t)
 
 
-METRIC_NAMES = (
-    "coverage_pct",
-    "victims_pct",
-    "first_victim_step",
-    "first_victim_found",
-    "steps_to_90_coverage",
-    "collisions",
-    "hazard_entries",
-    "team_return",
-)
-"""The §10 per-run metrics, in the order of every record and table that lists them."""
-
-
-def metrics(st: State, max_steps: int) -> dict[str, float | int | bool]:
-    """The §10 per-run record (:data:`METRIC_NAMES`) from the state's running statistics."""
+def metrics(
+    st: State, max_steps: int, names: tuple[str, ...] = METRIC_NAMES
+) -> dict[str, float | int | bool | None]:
+    """The §10 per-run record from the state's running statistics: the metrics ``names``
+    (:func:`~stigmarl.sim.metrics.metric_names` of the run's config), in that order."""
     stats, counters = st.stats, st.counters
     n_victims = st.detect_step.shape[0]
     first = int(stats[S_FIRST_VICTIM])
     s90 = int(stats[S_STEPS_90])
-    values = (
-        int(counters[C_COVERED]) / int(counters[C_FREE]) * 100.0,
-        int(counters[C_DETECTED]) / n_victims * 100.0 if n_victims else 0.0,
-        first if first >= 0 else max_steps,
-        first >= 0,
-        s90 if s90 >= 0 else max_steps,
-        int(stats[S_COLLISIONS]),
-        int(stats[S_HAZARD]),
-        float(stats[S_RETURN]),
-    )
-    return dict(zip(METRIC_NAMES, values, strict=True))
+    values = {
+        "coverage_pct": int(counters[C_COVERED]) / int(counters[C_FREE]) * 100.0,
+        "victims_pct": int(counters[C_DETECTED]) / n_victims * 100.0 if n_victims else 0.0,
+        "first_victim_step": first if first >= 0 else max_steps,
+        "first_victim_found": first >= 0,
+        "steps_to_90_coverage": s90 if s90 >= 0 else max_steps,
+        "collisions": int(stats[S_COLLISIONS]),
+        "hazard_entries": int(stats[S_HAZARD]),
+        "team_return": float(stats[S_RETURN]),
+        "false_alarms": int(stats[S_FALSE_ALARMS]),
+        "drones_lost": int(stats[S_LOST]),
+        "coverage_at_first_failure": (
+            float(stats[S_COVERAGE_AT_FAILURE]) if stats[S_FIRST_FAILURE] >= 0 else None
+        ),
+    }
+    return {k: values[k] for k in names}
 
 
 @dataclass(frozen=True)
@@ -135,6 +143,41 @@ class EpisodeResult:
     coverage_curve: np.ndarray
     positions: np.ndarray | None = None
     actions: np.ndarray | None = None
+
+
+def check_fault_rngs(
+    config: EnvConfig, fault_rngs: Sequence[np.random.Generator] | None
+) -> tuple[np.random.Generator, ...]:
+    """The fault streams of a run of ``config``: ``()`` when no model that draws is on (the
+    streams are then not drawn from), else ``fault_rngs`` as a tuple, which must hold one
+    generator per :data:`~stigmarl.seeding.FAULT_STREAMS` name (``ValueError`` otherwise)."""
+    if not draws_faults(config):
+        return ()
+    if fault_rngs is None:
+        raise ValueError("fault_rngs: the config's fault models need their streams")
+    faults = tuple(fault_rngs)
+    if len(faults) != len(FAULT_STREAMS):
+        raise ValueError(
+            f"fault_rngs: expected {len(FAULT_STREAMS)} generators ({', '.join(FAULT_STREAMS)})"
+            f", got {len(faults)}"
+        )
+    return faults
+
+
+def fault_states(faults: Sequence[np.random.Generator]) -> tuple[np.ndarray, list[dict]]:
+    """``(N_FAULT_STREAMS, 4) uint64`` PCG64 states of ``faults`` (zeros for none) and what
+    :func:`~stigmarl.sim.pcg64.write_state` needs to write each back."""
+    out = np.zeros((N_FAULT_STREAMS, 4), dtype=np.uint64)
+    saved = []
+    for k, (rng, name) in enumerate(zip(faults, FAULT_STREAMS, strict=False)):
+        out[k], keep = read_state(rng, f"fault_rngs[{name}]")
+        saved.append(keep)
+    return out, saved
+
+
+def draws_faults(config: EnvConfig) -> bool:
+    """Whether a run of ``config`` draws from the fault streams."""
+    return config.detection_model != "perfect" or config.false_alarm_rate > 0 or failures_on(config)
 
 
 def check_world(config: EnvConfig, world: World) -> None:

@@ -109,6 +109,10 @@ FEATURE_SETS: dict[str, FeatureSet] = {
 }
 """Feature set name -> :class:`FeatureSet` (names in the order of the full tables)."""
 
+DETECTION_NAMES = CHOICES["detection_model"]
+"""``detection_model`` values; a value's code in :class:`KernelParams` is its position."""
+DETECT_PERFECT, DETECT_EXPONENTIAL = (DETECTION_NAMES.index(n) for n in DETECTION_NAMES)
+
 KNOWLEDGE_NAMES = CHOICES["frontier_knowledge"]
 """``frontier_knowledge`` values; a value's code in :class:`KernelParams` is its position."""
 KNOW_SHARED, KNOW_OWN_SENSED, KNOW_OWN_VISITED = (KNOWLEDGE_NAMES.index(n) for n in KNOWLEDGE_NAMES)
@@ -195,6 +199,14 @@ class KernelParams(NamedTuple):
     eval_epsilon: float  # learned methods: exploration rate in evaluation (0: greedy)
     frontier_knowledge: int  # frontier: KNOW_* code of what it knows as covered
     random_moves: int  # random walk: draws among the first 5 (with HOVER) or 4 actions
+    # fault and sensing models (config.FAULT_KEYS)
+    detection: int  # DETECT_* code of detection_model
+    pod_at_zero: float
+    pod_range: float
+    false_alarm_rate: float
+    failure_rate: float
+    hazard_failure_prob: float
+    failure_schedule: np.ndarray  # (S, 2) int64 (step, drone), by step then drone
     # what the post-move part computes: layers 0 .. live_layers - 1, and OBSERVE_* level
     live_layers: int
     observe: int
@@ -285,6 +297,13 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
         eval_epsilon=float(config.eval_epsilon),
         frontier_knowledge=KNOWLEDGE_NAMES.index(config.frontier_knowledge),
         random_moves=5 if config.random_hover else 4,
+        detection=DETECTION_NAMES.index(config.detection_model),
+        pod_at_zero=float(config.pod_at_zero),
+        pod_range=float(config.pod_range),
+        false_alarm_rate=float(config.false_alarm_rate),
+        failure_rate=float(config.failure_rate),
+        hazard_failure_prob=float(config.hazard_failure_prob),
+        failure_schedule=np.array(sorted(config.failure_schedule), dtype=np.int64).reshape(-1, 2),
         live_layers=N_LAYERS,
         observe=OBSERVE_ALL,
     )

@@ -19,6 +19,27 @@ floating-point expression is written in a fixed, documented order:
   perpendicular offset ``-(k-1) .. k-1`` ascending; ``mean = sum / count``, then clipped.
 * Reward: the six weighted terms of §7 added left to right
   (victim, new cells, neighbour, energy, collision, hazard).
+
+Fault and sensing models (README, "Fault and sensing models"), each from its own stream of
+``fault_rngs`` (:data:`~stigmarl.seeding.FAULT_STREAMS` order), every draw ``rng.random()``:
+
+* Failures, after the moves and collisions of a step (a drone failed before takes no part:
+  it does not move, collide or count as another drone on a cell): for each drone ``i`` in
+  order that was working at the start of the step, one ``failures`` draw when
+  ``failure_rate > 0`` (fails if ``u < failure_rate``), then, if it entered a hazard this
+  step and ``hazard_failure_prob > 0``, one more (fails if ``u < hazard_failure_prob``); a
+  ``failure_schedule`` entry ``[t, i]`` fails it too. A drone that fails in step ``t`` keeps
+  that step's move and flags (they count in the collisions and hazard entries) and nothing
+  after: from step ``t`` on it does not sense, deposit, link, count as a neighbour, or earn
+  reward (every term 0).
+* Exponential detection: for each working drone in order, its window cells row-major, for a
+  victim not detected at the start of the step, one ``detection`` draw; detected iff
+  ``u < pod_at_zero * exp(-d / pod_range)``, ``d`` the Chebyshev distance (computed as
+  ``pod_at_zero * math.exp(-d / pod_range)``).
+* False alarms: for each working drone in order, its window cells row-major, for a free cell
+  without a victim, one ``false_alarms`` draw; an alarm iff ``u < false_alarm_rate``: the
+  drone deposits ``deposit_victim`` on that cell (with its victim deposits) and the run's
+  ``false_alarms`` count grows; no reward.
 """
 
 from __future__ import annotations
@@ -31,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stigmarl.sim.maps import HAZARD, OBSTACLE, World
+from stigmarl.sim.metrics import failures_on, metric_names
 
 if TYPE_CHECKING:
     from stigmarl.config import EnvConfig
@@ -196,14 +218,26 @@ class ReferenceEngine:
         return 0 if self.comm == "global" else i
 
     # ------------------------------------------------------------------ public interface
-    def reset(self, world: World, comm_rng: np.random.Generator) -> None:
+    def reset(
+        self,
+        world: World,
+        comm_rng: np.random.Generator,
+        fault_rngs: Sequence[np.random.Generator] | None = None,
+    ) -> None:
         """Start an episode on ``world`` (SPEC §3 reset): run the post-move part of a step.
 
         Positions are the world's starts, ``t = 0``, nothing covered or detected, zero fields;
         then sensing and credit, marking, link draws, deposits, field update, comm merge and
-        observations. No reward is given and the battery is full.
+        observations. No reward is given and the battery is full. ``fault_rngs``: the
+        streams of the fault models (:data:`~stigmarl.seeding.FAULT_STREAMS` order), needed
+        when one that draws is on.
         """
         cfg = self.config
+        if fault_rngs is None and (
+            cfg.detection_model != "perfect" or cfg.false_alarm_rate > 0 or failures_on(cfg)
+        ):
+            raise ValueError("fault_rngs: the config's fault models need their streams")
+        self._detect_rng, self._alarm_rng, self._fail_rng = fault_rngs or (None, None, None)
         kinds = np.asarray(world.kinds)
         if kinds.shape != (cfg.height, cfg.width):
             raise ValueError(
@@ -244,6 +278,11 @@ class ReferenceEngine:
         self._coverage_curve: list[float] = []
         self._first_victim_step: int | None = None
         self._steps_to_90: int | None = None
+        self._working = [True] * n
+        self._false_alarms = 0
+        self._first_failure_coverage: float | None = None
+        self._schedule = {(int(t), int(i)) for t, i in cfg.failure_schedule}
+        self.alarms: list[tuple[int, int]] = []
         self._ready = True
 
         collided = [False] * n
@@ -261,14 +300,16 @@ class ReferenceEngine:
         acts = self._check_actions(actions)
         n = cfg.n_drones
 
-        # 1. Moves (simultaneous); failed moves stay. Battery drops with t.
+        # 1. Moves (simultaneous); failed moves stay. Battery drops with t. A drone that has
+        # failed (before this step) stays and takes no part.
+        working = list(self._working)
         failed = [False] * n
         moved = [False] * n
         new_pos = []
         for i in range(n):
             r, c = self._pos[i]
             dr, dc = MOVES[acts[i]]
-            if acts[i] == HOVER:
+            if acts[i] == HOVER or not working[i]:
                 new_pos.append((r, c))
                 continue
             rr, cc = r + dr, c + dc
@@ -284,14 +325,34 @@ class ReferenceEngine:
         # 2. Collisions: failed move, or sharing the cell with any other drone after the move.
         collided = [False] * n
         for i in range(n):
-            shared = any(j != i and self._pos[j] == self._pos[i] for j in range(n))
-            collided[i] = failed[i] or shared
+            shared = any(j != i and working[j] and self._pos[j] == self._pos[i] for j in range(n))
+            collided[i] = working[i] and (failed[i] or shared)
         entered = [
             moved[i] and self.kind[self._pos[i][0]][self._pos[i][1]] == HAZARD for i in range(n)
         ]
         energy = [cfg.energy_hover if acts[i] == HOVER else cfg.energy_move for i in range(n)]
 
+        # 1b. Failures of the drones working at the start of the step.
+        for i in range(n):
+            if not working[i]:
+                continue
+            fails = False
+            if cfg.failure_rate > 0 and self._fail_rng.random() < cfg.failure_rate:
+                fails = True
+            if (
+                entered[i]
+                and cfg.hazard_failure_prob > 0
+                and self._fail_rng.random() < cfg.hazard_failure_prob
+            ):
+                fails = True
+            if (self.t, i) in self._schedule:
+                fails = True
+            if fails:
+                self._working[i] = False
+
         self._post_move(collided, entered, energy, give_reward=True)
+        if self._first_failure_coverage is None and not all(self._working):
+            self._first_failure_coverage = self._coverage_pct()
 
         # Episode bookkeeping.
         self._collisions += sum(1 for x in collided if x)
@@ -310,7 +371,7 @@ class ReferenceEngine:
         ms = self.config.max_steps
         n_v = len(self.victim_cells)
         n_det = sum(1 for d in self._detected if d)
-        return {
+        out = {
             "coverage_pct": self._coverage_pct(),
             "victims_pct": (n_det / n_v * 100) if n_v > 0 else 0.0,
             "first_victim_step": (
@@ -321,8 +382,13 @@ class ReferenceEngine:
             "collisions": int(self._collisions),
             "hazard_entries": int(self._hazard_entries),
             "team_return": float(self._team_return),
-            "coverage_curve": np.array(self._coverage_curve, dtype=np.float64),
+            "false_alarms": int(self._false_alarms),
+            "drones_lost": sum(1 for w in self._working if not w),
+            "coverage_at_first_failure": self._first_failure_coverage,
         }
+        record = {k: out[k] for k in metric_names(self.config)}
+        record["coverage_curve"] = np.array(self._coverage_curve, dtype=np.float64)
+        return record
 
     # ------------------------------------------------------------------ internals
     def _check_actions(self, actions: Any) -> list[int]:
@@ -360,18 +426,32 @@ class ReferenceEngine:
         n = cfg.n_drones
         pos = self._pos
 
-        # 3. Sensing and credit against the state at the start of the step, then marking.
-        windows = [self._window(r, c) for r, c in pos]
+        # 3. Sensing and credit against the state at the start of the step, then marking; a
+        # failed drone senses nothing. Detection draws and false alarms (module docstring).
+        working = self._working
+        windows = [self._window(r, c) if working[i] else [] for i, (r, c) in enumerate(pos)]
+        victim_of = {cell: v for v, cell in enumerate(self.victim_cells)}
         new_cells = [0] * n
         new_victims: list[list[int]] = [[] for _ in range(n)]
+        alarms: list[list[tuple[int, int]]] = [[] for _ in range(n)]
         for i in range(n):
             for rr, cc in windows[i]:
                 if self.kind[rr][cc] != OBSTACLE and not self._covered[rr][cc]:
                     new_cells[i] += 1
-            win = set(windows[i])
-            for v, cell in enumerate(self.victim_cells):
-                if not self._detected[v] and cell in win:
+            for rr, cc in windows[i]:
+                v = victim_of.get((rr, cc))
+                if v is not None and not self._detected[v]:
+                    if cfg.detection_model == "exponential":
+                        d = max(abs(rr - pos[i][0]), abs(cc - pos[i][1]))
+                        pod = cfg.pod_at_zero * math.exp(-d / cfg.pod_range)
+                        if not self._detect_rng.random() < pod:
+                            continue
                     new_victims[i].append(v)
+                elif v is None and cfg.false_alarm_rate > 0 and self.kind[rr][cc] != OBSTACLE:
+                    if self._alarm_rng.random() < cfg.false_alarm_rate:
+                        alarms[i].append((rr, cc))
+        self._false_alarms += sum(len(a) for a in alarms)
+        self.alarms = [cell for a in alarms for cell in a]
         for i in range(n):
             for rr, cc in windows[i]:
                 if self.kind[rr][cc] != OBSTACLE:
@@ -383,7 +463,7 @@ class ReferenceEngine:
         within = [[False] * n for _ in range(n)]
         for i in range(n):
             for j in range(n):
-                if i != j:
+                if i != j and working[i] and working[j]:
                     within[i][j] = self._within_rc(pos[i], pos[j])
         links = [[False] * n for _ in range(n)]
         if self.comm == "global":
@@ -411,10 +491,14 @@ class ReferenceEngine:
             for v in new_victims[i]:
                 vr, vc = self.victim_cells[v]
                 delta[k, VICTIM, vr, vc] += cfg.deposit_victim
+            for rr, cc in alarms[i]:
+                delta[k, VICTIM, rr, cc] += cfg.deposit_victim
             for rr, cc in windows[i]:
                 if self.kind[rr][cc] == HAZARD:
                     delta[k, RISK, rr, cc] += cfg.deposit_risk
         for i in range(n):
+            if not working[i]:
+                continue
             k = self._map_of(i)
             share = n_links[i] / (n - 1) if n > 1 else 0.0
             delta[k, COMM, pos[i][0], pos[i][1]] += share
@@ -425,6 +509,8 @@ class ReferenceEngine:
         if give_reward:
             rs = cfg.sensing_radius
             for i in range(n):
+                if not working[i]:
+                    continue  # a failed drone earns nothing (every term 0)
                 t_victim = cfg.reward_victim * len(new_victims[i])
                 t_cells = cfg.reward_new_cells * new_cells[i] / (2 * rs + 1)
                 t_neigh = cfg.reward_neighbour * (1.0 if n_neigh[i] > 0 else 0.0)
@@ -481,6 +567,7 @@ class ReferenceEngine:
         self.new_cells = np.array(new_cells, dtype=np.int64)
         self.new_victims = np.array([len(v) for v in new_victims], dtype=np.int64)
         self.links = np.array(links, dtype=bool).reshape(n, n)
+        self.working = np.array(working, dtype=bool)
 
         # Milestones (t = 0 at reset).
         if self._first_victim_step is None and any(self._detected):

@@ -46,9 +46,13 @@ I_COLLIDED, I_ENTERED, I_NEW_CELLS, I_NEW_VICTIMS, I_NEIGH, I_LINKS = range(len(
 N_INTS = len(INT_COLUMNS)
 # entries of State.counters
 C_COVERED, C_DETECTED, C_FREE = range(3)
-# entries of State.stats: the running §10 statistics
+# entries of State.stats: the running §10 statistics, then those of the fault models
 S_COLLISIONS, S_HAZARD, S_RETURN, S_FIRST_VICTIM, S_STEPS_90 = range(5)
-N_STATS = 5
+S_FALSE_ALARMS, S_LOST, S_FIRST_FAILURE, S_COVERAGE_AT_FAILURE = range(5, 9)
+N_STATS = 9
+# rows of State.fault_rng (seeding.FAULT_STREAMS order)
+F_DETECTION, F_FALSE_ALARMS, F_FAILURES = range(3)
+N_FAULT_STREAMS = 3
 
 
 class State(NamedTuple):
@@ -76,6 +80,10 @@ class State(NamedTuple):
     stats: np.ndarray  # (N_STATS,) float64 running §10 statistics (S_*)
     curve: np.ndarray  # (T,) float64 coverage % after each step
     comm_rng: np.ndarray  # (4,) uint64 PCG64 state of the link draws (local comm)
+    fault_rng: np.ndarray  # (N_FAULT_STREAMS, 4) uint64 PCG64 states of the fault models (F_*)
+    working: np.ndarray  # (N,) bool the drone has not failed
+    alarm_step: np.ndarray  # (H, W) int64 last step a false alarm was raised, -1 never
+    # ((0, 0) when false_alarm_rate is 0)
 
 
 @njit(cache=True, inline="always")
@@ -84,11 +92,15 @@ def current_fields(st: State) -> np.ndarray:
     return st.bufs[st.cur[0]]
 
 
-def new_state(p: KernelParams, world: World, comm_rng: np.ndarray) -> State:
+def new_state(
+    p: KernelParams, world: World, comm_rng: np.ndarray, fault_rng: np.ndarray | None = None
+) -> State:
     """A zeroed state on ``world`` before reset (the caller runs the reset step).
 
-    ``comm_rng`` is the ``(4,) uint64`` PCG64 state of the link draws (held, not copied).
-    The world must fit (see :func:`~stigmarl.sim.engine.check_world`).
+    ``comm_rng`` is the ``(4,) uint64`` PCG64 state of the link draws, ``fault_rng`` the
+    ``(N_FAULT_STREAMS, 4) uint64`` states of the fault models (zeros when None: no model
+    that draws may then be on); both are held, not copied. The world must fit (see
+    :func:`~stigmarl.sim.engine.check_world`).
     """
     kinds = np.ascontiguousarray(world.kinds)
     h, w = kinds.shape
@@ -119,6 +131,11 @@ def new_state(p: KernelParams, world: World, comm_rng: np.ndarray) -> State:
         stats=np.zeros(N_STATS),
         curve=np.zeros(p.max_steps),
         comm_rng=comm_rng,
+        fault_rng=np.zeros((N_FAULT_STREAMS, 4), dtype=np.uint64)
+        if fault_rng is None
+        else fault_rng,
+        working=np.ones(n, dtype=np.bool_),
+        alarm_step=np.full((h, w) if p.false_alarm_rate > 0 else (0, 0), -1, dtype=np.int64),
     )
 
 

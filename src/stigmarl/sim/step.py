@@ -18,6 +18,7 @@ from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.params import (
     COMM,
     COVERAGE,
+    DETECT_EXPONENTIAL,
     OBSERVE_NONE,
     R_CELLS,
     R_COLLISION,
@@ -33,6 +34,9 @@ from stigmarl.sim.pcg64 import next_double
 from stigmarl.sim.state import (
     C_COVERED,
     C_DETECTED,
+    F_DETECTION,
+    F_FAILURES,
+    F_FALSE_ALARMS,
     I_COLLIDED,
     I_ENTERED,
     I_LINKS,
@@ -40,6 +44,8 @@ from stigmarl.sim.state import (
     I_NEW_CELLS,
     I_NEW_VICTIMS,
     N_INTS,
+    S_FALSE_ALARMS,
+    S_LOST,
     State,
 )
 
@@ -52,6 +58,7 @@ __all__ = [
     "I_LINKS",
     "N_INTS",
     "draw_links",
+    "fail_drones",
     "move",
     "post_move",
     "transition",
@@ -63,11 +70,14 @@ HOVER = 4
 
 
 @njit(cache=True, inline="always")
-def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarray) -> None:
+def move(
+    kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarray, working: np.ndarray
+) -> None:
     """Simultaneous moves (§2) and collisions (§11 steps 1–2), updating ``pos`` in place.
 
     A move off the grid or into an obstacle fails (the drone stays, a collision); a drone that
-    shares its cell after the move also collides; moving onto a hazard cell is an entry.
+    shares its cell after the move with another working drone also collides; moving onto a
+    hazard cell is an entry. A failed drone (``working[i]`` false) stays and takes no part.
     """
     h, w = kinds.shape
     n = pos.shape[0]
@@ -78,7 +88,7 @@ def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarr
         a = actions[i]
         ints[i, I_COLLIDED] = 0
         ints[i, I_ENTERED] = 0
-        if a == HOVER:
+        if a == HOVER or not working[i]:
             continue
         r = pos[i, 0] + _MOVE_DR[a]
         c = pos[i, 1] + _MOVE_DC[a]
@@ -90,10 +100,40 @@ def move(kinds: np.ndarray, pos: np.ndarray, actions: np.ndarray, ints: np.ndarr
             if kinds[r, c] == HAZARD:
                 ints[i, I_ENTERED] = 1
     for i in range(n):
+        if not working[i]:
+            continue
         for j in range(n):
-            if j != i and pos[i, 0] == pos[j, 0] and pos[i, 1] == pos[j, 1]:
+            if j != i and working[j] and pos[i, 0] == pos[j, 0] and pos[i, 1] == pos[j, 1]:
                 ints[i, I_COLLIDED] = 1
                 break
+
+
+@njit(cache=True, inline="always")
+def fail_drones(st: State, p: KernelParams, t: int) -> None:
+    """Drone failures after the moves of step ``t`` (the reference's module docstring gives
+    the draws): each drone working at the start of the step draws from the failures stream
+    once if ``failure_rate > 0`` and once more if it entered a hazard and
+    ``hazard_failure_prob > 0``; a ``failure_schedule`` entry ``(t, i)`` fails it too."""
+    working = st.working
+    rng = st.fault_rng[F_FAILURES]
+    for i in range(working.shape[0]):
+        if not working[i]:
+            continue
+        fails = False
+        if p.failure_rate > 0.0 and next_double(rng) < p.failure_rate:
+            fails = True
+        if (
+            st.ints[i, I_ENTERED] == 1
+            and p.hazard_failure_prob > 0.0
+            and next_double(rng) < p.hazard_failure_prob
+        ):
+            fails = True
+        for k in range(p.failure_schedule.shape[0]):
+            if p.failure_schedule[k, 0] == t and p.failure_schedule[k, 1] == i:
+                fails = True
+        if fails:
+            working[i] = False
+            st.stats[S_LOST] += 1
 
 
 @njit(cache=True, inline="always")
@@ -120,7 +160,15 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
     dep_cov = p.deposit_coverage
     dep_vic = p.deposit_victim
     dep_risk = p.deposit_risk
+    exponential = p.detection == DETECT_EXPONENTIAL
+    alarms = p.false_alarm_rate > 0.0
+    detect_rng = st.fault_rng[F_DETECTION]
+    alarm_rng = st.fault_rng[F_FALSE_ALARMS]
     for i in range(pos.shape[0]):
+        ints[i, I_NEW_CELLS] = 0
+        ints[i, I_NEW_VICTIMS] = 0
+        if not st.working[i]:
+            continue  # a failed drone senses nothing
         m = np.uint64(i if p.local else 0)
         r = pos[i, 0]
         c = pos[i, 1]
@@ -144,12 +192,22 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
                 v = victim_at[rr, cc]
                 if v >= 0:
                     found = detect_step[v]
-                    if found < 0 or found == t:
+                    seen_now = found < 0 or found == t
+                    if seen_now and exponential:  # one detection draw (module docstring)
+                        d = max(abs(row - r), abs(col - c))
+                        pod = p.pod_at_zero * math.exp(-d / p.pod_range)
+                        seen_now = next_double(detect_rng) < pod
+                    if seen_now:
                         if found < 0:
                             detect_step[v] = t
                             counters[C_DETECTED] += 1
                         n_vic += 1
                         tgt[m, VICTIM, rr, cc] += dep_vic
+                elif alarms and kind != OBSTACLE:
+                    if next_double(alarm_rng) < p.false_alarm_rate:
+                        tgt[m, VICTIM, rr, cc] += dep_vic
+                        st.alarm_step[rr, cc] = t
+                        st.stats[S_FALSE_ALARMS] += 1
                 if kind == HAZARD:
                     tgt[m, RISK, rr, cc] += dep_risk
         ints[i, I_NEW_CELLS] = n_cells
@@ -178,12 +236,13 @@ def _links(st: State, p: KernelParams) -> None:
         ints[i, I_NEIGH] = 0
         ints[i, I_LINKS] = 0
         links[i, i] = False
+    working = st.working
     q = 0
     for i in range(n):
         for j in range(i + 1, n):
             dr = pos[i, 0] - pos[j, 0]
             dc = pos[i, 1] - pos[j, 1]
-            within = math.sqrt(dr * dr + dc * dc) <= p.comm_radius
+            within = working[i] and working[j] and math.sqrt(dr * dr + dc * dc) <= p.comm_radius
             up = within and (not p.local or link_u[q] < p.link_up)
             q += 1
             links[i, j] = up
@@ -209,9 +268,10 @@ def _apply_deposits(st: State, p: KernelParams, dst: np.ndarray, direct: np.ndar
     delta = st.delta
     rs = p.sensing_radius
     h, w = kinds.shape
+    alarms = p.false_alarm_rate > 0.0  # (then victim deposits may lie on any cell)
     for i in range(pos.shape[0]):
-        if direct[i]:
-            continue  # its deposits are in dst already
+        if direct[i] or not st.working[i]:
+            continue  # its deposits are in dst already, or it made none
         m = np.uint64(i if p.local else 0)
         r = pos[i, 0]
         c = pos[i, 1]
@@ -221,7 +281,7 @@ def _apply_deposits(st: State, p: KernelParams, dst: np.ndarray, direct: np.ndar
                 cc = np.uint64(col)
                 dst[m, COVERAGE, rr, cc] += delta[m, COVERAGE, rr, cc]
                 delta[m, COVERAGE, rr, cc] = 0.0
-                if victim_at[rr, cc] >= 0:
+                if victim_at[rr, cc] >= 0 or alarms:
                     dst[m, VICTIM, rr, cc] += delta[m, VICTIM, rr, cc]
                     delta[m, VICTIM, rr, cc] = 0.0
                 if kinds[rr, cc] == HAZARD:
@@ -283,6 +343,8 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     _links(st, p)
     if live > COMM:
         for i in range(n):
+            if not st.working[i]:
+                continue
             m = i if p.local else 0
             share = st.ints[i, I_LINKS] / (n - 1) if n > 1 else 0.0
             tgt = nxt if direct[i] else st.delta
@@ -302,6 +364,11 @@ def _rewards(st: State, p: KernelParams, actions: np.ndarray) -> None:
     terms = st.terms
     rs = p.sensing_radius
     for i in range(actions.shape[0]):
+        if not st.working[i]:  # a failed drone earns nothing
+            for k in range(terms.shape[1]):
+                terms[i, k] = 0.0
+            st.rewards[i] = 0.0
+            continue
         energy = p.energy_hover if actions[i] == HOVER else p.energy_move
         terms[i, R_VICTIM] = p.reward_victim * ints[i, I_NEW_VICTIMS]
         terms[i, R_CELLS] = p.reward_new_cells * ints[i, I_NEW_CELLS] / (2 * rs + 1)
@@ -319,10 +386,11 @@ def _rewards(st: State, p: KernelParams, actions: np.ndarray) -> None:
 def transition(st: State, p: KernelParams, actions: np.ndarray, t: int) -> None:
     """One full step (§11) from the state after ``t - 1`` steps to the state after ``t``.
 
-    Draws this step's links (local comm), moves, then runs :func:`post_move` and the
-    rewards: updates ``st`` in place.
+    Draws this step's links (local comm), moves, fails drones (:func:`fail_drones`), then
+    runs :func:`post_move` and the rewards: updates ``st`` in place.
     """
     draw_links(st, p)
-    move(st.kinds, st.pos, actions, st.ints)
+    move(st.kinds, st.pos, actions, st.ints, st.working)
+    fail_drones(st, p, t)
     post_move(st, p, t)
     _rewards(st, p, actions)

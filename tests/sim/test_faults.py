@@ -1,0 +1,291 @@
+"""The fault and sensing models (README, "Fault and sensing models"): drone failures,
+exponential detection and false alarms, through the compiled engine and the reference.
+
+Hand-built scenes with exact values, statistical tests of the rates against their formulas
+(fixed seeds, tolerances of four standard errors), and compiled-versus-reference equivalence
+over whole episodes with every model on.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stigmarl.config import EnvConfig, preset
+from stigmarl.seeding import FAULT_STREAMS
+from stigmarl.sim.maps import World, generate_world
+from stigmarl.sim.reference import ReferenceEngine
+from tests.helpers import ENGINES, HOVER, VICTIM, E, scene
+
+R_VICTIM = 0
+
+
+def streams(seed: int = 0) -> tuple[np.random.Generator, ...]:
+    return tuple(np.random.default_rng([seed, k]) for k in range(len(FAULT_STREAMS)))
+
+
+def start(engine_cls, world, cfg, seed: int = 0, comm: str = "global"):
+    eng = engine_cls(cfg, comm=comm)
+    eng.reset(world, np.random.default_rng(99), streams(seed))
+    return eng
+
+
+# ---------------------------------------------------------------------- failures
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_drone_fails_on_its_scheduled_step_and_never_moves_again(engine_cls) -> None:
+    world, cfg = scene(["D.......", "........", "D......."], failure_schedule=[[2, 0]])
+    eng = start(engine_cls, world, cfg)
+    path, rewards, working = [], [], []
+    for _ in range(5):
+        eng.step([E, E])
+        path.append(tuple(eng.pos[0]))
+        rewards.append(float(eng.rewards[0]))
+        working.append(bool(eng.working[0]))
+    assert path == [(0, 1), (0, 2), (0, 2), (0, 2), (0, 2)]  # moved in step 2, then stopped
+    assert working == [True, False, False, False, False]
+    assert rewards[0] != 0 and rewards[1:] == [0.0] * 4
+    assert not eng.reward_terms[0].any()
+    assert eng.working[1] and tuple(eng.pos[1]) == (2, 5)
+    m = eng.metrics()
+    assert m["drones_lost"] == 1
+    # columns 0..3 sensed after step 1; in step 2 the failed drone senses nothing and drone 1,
+    # at (2, 2), senses columns 0..4 of all three rows: 15 of the 24 cells
+    assert m["coverage_at_first_failure"] == 15 / 24 * 100
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_failed_drone_deposits_nothing_and_is_no_neighbour(engine_cls) -> None:
+    # two drones 5 cells apart (neighbours, r_c = 6), their windows disjoint; drone 0 fails
+    world, cfg = scene(["D....D..", "........", "........"], failure_schedule=[[1, 0]])
+    eng = start(engine_cls, world, cfg)
+    assert eng.links[0, 1] and eng.fields[0, 0, 0, 0] == cfg.deposit_coverage
+    eng.step([HOVER, HOVER])
+    assert not eng.links.any()
+    # cell (0, 0) and its neighbours held the same 0.8: no diffusion, no new deposit
+    assert eng.fields[0, 0, 0, 0] == (1.0 - cfg.evaporation[0]) * cfg.deposit_coverage
+    assert eng.reward_terms[1, 2] == 0.0  # drone 1 has no neighbour left
+    assert eng.reward_terms[1, 1] == 0.0  # and its window was sensed already
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_hazard_failure_probability_one_fails_on_entry(engine_cls) -> None:
+    world, cfg = scene(["D~......"], hazard_failure_prob=1.0)
+    eng = start(engine_cls, world, cfg)
+    eng.step([E])
+    assert not eng.working[0] and eng.entered_hazard[0]
+    assert eng.rewards[0] == 0.0
+    eng.step([E])
+    assert tuple(eng.pos[0]) == (0, 1)
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_failure_rate_matches_a_geometric_lifetime(engine_cls) -> None:
+    # each working drone fails with probability p per step: lifetimes are geometric, mean 1/p
+    p = 0.2
+    world, cfg = scene(["D.D.D", ".....", "D.D.D"], max_steps=60, failure_rate=p)
+    lifetimes = []
+    for seed in range(40):
+        eng = start(engine_cls, world, cfg, seed)
+        failed_at = [None] * cfg.n_drones
+        for t in range(1, cfg.max_steps + 1):
+            eng.step([HOVER] * cfg.n_drones)
+            for i in range(cfg.n_drones):
+                if failed_at[i] is None and not eng.working[i]:
+                    failed_at[i] = t
+        lifetimes += [t for t in failed_at if t is not None]
+    n = len(lifetimes)
+    assert n > 200
+    mean, se = np.mean(lifetimes), math.sqrt((1 - p) / p**2 / n)
+    assert abs(mean - 1 / p) < 4 * se, (mean, se)
+
+
+# ---------------------------------------------------------------------- detection
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_exponential_detection_takes_the_first_draw_below_the_formula(engine_cls) -> None:
+    # a victim at Chebyshev distance 2, the drone hovering: one detection draw per step
+    pod_at_zero, pod_range = 0.9, 1.5
+    world, cfg = scene(
+        ["D.V"],
+        max_steps=40,
+        detection_model="exponential",
+        pod_at_zero=pod_at_zero,
+        pod_range=pod_range,
+    )
+    p = pod_at_zero * math.exp(-2 / pod_range)
+    u = streams(5)[0].random(40)
+    want = int(np.argmax(u < p))
+    eng = start(engine_cls, world, cfg, 5)
+    found = 0 if eng.detected[0] else None
+    for t in range(1, cfg.max_steps + 1):
+        eng.step([HOVER])
+        if found is None and eng.detected[0]:
+            found = t
+            assert eng.reward_terms[0, R_VICTIM] == cfg.reward_victim
+    assert found == want
+    assert eng.metrics()["coverage_pct"] == 100.0  # sensed cells are covered all the same
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_detection_probability_zero_never_detects(engine_cls) -> None:
+    world, cfg = scene(["DV..."], detection_model="exponential", pod_at_zero=0.0)
+    eng = start(engine_cls, world, cfg)
+    for _ in range(cfg.max_steps):
+        eng.step([HOVER])
+    assert not eng.detected.any() and eng.metrics()["victims_pct"] == 0.0
+
+
+@pytest.mark.parametrize("d", [0, 1, 2])
+def test_detection_frequency_matches_the_formula(d: int) -> None:
+    # the reset step's detection of a victim at distance d, over many streams (reference;
+    # the compiled engine equals it, below)
+    world, cfg = scene(
+        ["D...."], detection_model="exponential", pod_at_zero=0.8, pod_range=1.25, n_victims=1
+    )
+    world = World(world.kinds, np.array([[0, d]]), world.starts)
+    p = 0.8 * math.exp(-d / 1.25)
+    trials = 3000
+    hits = 0
+    for seed in range(trials):
+        eng = ReferenceEngine(cfg)
+        eng.reset(world, np.random.default_rng(0), streams(seed))
+        hits += bool(eng.detected.any())
+    se = math.sqrt(p * (1 - p) / trials)
+    assert abs(hits / trials - p) < 4 * se, (hits / trials, p)
+
+
+# ---------------------------------------------------------------------- false alarms
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_false_alarm_deposits_victim_pheromone_and_no_reward(engine_cls) -> None:
+    world, cfg = scene(["D......V"], false_alarm_rate=1.0)
+    eng = start(engine_cls, world, cfg)
+    # reset: the window (columns 0..2) has three free cells without a victim, each an alarm;
+    # the fields start at zero, so each holds exactly the victim deposit
+    assert eng.fields[0, VICTIM, 0, :3].tolist() == [cfg.deposit_victim] * 3
+    assert eng.fields[0, VICTIM, 0, 3:].tolist() == [0.0] * 5
+    assert sorted(map(tuple, eng.alarms)) == [(0, 0), (0, 1), (0, 2)]
+    eng.step([E])
+    assert eng.reward_terms[0, R_VICTIM] == 0.0
+    assert eng.metrics()["false_alarms"] == 3 + 4  # the window at column 1 has 4 cells
+    assert eng.metrics()["victims_pct"] == 0.0
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_false_alarm_rate_is_the_fraction_of_sensed_empty_cells(engine_cls) -> None:
+    rate = 0.3
+    world, cfg = scene(["D...."] * 1, max_steps=200, false_alarm_rate=rate)
+    eng = start(engine_cls, world, cfg, 3)
+    for _ in range(cfg.max_steps):
+        eng.step([HOVER])
+    trials = 3 * (cfg.max_steps + 1)  # three cells in the window at every step and reset
+    got = eng.metrics()["false_alarms"] / trials
+    assert abs(got - rate) < 4 * math.sqrt(rate * (1 - rate) / trials), got
+
+
+def test_models_draw_from_their_own_streams() -> None:
+    # with the same actions, switching false alarms and failures on changes no detection
+    cfg = preset("smoke").replace(detection_model="exponential", pod_range=1.0)
+    world = generate_world(cfg, np.random.default_rng(1))
+    actions = np.random.default_rng(2).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    runs = []
+    for extra in ({}, {"false_alarm_rate": 0.2}):
+        eng = ReferenceEngine(cfg.replace(**extra))
+        eng.reset(world, np.random.default_rng(0), streams(4))
+        seen = [eng.detected.copy()]
+        for a in actions:
+            eng.step(a)
+            seen.append(eng.detected.copy())
+        runs.append(np.array(seen))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_fault_models_need_their_streams() -> None:
+    world, cfg = scene(["D...."], false_alarm_rate=0.1)
+    for engine_cls in ENGINES:
+        with pytest.raises(ValueError, match="fault_rngs"):
+            engine_cls(cfg).reset(world, np.random.default_rng(0))
+
+
+def test_metrics_of_spec_world_have_no_fault_columns() -> None:
+    world, cfg = scene(["D...."])
+    eng = ReferenceEngine(cfg)
+    eng.reset(world, np.random.default_rng(0))
+    assert "false_alarms" not in eng.metrics() and "drones_lost" not in eng.metrics()
+    failing = EnvConfig(**{**cfg.to_dict(), "failure_schedule": [[3, 0]]})
+    eng = ReferenceEngine(failing)
+    eng.reset(world, np.random.default_rng(0), streams())
+    m = eng.metrics()
+    assert m["drones_lost"] == 0 and m["coverage_at_first_failure"] is None
+
+
+# ---------------------------------------------------------------------- compiled = reference
+EVERY_MODEL = {
+    "detection_model": "exponential",
+    "pod_at_zero": 0.9,
+    "pod_range": 1.5,
+    "false_alarm_rate": 0.02,
+    "failure_rate": 0.01,
+    "hazard_failure_prob": 0.5,
+    "failure_schedule": [[7, 0]],
+}
+
+
+@pytest.mark.parametrize(
+    ("preset_name", "comm", "seed"),
+    [("smoke", "global", 0), ("smoke", "local", 1), ("paper", "global", 2), ("paper", "local", 3)],
+)
+def test_compiled_equals_reference_with_every_model_on(preset_name, comm, seed) -> None:
+    from stigmarl.sim.engine import Engine
+    from tests.sim.test_engine_reference import assert_same_metrics, assert_same_state
+
+    cfg = preset(preset_name).replace(**EVERY_MODEL)
+    if preset_name == "paper":
+        cfg = cfg.replace(max_steps=120)
+    world = generate_world(cfg, np.random.default_rng(seed))
+    fast = Engine(cfg, comm=comm, dropout=0.3 if comm == "local" else None)
+    ref = ReferenceEngine(cfg, comm=comm, dropout=0.3 if comm == "local" else 0.0)
+    fast.reset(world, np.random.default_rng(seed), streams(seed))
+    ref.reset(world, np.random.default_rng(seed), streams(seed))
+    actions = np.random.default_rng(seed + 7).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    lost = []
+    for t in range(cfg.max_steps):
+        fast.step(actions[t])
+        ref.step(actions[t])
+        assert_same_state(fast, ref, t + 1)
+        np.testing.assert_array_equal(fast.working, ref.working)
+        cells = np.array(sorted(set(ref.alarms)), dtype=np.int64).reshape(-1, 2)
+        np.testing.assert_array_equal(fast.alarms, cells)  # (each cell once)
+        lost.append(int((~fast.working).sum()))
+    assert_same_metrics(fast.metrics(), ref.metrics())
+    m = fast.metrics()
+    assert m["false_alarms"] > 0 and m["drones_lost"] >= 1 and 0 < lost[6] <= lost[-1]
+
+
+@pytest.mark.parametrize("comm", ["global", "local"])
+@pytest.mark.parametrize("method", ["random", "frontier", "stigmergy"])
+def test_whole_episode_equals_the_engine_with_every_model_on(method: str, comm: str) -> None:
+    from stigmarl.rollout import run_episode
+    from stigmarl.sim.engine import Engine
+
+    cfg = preset("smoke").replace(**EVERY_MODEL)
+    world = generate_world(cfg, np.random.default_rng(5))
+    res = run_episode(
+        cfg,
+        world,
+        method,
+        policy_rng=np.random.default_rng(1),
+        comm_rng=np.random.default_rng(2),
+        comm=comm,
+        dropout=0.3 if comm == "local" else None,
+        fault_rngs=streams(3),
+        trace=True,
+    )
+    eng = Engine(cfg, comm=comm, dropout=0.3 if comm == "local" else None)
+    eng.reset(world, np.random.default_rng(2), streams(3))
+    for t, a in enumerate(res.actions):
+        eng.step(a)
+        np.testing.assert_array_equal(eng.pos, res.positions[t + 1])
+    got = eng.metrics()
+    curve = got.pop("coverage_curve")
+    assert got == res.metrics and curve.tobytes() == res.coverage_curve.tobytes()
