@@ -387,3 +387,62 @@ def test_paper_config_replay_size_and_time(capsys, tmp_path) -> None:
         rows.append(f"paper {ext}: {size / 1e6:.2f} MB, record {record / 1e6:.2f} MB, {wall:.1f} s")
     with capsys.disabled():
         print("\n" + "\n".join(rows))
+
+
+# ---------------------------------------------------------------------- fault models
+FAULTY = SMOKE.replace(false_alarm_rate=0.02, failure_schedule=[[3, 0], [10, 1], [10, 2]])
+
+
+@pytest.mark.parametrize("method", ["random", "frontier"])
+def test_replay_with_faults_is_the_evaluation_run(method) -> None:
+    # every drone fails by step 10: the replay runs the world on to the end, as evaluate does
+    ev = evaluate(method, FAULTY, maps=2, eval_seed=5, seeds=[1])
+    for k in range(2):
+        ep = simulate(make_spec(method, FAULTY, map_index=k, eval_seed=5, run_seed=1))
+        assert ep.metrics == ev.records[k] and ep.metrics["drones_lost"] == 3
+        assert ep.coverage[1:].tobytes() == ev.curves[k].tobytes()
+        assert ep.failed_step.tolist() == [3, 10, 10]
+        assert ep.failed(2).tolist() == [False] * 3 and ep.failed(10).all()
+        assert (ep.positions[10:] == ep.positions[10]).all()  # nobody moves after
+        assert ep.alarms.shape[1] == 3 and ep.metrics["false_alarms"] >= len(
+            {tuple(a) for a in ep.alarms}
+        )
+
+
+def test_a_failed_drone_is_crossed_out_and_an_alarm_outlined(tmp_path) -> None:
+    from stigmarl.render import COLORS, render_rgb
+
+    kinds = np.zeros((4, 6), dtype=np.int8)
+    pos = np.array([[1, 1], [2, 4]])
+    none = np.zeros(0, dtype=bool)
+    img = render_rgb(
+        kinds,
+        np.zeros((0, 2), np.int64),
+        none,
+        np.zeros((4, 6), bool),
+        pos,
+        cell_px=12,
+        failed=np.array([True, False]),
+        alarms=np.array([[0, 5]]),
+    )
+    block = img[12:24, 12:24]  # drone 0's cell
+    crossed = (block == COLORS["drone_failed"]).all(axis=-1)
+    assert crossed[2, 2] and crossed[2, 9] and crossed[9, 2] and not crossed[0, 0]
+    assert not (block == COLORS["drone"]).all(axis=-1).any()
+    assert (img[24 + 6, 48 + 6] == COLORS["drone"]).all()  # drone 1's disc
+    assert (img[0, 60:72] == COLORS["false_alarm"]).all()  # top edge of cell (0, 5)
+
+
+def test_fault_replay_files_carry_the_failures_and_alarms(tmp_path, capsys) -> None:
+    words = ["--method", "random", "--preset", "smoke", "--maps", "2", "--map-index", "1"]
+    words += ["--set", "false_alarm_rate=0.02", "--set", "failure_schedule=[[3,0]]"]
+    for ext in ("gif", "html"):
+        assert main(["replay", *words, "--out", str(tmp_path / ext / f"run.{ext}")]) == 0
+    rec = load_record(tmp_path / "gif" / "run.npz")
+    assert rec["failed_step"].tolist() == [3, -1, -1] and rec["alarms"].shape[1] == 3
+    html_text = (tmp_path / "html" / "run.html").read_text()
+    assert '"failed_step"' in html_text and '"alarms"' in html_text
+    plain = tmp_path / "plain.html"
+    assert main(["replay", *words[:8], "--out", str(plain)]) == 0
+    assert '"failed_step"' not in plain.read_text()
+    assert "failed_step" not in load_record(tmp_path / "plain.npz")

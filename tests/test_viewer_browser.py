@@ -226,3 +226,37 @@ def test_large_preset_replay_opens(driver, tmp_path) -> None:
         f"\nlarge html: {out.stat().st_size / 1e6:.2f} MB, written in {written:.1f} s, opened "
         f"in {opened:.1f} s, {draw:.1f} ms per drawn step"
     )
+
+
+def test_a_fault_replay_crosses_out_failed_drones(driver, tmp_path) -> None:
+    out = tmp_path / "faults.html"
+    words = "replay --method random --preset smoke --maps 2 --map-index 1 --out"
+    faults = ["--set", "false_alarm_rate=0.05", "--set", "failure_schedule=[[3,0]]"]
+    assert main([*argv(words, out), *faults]) == 0
+    _open(driver, out)
+    assert _errors(driver) == []
+    failed = [int(c) for c in _page_colour(driver, "drone_failed")]
+
+    def has_colour(step: int) -> bool:
+        driver.execute_script(f"window.viewer.seek({step})")
+        return driver.execute_script(
+            "const c = document.getElementById('view'), g = c.getContext('2d');"
+            "const d = g.getImageData(0, 0, c.width, c.height).data, f = arguments[0];"
+            "for (let k = 0; k < d.length; k += 4)"
+            "  if (d[k] === f[0] && d[k + 1] === f[1] && d[k + 2] === f[2]) return true;"
+            "return false;",
+            failed,
+        )
+
+    assert not has_colour(2) and has_colour(3) and has_colour(60)
+    assert "failed at step 3" in driver.find_element("id", "drones").text
+    legend = driver.find_element("id", "legend").text
+    assert "failed drone" in legend and "false alarm" in legend
+    assert _errors(driver) == []
+
+
+def _page_colour(driver, name: str) -> list:
+    return driver.execute_script(
+        "return JSON.parse(document.getElementById('replay-data').textContent).meta.colors"
+        f"[{name!r}]"
+    )

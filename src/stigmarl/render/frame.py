@@ -139,6 +139,8 @@ def render_frame(
     scales: np.ndarray | None = None,
     caption: str | None = None,
     heat_levels: int | None = None,
+    failed: np.ndarray | None = None,
+    alarms: np.ndarray | None = None,
 ) -> np.ndarray:
     """The full labelled frame: the world and the four pheromone layers as labelled heat maps.
 
@@ -174,6 +176,8 @@ def render_frame(
         comm_links=comm_links,
         scales=top,
         heat_levels=heat_levels,
+        failed=failed,
+        alarms=alarms,
     )
     s, ink = lay.text_scale, _rgb("text")
     if caption is not None:
@@ -233,6 +237,8 @@ def engine_frame(
         comm_links=engine.links,
         scales=scales,
         caption=text,
+        failed=~engine.working,
+        alarms=engine.alarms,
     )
 
 

@@ -34,6 +34,9 @@ __all__ = [
 #:   colour;
 #: - ``sensing``: 1-px outline of each drone's ``(2 r_s + 1)^2`` window, clipped to the grid;
 #: - ``comm_link``: 1-px line between the centres of two linked drones (purple);
+#: - ``drone_failed``: a failed drone, a cross over its cell (dark red), without its window;
+#: - ``false_alarm``: 1-px outline of a cell where a false alarm was raised in the step
+#:   (magenta);
 #: - ``text``: labels, caption and colour-bar texts of :func:`render_frame` (near black).
 COLORS: dict[str, tuple[int, int, int]] = {
     "background": (255, 255, 255),
@@ -47,6 +50,8 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "drone": (25, 60, 210),
     "sensing": (90, 130, 200),
     "comm_link": (150, 50, 190),
+    "drone_failed": (140, 20, 20),
+    "false_alarm": (230, 0, 200),
     "text": (20, 20, 20),
 }
 
@@ -239,6 +244,16 @@ def _disc(cell_px: int) -> tuple[np.ndarray, np.ndarray]:
     return dy, dx
 
 
+def _cross(cell_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets ``(dy, dx)`` of a failed drone's cross: both diagonals of the block, inset like
+    the disc (the whole block if ``cell_px < 3``)."""
+    if cell_px < 3:
+        return _inset_square(cell_px, 0)
+    m = max(1, round(cell_px / 6))
+    k = np.arange(m, cell_px - m)
+    return np.concatenate([k, k]), np.concatenate([k, cell_px - 1 - k])
+
+
 def _paint_blocks(
     img: np.ndarray,
     cells: np.ndarray,
@@ -312,6 +327,8 @@ def render_rgb(
     comm_links: np.ndarray | None = None,
     scales: np.ndarray | None = None,
     heat_levels: int | None = None,
+    failed: np.ndarray | None = None,
+    alarms: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render the scene as an RGB image (no labels; :func:`render_frame` adds them).
 
@@ -343,6 +360,10 @@ def render_rgb(
             :func:`layer_scales`); default: each layer's current maximum.
         heat_levels: optional number of distinct heat colours (values are rounded to
             ``heat_levels`` equally spaced steps of the scale; used for GIF palettes).
+        failed: optional ``(N,) bool`` drones that have failed: drawn as a cross
+            (``drone_failed``), without a sensing window or links.
+        alarms: optional ``(K, 2)`` cells of this step's false alarms: a 1-px outline
+            (``false_alarm``) drawn after the windows and links, before the drones.
 
     Returns:
         ``(H*cell_px, W_px, 3) uint8`` with ``W_px = W*cell_px`` without fields and
@@ -387,6 +408,11 @@ def render_rgb(
         vcol = np.where(detected[:, None], _rgb("victim_found"), _rgb("victim"))
         _paint_blocks(world, victims, _inset_square(cell_px, max(1, cell_px // 4)), vcol, cell_px)
 
+    dead = np.zeros(len(pos), dtype=bool) if failed is None else np.asarray(failed, dtype=bool)
+    if dead.shape != (len(pos),):
+        raise ValueError(f"failed has shape {dead.shape}, expected {(len(pos),)}")
+    down = pos[dead]
+    pos = pos[~dead]
     if len(pos):
         # Sensing-window outlines.
         if sensing_radius >= 0:
@@ -395,17 +421,21 @@ def render_rgb(
         # Comm links.
         if comm_links is not None:
             links = np.asarray(comm_links, dtype=bool)
-            if links.shape != (len(pos), len(pos)):
-                raise ValueError(
-                    f"comm_links has shape {links.shape}, expected {(len(pos), len(pos))}"
-                )
+            n_all = len(dead)
+            if links.shape != (n_all, n_all):
+                raise ValueError(f"comm_links has shape {links.shape}, expected {(n_all, n_all)}")
+            links = links[~dead][:, ~dead]  # (a failed drone has no link)
             ii, jj = np.nonzero(np.triu(links | links.T, k=1))
             if len(ii):
                 centres = pos * cell_px + cell_px // 2
                 ys, xs = _line_pixels(centres[ii], centres[jj])
                 world[ys, xs] = _rgb("comm_link")
 
-        # Drones.
-        _paint_blocks(world, pos, _disc(cell_px), _rgb("drone"), cell_px)
+    if alarms is not None and len(alarms):
+        cells = np.asarray(alarms, dtype=np.int64).reshape(-1, 2)
+        _draw_outlines(world, cells, 0, (h, w), cell_px, _rgb("false_alarm"))
+    # Drones.
+    _paint_blocks(world, pos, _disc(cell_px), _rgb("drone"), cell_px)
+    _paint_blocks(world, down, _cross(cell_px), _rgb("drone_failed"), cell_px)
 
     return out

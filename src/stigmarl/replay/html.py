@@ -71,6 +71,14 @@ def html_data(ep: Episode) -> dict[str, Any]:
             "link_pairs": _b64(ep.link_pairs.astype(np.int32).reshape(-1, 2)),
             "field_steps": _b64(ep.field_steps.astype(np.int32)),
             "fields": _b64(quantise_fields(ep.fields, ep.field_max)),
+            # with drone failures / false alarms on: failed step per drone (-1 never) and
+            # (step, row, col) of every false alarm
+            **(
+                {}
+                if ep.failed_step is None
+                else {"failed_step": _b64(ep.failed_step.astype(np.int32))}
+            ),
+            **({} if ep.alarms is None else {"alarms": _b64(ep.alarms.astype(np.int32))}),
         },
     }
 

@@ -11,10 +11,11 @@ from typing import Any
 import numpy as np
 
 from stigmarl.config import ConfigError, EnvConfig
-from stigmarl.env import StigmergyEnv
+from stigmarl.env import HOVER, StigmergyEnv
 from stigmarl.policies import make_policy
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import OBSTACLE, World
+from stigmarl.sim.metrics import failures_on
 from stigmarl.training import ModelError, QModel
 
 __all__ = [
@@ -177,6 +178,23 @@ class Episode:
     every: int
     seconds: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    failed_step: np.ndarray | None = None
+    """``(N,) int64`` step at which each drone failed, -1 never (None: drones cannot fail)."""
+    alarms: np.ndarray | None = None
+    """``(K, 3) int64`` ``(step, row, col)`` of every false alarm, in step order (None: no
+    false alarms can be raised)."""
+
+    def failed(self, t: int) -> np.ndarray | None:
+        """``(N,) bool`` drones failed by step ``t`` (None when drones cannot fail)."""
+        if self.failed_step is None:
+            return None
+        return (self.failed_step >= 0) & (self.failed_step <= t)
+
+    def alarms_at(self, t: int) -> np.ndarray | None:
+        """``(K, 2)`` cells of the false alarms raised in step ``t`` (None: none can be)."""
+        if self.alarms is None:
+            return None
+        return self.alarms[self.alarms[:, 0] == t, 1:]
 
     @property
     def steps(self) -> int:
@@ -207,10 +225,10 @@ class Episode:
 
 
 class _ReplayEnv(StigmergyEnv):
-    """The env, reset onto a given world and comm stream (an evaluation run's)."""
+    """The env, reset onto a given world and streams (an evaluation run's)."""
 
-    def reset_to(self, world: World, comm_rng: np.random.Generator):
-        self._engine.reset(world, comm_rng)
+    def reset_to(self, world: World, comm_rng: np.random.Generator, fault_rngs):  # noqa: ANN001
+        self._engine.reset(world, comm_rng, fault_rngs)
         self.agents = list(self.possible_agents)
         return self._observations(), self._infos()
 
@@ -262,7 +280,7 @@ def simulate(
     env = _ReplayEnv(cfg, features, spec.comm)
     world = eval_world(cfg, spec.eval_seed, spec.map_index)
     streams = run_streams(spec.eval_seed, spec.run_seed, spec.map_index)
-    obs, infos = env.reset_to(world, streams.comm)
+    obs, infos = env.reset_to(world, streams.comm, streams.faults)
     policy = make_policy(
         meth,
         env,
@@ -290,10 +308,18 @@ def simulate(
     cov0 = eng.n_covered / n_free * 100.0
     agents = env.possible_agents
 
+    failed_step = np.full(n, -1, dtype=np.int64) if failures_on(cfg) else None
+    alarms: list[np.ndarray] = []
+
     def record(t: int) -> None:
         positions[t] = eng.pos
         lk = eng.links
         links[t] = (lk | lk.T)[iu]
+        if failed_step is not None:
+            failed_step[(failed_step < 0) & ~eng.working] = t
+        if cfg.false_alarm_rate > 0:
+            cells = eng.alarms
+            alarms.append(np.column_stack([np.full(len(cells), t), cells]))
         covered_step[(covered_step < 0) & eng.covered] = t
         victim_step[(victim_step < 0) & eng.detected] = t
         f = eng.fields.max(axis=0)
@@ -304,11 +330,15 @@ def simulate(
 
     record(0)
     t = 0
-    while env.agents:
-        acts = policy.act(obs, infos)
-        actions[t] = [acts[a] for a in agents]
-        obs, rew, _, _, infos = env.step(acts)
-        rewards[t] = [rew[a] for a in agents]
+    while t < T:
+        if env.agents:
+            acts = policy.act(obs, infos)
+            actions[t] = [acts.get(a, HOVER) for a in agents]  # (a failed drone: HOVER)
+            obs, rew, _, _, infos = env.step(acts)
+            rewards[t] = [rew.get(a, 0.0) for a in agents]
+        else:  # every drone has failed: the world runs on (the fields evaporate) to the end
+            actions[t] = HOVER
+            eng.step(actions[t])
         t += 1
         record(t)
         if on_step is not None:
@@ -335,6 +365,8 @@ def simulate(
         link_pairs=np.stack(iu, axis=1).astype(np.int64).reshape(-1, 2),
         links=links,
         field_steps=np.array(kept, dtype=np.int64),
+        failed_step=failed_step,
+        alarms=np.concatenate(alarms).astype(np.int64).reshape(-1, 3) if alarms else None,
         fields=fields,
         field_max=field_max,
         metrics=row,

@@ -120,6 +120,8 @@ def replay_frames(
             scales=ep.field_max,
             caption=caption,
             heat_levels=heat_levels,
+            failed=ep.failed(t),
+            alarms=ep.alarms_at(t),
         )
         if on_frame is not None:
             on_frame(i + 1)
