@@ -284,3 +284,37 @@ def test_vector_env_takes_a_comm_value_and_a_config():
     assert isinstance(env, VectorEnv) and env.comm == Comm("local", 0.25)
     assert env.config is cfg and env.features == "hybrid"
     assert vector_env("smoke").num_envs == 1
+
+
+# ---------------------------------------------------------------------- fault models
+@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
+def test_worlds_with_detection_and_false_alarm_models_are_pettingzoo_envs(comm):
+    cfg = preset("smoke").replace(
+        detection_model="exponential", pod_range=1.5, false_alarm_rate=0.05
+    )
+    vec = vector_env(cfg, num_envs=2, comm=comm, seed=4)
+    _assert_worlds_are_pettingzoo_envs(vec, cfg.max_steps + 2, plan_seed=3)
+
+
+def test_failed_drones_are_terminated_per_drone_like_the_pettingzoo_env():
+    cfg = preset("smoke").replace(failure_rate=0.02, failure_schedule=[[5, 0]])
+    vec = vector_env(cfg, num_envs=2, seed=9)
+    pzs = [stigmarl.parallel_env(cfg) for _ in range(2)]
+    vec.reset()
+    for b, env in enumerate(pzs):
+        env.reset(seed=int(vec.world_seeds[b]))
+    for t, acts in enumerate(_plan(5, cfg.max_steps, 2, cfg.n_drones), start=1):
+        res = vec.step(acts)
+        assert res.terminated.shape == res.truncated.shape == (2, cfg.n_drones)
+        for b, env in enumerate(pzs):
+            if not env.agents:
+                continue
+            live = list(env.agents)
+            _, rewards, terms, _, _ = env.step({a: int(acts[b, int(a[6:])]) for a in live})
+            for a in live:
+                i = int(a[6:])
+                assert res.terminated[b, i] == terms[a], (t, b, a)
+                assert res.rewards[b, i] == rewards[a], (t, b, a)
+        if t == 5:
+            assert res.terminated[:, 0].all()  # the scheduled failure, in every world
+    assert res.terminated.all()  # the episode's end

@@ -266,10 +266,11 @@ EXE = str(Path(sys.executable).with_name("stigmarl"))
 
 def test_every_shipped_study_parses_and_has_a_quick_variant() -> None:
     studies = sorted(p for p in (ROOT / "studies").glob("*.toml") if "-quick" not in p.stem)
-    assert [p.stem for p in studies] == ["paper-sensitivity", "scaling"]
+    assert [p.stem for p in studies] == ["paper-sensitivity", "robustness", "scaling"]
     for path in studies:
         full, quick = load_study(path), load_study(path.with_name(f"{path.stem}-quick.toml"))
         assert full.spec["grid"].keys() == quick.spec["grid"].keys()
+        assert full.factors == quick.factors
         assert full.spec["methods"] == quick.spec["methods"]
         assert full.spec.get("paper") == quick.spec.get("paper")
         assert path.read_text().startswith("# ")  # the question, at the top
@@ -396,3 +397,42 @@ def test_sensitivity_resume_after_kill_9_is_byte_identical(
     assert not (out / "report.md").exists()
     assert main(["study", str(SENSITIVITY), "--out", str(out), "--resume", "--workers", "2"]) == 0
     assert snapshot(out) == snapshot(sensitivity_run)
+
+
+# ---------------------------------------------------------------------- the robustness study
+ROBUSTNESS = ROOT / "studies" / "robustness-quick.toml"
+
+
+def test_robustness_study_runs_every_method_under_every_fault_model(tmp_path) -> None:
+    out = tmp_path / "r"
+    assert main(["study", str(ROBUSTNESS), "--out", str(out), "--workers", "2"]) == 0
+    study = load_study(ROBUSTNESS)
+    assert study.axes == ("label",) and study.factors[0] == "label"
+    rows = _rows(out / "episodes.csv")
+    assert list(rows[0])[-3:] == ["false_alarms", "drones_lost", "coverage_at_first_failure"]
+    by_label = {}
+    for r in rows:
+        by_label.setdefault(r["label"], []).append(r)
+    assert len(by_label) == 12 and {r["comm"] for r in rows} == {"local"}
+    assert all(r["drones_lost"] == "" for r in by_label["none"])  # no failure model: no value
+    assert all(r["drones_lost"] == "1" for r in by_label["one lost at step 30"])
+    assert all(int(r["false_alarms"]) >= 0 for r in by_label["false alarms 0.02"])
+    ran = [r["kind"] for r in _rows(out / "timing.csv")]
+    assert ran.count("train") == 2 * 2  # trained once, clean, for every condition
+    assert (out / "figures" / "by_label.png").is_file()
+    assert main(["study", str(ROBUSTNESS), "--out", str(tmp_path / "w1"), "--workers", "1"]) == 0
+    assert snapshot(tmp_path / "w1") == snapshot(out)
+
+
+@pytest.mark.parametrize(
+    ("conditions", "needle"),
+    [
+        ([{"label": "a", "n_drones": 2}, {"label": "a", "n_drones": 3}], "a label is given twice"),
+        ([{"label": 3, "n_drones": 2}], "conditions[0].label: expected a non-empty string"),
+        ([{"label": "x"}], "conditions[0]: an empty condition"),
+    ],
+)
+def test_bad_condition_labels_are_refused(conditions, needle) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_study({**BASE, "conditions": conditions})
+    assert needle in str(info.value)

@@ -87,9 +87,13 @@ METRIC_LABELS = {
 
 
 def _values(rows: Sequence[dict], metric: str) -> tuple[np.ndarray, list[int]]:
+    """The ``metric`` values of ``rows`` and their maps; a run without the metric (a fault
+    metric of a condition whose model is off, ``coverage_at_first_failure`` of a run where no
+    drone failed) is left out."""
+    kept = [r for r in rows if r.get(metric) is not None]
     return (
-        np.array([float(r[metric]) for r in rows], dtype=np.float64),
-        [int(r["map_index"]) for r in rows],
+        np.array([float(r[metric]) for r in kept], dtype=np.float64),
+        [int(r["map_index"]) for r in kept],
     )
 
 
@@ -230,7 +234,9 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
     xs = _axis_values(study, key)
     numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in xs)
     pos = np.array(xs if numeric else range(len(xs)), dtype=np.float64)
-    fig = Figure(figsize=(3.4 * len(panels), 2.6 * len(study.metrics)), layout="constrained")
+    # (categorical values, e.g. condition labels: a wider panel and slanted names)
+    width = 3.4 if numeric else max(3.4, 0.45 * len(xs))
+    fig = Figure(figsize=(width * len(panels), 2.6 * len(study.metrics)), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(study.metrics), len(panels), squeeze=False)
     index = {(r["condition"], r["method"], r["metric"]): r for r in summary}
@@ -253,7 +259,10 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
                 hi = np.array([r[f"{stat}_ci_high"] for _, r in pts])
                 ax.plot(x, y, marker="o", color=m.colour, label=m.label)
                 ax.fill_between(x, lo, hi, color=m.colour, alpha=0.2, linewidth=0)
-            ax.set_xticks(pos, [str(v) for v in xs])
+            if numeric:
+                ax.set_xticks(pos, [str(v) for v in xs])
+            else:
+                ax.set_xticks(pos, [str(v) for v in xs], rotation=40, ha="right", fontsize=7)
             ax.set_xlabel(key)
             if col == 0:
                 ax.set_ylabel(METRIC_LABELS.get(metric, metric))

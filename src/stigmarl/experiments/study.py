@@ -134,16 +134,20 @@ class Study:
     def default_condition(self) -> Condition | None:
         """The first condition whose factors all take their :attr:`defaults` (or None)."""
         return next(
-            (c for c in self.conditions if all(c.values[k] == self.defaults[k] for k in c.values)),
+            (c for c in self.conditions if all(c.values[k] == v for k, v in self.defaults.items())),
             None,
         )
 
     @property
     def axes(self) -> tuple[str, ...]:
-        """The factors figures are drawn against: every grid key, and the first key of the
-        explicit conditions (which stands for them: their other keys vary with it)."""
+        """The factors figures are drawn against: every grid key, and the explicit conditions'
+        ``label`` or else their first key (which stands for them: their other keys vary
+        with it)."""
         explicit = self.spec["conditions"]
-        return (*self.spec["grid"], *list(explicit[0])[:1]) if explicit else (*self.spec["grid"],)
+        if not explicit:
+            return (*self.spec["grid"],)
+        first = LABEL if LABEL in explicit[0] else next(iter(explicit[0]))
+        return (*self.spec["grid"], first)
 
     @property
     def methods(self) -> tuple[str, ...]:
@@ -219,6 +223,22 @@ def _config_table(table: Any, where: str, allow_episodes: bool = True) -> dict[s
             )
             raise _fail(f"{where}.{key}", reason)
     return dict(table)
+
+
+LABEL = "label"
+"""An explicit condition's optional name (a string), a factor of its own: the axis of the
+figures and a column of ``episodes.csv``, not a config key."""
+
+
+def _condition_table(table: Any, where: str) -> dict[str, Any]:
+    """An explicit condition: config keys and an optional ``label``."""
+    if isinstance(table, dict) and LABEL in table:
+        label = table[LABEL]
+        if not isinstance(label, str) or not label:
+            raise _fail(f"{where}.{LABEL}", f"expected a non-empty string, got {label!r}")
+        rest = _config_table({k: v for k, v in table.items() if k != LABEL}, where)
+        return {LABEL: label, **rest}
+    return _config_table(table, where)
 
 
 def _comms(data: dict) -> list[Comm]:
@@ -311,9 +331,12 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
     explicit = data.get("conditions", [])
     if not isinstance(explicit, list):
         raise _fail("conditions", f"expected a list of tables, got {explicit!r}")
-    explicit = [_config_table(c, f"conditions[{i}]") for i, c in enumerate(explicit)]
+    explicit = [_condition_table(c, f"conditions[{i}]") for i, c in enumerate(explicit)]
+    labels = [c[LABEL] for c in explicit if LABEL in c]
+    if len(set(labels)) != len(labels):
+        raise _fail("conditions", f"a label is given twice in {labels!r}")
     for i, cond in enumerate(explicit):
-        if not cond:
+        if not set(cond) - {LABEL}:
             raise _fail(f"conditions[{i}]", "an empty condition (set at least one key)")
         if set(cond) != set(explicit[0]):
             raise _fail(
@@ -324,7 +347,7 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
         both = sorted(set(cond) & set(grid))
         if both:
             raise _fail(f"conditions[{i}].{both[0]}", "also a grid key (set it in one place)")
-    cond_keys = list(explicit[0]) if explicit else []
+    cond_keys = sorted(explicit[0], key=lambda k: k != LABEL) if explicit else []
     for where, key in [("grid", k) for k in grid] + [("conditions", k) for k in cond_keys]:
         if key in _TRAIN_KEYS and not learned:
             raise _fail(
@@ -339,7 +362,7 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
                 f"no method of the study reads it (read by: {', '.join(readers) or 'none'}); "
                 "it changes nothing",
             )
-    metrics = _names(data, "metrics", METRIC_NAMES, list(DEFAULT_METRICS))
+    metrics = _names(data, "metrics", METRIC_NAMES + FAULT_METRICS, list(DEFAULT_METRICS))
     paper = _paper(data, methods, reference, metrics)
     spec = {
         "preset": preset,
@@ -390,7 +413,9 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
                 )
             )
     base_env, base_train = _configs(spec, {}, {})
-    defaults = {k: getattr(base_env if k in _ENV_KEYS else base_train, k) for k in factors}
+    defaults = {
+        k: getattr(base_env if k in _ENV_KEYS else base_train, k) for k in factors if k != LABEL
+    }
     return Study(name, spec, factors, tuple(conditions), _distinct(planned), defaults)
 
 
