@@ -956,3 +956,9 @@ def test_method_options_are_not_part_of_the_world_hash() -> None:
 )
 def test_method_options_from_overrides(item: str, key: str, value: object) -> None:
     assert getattr(resolve_config(overrides=[item]), key) == value
+
+
+def test_false_alarms_count_their_grid_in_the_memory_estimate() -> None:
+    cfg = preset("paper")
+    more = memory_estimate(cfg.replace(false_alarm_rate=0.1))["grid arrays"]
+    assert more - memory_estimate(cfg)["grid arrays"] == cfg.height * cfg.width * 8

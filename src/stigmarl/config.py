@@ -513,8 +513,8 @@ def memory_estimate(
         # State.bufs (current and next fields) and State.delta: 3 maps of 4 float64 layers;
         # in local comm one more, the merge's work map (State.merge_work)
         "pheromone maps": (3 * maps + local) * N_LAYERS * cells * _F64,
-        # kinds (int8), victim_at and cover_step (int64)
-        "grid arrays": cells * (1 + 2 * _F64),
+        # kinds (int8), victim_at and cover_step (int64); with false alarms their steps
+        "grid arrays": cells * (1 + (3 if cfg.false_alarm_rate > 0 else 2) * _F64),
         # links (bool) and link draws (float64) per pair; the per-drone rows (features,
         # reward terms, results: fewer than 64 numbers each)
         "drone arrays": n * n + n * (n - 1) // 2 * _F64 + n * 64 * _F64,
