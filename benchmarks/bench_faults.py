@@ -1,0 +1,96 @@
+"""Cost of each fault and sensing model against the plain local-comm episode, in one run.
+
+Runs whole compiled episodes (the ``stigmergy`` rule by default, local comm, dropout 0.25:
+the independent link model) on the same maps with each model switched on alone, in
+interleaved rounds so that the host's drift hits every variant alike, and prints each
+variant's median and its ratio to the baseline measured in the same rounds (the target:
+within 2x). A model that fails drones makes an episode cheaper (a failed drone does nothing). Run: ``.venv/bin/python benchmarks/bench_faults.py [--preset paper|large]
+[--episodes N] [--rounds R]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+import stigmarl
+from stigmarl.config import preset
+from stigmarl.rollout import run_episode
+from stigmarl.seeding import fault_streams, stream
+from stigmarl.sim.comm import Comm
+from stigmarl.sim.maps import generate_world
+from stigmarl.sim.params import pack
+
+VARIANTS = {
+    "local iid (baseline)": {},
+    "detection exponential": {"detection_model": "exponential", "pod_range": 1.5},
+    "false alarms 0.01": {"false_alarm_rate": 0.01},
+    "failures 0.001/step": {"failure_rate": 0.001, "hazard_failure_prob": 0.2},
+    "every model": {
+        "detection_model": "exponential",
+        "pod_range": 1.5,
+        "false_alarm_rate": 0.01,
+        "failure_rate": 0.001,
+        "hazard_failure_prob": 0.2,
+    },
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--episodes", type=int, default=4, help="episodes per variant per round")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--method", default="stigmergy")
+    args = ap.parse_args()
+    base = preset(args.preset)
+    comm = Comm("local", 0.25)
+    worlds = [generate_world(base, stream(0, "eval_maps", k)) for k in range(args.episodes)]
+    print(
+        f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
+        f"{platform.machine()} | {os.cpu_count()} cores | preset {args.preset} "
+        f"({base.height}x{base.width}, {base.n_drones} drones, {base.max_steps} steps), "
+        f"{args.method}, {comm}"
+    )
+    configs = {name: base.replace(**keys) for name, keys in VARIANTS.items()}
+    params = {name: pack(cfg, "hybrid", comm) for name, cfg in configs.items()}
+
+    def episode(name: str, k: int) -> float:
+        t0 = time.perf_counter()
+        run_episode(
+            configs[name],
+            worlds[k],
+            args.method,
+            policy_rng=stream(0, "policy", k),
+            comm_rng=stream(0, "comm", k),
+            comm=comm,
+            fault_rngs=fault_streams(0, k),
+            params=params[name],
+        )
+        return time.perf_counter() - t0
+
+    for name in VARIANTS:  # warm-up (compile or load the cache)
+        episode(name, 0)
+    times: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    for _ in range(args.rounds):
+        for k in range(args.episodes):
+            for name in VARIANTS:
+                times[name].append(episode(name, k))
+    med = {name: float(np.median(t)) for name, t in times.items()}
+    ref = med["local iid (baseline)"]
+    for name, m in med.items():
+        ratio = m / ref
+        verdict = (
+            ""
+            if name.startswith("local iid")
+            else (f"   target <= 2x: {'met' if ratio <= 2.0 else 'NOT met'}")
+        )
+        print(f"{name:24s}: median {m * 1e3:9.2f} ms   x{ratio:5.2f}{verdict}")
+
+
+if __name__ == "__main__":
+    main()
