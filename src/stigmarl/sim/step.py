@@ -3,6 +3,11 @@
 Kernels read the episode :class:`~stigmarl.sim.state.State` and the named
 :class:`~stigmarl.sim.params.KernelParams`, and update the state's arrays in place. Per-drone
 integer results of a step live in ``State.ints (N, N_INTS)`` with the ``I_*`` columns.
+
+The fault and sensing models (drone failures, exponential detection, false alarms) draw from
+``State.fault_rng`` in the order the reference engine's module docstring
+(:mod:`stigmarl.sim.reference`) writes out; with every fault key at its default they draw
+nothing and change nothing.
 """
 
 from __future__ import annotations
@@ -147,6 +152,11 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
     with ``direct[i]`` (no other drone deposits on its window's cells this step), added
     straight into the updated fields ``dst``: that cell's deposit total is then this one
     deposit, so ``dst + deposit`` is bit-identical to adding the collected total.
+
+    A failed drone senses nothing. With exponential detection a victim unseen at the start
+    of the step is seen only after a successful detection draw; with false alarms each free
+    cell without a victim may raise one (a victim deposit there, ``alarm_step`` and the
+    ``false_alarms`` statistic), one draw per such cell.
     """
     kinds = st.kinds
     victim_at = st.victim_at
@@ -193,7 +203,7 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
                 if v >= 0:
                     found = detect_step[v]
                     seen_now = found < 0 or found == t
-                    if seen_now and exponential:  # one detection draw (module docstring)
+                    if seen_now and exponential:  # one detection draw
                         d = max(abs(row - r), abs(col - c))
                         pod = p.pod_at_zero * math.exp(-d / p.pod_range)
                         seen_now = next_double(detect_rng) < pod
