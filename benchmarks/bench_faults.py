@@ -4,8 +4,9 @@ Runs whole compiled episodes (the ``stigmergy`` rule by default, local comm, dro
 the independent link model) on the same maps with each model switched on alone, in
 interleaved rounds so that the host's drift hits every variant alike, and prints each
 variant's median and its ratio to the baseline measured in the same rounds (the target:
-within 2x). A model that fails drones makes an episode cheaper (a failed drone does nothing). Run: ``.venv/bin/python benchmarks/bench_faults.py [--preset paper|large]
-[--episodes N] [--rounds R]``.
+within 2x). A model that fails drones makes an episode cheaper (a failed drone does nothing).
+Run: ``.venv/bin/python benchmarks/bench_faults.py [--preset paper|large] [--episodes N]
+[--rounds R]``.
 """
 
 from __future__ import annotations

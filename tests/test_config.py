@@ -74,6 +74,13 @@ PAPER_VALUES = {
     "frontier_knowledge": "shared",
     "random_hover": True,
     # §12 fault and sensing models: all off
+    "link_model": "iid",
+    "ge_p_bad": 0.05,
+    "ge_p_good": 0.25,
+    "ge_loss_good": 0.0,
+    "ge_loss_bad": 1.0,
+    "link_steepness": 10.0,
+    "link_midpoint": 0.8,
     "detection_model": "perfect",
     "pod_at_zero": 1.0,
     "pod_range": 2.0,
@@ -241,6 +248,21 @@ ERROR_CASES = [
     pytest.param({"random_hover": 1}, "random_hover", id="hover-number"),
     pytest.param({"random_hover": "yes"}, "random_hover", id="hover-string"),
     pytest.param({"detection_model": "radar"}, "detection_model", id="detection-unknown"),
+    pytest.param({"link_model": "mesh"}, "link_model", id="link-model-unknown"),
+    pytest.param({"ge_p_bad": 0.1}, "ge_p_bad", id="ge-key-without-its-model"),
+    pytest.param({"link_midpoint": 0.5}, "link_midpoint", id="distance-key-without-its-model"),
+    pytest.param(
+        {"link_model": "distance", "ge_loss_bad": 0.5}, "ge_loss_bad", id="ge-key-with-distance"
+    ),
+    pytest.param({"link_model": "gilbert_elliott", "ge_p_bad": 1.5}, "ge_p_bad", id="ge-p-above-1"),
+    pytest.param(
+        {"link_model": "gilbert_elliott", "ge_p_bad": 0.0, "ge_p_good": 0.0},
+        "ge_p_good",
+        id="ge-chain-without-moves",
+    ),
+    pytest.param(
+        {"link_model": "distance", "link_steepness": -1.0}, "link_steepness", id="steep-negative"
+    ),
     pytest.param({"pod_range": 3.0}, "pod_range", id="pod-key-without-its-model"),
     pytest.param({"pod_at_zero": 0.5}, "pod_at_zero", id="pod0-key-without-its-model"),
     pytest.param(

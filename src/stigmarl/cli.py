@@ -593,6 +593,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     protocol, env, tc = resolve_protocol(args.preset, args.config, args.overrides)
     out = args.out or Path("results") / args.preset
+    if env.link_model != "iid":
+        print(
+            f"stigmarl: note: link_model {env.link_model!r} applies to the local-comm runs (the "
+            "dropout sweep); the global-comm runs have no links",
+            file=sys.stderr,
+        )
     progress = _JobProgress(f"reproduce {args.preset}")
     res = reproduce(
         protocol,
@@ -674,6 +680,12 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
     study = load_study(args.file)
     out = args.out or Path("results") / "studies" / args.file.stem
+    if any(c.env.link_model != "iid" and not c.comm.local for c in study.conditions):
+        print(
+            "stigmarl: note: the link model applies to the study's local-comm conditions; "
+            "its global-comm conditions have no links",
+            file=sys.stderr,
+        )
     options = RunOptions(args.workers, args.backend, args.ray_address, args.resume).checked()
     check_out(study, out)
     if args.dry_run:

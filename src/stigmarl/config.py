@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 __all__ = [
     "CHOICES",
     "FAULT_KEYS",
+    "LINK_KEYS",
     "INT_RANGES",
     "MAX_BATTERY_BINS",
     "MAX_BIN_EDGES",
@@ -167,6 +168,24 @@ class EnvConfig:
     """The random walk draws from the five actions (true) or from the four moves (false)."""
 
     # §12 Fault and sensing models (FAULT_KEYS): each off at its default, SPEC's world
+    link_model: str = "iid"
+    """Local comm: ``iid`` (each link within comm_radius is up with probability 1 - dropout,
+    SPEC §6), ``gilbert_elliott`` (a two-state good / bad Markov chain per drone pair) or
+    ``distance`` (up with a probability falling with the distance)."""
+    ge_p_bad: float = 0.05
+    """Gilbert-Elliott: probability per step that a pair's link goes from good to bad."""
+    ge_p_good: float = 0.25
+    """Gilbert-Elliott: probability per step that it goes from bad to good (mean burst
+    length 1 / ge_p_good steps; stationary bad fraction ge_p_bad / (ge_p_bad + ge_p_good))."""
+    ge_loss_good: float = 0.0
+    """Gilbert-Elliott: probability that a link in the good state is down in a step."""
+    ge_loss_bad: float = 1.0
+    """Gilbert-Elliott: probability that a link in the bad state is down in a step."""
+    link_steepness: float = 10.0
+    """Distance links: a link at distance d <= comm_radius is up with probability
+    1 / (1 + exp(link_steepness * (d / comm_radius - link_midpoint)))."""
+    link_midpoint: float = 0.8
+    """Distance links: the fraction of comm_radius at which a link is up half the time."""
     detection_model: str = "perfect"
     """``perfect`` (every victim in the sensing window is detected) or ``exponential`` (a
     victim at Chebyshev distance d in the window is detected in a step with probability
@@ -340,7 +359,15 @@ whose registry rows list it (:attr:`stigmarl.methods.Method.options`), in evalua
 key hashes only the options its method reads (a training job none), and
 :meth:`EnvConfig.config_hash`, which a model is checked against, none."""
 
+LINK_KEYS: dict[str, tuple[str, ...]] = {
+    "gilbert_elliott": ("ge_p_bad", "ge_p_good", "ge_loss_good", "ge_loss_bad"),
+    "distance": ("link_steepness", "link_midpoint"),
+}
+"""The keys of each link model but ``iid`` (whose one parameter is the comm's ``dropout``)."""
+
 FAULT_KEYS = (
+    "link_model",
+    *(k for keys in LINK_KEYS.values() for k in keys),
     "detection_model",
     "pod_at_zero",
     "pod_range",
@@ -364,6 +391,7 @@ existed (and a model saved before still loads)."""
 CHOICES: dict[str, tuple[str, ...]] = {
     "frontier_knowledge": ("shared", "own_sensed", "own_visited"),
     "detection_model": ("perfect", "exponential"),
+    "link_model": ("iid", "gilbert_elliott", "distance"),
 }
 """The allowed values of every string key (the first is the default)."""
 
@@ -659,6 +687,22 @@ def _check_fault_keys(c: EnvConfig) -> None:
     """The fault keys with each other: a model's keys only with that model, a schedule of
     drones and steps that exist."""
     _require(c.pod_range > 0, "pod_range", f"must be > 0, got {c.pod_range}")
+    for key in ("ge_p_bad", "ge_p_good", "ge_loss_good", "ge_loss_bad"):
+        _require(0.0 <= getattr(c, key) <= 1.0, key, f"must be in [0, 1], got {getattr(c, key)}")
+    _require(
+        c.ge_p_bad + c.ge_p_good > 0,
+        "ge_p_good",
+        "ge_p_bad and ge_p_good cannot both be 0 (the chain would have no stationary state)",
+    )
+    _require(c.link_steepness >= 0, "link_steepness", f"must be >= 0, got {c.link_steepness}")
+    for model, keys in LINK_KEYS.items():
+        if c.link_model != model:
+            for key in keys:
+                _require(
+                    getattr(c, key) == _DEFAULTS[key],
+                    key,
+                    f"read by link_model = {model!r} only (link_model is {c.link_model!r})",
+                )
     if c.detection_model != "exponential":
         for key in ("pod_at_zero", "pod_range"):
             _require(

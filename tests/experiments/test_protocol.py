@@ -129,3 +129,18 @@ def test_a_method_option_changes_only_the_keys_of_its_readers():
     for j in other:
         same = j.kind == "train" or j.method in ("random", "frontier", "stigmergy")
         assert (base[j.kind, j.method, j.seed, j.comm] == j.key) == same, j.label
+
+
+def test_a_link_model_applies_to_the_local_comm_runs_only():
+    from stigmarl.experiments.protocol import build_jobs
+
+    over = ["link_model=gilbert_elliott", "dropouts=[0.0]"]
+    jobs = build_jobs(*resolve_protocol("smoke", overrides=over))
+    local = [j for j in jobs if j.kind == "eval" and j.comm.local]
+    glob = [j for j in jobs if j.kind == "eval" and not j.comm.local]
+    assert local and all(j.spec["env"]["link_model"] == "gilbert_elliott" for j in local)
+    assert glob and all("link_model" not in j.spec["env"] for j in glob)
+    clean = {j.key for j in build_jobs(*resolve_protocol("smoke", overrides=["dropouts=[0.0]"]))}
+    assert {j.key for j in glob} <= clean  # the global runs are SPEC's runs
+    with pytest.raises(ConfigError, match="dropouts: read by link_model = 'iid' only"):
+        resolve_protocol("smoke", overrides=["link_model=distance"])

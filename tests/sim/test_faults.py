@@ -289,3 +289,116 @@ def test_whole_episode_equals_the_engine_with_every_model_on(method: str, comm: 
     got = eng.metrics()
     curve = got.pop("coverage_curve")
     assert got == res.metrics and curve.tobytes() == res.coverage_curve.tobytes()
+
+
+# ---------------------------------------------------------------------- link models
+def _link_history(engine_cls, world, cfg, steps, seed=0):
+    eng = engine_cls(cfg, comm="local")
+    eng.reset(world, np.random.default_rng(seed), streams())
+    ups = [bool(eng.links[0, 1])]
+    for _ in range(steps):
+        eng.step([HOVER] * cfg.n_drones)
+        ups.append(bool(eng.links[0, 1]))
+    return ups
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_gilbert_elliott_link_is_down_exactly_while_its_chain_is_bad(engine_cls) -> None:
+    # two drones in range, hovering; loss 1 when bad, 0 when good: the link is up iff the
+    # chain is good, and the chain follows the comm stream's (u, v) pairs
+    p, r = 0.3, 0.25
+    world, cfg = scene(
+        ["D.D", "...", "..."],
+        max_steps=60,
+        link_model="gilbert_elliott",
+        ge_p_bad=p,
+        ge_p_good=r,
+    )
+    u = np.random.default_rng(4).random(2 * (cfg.max_steps + 1))[::2]  # the chain's draws
+    bad = [u[0] < p / (p + r)]
+    for x in u[1:]:
+        bad.append(not x < r if bad[-1] else x < p)
+    got = _link_history(engine_cls, world, cfg, cfg.max_steps, seed=4)
+    assert got == [not b for b in bad]
+    runs = "".join("b" if b else "g" for b in bad).split("g")
+    assert max(len(x) for x in runs) >= 3  # a burst of several steps, not just flicker
+
+
+def test_gilbert_elliott_up_fraction_and_burst_length_match_the_chain() -> None:
+    from stigmarl.sim.engine import Engine
+
+    p, r = 0.05, 0.25
+    world, cfg = scene(
+        ["D.D", "...", "D.."],
+        max_steps=4000,
+        link_model="gilbert_elliott",
+        ge_p_bad=p,
+        ge_p_good=r,
+    )
+    eng = Engine(cfg, comm="local")
+    eng.reset(world, np.random.default_rng(1), streams())
+    iu = np.triu_indices(3, 1)
+    history = [eng.links[iu].copy()]
+    for _ in range(cfg.max_steps):
+        eng.step([HOVER] * 3)
+        history.append(eng.links[iu].copy())
+    up = np.array(history)  # (T + 1, 3 pairs); every pair in range all along
+    frac = up.mean()
+    assert abs(frac - (1 - p / (p + r))) < 0.04, frac  # ~4 se with the chain's memory
+    bursts = []
+    for col in (~up).T:
+        bursts += [len(b) for b in "".join("x" if d else "." for d in col).split(".") if b]
+    se = math.sqrt((1 - r) / r**2 / len(bursts))
+    assert abs(np.mean(bursts) - 1 / r) < 4 * se, (np.mean(bursts), se)
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_distance_link_is_up_with_the_logistic_probability(engine_cls) -> None:
+    steep, mid = 10.0, 0.8
+    world, cfg = scene(
+        ["D...D", ".....", "....."],
+        max_steps=1500,
+        link_model="distance",
+        link_steepness=steep,
+        link_midpoint=mid,
+    )
+    ups = _link_history(engine_cls, world, cfg, cfg.max_steps)
+    p = 1 / (1 + math.exp(steep * (4 / cfg.comm_radius - mid)))
+    n = len(ups)
+    assert abs(np.mean(ups) - p) < 4 * math.sqrt(p * (1 - p) / n), (np.mean(ups), p)
+    # each draw decides: u < p (one draw per pair per step, as iid)
+    u = np.random.default_rng(0).random(n)
+    assert ups == [bool(x < p) for x in u]
+
+
+def test_a_link_model_needs_local_comm_and_no_dropout() -> None:
+    from stigmarl.sim.engine import Engine
+
+    cfg = preset("smoke").replace(link_model="distance")
+    for engine_cls in ENGINES:
+        with pytest.raises(ValueError, match="link_model: 'distance' needs comm='local'"):
+            engine_cls(cfg)
+        with pytest.raises(ValueError, match="dropout: read by link_model = 'iid' only"):
+            engine_cls(cfg, comm="local", dropout=0.2)
+    assert Engine(cfg, comm="local").comm.local
+
+
+@pytest.mark.parametrize("link_model", ["gilbert_elliott", "distance"])
+@pytest.mark.parametrize(("preset_name", "seed"), [("smoke", 0), ("paper", 1)])
+def test_compiled_equals_reference_with_each_link_model(link_model, preset_name, seed) -> None:
+    from stigmarl.sim.engine import Engine
+    from tests.sim.test_engine_reference import assert_same_metrics, assert_same_state
+
+    cfg = preset(preset_name).replace(link_model=link_model, **EVERY_MODEL)
+    if preset_name == "paper":
+        cfg = cfg.replace(max_steps=80)
+    world = generate_world(cfg, np.random.default_rng(seed))
+    fast, ref = Engine(cfg, comm="local"), ReferenceEngine(cfg, comm="local")
+    fast.reset(world, np.random.default_rng(seed), streams(seed))
+    ref.reset(world, np.random.default_rng(seed), streams(seed))
+    actions = np.random.default_rng(seed + 3).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    for t in range(cfg.max_steps):
+        fast.step(actions[t])
+        ref.step(actions[t])
+        assert_same_state(fast, ref, t + 1)
+    assert_same_metrics(fast.metrics(), ref.metrics())

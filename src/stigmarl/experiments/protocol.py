@@ -17,6 +17,7 @@ from typing import Any
 from stigmarl import __version__
 from stigmarl.config import (
     FAULT_KEYS,
+    LINK_KEYS,
     MAX_EPISODES,
     MAX_EVAL_MAPS,
     MAX_RUN_SEEDS,
@@ -170,6 +171,11 @@ def resolve_protocol(
     except TypeError as exc:  # pragma: no cover - keys are routed above
         raise ConfigError(str(exc)) from None
     env = resolve_env(protocol.env_preset, None, env_vals)
+    if env.link_model != "iid" and any(d != 0.0 for d in protocol.dropouts):
+        raise ConfigError(
+            f"dropouts: read by link_model = 'iid' only (link_model is {env.link_model!r}); "
+            "set dropouts = [0.0]"
+        )
     train_vals["episodes"] = protocol.episodes
     train = TrainConfig(**train_vals)
     check_protocol_fits(protocol, env, train)
@@ -252,7 +258,8 @@ def plan_jobs(
     hashes only the method options (:data:`~stigmarl.config.METHOD_OPTIONS`) its method
     reads in evaluation (a training job none), so the random walk has one key under any
     ``eval_epsilon``. Training jobs train without the fault models
-    (:data:`~stigmarl.config.FAULT_KEYS`); evaluation jobs run under them.
+    (:data:`~stigmarl.config.FAULT_KEYS`); evaluation jobs run under them, global-comm ones
+    without the link model (:data:`~stigmarl.config.LINK_KEYS`: no link can fail there).
     """
     env_keys = json.loads(env.to_json())
 
@@ -278,8 +285,12 @@ def plan_jobs(
             train_key[method, seed] = key
             jobs.append(Job("train", method, seed, spec=spec, key=key))
     ev = {**base, "kind": "eval", "maps": maps, "eval_seed": eval_seed}
+    link_keys = ("link_model", *(k for keys in LINK_KEYS.values() for k in keys))
     for method, comm in evals:
-        ev_env = {**ev, "env": env_of(get_method(method).options)}  # (with the fault keys)
+        env_keys_of = env_of(get_method(method).options)  # (with the fault keys)
+        if not comm.local:  # global comm has no links: the link model is not its condition
+            env_keys_of = {k: v for k, v in env_keys_of.items() if k not in link_keys}
+        ev_env = {**ev, "env": env_keys_of}
         for seed in range(seeds):
             model = train_key.get((method, seed))
             # the key content of every version so far: "comm" (the mode) and "dropout" fields

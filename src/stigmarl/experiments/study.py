@@ -71,6 +71,7 @@ from stigmarl.io import atomic_write_text
 from stigmarl.methods import get_method, method_names
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.metrics import FAULT_METRICS, METRIC_NAMES
+from stigmarl.sim.params import check_link_model
 from stigmarl.training import TrainConfig
 
 __all__ = [
@@ -392,6 +393,11 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
         values = {k: point[k] for k in factors}
         env, tc = _configs(spec, point, values)
         for comm in comms:
+            if comm.local or env.link_model == "iid":
+                try:
+                    check_link_model(env, comm)
+                except ValueError as exc:
+                    raise ConfigError(f"{exc} (in the condition {_where(values)})") from None
             evals = plan_jobs(
                 env,
                 tc,
@@ -419,12 +425,16 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
     return Study(name, spec, factors, tuple(conditions), _distinct(planned), defaults)
 
 
+def _where(values: dict) -> str:
+    return ", ".join(f"{k}={v!r}" for k, v in values.items()) or "the base"
+
+
 def _configs(spec: dict, point: dict, values: dict) -> tuple[EnvConfig, TrainConfig]:
     """The env and training configs of one condition (its type errors name the condition)."""
     merged = {"episodes": spec["episodes"], **spec["base"], **point}
     env_vals = {k: v for k, v in merged.items() if k in _ENV_KEYS}
     train_vals = {k: v for k, v in merged.items() if k in _TRAIN_KEYS}
-    where = ", ".join(f"{k}={v!r}" for k, v in values.items()) or "the base"
+    where = _where(values)
     try:
         return resolve_env(spec["preset"], None, env_vals), TrainConfig(**train_vals)
     except (ConfigError, ValueError) as exc:

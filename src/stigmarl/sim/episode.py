@@ -65,7 +65,7 @@ def reset(st: State, p: KernelParams) -> None:
     stats = st.stats
     stats[:] = 0.0  # (the reset step's false alarms count)
     stats[S_FIRST_FAILURE] = -1.0
-    draw_links(st, p)
+    draw_links(st, p, True)
     post_move(st, p, 0)
     stats[S_FIRST_VICTIM] = 0.0 if st.counters[C_DETECTED] > 0 else -1.0
     stats[S_STEPS_90] = 0.0 if _coverage_pct(st) >= 90.0 else -1.0

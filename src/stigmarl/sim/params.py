@@ -109,6 +109,12 @@ FEATURE_SETS: dict[str, FeatureSet] = {
 }
 """Feature set name -> :class:`FeatureSet` (names in the order of the full tables)."""
 
+LINK_MODEL_NAMES = CHOICES["link_model"]
+"""``link_model`` values; a value's code in :class:`KernelParams` is its position."""
+LINK_IID, LINK_GILBERT_ELLIOTT, LINK_DISTANCE = (
+    LINK_MODEL_NAMES.index(n) for n in LINK_MODEL_NAMES
+)
+
 DETECTION_NAMES = CHOICES["detection_model"]
 """``detection_model`` values; a value's code in :class:`KernelParams` is its position."""
 DETECT_PERFECT, DETECT_EXPONENTIAL = (DETECTION_NAMES.index(n) for n in DETECTION_NAMES)
@@ -200,6 +206,13 @@ class KernelParams(NamedTuple):
     frontier_knowledge: int  # frontier: KNOW_* code of what it knows as covered
     random_moves: int  # random walk: draws among the first 5 (with HOVER) or 4 actions
     # fault and sensing models (config.FAULT_KEYS)
+    link_model: int  # LINK_* code of link_model (local comm)
+    ge_p_bad: float
+    ge_p_good: float
+    ge_loss_good: float
+    ge_loss_bad: float
+    link_steepness: float
+    link_midpoint: float
     detection: int  # DETECT_* code of detection_model
     pod_at_zero: float
     pod_range: float
@@ -255,10 +268,27 @@ class Params:
         )
 
 
+def check_link_model(config: EnvConfig, comm: Comm) -> None:
+    """Raise ``ValueError`` when the config's link model cannot apply to ``comm``: a link
+    model other than ``iid`` needs local comm (global comm has no links) and no ``dropout``
+    (the ``iid`` model's one parameter)."""
+    if config.link_model == "iid":
+        return
+    if not comm.local:
+        raise ValueError(
+            f"link_model: {config.link_model!r} needs comm='local' (global comm has no links)"
+        )
+    if comm.dropout != 0.0:
+        raise ValueError(
+            f"dropout: read by link_model = 'iid' only (link_model is {config.link_model!r})"
+        )
+
+
 def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global") -> Params:
     """Pack a config, a feature set and a comm value into :class:`Params`."""
     check_features(features)
     comm = Comm.of(comm)
+    check_link_model(config, comm)
     factors = _factor_slots(features)
     radix = _radix(config)
     place = 1
@@ -297,6 +327,13 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
         eval_epsilon=float(config.eval_epsilon),
         frontier_knowledge=KNOWLEDGE_NAMES.index(config.frontier_knowledge),
         random_moves=5 if config.random_hover else 4,
+        link_model=LINK_MODEL_NAMES.index(config.link_model),
+        ge_p_bad=float(config.ge_p_bad),
+        ge_p_good=float(config.ge_p_good),
+        ge_loss_good=float(config.ge_loss_good),
+        ge_loss_bad=float(config.ge_loss_bad),
+        link_steepness=float(config.link_steepness),
+        link_midpoint=float(config.link_midpoint),
         detection=DETECTION_NAMES.index(config.detection_model),
         pod_at_zero=float(config.pod_at_zero),
         pod_range=float(config.pod_range),

@@ -7,7 +7,13 @@ floating-point expression is written in a fixed, documented order:
 
 * Link draws (local mode only): one ``comm_rng.random()`` per pair ``(i, j)``, ``i < j``,
   i-major, at reset and at every step, whether or not the pair is within ``r_c``; the link is
-  up iff the pair is within ``r_c`` and ``u < 1 - dropout``.
+  up iff the pair is within ``r_c`` and ``u < 1 - dropout`` (``link_model = "iid"``), or
+  ``u < 1 / (1 + math.exp(link_steepness * (d / comm_radius - link_midpoint)))`` with
+  ``d = math.sqrt(dr*dr + dc*dc)`` (``"distance"``). ``"gilbert_elliott"``: two draws per
+  pair, the chain's ``u`` then the loss draw ``v``; the pair's chain starts bad iff
+  ``u < ge_p_bad / (ge_p_bad + ge_p_good)`` (at reset), and at a step a good chain turns bad
+  iff ``u < ge_p_bad``, a bad one good iff ``u < ge_p_good``; the link is up iff the pair is
+  within ``r_c`` and ``v < 1 - loss``, ``loss`` being ``ge_loss_bad`` or ``ge_loss_good``.
 * Within ``r_c``: ``math.sqrt(dr*dr + dc*dc) <= comm_radius`` with integer ``dr, dc``.
 * Deposits are added with ``+=`` into a zero ``delta`` per map: first, for drone ``i = 0..N-1``,
   its coverage deposits, then its victim deposits, then its risk deposits; then, in a second
@@ -51,8 +57,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import HAZARD, OBSTACLE, World
 from stigmarl.sim.metrics import failures_on, metric_names
+from stigmarl.sim.params import check_link_model
 
 if TYPE_CHECKING:
     from stigmarl.config import EnvConfig
@@ -165,6 +173,7 @@ class ReferenceEngine:
         if not 0.0 <= dropout <= 1.0:
             raise ValueError(f"dropout: must satisfy 0 <= dropout <= 1, got {dropout!r}")
 
+        check_link_model(config, Comm(comm, dropout))
         self.config = config
         self.features = features
         self.comm = comm
@@ -283,6 +292,7 @@ class ReferenceEngine:
         self._first_failure_coverage: float | None = None
         self._schedule = {(int(t), int(i)) for t, i in cfg.failure_schedule}
         self.alarms: list[tuple[int, int]] = []
+        self._bad: dict[tuple[int, int], bool] = {}  # Gilbert-Elliott chains, per pair
         self._ready = True
 
         collided = [False] * n
@@ -471,11 +481,9 @@ class ReferenceEngine:
                 for j in range(n):
                     links[i][j] = within[i][j]
         else:
-            p_up = 1.0 - self.dropout
             for i in range(n):
                 for j in range(i + 1, n):
-                    u = self.comm_rng.random()
-                    up = within[i][j] and u < p_up
+                    up = self._link_up(i, j, within[i][j])
                     links[i][j] = up
                     links[j][i] = up
         n_neigh = [sum(1 for j in range(n) if within[i][j]) for i in range(n)]
@@ -574,6 +582,33 @@ class ReferenceEngine:
             self._first_victim_step = self.t
         if self._steps_to_90 is None and self._coverage_pct() >= 90:
             self._steps_to_90 = self.t
+
+    def _link_up(self, i: int, j: int, within: bool) -> bool:
+        """Local comm: the draws of pair ``(i, j)`` this step (whether or not it is in range)
+        and whether its link is up, by the link model (module docstring)."""
+        cfg = self.config
+        u = self.comm_rng.random()
+        if cfg.link_model == "iid":
+            return within and u < 1.0 - self.dropout
+        if cfg.link_model == "distance":
+            if not within:
+                return False
+            dr = self._pos[i][0] - self._pos[j][0]
+            dc = self._pos[i][1] - self._pos[j][1]
+            d = math.sqrt(dr * dr + dc * dc)
+            ratio = d / cfg.comm_radius if cfg.comm_radius > 0.0 else 0.0
+            return u < 1.0 / (1.0 + math.exp(cfg.link_steepness * (ratio - cfg.link_midpoint)))
+        v = self.comm_rng.random()  # Gilbert-Elliott: the chain's draw u, the loss draw v
+        bad = self._bad.get((i, j), False)
+        if self.t == 0:  # the reset: the stationary start
+            bad = u < cfg.ge_p_bad / (cfg.ge_p_bad + cfg.ge_p_good)
+        elif bad:
+            bad = not u < cfg.ge_p_good
+        else:
+            bad = u < cfg.ge_p_bad
+        self._bad[(i, j)] = bad
+        loss = cfg.ge_loss_bad if bad else cfg.ge_loss_good
+        return within and v < 1.0 - loss
 
     def _cone_mean(self, tau: np.ndarray, r: int, c: int, d: int, empty: float) -> float:
         """Mean of layer ``tau`` over the in-grid cells of the depth-``cone_depth`` cone in

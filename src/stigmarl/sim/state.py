@@ -22,7 +22,14 @@ from numba.experimental import structref
 
 from stigmarl.config import preset
 from stigmarl.sim.maps import OBSTACLE, World
-from stigmarl.sim.params import N_FEATURES, N_LAYERS, N_REWARD_TERMS, KernelParams, pack
+from stigmarl.sim.params import (
+    LINK_GILBERT_ELLIOTT,
+    N_FEATURES,
+    N_LAYERS,
+    N_REWARD_TERMS,
+    KernelParams,
+    pack,
+)
 
 __all__ = [
     "C_COVERED",
@@ -68,6 +75,8 @@ class State(NamedTuple):
     cur: np.ndarray  # (1,) int64 which of bufs holds the current fields
     delta: np.ndarray  # (M, 4, H, W) float64 deposits of this step (zero elsewhere)
     link_u: np.ndarray  # (P,) float64 this step's link draws, one per pair i < j
+    link_v: np.ndarray  # (P,) float64 Gilbert-Elliott: the second (loss) draw ((0,) else)
+    link_bad: np.ndarray  # (P,) bool Gilbert-Elliott: the pair's chain is bad ((0,) else)
     links: np.ndarray  # (N, N) bool links up this step
     lone: np.ndarray  # (N,) bool no other drone deposits on drone i's window this step
     merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map ((0,) in global comm)
@@ -119,6 +128,10 @@ def new_state(
         cur=np.zeros(1, dtype=np.int64),
         delta=np.zeros((n_maps, N_LAYERS, h, w)),
         link_u=np.zeros(n * (n - 1) // 2),
+        link_v=np.zeros(n * (n - 1) // 2 if p.link_model == LINK_GILBERT_ELLIOTT else 0),
+        link_bad=np.zeros(
+            n * (n - 1) // 2 if p.link_model == LINK_GILBERT_ELLIOTT else 0, dtype=np.bool_
+        ),
         links=np.zeros((n, n), dtype=np.bool_),
         lone=np.zeros(n, dtype=np.bool_),
         merge_work=np.zeros(N_LAYERS * h * w if p.local else 0),

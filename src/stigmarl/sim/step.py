@@ -24,6 +24,9 @@ from stigmarl.sim.params import (
     COMM,
     COVERAGE,
     DETECT_EXPONENTIAL,
+    LINK_DISTANCE,
+    LINK_GILBERT_ELLIOTT,
+    LINK_IID,
     OBSERVE_NONE,
     R_CELLS,
     R_COLLISION,
@@ -225,13 +228,46 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
 
 
 @njit(cache=True, inline="always")
-def draw_links(st: State, p: KernelParams) -> None:
+def draw_links(st: State, p: KernelParams, start: bool) -> None:
     """Local comm: one ``U[0, 1)`` draw per drone pair ``(i, j)``, ``i < j``, in pair order,
     from ``st.comm_rng``, every step (at reset too) whether or not the pair is in range, so
-    the comm stream's use does not depend on the positions (§6, §11). Global comm: none."""
-    if p.local:
+    the comm stream's use does not depend on the positions (§6, §11). Global comm: none.
+
+    Gilbert-Elliott links draw two per pair, pair by pair: the chain's draw, then the loss
+    draw (``st.link_v``). The chain starts (``start``, the reset) bad when its draw is below
+    the stationary bad fraction ``ge_p_bad / (ge_p_bad + ge_p_good)``; at a step a good
+    chain turns bad when its draw is below ``ge_p_bad``, a bad one good below ``ge_p_good``.
+    """
+    if not p.local:
+        return
+    if p.link_model != LINK_GILBERT_ELLIOTT:
         for q in range(st.link_u.shape[0]):
             st.link_u[q] = next_double(st.comm_rng)
+        return
+    stationary = p.ge_p_bad / (p.ge_p_bad + p.ge_p_good)
+    for q in range(st.link_u.shape[0]):
+        u = next_double(st.comm_rng)
+        st.link_u[q] = u
+        st.link_v[q] = next_double(st.comm_rng)
+        if start:
+            st.link_bad[q] = u < stationary
+        elif st.link_bad[q]:
+            st.link_bad[q] = not u < p.ge_p_good
+        else:
+            st.link_bad[q] = u < p.ge_p_bad
+
+
+@njit(cache=True, inline="always")
+def _link_up(st: State, p: KernelParams, q: int, d: float) -> bool:
+    """Local comm: whether pair ``q``'s link, in range at distance ``d``, is up this step
+    (its link model; :func:`draw_links` made the draws)."""
+    if p.link_model == LINK_IID:
+        return st.link_u[q] < p.link_up
+    if p.link_model == LINK_DISTANCE:
+        ratio = d / p.comm_radius if p.comm_radius > 0.0 else 0.0
+        return st.link_u[q] < 1.0 / (1.0 + math.exp(p.link_steepness * (ratio - p.link_midpoint)))
+    loss = p.ge_loss_bad if st.link_bad[q] else p.ge_loss_good
+    return st.link_v[q] < 1.0 - loss
 
 
 @njit(cache=True, inline="always")
@@ -240,7 +276,6 @@ def _links(st: State, p: KernelParams) -> None:
     pos = st.pos
     links = st.links
     ints = st.ints
-    link_u = st.link_u
     n = pos.shape[0]
     for i in range(n):
         ints[i, I_NEIGH] = 0
@@ -252,8 +287,11 @@ def _links(st: State, p: KernelParams) -> None:
         for j in range(i + 1, n):
             dr = pos[i, 0] - pos[j, 0]
             dc = pos[i, 1] - pos[j, 1]
-            within = working[i] and working[j] and math.sqrt(dr * dr + dc * dc) <= p.comm_radius
-            up = within and (not p.local or link_u[q] < p.link_up)
+            d = math.sqrt(dr * dr + dc * dc)
+            within = working[i] and working[j] and d <= p.comm_radius
+            up = within
+            if within and p.local:
+                up = _link_up(st, p, q, d)
             q += 1
             links[i, j] = up
             links[j, i] = up
@@ -399,7 +437,7 @@ def transition(st: State, p: KernelParams, actions: np.ndarray, t: int) -> None:
     Draws this step's links (local comm), moves, fails drones (:func:`fail_drones`), then
     runs :func:`post_move` and the rewards: updates ``st`` in place.
     """
-    draw_links(st, p)
+    draw_links(st, p, False)
     move(st.kinds, st.pos, actions, st.ints, st.working)
     fail_drones(st, p, t)
     post_move(st, p, t)
