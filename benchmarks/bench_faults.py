@@ -1,7 +1,7 @@
 """Cost of each fault and sensing model against the plain local-comm episode, in one run.
 
-Runs whole compiled episodes (the ``stigmergy`` rule by default, local comm, dropout 0.25:
-the independent link model) on the same maps with each model switched on alone, in
+Runs whole compiled episodes (the ``stigmergy`` rule by default, local comm; the baseline is
+the independent link model with dropout 0.25) on the same maps with each model switched on alone, in
 interleaved rounds so that the host's drift hits every variant alike, and prints each
 variant's median and its ratio to the baseline measured in the same rounds (the target:
 within 2x). A model that fails drones makes an episode cheaper (a failed drone does nothing).
@@ -28,10 +28,13 @@ from stigmarl.sim.params import pack
 
 VARIANTS = {
     "local iid (baseline)": {},
+    "gilbert-elliott links": {"link_model": "gilbert_elliott"},
+    "distance links": {"link_model": "distance"},
     "detection exponential": {"detection_model": "exponential", "pod_range": 1.5},
     "false alarms 0.01": {"false_alarm_rate": 0.01},
     "failures 0.001/step": {"failure_rate": 0.001, "hazard_failure_prob": 0.2},
     "every model": {
+        "link_model": "gilbert_elliott",
         "detection_model": "exponential",
         "pod_range": 1.5,
         "false_alarm_rate": 0.01,
@@ -50,6 +53,7 @@ def main() -> None:
     args = ap.parse_args()
     base = preset(args.preset)
     comm = Comm("local", 0.25)
+    plain = Comm("local", 0.0)  # (another link model than iid takes no dropout)
     worlds = [generate_world(base, stream(0, "eval_maps", k)) for k in range(args.episodes)]
     print(
         f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
@@ -58,7 +62,8 @@ def main() -> None:
         f"{args.method}, {comm}"
     )
     configs = {name: base.replace(**keys) for name, keys in VARIANTS.items()}
-    params = {name: pack(cfg, "hybrid", comm) for name, cfg in configs.items()}
+    comms = {name: comm if cfg.link_model == "iid" else plain for name, cfg in configs.items()}
+    params = {name: pack(cfg, "hybrid", comms[name]) for name, cfg in configs.items()}
 
     def episode(name: str, k: int) -> float:
         t0 = time.perf_counter()
@@ -68,7 +73,7 @@ def main() -> None:
             args.method,
             policy_rng=stream(0, "policy", k),
             comm_rng=stream(0, "comm", k),
-            comm=comm,
+            comm=comms[name],
             fault_rngs=fault_streams(0, k),
             params=params[name],
         )
