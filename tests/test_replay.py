@@ -446,3 +446,18 @@ def test_fault_replay_files_carry_the_failures_and_alarms(tmp_path, capsys) -> N
     assert main(["replay", *words[:8], "--out", str(plain)]) == 0
     assert '"failed_step"' not in plain.read_text()
     assert "failed_step" not in load_record(tmp_path / "plain.npz")
+
+
+def test_with_a_link_model_the_links_down_are_recorded_and_dotted(tmp_path) -> None:
+    from stigmarl.render import COLORS
+
+    cfg = SMOKE.replace(link_model="gilbert_elliott", ge_p_good=0.2)
+    ep = simulate(make_spec("stigmergy", cfg, map_index=0, comm="local"))
+    assert ep.links_down.shape == ep.links.shape and not (ep.links_down & ep.links).any()
+    assert ep.links_down.any() and ep.links.any()
+    frames = list(replay_frames(ep, cell_px=8))
+    t = int(np.argmax(ep.links_down.any(axis=1)))
+    grey = (frames[t] == COLORS["comm_link_down"]).all(axis=-1)
+    assert grey.any()
+    plain = simulate(make_spec("stigmergy", SMOKE, map_index=0, comm="local", dropout=0.3))
+    assert plain.links_down is None  # the iid model: as before

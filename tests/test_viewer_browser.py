@@ -260,3 +260,13 @@ def _page_colour(driver, name: str) -> list:
         "return JSON.parse(document.getElementById('replay-data').textContent).meta.colors"
         f"[{name!r}]"
     )
+
+
+def test_a_link_model_replay_draws_the_links_that_are_down(driver, tmp_path) -> None:
+    out = tmp_path / "links.html"
+    words = "replay --method stigmergy --preset smoke --comm local --out"
+    assert main([*argv(words, out), "--set", "link_model=gilbert_elliott"]) == 0
+    _open(driver, out)
+    driver.execute_script("window.viewer.seek(30)")
+    assert "link down (in range)" in driver.find_element("id", "legend").text
+    assert _errors(driver) == []

@@ -141,6 +141,7 @@ def render_frame(
     heat_levels: int | None = None,
     failed: np.ndarray | None = None,
     alarms: np.ndarray | None = None,
+    down_links: np.ndarray | None = None,
 ) -> np.ndarray:
     """The full labelled frame: the world and the four pheromone layers as labelled heat maps.
 
@@ -178,6 +179,7 @@ def render_frame(
         heat_levels=heat_levels,
         failed=failed,
         alarms=alarms,
+        down_links=down_links,
     )
     s, ink = lay.text_scale, _rgb("text")
     if caption is not None:

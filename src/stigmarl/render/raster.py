@@ -34,6 +34,7 @@ __all__ = [
 #:   colour;
 #: - ``sensing``: 1-px outline of each drone's ``(2 r_s + 1)^2`` window, clipped to the grid;
 #: - ``comm_link``: 1-px line between the centres of two linked drones (purple);
+#: - ``comm_link_down``: dotted line between two drones in range whose link is down (grey);
 #: - ``drone_failed``: a failed drone, a cross over its cell (dark red), without its window;
 #: - ``false_alarm``: 1-px outline of a cell where a false alarm was raised in the step
 #:   (magenta);
@@ -50,6 +51,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "drone": (25, 60, 210),
     "sensing": (90, 130, 200),
     "comm_link": (150, 50, 190),
+    "comm_link_down": (160, 160, 170),
     "drone_failed": (140, 20, 20),
     "false_alarm": (230, 0, 200),
     "text": (20, 20, 20),
@@ -329,6 +331,7 @@ def render_rgb(
     heat_levels: int | None = None,
     failed: np.ndarray | None = None,
     alarms: np.ndarray | None = None,
+    down_links: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render the scene as an RGB image (no labels; :func:`render_frame` adds them).
 
@@ -364,6 +367,8 @@ def render_rgb(
             (``drone_failed``), without a sensing window or links.
         alarms: optional ``(K, 2)`` cells of this step's false alarms: a 1-px outline
             (``false_alarm``) drawn after the windows and links, before the drones.
+        down_links: optional ``(N, N) bool`` links in range but down this step: a dotted
+            line (``comm_link_down``, every other pixel), drawn before the links up.
 
     Returns:
         ``(H*cell_px, W_px, 3) uint8`` with ``W_px = W*cell_px`` without fields and
@@ -418,18 +423,22 @@ def render_rgb(
         if sensing_radius >= 0:
             _draw_outlines(world, pos, int(sensing_radius), (h, w), cell_px, _rgb("sensing"))
 
-        # Comm links.
-        if comm_links is not None:
-            links = np.asarray(comm_links, dtype=bool)
-            n_all = len(dead)
+        # Comm links: the ones down first (dotted), then the ones up.
+        n_all = len(dead)
+        for name, matrix in (("down_links", down_links), ("comm_links", comm_links)):
+            if matrix is None:
+                continue
+            links = np.asarray(matrix, dtype=bool)
             if links.shape != (n_all, n_all):
-                raise ValueError(f"comm_links has shape {links.shape}, expected {(n_all, n_all)}")
+                raise ValueError(f"{name} has shape {links.shape}, expected {(n_all, n_all)}")
             links = links[~dead][:, ~dead]  # (a failed drone has no link)
             ii, jj = np.nonzero(np.triu(links | links.T, k=1))
             if len(ii):
                 centres = pos * cell_px + cell_px // 2
                 ys, xs = _line_pixels(centres[ii], centres[jj])
-                world[ys, xs] = _rgb("comm_link")
+                if name == "down_links":  # every other pixel of the line
+                    ys, xs = ys[::2], xs[::2]
+                world[ys, xs] = _rgb("comm_link" if name == "comm_links" else "comm_link_down")
 
     if alarms is not None and len(alarms):
         cells = np.asarray(alarms, dtype=np.int64).reshape(-1, 2)

@@ -42,16 +42,19 @@ def _b64(arr: np.ndarray) -> dict[str, Any]:
     }
 
 
+def _pack_links(links: np.ndarray) -> np.ndarray:
+    """``(T + 1, P) bool`` as ``(T + 1, ceil(P / 8)) uint8``, bit ``p % 8`` of byte ``p // 8``."""
+    if not links.shape[1]:
+        return np.zeros((links.shape[0], 0), dtype=np.uint8)
+    return np.packbits(links, axis=1, bitorder="little")
+
+
 def html_data(ep: Episode) -> dict[str, Any]:
     """The viewer's data: metadata, per-step coverage (exact floats) and compressed arrays."""
     world = ep.world
     h, w = world.shape
     pos_dtype = np.uint8 if max(h, w) <= 256 else np.uint16
-    packed = (
-        np.packbits(ep.links, axis=1, bitorder="little")
-        if ep.links.shape[1]
-        else np.zeros((ep.steps + 1, 0), dtype=np.uint8)
-    )
+    packed = _pack_links(ep.links)
     meta = _meta(ep)
     meta["actions"] = list(ACTION_NAMES)
     meta["colors"] = {k: list(v) for k, v in COLORS.items()}
@@ -79,6 +82,8 @@ def html_data(ep: Episode) -> dict[str, Any]:
                 else {"failed_step": _b64(ep.failed_step.astype(np.int32))}
             ),
             **({} if ep.alarms is None else {"alarms": _b64(ep.alarms.astype(np.int32))}),
+            # with a link model on: the links in range that are down, packed like links
+            **({} if ep.links_down is None else {"links_down": _b64(_pack_links(ep.links_down))}),
         },
     }
 

@@ -183,6 +183,19 @@ class Episode:
     alarms: np.ndarray | None = None
     """``(K, 3) int64`` ``(step, row, col)`` of every false alarm, in step order (None: no
     false alarms can be raised)."""
+    links_down: np.ndarray | None = None
+    """``(T + 1, P) bool`` pairs in range whose link is down, with a link model other than
+    ``iid`` on (None otherwise)."""
+
+    def link_down_matrix(self, t: int) -> np.ndarray | None:
+        """``(N, N) bool`` links in range but down at step ``t`` (upper triangle), or None."""
+        if self.links_down is None:
+            return None
+        n = self.positions.shape[1]
+        out = np.zeros((n, n), dtype=bool)
+        if len(self.link_pairs):
+            out[self.link_pairs[:, 0], self.link_pairs[:, 1]] = self.links_down[t]
+        return out
 
     def failed(self, t: int) -> np.ndarray | None:
         """``(N,) bool`` drones failed by step ``t`` (None when drones cannot fail)."""
@@ -310,11 +323,22 @@ def simulate(
 
     failed_step = np.full(n, -1, dtype=np.int64) if failures_on(cfg) else None
     alarms: list[np.ndarray] = []
+    # with a link model on, the links in range that are down are recorded too
+    links_down = (
+        np.zeros((T + 1, len(iu[0])), dtype=bool)
+        if spec.comm.local and cfg.link_model != "iid"
+        else None
+    )
 
     def record(t: int) -> None:
         positions[t] = eng.pos
         lk = eng.links
         links[t] = (lk | lk.T)[iu]
+        if links_down is not None:
+            d = eng.pos[iu[0]] - eng.pos[iu[1]]
+            ok = eng.working[iu[0]] & eng.working[iu[1]]
+            in_range = ok & (np.sqrt((d * d).sum(axis=1)) <= cfg.comm_radius)
+            links_down[t] = in_range & ~links[t]
         if failed_step is not None:
             failed_step[(failed_step < 0) & ~eng.working] = t
         if cfg.false_alarm_rate > 0:
@@ -366,6 +390,7 @@ def simulate(
         links=links,
         field_steps=np.array(kept, dtype=np.int64),
         failed_step=failed_step,
+        links_down=links_down,
         alarms=np.concatenate(alarms).astype(np.int64).reshape(-1, 3) if alarms else None,
         fields=fields,
         field_max=field_max,

@@ -122,6 +122,7 @@ def replay_frames(
             heat_levels=heat_levels,
             failed=ep.failed(t),
             alarms=ep.alarms_at(t),
+            down_links=ep.link_down_matrix(t),
         )
         if on_frame is not None:
             on_frame(i + 1)
