@@ -2,10 +2,13 @@
 
 ``Comm(mode="global")`` is one shared map; ``Comm(mode="local", dropout=0.25)`` gives each
 drone its own map, max-merged each step over the links within ``comm_radius`` that are up,
-each up with probability ``1 - dropout``. Everything about communication lives here and in
-the :class:`~stigmarl.sim.params.KernelParams` fields that :func:`~stigmarl.sim.params.pack`
-fills from it (``local``, ``link_up``), so a new link parameter is a field here, a field there
-and the kernel line that reads it.
+each up with probability ``1 - dropout`` (the ``iid`` link model). The mode and the dropout
+live here and reach the kernels as the :class:`~stigmarl.sim.params.KernelParams` fields
+``local`` and ``link_up``; the other link models are config keys (``link_model`` and its
+keys, :data:`stigmarl.config.LINK_KEYS`: a world condition a study can sweep like any key),
+packed beside them and checked against the Comm by
+:func:`~stigmarl.sim.params.check_link_model`. A new link parameter is a config key, a
+KernelParams field and the line of :func:`stigmarl.sim.step._link_up` that reads it.
 """
 
 from __future__ import annotations
