@@ -222,7 +222,8 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
     without its default: its first value): one panel per comm condition."""
     others = [k for k in study.axes if k != key]
     conditions = study.conditions
-    if _sliced(study, key):
+    sliced = _sliced(study, key)
+    if sliced:
         conditions = tuple(
             c for c in conditions if all(c.values[k] == _anchor(study, k) for k in others)
         )
@@ -247,7 +248,11 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
             same = all(cond.values[k] == v for k, v in zip(others, fixed, strict=True))
             if same and (cond.comm.mode, cond.comm.dropout) == (mode, dropout):
                 conds[xs.index(cond.values[key])] = cond.id
-        title = ", ".join([*(f"{k}={v}" for k, v in zip(others, fixed, strict=True)), mode])
+        title = (
+            f"{mode}; other factors at their defaults"
+            if sliced
+            else ", ".join([*(f"{k}={v}" for k, v in zip(others, fixed, strict=True)), mode])
+        )
         for row, metric in enumerate(study.metrics):
             ax = axes[row][col]
             for method in study.methods:
