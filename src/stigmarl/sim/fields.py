@@ -12,7 +12,7 @@ from numba import njit
 
 from stigmarl.sim._simd import vadd, vdup_hi, vload, vmid, vmul, vsplat, vstore, vsub, vzero
 
-__all__ = ["diffuse", "merge_max"]
+__all__ = ["diffuse", "diffuse_shared", "merge_max"]
 
 
 @njit(cache=True)
@@ -40,32 +40,64 @@ def diffuse(
         diff: ``(4,)`` ``D_k``.
         live: update layers ``0 .. live - 1`` only (the others are left as they are).
     """
-    n_maps, n_layers, h, w = src.shape
+    for m in range(src.shape[0]):
+        _diffuse_map(src, dst, m, keep, diff, live)
+
+
+@njit(cache=True)
+def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
+    """:func:`diffuse` of local maps, each distinct map once: map ``m`` with
+    ``0 <= same[m] < m`` is known to equal map ``same[m]`` (a merge group of the last step,
+    :func:`merge_max`), so its update is a copy of that map's update (the same cells, the
+    same operations: the same bits).
+
+    Args:
+        src, dst, keep, diff, live: as :func:`diffuse`.
+        same: ``(M,) int64`` the first map equal to each map (itself: no known copy).
+    """
+    live_size = live * src.shape[2] * src.shape[3]
+    flat = dst.reshape(dst.shape[0], dst[0].size)
+    for m in range(src.shape[0]):
+        k = same[m]
+        if 0 <= k < m:
+            mine = flat[m]
+            theirs = flat[k]
+            for q in range(live_size):
+                mine[q] = theirs[q]
+        else:
+            _diffuse_map(src, dst, m, keep, diff, live)
+
+
+@njit(cache=True, inline="always")
+def _diffuse_map(src, dst, m, keep, diff, live):
+    """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``)."""
+    n_layers, h, w = src.shape[1:]
     hw = h * w
     flat_src = src.reshape(src.size)  # layers addressed by offset (a row view costs more)
     flat_dst = dst.reshape(dst.size)
-    for q in range(n_maps * n_layers):
-        if q % n_layers >= live:
-            continue
-        d = diff[q % n_layers]
-        a = keep[q % n_layers]
+    for k in range(live):
+        q = m * n_layers + k
         if h >= 2 and w >= 5:
-            _strips(flat_src, flat_dst, np.uint64(q * hw), h, w, a, d)
+            _strips(flat_src, flat_dst, np.uint64(q * hw), h, w, keep[k], diff[k])
         else:
             s = flat_src[q * hw : (q + 1) * hw]
             o = flat_dst[q * hw : (q + 1) * hw]
             for r in range(h):
                 for c in range(w):
-                    _edge_cell(s, o, r, c, h, w, a, d)
+                    _edge_cell(s, o, r, c, h, w, keep[k], diff[k])
+
+
+BAND = 16
+"""Rows per band of :func:`_strips`."""
 
 
 @njit(cache=True, inline="always")
 def _strips(s, o, base, h, w, a, d):
-    """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in vertical strips four
-    columns wide.
+    """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in bands of ``BAND`` rows,
+    each in vertical strips four columns wide.
 
-    Each strip runs down the rows with two-lane vectors, keeping the current row and its
-    south differences in registers. The north difference of a cell is minus the south
+    Each strip runs down the band's rows with two-lane vectors, keeping the current row and
+    its south differences in registers. The north difference of a cell is minus the south
     difference of the cell above, and its west difference minus the east difference of the
     cell to its west: IEEE subtraction is sign-symmetric (``y - x == -(x - y)``), so
     ``((N + S) + W) + E`` is formed from the same values in the same order with 6 additions
@@ -75,31 +107,45 @@ def _strips(s, o, base, h, w, a, d):
     neighbours enter as a ``+0.0`` difference, as in :func:`_edge_cell`. The last strip ends at
     the last column, overlapping the one before when ``w`` is not a multiple of four (it
     rewrites those cells with the same values).
+
+    A band's strips start from the south differences of the row above, recomputed from the
+    same two rows (the same values a whole-height strip carries down). Bands keep the
+    accesses close to sequential: a whole-height strip walks down the layer column-wise and
+    each row is a new cache line, so a layer out of cache is fetched at memory latency.
+    Measured (50 random 100 x 100 maps, 3 layers, same process, best of 3, busy host): 1.47
+    ms per update in bands of 16 rows against 1.90 ms in whole-height strips (0.65 ms
+    against 0.65 ms for 10 maps, in cache).
     """
     va = vsplat(a)
     vd = vsplat(d)
     uw = np.uint64(w)
-    _strip(s, o, h, uw, base, True, False, va, vd)
-    c = 4
-    while c + 4 < w:
-        _strip(s, o, h, uw, base + np.uint64(c), False, False, va, vd)
-        c += 4
-    _strip(s, o, h, uw, base + np.uint64(w - 4), False, True, va, vd)
+    for r0 in range(0, h, BAND):
+        rows = (r0, min(h, r0 + BAND))
+        _strip(s, o, h, uw, base, rows, True, False, va, vd)
+        c = 4
+        while c + 4 < w:
+            _strip(s, o, h, uw, base + np.uint64(c), rows, False, False, va, vd)
+            c += 4
+        _strip(s, o, h, uw, base + np.uint64(w - 4), rows, False, True, va, vd)
 
 
 @njit(cache=True, inline="always")
-def _strip(s, o, h, uw, c, first, last, va, vd):
-    """Columns ``c .. c + 3`` of every row, ``c`` the flat index of the first one in row 0
-    (``first``: it is column 0; ``last``: column ``c + 3`` is the last one). Row 0 has no
-    north neighbour (difference +0.0)."""
-    row = (vload(s, c), vload(s, c + np.uint64(2)))
-    south = (vzero(), vzero())
+def _strip(s, o, h, uw, c, rows, first, last, va, vd):
+    """Columns ``c .. c + 3`` of rows ``rows = (r0, r1)``, ``c`` the flat index of the first
+    one in row 0 (``first``: it is column 0; ``last``: column ``c + 3`` is the last one). Row 0
+    has no north neighbour (difference +0.0)."""
+    r0, r1 = rows
+    two = np.uint64(2)
+    i = c + np.uint64(r0) * uw
+    row = (vload(s, i), vload(s, i + two))
+    if r0 == 0:
+        south = (vzero(), vzero())
+    else:  # the south differences of the row above, as the cells above computed them
+        south = (vsub(row[0], vload(s, i - uw)), vsub(row[1], vload(s, i - uw + two)))
     coef = (va, vd)
-    i = c
-    for _ in range(h - 1):
-        row, south = _strip_row(s, o, i, uw, row, south, (first, last, False), coef)
+    for r in range(r0, r1):
+        row, south = _strip_row(s, o, i, uw, row, south, (first, last, r == h - 1), coef)
         i += uw
-    _strip_row(s, o, i, uw, row, south, (first, last, True), coef)
 
 
 @njit(cache=True, inline="always")
@@ -142,40 +188,50 @@ def _edge_cell(s, o, r, c, h, w, a, d):
     o[i] = a * x + d * ((((north - x) + (south - x)) + (west - x)) + (east - x))
 
 
+MERGE_CHUNK = 1024
+"""Cells of each map merged at a time by :func:`merge_max` (the chunks of every linked map
+and every group's result stay in cache)."""
+
+
 @njit(cache=True)
 def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work, ids) -> None:
     """Synchronous one-hop max-merge of local maps, in place (SPEC §6).
 
     ``maps[i] = max(maps[i], maps[j] for j linked to i)``, every map taken from before the
-    merge: the pre-merge maps of drones with a link are first copied to ``spare``; drones
-    without a link are left alone (no copy at all when every link is down). The maximum is
-    exact, so the order of the linked maps does not change any bit.
+    merge; drones without a link are left alone. The maximum is exact, and each drone's
+    maximum is taken in the same order as the plain loop (its own map, then the linked maps
+    in drone order, ``y if y > x else x``), so every bit is that of the plain loop.
 
     Drones with the same closed neighbourhood (themselves and their links, as a bit mask; up
-    to 63 drones) get the same merged map: it is computed once and copied to the others. Each
-    pass writes ``max(a, b)`` into an array that is neither ``a`` nor ``b``, alternating
-    between the map and ``work`` so that the last pass lands in the map (an in-place
-    ``out = max(out, b)`` compiles to masked stores). Both work spaces live in the state, so
-    the step loop allocates nothing. Measured (``benchmarks/ab_trees.py``, paper config, a
-    full-state local-comm episode at dropout 0.25, 10th percentile, median of 4 interleaved
-    rounds, quiet host), in two runs each against commit 557494d: this form 36.9 ms against
-    39.4 ms; the plain per-pair loop it replaced (now B of ``benchmarks/ab_fast_paths.py``)
-    44.5 ms against 39.7 ms.
+    to 63 drones) get the same merged map: it is computed once (by the group's first drone,
+    its leader) and copied to the others. The maps are merged chunk by chunk
+    (``MERGE_CHUNK`` cells of every map at a time): each group's result for a chunk goes to
+    its slot in ``work`` (each pass writes ``max(a, b)`` into an array that is neither ``a``
+    nor ``b``, alternating between the slot and a scratch chunk so that the last pass lands
+    in the slot), and only when every group has its result is the chunk written back into
+    the maps. Each linked map is so read from memory once and written once, and no copy of
+    the pre-merge maps is made. The previous form copied every linked map to ``spare`` and
+    merged whole maps pass by pass; A/B on 100 link patterns of a ``large`` local
+    ``stigmergy`` episode (dropout 0, 50 maps, 3 layers, same process): see the commit and
+    ``benchmarks/bench_sim.py``.
 
     Args:
         maps: ``(N, 4, H, W)`` maps after the field update; merged in place.
-        spare: ``(N, 4, H, W)`` work space, must not alias ``maps``.
+        spare: ``(N, 4, H, W)`` unused (kept for the callers of the previous form).
         links: ``(N, N) bool`` links up this step.
         live: merge layers ``0 .. live - 1`` only.
-        work: ``(>= live * H * W,) float64`` work space (``State.merge_work``).
-        ids: ``(2, N) int64`` work space (``State.merge_ids``): each drone's neighbourhood
-            mask (0: no link) and the first drone with the same one (-1: none).
+        work: ``(>= live * H * W,) float64`` work space (``State.merge_work``; at least
+            ``N + 1`` cells).
+        ids: ``(2, N) int64`` work space (``State.merge_ids``). Row 0: each drone's
+            neighbourhood mask while grouping, then its group's slot in ``work`` (-1: no
+            link). Row 1, kept after the call: the first drone with the same neighbourhood
+            (-1: none), i.e. a drone whose merged map equals this one's
+            (:func:`diffuse_shared` reads it at the next step).
     """
     n = maps.shape[0]
     flat = maps.reshape(n, maps[0].size)
-    before = spare.reshape(n, maps[0].size)
     size = live * maps.shape[2] * maps.shape[3]  # layers are contiguous within a map
-    masks = ids[0]
+    slot = ids[0]
     group = ids[1]
     for i in range(n):
         m = np.int64(0)
@@ -184,36 +240,50 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work
                 m |= np.int64(1) << (j % 63)  # (beyond 63 drones: only used as a flag)
         if m != 0:
             m |= np.int64(1) << (i % 63)
-            for q in range(size):
-                before[i, q] = flat[i, q]
-        masks[i] = m
+        slot[i] = m
         group[i] = -1
         if n <= 63 and m != 0:
             for k in range(i):
-                if masks[k] == m:
+                if slot[k] == m:
                     group[i] = k
                     break
-    for i in range(n):
-        if masks[i] == 0:
-            continue
-        if group[i] >= 0:
-            src = flat[group[i]]
-            mine = flat[i]
-            for q in range(size):
-                mine[q] = src[q]
-            continue
-        k = 0
-        for j in range(n):
-            if j != i and links[i, j]:
-                k += 1
-        into_map = k % 2 == 1
-        a = before[i]
-        for j in range(n):
-            if j != i and links[i, j]:
-                dst = flat[i] if into_map else work
-                _max_into(dst, a, before[j], size)
-                a = dst
-                into_map = not into_map
+    n_slots = 0
+    for i in range(n):  # masks -> slots (a group's first drone comes before the others)
+        if slot[i] == 0:
+            slot[i] = -1
+        elif group[i] < 0:
+            slot[i] = n_slots
+            n_slots += 1
+        else:
+            slot[i] = slot[group[i]]
+    if n_slots == 0:
+        return
+    chunk = min(MERGE_CHUNK, work.size // (n_slots + 1))
+    scratch = work[:chunk]
+    for q0 in range(0, size, chunk):
+        length = min(chunk, size - q0)
+        for i in range(n):
+            if slot[i] < 0 or group[i] >= 0:
+                continue
+            out = work[(1 + slot[i]) * chunk : (2 + slot[i]) * chunk]
+            k = 0
+            for j in range(n):
+                if j != i and links[i, j]:
+                    k += 1
+            into_slot = k % 2 == 1
+            a = flat[i][q0:]
+            for j in range(n):
+                if j != i and links[i, j]:
+                    dst = out if into_slot else scratch
+                    _max_into(dst, a, flat[j][q0:], length)
+                    a = dst
+                    into_slot = not into_slot
+        for i in range(n):
+            if slot[i] >= 0:
+                res = work[(1 + slot[i]) * chunk :]
+                mine = flat[i][q0:]
+                for q in range(length):
+                    mine[q] = res[q]
 
 
 @njit(cache=True, inline="always")

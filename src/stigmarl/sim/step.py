@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit
 
 from stigmarl.sim.features import observe
-from stigmarl.sim.fields import diffuse, merge_max
+from stigmarl.sim.fields import diffuse, diffuse_shared, merge_max
 from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.params import (
     COMM,
@@ -276,7 +276,15 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     # Eq. (1) first (it reads only the old fields), then the deposits: straight into the new
     # fields for a drone that alone deposits on its window's cells (always in local comm:
     # each drone writes its own map), through ``delta`` for overlapping windows.
-    diffuse(fields, nxt, p.keep, p.diffusion, live)
+    if p.local:
+        # maps merged into one group at the last step are equal: each is updated once
+        same = st.merge_ids[1]
+        if t == 0:  # (a fresh state: no merge yet)
+            for i in range(n):
+                same[i] = -1
+        diffuse_shared(fields, nxt, p.keep, p.diffusion, live, same)
+    else:
+        diffuse(fields, nxt, p.keep, p.diffusion, live)
     direct = st.lone
     _mark_lone_windows(st.pos, p.sensing_radius, p.local, direct)
     _sense(st, p, t, nxt, direct)
