@@ -55,17 +55,19 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
         src, dst, keep, diff, live: as :func:`diffuse`.
         same: ``(M,) int64`` the first map equal to each map (itself: no known copy).
     """
+    n = src.shape[0]
     live_size = live * src.shape[2] * src.shape[3]
-    flat = dst.reshape(dst.shape[0], dst[0].size)
-    for m in range(src.shape[0]):
-        k = same[m]
-        if 0 <= k < m:
-            mine = flat[m]
-            theirs = flat[k]
-            for q in range(live_size):
-                mine[q] = theirs[q]
-        else:
-            _diffuse_map(src, dst, m, keep, diff, live)
+    flat = dst.reshape(n, dst[0].size)
+    for m in range(n):
+        if 0 <= same[m] < m:
+            continue  # copied from its first map's update
+        _diffuse_map(src, dst, m, keep, diff, live)
+        theirs = flat[m]
+        for k in range(m + 1, n):  # copied while the update is in cache
+            if same[k] == m:
+                mine = flat[k]
+                for q in range(live_size):
+                    mine[q] = theirs[q]
 
 
 @njit(cache=True, inline="always")
