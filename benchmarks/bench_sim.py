@@ -1,8 +1,10 @@
 """Simulator speed on the paper config with random actions, all measured in this run.
 
 Prints the compiled whole-episode rate (global and local comm), the plain-Python reference's
-rate and the ratio, and the PettingZoo-API step rate, each against the issue's target.
-Run: ``.venv/bin/python benchmarks/bench_sim.py [--episodes N] [--reference-episodes N]``.
+rate and the ratio, and the PettingZoo-API step rate, each against the issue's target; then
+the ``large`` preset (100 x 100, 50 drones, 1,000 steps): a ``stigmergy`` episode as run, in
+global comm and in local comm (one map per drone), and their ratio.
+Run: ``.venv/bin/python benchmarks/bench_sim.py [--episodes N] [--large-episodes N]``.
 """
 
 from __future__ import annotations
@@ -28,12 +30,13 @@ def _worlds(cfg, n):
     return [generate_world(cfg, stream(0, "eval_maps", k)) for k in range(n)]
 
 
-def bench_compiled(cfg, worlds, comm, dropout, repeats, full_state=False):
+def bench_compiled(cfg, worlds, comm, dropout, repeats, full_state=False, method="random"):
     comm = Comm(comm, dropout)
     params = pack(cfg, "hybrid", comm)
     run_episode(
         cfg,
         worlds[0],
+        method,
         policy_rng=stream(0, "policy", 0),
         comm_rng=stream(0, "comm", 0),
         comm=comm,
@@ -47,6 +50,7 @@ def bench_compiled(cfg, worlds, comm, dropout, repeats, full_state=False):
             run_episode(
                 cfg,
                 world,
+                method,
                 policy_rng=stream(rep, "policy", k),
                 comm_rng=stream(rep, "comm", k),
                 comm=comm,
@@ -93,6 +97,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--reference-episodes", type=int, default=3)
     ap.add_argument("--env-episodes", type=int, default=6)
+    ap.add_argument("--large-episodes", type=int, default=3, help="large-preset episodes")
     args = ap.parse_args()
     cfg = preset("paper")
     worlds = _worlds(cfg, args.episodes)
@@ -146,6 +151,25 @@ def main() -> None:
         f"PettingZoo parallel API       : {rate:10,.0f} env steps/s "
         f"({rate * cfg.n_drones:,.0f} agent-steps/s)   target >= 20,000: {verdict}"
     )
+    bench_large(args.large_episodes)
+
+
+def bench_large(episodes: int) -> None:
+    """The ``large`` preset: a ``stigmergy`` episode as run, global and local comm."""
+    cfg = preset("large")
+    worlds = _worlds(cfg, episodes)
+    print(
+        f"\nlarge preset: {cfg.height}x{cfg.width}, {cfg.n_drones} drones, {cfg.max_steps:,} "
+        "steps, method 'stigmergy' as run (three layers, no observations)"
+    )
+    glob = float(np.median(bench_compiled(cfg, worlds, "global", 0.0, 1, method="stigmergy")))
+    print(f"compiled episode, global comm : median {glob * 1e3:8.1f} ms")
+    for dropout in (0.0, 0.25):
+        loc = float(np.median(bench_compiled(cfg, worlds, "local", dropout, 1, method="stigmergy")))
+        print(
+            f"compiled episode, local {dropout:<5}: median {loc * 1e3:8.1f} ms   "
+            f"{loc / glob:5.1f}x the global episode (one map per drone, dropout {dropout})"
+        )
 
 
 if __name__ == "__main__":

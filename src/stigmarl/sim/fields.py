@@ -49,7 +49,14 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     """:func:`diffuse` of local maps, each distinct map once: map ``m`` with
     ``0 <= same[m] < m`` is known to equal map ``same[m]`` (a merge group of the last step,
     :func:`merge_max`), so its update is a copy of that map's update (the same cells, the
-    same operations: the same bits).
+    same operations: the same bits). Each copy is made right after its map's update, while
+    that update is still in cache.
+
+    Measured against :func:`diffuse` of every map at commit c3c77ff (``large`` preset, 50
+    random maps, 3 layers, the groups of 101 link patterns of a local ``stigmergy`` episode,
+    same process, 5 interleaved rounds, median, busy host): 1.09 vs 2.19 ms per step at
+    dropout 0 (17.8 of the 50 maps copied per step), 1.40 vs 2.49 ms at dropout 0.25 (9.7
+    copied); the bands of :func:`_strips` are part of both gains.
 
     Args:
         src, dst, keep, diff, live: as :func:`diffuse`.
@@ -212,10 +219,11 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work
     nor ``b``, alternating between the slot and a scratch chunk so that the last pass lands
     in the slot), and only when every group has its result is the chunk written back into
     the maps. Each linked map is so read from memory once and written once, and no copy of
-    the pre-merge maps is made. The previous form copied every linked map to ``spare`` and
-    merged whole maps pass by pass; A/B on 100 link patterns of a ``large`` local
-    ``stigmergy`` episode (dropout 0, 50 maps, 3 layers, same process): see the commit and
-    ``benchmarks/bench_sim.py``.
+    the pre-merge maps is made. The previous form (commit c3c77ff) copied every linked map to
+    ``spare`` and merged whole maps pass by pass: on the links of 101 steps of a ``large``
+    local ``stigmergy`` episode (50 maps, 3 layers, same process, 5 interleaved rounds,
+    median, busy host) this form takes 0.53 vs 1.17 ms per call at dropout 0, 0.54 vs 1.07
+    ms at dropout 0.25.
 
     Args:
         maps: ``(N, 4, H, W)`` maps after the field update; merged in place.

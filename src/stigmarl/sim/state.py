@@ -67,7 +67,7 @@ class State(NamedTuple):
     links: np.ndarray  # (N, N) bool links up this step
     lone: np.ndarray  # (N,) bool no other drone deposits on drone i's window this step
     merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map ((0,) in global comm)
-    merge_ids: np.ndarray  # (2, N) int64 the local merge's neighbourhood masks and groups
+    merge_ids: np.ndarray  # (2, N) int64 the local merge's slots and groups (kept: next update)
     ints: np.ndarray  # (N, N_INTS) int64 per-drone results of the last step (I_*)
     terms: np.ndarray  # (N, R) float64 reward terms of the last step (REWARD_TERMS)
     rewards: np.ndarray  # (N,) float64 rewards of the last step
