@@ -167,7 +167,7 @@ def bench_large(episodes: int) -> None:
     for dropout in (0.0, 0.25):
         loc = float(np.median(bench_compiled(cfg, worlds, "local", dropout, 1, method="stigmergy")))
         print(
-            f"compiled episode, local {dropout:<5}: median {loc * 1e3:8.1f} ms   "
+            f"compiled episode, local {dropout:.2f} : median {loc * 1e3:8.1f} ms   "
             f"{loc / glob:5.1f}x the global episode (one map per drone, dropout {dropout})"
         )
 

@@ -22,13 +22,13 @@ from stigmarl.methods import get_method
 from stigmarl.rollout import Learning, run_episode
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.fields import BAND, merge_max
+from stigmarl.sim.fields import BAND, IN_CACHE_CELLS, diffuse, diffuse_shared, merge_max
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import pack
 from stigmarl.sim.reference import ReferenceEngine
 
 PAPER = EnvConfig()
-# 23 rows: the last band of Eq. (1) is shorter than BAND; r_c = 8 links most drones early on
+# r_c = 8 links most drones early on: many merge groups, hence shared updates
 CROWDED = dataclasses.replace(
     PAPER, height=23, width=29, n_drones=14, max_steps=60, comm_radius=8.0
 )
@@ -57,8 +57,26 @@ MANY = dataclasses.replace(
 FIELDS = ("fields", "feature_values", "rewards", "reward_terms", "state_index", "links", "pos")
 
 
-def test_crowded_band_does_not_divide_the_grid():
-    assert CROWDED.height % BAND != 0
+@pytest.mark.parametrize("live", [3, 4])
+def test_diffuse_shared_in_bands_equals_diffuse(live):
+    """Maps beyond ``IN_CACHE_CELLS`` are updated in bands of ``BAND`` rows (61 rows: the
+    last band is shorter) and a group's maps once: byte for byte the whole-height
+    :func:`diffuse` (itself tested against the literal per-cell update)."""
+    rng = np.random.default_rng(8)
+    shape = (6, 4, 61, 67)
+    assert 61 % BAND != 0 and 6 * 3 * 61 * 67 > IN_CACHE_CELLS
+    src = rng.random(shape) * rng.integers(0, 2, size=shape)
+    src[2] = src[0]
+    src[3] = src[0]
+    src[5] = src[4]
+    same = np.array([-1, -1, 0, 0, -1, 4])
+    want = np.full(shape, 9.0)
+    got = want.copy()
+    keep = np.array([0.95, 0.98, 0.97, 0.96])
+    diff = np.array([0.08, 0.05, 0.06, 0.07])
+    diffuse(src, want, keep, diff, live)
+    diffuse_shared(src, got, keep, diff, live, same)
+    assert got.tobytes() == want.tobytes()
 
 
 def _engines(cfg: EnvConfig, dropout: float, seed: int, features: str = "hybrid"):

@@ -40,8 +40,8 @@ def diffuse(
         diff: ``(4,)`` ``D_k``.
         live: update layers ``0 .. live - 1`` only (the others are left as they are).
     """
-    for m in range(src.shape[0]):
-        _diffuse_map(src, dst, m, keep, diff, live)
+    for m in range(src.shape[0]):  # (one map, or few: in cache, whole-height strips)
+        _diffuse_map(src, dst, m, keep, diff, live, src.shape[2])
 
 
 @njit(cache=True)
@@ -64,11 +64,12 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     """
     n = src.shape[0]
     live_size = live * src.shape[2] * src.shape[3]
+    band = BAND if n * live_size > IN_CACHE_CELLS else src.shape[2]
     flat = dst.reshape(n, dst[0].size)
     for m in range(n):
         if 0 <= same[m] < m:
             continue  # copied from its first map's update
-        _diffuse_map(src, dst, m, keep, diff, live)
+        _diffuse_map(src, dst, m, keep, diff, live, band)
         theirs = flat[m]
         for k in range(m + 1, n):  # copied while the update is in cache
             if same[k] == m:
@@ -78,8 +79,8 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
 
 
 @njit(cache=True, inline="always")
-def _diffuse_map(src, dst, m, keep, diff, live):
-    """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``)."""
+def _diffuse_map(src, dst, m, keep, diff, live, band):
+    """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``), ``band`` rows at a time."""
     n_layers, h, w = src.shape[1:]
     hw = h * w
     flat_src = src.reshape(src.size)  # layers addressed by offset (a row view costs more)
@@ -87,7 +88,7 @@ def _diffuse_map(src, dst, m, keep, diff, live):
     for k in range(live):
         q = m * n_layers + k
         if h >= 2 and w >= 5:
-            _strips(flat_src, flat_dst, np.uint64(q * hw), h, w, keep[k], diff[k])
+            _strips(flat_src, flat_dst, np.uint64(q * hw), h, w, keep[k], diff[k], band)
         else:
             s = flat_src[q * hw : (q + 1) * hw]
             o = flat_dst[q * hw : (q + 1) * hw]
@@ -97,12 +98,16 @@ def _diffuse_map(src, dst, m, keep, diff, live):
 
 
 BAND = 16
-"""Rows per band of :func:`_strips`."""
+"""Rows per band of :func:`_strips` for maps beyond the cache (:func:`diffuse_shared`)."""
+IN_CACHE_CELLS = 1 << 16
+"""Live cells of all maps (512 KiB a buffer) up to which :func:`diffuse_shared` updates in
+whole-height strips: in cache, a band only adds its first row's loads (``diffuse``, one map
+of the ``large`` grid: 47.1 ms against 45.0 ms per global ``stigmergy`` episode in bands)."""
 
 
 @njit(cache=True, inline="always")
-def _strips(s, o, base, h, w, a, d):
-    """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in bands of ``BAND`` rows,
+def _strips(s, o, base, h, w, a, d, band):
+    """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in bands of ``band`` rows,
     each in vertical strips four columns wide.
 
     Each strip runs down the band's rows with two-lane vectors, keeping the current row and
@@ -128,8 +133,8 @@ def _strips(s, o, base, h, w, a, d):
     va = vsplat(a)
     vd = vsplat(d)
     uw = np.uint64(w)
-    for r0 in range(0, h, BAND):
-        rows = (r0, min(h, r0 + BAND))
+    for r0 in range(0, h, band):
+        rows = (r0, min(h, r0 + band))
         _strip(s, o, h, uw, base, rows, True, False, va, vd)
         c = 4
         while c + 4 < w:
