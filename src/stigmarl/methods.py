@@ -47,8 +47,10 @@ MemoryFn = Callable[[KernelParams, World, np.ndarray], Memory]
 
 
 def rule_memory(p: KernelParams, world: World, rng: np.ndarray) -> Memory:
-    """The memory of a method that keeps nothing but its policy stream."""
-    return new_memory(world.starts.shape[0], rng)
+    """The memory of a method that keeps nothing but its policy stream (and, for the random
+    walk, its number of actions from ``random_hover``: read from the memory, so that a
+    decision reads no parameter)."""
+    return new_memory(world.starts.shape[0], rng, moves=p.random_moves)
 
 
 def frontier_memory(p: KernelParams, world: World, rng: np.ndarray) -> Memory:

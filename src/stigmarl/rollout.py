@@ -220,7 +220,9 @@ def run_episode(
                 raise ValueError(
                     "explore_rng: eval_epsilon > 0 needs a generator for the exploration draws"
                 )
-            mem = mem._replace(explore_rng=state_of(explore_rng, "explore_rng"))
+            mem = mem._replace(
+                explore_rng=state_of(explore_rng, "explore_rng"), epsilon=kp.eval_epsilon
+            )
     t_max = config.max_steps
     trace_pos = np.zeros((t_max + 1 if trace else 0, n, 2), dtype=np.int64)
     trace_act = np.zeros((t_max if trace else 0, n), dtype=np.int64)

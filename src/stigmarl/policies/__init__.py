@@ -144,6 +144,8 @@ class Policy:
             mem = self.method.memory(engine.kernel_params, engine.world, np.zeros(4, np.uint64))
             if self.q is not None:
                 mem = mem._replace(q=self.q)
+            if self.explore_rng is not None:  # an evaluation with eval_epsilon > 0
+                mem = mem._replace(epsilon=engine.kernel_params.eval_epsilon)
             self._mem = mem
             self._ctx = new_context(engine.state, engine.kernel_params, mem)
         elif strict and t != self._t + 1:

@@ -410,9 +410,9 @@ def no_after(ctx, actions, t):
 
 @decision_kernel
 def random_decide(ctx, actions):
-    """``random``: :func:`random_actions` on the policy stream, among ``random_moves``
-    actions (``random_hover``)."""
-    random_actions(actions.shape[0], ctx.memory.rng, actions, ctx.params.random_moves)
+    """``random``: :func:`random_actions` on the policy stream, among ``mem.moves`` actions
+    (``random_hover``)."""
+    random_actions(actions.shape[0], ctx.memory.rng, actions, ctx.memory.moves)
 
 
 @decision_kernel
@@ -457,15 +457,15 @@ def stigmergy_decide(ctx, actions):
 
 @decision_kernel
 def q_decide(ctx, actions):
-    """Tabular Q: epsilon-greedy on ``mem.q`` while learning (``mem.epsilon``) and in an
-    evaluation with ``eval_epsilon > 0``, greedy otherwise; keeps the states the actions
-    were taken in for :func:`q_after`."""
+    """Tabular Q: epsilon-greedy on ``mem.q`` with ``mem.epsilon`` while learning and in an
+    evaluation with ``eval_epsilon > 0`` (then ``mem.epsilon``), greedy otherwise; keeps the
+    states the actions were taken in for :func:`q_after`."""
     mem = ctx.memory
-    if mem.learning or ctx.params.eval_epsilon > 0.0:
+    if mem.learning or mem.epsilon > 0.0:
         epsilon_greedy_actions(
             mem.q,
             ctx.state.state_index,
-            mem.epsilon if mem.learning else ctx.params.eval_epsilon,
+            mem.epsilon,
             mem.explore_rng,
             mem.rng,
             actions,

@@ -76,6 +76,7 @@ class Memory(NamedTuple):
     labels: np.ndarray  # (H, W) int64 connected component of each free cell (frontier)
     work: np.ndarray  # (3, C) int64 work space (frontier: BFS queue, marks, parents)
     marks: np.ndarray  # (1,) int64 counter of BFS marks (frontier)
+    moves: int  # the actions a random draw picks among: 5 (with HOVER) or 4 (random)
 
 
 def new_memory(n: int, rng: np.ndarray, **slots: np.ndarray | bool | float) -> Memory:
@@ -98,6 +99,7 @@ def new_memory(n: int, rng: np.ndarray, **slots: np.ndarray | bool | float) -> M
         "labels": np.zeros((0, 0), dtype=np.int64),
         "work": np.zeros((3, 0), dtype=np.int64),
         "marks": np.zeros(1, dtype=np.int64),
+        "moves": 5,
     }
     unknown = set(slots) - set(empty)
     if unknown:

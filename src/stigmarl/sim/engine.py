@@ -136,10 +136,11 @@ class Engine:
         # in step with them
         if self.comm.local:
             write_state(self._comm_rng, self.state.comm_rng, self._comm_saved)
-        for rng, row, saved in zip(
-            self._fault_rngs, self.state.fault_rng, self._fault_saved, strict=False
-        ):
-            write_state(rng, row, saved)
+        if self._fault_rngs:
+            for rng, row, saved in zip(
+                self._fault_rngs, self.state.fault_rng, self._fault_saved, strict=False
+            ):
+                write_state(rng, row, saved)
 
     # ------------------------------------------------------------------ views
     @property

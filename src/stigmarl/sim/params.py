@@ -19,6 +19,7 @@ import numpy as np
 
 from stigmarl.config import CHOICES, EnvConfig
 from stigmarl.sim.comm import COMM_MODES, Comm
+from stigmarl.sim.metrics import failures_on
 
 __all__ = [
     "ACTION_NAMES",
@@ -220,6 +221,7 @@ class KernelParams(NamedTuple):
     failure_rate: float
     hazard_failure_prob: float
     failure_schedule: np.ndarray  # (S, 2) int64 (step, drone), by step then drone
+    failures: bool  # drones can fail (a rate, a hazard probability or a schedule)
     # what the post-move part computes: layers 0 .. live_layers - 1, and OBSERVE_* level
     live_layers: int
     observe: int
@@ -341,6 +343,7 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
         failure_rate=float(config.failure_rate),
         hazard_failure_prob=float(config.hazard_failure_prob),
         failure_schedule=np.array(sorted(config.failure_schedule), dtype=np.int64).reshape(-1, 2),
+        failures=failures_on(config),
         live_layers=N_LAYERS,
         observe=OBSERVE_ALL,
     )

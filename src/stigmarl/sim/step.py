@@ -111,7 +111,7 @@ def move(
         if not working[i]:
             continue
         for j in range(n):
-            if j != i and working[j] and pos[i, 0] == pos[j, 0] and pos[i, 1] == pos[j, 1]:
+            if j != i and pos[i, 0] == pos[j, 0] and pos[i, 1] == pos[j, 1] and working[j]:
                 ints[i, I_COLLIDED] = 1
                 break
 
@@ -122,6 +122,8 @@ def fail_drones(st: State, p: KernelParams, t: int) -> None:
     the draws): each drone working at the start of the step draws from the failures stream
     once if ``failure_rate > 0`` and once more if it entered a hazard and
     ``hazard_failure_prob > 0``; a ``failure_schedule`` entry ``(t, i)`` fails it too."""
+    if not p.failures:
+        return
     working = st.working
     rng = st.fault_rng[F_FAILURES]
     for i in range(working.shape[0]):
@@ -176,7 +178,6 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
     exponential = p.detection == DETECT_EXPONENTIAL
     alarms = p.false_alarm_rate > 0.0
     detect_rng = st.fault_rng[F_DETECTION]
-    alarm_rng = st.fault_rng[F_FALSE_ALARMS]
     for i in range(pos.shape[0]):
         ints[i, I_NEW_CELLS] = 0
         ints[i, I_NEW_VICTIMS] = 0
@@ -216,15 +217,31 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
                             counters[C_DETECTED] += 1
                         n_vic += 1
                         tgt[m, VICTIM, rr, cc] += dep_vic
-                elif alarms and kind != OBSTACLE:
-                    if next_double(alarm_rng) < p.false_alarm_rate:
-                        tgt[m, VICTIM, rr, cc] += dep_vic
-                        st.alarm_step[rr, cc] = t
-                        st.stats[S_FALSE_ALARMS] += 1
                 if kind == HAZARD:
                     tgt[m, RISK, rr, cc] += dep_risk
         ints[i, I_NEW_CELLS] = n_cells
         ints[i, I_NEW_VICTIMS] = n_vic
+        if alarms:  # (a pass of its own: the main loop stays as it is without them)
+            _false_alarms(st, p, t, tgt, m, r, c)
+
+
+@njit(cache=True, inline="always")
+def _false_alarms(st: State, p: KernelParams, t: int, tgt: np.ndarray, m, r: int, c: int) -> None:  # noqa: ANN001
+    """False alarms of the drone at ``(r, c)`` writing map ``m``: one draw per free cell
+    without a victim of its window, row-major; an alarm deposits the victim pheromone."""
+    kinds = st.kinds
+    h, w = kinds.shape
+    rs = p.sensing_radius
+    rng = st.fault_rng[F_FALSE_ALARMS]
+    for row in range(max(0, r - rs), min(h, r + rs + 1)):
+        rr = np.uint64(row)
+        for col in range(max(0, c - rs), min(w, c + rs + 1)):
+            cc = np.uint64(col)
+            if st.victim_at[rr, cc] < 0 and kinds[rr, cc] != OBSTACLE:
+                if next_double(rng) < p.false_alarm_rate:
+                    tgt[m, VICTIM, rr, cc] += p.deposit_victim
+                    st.alarm_step[rr, cc] = t
+                    st.stats[S_FALSE_ALARMS] += 1
 
 
 @njit(cache=True, inline="always")
@@ -288,7 +305,7 @@ def _links(st: State, p: KernelParams) -> None:
             dr = pos[i, 0] - pos[j, 0]
             dc = pos[i, 1] - pos[j, 1]
             d = math.sqrt(dr * dr + dc * dc)
-            within = working[i] and working[j] and d <= p.comm_radius
+            within = d <= p.comm_radius and working[i] and working[j]
             up = within
             if within and p.local:
                 up = _link_up(st, p, q, d)
