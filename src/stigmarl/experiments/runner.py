@@ -683,9 +683,9 @@ def _assemble(
             train_logs[job.method, job.seed] = np.array([float(r["team_return"]) for r in rows])
             continue
         lines = (folder / "episodes.csv").read_text().splitlines(keepends=True)
-        if header is None:
-            header = lines[0]
-            text.write(header)
+        if header is None:  # (the current names of columns an earlier version named)
+            header = ",".join(OLD_COLUMNS.get(c, c) for c in lines[0].rstrip("\n").split(","))
+            text.write(header + "\n")
         text.write("".join(lines[1:]))
         records.extend(_read_records(folder / "episodes.csv"))
         curves.append(load_npz(folder / "curves.npz")["coverage"])
