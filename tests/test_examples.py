@@ -40,9 +40,13 @@ def test_custom_method_example_writes_its_episodes(tmp_path, capsys):
     cfg = stigmarl.preset("smoke")
     for r in rows:
         s, k = int(r["run_seed"]), int(r["map_index"])
-        policy_rng, comm_rng = run_streams(0, s, k)
+        streams = run_streams(0, s, k)
         res = run_episode(
-            cfg, eval_world(cfg, 0, k), "victim_scent", policy_rng=policy_rng, comm_rng=comm_rng
+            cfg,
+            eval_world(cfg, 0, k),
+            "victim_scent",
+            policy_rng=streams.policy,
+            comm_rng=streams.comm,
         )
         assert float(r["coverage_pct"]) == res.metrics["coverage_pct"]
 
