@@ -68,7 +68,7 @@ class Memory(NamedTuple):
     touched: np.ndarray  # (T, S) bool Q rows updated while learning
     prev_state: np.ndarray  # (N,) int64 Table 3 states before the step (learning)
     learning: bool  # epsilon-greedy with Q updates (training) instead of greedy
-    epsilon: float  # exploration probability of this episode (learning)
+    epsilon: float  # exploration probability (learning; or evaluation with eval_epsilon > 0)
     learning_rate: float  # Q-learning step size (learning)
     discount: float  # Q-learning discount (learning)
     known: np.ndarray  # (K, H, W) bool cells known as covered (frontier: 1 map, or N local)
