@@ -984,3 +984,10 @@ def test_false_alarms_count_their_grid_in_the_memory_estimate() -> None:
     cfg = preset("paper")
     more = memory_estimate(cfg.replace(false_alarm_rate=0.1))["grid arrays"]
     assert more - memory_estimate(cfg)["grid arrays"] == cfg.height * cfg.width * 8
+
+
+def test_gilbert_elliott_links_count_their_pair_arrays_in_the_memory_estimate() -> None:
+    cfg = preset("paper")
+    more = memory_estimate(cfg.replace(link_model="gilbert_elliott"))["drone arrays"]
+    pairs = cfg.n_drones * (cfg.n_drones - 1) // 2
+    assert more - memory_estimate(cfg)["drone arrays"] == pairs * (8 + 1)

@@ -543,9 +543,12 @@ def memory_estimate(
         "pheromone maps": (3 * maps + local) * N_LAYERS * cells * _F64,
         # kinds (int8), victim_at and cover_step (int64); with false alarms their steps
         "grid arrays": cells * (1 + (3 if cfg.false_alarm_rate > 0 else 2) * _F64),
-        # links (bool) and link draws (float64) per pair; the per-drone rows (features,
-        # reward terms, results: fewer than 64 numbers each)
-        "drone arrays": n * n + n * (n - 1) // 2 * _F64 + n * 64 * _F64,
+        # links (bool) and link draws (float64) per pair, with Gilbert-Elliott links a second
+        # draw and the chain's state (bool) per pair; the per-drone rows (features, reward
+        # terms, results: fewer than 64 numbers each)
+        "drone arrays": n * n
+        + n * (n - 1) // 2 * (_F64 + (_F64 + 1 if cfg.link_model == "gilbert_elliott" else 0))
+        + n * 64 * _F64,
         "coverage curve": cfg.max_steps * _F64,
         # Q values (float64 per action) and the touched flag of every state
         "Q-tables": q_tables * _q_states(cfg) * (len(ACTION_NAMES) * _F64 + 1),
