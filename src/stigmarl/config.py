@@ -37,6 +37,7 @@ __all__ = [
     "CHOICES",
     "FAULT_KEYS",
     "LINK_KEYS",
+    "LINK_MODEL_KEYS",
     "INT_RANGES",
     "MAX_BATTERY_BINS",
     "MAX_BIN_EDGES",
@@ -365,9 +366,11 @@ LINK_KEYS: dict[str, tuple[str, ...]] = {
 }
 """The keys of each link model but ``iid`` (whose one parameter is the comm's ``dropout``)."""
 
+LINK_MODEL_KEYS = ("link_model", *(k for keys in LINK_KEYS.values() for k in keys))
+"""``link_model`` and every link model's keys: what a global-comm run leaves out."""
+
 FAULT_KEYS = (
-    "link_model",
-    *(k for keys in LINK_KEYS.values() for k in keys),
+    *LINK_MODEL_KEYS,
     "detection_model",
     "pod_at_zero",
     "pod_range",

@@ -59,8 +59,8 @@ from stigmarl.io import folder_lock
 from stigmarl.methods import get_method, learned_methods
 from stigmarl.rollout import Learning, run_episode
 from stigmarl.seeding import fault_streams, stream
-from stigmarl.sim.episode import draws_faults
 from stigmarl.sim.maps import world_for
+from stigmarl.sim.metrics import draws_faults
 from stigmarl.sim.params import n_states, pack
 
 __all__ = [

@@ -16,7 +16,7 @@ from numba import njit
 from stigmarl.config import EnvConfig
 from stigmarl.seeding import FAULT_STREAMS
 from stigmarl.sim.maps import World
-from stigmarl.sim.metrics import METRIC_NAMES, failures_on
+from stigmarl.sim.metrics import METRIC_NAMES, draws_faults
 from stigmarl.sim.params import KernelParams
 from stigmarl.sim.pcg64 import read_state
 from stigmarl.sim.state import (
@@ -173,11 +173,6 @@ def fault_states(faults: Sequence[np.random.Generator]) -> tuple[np.ndarray, lis
         out[k], keep = read_state(rng, f"fault_rngs[{name}]")
         saved.append(keep)
     return out, saved
-
-
-def draws_faults(config: EnvConfig) -> bool:
-    """Whether a run of ``config`` draws from the fault streams."""
-    return config.detection_model != "perfect" or config.false_alarm_rate > 0 or failures_on(config)
 
 
 def check_world(config: EnvConfig, world: World) -> None:

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from stigmarl.config import EnvConfig
 
-__all__ = ["FAULT_METRICS", "METRIC_NAMES", "failures_on", "metric_names"]
+__all__ = ["FAULT_METRICS", "METRIC_NAMES", "draws_faults", "failures_on", "metric_names"]
 
 METRIC_NAMES = (
     "coverage_pct",
@@ -38,6 +38,12 @@ def failures_on(config: EnvConfig) -> bool:
     return (
         config.failure_rate > 0 or config.hazard_failure_prob > 0 or bool(config.failure_schedule)
     )
+
+
+def draws_faults(config: EnvConfig) -> bool:
+    """Whether a run of ``config`` draws from the fault streams (exponential detection, false
+    alarms, failures; the link models draw from the comm stream)."""
+    return config.detection_model != "perfect" or config.false_alarm_rate > 0 or failures_on(config)
 
 
 def metric_names(config: EnvConfig) -> tuple[str, ...]:

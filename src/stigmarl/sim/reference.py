@@ -59,7 +59,7 @@ import numpy as np
 
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import HAZARD, OBSTACLE, World
-from stigmarl.sim.metrics import failures_on, metric_names
+from stigmarl.sim.metrics import draws_faults, metric_names
 from stigmarl.sim.params import check_link_model
 
 if TYPE_CHECKING:
@@ -242,9 +242,7 @@ class ReferenceEngine:
         when one that draws is on.
         """
         cfg = self.config
-        if fault_rngs is None and (
-            cfg.detection_model != "perfect" or cfg.false_alarm_rate > 0 or failures_on(cfg)
-        ):
+        if fault_rngs is None and draws_faults(cfg):
             raise ValueError("fault_rngs: the config's fault models need their streams")
         self._detect_rng, self._alarm_rng, self._fail_rng = fault_rngs or (None, None, None)
         kinds = np.asarray(world.kinds)
