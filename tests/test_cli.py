@@ -233,6 +233,23 @@ def test_evaluate_under_fault_models_records_their_metrics(capsys, tmp_path):
     assert header.endswith(",team_return")  # SPEC's world: SPEC's columns
 
 
+def test_delay_and_corruption_run_in_local_comm_and_are_refused_in_global(capsys, tmp_path):
+    keys = "--set comm_delay=2 --set comm_delay_jitter=1 --set map_corruption=0.05"
+    code, out, err = _run(
+        capsys, *argv(f"run --method stigmergy --preset smoke --comm local --json {keys}")
+    )
+    assert code == 0, err
+    plain = _run(capsys, *argv("run --method stigmergy --preset smoke --comm local --json"))[1]
+    assert json.loads(out) != json.loads(plain)  # the delay changes the run
+    code, _, err = _run(
+        capsys, *argv(f"evaluate --method stigmergy --preset smoke --out {tmp_path / 'e'} {keys}")
+    )
+    assert code == 2 and err.strip() == (
+        "stigmarl: error: comm_delay: 2 needs comm='local' (global comm has no links)"
+    )
+    assert not (tmp_path / "e").exists()
+
+
 # ---------------------------------------------------------------------- the one error path
 @pytest.mark.parametrize(
     "words,needle",

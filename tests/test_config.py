@@ -81,6 +81,9 @@ PAPER_VALUES = {
     "ge_loss_bad": 1.0,
     "link_steepness": 10.0,
     "link_midpoint": 0.8,
+    "comm_delay": 0,
+    "comm_delay_jitter": 0,
+    "map_corruption": 0.0,
     "detection_model": "perfect",
     "pod_at_zero": 1.0,
     "pod_range": 2.0,
@@ -263,6 +266,12 @@ ERROR_CASES = [
     pytest.param(
         {"link_model": "distance", "link_steepness": -1.0}, "link_steepness", id="steep-negative"
     ),
+    pytest.param({"comm_delay": -1}, "comm_delay", id="delay-negative"),
+    pytest.param({"comm_delay": 1.5}, "comm_delay", id="delay-not-integer"),
+    pytest.param({"comm_delay_jitter": -2}, "comm_delay_jitter", id="jitter-negative"),
+    pytest.param({"comm_delay": 400, "comm_delay_jitter": 100}, "comm_delay", id="delay-past-end"),
+    pytest.param({"map_corruption": 1.2}, "map_corruption", id="corruption-above-1"),
+    pytest.param({"map_corruption": -0.1}, "map_corruption", id="corruption-negative"),
     pytest.param({"pod_range": 3.0}, "pod_range", id="pod-key-without-its-model"),
     pytest.param({"pod_at_zero": 0.5}, "pod_at_zero", id="pod0-key-without-its-model"),
     pytest.param(
@@ -991,3 +1000,31 @@ def test_gilbert_elliott_links_count_their_pair_arrays_in_the_memory_estimate() 
     more = memory_estimate(cfg.replace(link_model="gilbert_elliott"))["drone arrays"]
     pairs = cfg.n_drones * (cfg.n_drones - 1) // 2
     assert more - memory_estimate(cfg)["drone arrays"] == pairs * (8 + 1)
+
+
+@pytest.mark.parametrize(
+    ("keys", "kept"),
+    [
+        ({}, 0),
+        ({"comm_delay": 5}, 6),
+        ({"comm_delay": 2, "comm_delay_jitter": 3}, 6),
+        ({"map_corruption": 0.1}, 1),
+    ],
+)
+def test_sent_maps_count_in_the_memory_estimate(keys, kept) -> None:
+    from stigmarl.sim.maps import generate_world
+    from stigmarl.sim.params import pack
+    from stigmarl.sim.state import new_state
+
+    cfg = preset("smoke").replace(**keys)
+    world = generate_world(cfg, np.random.default_rng(0))
+    st_ = new_state(pack(cfg, comm="local").kernel, world, np.zeros(4))
+    assert st_.sent.shape[0] == kept
+    got = memory_estimate(cfg, local=True)["sent maps"]
+    assert got == st_.sent.nbytes + st_.sent_max.nbytes + st_.ages.nbytes
+    assert memory_estimate(cfg, local=False)["sent maps"] == 0  # (global comm: none)
+
+
+def test_large_with_a_delay_of_5_fits_in_1_gb() -> None:
+    cfg = preset("large").replace(comm_delay=5)
+    assert sum(memory_estimate(cfg, local=True).values()) < 10**9

@@ -142,7 +142,7 @@ def test_env_streams_spawn_from_the_seed() -> None:
     assert maps.bit_generator.state == np.random.PCG64(ref_maps).state
     assert comm.bit_generator.state == np.random.PCG64(ref_comm).state
     assert [f.bit_generator.state for f in faults] == [np.random.PCG64(r).state for r in ref_faults]
-    assert len(faults) == len(FAULT_STREAMS) == 3
+    assert len(faults) == len(FAULT_STREAMS) == 5
 
 
 def test_fault_streams_are_named_streams() -> None:

@@ -33,6 +33,7 @@ from stigmarl.config import (
     EnvConfig,
     check_fits,
     load_config,
+    local_comm_keys_set,
     parse_overrides,
 )
 from stigmarl.config import resolve_config as _resolve_env
@@ -593,10 +594,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     protocol, env, tc = resolve_protocol(args.preset, args.config, args.overrides)
     out = args.out or Path("results") / args.preset
-    if env.link_model != "iid":
+    if local_comm_keys_set(env):
         print(
-            f"stigmarl: note: link_model {env.link_model!r} applies to the local-comm runs (the "
-            "dropout sweep); the global-comm runs have no links",
+            f"stigmarl: note: {', '.join(local_comm_keys_set(env))} apply to the local-comm runs "
+            "(the dropout sweep); the global-comm runs have no links",
             file=sys.stderr,
         )
     progress = _JobProgress(f"reproduce {args.preset}")
@@ -680,10 +681,10 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
     study = load_study(args.file)
     out = args.out or Path("results") / "studies" / args.file.stem
-    if any(c.env.link_model != "iid" and not c.comm.local for c in study.conditions):
+    if any(local_comm_keys_set(c.env) and not c.comm.local for c in study.conditions):
         print(
-            "stigmarl: note: the link model applies to the study's local-comm conditions; "
-            "its global-comm conditions have no links",
+            "stigmarl: note: the link keys (link model, delay, corruption) apply to the "
+            "study's local-comm conditions; its global-comm conditions have no links",
             file=sys.stderr,
         )
     options = RunOptions(args.workers, args.backend, args.ray_address, args.resume).checked()

@@ -38,6 +38,7 @@ __all__ = [
     "FAULT_KEYS",
     "LINK_KEYS",
     "LINK_MODEL_KEYS",
+    "LOCAL_COMM_KEYS",
     "INT_RANGES",
     "MAX_BATTERY_BINS",
     "MAX_BIN_EDGES",
@@ -58,10 +59,12 @@ __all__ = [
     "EnvConfig",
     "check_fits",
     "load_config",
+    "local_comm_keys_set",
     "memory_estimate",
     "parse_overrides",
     "preset",
     "resolve_config",
+    "sent_maps_kept",
 ]
 
 
@@ -187,6 +190,15 @@ class EnvConfig:
     1 / (1 + exp(link_steepness * (d / comm_radius - link_midpoint)))."""
     link_midpoint: float = 0.8
     """Distance links: the fraction of comm_radius at which a link is up half the time."""
+    comm_delay: int = 0
+    """Local comm: a drone merges the map its neighbour held this many steps ago (plus the
+    jitter); a message from before the episode's start is the empty map."""
+    comm_delay_jitter: int = 0
+    """Local comm: each link's message is older by a further U{0 .. comm_delay_jitter} steps,
+    drawn per receiving drone, link and step."""
+    map_corruption: float = 0.0
+    """Local comm: each cell of each received map, independently per link and step, arrives
+    with a value drawn uniformly in [0, that layer's maximum in the sent map) instead."""
     detection_model: str = "perfect"
     """``perfect`` (every victim in the sensing window is detected) or ``exponential`` (a
     victim at Chebyshev distance d in the window is detected in a step with probability
@@ -367,10 +379,20 @@ LINK_KEYS: dict[str, tuple[str, ...]] = {
 """The keys of each link model but ``iid`` (whose one parameter is the comm's ``dropout``)."""
 
 LINK_MODEL_KEYS = ("link_model", *(k for keys in LINK_KEYS.values() for k in keys))
-"""``link_model`` and every link model's keys: what a global-comm run leaves out."""
+"""``link_model`` and every link model's keys."""
+
+LOCAL_COMM_KEYS = (*LINK_MODEL_KEYS, "comm_delay", "comm_delay_jitter", "map_corruption")
+"""The fault keys of the links (the link model, message delay, map corruption): read by
+local comm only, so what a global-comm run leaves out."""
+
+
+def local_comm_keys_set(cfg: EnvConfig) -> tuple[str, ...]:
+    """The :data:`LOCAL_COMM_KEYS` that ``cfg`` sets to something other than the default."""
+    return tuple(k for k in LOCAL_COMM_KEYS if getattr(cfg, k) != _DEFAULTS[k])
+
 
 FAULT_KEYS = (
-    *LINK_MODEL_KEYS,
+    *LOCAL_COMM_KEYS,
     "detection_model",
     "pod_at_zero",
     "pod_range",
@@ -510,6 +532,8 @@ INT_RANGES: dict[str, tuple[int, int]] = {
     "sensing_radius": (0, MAX_RADIUS),
     "cone_depth": (1, MAX_RADIUS),
     "battery_bins": (1, MAX_BATTERY_BINS),
+    "comm_delay": (0, MAX_STEPS),
+    "comm_delay_jitter": (0, MAX_STEPS),
 }
 """Inclusive ``(lowest, highest)`` value of every integer key of :class:`EnvConfig`."""
 
@@ -519,6 +543,15 @@ this machine's memory, so a config accepted on one machine is accepted on every 
 protocol running several jobs at once needs it once per worker."""
 
 _F64 = 8  # bytes of a float64 / int64
+
+
+def sent_maps_kept(cfg: EnvConfig, local: bool = True) -> int:
+    """How many of its sent maps each drone's ring keeps (``State.sent``): with message
+    delay or map corruption on (local comm), those of the last ``comm_delay +
+    comm_delay_jitter + 1`` steps, the oldest a message can carry; otherwise none."""
+    if not local or (cfg.comm_delay, cfg.comm_delay_jitter, cfg.map_corruption) == (0, 0, 0):
+        return 0
+    return cfg.comm_delay + cfg.comm_delay_jitter + 1
 
 
 def memory_estimate(
@@ -532,14 +565,15 @@ def memory_estimate(
     rule-based method, one per drone or one shared for a learned method), each counted over
     the full Table 3 state space (the ``hybrid`` features, the largest); ``trace`` counts
     the positions and actions of every step that a replay records
-    (:func:`stigmarl.rollout.run_episode` with ``trace=True``). A new array of a run (e.g.
-    the rings of delayed maps) is one more entry here.
+    (:func:`stigmarl.rollout.run_episode` with ``trace=True``). A new array of a run is one
+    more entry here.
     """
     from stigmarl.sim.params import ACTION_NAMES, N_LAYERS
 
     cells = cfg.height * cfg.width
     n = cfg.n_drones
     maps = n if local else 1
+    kept = sent_maps_kept(cfg, local)
     return {
         # State.bufs (current and next fields) and State.delta: 3 maps of 4 float64 layers;
         # in local comm one more, the merge's work map (State.merge_work)
@@ -552,6 +586,9 @@ def memory_estimate(
         "drone arrays": n * n
         + n * (n - 1) // 2 * (_F64 + (_F64 + 1 if cfg.link_model == "gilbert_elliott" else 0))
         + n * 64 * _F64,
+        # the maps the drones sent at the last steps (State.sent), their layer maxima and the
+        # ages of the messages merged (State.ages)
+        "sent maps": (kept * n * N_LAYERS * (cells + 1) + (n * n if kept else 0)) * _F64,
         "coverage curve": cfg.max_steps * _F64,
         # Q values (float64 per action) and the touched flag of every state
         "Q-tables": q_tables * _q_states(cfg) * (len(ACTION_NAMES) * _F64 + 1),
@@ -701,6 +738,17 @@ def _check_fault_keys(c: EnvConfig) -> None:
         "ge_p_bad and ge_p_good cannot both be 0 (the chain would have no stationary state)",
     )
     _require(c.link_steepness >= 0, "link_steepness", f"must be >= 0, got {c.link_steepness}")
+    _require(
+        c.comm_delay + c.comm_delay_jitter < c.max_steps,
+        "comm_delay",
+        f"comm_delay + comm_delay_jitter = {c.comm_delay + c.comm_delay_jitter} must be below "
+        f"max_steps = {c.max_steps} (no message would ever arrive)",
+    )
+    _require(
+        0.0 <= c.map_corruption <= 1.0,
+        "map_corruption",
+        f"must be in [0, 1], got {c.map_corruption}",
+    )
     for model, keys in LINK_KEYS.items():
         if c.link_model != model:
             for key in keys:

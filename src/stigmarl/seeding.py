@@ -26,6 +26,8 @@ STREAMS = (
     "detection",
     "false_alarms",
     "failures",
+    "delay_jitter",
+    "map_corruption",
 )
 """Names of the independent streams, in spawn-key order (append only: order is the key)."""
 
@@ -46,9 +48,10 @@ def stream(seed: int, name: str, *keys: int) -> np.random.Generator:
 
 _INDEX = {name: i for i, name in enumerate(STREAMS)}
 
-FAULT_STREAMS = ("detection", "false_alarms", "failures")
+FAULT_STREAMS = ("detection", "false_alarms", "failures", "delay_jitter", "map_corruption")
 """The streams of the fault and sensing models that draw (exponential detection, false
-alarms, drone failures), one per model, in the order every engine takes them."""
+alarms, drone failures, message delay jitter, map corruption), one per model, in the order
+every engine takes them."""
 
 
 def fault_streams(seed: int, *keys: int) -> tuple[np.random.Generator, ...]:

@@ -144,3 +144,17 @@ def test_a_link_model_applies_to_the_local_comm_runs_only():
     assert {j.key for j in glob} <= clean  # the global runs are SPEC's runs
     with pytest.raises(ConfigError, match="dropouts: read by link_model = 'iid' only"):
         resolve_protocol("smoke", overrides=["link_model=distance"])
+
+
+def test_delay_and_corruption_apply_to_the_local_comm_runs_only():
+    from stigmarl.experiments.protocol import build_jobs
+
+    over = ["comm_delay=2", "comm_delay_jitter=1", "map_corruption=0.05"]
+    jobs = build_jobs(*resolve_protocol("smoke", overrides=over))
+    local = [j for j in jobs if j.kind == "eval" and j.comm.local]
+    glob = [j for j in jobs if j.kind == "eval" and not j.comm.local]
+    assert local and all(j.spec["env"]["comm_delay"] == 2 for j in local)
+    assert all(j.spec["env"]["map_corruption"] == 0.05 for j in local)
+    assert glob and all("comm_delay" not in j.spec["env"] for j in glob)
+    clean = {j.key for j in build_jobs(*resolve_protocol("smoke"))}
+    assert {j.key for j in glob} <= clean and not {j.key for j in local} & clean

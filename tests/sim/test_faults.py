@@ -402,3 +402,172 @@ def test_compiled_equals_reference_with_each_link_model(link_model, preset_name,
         ref.step(actions[t])
         assert_same_state(fast, ref, t + 1)
     assert_same_metrics(fast.metrics(), ref.metrics())
+
+
+# ---------------------------------------------------------------------- delay and corruption
+@pytest.mark.parametrize("engine_cls", ENGINES)
+@pytest.mark.parametrize("k", [1, 3])
+def test_a_delayed_link_shows_the_neighbours_map_of_exactly_k_steps_ago(engine_cls, k) -> None:
+    # drone 0 hovers at (0, 0); drone 1, in range, walks east. Without evaporation and
+    # diffusion a cell's pheromone is the sum of its deposits so far, so on the cells drone 0
+    # never senses (columns 2..) its map is exactly drone 1's map of step t - k, and empty
+    # before step k. (With evaporation a delayed echo of drone 1's own older map, decayed
+    # fewer times than drone 1's own copy, would raise it.)
+    rows = ["D.D.........", "............", "............"]
+    keys = {"comm_radius": 20.0, "diffusion": [0.0] * 4, "evaporation": [0.0] * 4}
+    world, cfg = scene(rows, max_steps=12, comm_delay=k, **keys)
+    eng = start(engine_cls, world, cfg, comm="local")
+    lone = engine_cls(cfg.replace(comm_delay=0, comm_radius=0.0), comm="local")
+    lone.reset(world, np.random.default_rng(99))  # drone 1's own maps: no merge
+    far = np.s_[:3, :, cfg.sensing_radius + 1 :]  # (layers 0..2: the comm layer counts links)
+    sent = [lone.fields[1][far].copy()]
+    for t in range(1, cfg.max_steps + 1):
+        eng.step([HOVER, E])
+        lone.step([HOVER, E])
+        sent.append(lone.fields[1][far].copy())
+        assert (eng.ages[0, 1], eng.ages[1, 0], eng.ages[0, 0]) == (k, k, -1)
+        if t < k:
+            assert not eng.fields[0][far].any()
+        else:
+            np.testing.assert_array_equal(eng.fields[0][far], sent[t - k])
+    assert sent[cfg.max_steps - k].any()
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_jitter_draws_each_message_age_from_its_own_stream(engine_cls) -> None:
+    world, cfg = scene(["D.D.D", ".....", "....."], max_steps=40, comm_delay=2, comm_delay_jitter=3)
+    eng = start(engine_cls, world, cfg, seed=6, comm="local")
+    u = streams(6)[FAULT_STREAMS.index("delay_jitter")]
+    ages = []
+    for t in range(cfg.max_steps + 1):  # the reset merges too
+        if t > 0:
+            eng.step([HOVER] * 3)
+        want = np.full((3, 3), -1)
+        for i in range(3):  # receivers in order, their links in order
+            for j in range(3):
+                if i != j and eng.links[i, j]:
+                    want[i, j] = 2 + int(u.random() * 4)
+        np.testing.assert_array_equal(eng.ages, want)
+        ages += list(want[want >= 0])
+    assert sorted(set(ages)) == [2, 3, 4, 5]
+
+
+def _merged_corruption(engine_cls, p: float, seed: int) -> tuple:
+    """An engine after its reset's merge of two maps, and one of the same world without
+    links (the maps as sent)."""
+    rows = ["D......", ".......", ".......", "......D"]
+    world, cfg = scene(rows, max_steps=3, comm_radius=20.0, sensing_radius=3, map_corruption=p)
+    eng = start(engine_cls, world, cfg, seed=seed, comm="local")
+    lone = engine_cls(cfg.replace(map_corruption=0.0, comm_radius=0.0), comm="local")
+    lone.reset(world, np.random.default_rng(99))
+    return eng, lone
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_corruption_one_replaces_every_cell_by_a_uniform_draw_up_to_the_layer_max(
+    engine_cls,
+) -> None:
+    eng, lone = _merged_corruption(engine_cls, 1.0, seed=2)
+    own, theirs = lone.fields[0], lone.fields[1]
+    rng = streams(2)[FAULT_STREAMS.index("map_corruption")]
+    # receiver 0 first: per cell a gap draw (gap 0) and a value draw, 4 layers, then the
+    # final gap draw; then receiver 1
+    msg = np.empty_like(theirs)
+    top = theirs.reshape(4, -1).max(axis=1)
+    for q in range(msg.size):
+        rng.random()
+        msg.reshape(-1)[q] = rng.random() * top[q // theirs[0].size]
+    # (layers 0..2: the comm layer counts the links, which the lone run has none of)
+    np.testing.assert_array_equal(eng.fields[0][:3], np.maximum(own, msg)[:3])
+    assert (msg[0] < top[0]).all() and (msg[0] > top[0] / 2).any() and not msg[1:3].any()
+
+
+def test_corruption_rate_is_the_fraction_of_cells_replaced() -> None:
+    # the reference's gap process corrupts each cell independently with probability p
+    from stigmarl.sim.reference import ReferenceEngine as Ref
+
+    p = 0.05
+    world, cfg = scene(["D....", ".....", "....D"], max_steps=3, map_corruption=p)
+    ref = Ref(cfg, comm="local")
+    ref.reset(world, np.random.default_rng(0), streams(3))
+    ref._sent[ref.t] = np.ones((3, 4, 3, 5))  # every cell 1: a corrupted one is below 1
+    hits, n = 0, 0
+    for _ in range(4000):
+        ref.t = 0
+        msg = ref._message(0, 1)
+        hits += int((msg < 1).sum())
+        n += msg.size
+    se = math.sqrt(p * (1 - p) / n)
+    assert abs(hits / n - p) < 4 * se, (hits / n, p)
+
+
+def test_delay_and_corruption_need_local_comm() -> None:
+    for key, value in (("comm_delay", 2), ("comm_delay_jitter", 1), ("map_corruption", 0.1)):
+        cfg = preset("smoke").replace(**{key: value})
+        for engine_cls in ENGINES:
+            with pytest.raises(ValueError, match=f"{key}: {value!r} needs comm='local'"):
+                engine_cls(cfg)
+
+
+DELAY_AND_CORRUPTION = {"comm_delay": 2, "comm_delay_jitter": 2, "map_corruption": 0.03}
+
+
+@pytest.mark.parametrize("link_model", ["iid", "gilbert_elliott"])
+@pytest.mark.parametrize(("preset_name", "seed"), [("smoke", 0), ("paper", 1)])
+def test_compiled_equals_reference_with_delay_and_corruption(link_model, preset_name, seed) -> None:
+    from stigmarl.sim.engine import Engine
+    from tests.sim.test_engine_reference import assert_same_metrics, assert_same_state
+
+    cfg = preset(preset_name).replace(link_model=link_model, **DELAY_AND_CORRUPTION, **EVERY_MODEL)
+    if preset_name == "paper":
+        cfg = cfg.replace(max_steps=60)
+    world = generate_world(cfg, np.random.default_rng(seed))
+    dropout = 0.2 if link_model == "iid" else None
+    fast = Engine(cfg, comm="local", dropout=dropout)
+    ref = ReferenceEngine(cfg, comm="local", dropout=dropout or 0.0)
+    fast.reset(world, np.random.default_rng(seed), streams(seed))
+    ref.reset(world, np.random.default_rng(seed), streams(seed))
+    actions = np.random.default_rng(seed + 3).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    oldest = 0
+    for t in range(cfg.max_steps):
+        fast.step(actions[t])
+        ref.step(actions[t])
+        assert_same_state(fast, ref, t + 1)
+        np.testing.assert_array_equal(fast.ages, ref.ages)
+        oldest = max(oldest, int(fast.ages.max()))
+    assert_same_metrics(fast.metrics(), ref.metrics())
+    assert oldest == 4  # (comm_delay + comm_delay_jitter)
+
+
+@pytest.mark.parametrize("method", ["random", "stigmergy", "hybrid"])
+def test_whole_episode_equals_the_engine_with_delay_and_corruption(method: str) -> None:
+    from stigmarl.rollout import run_episode
+    from stigmarl.sim.engine import Engine
+
+    cfg = preset("smoke").replace(**DELAY_AND_CORRUPTION)
+    world = generate_world(cfg, np.random.default_rng(5))
+    q = None
+    if method == "hybrid":
+        from stigmarl.sim.params import n_states
+
+        q = np.random.default_rng(0).random((1, n_states(cfg, "hybrid"), 5))
+    res = run_episode(
+        cfg,
+        world,
+        method,
+        policy_rng=np.random.default_rng(1),
+        comm_rng=np.random.default_rng(2),
+        comm="local",
+        dropout=0.1,
+        fault_rngs=streams(3),
+        q=q,
+        trace=True,
+    )
+    eng = Engine(cfg, comm="local", dropout=0.1)
+    eng.reset(world, np.random.default_rng(2), streams(3))
+    for t, a in enumerate(res.actions):
+        eng.step(a)
+        np.testing.assert_array_equal(eng.pos, res.positions[t + 1])
+    got = eng.metrics()
+    curve = got.pop("coverage_curve")
+    assert got == res.metrics and curve.tobytes() == res.coverage_curve.tobytes()

@@ -17,7 +17,7 @@ from typing import Any
 from stigmarl import __version__
 from stigmarl.config import (
     FAULT_KEYS,
-    LINK_MODEL_KEYS,
+    LOCAL_COMM_KEYS,
     MAX_EPISODES,
     MAX_EVAL_MAPS,
     MAX_RUN_SEEDS,
@@ -259,7 +259,7 @@ def plan_jobs(
     reads in evaluation (a training job none), so the random walk has one key under any
     ``eval_epsilon``. Training jobs train without the fault models
     (:data:`~stigmarl.config.FAULT_KEYS`); evaluation jobs run under them, global-comm ones
-    without the link model (:data:`~stigmarl.config.LINK_MODEL_KEYS`: no link can fail there).
+    without the link keys (:data:`~stigmarl.config.LOCAL_COMM_KEYS`: no link can fail there).
     """
     env_keys = json.loads(env.to_json())
 
@@ -287,8 +287,8 @@ def plan_jobs(
     ev = {**base, "kind": "eval", "maps": maps, "eval_seed": eval_seed}
     for method, comm in evals:
         env_keys_of = env_of(get_method(method).options)  # (with the fault keys)
-        if not comm.local:  # global comm has no links: the link model is not its condition
-            env_keys_of = {k: v for k, v in env_keys_of.items() if k not in LINK_MODEL_KEYS}
+        if not comm.local:  # global comm has no links: the link keys are not its condition
+            env_keys_of = {k: v for k, v in env_keys_of.items() if k not in LOCAL_COMM_KEYS}
         ev_env = {**ev, "env": env_keys_of}
         for seed in range(seeds):
             model = train_key.get((method, seed))

@@ -71,7 +71,7 @@ from stigmarl.io import atomic_write_text
 from stigmarl.methods import get_method, method_names
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.metrics import FAULT_METRICS, METRIC_NAMES
-from stigmarl.sim.params import check_link_model
+from stigmarl.sim.params import check_comm_keys
 from stigmarl.training import TrainConfig
 
 __all__ = [
@@ -393,9 +393,9 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
         values = {k: point[k] for k in factors}
         env, tc = _configs(spec, point, values)
         for comm in comms:
-            if comm.local or env.link_model == "iid":
+            if comm.local:  # (global-comm runs leave the link keys out: no link can fail)
                 try:
-                    check_link_model(env, comm)
+                    check_comm_keys(env, comm)
                 except ValueError as exc:
                     raise ConfigError(f"{exc} (in the condition {_where(values)})") from None
             evals = plan_jobs(

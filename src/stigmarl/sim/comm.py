@@ -7,7 +7,7 @@ live here and reach the kernels as the :class:`~stigmarl.sim.params.KernelParams
 ``local`` and ``link_up``; the other link models are config keys (``link_model`` and its
 keys, :data:`stigmarl.config.LINK_KEYS`: a world condition a study can sweep like any key),
 packed beside them and checked against the Comm by
-:func:`~stigmarl.sim.params.check_link_model`. A new link parameter is a config key, a
+:func:`~stigmarl.sim.params.check_comm_keys`. A new link parameter is a config key, a
 KernelParams field and the line of :func:`stigmarl.sim.step._link_up` that reads it.
 """
 

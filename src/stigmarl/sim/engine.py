@@ -239,6 +239,14 @@ class Engine:
         return np.argwhere(self.state.alarm_step == self.t)
 
     @property
+    def ages(self) -> np.ndarray:
+        """``(N, N) int64`` age in steps of the map drone ``i`` merged from drone ``j`` in
+        the last step, -1 none (a view; all -1 without message delay and map corruption)."""
+        if self.state.ages.size == 0:
+            return np.full(self.state.links.shape, -1, dtype=np.int64)
+        return self.state.ages
+
+    @property
     def n_covered(self) -> int:
         """Covered non-obstacle cells."""
         return int(self.state.counters[C_COVERED])

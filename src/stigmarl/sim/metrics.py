@@ -42,8 +42,15 @@ def failures_on(config: EnvConfig) -> bool:
 
 def draws_faults(config: EnvConfig) -> bool:
     """Whether a run of ``config`` draws from the fault streams (exponential detection, false
-    alarms, failures; the link models draw from the comm stream)."""
-    return config.detection_model != "perfect" or config.false_alarm_rate > 0 or failures_on(config)
+    alarms, failures, delay jitter, map corruption; the link models draw from the comm
+    stream)."""
+    return (
+        config.detection_model != "perfect"
+        or config.false_alarm_rate > 0
+        or failures_on(config)
+        or config.comm_delay_jitter > 0
+        or config.map_corruption > 0
+    )
 
 
 def metric_names(config: EnvConfig) -> tuple[str, ...]:

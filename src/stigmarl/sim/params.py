@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from stigmarl.config import CHOICES, EnvConfig
+from stigmarl.config import CHOICES, EnvConfig, local_comm_keys_set, sent_maps_kept
 from stigmarl.sim.comm import COMM_MODES, Comm
 from stigmarl.sim.metrics import failures_on
 
@@ -214,6 +214,11 @@ class KernelParams(NamedTuple):
     ge_loss_bad: float
     link_steepness: float
     link_midpoint: float
+    comm_delay: int
+    delay_jitter: int  # comm_delay_jitter
+    map_corruption: float
+    sent_kept: int  # sent maps each drone keeps (config.sent_maps_kept; 0: no delay, no
+    # corruption, the plain merge)
     detection: int  # DETECT_* code of detection_model
     pod_at_zero: float
     pod_range: float
@@ -270,17 +275,18 @@ class Params:
         )
 
 
-def check_link_model(config: EnvConfig, comm: Comm) -> None:
-    """Raise ``ValueError`` when the config's link model cannot apply to ``comm``: a link
-    model other than ``iid`` needs local comm (global comm has no links) and no ``dropout``
-    (the ``iid`` model's one parameter)."""
-    if config.link_model == "iid":
-        return
+def check_comm_keys(config: EnvConfig, comm: Comm) -> None:
+    """Raise ``ValueError`` when the config's link keys cannot apply to ``comm``: a link
+    model other than ``iid``, a message delay or map corruption need local comm (global comm
+    has no links), and a link model other than ``iid`` no ``dropout`` (the ``iid`` model's
+    one parameter)."""
     if not comm.local:
-        raise ValueError(
-            f"link_model: {config.link_model!r} needs comm='local' (global comm has no links)"
-        )
-    if comm.dropout != 0.0:
+        for key in local_comm_keys_set(config)[:1]:
+            raise ValueError(
+                f"{key}: {getattr(config, key)!r} needs comm='local' (global comm has no links)"
+            )
+        return
+    if config.link_model != "iid" and comm.dropout != 0.0:
         raise ValueError(
             f"dropout: read by link_model = 'iid' only (link_model is {config.link_model!r})"
         )
@@ -290,7 +296,7 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
     """Pack a config, a feature set and a comm value into :class:`Params`."""
     check_features(features)
     comm = Comm.of(comm)
-    check_link_model(config, comm)
+    check_comm_keys(config, comm)
     factors = _factor_slots(features)
     radix = _radix(config)
     place = 1
@@ -336,6 +342,10 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
         ge_loss_bad=float(config.ge_loss_bad),
         link_steepness=float(config.link_steepness),
         link_midpoint=float(config.link_midpoint),
+        comm_delay=int(config.comm_delay),
+        delay_jitter=int(config.comm_delay_jitter),
+        map_corruption=float(config.map_corruption),
+        sent_kept=sent_maps_kept(config, comm.local),
         detection=DETECTION_NAMES.index(config.detection_model),
         pod_at_zero=float(config.pod_at_zero),
         pod_range=float(config.pod_range),

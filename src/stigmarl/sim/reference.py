@@ -42,6 +42,18 @@ Fault and sensing models (README, "Fault and sensing models"), each from its own
   victim not detected at the start of the step, one ``detection`` draw; detected iff
   ``u < pod_at_zero * exp(-d / pod_range)``, ``d`` the Chebyshev distance (computed as
   ``pod_at_zero * math.exp(-d / pod_range)``).
+* Message delay and map corruption (local comm): after the field update each drone's map
+  is kept as the message it sent at step ``t``. In the merge, drone ``i`` (in order) merges
+  for each ``j`` linked to it (in order) the message ``j`` sent at step ``t - age``, ``age =
+  comm_delay + int(u * (comm_delay_jitter + 1))`` with one ``delay_jitter`` draw ``u`` when
+  the jitter is on (``age = comm_delay`` otherwise); before step 0 the message is the empty
+  (zero) map. With ``map_corruption = p > 0`` the message's cells, flat in (layer, row, col)
+  order, are corrupted at the positions a geometric process gives: from ``pos = 0``, one
+  ``map_corruption`` draw ``u``, ``q = pos + int(math.log(1.0 - u) / math.log1p(-p))``
+  (``q = pos`` when ``p = 1``); stop if ``q`` is past the last cell, else one more draw ``v``
+  sets cell ``q`` to ``v * top[layer]`` (``top``: the layer's maximum in the sent map,
+  before any cell is corrupted) and ``pos = q + 1``. So each cell is corrupted
+  independently with probability ``p``, at one or two draws per corrupted cell.
 * False alarms: for each working drone in order, its window cells row-major, for a free cell
   without a victim, one ``false_alarms`` draw; an alarm iff ``u < false_alarm_rate``: the
   drone deposits ``deposit_victim`` on that cell (with its victim deposits) and the run's
@@ -60,7 +72,7 @@ import numpy as np
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import HAZARD, OBSTACLE, World
 from stigmarl.sim.metrics import draws_faults, metric_names
-from stigmarl.sim.params import check_link_model
+from stigmarl.sim.params import check_comm_keys
 
 if TYPE_CHECKING:
     from stigmarl.config import EnvConfig
@@ -173,7 +185,7 @@ class ReferenceEngine:
         if not 0.0 <= dropout <= 1.0:
             raise ValueError(f"dropout: must satisfy 0 <= dropout <= 1, got {dropout!r}")
 
-        check_link_model(config, Comm(comm, dropout))
+        check_comm_keys(config, Comm(comm, dropout))
         self.config = config
         self.features = features
         self.comm = comm
@@ -244,7 +256,9 @@ class ReferenceEngine:
         cfg = self.config
         if fault_rngs is None and draws_faults(cfg):
             raise ValueError("fault_rngs: the config's fault models need their streams")
-        self._detect_rng, self._alarm_rng, self._fail_rng = fault_rngs or (None, None, None)
+        (self._detect_rng, self._alarm_rng, self._fail_rng, self._jitter_rng, self._corrupt_rng) = (
+            fault_rngs or (None,) * 5
+        )
         kinds = np.asarray(world.kinds)
         if kinds.shape != (cfg.height, cfg.width):
             raise ValueError(
@@ -291,6 +305,8 @@ class ReferenceEngine:
         self._schedule = {(int(t), int(i)) for t, i in cfg.failure_schedule}
         self.alarms: list[tuple[int, int]] = []
         self._bad: dict[tuple[int, int], bool] = {}  # Gilbert-Elliott chains, per pair
+        self._sent: dict[int, np.ndarray] = {}  # step -> the maps sent then (delay, corruption)
+        self.ages = np.full((n, n), -1, dtype=np.int64)
         self._ready = True
 
         collided = [False] * n
@@ -538,14 +554,18 @@ class ReferenceEngine:
                     cfg.diffusion[layer],
                 )
 
-        # 8. Local mode: synchronous max-merge over the links that are up (one hop).
+        # 8. Local mode: synchronous max-merge over the links that are up (one hop), of the
+        # messages: the maps sent now, or comm_delay (+ jitter) steps ago, maybe corrupted.
         if self.comm == "local":
             before = new_fields
+            self._sent[self.t] = before.copy()
+            self._sent.pop(self.t - cfg.comm_delay - cfg.comm_delay_jitter - 1, None)
             merged = before.copy()
             for i in range(n):
                 for j in range(n):
+                    self.ages[i, j] = -1
                     if links[i][j]:
-                        merged[i] = np.maximum(merged[i], before[j])
+                        merged[i] = np.maximum(merged[i], self._message(i, j))
             new_fields = merged
         self._fields = new_fields
 
@@ -580,6 +600,31 @@ class ReferenceEngine:
             self._first_victim_step = self.t
         if self._steps_to_90 is None and self._coverage_pct() >= 90:
             self._steps_to_90 = self.t
+
+    def _message(self, i: int, j: int) -> np.ndarray:
+        """The map drone ``i`` receives from drone ``j`` over their link this step: the map
+        ``j`` sent ``age`` steps ago (the empty map before the start), each cell corrupted
+        with probability ``map_corruption`` (module docstring)."""
+        cfg = self.config
+        age = cfg.comm_delay
+        if cfg.comm_delay_jitter > 0:
+            age += int(self._jitter_rng.random() * (cfg.comm_delay_jitter + 1))
+        self.ages[i, j] = age
+        sent = self._sent.get(self.t - age)
+        msg = np.zeros((4, self.height, self.width)) if sent is None else sent[j].copy()
+        p = cfg.map_corruption
+        if p > 0:
+            top = [float(msg[k].max()) for k in range(4)]
+            cells = msg.reshape(-1)
+            pos = 0
+            while True:  # geometric gaps between the corrupted cells
+                u = self._corrupt_rng.random()
+                q = pos + (int(math.log(1.0 - u) / math.log1p(-p)) if p < 1 else 0)
+                if q >= cells.size:
+                    break
+                cells[q] = self._corrupt_rng.random() * top[q // (self.height * self.width)]
+                pos = q + 1
+        return msg
 
     def _link_up(self, i: int, j: int, within: bool) -> bool:
         """Local comm: the draws of pair ``(i, j)`` this step (whether or not it is in range)

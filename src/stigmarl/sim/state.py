@@ -58,8 +58,8 @@ S_COLLISIONS, S_HAZARD, S_RETURN, S_FIRST_VICTIM, S_STEPS_90 = range(5)
 S_FALSE_ALARMS, S_LOST, S_FIRST_FAILURE, S_COVERAGE_AT_FAILURE = range(5, 9)
 N_STATS = 9
 # rows of State.fault_rng (seeding.FAULT_STREAMS order)
-F_DETECTION, F_FALSE_ALARMS, F_FAILURES = range(3)
-N_FAULT_STREAMS = 3
+F_DETECTION, F_FALSE_ALARMS, F_FAILURES, F_DELAY_JITTER, F_CORRUPTION = range(5)
+N_FAULT_STREAMS = 5
 
 
 class State(NamedTuple):
@@ -93,6 +93,11 @@ class State(NamedTuple):
     working: np.ndarray  # (N,) bool the drone has not failed
     alarm_step: np.ndarray  # (H, W) int64 last step a false alarm was raised, -1 never
     # ((0, 0) when false_alarm_rate is 0)
+    sent: np.ndarray  # (K, N, 4, H, W) float64 ring of the maps sent at the last K steps,
+    # step t in slot t % K (K = KernelParams.sent_kept; (0, 0, 0, 0, 0) when 0)
+    sent_max: np.ndarray  # (K, N, 4) float64 each sent map's layer maxima
+    ages: np.ndarray  # (N, N) int64 age (steps) of the message i merged from j at the last
+    # step, -1 none ((0, 0) when K is 0)
 
 
 @njit(cache=True, inline="always")
@@ -149,6 +154,9 @@ def new_state(
         else fault_rng,
         working=np.ones(n, dtype=np.bool_),
         alarm_step=np.full((h, w) if p.false_alarm_rate > 0 else (0, 0), -1, dtype=np.int64),
+        sent=np.zeros((p.sent_kept, n if p.sent_kept else 0, N_LAYERS, h, w)),
+        sent_max=np.zeros((p.sent_kept, n, N_LAYERS)),
+        ages=np.full((n, n) if p.sent_kept else (0, 0), -1, dtype=np.int64),
     )
 
 

@@ -42,6 +42,8 @@ from stigmarl.sim.pcg64 import next_double
 from stigmarl.sim.state import (
     C_COVERED,
     C_DETECTED,
+    F_CORRUPTION,
+    F_DELAY_JITTER,
     F_DETECTION,
     F_FAILURES,
     F_FALSE_ALARMS,
@@ -67,6 +69,7 @@ __all__ = [
     "N_INTS",
     "draw_links",
     "fail_drones",
+    "merge_messages",
     "move",
     "post_move",
     "transition",
@@ -320,6 +323,77 @@ def _links(st: State, p: KernelParams) -> None:
                 ints[j, I_LINKS] += 1
 
 
+@njit(cache=True)
+def merge_messages(st: State, p: KernelParams, t: int, maps: np.ndarray) -> None:
+    """The local max-merge with message delay or map corruption on (``p.sent_kept > 0``),
+    in place; the reference's module docstring gives the draws.
+
+    Each drone's map as it is sent this step (after the update, before the merge) goes into
+    its ring slot ``t % K`` with its layer maxima. Then each drone ``i`` merges, for each
+    drone ``j`` linked to it in drone order, the message ``j`` sent ``age = comm_delay +
+    U{0..comm_delay_jitter}`` steps ago (one ``delay_jitter`` draw when the jitter is on; a
+    slot from before the start is still zero: the empty map), with each cell corrupted with
+    probability ``map_corruption``: the cells between corrupted ones come from geometric gap
+    draws over the message's ``4 H W`` cells (layer-major, all four layers whatever
+    ``p.live_layers`` is, so the draws do not depend on it), one gap draw and then one value
+    draw per corrupted cell, its value ``v * (the layer's maximum in the sent map)``. The
+    maximum over the messages is exact, so the order of the messages changes no bit. No two
+    maps are known equal after this merge (``merge_ids[1]`` is -1: :func:`diffuse_shared`
+    updates every map).
+    """
+    n, n_layers, h, w = maps.shape
+    hw = h * w
+    live = p.live_layers * hw
+    size = n_layers * hw
+    kept = p.sent_kept
+    flat = maps.reshape(n, size)
+    sent = st.sent.reshape(kept, n, size)
+    slot = t % kept
+    for j in range(n):  # this step's messages
+        mine = flat[j]
+        ring = sent[slot, j]
+        for k in range(p.live_layers):
+            top = 0.0
+            for q in range(k * hw, (k + 1) * hw):
+                x = mine[q]
+                ring[q] = x
+                top = x if x > top else top
+            st.sent_max[slot, j, k] = top
+    corrupt = p.map_corruption
+    log_keep = math.log1p(-corrupt) if 0.0 < corrupt < 1.0 else 0.0
+    jitter_rng = st.fault_rng[F_DELAY_JITTER]
+    corrupt_rng = st.fault_rng[F_CORRUPTION]
+    for i in range(n):
+        st.merge_ids[1, i] = -1
+        mine = flat[i]
+        for j in range(n):
+            st.ages[i, j] = -1
+            if j == i or not st.links[i, j]:
+                continue
+            age = p.comm_delay
+            if p.delay_jitter > 0:
+                age += int(next_double(jitter_rng) * (p.delay_jitter + 1))
+            st.ages[i, j] = age
+            old = (t - age) % kept
+            msg = sent[old, j]
+            start = 0
+            while True:  # (the cells past ``live``: their draws, nothing computed)
+                end = size  # the next corrupted cell (size: none)
+                if corrupt > 0.0:
+                    u = next_double(corrupt_rng)
+                    gap = math.log(1.0 - u) / log_keep if corrupt < 1.0 else 0.0  # >= 0
+                    end = start + int(gap) if gap < size - start else size
+                for q in range(start, min(end, live)):
+                    y = msg[q]
+                    mine[q] = y if y > mine[q] else mine[q]
+                if end >= size:
+                    break
+                y = next_double(corrupt_rng) * st.sent_max[old, j, end // hw]
+                if end < live:
+                    mine[end] = y if y > mine[end] else mine[end]
+                start = end + 1
+
+
 @njit(cache=True, inline="always")
 def _apply_deposits(st: State, p: KernelParams, dst: np.ndarray, direct: np.ndarray) -> None:
     """Add the collected deposits into the updated fields and clear them from ``st.delta``.
@@ -423,7 +497,9 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
             tgt = nxt if direct[i] else st.delta
             tgt[m, COMM, st.pos[i, 0], st.pos[i, 1]] += share
     _apply_deposits(st, p, nxt, direct)
-    if p.local:
+    if p.local and p.sent_kept > 0:
+        merge_messages(st, p, t, nxt)
+    elif p.local:
         merge_max(nxt, fields, st.links, live, st.merge_work, st.merge_ids)
     st.cur[0] = 1 - c
     if p.observe != OBSERVE_NONE:
