@@ -33,6 +33,9 @@ VARIANTS = {
     "detection exponential": {"detection_model": "exponential", "pod_range": 1.5},
     "false alarms 0.01": {"false_alarm_rate": 0.01},
     "failures 0.001/step": {"failure_rate": 0.001, "hazard_failure_prob": 0.2},
+    "delay 5 steps": {"comm_delay": 5},
+    "delay 2 + jitter 3": {"comm_delay": 2, "comm_delay_jitter": 3},
+    "corruption 0.01": {"map_corruption": 0.01},
     "every model": {
         "link_model": "gilbert_elliott",
         "detection_model": "exponential",
@@ -40,6 +43,9 @@ VARIANTS = {
         "false_alarm_rate": 0.01,
         "failure_rate": 0.001,
         "hazard_failure_prob": 0.2,
+        "comm_delay": 2,
+        "comm_delay_jitter": 3,
+        "map_corruption": 0.01,
     },
 }
 

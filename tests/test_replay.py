@@ -461,3 +461,23 @@ def test_with_a_link_model_the_links_down_are_recorded_and_dotted(tmp_path) -> N
     assert grey.any()
     plain = simulate(make_spec("stigmergy", SMOKE, map_index=0, comm="local", dropout=0.3))
     assert plain.links_down is None  # the iid model: as before
+
+
+def test_with_message_delay_the_delayed_links_are_recorded_and_dashed(tmp_path) -> None:
+    from stigmarl.render import COLORS
+
+    # delay 0 with jitter 0..1: some links carry this step's map, some an older one
+    cfg = SMOKE.replace(comm_delay_jitter=1)
+    ep = simulate(make_spec("stigmergy", cfg, map_index=0, comm="local"))
+    assert ep.links_delayed.shape == ep.links.shape and not (ep.links_delayed & ~ep.links).any()
+    assert ep.links_delayed.any() and (ep.links & ~ep.links_delayed).any()
+    frames = list(replay_frames(ep, cell_px=8))
+    t = int(np.argmax(ep.links_delayed.any(axis=1)))
+    teal = (frames[t] == COLORS["comm_link_delayed"]).all(axis=-1)
+    assert teal.any()
+    save_record(ep, tmp_path / "d.npz")
+    np.testing.assert_array_equal(
+        load_record(tmp_path / "d.npz")["links_delayed"], ep.links_delayed
+    )
+    plain = simulate(make_spec("stigmergy", SMOKE, map_index=0, comm="local"))
+    assert plain.links_delayed is None

@@ -270,3 +270,13 @@ def test_a_link_model_replay_draws_the_links_that_are_down(driver, tmp_path) -> 
     driver.execute_script("window.viewer.seek(30)")
     assert "link down (in range)" in driver.find_element("id", "legend").text
     assert _errors(driver) == []
+
+
+def test_a_delayed_replay_draws_the_delayed_links(driver, tmp_path) -> None:
+    out = tmp_path / "delay.html"
+    words = "replay --method stigmergy --preset smoke --comm local --out"
+    assert main([*argv(words, out), "--set", "comm_delay=2"]) == 0
+    _open(driver, out)
+    driver.execute_script("window.viewer.seek(30)")
+    assert "link up, map delayed" in driver.find_element("id", "legend").text
+    assert _errors(driver) == []

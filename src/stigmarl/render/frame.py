@@ -142,6 +142,7 @@ def render_frame(
     failed: np.ndarray | None = None,
     alarms: np.ndarray | None = None,
     down_links: np.ndarray | None = None,
+    delayed_links: np.ndarray | None = None,
 ) -> np.ndarray:
     """The full labelled frame: the world and the four pheromone layers as labelled heat maps.
 
@@ -180,6 +181,7 @@ def render_frame(
         failed=failed,
         alarms=alarms,
         down_links=down_links,
+        delayed_links=delayed_links,
     )
     s, ink = lay.text_scale, _rgb("text")
     if caption is not None:

@@ -35,6 +35,7 @@ __all__ = [
 #: - ``sensing``: 1-px outline of each drone's ``(2 r_s + 1)^2`` window, clipped to the grid;
 #: - ``comm_link``: 1-px line between the centres of two linked drones (purple);
 #: - ``comm_link_down``: dotted line between two drones in range whose link is down (grey);
+#: - ``comm_link_delayed``: dashed line of a link up that carried an older map (teal);
 #: - ``drone_failed``: a failed drone, a cross over its cell (dark red), without its window;
 #: - ``false_alarm``: 1-px outline of a cell where a false alarm was raised in the step
 #:   (magenta);
@@ -52,6 +53,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "sensing": (90, 130, 200),
     "comm_link": (150, 50, 190),
     "comm_link_down": (160, 160, 170),
+    "comm_link_delayed": (0, 150, 150),
     "drone_failed": (140, 20, 20),
     "false_alarm": (230, 0, 200),
     "text": (20, 20, 20),
@@ -72,6 +74,13 @@ HEAT_STOPS: np.ndarray = np.array(
 )
 
 _N_LAYERS = 4
+
+
+_LINK_COLOR = {
+    "down_links": "comm_link_down",
+    "comm_links": "comm_link",
+    "delayed_links": "comm_link_delayed",
+}
 
 
 def _rgb(name: str) -> np.ndarray:
@@ -332,6 +341,7 @@ def render_rgb(
     failed: np.ndarray | None = None,
     alarms: np.ndarray | None = None,
     down_links: np.ndarray | None = None,
+    delayed_links: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render the scene as an RGB image (no labels; :func:`render_frame` adds them).
 
@@ -369,6 +379,9 @@ def render_rgb(
             (``false_alarm``) drawn after the windows and links, before the drones.
         down_links: optional ``(N, N) bool`` links in range but down this step: a dotted
             line (``comm_link_down``, every other pixel), drawn before the links up.
+        delayed_links: optional ``(N, N) bool`` links up that carried an older map (message
+            delay): a dashed line (``comm_link_delayed``, two pixels of every three) drawn
+            instead of the solid one.
 
     Returns:
         ``(H*cell_px, W_px, 3) uint8`` with ``W_px = W*cell_px`` without fields and
@@ -423,9 +436,11 @@ def render_rgb(
         if sensing_radius >= 0:
             _draw_outlines(world, pos, int(sensing_radius), (h, w), cell_px, _rgb("sensing"))
 
-        # Comm links: the ones down first (dotted), then the ones up.
+        # Comm links: the ones down first (dotted), then the ones up, then the delayed ones
+        # over them (dashed)
         n_all = len(dead)
-        for name, matrix in (("down_links", down_links), ("comm_links", comm_links)):
+        drawn = (("down_links", down_links), ("comm_links", comm_links))
+        for name, matrix in (*drawn, ("delayed_links", delayed_links)):
             if matrix is None:
                 continue
             links = np.asarray(matrix, dtype=bool)
@@ -438,7 +453,10 @@ def render_rgb(
                 ys, xs = _line_pixels(centres[ii], centres[jj])
                 if name == "down_links":  # every other pixel of the line
                     ys, xs = ys[::2], xs[::2]
-                world[ys, xs] = _rgb("comm_link" if name == "comm_links" else "comm_link_down")
+                elif name == "delayed_links":  # two of every three
+                    keep = np.arange(len(ys)) % 3 != 2
+                    ys, xs = ys[keep], xs[keep]
+                world[ys, xs] = _rgb(_LINK_COLOR[name])
 
     if alarms is not None and len(alarms):
         cells = np.asarray(alarms, dtype=np.int64).reshape(-1, 2)

@@ -84,6 +84,12 @@ def html_data(ep: Episode) -> dict[str, Any]:
             **({} if ep.alarms is None else {"alarms": _b64(ep.alarms.astype(np.int32))}),
             # with a link model on: the links in range that are down, packed like links
             **({} if ep.links_down is None else {"links_down": _b64(_pack_links(ep.links_down))}),
+            # with message delay on: the links up that carried an older map, packed like links
+            **(
+                {}
+                if ep.links_delayed is None
+                else {"links_delayed": _b64(_pack_links(ep.links_delayed))}
+            ),
         },
     }
 

@@ -45,7 +45,7 @@ RECORD_KEYS = (
     "meta_json",
 )
 """Arrays of the ``.npz`` episode record (see :func:`save_record`)."""
-FAULT_KEYS = ("failed_step", "alarms", "links_down")
+FAULT_KEYS = ("failed_step", "alarms", "links_down", "links_delayed")
 """Arrays a record holds only when their fault model is on (:func:`save_record`)."""
 
 _SCALAR_KEYS = (
@@ -147,6 +147,7 @@ def _record_arrays(ep: Episode, fields_dtype: str = "uint8") -> dict[str, np.nda
         **({} if ep.failed_step is None else {"failed_step": ep.failed_step.astype(np.int32)}),
         **({} if ep.alarms is None else {"alarms": ep.alarms.astype(np.int32)}),
         **({} if ep.links_down is None else {"links_down": ep.links_down}),
+        **({} if ep.links_delayed is None else {"links_delayed": ep.links_delayed}),
     }
 
 
@@ -166,7 +167,8 @@ def save_record(ep: Episode, path: str | Path, fields_dtype: str = "uint8") -> P
     ``config_json`` (the resolved config) and ``meta_json`` (all of the above and the run's
     ``episodes.csv`` metrics); with drone failures on also ``failed_step (N,)`` (step each
     drone failed, -1 never), with false alarms ``alarms (K, 3)`` ``(step, row, col)``, with a
-    link model other than ``iid`` ``links_down (T+1, P) bool`` (in range, down). Read it
+    link model other than ``iid`` ``links_down (T+1, P) bool`` (in range, down), with message
+    delay ``links_delayed (T+1, P) bool`` (up, carrying an older map). Read it
     with :func:`load_record` or ``numpy.load``.
     """
     return save_npz(Path(path), _record_arrays(ep, fields_dtype))

@@ -186,6 +186,9 @@ class Episode:
     links_down: np.ndarray | None = None
     """``(T + 1, P) bool`` pairs in range whose link is down, with a link model other than
     ``iid`` on (None otherwise)."""
+    links_delayed: np.ndarray | None = None
+    """``(T + 1, P) bool`` pairs whose link is up and carried a map older than the step (in
+    either direction), with message delay on (None otherwise)."""
 
     def link_down_matrix(self, t: int) -> np.ndarray | None:
         """``(N, N) bool`` links in range but down at step ``t`` (upper triangle), or None."""
@@ -195,6 +198,17 @@ class Episode:
         out = np.zeros((n, n), dtype=bool)
         if len(self.link_pairs):
             out[self.link_pairs[:, 0], self.link_pairs[:, 1]] = self.links_down[t]
+        return out
+
+    def link_delayed_matrix(self, t: int) -> np.ndarray | None:
+        """``(N, N) bool`` links up whose map was delayed at step ``t`` (upper triangle), or
+        None."""
+        if self.links_delayed is None:
+            return None
+        n = self.positions.shape[1]
+        out = np.zeros((n, n), dtype=bool)
+        if len(self.link_pairs):
+            out[self.link_pairs[:, 0], self.link_pairs[:, 1]] = self.links_delayed[t]
         return out
 
     def failed(self, t: int) -> np.ndarray | None:
@@ -329,6 +343,9 @@ def simulate(
         if spec.comm.local and cfg.link_model != "iid"
         else None
     )
+    # with message delay on, the links up that carried an older map
+    delayed = spec.comm.local and cfg.comm_delay + cfg.comm_delay_jitter > 0
+    links_delayed = np.zeros((T + 1, len(iu[0])), dtype=bool) if delayed else None
 
     def record(t: int) -> None:
         positions[t] = eng.pos
@@ -339,6 +356,9 @@ def simulate(
             ok = eng.working[iu[0]] & eng.working[iu[1]]
             in_range = ok & (np.sqrt((d * d).sum(axis=1)) <= cfg.comm_radius)
             links_down[t] = in_range & ~links[t]
+        if links_delayed is not None:
+            old = eng.ages > 0
+            links_delayed[t] = links[t] & (old | old.T)[iu]
         if failed_step is not None:
             failed_step[(failed_step < 0) & ~eng.working] = t
         if cfg.false_alarm_rate > 0:
@@ -391,6 +411,7 @@ def simulate(
         field_steps=np.array(kept, dtype=np.int64),
         failed_step=failed_step,
         links_down=links_down,
+        links_delayed=links_delayed,
         alarms=np.concatenate(alarms).astype(np.int64).reshape(-1, 3) if alarms else None,
         fields=fields,
         field_max=field_max,

@@ -123,6 +123,7 @@ def replay_frames(
             failed=ep.failed(t),
             alarms=ep.alarms_at(t),
             down_links=ep.link_down_matrix(t),
+            delayed_links=ep.link_delayed_matrix(t),
         )
         if on_frame is not None:
             on_frame(i + 1)

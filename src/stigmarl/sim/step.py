@@ -349,17 +349,18 @@ def merge_messages(st: State, p: KernelParams, t: int, maps: np.ndarray) -> None
     flat = maps.reshape(n, size)
     sent = st.sent.reshape(kept, n, size)
     slot = t % kept
-    for j in range(n):  # this step's messages
+    corrupt = p.map_corruption
+    for j in range(n):  # this step's messages (and their layer maxima, read by corruption)
         mine = flat[j]
         ring = sent[slot, j]
-        for k in range(p.live_layers):
-            top = 0.0
-            for q in range(k * hw, (k + 1) * hw):
-                x = mine[q]
-                ring[q] = x
-                top = x if x > top else top
-            st.sent_max[slot, j, k] = top
-    corrupt = p.map_corruption
+        for q in range(live):
+            ring[q] = mine[q]
+        if corrupt > 0.0:
+            for k in range(p.live_layers):
+                top = 0.0
+                for q in range(k * hw, (k + 1) * hw):
+                    top = mine[q] if mine[q] > top else top
+                st.sent_max[slot, j, k] = top
     log_keep = math.log1p(-corrupt) if 0.0 < corrupt < 1.0 else 0.0
     jitter_rng = st.fault_rng[F_DELAY_JITTER]
     corrupt_rng = st.fault_rng[F_CORRUPTION]
