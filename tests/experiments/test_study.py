@@ -413,7 +413,7 @@ def test_robustness_study_runs_every_method_under_every_fault_model(tmp_path) ->
     by_label = {}
     for r in rows:
         by_label.setdefault(r["label"], []).append(r)
-    assert len(by_label) == 17 and {r["comm"] for r in rows} == {"local"}
+    assert len(by_label) == 22 and {r["comm"] for r in rows} == {"local"}
     assert all(r["drones_lost"] == "" for r in by_label["none"])  # no failure model: no value
     assert all(r["drones_lost"] == "1" for r in by_label["one lost at step 30"])
     assert all(int(r["false_alarms"]) >= 0 for r in by_label["false alarms 0.02"])
