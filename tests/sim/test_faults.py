@@ -12,12 +12,15 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stigmarl.config import EnvConfig, preset
 from stigmarl.seeding import FAULT_STREAMS
 from stigmarl.sim.maps import World, generate_world
 from stigmarl.sim.reference import ReferenceEngine
 from tests.helpers import ENGINES, HOVER, VICTIM, E, scene
+from tests.sim.test_engine_reference import odd_configs
 
 R_VICTIM = 0
 
@@ -571,3 +574,41 @@ def test_whole_episode_equals_the_engine_with_delay_and_corruption(method: str) 
     got = eng.metrics()
     curve = got.pop("coverage_curve")
     assert got == res.metrics and curve.tobytes() == res.coverage_curve.tobytes()
+
+
+@given(
+    cfg=odd_configs(),
+    seed=st.integers(0, 2**31),
+    delay=st.integers(0, 3),
+    jitter=st.integers(0, 2),
+    corruption=st.sampled_from([0.0, 0.05, 0.5, 1.0]),
+    dropout=st.sampled_from([0.0, 0.5]),
+)
+@settings(max_examples=40, deadline=None)
+def test_delay_and_corruption_on_random_small_configs(
+    cfg, seed, delay, jitter, corruption, dropout
+) -> None:
+    # compiled = reference on odd worlds; every merged map is at least the drone's own map
+    # as sent (a max-merge), and every message's age is within comm_delay + 0..jitter
+    from stigmarl.sim.engine import Engine
+    from tests.sim.test_engine_reference import assert_same_state
+
+    delay = min(delay, cfg.max_steps - 1)
+    jitter = min(jitter, cfg.max_steps - 1 - delay)
+    cfg = cfg.replace(comm_delay=delay, comm_delay_jitter=jitter, map_corruption=corruption)
+    world = generate_world(cfg, np.random.default_rng(seed))
+    fast = Engine(cfg, comm="local", dropout=dropout)
+    ref = ReferenceEngine(cfg, comm="local", dropout=dropout)
+    fast.reset(world, np.random.default_rng(seed), streams(seed))
+    ref.reset(world, np.random.default_rng(seed), streams(seed))
+    assert_same_state(fast, ref, 0)
+    actions = np.random.default_rng(seed + 1).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    for t in range(cfg.max_steps):
+        fast.step(actions[t])
+        ref.step(actions[t])
+        assert_same_state(fast, ref, t + 1)
+        np.testing.assert_array_equal(fast.ages, ref.ages)
+        sent = ref._sent[t + 1]  # the maps as sent this step
+        assert (fast.fields >= sent).all()
+        up = fast.ages >= 0
+        assert ((fast.ages[up] >= delay) & (fast.ages[up] <= delay + jitter)).all()
