@@ -14,6 +14,7 @@ from stigmarl.config import preset
 from stigmarl.env import REWARD_TERMS, STATE_CHANNELS
 from stigmarl.rollout import run_episode
 from stigmarl.seeding import env_streams
+from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.params import FEATURE_SETS
 
 FEATURES = list(FEATURE_SETS)
@@ -71,17 +72,27 @@ def test_every_observation_in_space_and_termination_at_last_step(comm, dropout):
         env.step({a: 4 for a in env.possible_agents})
 
 
-def test_infos_carry_state_index_and_reward_terms():
+def test_infos_are_flat_and_typed():
     env = stigmarl.parallel_env("smoke")
-    env.reset(seed=1)
-    obs, rewards, _, _, infos = env.step({a: 0 for a in env.agents})
+    _, infos = env.reset(seed=1)
+    keys = {"state_index", "reward_terms", "collided", "entered_hazard"}
     for a in env.possible_agents:
+        assert set(infos[a]) == keys and not infos[a]["reward_terms"].any()
+    obs, rewards, _, _, infos = env.step({a: 0 for a in env.agents})
+    for k, a in enumerate(env.possible_agents):
         info = infos[a]
-        assert set(info["reward_terms"]) == set(REWARD_TERMS)
-        assert sum(info["reward_terms"].values()) == pytest.approx(rewards[a], abs=1e-12)
-        assert 0 <= info["state_index"] < 276_480
-        assert isinstance(info["collided"], bool) and isinstance(info["entered_hazard"], bool)
-        assert info["reward_terms"]["energy"] == pytest.approx(-0.1)  # every drone moved
+        assert set(info) == keys
+        terms = info["reward_terms"]
+        assert terms.shape == (len(REWARD_TERMS),) and terms.dtype == np.float64
+        # the terms sum to the reward in REWARD_TERMS order, as the step sums them
+        assert sum(terms.tolist()) == rewards[a]
+        assert np.array_equal(terms, env.engine.reward_terms[k])
+        assert type(info["state_index"]) is int and 0 <= info["state_index"] < 276_480
+        assert type(info["collided"]) is bool and type(info["entered_hazard"]) is bool
+        assert terms[REWARD_TERMS.index("energy")] == pytest.approx(-0.1)  # every drone moved
+    kept = {a: infos[a]["reward_terms"].copy() for a in env.possible_agents}
+    env.step({a: 4 for a in env.agents})  # a later step leaves the returned infos alone
+    assert all(np.array_equal(infos[a]["reward_terms"], kept[a]) for a in kept)
 
 
 def _episode_trace(env, seed, actions):
@@ -147,6 +158,22 @@ def test_env_and_compiled_episode_give_the_same_trajectory(comm, dropout):
     assert np.array_equal(m["coverage_curve"], res.coverage_curve)
 
 
+def _numpy_state(env):
+    """The global state written out in numpy, channel by channel (STATE_CHANNELS)."""
+    eng, world, cfg = env.engine, env.engine.world, env.config
+    out = np.zeros(env.state_space.shape, dtype=np.float32)
+    out[:4] = np.clip(eng.fields.max(axis=0), 0.0, cfg.tau_max)
+    out[4] = world.kinds == OBSTACLE
+    out[5] = world.kinds == HAZARD
+    out[6] = eng.covered
+    vr, vc = world.victims[:, 0], world.victims[:, 1]
+    out[7, vr, vc] = ~eng.detected
+    out[8, vr, vc] = eng.detected
+    np.add.at(out[9], (eng.pos[:, 0], eng.pos[:, 1]), 1.0)
+    out[10] = (cfg.max_steps - eng.t) / cfg.max_steps
+    return out
+
+
 def test_state_is_global_and_bounded():
     env = stigmarl.parallel_env("smoke", comm="local", dropout=0.2)
     env.reset(seed=2)
@@ -159,6 +186,22 @@ def test_state_is_global_and_bounded():
     assert np.array_equal(s[STATE_CHANNELS.index("covered")] == 1, eng.covered)
     assert np.allclose(s[:4], np.clip(eng.fields.max(axis=0), 0, 100).astype(np.float32))
     assert s[STATE_CHANNELS.index("battery")][0, 0] == pytest.approx(59 / 60)
+
+
+@pytest.mark.parametrize("comm,dropout", [("global", 0.0), ("local", 0.4)])
+def test_state_equals_the_numpy_state_every_step_and_across_resets(comm, dropout):
+    env = stigmarl.parallel_env("smoke", comm=comm, dropout=dropout)
+    rng = np.random.default_rng(5)
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.state()
+    for seed in (3, None):  # a new episode, a new State: state() follows it
+        env.reset(seed=seed)
+        assert np.array_equal(env.state(), _numpy_state(env))
+        first = env.state()
+        while env.agents:
+            env.step(_random_actions(env, rng))
+            assert np.array_equal(env.state(), _numpy_state(env)), env.engine.t
+        assert not np.array_equal(first, env.state())  # a new array each call: first kept
 
 
 def test_fields_are_read_only_views():

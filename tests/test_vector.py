@@ -31,7 +31,7 @@ def _pz_step(env, row):
     return (
         np.stack([obs[a] for a in agents]),
         np.array([rewards[a] for a in agents]),
-        np.array([[infos[a]["reward_terms"][k] for k in REWARD_TERMS] for a in agents]),
+        np.stack([infos[a]["reward_terms"] for a in agents]),
         np.array([infos[a]["state_index"] for a in agents]),
         np.array([[infos[a]["collided"], infos[a]["entered_hazard"]] for a in agents]),
         all(terms.values()),

@@ -17,7 +17,12 @@ Observation Space:
     are in ``[0, tau_max]``, the others in ``[0, 1]``.
 
 Rewards:
-    Paper Eq. (3) per drone (SPEC §7); ``infos[agent]["reward_terms"]`` has the components.
+    Paper Eq. (3) per drone (SPEC §7). ``infos[agent]`` is flat and typed (one value per key,
+    the same for every agent and every step, so array-based wrappers such as TorchRL's take it
+    as it is): ``state_index`` (``int``, the Table 3 state of the returned observation),
+    ``reward_terms`` (``(R,) float64``, the reward's terms in ``REWARD_TERMS`` order, summing
+    to it in that order), ``collided`` and ``entered_hazard`` (``bool``, in the step); zeros and
+    False after ``reset``.
 
 Episode End:
     All drones terminate together when the battery runs out (``max_steps`` steps); there
@@ -45,44 +50,17 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from stigmarl._vector_kernels import global_states, new_world_list
 from stigmarl.config import MAX_SEED, EnvConfig, check_fits, preset
 from stigmarl.seeding import env_streams
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.maps import HAZARD, OBSTACLE, world_for
+from stigmarl.sim.maps import world_for
 from stigmarl.sim.metrics import failures_on
 from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, feature_columns
+from stigmarl.sim.state import State, step_context
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
-
-
-def _infos_builder():
-    """``build(agents, states, terms, flags) -> infos``, its loop written out from the
-    REWARD_TERMS names: one literal dict per agent, the fastest way to build these in
-    CPython (this runs every agent-step; a helper call per agent cost about 1 us a step of
-    10 drones here)."""
-    names = [f"t{k}" for k in range(len(REWARD_TERMS))]
-    terms = ", ".join(f"{name!r}: {v}" for name, v in zip(REWARD_TERMS, names, strict=True))
-    source = (
-        "def build(agents, states, terms, flags):\n"
-        "    out = {}\n"
-        f"    for agent, state, ({', '.join(names)},), (collided, entered) in zip(\n"
-        "        agents, states, terms, flags\n"
-        "    ):\n"
-        "        out[agent] = {\n"
-        "            'state_index': state,\n"
-        f"            'reward_terms': {{{terms}}},\n"
-        "            'collided': _BOOL[collided],\n"
-        "            'entered_hazard': _BOOL[entered],\n"
-        "        }\n"
-        "    return out\n"
-    )
-    namespace = {"_BOOL": _BOOL}
-    exec(source, namespace)  # (the source is made from the REWARD_TERMS constants only)
-    return namespace["build"]
-
-
-_build_infos = _infos_builder()
 
 __all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
 
@@ -173,6 +151,9 @@ class StigmergyEnv(ParallelEnv):
         self._comm_rng: np.random.Generator | None = None
         self._fault_rngs: tuple[np.random.Generator, ...] = ()
         self._fails = failures_on(self.config)  # then agents may leave during an episode
+        # state(): the compiled read-out's one-world list, made again for each episode's State
+        self._state_of: State | None = None
+        self._state_ctxs: Any = None
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Box:
@@ -304,34 +285,42 @@ class StigmergyEnv(ParallelEnv):
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         eng = self._engine
-        return _build_infos(
-            self.possible_agents,
-            eng.state_index.tolist(),
-            eng.reward_terms.tolist(),
-            eng.step_flag_ints.tolist(),
-        )
+        # one literal dict per agent, rows of one copy of the terms: an agent-step's infos
+        # are the costliest Python part of a step after the observations
+        return {
+            agent: {
+                "state_index": state,
+                "reward_terms": terms,
+                "collided": _BOOL[collided],
+                "entered_hazard": _BOOL[entered],
+            }
+            for agent, state, terms, (collided, entered) in zip(
+                self.possible_agents,
+                eng.state_index.tolist(),
+                eng.reward_terms.copy(),
+                eng.step_flag_ints.tolist(),
+                strict=False,
+            )
+        }
 
     def state(self) -> np.ndarray:
         """Global state for centralised training: ``(11, H, W) float32`` (see STATE_CHANNELS).
 
         Pheromone channels are the shared map in ``global`` comm and the element-wise maximum
-        of the drones' maps in ``local`` comm, clipped to ``[0, tau_max]``.
+        of the drones' maps in ``local`` comm, clipped to ``[0, tau_max]``. One compiled pass
+        over the grid (the vector env's read-out, :func:`stigmarl._vector_kernels.global_states`,
+        on this one world); a new array each call.
         """
         eng = self._engine
         if eng.world is None:
             raise RuntimeError("state() before reset()")
-        world = eng.world
-        out = np.zeros(self.state_space.shape, dtype=np.float32)
-        out[:4] = np.clip(eng.fields.max(axis=0), 0.0, self.config.tau_max)
-        out[4] = world.kinds == OBSTACLE
-        out[5] = world.kinds == HAZARD
-        out[6] = eng.covered
-        vr, vc = world.victims[:, 0], world.victims[:, 1]
-        out[7, vr, vc] = ~eng.detected
-        out[8, vr, vc] = eng.detected
-        np.add.at(out[9], (eng.pos[:, 0], eng.pos[:, 1]), 1.0)
-        out[10] = (self.config.max_steps - eng.t) / self.config.max_steps
-        return out
+        if eng.state is not self._state_of:  # a new episode: a new State
+            self._state_ctxs = new_world_list()
+            self._state_ctxs.append(step_context(eng.state, eng.kernel_params))
+            self._state_of = eng.state
+        out = np.zeros((1, *self.state_space.shape), dtype=np.float32)
+        global_states(self._state_ctxs, eng.t, out)
+        return out[0]
 
     # ------------------------------------------------------------------ extras
     @property
