@@ -4,9 +4,13 @@ Each round starts one worker process per tree (``PYTHONPATH=<tree>/src``), the o
 round by round, and each worker times, on the paper config: the compiled episode of
 ``random`` with the full state and as run (lazy), a local-comm full-state episode (dropout
 0.25), a Q-learning episode of ``hybrid`` (``run_episode`` with learning), ``train`` of
-``hybrid`` (per episode, from its progress callback) and the PettingZoo API (per env step).
+``hybrid`` (per episode, from its progress callback) and the PettingZoo API (per env step:
+``env`` the step alone, ``env_state`` the step and then ``state()``, as a centralised trainer
+or TorchRL's ``PettingZooWrapper(return_state=True)`` calls them).
 The summary gives, per tree, the minimum and the median over rounds of each worker's 10th
-percentile and median (on a busy host the 10th percentile is the steadier figure).
+percentile and median (on a busy host the 10th percentile is the steadier figure), and, with
+two trees or more, each tree's speed against the first (the first's time over its, from the
+10th percentiles: above 1 is faster).
 
 The worker runs on the old API too (``stigmarl.sim.episode.run_episode``, commit 557494d),
 so a tree exported with ``git archive <commit> src | tar -x -C <dir>`` can be compared.
@@ -27,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-MEASURES = ("full", "lazy", "local", "qlearn", "train", "env")
+MEASURES = ("full", "lazy", "local", "qlearn", "train", "env", "env_state")
 
 
 def _spread(ts: list[float] | np.ndarray) -> list[float]:
@@ -110,24 +114,37 @@ def worker(what: list[str]) -> dict:
                 on_episode=lambda e, row: stamps.append(time.perf_counter()),
             )
         out["train ms/episode"] = _spread(np.diff(stamps) * 1e3)
-    if "env" in what:
-        import stigmarl
+    for measure in ("env", "env_state"):
+        if measure in what:
+            out[f"{measure} us/step"] = _spread(_env_steps(cfg, with_state=measure == "env_state"))
+    return out
 
-        env = stigmarl.parallel_env(cfg)
-        plan = np.random.default_rng(0).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
-        acts = [dict(zip(env.possible_agents, row.tolist(), strict=True)) for row in plan]
-        env.reset(seed=0)
-        env.step(acts[0])
-        ts = []
-        for ep in range(12):
-            env.reset(seed=ep)
-            for k in range(0, len(acts), 50):
-                t0 = time.perf_counter()
+
+def _env_steps(cfg, with_state: bool) -> list[float]:  # noqa: ANN001
+    """Microseconds per PettingZoo env step (and ``state()`` after it, ``with_state``), in
+    blocks of 50 steps of 12 episodes of random actions."""
+    import stigmarl
+
+    env = stigmarl.parallel_env(cfg)
+    plan = np.random.default_rng(0).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    acts = [dict(zip(env.possible_agents, row.tolist(), strict=True)) for row in plan]
+    env.reset(seed=0)
+    env.step(acts[0])
+    env.state()  # (warm-up: compiles or loads the read-out's cache)
+    ts = []
+    for ep in range(12):
+        env.reset(seed=ep)
+        for k in range(0, len(acts), 50):
+            t0 = time.perf_counter()
+            if with_state:
                 for a in acts[k : k + 50]:
                     env.step(a)
-                ts.append((time.perf_counter() - t0) / 50 * 1e6)
-        out["env us/step"] = _spread(ts)
-    return out
+                    env.state()
+            else:
+                for a in acts[k : k + 50]:
+                    env.step(a)
+            ts.append((time.perf_counter() - t0) / 50 * 1e6)
+    return ts
 
 
 def main() -> None:
@@ -166,6 +183,14 @@ def main() -> None:
                 p10 = statistics.median(x[1] for x in v)
                 med = statistics.median(x[2] for x in v)
                 print(f"{k:<18} {name:<8} {lo:9.3f} {p10:24.3f} {med:9.3f}")
+    base = names[0]
+    for name in names[1:]:
+        for k, v in results[name].items():
+            if results[base].get(k):
+                ratio = statistics.median(x[1] for x in results[base][k]) / statistics.median(
+                    x[1] for x in v
+                )
+                print(f"speed of {name} against {base}, {k:<18}: {ratio:6.2f}x")
 
 
 if __name__ == "__main__":
