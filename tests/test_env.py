@@ -374,6 +374,16 @@ def test_pettingzoo_api_tests_pass_with_drone_failures(comm):
         api_test(parallel_to_aec(stigmarl.parallel_env(cfg, comm=comm)), num_cycles=70)
 
 
+def test_pettingzoo_api_tests_pass_with_message_delay_and_map_corruption():
+    cfg = preset("smoke").replace(comm_delay=3, comm_delay_jitter=1, map_corruption=0.02)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parallel_api_test(stigmarl.parallel_env(cfg, comm="local"), num_cycles=70)
+        api_test(parallel_to_aec(stigmarl.parallel_env(cfg, comm="local")), num_cycles=70)
+    with pytest.raises(ValueError, match="comm_delay: 3 needs comm='local'"):
+        stigmarl.parallel_env(cfg)
+
+
 def test_a_failed_drone_terminates_and_leaves_the_agents():
     cfg = preset("smoke").replace(failure_schedule=[[4, 1]])
     env = stigmarl.parallel_env(cfg)

@@ -296,6 +296,12 @@ def test_worlds_with_detection_and_false_alarm_models_are_pettingzoo_envs(comm):
     _assert_worlds_are_pettingzoo_envs(vec, cfg.max_steps + 2, plan_seed=3)
 
 
+def test_worlds_with_message_delay_and_map_corruption_are_pettingzoo_envs():
+    cfg = preset("smoke").replace(comm_delay=2, comm_delay_jitter=2, map_corruption=0.05)
+    vec = vector_env(cfg, num_envs=2, comm="local", dropout=0.2, seed=4)
+    _assert_worlds_are_pettingzoo_envs(vec, cfg.max_steps + 2, plan_seed=3)
+
+
 def test_failed_drones_are_terminated_per_drone_like_the_pettingzoo_env():
     cfg = preset("smoke").replace(failure_rate=0.02, failure_schedule=[[5, 0]])
     vec = vector_env(cfg, num_envs=2, seed=9)
