@@ -18,7 +18,7 @@ from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.params import FEATURE_SETS
 
 FEATURES = list(FEATURE_SETS)
-OBS_LEN = {"hybrid": 18, "rl_only": 9, "no_gradient": 10, "no_density": 17}
+OBS_LEN = {"hybrid": 18, "rl_only": 9, "no_gradient": 10, "no_density": 17, "patch": 6 * 7 * 7 + 2}
 
 
 def _random_actions(env, rng):

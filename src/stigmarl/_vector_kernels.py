@@ -18,6 +18,7 @@ from numba import njit, typed
 
 from stigmarl.sim.episode import reset, tracked_step
 from stigmarl.sim.maps import HAZARD, OBSTACLE
+from stigmarl.sim.patch import write_obs
 from stigmarl.sim.state import I_COLLIDED, I_ENTERED, STEP_CONTEXT_TYPE, current_fields
 
 __all__ = ["BatchOut", "global_states", "new_world_list", "reset_all", "step_all"]
@@ -27,8 +28,9 @@ class BatchOut(NamedTuple):
     """The arrays a batched reset or step fills (``B`` worlds, ``N`` drones, ``F`` observed
     features, ``R`` reward terms). A reset fills ``obs`` and ``state_index`` only."""
 
-    cols: np.ndarray  # (F,) int64 observed columns of State.feats (the feature set)
-    obs: np.ndarray  # (B, N, F) float32 observations
+    cols: np.ndarray  # (F',) int64 observed columns of State.feats (the feature set)
+    patch_radius: np.ndarray  # (1,) int64 the observed window's radius (-1: none)
+    obs: np.ndarray  # (B, N, F) float32 observations (the window, then the columns)
     state_index: np.ndarray  # (B, N) int64 Table 3 states
     rewards: np.ndarray  # (B, N) float64 rewards of the step
     terms: np.ndarray  # (B, N, R) float64 reward terms of the step (REWARD_TERMS)
@@ -43,14 +45,23 @@ def new_world_list() -> typed.List:
 
 
 @njit(cache=True, inline="always")
-def _read_obs(st, b, out) -> None:
-    """World ``b``'s observations (``State.feats`` columns ``out.cols``, cast to float32, as
+def _read_obs(st, p, b, out) -> None:
+    """World ``b``'s observations (:func:`~stigmarl.sim.patch.write_obs`: the window of the
+    ``patch`` feature set, then ``State.feats`` columns ``out.cols`` cast to float32, as
     :attr:`Engine.obs <stigmarl.sim.engine.Engine.obs>` casts) and Table 3 states."""
-    feats = st.feats
-    cols = out.cols
-    for i in range(feats.shape[0]):
-        for k in range(cols.shape[0]):
-            out.obs[b, i, k] = np.float32(feats[i, cols[k]])
+    fields = current_fields(st)
+    write_obs(
+        fields,
+        st.kinds,
+        st.pos,
+        p.local,
+        out.patch_radius[0],
+        p.tau_max,
+        st.feats,
+        out.cols,
+        out.obs[b],
+    )
+    for i in range(st.feats.shape[0]):
         out.state_index[b, i] = st.state_index[i]
 
 
@@ -62,7 +73,7 @@ def reset_all(ctxs, out) -> None:
         ctx = ctxs[b]
         st = ctx.state
         reset(st, ctx.params)
-        _read_obs(st, b, out)
+        _read_obs(st, ctx.params, b, out)
 
 
 @njit(cache=True)
@@ -74,7 +85,7 @@ def step_all(ctxs, actions, t, out) -> None:
         ctx = ctxs[b]
         st = ctx.state
         tracked_step(st, ctx.params, actions[b], t)
-        _read_obs(st, b, out)
+        _read_obs(st, ctx.params, b, out)
         for i in range(st.rewards.shape[0]):
             out.rewards[b, i] = st.rewards[i]
             for k in range(st.terms.shape[1]):

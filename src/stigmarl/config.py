@@ -53,6 +53,7 @@ __all__ = [
     "MAX_STEPS",
     "MEMORY_LIMIT",
     "METHOD_OPTIONS",
+    "OBSERVATION_OPTIONS",
     "OPTIONAL_KEYS",
     "PRESETS",
     "ConfigError",
@@ -170,6 +171,11 @@ class EnvConfig:
     ``own_visited`` (the cells this drone has stood on)."""
     random_hover: bool = True
     """The random walk draws from the five actions (true) or from the four moves (false)."""
+
+    # Observation options beyond SPEC (OBSERVATION_OPTIONS)
+    patch_radius: int = 3
+    """The ``patch`` feature set: the radius r of the (2r + 1) x (2r + 1) window it observes
+    around each drone (the four layers, obstacle and hazard masks)."""
 
     # §12 Fault and sensing models (FAULT_KEYS): each off at its default, SPEC's world
     link_model: str = "iid"
@@ -407,7 +413,11 @@ its default. They set the conditions a method is evaluated under, not what it le
 under any of them), and the training jobs of ``reproduce`` and of studies train without them
 (``stigmarl train --set ...`` trains under them)."""
 
-OPTIONAL_KEYS = frozenset(METHOD_OPTIONS) | frozenset(FAULT_KEYS)
+OBSERVATION_OPTIONS = ("patch_radius",)
+"""Keys of observations beyond SPEC's features, read only by the feature sets that name them
+(``patch``)."""
+
+OPTIONAL_KEYS = frozenset(METHOD_OPTIONS) | frozenset(FAULT_KEYS) | frozenset(OBSERVATION_OPTIONS)
 """Keys added beyond SPEC's model, each giving SPEC's behaviour at its default:
 :meth:`EnvConfig.to_dict` writes one only when it is set to something else, so a config of
 SPEC's model keeps its JSON text, its hash and its job keys as they were before the key
@@ -532,6 +542,7 @@ INT_RANGES: dict[str, tuple[int, int]] = {
     "sensing_radius": (0, MAX_RADIUS),
     "cone_depth": (1, MAX_RADIUS),
     "battery_bins": (1, MAX_BATTERY_BINS),
+    "patch_radius": (0, MAX_RADIUS),
     "comm_delay": (0, MAX_STEPS),
     "comm_delay_jitter": (0, MAX_STEPS),
 }

@@ -14,7 +14,11 @@ Action Space:
 Observation Space:
     ``Box(float32)`` per drone with the features of the chosen feature set (SPEC §5):
     ``hybrid`` 18, ``rl_only`` 9, ``no_gradient`` 10, ``no_density`` 17. Pheromone features
-    are in ``[0, tau_max]``, the others in ``[0, 1]``.
+    are in ``[0, tau_max]``, the others in ``[0, 1]``. ``patch`` (for learners that learn
+    their own gradients) is ``6 (2r + 1)^2 + 2`` values, ``r = patch_radius`` (3: 296): the
+    drone's ``(6, 2r + 1, 2r + 1)`` window of the four layers and the obstacle and hazard
+    masks (``PATCH_CHANNELS``; off the grid an obstacle with no pheromone), flattened, then
+    ``b_norm`` and ``rho_neigh``; its ``state_index`` is 0 (no Table 3 state).
 
 Rewards:
     Paper Eq. (3) per drone (SPEC §7). ``infos[agent]`` is flat and typed (one value per key,
@@ -136,6 +140,11 @@ class StigmergyEnv(ParallelEnv):
             [self.config.tau_max if FEATURE_NAMES[c] in PHEROMONE_FEATURES else 1.0 for c in cols],
             dtype=np.float32,
         )
+        radius = self._engine.params.patch_radius
+        if radius >= 0:  # the window first: four layers up to tau_max, then two masks
+            cells = (2 * radius + 1) ** 2
+            window = np.repeat(np.array([self.config.tau_max] * 4 + [1.0, 1.0]), cells)
+            high = np.concatenate([window.astype(np.float32), high])
         obs_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float32)
         act_space = spaces.Discrete(N_ACTIONS)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}

@@ -139,7 +139,7 @@ class VectorEnv:
                 f"than the {MEMORY_LIMIT / 1e9:g} GB limit (config.MEMORY_LIMIT)"
             )
         self.n_drones = self.config.n_drones
-        self.n_features = len(self.params.cols)
+        self.n_features = self.params.obs_size
         self.t = 0
         self.episode = -1
         self._ctxs: Any = None  # typed List of StepContext, one per world, after reset()
@@ -187,6 +187,7 @@ class VectorEnv:
         shape = (b, n) if step else (0, 0)
         return BatchOut(
             cols=self.params.cols,
+            patch_radius=np.array([self.params.patch_radius], dtype=np.int64),
             obs=np.empty((b, n, f), dtype=np.float32),
             state_index=np.empty((b, n), dtype=np.int64),
             rewards=np.empty(shape),

@@ -25,6 +25,7 @@ from stigmarl.sim.episode import (
 from stigmarl.sim.maps import World
 from stigmarl.sim.metrics import metric_names
 from stigmarl.sim.params import N_FEATURES, pack
+from stigmarl.sim.patch import write_obs
 from stigmarl.sim.pcg64 import read_state, write_state
 from stigmarl.sim.state import (
     C_COVERED,
@@ -180,7 +181,25 @@ class Engine:
 
     @property
     def obs(self) -> np.ndarray:
-        """``(N, F') float32`` observations of the feature set (a new array)."""
+        """``(N, F') float32`` observations of the feature set (a new array; with the
+        ``patch`` feature set its window first, :func:`~stigmarl.sim.patch.write_obs`)."""
+        radius = self.params.patch_radius
+        if radius >= 0:
+            st = self.state
+            out = np.empty((st.pos.shape[0], self.params.obs_size), dtype=np.float32)
+            fields = st.bufs[st.cur[0]]
+            write_obs(
+                fields,
+                st.kinds,
+                st.pos,
+                self.comm.local,
+                radius,
+                self.config.tau_max,
+                st.feats,
+                self._cols,
+                out,
+            )
+            return out
         if self._all_cols:
             return self.feature_values.astype(np.float32)
         return self.feature_values.take(self._cols, axis=1).astype(np.float32)

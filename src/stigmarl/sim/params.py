@@ -28,6 +28,7 @@ __all__ = [
     "FEATURE_NAMES",
     "FEATURE_SETS",
     "LAYER_NAMES",
+    "PATCH_CHANNELS",
     "REWARD_TERMS",
     "FeatureSet",
     "KernelParams",
@@ -86,10 +87,13 @@ N_REWARD_TERMS = len(REWARD_TERMS)
 
 
 class FeatureSet(NamedTuple):
-    """What a learner observes: continuous feature names and Table 3 factor names."""
+    """What a learner observes: continuous feature names and Table 3 factor names; with
+    ``patch``, first the raw window of :data:`PATCH_CHANNELS` around the drone
+    (:mod:`stigmarl.sim.patch`, radius ``patch_radius``), then the columns."""
 
     columns: tuple[str, ...]
     factors: tuple[str, ...]
+    patch: bool = False
 
 
 _NO_GRADIENT_DROP = ("v_N", "v_S", "v_W", "v_E", "c_N", "c_S", "c_W", "c_E")
@@ -107,8 +111,16 @@ FEATURE_SETS: dict[str, FeatureSet] = {
         tuple(f for f in FEATURE_NAMES if f != "rho_neigh"),
         tuple(f for f in FACTOR_NAMES if f != "density"),
     ),
+    # for learners that learn their own gradients: the raw window, battery and density (no
+    # Table 3 state: its state_index is 0)
+    "patch": FeatureSet(("b_norm", "rho_neigh"), (), patch=True),
 }
 """Feature set name -> :class:`FeatureSet` (names in the order of the full tables)."""
+
+PATCH_CHANNELS = (*LAYER_NAMES, "obstacle", "hazard")
+"""Channels of the ``patch`` window, in order: the four layers (clipped to ``tau_max``), then
+the obstacle and hazard masks (1 or 0; a cell off the grid is an obstacle with no
+pheromone)."""
 
 LINK_MODEL_NAMES = CHOICES["link_model"]
 """``link_model`` values; a value's code in :class:`KernelParams` is its position."""
@@ -249,6 +261,15 @@ class Params:
     cols: np.ndarray
     factors: np.ndarray
     radix: np.ndarray
+    patch_radius: int = -1
+    """The radius of the observed window (``patch`` feature set), -1 none."""
+
+    @property
+    def obs_size(self) -> int:
+        """Length of one drone's observation: the window's ``6 (2r + 1)^2`` values (if any),
+        then the columns."""
+        side = 2 * self.patch_radius + 1
+        return (len(PATCH_CHANNELS) * side * side if self.patch_radius >= 0 else 0) + len(self.cols)
 
     @functools.cached_property
     def n_states(self) -> int:
@@ -364,4 +385,5 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
         cols=np.array(feature_columns(features), dtype=np.int64),
         factors=np.array(factors, dtype=np.int64),
         radix=radix,
+        patch_radius=int(config.patch_radius) if FEATURE_SETS[features].patch else -1,
     )

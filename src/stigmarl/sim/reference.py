@@ -93,6 +93,7 @@ FEATURE_COLUMNS: dict[str, tuple[int, ...]] = {
     "rl_only": (0, 1, 2, 3, 4, 14, 15, 16, 17),
     "no_gradient": (0, 1, 2, 3, 4, 13, 14, 15, 16, 17),
     "no_density": tuple(i for i in range(18) if i != 13),
+    "patch": (4, 13),  # after the window (_patch): b_norm, rho_neigh
 }
 
 # Table-3 factors of each feature set, in the table's order (first is most significant).
@@ -111,6 +112,7 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "rl_only": ("tau_c", "tau_v", "risk", "battery", "obstacles"),
     "no_gradient": ("tau_c", "tau_v", "risk", "battery", "obstacles", "density"),
     "no_density": _FACTORS_ALL[:-1],
+    "patch": (),  # no Table 3 state: index 0
 }
 
 COMM_MODES = ("global", "local")
@@ -585,6 +587,9 @@ class ReferenceEngine:
         self.fields = self._fields.copy()
         self.feature_values = feats
         self.obs = feats[:, self.columns].astype(np.float32)
+        if self.features == "patch":
+            windows = [self._patch(i).reshape(-1) for i in range(n)]
+            self.obs = np.concatenate([np.array(windows, dtype=np.float32), self.obs], axis=1)
         self.state_index = states
         self.rewards = rewards
         self.reward_terms = terms
@@ -625,6 +630,28 @@ class ReferenceEngine:
                 cells[q] = self._corrupt_rng.random() * top[q // (self.height * self.width)]
                 pos = q + 1
         return msg
+
+    def _patch(self, i: int) -> np.ndarray:
+        """Drone ``i``'s ``(6, 2r + 1, 2r + 1)`` window of the map it reads: the four layers
+        clipped to ``[0, tau_max]``, the obstacle and hazard masks; a cell off the grid is an
+        obstacle with no pheromone (``patch_radius`` r)."""
+        cfg = self.config
+        rad = cfg.patch_radius
+        side = 2 * rad + 1
+        out = np.zeros((6, side, side), dtype=np.float64)
+        fields = self._fields[self._map_of(i)]
+        r0, c0 = self._pos[i][0] - rad, self._pos[i][1] - rad
+        for dr in range(side):
+            for dc in range(side):
+                r, c = r0 + dr, c0 + dc
+                if not self._in_grid(r, c):
+                    out[4, dr, dc] = 1.0
+                    continue
+                for k in range(4):
+                    out[k, dr, dc] = _clip(float(fields[k, r, c]), cfg.tau_max)
+                out[4, dr, dc] = 1.0 if self.kind[r][c] == OBSTACLE else 0.0
+                out[5, dr, dc] = 1.0 if self.kind[r][c] == HAZARD else 0.0
+        return out
 
     def _link_up(self, i: int, j: int, within: bool) -> bool:
         """Local comm: the draws of pair ``(i, j)`` this step (whether or not it is in range)
