@@ -57,6 +57,7 @@ FLAG_RANGES: dict[str, tuple[int, int]] = {
     "--seeds": (1, MAX_RUN_SEEDS),
     "--episodes": (1, MAX_EPISODES),
     "--checkpoint-every": (1, MAX_EPISODES),
+    "--steps": (1, 10**12),
     "--workers": (1, 1024),
     "--every": (1, 10**9),
     "--cell-px": (1, 64),
@@ -113,9 +114,10 @@ def _short(value: object, limit: int = 40) -> str:
 
 # ---------------------------------------------------------------------- parser
 def _parser() -> argparse.ArgumentParser:
-    from stigmarl.methods import learned_methods, method_names, rule_methods
+    from stigmarl.methods import deep_methods, learned_methods, method_names, rule_methods
 
-    METHODS, RULE_METHODS, LEARNED_METHODS = method_names(), rule_methods(), learned_methods()
+    METHODS, RULE_METHODS = method_names(), rule_methods()
+    LEARNED_METHODS = learned_methods() + deep_methods()
 
     p = _Parser(
         prog="stigmarl",
@@ -139,7 +141,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
     run.add_argument("--json", action="store_true", help="print metrics as JSON lines")
 
-    tr = sub.add_parser("train", help="train tabular Q-learning (SPEC §8) with checkpoints")
+    tr = sub.add_parser(
+        "train", help="train tabular Q-learning (SPEC §8) or a deep learner, with checkpoints"
+    )
     tr.add_argument("--method", required=True, help=", ".join(LEARNED_METHODS))
     tr.add_argument(
         "--seed",
@@ -154,7 +158,12 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--checkpoint-every",
         type=_int_flag("--checkpoint-every"),
-        help="episodes between checkpoints (500)",
+        help="episodes between checkpoints (500); iterations for a deep method (10)",
+    )
+    tr.add_argument(
+        "--steps",
+        type=_int_flag("--steps"),
+        help="agent-steps to train a deep method on (its total_steps; default 2,000,000)",
     )
     _add_config_args(tr)
     tr.add_argument("--out", type=Path, required=True, help="output folder")
@@ -329,11 +338,14 @@ def _parse_comm(args: argparse.Namespace) -> None:
 
 
 # ---------------------------------------------------------------------- config
-def _split_config(args: argparse.Namespace) -> tuple[EnvConfig, dict[str, Any]]:
-    """The env config and the training keys, from --preset, --config and --set."""
+def _split_config(
+    args: argparse.Namespace, train_keys: Sequence[str] | None = None
+) -> tuple[EnvConfig, dict[str, Any]]:
+    """The env config and the training keys (``train_keys``, default the tabular
+    :class:`~stigmarl.training.TrainConfig`'s), from --preset, --config and --set."""
     from stigmarl.training import TrainConfig
 
-    train_keys = set(TrainConfig.keys())
+    train_keys = set(TrainConfig.keys() if train_keys is None else train_keys)
     file_values: dict[str, Any] = {}
     train_values: dict[str, Any] = {}
     if args.config is not None:
@@ -455,17 +467,22 @@ def _print_rows(rows, as_json: bool) -> None:
 
 # ---------------------------------------------------------------------- train
 def _cmd_train(args: argparse.Namespace) -> int:
-    from stigmarl.methods import learned_methods
+    from stigmarl.methods import deep_methods, get_method, learned_methods
     from stigmarl.progress import Progress
     from stigmarl.training import TrainConfig, resume_config, train
 
-    LEARNED_METHODS = learned_methods()
+    LEARNED_METHODS = learned_methods() + deep_methods()
 
     if args.method not in LEARNED_METHODS:
         raise UsageError(
             f"--method: {args.method!r} is not a learned method "
             f"(choose from {', '.join(LEARNED_METHODS)})"
         )
+    row = get_method(args.method)
+    if row.deep:
+        return _train_deep(args, row)
+    if args.steps is not None:
+        raise UsageError(f"--steps: for a deep method; {args.method!r} trains by --episodes")
     cfg, train_values = _split_config(args)
     if args.episodes is not None:
         train_values["episodes"] = args.episodes
@@ -508,18 +525,75 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a methods.Method
+    """``train`` of a deep method: its learner's config, loop and checkpoints; a progress
+    bar of agent-steps with the recent team return."""
+    from stigmarl.deep.checkpoints import read_manifest
+    from stigmarl.progress import Progress
+
+    learner = row.learner_module()
+    if args.episodes is not None:
+        raise UsageError(f"--episodes: {row.name!r} is a deep method: train it by --steps")
+    cfg, train_values = _split_config(args, learner.Config.keys())
+    if args.steps is not None:
+        train_values["total_steps"] = args.steps
+    if args.checkpoint_every is not None:
+        train_values["checkpoint_every"] = args.checkpoint_every
+    if args.resume and (args.out / "manifest.json").is_file():  # the run's own settings
+        train_values = {**read_manifest(args.out)["train_config"], **train_values}
+    tc = learner.Config(**train_values)
+    bar = Progress(tc.total_steps, f"train {row.name} seed {args.seed}", unit="agent-step")
+
+    def on_iteration(done: int, total: int, log_row: tuple) -> None:
+        if bar.done == 0:  # the first iteration of this process (resumed: later)
+            bar.total = total
+            bar.done = bar._start_done = done - (log_row[1] // log_row[0])
+        bar.postfix = f"return {log_row[3]:.1f}"
+        bar.update(done - bar.done)
+
+    res = learner.train(
+        row.name,
+        args.seed,
+        cfg,
+        tc,
+        args.out,
+        resume=args.resume,
+        force=args.force,
+        on_iteration=on_iteration,
+    )
+    bar.close()
+    ran = res.agent_steps * (1 - res.resumed_from / res.iterations)
+    rate = ran / res.wall_seconds if res.wall_seconds > 0 else float("inf")
+    resumed = f" (resumed at iteration {res.resumed_from})" if res.resumed_from else ""
+    ret = res.final.get("team_return")
+    last = f"; last iteration's team return {ret:.1f}" if ret is not None else ""
+    print(
+        f"trained {row.name} seed {args.seed}: {res.agent_steps:,} agent-steps in "
+        f"{res.iterations} iterations{resumed}, {res.wall_seconds:.1f} s "
+        f"({rate:,.0f} agent-steps/s){last} -> {res.out}"
+    )
+    return 0
+
+
 # ---------------------------------------------------------------------- evaluate
 def _model_and_config(args: argparse.Namespace):
-    """The trained model a learned ``--method`` needs (else None) and the env config: the
-    model's own unless --preset, --config or --set is given."""
-    from stigmarl.methods import learned_methods
+    """The trained model a learned or deep ``--method`` needs (else None) and the env
+    config: the model's own unless --preset, --config or --set is given."""
+    from stigmarl.methods import get_method
     from stigmarl.training import load_model
 
     model = None
-    if args.method in learned_methods():
+    row = get_method(args.method)
+    if row.trained:
         if args.model is None:
             raise UsageError(f"--model: method {args.method!r} needs a trained model folder")
-        model = load_model(args.model)
+        if row.deep:
+            from stigmarl.deep import load_model as load_deep
+
+            row.learner_module()  # (one line when torch is missing)
+            model = load_deep(args.model)
+        else:
+            model = load_model(args.model)
     elif args.model is not None:
         raise UsageError(f"--model: method {args.method!r} is rule-based and takes no model")
     given = args.preset is not None or args.config is not None or args.overrides
@@ -551,7 +625,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _q_tables(model) -> int:
     """Q-tables a run of ``model`` holds (0 for a rule-based method)."""
-    return 0 if model is None else int(model.q.shape[0])
+    q = getattr(model, "q", None)
+    return 0 if q is None else int(q.shape[0])
 
 
 def _gb(n_bytes: int) -> str:

@@ -7,6 +7,8 @@ maps'. Run ``(run_seed s, map_index k)`` draws its policy tie-breaks / noise fro
 s, k)`` and, for a learned method with ``eval_epsilon > 0``, its exploration from
 ``stream(eval_seed, "eval_exploration", s, k)``. For a learned method the run seed ``s`` is
 the model's training seed; for a rule-based one it is a policy seed (``0 .. seeds - 1``).
+A deep method (:mod:`stigmarl.deep`) runs on the same maps and streams, its policy sampling
+from the run's ``policy`` stream (:mod:`stigmarl.deep.rollout`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import io
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -30,6 +32,9 @@ from stigmarl.sim.maps import world_for
 from stigmarl.sim.metrics import FAULT_METRICS, METRIC_NAMES
 from stigmarl.sim.params import pack
 from stigmarl.training import LEARNED_METHODS, QModel
+
+if TYPE_CHECKING:
+    from stigmarl.deep.checkpoints import DeepModel
 
 __all__ = [
     "METHODS",
@@ -136,7 +141,7 @@ def evaluate(
     method: str,
     config: EnvConfig,
     *,
-    model: QModel | None = None,
+    model: QModel | DeepModel | None = None,
     maps: int = 30,
     eval_seed: int = 0,
     seeds: Sequence[int] | None = None,
@@ -149,7 +154,8 @@ def evaluate(
 
     Args:
         method: a registered method (:func:`stigmarl.methods.method_names`); a learned
-            method needs ``model``.
+            or deep method needs ``model`` (a :class:`QModel` or a
+            :class:`~stigmarl.deep.checkpoints.DeepModel`).
         config: env config (must match the model's).
         maps: number of evaluation maps.
         eval_seed: root seed of the evaluation maps and run streams.
@@ -172,12 +178,12 @@ def evaluate(
         raise ConfigError(str(exc)) from None
     if eval_seed < 0:
         raise ConfigError(f"seed: must be non-negative, got {eval_seed}")
-    if row.learned:
+    if row.trained:
         if model is None:
             raise ConfigError(f"model: method {method!r} needs a trained model (--model DIR)")
         model.check_for(method, config)
         run_seeds: Iterable[int] = [model.run_seed]
-        features, q = row.features, model.q
+        features, q = row.features, getattr(model, "q", None)
     else:
         if model is not None:
             raise ConfigError(f"model: method {method!r} takes no model")
@@ -191,18 +197,32 @@ def evaluate(
     for s in run_seeds:
         for k in range(maps):
             streams = run_streams(eval_seed, s, k)
-            res = run_episode(
-                config,
-                eval_world(config, eval_seed, k),
-                row,
-                policy_rng=streams.policy,
-                comm_rng=streams.comm,
-                explore_rng=streams.exploration,
-                fault_rngs=streams.faults,
-                comm=comm_value,
-                q=q,
-                params=params,
-            )
+            world = eval_world(config, eval_seed, k)
+            if row.deep:
+                from stigmarl.deep.rollout import run_episode as run_deep
+
+                res = run_deep(
+                    model,
+                    config,
+                    world,
+                    policy_rng=streams.policy,
+                    comm_rng=streams.comm,
+                    fault_rngs=streams.faults,
+                    comm=comm_value,
+                )
+            else:
+                res = run_episode(
+                    config,
+                    world,
+                    row,
+                    policy_rng=streams.policy,
+                    comm_rng=streams.comm,
+                    explore_rng=streams.exploration,
+                    fault_rngs=streams.faults,
+                    comm=comm_value,
+                    q=q,
+                    params=params,
+                )
             rec = {
                 "method": method,
                 "run_seed": s,

@@ -1,18 +1,25 @@
 """The method registry: every method named once, with everything the package needs of it.
 
-A row (:class:`Method`) gives a method's kind (``rule`` or ``learned``), its compiled decision
-kernel and after-step hook (:mod:`stigmarl.policies.memory` signatures), its label and colour
-for tables and figures, the random streams it draws, what it observes, and how its
+A row (:class:`Method`) gives a method's kind (``rule``, ``learned`` for tabular Q, or
+``deep`` for a torch learner), its compiled decision kernel and after-step hook
+(:mod:`stigmarl.policies.memory` signatures), its label and colour for tables and figures,
+the random streams it draws, what it observes, and how its
 :class:`~stigmarl.policies.memory.Memory` is sized. Evaluation, training, the Python policy
 objects, the command line, ``reproduce``'s protocol, the tables, figures and the report all
 read this table; a method registered with :func:`register_method` (from any module, see
 ``examples/custom_method.py``) works everywhere a built-in one does.
+
+A ``deep`` row has no kernels: it names its learner module (``learner``, e.g.
+``stigmarl.deep.ippo``, see :mod:`stigmarl.deep`), imported only when the method is trained
+or evaluated, so the registry (and the core package) never imports torch.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -34,6 +41,7 @@ __all__ = [
     "KINDS",
     "Method",
     "check_q_tables",
+    "deep_methods",
     "get_method",
     "learned_methods",
     "method_names",
@@ -41,7 +49,7 @@ __all__ = [
     "rule_methods",
 ]
 
-KINDS = ("rule", "learned")
+KINDS = ("rule", "learned", "deep")
 
 MemoryFn = Callable[[KernelParams, World, np.ndarray], Memory]
 
@@ -78,17 +86,18 @@ class Method:
 
     Attributes:
         name: the method's name in every command, file and column (``method``).
-        kind: ``rule`` (runs as it is) or ``learned`` (needs a trained model).
+        kind: ``rule`` (runs as it is), ``learned`` (tabular Q, needs trained Q-tables) or
+            ``deep`` (a torch learner, needs a trained network; no kernels).
         decide: compiled ``decide(ctx, actions)`` (:func:`~stigmarl.policies.memory.
-            decision_kernel`).
+            decision_kernel`); None for a deep method.
         after: compiled ``after(ctx, actions, t)`` (:func:`~stigmarl.policies.memory.
             hook_kernel`), after the reset and every step; None if the method has none.
         label: display name in tables, figures and the report.
         colour: matplotlib colour of its lines in figures.
         streams: the named random streams its kernels draw from (``policy``; learned methods
             also ``exploration`` while training), as :func:`stigmarl.seeding.stream` names.
-        features: the feature set a learned method observes (its Table 3 states); None for a
-            rule-based method.
+        features: the feature set a learned method observes (its Table 3 states; a deep
+            method's vector observations); None for a rule-based method.
         observes: its decisions read the observations (features / Table 3 states), so the
             whole-episode path must compute them.
         memory: ``memory(p, world, rng) -> Memory`` sizes its memory at the start of an
@@ -99,11 +108,13 @@ class Method:
             read, through :class:`~stigmarl.sim.params.KernelParams`; its evaluation job keys
             hash these and no other option.
         description: one line for ``--help`` and the README.
+        learner: a deep method's learner module (dotted name, imported lazily by
+            :meth:`learner_module`; the interface is in :mod:`stigmarl.deep`).
     """
 
     name: str
     kind: str
-    decide: Callable
+    decide: Callable | None
     label: str
     colour: str
     after: Callable | None = None
@@ -114,15 +125,18 @@ class Method:
     tracks_steps: bool = False
     options: tuple[str, ...] = ()
     description: str = ""
+    learner: str | None = None
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
             raise ValueError(f"method: name must be letters, digits, '_' or '-', got {self.name!r}")
         if self.kind not in KINDS:
             raise ValueError(
-                f"method {self.name}: kind must be 'rule' or 'learned', got {self.kind!r}"
+                f"method {self.name}: kind must be 'rule', 'learned' or 'deep', got {self.kind!r}"
             )
-        if self.kind == "learned":
+        if (self.kind == "deep") != (self.learner is not None):
+            raise ValueError(f"method {self.name}: a deep method, and only one, names a learner")
+        if self.kind in ("learned", "deep"):
             if self.features not in FEATURE_SETS:
                 raise ValueError(
                     f"method {self.name}: a learned method needs a feature set "
@@ -136,6 +150,10 @@ class Method:
                 f"method {self.name}: options must be a tuple of method options "
                 f"({', '.join(METHOD_OPTIONS)}), got {self.options!r}"
             )
+        if self.kind == "deep":
+            if self.decide is not None or self.after is not None:
+                raise ValueError(f"method {self.name}: a deep method has no kernels")
+            return
         for hook in ("decide", "after"):
             fn = getattr(self, hook)
             if fn is None and hook == "after":
@@ -148,8 +166,28 @@ class Method:
 
     @property
     def learned(self) -> bool:
-        """Whether the method needs a trained model."""
+        """Whether the method is tabular Q (needs trained Q-tables)."""
         return self.kind == "learned"
+
+    @property
+    def deep(self) -> bool:
+        """Whether the method is a deep learner (needs a trained network)."""
+        return self.kind == "deep"
+
+    @property
+    def trained(self) -> bool:
+        """Whether the method needs a trained model (tabular or deep)."""
+        return self.kind != "rule"
+
+    def learner_module(self) -> ModuleType:
+        """A deep method's learner module (imports torch; a one-line ``ValueError`` when the
+        ``deep`` extra is missing)."""
+        if self.learner is None:
+            raise ValueError(f"method {self.name}: not a deep method")
+        from stigmarl.deep import import_torch
+
+        import_torch()
+        return importlib.import_module(self.learner)
 
 
 def check_q_tables(method: Method, q: np.ndarray | None, n_drones: int, n_states: int) -> None:
@@ -203,8 +241,13 @@ def rule_methods() -> tuple[str, ...]:
 
 
 def learned_methods() -> tuple[str, ...]:
-    """The registered learned methods."""
+    """The registered learned (tabular Q) methods."""
     return tuple(m.name for m in _REGISTRY.values() if m.learned)
+
+
+def deep_methods() -> tuple[str, ...]:
+    """The registered deep methods (torch learners)."""
+    return tuple(m.name for m in _REGISTRY.values() if m.deep)
 
 
 def _q_method(name: str, label: str, colour: str, description: str) -> Method:
@@ -263,3 +306,17 @@ for _m in (
     ),
 ):
     register_method(_m)
+register_method(
+    Method(
+        "ippo",
+        "deep",
+        None,
+        "IPPO",
+        "#17becf",
+        streams=("policy", "deep_init", "deep_env", "deep_policy", "deep_minibatch"),
+        features="hybrid",
+        observes=True,
+        learner="stigmarl.deep.ippo",
+        description="independent PPO, one actor-critic shared by the drones (stigmarl[deep])",
+    )
+)

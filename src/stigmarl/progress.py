@@ -19,8 +19,9 @@ def _clock(seconds: float) -> str:
 class Progress:
     """``Progress(total, "train")``; call :meth:`update` as work is done, :meth:`close` at the end.
 
-    Draws ``desc  done/total [#####.....] rate/s ETA mm:ss`` on ``stream`` (stderr) when it is a
-    terminal, at most ten times a second; draws nothing when it is not (logs and CI stay clean).
+    Draws ``desc  done/total [#####.....] rate/s ETA mm:ss postfix`` on ``stream`` (stderr) when
+    it is a terminal (``postfix``: a short status the caller sets, e.g. the recent return), at
+    most ten times a second; draws nothing when it is not (logs and CI stay clean).
     """
 
     def __init__(
@@ -42,6 +43,7 @@ class Progress:
         self._start_done = initial
         self._start = time.monotonic()
         self._last_draw = 0.0
+        self.postfix = ""
 
     def update(self, n: int = 1) -> None:
         """Record ``n`` more units done."""
@@ -64,7 +66,7 @@ class Progress:
         bar = "#" * filled + "." * (width - filled)
         self.stream.write(
             f"\r{self.desc}  {self.done}/{self.total} [{bar}] "
-            f"{rate:.1f} {self.unit}/s ETA {_clock(left)}  "
+            f"{rate:.1f} {self.unit}/s ETA {_clock(left)} {self.postfix}  "
         )
         self.stream.flush()
 

@@ -28,6 +28,10 @@ STREAMS = (
     "failures",
     "delay_jitter",
     "map_corruption",
+    "deep_init",
+    "deep_env",
+    "deep_policy",
+    "deep_minibatch",
 )
 """Names of the independent streams, in spawn-key order (append only: order is the key)."""
 

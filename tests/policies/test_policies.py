@@ -14,7 +14,13 @@ import pytest
 
 from stigmarl.config import EnvConfig, preset, resolve_config
 from stigmarl.env import StigmergyEnv
-from stigmarl.methods import get_method, learned_methods, method_names, rule_methods
+from stigmarl.methods import (
+    deep_methods,
+    get_method,
+    learned_methods,
+    method_names,
+    rule_methods,
+)
 from stigmarl.policies import Policy, make_policy
 from stigmarl.policies.kernels import (
     epsilon_greedy_actions,
@@ -236,9 +242,10 @@ def test_policy_names_match_the_compiled_loop() -> None:
         "rl_only",
         "no_gradient",
         "no_density",
+        "ippo",
     )
-    assert names == rule_methods() + learned_methods()
-    for name in names:
+    assert names == rule_methods() + learned_methods() + deep_methods()
+    for name in names[:-1]:  # (a deep method's policy needs its model: tests/deep)
         method = get_method(name)
         assert method.name == name
         features = method.features or "hybrid"

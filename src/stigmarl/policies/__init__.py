@@ -194,6 +194,11 @@ def make_policy(
     from stigmarl.methods import get_method
 
     method = get_method(name)
+    if method.deep:
+        raise ValueError(
+            f"method: {method.name!r} is a deep method: its policy object is "
+            "stigmarl.deep.rollout.DeepPolicy(model, env, rng)"
+        )
     if method.learned:
         if q is None:
             raise ValueError(f"q: method {method.name!r} needs Q-tables (pass q=...)")
