@@ -237,7 +237,7 @@ def method_names() -> tuple[str, ...]:
 
 def rule_methods() -> tuple[str, ...]:
     """The registered rule-based methods."""
-    return tuple(m.name for m in _REGISTRY.values() if not m.learned)
+    return tuple(m.name for m in _REGISTRY.values() if not m.trained)
 
 
 def learned_methods() -> tuple[str, ...]:

@@ -174,6 +174,11 @@ def run_episode(
             not only what the method reads; the results are the same either way.
     """
     m = get_method(method)
+    if m.deep:
+        raise ValueError(
+            f"method: {m.name!r} is a deep method, run by its model "
+            "(stigmarl.deep.rollout.run_episode)"
+        )
     comm_value = Comm.of(comm, dropout)
     features = m.features or "hybrid"
     if params is None:

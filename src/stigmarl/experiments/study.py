@@ -317,7 +317,8 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
     preset = data.get("preset", "paper")
     if preset not in PRESETS:
         raise _fail("preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-    methods = _names(data, "methods", method_names())
+    # (deep methods are not in studies yet: a study trains its methods with TrainConfig)
+    methods = _names(data, "methods", tuple(m for m in method_names() if not get_method(m).deep))
     reference = data.get("reference")
     if reference not in methods:
         raise _fail("reference", f"{reference!r} is not among the methods ({', '.join(methods)})")

@@ -87,7 +87,7 @@ def _meta(ep: Episode) -> dict[str, Any]:
         "sensing_radius": cfg.sensing_radius,
         "comm_radius": cfg.comm_radius,
         "model_config_hash": None if spec.model is None else spec.model.manifest["config_hash"],
-        "model_episodes": None if spec.model is None else spec.model.manifest["episodes_done"],
+        "model_episodes": None if spec.model is None else spec.model.manifest.get("episodes_done"),
         "streams": {
             "map": f"stream({spec.eval_seed}, 'eval_maps', {spec.map_index})",
             "policy": f"stream({spec.eval_seed}, 'policy', {spec.run_seed}, {spec.map_index})",

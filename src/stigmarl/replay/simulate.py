@@ -109,7 +109,7 @@ def make_spec(
         )
     if int(eval_seed) < 0:
         raise ConfigError(f"seed: must be non-negative, got {eval_seed}")
-    if get_method(method).learned:
+    if get_method(method).trained:
         if model is None:
             raise ModelError(f"model: method {method!r} needs a trained model (--model DIR)")
         model.check_for(method, config)
@@ -308,13 +308,18 @@ def simulate(
     world = eval_world(cfg, spec.eval_seed, spec.map_index)
     streams = run_streams(spec.eval_seed, spec.run_seed, spec.map_index)
     obs, infos = env.reset_to(world, streams.comm, streams.faults)
-    policy = make_policy(
-        meth,
-        env,
-        streams.policy,
-        q=spec.model.q if meth.learned else None,
-        explore_rng=streams.exploration,
-    )
+    if meth.deep:  # (its policy object draws as its evaluation run does)
+        from stigmarl.deep.rollout import DeepPolicy
+
+        policy = DeepPolicy(spec.model, env, streams.policy)
+    else:
+        policy = make_policy(
+            meth,
+            env,
+            streams.policy,
+            q=spec.model.q if meth.learned else None,
+            explore_rng=streams.exploration,
+        )
     eng = env.engine
     T, n = cfg.max_steps, cfg.n_drones
     h, w = world.shape

@@ -1,0 +1,217 @@
+"""IPPO end to end: determinism, exact resume (also after SIGKILL), safetensors checkpoints,
+refused pickles and tampered files, evaluation on the paired maps, and learning on smoke."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+from stigmarl.checkpoints import ModelError  # noqa: E402
+from stigmarl.cli import main  # noqa: E402
+from stigmarl.config import preset  # noqa: E402
+from stigmarl.deep import (  # noqa: E402
+    TORCH_THREADS,
+    ippo,  # noqa: E402
+    load_model,
+)
+from stigmarl.deep import checkpoints as ckpt  # noqa: E402
+from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
+from stigmarl.methods import get_method  # noqa: E402
+
+SMOKE = preset("smoke")
+BATCH = SMOKE.max_steps * 16 * SMOKE.n_drones  # agent-steps of one iteration (2880)
+EXE = str(Path(sys.executable).with_name("stigmarl"))
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def _train(out: Path, iterations: int = 3, **kw) -> ippo.TrainResult:
+    tc = ippo.Config(total_steps=iterations * BATCH, checkpoint_every=1)
+    return ippo.train("ippo", 0, SMOKE, tc, out, **kw)
+
+
+class Stop(Exception):
+    pass
+
+
+def test_registry_row_names_a_lazy_learner():
+    row = get_method("ippo")
+    assert row.deep and row.trained and not row.learned
+    assert row.decide is None and row.learner == "stigmarl.deep.ippo"
+    assert row.learner_module() is ippo
+    assert torch.get_num_threads() == TORCH_THREADS
+
+
+def test_same_seed_same_bits(tmp_path):
+    _train(tmp_path / "a")
+    _train(tmp_path / "b")
+    a, b = _files(tmp_path / "a"), _files(tmp_path / "b")
+    assert a == b
+    assert set(a) == {"config.json", "manifest.json", "model-0000003.safetensors", "train_log.csv"}
+    lines = a["train_log.csv"].decode().splitlines()
+    assert lines[0].split(",") == list(ippo.LOG_COLUMNS) and len(lines) == 4
+    other = ippo.train("ippo", 1, SMOKE, ippo.Config(total_steps=BATCH), tmp_path / "c")
+    assert other.iterations == 1
+    assert _files(tmp_path / "c")["model-0000001.safetensors"] != a["model-0000003.safetensors"]
+
+
+def test_interrupted_run_resumes_to_the_same_bits(tmp_path):
+    _train(tmp_path / "ref", iterations=4)
+
+    def stop_after_two(done, total, row):
+        if row[0] == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        _train(tmp_path / "cut", iterations=4, on_iteration=stop_after_two)
+    manifest = json.loads((tmp_path / "cut" / "manifest.json").read_text())
+    assert manifest["iterations_done"] == 1  # iteration 2 was logged, not yet checkpointed
+    res = _train(tmp_path / "cut", iterations=4, resume=True)
+    assert res.resumed_from == 1
+    assert _files(tmp_path / "cut") == _files(tmp_path / "ref")
+
+
+def test_safetensors_round_trip_is_bit_exact(tmp_path):
+    _train(tmp_path / "run", iterations=2)
+    manifest = ckpt.read_manifest(tmp_path / "run")
+    tensors = ckpt.read_tensors(tmp_path / "run", manifest)
+    net = ippo.build_network(manifest)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, eps=1e-5)
+    ckpt.restore(tensors, net, opt)
+    again = ckpt._tensors(net, opt)
+    assert set(again) == set(tensors)
+    assert any(k.startswith("adam.") and k.endswith(".step") for k in again)
+    for k, v in tensors.items():
+        assert again[k].dtype == v.dtype and torch.equal(again[k], v), k
+    model = load_model(tmp_path / "run")
+    for k, v in model.network.state_dict().items():
+        assert torch.equal(v, tensors[f"net.{k}"])
+
+
+def test_tampered_or_pickled_models_are_refused(tmp_path, capsys):
+    run = tmp_path / "run"
+    _train(run, iterations=1)
+    model_file = run / "model-0000001.safetensors"
+    good = model_file.read_bytes()
+
+    # a flipped byte: the file no longer matches its manifest
+    model_file.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))
+    with pytest.raises(ModelError, match="does not match its manifest"):
+        load_model(run)
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--method", "ippo", "--model", str(run), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not match its manifest" in err[0]
+
+    # a pickle in place of the tensors, the manifest's hashes recomputed to match: the
+    # bytes are parsed by safetensors only, never unpickled
+    pt = tmp_path / "weights.pt"
+    torch.save({"w": torch.zeros(3)}, pt)
+    model_file.write_bytes(pt.read_bytes())
+    manifest = json.loads((run / "manifest.json").read_text())
+    manifest["file_sha256"]["model"] = ckpt.hashlib.sha256(pt.read_bytes()).hexdigest()
+    manifest["manifest_sha256"] = ckpt.manifest_sha256(manifest)
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="not a valid safetensors file"):
+        load_model(run)
+
+    # a .pt file given as the model
+    assert main(["evaluate", "--method", "ippo", "--model", str(pt), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pickle files such as .pt are never read" in err[0]
+
+    # an edited manifest
+    manifest["seed"] = 5
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="manifest_sha256"):
+        load_model(run)
+
+
+def test_evaluation_is_paired_and_deterministic(tmp_path):
+    _train(tmp_path / "run", iterations=1)
+    model = load_model(tmp_path / "run")
+    a = evaluate("ippo", SMOKE, model=model, maps=3)
+    b = evaluate("ippo", SMOKE, model=model, maps=2)
+    assert a.records[:2] == b.records  # a run does not depend on the other runs
+    assert list(a.records[0])[: len(RECORD_COLUMNS)] == list(RECORD_COLUMNS)
+    assert [r["run_seed"] for r in a.records] == [0, 0, 0]
+    assert a.curves.shape == (3, SMOKE.max_steps)
+    with pytest.raises(ModelError, match="drone count differs"):
+        evaluate("ippo", preset("paper"), model=model, maps=1)
+
+
+def test_resume_refuses_other_settings(tmp_path):
+    _train(tmp_path / "run", iterations=1)
+    with pytest.raises(ModelError, match="seed differs"):
+        ippo.train("ippo", 3, SMOKE, ippo.Config(total_steps=BATCH), tmp_path / "run", resume=True)
+    with pytest.raises(ModelError, match="not empty"):
+        _train(tmp_path / "run", iterations=1)
+
+
+@pytest.mark.slow
+def test_beats_the_random_walk_on_smoke(tmp_path, capsys):
+    # the short budget: 100 iterations of 16 smoke episodes (288,000 agent-steps, ~30 s)
+    args = ["--preset", "smoke", "--seed", "0"]
+    run = tmp_path / "run"
+    assert main(["train", "--method", "ippo", *args, "--steps", "288000", "--out", str(run)]) == 0
+    model = load_model(run)
+    ours = evaluate("ippo", SMOKE, model=model, maps=30)
+    walk = evaluate("random", SMOKE, maps=30)
+
+    def mean(res):
+        return sum(r["team_return"] for r in res.records) / len(res.records)
+
+    print(f"ippo team return {mean(ours):.2f}, random walk {mean(walk):.2f}", file=sys.stderr)
+    assert mean(ours) > mean(walk)
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_is_byte_identical(tmp_path):
+    args = ["train", "--method", "ippo", "--preset", "smoke", "--seed", "2"]
+    args += ["--steps", str(40 * BATCH), "--checkpoint-every", "1"]
+    ref = tmp_path / "ref"
+    assert main([*args, "--out", str(ref)]) == 0
+    victim = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    manifest = victim / "manifest.json"
+    deadline = time.monotonic() + 300
+    done = 0
+    while time.monotonic() < deadline and done < 5:
+        if manifest.is_file():
+            try:
+                done = json.loads(manifest.read_text())["iterations_done"]
+            except ValueError:
+                done = 0
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    done = json.loads(manifest.read_text())["iterations_done"]
+    assert 5 <= done < 40, done  # killed mid-run, a checkpoint left behind
+    assert main([*args, "--out", str(victim), "--resume"]) == 0
+    assert _files(victim) == _files(ref)
+
+
+def test_replay_re_simulates_the_evaluation_run(tmp_path):
+    from stigmarl import replay as rp
+
+    _train(tmp_path / "run", iterations=1)
+    model = load_model(tmp_path / "run")
+    record = evaluate("ippo", SMOKE, model=model, maps=2).records[1]
+    spec = rp.make_spec("ippo", SMOKE, model=model, map_index=1, maps=2)
+    episode = rp.simulate(spec)
+    for key in ("coverage_pct", "victims_pct", "collisions", "team_return"):
+        assert episode.metrics[key] == record[key], key
