@@ -148,4 +148,4 @@ def test_env_streams_spawn_from_the_seed() -> None:
 def test_fault_streams_are_named_streams() -> None:
     got = [g.bit_generator.state for g in fault_streams(4, 2, 7)]
     want = [stream(4, name, 2, 7).bit_generator.state for name in FAULT_STREAMS]
-    assert got == want and len({str(s) for s in got}) == 3
+    assert got == want and len({str(s) for s in got}) == len(FAULT_STREAMS)
