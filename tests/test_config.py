@@ -81,6 +81,7 @@ PAPER_VALUES = {
     "ge_loss_bad": 1.0,
     "link_steepness": 10.0,
     "link_midpoint": 0.8,
+    "patch_radius": 3,
     "comm_delay": 0,
     "comm_delay_jitter": 0,
     "map_corruption": 0.0,
