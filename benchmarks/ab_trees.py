@@ -3,10 +3,12 @@
 Each round starts one worker process per tree (``PYTHONPATH=<tree>/src``), the order rotating
 round by round, and each worker times, on the paper config: the compiled episode of
 ``random`` with the full state and as run (lazy), a local-comm full-state episode (dropout
-0.25), a Q-learning episode of ``hybrid`` (``run_episode`` with learning), ``train`` of
-``hybrid`` (per episode, from its progress callback) and the PettingZoo API (per env step).
-The summary gives, per tree, the minimum and the median over rounds of each worker's 10th
-percentile and median (on a busy host the 10th percentile is the steadier figure).
+0.25), a ``large``-preset local-comm ``stigmergy`` episode as run (dropout 0 and 0.25,
+``LARGE_MAPS`` maps each), a Q-learning episode of ``hybrid`` (``run_episode`` with
+learning), ``train`` of ``hybrid`` (per episode, from its progress callback) and the
+PettingZoo API (per env step). The summary gives, per tree, the minimum and the median over
+rounds of each worker's 10th percentile and median (on a busy host the 10th percentile is
+the steadier figure).
 
 The worker runs on the old API too (``stigmarl.sim.episode.run_episode``, commit 557494d),
 so a tree exported with ``git archive <commit> src | tar -x -C <dir>`` can be compared.
@@ -27,7 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-MEASURES = ("full", "lazy", "local", "qlearn", "train", "env")
+MEASURES = ("full", "lazy", "local", "large", "qlearn", "train", "env")
+
+
+LARGE_MAPS = 2
+"""Maps per dropout of the ``large`` measure (each episode takes seconds)."""
 
 
 def _spread(ts: list[float] | np.ndarray) -> list[float]:
@@ -81,6 +87,22 @@ def worker(what: list[str]) -> dict:
         out["lazy ms"] = episodes(False)
     if "local" in what:
         out["local ms"] = episodes(True, "local", 0.25, reps=3, nw=8)
+    if "large" in what:
+        big = preset("large")
+        ts = []
+        for dropout in (0.0, 0.25):
+            params = pack(big, "hybrid", Comm("local", dropout))
+            for k in range(-1, LARGE_MAPS):  # (the first: warm-up)
+                j = max(k, 0)
+                world = generate_world(big, stream(0, "eval_maps", j))
+                gens = {"policy_rng": stream(0, "policy", j), "comm_rng": stream(0, "comm", j)}
+                t0 = time.perf_counter()
+                run_episode(
+                    big, world, "stigmergy", comm=Comm("local", dropout), params=params, **gens
+                )
+                if k >= 0:
+                    ts.append((time.perf_counter() - t0) * 1e3)
+        out["large ms"] = _spread(ts)
     if "qlearn" in what:
         params = packed()
         q = np.zeros((cfg.n_drones, params.n_states, 5))

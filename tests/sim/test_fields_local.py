@@ -22,7 +22,7 @@ from stigmarl.methods import get_method
 from stigmarl.rollout import Learning, run_episode
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.fields import BAND, IN_CACHE_CELLS, diffuse, diffuse_shared, merge_max
+from stigmarl.sim.fields import IN_CACHE_CELLS, diffuse, diffuse_shared, merge_max
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import pack
 from stigmarl.sim.reference import ReferenceEngine
@@ -58,13 +58,12 @@ FIELDS = ("fields", "feature_values", "rewards", "reward_terms", "state_index", 
 
 
 @pytest.mark.parametrize("live", [3, 4])
-def test_diffuse_shared_in_bands_equals_diffuse(live):
-    """Maps beyond ``IN_CACHE_CELLS`` are updated in bands of ``BAND`` rows (61 rows: the
-    last band is shorter) and a group's maps once: byte for byte the whole-height
-    :func:`diffuse` (itself tested against the literal per-cell update)."""
+def test_diffuse_shared_by_rows_equals_diffuse(live):
+    """Maps beyond ``IN_CACHE_CELLS`` are updated row by row and a group's maps once: byte for
+    byte the strips of :func:`diffuse` (itself tested against the literal per-cell update)."""
     rng = np.random.default_rng(8)
     shape = (6, 4, 61, 67)
-    assert 61 % BAND != 0 and 6 * 3 * 61 * 67 > IN_CACHE_CELLS
+    assert 6 * 3 * 61 * 67 > IN_CACHE_CELLS
     src = rng.random(shape) * rng.integers(0, 2, size=shape)
     src[2] = src[0]
     src[3] = src[0]

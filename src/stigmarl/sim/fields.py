@@ -56,7 +56,11 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     random maps, 3 layers, the groups of 101 link patterns of a local ``stigmergy`` episode,
     same process, 5 interleaved rounds, median, busy host): 1.09 vs 2.19 ms per step at
     dropout 0 (17.8 of the 50 maps copied per step), 1.40 vs 2.49 ms at dropout 0.25 (9.7
-    copied); the bands of :func:`_strips` are part of both gains.
+    copied); the bands of :func:`_strips` were part of both gains. Beyond ``IN_CACHE_CELLS``
+    the maps are now updated row by row (:func:`_diffuse_rows`), which beats those bands out
+    of cache (50 random ``large`` maps, 3 layers, same process, 40 interleaved rounds, min,
+    busy host): 0.94 vs 1.36 ms per update without copies, 0.79 vs 0.99 ms with a third of
+    the maps copied.
 
     Args:
         src, dst, keep, diff, live: as :func:`diffuse`.
@@ -64,12 +68,15 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     """
     n = src.shape[0]
     live_size = live * src.shape[2] * src.shape[3]
-    band = BAND if n * live_size > IN_CACHE_CELLS else src.shape[2]
+    by_rows = n * live_size > IN_CACHE_CELLS and src.shape[3] >= 2
     flat = dst.reshape(n, dst[0].size)
     for m in range(n):
         if 0 <= same[m] < m:
             continue  # copied from its first map's update
-        _diffuse_map(src, dst, m, keep, diff, live, band)
+        if by_rows:
+            _diffuse_rows(src, dst, m, keep, diff, live)
+        else:
+            _diffuse_map(src, dst, m, keep, diff, live, src.shape[2])
         theirs = flat[m]
         for k in range(m + 1, n):  # copied while the update is in cache
             if same[k] == m:
@@ -97,12 +104,53 @@ def _diffuse_map(src, dst, m, keep, diff, live, band):
                     _edge_cell(s, o, r, c, h, w, keep[k], diff[k])
 
 
-BAND = 16
-"""Rows per band of :func:`_strips` for maps beyond the cache (:func:`diffuse_shared`)."""
+@njit(cache=True, inline="always")
+def _diffuse_rows(src, dst, m, keep, diff, live):
+    """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``, ``w >= 2``) row by row, each
+    row's inner cells in one loop over the literal expression that LLVM vectorises (four
+    lanes with AVX2; the same operations in the same order per cell, hence the same bits).
+    An edge row is its own out-of-grid neighbour row, an edge cell its own neighbour cell:
+    the difference is then exactly 0.0, as in :func:`_edge_cell`."""
+    n_layers, h, w = src.shape[1:]
+    flat_src = src.reshape(src.size)
+    flat_dst = dst.reshape(dst.size)
+    for k in range(live):
+        base = (m * n_layers + k) * h * w
+        a = keep[k]
+        d = diff[k]
+        for r in range(h):
+            i = base + r * w
+            up = i - w if r > 0 else i  # (an edge row is its own out-of-grid neighbour)
+            down = i + w if r < h - 1 else i
+            _row(
+                flat_src[i : i + w],
+                flat_src[up : up + w],
+                flat_src[down : down + w],
+                flat_dst[i : i + w],
+                a,
+                d,
+            )
+
+
+@njit(cache=True, inline="always")
+def _row(x, north, south, o, a, d):
+    """One row ``o`` of Eq. (1) from its cells ``x`` and the rows above and below."""
+    w = x.shape[0]
+    v = x[0]
+    o[0] = a * v + d * ((((north[0] - v) + (south[0] - v)) + (v - v)) + (x[1] - v))
+    for c in range(1, w - 1):
+        v = x[c]
+        o[c] = a * v + d * ((((north[c] - v) + (south[c] - v)) + (x[c - 1] - v)) + (x[c + 1] - v))
+    v = x[w - 1]
+    o[w - 1] = a * v + d * ((((north[w - 1] - v) + (south[w - 1] - v)) + (x[w - 2] - v)) + (v - v))
+
+
 IN_CACHE_CELLS = 1 << 16
 """Live cells of all maps (512 KiB a buffer) up to which :func:`diffuse_shared` updates in
-whole-height strips: in cache, a band only adds its first row's loads (``diffuse``, one map
-of the ``large`` grid: 47.1 ms against 45.0 ms per global ``stigmergy`` episode in bands)."""
+whole-height strips (:func:`_strips`), beyond which row by row (:func:`_diffuse_rows`). In
+cache the strips are faster (one paper map, 4 layers, same process, 11 rounds, median: 5.2
+vs 7.4 us per update; 10 paper maps 53 vs 69 us); out of cache their column-wise walk waits
+on memory where the rows stream."""
 
 
 @njit(cache=True, inline="always")
