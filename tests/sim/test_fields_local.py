@@ -22,7 +22,7 @@ from stigmarl.methods import get_method
 from stigmarl.rollout import Learning, run_episode
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.fields import IN_CACHE_CELLS, diffuse, diffuse_shared, merge_max
+from stigmarl.sim.fields import IN_CACHE_CELLS, diffuse, diffuse_shared, merge_local, merge_max
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import pack
 from stigmarl.sim.reference import ReferenceEngine
@@ -218,3 +218,35 @@ def test_merge_max_over_many_chunks(work_cells):
     merge_max(got, np.zeros_like(maps), links, 3, work, ids)
     assert got.tobytes() == _naive_merge(maps, links, 3).tobytes()
     assert ids[1, :4].tolist() == [-1, 0, 0, 0]  # drones 1-3: the same map as drone 0
+
+
+@pytest.mark.parametrize(("density", "seed"), [(0.15, 0), (0.4, 1), (0.8, 2), (1.0, 3)])
+def test_merge_local_equals_the_plain_merge(density, seed):
+    """Maps of a class equal outside their drones' windows (edge and overlapping windows
+    too), random links: byte for byte the plain merge, and the groups of :func:`merge_max`."""
+    rng = np.random.default_rng(seed)
+    n, h, w, rs = 12, 31, 37, 2
+    same = np.array([-1, 0, 0, -1, 3, -1, 5, 5, 5, -1, -1, 9])
+    maps = rng.random((n, 4, h, w))
+    for m in range(n):
+        if same[m] >= 0:
+            maps[m] = maps[same[m]]
+    pos = rng.integers(0, [h, w], size=(n, 2))
+    pos[0] = (0, 0)
+    pos[1] = (h - 1, w - 2)
+    pos[2] = pos[1] + (0, 1)
+    for i, (r, c) in enumerate(pos):
+        rows = slice(max(0, r - rs), r + rs + 1)
+        cols = slice(max(0, c - rs), c + rs + 1)
+        maps[i, :3, rows, cols] += rng.random(maps[i, :3, rows, cols].shape)
+    links = rng.random((n, n)) < density
+    links = links | links.T
+    np.fill_diagonal(links, False)
+    work = np.full(maps[0].size, np.nan)
+    want_ids = np.stack([np.zeros(n, dtype=np.int64), same])
+    merge_max(maps.copy(), maps, links, 3, work, want_ids)
+    got = maps.copy()
+    ids = np.stack([np.zeros(n, dtype=np.int64), same])
+    merge_local(got, np.full_like(maps, np.nan), links, (pos, rs, 3), work, ids)
+    assert got.tobytes() == _naive_merge(maps, links, 3).tobytes()
+    assert ids[1].tolist() == want_ids[1].tolist()

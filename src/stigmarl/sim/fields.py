@@ -12,7 +12,7 @@ from numba import njit
 
 from stigmarl.sim._simd import vadd, vdup_hi, vload, vmid, vmul, vsplat, vstore, vsub, vzero
 
-__all__ = ["diffuse", "diffuse_shared", "merge_max"]
+__all__ = ["diffuse", "diffuse_shared", "merge_local", "merge_max"]
 
 
 @njit(cache=True)
@@ -291,62 +291,215 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work
             (-1: none), i.e. a drone whose merged map equals this one's
             (:func:`diffuse_shared` reads it at the next step).
     """
-    n = maps.shape[0]
-    flat = maps.reshape(n, maps[0].size)
-    size = live * maps.shape[2] * maps.shape[3]  # layers are contiguous within a map
-    slot = ids[0]
-    group = ids[1]
-    for i in range(n):
+    n_slots = _group(links, ids)
+    if n_slots > 0:
+        span = (n_slots, 0, live * maps.shape[2] * maps.shape[3])
+        _merge_cells(maps, links, ids, work, span, False)
+    _ungroup(ids)
+
+
+@njit(cache=True)
+def merge_local(maps, spare, links, windows, work, ids) -> None:  # noqa: ANN001
+    """:func:`merge_max` of a local-comm step (the same bits), skipping what the classes of
+    :func:`diffuse_shared` make known.
+
+    Maps of one class (``ids[1]`` on entry: the ``same`` the update read) were updated once,
+    so they differ only where their drones deposited since, in the drones' windows. Outside
+    the windows of a group's neighbourhood (the drones a leader's maximum reads) the merged
+    map is then the maximum over one map of each class in it (the maximum of equal values is
+    that value, bit for bit; fields hold no ``-0.0`` nor NaN), and a group whose
+    neighbourhood is all of one class already holds it: only its windows need merging. Each
+    group's maximum over every linked map is first taken on the cells of those windows
+    (stored in the leader's map of ``spare``), then the groups of more than one class are
+    merged by slots as in :func:`merge_max` over their classes' maps, then the windows'
+    values are written to every member. A group whose maximum by class reads every linked
+    map (one map per class) merges as in :func:`merge_max`, without the windows.
+
+    Measured against :func:`merge_max` on the maps (after the update and the deposits) of 20
+    steps of a ``large`` local ``stigmergy`` episode (50 maps, 3 layers, same process, 7
+    interleaved rounds, min, busy host): 0.57 vs 1.21 ms per call at dropout 0 (16.3 maps a
+    step copied by the update), 1.645 vs 1.647 ms at dropout 0.25 (8.2 copied: few groups of
+    one class).
+
+    Args:
+        maps: ``(N, 4, H, W)`` maps after the field update and the deposits; merged in place.
+        spare: ``(N, 4, H, W)`` scratch (the old fields: the next update overwrites every
+            live cell); its live layers are written in the windows.
+        links: ``(N, N) bool`` links up this step.
+        windows: ``(pos, rs, live)``: ``(N, 2)`` positions, the sensing radius (each drone's
+            deposits lie in its window) and the live layers (as :func:`merge_max`).
+        work, ids: as :func:`merge_max`; ``ids[1]`` on entry: the ``same`` the update read.
+    """
+    pos, rs, live = windows
+    n, _, h, w = maps.shape
+    _group(links, ids)
+    code = ids[0]
+    same = ids[1]
+    n_slots = 0
+    for g in range(n):  # slots only for the groups of more than one class
+        if code[g] >= 0:
+            single = True
+            for j in range(n):
+                if _adds(g, j, links, same, True):
+                    single = False
+            code[g] = -2 - g if single else n_slots
+            n_slots += 0 if single else 1
+    for g in range(n):  # each group's maximum in its neighbourhood's windows
+        if _skips_maps(g, code, links, same):
+            for j in range(n):
+                if j == g or links[g, j]:
+                    r0, r1, c0, c1 = _box(pos[j], rs, (h, w))
+                    for k in range(live):
+                        for row in range(r0, r1):
+                            for col in range(c0, c1):
+                                x = maps[g, k, row, col]
+                                for i in range(n):
+                                    if i != g and links[g, i]:
+                                        y = maps[i, k, row, col]
+                                        x = y if y > x else x
+                                spare[g, k, row, col] = x
+    if n_slots > 0:
+        _merge_cells(maps, links, ids, work, (n_slots, 0, live * h * w), True)
+    for g in range(n):  # the windows' maxima to every member
+        if _skips_maps(g, code, links, same):
+            for m in range(g, n):
+                if m == g or code[m] == -2 - g:
+                    for j in range(n):
+                        if j == g or links[g, j]:
+                            r0, r1, c0, c1 = _box(pos[j], rs, (h, w))
+                            for k in range(live):
+                                for row in range(r0, r1):
+                                    for col in range(c0, c1):
+                                        maps[m, k, row, col] = spare[g, k, row, col]
+    _ungroup(ids)
+
+
+@njit(cache=True, inline="always")
+def _skips_maps(g, code, links, same):
+    """Whether drone ``g`` leads a group whose maximum by class skips a linked map (then its
+    windows are merged apart; a group of one class per map merges as :func:`merge_max`)."""
+    if code[g] < 0 and code[g] != -2 - g:
+        return False
+    for j in range(links.shape[0]):
+        if links[g, j] and not _adds(g, j, links, same, True):
+            return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _group(links, ids):
+    """This step's merge groups into ``ids[0]`` (``ids[1]`` is left alone), their count
+    returned: ``-1`` no link, ``s >= 0`` the first drone (leader) of a group, its slot ``s``
+    in the work space, ``-2 - g`` a later drone of the group led by ``g``."""
+    n = links.shape[0]
+    code = ids[0]
+    for i in range(n):  # closed neighbourhoods as bit masks (0: no link)
         m = np.int64(0)
         for j in range(n):
             if links[i, j]:
                 m |= np.int64(1) << (j % 63)  # (beyond 63 drones: only used as a flag)
         if m != 0:
             m |= np.int64(1) << (i % 63)
-        slot[i] = m
-        group[i] = -1
-        if n <= 63 and m != 0:
-            for k in range(i):
-                if slot[k] == m:
-                    group[i] = k
-                    break
+        code[i] = m
+    if n <= 63:
+        for i in range(n - 1, -1, -1):  # (backwards: the masks before i are still masks)
+            if code[i] != 0:
+                for k in range(i):
+                    if code[k] == code[i]:
+                        code[i] = -2 - k
+                        break
     n_slots = 0
-    for i in range(n):  # masks -> slots (a group's first drone comes before the others)
-        if slot[i] == 0:
-            slot[i] = -1
-        elif group[i] < 0:
-            slot[i] = n_slots
+    for i in range(n):  # masks -> slots (a leader comes before the rest of its group)
+        if code[i] == 0:
+            code[i] = -1
+        elif code[i] > 0:
+            code[i] = n_slots
             n_slots += 1
-        else:
-            slot[i] = slot[group[i]]
-    if n_slots == 0:
-        return
+    return n_slots
+
+
+@njit(cache=True, inline="always")
+def _ungroup(ids):
+    """``ids[1]`` as :func:`merge_max` leaves it (the first drone of each drone's group, -1
+    for none), from the codes in ``ids[0]``; ``ids[0]`` then holds each group's slot."""
+    code = ids[0]
+    for i in range(code.shape[0]):
+        g = -2 - code[i] if code[i] <= -2 else -1
+        g = g if g != i else -1  # (a leader whose group was merged without slots)
+        ids[1, i] = g
+        code[i] = code[g] if g >= 0 else code[i]
+
+
+@njit(cache=True, inline="always")
+def _merge_cells(maps, links, ids, work, span, by_class):
+    """:func:`merge_max` of the flat cells ``q0 .. q0 + length - 1`` of every map, ``span``
+    ``(n_slots, q0, length)``, the groups coded in ``ids[0]`` by :func:`_group` (a leader
+    ``g`` coded ``-2 - g``: its group is not merged here). ``by_class``: a leader's maximum
+    takes only the maps :func:`_adds` names (:func:`merge_local`)."""
+    n_slots, q_start, size = span
+    n = maps.shape[0]
+    flat = maps.reshape(n, maps[0].size)
+    code = ids[0]
     chunk = min(MERGE_CHUNK, work.size // (n_slots + 1))
     scratch = work[:chunk]
-    for q0 in range(0, size, chunk):
-        length = min(chunk, size - q0)
+    for q0 in range(q_start, q_start + size, chunk):
+        length = min(chunk, q_start + size - q0)
         for i in range(n):
-            if slot[i] < 0 or group[i] >= 0:
-                continue
-            out = work[(1 + slot[i]) * chunk : (2 + slot[i]) * chunk]
+            if code[i] < 0:
+                continue  # no link, or not a merging group's leader
+            out = work[(1 + code[i]) * chunk : (2 + code[i]) * chunk]
             k = 0
             for j in range(n):
-                if j != i and links[i, j]:
+                if _adds(i, j, links, ids[1], by_class):
                     k += 1
             into_slot = k % 2 == 1
             a = flat[i][q0:]
             for j in range(n):
-                if j != i and links[i, j]:
+                if _adds(i, j, links, ids[1], by_class):
                     dst = out if into_slot else scratch
                     _max_into(dst, a, flat[j][q0:], length)
                     a = dst
                     into_slot = not into_slot
         for i in range(n):
-            if slot[i] >= 0:
-                res = work[(1 + slot[i]) * chunk :]
+            s = _slot(code, i)
+            if s >= 0:
+                res = work[(1 + s) * chunk :]
                 mine = flat[i][q0:]
                 for q in range(length):
                     mine[q] = res[q]
+
+
+@njit(cache=True, inline="always")
+def _slot(code, i):
+    """The work slot of drone ``i``'s group (-1: none, or a group not merged by slots)."""
+    c = code[i]
+    if c >= 0:
+        return c
+    if c == -1 or c == -2 - i:
+        return -1
+    return max(-1, code[-2 - c])
+
+
+@njit(cache=True, inline="always")
+def _cls(j, same):
+    """The first map of drone ``j``'s class (``same``: :func:`diffuse_shared`)."""
+    return same[j] if 0 <= same[j] < j else j
+
+
+@njit(cache=True, inline="always")
+def _adds(i, j, links, same, by_class):
+    """Whether leader ``i``'s maximum takes map ``j`` after its own: ``j`` is linked to
+    ``i`` and, ``by_class``, of another class than ``i`` and the first of its class linked to
+    ``i`` or its class's first map is not (then two maps of one class may both be taken:
+    an equal maximum, one pass too many)."""
+    if j == i or not links[i, j]:
+        return False
+    if not by_class:
+        return True
+    cj = _cls(j, same)
+    if cj == _cls(i, same):
+        return False
+    return cj == j or not links[i, cj]
 
 
 @njit(cache=True, inline="always")
@@ -356,3 +509,16 @@ def _max_into(dst, a, b, size):
         x = a[q]
         y = b[q]
         dst[q] = y if y > x else x
+
+
+@njit(cache=True, inline="always")
+def _box(cell, rs, shape):
+    """Rows ``r0 .. r1 - 1`` and columns ``c0 .. c1 - 1`` of the window of radius ``rs``
+    around ``cell`` on a grid of ``shape``, clipped to the grid: ``(r0, r1, c0, c1)``."""
+    h, w = shape
+    return (
+        max(0, cell[0] - rs),
+        min(h, cell[0] + rs + 1),
+        max(0, cell[1] - rs),
+        min(w, cell[1] + rs + 1),
+    )
