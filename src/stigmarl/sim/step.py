@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from stigmarl.sim.features import observe
-from stigmarl.sim.fields import diffuse, diffuse_shared, merge_max
+from stigmarl.sim.fields import diffuse, diffuse_shared, merge_local
 from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.params import (
     COMM,
@@ -424,7 +424,8 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
             tgt[m, COMM, st.pos[i, 0], st.pos[i, 1]] += share
     _apply_deposits(st, p, nxt, direct)
     if p.local:
-        merge_max(nxt, fields, st.links, live, st.merge_work, st.merge_ids)
+        windows = (st.pos, p.sensing_radius, live)
+        merge_local(nxt, fields, st.links, windows, st.merge_work, st.merge_ids)
     st.cur[0] = 1 - c
     if p.observe != OBSERVE_NONE:
         observe(st, p, t)
