@@ -26,8 +26,9 @@ from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import pack
 
+BASELINE = "local iid (baseline)"
 VARIANTS = {
-    "local iid (baseline)": {},
+    BASELINE: {},
     "gilbert-elliott links": {"link_model": "gilbert_elliott"},
     "distance links": {"link_model": "distance"},
     "detection exponential": {"detection_model": "exponential", "pod_range": 1.5},
@@ -44,23 +45,15 @@ VARIANTS = {
 }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="paper")
-    ap.add_argument("--episodes", type=int, default=4, help="episodes per variant per round")
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--method", default="stigmergy")
-    args = ap.parse_args()
-    base = preset(args.preset)
+def fault_costs(
+    preset_name: str, episodes: int, rounds: int, method: str = "stigmergy"
+) -> dict[str, float]:
+    """Median seconds of an episode of each of ``VARIANTS`` (``episodes`` maps, ``rounds``
+    interleaved rounds, after a warm-up episode of each)."""
+    base = preset(preset_name)
     comm = Comm("local", 0.25)
     plain = Comm("local", 0.0)  # (another link model than iid takes no dropout)
-    worlds = [generate_world(base, stream(0, "eval_maps", k)) for k in range(args.episodes)]
-    print(
-        f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
-        f"{platform.machine()} | {os.cpu_count()} cores | preset {args.preset} "
-        f"({base.height}x{base.width}, {base.n_drones} drones, {base.max_steps} steps), "
-        f"{args.method}, {comm}"
-    )
+    worlds = [generate_world(base, stream(0, "eval_maps", k)) for k in range(episodes)]
     configs = {name: base.replace(**keys) for name, keys in VARIANTS.items()}
     comms = {name: comm if cfg.link_model == "iid" else plain for name, cfg in configs.items()}
     params = {name: pack(cfg, "hybrid", comms[name]) for name, cfg in configs.items()}
@@ -70,7 +63,7 @@ def main() -> None:
         run_episode(
             configs[name],
             worlds[k],
-            args.method,
+            method,
             policy_rng=stream(0, "policy", k),
             comm_rng=stream(0, "comm", k),
             comm=comms[name],
@@ -82,20 +75,39 @@ def main() -> None:
     for name in VARIANTS:  # warm-up (compile or load the cache)
         episode(name, 0)
     times: dict[str, list[float]] = {name: [] for name in VARIANTS}
-    for _ in range(args.rounds):
-        for k in range(args.episodes):
+    for _ in range(rounds):
+        for k in range(episodes):
             for name in VARIANTS:
                 times[name].append(episode(name, k))
-    med = {name: float(np.median(t)) for name, t in times.items()}
-    ref = med["local iid (baseline)"]
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
+def print_costs(med: dict[str, float]) -> None:
+    """Each variant's median and its ratio to the local iid baseline, against the 2x target."""
+    ref = med[BASELINE]
     for name, m in med.items():
         ratio = m / ref
         verdict = (
-            ""
-            if name.startswith("local iid")
-            else (f"   target <= 2x: {'met' if ratio <= 2.0 else 'NOT met'}")
+            "" if name == BASELINE else (f"   target <= 2x: {'met' if ratio <= 2.0 else 'NOT met'}")
         )
         print(f"{name:24s}: median {m * 1e3:9.2f} ms   x{ratio:5.2f}{verdict}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--episodes", type=int, default=4, help="episodes per variant per round")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--method", default="stigmergy")
+    args = ap.parse_args()
+    base = preset(args.preset)
+    print(
+        f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
+        f"{platform.machine()} | {os.cpu_count()} cores | preset {args.preset} "
+        f"({base.height}x{base.width}, {base.n_drones} drones, {base.max_steps} steps), "
+        f"{args.method}, {Comm('local', 0.25)}"
+    )
+    print_costs(fault_costs(args.preset, args.episodes, args.rounds, args.method))
 
 
 if __name__ == "__main__":

@@ -3,16 +3,26 @@
 Prints the compiled whole-episode rate (global and local comm), the plain-Python reference's
 rate and the ratio, and the PettingZoo-API step rate, each against the issue's target; then
 the ``large`` preset (100 x 100, 50 drones, 1,000 steps): a ``stigmergy`` episode as run, in
-global comm and in local comm (one map per drone), and their ratio.
-Run: ``.venv/bin/python benchmarks/bench_sim.py [--episodes N] [--large-episodes N]``.
+global comm and in local comm (one map per drone), and their ratio; each fault model's local
+episode against the local iid one (``bench_faults.py``, the issue's target: within 2x); with
+``--against DIR`` (a tree exported by ``git archive c3c77ff src | tar -x -C DIR``), the local
+episode of that tree and of this one in interleaved worker processes (``ab_trees.py``'s
+``large`` measure) and the speed-up (the issue's target: >= 4x against c3c77ff).
+Run: ``.venv/bin/python benchmarks/bench_sim.py [--episodes N] [--large-episodes N]
+[--against DIR [--rounds-against R]]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -24,6 +34,9 @@ from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import pack
 from stigmarl.sim.reference import ReferenceEngine
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_faults import fault_costs, print_costs  # noqa: E402
 
 
 def _worlds(cfg, n):
@@ -98,6 +111,9 @@ def main() -> None:
     ap.add_argument("--reference-episodes", type=int, default=3)
     ap.add_argument("--env-episodes", type=int, default=6)
     ap.add_argument("--large-episodes", type=int, default=3, help="large-preset episodes")
+    ap.add_argument("--fault-rounds", type=int, default=2, help="large fault-model rounds")
+    ap.add_argument("--against", help="a source tree (DIR/src/stigmarl) to compare with")
+    ap.add_argument("--rounds-against", type=int, default=3)
     args = ap.parse_args()
     cfg = preset("paper")
     worlds = _worlds(cfg, args.episodes)
@@ -152,6 +168,10 @@ def main() -> None:
         f"({rate * cfg.n_drones:,.0f} agent-steps/s)   target >= 20,000: {verdict}"
     )
     bench_large(args.large_episodes)
+    print("\nlarge preset, local comm, each fault model against local iid (dropout 0.25):")
+    print_costs(fault_costs("large", 1, args.fault_rounds))
+    if args.against:
+        bench_against(Path(args.against), args.rounds_against)
 
 
 def bench_large(episodes: int) -> None:
@@ -170,6 +190,28 @@ def bench_large(episodes: int) -> None:
             f"compiled episode, local {dropout:.2f} : median {loc * 1e3:8.1f} ms   "
             f"{loc / glob:5.1f}x the global episode (one map per drone, dropout {dropout})"
         )
+
+
+def bench_against(tree: Path, rounds: int) -> None:
+    """The local ``large`` episode of ``tree`` and of this tree, in worker processes of
+    ``ab_trees.py`` (its ``large`` measure), interleaved round by round."""
+    here = Path(__file__).resolve().parent
+    trees = {"baseline": tree.resolve(), "this tree": here.parent}
+    tool = str(here / "ab_trees.py")
+    medians: dict[str, list[float]] = {name: [] for name in trees}
+    for r in range(rounds):
+        for name in list(trees)[r % 2 :] + list(trees)[: r % 2]:
+            env = dict(os.environ, PYTHONPATH=str(trees[name] / "src"))
+            cmd = [sys.executable, tool, "--worker", "--what", "large"]
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            line = next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))
+            medians[name].append(json.loads(line[7:])["large ms"][2] / 1e3)
+    base, now = (statistics.median(medians[name]) for name in trees)
+    print(
+        f"\nlocal large episode (dropout 0 and 0.25), {rounds} interleaved rounds, median: "
+        f"{tree} {base:.2f} s, this tree {now:.2f} s, speed-up {base / now:.2f}x   "
+        f"target >= 4x: {'met' if base / now >= 4.0 else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":
