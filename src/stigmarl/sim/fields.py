@@ -12,7 +12,7 @@ from numba import njit
 
 from stigmarl.sim._simd import vadd, vdup_hi, vload, vmid, vmul, vsplat, vstore, vsub, vzero
 
-__all__ = ["diffuse", "diffuse_shared", "merge_max"]
+__all__ = ["diffuse", "diffuse_shared", "merge_local", "merge_max"]
 
 
 @njit(cache=True)
@@ -56,7 +56,11 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     random maps, 3 layers, the groups of 101 link patterns of a local ``stigmergy`` episode,
     same process, 5 interleaved rounds, median, busy host): 1.09 vs 2.19 ms per step at
     dropout 0 (17.8 of the 50 maps copied per step), 1.40 vs 2.49 ms at dropout 0.25 (9.7
-    copied); the bands of :func:`_strips` are part of both gains.
+    copied); the bands of :func:`_strips` were part of both gains. Beyond ``IN_CACHE_CELLS``
+    the maps are now updated row by row (:func:`_diffuse_rows`), which beats those bands out
+    of cache (50 random ``large`` maps, 3 layers, same process, 40 interleaved rounds, min,
+    busy host): 0.94 vs 1.36 ms per update without copies, 0.79 vs 0.99 ms with a third of
+    the maps copied.
 
     Args:
         src, dst, keep, diff, live: as :func:`diffuse`.
@@ -64,12 +68,15 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     """
     n = src.shape[0]
     live_size = live * src.shape[2] * src.shape[3]
-    band = BAND if n * live_size > IN_CACHE_CELLS else src.shape[2]
+    by_rows = n * live_size > IN_CACHE_CELLS and src.shape[3] >= 2
     flat = dst.reshape(n, dst[0].size)
     for m in range(n):
         if 0 <= same[m] < m:
             continue  # copied from its first map's update
-        _diffuse_map(src, dst, m, keep, diff, live, band)
+        if by_rows:
+            _diffuse_rows(src, dst, m, keep, diff, live)
+        else:
+            _diffuse_map(src, dst, m, keep, diff, live, src.shape[2])
         theirs = flat[m]
         for k in range(m + 1, n):  # copied while the update is in cache
             if same[k] == m:
@@ -97,12 +104,53 @@ def _diffuse_map(src, dst, m, keep, diff, live, band):
                     _edge_cell(s, o, r, c, h, w, keep[k], diff[k])
 
 
-BAND = 16
-"""Rows per band of :func:`_strips` for maps beyond the cache (:func:`diffuse_shared`)."""
+@njit(cache=True, inline="always")
+def _diffuse_rows(src, dst, m, keep, diff, live):
+    """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``, ``w >= 2``) row by row, each
+    row's inner cells in one loop over the literal expression that LLVM vectorises (four
+    lanes with AVX2; the same operations in the same order per cell, hence the same bits).
+    An edge row is its own out-of-grid neighbour row, an edge cell its own neighbour cell:
+    the difference is then exactly 0.0, as in :func:`_edge_cell`."""
+    n_layers, h, w = src.shape[1:]
+    flat_src = src.reshape(src.size)
+    flat_dst = dst.reshape(dst.size)
+    for k in range(live):
+        base = (m * n_layers + k) * h * w
+        a = keep[k]
+        d = diff[k]
+        for r in range(h):
+            i = base + r * w
+            up = i - w if r > 0 else i  # (an edge row is its own out-of-grid neighbour)
+            down = i + w if r < h - 1 else i
+            _row(
+                flat_src[i : i + w],
+                flat_src[up : up + w],
+                flat_src[down : down + w],
+                flat_dst[i : i + w],
+                a,
+                d,
+            )
+
+
+@njit(cache=True, inline="always")
+def _row(x, north, south, o, a, d):
+    """One row ``o`` of Eq. (1) from its cells ``x`` and the rows above and below."""
+    w = x.shape[0]
+    v = x[0]
+    o[0] = a * v + d * ((((north[0] - v) + (south[0] - v)) + (v - v)) + (x[1] - v))
+    for c in range(1, w - 1):
+        v = x[c]
+        o[c] = a * v + d * ((((north[c] - v) + (south[c] - v)) + (x[c - 1] - v)) + (x[c + 1] - v))
+    v = x[w - 1]
+    o[w - 1] = a * v + d * ((((north[w - 1] - v) + (south[w - 1] - v)) + (x[w - 2] - v)) + (v - v))
+
+
 IN_CACHE_CELLS = 1 << 16
 """Live cells of all maps (512 KiB a buffer) up to which :func:`diffuse_shared` updates in
-whole-height strips: in cache, a band only adds its first row's loads (``diffuse``, one map
-of the ``large`` grid: 47.1 ms against 45.0 ms per global ``stigmergy`` episode in bands)."""
+whole-height strips (:func:`_strips`), beyond which row by row (:func:`_diffuse_rows`). In
+cache the strips are faster (one paper map, 4 layers, same process, 11 rounds, median: 5.2
+vs 7.4 us per update; 10 paper maps 53 vs 69 us); out of cache their column-wise walk waits
+on memory where the rows stream."""
 
 
 @njit(cache=True, inline="always")
@@ -243,62 +291,215 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work
             (-1: none), i.e. a drone whose merged map equals this one's
             (:func:`diffuse_shared` reads it at the next step).
     """
-    n = maps.shape[0]
-    flat = maps.reshape(n, maps[0].size)
-    size = live * maps.shape[2] * maps.shape[3]  # layers are contiguous within a map
-    slot = ids[0]
-    group = ids[1]
-    for i in range(n):
+    n_slots = _group(links, ids)
+    if n_slots > 0:
+        span = (n_slots, 0, live * maps.shape[2] * maps.shape[3])
+        _merge_cells(maps, links, ids, work, span, False)
+    _ungroup(ids)
+
+
+@njit(cache=True)
+def merge_local(maps, spare, links, windows, work, ids) -> None:  # noqa: ANN001
+    """:func:`merge_max` of a local-comm step (the same bits), skipping what the classes of
+    :func:`diffuse_shared` make known.
+
+    Maps of one class (``ids[1]`` on entry: the ``same`` the update read) were updated once,
+    so they differ only where their drones deposited since, in the drones' windows. Outside
+    the windows of a group's neighbourhood (the drones a leader's maximum reads) the merged
+    map is then the maximum over one map of each class in it (the maximum of equal values is
+    that value, bit for bit; fields hold no ``-0.0`` nor NaN), and a group whose
+    neighbourhood is all of one class already holds it: only its windows need merging. Each
+    group's maximum over every linked map is first taken on the cells of those windows
+    (stored in the leader's map of ``spare``), then the groups of more than one class are
+    merged by slots as in :func:`merge_max` over their classes' maps, then the windows'
+    values are written to every member. A group whose maximum by class reads every linked
+    map (one map per class) merges as in :func:`merge_max`, without the windows.
+
+    Measured against :func:`merge_max` on the maps (after the update and the deposits) of 20
+    steps of a ``large`` local ``stigmergy`` episode (50 maps, 3 layers, same process, 7
+    interleaved rounds, min, busy host): 0.57 vs 1.21 ms per call at dropout 0 (16.3 maps a
+    step copied by the update), 1.645 vs 1.647 ms at dropout 0.25 (8.2 copied: few groups of
+    one class).
+
+    Args:
+        maps: ``(N, 4, H, W)`` maps after the field update and the deposits; merged in place.
+        spare: ``(N, 4, H, W)`` scratch (the old fields: the next update overwrites every
+            live cell); its live layers are written in the windows.
+        links: ``(N, N) bool`` links up this step.
+        windows: ``(pos, rs, live)``: ``(N, 2)`` positions, the sensing radius (each drone's
+            deposits lie in its window) and the live layers (as :func:`merge_max`).
+        work, ids: as :func:`merge_max`; ``ids[1]`` on entry: the ``same`` the update read.
+    """
+    pos, rs, live = windows
+    n, _, h, w = maps.shape
+    _group(links, ids)
+    code = ids[0]
+    same = ids[1]
+    n_slots = 0
+    for g in range(n):  # slots only for the groups of more than one class
+        if code[g] >= 0:
+            single = True
+            for j in range(n):
+                if _adds(g, j, links, same, True):
+                    single = False
+            code[g] = -2 - g if single else n_slots
+            n_slots += 0 if single else 1
+    for g in range(n):  # each group's maximum in its neighbourhood's windows
+        if _skips_maps(g, code, links, same):
+            for j in range(n):
+                if j == g or links[g, j]:
+                    r0, r1, c0, c1 = _box(pos[j], rs, (h, w))
+                    for k in range(live):
+                        for row in range(r0, r1):
+                            for col in range(c0, c1):
+                                x = maps[g, k, row, col]
+                                for i in range(n):
+                                    if i != g and links[g, i]:
+                                        y = maps[i, k, row, col]
+                                        x = y if y > x else x
+                                spare[g, k, row, col] = x
+    if n_slots > 0:
+        _merge_cells(maps, links, ids, work, (n_slots, 0, live * h * w), True)
+    for g in range(n):  # the windows' maxima to every member
+        if _skips_maps(g, code, links, same):
+            for m in range(g, n):
+                if m == g or code[m] == -2 - g:
+                    for j in range(n):
+                        if j == g or links[g, j]:
+                            r0, r1, c0, c1 = _box(pos[j], rs, (h, w))
+                            for k in range(live):
+                                for row in range(r0, r1):
+                                    for col in range(c0, c1):
+                                        maps[m, k, row, col] = spare[g, k, row, col]
+    _ungroup(ids)
+
+
+@njit(cache=True, inline="always")
+def _skips_maps(g, code, links, same):
+    """Whether drone ``g`` leads a group whose maximum by class skips a linked map (then its
+    windows are merged apart; a group of one class per map merges as :func:`merge_max`)."""
+    if code[g] < 0 and code[g] != -2 - g:
+        return False
+    for j in range(links.shape[0]):
+        if links[g, j] and not _adds(g, j, links, same, True):
+            return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _group(links, ids):
+    """This step's merge groups into ``ids[0]`` (``ids[1]`` is left alone), their count
+    returned: ``-1`` no link, ``s >= 0`` the first drone (leader) of a group, its slot ``s``
+    in the work space, ``-2 - g`` a later drone of the group led by ``g``."""
+    n = links.shape[0]
+    code = ids[0]
+    for i in range(n):  # closed neighbourhoods as bit masks (0: no link)
         m = np.int64(0)
         for j in range(n):
             if links[i, j]:
                 m |= np.int64(1) << (j % 63)  # (beyond 63 drones: only used as a flag)
         if m != 0:
             m |= np.int64(1) << (i % 63)
-        slot[i] = m
-        group[i] = -1
-        if n <= 63 and m != 0:
-            for k in range(i):
-                if slot[k] == m:
-                    group[i] = k
-                    break
+        code[i] = m
+    if n <= 63:
+        for i in range(n - 1, -1, -1):  # (backwards: the masks before i are still masks)
+            if code[i] != 0:
+                for k in range(i):
+                    if code[k] == code[i]:
+                        code[i] = -2 - k
+                        break
     n_slots = 0
-    for i in range(n):  # masks -> slots (a group's first drone comes before the others)
-        if slot[i] == 0:
-            slot[i] = -1
-        elif group[i] < 0:
-            slot[i] = n_slots
+    for i in range(n):  # masks -> slots (a leader comes before the rest of its group)
+        if code[i] == 0:
+            code[i] = -1
+        elif code[i] > 0:
+            code[i] = n_slots
             n_slots += 1
-        else:
-            slot[i] = slot[group[i]]
-    if n_slots == 0:
-        return
+    return n_slots
+
+
+@njit(cache=True, inline="always")
+def _ungroup(ids):
+    """``ids[1]`` as :func:`merge_max` leaves it (the first drone of each drone's group, -1
+    for none), from the codes in ``ids[0]``; ``ids[0]`` then holds each group's slot."""
+    code = ids[0]
+    for i in range(code.shape[0]):
+        g = -2 - code[i] if code[i] <= -2 else -1
+        g = g if g != i else -1  # (a leader whose group was merged without slots)
+        ids[1, i] = g
+        code[i] = code[g] if g >= 0 else code[i]
+
+
+@njit(cache=True, inline="always")
+def _merge_cells(maps, links, ids, work, span, by_class):
+    """:func:`merge_max` of the flat cells ``q0 .. q0 + length - 1`` of every map, ``span``
+    ``(n_slots, q0, length)``, the groups coded in ``ids[0]`` by :func:`_group` (a leader
+    ``g`` coded ``-2 - g``: its group is not merged here). ``by_class``: a leader's maximum
+    takes only the maps :func:`_adds` names (:func:`merge_local`)."""
+    n_slots, q_start, size = span
+    n = maps.shape[0]
+    flat = maps.reshape(n, maps[0].size)
+    code = ids[0]
     chunk = min(MERGE_CHUNK, work.size // (n_slots + 1))
     scratch = work[:chunk]
-    for q0 in range(0, size, chunk):
-        length = min(chunk, size - q0)
+    for q0 in range(q_start, q_start + size, chunk):
+        length = min(chunk, q_start + size - q0)
         for i in range(n):
-            if slot[i] < 0 or group[i] >= 0:
-                continue
-            out = work[(1 + slot[i]) * chunk : (2 + slot[i]) * chunk]
+            if code[i] < 0:
+                continue  # no link, or not a merging group's leader
+            out = work[(1 + code[i]) * chunk : (2 + code[i]) * chunk]
             k = 0
             for j in range(n):
-                if j != i and links[i, j]:
+                if _adds(i, j, links, ids[1], by_class):
                     k += 1
             into_slot = k % 2 == 1
             a = flat[i][q0:]
             for j in range(n):
-                if j != i and links[i, j]:
+                if _adds(i, j, links, ids[1], by_class):
                     dst = out if into_slot else scratch
                     _max_into(dst, a, flat[j][q0:], length)
                     a = dst
                     into_slot = not into_slot
         for i in range(n):
-            if slot[i] >= 0:
-                res = work[(1 + slot[i]) * chunk :]
+            s = _slot(code, i)
+            if s >= 0:
+                res = work[(1 + s) * chunk :]
                 mine = flat[i][q0:]
                 for q in range(length):
                     mine[q] = res[q]
+
+
+@njit(cache=True, inline="always")
+def _slot(code, i):
+    """The work slot of drone ``i``'s group (-1: none, or a group not merged by slots)."""
+    c = code[i]
+    if c >= 0:
+        return c
+    if c == -1 or c == -2 - i:
+        return -1
+    return max(-1, code[-2 - c])
+
+
+@njit(cache=True, inline="always")
+def _cls(j, same):
+    """The first map of drone ``j``'s class (``same``: :func:`diffuse_shared`)."""
+    return same[j] if 0 <= same[j] < j else j
+
+
+@njit(cache=True, inline="always")
+def _adds(i, j, links, same, by_class):
+    """Whether leader ``i``'s maximum takes map ``j`` after its own: ``j`` is linked to
+    ``i`` and, ``by_class``, of another class than ``i`` and the first of its class linked to
+    ``i`` or its class's first map is not (then two maps of one class may both be taken:
+    an equal maximum, one pass too many)."""
+    if j == i or not links[i, j]:
+        return False
+    if not by_class:
+        return True
+    cj = _cls(j, same)
+    if cj == _cls(i, same):
+        return False
+    return cj == j or not links[i, cj]
 
 
 @njit(cache=True, inline="always")
@@ -308,3 +509,16 @@ def _max_into(dst, a, b, size):
         x = a[q]
         y = b[q]
         dst[q] = y if y > x else x
+
+
+@njit(cache=True, inline="always")
+def _box(cell, rs, shape):
+    """Rows ``r0 .. r1 - 1`` and columns ``c0 .. c1 - 1`` of the window of radius ``rs``
+    around ``cell`` on a grid of ``shape``, clipped to the grid: ``(r0, r1, c0, c1)``."""
+    h, w = shape
+    return (
+        max(0, cell[0] - rs),
+        min(h, cell[0] + rs + 1),
+        max(0, cell[1] - rs),
+        min(w, cell[1] + rs + 1),
+    )
