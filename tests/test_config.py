@@ -817,6 +817,7 @@ CHANGED_VALUES = {
     "energy_hover": 0.6,
     "reward_collision": 3.0,
     "reward_hazard": 1.0,
+    "patch_radius": 2,
 }
 
 
