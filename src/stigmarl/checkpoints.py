@@ -55,6 +55,7 @@ __all__ = [
     "load_model",
     "manifest_sha256",
     "start_run",
+    "verified_manifest",
 ]
 
 FORMAT = "stigmarl-qtable"
@@ -270,8 +271,10 @@ def _check_npy_headers(path: Path, want: Mapping[str, tuple[tuple[int, ...], typ
             )
 
 
-def _read_manifest(folder: Path) -> dict[str, Any]:
-    """The manifest of ``folder``, verified (format, version, its sha256, then its values)."""
+def verified_manifest(folder: Path, fmt: str, version: int, kind: str, hint: str = "") -> dict:
+    """The ``manifest.json`` of model ``folder``, checked for its ``format`` (``fmt``, a
+    ``kind`` manifest), its ``format_version`` (``version``; ``hint`` follows the refusal)
+    and its own sha256; the caller checks its values."""
     path = folder / "manifest.json"
     if not path.is_file():
         raise ModelError(f"model: {folder} has no manifest.json (not a trained model folder)")
@@ -279,16 +282,22 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise ModelError(f"model: {path} is not valid JSON ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ModelError(f"model: {path} is not a stigmarl Q-table manifest")
-    if manifest.get("format_version") != FORMAT_VERSION:
+    if not isinstance(manifest, dict) or manifest.get("format") != fmt:
+        raise ModelError(f"model: {path} is not a stigmarl {kind} manifest")
+    if manifest.get("format_version") != version:
         raise ModelError(
             f"model: {path}: format version {manifest.get('format_version')!r} is not "
-            f"supported (this stigmarl reads version {FORMAT_VERSION}; retrain the model)"
+            f"supported (this stigmarl reads version {version}{hint})"
         )
     if manifest.get("manifest_sha256") != manifest_sha256(manifest):
         raise ModelError(f"model: {path} does not match its manifest_sha256 (edited or corrupted)")
-    _check_manifest_values(path, manifest)
+    return manifest
+
+
+def _read_manifest(folder: Path) -> dict[str, Any]:
+    """The manifest of ``folder``, verified (format, version, its sha256, then its values)."""
+    manifest = verified_manifest(folder, FORMAT, FORMAT_VERSION, "Q-table", "; retrain the model")
+    _check_manifest_values(folder / "manifest.json", manifest)
     return manifest
 
 

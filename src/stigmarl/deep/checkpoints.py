@@ -34,7 +34,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from stigmarl import __version__
-from stigmarl.checkpoints import ModelError, _check_saved_config, manifest_sha256
+from stigmarl.checkpoints import (
+    ModelError,
+    _check_saved_config,
+    manifest_sha256,
+    verified_manifest,
+)
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.io import (
     LOCK_NAME,
@@ -179,21 +184,7 @@ def read_manifest(folder: Path) -> dict[str, Any]:
             "manifest and safetensors; pickle files such as .pt are never read)"
         )
     path = folder / "manifest.json"
-    if not path.is_file():
-        raise ModelError(f"model: {folder} has no manifest.json (not a trained model folder)")
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ModelError(f"model: {path} is not valid JSON ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ModelError(f"model: {path} is not a stigmarl deep-model manifest")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ModelError(
-            f"model: {path}: format version {manifest.get('format_version')!r} is not "
-            f"supported (this stigmarl reads version {FORMAT_VERSION})"
-        )
-    if manifest.get("manifest_sha256") != manifest_sha256(manifest):
-        raise ModelError(f"model: {path} does not match its manifest_sha256 (edited or corrupted)")
+    manifest = verified_manifest(folder, FORMAT, FORMAT_VERSION, "deep-model")
     missing = [k for k in _MANIFEST_TYPES if k not in manifest]
     if missing:
         raise ModelError(f"model: {path} lacks {', '.join(missing)}")
