@@ -268,10 +268,9 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work
     to 63 drones) get the same merged map: it is computed once (by the group's first drone,
     its leader) and copied to the others. The maps are merged chunk by chunk
     (``MERGE_CHUNK`` cells of every map at a time): each group's result for a chunk goes to
-    its slot in ``work`` (each pass writes ``max(a, b)`` into an array that is neither ``a``
-    nor ``b``, alternating between the slot and a scratch chunk so that the last pass lands
-    in the slot), and only when every group has its result is the chunk written back into
-    the maps. Each linked map is so read from memory once and written once, and no copy of
+    its slot in ``work`` (each pass takes the maximum of the running one and three linked
+    maps, :func:`_max_into`), and only when every group has its result is the chunk written
+    back into the maps. Each linked map is so read from memory once and written once, and no copy of
     the pre-merge maps is made. The previous form (commit c3c77ff) copied every linked map to
     ``spare`` and merged whole maps pass by pass: on the links of 101 steps of a ``large``
     local ``stigmergy`` episode (50 maps, 3 layers, same process, 5 interleaved rounds,
@@ -284,7 +283,7 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work
         links: ``(N, N) bool`` links up this step.
         live: merge layers ``0 .. live - 1`` only.
         work: ``(>= live * H * W,) float64`` work space (``State.merge_work``; at least
-            ``N + 1`` cells).
+            ``N`` cells).
         ids: ``(2, N) int64`` work space (``State.merge_ids``). Row 0: each drone's
             neighbourhood mask while grouping, then its group's slot in ``work`` (-1: no
             link). Row 1, kept after the call: the first drone with the same neighbourhood
@@ -440,30 +439,35 @@ def _merge_cells(maps, links, ids, work, span, by_class):
     n = maps.shape[0]
     flat = maps.reshape(n, maps[0].size)
     code = ids[0]
-    chunk = min(MERGE_CHUNK, work.size // (n_slots + 1))
-    scratch = work[:chunk]
+    chunk = min(MERGE_CHUNK, work.size // n_slots)
     for q0 in range(q_start, q_start + size, chunk):
         length = min(chunk, q_start + size - q0)
         for i in range(n):
             if code[i] < 0:
                 continue  # no link, or not a merging group's leader
-            out = work[(1 + code[i]) * chunk : (2 + code[i]) * chunk]
+            out = work[code[i] * chunk : (1 + code[i]) * chunk]
+            own = flat[i][q0:]
             k = 0
-            for j in range(n):
+            taken = 0
+            j0 = j1 = i
+            for j in range(n):  # the linked maps three at a time, in drone order
                 if _adds(i, j, links, ids[1], by_class):
-                    k += 1
-            into_slot = k % 2 == 1
-            a = flat[i][q0:]
-            for j in range(n):
-                if _adds(i, j, links, ids[1], by_class):
-                    dst = out if into_slot else scratch
-                    _max_into(dst, a, flat[j][q0:], length)
-                    a = dst
-                    into_slot = not into_slot
+                    taken += 1
+                    if k == 0:
+                        j0 = j1 = j
+                    elif k == 1:
+                        j1 = j
+                    else:
+                        maps3 = (flat[j0][q0:], flat[j1][q0:], flat[j][q0:])
+                        _max_into(out, own, maps3, length, taken > 3)
+                    k = (k + 1) % 3
+            if k > 0 or taken == 0:  # the last one or two (repeated: the same maximum)
+                maps3 = (flat[j0][q0:], flat[j1][q0:], flat[j1][q0:])
+                _max_into(out, own, maps3, length, taken > 3)
         for i in range(n):
             s = _slot(code, i)
             if s >= 0:
-                res = work[(1 + s) * chunk :]
+                res = work[s * chunk :]
                 mine = flat[i][q0:]
                 for q in range(length):
                     mine[q] = res[q]
@@ -503,12 +507,39 @@ def _adds(i, j, links, same, by_class):
 
 
 @njit(cache=True, inline="always")
-def _max_into(dst, a, b, size):
-    """``dst[:size] = max(a, b)`` element-wise (no aliasing between ``dst`` and a source)."""
-    for q in range(size):
-        x = a[q]
-        y = b[q]
-        dst[q] = y if y > x else x
+def _max_into(dst, a, maps, size, running):
+    """``dst[:size] = max(x, b, c, d)`` element-wise, taken in that order, ``x`` the running
+    maximum ``dst`` if ``running`` else ``a`` (``maps``: ``(b, c, d)``; a map repeated
+    changes no value). The running maximum is read from ``dst`` itself, not passed as ``a``:
+    LLVM's overlap check between two arguments that are the same array would fail and leave
+    the loop unvectorised.
+
+    Three maps a pass read and write the running maximum a third as often as one map a pass
+    (commit 9302cb4, whose passes alternated between the slot and a scratch chunk). A/B in
+    alternating processes (``merge_max`` of 50 random ``large`` maps, 3 layers, random
+    links, best of 7, 2 rounds, busy host), ms per call against 9302cb4: 1.44-1.67 vs
+    1.97-2.13 at 1.2 links a drone, 2.13-2.20 vs 2.94-4.13 at 2.3, 3.68 vs 5.10-7.07 at
+    9.6, 5.36-5.40 vs 7.33-10.26 at 19.9, 8.61-8.64 vs 12.83-13.34 at 39.4 (the merged
+    maps' checksums equal)."""
+    b, c, d = maps
+    if running:
+        for q in range(size):
+            x = dst[q]
+            y = b[q]
+            x = y if y > x else x
+            y = c[q]
+            x = y if y > x else x
+            y = d[q]
+            dst[q] = y if y > x else x
+    else:
+        for q in range(size):
+            x = a[q]
+            y = b[q]
+            x = y if y > x else x
+            y = c[q]
+            x = y if y > x else x
+            y = d[q]
+            dst[q] = y if y > x else x
 
 
 @njit(cache=True, inline="always")
