@@ -1,0 +1,456 @@
+"""The PPO training loop the deep learners share (IPPO, MAPPO), CleanRL-style (issue 13, item 3).
+
+A learner module (:mod:`stigmarl.deep.ippo`, :mod:`stigmarl.deep.mappo`) gives its network,
+a :class:`SharedActor` with its own critic, and calls :func:`train_learner`, which reads top
+to bottom as CleanRL's ``ppo.py``: collect a rollout from ``num_envs`` worlds of
+:func:`stigmarl.vector_env`, compute GAE advantages per drone, then ``update_epochs`` passes
+of clipped-surrogate minibatch updates, checkpointing into the output folder
+(:mod:`stigmarl.deep.checkpoints`).
+
+Every drone acts on its own observation (the method's feature set from the vector env,
+scaled to ``[0, 1]``) plus a one-hot of its drone id, through one actor shared by all
+drones; each drone's transitions are PPO samples of their own, with a value per drone. What
+the critic sees is the learner's: the actor's inputs (IPPO), or the global state too
+(MAPPO, ``uses_state``: the loop then records :meth:`~stigmarl.vector.VectorEnv.state` at
+every step).
+
+A rollout is one whole episode of every world (``max_steps`` steps; CleanRL's ``num_steps``),
+so every iteration starts on fresh episodes: iteration ``i`` resets the vector env with a seed
+drawn from ``stream(seed, "deep_env", i)``, draws its action uniforms from
+``stream(seed, "deep_policy", i)`` and its minibatch order from ``stream(seed,
+"deep_minibatch", i)``; the weights start from ``stream(seed, "deep_init")``. A checkpoint
+after iteration ``i`` therefore holds all a resumed run needs (weights and Adam state), and
+the resumed run ends with the same bits as an uninterrupted one (one torch thread,
+:data:`stigmarl.deep.TORCH_THREADS`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stigmarl.checkpoints import ModelError
+from stigmarl.config import ConfigError, EnvConfig
+from stigmarl.deep import TORCH_THREADS, import_torch
+from stigmarl.deep import checkpoints as ckpt
+from stigmarl.deep.rollout import sample_actions
+from stigmarl.io import folder_lock
+from stigmarl.methods import get_method
+from stigmarl.seeding import stream
+
+torch = import_torch()
+nn = torch.nn
+
+__all__ = [
+    "LOG_COLUMNS",
+    "STATE_BUFFER_LIMIT",
+    "Config",
+    "SharedActor",
+    "TrainResult",
+    "init_generator",
+    "layer",
+    "manifest_train_config",
+    "policy_mlp",
+    "train_learner",
+    "value_mlp",
+]
+
+LOG_COLUMNS = (
+    "iteration",
+    "agent_steps",
+    "learning_rate",
+    "team_return",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+)
+"""Columns of ``train_log.csv``, one row per iteration (``team_return``: the mean over the
+rollout's worlds of the episode's summed rewards of all drones)."""
+
+STATE_BUFFER_LIMIT = 256 * 10**6
+"""Bytes of global states a rollout may hold for a critic on the state (``(max_steps,
+num_envs, 11, H, W) float32``): with the ~600 MB that torch, numba and the env take, a
+training worker stays under 1 GB. The paper preset's 40 x 40 grid fits 7 worlds."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """PPO hyper-parameters (IPPO's; MAPPO adds its critic's). Defaults: CleanRL ``ppo.py``
+    (Huang et al. 2022), whose values JaxMARL's IPPO and MAPPO configs
+    (``baselines/IPPO/config``, ``baselines/MAPPO/config``) share, unless said otherwise."""
+
+    total_steps: int = 2_000_000
+    """Agent-steps (drone transitions) to train on, rounded up to whole iterations."""
+    num_envs: int = 16
+    """Worlds of the vector env per rollout (JaxMARL IPPO: 16; CleanRL: 4)."""
+    hidden: int = 64
+    """Width of the two hidden tanh layers of the actor and of the critic (CleanRL: 64)."""
+    learning_rate: float = 5e-4
+    """Adam step size, annealed linearly to 0 (EPyMARL IPPO and MAPPO: 5e-4; CleanRL 2.5e-4
+    learns too slowly on the short budgets of the smoke preset)."""
+    anneal_lr: bool = True
+    """Decay the step size linearly to 0 over the run (CleanRL, JaxMARL)."""
+    gamma: float = 0.99
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    update_epochs: int = 4
+    """Passes over each rollout."""
+    num_minibatches: int = 4
+    """Minibatches per pass."""
+    clip_coef: float = 0.2
+    """PPO surrogate clipping (and value clipping) range."""
+    ent_coef: float = 0.01
+    """Entropy bonus coefficient."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    checkpoint_every: int = 10
+    """Iterations between checkpoints (and one at the end)."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type == "bool":
+                if not isinstance(v, bool):
+                    raise ConfigError(f"{f.name}: expected true or false, got {v!r}")
+            elif f.type == "int":
+                if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10**12:
+                    raise ConfigError(f"{f.name}: expected an integer in [1, 1e12], got {v!r}")
+            elif isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"{f.name}: expected a finite number, got {v!r}")
+            else:
+                object.__setattr__(self, f.name, float(v))
+        if self.num_envs > 4096 or self.hidden > 4096:
+            raise ConfigError("num_envs and hidden: must be <= 4096")
+        for key in ("learning_rate", "clip_coef", "max_grad_norm"):
+            if getattr(self, key) <= 0:
+                raise ConfigError(f"{key}: must be > 0, got {getattr(self, key)}")
+        for key in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise ConfigError(f"{key}: must be in [0, 1], got {getattr(self, key)}")
+        for key in ("ent_coef", "vf_coef"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"{key}: must be >= 0, got {getattr(self, key)}")
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        """The config keys (``--set`` routes these to training)."""
+        return tuple(f.name for f in fields(cls))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of every key."""
+        return dataclasses.asdict(self)
+
+
+def manifest_train_config(config_class: type[Config], manifest: dict[str, Any]) -> Config:
+    """The learner's ``config_class`` of a manifest's ``train_config``; a one-line
+    :class:`ModelError` when its keys or values do not fit (another learner's, or edited)."""
+    try:
+        return config_class(**manifest["train_config"])
+    except (TypeError, ConfigError) as exc:
+        raise ModelError(f"model: its manifest's train_config does not fit: {exc}") from None
+
+
+# ---------------------------------------------------------------------- network
+def init_generator(seed: int) -> torch.Generator:
+    """The generator of a network's initial weights: seeded from ``stream(seed, "deep_init")``."""
+    rng = stream(seed, "deep_init")
+    return torch.Generator().manual_seed(int(rng.integers(0, 2**63 - 1)))
+
+
+def layer(n_in: int, n_out: int, std: float, gen: torch.Generator) -> nn.Linear:
+    """A linear layer with orthogonal weights of gain ``std`` and zero bias (CleanRL)."""
+    linear = nn.Linear(n_in, n_out)
+    nn.init.orthogonal_(linear.weight, std, generator=gen)
+    nn.init.zeros_(linear.bias)
+    return linear
+
+
+def _mlp(n_in: int, hidden: int, n_out: int, out_std: float, gen: torch.Generator) -> nn.Module:
+    return nn.Sequential(
+        layer(n_in, hidden, math.sqrt(2), gen),
+        nn.Tanh(),
+        layer(hidden, hidden, math.sqrt(2), gen),
+        nn.Tanh(),
+        layer(hidden, n_out, out_std, gen),
+    )
+
+
+def policy_mlp(n_in: int, hidden: int, gen: torch.Generator) -> nn.Module:
+    """The actor: ``n_in`` -> ``hidden`` -> ``hidden`` -> 5 action logits (tanh; the last
+    layer's gain 0.01, CleanRL), initialised from ``gen``."""
+    return _mlp(n_in, hidden, ckpt.N_ACTIONS, 0.01, gen)
+
+
+def value_mlp(n_in: int, hidden: int, gen: torch.Generator) -> nn.Module:
+    """A critic head: ``n_in`` -> ``hidden`` -> ``hidden`` -> 1 value (tanh; CleanRL)."""
+    return _mlp(n_in, hidden, 1, 1.0, gen)
+
+
+class SharedActor(nn.Module):
+    """The base of the learners' networks: the policy every drone shares, on
+    ``[obs / obs_high, one_hot(drone id)]`` (:meth:`inputs`).
+
+    A learner's subclass sets ``actor`` (a :func:`policy_mlp` on :attr:`n_inputs`) and its
+    critic, and defines ``value(x, states, state_rows) -> (M,)``: the values of the rows ``x
+    (M, n_inputs)`` (actor inputs), where, when ``uses_state`` is True, row ``m`` is a drone
+    of the world whose global state is ``states[state_rows[m]]`` (``states (S, 11, H, W)``;
+    else both are None). Only :meth:`action_probs` is used once trained.
+
+    Attributes:
+        obs_high: ``(F,) float32`` buffer, the observation space's upper bounds.
+        n_drones, n_inputs: ``N`` and ``F + N``.
+    """
+
+    uses_state = False
+
+    def __init__(self, obs_high: np.ndarray, n_drones: int) -> None:
+        super().__init__()
+        self.n_drones = n_drones
+        self.n_inputs = len(obs_high) + n_drones
+        self.register_buffer("obs_high", torch.as_tensor(obs_high, dtype=torch.float32))
+
+    def inputs(self, obs: torch.Tensor, drone_ids: torch.Tensor) -> torch.Tensor:
+        """``(M, F + N)`` actor inputs of ``obs (M, F) float32`` and ``drone_ids (M,)``."""
+        one_hot = nn.functional.one_hot(drone_ids, self.n_drones).to(torch.float32)
+        return torch.cat([obs / self.obs_high, one_hot], dim=-1)
+
+    def action_probs(self, obs: torch.Tensor, drone_ids: torch.Tensor) -> torch.Tensor:
+        """``(M, 5)`` the policy's action probabilities (the deployed policy)."""
+        return torch.softmax(self.actor(self.inputs(obs, drone_ids)), dim=-1)
+
+
+# ---------------------------------------------------------------------- training
+@dataclass(frozen=True)
+class TrainResult:
+    """Summary of a finished run."""
+
+    out: Path
+    iterations: int
+    agent_steps: int
+    resumed_from: int
+    wall_seconds: float
+    final: dict[str, float]
+
+
+def _log_row(values: tuple) -> str:
+    return ",".join(str(v) if isinstance(v, int) else repr(v) for v in values) + "\n"
+
+
+def train_learner(
+    learner: str,
+    method: str,
+    seed: int,
+    config: EnvConfig,
+    train_config: Config,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    on_iteration: Callable[[int, int, tuple], None] | None = None,
+) -> TrainResult:
+    """Train ``method`` (a deep registry row whose learner module is ``learner``) into ``out``.
+
+    Args:
+        learner: the learner module's name; its ``Config`` is the type of ``train_config``
+            and its ``build_network`` makes the network (as it does when the model is loaded).
+        method, seed: the registered deep method and the run's root seed.
+        config: env config (global comm, as tabular training, SPEC §10).
+        train_config: hyper-parameters (the learner's ``Config``).
+        out: output folder (:mod:`stigmarl.deep.checkpoints`), locked for the run.
+        resume: continue from the checkpoint in ``out``; force: start over in it.
+        on_iteration: called with ``(agent_steps_done, agent_steps_total, log row)`` after
+            each iteration (progress bars).
+    """
+    from stigmarl.vector import vector_env
+
+    row = get_method(method)
+    if row.learner != learner:
+        raise ConfigError(
+            f"method: {method!r} is not trained by {learner} (its learner: {row.learner})"
+        )
+    module = row.learner_module()
+    if type(train_config) is not module.Config:
+        raise ConfigError(
+            f"train_config: {learner} takes its own Config, got {type(train_config).__name__}"
+        )
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
+    tc, out = train_config, Path(out)
+    if out.exists() and not out.is_dir():
+        raise ModelError(f"--out: {out} exists and is not a folder")
+    if resume and not out.is_dir():
+        raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
+    B, N, T = tc.num_envs, config.n_drones, config.max_steps
+    envs = vector_env(config, B, row.features, seed=0)
+    F = envs.n_features
+    batch = T * B * N  # agent-steps per iteration
+    iterations = -(-tc.total_steps // batch)
+    fields_ = {
+        "method": method,
+        "learner": row.learner,
+        "features": row.features,
+        "n_drones": N,
+        "n_features": F,
+        "n_actions": ckpt.N_ACTIONS,
+        "config": config.to_dict(),
+        "config_hash": config.config_hash(),
+        "seed": seed,
+        "train_config": tc.to_dict(),
+        "torch_version": torch.__version__,
+        "torch_threads": TORCH_THREADS,
+    }
+    net = module.build_network(fields_)
+    state_shape = envs.state_space.shape[1:]  # (11, H, W)
+    state_bytes = T * B * math.prod(state_shape) * 4
+    if net.uses_state and state_bytes > STATE_BUFFER_LIMIT:
+        fit = STATE_BUFFER_LIMIT // (state_bytes // B)
+        raise ConfigError(
+            f"num_envs: a rollout of {B} worlds holds {state_bytes / 1e6:.0f} MB of global "
+            f"states, over the {STATE_BUFFER_LIMIT / 1e6:.0f} MB limit "
+            f"(ppo.STATE_BUFFER_LIMIT); use num_envs <= {fit}"
+        )
+    optimizer = torch.optim.Adam(net.parameters(), lr=tc.learning_rate, eps=1e-5)
+    with folder_lock(out):
+        manifest, log = ckpt.start_run(out, fields_, resume, force)
+        config.save_json(out / "config.json")
+        start = 0
+        if manifest is None:
+            log = ",".join(LOG_COLUMNS) + "\n"
+            save = {**fields_, "iterations_done": 0, "agent_steps_done": 0}
+            ckpt.save_checkpoint(out, save, net, optimizer, log)
+        else:
+            ckpt.restore(ckpt.read_tensors(out, manifest), net, optimizer, "--resume")
+            start = manifest["iterations_done"]
+        ids = torch.arange(N).repeat(B)  # (B*N,) drone id of each row, world-major
+        worlds = torch.arange(B).repeat_interleave(N)  # (B*N,) world of each row
+        # rollout storage, time-major: (T, B*N, ...); the inputs' one-hot id columns are
+        # the same at every step, written once; the global states (T, B, 11, H, W) only
+        # for a critic that reads them
+        x_buf = torch.zeros((T, B * N, F + N))
+        x_buf[:, :, F:] = net.inputs(torch.zeros((B * N, F)), ids)[:, F:]
+        state_buf = torch.zeros((T, B, *state_shape)) if net.uses_state else None
+        act_buf = torch.zeros((T, B * N), dtype=torch.int64)
+        logp_buf = torch.zeros((T, B * N))
+        val_buf = torch.zeros((T, B * N))
+        rew_buf = torch.zeros((T, B * N))
+        done_buf = torch.zeros((T, B * N))
+        t0 = time.perf_counter()
+        last_row: tuple = ()
+        for it in range(start, iterations):
+            lr = tc.learning_rate * (1.0 - it / iterations if tc.anneal_lr else 1.0)
+            optimizer.param_groups[0]["lr"] = lr
+
+            # --- rollout: one episode of every world
+            env_seed = int(stream(seed, "deep_env", it).integers(0, 2**62))
+            obs, _ = envs.reset(seed=env_seed)
+            uniforms = torch.from_numpy(stream(seed, "deep_policy", it).random((T, B * N)))
+            alive = torch.ones(B * N)  # 0 once a drone has failed (fault models)
+            alive_buf = torch.zeros((T, B * N))
+            with torch.no_grad():
+                for t in range(T):
+                    x = x_buf[t]
+                    torch.div(torch.from_numpy(obs.reshape(B * N, F)), net.obs_high, out=x[:, :F])
+                    logp_all = torch.log_softmax(net.actor(x), -1)
+                    action = sample_actions(logp_all.exp(), uniforms[t])
+                    act_buf[t] = action
+                    logp_buf[t] = logp_all.gather(1, action[:, None])[:, 0]
+                    if state_buf is None:
+                        val_buf[t] = net.value(x, None, None)
+                    else:
+                        state_buf[t] = torch.from_numpy(envs.state())
+                        val_buf[t] = net.value(x, state_buf[t], worlds)
+                    alive_buf[t] = alive
+                    step = envs.step(action.reshape(B, N).numpy())
+                    obs = step.obs
+                    rew_buf[t] = torch.from_numpy(step.rewards.reshape(-1)).float()
+                    done = np.broadcast_to(step.terminated.reshape(B, -1), (B, N))
+                    done_buf[t] = torch.from_numpy(done.reshape(-1).astype(np.float32))
+                    alive = alive * (1.0 - done_buf[t])
+
+                # --- GAE (the last step ends every episode: nothing to bootstrap)
+                adv = torch.zeros((T, B * N))
+                next_adv = torch.zeros(B * N)
+                next_val = torch.zeros(B * N)
+                for t in reversed(range(T)):
+                    keep = 1.0 - done_buf[t]
+                    delta = rew_buf[t] + tc.gamma * next_val * keep - val_buf[t]
+                    next_adv = delta + tc.gamma * tc.gae_lambda * keep * next_adv
+                    adv[t], next_val = next_adv, val_buf[t]
+                returns = adv + val_buf
+
+            # --- update: the samples of drones still flying
+            live = alive_buf.reshape(-1) > 0
+            b_x = x_buf.reshape(-1, F + N)[live]
+            b_act, b_logp = act_buf.reshape(-1)[live], logp_buf.reshape(-1)[live]
+            b_adv, b_ret = adv.reshape(-1)[live], returns.reshape(-1)[live]
+            b_val = val_buf.reshape(-1)[live]
+            if state_buf is None:
+                b_states = b_state_rows = None
+            else:  # each sample's state: row t * B + world of the flat (T * B, ...) states
+                b_states = state_buf.reshape(T * B, *state_shape)
+                b_state_rows = (torch.arange(T)[:, None] * B + worlds).reshape(-1)[live]
+            n_samples = len(b_x)
+            mb_size = -(-n_samples // tc.num_minibatches)
+            order_rng = stream(seed, "deep_minibatch", it)
+            stats = []
+            for _epoch in range(tc.update_epochs):
+                perm = torch.from_numpy(order_rng.permutation(n_samples))
+                for lo in range(0, n_samples, mb_size):
+                    mb = perm[lo : lo + mb_size]
+                    logits = net.actor(b_x[mb])
+                    logp_all = torch.log_softmax(logits, -1)
+                    new_logp = logp_all.gather(1, b_act[mb][:, None])[:, 0]
+                    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+                    log_ratio = new_logp - b_logp[mb]
+                    ratio = log_ratio.exp()
+                    with torch.no_grad():
+                        approx_kl = ((ratio - 1) - log_ratio).mean()
+                        clipped = ((ratio - 1.0).abs() > tc.clip_coef).float().mean()
+                    mb_adv = b_adv[mb]
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = torch.max(
+                        -mb_adv * ratio,
+                        -mb_adv * torch.clamp(ratio, 1 - tc.clip_coef, 1 + tc.clip_coef),
+                    ).mean()
+                    mb_rows = None if b_state_rows is None else b_state_rows[mb]
+                    value = net.value(b_x[mb], b_states, mb_rows)
+                    v_clipped = b_val[mb] + torch.clamp(
+                        value - b_val[mb], -tc.clip_coef, tc.clip_coef
+                    )
+                    v_loss = (
+                        0.5
+                        * torch.max((value - b_ret[mb]) ** 2, (v_clipped - b_ret[mb]) ** 2).mean()
+                    )
+                    loss = pg_loss - tc.ent_coef * entropy + tc.vf_coef * v_loss
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(net.parameters(), tc.max_grad_norm)
+                    optimizer.step()
+                    stats.append(torch.stack([pg_loss, v_loss, entropy, approx_kl, clipped]))
+
+            # --- log and checkpoint
+            done_it = it + 1
+            pg, vl, ent, kl, cf = torch.stack(stats).mean(0).tolist()
+            team_return = float(rew_buf.reshape(T, B, N).sum(dim=(0, 2)).double().mean())
+            last_row = (done_it, done_it * batch, lr, team_return, pg, vl, ent, kl, cf)
+            log += _log_row(last_row)
+            if on_iteration is not None:
+                on_iteration(done_it * batch, iterations * batch, last_row)
+            if done_it % tc.checkpoint_every == 0 or done_it == iterations:
+                save = {**fields_, "iterations_done": done_it, "agent_steps_done": done_it * batch}
+                ckpt.save_checkpoint(out, save, net, optimizer, log)
+        wall = time.perf_counter() - t0
+    final = {"team_return": last_row[3]} if last_row else {}
+    return TrainResult(out, iterations, iterations * batch, start, wall, final)
