@@ -10,8 +10,9 @@ read this table; a method registered with :func:`register_method` (from any modu
 ``examples/custom_method.py``) works everywhere a built-in one does.
 
 A ``deep`` row has no kernels: it names its learner module (``learner``, e.g.
-``stigmarl.deep.ippo``, see :mod:`stigmarl.deep`), imported only when the method is trained
-or evaluated, so the registry (and the core package) never imports torch.
+``stigmarl.deep.ippo`` or ``stigmarl.deep.mappo``, see :mod:`stigmarl.deep`), imported only
+when the method is trained or evaluated, so the registry (and the core package) never imports
+torch.
 """
 
 from __future__ import annotations
@@ -318,5 +319,19 @@ register_method(
         observes=True,
         learner="stigmarl.deep.ippo",
         description="independent PPO, one actor-critic shared by the drones (stigmarl[deep])",
+    )
+)
+register_method(
+    Method(
+        "mappo",
+        "deep",
+        None,
+        "MAPPO",
+        "#bcbd22",
+        streams=("policy", "deep_init", "deep_env", "deep_policy", "deep_minibatch"),
+        features="hybrid",
+        observes=True,
+        learner="stigmarl.deep.mappo",
+        description="PPO with a shared actor and a critic on the global state (stigmarl[deep])",
     )
 )

@@ -243,9 +243,10 @@ def test_policy_names_match_the_compiled_loop() -> None:
         "no_gradient",
         "no_density",
         "ippo",
+        "mappo",
     )
     assert names == rule_methods() + learned_methods() + deep_methods()
-    for name in names[:-1]:  # (a deep method's policy needs its model: tests/deep)
+    for name in rule_methods() + learned_methods():  # (a deep one needs its model: tests/deep)
         method = get_method(name)
         assert method.name == name
         features = method.features or "hybrid"
