@@ -1,14 +1,16 @@
-"""IPPO training speed and memory over the vector env (issue 13, item 3).
+"""Deep learners' training speed and memory over the vector env (issue 13, item 3): IPPO and
+MAPPO.
 
-Trains :mod:`stigmarl.deep.ippo` (its defaults but ``num_envs`` and the budget) on a preset
-into a temp folder and prints the agent-steps per second of the whole loop (rollout,
-update and checkpoints; wall-clock, and per CPU-second of this process, which a loaded
-machine changes less), the torch thread count, and the process's peak resident memory,
-against the issue's targets (>= 50 k agent-steps/s, < 1 GB). One warm-up iteration first
-(numba caches, torch's first calls). ``--threads`` overrides the fixed count
-(:data:`stigmarl.deep.TORCH_THREADS`) to compare 1 and 2.
-Run: ``nice .venv/bin/python benchmarks/bench_ippo.py [--preset smoke] [--num-envs 16]
-[--steps 200000] [--threads 1]``.
+Trains each ``--learner`` (:mod:`stigmarl.deep.ippo`, :mod:`stigmarl.deep.mappo`; their
+defaults but ``num_envs`` and the budget) on a preset into a temp folder, each in a process
+of its own (so each peak memory is its own), one after the other, and prints the agent-steps
+per second of the whole loop (rollout, update and checkpoints; wall-clock, and per
+CPU-second of the process, which a loaded machine changes less), the torch thread count, and
+the process's peak resident memory, against the issue's targets (>= 50 k agent-steps/s,
+< 1 GB). One warm-up iteration first (numba caches, torch's first calls). ``--threads``
+overrides the fixed count (:data:`stigmarl.deep.TORCH_THREADS`) to compare 1 and 2.
+Run: ``nice .venv/bin/python benchmarks/bench_ippo.py [--learner ippo,mappo] [--preset smoke]
+[--num-envs 16] [--steps 200000] [--threads 1]``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import argparse
 import os
 import platform
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -25,32 +29,29 @@ from stigmarl.config import preset
 
 TARGET_RATE = 50_000
 TARGET_MEMORY = 1e9
+LEARNERS = ("ippo", "mappo")
+"""The learners benchmarked, each the method of its name."""
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="smoke")
-    ap.add_argument("--num-envs", type=int, default=16)
-    ap.add_argument("--steps", type=int, default=200_000)
-    ap.add_argument("--threads", type=int, default=deep.TORCH_THREADS)
-    args = ap.parse_args()
-    deep.TORCH_THREADS = args.threads  # before the learner's import fixes the count
+def bench(learner: str, preset_name: str, num_envs: int, steps: int) -> None:
+    """Train ``learner`` in this process and print its figures."""
+    import importlib
+
     torch = deep.import_torch()
-    from stigmarl.deep import ippo
-
-    cfg = preset(args.preset)
+    module = importlib.import_module(f"stigmarl.deep.{learner}")
+    cfg = preset(preset_name)
     with tempfile.TemporaryDirectory() as tmp:
-        one = cfg.max_steps * args.num_envs * cfg.n_drones
-        warm = ippo.Config(num_envs=args.num_envs, total_steps=one)
-        ippo.train("ippo", 0, cfg, warm, os.path.join(tmp, "warm"))
-        tc = ippo.Config(num_envs=args.num_envs, total_steps=args.steps, checkpoint_every=10)
+        one = cfg.max_steps * num_envs * cfg.n_drones
+        warm = module.Config(num_envs=num_envs, total_steps=one)
+        module.train(learner, 0, cfg, warm, os.path.join(tmp, "warm"))
+        tc = module.Config(num_envs=num_envs, total_steps=steps, checkpoint_every=10)
         wall, cpu = time.perf_counter(), time.process_time()
-        res = ippo.train("ippo", 0, cfg, tc, os.path.join(tmp, "run"))
+        res = module.train(learner, 0, cfg, tc, os.path.join(tmp, "run"))
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # (kB on Linux)
     rate = res.agent_steps / wall
     print(
-        f"IPPO on '{args.preset}' ({cfg.n_drones} drones, {args.num_envs} worlds, "
+        f"{learner.upper()} on '{preset_name}' ({cfg.n_drones} drones, {num_envs} worlds, "
         f"{res.iterations} iterations of {one:,} agent-steps), torch {torch.__version__}, "
         f"{torch.get_num_threads()} thread(s), {platform.processor() or platform.machine()}, "
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
@@ -62,8 +63,31 @@ def main() -> None:
     print(
         f"  peak memory {peak / 1e6:.0f} MB (target < {TARGET_MEMORY / 1e9:g} GB: "
         f"{'met' if peak < TARGET_MEMORY else 'NOT met'}); last team return "
-        f"{res.final['team_return']:.1f}"
+        f"{res.final['team_return']:.1f}",
+        flush=True,
     )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--learner", default=",".join(LEARNERS), help="comma-separated learners")
+    ap.add_argument("--preset", default="smoke")
+    ap.add_argument("--num-envs", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=200_000)
+    ap.add_argument("--threads", type=int, default=deep.TORCH_THREADS)
+    args = ap.parse_args()
+    learners = args.learner.split(",")
+    bad = [name for name in learners if name not in LEARNERS]
+    if bad:
+        ap.error(f"--learner: unknown learner {bad[0]!r} (choose from {', '.join(LEARNERS)})")
+    if len(learners) == 1:
+        deep.TORCH_THREADS = args.threads  # before the learner's import fixes the count
+        bench(learners[0], args.preset, args.num_envs, args.steps)
+        return
+    for name in learners:  # each in a fresh process: its own peak memory and torch state
+        argv = [sys.executable, __file__, "--learner", name, "--preset", args.preset]
+        argv += ["--num-envs", str(args.num_envs), "--steps", str(args.steps)]
+        subprocess.run([*argv, "--threads", str(args.threads)], check=True)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """Deep multi-agent learners on the CPU with torch (issue 13): ``stigmarl[deep]``.
 
 One readable module per algorithm, each a method of the registry (:mod:`stigmarl.methods`,
-kind ``deep``, its ``learner`` naming the module). A learner module provides:
+kind ``deep``, its ``learner`` naming the module): :mod:`~stigmarl.deep.ippo` and
+:mod:`~stigmarl.deep.mappo`, on the PPO loop they share (:mod:`stigmarl.deep.ppo`). A
+learner module provides:
 
 - ``Config``: its frozen hyper-parameter dataclass (a docstring per field, defaults cited),
   with ``keys()``, ``to_dict()`` and a validating ``__post_init__``;

@@ -1,14 +1,15 @@
 """Model folders of the deep learners: safetensors checkpoints, a verified manifest, resume.
 
-Output folder of ``stigmarl train --method ippo``::
+Output folder of ``stigmarl train --method ippo`` (or ``mappo``)::
 
-    manifest.json                commit point of the last checkpoint: format, method, env
-                                 config and its hash, seed, train config, iterations and
+    manifest.json                commit point of the last checkpoint: format, method and its
+                                 learner module, env config and its hash, seed, train config
+                                 (the architecture's sizes among it), iterations and
                                  agent-steps done, the sha256 of the model file and of the log,
                                  and its own sha256 (``manifest_sha256``)
     model-0000012.safetensors    the network's weights (``net.*``) and the Adam state
                                  (``adam.<k>.exp_avg``, ``.exp_avg_sq``, ``.step``)
-    train_log.csv                one row per iteration (:data:`LOG_COLUMNS`)
+    train_log.csv                one row per iteration (:data:`stigmarl.deep.ppo.LOG_COLUMNS`)
     config.json                  the resolved env config
     .stigmarl.lock               while a run writes the folder
 
