@@ -18,13 +18,14 @@ $(BASE): pyproject.toml
 	touch $(BASE)
 
 # plus the test tools, the optional Ray backend (tested against a local Ray instance), the
-# trainers extra (TorchRL, SuperSuit, Stable-Baselines3) and the deep learners (stigmarl.deep).
+# trainers extra (TorchRL, SuperSuit, Stable-Baselines3), the deep learners (stigmarl.deep)
+# and TensorBoard (their curves).
 # torch==2.13.0 goes in first, alone: pip takes it from the CPU build on disk, and then
 # nothing that depends on torch pulls in another build (an open range would fetch a CUDA
 # build of several GB)
 $(DEV): $(BASE)
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev,ray,trainers,deep]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray,trainers,deep,tensorboard]'
 	touch $(DEV)
 
 ## reproduce: the main job, the paper reproduction (SPEC §10) into $(RESULTS); run again (or

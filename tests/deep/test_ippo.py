@@ -34,7 +34,7 @@ EXE = str(Path(sys.executable).with_name("stigmarl"))
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
 
 
 def _train(out: Path, iterations: int = 3, **kw) -> ippo.TrainResult:

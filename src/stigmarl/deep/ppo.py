@@ -5,7 +5,8 @@ a :class:`SharedActor` with its own critic, and calls :func:`train_learner`, whi
 to bottom as CleanRL's ``ppo.py``: collect a rollout from ``num_envs`` worlds of
 :func:`stigmarl.vector_env`, compute GAE advantages per drone, then ``update_epochs`` passes
 of clipped-surrogate minibatch updates, checkpointing into the output folder
-(:mod:`stigmarl.deep.checkpoints`).
+(:mod:`stigmarl.deep.checkpoints`; the log rows also to TensorBoard when it is installed,
+:mod:`stigmarl.deep.curves`).
 
 Every drone acts on its own observation (the method's feature set from the vector env,
 scaled to ``[0, 1]``) plus a one-hot of its drone id, through one actor shared by all
@@ -40,6 +41,7 @@ from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import TORCH_THREADS, import_torch
 from stigmarl.deep import checkpoints as ckpt
+from stigmarl.deep.curves import tensorboard_log
 from stigmarl.deep.rollout import sample_actions
 from stigmarl.io import folder_lock
 from stigmarl.methods import get_method
@@ -346,6 +348,7 @@ def train_learner(
         val_buf = torch.zeros((T, B * N))
         rew_buf = torch.zeros((T, B * N))
         done_buf = torch.zeros((T, B * N))
+        curves = tensorboard_log(out, LOG_COLUMNS, start * batch)  # (None: not installed)
         t0 = time.perf_counter()
         last_row: tuple = ()
         for it in range(start, iterations):
@@ -446,11 +449,15 @@ def train_learner(
             team_return = float(rew_buf.reshape(T, B, N).sum(dim=(0, 2)).double().mean())
             last_row = (done_it, done_it * batch, lr, team_return, pg, vl, ent, kl, cf)
             log += _log_row(last_row)
+            if curves is not None:
+                curves.write(last_row)
             if on_iteration is not None:
                 on_iteration(done_it * batch, iterations * batch, last_row)
             if done_it % tc.checkpoint_every == 0 or done_it == iterations:
                 save = {**fields_, "iterations_done": done_it, "agent_steps_done": done_it * batch}
                 ckpt.save_checkpoint(out, save, net, optimizer, log)
         wall = time.perf_counter() - t0
+        if curves is not None:
+            curves.close()
     final = {"team_return": last_row[3]} if last_row else {}
     return TrainResult(out, iterations, iterations * batch, start, wall, final)

@@ -1,0 +1,96 @@
+"""Training curves in TensorBoard: the CSV's rows as scalars against agent-steps, a resumed
+run's curve without the rows a stopped run logged past its checkpoint, none without the
+package."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("tensorboard")
+
+from tensorboard.backend.event_processing.event_accumulator import (  # noqa: E402
+    EventAccumulator,
+)
+
+from stigmarl.config import preset  # noqa: E402
+from stigmarl.deep import curves, ippo  # noqa: E402
+
+SMOKE = preset("smoke")
+BATCH = SMOKE.max_steps * 16 * SMOKE.n_drones  # agent-steps of one iteration
+
+
+class Stop(Exception):
+    pass
+
+
+def _train(out: Path, iterations: int, **kw) -> None:
+    tc = ippo.Config(total_steps=iterations * BATCH, checkpoint_every=1)
+    ippo.train("ippo", 0, SMOKE, tc, out, **kw)
+
+
+def _csv(out: Path) -> dict[str, list[float]]:
+    with (out / "train_log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    return {k: [float(r[k]) for r in rows] for k in rows[0]}
+
+
+def _board(out: Path) -> dict[str, list[tuple[int, float]]]:
+    acc = EventAccumulator(str(out / curves.TENSORBOARD_DIR))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def _want(log: dict[str, list[float]]) -> dict[str, list[tuple[int, float]]]:
+    steps = [int(s) for s in log["agent_steps"]]
+    return {
+        f"train/{k}": [
+            (s, pytest.approx(v, rel=1e-6, abs=1e-30)) for s, v in zip(steps, vals, strict=True)
+        ]
+        for k, vals in log.items()
+        if k != "agent_steps"
+    }
+
+
+def test_every_log_column_is_a_scalar_against_agent_steps(tmp_path):
+    _train(tmp_path, 2)
+    log = _csv(tmp_path)
+    assert log["agent_steps"] == [BATCH, 2 * BATCH]
+    board = _board(tmp_path)
+    assert set(board) == {f"train/{c}" for c in ippo.LOG_COLUMNS if c != "agent_steps"}
+    assert board == _want(log)
+
+
+def test_a_resumed_run_drops_the_rows_past_its_checkpoint(tmp_path):
+    def stop_after_two(done, total, row):
+        if row[0] == 2:  # iteration 2 logged (CSV row in memory, TensorBoard written) ...
+            raise Stop  # ... and not checkpointed
+
+    with pytest.raises(Stop):
+        _train(tmp_path, 3, on_iteration=stop_after_two)
+    _train(tmp_path, 3, resume=True)
+    log = _csv(tmp_path)
+    assert log["iteration"] == [1, 2, 3]
+    assert _board(tmp_path) == _want(log)  # iteration 2 once: the resumed run's
+
+
+def test_a_forced_run_starts_a_new_curve(tmp_path):
+    _train(tmp_path, 2)
+    _train(tmp_path, 1, force=True)
+    board = _board(tmp_path)
+    assert [s for s, _ in board["train/team_return"]] == [BATCH]
+
+
+def test_without_tensorboard_only_the_csv(tmp_path, monkeypatch):
+    real = curves.importlib.util.find_spec
+    monkeypatch.setattr(
+        curves.importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "tensorboard" else real(name, *a),
+    )
+    _train(tmp_path, 1)
+    assert (tmp_path / "train_log.csv").is_file()
+    assert not (tmp_path / curves.TENSORBOARD_DIR).exists()
