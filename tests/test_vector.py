@@ -203,6 +203,22 @@ def test_shapes_dtypes_and_spaces():
     assert state.dtype == np.float32 and env.state_space.contains(state)
 
 
+@pytest.mark.parametrize("features", list(FEATURE_SETS))
+def test_observation_spaces_are_the_pettingzoo_envs(features):
+    cfg = preset("smoke")
+    env = vector_env(cfg, num_envs=2, features=features)
+    pz = stigmarl.parallel_env(cfg, features=features)
+    space = pz.observation_space(pz.possible_agents[0])
+    assert env.single_observation_space == space
+    assert space.shape == (env.n_features,)
+    assert env.observation_space.contains(env.reset()[0])
+    if features == "patch":  # the window's four layers up to tau_max, its masks up to 1
+        cells = (2 * cfg.patch_radius + 1) ** 2
+        high = env.single_observation_space.high
+        assert high[: 4 * cells].tolist() == [np.float32(cfg.tau_max)] * (4 * cells)
+        assert high[4 * cells :].tolist() == [1.0] * (2 * cells + 2)
+
+
 def test_returned_arrays_are_not_overwritten_by_later_steps():
     cfg = preset("smoke")
     env = vector_env(cfg, num_envs=2)

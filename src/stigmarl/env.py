@@ -47,7 +47,7 @@ Version History:
 from __future__ import annotations
 
 import reprlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, NoReturn
 
 import numpy as np
@@ -66,7 +66,7 @@ from stigmarl.sim.state import State, step_context
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
 
-__all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "parallel_env"]
+__all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "observation_high", "parallel_env"]
 
 N_ACTIONS = 5
 """Actions ``0 N, 1 S, 2 W, 3 E, 4 HOVER``."""
@@ -91,6 +91,19 @@ STATE_CHANNELS = (
     "battery",
 )
 """Channels of :meth:`StigmergyEnv.state`, a ``(11, H, W) float32`` array."""
+
+
+def observation_high(config: EnvConfig, cols: Sequence[int], patch_radius: int) -> np.ndarray:
+    """One drone's observation upper bounds, ``(F,) float32`` (the PettingZoo env's and the
+    vector env's observation space): the ``patch`` window first when ``patch_radius >= 0``
+    (the four layers up to ``tau_max``, then the two masks up to 1, each ``(2r + 1)^2``
+    cells), then the feature columns ``cols`` (pheromone features up to ``tau_max``, the
+    others up to 1)."""
+    high = [config.tau_max if FEATURE_NAMES[c] in PHEROMONE_FEATURES else 1.0 for c in cols]
+    if patch_radius >= 0:
+        cells = (2 * patch_radius + 1) ** 2
+        high = [v for v in [config.tau_max] * 4 + [1.0, 1.0] for _ in range(cells)] + high
+    return np.array(high, dtype=np.float32)
 
 
 class StigmergyEnv(ParallelEnv):
@@ -135,16 +148,9 @@ class StigmergyEnv(ParallelEnv):
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self._all_true = dict.fromkeys(self.possible_agents, True)  # copied for each step
         self._all_false = dict.fromkeys(self.possible_agents, False)
-        cols = feature_columns(features)
-        high = np.array(
-            [self.config.tau_max if FEATURE_NAMES[c] in PHEROMONE_FEATURES else 1.0 for c in cols],
-            dtype=np.float32,
+        high = observation_high(
+            self.config, feature_columns(features), self._engine.params.patch_radius
         )
-        radius = self._engine.params.patch_radius
-        if radius >= 0:  # the window first: four layers up to tau_max, then two masks
-            cells = (2 * radius + 1) ** 2
-            window = np.repeat(np.array([self.config.tau_max] * 4 + [1.0, 1.0]), cells)
-            high = np.concatenate([window.astype(np.float32), high])
         obs_space = spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float32)
         act_space = spaces.Discrete(N_ACTIONS)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}

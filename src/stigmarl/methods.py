@@ -335,3 +335,22 @@ register_method(
         description="PPO with a shared actor and a critic on the global state (stigmarl[deep])",
     )
 )
+# the deep version of the paper's ablation: MAPPO on other observations (issue 13, item 5)
+for _name, _features, _label, _colour, _about in (
+    ("mappo_rl_only", "rl_only", "MAPPO, RL-only", "#ff9896", "on the pheromone values only"),
+    ("mappo_patch", "patch", "MAPPO, patch", "#aec7e8", "on the raw window, a conv net a head"),
+):
+    register_method(
+        Method(
+            _name,
+            "deep",
+            None,
+            _label,
+            _colour,
+            streams=("policy", "deep_init", "deep_env", "deep_policy", "deep_minibatch"),
+            features=_features,
+            observes=True,
+            learner="stigmarl.deep.mappo",
+            description=f"MAPPO {_about} (stigmarl[deep])",
+        )
+    )

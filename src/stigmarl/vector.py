@@ -47,13 +47,13 @@ from gymnasium import spaces
 
 from stigmarl._vector_kernels import BatchOut, global_states, new_world_list, reset_all, step_all
 from stigmarl.config import MAX_SEED, MEMORY_LIMIT, EnvConfig, check_fits, memory_estimate, preset
-from stigmarl.env import N_ACTIONS, STATE_CHANNELS
+from stigmarl.env import N_ACTIONS, STATE_CHANNELS, observation_high
 from stigmarl.seeding import env_streams, stream
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.episode import check_world, fault_states
 from stigmarl.sim.maps import world_for
 from stigmarl.sim.metrics import failures_on
-from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, pack
+from stigmarl.sim.params import REWARD_TERMS, pack
 from stigmarl.sim.pcg64 import read_state
 from stigmarl.sim.state import new_state, step_context
 
@@ -150,13 +150,7 @@ class VectorEnv:
 
     def _make_spaces(self) -> None:
         cfg, b, n = self.config, self.num_envs, self.n_drones
-        high = np.array(
-            [
-                cfg.tau_max if FEATURE_NAMES[c] in PHEROMONE_FEATURES else 1.0
-                for c in self.params.cols
-            ],
-            dtype=np.float32,
-        )
+        high = observation_high(cfg, self.params.cols, self.params.patch_radius)
         self.single_observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
         self.single_action_space = spaces.Discrete(N_ACTIONS)
         batch_high = np.broadcast_to(high, (b, n, len(high)))

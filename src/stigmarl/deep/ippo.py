@@ -25,11 +25,10 @@ from stigmarl.deep.ppo import (
     Config,
     SharedActor,
     TrainResult,
+    head,
     init_generator,
     manifest_train_config,
-    policy_mlp,
     train_learner,
-    value_mlp,
 )
 
 if TYPE_CHECKING:
@@ -41,18 +40,22 @@ __all__ = ["LOG_COLUMNS", "ActorCritic", "Config", "TrainResult", "build_network
 
 
 class ActorCritic(SharedActor):
-    """The shared actor and critic: ``[obs / obs_high, one_hot(drone id)]`` -> 64 -> 64 -> out.
+    """The shared actor and critic: ``[obs / obs_high, one_hot(drone id)]`` -> 64 -> 64 -> out
+    (for the ``patch`` observation, ``patch_radius >= 0``, each behind a conv net of its own:
+    :func:`~stigmarl.deep.ppo.head`).
 
     Attributes:
         obs_high: ``(F,) float32`` buffer, the observation space's upper bounds.
-        actor: MLP to ``(5,)`` action logits; critic: MLP to ``(1,)`` the value.
+        actor: to ``(5,)`` action logits; critic: to ``(1,)`` the value.
     """
 
-    def __init__(self, obs_high: np.ndarray, n_drones: int, hidden: int, seed: int) -> None:
+    def __init__(
+        self, obs_high: np.ndarray, n_drones: int, hidden: int, seed: int, patch_radius: int = -1
+    ) -> None:
         super().__init__(obs_high, n_drones)
         gen = init_generator(seed)
-        self.critic = value_mlp(self.n_inputs, hidden, gen)
-        self.actor = policy_mlp(self.n_inputs, hidden, gen)
+        self.critic = head("value", self.n_inputs, hidden, gen, patch_radius)
+        self.actor = head("policy", self.n_inputs, hidden, gen, patch_radius)
 
     def value(self, x: torch.Tensor, states: None, state_rows: None) -> torch.Tensor:
         """``(M,)`` the values of the actor inputs ``x (M, F + N)`` (no global state: IPPO's
@@ -68,7 +71,7 @@ def build_network(manifest: dict[str, Any]) -> ActorCritic:
     tc = manifest_train_config(Config, manifest)
     env = vector_env(cfg, 1, manifest["features"])
     high = env.single_observation_space.high
-    return ActorCritic(high, cfg.n_drones, tc.hidden, manifest["seed"])
+    return ActorCritic(high, cfg.n_drones, tc.hidden, manifest["seed"], env.params.patch_radius)
 
 
 def train(

@@ -44,12 +44,13 @@ from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import ppo
 from stigmarl.deep.ppo import (
     LOG_COLUMNS,
+    PatchEncoder,
     SharedActor,
     TrainResult,
+    head,
     init_generator,
     layer,
     manifest_train_config,
-    policy_mlp,
     train_learner,
     value_mlp,
 )
@@ -104,6 +105,10 @@ class CentralisedActorCritic(SharedActor):
         state_net: the conv net of a global state to its ``(hidden,)`` features.
         value_head: MLP of ``[state features, actor inputs]`` to ``(1,)`` the value (with
             ``state_net``, the critic).
+        input_net: for the ``patch`` observation (``patch_radius >= 0``), the critic's own
+            conv net of the actor inputs' window (:class:`~stigmarl.deep.ppo.PatchEncoder`),
+            whose output the value head reads in their place; else None. The actor has its
+            own (:func:`~stigmarl.deep.ppo.head`).
     """
 
     uses_state = True
@@ -116,6 +121,7 @@ class CentralisedActorCritic(SharedActor):
         hidden: int,
         channels: int,
         seed: int,
+        patch_radius: int = -1,
     ) -> None:
         super().__init__(obs_high, n_drones)
         gen = init_generator(seed)
@@ -132,8 +138,13 @@ class CentralisedActorCritic(SharedActor):
             layer(flat, hidden, math.sqrt(2), gen),
             nn.Tanh(),
         )
-        self.value_head = value_mlp(hidden + self.n_inputs, hidden, gen)
-        self.actor = policy_mlp(self.n_inputs, hidden, gen)
+        self.input_net = None
+        n_x = self.n_inputs
+        if patch_radius >= 0:
+            self.input_net = PatchEncoder(patch_radius, self.n_inputs, hidden, gen)
+            n_x = self.input_net.n_out
+        self.value_head = value_mlp(hidden + n_x, hidden, gen)
+        self.actor = head("policy", self.n_inputs, hidden, gen, patch_radius)
 
     def value(
         self, x: torch.Tensor, states: torch.Tensor, state_rows: torch.Tensor
@@ -143,6 +154,8 @@ class CentralisedActorCritic(SharedActor):
         per distinct state of the rows, not once per drone."""
         distinct, row_of = torch.unique(state_rows, return_inverse=True)
         z = self.state_net(states[distinct] / self.state_high)
+        if self.input_net is not None:
+            x = self.input_net(x)
         return self.value_head(torch.cat([z[row_of], x], dim=-1))[:, 0]
 
 
@@ -160,6 +173,7 @@ def build_network(manifest: dict[str, Any]) -> CentralisedActorCritic:
         tc.hidden,
         tc.critic_channels,
         manifest["seed"],
+        env.params.patch_radius,
     )
 
 

@@ -52,10 +52,12 @@ nn = torch.nn
 
 __all__ = [
     "LOG_COLUMNS",
+    "PatchEncoder",
     "STATE_BUFFER_LIMIT",
     "Config",
     "SharedActor",
     "TrainResult",
+    "head",
     "init_generator",
     "layer",
     "manifest_train_config",
@@ -200,11 +202,68 @@ def value_mlp(n_in: int, hidden: int, gen: torch.Generator) -> nn.Module:
     return _mlp(n_in, hidden, 1, 1.0, gen)
 
 
+PATCH_CHANNELS_OUT = (16, 32)
+"""Channels of the two 3 x 3 convolutions of :class:`PatchEncoder`."""
+
+
+class PatchEncoder(nn.Module):
+    """The ``patch`` observation's window through a small conv net, the other inputs as they
+    are: ``[window (6 k k), rest] -> [z (hidden), rest]``, ``k = 2 r + 1``.
+
+    ``window (6, k, k)`` -> conv 3x3 pad 1 (16) -> ReLU -> conv 3x3 pad 1 (32) -> ReLU ->
+    flatten -> linear (hidden) -> ReLU = z: CleanRL's Atari PPO torso (ReLU, orthogonal
+    weights of gain sqrt(2)), without its strides, which a 7 x 7 window has no room for.
+    ``rest`` is battery, neighbour density and the one-hot drone id.
+
+    Attributes:
+        n_out: ``hidden + len(rest)``, the width of the encoded inputs.
+    """
+
+    def __init__(self, radius: int, n_inputs: int, hidden: int, gen: torch.Generator) -> None:
+        super().__init__()
+        k = 2 * radius + 1
+        self.shape = (6, k, k)
+        self.n_window = 6 * k * k
+        c1, c2 = PATCH_CHANNELS_OUT
+        convs = [nn.Conv2d(6, c1, 3, padding=1), nn.Conv2d(c1, c2, 3, padding=1)]
+        for conv in convs:
+            nn.init.orthogonal_(conv.weight, math.sqrt(2), generator=gen)
+            nn.init.zeros_(conv.bias)
+        self.net = nn.Sequential(
+            convs[0],
+            nn.ReLU(),
+            convs[1],
+            nn.ReLU(),
+            nn.Flatten(),
+            layer(c2 * k * k, hidden, math.sqrt(2), gen),
+            nn.ReLU(),
+        )
+        self.n_out = hidden + n_inputs - self.n_window
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.net(x[:, : self.n_window].reshape(-1, *self.shape))
+        return torch.cat([z, x[:, self.n_window :]], dim=-1)
+
+
+def head(
+    kind: str, n_inputs: int, hidden: int, gen: torch.Generator, patch_radius: int
+) -> nn.Module:
+    """The actor (``kind`` ``"policy"``, :func:`policy_mlp`) or a critic (``"value"``,
+    :func:`value_mlp`) on ``n_inputs`` actor inputs; for the ``patch`` observation
+    (``patch_radius >= 0``) behind a :class:`PatchEncoder` of its own (the encoder's weights
+    drawn first), so the MLP sees the conv net's features."""
+    mlp = policy_mlp if kind == "policy" else value_mlp
+    if patch_radius < 0:
+        return mlp(n_inputs, hidden, gen)
+    encoder = PatchEncoder(patch_radius, n_inputs, hidden, gen)
+    return nn.Sequential(encoder, mlp(encoder.n_out, hidden, gen))
+
+
 class SharedActor(nn.Module):
     """The base of the learners' networks: the policy every drone shares, on
     ``[obs / obs_high, one_hot(drone id)]`` (:meth:`inputs`).
 
-    A learner's subclass sets ``actor`` (a :func:`policy_mlp` on :attr:`n_inputs`) and its
+    A learner's subclass sets ``actor`` (:func:`head` ``"policy"`` on :attr:`n_inputs`) and its
     critic, and defines ``value(x, states, state_rows) -> (M,)``: the values of the rows ``x
     (M, n_inputs)`` (actor inputs), where, when ``uses_state`` is True, row ``m`` is a drone
     of the world whose global state is ``states[state_rows[m]]`` (``states (S, 11, H, W)``;
