@@ -7,8 +7,10 @@ Output folder of ``stigmarl train --method ippo`` (or ``mappo``)::
                                  (the architecture's sizes among it), iterations and
                                  agent-steps done, the sha256 of the model file and of the log,
                                  and its own sha256 (``manifest_sha256``)
-    model-0000012.safetensors    the network's weights (``net.*``) and the Adam state
-                                 (``adam.<k>.exp_avg``, ``.exp_avg_sq``, ``.step``)
+    model-0000012.safetensors    the network's weights (``net.*``), the Adam state
+                                 (``adam.<k>.exp_avg``, ``.exp_avg_sq``, ``.step``) and a
+                                 learner's other training state (``train.*``: IQL's target
+                                 network and replay buffer)
     train_log.csv                one row per iteration (:data:`stigmarl.deep.ppo.LOG_COLUMNS`)
     config.json                  the resolved env config
     .stigmarl.lock               while a run writes the folder
@@ -135,16 +137,21 @@ def save_checkpoint(
     network: torch.nn.Module,
     optimizer: torch.optim.Optimizer,
     log_text: str,
+    train_state: dict[str, torch.Tensor] | None = None,
 ) -> dict[str, Any]:
     """Write checkpoint ``fields["iterations_done"]`` into ``out`` (model, log, manifest, in
     that order, each atomic; then delete the older model) and return its manifest.
 
-    ``fields`` holds every manifest field but the file names and hashes.
+    ``fields`` holds every manifest field but the file names and hashes; ``train_state``,
+    the learner's other training state (saved as ``train.<name>``, see :func:`restore`).
     """
     from safetensors.torch import save
 
     name = f"model-{fields['iterations_done']:07d}.safetensors"
-    data = save(_tensors(network, optimizer), metadata={"format": FORMAT})
+    tensors = _tensors(network, optimizer)
+    for k, v in (train_state or {}).items():
+        tensors[f"train.{k}"] = v.detach().contiguous()
+    data = save(tensors, metadata={"format": FORMAT})
     atomic_write_bytes(out / name, data)
     atomic_write_text(out / "train_log.csv", log_text)
     manifest = {
@@ -223,21 +230,29 @@ def restore(
     network: torch.nn.Module,
     optimizer: torch.optim.Optimizer | None = None,
     where: str = "model",
+    train_state: dict[str, torch.Tensor] | None = None,
 ) -> None:
-    """Load a checkpoint's tensors into ``network`` (and ``optimizer``): every name, shape
-    and dtype must be exactly what they hold, else :class:`ModelError`.
+    """Load a checkpoint's tensors into ``network`` (and ``optimizer``, and the tensors of
+    ``train_state`` in place, from ``train.<name>``): every name, shape and dtype must be
+    exactly what they hold, else :class:`ModelError`.
 
     A checkpoint holds either the whole Adam state or none (checkpoint 0, before the first
-    update: a fresh optimizer is then exactly the saved one).
+    update: a fresh optimizer is then exactly the saved one). Without an ``optimizer`` (a
+    model loaded to act) the training state, Adam's and ``train.*``, is not read.
     """
     want = {f"net.{k}": v for k, v in network.state_dict().items()}
+    for k, v in (train_state or {}).items():
+        want[f"train.{k}"] = v
     has_adam = any(k.startswith("adam.") for k in tensors)
     if optimizer is not None and has_adam:
         for k, p in enumerate(network.parameters()):
             want[f"adam.{k}.step"] = None  # a 0-d float tensor, whatever its dtype
             want[f"adam.{k}.exp_avg"] = p
             want[f"adam.{k}.exp_avg_sq"] = p
-    extra = sorted(k for k in set(tensors) - set(want) if optimizer is not None or k[:5] != "adam.")
+    training = ("adam.", "train.")
+    extra = sorted(
+        k for k in set(tensors) - set(want) if optimizer is not None or not k.startswith(training)
+    )
     missing = sorted(k for k in want if k not in tensors)
     if extra or missing:
         raise ModelError(
@@ -257,6 +272,8 @@ def restore(
                 f"needs {need}"
             )
     network.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
+    for k, v in (train_state or {}).items():
+        v.copy_(tensors[f"train.{k}"])
     if optimizer is not None and has_adam:
         keys = ("step", "exp_avg", "exp_avg_sq")
         n_params = len(list(network.parameters()))

@@ -42,7 +42,7 @@ from stigmarl.deep import TORCH_THREADS, import_torch
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep.rollout import sample_actions
 from stigmarl.io import folder_lock
-from stigmarl.methods import get_method
+from stigmarl.methods import Method, get_method
 from stigmarl.seeding import stream
 
 torch = import_torch()
@@ -54,8 +54,12 @@ __all__ = [
     "Config",
     "SharedActor",
     "TrainResult",
+    "check_field_types",
+    "check_run",
     "init_generator",
     "layer",
+    "log_line",
+    "manifest_fields",
     "manifest_train_config",
     "policy_mlp",
     "train_learner",
@@ -119,18 +123,7 @@ class Config:
     """Iterations between checkpoints (and one at the end)."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.type == "bool":
-                if not isinstance(v, bool):
-                    raise ConfigError(f"{f.name}: expected true or false, got {v!r}")
-            elif f.type == "int":
-                if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10**12:
-                    raise ConfigError(f"{f.name}: expected an integer in [1, 1e12], got {v!r}")
-            elif isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"{f.name}: expected a finite number, got {v!r}")
-            else:
-                object.__setattr__(self, f.name, float(v))
+        check_field_types(self)
         if self.num_envs > 4096 or self.hidden > 4096:
             raise ConfigError("num_envs and hidden: must be <= 4096")
         for key in ("learning_rate", "clip_coef", "max_grad_norm"):
@@ -151,6 +144,24 @@ class Config:
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of every key."""
         return dataclasses.asdict(self)
+
+
+def check_field_types(config: Any) -> None:
+    """Check a frozen config dataclass's fields by their annotated type, each with a one-line
+    :class:`ConfigError`: ``bool`` fields true or false, ``int`` fields integers in ``[1,
+    1e12]``, the others finite numbers (stored as ``float``)."""
+    for f in fields(config):
+        v = getattr(config, f.name)
+        if f.type == "bool":
+            if not isinstance(v, bool):
+                raise ConfigError(f"{f.name}: expected true or false, got {v!r}")
+        elif f.type == "int":
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10**12:
+                raise ConfigError(f"{f.name}: expected an integer in [1, 1e12], got {v!r}")
+        elif isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(f"{f.name}: expected a finite number, got {v!r}")
+        else:
+            object.__setattr__(config, f.name, float(v))
 
 
 def manifest_train_config(config_class: type[Config], manifest: dict[str, Any]) -> Config:
@@ -244,8 +255,55 @@ class TrainResult:
     final: dict[str, float]
 
 
-def _log_row(values: tuple) -> str:
+def log_line(values: tuple) -> str:
+    """One ``train_log.csv`` line of a log row (integers as such, floats by ``repr``)."""
     return ",".join(str(v) if isinstance(v, int) else repr(v) for v in values) + "\n"
+
+
+def check_run(
+    learner: str, method: str, seed: int, train_config: Any, out: Path, resume: bool
+) -> Method:
+    """The registry row of ``method``, once the run's arguments are checked (one line each):
+    ``method`` is trained by ``learner``, ``train_config`` is that learner's ``Config``,
+    ``seed`` is a non-negative integer, ``out`` is a folder or absent (present on resume)."""
+    row = get_method(method)
+    if row.learner != learner:
+        raise ConfigError(
+            f"method: {method!r} is not trained by {learner} (its learner: {row.learner})"
+        )
+    module = row.learner_module()
+    if type(train_config) is not module.Config:
+        raise ConfigError(
+            f"train_config: {learner} takes its own Config, got {type(train_config).__name__}"
+        )
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
+    if out.exists() and not out.is_dir():
+        raise ModelError(f"--out: {out} exists and is not a folder")
+    if resume and not out.is_dir():
+        raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
+    return row
+
+
+def manifest_fields(
+    row: Method, seed: int, config: EnvConfig, n_features: int, train_config: Any
+) -> dict[str, Any]:
+    """The manifest fields a run fixes (:mod:`stigmarl.deep.checkpoints`): what its network
+    is built from (``build_network``) and what a resume must match."""
+    return {
+        "method": row.name,
+        "learner": row.learner,
+        "features": row.features,
+        "n_drones": config.n_drones,
+        "n_features": n_features,
+        "n_actions": ckpt.N_ACTIONS,
+        "config": config.to_dict(),
+        "config_hash": config.config_hash(),
+        "seed": seed,
+        "train_config": train_config.to_dict(),
+        "torch_version": torch.__version__,
+        "torch_threads": TORCH_THREADS,
+    }
 
 
 def train_learner(
@@ -275,43 +333,15 @@ def train_learner(
     """
     from stigmarl.vector import vector_env
 
-    row = get_method(method)
-    if row.learner != learner:
-        raise ConfigError(
-            f"method: {method!r} is not trained by {learner} (its learner: {row.learner})"
-        )
-    module = row.learner_module()
-    if type(train_config) is not module.Config:
-        raise ConfigError(
-            f"train_config: {learner} takes its own Config, got {type(train_config).__name__}"
-        )
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
     tc, out = train_config, Path(out)
-    if out.exists() and not out.is_dir():
-        raise ModelError(f"--out: {out} exists and is not a folder")
-    if resume and not out.is_dir():
-        raise ModelError(f"--resume: {out} has no checkpoint (manifest.json) to resume")
+    row = check_run(learner, method, seed, tc, out, resume)
     B, N, T = tc.num_envs, config.n_drones, config.max_steps
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
     batch = T * B * N  # agent-steps per iteration
     iterations = -(-tc.total_steps // batch)
-    fields_ = {
-        "method": method,
-        "learner": row.learner,
-        "features": row.features,
-        "n_drones": N,
-        "n_features": F,
-        "n_actions": ckpt.N_ACTIONS,
-        "config": config.to_dict(),
-        "config_hash": config.config_hash(),
-        "seed": seed,
-        "train_config": tc.to_dict(),
-        "torch_version": torch.__version__,
-        "torch_threads": TORCH_THREADS,
-    }
-    net = module.build_network(fields_)
+    fields_ = manifest_fields(row, seed, config, F, tc)
+    net = row.learner_module().build_network(fields_)
     state_shape = envs.state_space.shape[1:]  # (11, H, W)
     state_bytes = T * B * math.prod(state_shape) * 4
     if net.uses_state and state_bytes > STATE_BUFFER_LIMIT:
@@ -445,7 +475,7 @@ def train_learner(
             pg, vl, ent, kl, cf = torch.stack(stats).mean(0).tolist()
             team_return = float(rew_buf.reshape(T, B, N).sum(dim=(0, 2)).double().mean())
             last_row = (done_it, done_it * batch, lr, team_return, pg, vl, ent, kl, cf)
-            log += _log_row(last_row)
+            log += log_line(last_row)
             if on_iteration is not None:
                 on_iteration(done_it * batch, iterations * batch, last_row)
             if done_it % tc.checkpoint_every == 0 or done_it == iterations:
