@@ -10,9 +10,9 @@ read this table; a method registered with :func:`register_method` (from any modu
 ``examples/custom_method.py``) works everywhere a built-in one does.
 
 A ``deep`` row has no kernels: it names its learner module (``learner``, e.g.
-``stigmarl.deep.ippo`` or ``stigmarl.deep.mappo``, see :mod:`stigmarl.deep`), imported only
-when the method is trained or evaluated, so the registry (and the core package) never imports
-torch.
+``stigmarl.deep.ippo``, ``stigmarl.deep.mappo`` or ``stigmarl.deep.iql``, see
+:mod:`stigmarl.deep`), imported only when the method is trained or evaluated, so the registry
+(and the core package) never imports torch.
 """
 
 from __future__ import annotations
@@ -333,5 +333,19 @@ register_method(
         observes=True,
         learner="stigmarl.deep.mappo",
         description="PPO with a shared actor and a critic on the global state (stigmarl[deep])",
+    )
+)
+register_method(
+    Method(
+        "iql",
+        "deep",
+        None,
+        "IQL",
+        "#e377c2",
+        streams=("policy", "deep_init", "deep_env", "deep_policy", "deep_minibatch"),
+        features="hybrid",
+        observes=True,
+        learner="stigmarl.deep.iql",
+        description="independent double DQN, one Q-network shared by the drones (stigmarl[deep])",
     )
 )

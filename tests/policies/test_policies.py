@@ -244,6 +244,7 @@ def test_policy_names_match_the_compiled_loop() -> None:
         "no_density",
         "ippo",
         "mappo",
+        "iql",
     )
     assert names == rule_methods() + learned_methods() + deep_methods()
     for name in rule_methods() + learned_methods():  # (a deep one needs its model: tests/deep)
