@@ -283,7 +283,7 @@ def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_beats_the_random_walk_on_smoke(tmp_path, capsys):
-    # the short budget: 100 iterations of 16 smoke episodes (288,000 agent-steps, ~30 s);
+    # the short budget: 100 iterations of 16 smoke episodes (288,000 agent-steps, ~15 s);
     # the greedy policy of the initial weights is a baseline to beat too
     args = ["--preset", "smoke", "--seed", "0"]
     run = tmp_path / "run"

@@ -2,15 +2,17 @@
 
 One readable module per algorithm, each a method of the registry (:mod:`stigmarl.methods`,
 kind ``deep``, its ``learner`` naming the module): :mod:`~stigmarl.deep.ippo` and
-:mod:`~stigmarl.deep.mappo`, on the PPO loop they share (:mod:`stigmarl.deep.ppo`). A
-learner module provides:
+:mod:`~stigmarl.deep.mappo`, on the PPO loop they share (:mod:`stigmarl.deep.ppo`), and
+:mod:`~stigmarl.deep.iql` (a double DQN, its own loop on the same run pieces). A learner
+module provides:
 
 - ``Config``: its frozen hyper-parameter dataclass (a docstring per field, defaults cited),
   with ``keys()``, ``to_dict()`` and a validating ``__post_init__``;
 - ``train(method, seed, config, train_config, out, *, resume, force, on_iteration)``: the
   training loop, checkpointing into ``out`` (:mod:`stigmarl.deep.checkpoints`);
 - ``build_network(manifest)``: the network a checkpoint's manifest describes, with freshly
-  initialised weights, whose ``action_probs(obs, drone_ids)`` gives the policy.
+  initialised weights, whose ``action_probs(obs, drone_ids)`` gives the policy (IQL's: the
+  one-hot of its greedy action).
 
 Loading, verifying and running a trained model is shared (:func:`load_model`,
 :class:`~stigmarl.deep.checkpoints.DeepModel`, :mod:`stigmarl.deep.rollout`). Nothing here

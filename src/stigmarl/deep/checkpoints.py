@@ -1,6 +1,6 @@
 """Model folders of the deep learners: safetensors checkpoints, a verified manifest, resume.
 
-Output folder of ``stigmarl train --method ippo`` (or ``mappo``)::
+Output folder of ``stigmarl train --method ippo`` (or ``mappo``, ``iql``)::
 
     manifest.json                commit point of the last checkpoint: format, method and its
                                  learner module, env config and its hash, seed, train config
@@ -11,7 +11,8 @@ Output folder of ``stigmarl train --method ippo`` (or ``mappo``)::
                                  (``adam.<k>.exp_avg``, ``.exp_avg_sq``, ``.step``) and a
                                  learner's other training state (``train.*``: IQL's target
                                  network and replay buffer)
-    train_log.csv                one row per iteration (:data:`stigmarl.deep.ppo.LOG_COLUMNS`)
+    train_log.csv                one row per iteration (:data:`stigmarl.deep.ppo.LOG_COLUMNS`,
+                                 :data:`stigmarl.deep.iql.LOG_COLUMNS`)
     config.json                  the resolved env config
     .stigmarl.lock               while a run writes the folder
 

@@ -34,7 +34,7 @@ weights, the Adam state, and as training state (``train.*`` tensors of the safet
 replay buffer (its arrays and the count of transitions ever added, which gives its write
 position and fill), so a resumed run ends with the same bits as an uninterrupted one (one
 torch thread, :data:`stigmarl.deep.TORCH_THREADS`). The buffer makes checkpoints large
-(``buffer_size`` x ~0.2 kB at 18 features: 16 MB by default).
+(``buffer_size`` x 168 bytes at 18 features: 17 MB by default).
 
 Once trained the policy is greedy: :meth:`QNetwork.action_probs` is the one-hot of the
 arg-max action (ties go to the lowest action index, as ``torch.argmax``), which

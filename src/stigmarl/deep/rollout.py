@@ -7,7 +7,9 @@ uniforms are ``n_drones`` draws a step from the run's ``policy`` stream
 too, so a deep method's ``episodes.csv`` rows are paired with every other method's, and one
 run's result does not depend on which other runs are evaluated. Sampling, not the arg-max,
 is the policy PPO trained: with local observations that alias many cells, a deterministic
-policy can loop forever where the stochastic one moves on.
+policy can loop forever where the stochastic one moves on. A greedy policy (IQL's) gives the
+one-hot of its action, which the draw returns whatever the uniform (``u < 1``): it still
+draws the same uniforms, so the streams stay paired.
 """
 
 from __future__ import annotations
