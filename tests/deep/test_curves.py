@@ -17,7 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import (  # noqa: E4
 )
 
 from stigmarl.config import preset  # noqa: E402
-from stigmarl.deep import curves, ippo  # noqa: E402
+from stigmarl.deep import curves, ippo, iql  # noqa: E402
 
 SMOKE = preset("smoke")
 BATCH = SMOKE.max_steps * 16 * SMOKE.n_drones  # agent-steps of one iteration
@@ -46,10 +46,12 @@ def _board(out: Path) -> dict[str, list[tuple[int, float]]]:
 
 def _want(log: dict[str, list[float]]) -> dict[str, list[tuple[int, float]]]:
     steps = [int(s) for s in log["agent_steps"]]
+
+    def near(v: float):  # noqa: ANN202 - (TensorBoard keeps float32)
+        return pytest.approx(v, rel=1e-6, abs=1e-30, nan_ok=True)
+
     return {
-        f"train/{k}": [
-            (s, pytest.approx(v, rel=1e-6, abs=1e-30)) for s, v in zip(steps, vals, strict=True)
-        ]
+        f"train/{k}": [(s, near(v)) for s, v in zip(steps, vals, strict=True)]
         for k, vals in log.items()
         if k != "agent_steps"
     }
@@ -61,6 +63,15 @@ def test_every_log_column_is_a_scalar_against_agent_steps(tmp_path):
     assert log["agent_steps"] == [BATCH, 2 * BATCH]
     board = _board(tmp_path)
     assert set(board) == {f"train/{c}" for c in ippo.LOG_COLUMNS if c != "agent_steps"}
+    assert board == _want(log)
+
+
+def test_iql_logs_its_own_columns(tmp_path):
+    # (before its first update, at 10,000 agent-steps, its losses are NaN in both)
+    iql.train("iql", 0, SMOKE, iql.Config(total_steps=2 * BATCH), tmp_path)
+    log = _csv(tmp_path)
+    board = _board(tmp_path)
+    assert set(board) == {f"train/{c}" for c in iql.LOG_COLUMNS if c != "agent_steps"}
     assert board == _want(log)
 
 

@@ -244,6 +244,7 @@ def test_policy_names_match_the_compiled_loop() -> None:
         "no_density",
         "ippo",
         "mappo",
+        "iql",
         "mappo_rl_only",
         "mappo_patch",
     )
