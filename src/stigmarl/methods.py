@@ -10,9 +10,9 @@ read this table; a method registered with :func:`register_method` (from any modu
 ``examples/custom_method.py``) works everywhere a built-in one does.
 
 A ``deep`` row has no kernels: it names its learner module (``learner``, e.g.
-``stigmarl.deep.ippo``, ``stigmarl.deep.mappo`` or ``stigmarl.deep.iql``, see
-:mod:`stigmarl.deep`), imported only when the method is trained or evaluated, so the registry
-(and the core package) never imports torch.
+``stigmarl.deep.ippo``, ``stigmarl.deep.mappo``, ``stigmarl.deep.iql``, ``stigmarl.deep.qmix``
+or ``stigmarl.deep.vdn``, see :mod:`stigmarl.deep`), imported only when the method is trained
+or evaluated, so the registry (and the core package) never imports torch.
 """
 
 from __future__ import annotations
@@ -349,6 +349,24 @@ register_method(
         description="independent double DQN, one Q-network shared by the drones (stigmarl[deep])",
     )
 )
+for _name, _label, _colour, _about in (
+    ("qmix", "QMIX", "#98df8a", "QMIX, a shared Q-network and a monotonic mixer on the state"),
+    ("vdn", "VDN", "#ffbb78", "VDN, a shared Q-network trained on the sum of the drones' values"),
+):
+    register_method(
+        Method(
+            _name,
+            "deep",
+            None,
+            _label,
+            _colour,
+            streams=("policy", "deep_init", "deep_env", "deep_policy", "deep_minibatch"),
+            features="hybrid",
+            observes=True,
+            learner=f"stigmarl.deep.{_name}",
+            description=f"{_about} (stigmarl[deep])",
+        )
+    )
 # the deep version of the paper's ablation: MAPPO on other observations (issue 13, item 5)
 for _name, _features, _label, _colour, _about in (
     ("mappo_rl_only", "rl_only", "MAPPO, RL-only", "#ff9896", "on the pheromone values only"),

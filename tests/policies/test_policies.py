@@ -245,6 +245,8 @@ def test_policy_names_match_the_compiled_loop() -> None:
         "ippo",
         "mappo",
         "iql",
+        "qmix",
+        "vdn",
         "mappo_rl_only",
         "mappo_patch",
     )

@@ -85,7 +85,7 @@ class Config(ppo.Config):
             raise ConfigError(f"critic_channels: must be <= 1024, got {self.critic_channels}")
 
 
-def _conv(n_in: int, n_out: int, gen: torch.Generator) -> nn.Conv2d:
+def state_conv(n_in: int, n_out: int, gen: torch.Generator) -> nn.Conv2d:
     """A 3 x 3 convolution of stride 2 and padding 1 (``ceil(H / 2)`` x ``ceil(W / 2)`` out),
     orthogonal weights of gain sqrt(2), zero bias (CleanRL's Atari PPO)."""
     conv = nn.Conv2d(n_in, n_out, kernel_size=3, stride=2, padding=1)
@@ -130,9 +130,9 @@ class CentralisedActorCritic(SharedActor):
         self.register_buffer("state_high", torch.from_numpy(per_channel))
         flat = 2 * channels * -(-h // 4) * -(-w // 4)
         self.state_net = nn.Sequential(
-            _conv(c, channels, gen),
+            state_conv(c, channels, gen),
             nn.ReLU(),
-            _conv(channels, 2 * channels, gen),
+            state_conv(channels, 2 * channels, gen),
             nn.ReLU(),
             nn.Flatten(),
             layer(flat, hidden, math.sqrt(2), gen),
