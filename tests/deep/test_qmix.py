@@ -167,6 +167,28 @@ def test_qmix_and_vdn_learn_differently(tmp_path):
     assert q_log[2] != v_log[2]
 
 
+def test_a_failed_drone_is_masked_out_of_the_mix(tmp_path):
+    # drone 1 fails at step 10 (the vector step t = 9, after its move): that transition still
+    # counts it, the later ones mask it out, in every world
+    cfg = SMOKE.replace(failure_schedule=[[10, 1]])
+    tc = qmix.Config(total_steps=BATCH, buffer_size=STEPS)
+    qmix.train("qmix", 0, cfg, tc, tmp_path / "run")
+    tensors = ckpt.read_tensors(tmp_path / "run", ckpt.read_manifest(tmp_path / "run"))
+    flying = tensors["train.replay.flying"].view(SMOKE.max_steps, 16, 3)
+    next_flying = tensors["train.replay.next_flying"].view(SMOKE.max_steps, 16, 3)
+    assert (flying[:10] == 1).all() and (flying[10:, :, 1] == 0).all()
+    assert (flying[:, :, [0, 2]] == 1).all()
+    assert torch.equal(next_flying[:-1], flying[1:]) and (next_flying[-1] == 0).all()
+    done = tensors["train.replay.done"].view(SMOKE.max_steps, 16)
+    assert (done[-1] == 1).all() and (done[:-1] == 0).all()
+    # the mix of masked values does not depend on the failed drone's value
+    mixer, states = _mixer(), torch.rand(5, 11, 12, 12)
+    q, mask = torch.randn(5, 3), torch.tensor([1.0, 0.0, 1.0])
+    other = q.clone()
+    other[:, 1] += 100.0
+    assert torch.equal(mixer(q * mask, states), mixer(other * mask, states))
+
+
 @pytest.mark.parametrize("method", ["qmix", "vdn"])
 def test_interrupted_run_resumes_to_the_same_bits(tmp_path, method):
     _train(method, tmp_path / "ref", iterations=4)
