@@ -1,17 +1,18 @@
 """Deep learners' training speed and memory over the vector env (issue 13, item 3): IPPO,
-MAPPO and IQL.
+MAPPO, IQL, QMIX and VDN.
 
 Trains each ``--learner`` (:mod:`stigmarl.deep.ippo`, :mod:`stigmarl.deep.mappo`,
-:mod:`stigmarl.deep.iql`; their defaults but ``num_envs`` and the budget) on a preset into a
-temp folder, each in a process of its own (so each peak memory is its own), one after the
-other, and prints the agent-steps per second of the whole loop (rollout, update and
-checkpoints; wall-clock, and per CPU-second of the process, which a loaded machine changes
-less), the torch thread count, and the process's peak resident memory, against the issue's
-targets (>= 50 k agent-steps/s, < 1 GB). One warm-up iteration first (numba caches, torch's
-first calls; for IQL, before its first update: its updates start after ``learning_starts``).
+:mod:`stigmarl.deep.iql`, :mod:`stigmarl.deep.qmix`, :mod:`stigmarl.deep.vdn`; their
+defaults but ``num_envs`` and the budget) on a preset into a temp folder, each in a process
+of its own (so each peak memory is its own), one after the other, and prints the agent-steps
+per second of the whole loop (rollout, update and checkpoints; wall-clock, and per
+CPU-second of the process, which a loaded machine changes less), the torch thread count, and
+the process's peak resident memory, against the issue's targets (>= 50 k agent-steps/s,
+< 1 GB). One warm-up iteration first (numba caches, torch's first calls; for the
+Q-learners, before their first update: updates start after ``learning_starts``).
 ``--threads`` overrides the fixed count (:data:`stigmarl.deep.TORCH_THREADS`) to compare 1
-and 2. Run: ``nice .venv/bin/python benchmarks/bench_ippo.py [--learner ippo,mappo,iql]
-[--preset smoke] [--num-envs 16] [--steps 200000] [--threads 1]``.
+and 2. Run: ``nice .venv/bin/python benchmarks/bench_ippo.py [--learner
+ippo,mappo,iql,qmix,vdn] [--preset smoke] [--num-envs 16] [--steps 200000] [--threads 1]``.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from stigmarl.config import preset
 
 TARGET_RATE = 50_000
 TARGET_MEMORY = 1e9
-LEARNERS = ("ippo", "mappo", "iql")
+LEARNERS = ("ippo", "mappo", "iql", "qmix", "vdn")
 """The learners benchmarked, each the method of its name."""
 
 
