@@ -3,8 +3,9 @@
 One readable module per algorithm, each a method of the registry (:mod:`stigmarl.methods`,
 kind ``deep``, its ``learner`` naming the module): :mod:`~stigmarl.deep.ippo` and
 :mod:`~stigmarl.deep.mappo`, on the PPO loop they share (:mod:`stigmarl.deep.ppo`), and
-:mod:`~stigmarl.deep.iql` (a double DQN, its own loop on the same run pieces). A learner
-module provides:
+:mod:`~stigmarl.deep.iql` (a double DQN, its own loop on the same run pieces) with its
+value-factorisation siblings :mod:`~stigmarl.deep.qmix` and :mod:`~stigmarl.deep.vdn` (one
+loop, :func:`stigmarl.deep.qmix.train_factorised`). A learner module provides:
 
 - ``Config``: its frozen hyper-parameter dataclass (a docstring per field, defaults cited),
   with ``keys()``, ``to_dict()`` and a validating ``__post_init__``;
@@ -12,7 +13,7 @@ module provides:
   training loop, checkpointing into ``out`` (:mod:`stigmarl.deep.checkpoints`);
 - ``build_network(manifest)``: the network a checkpoint's manifest describes, with freshly
   initialised weights, whose ``action_probs(obs, drone_ids)`` gives the policy (IQL's: the
-  one-hot of its greedy action).
+  one-hot of its greedy action, as QMIX's and VDN's).
 
 Loading, verifying and running a trained model is shared (:func:`load_model`,
 :class:`~stigmarl.deep.checkpoints.DeepModel`, :mod:`stigmarl.deep.rollout`). Nothing here

@@ -1,6 +1,6 @@
 """Model folders of the deep learners: safetensors checkpoints, a verified manifest, resume.
 
-Output folder of ``stigmarl train --method ippo`` (or ``mappo``, ``iql``)::
+Output folder of ``stigmarl train --method ippo`` (or ``mappo``, ``iql``, ``qmix``, ``vdn``)::
 
     manifest.json                commit point of the last checkpoint: format, method and its
                                  learner module, env config and its hash, seed, train config
@@ -9,10 +9,10 @@ Output folder of ``stigmarl train --method ippo`` (or ``mappo``, ``iql``)::
                                  and its own sha256 (``manifest_sha256``)
     model-0000012.safetensors    the network's weights (``net.*``), the Adam state
                                  (``adam.<k>.exp_avg``, ``.exp_avg_sq``, ``.step``) and a
-                                 learner's other training state (``train.*``: IQL's target
-                                 network and replay buffer)
+                                 learner's other training state (``train.*``: IQL's, QMIX's
+                                 and VDN's target network and replay buffer)
     train_log.csv                one row per iteration (:data:`stigmarl.deep.ppo.LOG_COLUMNS`,
-                                 :data:`stigmarl.deep.iql.LOG_COLUMNS`)
+                                 :data:`stigmarl.deep.iql.LOG_COLUMNS`: IQL's, QMIX's, VDN's)
     config.json                  the resolved env config
     .stigmarl.lock               while a run writes the folder
 
