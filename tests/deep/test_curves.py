@@ -17,7 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import (  # noqa: E4
 )
 
 from stigmarl.config import preset  # noqa: E402
-from stigmarl.deep import curves, ippo, iql  # noqa: E402
+from stigmarl.deep import curves, ippo, iql, qmix, vdn  # noqa: E402
 
 SMOKE = preset("smoke")
 BATCH = SMOKE.max_steps * 16 * SMOKE.n_drones  # agent-steps of one iteration
@@ -69,6 +69,17 @@ def test_every_log_column_is_a_scalar_against_agent_steps(tmp_path):
 def test_iql_logs_its_own_columns(tmp_path):
     # (before its first update, at 10,000 agent-steps, its losses are NaN in both)
     iql.train("iql", 0, SMOKE, iql.Config(total_steps=2 * BATCH), tmp_path)
+    log = _csv(tmp_path)
+    board = _board(tmp_path)
+    assert set(board) == {f"train/{c}" for c in iql.LOG_COLUMNS if c != "agent_steps"}
+    assert board == _want(log)
+
+
+@pytest.mark.parametrize("module", [qmix, vdn], ids=["qmix", "vdn"])
+def test_qmix_and_vdn_log_iql_columns(tmp_path, module):
+    # (updates from the second iteration: real losses and Q_tot means in the curves)
+    tc = module.Config(total_steps=2 * BATCH, buffer_size=2000, learning_starts=BATCH + 1)
+    module.train(module.__name__.rsplit(".", 1)[1], 0, SMOKE, tc, tmp_path)
     log = _csv(tmp_path)
     board = _board(tmp_path)
     assert set(board) == {f"train/{c}" for c in iql.LOG_COLUMNS if c != "agent_steps"}
