@@ -271,7 +271,7 @@ class QMixer(nn.Module):
         b1 = self.hyper_b1(z).view(k, 1, self.embed)
         hidden = nn.functional.elu(torch.bmm(q.view(k, 1, self.n_drones), w1) + b1)
         w2 = self.hyper_w2(z).abs().view(k, self.embed, 1)
-        return (torch.bmm(hidden, w2)).view(k) + self.hyper_v(z).view(k)
+        return torch.bmm(hidden, w2).view(k) + self.hyper_v(z).view(k)
 
 
 class QMixNetwork(nn.Module):
