@@ -60,11 +60,10 @@ agents (EPyMARL's and JaxMARL's are GRUs), episode-batched sampling.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -73,13 +72,12 @@ import numpy as np
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
-from stigmarl.deep import import_torch
+from stigmarl.deep import import_torch, iql
 from stigmarl.deep.curves import tensorboard_log
 from stigmarl.deep.iql import LOG_COLUMNS, REPLAY_LIMIT, QNetwork, epsilon, update_target
 from stigmarl.deep.mappo import state_conv
 from stigmarl.deep.ppo import (
     TrainResult,
-    check_field_types,
     check_run,
     layer,
     log_line,
@@ -109,74 +107,21 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class FactorisedConfig:
+class FactorisedConfig(iql.Config):
     """The hyper-parameters QMIX and VDN share: IQL's (:class:`stigmarl.deep.iql.Config`,
-    CleanRL ``dqn.py`` turned into this loop's units, EPyMARL's step size and clip), but the
-    buffer and the minibatch count joint transitions (world-steps, ``n_drones`` agent-steps
-    each), and the Q-values are learnt through the mixer ``mixer`` (a class constant)."""
+    its checks and defaults, which EPyMARL's QMIX and VDN share: ``hidden_dim`` 64, step size
+    5e-4, gamma 0.99, epsilon 1 -> 0.05, ``grad_norm_clip`` 10), but the buffer and the
+    minibatch count joint transitions (world-steps, ``n_drones`` agent-steps each), and the
+    Q-values are learnt through the mixer ``mixer`` (a class constant)."""
 
     mixer: ClassVar[str] = "vdn"
 
-    total_steps: int = 2_000_000
-    """Agent-steps (drone transitions) to train on, rounded up to whole iterations."""
-    num_envs: int = 16
-    """Worlds of the vector env (as IQL's and IPPO's, JaxMARL: 16)."""
-    hidden: int = 64
-    """Width of the two hidden ReLU layers of the Q-network (EPyMARL: ``hidden_dim`` 64)."""
-    learning_rate: float = 5e-4
-    """Adam step size, constant (EPyMARL's QMIX and VDN: 5e-4)."""
     buffer_size: int = 5_000
     """Replay capacity in joint transitions (world-steps; EPyMARL: 5,000 episodes; here
     5,000 steps, 66 MB on smoke with QMIX's states)."""
     batch_size: int = 128
     """Joint transitions per minibatch (EPyMARL: 32 episodes; here 128 world-steps, as
     IQL's 128 transitions)."""
-    gamma: float = 0.99
-    """Discount (EPyMARL: 0.99)."""
-    tau: float = 1.0
-    """Target update rate: 1 copies the online networks (EPyMARL's hard updates), below 1
-    is Polyak averaging."""
-    target_network_frequency: int = 50
-    """Vector steps between target updates (IQL's; EPyMARL: every 200 episodes)."""
-    start_e: float = 1.0
-    """Epsilon at the start (EPyMARL: 1.0)."""
-    end_e: float = 0.05
-    """Epsilon at the end of its decay and after (EPyMARL: 0.05)."""
-    exploration_fraction: float = 0.5
-    """Fraction of the run's agent-steps over which epsilon decays linearly (IQL's)."""
-    learning_starts: int = 10_000
-    """Agent-steps before the first update (IQL's)."""
-    train_frequency: int = 1
-    """Vector steps between updates (IQL's)."""
-    max_grad_norm: float = 10.0
-    """Global gradient-norm clip (EPyMARL's ``grad_norm_clip``: 10)."""
-    checkpoint_every: int = 10
-    """Iterations between checkpoints (and one at the end)."""
-
-    def __post_init__(self) -> None:
-        check_field_types(self)
-        if self.num_envs > 4096 or self.hidden > 4096:
-            raise ConfigError("num_envs and hidden: must be <= 4096")
-        for key in ("learning_rate", "max_grad_norm"):
-            if getattr(self, key) <= 0:
-                raise ConfigError(f"{key}: must be > 0, got {getattr(self, key)}")
-        for key in ("gamma", "start_e", "end_e"):
-            if not 0.0 <= getattr(self, key) <= 1.0:
-                raise ConfigError(f"{key}: must be in [0, 1], got {getattr(self, key)}")
-        for key in ("tau", "exploration_fraction"):
-            if not 0.0 < getattr(self, key) <= 1.0:
-                raise ConfigError(f"{key}: must be in (0, 1], got {getattr(self, key)}")
-        if self.end_e > self.start_e:
-            raise ConfigError(f"end_e: must be <= start_e ({self.start_e}), got {self.end_e}")
-
-    @classmethod
-    def keys(cls) -> tuple[str, ...]:
-        """The config keys (``--set`` routes these to training)."""
-        return tuple(f.name for f in fields(cls))
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict of every key."""
-        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
