@@ -224,7 +224,7 @@ def test_replay_re_simulates_the_evaluation_run(tmp_path):
 
 def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):
     # the paper grid's global states of 16 worlds exceed the rollout's state budget
-    with pytest.raises(ConfigError, match=r"num_envs: .* use num_envs <= 7"):
+    with pytest.raises(ConfigError, match=r"num_envs: .* use num_envs <= 4"):
         mappo.train("mappo", 0, preset("paper"), mappo.Config(), tmp_path / "paper")
     assert not (tmp_path / "paper").exists()
     run = ["train", "--method", "mappo", "--out", str(tmp_path / "cli")]

@@ -84,10 +84,11 @@ LOG_COLUMNS = (
 """Columns of ``train_log.csv``, one row per iteration (``team_return``: the mean over the
 rollout's worlds of the episode's summed rewards of all drones)."""
 
-STATE_BUFFER_LIMIT = 256 * 10**6
+STATE_BUFFER_LIMIT = 160 * 10**6
 """Bytes of global states a rollout may hold for a critic on the state (``(max_steps,
-num_envs, 11, H, W) float32``): with the ~600 MB that torch, numba and the env take, a
-training worker stays under 1 GB. The paper preset's 40 x 40 grid fits 7 worlds."""
+num_envs, 11, H, W) float32``), so that a training worker stays under 1 GB: MAPPO on the
+paper preset peaked at 830 MB with 4 worlds (141 MB of states) and at 1.11 GB with 7
+(246 MB), torch, numba and the env taking about 600 MB. The paper's 40 x 40 grid fits 4."""
 
 
 @dataclass(frozen=True)
@@ -367,6 +368,33 @@ def manifest_fields(
     }
 
 
+def minibatches(
+    rng: np.random.Generator, n_samples: int, n_minibatches: int, state_rows: torch.Tensor | None
+) -> list[torch.Tensor]:
+    """One epoch's minibatches of sample indices, in a random order drawn from ``rng``.
+
+    Without global states (``state_rows`` None: IPPO) the samples are permuted and cut into
+    ``n_minibatches`` slices. With them (a critic on the state), the world-steps are
+    permuted and cut instead, and a minibatch holds every sample of its world-steps, so the
+    critic's conv net runs on a quarter of the states per minibatch rather than on nearly
+    all of them (drones of one world-step share a state); JaxMARL's MAPPO minibatches whole
+    worlds for the same reason. Measured one after the other on the same host (MAPPO on
+    the paper preset, 7 worlds, 105 k agent-steps, one thread): 118 s and a 1.63 GB peak
+    with the samples permuted, 32.6 s and 1.11 GB with the world-steps permuted.
+    """
+    if state_rows is None:
+        perm = torch.from_numpy(rng.permutation(n_samples))
+        return list(torch.split(perm, -(-n_samples // n_minibatches)))
+    steps = torch.unique(state_rows)  # the world-steps with a sample (a drone still flying)
+    rank = torch.empty(int(steps[-1]) + 1, dtype=torch.int64)
+    rank[steps[torch.from_numpy(rng.permutation(len(steps)))]] = torch.arange(len(steps))
+    sample_rank = rank[state_rows]
+    order = torch.argsort(sample_rank, stable=True)  # by world-step rank, then sample index
+    per_mb = -(-len(steps) // n_minibatches)
+    cuts = torch.searchsorted(sample_rank[order], torch.arange(0, len(steps), per_mb)[1:])
+    return list(torch.tensor_split(order, cuts))
+
+
 def train_learner(
     learner: str,
     method: str,
@@ -493,14 +521,10 @@ def train_learner(
             else:  # each sample's state: row t * B + world of the flat (T * B, ...) states
                 b_states = state_buf.reshape(T * B, *state_shape)
                 b_state_rows = (torch.arange(T)[:, None] * B + worlds).reshape(-1)[live]
-            n_samples = len(b_x)
-            mb_size = -(-n_samples // tc.num_minibatches)
             order_rng = stream(seed, "deep_minibatch", it)
             stats = []
             for _epoch in range(tc.update_epochs):
-                perm = torch.from_numpy(order_rng.permutation(n_samples))
-                for lo in range(0, n_samples, mb_size):
-                    mb = perm[lo : lo + mb_size]
+                for mb in minibatches(order_rng, len(b_x), tc.num_minibatches, b_state_rows):
                     logits = net.actor(b_x[mb])
                     logp_all = torch.log_softmax(logits, -1)
                     new_logp = logp_all.gather(1, b_act[mb][:, None])[:, 0]
