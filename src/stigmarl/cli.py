@@ -193,7 +193,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--force", action="store_true", help="overwrite files in a non-empty --out")
 
     rp = sub.add_parser("reproduce", help="run the paper protocol: tables, figures, report")
-    rp.add_argument("--preset", default="paper", help="paper, quick or smoke")
+    rp.add_argument("--preset", default="paper", help="paper, quick, smoke, deep or deep-quick")
     rp.add_argument("--config", type=Path, help="TOML file of env, training and protocol keys")
     rp.add_argument(
         "--set",

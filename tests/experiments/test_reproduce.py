@@ -33,10 +33,11 @@ FIGURES = (
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
-    """Every output file's bytes; the report is cut before its run-metadata section."""
+    """Every output file's bytes; the report is cut before its run-metadata section (and a
+    deep model's TensorBoard events, which hold wall times, are left out)."""
     out = {}
     for p in sorted(folder.rglob("*")):
-        if not p.is_file() or p.name in VARYING:
+        if not p.is_file() or p.name in VARYING or "tensorboard" in p.relative_to(folder).parts:
             continue
         data = p.read_bytes()
         if p.name in ("report.md", "report.html"):

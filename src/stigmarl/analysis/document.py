@@ -16,7 +16,7 @@ __all__ = ["Block", "Fig", "Heading", "Items", "Para", "Table", "render_html", "
 
 @dataclass(frozen=True)
 class Heading:
-    """A section heading (``level`` 1 or 2)."""
+    """A section heading (``level`` 1, 2 or 3)."""
 
     text: str
     level: int = 2

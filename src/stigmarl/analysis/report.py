@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stigmarl.analysis.deep import DeepLogs, write_deep
 from stigmarl.analysis.document import (
     Block,
     Fig,
@@ -454,8 +455,10 @@ def build_blocks(
     tables: Mapping[str, list[dict]],
     figs: FigureSet,
     seed: int = 0,
+    deep: Sequence[Block] = (),
 ) -> list[Block]:
-    """The report as blocks, in order; the last section is :data:`METADATA_HEADING`."""
+    """The report as blocks, in order; the last section is :data:`METADATA_HEADING`.
+    ``deep``: the section on the deep learners (:func:`stigmarl.analysis.deep.write_deep`)."""
     return [
         Heading("stigmarl — reproduction report", level=1),
         *_intro(records, curves, train_logs, meta),
@@ -463,6 +466,7 @@ def build_blocks(
         *_table5(tables["table5"]),
         *_table6(tables["table6"]),
         *_welch(tables["welch"], seed),
+        *deep,
         *_figures(figs),
         *_inconsistencies(),
         *_honesty(),
@@ -481,6 +485,7 @@ def write_report(
     meta: Mapping,
     *,
     seed: int = 0,
+    deep_logs: DeepLogs | None = None,
 ) -> list[Path]:
     """Write the tables, figures, ``report.md`` and ``report.html`` under ``out_dir``.
 
@@ -494,10 +499,14 @@ def write_report(
         meta: run metadata, rendered (flattened, in insertion order) only in the final
             section.
         seed: bootstrap seed of the Welch table.
+        deep_logs: ``{(method, seed): (agent_steps, team_return)}`` per iteration of each
+            deep method's training; with deep methods in ``records`` the report gains their
+            section, tables and learning curves (:mod:`stigmarl.analysis.deep`).
 
     Returns:
-        every written path: the four CSV tables, the PNG and SVG of each drawn figure, then
-        ``report.md`` and ``report.html``.
+        every written path: the four CSV tables, the PNG and SVG of each drawn figure, the
+        deep learners' tables and figure (when there are deep runs), then ``report.md`` and
+        ``report.html``.
 
     Raises:
         ValueError: if ``curves`` is non-empty and not row-aligned with ``records``.
@@ -511,7 +520,9 @@ def write_report(
     paths = write_tables(out, tables=tables)
     figs = write_figures(out, records, curves, train_logs)
     paths += figs.paths
-    blocks = build_blocks(records, curves, train_logs, meta, tables, figs, seed=seed)
+    deep, deep_paths = write_deep(out, records, deep_logs or {}, seed=seed)
+    paths += deep_paths
+    blocks = build_blocks(records, curves, train_logs, meta, tables, figs, seed=seed, deep=deep)
     paths.append(atomic_write_text(out / "report.md", render_markdown(blocks)))
     paths.append(atomic_write_text(out / "report.html", render_html(blocks)))
     return paths

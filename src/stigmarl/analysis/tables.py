@@ -44,7 +44,9 @@ __all__ = [
     "WELCH_COLUMNS",
     "WELCH_METRICS",
     "WELCH_OTHERS",
+    "COMPARE_STATS",
     "build_tables",
+    "compare",
     "csv_text",
     "local_dropouts",
     "method_colour",
@@ -362,32 +364,58 @@ def welch_rows(records: Sequence[dict], seed: int = 0, n_resamples: int = 2000) 
         if other not in present:
             continue
         for metric in WELCH_METRICS:
-            a = pooled_values(records, "hybrid", metric, "global")
-            b = pooled_values(records, other, metric, "global")
-            w = welch(a, b)
-            lo, hi = bootstrap_ci(a, b, seed=seed, n_resamples=n_resamples)
+            c = compare(records, "hybrid", other, metric, seed, n_resamples)
             paper = PAPER_WELCH.get((other, metric), {})
             rows.append(
                 {
                     "other": other,
                     "metric": metric,
-                    "mean_hybrid": float(np.mean(a)),
-                    "mean_other": float(np.mean(b)),
-                    "mean_diff": float(np.mean(a) - np.mean(b)),
-                    "t": w["t"],
-                    "df": w["df"],
-                    "p": w["p"],
-                    "cohens_d": cohens_d(a, b),
-                    "ci_low": lo,
-                    "ci_high": hi,
-                    "n_hybrid": int(a.size),
-                    "n_other": int(b.size),
+                    "mean_hybrid": c["mean_base"],
+                    "mean_other": c["mean_other"],
+                    **{k: c[k] for k in COMPARE_STATS},
+                    "n_hybrid": c["n_base"],
+                    "n_other": c["n_other"],
                     "paper_t": paper.get("t"),
                     "paper_df": paper.get("df"),
                     "paper_d": paper.get("d"),
                 }
             )
     return rows
+
+
+COMPARE_STATS = ("mean_diff", "t", "df", "p", "cohens_d", "ci_low", "ci_high")
+"""The statistics of :func:`compare` between its means and its sample sizes."""
+
+
+def compare(
+    records: Sequence[dict],
+    base: str,
+    other: str,
+    metric: str,
+    seed: int = 0,
+    n_resamples: int = 2000,
+) -> dict:
+    """``base`` against ``other`` on ``metric``, pooled global-comm runs: the two means, their
+    difference ``mean(base) - mean(other)``, Welch's t-test, Cohen's d, the bootstrap 95 % CI
+    of the difference (``seed``, the two methods resampled independently) and the sample sizes
+    (``mean_base``, ``mean_other``, :data:`COMPARE_STATS`, ``n_base``, ``n_other``)."""
+    a = pooled_values(records, base, metric, "global")
+    b = pooled_values(records, other, metric, "global")
+    w = welch(a, b)
+    lo, hi = bootstrap_ci(a, b, seed=seed, n_resamples=n_resamples)
+    return {
+        "mean_base": float(np.mean(a)),
+        "mean_other": float(np.mean(b)),
+        "mean_diff": float(np.mean(a) - np.mean(b)),
+        "t": w["t"],
+        "df": w["df"],
+        "p": w["p"],
+        "cohens_d": cohens_d(a, b),
+        "ci_low": lo,
+        "ci_high": hi,
+        "n_base": int(a.size),
+        "n_other": int(b.size),
+    }
 
 
 def build_tables(records: Sequence[dict], seed: int = 0) -> dict[str, list[dict]]:

@@ -32,7 +32,7 @@ from stigmarl.config import (
 )
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RULE_METHODS
-from stigmarl.methods import get_method, learned_methods, rule_methods
+from stigmarl.methods import deep_methods, get_method, learned_methods, rule_methods
 from stigmarl.sim.comm import Comm
 from stigmarl.training import LEARNED_METHODS, TrainConfig
 
@@ -42,6 +42,7 @@ __all__ = [
     "Protocol",
     "build_jobs",
     "check_protocol_fits",
+    "deep_train_config",
     "plan_jobs",
     "resolve_protocol",
 ]
@@ -69,6 +70,16 @@ class Protocol:
     """Learned methods to train and evaluate."""
     rules: tuple[str, ...] = RULE_METHODS
     """Rule-based methods to evaluate."""
+    deep: tuple[str, ...] = ()
+    """Deep methods (torch learners, ``stigmarl[deep]``) to train and evaluate, each with its
+    learner's default hyper-parameters for ``deep_steps`` agent-steps (the ``deep`` preset)."""
+    deep_steps: int = 2_000_000
+    """Agent-steps (drone transitions) each deep method trains on, per seed (its learner's
+    ``total_steps``, rounded up to whole iterations)."""
+    deep_config: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """Learner keys of a deep method that differ from its learner's defaults, by method, e.g.
+    ``{"mappo": {"num_envs": 4}}`` (a TOML table ``[deep_config.mappo]``); those of a deep
+    method not in ``deep`` are unused."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.env_preset, str) or self.env_preset not in PRESETS:
@@ -85,8 +96,13 @@ class Protocol:
         if any(not 0.0 <= d <= 1.0 for d in drops) or len(set(drops)) != len(drops):
             raise ConfigError(f"dropouts: need distinct values in [0, 1], got {self.dropouts!r}")
         object.__setattr__(self, "dropouts", drops)
-        learned, rules = learned_methods(), rule_methods()  # every registered method
-        for key, allowed in (("learned", learned), ("rules", rules), ("dropout_methods", learned)):
+        learned, rules, deep = learned_methods(), rule_methods(), deep_methods()
+        for key, allowed in (
+            ("learned", learned),
+            ("rules", rules),
+            ("deep", deep),
+            ("dropout_methods", learned + deep),
+        ):
             value = getattr(self, key)
             if isinstance(value, str) or not isinstance(value, list | tuple):
                 raise ConfigError(f"{key}: expected a list of method names, got {value!r}")
@@ -96,9 +112,20 @@ class Protocol:
             if len(set(value)) != len(value):
                 raise ConfigError(f"{key}: a method is listed twice in {list(value)!r}")
             object.__setattr__(self, key, tuple(value))
-        missing = [m for m in self.dropout_methods if m not in self.learned]
+        dc = self.deep_config
+        if not isinstance(dc, Mapping) or not all(isinstance(v, Mapping) for v in dc.values()):
+            raise ConfigError(f"deep_config: expected a table of tables by method, got {dc!r}")
+        for method, values in dc.items():
+            if method not in deep:  # (a deep method the protocol does not train: unused)
+                raise ConfigError(f"deep_config: {method!r} is not a deep method")
+            if "total_steps" in values:
+                raise ConfigError(f"deep_config: {method}: set the budget with deep_steps")
+        object.__setattr__(self, "deep_config", {m: dict(v) for m, v in dc.items()})
+        missing = [m for m in self.dropout_methods if m not in (*self.learned, *self.deep)]
         if missing:
-            raise ConfigError(f"dropout_methods: {missing[0]!r} is not among the learned methods")
+            raise ConfigError(
+                f"dropout_methods: {missing[0]!r} is not among the learned or deep methods"
+            )
 
     @classmethod
     def keys(cls) -> tuple[str, ...]:
@@ -113,14 +140,38 @@ class Protocol:
         }
 
 
+MAX_DEEP_STEPS = 10**10
+"""Most agent-steps a deep method may train on in a protocol (``deep_steps``)."""
+
 _INT_RANGES = {
     "seeds": (1, MAX_RUN_SEEDS),
     "episodes": (1, MAX_EPISODES),
     "maps": (1, MAX_EVAL_MAPS),
     "eval_seed": (0, MAX_SEED),
+    "deep_steps": (1, MAX_DEEP_STEPS),
 }
 """Inclusive ``(lowest, highest)`` value of every integer key of :class:`Protocol`."""
 
+
+_MAPPO_FIT = {"num_envs": 4}  # the paper grid's states of 4 worlds: ppo.STATE_BUFFER_LIMIT
+DEEP_PRESET = {
+    "learned": ("hybrid",),
+    "rules": ("random", "frontier", "stigmergy"),
+    "deep": ("ippo", "mappo", "iql", "qmix", "vdn", "mappo_rl_only", "mappo_patch"),
+    "deep_config": {
+        "mappo": _MAPPO_FIT,
+        "mappo_rl_only": _MAPPO_FIT,
+        "mappo_patch": _MAPPO_FIT,
+        "qmix": {"buffer_size": 800},  # 800 states of 40 x 40 under iql.REPLAY_LIMIT
+    },
+    "dropouts": (),
+    "dropout_methods": (),
+}
+"""What the ``deep`` presets run (issue 13, item 5): every deep learner, and the deep version
+of the paper's ablation (MAPPO on the ``hybrid``, ``rl_only`` and ``patch`` observations),
+beside ``hybrid`` and the rule-based methods, under global comm (no dropout sweep). The
+learners' defaults but where the paper grid needs less memory: MAPPO's rollouts of 4 worlds
+(its global states), QMIX's replay of 800 world-steps (their states before and after)."""
 
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {},
@@ -133,6 +184,17 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
         "episodes": 60,
         "maps": 3,
         "dropouts": (0.0, 0.5, 1.0),
+    },
+    # beyond the paper: the deep learners beside hybrid, 5 seeds, the 30 evaluation maps
+    "deep": {**DEEP_PRESET},
+    # the same on the smoke world in seconds a method; used by the tests
+    "deep-quick": {
+        **DEEP_PRESET,
+        "env_preset": "smoke",
+        "seeds": 2,
+        "episodes": 60,
+        "maps": 3,
+        "deep_steps": 20_000,
     },
 }
 
@@ -227,17 +289,39 @@ def _key(spec: Mapping[str, Any]) -> str:
 
 def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[Job]:
     """Every job of the protocol, training jobs first, in a fixed order."""
-    evals = [(m, Comm("global")) for m in (*protocol.rules, *protocol.learned)]
+    trained = (*protocol.learned, *protocol.deep)
+    evals = [(m, Comm("global")) for m in (*protocol.rules, *trained)]
     evals += [(m, Comm("local", d)) for m in protocol.dropout_methods for d in protocol.dropouts]
     return plan_jobs(
         env,
         train,
-        learned=protocol.learned,
+        learned=trained,
         seeds=protocol.seeds,
         maps=protocol.maps,
         eval_seed=protocol.eval_seed,
         evals=evals,
+        deep_steps=protocol.deep_steps,
+        deep_config=protocol.deep_config,
     )
+
+
+def deep_train_config(
+    method: str, total_steps: int, values: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """The hyper-parameters a deep ``method`` trains with in a protocol: its learner's
+    ``Config`` defaults with ``values`` and ``total_steps`` (imports torch; one line when it
+    is missing, or for a key or value the learner refuses, named with the method)."""
+    learner = get_method(method).learner_module()
+    values = dict(values or {})
+    unknown = [k for k in values if k not in learner.Config.keys()]
+    if unknown:
+        raise ConfigError(
+            f"deep_config: {method}: {unknown[0]!r} is not a key of {get_method(method).learner}"
+        )
+    try:
+        return learner.Config(**values, total_steps=total_steps).to_dict()
+    except ConfigError as exc:
+        raise ConfigError(f"deep_config: {method}: {exc}") from None
 
 
 def plan_jobs(
@@ -249,9 +333,13 @@ def plan_jobs(
     maps: int,
     eval_seed: int,
     evals: Sequence[tuple[str, Comm]],
+    deep_steps: int = 2_000_000,
+    deep_config: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[Job]:
-    """The jobs of one env and training config: a training job per ``learned`` method and
-    seed, then an evaluation job per ``(method, comm)`` of ``evals`` and seed, in that order.
+    """The jobs of one env and training config: a training job per ``learned`` method (tabular
+    or deep) and seed, then an evaluation job per ``(method, comm)`` of ``evals`` and seed, in
+    that order. A tabular method trains with ``train``, a deep one with its learner's defaults
+    and its ``deep_config`` keys for ``deep_steps`` agent-steps (:func:`deep_train_config`).
 
     A job's key hashes only what can change its result: a rule-based method's evaluation
     does not hash ``train``, so it has the same key under any training config, and a job
@@ -273,14 +361,12 @@ def plan_jobs(
     jobs: list[Job] = []
     train_key: dict[tuple[str, int], str] = {}
     for method in learned:
+        if get_method(method).deep:
+            hyper = deep_train_config(method, deep_steps, (deep_config or {}).get(method))
+        else:
+            hyper = train.to_dict()
         for seed in range(seeds):
-            spec = {
-                **base,
-                "kind": "train",
-                "method": method,
-                "seed": seed,
-                "train": train.to_dict(),
-            }
+            spec = {**base, "kind": "train", "method": method, "seed": seed, "train": hyper}
             key = _key(spec)
             train_key[method, seed] = key
             jobs.append(Job("train", method, seed, spec=spec, key=key))

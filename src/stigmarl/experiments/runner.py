@@ -6,15 +6,17 @@ Layout of the output folder::
     jobs/<key>/        one folder per job; ``done.json`` is written last (commit marker)
     episodes.csv       every evaluation run (SPEC §10), in job order
     curves.npz         ``coverage`` (runs, steps), row-aligned with episodes.csv
-    training/          one training log per learned method and seed
+    training/          one training log per learned or deep method and seed
     tables/ figures/ report.md report.html      (stigmarl.analysis)
     run_info.json      machine, versions, wall time per phase and per job run (differs
                        between runs)
     .stigmarl.lock     held while a run works in the folder (io.folder_lock; removed after)
 
-Everything but ``run_info.json`` and the report's final "Run metadata" section is
-byte-identical between runs of the same protocol, whatever the backend or the number of
-workers, and between an uninterrupted run and one killed and resumed.
+Everything but ``run_info.json``, the report's final "Run metadata" section and a deep
+model's TensorBoard events (``jobs/<key>/model/tensorboard/``, written when ``tensorboard`` is
+installed: ``tensorboard --logdir OUT/jobs``; they hold wall times) is byte-identical between
+runs of the same protocol, whatever the backend or the number of workers, and between an
+uninterrupted run and one killed and resumed.
 
 A finished job is reused only after :func:`verify_job`: its ``done.json`` is well formed
 and every output it lists still has the sha256 recorded there. A job that fails the check
@@ -43,6 +45,7 @@ import numpy as np
 
 from stigmarl import __version__
 from stigmarl.config import EnvConfig
+from stigmarl.deep import load_model as load_deep_model  # (imports torch only when called)
 from stigmarl.evaluation import OLD_COLUMNS, RECORD_COLUMNS, EvalResult, evaluate
 from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError
 from stigmarl.experiments.protocol import Job, Protocol, build_jobs
@@ -56,6 +59,7 @@ from stigmarl.io import (
     save_npz,
     sha256_file,
 )
+from stigmarl.methods import get_method
 from stigmarl.sim.comm import Comm
 from stigmarl.training import TrainConfig, load_model, train
 
@@ -174,26 +178,25 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
             print(_rerun_line(f"job {key}", damage), file=sys.stderr)
             _discard(folder)
         env = _env_from_spec(spec)
+        row = get_method(spec["method"])
         if spec["kind"] == "train":
             model_dir = folder / "model"
             remove_stale_temps(model_dir)  # a write cut short by a kill
             resume = (model_dir / "manifest.json").is_file()
-            train(
-                spec["method"],
-                spec["seed"],
-                env,
-                TrainConfig(**spec["train"]),
-                model_dir,
-                resume=resume,
-                force=True,
-            )
+            if row.deep:  # its learner's loop and checkpoints (stigmarl.deep)
+                learner = row.learner_module()
+                run, config = learner.train, learner.Config(**spec["train"])
+            else:
+                run, config = train, TrainConfig(**spec["train"])
+            run(row.name, spec["seed"], env, config, model_dir, resume=resume, force=True)
             model_file = json.loads((model_dir / "manifest.json").read_text())["model_file"]
             names = ("config.json", "manifest.json", "train_log.csv", model_file)
             outputs = sorted(f"model/{name}" for name in names)
         else:
             model = None
             if spec["model"] is not None:
-                model = load_model(Path(jobs_dir) / spec["model"] / "model")
+                model_dir = Path(jobs_dir) / spec["model"] / "model"
+                model = load_deep_model(model_dir) if row.deep else load_model(model_dir)
             seeds = None if model is not None else [spec["seed"]]
             res = evaluate(
                 spec["method"],
@@ -673,6 +676,7 @@ def _assemble(
     text = io.StringIO()
     header = None  # every evaluation of one protocol has the same columns (one env config)
     train_logs: dict[tuple[str, int], np.ndarray] = {}
+    deep_logs: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
     (out / "training").mkdir(exist_ok=True)
     for job in jobs:
         folder = jobs_dir / job.key
@@ -680,7 +684,12 @@ def _assemble(
             log = (folder / "model" / "train_log.csv").read_bytes()
             atomic_write_bytes(out / "training" / f"{job.method}-seed{job.seed}.csv", log)
             rows = list(csv.DictReader(io.StringIO(log.decode())))
-            train_logs[job.method, job.seed] = np.array([float(r["team_return"]) for r in rows])
+            returns = np.array([float(r["team_return"]) for r in rows])
+            if get_method(job.method).deep:  # one row per iteration, by agent-steps
+                steps = np.array([int(r["agent_steps"]) for r in rows], dtype=np.int64)
+                deep_logs[job.method, job.seed] = (steps, returns)
+            else:  # one row per training episode
+                train_logs[job.method, job.seed] = returns
             continue
         lines = (folder / "episodes.csv").read_text().splitlines(keepends=True)
         if header is None:  # (the current names of columns an earlier version named)
@@ -698,7 +707,7 @@ def _assemble(
     meta["wall_time"] = phases
     from stigmarl.analysis.report import write_report
 
-    write_report(out, records, all_curves, train_logs, meta)
+    write_report(out, records, all_curves, train_logs, meta, deep_logs=deep_logs)
     return meta
 
 
