@@ -8,10 +8,13 @@ round by round, and each worker times, on the paper config: the compiled episode
 learning), ``train`` of ``hybrid`` (per episode, from its progress callback) and the
 PettingZoo API (per env step: ``env`` the step alone, ``env_state`` the step and then
 ``state()``, as a centralised trainer or TorchRL's ``PettingZooWrapper(return_state=True)``
-calls them). The summary gives, per tree, the minimum and the median over rounds of each
+calls them) and the vector env (``vector``: per step of ``VECTOR_WORLDS`` worlds, auto-resets
+included). The summary gives, per tree, the minimum and the median over rounds of each
 worker's 10th percentile and median (on a busy host the 10th percentile is the steadier
 figure), and, with two trees or more, each tree's speed against the first (the first's time
-over its, from the 10th percentiles: above 1 is faster).
+over its, from the 10th percentiles: above 1 is faster); then the vector env's and the
+PettingZoo step's agent-steps/s, and the PettingZoo step's speed against issue 13's target
+(``PZ_TARGET`` times the first tree's, the first being main at b7e0c20).
 
 The worker runs on the old API too (``stigmarl.sim.episode.run_episode``, commit 557494d),
 so a tree exported with ``git archive <commit> src | tar -x -C <dir>`` can be compared.
@@ -32,8 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
-MEASURES = ("full", "lazy", "local", "large", "qlearn", "train", "env", "env_state")
+MEASURES = ("full", "lazy", "local", "large", "qlearn", "train", "env", "env_state", "vector")
 
+
+VECTOR_WORLDS = 64
+"""Worlds of the ``vector`` measure (issue 13's B)."""
+
+PZ_TARGET = 1.5
+"""Issue 13's target for the PettingZoo step: this speed against main's at b7e0c20."""
 
 LARGE_MAPS = 2
 """Maps per dropout of the ``large`` measure (each episode takes seconds)."""
@@ -138,7 +147,29 @@ def worker(what: list[str]) -> dict:
     for measure in ("env", "env_state"):
         if measure in what:
             out[f"{measure} us/step"] = _spread(_env_steps(cfg, with_state=measure == "env_state"))
+    if "vector" in what:
+        out["vector us/step"] = _spread(_vector_steps(cfg))
     return out
+
+
+def _vector_steps(cfg) -> list[float]:  # noqa: ANN001
+    """Microseconds per vector env step of ``VECTOR_WORLDS`` worlds (auto-resets included),
+    in blocks of 50 steps of two episodes of random actions."""
+    from stigmarl.vector import vector_env
+
+    env = vector_env(cfg, num_envs=VECTOR_WORLDS, seed=0)
+    shape = (2 * cfg.max_steps, VECTOR_WORLDS, cfg.n_drones)
+    plan = np.random.default_rng(0).integers(0, 5, size=shape)
+    env.reset()
+    env.step(plan[0])  # (warm-up)
+    env.reset()
+    ts = []
+    for k in range(0, len(plan), 50):
+        t0 = time.perf_counter()
+        for acts in plan[k : k + 50]:
+            env.step(acts)
+        ts.append((time.perf_counter() - t0) / 50 * 1e6)
+    return ts
 
 
 def _env_steps(cfg, with_state: bool) -> list[float]:  # noqa: ANN001
@@ -212,6 +243,42 @@ def main() -> None:
                     x[1] for x in v
                 )
                 print(f"speed of {name} against {base}, {k:<18}: {ratio:6.2f}x")
+    _env_summary(results, names)
+
+
+def _env_summary(results: dict[str, dict[str, list]], names: list[str]) -> None:
+    """Agent-steps/s (from the 10th percentiles) per tree of the vector env and the PettingZoo
+    step and, with two trees or more, the PettingZoo step's speed against the first tree's and
+    issue 13's target for it."""
+    from stigmarl.config import preset
+
+    n = preset("paper").n_drones
+    if any(results[name].get("vector us/step") for name in names):
+        for name in names:
+            if results[name].get("vector us/step"):
+                us = statistics.median(x[1] for x in results[name]["vector us/step"])
+                rate = VECTOR_WORLDS * n * 1e6 / us
+                print(f"vector env, B={VECTOR_WORLDS} {name:<8}: {rate:11,.0f} agent-steps/s")
+    for k in ("env us/step", "env_state us/step"):
+        p10 = {
+            name: statistics.median(x[1] for x in results[name][k])
+            for name in names
+            if results[name].get(k)
+        }
+        if not p10:
+            continue
+        what = "step" if k == "env us/step" else "step + state()"
+        for name, us in p10.items():
+            print(f"PettingZoo {what:<14} {name:<8}: {n * 1e6 / us:11,.0f} agent-steps/s")
+        base = names[0]
+        for name in names[1:]:
+            if base in p10 and name in p10:
+                ratio = p10[base] / p10[name]
+                verdict = "met" if ratio >= PZ_TARGET else "NOT met"
+                print(
+                    f"PettingZoo {what} of {name} against {base}: {ratio:.2f}x "
+                    f"(issue 13's target >= {PZ_TARGET:g}x: {verdict})"
+                )
 
 
 if __name__ == "__main__":
