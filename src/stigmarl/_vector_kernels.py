@@ -71,9 +71,14 @@ def reset_all(ctxs, out) -> None:
     fills ``out.obs`` and ``out.state_index``."""
     for b in range(len(ctxs)):
         ctx = ctxs[b]
-        st = ctx.state
-        reset(st, ctx.params)
-        _read_obs(st, ctx.params, b, out)
+        _reset_world(ctx.state, ctx.params, b, out)
+
+
+@njit(cache=True, _nrt=False)
+def _reset_world(st, p, b, out) -> None:  # noqa: ANN001
+    """:func:`reset_all` of world ``b`` (no reference counting, as :func:`_step_world`)."""
+    reset(st, p)
+    _read_obs(st, p, b, out)
 
 
 @njit(cache=True)
@@ -83,16 +88,30 @@ def step_all(ctxs, actions, t, out) -> None:
     every array of ``out``."""
     for b in range(len(ctxs)):
         ctx = ctxs[b]
-        st = ctx.state
-        tracked_step(st, ctx.params, actions[b], t)
-        _read_obs(st, ctx.params, b, out)
-        for i in range(st.rewards.shape[0]):
-            out.rewards[b, i] = st.rewards[i]
-            for k in range(st.terms.shape[1]):
-                out.terms[b, i, k] = st.terms[i, k]
-            out.flags[b, i, 0] = st.ints[i, I_COLLIDED] != 0
-            out.flags[b, i, 1] = st.ints[i, I_ENTERED] != 0
-            out.working[b, i] = st.working[i]
+        _step_world(ctx.state, ctx.params, actions, t, b, out)
+
+
+@njit(cache=True, _nrt=False)
+def _step_world(st, p, actions, t, b, out) -> None:  # noqa: ANN001
+    """:func:`step_all` of world ``b``, compiled without reference counting.
+
+    The typed list and the context's fields need numba's runtime, so :func:`step_all` keeps
+    them and calls this (not inlined) per world: as in :func:`stigmarl.rollout._steps`, the
+    inlined step kernels then make no reference count updates for the State's and
+    KernelParams' arrays, and allocate nothing. Measured against b7e0c20's loop with
+    reference counting (``benchmarks/ab_trees.py --what vector``, paper config, 64 worlds,
+    random actions, 3 interleaved rounds, busy host, medians of the rounds' 10th
+    percentiles): 798 -> 712 us per vector env step (1.12x, 0.80 -> 0.90 M agent-steps/s).
+    """
+    tracked_step(st, p, actions[b], t)
+    _read_obs(st, p, b, out)
+    for i in range(st.rewards.shape[0]):
+        out.rewards[b, i] = st.rewards[i]
+        for k in range(st.terms.shape[1]):
+            out.terms[b, i, k] = st.terms[i, k]
+        out.flags[b, i, 0] = st.ints[i, I_COLLIDED] != 0
+        out.flags[b, i, 1] = st.ints[i, I_ENTERED] != 0
+        out.working[b, i] = st.working[i]
 
 
 @njit(cache=True)

@@ -98,7 +98,21 @@ def tracked_step(st: State, p: KernelParams, actions: np.ndarray, t: int) -> Non
 def context_step(ctx: StepContext, actions: np.ndarray, t: int) -> None:
     """:func:`tracked_step` on a :class:`~stigmarl.sim.state.StepContext` (the Engine's
     per-step call from Python: one reference to unbox instead of every array)."""
-    tracked_step(ctx.state, ctx.params, actions, t)
+    _tracked_step_nrt_free(ctx.state, ctx.params, actions, t)
+
+
+@njit(cache=True, _nrt=False)
+def _tracked_step_nrt_free(st: State, p: KernelParams, actions: np.ndarray, t: int) -> None:
+    """:func:`tracked_step` compiled without reference counting (the context's fields need
+    numba's runtime, so :func:`context_step` reads them and calls this): as in
+    :func:`stigmarl.rollout._steps`, the inlined step kernels then make no reference count
+    updates for the State's and KernelParams' arrays, and allocate nothing. The Engine's
+    step call from Python took 11.1 against 10.1 us with it (paper config, random actions,
+    medians of two separate runs); the PettingZoo env step with it and the env's own
+    trims (``Engine.step_checked``), against b7e0c20 (``benchmarks/ab_trees.py --what
+    env``, 3 interleaved rounds, busy host, medians of the rounds' 10th percentiles): 29.6 ->
+    25.2 us (1.18x)."""
+    tracked_step(st, p, actions, t)
 
 
 def metrics(
