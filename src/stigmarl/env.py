@@ -46,8 +46,9 @@ Version History:
 
 from __future__ import annotations
 
+import operator
 import reprlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NoReturn
 
 import numpy as np
@@ -106,6 +107,16 @@ def observation_high(config: EnvConfig, cols: Sequence[int], patch_radius: int) 
     return np.array(high, dtype=np.float32)
 
 
+def _action_picker(agents: Sequence[str]) -> Callable[[Mapping[str, Any]], tuple[Any, ...]]:
+    """A function of an action dict giving its actions in ``agents`` order, a tuple (one C
+    call, ``operator.itemgetter``: about 0.2 against 0.9 us for a list comprehension over 10
+    agents); ``KeyError`` for a missing agent."""
+    pick = operator.itemgetter(*agents)
+    if len(agents) == 1:
+        return lambda actions: (pick(actions),)
+    return pick
+
+
 class StigmergyEnv(ParallelEnv):
     """The swarm-drone search-and-rescue world as a PettingZoo ``ParallelEnv``.
 
@@ -148,6 +159,8 @@ class StigmergyEnv(ParallelEnv):
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self._all_true = dict.fromkeys(self.possible_agents, True)  # copied for each step
         self._all_false = dict.fromkeys(self.possible_agents, False)
+        self._acts = np.zeros(n, dtype=np.int64)  # the step's actions for the engine
+        self._pick = _action_picker(self.possible_agents)
         high = observation_high(
             self.config, feature_columns(features), self._engine.params.patch_radius
         )
@@ -226,7 +239,7 @@ class StigmergyEnv(ParallelEnv):
         if self._fails:
             return self._step_with_failures(actions)
         try:
-            acts: list[Any] | None = [actions[a] for a in self.possible_agents]
+            acts: tuple[Any, ...] | None = self._pick(actions)
         except KeyError:
             acts = None
         if acts is None or len(actions) != len(acts):  # (all agents there: the rest are not)
@@ -235,10 +248,12 @@ class StigmergyEnv(ParallelEnv):
         # so the type pass comes first); anything unusual gets the closer look
         if not (_INT_TYPES.issuperset(map(type, acts)) and _ACTIONS.issuperset(acts)):
             self._check_actions(acts)
-        self._engine.step(acts)
-        done = self._engine.t >= self.config.max_steps
+        eng = self._engine
+        self._acts[:] = acts  # (checked above: the engine's checks are not needed)
+        eng.step_checked(self._acts)
+        done = eng.t >= self.config.max_steps
         agents = self.possible_agents
-        rewards = dict(zip(agents, self._engine.rewards.tolist(), strict=False))
+        rewards = dict(zip(agents, eng.rewards.tolist(), strict=False))
         terminations = (self._all_true if done else self._all_false).copy()
         truncations = self._all_false.copy()
         obs, infos = self._observations(), self._infos()
@@ -286,7 +301,7 @@ class StigmergyEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         raise KeyError(f"actions: no action for {', '.join(missing)}")
 
-    def _check_actions(self, acts: list[Any]) -> None:
+    def _check_actions(self, acts: Sequence[Any]) -> None:
         """Raise for the first action that is not an integer in ``0..4`` (by agent)."""
         for agent, a in zip(self.possible_agents, acts, strict=True):
             if not isinstance(a, int | np.integer) or isinstance(a, bool) or not 0 <= a < N_ACTIONS:

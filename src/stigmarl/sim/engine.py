@@ -76,6 +76,7 @@ class Engine:
         self._metric_names = metric_names(config)
         self._fault_rngs: tuple[np.random.Generator, ...] = ()
         self._fault_saved: list[dict] = []
+        self._draws = False  # a step draws from the comm or fault generators (reset sets it)
 
     # ------------------------------------------------------------------ episode
     def reset(
@@ -101,6 +102,7 @@ class Engine:
         fault_st = fault_states(faults)
         self.state = new_state(self.kernel_params, world, st_rng, fault_st[0])
         self._fault_saved = fault_st[1]
+        self._draws = self.comm.local or bool(faults)  # a step draws from a generator
         self._ctx = step_context(self.state, self.kernel_params)
         self.t = 0
         reset(self.state, self.kernel_params)
@@ -121,16 +123,27 @@ class Engine:
         if self.comm.local and (acts.min() < 0 or acts.max() > 4):
             # checked before the link draws so a refused step leaves the comm stream alone
             raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")
-        if self.comm.local:  # the generator may have been drawn from since (one
-            st_rng, self._comm_saved = read_state(self._comm_rng, "comm_rng")  # shared stream)
-            self.state.comm_rng[:] = st_rng
-        if self._fault_rngs:
-            states, self._fault_saved = fault_states(self._fault_rngs)
-            self.state.fault_rng[:] = states
         # the kernel checks the action range before it changes anything else
-        context_step(self._ctx, acts, self.t + 1)
+        self.step_checked(acts)
+
+    def step_checked(self, actions: np.ndarray) -> None:
+        """:meth:`step` without its checks, for a caller that has made them (the PettingZoo
+        env's step): an episode under way and not over, ``actions (N,) int64`` C-contiguous
+        with every action in ``0..4``. With it and the env's one-call action picker, the
+        PettingZoo env step took 24.5 against 27.2 us (``benchmarks/ab_trees.py --what env``,
+        3 interleaved rounds, busy host, medians of the rounds' 10th percentiles; b7e0c20:
+        29.4 us)."""
+        if self._draws:
+            if self.comm.local:  # the generator may have been drawn from since (one
+                st_rng, self._comm_saved = read_state(self._comm_rng, "comm_rng")  # stream)
+                self.state.comm_rng[:] = st_rng
+            if self._fault_rngs:
+                states, self._fault_saved = fault_states(self._fault_rngs)
+                self.state.fault_rng[:] = states
+        context_step(self._ctx, actions, self.t + 1)
         self.t += 1
-        self._sync_comm_rng()
+        if self._draws:
+            self._sync_comm_rng()
 
     def _sync_comm_rng(self) -> None:
         # local comm and the fault models draw from the state's copies; keep the generators
