@@ -204,6 +204,32 @@ def test_state_equals_the_numpy_state_every_step_and_across_resets(comm, dropout
         assert not np.array_equal(first, env.state())  # a new array each call: first kept
 
 
+def test_state_writes_every_entry_of_its_uninitialised_array(monkeypatch):
+    """state() takes its array from np.empty: the read-out writes every entry, whatever the
+    memory held (here NaN), in both envs."""
+    real_empty = np.empty
+
+    def nan_empty(shape, dtype=float):  # noqa: ANN001, ANN202
+        out = real_empty(shape, dtype=dtype)
+        out.fill(np.nan)
+        return out
+
+    env = stigmarl.parallel_env("smoke", comm="local", dropout=0.4)
+    vec = stigmarl.vector_env("smoke", num_envs=2, comm="local", dropout=0.4)
+    env.reset(seed=3)
+    vec.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        env.step(_random_actions(env, rng))
+        vec.step(rng.integers(0, 5, size=(2, vec.n_drones)))
+    want_vec = np.stack([vec.state()[b] for b in range(2)])
+    with monkeypatch.context() as m:
+        m.setattr(np, "empty", nan_empty)
+        got, got_vec = env.state(), vec.state()
+    assert np.array_equal(got, _numpy_state(env))
+    assert np.array_equal(got_vec, want_vec)
+
+
 def test_fields_are_read_only_views():
     env = stigmarl.parallel_env("smoke")
     env.reset(seed=0)

@@ -117,9 +117,10 @@ def _step_world(st, p, actions, t, b, out) -> None:  # noqa: ANN001
 @njit(cache=True)
 def global_states(ctxs, t, out) -> None:
     """Every world's global state after ``t`` steps into ``out (B, 11, H, W) float32``
-    (zeros on entry), channel for channel as :meth:`stigmarl.env.StigmergyEnv.state`:
-    the four layers (maximum over the drones' maps, clipped to ``[0, tau_max]``), obstacle,
-    hazard, covered, victim unfound, victim found, drone count, battery left."""
+    (every entry written: it may come uninitialised), channel for channel as
+    :meth:`stigmarl.env.StigmergyEnv.state`: the four layers (maximum over the drones' maps,
+    clipped to ``[0, tau_max]``), obstacle, hazard, covered, victim unfound, victim found,
+    drone count, battery left."""
     for b in range(len(ctxs)):
         ctx = ctxs[b]
         st = ctx.state
@@ -141,10 +142,10 @@ def global_states(ctxs, t, out) -> None:
                 out[b, 5, r, c] = kind == HAZARD
                 out[b, 6, r, c] = st.cover_step[r, c] >= 0
                 v = st.victim_at[r, c]
-                if v >= 0:
-                    found = st.detect_step[v] >= 0
-                    out[b, 7, r, c] = not found
-                    out[b, 8, r, c] = found
+                found = v >= 0 and st.detect_step[v] >= 0
+                out[b, 7, r, c] = v >= 0 and not found
+                out[b, 8, r, c] = found
+                out[b, 9, r, c] = 0.0
                 out[b, 10, r, c] = battery
         for i in range(st.pos.shape[0]):
             out[b, 9, st.pos[i, 0], st.pos[i, 1]] += 1.0

@@ -339,7 +339,10 @@ class StigmergyEnv(ParallelEnv):
         Pheromone channels are the shared map in ``global`` comm and the element-wise maximum
         of the drones' maps in ``local`` comm, clipped to ``[0, tau_max]``. One compiled pass
         over the grid (the vector env's read-out, :func:`stigmarl._vector_kernels.global_states`,
-        on this one world); a new array each call.
+        on this one world, writing every entry: the array is not zeroed first); a new array
+        each call. Not zeroing it: 27.8 -> 24.3 us per call (paper config, 7 alternating
+        rounds of 2,000 calls in one process, medians, host loaded by other jobs; the
+        vector env's ``(64, 11, 40, 40)`` one 2.76 -> 2.04 ms).
         """
         eng = self._engine
         if eng.world is None:
@@ -348,7 +351,7 @@ class StigmergyEnv(ParallelEnv):
             self._state_ctxs = new_world_list()
             self._state_ctxs.append(step_context(eng.state, eng.kernel_params))
             self._state_of = eng.state
-        out = np.zeros((1, *self.state_space.shape), dtype=np.float32)
+        out = np.empty((1, *self.state_space.shape), dtype=np.float32)
         global_states(self._state_ctxs, eng.t, out)
         return out[0]
 

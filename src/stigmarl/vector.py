@@ -282,7 +282,7 @@ class VectorEnv:
         new episodes'), channel for channel :meth:`stigmarl.env.StigmergyEnv.state`."""
         if self._ctxs is None:
             raise RuntimeError("state() before reset()")
-        out = np.zeros(self.state_space.shape, dtype=np.float32)
+        out = np.empty(self.state_space.shape, dtype=np.float32)
         global_states(self._ctxs, self.t, out)
         return out
 
