@@ -137,7 +137,7 @@ def test_deep_config_is_checked_before_any_job(override, message):
 def test_deep_config_sets_a_learners_keys_and_only_its_jobs_keys():
     protocol, env, tc = resolve_protocol("deep")
     train = {j.method: j.spec["train"] for j in build_jobs(protocol, env, tc) if j.kind == "train"}
-    assert [train[m]["num_envs"] for m in ("ippo", "mappo", "mappo_patch")] == [16, 4, 4]
+    assert [train[m]["num_envs"] for m in ("ippo", "mappo", "mappo_patch")] == [16, 2, 2]
     assert (train["qmix"]["buffer_size"], train["vdn"]["buffer_size"]) == (800, 5000)
     jobs = build_jobs(protocol, env, tc)
     other = resolve_protocol("deep", overrides=["deep_config={mappo={num_envs=3}}"])

@@ -153,7 +153,10 @@ _INT_RANGES = {
 """Inclusive ``(lowest, highest)`` value of every integer key of :class:`Protocol`."""
 
 
-_MAPPO_FIT = {"num_envs": 4}  # the paper grid's states of 4 worlds: ppo.STATE_BUFFER_LIMIT
+# MAPPO's rollouts on the paper grid: 4 worlds fit ppo.STATE_BUFFER_LIMIT, but MAPPO on the
+# patch window then peaked at 1.3 GB (its conv nets' activations), and at 950 MB with 2; the
+# three MAPPO variants of the ablation share the value
+_MAPPO_FIT = {"num_envs": 2}
 DEEP_PRESET = {
     "learned": ("hybrid",),
     "rules": ("random", "frontier", "stigmergy"),
@@ -170,8 +173,9 @@ DEEP_PRESET = {
 """What the ``deep`` presets run (issue 13, item 5): every deep learner, and the deep version
 of the paper's ablation (MAPPO on the ``hybrid``, ``rl_only`` and ``patch`` observations),
 beside ``hybrid`` and the rule-based methods, under global comm (no dropout sweep). The
-learners' defaults but where the paper grid needs less memory: MAPPO's rollouts of 4 worlds
-(its global states), QMIX's replay of 800 world-steps (their states before and after)."""
+learners' defaults but where the paper grid needs less memory: MAPPO's rollouts of 2 worlds
+(its global states and, on ``patch``, its conv nets), QMIX's replay of 800 world-steps (their
+states before and after)."""
 
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {},
