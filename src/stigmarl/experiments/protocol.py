@@ -41,6 +41,7 @@ __all__ = [
     "Job",
     "Protocol",
     "build_jobs",
+    "check_deep_config",
     "check_protocol_fits",
     "deep_train_config",
     "plan_jobs",
@@ -112,15 +113,8 @@ class Protocol:
             if len(set(value)) != len(value):
                 raise ConfigError(f"{key}: a method is listed twice in {list(value)!r}")
             object.__setattr__(self, key, tuple(value))
-        dc = self.deep_config
-        if not isinstance(dc, Mapping) or not all(isinstance(v, Mapping) for v in dc.values()):
-            raise ConfigError(f"deep_config: expected a table of tables by method, got {dc!r}")
-        for method, values in dc.items():
-            if method not in deep:  # (a deep method the protocol does not train: unused)
-                raise ConfigError(f"deep_config: {method!r} is not a deep method")
-            if "total_steps" in values:
-                raise ConfigError(f"deep_config: {method}: set the budget with deep_steps")
-        object.__setattr__(self, "deep_config", {m: dict(v) for m, v in dc.items()})
+        # (a deep method the protocol does not train may have a row: unused)
+        object.__setattr__(self, "deep_config", check_deep_config(self.deep_config, deep))
         missing = [m for m in self.dropout_methods if m not in (*self.learned, *self.deep)]
         if missing:
             raise ConfigError(
@@ -138,6 +132,23 @@ class Protocol:
             f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
             for f in fields(self)
         }
+
+
+def check_deep_config(
+    value: Any, methods: Sequence[str], unknown: str = "is not a deep method"
+) -> dict[str, dict[str, Any]]:
+    """A ``deep_config`` value (learner keys by deep method) as plain dicts: a table of tables
+    whose methods are among ``methods`` (else ``'<method>' <unknown>``), none setting
+    ``total_steps`` (the budget is ``deep_steps``). The keys and values themselves are the
+    learner's to check (:func:`deep_train_config`, which imports torch)."""
+    if not isinstance(value, Mapping) or not all(isinstance(v, Mapping) for v in value.values()):
+        raise ConfigError(f"deep_config: expected a table of tables by method, got {value!r}")
+    for method, values in value.items():
+        if method not in methods:
+            raise ConfigError(f"deep_config: {method!r} {unknown}")
+        if "total_steps" in values:
+            raise ConfigError(f"deep_config: {method}: set the budget with deep_steps")
+    return {m: dict(v) for m, v in value.items()}
 
 
 MAX_DEEP_STEPS = 10**10
