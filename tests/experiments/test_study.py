@@ -31,10 +31,14 @@ BASE |= {"seeds": 2, "maps": 2, "episodes": 5}
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every output's bytes but the wall times (``VARYING``, a deep model's TensorBoard
+    events)."""
     return {
         str(p.relative_to(folder)): p.read_bytes()
         for p in sorted(folder.rglob("*"))
-        if p.is_file() and p.name not in VARYING
+        if p.is_file()
+        and p.name not in VARYING
+        and "tensorboard" not in p.relative_to(folder).parts
     }
 
 

@@ -11,6 +11,8 @@ A study file (``studies/*.toml``)::
     episodes = 300                   # training episodes (a grid may vary it)
     comm = [{ comm = "global" }]     # comm conditions: tables of comm (and dropout, local)
     metrics = ["coverage_pct"]       # metrics of summary.csv, comparisons.csv, figures
+    deep_steps = 2000000             # agent-steps each deep method trains on per seed
+    [deep_config.mappo]              # a deep method's learner keys (num_envs = 4, ...)
     [base]                           # env and training keys on top of the preset
     [grid]                           # config key -> list of values: Cartesian product
     [[conditions]]                   # explicit conditions (tables of config keys)
@@ -18,7 +20,12 @@ A study file (``studies/*.toml``)::
 Only ``methods`` and ``reference`` are required; the defaults are ``preset = "paper"``,
 ``seeds = 3``, ``maps = 10``, ``eval_seed = 0``, ``episodes = 5000`` (the paper's),
 ``comm = [{ comm = "global" }]`` and the metrics ``coverage_pct``, ``victims_pct``,
-``steps_to_90_coverage``. A ``comm`` entry is a table ``{ comm = "global" }`` or
+``steps_to_90_coverage``. A method of any kind may be listed: a learned (tabular Q) method
+trains with the condition's training keys and ``episodes``, a deep one (a torch learner,
+``stigmarl[deep]``) with its learner's defaults, its ``deep_config`` keys and ``deep_steps``
+agent-steps (as ``reproduce``'s, :func:`~stigmarl.experiments.protocol.deep_train_config`);
+both train per condition and seed in the condition's env without its fault keys. A
+``comm`` entry is a table ``{ comm = "global" }`` or
 ``{ comm = "local", dropout = 0.25 }``. A study's config conditions are every
 explicit condition crossed with every grid point (without ``[[conditions]]``: the grid points;
 without ``[grid]``: the explicit conditions; without both: the base alone); each is crossed
@@ -28,12 +35,16 @@ Figures are drawn against each grid key and the first key of the explicit condit
 Refused, with one line ``<key>: <reason>`` (:class:`~stigmarl.config.ConfigError`): an
 unknown key anywhere, an empty or repeated grid list, a value of the wrong type (found by
 building every condition's config), a reference not among the methods, a training key in
-the grid or the conditions when no method of the study is learned.
+the grid or the conditions when no method of the study is learned (tabular: a deep
+learner's keys are ``deep_config``'s), ``deep_steps`` or ``deep_config`` when no method is
+deep (or a ``deep_config`` row of a method the study does not list); a deep method without
+torch installed (``method: deep learners need torch: ...``).
 
 The output folder: ``manifest.json`` (the study, its ``study_hash``, the conditions and their
 job keys, every job's state), ``jobs/<key>/``, ``episodes.csv``, ``summary.csv``,
 ``comparisons.csv``, ``figures/``, ``report.md``, ``report.html`` (all byte-identical between
-runs), and ``timing.csv``, ``timing.png``, ``run_info.json`` (wall times; they differ).
+runs), and ``timing.csv``, ``timing.png``, ``run_info.json`` and a deep model's TensorBoard
+events (``jobs/<key>/model/tensorboard/``; wall times, they differ).
 
 Jobs come from :func:`~stigmarl.experiments.protocol.plan_jobs`, one set per condition; a
 job's key hashes only what can change its result, so a job two conditions share (a
@@ -58,7 +69,13 @@ from stigmarl import __version__
 from stigmarl.config import METHOD_OPTIONS, PRESETS, ConfigError, EnvConfig
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RECORD_COLUMNS
-from stigmarl.experiments.protocol import Job, plan_jobs
+from stigmarl.experiments.protocol import (
+    MAX_DEEP_STEPS,
+    Job,
+    Protocol,
+    check_deep_config,
+    plan_jobs,
+)
 from stigmarl.experiments.runner import (
     JobRun,
     RunOptions,
@@ -191,10 +208,11 @@ def _fail(key: str, reason: str) -> ConfigError:
     return ConfigError(f"{key}: {reason}")
 
 
-def _int(data: dict, key: str, default: int, low: int) -> int:
+def _int(data: dict, key: str, default: int, low: int, high: int | None = None) -> int:
     v = data.get(key, default)
-    if not isinstance(v, int) or isinstance(v, bool) or v < low:
-        raise _fail(key, f"must be an integer >= {low}, got {v!r}")
+    if not isinstance(v, int) or isinstance(v, bool) or v < low or (high is not None and v > high):
+        bounds = f">= {low}" if high is None else f"in {low}..{high:,}"
+        raise _fail(key, f"must be an integer {bounds}, got {v!r}")
     return v
 
 
@@ -276,8 +294,35 @@ TOP_KEYS = (
     "grid",
     "conditions",
     "paper",
+    "deep_steps",
+    "deep_config",
 )
 """Every key a study file may hold."""
+
+DEEP_KEYS = ("deep_steps", "deep_config")
+"""The keys of a study's deep methods (as :class:`~stigmarl.experiments.protocol.Protocol`'s):
+``deep_steps``, the agent-steps each trains on per seed (default the learners' 2,000,000),
+and ``deep_config``, learner keys by method (``[deep_config.ippo]``)."""
+
+
+def _deep(data: dict, methods: list[str]) -> dict[str, Any]:
+    """The deep keys of a study (:data:`DEEP_KEYS`), checked as a protocol's; empty when no
+    method of the study is deep (and then a deep key is refused: it changes nothing)."""
+    deep = [m for m in methods if get_method(m).deep]
+    if not deep:
+        for key in DEEP_KEYS:
+            if key in data:
+                raise _fail(
+                    key,
+                    f"no method of the study is deep (methods: {', '.join(methods)}); "
+                    "it changes nothing",
+                )
+        return {}
+    steps = _int(data, "deep_steps", Protocol.deep_steps, 1, MAX_DEEP_STEPS)
+    unused = f"is not a deep method of the study ({', '.join(deep)}); it changes nothing"
+    config = check_deep_config(data.get("deep_config", {}), deep, unused)
+    return {"deep_steps": steps, "deep_config": config}
+
 
 PAPER_TABLES = ("table4",)
 """Paper tables a study's ``[paper]`` section may set its numbers against."""
@@ -317,12 +362,13 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
     preset = data.get("preset", "paper")
     if preset not in PRESETS:
         raise _fail("preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-    # (deep methods are not in studies yet: a study trains its methods with TrainConfig)
-    methods = _names(data, "methods", tuple(m for m in method_names() if not get_method(m).deep))
+    methods = _names(data, "methods", method_names())
     reference = data.get("reference")
     if reference not in methods:
         raise _fail("reference", f"{reference!r} is not among the methods ({', '.join(methods)})")
-    learned = [m for m in methods if get_method(m).learned]
+    learned = [m for m in methods if get_method(m).learned]  # (tabular: TrainConfig's keys)
+    trained = [m for m in methods if get_method(m).learned or get_method(m).deep]
+    deep = _deep(data, methods)
     base = _config_table(data.get("base", {}), "base", allow_episodes=False)
     grid = _config_table(data.get("grid", {}), "grid")
     for key, values in grid.items():
@@ -352,10 +398,11 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
     cond_keys = sorted(explicit[0], key=lambda k: k != LABEL) if explicit else []
     for where, key in [("grid", k) for k in grid] + [("conditions", k) for k in cond_keys]:
         if key in _TRAIN_KEYS and not learned:
+            learners = " (a deep learner's keys go in deep_config)" if deep else ""
             raise _fail(
                 f"{where}.{key}",
-                f"a training key, and no method of the study is learned "
-                f"(methods: {', '.join(methods)}); it changes nothing",
+                f"a training key, and no method of the study is learned (tabular Q; "
+                f"methods: {', '.join(methods)}); it changes nothing{learners}",
             )
         if key in METHOD_OPTIONS and not any(key in get_method(m).options for m in methods):
             readers = [m for m in method_names() if key in get_method(m).options]
@@ -382,6 +429,7 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
     }
     if paper is not None:  # (only when given: an older study keeps its study_hash)
         spec["paper"] = paper
+    spec.update(deep)  # (only with a deep method: so too)
     factors = (*grid, *cond_keys)
     points = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())]
     config_points = [{**c, **p} for c in (explicit or [{}]) for p in points]
@@ -402,11 +450,12 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
             evals = plan_jobs(
                 env,
                 tc,
-                learned=learned,
+                learned=trained,
                 seeds=spec["seeds"],
                 maps=spec["maps"],
                 eval_seed=spec["eval_seed"],
                 evals=[(m, comm) for m in methods],
+                **deep,
             )
             planned.extend(evals)
             conditions.append(
@@ -539,24 +588,45 @@ TIMING_COLUMNS = (
 )
 
 
+def job_episodes(job: Job, env: EnvConfig) -> int:
+    """The episodes ``job`` runs on ``env`` (its condition's): an evaluation its ``maps``, a
+    tabular training its ``episodes``, a deep training its iterations of ``num_envs`` worlds
+    (each learner runs ``total_steps`` rounded up to whole iterations of ``max_steps x
+    num_envs x n_drones`` agent-steps). A unit of cost for ``timing.csv`` and :func:`dry_run`."""
+    if job.kind != "train":
+        return job.spec["maps"]
+    hyper = job.spec["train"]
+    if not get_method(job.method).deep:
+        return hyper["episodes"]
+    worlds = hyper["num_envs"]
+    iterations = -(-hyper["total_steps"] // (env.max_steps * worlds * env.n_drones))
+    return iterations * worlds
+
+
+def _job_envs(study: Study) -> dict[str, tuple[EnvConfig, str]]:
+    """Job key -> the env of the first condition that has the job, and that condition's id."""
+    of: dict[str, tuple[EnvConfig, str]] = {}
+    for cond in study.conditions:
+        for job in cond.evals:
+            for key in (job.key, *job.depends):
+                of.setdefault(key, (cond.env, cond.id))
+    return of
+
+
 def _write_timing(study: Study, out: Path, run: JobRun) -> float:
     """``timing.csv``: wall seconds of each job this call ran (reused jobs have no row), and
     ``timing.png`` (:func:`~stigmarl.analysis.study.write_timing_figure`); returns the fitted
-    cost exponent. Neither file is one of the byte-identical outputs."""
+    cost exponent. Neither file is one of the byte-identical outputs. A job's ``episodes``
+    are :func:`job_episodes` (a deep training's: world-episodes of its iterations)."""
     from stigmarl.analysis.study import write_timing_figure
 
-    env_of = {j.key: c.env for c in study.conditions for j in c.evals}
-    train_of: dict[str, TrainConfig] = {}
-    for cond in study.conditions:
-        for job in cond.evals:
-            for dep in job.depends:
-                env_of[dep], train_of[dep] = cond.env, cond.train
+    env_of = _job_envs(study)
     rows = []
     for job in study.jobs:
         if job.key not in run.job_seconds:
             continue
-        env = env_of[job.key]
-        episodes = train_of[job.key].episodes if job.kind == "train" else study.spec["maps"]
+        env = env_of[job.key][0]
+        episodes = job_episodes(job, env)
         sec = run.job_seconds[job.key]
         values = (job.key, job.kind, job.method, env.height * env.width, env.n_drones)
         values += (env.max_steps, episodes, sec, sec / episodes)
@@ -591,9 +661,9 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
     run_jobs`), then ``episodes.csv``, ``summary.csv``, ``comparisons.csv``, the figures and
     the report (:mod:`stigmarl.analysis.study`), and ``timing.csv`` / ``run_info.json``.
 
-    Everything but ``timing.csv``, ``timing.png`` and ``run_info.json`` is byte-identical
-    whatever the workers, the backend or the resumes (the report's metadata holds only what
-    the study fixes).
+    Everything but ``timing.csv``, ``timing.png``, ``run_info.json`` and a deep model's
+    TensorBoard events is byte-identical whatever the workers, the backend or the resumes
+    (the report's metadata holds only what the study fixes).
     """
     from stigmarl.analysis.study import write_study_analysis
 
@@ -646,32 +716,50 @@ class DryRun:
     """New jobs per condition id (a shared job counts for its first condition)."""
 
 
-def _episode_seconds(method: str, env: EnvConfig) -> tuple[float, float]:
-    """``(fixed, per_episode)`` estimated seconds of a job of ``method`` on ``env``.
+def _episode_seconds(
+    method: str, env: EnvConfig, deep: dict[str, Any] | None = None
+) -> tuple[float, float]:
+    """``(fixed, per_episode)`` estimated seconds of a job of ``method`` on ``env``; ``deep``
+    is a deep method's learner config (its training job's ``train``), else None.
 
-    A run of ``n`` ``CALIBRATION_STEPS``-step episodes (training episodes for a learned
-    method, whose ``per_episode`` also stands for its evaluation episodes) is taken to cost
-    ``fixed + n e``: ``e`` is the difference between runs of ``1 + k`` and of 1 episodes over
-    ``k``, with ``k`` = 4, 16, 64 until the difference exceeds ``CALIBRATION_MIN_SECONDS``
-    (short runs drown in timer noise), each run the fastest of ``CALIBRATION_TRIALS``; ``e``
-    is scaled to ``max_steps``. A first, untimed run compiles the kernels."""
+    A run of ``n`` units of ``CALIBRATION_STEPS``-step episodes is taken to cost ``fixed + n
+    u``: a unit is an episode (a training episode for a learned method, an evaluation episode
+    for a rule-based one) or, for a deep method, a training iteration (``num_envs`` episodes,
+    with ``learning_starts`` 1 so that every step updates, as nearly all of a full run's do).
+    ``u`` is the difference between runs of ``1 + k`` and of 1 units over ``k``, with ``k`` =
+    4, 16, 64 until the difference exceeds ``CALIBRATION_MIN_SECONDS`` (short runs drown in
+    timer noise), each run the fastest of ``CALIBRATION_TRIALS``; ``per_episode`` is ``u`` per
+    episode, scaled to ``max_steps``. A first, untimed run compiles the kernels. A learned or
+    deep method's ``per_episode`` also stands for its evaluation episodes (an overestimate:
+    those do not learn)."""
     import tempfile
 
     from stigmarl.evaluation import evaluate
     from stigmarl.training import train
 
+    row = get_method(method)
     short = env.replace(max_steps=min(env.max_steps, CALIBRATION_STEPS))
+    episodes_per_unit = 1 if deep is None else deep["num_envs"]
 
-    def timed(episodes: int) -> float:
+    def run(units: int, folder: Path) -> None:
+        if deep is not None:
+            learner = row.learner_module()
+            steps = units * short.max_steps * deep["num_envs"] * short.n_drones
+            starts = {"learning_starts": 1} if "learning_starts" in deep else {}
+            config = learner.Config(**{**deep, **starts, "total_steps": steps})
+            learner.train(method, 0, short, config, folder, force=True)
+        elif row.learned:
+            tc = TrainConfig(episodes=units, checkpoint_every=units)
+            train(method, 0, short, tc, folder, force=True)
+        else:
+            evaluate(method, short, maps=units, seeds=[0])
+
+    def timed(units: int) -> float:
         best = float("inf")
         for _ in range(CALIBRATION_TRIALS):
             with tempfile.TemporaryDirectory() as tmp:
                 t0 = time.perf_counter()
-                if get_method(method).learned:
-                    tc = TrainConfig(episodes=episodes, checkpoint_every=episodes)
-                    train(method, 0, short, tc, Path(tmp) / "m", force=True)
-                else:
-                    evaluate(method, short, maps=episodes, seeds=[0])
+                run(units, Path(tmp) / "m")
                 best = min(best, time.perf_counter() - t0)
         return best
 
@@ -681,41 +769,39 @@ def _episode_seconds(method: str, env: EnvConfig) -> tuple[float, float]:
         extra = timed(1 + k) - one
         if extra > CALIBRATION_MIN_SECONDS:
             break
-    per_episode = max(0.0, extra) / k
-    return max(0.0, one - per_episode), per_episode * env.max_steps / short.max_steps
+    per_unit = max(0.0, extra) / k
+    per_episode = per_unit / episodes_per_unit * env.max_steps / short.max_steps
+    return max(0.0, one - per_unit), per_episode
 
 
 def dry_run(
     study: Study,
     out: str | Path,
-    calibrate: Callable[[str, EnvConfig], tuple[float, float]] = _episode_seconds,
+    calibrate: Callable[..., tuple[float, float]] = _episode_seconds,
 ) -> DryRun:
     """Count the jobs ``out`` already holds (:func:`~stigmarl.experiments.runner.verify_job`)
-    and estimate the CPU time of the rest from ``calibrate(method, env)``, ``(fixed,
-    per_episode)`` seconds (once per method and distinct env config): a job costs ``fixed``
-    plus ``per_episode`` times its episodes (``episodes`` to train, ``maps`` to evaluate).
-    Runs no job and changes nothing."""
+    and estimate the CPU time of the rest from ``calibrate(method, env, deep)``, ``(fixed,
+    per_episode)`` seconds (once per method, distinct env config and, for a deep method,
+    learner config ``deep``; else None): a job costs ``fixed`` plus ``per_episode`` times its
+    :func:`job_episodes`. Runs no job and changes nothing."""
     out = Path(out)
     status, _ = _check_jobs(list(study.jobs), out / "jobs") if (out / "jobs").is_dir() else ({}, [])
-    env_of: dict[str, tuple[EnvConfig, TrainConfig]] = {}
-    first: dict[str, str] = {}
-    for cond in study.conditions:
-        for job in cond.evals:
-            for key in (job.key, *job.depends):
-                env_of.setdefault(key, (cond.env, cond.train))
-                first.setdefault(key, cond.id)
-    cost: dict[tuple[str, str], tuple[float, float]] = {}
+    env_of = _job_envs(study)
+    hyper = {j.key: j.spec["train"] for j in study.jobs if j.kind == "train"}
+    cost: dict[tuple[str, str, str], tuple[float, float]] = {}
     seconds = 0.0
     per_condition = {c.id: 0 for c in study.conditions}
     for job in study.jobs:
         if job.key in status:
             continue
-        env, tc = env_of[job.key]
-        probe = (job.method, env.config_hash())
+        env, first = env_of[job.key]
+        deep = None
+        if get_method(job.method).deep:  # its learner config, from its training job
+            deep = hyper[job.key if job.kind == "train" else job.depends[0]]
+        probe = (job.method, env.config_hash(), json.dumps(deep, sort_keys=True))
         if probe not in cost:
-            cost[probe] = calibrate(job.method, env)
-        episodes = tc.episodes if job.kind == "train" else study.spec["maps"]
+            cost[probe] = calibrate(job.method, env, deep)
         fixed, per_episode = cost[probe]
-        seconds += fixed + per_episode * episodes
-        per_condition[first[job.key]] += 1
+        seconds += fixed + per_episode * job_episodes(job, env)
+        per_condition[first] += 1
     return DryRun(len(study.jobs), len(status), seconds, per_condition)
