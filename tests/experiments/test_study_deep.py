@@ -83,6 +83,20 @@ def test_bad_deep_keys_are_one_line(change, message) -> None:
     assert str(info.value) == message
 
 
+@pytest.mark.parametrize(
+    ("deep_config", "message"),
+    [
+        ({"ippo": {"bogus": 1}}, "deep_config: ippo: 'bogus' is not a key of stigmarl.deep.ippo"),
+        ({"ippo": {"num_envs": 0}}, "deep_config: ippo: num_envs: expected an integer"),
+    ],
+)
+def test_a_learner_key_is_checked_by_its_learner(deep_config, message) -> None:
+    pytest.importorskip("torch")
+    with pytest.raises(ConfigError) as info:
+        parse_study({**DEEP, "deep_config": deep_config})
+    assert str(info.value).startswith(message) and "\n" not in str(info.value)
+
+
 def test_the_deep_keys_are_in_the_spec_only_with_a_deep_method() -> None:
     pytest.importorskip("torch")
     plain = parse_study(BASE)

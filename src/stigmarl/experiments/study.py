@@ -429,7 +429,7 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
     }
     if paper is not None:  # (only when given: an older study keeps its study_hash)
         spec["paper"] = paper
-    spec.update(deep)  # (only with a deep method: so too)
+    spec.update(deep)  # (only with a deep method: so too, a study without one keeps its hash)
     factors = (*grid, *cond_keys)
     points = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())]
     config_points = [{**c, **p} for c in (explicit or [{}]) for p in points]
