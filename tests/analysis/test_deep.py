@@ -34,6 +34,7 @@ def _rec(method: str, seed: int, k: int, cov: float, vic: float, first: int = 3)
         "victims_pct": vic,
         "first_victim_step": first,
         "first_victim_found": True,
+        "team_return": cov - vic,
     }
 
 
@@ -67,6 +68,7 @@ def test_deep_rows_list_the_baselines_then_the_deep_methods_with_exact_values():
     assert mappo["coverage_pct_mean_seeds"] == 65.0  # seeds' means 55 and 75
     assert mappo["coverage_pct_std_seeds"] == pytest.approx(np.std([55, 75], ddof=1))
     assert mappo["first_victim_step_mean_pooled"] == 2.5
+    assert mappo["team_return_mean_pooled"] == 65.0 - 50.0
     assert set(mappo) == set(DEEP_COLUMNS)
 
 

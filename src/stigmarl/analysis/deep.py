@@ -63,7 +63,7 @@ BASELINES = ("random", "frontier", "stigmergy", "hybrid")
 ABLATION = ("mappo", "mappo_rl_only", "mappo_patch")
 """The deep ablation: MAPPO on the ``hybrid``, ``rl_only`` and ``patch`` observations; its
 tests compare the first with each other one."""
-DEEP_METRICS = ("coverage_pct", "victims_pct", "first_victim_step")
+DEEP_METRICS = ("coverage_pct", "victims_pct", "first_victim_step", "team_return")
 WELCH_METRICS = ("coverage_pct", "victims_pct")
 _STATS = ("mean_pooled", "std_pooled", "mean_seeds", "std_seeds")
 
@@ -245,7 +245,9 @@ def deep_blocks(rows: Sequence[dict], welch_rows: Sequence[dict], logs: DeepLogs
             "(`stigmarl.deep`, cited in their docstrings) for a fixed budget of agent-steps, "
             "without the fault models, and is evaluated on the same maps and run streams as "
             "the other methods, global comm, sampling its policy. “Pooled” is the mean ± sample "
-            "std over all runs, “across seeds” that of the per-seed means."
+            "std over all runs, “across seeds” that of the per-seed means. The team return "
+            "(the reward the learners maximise, SPEC §7, summed over the drones and steps) "
+            "is not the coverage: a method may rank differently on the two."
         ),
     ]
     if logs:
@@ -256,10 +258,7 @@ def deep_blocks(rows: Sequence[dict], welch_rows: Sequence[dict], logs: DeepLogs
             (
                 method_label(r["method"]),
                 r["kind"],
-                *(
-                    _pm(r[f"{m}_mean_pooled"], r[f"{m}_std_pooled"])
-                    for m in ("coverage_pct", "victims_pct", "first_victim_step")
-                ),
+                *(_pm(r[f"{m}_mean_pooled"], r[f"{m}_std_pooled"]) for m in DEEP_METRICS),
                 _pm(r["coverage_pct_mean_seeds"], r["coverage_pct_std_seeds"]),
                 f"{r['n_seeds']} / {r['n_runs']}",
             )
@@ -270,6 +269,7 @@ def deep_blocks(rows: Sequence[dict], welch_rows: Sequence[dict], logs: DeepLogs
         "Coverage (%), pooled",
         "Victims (%), pooled",
         "1st victim (steps), pooled",
+        "Team return, pooled",
         "Coverage (%), across seeds",
         "Seeds / runs",
     )
