@@ -140,9 +140,47 @@ def test_deep_config_sets_a_learners_keys_and_only_its_jobs_keys():
     assert [train[m]["num_envs"] for m in ("ippo", "mappo", "mappo_patch")] == [16, 2, 2]
     assert (train["qmix"]["buffer_size"], train["vdn"]["buffer_size"]) == (800, 5000)
     jobs = build_jobs(protocol, env, tc)
-    other = resolve_protocol("deep", overrides=["deep_config={mappo={num_envs=3}}"])
+    other = resolve_protocol("deep", overrides=["deep_config={mappo={num_envs=3,hidden=32}}"])
+    assert other[0].deep_config["mappo"] == {"num_envs": 3, "hidden": 32}
+    assert other[0].deep_config["qmix"] == {"buffer_size": 800}  # the preset's other rows stay
     changed = {j.method for j, k in zip(jobs, build_jobs(*other), strict=True) if j.key != k.key}
-    assert changed == {"mappo", "mappo_rl_only", "mappo_patch", "qmix"}  # the table replaced
+    assert changed == {"mappo"}
+    # a row of a deep method the protocol does not train is checked all the same
+    bogus = ['deep=["ippo"]', "deep_config={qmix={bogus=1}}"]
+    with pytest.raises(ValueError, match="^deep_config: qmix: 'bogus' is not a key of"):
+        build_jobs(*resolve_protocol("deep", overrides=bogus))
     # a narrower `deep` leaves the other methods' rows unused
     two = build_jobs(*resolve_protocol("deep", overrides=['deep=["ippo","mappo"]']))
     assert {j.method for j in two if j.kind == "train"} == {"hybrid", "ippo", "mappo"}
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        (
+            "deep_config={mappo={num_envs=16}}",
+            "deep_config: mappo: num_envs: a rollout of 16 worlds holds 563 MB of global states,"
+            " over the 160 MB limit (ppo.STATE_BUFFER_LIMIT); use num_envs <= 4",
+        ),
+        (
+            "deep_config={qmix={buffer_size=5000}}",
+            "deep_config: qmix: buffer_size: 5000 joint transitions take 712 MB, over the 128 MB"
+            " limit (iql.REPLAY_LIMIT); use buffer_size <= 898",
+        ),
+        (
+            "deep_config={iql={buffer_size=10000000}}",
+            "deep_config: iql: buffer_size: 10000000 transitions take",
+        ),
+    ],
+)
+def test_a_learner_over_its_memory_limits_is_refused_before_any_job(
+    override, message, tmp_path, capsys
+):
+    with pytest.raises(ValueError) as exc:
+        build_jobs(*resolve_protocol("deep", overrides=[override]))
+    assert str(exc.value).startswith(message)
+    out = tmp_path / "o"
+    assert main(["reproduce", "--preset", "deep", "--set", override, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"stigmarl: error: {message}") and err.count("\n") == 1
+    assert not out.exists()

@@ -13,7 +13,10 @@ loop, :func:`stigmarl.deep.qmix.train_factorised`). A learner module provides:
   training loop, checkpointing into ``out`` (:mod:`stigmarl.deep.checkpoints`);
 - ``build_network(manifest)``: the network a checkpoint's manifest describes, with freshly
   initialised weights, whose ``action_probs(obs, drone_ids)`` gives the policy (IQL's: the
-  one-hot of its greedy action, as QMIX's and VDN's).
+  one-hot of its greedy action, as QMIX's and VDN's);
+- optionally ``check_fits(method, env_config, config)``: a one-line ``ConfigError`` when a run
+  would break the learner's memory limits (MAPPO's, IQL's, QMIX's and VDN's), which its
+  training loop raises too; ``reproduce`` and studies call it before they plan any job.
 
 Loading, verifying and running a trained model is shared (:func:`load_model`,
 :class:`~stigmarl.deep.checkpoints.DeepModel`, :mod:`stigmarl.deep.rollout`). Nothing here

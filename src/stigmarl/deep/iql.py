@@ -71,6 +71,7 @@ from stigmarl.deep.ppo import (
     manifest_train_config,
 )
 from stigmarl.io import folder_lock
+from stigmarl.methods import get_method
 from stigmarl.seeding import stream
 
 torch = import_torch()
@@ -84,7 +85,10 @@ __all__ = [
     "ReplayBuffer",
     "TrainResult",
     "build_network",
+    "check_fits",
+    "check_replay",
     "epsilon",
+    "n_features",
     "train",
     "update_target",
 ]
@@ -281,6 +285,32 @@ class ReplayBuffer:
 
 
 # ---------------------------------------------------------------------- training
+def check_replay(train_config: Config, n_features: int) -> None:
+    """One-line :class:`ConfigError` unless a replay buffer of ``buffer_size`` transitions of
+    ``n_features`` fits :data:`REPLAY_LIMIT`."""
+    size = train_config.buffer_size
+    replay_bytes = ReplayBuffer.n_bytes(size, n_features)
+    if replay_bytes > REPLAY_LIMIT:
+        raise ConfigError(
+            f"buffer_size: {size} transitions take {replay_bytes / 1e6:.0f} MB, over "
+            f"the {REPLAY_LIMIT / 1e6:.0f} MB limit (iql.REPLAY_LIMIT); use buffer_size <= "
+            f"{REPLAY_LIMIT // ReplayBuffer.n_bytes(1, n_features)}"
+        )
+
+
+def n_features(method: str, config: EnvConfig) -> int:
+    """Features of one drone's observation of ``method`` on ``config``."""
+    from stigmarl.vector import vector_env
+
+    return vector_env(config, 1, get_method(method).features).n_features
+
+
+def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
+    """One-line :class:`ConfigError` unless a run fits the memory limits (its replay buffer:
+    :func:`check_replay`); what a protocol or study checks before it plans any job."""
+    check_replay(train_config, n_features(method, config))
+
+
 def train(
     method: str,
     seed: int,
@@ -314,13 +344,7 @@ def train(
     batch = T * M  # agent-steps per iteration
     iterations = -(-tc.total_steps // batch)
     total = iterations * batch
-    replay_bytes = ReplayBuffer.n_bytes(tc.buffer_size, F)
-    if replay_bytes > REPLAY_LIMIT:
-        raise ConfigError(
-            f"buffer_size: {tc.buffer_size} transitions take {replay_bytes / 1e6:.0f} MB, over "
-            f"the {REPLAY_LIMIT / 1e6:.0f} MB limit (iql.REPLAY_LIMIT); use buffer_size <= "
-            f"{REPLAY_LIMIT // ReplayBuffer.n_bytes(1, F)}"
-        )
+    check_replay(tc, F)
     fields_ = manifest_fields(row, seed, config, F, tc)
     q_net = build_network(fields_)
     target = build_network(fields_)

@@ -47,6 +47,7 @@ from stigmarl.deep.ppo import (
     PatchEncoder,
     SharedActor,
     TrainResult,
+    check_state_buffer,
     head,
     init_generator,
     layer,
@@ -64,6 +65,7 @@ __all__ = [
     "Config",
     "TrainResult",
     "build_network",
+    "check_fits",
     "train",
 ]
 
@@ -157,6 +159,13 @@ class CentralisedActorCritic(SharedActor):
         if self.input_net is not None:
             x = self.input_net(x)
         return self.value_head(torch.cat([z[row_of], x], dim=-1))[:, 0]
+
+
+def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
+    """One-line :class:`ConfigError` unless a run of ``train_config`` on ``config`` fits the
+    memory limits (its rollout's global states: :func:`~stigmarl.deep.ppo.check_state_buffer`);
+    what a protocol or study checks before it plans any job."""
+    check_state_buffer(config, train_config)
 
 
 def build_network(manifest: dict[str, Any]) -> CentralisedActorCritic:

@@ -43,6 +43,7 @@ from stigmarl.deep import TORCH_THREADS, import_torch
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep.curves import tensorboard_log
 from stigmarl.deep.rollout import sample_actions
+from stigmarl.env import STATE_CHANNELS
 from stigmarl.io import folder_lock
 from stigmarl.methods import Method, get_method
 from stigmarl.seeding import stream
@@ -53,6 +54,7 @@ nn = torch.nn
 __all__ = [
     "LOG_COLUMNS",
     "STATE_BUFFER_LIMIT",
+    "check_state_buffer",
     "Config",
     "PatchEncoder",
     "SharedActor",
@@ -368,6 +370,20 @@ def manifest_fields(
     }
 
 
+def check_state_buffer(config: EnvConfig, train_config: Config) -> None:
+    """One-line :class:`ConfigError` unless the global states of a rollout of ``num_envs``
+    worlds, which a critic on the state keeps for its update, fit
+    :data:`STATE_BUFFER_LIMIT`."""
+    B = train_config.num_envs
+    per_world = config.max_steps * len(STATE_CHANNELS) * config.height * config.width * 4
+    if B * per_world > STATE_BUFFER_LIMIT:
+        raise ConfigError(
+            f"num_envs: a rollout of {B} worlds holds {B * per_world / 1e6:.0f} MB of global "
+            f"states, over the {STATE_BUFFER_LIMIT / 1e6:.0f} MB limit "
+            f"(ppo.STATE_BUFFER_LIMIT); use num_envs <= {STATE_BUFFER_LIMIT // per_world}"
+        )
+
+
 def minibatches(
     rng: np.random.Generator, n_samples: int, n_minibatches: int, state_rows: torch.Tensor | None
 ) -> list[torch.Tensor]:
@@ -432,14 +448,8 @@ def train_learner(
     fields_ = manifest_fields(row, seed, config, F, tc)
     net = row.learner_module().build_network(fields_)
     state_shape = envs.state_space.shape[1:]  # (11, H, W)
-    state_bytes = T * B * math.prod(state_shape) * 4
-    if net.uses_state and state_bytes > STATE_BUFFER_LIMIT:
-        fit = STATE_BUFFER_LIMIT // (state_bytes // B)
-        raise ConfigError(
-            f"num_envs: a rollout of {B} worlds holds {state_bytes / 1e6:.0f} MB of global "
-            f"states, over the {STATE_BUFFER_LIMIT / 1e6:.0f} MB limit "
-            f"(ppo.STATE_BUFFER_LIMIT); use num_envs <= {fit}"
-        )
+    if net.uses_state:
+        check_state_buffer(config, tc)
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.learning_rate, eps=1e-5)
     with folder_lock(out):
         manifest, log = ckpt.start_run(out, fields_, resume, force)

@@ -74,7 +74,14 @@ from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep import import_torch, iql
 from stigmarl.deep.curves import tensorboard_log
-from stigmarl.deep.iql import LOG_COLUMNS, REPLAY_LIMIT, QNetwork, epsilon, update_target
+from stigmarl.deep.iql import (
+    LOG_COLUMNS,
+    REPLAY_LIMIT,
+    QNetwork,
+    epsilon,
+    n_features,
+    update_target,
+)
 from stigmarl.deep.mappo import state_conv
 from stigmarl.deep.ppo import (
     TrainResult,
@@ -84,6 +91,7 @@ from stigmarl.deep.ppo import (
     manifest_fields,
     manifest_train_config,
 )
+from stigmarl.env import STATE_CHANNELS
 from stigmarl.io import folder_lock
 from stigmarl.seeding import stream
 
@@ -101,6 +109,8 @@ __all__ = [
     "VDNMixer",
     "build_factorised",
     "build_network",
+    "check_fits",
+    "check_joint_replay",
     "train",
     "train_factorised",
 ]
@@ -358,6 +368,33 @@ def train(
     )
 
 
+def check_joint_replay(
+    train_config: FactorisedConfig, n_drones: int, n_features: int, state_size: int
+) -> None:
+    """One-line :class:`ConfigError` unless a joint replay buffer of ``buffer_size``
+    world-steps (``state_size`` floats a state, 0 for VDN) fits :data:`~stigmarl.deep.iql.
+    REPLAY_LIMIT`."""
+    size = train_config.buffer_size
+    replay_bytes = JointReplayBuffer.n_bytes(size, n_drones, n_features, state_size)
+    if replay_bytes > REPLAY_LIMIT:
+        per = JointReplayBuffer.n_bytes(1, n_drones, n_features, state_size)
+        raise ConfigError(
+            f"buffer_size: {size} joint transitions take {replay_bytes / 1e6:.0f} MB, "
+            f"over the {REPLAY_LIMIT / 1e6:.0f} MB limit (iql.REPLAY_LIMIT); use buffer_size "
+            f"<= {REPLAY_LIMIT // per}"
+        )
+
+
+def check_fits(method: str, config: EnvConfig, train_config: FactorisedConfig) -> None:
+    """One-line :class:`ConfigError` unless a run fits the memory limits (its joint replay
+    buffer: :func:`check_joint_replay`; QMIX's holds the states before and after each step);
+    what a protocol or study checks before it plans any job."""
+    with_states = type(train_config).mixer == "qmix"
+    state_size = len(STATE_CHANNELS) * config.height * config.width if with_states else 0
+    F = n_features(method, config)
+    check_joint_replay(train_config, config.n_drones, F, state_size)
+
+
 def train_factorised(
     learner: str,
     method: str,
@@ -397,14 +434,7 @@ def train_factorised(
     uses_state = type(tc).mixer == "qmix"
     state_shape = envs.state_space.shape[1:] if uses_state else None
     state_size = int(np.prod(state_shape)) if uses_state else 0
-    replay_bytes = JointReplayBuffer.n_bytes(tc.buffer_size, N, F, state_size)
-    if replay_bytes > REPLAY_LIMIT:
-        per = JointReplayBuffer.n_bytes(1, N, F, state_size)
-        raise ConfigError(
-            f"buffer_size: {tc.buffer_size} joint transitions take {replay_bytes / 1e6:.0f} MB, "
-            f"over the {REPLAY_LIMIT / 1e6:.0f} MB limit (iql.REPLAY_LIMIT); use buffer_size "
-            f"<= {REPLAY_LIMIT // per}"
-        )
+    check_joint_replay(tc, N, F, state_size)
     module = row.learner_module()
     fields_ = manifest_fields(row, seed, config, F, tc)
     net = module.build_network(fields_)

@@ -22,10 +22,12 @@ from stigmarl.deep.qmix import (
     QMixNetwork,
     TrainResult,
     build_factorised,
+    check_fits,
     train_factorised,
 )
 
-__all__ = ["LOG_COLUMNS", "Config", "TrainResult", "build_network", "train"]
+__all__ = ["LOG_COLUMNS", "Config", "TrainResult", "build_network", "check_fits", "train"]
+# check_fits: QMIX's, which reads the mixer off the config (VDN's replay holds no states)
 
 
 @dataclass(frozen=True)
