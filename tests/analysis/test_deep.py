@@ -140,6 +140,9 @@ def test_write_deep_writes_the_tables_and_figure_and_removes_them_without_deep_r
     assert [r["method"] for r in rows] == ["frontier", "hybrid", "ippo", "mappo", "mappo_patch"]
     assert float(rows[3]["coverage_pct_mean_pooled"]) == 65.0
     assert blocks[0].text.startswith("Deep learners beside")
+    # deep runs without training logs: no figure, and none left from the run before
+    assert write_deep(tmp_path, scene_records(), {})[1] == paths[:2]
+    assert not (tmp_path / "figures" / "deep_learning_curves.png").exists()
     # the same folder with a run of no deep method: every deep file goes
     recs = [r for r in scene_records() if r["method"] in ("frontier", "hybrid")]
     assert write_deep(tmp_path, recs, {}) == ([], [])

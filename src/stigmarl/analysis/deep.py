@@ -247,7 +247,8 @@ def deep_blocks(rows: Sequence[dict], welch_rows: Sequence[dict], logs: DeepLogs
             "the other methods, global comm, sampling its policy. “Pooled” is the mean ± sample "
             "std over all runs, “across seeds” that of the per-seed means. The team return "
             "(the reward the learners maximise, SPEC §7, summed over the drones and steps) "
-            "is not the coverage: a method may rank differently on the two."
+            "is not the coverage: a method may rank differently on the two. A run that finds no "
+            "victim counts `max_steps` as its time to the first victim (as in Table 4)."
         ),
     ]
     if logs:
@@ -319,7 +320,10 @@ def write_deep(
     ]
     blocks = deep_blocks(rows, welch_rows, logs)
     fig = deep_curves_figure(logs)
-    if fig is not None:
+    if fig is None:  # (no training logs: an earlier run's figure must not stay)
+        for ext in ("png", "svg"):
+            (out / "figures" / f"{FIGURE}.{ext}").unlink(missing_ok=True)
+    else:
         png, svg = render_figure(fig)
         fig.clear()
         paths += [

@@ -9,7 +9,8 @@ give byte-identical PNG and SVG files.
 
 Conventions: bands and error bars are ± 1 sample std (``ddof=1``) and are left out where the
 std is undefined (a single seed or run). The paper's values, where it gives them, are drawn
-as black diamonds for comparison.
+as black diamonds for comparison. (The deep learners' learning curves, which no paper figure
+has, show a 95 % Student-t CI of the seeds' mean instead: :mod:`stigmarl.analysis.deep`.)
 """
 
 from __future__ import annotations

@@ -77,10 +77,11 @@ class Protocol:
     deep_steps: int = 2_000_000
     """Agent-steps (drone transitions) each deep method trains on, per seed (its learner's
     ``total_steps``, rounded up to whole iterations)."""
-    deep_config: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    deep_config: Mapping[str, Mapping[str, Any]] = field(default_factory=dict, hash=False)
     """Learner keys of a deep method that differ from its learner's defaults, by method, e.g.
-    ``{"mappo": {"num_envs": 4}}`` (a TOML table ``[deep_config.mappo]``); those of a deep
-    method not in ``deep`` are unused."""
+    ``{"mappo": {"num_envs": 4}}`` (a TOML table ``[deep_config.mappo]``), each method's keys
+    set on top of the preset's (:func:`merge_deep_config`); a deep method not in ``deep`` may
+    have a row, checked all the same (:func:`build_jobs`)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.env_preset, str) or self.env_preset not in PRESETS:
@@ -149,6 +150,15 @@ def check_deep_config(
         if "total_steps" in values:
             raise ConfigError(f"deep_config: {method}: set the budget with deep_steps")
     return {m: dict(v) for m, v in value.items()}
+
+
+def merge_deep_config(base: Mapping[str, Any], given: Any) -> Any:
+    """``given`` learner keys by deep method on top of ``base``'s, method by method (a preset's
+    other keys and methods stay); ``given`` as it is when it is not a table of tables (for
+    :func:`check_deep_config` to refuse)."""
+    if not isinstance(given, Mapping) or not all(isinstance(v, Mapping) for v in given.values()):
+        return given
+    return {**base, **{m: {**base.get(m, {}), **v} for m, v in given.items()}}
 
 
 MAX_DEEP_STEPS = 10**10
@@ -227,11 +237,17 @@ def resolve_protocol(
     if preset not in PROTOCOLS:
         raise ConfigError(f"preset: unknown preset {preset!r} (choose from {', '.join(PROTOCOLS)})")
     values: dict[str, Any] = {}
-    if config_file is not None:
-        values.update(load_config(config_file))
-    if overrides:
-        values.update(overrides if isinstance(overrides, Mapping) else parse_overrides(overrides))
     proto_vals = dict(PROTOCOLS[preset])
+    sources = [load_config(config_file)] if config_file is not None else []
+    if overrides:
+        sources.append(overrides if isinstance(overrides, Mapping) else parse_overrides(overrides))
+    for source in sources:
+        values.update(source)
+        if "deep_config" in source:  # each method's keys on top of the earlier ones
+            proto_vals["deep_config"] = merge_deep_config(
+                proto_vals.get("deep_config", {}), source["deep_config"]
+            )
+            values.pop("deep_config")
     train_vals: dict[str, Any] = {}
     env_vals: dict[str, Any] = {}
     if "preset" in values:
@@ -304,6 +320,8 @@ def _key(spec: Mapping[str, Any]) -> str:
 
 def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[Job]:
     """Every job of the protocol, training jobs first, in a fixed order."""
+    for method, values in protocol.deep_config.items():  # (also the rows of untrained ones)
+        deep_train_config(method, protocol.deep_steps, values)
     trained = (*protocol.learned, *protocol.deep)
     evals = [(m, Comm("global")) for m in (*protocol.rules, *trained)]
     evals += [(m, Comm("local", d)) for m in protocol.dropout_methods for d in protocol.dropouts]
@@ -321,11 +339,17 @@ def build_jobs(protocol: Protocol, env: EnvConfig, train: TrainConfig) -> list[J
 
 
 def deep_train_config(
-    method: str, total_steps: int, values: Mapping[str, Any] | None = None
+    method: str,
+    total_steps: int,
+    values: Mapping[str, Any] | None = None,
+    env: EnvConfig | None = None,
 ) -> dict[str, Any]:
     """The hyper-parameters a deep ``method`` trains with in a protocol: its learner's
     ``Config`` defaults with ``values`` and ``total_steps`` (imports torch; one line when it
-    is missing, or for a key or value the learner refuses, named with the method)."""
+    is missing, or for a key or value the learner refuses, named with the method). With
+    ``env``, also the learner's memory limits on that world (its ``check_fits``, when it has
+    one: MAPPO's global states, IQL's, QMIX's and VDN's replay), so that a protocol or study
+    that would fail there is refused before any job runs."""
     learner = get_method(method).learner_module()
     values = dict(values or {})
     unknown = [k for k in values if k not in learner.Config.keys()]
@@ -334,9 +358,13 @@ def deep_train_config(
             f"deep_config: {method}: {unknown[0]!r} is not a key of {get_method(method).learner}"
         )
     try:
-        return learner.Config(**values, total_steps=total_steps).to_dict()
+        config = learner.Config(**values, total_steps=total_steps)
+        check_fits = getattr(learner, "check_fits", None)
+        if env is not None and check_fits is not None:
+            check_fits(method, env, config)
     except ConfigError as exc:
         raise ConfigError(f"deep_config: {method}: {exc}") from None
+    return config.to_dict()
 
 
 def plan_jobs(
@@ -377,7 +405,7 @@ def plan_jobs(
     train_key: dict[tuple[str, int], str] = {}
     for method in learned:
         if get_method(method).deep:
-            hyper = deep_train_config(method, deep_steps, (deep_config or {}).get(method))
+            hyper = deep_train_config(method, deep_steps, (deep_config or {}).get(method), env)
         else:
             hyper = train.to_dict()
         for seed in range(seeds):
