@@ -97,7 +97,14 @@ CAPTION = (
     "summed rewards of all drones) against agent-steps, mean and 95 % CI (Student t) over "
     "training seeds."
 )
-_FILES = ("tables/deep.csv", "tables/deep_welch.csv", f"figures/{FIGURE}.png")
+_FIGURE_FILES = (f"figures/{FIGURE}.png", f"figures/{FIGURE}.svg")
+_FILES = ("tables/deep.csv", "tables/deep_welch.csv", *_FIGURE_FILES)
+
+
+def _remove(out: Path, names: Sequence[str]) -> None:
+    """Delete the files ``names`` under ``out`` that exist (outputs of an earlier run)."""
+    for name in names:
+        (out / name).unlink(missing_ok=True)
 
 
 def _deep_present(records: Sequence[dict]) -> list[str]:
@@ -308,8 +315,7 @@ def write_deep(
     out = Path(out_dir)
     rows = deep_rows(records)
     if not rows:
-        for name in (*_FILES, f"figures/{FIGURE}.svg"):
-            (out / name).unlink(missing_ok=True)
+        _remove(out, _FILES)
         return [], []
     welch_rows = deep_welch_rows(records, seed=seed)
     paths = [
@@ -321,8 +327,7 @@ def write_deep(
     blocks = deep_blocks(rows, welch_rows, logs)
     fig = deep_curves_figure(logs)
     if fig is None:  # (no training logs: an earlier run's figure must not stay)
-        for ext in ("png", "svg"):
-            (out / "figures" / f"{FIGURE}.{ext}").unlink(missing_ok=True)
+        _remove(out, _FIGURE_FILES)
     else:
         png, svg = render_figure(fig)
         fig.clear()
