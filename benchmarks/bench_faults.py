@@ -6,7 +6,8 @@ interleaved rounds so that the host's drift hits every variant alike, and prints
 variant's median and its ratio to the baseline measured in the same rounds (the target:
 within 2x). A model that fails drones makes an episode cheaper (a failed drone does nothing).
 Run: ``.venv/bin/python benchmarks/bench_faults.py [--preset paper|large] [--episodes N]
-[--rounds R]``.
+[--rounds R] [--variants "delay 5 steps,corruption 0.01"]`` (``--variants``: some of them,
+the baseline always).
 """
 
 from __future__ import annotations
@@ -52,15 +53,19 @@ VARIANTS = {
 
 
 def fault_costs(
-    preset_name: str, episodes: int, rounds: int, method: str = "stigmergy"
+    preset_name: str,
+    episodes: int,
+    rounds: int,
+    method: str = "stigmergy",
+    names: tuple[str, ...] = tuple(VARIANTS),
 ) -> dict[str, float]:
-    """Median seconds of an episode of each of ``VARIANTS`` (``episodes`` maps, ``rounds``
-    interleaved rounds, after a warm-up episode of each)."""
+    """Median seconds of an episode of each of the ``VARIANTS`` ``names`` (``episodes``
+    maps, ``rounds`` interleaved rounds, after a warm-up episode of each)."""
     base = preset(preset_name)
     comm = Comm("local", 0.25)
     plain = Comm("local", 0.0)  # (another link model than iid takes no dropout)
     worlds = [generate_world(base, stream(0, "eval_maps", k)) for k in range(episodes)]
-    configs = {name: base.replace(**keys) for name, keys in VARIANTS.items()}
+    configs = {name: base.replace(**VARIANTS[name]) for name in names}
     comms = {name: comm if cfg.link_model == "iid" else plain for name, cfg in configs.items()}
     params = {name: pack(cfg, "hybrid", comms[name]) for name, cfg in configs.items()}
 
@@ -78,12 +83,12 @@ def fault_costs(
         )
         return time.perf_counter() - t0
 
-    for name in VARIANTS:  # warm-up (compile or load the cache)
+    for name in names:  # warm-up (compile or load the cache)
         episode(name, 0)
-    times: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    times: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(rounds):
         for k in range(episodes):
-            for name in VARIANTS:
+            for name in names:
                 times[name].append(episode(name, k))
     return {name: float(np.median(t)) for name, t in times.items()}
 
@@ -105,7 +110,15 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4, help="episodes per variant per round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--method", default="stigmergy")
+    ap.add_argument("--variants", help="comma-separated variant names (default: all)")
     args = ap.parse_args()
+    names = tuple(VARIANTS)
+    if args.variants:
+        asked = set(args.variants.split(","))
+        if asked - set(VARIANTS):
+            unknown = ", ".join(sorted(asked - set(VARIANTS)))
+            ap.error(f"--variants: unknown {unknown}; known: {', '.join(VARIANTS)}")
+        names = (BASELINE, *(v for v in VARIANTS if v in asked and v != BASELINE))
     base = preset(args.preset)
     print(
         f"stigmarl {stigmarl.__version__} | Python {platform.python_version()} | "
@@ -113,7 +126,7 @@ def main() -> None:
         f"({base.height}x{base.width}, {base.n_drones} drones, {base.max_steps} steps), "
         f"{args.method}, {Comm('local', 0.25)}"
     )
-    print_costs(fault_costs(args.preset, args.episodes, args.rounds, args.method))
+    print_costs(fault_costs(args.preset, args.episodes, args.rounds, args.method, names))
 
 
 if __name__ == "__main__":

@@ -1023,7 +1023,9 @@ def test_sent_maps_count_in_the_memory_estimate(keys, kept) -> None:
     st_ = new_state(pack(cfg, comm="local").kernel, world, np.zeros(4))
     assert st_.sent.shape[0] == kept
     got = memory_estimate(cfg, local=True)["sent maps"]
-    assert got == st_.sent.nbytes + st_.sent_max.nbytes + st_.ages.nbytes
+    arrays = (st_.sent, st_.sent_in, st_.sent_max, st_.ages, st_.corrupt_at)
+    assert got == sum(a.nbytes for a in arrays)
+    assert st_.bufs.shape[0] == max(2, kept)  # (the fields of the last `kept` steps)
     assert memory_estimate(cfg, local=False)["sent maps"] == 0  # (global comm: none)
 
 

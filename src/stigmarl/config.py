@@ -565,6 +565,15 @@ def sent_maps_kept(cfg: EnvConfig, local: bool = True) -> int:
     return cfg.comm_delay + cfg.comm_delay_jitter + 1
 
 
+def field_buffers(kept: int) -> int:
+    """Pheromone field buffers of an episode's state (``State.bufs``) with ``kept`` sent maps
+    a drone (:func:`sent_maps_kept`): the current and the next fields, and at least
+    ``kept``, so that the fields of each of the last ``kept`` steps stay where they were
+    written (the fields of step ``s`` are overwritten at step ``s + buffers``): a drone
+    without links at a step sent its fields as they are, read there, not copied."""
+    return max(2, kept)
+
+
 def memory_estimate(
     cfg: EnvConfig, *, local: bool = False, q_tables: int = 0, trace: bool = False
 ) -> dict[str, int]:
@@ -586,9 +595,10 @@ def memory_estimate(
     maps = n if local else 1
     kept = sent_maps_kept(cfg, local)
     return {
-        # State.bufs (current and next fields) and State.delta: 3 maps of 4 float64 layers;
-        # in local comm one more, the merge's work map (State.merge_work)
-        "pheromone maps": (3 * maps + local) * N_LAYERS * cells * _F64,
+        # State.bufs (field_buffers: the current and next fields, more with sent maps kept)
+        # and State.delta: maps of 4 float64 layers; in local comm one more, the merge's work
+        # map (State.merge_work)
+        "pheromone maps": ((field_buffers(kept) + 1) * maps + local) * N_LAYERS * cells * _F64,
         # kinds (int8), victim_at and cover_step (int64); with false alarms their steps
         "grid arrays": cells * (1 + (3 if cfg.false_alarm_rate > 0 else 2) * _F64),
         # links (bool) and link draws (float64) per pair, with Gilbert-Elliott links a second
@@ -597,9 +607,15 @@ def memory_estimate(
         "drone arrays": n * n
         + n * (n - 1) // 2 * (_F64 + (_F64 + 1 if cfg.link_model == "gilbert_elliott" else 0))
         + n * 64 * _F64,
-        # the maps the drones sent at the last steps (State.sent), their layer maxima and the
-        # ages of the messages merged (State.ages)
-        "sent maps": (kept * n * N_LAYERS * (cells + 1) + (n * n if kept else 0)) * _F64,
+        # the maps the drones sent at the last steps (State.sent), where each is
+        # (State.sent_in), their layer maxima, the ages of the messages merged (State.ages)
+        # and with map corruption the corrupted cells of a message (State.corrupt_at)
+        "sent maps": (
+            kept * n * (N_LAYERS * (cells + 1) + 1)
+            + (n * n if kept else 0)
+            + (N_LAYERS * cells if local and cfg.map_corruption > 0 else 0)
+        )
+        * _F64,
         "coverage curve": cfg.max_steps * _F64,
         # Q values (float64 per action) and the touched flag of every state
         "Q-tables": q_tables * _q_states(cfg) * (len(ACTION_NAMES) * _F64 + 1),

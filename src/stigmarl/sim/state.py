@@ -1,9 +1,9 @@
 """The episode state: one NamedTuple of arrays that every compiled kernel reads and updates.
 
 The tuple itself never changes during an episode; the arrays in it are updated in place. The
-pheromone fields live in a pair of buffers, ``bufs[cur[0]]`` being the current one:
-:func:`~stigmarl.sim.step.post_move` writes the next fields into the other buffer and flips
-``cur`` itself, so no caller swaps anything.
+pheromone fields live in a ring of buffers (a pair, or more with message delay), ``bufs[cur[0]]``
+being the current one: :func:`~stigmarl.sim.step.post_move` writes the next fields into the
+next buffer and moves ``cur`` on itself, so no caller swaps anything.
 
 numba passes a NamedTuple by value, field by field: cheap inside compiled code, where calls are
 inlined, but each call from Python unboxes every field and each call through a function
@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit, typeof, types
 from numba.experimental import structref
 
-from stigmarl.config import preset
+from stigmarl.config import field_buffers, preset
 from stigmarl.sim.maps import OBSTACLE, World
 from stigmarl.sim.params import (
     LINK_GILBERT_ELLIOTT,
@@ -71,7 +71,8 @@ class State(NamedTuple):
     cover_step: np.ndarray  # (H, W) int64 step a cell was first sensed, -1 not yet
     detect_step: np.ndarray  # (V,) int64 step a victim was first detected, -1 not yet
     counters: np.ndarray  # (3,) int64 covered cells, detected victims, free cells (C_*)
-    bufs: np.ndarray  # (2, M, 4, H, W) float64 pheromone fields: current and next
+    bufs: np.ndarray  # (B, M, 4, H, W) float64 pheromone fields: the current ones, the next
+    # ones, and with sent maps kept those of the last steps (B = config.field_buffers)
     cur: np.ndarray  # (1,) int64 which of bufs holds the current fields
     delta: np.ndarray  # (M, 4, H, W) float64 deposits of this step (zero elsewhere)
     link_u: np.ndarray  # (P,) float64 this step's link draws, one per pair i < j
@@ -93,11 +94,16 @@ class State(NamedTuple):
     working: np.ndarray  # (N,) bool the drone has not failed
     alarm_step: np.ndarray  # (H, W) int64 last step a false alarm was raised, -1 never
     # ((0, 0) when false_alarm_rate is 0)
-    sent: np.ndarray  # (K, N, 4, H, W) float64 ring of the maps sent at the last K steps,
-    # step t in slot t % K (K = KernelParams.sent_kept; (0, 0, 0, 0, 0) when 0)
+    sent: np.ndarray  # (K, N, 4, H, W) float64 ring of the maps sent at the last K steps by
+    # drones that merged (step t in slot t % K; K = KernelParams.sent_kept; (0, 0, 0, 0, 0)
+    # when 0): a drone without links sent its fields, kept in bufs, so it is not copied
+    sent_in: np.ndarray  # (K, N) int64 where slot t % K's message of drone j is: -1 in sent,
+    # else the index of the bufs holding it
     sent_max: np.ndarray  # (K, N, 4) float64 each sent map's layer maxima
     ages: np.ndarray  # (N, N) int64 age (steps) of the message i merged from j at the last
     # step, -1 none ((0, 0) when K is 0)
+    corrupt_at: np.ndarray  # (4 H W,) int64 the corrupted cells of one message ((0,) without
+    # map corruption)
 
 
 @njit(cache=True, inline="always")
@@ -129,7 +135,7 @@ def new_state(
         cover_step=np.full((h, w), -1, dtype=np.int64),
         detect_step=np.full(world.victims.shape[0], -1, dtype=np.int64),
         counters=counters,
-        bufs=np.zeros((2, n_maps, N_LAYERS, h, w)),
+        bufs=np.zeros((field_buffers(p.sent_kept), n_maps, N_LAYERS, h, w)),
         cur=np.zeros(1, dtype=np.int64),
         delta=np.zeros((n_maps, N_LAYERS, h, w)),
         link_u=np.zeros(n * (n - 1) // 2),
@@ -155,8 +161,12 @@ def new_state(
         working=np.ones(n, dtype=np.bool_),
         alarm_step=np.full((h, w) if p.false_alarm_rate > 0 else (0, 0), -1, dtype=np.int64),
         sent=np.zeros((p.sent_kept, n if p.sent_kept else 0, N_LAYERS, h, w)),
+        sent_in=np.full((p.sent_kept, n), -1, dtype=np.int64),
         sent_max=np.zeros((p.sent_kept, n, N_LAYERS)),
         ages=np.full((n, n) if p.sent_kept else (0, 0), -1, dtype=np.int64),
+        corrupt_at=np.zeros(
+            N_LAYERS * h * w if p.local and p.map_corruption > 0 else 0, dtype=np.int64
+        ),
     )
 
 

@@ -324,24 +324,42 @@ def _links(st: State, p: KernelParams) -> None:
 
 
 @njit(cache=True)
-def merge_messages(st: State, p: KernelParams, t: int, maps: np.ndarray) -> None:
+def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
     """The local max-merge with message delay or map corruption on (``p.sent_kept > 0``),
-    in place; the reference's module docstring gives the draws.
+    in place on the fields ``st.bufs[slot_now]``; the reference's module docstring gives the
+    draws.
 
-    Each drone's map as it is sent this step (after the update, before the merge) goes into
-    its ring slot ``t % K`` (under corruption with its layer maxima). Then each drone ``i``
-    merges, for each drone ``j`` linked to it in drone order, the message ``j`` sent ``age =
-    comm_delay + U{0..comm_delay_jitter}`` steps ago (one ``delay_jitter`` draw when the
-    jitter is on; a slot from before the start is still zero: the empty map), with each cell
-    corrupted with probability ``map_corruption``: the cells between corrupted ones come from
-    geometric gap draws over the message's ``4 H W`` cells (layer-major, all four layers
-    whatever ``p.live_layers`` is, so the draws do not depend on it), one gap draw and then
-    one value draw per corrupted cell, its value ``v * (the layer's maximum in the sent
-    map)``. The
+    Each drone's map as it is sent this step (after the update, before the merge) is kept
+    for ring slot ``t % K``: a drone with links this step merges, so its map is first copied
+    into ``st.sent`` (with corruption on, with its layer maxima); a drone without links
+    merges nothing, so its fields are its sent map, read where they are (``st.bufs`` keeps
+    the fields of the last ``K`` steps, :func:`~stigmarl.config.field_buffers`), and only
+    its layer maxima are kept, when a later step may read its message (``K > 1``).
+    ``st.sent_in`` says where each message is. Then each drone ``i`` merges, for each drone
+    ``j`` linked to it in drone order, the message ``j`` sent ``age = comm_delay +
+    U{0..comm_delay_jitter}`` steps ago (one ``delay_jitter`` draw when the jitter is on; a
+    message from before the start is the empty map), with each cell corrupted with
+    probability ``map_corruption``: the cells between corrupted ones come from geometric gap
+    draws over the message's ``4 H W`` cells (layer-major, all four layers whatever
+    ``p.live_layers`` is, so the draws do not depend on it), one gap draw and then one value
+    draw per corrupted cell, its value ``v * (the layer's maximum in the sent map)``. The
     maximum over the messages is exact, so the order of the messages changes no bit. No two
     maps are known equal after this merge (``merge_ids[1]`` is -1: :func:`diffuse_shared`
     updates every map).
+
+    Two things pay, against copying every sent map into ``st.sent`` and merging a corrupted
+    message segment by segment between its draws (``359f357``'s form), on one state at the
+    end of a ``large`` local ``stigmergy`` episode (dropout 0.25, same process, 4
+    alternating rounds of 20 calls, busy host): leaving the maps of drones without links
+    where they are (no copy for about half the drones) and, under corruption, drawing a
+    message's corrupted cells first and merging it in one loop, then writing those cells'
+    values over. Delay 5 (15 drones linked, 16 links): 1.53-1.67 -> 0.77-0.80 ms a call;
+    corruption 0.01 (28 linked, 42 links): 3.15-3.40 -> 1.83-1.98 ms. Whole episodes
+    (``benchmarks/bench_faults.py --preset large``, 2 episodes, 2 rounds alternating the two
+    trees' processes): delay 5 3.81-4.11 -> 3.04-3.15 s, corruption 4.86-5.33 -> 3.69-4.22
+    s, every model 4.20-4.67 -> 3.38-3.49 s.
     """
+    maps = st.bufs[slot_now]
     n, n_layers, h, w = maps.shape
     hw = h * w
     live = p.live_layers * hw
@@ -352,16 +370,23 @@ def merge_messages(st: State, p: KernelParams, t: int, maps: np.ndarray) -> None
     slot = t % kept
     corrupt = p.map_corruption
     for j in range(n):  # this step's messages (and their layer maxima, read by corruption)
+        merges = False
+        for i in range(n):
+            merges = merges or (i != j and st.links[j, i])
+        st.sent_in[slot, j] = -1 if merges else slot_now
         mine = flat[j]
-        ring = sent[slot, j]
-        for q in range(live):
-            ring[q] = mine[q]
-        if corrupt > 0.0:
+        if merges:
+            ring = sent[slot, j]
+            for q in range(live):
+                ring[q] = mine[q]
+        if corrupt > 0.0 and (merges or kept > 1):
             for k in range(p.live_layers):
                 top = 0.0
                 for q in range(k * hw, (k + 1) * hw):
                     top = mine[q] if mine[q] > top else top
                 st.sent_max[slot, j, k] = top
+    all_bufs = st.bufs.reshape(st.bufs.shape[0], n, size)
+    work = st.merge_work
     log_keep = math.log1p(-corrupt) if 0.0 < corrupt < 1.0 else 0.0
     jitter_rng = st.fault_rng[F_DELAY_JITTER]
     corrupt_rng = st.fault_rng[F_CORRUPTION]
@@ -376,24 +401,32 @@ def merge_messages(st: State, p: KernelParams, t: int, maps: np.ndarray) -> None
             if p.delay_jitter > 0:
                 age += int(next_double(jitter_rng) * (p.delay_jitter + 1))
             st.ages[i, j] = age
+            empty = age > t  # (sent before the start: the empty map, its draws still made)
             old = (t - age) % kept
-            msg = sent[old, j]
-            start = 0
-            while True:  # (the cells past ``live``: their draws, nothing computed)
-                end = size  # the next corrupted cell (size: none)
-                if corrupt > 0.0:
+            where = st.sent_in[old, j]
+            msg = sent[old, j] if where < 0 else all_bufs[where, j]
+            n_bad = 0  # the corrupted live cells, and what each ends as: in corrupt_at, work
+            if corrupt > 0.0:
+                top = st.sent_max[old, j]
+                q = 0
+                while True:  # one gap draw, then one value draw per corrupted cell
                     u = next_double(corrupt_rng)
                     gap = math.log(1.0 - u) / log_keep if corrupt < 1.0 else 0.0  # >= 0
-                    end = start + int(gap) if gap < size - start else size
-                for q in range(start, min(end, live)):
+                    if gap >= size - q:
+                        break
+                    q += int(gap)
+                    y = next_double(corrupt_rng) * (0.0 if empty else top[q // hw])
+                    if q < live:
+                        st.corrupt_at[n_bad] = q
+                        work[n_bad] = y if y > mine[q] else mine[q]
+                        n_bad += 1
+                    q += 1
+            if not empty:
+                for q in range(live):
                     y = msg[q]
                     mine[q] = y if y > mine[q] else mine[q]
-                if end >= size:
-                    break
-                y = next_double(corrupt_rng) * st.sent_max[old, j, end // hw]
-                if end < live:
-                    mine[end] = y if y > mine[end] else mine[end]
-                start = end + 1
+                for b in range(n_bad):  # (a corrupted cell: its drawn value, not the sent one)
+                    mine[st.corrupt_at[b]] = work[b]
 
 
 @njit(cache=True, inline="always")
@@ -471,8 +504,9 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     """
     n = st.pos.shape[0]
     c = st.cur[0]
+    c_next = (c + 1) % st.bufs.shape[0]
     fields = st.bufs[c]
-    nxt = st.bufs[1 - c]
+    nxt = st.bufs[c_next]
     live = p.live_layers
     # Eq. (1) first (it reads only the old fields), then the deposits: straight into the new
     # fields for a drone that alone deposits on its window's cells (always in local comm:
@@ -500,11 +534,11 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
             tgt[m, COMM, st.pos[i, 0], st.pos[i, 1]] += share
     _apply_deposits(st, p, nxt, direct)
     if p.local and p.sent_kept > 0:
-        merge_messages(st, p, t, nxt)
+        merge_messages(st, p, t, c_next)
     elif p.local:
         windows = (st.pos, p.sensing_radius, live)
         merge_local(nxt, fields, st.links, windows, st.merge_work, st.merge_ids)
-    st.cur[0] = 1 - c
+    st.cur[0] = c_next
     if p.observe != OBSERVE_NONE:
         observe(st, p, t)
 
