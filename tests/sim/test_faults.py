@@ -513,15 +513,19 @@ def test_delay_and_corruption_need_local_comm() -> None:
 
 
 DELAY_AND_CORRUPTION = {"comm_delay": 2, "comm_delay_jitter": 2, "map_corruption": 0.03}
+CORRUPTION_ALONE = {"map_corruption": 0.03}  # (one sent map kept: this step's messages only)
 
 
+@pytest.mark.parametrize("keys", [DELAY_AND_CORRUPTION, CORRUPTION_ALONE])
 @pytest.mark.parametrize("link_model", ["iid", "gilbert_elliott"])
 @pytest.mark.parametrize(("preset_name", "seed"), [("smoke", 0), ("paper", 1)])
-def test_compiled_equals_reference_with_delay_and_corruption(link_model, preset_name, seed) -> None:
+def test_compiled_equals_reference_with_delay_and_corruption(
+    link_model, preset_name, seed, keys
+) -> None:
     from stigmarl.sim.engine import Engine
     from tests.sim.test_engine_reference import assert_same_metrics, assert_same_state
 
-    cfg = preset(preset_name).replace(link_model=link_model, **DELAY_AND_CORRUPTION, **EVERY_MODEL)
+    cfg = preset(preset_name).replace(link_model=link_model, **keys, **EVERY_MODEL)
     if preset_name == "paper":
         cfg = cfg.replace(max_steps=60)
     world = generate_world(cfg, np.random.default_rng(seed))
@@ -539,7 +543,7 @@ def test_compiled_equals_reference_with_delay_and_corruption(link_model, preset_
         np.testing.assert_array_equal(fast.ages, ref.ages)
         oldest = max(oldest, int(fast.ages.max()))
     assert_same_metrics(fast.metrics(), ref.metrics())
-    assert oldest == 4  # (comm_delay + comm_delay_jitter)
+    assert oldest == cfg.comm_delay + cfg.comm_delay_jitter
 
 
 @pytest.mark.parametrize("method", ["random", "stigmergy", "hybrid"])

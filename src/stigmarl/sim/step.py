@@ -330,34 +330,33 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
     draws.
 
     Each drone's map as it is sent this step (after the update, before the merge) is kept
-    for ring slot ``t % K``: a drone with links this step merges, so its map is first copied
-    into ``st.sent`` (with corruption on, with its layer maxima); a drone without links
+    for ring slot ``t % K``, with its layer maxima under corruption. A drone without links
     merges nothing, so its fields are its sent map, read where they are (``st.bufs`` keeps
-    the fields of the last ``K`` steps, :func:`~stigmarl.config.field_buffers`), and only
-    its layer maxima are kept, when a later step may read its message (``K > 1``).
-    ``st.sent_in`` says where each message is. Then each drone ``i`` merges, for each drone
-    ``j`` linked to it in drone order, the message ``j`` sent ``age = comm_delay +
-    U{0..comm_delay_jitter}`` steps ago (one ``delay_jitter`` draw when the jitter is on; a
-    message from before the start is the empty map), with each cell corrupted with
-    probability ``map_corruption``: the cells between corrupted ones come from geometric gap
-    draws over the message's ``4 H W`` cells (layer-major, all four layers whatever
-    ``p.live_layers`` is, so the draws do not depend on it), one gap draw and then one value
-    draw per corrupted cell, its value ``v * (the layer's maximum in the sent map)``. The
-    maximum over the messages is exact, so the order of the messages changes no bit. No two
-    maps are known equal after this merge (``merge_ids[1]`` is -1: :func:`diffuse_shared`
-    updates every map).
+    the fields of the last ``K`` steps, :func:`~stigmarl.config.field_buffers`); a drone
+    whose fields change before a read of its message is first copied into ``st.sent``: with
+    ``K > 1`` every drone with links (a later step may read its message), with ``K = 1``
+    (corruption alone) a drone linked to a drone after it (the drones merge in drone order,
+    so one before it reads its fields unmerged). ``st.sent_in`` says where each message is.
 
-    Two things pay, against copying every sent map into ``st.sent`` and merging a corrupted
-    message segment by segment between its draws (``359f357``'s form), on one state at the
-    end of a ``large`` local ``stigmergy`` episode (dropout 0.25, same process, 4
-    alternating rounds of 20 calls, busy host): leaving the maps of drones without links
-    where they are (no copy for about half the drones) and, under corruption, drawing a
-    message's corrupted cells first and merging it in one loop, then writing those cells'
-    values over. Delay 5 (15 drones linked, 16 links): 1.53-1.67 -> 0.77-0.80 ms a call;
-    corruption 0.01 (28 linked, 42 links): 3.15-3.40 -> 1.83-1.98 ms. Whole episodes
-    (``benchmarks/bench_faults.py --preset large``, 2 episodes, 2 rounds alternating the two
-    trees' processes): delay 5 3.81-4.11 -> 3.04-3.15 s, corruption 4.86-5.33 -> 3.69-4.22
-    s, every model 4.20-4.67 -> 3.38-3.49 s.
+    Then each drone ``i`` merges, for each drone ``j`` linked to it in drone order, the
+    message ``j`` sent ``age = comm_delay + U{0..comm_delay_jitter}`` steps ago (one
+    ``delay_jitter`` draw when the jitter is on; a message from before the start is the
+    empty map), with each cell corrupted with probability ``map_corruption``: the cells
+    between corrupted ones come from geometric gap draws over the message's ``4 H W`` cells
+    (layer-major, all four layers whatever ``p.live_layers`` is, so the draws do not depend
+    on it), one gap draw and then one value draw per corrupted cell, its value ``v * (the
+    layer's maximum in the sent map)``. The maximum over the messages is exact, so the order
+    of the messages changes no bit. No two maps are known equal after this merge
+    (``merge_ids[1]`` is -1: :func:`diffuse_shared` updates every map).
+
+    Three things pay, against copying every sent map into ``st.sent`` and merging a
+    corrupted message segment by segment between its draws (``359f357``'s form), on one
+    state at the end of a ``large`` local ``stigmergy`` episode (dropout 0.25, same process,
+    4 alternating rounds of 20 calls, busy host): leaving the maps of drones that need no
+    copy where they are; under corruption, drawing a message's corrupted cells first,
+    merging it in one loop and then writing those cells' values over; and the copy and the
+    layer maxima in one pass. Delay 5 (15 drones linked, 16 links): 1.02-1.16 -> 0.40-0.42
+    ms a call; corruption 0.01 (28 linked, 42 links): 3.25-3.34 -> 1.62-1.71 ms.
     """
     maps = st.bufs[slot_now]
     n, n_layers, h, w = maps.shape
@@ -370,21 +369,33 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
     slot = t % kept
     corrupt = p.map_corruption
     for j in range(n):  # this step's messages (and their layer maxima, read by corruption)
-        merges = False
+        linked = False
+        later = False  # linked to a drone after it (which merges after j has merged)
         for i in range(n):
-            merges = merges or (i != j and st.links[j, i])
-        st.sent_in[slot, j] = -1 if merges else slot_now
+            if i != j and st.links[j, i]:
+                linked = True
+                later = later or i > j
+        # a copy when j's fields change before every read of its message: with K = 1 the
+        # reads are this step's, in drone order; with K > 1 later steps may read it too
+        copy = later if kept == 1 else linked
+        st.sent_in[slot, j] = -1 if copy else slot_now
         mine = flat[j]
-        if merges:
-            ring = sent[slot, j]
-            for q in range(live):
-                ring[q] = mine[q]
-        if corrupt > 0.0 and (merges or kept > 1):
+        ring = sent[slot, j]
+        if corrupt > 0.0 and (linked or kept > 1):  # (its message may be read)
             for k in range(p.live_layers):
                 top = 0.0
-                for q in range(k * hw, (k + 1) * hw):
-                    top = mine[q] if mine[q] > top else top
+                if copy:  # (one pass: the copy and the maximum)
+                    for q in range(k * hw, (k + 1) * hw):
+                        v = mine[q]
+                        ring[q] = v
+                        top = v if v > top else top
+                else:
+                    for q in range(k * hw, (k + 1) * hw):
+                        top = mine[q] if mine[q] > top else top
                 st.sent_max[slot, j, k] = top
+        elif copy:
+            for q in range(live):
+                ring[q] = mine[q]
     all_bufs = st.bufs.reshape(st.bufs.shape[0], n, size)
     work = st.merge_work
     log_keep = math.log1p(-corrupt) if 0.0 < corrupt < 1.0 else 0.0
