@@ -13,6 +13,9 @@ Q-learners, before their first update: updates start after ``learning_starts``).
 ``--threads`` overrides the fixed count (:data:`stigmarl.deep.TORCH_THREADS`) to compare 1
 and 2. Run: ``nice .venv/bin/python benchmarks/bench_ippo.py [--learner
 ippo,mappo,iql,qmix,vdn] [--preset smoke] [--num-envs 16] [--steps 200000] [--threads 1]``.
+The issue's IPPO figure is on the paper world at the learners' default budget:
+``--learner ippo --preset paper --steps 2000000`` (MAPPO there takes at most 4 worlds,
+``ppo.STATE_BUFFER_LIMIT``: ``--learner mappo --preset paper --num-envs 4``).
 """
 
 from __future__ import annotations
