@@ -557,9 +557,10 @@ _F64 = 8  # bytes of a float64 / int64
 
 
 def sent_maps_kept(cfg: EnvConfig, local: bool = True) -> int:
-    """How many of its sent maps each drone's ring keeps (``State.sent``): with message
-    delay or map corruption on (local comm), those of the last ``comm_delay +
-    comm_delay_jitter + 1`` steps, the oldest a message can carry; otherwise none."""
+    """How many steps of each drone's sent maps are kept (in ``State.sent`` or where they
+    were written in ``State.bufs``, :func:`field_buffers`): with message delay or map
+    corruption on (local comm), those of the last ``comm_delay + comm_delay_jitter + 1``
+    steps, the oldest a message can carry; otherwise none."""
     if not local or (cfg.comm_delay, cfg.comm_delay_jitter, cfg.map_corruption) == (0, 0, 0):
         return 0
     return cfg.comm_delay + cfg.comm_delay_jitter + 1

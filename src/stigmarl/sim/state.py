@@ -95,8 +95,8 @@ class State(NamedTuple):
     alarm_step: np.ndarray  # (H, W) int64 last step a false alarm was raised, -1 never
     # ((0, 0) when false_alarm_rate is 0)
     sent: np.ndarray  # (K, N, 4, H, W) float64 ring of the maps sent at the last K steps by
-    # drones that merged (step t in slot t % K; K = KernelParams.sent_kept; (0, 0, 0, 0, 0)
-    # when 0): a drone without links sent its fields, kept in bufs, so it is not copied
+    # drones whose fields changed before a read (step t in slot t % K; K =
+    # KernelParams.sent_kept; (0, 0, 0, 0, 0) when 0); the others are read in bufs
     sent_in: np.ndarray  # (K, N) int64 where slot t % K's message of drone j is: -1 in sent,
     # else the index of the bufs holding it
     sent_max: np.ndarray  # (K, N, 4) float64 each sent map's layer maxima
