@@ -1026,9 +1026,21 @@ def test_sent_maps_count_in_the_memory_estimate(keys, kept) -> None:
     arrays = (st_.sent, st_.sent_in, st_.sent_max, st_.ages, st_.corrupt_at)
     assert got == sum(a.nbytes for a in arrays)
     assert st_.bufs.shape[0] == max(2, kept)  # (the fields of the last `kept` steps)
+    maps = memory_estimate(cfg, local=True)["pheromone maps"]
+    assert maps == st_.bufs.nbytes + st_.delta.nbytes + st_.merge_work.nbytes
     assert memory_estimate(cfg, local=False)["sent maps"] == 0  # (global comm: none)
 
 
 def test_large_with_a_delay_of_5_fits_in_1_gb() -> None:
     cfg = preset("large").replace(comm_delay=5)
     assert sum(memory_estimate(cfg, local=True).values()) < 10**9
+
+
+def test_a_delay_too_long_for_memory_names_comm_delay() -> None:
+    from stigmarl.config import check_fits
+
+    cfg = preset("large").replace(comm_delay=600)
+    want = r"^comm_delay: keeping 601 steps of messages .* \(limit 8.0 GB\)$"
+    with pytest.raises(ConfigError, match=want):
+        check_fits(cfg, local=True)
+    check_fits(cfg)  # (global comm keeps no messages)

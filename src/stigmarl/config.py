@@ -59,6 +59,7 @@ __all__ = [
     "ConfigError",
     "EnvConfig",
     "check_fits",
+    "field_buffers",
     "load_config",
     "local_comm_keys_set",
     "memory_estimate",
@@ -567,11 +568,13 @@ def sent_maps_kept(cfg: EnvConfig, local: bool = True) -> int:
 
 
 def field_buffers(kept: int) -> int:
-    """Pheromone field buffers of an episode's state (``State.bufs``) with ``kept`` sent maps
-    a drone (:func:`sent_maps_kept`): the current and the next fields, and at least
+    """Pheromone field buffers of an episode's state (``State.bufs``) with ``kept`` steps of
+    sent maps (:func:`sent_maps_kept`): the current and the next fields, and at least
     ``kept``, so that the fields of each of the last ``kept`` steps stay where they were
-    written (the fields of step ``s`` are overwritten at step ``s + buffers``): a drone
-    without links at a step sent its fields as they are, read there, not copied."""
+    written (the fields of step ``s`` are overwritten at step ``s + buffers``): a drone whose
+    fields did not change before a read of its message (no links at that step; with
+    ``kept == 1``, no link to a later drone) is read there, not copied. So a drone holds
+    about ``2 * kept`` maps with a long delay (``State.sent`` holds the copies)."""
     return max(2, kept)
 
 
@@ -663,6 +666,12 @@ def _memory_culprit(
 ) -> tuple[str, str]:
     """The key to name and the words for what needs the memory of ``part`` (with the verb)."""
     grid = f"a {cfg.height} x {cfg.width} grid"
+    kept = sent_maps_kept(cfg, local)
+    if part in ("pheromone maps", "sent maps") and kept > 2:  # (both grow with the delay)
+        return "comm_delay", (
+            f"keeping {kept} steps of messages (comm_delay + comm_delay_jitter + 1) on {grid} "
+            f"with {cfg.n_drones} drones needs"
+        )
     if part == "pheromone maps" and local:
         return "n_drones", f"local comm on {grid} with {cfg.n_drones} drones needs"
     if part in ("pheromone maps", "grid arrays"):

@@ -536,22 +536,33 @@ def test_compiled_equals_reference_with_delay_and_corruption(
     ref.reset(world, np.random.default_rng(seed), streams(seed))
     actions = np.random.default_rng(seed + 3).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
     oldest = 0
+    merged = 0
+    read_from = set()  # where the messages of linked drones were kept: copied, or in place
     for t in range(cfg.max_steps):
         fast.step(actions[t])
         ref.step(actions[t])
         assert_same_state(fast, ref, t + 1)
         np.testing.assert_array_equal(fast.ages, ref.ages)
         oldest = max(oldest, int(fast.ages.max()))
+        merged += int((fast.ages >= 0).sum())
+        st_ = fast.state
+        slot = (t + 1) % st_.sent_in.shape[0]
+        read_from |= {bool(w >= 0) for w in st_.sent_in[slot][st_.links.any(axis=1)]}
     assert_same_metrics(fast.metrics(), ref.metrics())
     assert oldest == cfg.comm_delay + cfg.comm_delay_jitter
+    assert merged > 0
+    # with one step kept a drone linked only to earlier drones is read in place; with more,
+    # every drone with links is copied
+    assert read_from == ({False, True} if keys is CORRUPTION_ALONE else {False})
 
 
+@pytest.mark.parametrize("keys", [DELAY_AND_CORRUPTION, CORRUPTION_ALONE])
 @pytest.mark.parametrize("method", ["random", "stigmergy", "hybrid"])
-def test_whole_episode_equals_the_engine_with_delay_and_corruption(method: str) -> None:
+def test_whole_episode_equals_the_engine_with_delay_and_corruption(method: str, keys) -> None:
     from stigmarl.rollout import run_episode
     from stigmarl.sim.engine import Engine
 
-    cfg = preset("smoke").replace(**DELAY_AND_CORRUPTION)
+    cfg = preset("smoke").replace(**keys)
     world = generate_world(cfg, np.random.default_rng(5))
     q = None
     if method == "hybrid":

@@ -1,9 +1,10 @@
 """The episode state: one NamedTuple of arrays that every compiled kernel reads and updates.
 
 The tuple itself never changes during an episode; the arrays in it are updated in place. The
-pheromone fields live in a ring of buffers (a pair, or more with message delay), ``bufs[cur[0]]``
-being the current one: :func:`~stigmarl.sim.step.post_move` writes the next fields into the
-next buffer and moves ``cur`` on itself, so no caller swaps anything.
+pheromone fields live in a ring of buffers (a pair; with a delay that can reach two steps or
+more, one per step of messages kept), ``bufs[cur[0]]`` being the current one:
+:func:`~stigmarl.sim.step.post_move` writes the next fields into the next buffer and moves
+``cur`` on itself, so no caller swaps anything.
 
 numba passes a NamedTuple by value, field by field: cheap inside compiled code, where calls are
 inlined, but each call from Python unboxes every field and each call through a function
@@ -80,7 +81,8 @@ class State(NamedTuple):
     link_bad: np.ndarray  # (P,) bool Gilbert-Elliott: the pair's chain is bad ((0,) else)
     links: np.ndarray  # (N, N) bool links up this step
     lone: np.ndarray  # (N,) bool no other drone deposits on drone i's window this step
-    merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map ((0,) in global comm)
+    merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map, or the corrupted
+    # cells' values of a message in the delayed merge ((0,) in global comm)
     merge_ids: np.ndarray  # (2, N) int64 the local merge's slots and groups (kept: next update)
     ints: np.ndarray  # (N, N_INTS) int64 per-drone results of the last step (I_*)
     terms: np.ndarray  # (N, R) float64 reward terms of the last step (REWARD_TERMS)
@@ -103,7 +105,7 @@ class State(NamedTuple):
     ages: np.ndarray  # (N, N) int64 age (steps) of the message i merged from j at the last
     # step, -1 none ((0, 0) when K is 0)
     corrupt_at: np.ndarray  # (4 H W,) int64 the corrupted cells of one message ((0,) without
-    # map corruption)
+    # map corruption or in global comm)
 
 
 @njit(cache=True, inline="always")

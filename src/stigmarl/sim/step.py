@@ -370,12 +370,12 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
     corrupt = p.map_corruption
     for j in range(n):  # this step's messages (and their layer maxima, read by corruption)
         linked = False
-        later = False  # linked to a drone after it (which merges after j has merged)
+        later = False  # linked to a drone after it (which reads j's message after j merged)
         for i in range(n):
             if i != j and st.links[j, i]:
                 linked = True
                 later = later or i > j
-        # a copy when j's fields change before every read of its message: with K = 1 the
+        # a copy when j's fields change before some read of its message: with K = 1 the
         # reads are this step's, in drone order; with K > 1 later steps may read it too
         copy = later if kept == 1 else linked
         st.sent_in[slot, j] = -1 if copy else slot_now
@@ -510,8 +510,10 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     running method reads (no decision and no metric reads the comm layer; rule-based methods
     read no observation); the env computes everything.
 
-    The next fields are written into the spare buffer, which then becomes the current one
-    (``st.cur`` flips; the old buffer is scratch space for the next step).
+    The next fields are written into the next buffer of the ring ``st.bufs`` (``(cur + 1) %
+    B``), which then becomes the current one (``st.cur`` moves on). With a pair (no sent
+    maps kept) the old buffer is scratch space for the next step; with more, the others keep
+    the fields of the last steps, which the delayed merge reads (:func:`merge_messages`).
     """
     n = st.pos.shape[0]
     c = st.cur[0]
