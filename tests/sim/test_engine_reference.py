@@ -1,7 +1,8 @@
 """The compiled Engine equals the plain-Python ReferenceEngine step by step (SPEC §2–§7, §11).
 
-Discrete state (positions, coverage, detections, state indices, links) must be identical;
-floating-point state (fields, features, rewards) equal to 1e-12 relative.
+Every part of the state must be identical, bit for bit: the discrete state (positions,
+coverage, detections, state indices, links) and the floating-point state (fields, features,
+rewards), which the compiled kernels compute in the reference's order of operations.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from stigmarl.sim.params import FEATURE_SETS
 from stigmarl.sim.reference import ReferenceEngine
 from tests.helpers import empty_rows, scene
 
-EXACT = (
+SAME = (
     "pos",
     "covered",
     "detected",
@@ -30,29 +31,24 @@ EXACT = (
     "new_cells",
     "new_victims",
     "obs",
+    "fields",
+    "feature_values",
+    "rewards",
+    "reward_terms",
 )
-CLOSE = ("fields", "feature_values", "rewards", "reward_terms")
 
 
 def assert_same_state(fast: Engine, ref: ReferenceEngine, t: int) -> None:
-    for name in EXACT:
+    for name in SAME:
         np.testing.assert_array_equal(
             getattr(fast, name), getattr(ref, name), err_msg=f"{name} at step {t}"
-        )
-    for name in CLOSE:
-        np.testing.assert_allclose(
-            getattr(fast, name),
-            getattr(ref, name),
-            rtol=1e-12,
-            atol=0,
-            err_msg=f"{name} at step {t}",
         )
 
 
 def assert_same_metrics(fast: dict, ref: dict) -> None:
     assert fast.keys() == ref.keys()
     np.testing.assert_array_equal(fast["coverage_curve"], ref["coverage_curve"])
-    assert fast["team_return"] == pytest.approx(ref["team_return"], rel=1e-12)
+    assert fast["team_return"] == ref["team_return"]
     for key in fast.keys() - {"coverage_curve", "team_return"}:
         assert fast[key] == ref[key], key
         assert type(fast[key]) is type(ref[key]), key
