@@ -418,7 +418,7 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
             msg = sent[old, j] if where < 0 else all_bufs[where, j]
             n_bad = 0  # the corrupted live cells, and what each ends as: in corrupt_at, work
             if corrupt > 0.0:
-                top = st.sent_max[old, j]
+                tops = st.sent_max[old, j]  # (the sent map's layer maxima)
                 q = 0
                 while True:  # one gap draw, then one value draw per corrupted cell
                     u = next_double(corrupt_rng)
@@ -426,7 +426,7 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
                     if gap >= size - q:
                         break
                     q += int(gap)
-                    y = next_double(corrupt_rng) * (0.0 if empty else top[q // hw])
+                    y = next_double(corrupt_rng) * (0.0 if empty else tops[q // hw])
                     if q < live:
                         st.corrupt_at[n_bad] = q
                         work[n_bad] = y if y > mine[q] else mine[q]
