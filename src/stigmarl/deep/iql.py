@@ -73,6 +73,7 @@ from stigmarl.deep.ppo import (
 from stigmarl.io import folder_lock
 from stigmarl.methods import get_method
 from stigmarl.seeding import stream
+from stigmarl.sim.params import pack
 
 torch = import_torch()
 nn = torch.nn
@@ -299,10 +300,9 @@ def check_replay(train_config: Config, n_features: int) -> None:
 
 
 def n_features(method: str, config: EnvConfig) -> int:
-    """Features of one drone's observation of ``method`` on ``config``."""
-    from stigmarl.vector import vector_env
-
-    return vector_env(config, 1, get_method(method).features).n_features
+    """Features of one drone's observation of ``method`` on ``config`` (as the vector env
+    it trains on has them, without making one)."""
+    return pack(config, get_method(method).features).obs_size
 
 
 def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
