@@ -51,3 +51,42 @@ def test_with_states_the_order_is_the_streams():
     c = minibatches(np.random.default_rng(10), 20, 4, rows)
     assert [m.tolist() for m in a] == [m.tolist() for m in b]
     assert [m.tolist() for m in a] != [m.tolist() for m in c]
+
+
+@pytest.mark.parametrize("learner", ["ippo", "mappo"])
+def test_rollout_values_are_the_per_step_values(learner):
+    # a short rollout of 3 smoke worlds; more steps than a chunk holds, so that chunks of
+    # VALUE_CHUNK_STATES // 3 world-steps and the short last one are all used
+    from stigmarl.config import preset
+    from stigmarl.deep import ippo, mappo
+    from stigmarl.deep.ppo import VALUE_CHUNK_STATES, rollout_values
+    from stigmarl.vector import vector_env
+
+    config = preset("smoke")
+    B, N, T = 3, config.n_drones, 2 * (VALUE_CHUNK_STATES // 3) + 5
+    env = vector_env(config, B, "hybrid", seed=0)
+    high = env.single_observation_space.high
+    if learner == "ippo":
+        net = ippo.ActorCritic(high, N, 64, 0)
+    else:
+        net = mappo.CentralisedActorCritic(high, env.state_space.high[0], N, 64, 16, seed=0)
+    ids = torch.arange(N).repeat(B)
+    worlds = torch.arange(B).repeat_interleave(N)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    x_buf = torch.zeros((T, B * N, len(high) + N))
+    state_buf = torch.zeros((T, B, *env.state_space.shape[1:])) if net.uses_state else None
+    per_step = torch.zeros((T, B * N))
+    with torch.no_grad():
+        for t in range(T):  # (smoke episodes are shorter: the worlds reset themselves)
+            x_buf[t] = net.inputs(torch.from_numpy(obs.reshape(B * N, -1)), ids)
+            if state_buf is None:
+                per_step[t] = net.value(x_buf[t], None, None)
+            else:
+                state_buf[t] = torch.from_numpy(env.state())
+                per_step[t] = net.value(x_buf[t], state_buf[t], worlds)
+            obs = env.step(rng.integers(0, 5, (B, N))).obs
+        batched = torch.full((T, B * N), float("nan"))
+        rollout_values(net, x_buf, state_buf, worlds, out=batched)
+    assert torch.allclose(batched, per_step, rtol=0, atol=1e-5)  # (batched kernels' rounding)
+    assert len(set(batched[-1].tolist())) == B * N  # one value per drone, the last step too

@@ -411,6 +411,42 @@ def minibatches(
     return list(torch.tensor_split(order, cuts))
 
 
+VALUE_CHUNK_STATES = 256
+"""World-steps (of all the rollout's worlds together) whose values :func:`rollout_values`
+computes in one call."""
+
+
+def rollout_values(
+    net: SharedActor,
+    x_buf: torch.Tensor,
+    state_buf: torch.Tensor | None,
+    worlds: torch.Tensor,
+    out: torch.Tensor,
+) -> None:
+    """``out (T, B*N)``: the critic's values of a rollout's inputs ``x_buf (T, B*N, F + N)``
+    (and, for a critic on the state, its global states ``state_buf (T, B, 11, H, W)``;
+    ``worlds (B*N,)`` the world of each row), computed after the rollout in chunks of
+    :data:`VALUE_CHUNK_STATES` world-steps rather than one call per step: the weights do not
+    change during a rollout and the actions never read a value, so the values are the same
+    ones (up to the last bits of batched kernels).
+
+    Measured against one call per step on the same rollout (MAPPO's critic, paper preset,
+    2 worlds x 500 steps, one thread, same process, 6 interleaved rounds, median, busy host):
+    162 vs 478 ms a rollout, about 0.3 s of MAPPO's 2.2-3 s iteration.
+    """
+    T, B = x_buf.shape[0], int(worlds[-1]) + 1
+    chunk = max(1, VALUE_CHUNK_STATES // B)
+    for t0 in range(0, T, chunk):
+        t1 = min(T, t0 + chunk)
+        x = x_buf[t0:t1].reshape(-1, x_buf.shape[-1])
+        if state_buf is None:
+            out[t0:t1] = net.value(x, None, None).reshape(t1 - t0, -1)
+        else:
+            states = state_buf[t0:t1].reshape(-1, *state_buf.shape[2:])
+            rows = (torch.arange(t1 - t0)[:, None] * B + worlds).reshape(-1)
+            out[t0:t1] = net.value(x, states, rows).reshape(t1 - t0, -1)
+
+
 def train_learner(
     learner: str,
     method: str,
@@ -496,11 +532,8 @@ def train_learner(
                     action = sample_actions(logp_all.exp(), uniforms[t])
                     act_buf[t] = action
                     logp_buf[t] = logp_all.gather(1, action[:, None])[:, 0]
-                    if state_buf is None:
-                        val_buf[t] = net.value(x, None, None)
-                    else:
+                    if state_buf is not None:
                         state_buf[t] = torch.from_numpy(envs.state())
-                        val_buf[t] = net.value(x, state_buf[t], worlds)
                     alive_buf[t] = alive
                     step = envs.step(action.reshape(B, N).numpy())
                     obs = step.obs
@@ -508,6 +541,8 @@ def train_learner(
                     done = np.broadcast_to(step.terminated.reshape(B, -1), (B, N))
                     done_buf[t] = torch.from_numpy(done.reshape(-1).astype(np.float32))
                     alive = alive * (1.0 - done_buf[t])
+
+                rollout_values(net, x_buf, state_buf, worlds, out=val_buf)
 
                 # --- GAE (the last step ends every episode: nothing to bootstrap)
                 adv = torch.zeros((T, B * N))
