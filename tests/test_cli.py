@@ -35,6 +35,19 @@ def test_run_prints_every_metric(capsys):
         assert key in out
 
 
+def test_run_prints_the_fault_models_metrics_when_they_are_on(capsys):
+    words = "run --preset smoke --method stigmergy --set false_alarm_rate=0.01"
+    code, out, err = _run(capsys, *argv(f"{words} --set failure_schedule=[[3,0]]"))
+    assert code == 0 and err == ""
+    lines = {line.split()[0]: line.split()[1] for line in out.splitlines()[1:]}
+    assert int(lines["false_alarms"]) > 0 and lines["drones_lost"] == "1"
+    assert 0 < float(lines["coverage_at_first_failure"]) <= 100
+    _, out, _ = _run(capsys, *argv("run --preset smoke --method stigmergy --set failure_rate=1e-9"))
+    assert "  coverage_at_first_failure  none\n" in out  # no drone failed
+    _, out, _ = _run(capsys, *argv("run --preset smoke --method stigmergy"))
+    assert "false_alarms" not in out and "drones_lost" not in out  # SPEC's world
+
+
 def test_run_json_is_deterministic(capsys):
     args = argv("run --preset smoke --json --seed 3 --comm local --dropout 0.5")
     _, first, _ = _run(capsys, *args)
@@ -429,6 +442,55 @@ def test_train_resume_without_episodes_keeps_the_runs_own_total(capsys, tmp_path
     assert code == 0, err
     assert "6 episodes (resumed at 6)" in text
     assert json.loads((tmp_path / "m" / "manifest.json").read_text())["episodes_done"] == 6
+
+
+def test_train_resume_builds_on_the_runs_own_config(capsys, tmp_path):
+    # a smoke run resumed without --preset: its recorded config, not the paper preset
+    out = str(tmp_path / "m")
+    first = ["train", "--method", "hybrid", "--preset", "smoke", "--set", "max_steps=40"]
+    code, _, err = _run(capsys, *first, "--episodes", "4", "--checkpoint-every", "2", "--out", out)
+    assert code == 0, err
+    code, text, err = _run(capsys, *argv("train --method hybrid --episodes 6 --resume --out"), out)
+    assert code == 0, err
+    assert "6 episodes (resumed at 4)" in text
+    # a key given on resume goes over the recorded config, and a changed one is refused
+    code, _, err = _run(
+        capsys, *argv("train --method hybrid --resume --set max_steps=50 --out"), out
+    )
+    assert code == 2 and err.count("\n") == 1 and "differs" in err, err
+    # a run killed before its first checkpoint left only its config.json: that is the base
+    early = tmp_path / "early"
+    early.mkdir()
+    (early / "config.json").write_text((tmp_path / "m" / "config.json").read_text())
+    code, text, err = _run(
+        capsys, *argv("train --method hybrid --episodes 2 --resume --out"), str(early)
+    )
+    assert code == 0 and "2 episodes in" in text, err
+    assert json.loads((early / "config.json").read_text())["max_steps"] == 40
+    (early / "manifest.json").unlink()
+    (early / "config.json").write_text("[1, 2]")
+    code, _, err = _run(capsys, *argv("train --method hybrid --resume --out"), str(early))
+    assert code == 2 and err.startswith("stigmarl: error: --resume: ") and err.count("\n") == 1
+
+
+def test_evaluate_with_a_model_sets_keys_over_the_models_config(capsys, tmp_path):
+    import csv
+
+    model = tmp_path / "m"
+    code, _, err = _run(
+        capsys, *argv("train --method hybrid --preset smoke --episodes 3 --out"), str(model)
+    )
+    assert code == 0, err
+    # --set alone: the smoke model's config with the key over it (not the paper preset,
+    # whose 10 drones the 3-drone model would not fit)
+    words = f"evaluate --method hybrid --model {model} --maps 2 --comm local --dropout 0.0"
+    words += " --set link_model=gilbert_elliott --set ge_p_bad=0.5"
+    code, _, err = _run(capsys, *words.split(), "--out", str(tmp_path / "ev"))
+    assert code == 0, err
+    cfg = json.loads((tmp_path / "ev" / "config.json").read_text())
+    assert (cfg["n_drones"], cfg["height"], cfg["link_model"]) == (3, 12, "gilbert_elliott")
+    rows = list(csv.DictReader((tmp_path / "ev" / "episodes.csv").open()))
+    assert len(rows) == 2 and {r["comm"] for r in rows} == {"local"}
 
 
 def test_reproduce_verify_only_lists_damaged_jobs_and_changes_nothing(capsys, tmp_path):

@@ -54,6 +54,7 @@ __all__ = [
     "check_q_size",
     "load_model",
     "manifest_sha256",
+    "read_manifest",
     "start_run",
     "verified_manifest",
 ]
@@ -198,11 +199,11 @@ def load_model(folder: str | Path) -> QModel:
     reads the arrays with ``allow_pickle=False``. Raises :class:`ModelError`.
     """
     folder = Path(folder)
-    return _load_q(folder, _read_manifest(folder))
+    return _load_q(folder, read_manifest(folder))
 
 
 def _load_q(folder: Path, manifest: dict[str, Any]) -> QModel:
-    """The model of a verified ``manifest`` (:func:`_read_manifest`)."""
+    """The model of a verified ``manifest`` (:func:`read_manifest`)."""
     path = folder / manifest["model_file"]
     if not path.is_file():
         raise ModelError(f"model: {path} is missing")
@@ -294,7 +295,7 @@ def verified_manifest(folder: Path, fmt: str, version: int, kind: str, hint: str
     return manifest
 
 
-def _read_manifest(folder: Path) -> dict[str, Any]:
+def read_manifest(folder: Path) -> dict[str, Any]:
     """The manifest of ``folder``, verified (format, version, its sha256, then its values)."""
     manifest = verified_manifest(folder, FORMAT, FORMAT_VERSION, "Q-table", "; retrain the model")
     _check_manifest_values(folder / "manifest.json", manifest)
@@ -545,7 +546,7 @@ def start_run(
         [],
     )
     if resume and (out / "manifest.json").is_file():
-        manifest = _read_manifest(out)
+        manifest = read_manifest(out)
         _check_resume(manifest, method, seed, cfg, tc, n_tables)
         remove_stale_temps(out)  # writes cut short when the run was killed
         model = _load_q(out, manifest)

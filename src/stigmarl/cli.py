@@ -165,7 +165,7 @@ def _parser() -> argparse.ArgumentParser:
         type=_int_flag("--steps"),
         help="agent-steps to train a deep method on (its total_steps; default 2,000,000)",
     )
-    _add_config_args(tr)
+    _add_config_args(tr, preset_default=None)
     tr.add_argument("--out", type=Path, required=True, help="output folder")
     tr.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     tr.add_argument("--force", action="store_true", help="start over in a non-empty --out")
@@ -339,10 +339,14 @@ def _parse_comm(args: argparse.Namespace) -> None:
 
 # ---------------------------------------------------------------------- config
 def _split_config(
-    args: argparse.Namespace, train_keys: Sequence[str] | None = None
+    args: argparse.Namespace,
+    train_keys: Sequence[str] | None = None,
+    base: EnvConfig | None = None,
 ) -> tuple[EnvConfig, dict[str, Any]]:
     """The env config and the training keys (``train_keys``, default the tabular
-    :class:`~stigmarl.training.TrainConfig`'s), from --preset, --config and --set."""
+    :class:`~stigmarl.training.TrainConfig`'s), from --preset, --config and --set: the keys
+    of the file and of --set over ``base`` (a model's or a resumed run's config) when neither
+    --preset nor the file names a preset, else over that preset (``paper`` by default)."""
     from stigmarl.training import TrainConfig
 
     train_keys = set(TrainConfig.keys() if train_keys is None else train_keys)
@@ -354,17 +358,46 @@ def _split_config(
     for source in (file_values, overrides):
         for key in [k for k in source if k in train_keys]:
             train_values[key] = source.pop(key)
-    preset = file_values.pop("preset", None) or args.preset or "paper"
+    preset = file_values.pop("preset", None) or args.preset
+    if preset is None and base is not None:
+        return _resolve_env(base, None, {**file_values, **overrides}), train_values
+    preset = preset or "paper"
     if preset not in PRESETS:
         raise ConfigError(f"preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     return _resolve_env(preset, None, {**file_values, **overrides}), train_values
 
 
-def _config(args: argparse.Namespace) -> EnvConfig:
-    cfg, train_values = _split_config(args)
+def _config(args: argparse.Namespace, base: EnvConfig | None = None) -> EnvConfig:
+    cfg, train_values = _split_config(args, base=base)
     if train_values and args.command != "train":
         raise UsageError(f"{next(iter(train_values))}: a training key, only for 'train'")
     return cfg
+
+
+def _recorded_config(out: Path, deep: bool) -> EnvConfig | None:
+    """The env config of the run in ``out``, the base a ``--resume`` builds its config on:
+    its checkpoint's, or the ``config.json`` of a run killed before its first checkpoint
+    (None: neither)."""
+    from stigmarl.checkpoints import ModelError
+
+    if (out / "manifest.json").is_file():
+        if deep:
+            from stigmarl.deep.checkpoints import read_manifest
+        else:
+            from stigmarl.checkpoints import read_manifest
+        values, where = read_manifest(out)["config"], "the checkpoint's config"
+    elif (out / "config.json").is_file():
+        try:
+            values = json.loads((out / "config.json").read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ModelError(f"--resume: {out / 'config.json'} is not valid JSON ({exc})") from None
+        where = str(out / "config.json")
+    else:
+        return None
+    try:
+        return EnvConfig.from_dict(values)
+    except (ValueError, TypeError) as exc:
+        raise ModelError(f"--resume: {where} is not a valid config: {exc}") from None
 
 
 def _check_out(out: Path, force: bool) -> None:
@@ -424,7 +457,7 @@ def _run_methods(args: argparse.Namespace, cfg: EnvConfig, methods: list[str]) -
             **res.metrics,
         }
         rows.append((row, res.coverage_curve, wall))
-    _print_rows(rows, as_json=args.json)
+    _print_rows(rows, as_json=args.json, cfg=cfg)
     if args.out is not None:
         _write_run(args.out, cfg, rows)
     return 0
@@ -447,8 +480,8 @@ def _dropout_text(row: dict) -> str:
     return "" if row["comm"] == "global" else f", dropout {row['dropout']}"
 
 
-def _print_rows(rows, as_json: bool) -> None:
-    from stigmarl.sim.episode import METRIC_NAMES
+def _print_rows(rows, as_json: bool, cfg: EnvConfig) -> None:
+    from stigmarl.sim.metrics import metric_names
 
     if as_json:
         for row, _, _ in rows:
@@ -459,10 +492,10 @@ def _print_rows(rows, as_json: bool) -> None:
             f"{row['method']} (seed {row['seed']}, map {row['map_index']}, {row['comm']} comm"
             f"{_dropout_text(row)}, {wall * 1e3:.1f} ms)"
         )
-        for key in METRIC_NAMES:
+        for key in metric_names(cfg):  # (the fault models' metrics when they are on)
             v = row[key]
-            text = f"{v:.2f}" if isinstance(v, float) else str(v)
-            print(f"  {key:<22} {text}")
+            text = f"{v:.2f}" if isinstance(v, float) else "none" if v is None else str(v)
+            print(f"  {key:<26} {text}")
 
 
 # ---------------------------------------------------------------------- train
@@ -483,7 +516,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return _train_deep(args, row)
     if args.steps is not None:
         raise UsageError(f"--steps: for a deep method; {args.method!r} trains by --episodes")
-    cfg, train_values = _split_config(args)
+    base = _recorded_config(args.out, deep=False) if args.resume else None
+    cfg, train_values = _split_config(args, base=base)
     if args.episodes is not None:
         train_values["episodes"] = args.episodes
     if args.checkpoint_every is not None:
@@ -534,7 +568,8 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
     learner = row.learner_module()
     if args.episodes is not None:
         raise UsageError(f"--episodes: {row.name!r} is a deep method: train it by --steps")
-    cfg, train_values = _split_config(args, learner.Config.keys())
+    base = _recorded_config(args.out, deep=True) if args.resume else None
+    cfg, train_values = _split_config(args, learner.Config.keys(), base)
     if args.steps is not None:
         train_values["total_steps"] = args.steps
     if args.checkpoint_every is not None:
@@ -578,7 +613,8 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
 # ---------------------------------------------------------------------- evaluate
 def _model_and_config(args: argparse.Namespace):
     """The trained model a learned or deep ``--method`` needs (else None) and the env
-    config: the model's own unless --preset, --config or --set is given."""
+    config: the model's own, with the keys of --config and --set over it (a --preset, or a
+    --config file naming one, starts from that preset instead)."""
     from stigmarl.methods import get_method
     from stigmarl.training import load_model
 
@@ -596,10 +632,7 @@ def _model_and_config(args: argparse.Namespace):
             model = load_model(args.model)
     elif args.model is not None:
         raise UsageError(f"--model: method {args.method!r} is rule-based and takes no model")
-    given = args.preset is not None or args.config is not None or args.overrides
-    if model is not None and not given:
-        return model, model.env_config()
-    return model, _config(args)
+    return model, _config(args, None if model is None else model.env_config())
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:

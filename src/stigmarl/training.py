@@ -49,9 +49,9 @@ from stigmarl.checkpoints import (
     QModel,
     _checkpoint,
     _LogText,
-    _read_manifest,
     check_q_size,
     load_model,
+    read_manifest,
     start_run,
 )
 from stigmarl.config import MAX_EPISODES, ConfigError, EnvConfig
@@ -167,7 +167,7 @@ def resume_config(out: str | Path, values: Mapping[str, Any]) -> TrainConfig:
     key that differs from it (``episodes`` aside, which may extend the run).
     """
     if (Path(out) / "manifest.json").is_file():
-        values = {**_read_manifest(Path(out))["train_config"], **values}
+        values = {**read_manifest(Path(out))["train_config"], **values}
     return TrainConfig(**values)
 
 

@@ -158,6 +158,19 @@ def test_resume_refuses_other_settings(tmp_path):
         ippo.train("ippo", 3, SMOKE, ippo.Config(total_steps=BATCH), tmp_path / "run", resume=True)
     with pytest.raises(ModelError, match="not empty"):
         _train(tmp_path / "run", iterations=1)
+    # a train config that differs is named by its first differing key, with both values
+    longer = ippo.Config(total_steps=2 * BATCH, checkpoint_every=1)
+    with pytest.raises(ModelError, match=r"total_steps differs .*checkpoint 2880, now 5760\)"):
+        ippo.train("ippo", 0, SMOKE, longer, tmp_path / "run", resume=True)
+
+
+def test_cli_resume_builds_on_the_runs_own_config(tmp_path, capsys):
+    # a smoke run resumed without --preset: the run's recorded config (not paper's)
+    run = str(tmp_path / "run")
+    assert main([*"train --method ippo --preset smoke --steps 2880 --out".split(), run]) == 0
+    capsys.readouterr()
+    assert main([*"train --method ippo --steps 2880 --resume --out".split(), run]) == 0
+    assert "2,880 agent-steps in 1 iterations (resumed at iteration 1)" in capsys.readouterr()[0]
 
 
 @pytest.mark.slow

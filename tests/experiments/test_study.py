@@ -69,10 +69,20 @@ def test_bad_study_is_one_config_error(change, needle) -> None:
     assert "\n" not in str(info.value)
 
 
-def test_training_grid_key_needs_a_learned_method() -> None:
-    data = {**BASE, "methods": ["random", "frontier"], "grid": {"learning_rate": [0.1, 0.2]}}
-    with pytest.raises(ConfigError, match=r"grid.learning_rate: a training key, and no method"):
-        parse_study(data)
+@pytest.mark.parametrize(
+    ("change", "where"),
+    [
+        ({"grid": {"learning_rate": [0.1, 0.2]}}, "grid.learning_rate"),
+        ({"base": {"q_init": 1.0}}, "base.q_init"),
+        ({"conditions": [{"discount": 0.9}]}, "conditions.discount"),
+        ({"episodes": 100}, "episodes"),
+    ],
+)
+def test_a_training_key_needs_a_learned_method(change, where) -> None:
+    rules = {k: v for k, v in BASE.items() if k != "episodes"} | {"methods": ["random", "frontier"]}
+    with pytest.raises(ConfigError, match=rf"^{where}: a training key, and no method"):
+        parse_study({**rules, **change})
+    parse_study({**rules, "methods": ["random", "hybrid"], **change})  # hybrid learns: fine
 
 
 def test_wrong_type_names_the_condition() -> None:
@@ -440,3 +450,14 @@ def test_bad_condition_labels_are_refused(conditions, needle) -> None:
     with pytest.raises(ConfigError) as info:
         parse_study({**BASE, "conditions": conditions})
     assert needle in str(info.value)
+
+
+def test_the_readme_example_study_is_valid(tmp_path: Path) -> None:
+    # the README's example file, as a user would copy it (its first toml block)
+    text = (ROOT / "README.md").read_text()
+    example = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    assert example.startswith('preset = "paper"') and "[paper]" in example
+    path = tmp_path / "example.toml"
+    path.write_text(example)
+    study = load_study(path)
+    assert len(study.conditions) == 6  # 3 drone counts x 1 explicit condition x 2 comm modes

@@ -339,10 +339,14 @@ def start_run(
     if resume and (out / "manifest.json").is_file():
         manifest = read_manifest(out)
         for key in ("method", "learner", "seed", "config_hash", "train_config"):
-            if manifest[key] != fields[key]:
+            was, now = manifest[key], fields[key]
+            if key == "train_config" and was != now:  # name the first key that differs
+                key = next(k for k in sorted({*was, *now}) if was.get(k) != now.get(k))
+                was, now = was.get(key), now.get(key)
+            if was != now:
                 raise ModelError(
-                    f"--resume: {key} differs from the checkpoint (checkpoint "
-                    f"{manifest[key]!r:.80}, now {fields[key]!r:.80})"
+                    f"--resume: {key} differs from the checkpoint (checkpoint {was!r:.80}, "
+                    f"now {now!r:.80})"
                 )
         remove_stale_temps(out)
         for old in out.glob("model-*.safetensors"):  # a kill between manifest and clean-up

@@ -35,7 +35,8 @@ Figures are drawn against each grid key and the first key of the explicit condit
 Refused, with one line ``<key>: <reason>`` (:class:`~stigmarl.config.ConfigError`): an
 unknown key anywhere, an empty or repeated grid list, a value of the wrong type (found by
 building every condition's config), a reference not among the methods, a training key in
-the grid or the conditions when no method of the study is learned (tabular: a deep
+``[base]``, the grid or the conditions, or ``episodes``, when no method of the study is
+learned (tabular: a deep
 learner's keys are ``deep_config``'s), ``deep_steps`` or ``deep_config`` when no method is
 deep (or a ``deep_config`` row of a method the study does not list); a deep method without
 torch installed (``method: deep learners need torch: ...``).
@@ -396,11 +397,13 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
         if both:
             raise _fail(f"conditions[{i}].{both[0]}", "also a grid key (set it in one place)")
     cond_keys = sorted(explicit[0], key=lambda k: k != LABEL) if explicit else []
-    for where, key in [("grid", k) for k in grid] + [("conditions", k) for k in cond_keys]:
+    placed = [("base", k) for k in base] + [("grid", k) for k in grid]
+    placed += [("conditions", k) for k in cond_keys]
+    for where, key in placed + ([("", "episodes")] if "episodes" in data else []):
         if key in _TRAIN_KEYS and not learned:
             learners = " (a deep learner's keys go in deep_config)" if deep else ""
             raise _fail(
-                f"{where}.{key}",
+                f"{where}.{key}" if where else key,
                 f"a training key, and no method of the study is learned (tabular Q; "
                 f"methods: {', '.join(methods)}); it changes nothing{learners}",
             )
