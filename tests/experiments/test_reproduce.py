@@ -220,6 +220,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys, extra, needle):
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("stigmarl: error:") and err.count("\n") == 1, err
     assert needle in err
+    assert not out.exists()  # refused before anything was written: no folder left behind
 
 
 def test_non_empty_out_without_resume_is_refused(tmp_path, capsys):

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["LocalBackend", "RayBackend", "RunError"]
+__all__ = ["LocalBackend", "RayBackend", "RunError", "check_ray"]
 
 Task = Callable[[dict[str, Any], str, str], dict[str, Any]]
 """What a backend runs: ``task(spec, key, jobs_dir) -> record`` (picklable by reference)."""
@@ -84,10 +84,9 @@ class RayBackend:
     """The same jobs as Ray tasks, on a running cluster or a local Ray instance."""
 
     def __init__(self, workers: int, address: str | None, task: Task) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise RunError("--backend ray needs Ray: pip install 'stigmarl[ray]'") from None
+        check_ray(address)
+        import ray
+
         self._ray = ray
         kwargs: dict[str, Any] = {
             "include_dashboard": False,
@@ -95,7 +94,6 @@ class RayBackend:
             "configure_logging": False,
         }
         if address:
-            _check_reachable(address)
             kwargs["address"] = address
         else:
             kwargs["num_cpus"] = workers
@@ -128,6 +126,18 @@ class RayBackend:
 
     def restart(self) -> None:  # pragma: no cover - Ray restarts its own workers
         pass
+
+
+def check_ray(address: str | None) -> None:
+    """One-line :class:`RunError` unless the Ray backend can start: Ray is installed and
+    ``address`` (a running cluster, or None: a local instance) can be reached. Checked before
+    a run makes its output folder (:meth:`~stigmarl.experiments.runner.RunOptions.checked`)."""
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise RunError("--backend ray needs Ray: pip install 'stigmarl[ray]'")
+    if address:
+        _check_reachable(address)
 
 
 def _check_reachable(address: str) -> None:

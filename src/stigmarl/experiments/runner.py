@@ -47,7 +47,7 @@ from stigmarl import __version__
 from stigmarl.config import EnvConfig
 from stigmarl.deep import load_model as load_deep_model  # (imports torch only when called)
 from stigmarl.evaluation import OLD_COLUMNS, RECORD_COLUMNS, EvalResult, evaluate
-from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError
+from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError, check_ray
 from stigmarl.experiments.protocol import Job, Protocol, build_jobs
 from stigmarl.io import (
     atomic_write_bytes,
@@ -266,6 +266,8 @@ class RunOptions:
         workers = self.workers or os.cpu_count() or 1
         if workers < 1:
             raise RunError(f"--workers: must be >= 1, got {workers}")
+        if self.backend == "ray":
+            check_ray(self.ray_address)  # (before the output folder is made)
         return replace(self, workers=workers)
 
 
