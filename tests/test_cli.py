@@ -118,6 +118,20 @@ def test_map_file_from_toml_and_map_command(capsys, tmp_path):
     assert code == 0 and json.loads(out)["victims_pct"] == 100.0  # V is 2 cells from D
 
 
+def test_config_shows_every_key_with_its_default(capsys):
+    from stigmarl.config import OPTIONAL_KEYS, EnvConfig, preset
+
+    keys = "--set detection_model=exponential --set pod_range=3"
+    code, out, _ = _run(capsys, *argv(f"config --preset smoke {keys}"))
+    shown = json.loads(out)
+    assert code == 0 and OPTIONAL_KEYS <= set(shown)  # the options and fault keys too
+    assert (shown["link_model"], shown["eval_epsilon"], shown["pod_range"]) == ("iid", 0.0, 3.0)
+    ours = preset("smoke").replace(detection_model="exponential", pod_range=3.0)
+    assert EnvConfig.from_dict(shown) == ours
+    # a saved config.json of SPEC's world still holds only what it always held
+    assert not OPTIONAL_KEYS & set(json.loads(preset("smoke").to_json()))
+
+
 @pytest.mark.slow
 def test_console_script_argparse_error_exit_2():
     exe = Path(sys.executable).with_name("stigmarl")
@@ -440,7 +454,7 @@ def test_train_resume_without_episodes_keeps_the_runs_own_total(capsys, tmp_path
     assert code == 0, err
     code, text, err = _run(capsys, *base, "--resume")  # not the default 5,000
     assert code == 0, err
-    assert "6 episodes (resumed at 6)" in text
+    assert "6 episodes (resumed at 6)" in text and "last 6 episodes: coverage" in text
     assert json.loads((tmp_path / "m" / "manifest.json").read_text())["episodes_done"] == 6
 
 

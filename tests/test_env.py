@@ -270,8 +270,10 @@ def test_bad_arguments_are_refused():
         stigmarl.parallel_env("tiny")
     env = stigmarl.parallel_env("smoke")
     env.reset(seed=0)
-    with pytest.raises(KeyError, match="drone_2"):
-        env.step({"drone_0": 0, "drone_1": 0})
+    for missing_agent in (KeyError, ValueError):  # (a ValueError as every bad env call)
+        with pytest.raises(missing_agent, match="drone_2") as info:
+            env.step({"drone_0": 0, "drone_1": 0})
+        assert str(info.value) == "actions: no action for drone_2"  # one plain line
     with pytest.raises(ValueError, match="0..4"):
         env.step({a: 7 for a in env.agents})
     assert env.engine.t == 0  # the refused step changed nothing

@@ -243,6 +243,7 @@ def test_html_is_self_contained_and_carries_the_run() -> None:
     assert data == json.loads(json.dumps(html_data(ep)))
     assert data["coverage"] == ep.coverage.tolist()
     assert data["meta"]["metrics"] == ep.metrics
+    assert data["meta"]["trained"] is False  # the viewer then says "policy seed"
     arr = {k: _array(v) for k, v in data["arrays"].items()}
     np.testing.assert_array_equal(arr["positions"], ep.positions)
     np.testing.assert_array_equal(arr["actions"], ep.actions)

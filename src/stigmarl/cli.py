@@ -552,8 +552,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     f = res.final
     print(
         f"trained {args.method} seed {args.seed}: {res.episodes_done} episodes{resumed} in "
-        f"{res.wall_seconds:.1f} s ({rate:.0f} episodes/s); last 100 episodes: coverage "
-        f"{f['coverage_pct']:.1f} %, victims {f['victims_pct']:.1f} %, team return "
+        f"{res.wall_seconds:.1f} s ({rate:.0f} episodes/s); last {f['episodes']} episodes: "
+        f"coverage {f['coverage_pct']:.1f} %, victims {f['victims_pct']:.1f} %, team return "
         f"{f['team_return']:.1f} -> {res.out}"
     )
     return 0
@@ -915,7 +915,7 @@ def _size(path: Path) -> str:
 
 # ---------------------------------------------------------------------- misc
 def _cmd_config(args: argparse.Namespace) -> int:
-    sys.stdout.write(_config(args).to_json())
+    sys.stdout.write(_config(args).to_json(every_key=True))  # (the defaults shown too)
     return 0
 
 

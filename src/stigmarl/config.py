@@ -294,22 +294,24 @@ class EnvConfig:
             changes["_map"] = None
         return dataclasses.replace(self, **changes)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, every_key: bool = False) -> dict[str, Any]:
         """Plain JSON-ready dict of every key (tuples become lists); a key of
-        :data:`OPTIONAL_KEYS` only when it differs from its default."""
+        :data:`OPTIONAL_KEYS` only when it differs from its default (so a config of SPEC's
+        world saves as it always has), unless ``every_key``."""
         out: dict[str, Any] = {}
         for f in fields(self):
             if f.name.startswith("_"):
                 continue
             v = getattr(self, f.name)
-            if f.name in OPTIONAL_KEYS and v == f.default:
+            if f.name in OPTIONAL_KEYS and v == f.default and not every_key:
                 continue
             out[f.name] = list(v) if isinstance(v, tuple) else v
         return out
 
-    def to_json(self) -> str:
-        """Canonical JSON text of the resolved config (sorted keys)."""
-        d = self.to_dict()
+    def to_json(self, every_key: bool = False) -> str:
+        """Canonical JSON text of the resolved config (sorted keys; ``every_key``: as
+        :meth:`to_dict`)."""
+        d = self.to_dict(every_key)
         if self._map is not None:
             d["map_sha256"] = self._map.sha256
         return json.dumps(d, indent=2, sort_keys=True) + "\n"

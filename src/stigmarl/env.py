@@ -67,7 +67,14 @@ from stigmarl.sim.state import State, step_context
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
 
-__all__ = ["REWARD_TERMS", "STATE_CHANNELS", "StigmergyEnv", "observation_high", "parallel_env"]
+__all__ = [
+    "REWARD_TERMS",
+    "STATE_CHANNELS",
+    "MissingAction",
+    "StigmergyEnv",
+    "observation_high",
+    "parallel_env",
+]
 
 N_ACTIONS = 5
 """Actions ``0 N, 1 S, 2 W, 3 E, 4 HOVER``."""
@@ -105,6 +112,14 @@ def observation_high(config: EnvConfig, cols: Sequence[int], patch_radius: int) 
         cells = (2 * patch_radius + 1) ** 2
         high = [v for v in [config.tau_max] * 4 + [1.0, 1.0] for _ in range(cells)] + high
     return np.array(high, dtype=np.float32)
+
+
+class MissingAction(ValueError, KeyError):
+    """An ``env.step`` action dict without some live agent: a ``ValueError`` as every bad
+    env call is, and a ``KeyError`` as a missing dict key is; its message is one plain line."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
 
 
 def _action_picker(agents: Sequence[str]) -> Callable[[Mapping[str, Any]], tuple[Any, ...]]:
@@ -228,7 +243,8 @@ class StigmergyEnv(ParallelEnv):
     ]:
         """Move every drone at once; ``actions`` maps each live agent to ``0..4``.
 
-        Raises ``KeyError`` for a missing agent, ``ValueError`` naming the agent for an
+        Raises :class:`MissingAction` (a ``ValueError`` and a ``KeyError``) for a missing
+        agent, ``ValueError`` naming the agent for an
         unknown one or an action that is not an integer in ``0..4`` (a bool or a float is
         not; numpy integers are), before anything changes.
         """
@@ -299,7 +315,7 @@ class StigmergyEnv(ParallelEnv):
                 f"(the agents are {self.possible_agents[0]} .. {self.possible_agents[-1]})"
             )
         missing = [a for a in self.agents if a not in actions]
-        raise KeyError(f"actions: no action for {', '.join(missing)}")
+        raise MissingAction(f"actions: no action for {', '.join(missing)}")
 
     def _check_actions(self, acts: Sequence[Any]) -> None:
         """Raise for the first action that is not an integer in ``0..4`` (by agent)."""

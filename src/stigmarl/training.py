@@ -155,6 +155,8 @@ class TrainResult:
     resumed_from: int
     wall_seconds: float
     final: dict[str, float]
+    """Means over the last 100 logged episodes (or all of a shorter run; ``episodes`` says how
+    many) of the team return, coverage and victims."""
 
 
 def resume_config(out: str | Path, values: Mapping[str, Any]) -> TrainConfig:
@@ -258,6 +260,7 @@ def train(
         "team_return": float(np.mean([r[2] for r in last])),
         "coverage_pct": float(np.mean([r[3] for r in last])),
         "victims_pct": float(np.mean([r[4] for r in last])),
+        "episodes": len(last),  # (the last 100, or all of a shorter run)
     }
     return TrainResult(
         out=out,

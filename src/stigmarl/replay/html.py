@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from stigmarl.io import atomic_write_text
+from stigmarl.methods import get_method
 from stigmarl.render import COLORS, HEAT_STOPS
 from stigmarl.replay.record import _meta, quantise_fields
 from stigmarl.replay.simulate import Episode
@@ -60,6 +61,8 @@ def html_data(ep: Episode) -> dict[str, Any]:
     meta["colors"] = {k: list(v) for k, v in COLORS.items()}
     meta["heat_stops"] = HEAT_STOPS.astype(int).tolist()
     meta["link_bytes"] = int(packed.shape[1])
+    # a trained method's run seed is its training seed, a rule's its policy seed
+    meta["trained"] = get_method(ep.spec.method).trained
     return {
         "meta": meta,
         "coverage": [float(v) for v in ep.coverage],
