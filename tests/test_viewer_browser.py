@@ -129,6 +129,7 @@ def test_page_loads_without_console_errors(driver, smoke_run) -> None:
     assert len(state["positions"]) == 3 and state["actions"] == [None, None, None]
     assert driver.find_element("id", "step").text == "0 / 60"
     assert driver.title.startswith(f"stigmarl replay: random, map {MAP}, seed {SEED}")
+    assert f"policy seed {SEED} " in driver.find_element("id", "runinfo").text  # a rule's seed
 
 
 def test_play_advances_the_step_counter(driver, smoke_run) -> None:
