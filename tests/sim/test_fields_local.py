@@ -22,7 +22,13 @@ from stigmarl.methods import get_method
 from stigmarl.rollout import Learning, run_episode
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
-from stigmarl.sim.fields import IN_CACHE_CELLS, diffuse, diffuse_shared, merge_local, merge_max
+from stigmarl.sim.fields import (
+    IN_CACHE_CELLS,
+    diffuse,
+    diffuse_shared,
+    merge_local,
+    merge_max,
+)
 from stigmarl.sim.maps import generate_world
 from stigmarl.sim.params import pack
 from stigmarl.sim.reference import ReferenceEngine
@@ -53,6 +59,10 @@ MANY = dataclasses.replace(
     start_size=9,
     exclusion_size=11,
     max_steps=15,
+)
+# beyond the cache (the update row by row), with merge groups
+BIG = dataclasses.replace(
+    PAPER, n_drones=30, max_steps=30, comm_radius=8.0, start_size=7, exclusion_size=9
 )
 FIELDS = ("fields", "feature_values", "rewards", "reward_terms", "state_index", "links", "pos")
 
@@ -103,6 +113,8 @@ def _assert_bytes_equal(fast: Engine, ref: ReferenceEngine, t: int) -> None:
         (CROWDED, 1.0, 3),
         (NARROW, 0.0, 4),
         (MANY, 0.2, 5),
+        (BIG, 0.0, 6),
+        (BIG, 0.1, 7),
     ],
 )
 def test_engine_steps_equal_the_reference_byte_for_byte(cfg, dropout, seed):
@@ -116,22 +128,30 @@ def test_engine_steps_equal_the_reference_byte_for_byte(cfg, dropout, seed):
         ref.step(actions[t])
         _assert_bytes_equal(fast, ref, t + 1)
         shared += int((fast.state.merge_ids[1] >= 0).sum())
-    if cfg is CROWDED and dropout < 0.5:
+    if cfg in (CROWDED, BIG) and dropout < 0.5:
         assert shared > 0  # the shared-update path ran
     if cfg is MANY or dropout == 1.0:
         assert shared == 0  # no grouping beyond 63 drones; no link at all
 
 
 @pytest.mark.parametrize(
-    ("method", "dropout"),
-    [("stigmergy", 0.0), ("stigmergy", 0.5), ("frontier", 0.2), ("random", 0.7), ("hybrid", 0.1)],
+    ("method", "dropout", "base"),
+    [
+        ("stigmergy", 0.0, CROWDED),
+        ("stigmergy", 0.5, CROWDED),
+        ("frontier", 0.2, CROWDED),
+        ("random", 0.7, CROWDED),
+        ("hybrid", 0.1, CROWDED),
+        ("stigmergy", 0.0, BIG),
+        ("hybrid", 0.2, BIG),
+    ],
 )
-def test_whole_episode_equals_the_reference(method, dropout):
+def test_whole_episode_equals_the_reference(method, dropout, base):
     """``run_episode`` (the lazy path: three layers, no observation for a rule method) of a
     local-comm episode: its positions and actions replayed on the ReferenceEngine give every
     position, the metrics and the coverage curve; the maps after the episode agree byte for
     byte with the reference's, and with the full-state Engine's."""
-    cfg = dataclasses.replace(CROWDED, max_steps=80)
+    cfg = dataclasses.replace(base, max_steps=80 if base is CROWDED else 40)
     m = get_method(method)
     world = generate_world(cfg, np.random.default_rng(21))
     kw = {}
@@ -250,3 +270,4 @@ def test_merge_local_equals_the_plain_merge(density, seed):
     merge_local(got, np.full_like(maps, np.nan), links, (pos, rs, 3), work, ids)
     assert got.tobytes() == _naive_merge(maps, links, 3).tobytes()
     assert ids[1].tolist() == want_ids[1].tolist()
+

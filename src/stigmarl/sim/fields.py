@@ -10,7 +10,17 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from stigmarl.sim._simd import vadd, vdup_hi, vload, vmid, vmul, vsplat, vstore, vsub, vzero
+from stigmarl.sim._simd import (
+    vadd,
+    vload,
+    vmul,
+    vshift_left,
+    vshift_right,
+    vsplat,
+    vstore,
+    vsub,
+    vzero,
+)
 
 __all__ = ["diffuse", "diffuse_shared", "merge_local", "merge_max"]
 
@@ -29,9 +39,14 @@ def diffuse(
     E", so a last-bit difference in a symmetric scene would change a state.
 
     The ``_simd.py`` strips pay: A/B against the per-cell ``_edge_cell`` form on every cell
-    in ``benchmarks/ab_fast_paths.py`` (12 interleaved rounds, busy host): 3.8 vs 8.6 us per
-    4-layer update of the paper grid (-57 %; 52 vs 89 us for 10 local maps), 3.6 vs 5.5 ms per
-    paper ``stigmergy`` episode (-35 %; local comm, dropout 0.25, 28 vs 53 ms).
+    in ``benchmarks/ab_fast_paths.py`` (6 interleaved rounds, busy host, medians): 3.0 vs
+    15.6 us per 4-layer update of the paper grid (-81 %; 33 vs 156 us for 10 local maps),
+    3.8 vs 9.1 ms per paper ``stigmergy`` episode with global comm (-58 %). Their four-lane
+    vectors against the two-lane ones they replaced (commit 1f2a131; one paper map, 4 layers,
+    20,000 calls in a compiled loop, same process, 7 alternating rounds, min): 2.7 vs 4.3 us
+    per update; whole trees (``benchmarks/ab_trees.py``, 3 rounds, medians of the rounds'
+    10th percentiles): a full-state paper episode 1.23x faster, a lazy one 1.16x, a
+    Q-learning episode 1.11x.
 
     Args:
         src: ``(M, 4, H, W)`` fields before the step.
@@ -156,19 +171,19 @@ on memory where the rows stream."""
 @njit(cache=True, inline="always")
 def _strips(s, o, base, h, w, a, d, band):
     """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in bands of ``band`` rows,
-    each in vertical strips four columns wide.
+    each in vertical strips four columns wide (one four-lane vector, :mod:`._simd`).
 
-    Each strip runs down the band's rows with two-lane vectors, keeping the current row and
-    its south differences in registers. The north difference of a cell is minus the south
-    difference of the cell above, and its west difference minus the east difference of the
-    cell to its west: IEEE subtraction is sign-symmetric (``y - x == -(x - y)``), so
-    ``((N + S) + W) + E`` is formed from the same values in the same order with 6 additions
-    per cell instead of 8. The one possible difference, ``-0.0`` where the literal form has
-    ``+0.0`` (``y == x``), changes at most the sign of a zero sum, and ``a * x + d * sum`` is
-    then the same: ``a * x`` is never ``-0.0`` (fields hold no negative zero). Out-of-grid
-    neighbours enter as a ``+0.0`` difference, as in :func:`_edge_cell`. The last strip ends at
-    the last column, overlapping the one before when ``w`` is not a multiple of four (it
-    rewrites those cells with the same values).
+    Each strip runs down the band's rows, keeping the current row and its south differences
+    in registers. The north difference of a cell is minus the south difference of the cell
+    above, and its west difference minus the east difference of the cell to its west:
+    IEEE subtraction is sign-symmetric (``y - x == -(x - y)``), so ``((N + S) + W) + E`` is
+    formed from the same values in the same order with 6 additions per cell instead of 8.
+    The one possible difference, ``-0.0`` where the literal form has ``+0.0`` (``y == x``),
+    changes at most the sign of a zero sum, and ``a * x + d * sum`` is then the same:
+    ``a * x`` is never ``-0.0`` (fields hold no negative zero). Out-of-grid neighbours enter
+    as a ``+0.0`` difference (``x - x``), as in :func:`_edge_cell`. The last strip ends at the
+    last column, overlapping the one before when ``w`` is not a multiple of four (it rewrites
+    those cells with the same values).
 
     A band's strips start from the south differences of the row above, recomputed from the
     same two rows (the same values a whole-height strip carries down). Bands keep the
@@ -197,45 +212,32 @@ def _strip(s, o, h, uw, c, rows, first, last, va, vd):
     one in row 0 (``first``: it is column 0; ``last``: column ``c + 3`` is the last one). Row 0
     has no north neighbour (difference +0.0)."""
     r0, r1 = rows
-    two = np.uint64(2)
     i = c + np.uint64(r0) * uw
-    row = (vload(s, i), vload(s, i + two))
-    if r0 == 0:
-        south = (vzero(), vzero())
-    else:  # the south differences of the row above, as the cells above computed them
-        south = (vsub(row[0], vload(s, i - uw)), vsub(row[1], vload(s, i - uw + two)))
-    coef = (va, vd)
+    x = vload(s, i)
+    # the south differences of the row above, as the cells above computed them
+    south = vzero() if r0 == 0 else vsub(x, vload(s, i - uw))
     for r in range(r0, r1):
-        row, south = _strip_row(s, o, i, uw, row, south, (first, last, r == h - 1), coef)
+        x, south = _strip_row(s, o, i, uw, x, south, (first, last, r == h - 1), (va, vd))
         i += uw
 
 
 @njit(cache=True, inline="always")
-def _strip_row(s, o, i, uw, row, south, sides, coef):
-    """Cells ``i .. i + 3``: ``row`` their values ``(x0, x1)``, ``south`` the south
-    differences ``(p0, p1)`` of the row above, ``sides`` ``(first, last, bottom)`` (column 0
-    is cell ``i``; the last column is cell ``i + 3``; this is the last row, whose south
-    difference is ``x - x``), ``coef`` the splatted ``(1 - rho, D)``. Returns the row below
-    and this row's south differences, as the next call's ``row`` and ``south``."""
-    x0, x1 = row
-    p0, p1 = south
+def _strip_row(s, o, i, uw, x, south, sides, coef):
+    """Cells ``i .. i + 3``: ``x`` their values, ``south`` the south differences of the row
+    above, ``sides`` ``(first, last, bottom)`` (column 0 is cell ``i``; the last column is
+    cell ``i + 3``; this is the last row, whose south difference is ``x - x``), ``coef`` the
+    splatted ``(1 - rho, D)``. Returns the row below and this row's south differences, as
+    the next call's ``x`` and ``south``."""
     first, last, bottom = sides
     va, vd = coef
     one = np.uint64(1)
-    two = np.uint64(2)
-    e0 = vsub(vload(s, i + one), x0)  # east differences of cells i, i + 1
-    # minus the west differences: [x[i] - x[i - 1], x[i + 1] - x[i]] (column 0: no west)
-    wn = vmid(vzero(), e0) if first else vsub(x0, vload(s, i - one))
-    n0 = x0 if bottom else vload(s, i + uw)
-    d0 = vsub(n0, x0)
-    vstore(o, i, vadd(vmul(va, x0), vmul(vd, vadd(vsub(vsub(d0, p0), wn), e0))))
-    i1 = i + two
-    # the last column's east difference is x - x
-    e1 = vsub(vdup_hi(x1), x1) if last else vsub(vload(s, i1 + one), x1)
-    n1 = x1 if bottom else vload(s, i1 + uw)
-    d1 = vsub(n1, x1)
-    vstore(o, i1, vadd(vmul(va, x1), vmul(vd, vadd(vsub(vsub(d1, p1), vmid(e0, e1)), e1))))
-    return (n0, n1), (d0, d1)
+    # east differences (the last column's is x - x) and minus the west ones (column 0's too)
+    east = vsub(vshift_left(x), x) if last else vsub(vload(s, i + one), x)
+    west = vsub(x, vshift_right(x)) if first else vsub(x, vload(s, i - one))
+    below = x if bottom else vload(s, i + uw)
+    d = vsub(below, x)
+    vstore(o, i, vadd(vmul(va, x), vmul(vd, vadd(vsub(vsub(d, south), west), east))))
+    return below, d
 
 
 @njit(cache=True, inline="always")
