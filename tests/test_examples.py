@@ -103,3 +103,19 @@ def test_a_registered_method_runs_through_reproduce_on_local_workers(tmp_path):
     assert len(rows) == 2 and {r["map_index"] for r in rows} == {"0", "1"}
     table = (tmp_path / "run" / "tables" / "table4.csv").read_text().splitlines()
     assert any(line.startswith("victim_scent,") for line in table)
+
+
+def test_shipped_scene_is_the_map_it_draws(capsys):
+    """``examples/corridor.toml`` (the README's map file example) loads its map beside it:
+    the grid, the three drone starts in row-major order and the victims of the text, and
+    ``stigmarl run --config`` runs on it."""
+    from stigmarl.cli import main
+    from stigmarl.config import resolve_config
+
+    cfg = resolve_config("smoke", overrides={"map_file": str(EXAMPLES / "corridor.txt")})
+    world = cfg.map_world
+    assert (cfg.height, cfg.width, cfg.n_drones) == (12, 20, 3)
+    assert world.starts.tolist() == [[1, 1], [1, 2], [1, 3]]
+    assert sorted(world.victims.tolist()) == [[1, 18], [7, 13], [9, 16]]
+    assert main(["run", "--config", str(EXAMPLES / "corridor.toml"), "--method", "stigmergy"]) == 0
+    assert "coverage_pct" in capsys.readouterr().out

@@ -23,6 +23,7 @@ from stigmarl.render import frame_layout
 from stigmarl.replay import (
     GIF_HEAT_LEVELS,
     RECORD_KEYS,
+    ReplaySpec,
     auto_every,
     html_data,
     html_text,
@@ -482,3 +483,10 @@ def test_with_message_delay_the_delayed_links_are_recorded_and_dashed(tmp_path) 
     )
     plain = simulate(make_spec("stigmergy", SMOKE, map_index=0, comm="local"))
     assert plain.links_delayed is None
+
+
+def test_replay_spec_refuses_a_comm_mode_name():
+    """``ReplaySpec`` holds a ``Comm`` (``make_spec`` turns a mode name and a dropout into
+    one); a mode name is refused when the record is made, not deep in ``simulate``."""
+    with pytest.raises(ValueError, match="comm: expected a Comm"):
+        ReplaySpec("random", preset("smoke"), comm="local")

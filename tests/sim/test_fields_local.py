@@ -270,4 +270,3 @@ def test_merge_local_equals_the_plain_merge(density, seed):
     merge_local(got, np.full_like(maps, np.nan), links, (pos, rs, 3), work, ids)
     assert got.tobytes() == _naive_merge(maps, links, 3).tobytes()
     assert ids[1].tolist() == want_ids[1].tolist()
-

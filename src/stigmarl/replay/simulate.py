@@ -66,6 +66,13 @@ class ReplaySpec:
     comm: Comm = Comm()
     maps: int = 30
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.comm, Comm):  # (a mode name would fail only in simulate())
+            raise ValueError(
+                f"comm: expected a Comm, got {self.comm!r} (make_spec takes a mode name and "
+                "a dropout)"
+            )
+
 
 def make_spec(
     method: str,
