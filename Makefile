@@ -46,11 +46,12 @@ browser:
 		echo "note: no /usr/bin/chromium and no root apt-get here; the browser test will skip"; \
 	fi
 
-## test: lint, the formatting check and the full test suite
+## test: lint, the formatting check and the full test suite, on two worker processes (one file
+## a worker at a time, so a module's fixtures are made once)
 test: $(DEV) browser
 	$(BIN)/ruff check src tests benchmarks docs examples
 	$(BIN)/ruff format --check src tests benchmarks docs examples
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(DEV)
 	$(BIN)/python benchmarks/bench_sim.py
