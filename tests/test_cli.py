@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -424,9 +425,9 @@ def test_a_second_writer_is_refused_and_touches_nothing(capsys, tmp_path, held, 
 
 def test_the_lock_is_released_when_its_holder_is_killed(capsys, tmp_path, held):
     out = tmp_path / "out"
-    held(out)
-    subprocess.run(["pkill", "-9", "-f", "from stigmarl.io import folder_lock"], check=False)
-    time.sleep(0.2)
+    pid = held(out)
+    os.kill(pid, signal.SIGKILL)  # (this test's holder only: another file's may be running)
+    os.waitpid(pid, 0)  # dead and reaped: its lock is released
     code, _, err = _run(capsys, "run", "--preset", "smoke", "--force", "--out", str(out))
     assert code == 0, err
     assert sorted(p.name for p in out.iterdir()) == ["config.json", "curves.csv", "metrics.json"]

@@ -17,7 +17,7 @@ from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.features import cone_means, observe
-from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
+from stigmarl.sim.fields import _diffuse_map, _edge_cell, diffuse, merge_max
 from stigmarl.sim.maps import OBSTACLE, World, generate_world
 from stigmarl.sim.params import (
     COMM,
@@ -89,10 +89,13 @@ def _naive_diffuse(src, keep, diff):
         (3, 3),
         (9, 4),
         (2, 5),
+        (2, 6),
         (4, 7),
         (5, 8),
         (3, 9),
+        (5, 10),
         (12, 12),
+        (6, 14),
         (13, 17),
         (40, 40),
         (30, 45),
@@ -108,6 +111,42 @@ def test_diffuse_matches_per_cell_form(shape):
     diff = np.array([0.08, 0.05, 0.06, 0.07])
     got = np.zeros_like(src)
     diffuse(src, got, keep, diff, 4)
+    assert got.tobytes() == _naive_diffuse(src, keep, diff).tobytes()
+
+
+@pytest.mark.parametrize("shape", [(2, 5), (7, 6), (9, 13), (40, 40)])
+def test_diffuse_reads_and_writes_only_its_arrays(shape):
+    """The vector loads and stores stay inside the arrays: with ``src`` and ``dst`` views
+    into buffers padded with NaN (a read of the padding would spread a NaN into the output)
+    and a sentinel (a write would change it), the output is the literal update and the
+    padding is untouched."""
+    rng = np.random.default_rng(shape[0] * 7 + shape[1])
+    size = 2 * 4 * shape[0] * shape[1]
+    pad = 16
+    src_buf = np.full(size + 2 * pad, np.nan)
+    dst_buf = np.full(size + 2 * pad, -123.0)
+    src = src_buf[pad:-pad].reshape(2, 4, *shape)
+    src[:] = rng.random(src.shape)
+    dst = dst_buf[pad:-pad].reshape(2, 4, *shape)
+    keep = np.array([0.95, 0.98, 0.97, 0.96])
+    diff = np.array([0.08, 0.05, 0.06, 0.07])
+    diffuse(src, dst, keep, diff, 4)
+    assert dst.tobytes() == _naive_diffuse(src, keep, diff).tobytes()
+    assert (dst_buf[:pad] == -123.0).all() and (dst_buf[-pad:] == -123.0).all()
+
+
+@pytest.mark.parametrize("band", [1, 2, 3, 5, 16])
+def test_diffuse_in_bands_of_rows(band):
+    """The strips in bands of rows (each band starting from the south differences of the
+    row above) give the bits of whole-height strips, whether or not the band divides the
+    height."""
+    rng = np.random.default_rng(band)
+    src = rng.random((2, 4, 23, 29)) * rng.integers(0, 2, size=(2, 4, 23, 29))
+    keep = np.array([0.95, 0.98, 0.97, 0.96])
+    diff = np.array([0.08, 0.05, 0.06, 0.07])
+    got = np.zeros_like(src)
+    for m in range(2):
+        _diffuse_map(src, got, m, keep, diff, 4, band)
     assert got.tobytes() == _naive_diffuse(src, keep, diff).tobytes()
 
 

@@ -1,11 +1,11 @@
-"""The local-comm field update (a merge group's maps updated once, Eq. (1) in bands of rows, the
-merge chunk by chunk) gives every bit of the plain map-by-map one.
+"""The local-comm field update (a merge group's maps updated once, Eq. (1) row by row beyond the
+cache, the merge chunk by chunk) gives every bit of the plain map-by-map one.
 
 The plain form is the ReferenceEngine (whole-map Eq. (1), deposits, then the one-hop merge
 of maps copied before the merge), whose local-comm maps, features and rewards are compared
 byte for byte here (the fast path must not change a last bit: direction ties in Table 3
 depend on it). The scenes make the fast path's special cases happen: drones merged into one
-group (their next update shared), a band height that does not divide the grid, narrow grids
+group (their next update shared), maps beyond the cache (updated row by row), narrow grids
 (the per-cell path), more than 63 drones (no grouping), every dropout from none to all, and
 the lazy whole-episode path (three layers) of several methods.
 """

@@ -44,9 +44,9 @@ def diffuse(
     3.8 vs 9.1 ms per paper ``stigmergy`` episode with global comm (-58 %). Their four-lane
     vectors against the two-lane ones they replaced (commit 1f2a131; one paper map, 4 layers,
     20,000 calls in a compiled loop, same process, 7 alternating rounds, min): 2.7 vs 4.3 us
-    per update; whole trees (``benchmarks/ab_trees.py``, 3 rounds, medians of the rounds'
-    10th percentiles): a full-state paper episode 1.23x faster, a lazy one 1.16x, a
-    Q-learning episode 1.11x.
+    per update; whole trees (``benchmarks/ab_trees.py``, two runs of 3 rounds, medians of the
+    rounds' 10th percentiles): a full-state paper episode 1.17-1.23x faster, a lazy one
+    1.16-1.24x, a Q-learning episode 1.11-1.18x, the B = 64 vector env step 1.02-1.14x.
 
     Args:
         src: ``(M, 4, H, W)`` fields before the step.
