@@ -158,5 +158,9 @@ def _shuffle(lanes: list[int], doc: str):
     return fn
 
 
-vshift_right = _shuffle([0, 0, 1, 2], "``[a[0], a[0], a[1], a[2]]``: each lane's left neighbour.")
-vshift_left = _shuffle([1, 2, 3, 3], "``[a[1], a[2], a[3], a[3]]``: each lane's right neighbour.")
+vshift_right = _shuffle(
+    [0, 0, 1, 2], "``[a[0], a[0], a[1], a[2]]``: each lane's left neighbour (lane 0: itself)."
+)
+vshift_left = _shuffle(
+    [1, 2, 3, 3], "``[a[1], a[2], a[3], a[3]]``: each lane's right neighbour (lane 3: itself)."
+)
