@@ -17,7 +17,7 @@ from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.features import cone_means, observe
-from stigmarl.sim.fields import _diffuse_map, _edge_cell, diffuse, merge_max
+from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
 from stigmarl.sim.maps import OBSTACLE, World, generate_world
 from stigmarl.sim.params import (
     COMM,
@@ -133,21 +133,6 @@ def test_diffuse_reads_and_writes_only_its_arrays(shape):
     diffuse(src, dst, keep, diff, 4)
     assert dst.tobytes() == _naive_diffuse(src, keep, diff).tobytes()
     assert (dst_buf[:pad] == -123.0).all() and (dst_buf[-pad:] == -123.0).all()
-
-
-@pytest.mark.parametrize("band", [1, 2, 3, 5, 16])
-def test_diffuse_in_bands_of_rows(band):
-    """The strips in bands of rows (each band starting from the south differences of the
-    row above) give the bits of whole-height strips, whether or not the band divides the
-    height."""
-    rng = np.random.default_rng(band)
-    src = rng.random((2, 4, 23, 29)) * rng.integers(0, 2, size=(2, 4, 23, 29))
-    keep = np.array([0.95, 0.98, 0.97, 0.96])
-    diff = np.array([0.08, 0.05, 0.06, 0.07])
-    got = np.zeros_like(src)
-    for m in range(2):
-        _diffuse_map(src, got, m, keep, diff, 4, band)
-    assert got.tobytes() == _naive_diffuse(src, keep, diff).tobytes()
 
 
 def test_interior_cones_equal_ring_by_ring_cones():

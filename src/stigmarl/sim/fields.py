@@ -56,7 +56,7 @@ def diffuse(
         live: update layers ``0 .. live - 1`` only (the others are left as they are).
     """
     for m in range(src.shape[0]):  # (one map, or few: in cache, whole-height strips)
-        _diffuse_map(src, dst, m, keep, diff, live, src.shape[2])
+        _diffuse_map(src, dst, m, keep, diff, live)
 
 
 @njit(cache=True)
@@ -71,9 +71,9 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     random maps, 3 layers, the groups of 101 link patterns of a local ``stigmergy`` episode,
     same process, 5 interleaved rounds, median, busy host): 1.09 vs 2.19 ms per step at
     dropout 0 (17.8 of the 50 maps copied per step), 1.40 vs 2.49 ms at dropout 0.25 (9.7
-    copied); the bands of :func:`_strips` were part of both gains. Beyond ``IN_CACHE_CELLS``
-    the maps are now updated row by row (:func:`_diffuse_rows`), which beats those bands out
-    of cache (50 random ``large`` maps, 3 layers, same process, 40 interleaved rounds, min,
+    copied); bands of rows in :func:`_strips` (since dropped) were part of both gains. Beyond
+    ``IN_CACHE_CELLS`` the maps are now updated row by row (:func:`_diffuse_rows`), which beat
+    those bands out of cache (50 random ``large`` maps, 3 layers, same process, 40 interleaved rounds, min,
     busy host): 0.94 vs 1.36 ms per update without copies, 0.79 vs 0.99 ms with a third of
     the maps copied.
 
@@ -91,7 +91,7 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
         if by_rows:
             _diffuse_rows(src, dst, m, keep, diff, live)
         else:
-            _diffuse_map(src, dst, m, keep, diff, live, src.shape[2])
+            _diffuse_map(src, dst, m, keep, diff, live)
         theirs = flat[m]
         for k in range(m + 1, n):  # copied while the update is in cache
             if same[k] == m:
@@ -101,8 +101,8 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
 
 
 @njit(cache=True, inline="always")
-def _diffuse_map(src, dst, m, keep, diff, live, band):
-    """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``), ``band`` rows at a time."""
+def _diffuse_map(src, dst, m, keep, diff, live):
+    """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``)."""
     n_layers, h, w = src.shape[1:]
     hw = h * w
     flat_src = src.reshape(src.size)  # layers addressed by offset (a row view costs more)
@@ -110,7 +110,7 @@ def _diffuse_map(src, dst, m, keep, diff, live, band):
     for k in range(live):
         q = m * n_layers + k
         if h >= 2 and w >= 5:
-            _strips(flat_src, flat_dst, np.uint64(q * hw), h, w, keep[k], diff[k], band)
+            _strips(flat_src, flat_dst, np.uint64(q * hw), h, w, keep[k], diff[k])
         else:
             s = flat_src[q * hw : (q + 1) * hw]
             o = flat_dst[q * hw : (q + 1) * hw]
@@ -169,11 +169,11 @@ on memory where the rows stream."""
 
 
 @njit(cache=True, inline="always")
-def _strips(s, o, base, h, w, a, d, band):
-    """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in bands of ``band`` rows,
-    each in vertical strips four columns wide (one four-lane vector, :mod:`._simd`).
+def _strips(s, o, base, h, w, a, d):
+    """The layer at flat offset ``base`` (``h >= 2``, ``w >= 5``) in vertical strips four
+    columns wide (one four-lane vector, :mod:`._simd`).
 
-    Each strip runs down the band's rows, keeping the current row and its south differences
+    Each strip runs down the layer's rows, keeping the current row and its south differences
     in registers. The north difference of a cell is minus the south difference of the cell
     above, and its west difference minus the east difference of the cell to its west:
     IEEE subtraction is sign-symmetric (``y - x == -(x - y)``), so ``((N + S) + W) + E`` is
@@ -185,38 +185,29 @@ def _strips(s, o, base, h, w, a, d, band):
     last column, overlapping the one before when ``w`` is not a multiple of four (it rewrites
     those cells with the same values).
 
-    A band's strips start from the south differences of the row above, recomputed from the
-    same two rows (the same values a whole-height strip carries down). Bands keep the
-    accesses close to sequential: a whole-height strip walks down the layer column-wise and
-    each row is a new cache line, so a layer out of cache is fetched at memory latency.
-    Measured (50 random 100 x 100 maps, 3 layers, same process, best of 3, busy host): 1.47
-    ms per update in bands of 16 rows against 1.90 ms in whole-height strips (0.65 ms
-    against 0.65 ms for 10 maps, in cache).
+    The strips walk down a layer column-wise, so they are for layers in cache; beyond
+    ``IN_CACHE_CELLS`` the maps are updated row by row (:func:`_diffuse_rows`).
     """
     va = vsplat(a)
     vd = vsplat(d)
     uw = np.uint64(w)
-    for r0 in range(0, h, band):
-        rows = (r0, min(h, r0 + band))
-        _strip(s, o, h, uw, base, rows, True, False, va, vd)
-        c = 4
-        while c + 4 < w:
-            _strip(s, o, h, uw, base + np.uint64(c), rows, False, False, va, vd)
-            c += 4
-        _strip(s, o, h, uw, base + np.uint64(w - 4), rows, False, True, va, vd)
+    _strip(s, o, h, uw, base, True, False, va, vd)
+    c = 4
+    while c + 4 < w:
+        _strip(s, o, h, uw, base + np.uint64(c), False, False, va, vd)
+        c += 4
+    _strip(s, o, h, uw, base + np.uint64(w - 4), False, True, va, vd)
 
 
 @njit(cache=True, inline="always")
-def _strip(s, o, h, uw, c, rows, first, last, va, vd):
-    """Columns ``c .. c + 3`` of rows ``rows = (r0, r1)``, ``c`` the flat index of the first
-    one in row 0 (``first``: it is column 0; ``last``: column ``c + 3`` is the last one). Row 0
-    has no north neighbour (difference +0.0)."""
-    r0, r1 = rows
-    i = c + np.uint64(r0) * uw
+def _strip(s, o, h, uw, c, first, last, va, vd):
+    """Columns ``c .. c + 3`` of every row, ``c`` the flat index of the first one in row 0
+    (``first``: it is column 0; ``last``: column ``c + 3`` is the last one). Row 0 has no
+    north neighbour (difference +0.0)."""
+    i = c
     x = vload(s, i)
-    # the south differences of the row above, as the cells above computed them
-    south = vzero() if r0 == 0 else vsub(x, vload(s, i - uw))
-    for r in range(r0, r1):
+    south = vzero()  # (the south differences of the row above)
+    for r in range(h):
         x, south = _strip_row(s, o, i, uw, x, south, (first, last, r == h - 1), (va, vd))
         i += uw
 
