@@ -73,9 +73,9 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     dropout 0 (17.8 of the 50 maps copied per step), 1.40 vs 2.49 ms at dropout 0.25 (9.7
     copied); bands of rows in :func:`_strips` (since dropped) were part of both gains. Beyond
     ``IN_CACHE_CELLS`` the maps are now updated row by row (:func:`_diffuse_rows`), which beat
-    those bands out of cache (50 random ``large`` maps, 3 layers, same process, 40 interleaved rounds, min,
-    busy host): 0.94 vs 1.36 ms per update without copies, 0.79 vs 0.99 ms with a third of
-    the maps copied.
+    those bands out of cache (50 random ``large`` maps, 3 layers, same process, 40
+    interleaved rounds, min, busy host): 0.94 vs 1.36 ms per update without copies, 0.79 vs
+    0.99 ms with a third of the maps copied.
 
     Args:
         src, dst, keep, diff, live: as :func:`diffuse`.
