@@ -266,7 +266,7 @@ class StigmergyEnv(ParallelEnv):
             self._check_actions(acts)
         eng = self._engine
         self._acts[:] = acts  # (checked above: the engine's checks are not needed)
-        eng.step_checked(self._acts)
+        eng._step_unchecked(self._acts)
         done = eng.t >= self.config.max_steps
         agents = self.possible_agents
         rewards = dict(zip(agents, eng.rewards.tolist(), strict=False))

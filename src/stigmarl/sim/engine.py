@@ -124,15 +124,17 @@ class Engine:
             # checked before the link draws so a refused step leaves the comm stream alone
             raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")
         # the kernel checks the action range before it changes anything else
-        self.step_checked(acts)
+        self._step_unchecked(acts)
 
-    def step_checked(self, actions: np.ndarray) -> None:
-        """:meth:`step` without its checks, for a caller that has made them (the PettingZoo
-        env's step): an episode under way and not over, ``actions (N,) int64`` C-contiguous
-        with every action in ``0..4``. With it and the env's one-call action picker, the
-        PettingZoo env step took 24.5 against 27.2 us (``benchmarks/ab_trees.py --what env``,
-        3 interleaved rounds, busy host, medians of the rounds' 10th percentiles; b7e0c20:
-        29.4 us)."""
+    def _step_unchecked(self, actions: np.ndarray) -> None:
+        """:meth:`step` without its checks, for a caller in this package that has made them
+        (the PettingZoo env's step): an episode under way and not over, ``actions (N,) int64``
+        C-contiguous with every action in ``0..4``. Private because nothing is checked: a
+        step past the episode's end or a short ``actions`` reads and writes outside the
+        state's arrays (the compiled step does no bounds checks). With it and the env's
+        one-call action picker, the PettingZoo env step took 24.5 against 27.2 us
+        (``benchmarks/ab_trees.py --what env``, 3 interleaved rounds, busy host, medians of
+        the rounds' 10th percentiles; b7e0c20: 29.4 us)."""
         if self._draws:
             if self.comm.local:  # the generator may have been drawn from since (one
                 st_rng, self._comm_saved = read_state(self._comm_rng, "comm_rng")  # stream)

@@ -109,7 +109,7 @@ def _tracked_step_nrt_free(st: State, p: KernelParams, actions: np.ndarray, t: i
     updates for the State's and KernelParams' arrays, and allocate nothing. The Engine's
     step call from Python took 11.1 against 10.1 us with it (paper config, random actions,
     medians of two separate runs); the PettingZoo env step with it and the env's own
-    trims (``Engine.step_checked``), against b7e0c20 (``benchmarks/ab_trees.py --what
+    trims (``Engine._step_unchecked``), against b7e0c20 (``benchmarks/ab_trees.py --what
     env``, 3 interleaved rounds, busy host, medians of the rounds' 10th percentiles): 29.6 ->
     25.2 us (1.18x)."""
     tracked_step(st, p, actions, t)
