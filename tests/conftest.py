@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 from hypothesis import HealthCheck, settings
 
+from stigmarl import progress
 from tests.helpers import ENGINES
 
 # Derandomized so CI never flakes; no deadline because the first call of a numba kernel
@@ -23,3 +26,10 @@ settings.load_profile("ci")
 def engine_cls(request: pytest.FixtureRequest) -> type:
     """The engine class under test: the compiled ``Engine`` and the ``ReferenceEngine``."""
     return request.param
+
+
+@pytest.fixture(autouse=True)
+def _no_progress_lines(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No minute-by-minute progress lines in a command's stderr (a first compile on a cold
+    cache can take a minute; ``tests/test_progress.py`` tests the lines with ``log_every``)."""
+    monkeypatch.setattr(progress, "LOG_EVERY", math.inf)

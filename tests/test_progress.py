@@ -1,10 +1,10 @@
-"""The progress bar: count, rate and ETA on a terminal; nothing when not a terminal."""
+"""The progress bar: count, rate and ETA on a terminal; in a log, plain lines for long work."""
 
 from __future__ import annotations
 
 import io
 
-from stigmarl.progress import Progress
+from stigmarl.progress import Progress, _rate
 
 
 class _Tty(io.StringIO):
@@ -23,12 +23,35 @@ def test_draws_count_rate_and_eta_on_a_terminal():
     assert text.endswith("\n") and "\r" in text
 
 
-def test_silent_when_not_a_terminal():
+def test_short_work_is_silent_when_not_a_terminal(monkeypatch):
+    monkeypatch.undo()  # the real default (tests/conftest.py turns the lines off)
     out = io.StringIO()
     bar = Progress(3, "evaluate", stream=out)
+    assert bar.log_every == 60.0
     bar.update(3)
     bar.close()
     assert out.getvalue() == ""
+
+
+def test_long_work_writes_plain_lines_when_not_a_terminal():
+    out = io.StringIO()
+    bar = Progress(3, "reproduce deep", unit="job", stream=out, log_every=0.0)
+    bar.update(2)
+    bar.postfix = "return 12.5"
+    bar.update()
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue() and len(lines) == 3  # two updates and the close
+    assert lines[0].startswith("reproduce deep  2/3 job  ") and "  ETA " in lines[0]
+    assert " elapsed 00:00 " in lines[0] and lines[0].endswith(("ETA 00:00", "ETA 00:01"))
+    assert all(x.startswith("reproduce deep  3/3 job  ") for x in lines[1:])
+    assert lines[2].endswith(" return 12.5") and "return" not in lines[0]
+
+
+def test_a_slow_rate_is_seconds_per_unit():
+    assert _rate(0.01, "job") == "100.0 s/job"
+    assert _rate(2.5, "ep") == "2.5 ep/s"
+    assert _rate(0.0, "ep") == "0.0 ep/s"
 
 
 def test_resumed_work_counts_from_the_initial_value():

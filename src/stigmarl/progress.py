@@ -1,4 +1,5 @@
-"""A dependency-free progress bar: count, rate and ETA on a terminal, silent otherwise."""
+"""A dependency-free progress bar: count, rate and ETA on a terminal; in a log, a plain line a
+minute for long work."""
 
 from __future__ import annotations
 
@@ -16,12 +17,26 @@ def _clock(seconds: float) -> str:
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
 
 
+LOG_EVERY = 60.0
+"""Seconds between two plain progress lines when the stream is not a terminal."""
+
+
+def _rate(rate: float, unit: str) -> str:
+    """``12.3 ep/s``, or ``95.1 s/job`` below one unit a second."""
+    if rate >= 1.0 or rate <= 0.0:
+        return f"{rate:.1f} {unit}/s"
+    return f"{1.0 / rate:.1f} s/{unit}"
+
+
 class Progress:
     """``Progress(total, "train")``; call :meth:`update` as work is done, :meth:`close` at the end.
 
-    Draws ``desc  done/total [#####.....] rate/s ETA mm:ss postfix`` on ``stream`` (stderr) when
+    Draws ``desc  done/total [#####.....] rate ETA mm:ss postfix`` on ``stream`` (stderr) when
     it is a terminal (``postfix``: a short status the caller sets, e.g. the recent return), at
-    most ten times a second; draws nothing when it is not (logs and CI stay clean).
+    most ten times a second. When it is not (a log file, ``nohup``, CI), work that lasts writes
+    one plain line ``desc  done/total unit  rate  elapsed mm:ss  ETA mm:ss postfix`` every
+    ``log_every`` seconds (default :data:`LOG_EVERY`) and a last one at :meth:`close`; work
+    shorter than that writes nothing, so quick commands stay quiet.
     """
 
     def __init__(
@@ -33,6 +48,7 @@ class Progress:
         stream: TextIO | None = None,
         enabled: bool | None = None,
         initial: int = 0,
+        log_every: float | None = None,
     ) -> None:
         self.total = max(0, int(total))
         self.desc = desc
@@ -43,36 +59,57 @@ class Progress:
         self._start_done = initial
         self._start = time.monotonic()
         self._last_draw = 0.0
+        self.log_every = LOG_EVERY if log_every is None else log_every
+        self._last_log = self._start  # (the first line after log_every seconds)
+        self._logged = False
         self.postfix = ""
 
     def update(self, n: int = 1) -> None:
         """Record ``n`` more units done."""
         self.done += n
         now = time.monotonic()
-        if self.enabled and (now - self._last_draw >= 0.1 or self.done >= self.total):
-            self._last_draw = now
-            self._draw(now)
+        if self.enabled:
+            if now - self._last_draw >= 0.1 or self.done >= self.total:
+                self._last_draw = now
+                self._draw(now)
+        elif now - self._last_log >= self.log_every:
+            self._last_log = now
+            self._log(now)
 
     def rate(self) -> float:
         """Units per second since the start (of this process's share of the work)."""
         elapsed = time.monotonic() - self._start
         return (self.done - self._start_done) / elapsed if elapsed > 0 else 0.0
 
-    def _draw(self, now: float) -> None:
+    def _left(self) -> float:
         rate = self.rate()
-        left = (self.total - self.done) / rate if rate > 0 else 0.0
+        return (self.total - self.done) / rate if rate > 0 else 0.0
+
+    def _draw(self, now: float) -> None:
         width = 24
         filled = int(width * self.done / self.total) if self.total else width
         bar = "#" * filled + "." * (width - filled)
         self.stream.write(
             f"\r{self.desc}  {self.done}/{self.total} [{bar}] "
-            f"{rate:.1f} {self.unit}/s ETA {_clock(left)} {self.postfix}  "
+            f"{_rate(self.rate(), self.unit)} ETA {_clock(self._left())} {self.postfix}  "
+        )
+        self.stream.flush()
+
+    def _log(self, now: float) -> None:
+        self._logged = True
+        self.stream.write(
+            f"{self.desc}  {self.done}/{self.total} {self.unit}  {_rate(self.rate(), self.unit)}"
+            f"  elapsed {_clock(now - self._start)}  ETA {_clock(self._left())}"
+            f" {self.postfix}".rstrip()
+            + "\n"
         )
         self.stream.flush()
 
     def close(self) -> None:
-        """Finish the line (terminal only)."""
+        """Finish the line on a terminal; in a log, write the last line if any was written."""
         if self.enabled:
             self._draw(time.monotonic())
             self.stream.write("\n")
             self.stream.flush()
+        elif self._logged:
+            self._log(time.monotonic())
