@@ -14,7 +14,7 @@ c. merge: ``fields.merge_max`` (drones with the same neighbourhood merged once, 
    (10 maps, real link patterns) and per local-comm ``stigmergy`` episode, dropout 0.25.
 
 For whole episodes, ``run_episode`` runs a rebuilt loop: ``step.post_move``,
-``step.transition``, ``episode.reset``, ``episode.tracked_step`` and ``rollout.rollout`` are
+``step.transition``, ``episode.reset``, ``episode.tracked_step`` and ``rollout._rollout`` are
 re-jitted (same options, not cached) with only the one kernel swapped; A is rebuilt the same
 way, so both are compiled alike. A fixed pure-Python loop timed at the start and at the end
 probes the host's load. Compiling the variants takes a few minutes.
@@ -158,8 +158,8 @@ def episode_runner(**kernels):
     reset = _rejit(episode.reset, post_move=post_move)
     tracked = _rejit(episode.tracked_step, transition=transition)
     steps = _rejit(rollout_mod._steps, reset=reset, tracked_step=tracked)
-    loop = _rejit(rollout_mod.rollout, rollout_mod._ROLLOUT_SIGNATURE, _steps=steps)
-    run = _rebound(rollout_mod._run, {"rollout": loop})
+    loop = _rejit(rollout_mod._rollout, rollout_mod._ROLLOUT_SIGNATURE, _steps=steps)
+    run = _rebound(rollout_mod._run, {"_rollout": loop})
     return _rebound(run_episode, {"_run": run})
 
 

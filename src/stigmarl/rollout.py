@@ -2,7 +2,7 @@
 
 :func:`run_episode` is the fast path that training, evaluation, ``run`` and experiments use:
 one call simulates ``max_steps`` steps of a method (a :mod:`stigmarl.methods` row) and returns
-the §10 metrics and the coverage curve. The loop itself, :func:`rollout`, is compiled once
+the §10 metrics and the coverage curve. The loop itself, :func:`_rollout`, is compiled once
 (and cached) for every method: it takes the method's decision kernel and hook as numba
 first-class functions of fixed signatures (:mod:`stigmarl.policies.memory`), so a method
 defined outside the package runs in it like a built-in one, without recompiling the loop.
@@ -44,7 +44,7 @@ from stigmarl.sim.params import KernelParams, Params, pack
 from stigmarl.sim.pcg64 import read_state, write_state
 from stigmarl.sim.state import PARAMS_TYPE, STATE_TYPE, State, new_state
 
-__all__ = ["EpisodeResult", "Learning", "rollout", "run_episode"]
+__all__ = ["EpisodeResult", "Learning", "run_episode"]
 
 _ROLLOUT_SIGNATURE = types.void(
     types.intp[::1],
@@ -67,7 +67,7 @@ def _record(dst: np.ndarray, src: np.ndarray) -> None:
 
 @njit(cache=True, _nrt=False)
 def _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act):
-    """The loop of :func:`rollout`, compiled without reference counting.
+    """The loop of :func:`_rollout`, compiled without reference counting.
 
     It allocates nothing and every array it reads is held by its caller, so numba's
     reference counting (an update per array of the State and KernelParams tuples, wherever
@@ -95,10 +95,11 @@ def _steps(decide, after, has_after, ctx, st, p, actions, trace_pos, trace_act):
 
 
 @njit(_ROLLOUT_SIGNATURE, cache=True)
-def rollout(kernels, has_after, st, p, mem, trace_pos, trace_act):
+def _rollout(kernels, has_after, st, p, mem, trace_pos, trace_act):
     """Reset, then ``p.max_steps`` steps: the method's decision kernel, the step, and its hook
     (only when ``has_after``), the kernels reading the episode through one
-    :class:`~stigmarl.policies.memory.Context`.
+    :class:`~stigmarl.policies.memory.Context`. Private: it checks nothing (the kernels run
+    without bounds checks), :func:`run_episode` makes its inputs and checks them.
 
     ``kernels`` are the addresses of the method's two kernels
     (:func:`~stigmarl.policies.memory.kernel_addresses`). ``trace_pos (T + 1, N, 2)`` and
@@ -169,7 +170,7 @@ def run_episode(
             otherwise).
         trace: also return the positions and actions of every step.
         params: pre-packed parameters (saves packing when running many episodes); must have
-            been packed for the method's feature set and for ``comm``.
+            been packed from ``config`` for the method's feature set and for ``comm``.
         full_state: compute everything the env would (the comm layer and every observation),
             not only what the method reads; the results are the same either way.
     """
@@ -188,6 +189,10 @@ def run_episode(
             f"params: packed for features={params.features!r}, comm={params.comm}, but the "
             f"run has method {m.name!r} (features={features!r}), comm={comm_value}"
         )
+    elif params.config is not config and params.config != config:
+        theirs, ours = params.config.to_dict(every_key=True), config.to_dict(every_key=True)
+        keys = ", ".join(k for k in ours if theirs[k] != ours[k])
+        raise ValueError(f"params: packed from another config (keys that differ: {keys})")
     # Compute only what the method reads: no decision (stigmergy: tau_v, tau_c, tau_r; Q:
     # Table 3 states, no tau_m) and no metric reads the comm layer; rule-based methods read no
     # observation; rl_only / no_gradient states need no cone. The results are identical.
@@ -279,7 +284,7 @@ def _run(
 ) -> None:
     try:
         kernels = kernel_addresses(m.decide, no_after if m.after is None else m.after)
-        rollout(kernels, m.after is not None, st, kp, mem, trace_pos, trace_act)
+        _rollout(kernels, m.after is not None, st, kp, mem, trace_pos, trace_act)
     except TypeError:
         _check_types(st, kp, mem)  # names the offending field, else re-raise
         raise

@@ -197,6 +197,34 @@ def test_policy_equals_compiled_loop_on_a_reused_map_world(
         assert_same_episode(env, result, *drive(env, policy, obs, infos))
 
 
+def test_a_policy_first_called_after_a_step_reads_that_episode(tmp_path: Path) -> None:
+    # A map-file world is the same object every episode: after env.reset() and an env.step()
+    # without act(), the policy kept the last episode's memory and state (stigmergy read the
+    # old fields, silently); a new episode is told by the engine's new State.
+    (tmp_path / "scene.txt").write_text(
+        "..........\n.#..V...#.\n.#......#.\n....D.....\n"
+        "..~.D..V..\n....D.....\n.#......#.\n..........\n"
+    )
+    config = resolve_config(
+        SMOKE, overrides={"map_file": str(tmp_path / "scene.txt"), "max_steps": 40}
+    )
+    env = StigmergyEnv(config)
+    policy = make_policy("stigmergy", env, np.random.default_rng(2))
+    frontier = make_policy("frontier", env, np.random.default_rng(2))
+    obs, infos = env.reset(seed=8)
+    for _ in range(12):  # an episode under way: pheromone laid where the drones went
+        acts = policy.act(obs, infos)
+        frontier.act(obs, infos)
+        obs, _, _, _, infos = env.step(acts)
+    env.reset()
+    obs, _, _, _, infos = env.step(dict.fromkeys(env.agents, 0))
+    fresh = make_policy("stigmergy", env, np.random.default_rng())
+    fresh.rng.bit_generator.state = policy.rng.bit_generator.state
+    assert policy.act(obs, infos) == fresh.act(obs, infos)
+    with pytest.raises(RuntimeError, match=r"first call of an episode at step 1;"):
+        frontier.act(obs, infos)  # its memory needs every step from the reset
+
+
 def test_local_frontier_records_without_links_are_each_drones_own_windows() -> None:
     # dropout 1: no link is ever up, so drone i knows exactly the windows it has sensed
     env = StigmergyEnv(SMOKE, comm="local", dropout=1.0)

@@ -8,6 +8,7 @@ the per-cell form on many grid shapes.
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ import pytest
 from stigmarl.config import EnvConfig, preset
 from stigmarl.rollout import run_episode
 from stigmarl.seeding import stream
+from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.features import cone_means, observe
 from stigmarl.sim.fields import _edge_cell, diffuse, merge_max
@@ -28,7 +30,7 @@ from stigmarl.sim.params import (
     pack,
 )
 from stigmarl.sim.reference import ReferenceEngine
-from stigmarl.sim.state import I_NEIGH, current_fields, new_state
+from stigmarl.sim.state import I_COLLIDED, I_ENTERED, I_NEIGH, current_fields, new_state
 from stigmarl.sim.step import _lone_windows
 
 
@@ -225,6 +227,77 @@ def test_run_episode_and_engine_refuse_cells_off_the_grid(which, cell):
         Engine(cfg).reset(world, stream(0, "comm", 0))
 
 
+def _kinds_int64(w: World) -> World:
+    return World(w.kinds.astype(np.int64), w.victims, w.starts)
+
+
+def _kinds_flat(w: World) -> World:
+    return World(w.kinds.ravel(), w.victims, w.starts)
+
+
+def _all_obstacles(w: World) -> World:
+    return World(np.full_like(w.kinds, OBSTACLE), w.victims, w.starts)
+
+
+@pytest.mark.parametrize(
+    ("malformed", "message"),
+    [
+        (_kinds_int64, "kinds must be an (H, W) int8 array of cell kinds, got int64 (12, 12)"),
+        (_kinds_flat, "kinds must be an (H, W) int8 array of cell kinds, got int8 (144,)"),
+        (_all_obstacles, "a drone starts on an obstacle at {start}"),
+    ],
+)
+def test_run_episode_and_engine_refuse_a_malformed_world(malformed, message):
+    """Kinds of another type crashed the Engine with numba's empty NotImplementedError, and
+    a world of obstacles divided by its zero free cells; a refused reset changes nothing."""
+    cfg = preset("smoke")
+    good = generate_world(cfg, stream(0, "eval_maps", 0))
+    world = malformed(good)
+    text = "world: " + message.format(start=tuple(good.starts[0].tolist()))
+    with pytest.raises(ValueError, match=f"^{re.escape(text)}$"):
+        run_episode(cfg, world, "random", policy_rng=stream(0, "policy", 0))
+    eng = Engine(cfg)
+    eng.reset(good, stream(0, "comm", 0))
+    before = eng.state
+    with pytest.raises(ValueError, match=f"^{re.escape(text)}$"):
+        eng.reset(world, stream(0, "comm", 0))
+    assert eng.state is before and eng.world is good
+    eng.step(np.full(cfg.n_drones, 4))
+    assert eng.t == 1
+
+
+VIEWS = {  # Engine view -> the State array it shows
+    "pos": lambda st: st.pos,
+    "fields": current_fields,
+    "feature_values": lambda st: st.feats,
+    "state_index": lambda st: st.state_index,
+    "rewards": lambda st: st.rewards,
+    "reward_terms": lambda st: st.terms,
+    "links": lambda st: st.links,
+    "step_flag_ints": lambda st: st.ints[:, I_COLLIDED : I_ENTERED + 1],
+    "working": lambda st: st.working,
+    "ages": lambda st: st.ages,
+}
+
+
+@pytest.mark.parametrize("name", list(VIEWS))
+def test_the_engine_views_are_read_only_and_follow_the_steps(name):
+    """A drone moved by hand through ``eng.pos`` (off the grid) sent the compiled step out
+    of its arrays; every view is read-only now (``eng.state`` stays the writable state)."""
+    cfg = preset("smoke").replace(comm_delay=1)  # (ages: a view only with message delay)
+    eng = Engine(cfg, comm=Comm("local", 0.0))
+    eng.reset(generate_world(cfg, stream(0, "eval_maps", 0)), stream(0, "comm", 0))
+    view = getattr(eng, name)
+    with pytest.raises(ValueError, match="read-only"):
+        view[...] = 0
+    for a in stream(0, "policy", 0).integers(0, 4, size=(5, cfg.n_drones)):
+        eng.step(a)
+    if name == "fields":  # (a ring of buffers: the current one is a view per call)
+        view = eng.fields
+    assert np.shares_memory(view, VIEWS[name](eng.state))
+    assert np.array_equal(view, VIEWS[name](eng.state))
+
+
 def test_lazy_follows_the_kernel_params_it_is_built_from():
     """``lazy`` changes only what the post-move part computes (no comm layer; the
     observation level the method needs) and reads everything else from ``params.kernel``:
@@ -269,6 +342,26 @@ def test_run_episode_refuses_params_packed_for_another_run():
             q=q,
             params=pack(cfg, "hybrid"),
         )
+
+
+@pytest.mark.parametrize("trace", [False, True])
+def test_run_episode_refuses_params_packed_from_another_config(trace):
+    """The loop runs ``params``' max_steps while the trace is sized from the config's: params
+    of a longer episode wrote past the trace (a segfault), and any other key ran silently."""
+    cfg = preset("smoke")
+    world = generate_world(cfg, stream(0, "eval_maps", 0))
+    other = pack(cfg.replace(max_steps=cfg.max_steps * 50, tau_max=9.0), "hybrid")
+    with pytest.raises(
+        ValueError,
+        match=r"^params: packed from another config \(keys that "
+        r"differ: max_steps, tau_max\)$",
+    ):
+        run_episode(
+            cfg, world, "random", policy_rng=stream(0, "policy", 0), params=other, trace=trace
+        )
+    same = pack(preset("smoke"), "hybrid")  # an equal config, not the same object: accepted
+    res = run_episode(cfg, world, "random", policy_rng=stream(0, "policy", 0), params=same)
+    assert res.coverage_curve.shape == (cfg.max_steps,)
 
 
 def test_post_move_leaves_the_new_fields_current():

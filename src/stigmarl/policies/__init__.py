@@ -83,7 +83,7 @@ class Policy:
         self._actions = np.zeros(len(self._agents), dtype=np.int64)
         self._mem: Memory | None = None
         self._ctx: Context | None = None
-        self._world: Any = None
+        self._state: Any = None  # the engine's State of this memory's episode
         self._t = -1
 
     def act(self, observations: dict[str, Any], infos: dict[str, dict[str, Any]]) -> dict[str, int]:
@@ -122,9 +122,9 @@ class Policy:
         return self._mem
 
     def _new_episode(self, engine: Engine) -> bool:
-        # a reset puts the engine back at step 0 (a map-file config reuses its World object,
-        # so the world alone does not tell); a new world is a new episode whatever the step
-        return engine.t == 0 or engine.world is not self._world
+        # every reset makes a new State (neither the step, back at 0, nor the World, which a
+        # map-file config reuses, tells once the env has stepped before the first act)
+        return engine.state is not self._state
 
     def _sync(self, engine: Engine) -> None:
         """Start a new episode's memory, or run the method's after-step hook for this step.
@@ -140,7 +140,7 @@ class Policy:
                     f"Policy({self.name!r}).act(): first call of an episode at step {t}; it "
                     "must be called right after env.reset() (step 0) and after every step"
                 )
-            self._world = engine.world
+            self._state = engine.state
             mem = self.method.memory(engine.kernel_params, engine.world, np.zeros(4, np.uint64))
             if self.q is not None:
                 mem = mem._replace(q=self.q)

@@ -10,7 +10,7 @@ Every method is a pair of compiled functions with fixed signatures,
 - ``after(ctx, actions, t)``: called once after the reset (``t = 0``) and once after every step
   ``t`` (learning updates, per-drone records),
 
-so that one compiled, cached episode loop (:func:`stigmarl.rollout.rollout`) runs any method
+so that one compiled, cached episode loop (:func:`stigmarl.rollout._rollout`) runs any method
 through numba first-class function types (it takes the kernels' addresses,
 :func:`kernel_addresses`, and calls their numba entries, so an exception raised in a kernel
 reaches the caller). Decorate them with :func:`decision_kernel` and

@@ -9,6 +9,7 @@ and actions give the same trajectory through either. Its attributes follow the i
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,10 +44,39 @@ from stigmarl.sim.state import (
 __all__ = ["Engine"]
 
 
+class _Views(NamedTuple):
+    """Read-only views of an episode's :class:`~stigmarl.sim.state.State` arrays, made once
+    at reset: the compiled step updates the arrays in place and the views show it, and a
+    write through one (a drone moved by hand off the grid, which the kernels, without bounds
+    checks, would follow out of the arrays) is numpy's ``ValueError``. ``Engine.state`` is
+    the writable state itself."""
+
+    pos: np.ndarray
+    feats: np.ndarray
+    state_index: np.ndarray
+    rewards: np.ndarray
+    terms: np.ndarray
+    links: np.ndarray
+    flag_ints: np.ndarray
+    working: np.ndarray
+    ages: np.ndarray
+
+
+def _views(st: State) -> _Views:
+    def read_only(a: np.ndarray) -> np.ndarray:
+        view = a.view()
+        view.flags.writeable = False
+        return view
+
+    flag_ints = st.ints[:, I_COLLIDED : I_ENTERED + 1]
+    arrays = (st.pos, st.feats, st.state_index, st.rewards, st.terms, st.links, flag_ints)
+    return _Views(*map(read_only, (*arrays, st.working, st.ages)))
+
+
 class Engine:
     """Episode state and the compiled step (SPEC §2–§7, §11).
 
-    Attributes after :meth:`reset` and each :meth:`step` (views; copy to keep):
+    Attributes after :meth:`reset` and each :meth:`step` (read-only views; copy to keep):
         t: steps done; ``state``: the :class:`~stigmarl.sim.state.State`; ``pos (N, 2)``;
         ``covered (H, W) bool``; ``detected (V,) bool``; ``fields (M, 4, H, W)``;
         ``feature_values (N, F) float64``; ``obs (N, F') float32``; ``state_index (N,)``;
@@ -70,6 +100,7 @@ class Engine:
         self.t = 0
         self.world: World | None = None
         self.state: State | None = None
+        self._views: _Views | None = None
         self._comm_rng: np.random.Generator | None = None
         self._comm_saved: dict | None = None
         self._actions = np.zeros(config.n_drones, dtype=np.int64)
@@ -92,15 +123,18 @@ class Engine:
         that draws is on), numpy Generators on PCG64; the compiled step draws from copies of
         their states, written back into them after every step that draws.
         """
+        # every check and the new state first: a refused reset leaves the engine as it was
         check_world(self.config, world)
         faults = check_fault_rngs(self.config, fault_rngs)
         st_rng, saved = read_state(comm_rng, "comm_rng")
+        fault_st = fault_states(faults)
+        state = new_state(self.kernel_params, world, st_rng, fault_st[0])
         self.world = world
         self._comm_rng = comm_rng
         self._comm_saved = saved
         self._fault_rngs = faults
-        fault_st = fault_states(faults)
-        self.state = new_state(self.kernel_params, world, st_rng, fault_st[0])
+        self.state = state
+        self._views = _views(state)
         self._fault_saved = fault_st[1]
         self._draws = self.comm.local or bool(faults)  # a step draws from a generator
         self._ctx = step_context(self.state, self.kernel_params)
@@ -162,37 +196,39 @@ class Engine:
     @property
     def fields(self) -> np.ndarray:
         """``(M, 4, H, W)`` current pheromone map(s)."""
-        return current_fields(self.state)
+        view = current_fields(self.state)
+        view.flags.writeable = False
+        return view
 
     @property
     def pos(self) -> np.ndarray:
         """``(N, 2) int64`` drone cells."""
-        return self.state.pos
+        return self._views.pos
 
     @property
     def feature_values(self) -> np.ndarray:
         """``(N, F) float64`` every feature of FEATURE_NAMES."""
-        return self.state.feats
+        return self._views.feats
 
     @property
     def state_index(self) -> np.ndarray:
         """``(N,) int64`` Table 3 states."""
-        return self.state.state_index
+        return self._views.state_index
 
     @property
     def rewards(self) -> np.ndarray:
         """``(N,) float64`` rewards of the last step."""
-        return self.state.rewards
+        return self._views.rewards
 
     @property
     def reward_terms(self) -> np.ndarray:
         """``(N, R) float64`` reward terms (REWARD_TERMS) of the last step."""
-        return self.state.terms
+        return self._views.terms
 
     @property
     def links(self) -> np.ndarray:
         """``(N, N) bool`` links up in the last step."""
-        return self.state.links
+        return self._views.links
 
     @property
     def obs(self) -> np.ndarray:
@@ -232,12 +268,12 @@ class Engine:
     @property
     def step_flags(self) -> np.ndarray:
         """``(N, 2) bool`` (collided, entered_hazard) of the last step."""
-        return self.state.ints[:, I_COLLIDED : I_ENTERED + 1].astype(bool)
+        return self._views.flag_ints.astype(bool)
 
     @property
     def step_flag_ints(self) -> np.ndarray:
         """``(N, 2) int64`` the same flags as 0/1 (a view: read it before the next step)."""
-        return self.state.ints[:, I_COLLIDED : I_ENTERED + 1]
+        return self._views.flag_ints
 
     @property
     def collided(self) -> np.ndarray:
@@ -262,7 +298,7 @@ class Engine:
     @property
     def working(self) -> np.ndarray:
         """``(N,) bool`` drones that have not failed (a view)."""
-        return self.state.working
+        return self._views.working
 
     @property
     def alarms(self) -> np.ndarray:
@@ -278,7 +314,7 @@ class Engine:
         the last step, -1 none (a view; all -1 without message delay and map corruption)."""
         if self.state.ages.size == 0:
             return np.full(self.state.links.shape, -1, dtype=np.int64)
-        return self.state.ages
+        return self._views.ages
 
     @property
     def n_covered(self) -> int:

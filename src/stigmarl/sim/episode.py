@@ -15,7 +15,7 @@ from numba import njit
 
 from stigmarl.config import EnvConfig
 from stigmarl.seeding import FAULT_STREAMS
-from stigmarl.sim.maps import World
+from stigmarl.sim.maps import OBSTACLE, World
 from stigmarl.sim.metrics import METRIC_NAMES, draws_faults
 from stigmarl.sim.params import KernelParams
 from stigmarl.sim.pcg64 import read_state
@@ -190,9 +190,14 @@ def fault_states(faults: Sequence[np.random.Generator]) -> tuple[np.ndarray, lis
 
 
 def check_world(config: EnvConfig, world: World) -> None:
-    """Raise ``ValueError`` when ``world`` does not fit ``config`` (size, drone count) or
-    places a victim or a drone start off the grid (the kernels index without bounds checks).
+    """Raise ``ValueError`` when ``world`` does not fit ``config`` (size, drone count), its
+    ``kinds`` are not an ``(H, W) int8`` array, or it places a victim or a drone start off the
+    grid or a start on an obstacle (the kernels index without bounds checks).
     """
+    kinds = world.kinds
+    if not (isinstance(kinds, np.ndarray) and kinds.dtype == np.int8 and kinds.ndim == 2):
+        got = f"{kinds.dtype} {kinds.shape}" if isinstance(kinds, np.ndarray) else type(kinds)
+        raise ValueError(f"world: kinds must be an (H, W) int8 array of cell kinds, got {got}")
     h, w = world.shape
     if (h, w) != (config.height, config.width):
         raise ValueError(
@@ -211,3 +216,6 @@ def check_world(config: EnvConfig, world: World) -> None:
         # the numpy reductions, a per-episode cost)
         if not all(0 <= r < h and 0 <= c < w for r, c in cells.tolist()):
             raise ValueError(f"world: {name} has a cell off the {h} x {w} grid")
+    on_obstacle = [(r, c) for r, c in world.starts.tolist() if kinds[r, c] == OBSTACLE]
+    if on_obstacle:
+        raise ValueError(f"world: a drone starts on an obstacle at {on_obstacle[0]}")

@@ -250,12 +250,14 @@ class Params:
 
     Attributes:
         kernel: what the kernels read (everything computed, as the env needs).
+        config: the config it was packed from.
         features: the feature set name; ``comm``: the communication value.
         cols: ``int64`` the observed feature columns; ``factors``: ``int64`` factor slots.
         radix: ``(N_FACTORS,) int64`` number of values of each Table 3 factor.
     """
 
     kernel: KernelParams
+    config: EnvConfig
     features: str
     comm: Comm
     cols: np.ndarray
@@ -380,6 +382,7 @@ def pack(config: EnvConfig, features: str = "hybrid", comm: Comm | str = "global
     )
     return Params(
         kernel=kernel,
+        config=config,
         features=features,
         comm=comm,
         cols=np.array(feature_columns(features), dtype=np.int64),
