@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import hashlib
 import os
 import subprocess
 import sys
@@ -10,7 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from stigmarl.io import LOCK_NAME, FolderInUse, atomic_write_text, folder_lock, is_empty_folder
+from stigmarl.io import (
+    LOCK_NAME,
+    FolderInUse,
+    _umask,
+    atomic_write_text,
+    atomic_write_with,
+    folder_lock,
+    is_empty_folder,
+    sha256_file,
+)
 
 _HOLD = (
     "import sys, time\n"
@@ -99,6 +109,33 @@ def test_a_failed_atomic_write_names_its_file(tmp_path, monkeypatch):
         atomic_write_text(target, "a,b\n")
     assert info.value.filename == str(target) and info.value.errno == errno.ENOSPC
     assert list(tmp_path.iterdir()) == []  # no temp file left
+
+
+def test_a_write_by_name_replaces_the_file_whole_or_not_at_all(tmp_path):
+    """``atomic_write_with`` lets a writer fill the temp file by its name (as safetensors'
+    ``save_file`` does); a writer that fails leaves the old file and no temp file."""
+    target = tmp_path / "model.bin"
+    target.write_bytes(b"old")
+    atomic_write_with(target, lambda _fh, tmp: tmp.write_bytes(b"new bytes"))
+    assert target.read_bytes() == b"new bytes" and list(tmp_path.iterdir()) == [target]
+    assert target.stat().st_mode & 0o777 == 0o666 & ~_umask()
+
+    def half_then_fail(_fh, tmp):
+        tmp.write_bytes(b"half")
+        raise RuntimeError("writer died")
+
+    with pytest.raises(RuntimeError, match="writer died"):
+        atomic_write_with(target, half_then_fail)
+    assert target.read_bytes() == b"new bytes" and list(tmp_path.iterdir()) == [target]
+    atomic_write_with(target, lambda fh, _tmp: fh.write(b"by handle"))
+    assert target.read_bytes() == b"by handle"
+
+
+def test_sha256_file_reads_in_chunks_and_hashes_every_byte(tmp_path):
+    data = bytes(range(256)) * 20_000  # 5 MB, several chunks
+    path = tmp_path / "big.bin"
+    path.write_bytes(data)
+    assert sha256_file(path) == hashlib.sha256(data).hexdigest()
 
 
 def test_is_empty_folder_ignores_only_the_lock(tmp_path):

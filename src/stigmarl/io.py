@@ -10,9 +10,10 @@ import os
 import tempfile
 import zipfile
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -20,6 +21,7 @@ __all__ = [
     "LOCK_NAME",
     "FolderInUse",
     "atomic_write_bytes",
+    "atomic_write_with",
     "folder_lock",
     "is_empty_folder",
     "atomic_write_text",
@@ -42,15 +44,23 @@ _FILE_MODE = 0o666 & ~_umask()
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` so that a crash leaves either the old file or the new one."""
+    return atomic_write_with(path, lambda fh, _tmp: fh.write(data))
+
+
+def atomic_write_with(path: Path, write: Callable[[BinaryIO, Path], object]) -> Path:
+    """Write ``path`` through ``write(fh, tmp)`` so that a crash leaves either the old file or
+    the new one: ``write`` fills the temp file ``tmp`` beside ``path`` (``fh``, open for
+    writing, or by its name, as ``safetensors.torch.save_file`` does without a copy of the
+    data in memory); then fsync, rename, fsync of the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600; give the file the usual permissions
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        with os.fdopen(fd, "r+b") as fh:
+            write(fh, Path(tmp))
             fh.flush()
-            os.fsync(fh.fileno())
+            os.fsync(fh.fileno())  # (the file's data, whichever descriptor wrote it)
         os.replace(tmp, path)
     except BaseException as exc:
         try:
@@ -234,8 +244,9 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 
 
 def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    """Hex sha256 of a file's bytes (read in 1 MiB chunks: no copy of a large file in memory)."""
+    with Path(path).open("rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def sha256_array(arr: np.ndarray) -> str:

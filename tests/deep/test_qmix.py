@@ -18,6 +18,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
+from safetensors.torch import save  # noqa: E402
 
 from stigmarl.checkpoints import ModelError  # noqa: E402
 from stigmarl.cli import main  # noqa: E402
@@ -239,6 +240,9 @@ def test_safetensors_round_trip_is_bit_exact(tmp_path):
     for k, v in tensors.items():
         assert again[k].dtype == v.dtype and torch.equal(again[k], v), k
     assert buf.count[0] == buf.size == 2 * STEPS  # the numpy arrays were filled
+    # written by save_file from the tensors' memory: the very bytes of safetensors' save()
+    saved = save(tensors, metadata={"format": ckpt.FORMAT})
+    assert (tmp_path / "run" / manifest["model_file"]).read_bytes() == saved
     model = load_model(tmp_path / "run")  # to act: the training state is not read
     assert isinstance(model.network, qmix.QMixNetwork)
     assert isinstance(model.network.mixer, qmix.QMixer)

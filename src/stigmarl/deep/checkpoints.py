@@ -47,10 +47,11 @@ from stigmarl.checkpoints import (
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.io import (
     LOCK_NAME,
-    atomic_write_bytes,
     atomic_write_text,
+    atomic_write_with,
     is_empty_folder,
     remove_stale_temps,
+    sha256_file,
 )
 
 if TYPE_CHECKING:
@@ -146,14 +147,18 @@ def save_checkpoint(
     ``fields`` holds every manifest field but the file names and hashes; ``train_state``,
     the learner's other training state (saved as ``train.<name>``, see :func:`restore`).
     """
-    from safetensors.torch import save
+    from safetensors.torch import save_file
 
     name = f"model-{fields['iterations_done']:07d}.safetensors"
     tensors = _tensors(network, optimizer)
     for k, v in (train_state or {}).items():
         tensors[f"train.{k}"] = v.detach().contiguous()
-    data = save(tensors, metadata={"format": FORMAT})
-    atomic_write_bytes(out / name, data)
+    # save_file writes the tensors' memory as it is, where save() makes the whole file in
+    # memory first (the same bytes): QMIX on the paper grid, its replay states 113 MB,
+    # peaked at 942 MB with save() and the hash of those bytes
+    atomic_write_with(
+        out / name, lambda _fh, tmp: save_file(tensors, tmp, metadata={"format": FORMAT})
+    )
     atomic_write_text(out / "train_log.csv", log_text)
     manifest = {
         "format": FORMAT,
@@ -161,7 +166,7 @@ def save_checkpoint(
         "stigmarl_version": __version__,
         **fields,
         "model_file": name,
-        "file_sha256": {"model": hashlib.sha256(data).hexdigest()},
+        "file_sha256": {"model": sha256_file(out / name)},
         "log_sha256": hashlib.sha256(log_text.encode()).hexdigest(),
     }
     manifest["manifest_sha256"] = manifest_sha256(manifest)
