@@ -15,10 +15,11 @@ from stigmarl.io import (
     LOCK_NAME,
     FolderInUse,
     _umask,
+    atomic_write_named,
     atomic_write_text,
-    atomic_write_with,
     folder_lock,
     is_empty_folder,
+    remove_stale_temps,
     sha256_file,
 )
 
@@ -111,24 +112,49 @@ def test_a_failed_atomic_write_names_its_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []  # no temp file left
 
 
-def test_a_write_by_name_replaces_the_file_whole_or_not_at_all(tmp_path):
-    """``atomic_write_with`` lets a writer fill the temp file by its name (as safetensors'
-    ``save_file`` does); a writer that fails leaves the old file and no temp file."""
+def _renaming_writer(data: bytes):
+    """A writer like safetensors' ``save_file``: it writes a temp file of its own (0600)
+    beside the name it is given and renames it over that name."""
+
+    def write(name: Path) -> None:
+        tmp = name.parent / ".tmpWRITER"
+        tmp.write_bytes(data)
+        tmp.chmod(0o600)
+        os.replace(tmp, name)
+
+    return write
+
+
+def test_a_write_by_name_replaces_the_file_whole_with_the_usual_mode(tmp_path):
     target = tmp_path / "model.bin"
     target.write_bytes(b"old")
-    atomic_write_with(target, lambda _fh, tmp: tmp.write_bytes(b"new bytes"))
+    atomic_write_named(target, _renaming_writer(b"new bytes"))
     assert target.read_bytes() == b"new bytes" and list(tmp_path.iterdir()) == [target]
-    assert target.stat().st_mode & 0o777 == 0o666 & ~_umask()
+    assert target.stat().st_mode & 0o777 == 0o666 & ~_umask()  # not the writer's 0600
 
-    def half_then_fail(_fh, tmp):
-        tmp.write_bytes(b"half")
-        raise RuntimeError("writer died")
 
-    with pytest.raises(RuntimeError, match="writer died"):
-        atomic_write_with(target, half_then_fail)
-    assert target.read_bytes() == b"new bytes" and list(tmp_path.iterdir()) == [target]
-    atomic_write_with(target, lambda fh, _tmp: fh.write(b"by handle"))
-    assert target.read_bytes() == b"by handle"
+def test_a_failed_write_by_name_leaves_the_old_file_and_no_temp(tmp_path):
+    target = tmp_path / "model.bin"
+    target.write_bytes(b"old")
+
+    def half_then_fail(name: Path) -> None:
+        (name.parent / ".tmpWRITER").write_bytes(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError) as info:
+        atomic_write_named(target, half_then_fail)
+    assert info.value.filename == str(target) and info.value.errno == errno.ENOSPC
+    assert target.read_bytes() == b"old" and list(tmp_path.iterdir()) == [target]
+
+
+def test_a_write_by_name_cut_short_leaves_a_temp_folder_that_is_removed(tmp_path):
+    stale = tmp_path / ".model.bin.x1y2z3.tmp"  # what a kill during the writer leaves
+    stale.mkdir()
+    (stale / ".tmpWRITER").write_bytes(b"half")
+    (tmp_path / ".other.csv.abc.tmp").write_bytes(b"half")  # an atomic_write_bytes temp
+    (tmp_path / "keep.csv").write_bytes(b"a")
+    assert remove_stale_temps(tmp_path) == 2
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.csv"]
 
 
 def test_sha256_file_reads_in_chunks_and_hashes_every_byte(tmp_path):

@@ -7,13 +7,13 @@ import fcntl
 import hashlib
 import io
 import os
+import shutil
 import tempfile
 import zipfile
 import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 
@@ -21,7 +21,7 @@ __all__ = [
     "LOCK_NAME",
     "FolderInUse",
     "atomic_write_bytes",
-    "atomic_write_with",
+    "atomic_write_named",
     "folder_lock",
     "is_empty_folder",
     "atomic_write_text",
@@ -44,23 +44,15 @@ _FILE_MODE = 0o666 & ~_umask()
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` so that a crash leaves either the old file or the new one."""
-    return atomic_write_with(path, lambda fh, _tmp: fh.write(data))
-
-
-def atomic_write_with(path: Path, write: Callable[[BinaryIO, Path], object]) -> Path:
-    """Write ``path`` through ``write(fh, tmp)`` so that a crash leaves either the old file or
-    the new one: ``write`` fills the temp file ``tmp`` beside ``path`` (``fh``, open for
-    writing, or by its name, as ``safetensors.torch.save_file`` does without a copy of the
-    data in memory); then fsync, rename, fsync of the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600; give the file the usual permissions
-        with os.fdopen(fd, "r+b") as fh:
-            write(fh, Path(tmp))
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
-            os.fsync(fh.fileno())  # (the file's data, whichever descriptor wrote it)
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException as exc:
         try:
@@ -70,16 +62,52 @@ def atomic_write_with(path: Path, write: Callable[[BinaryIO, Path], object]) -> 
         if isinstance(exc, OSError) and exc.filename is None:  # e.g. ENOSPC from write()
             raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
+    _fsync_folder(path.parent)
+    return path
+
+
+def atomic_write_named(path: Path, write: Callable[[Path], object]) -> Path:
+    """Write ``path`` through ``write(name)``, a writer that makes the file ``name`` itself
+    (``safetensors.torch.save_file`` does, from the tensors' memory, renaming a temp file
+    of its own over ``name``), so that a crash leaves either the old file or the new one.
+
+    ``write`` runs in a temp folder of its own beside ``path`` (``.NAME.*.tmp``, which
+    :func:`remove_stale_temps` removes after a crash, with whatever the writer left in it);
+    then the file gets the usual permissions, its fsync and its rename to ``path``, and the
+    folder its fsync. An ``OSError`` names ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        inner = tmp_dir / path.name
+        write(inner)
+        os.chmod(inner, _FILE_MODE)
+        fd = os.open(inner, os.O_RDONLY)
+        try:
+            os.fsync(fd)  # (the file that is renamed, whatever the writer did before)
+        finally:
+            os.close(fd)
+        os.replace(inner, path)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+    _fsync_folder(path.parent)
+    return path
+
+
+def _fsync_folder(folder: Path) -> None:
+    dir_fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
-    return path
 
 
 def remove_stale_temps(folder: Path, recursive: bool = False) -> int:
-    """Delete the temp files of atomic writes cut short by a crash (``.NAME.*.tmp``).
+    """Delete the temp files of atomic writes cut short by a crash (``.NAME.*.tmp``), and
+    the temp folders of :func:`atomic_write_named` with what they hold.
 
     Returns how many were removed. Call it only under the folder's :func:`folder_lock`,
     so that no other writer's temp file is taken for a stale one.
@@ -88,9 +116,12 @@ def remove_stale_temps(folder: Path, recursive: bool = False) -> int:
     if not folder.is_dir():
         return 0
     pattern = "**/.*.tmp" if recursive else ".*.tmp"
-    stale = [p for p in folder.glob(pattern) if p.is_file()]
+    stale = [p for p in folder.glob(pattern) if p.is_file() or p.is_dir()]
     for p in stale:
-        p.unlink()
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():  # (not inside a temp folder removed before it)
+            p.unlink()
     return len(stale)
 
 
@@ -244,7 +275,7 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 
 
 def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes (read in 1 MiB chunks: no copy of a large file in memory)."""
+    """Hex sha256 of a file's bytes (read in chunks: no copy of a large file in memory)."""
     with Path(path).open("rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 

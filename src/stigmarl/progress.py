@@ -33,7 +33,8 @@ class Progress:
 
     Draws ``desc  done/total [#####.....] rate ETA mm:ss postfix`` on ``stream`` (stderr) when
     it is a terminal (``postfix``: a short status the caller sets, e.g. the recent return), at
-    most ten times a second. When it is not (a log file, ``nohup``, CI), work that lasts writes
+    most ten times a second (``enabled`` forces the bar on or off, and ``False`` draws and
+    writes nothing). When it is not (a log file, ``nohup``, CI), work that lasts writes
     one plain line ``desc  done/total unit  rate  elapsed mm:ss  ETA mm:ss postfix`` every
     ``log_every`` seconds (default :data:`LOG_EVERY`) and a last one at :meth:`close`; work
     shorter than that writes nothing, so quick commands stay quiet.
@@ -54,7 +55,9 @@ class Progress:
         self.desc = desc
         self.unit = unit
         self.stream = stream if stream is not None else sys.stderr
-        self.enabled = self.stream.isatty() if enabled is None else enabled
+        tty = self.stream.isatty()
+        self.enabled = tty if enabled is None else enabled
+        self._log_lines = enabled is None and not tty  # (enabled=False: nothing at all)
         self.done = initial
         self._start_done = initial
         self._start = time.monotonic()
@@ -72,7 +75,7 @@ class Progress:
             if now - self._last_draw >= 0.1 or self.done >= self.total:
                 self._last_draw = now
                 self._draw(now)
-        elif now - self._last_log >= self.log_every:
+        elif self._log_lines and now - self._last_log >= self.log_every:
             self._last_log = now
             self._log(now)
 

@@ -18,6 +18,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
+from safetensors import SafetensorError  # noqa: E402
 from safetensors.torch import save  # noqa: E402
 
 from stigmarl.checkpoints import ModelError  # noqa: E402
@@ -26,6 +27,7 @@ from stigmarl.config import ConfigError, preset  # noqa: E402
 from stigmarl.deep import checkpoints as ckpt  # noqa: E402
 from stigmarl.deep import iql, load_model, qmix, vdn  # noqa: E402
 from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
+from stigmarl.io import _umask  # noqa: E402
 from stigmarl.methods import get_method, method_names  # noqa: E402
 
 SMOKE = preset("smoke")
@@ -240,9 +242,13 @@ def test_safetensors_round_trip_is_bit_exact(tmp_path):
     for k, v in tensors.items():
         assert again[k].dtype == v.dtype and torch.equal(again[k], v), k
     assert buf.count[0] == buf.size == 2 * STEPS  # the numpy arrays were filled
-    # written by save_file from the tensors' memory: the very bytes of safetensors' save()
+    # written by save_file from the tensors' memory: the very bytes of safetensors' save(),
+    # with the usual file mode (not its temp file's 0600), and no temp file left
     saved = save(tensors, metadata={"format": ckpt.FORMAT})
-    assert (tmp_path / "run" / manifest["model_file"]).read_bytes() == saved
+    model_file = tmp_path / "run" / manifest["model_file"]
+    assert model_file.read_bytes() == saved
+    assert model_file.stat().st_mode & 0o777 == 0o666 & ~_umask()
+    assert not [p.name for p in (tmp_path / "run").iterdir() if p.name.startswith(".tmp")]
     model = load_model(tmp_path / "run")  # to act: the training state is not read
     assert isinstance(model.network, qmix.QMixNetwork)
     assert isinstance(model.network.mixer, qmix.QMixer)
@@ -252,6 +258,24 @@ def test_safetensors_round_trip_is_bit_exact(tmp_path):
     obs, ids = torch.rand(6, 18) * model.network.agent.obs_high, torch.arange(3).repeat(2)
     probs = model.network.action_probs(obs, ids)
     assert torch.equal(probs.sum(-1), torch.ones(6)) and set(probs.flatten().tolist()) <= {0, 1}
+
+
+def test_a_full_disk_while_saving_is_an_os_error_naming_the_model_file(tmp_path, monkeypatch):
+    """safetensors reports its I/O errors as a SafetensorError; the command line reports an
+    OSError in one line (exit 2), so the checkpoint raises that OSError, naming the file."""
+    import safetensors.torch
+
+    def full(*_args, **_kwargs):
+        raise SafetensorError(
+            "Error while serializing: I/O error: No space left on device (os error 28)"
+        )
+
+    monkeypatch.setattr(safetensors.torch, "save_file", full)
+    with pytest.raises(OSError) as info:
+        _train("qmix", tmp_path / "run", iterations=1)
+    assert info.value.errno == 28 and info.value.strerror == os.strerror(28)
+    assert info.value.filename == str(tmp_path / "run" / "model-0000000.safetensors")
+    assert not [p for p in (tmp_path / "run").iterdir() if p.name.endswith(".tmp")]
 
 
 def test_tampered_pickled_or_mismatched_models_are_refused(tmp_path, capsys):

@@ -266,6 +266,18 @@ def test_run_episode_and_engine_refuse_a_malformed_world(malformed, message):
     assert eng.t == 1
 
 
+def test_whole_float_starts_run_as_their_integers():
+    """A world's starts are cast to int64 for the kernels; the obstacle check takes them so."""
+    cfg = preset("smoke")
+    w = generate_world(cfg, stream(0, "eval_maps", 0))
+    as_floats = World(w.kinds, w.victims, w.starts.astype(np.float64))
+    runs = [
+        run_episode(cfg, world, "random", policy_rng=stream(0, "policy", 0)).metrics
+        for world in (w, as_floats)
+    ]
+    assert runs[0] == runs[1]
+
+
 VIEWS = {  # Engine view -> the State array it shows
     "pos": lambda st: st.pos,
     "fields": current_fields,

@@ -30,8 +30,10 @@ a pickle, or anything that is not such a folder is refused with one line
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,8 +49,8 @@ from stigmarl.checkpoints import (
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.io import (
     LOCK_NAME,
+    atomic_write_named,
     atomic_write_text,
-    atomic_write_with,
     is_empty_folder,
     remove_stale_temps,
     sha256_file,
@@ -147,18 +149,11 @@ def save_checkpoint(
     ``fields`` holds every manifest field but the file names and hashes; ``train_state``,
     the learner's other training state (saved as ``train.<name>``, see :func:`restore`).
     """
-    from safetensors.torch import save_file
-
     name = f"model-{fields['iterations_done']:07d}.safetensors"
     tensors = _tensors(network, optimizer)
     for k, v in (train_state or {}).items():
         tensors[f"train.{k}"] = v.detach().contiguous()
-    # save_file writes the tensors' memory as it is, where save() makes the whole file in
-    # memory first (the same bytes): QMIX on the paper grid, its replay states 113 MB,
-    # peaked at 942 MB with save() and the hash of those bytes
-    atomic_write_with(
-        out / name, lambda _fh, tmp: save_file(tensors, tmp, metadata={"format": FORMAT})
-    )
+    atomic_write_named(out / name, lambda tmp: _save_file(tensors, tmp))
     atomic_write_text(out / "train_log.csv", log_text)
     manifest = {
         "format": FORMAT,
@@ -175,6 +170,26 @@ def save_checkpoint(
         if old.name != name:
             old.unlink()
     return manifest
+
+
+def _save_file(tensors: dict[str, torch.Tensor], path: Path) -> None:
+    """The safetensors file of ``tensors`` at ``path``, written from the tensors' memory.
+
+    ``save_file`` makes the same bytes as ``save()``, which builds the whole file in memory
+    first: with it (and the hash of those bytes) QMIX on the paper grid, whose checkpoints
+    hold 113 MB of replay states, peaked at 942 against 689 MB. Its I/O errors (a full
+    disk) come as a ``SafetensorError`` naming the OS error; they are raised as that
+    ``OSError``, which the command line reports in one line.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import save_file
+
+    try:
+        save_file(tensors, path, metadata={"format": FORMAT})
+    except SafetensorError as exc:
+        found = re.search(r"os error (\d+)", str(exc))
+        code = int(found.group(1)) if found else errno.EIO
+        raise OSError(code, os.strerror(code), str(path)) from None
 
 
 def _tensors(network: torch.nn.Module, optimizer: torch.optim.Optimizer) -> dict:

@@ -76,7 +76,8 @@ def _views(st: State) -> _Views:
 class Engine:
     """Episode state and the compiled step (SPEC §2–§7, §11).
 
-    Attributes after :meth:`reset` and each :meth:`step` (read-only views; copy to keep):
+    Attributes after :meth:`reset` and each :meth:`step` (read-only views, copy to keep;
+    ``covered``, ``detected`` and ``obs`` are new arrays):
         t: steps done; ``state``: the :class:`~stigmarl.sim.state.State`; ``pos (N, 2)``;
         ``covered (H, W) bool``; ``detected (V,) bool``; ``fields (M, 4, H, W)``;
         ``feature_values (N, F) float64``; ``obs (N, F') float32``; ``state_index (N,)``;

@@ -216,6 +216,6 @@ def check_world(config: EnvConfig, world: World) -> None:
         # the numpy reductions, a per-episode cost)
         if not all(0 <= r < h and 0 <= c < w for r, c in cells.tolist()):
             raise ValueError(f"world: {name} has a cell off the {h} x {w} grid")
-    on_obstacle = [(r, c) for r, c in world.starts.tolist() if kinds[r, c] == OBSTACLE]
+    on_obstacle = [(r, c) for r, c in world.starts.tolist() if kinds[int(r), int(c)] == OBSTACLE]
     if on_obstacle:
         raise ValueError(f"world: a drone starts on an obstacle at {on_obstacle[0]}")
