@@ -34,10 +34,11 @@ class Progress:
     Draws ``desc  done/total [#####.....] rate ETA mm:ss postfix`` on ``stream`` (stderr) when
     it is a terminal (``postfix``: a short status the caller sets, e.g. the recent return), at
     most ten times a second (``enabled`` forces the bar on or off, and ``False`` draws and
-    writes nothing). When it is not (a log file, ``nohup``, CI), work that lasts writes
-    one plain line ``desc  done/total unit  rate  elapsed mm:ss  ETA mm:ss postfix`` every
-    ``log_every`` seconds (default :data:`LOG_EVERY`) and a last one at :meth:`close`; work
-    shorter than that writes nothing, so quick commands stay quiet.
+    writes nothing). When it is not (a log file, ``nohup``, CI), work that lasts writes a
+    plain line ``desc  done/total unit  rate  elapsed mm:ss  ETA mm:ss postfix`` at an
+    :meth:`update` once ``log_every`` seconds (default :data:`LOG_EVERY`) have passed since
+    the last, and a last one at :meth:`close`; work shorter than that writes nothing, so
+    quick commands stay quiet.
     """
 
     def __init__(
