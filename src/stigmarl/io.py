@@ -120,8 +120,8 @@ def remove_stale_temps(folder: Path, recursive: bool = False) -> int:
     for p in stale:
         if p.is_dir():
             shutil.rmtree(p)
-        elif p.exists():  # (not inside a temp folder removed before it)
-            p.unlink()
+        else:
+            p.unlink(missing_ok=True)  # (missing: inside a temp folder removed before it)
     return len(stale)
 
 

@@ -85,26 +85,28 @@ class Progress:
         elapsed = time.monotonic() - self._start
         return (self.done - self._start_done) / elapsed if elapsed > 0 else 0.0
 
-    def _left(self) -> float:
+    def _rate_and_eta(self) -> tuple[str, str]:
+        """The rate so far (``12.3 ep/s``) and the time left at that rate (``01:05``)."""
         rate = self.rate()
-        return (self.total - self.done) / rate if rate > 0 else 0.0
+        left = (self.total - self.done) / rate if rate > 0 else 0.0
+        return _rate(rate, self.unit), _clock(left)
 
     def _draw(self, now: float) -> None:
         width = 24
         filled = int(width * self.done / self.total) if self.total else width
         bar = "#" * filled + "." * (width - filled)
+        rate, eta = self._rate_and_eta()
         self.stream.write(
-            f"\r{self.desc}  {self.done}/{self.total} [{bar}] "
-            f"{_rate(self.rate(), self.unit)} ETA {_clock(self._left())} {self.postfix}  "
+            f"\r{self.desc}  {self.done}/{self.total} [{bar}] {rate} ETA {eta} {self.postfix}  "
         )
         self.stream.flush()
 
     def _log(self, now: float) -> None:
         self._logged = True
+        rate, eta = self._rate_and_eta()
         self.stream.write(
-            f"{self.desc}  {self.done}/{self.total} {self.unit}  {_rate(self.rate(), self.unit)}"
-            f"  elapsed {_clock(now - self._start)}  ETA {_clock(self._left())}"
-            f" {self.postfix}".rstrip()
+            f"{self.desc}  {self.done}/{self.total} {self.unit}  {rate}"
+            f"  elapsed {_clock(now - self._start)}  ETA {eta} {self.postfix}".rstrip()
             + "\n"
         )
         self.stream.flush()
