@@ -735,10 +735,15 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     if res.failed:
         return _report_failed(res.failed, res.jobs, out)
     ph = res.phases
+    earlier = ""  # a resumed run: its calls' time in all (wall_times.json)
+    if ph.get("calls", 1) > 1:
+        earlier = f"; {ph['calls']} calls in all: {ph['all_calls_seconds']:.1f} s"
+        if ph.get("jobs_untimed"):
+            earlier += f", {ph['jobs_untimed']} earlier jobs untimed"
     print(
         f"reproduced '{args.preset}': {res.jobs} jobs ({res.reused} reused) in "
         f"{ph['total_seconds']:.1f} s (train {ph['train_seconds']:.1f} s, evaluate "
-        f"{ph['evaluate_seconds']:.1f} s, analysis {ph['analysis_seconds']:.1f} s) -> "
+        f"{ph['evaluate_seconds']:.1f} s, analysis {ph['analysis_seconds']:.1f} s{earlier}) -> "
         f"{out}/report.md, report.html"
     )
     return 0

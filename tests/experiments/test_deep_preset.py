@@ -101,7 +101,10 @@ def test_deep_quick_is_the_same_with_one_worker_and_on_a_resume(deep_run, tmp_pa
     assert snapshot(one) == snapshot(deep_run)
     capsys.readouterr()
     assert main(["reproduce", "--preset", "deep-quick", "--out", str(one), "--resume"]) == 0
-    assert "38 jobs (38 reused)" in capsys.readouterr().out
+    line = capsys.readouterr().out
+    assert "38 jobs (38 reused)" in line
+    calls = json.loads((one / "wall_times.json").read_text())["calls"]
+    assert len(calls) == 2 and f"; 2 calls in all: {sum(calls):.1f} s) -> " in line
     assert snapshot(one) == snapshot(deep_run)
 
 

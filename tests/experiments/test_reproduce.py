@@ -22,7 +22,7 @@ from stigmarl.io import sha256_file
 from tests.helpers import argv
 
 EXE = str(Path(sys.executable).with_name("stigmarl"))
-VARYING = {"run_info.json"}  # wall times and machine: allowed to differ
+VARYING = {"run_info.json", "wall_times.json"}  # wall times and machine: allowed to differ
 FIGURES = (
     "fig2_training_reward",
     "fig3_coverage_over_time",

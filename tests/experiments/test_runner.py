@@ -16,7 +16,7 @@ import pytest
 from stigmarl.experiments import reproduce, resolve_protocol
 from stigmarl.experiments.backends import RunError
 from stigmarl.experiments.protocol import build_jobs
-from stigmarl.experiments.runner import DONE_KEYS, Damaged, execute, verify_job
+from stigmarl.experiments.runner import DONE_KEYS, WALL_TIMES, Damaged, execute, verify_job
 from stigmarl.io import LOCK_NAME, FolderInUse, folder_lock, sha256_file
 from tests.experiments.test_reproduce import snapshot
 
@@ -180,8 +180,16 @@ def test_a_tampered_evaluation_output_is_run_again(tiny, tiny_jobs, tiny_run, ru
     err = capsys.readouterr().err
     assert err == f"stigmarl: job {job.key} ({job.label}): {reason}; running it again\n"
     assert snapshot(run_copy) == snapshot(tiny_run)
-    info = json.loads((run_copy / "run_info.json").read_text())
-    assert list(info["job_seconds"]) == [job.label]
+    # every job has its time: the reused ones the first call's, the one run again its own
+    first, info = (json.loads((f / "run_info.json").read_text()) for f in (tiny_run, run_copy))
+    assert set(info["job_seconds"]) == set(first["job_seconds"]) == set(tiny_jobs)
+    for label, seconds in info["job_seconds"].items():
+        assert (seconds == first["job_seconds"][label]) == (label != job.label)
+    calls = json.loads((run_copy / WALL_TIMES).read_text())["calls"]
+    assert len(calls) == 2 and calls[0] == first["wall_time"]["total_seconds"]
+    wall = info["wall_time"]
+    assert wall["calls"] == 2 and wall["all_calls_seconds"] == sum(calls)
+    assert calls[1] == wall["total_seconds"] and "jobs_untimed" not in wall
 
 
 def test_a_tampered_model_is_trained_again_with_its_evaluations(
@@ -201,8 +209,35 @@ def test_a_tampered_model_is_trained_again_with_its_evaluations(
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 3 and all(line.endswith("running it again") for line in lines)
     assert snapshot(run_copy) == snapshot(tiny_run)
+    first, info = (json.loads((f / "run_info.json").read_text()) for f in (tiny_run, run_copy))
+    changed = [k for k, v in info["job_seconds"].items() if v != first["job_seconds"][k]]
+    assert sorted(changed) == sorted(rerun)  # the others keep the first call's times
+
+
+@pytest.mark.parametrize("damage", ["missing", "garbage", "wrong shape"])
+def test_earlier_calls_without_readable_times_leave_their_jobs_untimed(
+    tiny, tiny_jobs, run_copy, damage, capsys
+):
+    times = run_copy / WALL_TIMES
+    if damage == "missing":  # (as a run by an earlier version)
+        times.unlink()
+    else:
+        times.write_text("\x00{" if damage == "garbage" else '{"calls": 3, "jobs": []}')
+    job = tiny_jobs["eval random seed 0 global"]
+    (run_copy / "jobs" / job.key / "done.json").unlink()
+    res = reproduce(*tiny, run_copy, workers=1, resume=True)
+    assert res.reused == 3 and not res.failed
+    err = capsys.readouterr().err
+    assert err == (
+        ""
+        if damage == "missing"
+        else f"stigmarl: {times} cannot be read; the times of earlier calls are left out\n"
+    )
     info = json.loads((run_copy / "run_info.json").read_text())
-    assert sorted(info["job_seconds"]) == sorted(rerun)  # all three ran
+    assert list(info["job_seconds"]) == [job.label]
+    wall = info["wall_time"]
+    assert wall["calls"] == 1 and wall["jobs_untimed"] == 3
+    assert wall["all_calls_seconds"] == wall["total_seconds"]
 
 
 def test_a_damaged_done_json_is_an_unfinished_job(tiny, tiny_jobs, tiny_run, run_copy, capsys):

@@ -24,7 +24,8 @@ from stigmarl.experiments.study import load_study, parse_study
 
 ROOT = Path(__file__).resolve().parents[2]
 QUICK = ROOT / "studies" / "scaling-quick.toml"
-VARYING = {"run_info.json", "timing.csv", "timing.png"}  # wall times: allowed to differ
+# wall times: allowed to differ
+VARYING = {"run_info.json", "wall_times.json", "timing.csv", "timing.png"}
 
 BASE = {"preset": "smoke", "methods": ["random", "hybrid"], "reference": "random"}
 BASE |= {"seeds": 2, "maps": 2, "episodes": 5}
@@ -214,8 +215,11 @@ def test_resume_after_a_lost_job_gives_the_same_outputs(quick_run: Path, tmp_pat
     (out / "summary.csv").unlink()
     assert main(["study", str(QUICK), "--out", str(out), "--resume", "--workers", "1"]) == 0
     assert snapshot(out) == snapshot(quick_run)
-    timing = list(csv.DictReader((out / "timing.csv").open()))
-    assert [r["key"] for r in timing] == [victim.name]  # only the lost job ran again
+    # every job keeps a row, the reused ones with the first call's time: only the lost job's
+    # time is new (it ran again)
+    first, timing = (list(csv.DictReader((f / "timing.csv").open())) for f in (quick_run, out))
+    assert [r["key"] for r in timing] == [r["key"] for r in first]
+    assert [r["key"] for r, f in zip(timing, first, strict=True) if r != f] == [victim.name]
 
 
 def test_dry_run_counts_and_runs_nothing(quick_run: Path, tmp_path: Path, capsys) -> None:

@@ -219,9 +219,11 @@ def test_a_deep_study_is_the_same_with_one_worker_and_on_a_resume(
     lost = next(j for j in study.jobs if j.kind == "train")  # a model and its evaluations
     (one / "jobs" / lost.key / "done.json").unlink()
     (one / "summary.csv").unlink()
+    before = list(csv.DictReader((one / "timing.csv").open()))
     assert main(["study", str(path), "--out", str(one), "--resume", "--workers", "2"]) == 0
     assert snapshot(one) == snapshot(out)
-    ran = [r["key"] for r in csv.DictReader((one / "timing.csv").open())]
+    after = list(csv.DictReader((one / "timing.csv").open()))
+    ran = [r["key"] for r, b in zip(after, before, strict=True) if r != b]  # new times
     # only the lost model trained again, and the evaluations of it (the runner's rule)
     assert ran == [j.key for j in study.jobs if lost.key in (j.key, *j.depends)]
     assert len(ran) == 2

@@ -8,15 +8,17 @@ Layout of the output folder::
     curves.npz         ``coverage`` (runs, steps), row-aligned with episodes.csv
     training/          one training log per learned or deep method and seed
     tables/ figures/ report.md report.html      (stigmarl.analysis)
-    run_info.json      machine, versions, wall time per phase and per job run (differs
+    run_info.json      machine, versions, wall time per phase and per job (differs
                        between runs)
+    wall_times.json    wall seconds of each finished job and of each call that ran jobs
+                       here, kept across resumes (:class:`WallTimes`; differs between runs)
     .stigmarl.lock     held while a run works in the folder (io.folder_lock; removed after)
 
-Everything but ``run_info.json``, the report's final "Run metadata" section and a deep
-model's TensorBoard events (``jobs/<key>/model/tensorboard/``, written when ``tensorboard`` is
-installed: ``tensorboard --logdir OUT/jobs``; they hold wall times) is byte-identical between
-runs of the same protocol, whatever the backend or the number of workers, and between an
-uninterrupted run and one killed and resumed.
+Everything but ``run_info.json``, ``wall_times.json``, the report's final "Run metadata"
+section and a deep model's TensorBoard events (``jobs/<key>/model/tensorboard/``, written
+when ``tensorboard`` is installed: ``tensorboard --logdir OUT/jobs``; they hold wall times) is
+byte-identical between runs of the same protocol, whatever the backend or the number of
+workers, and between an uninterrupted run and one killed and resumed.
 
 A finished job is reused only after :func:`verify_job`: its ``done.json`` is well formed
 and every output it lists still has the sha256 recorded there. A job that fails the check
@@ -68,6 +70,7 @@ __all__ = [
     "JobRun",
     "ReproduceResult",
     "RunOptions",
+    "WallTimes",
     "execute",
     "reproduce",
     "run_jobs",
@@ -271,6 +274,73 @@ class RunOptions:
         return replace(self, workers=workers)
 
 
+WALL_TIMES = "wall_times.json"
+
+
+@dataclass
+class WallTimes:
+    """``wall_times.json``: how long each finished job and each call of a run took, kept
+    across resumes, so that a run killed and resumed reports its whole time (``done.json``
+    holds no time: it is byte-identical between runs).
+
+    The file is rewritten (atomically) as each job finishes: a call killed part way counts
+    up to its last finished job. A job that runs again gets its new time; a reused job keeps
+    the time of the call that ran it. Jobs finished by a version of stigmarl that kept no such
+    file have no time (:attr:`untimed`).
+    """
+
+    path: Path
+    calls: list[float]
+    """Wall seconds of each call that ran jobs into the folder, in order; this call's last."""
+    jobs: dict[str, float]
+    """Wall seconds of each finished job, by key."""
+    started: float
+    """``time.perf_counter()`` at the start of this call."""
+    untimed: int = 0
+    """Finished jobs reused without a recorded time."""
+
+    @classmethod
+    def begin(cls, out: Path, reused: list[str], started: float) -> WallTimes:
+        """This call's times in ``out``: an earlier call's file is carried on (its calls, and
+        the times of the jobs ``reused`` by key); one that cannot be read is started again
+        with one stderr line."""
+        path = out / WALL_TIMES
+        calls: list[float] = []
+        jobs: dict[str, float] = {}
+        if path.is_file():  # (a new run's folder is empty)
+            try:
+                old = json.loads(path.read_text())
+                calls = [float(c) for c in old["calls"]]
+                jobs = {k: float(old["jobs"][k]) for k in reused if k in old["jobs"]}
+            except (ValueError, TypeError, KeyError, AttributeError):
+                print(
+                    f"stigmarl: {path} cannot be read; the times of earlier calls are left out",
+                    file=sys.stderr,
+                )
+                calls, jobs = [], {}
+        return cls(path, [*calls, 0.0], jobs, started, sum(k not in jobs for k in reused))
+
+    def record(self, key: str | None = None, seconds: float | None = None) -> float:
+        """Note job ``key``'s ``seconds`` (if given) and this call's time so far, write the
+        file, and return this call's time."""
+        if key is not None and seconds is not None:
+            self.jobs[key] = seconds
+        self.calls[-1] = time.perf_counter() - self.started
+        atomic_write_text(self.path, _dumps({"calls": self.calls, "jobs": self.jobs}))
+        return self.calls[-1]
+
+    def summary(self) -> dict[str, float | int]:
+        """``all_calls_seconds`` (every call's wall time, summed) and ``calls`` for
+        ``run_info.json``, and ``jobs_untimed`` when some job has no time."""
+        out: dict[str, float | int] = {
+            "all_calls_seconds": sum(self.calls),
+            "calls": len(self.calls),
+        }
+        if self.untimed:
+            out["jobs_untimed"] = self.untimed
+        return out
+
+
 @dataclass(frozen=True)
 class JobRun:
     """Outcome of :func:`run_jobs`."""
@@ -286,8 +356,8 @@ class JobRun:
     """Finished jobs found unusable, in job order (see :class:`ReproduceResult`)."""
     phases: dict[str, float]
     """``train_seconds`` and ``evaluate_seconds``: when the last job of each kind finished."""
-    job_seconds: dict[str, float]
-    """Wall time of each job run by this call, by key."""
+    times: WallTimes
+    """Wall time of each finished job (by key) and of each call, this one's last."""
     started: float
     """``time.perf_counter()`` at the start of the run."""
 
@@ -423,7 +493,9 @@ def run_jobs(
         _prepare(out, options.resume, [j.key for j in jobs], header)
         if options.verify_only:
             status, damaged = _check_jobs(jobs, out / "jobs")
-            return JobRun(jobs, status, len(status), [], damaged, {}, {}, time.perf_counter())
+            now = time.perf_counter()
+            times = WallTimes(out / WALL_TIMES, [0.0], {}, now)  # (never written)
+            return JobRun(jobs, status, len(status), [], damaged, {}, times, now)
         run = _run(out, jobs, header, options)
         if not run.failed and assemble is not None:
             assemble(run)
@@ -470,6 +542,8 @@ def reproduce(
 
     def assemble(run: JobRun) -> None:
         phases.update(run.phases)
+        run.times.record()
+        phases.update(run.times.summary())  # (the report's: up to the analysis)
         t0 = time.perf_counter()
         meta = _assemble(
             out,
@@ -485,11 +559,12 @@ def reproduce(
             run.reused,
         )
         phases["analysis_seconds"] = time.perf_counter() - t0
-        phases["total_seconds"] = time.perf_counter() - run.started
+        phases["total_seconds"] = run.times.record()
+        phases.update(run.times.summary())
         meta["wall_time"] = phases
-        # wall time of each job run by this call (done.json holds none: it is byte-identical)
+        # wall time of each job, from the call that ran it (wall_times.json)
         meta["job_seconds"] = {
-            j.label: run.job_seconds[j.key] for j in jobs if j.key in run.job_seconds
+            j.label: run.times.jobs[j.key] for j in jobs if j.key in run.times.jobs
         }
         atomic_write_text(out / "run_info.json", _dumps(meta))
 
@@ -516,6 +591,8 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         print(_rerun_line(f"job {d.key} ({d.label})", d.reason), file=sys.stderr)
         _discard(jobs_dir / d.key)
     reused = len(status)
+    times = WallTimes.begin(out, list(status), started)
+    times.record()
     atomic_write_text(out / "manifest.json", _dumps(_manifest(header, jobs, status)))
     phase_end: dict[str, float] = {}
     todo = [j for j in jobs if j.key not in status]
@@ -529,7 +606,7 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         )
         try:
             _schedule(
-                be, todo, status, jobs_dir, out, header, jobs, options.progress, phase_end, started
+                be, todo, status, jobs_dir, out, header, jobs, options.progress, phase_end, times
             )
         except BaseException:
             be.close(abort=True)
@@ -544,17 +621,14 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         "train_seconds": phase_end.get("train", 0.0),
         "evaluate_seconds": phase_end.get("eval", 0.0),
     }
-    job_seconds = {
-        j.key: status[j.key]["wall_seconds"] for j in todo if "wall_seconds" in status[j.key]
-    }
-    return JobRun(jobs, status, reused, failed, damaged, phases, job_seconds, started)
+    return JobRun(jobs, status, reused, failed, damaged, phases, times, started)
 
 
 def _dumps(obj: Any) -> str:
     return json.dumps(obj, indent=2, sort_keys=True) + "\n"
 
 
-def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end, started) -> None:
+def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end, times) -> None:
     """Submit jobs as their dependencies finish; record each outcome in the manifest.
 
     At most ``be.workers`` jobs are in flight, so a job is only lost with the worker that
@@ -586,9 +660,11 @@ def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end
                 file=sys.stderr,
                 end="",
             )
+        if rec["status"] == "done":
+            times.record(job.key, rec.get("wall_seconds"))
         left = [j for j in waiting + suspects + list(running.values()) if j.kind == job.kind]
         if not left:
-            phase_end[job.kind] = time.perf_counter() - started
+            phase_end[job.kind] = time.perf_counter() - times.started
         if progress is not None:
             progress(n_done, len(jobs), job.label)
 

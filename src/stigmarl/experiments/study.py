@@ -44,8 +44,8 @@ torch installed (``method: deep learners need torch: ...``).
 The output folder: ``manifest.json`` (the study, its ``study_hash``, the conditions and their
 job keys, every job's state), ``jobs/<key>/``, ``episodes.csv``, ``summary.csv``,
 ``comparisons.csv``, ``figures/``, ``report.md``, ``report.html`` (all byte-identical between
-runs), and ``timing.csv``, ``timing.png``, ``run_info.json`` and a deep model's TensorBoard
-events (``jobs/<key>/model/tensorboard/``; wall times, they differ).
+runs), and ``timing.csv``, ``timing.png``, ``run_info.json``, ``wall_times.json`` and a deep
+model's TensorBoard events (``jobs/<key>/model/tensorboard/``; wall times, they differ).
 
 Jobs come from :func:`~stigmarl.experiments.protocol.plan_jobs`, one set per condition; a
 job's key hashes only what can change its result, so a job two conditions share (a
@@ -617,7 +617,8 @@ def _job_envs(study: Study) -> dict[str, tuple[EnvConfig, str]]:
 
 
 def _write_timing(study: Study, out: Path, run: JobRun) -> float:
-    """``timing.csv``: wall seconds of each job this call ran (reused jobs have no row), and
+    """``timing.csv``: wall seconds of each job, from the call that ran it (a job finished
+    by a version that kept no ``wall_times.json`` has no row), and
     ``timing.png`` (:func:`~stigmarl.analysis.study.write_timing_figure`); returns the fitted
     cost exponent. Neither file is one of the byte-identical outputs. A job's ``episodes``
     are :func:`job_episodes` (a deep training's: world-episodes of its iterations)."""
@@ -626,11 +627,11 @@ def _write_timing(study: Study, out: Path, run: JobRun) -> float:
     env_of = _job_envs(study)
     rows = []
     for job in study.jobs:
-        if job.key not in run.job_seconds:
+        if job.key not in run.times.jobs:
             continue
         env = env_of[job.key][0]
         episodes = job_episodes(job, env)
-        sec = run.job_seconds[job.key]
+        sec = run.times.jobs[job.key]
         values = (job.key, job.kind, job.method, env.height * env.width, env.n_drones)
         values += (env.max_steps, episodes, sec, sec / episodes)
         rows.append(dict(zip(TIMING_COLUMNS, values, strict=True)))
@@ -664,9 +665,9 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
     run_jobs`), then ``episodes.csv``, ``summary.csv``, ``comparisons.csv``, the figures and
     the report (:mod:`stigmarl.analysis.study`), and ``timing.csv`` / ``run_info.json``.
 
-    Everything but ``timing.csv``, ``timing.png``, ``run_info.json`` and a deep model's
-    TensorBoard events is byte-identical whatever the workers, the backend or the resumes
-    (the report's metadata holds only what the study fixes).
+    Everything but ``timing.csv``, ``timing.png``, ``run_info.json``, ``wall_times.json`` and
+    a deep model's TensorBoard events is byte-identical whatever the workers, the backend or
+    the resumes (the report's metadata holds only what the study fixes).
     """
     from stigmarl.analysis.study import write_study_analysis
 
@@ -690,8 +691,9 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
         meta["wall_time"] = {
             **run.phases,
             "analysis_seconds": time.perf_counter() - t0,
-            "total_seconds": time.perf_counter() - run.started,
+            "total_seconds": run.times.record(),
         }
+        meta["wall_time"].update(run.times.summary())
         atomic_write_text(out / "run_info.json", _dumps(meta))
 
     start = time.perf_counter()
