@@ -702,6 +702,7 @@ def update(
     rewards: list[float],
     state: list[int],
     last: bool = False,
+    working: list[bool] | None = None,
 ) -> np.ndarray:
     """``q_update`` in place; returns the touched marks."""
     touched = np.zeros(q.shape[:2], dtype=np.bool_)
@@ -712,6 +713,7 @@ def update(
         np.array(actions),
         np.array(rewards),
         np.array(state),
+        np.array([True] * len(state) if working is None else working),
         last,
         LR,
         DISCOUNT,
@@ -754,6 +756,19 @@ def test_per_drone_q_update_touches_only_each_drones_table() -> None:
     assert q[1, 0, HOVER] == 2.0 + LR * (0.0 + DISCOUNT * 2.0 - 2.0)
     assert (q != 2.0).sum() == 2
     assert touched.tolist() == [[False, True], [True, False]]
+
+
+def test_q_update_with_failures_ends_a_failing_drone_and_skips_a_failed_one() -> None:
+    # drone 0 fails in this step (working after it: False): its target is r alone; drone 1
+    # had failed before (prev_state -1): nothing of it is updated; drone 2 bootstraps as usual
+    q = np.full((3, 2, 5), 2.0)
+    touched = update(
+        q, [0, -1, 1], [E, N, S], [0.0, 5.0, 1.0], [1, 0, 0], working=[False, False, True]
+    )
+    assert q[0, 0, E] == 2.0 + LR * (0.0 - 2.0)
+    assert q[2, 1, S] == 2.0 + LR * (1.0 + DISCOUNT * 2.0 - 2.0)
+    assert (q != 2.0).sum() == 2
+    assert touched.tolist() == [[True, False], [False, False], [False, True]]
 
 
 # ---------------------------------------------------------------------- epsilon schedule (§8)

@@ -375,23 +375,28 @@ def q_update(
     actions: np.ndarray,
     rewards: np.ndarray,
     state: np.ndarray,
+    working: np.ndarray,
     last: bool,
     learning_rate: float,
     discount: float,
 ) -> None:
     """One tabular Q-learning update per drone, in drone order (SPEC §8).
 
-    ``target = r + discount * max_a Q(s', a)``, or ``r`` alone at the last step;
-    ``Q(s, a) += learning_rate * (target - Q(s, a))``. ``touched (T, S) bool`` marks the
-    updated rows (checkpoints store only those).
+    ``target = r + discount * max_a Q(s', a)``, or ``r`` alone at the last step and for a
+    drone that failed in this step (``working (N,) bool`` after the step: its episode ends
+    there, as in the deep learners); ``Q(s, a) += learning_rate * (target - Q(s, a))``. A
+    drone that had failed before the step (``prev_state`` -1) is not updated: it took no
+    part. ``touched (T, S) bool`` marks the updated rows (checkpoints store only those).
     """
     shared = q.shape[0] == 1
     for i in range(state.shape[0]):
+        if prev_state[i] < 0:
+            continue
         tb = np.uint64(0 if shared else i)  # (uint64 indices: no wrap-around checks)
         s = np.uint64(prev_state[i])
         a = np.uint64(actions[i])
         target = rewards[i]
-        if not last:
+        if not last and working[i]:
             nxt = np.uint64(state[i])
             best = q[tb, nxt, 0]
             for b in range(1, 5):
@@ -459,7 +464,7 @@ def stigmergy_decide(ctx, actions):
 def q_decide(ctx, actions):
     """Tabular Q: epsilon-greedy on ``mem.q`` with ``mem.epsilon`` while learning and in an
     evaluation with ``eval_epsilon > 0`` (then ``mem.epsilon``), greedy otherwise; keeps the
-    states the actions were taken in for :func:`q_after`."""
+    states the actions were taken in for :func:`q_after` (-1 for a drone that has failed)."""
     mem = ctx.memory
     if mem.learning or mem.epsilon > 0.0:
         epsilon_greedy_actions(
@@ -473,6 +478,10 @@ def q_decide(ctx, actions):
     else:
         greedy_actions(ctx.memory.q, ctx.state.state_index, ctx.memory.rng, actions)
     ctx.memory.prev_state[:] = ctx.state.state_index
+    if ctx.params.failures:  # a drone that has failed learns nothing (q_update)
+        for i in range(ctx.state.working.shape[0]):
+            if not ctx.state.working[i]:
+                ctx.memory.prev_state[i] = -1
 
 
 @hook_kernel
@@ -486,6 +495,7 @@ def q_after(ctx, actions, t):
             actions,
             ctx.state.rewards,
             ctx.state.state_index,
+            ctx.state.working,
             t == ctx.params.max_steps,
             ctx.memory.learning_rate,
             ctx.memory.discount,

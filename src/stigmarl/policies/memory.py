@@ -66,7 +66,7 @@ class Memory(NamedTuple):
     explore_rng: np.ndarray  # (4,) uint64 PCG64 state of the exploration stream (learning)
     q: np.ndarray  # (T, S, 5) float64 Q-tables (learned methods)
     touched: np.ndarray  # (T, S) bool Q rows updated while learning
-    prev_state: np.ndarray  # (N,) int64 Table 3 states before the step (learning)
+    prev_state: np.ndarray  # (N,) int64 Table 3 states before the step (-1: failed; learning)
     learning: bool  # epsilon-greedy with Q updates (training) instead of greedy
     epsilon: float  # exploration probability (learning; or evaluation with eval_epsilon > 0)
     learning_rate: float  # Q-learning step size (learning)
