@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from stigmarl.config import EnvConfig, preset
 from stigmarl.seeding import FAULT_STREAMS
 from stigmarl.sim.maps import World, generate_world
+from stigmarl.sim.metrics import failures_on
 from stigmarl.sim.reference import ReferenceEngine
 from tests.helpers import ENGINES, HOVER, VICTIM, E, scene
 from tests.sim.test_engine_reference import odd_configs
@@ -172,6 +173,17 @@ def test_a_false_alarm_deposits_victim_pheromone_and_no_reward(engine_cls) -> No
     assert eng.reward_terms[0, R_VICTIM] == 0.0
     assert eng.metrics()["false_alarms"] == 3 + 4  # the window at column 1 has 4 cells
     assert eng.metrics()["victims_pct"] == 0.0
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_false_alarms_are_raised_on_free_cells_only(engine_cls) -> None:
+    # the window holds one free cell (the drone's), a victim, obstacles and hazards: one
+    # alarm a sensing pass, on the drone's cell
+    world, cfg = scene(["~#~", "~DV", "#~~"], false_alarm_rate=1.0, max_steps=1)
+    eng = start(engine_cls, world, cfg)
+    assert [tuple(a) for a in eng.alarms] == [(1, 1)]
+    eng.step([HOVER])
+    assert eng.metrics()["false_alarms"] == 2
 
 
 @pytest.mark.parametrize("engine_cls", ENGINES)
@@ -372,6 +384,21 @@ def test_a_distance_link_is_up_with_the_logistic_probability(engine_cls) -> None
     # each draw decides: u < p (one draw per pair per step, as iid)
     u = np.random.default_rng(0).random(n)
     assert ups == [bool(x < p) for x in u]
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+@pytest.mark.parametrize(("midpoint", "up"), [(0.5, False), (1.0, True)])
+def test_a_very_steep_distance_link_is_a_cut_off_at_its_midpoint(engine_cls, midpoint, up) -> None:
+    # exp(1e4 * (4 / 6 - 0.5)) overflows: the link is down, in both engines (no error)
+    world, cfg = scene(
+        ["D...D", ".....", "....."],
+        max_steps=20,
+        link_model="distance",
+        link_steepness=1e4,
+        link_midpoint=midpoint,
+    )
+    assert cfg.comm_radius == 6.0
+    assert _link_history(engine_cls, world, cfg, cfg.max_steps) == [up] * 21
 
 
 def test_a_link_model_needs_local_comm_and_no_dropout() -> None:
@@ -627,3 +654,75 @@ def test_delay_and_corruption_on_random_small_configs(
         assert (fast.fields >= sent).all()
         up = fast.ages >= 0
         assert ((fast.ages[up] >= delay) & (fast.ages[up] <= delay + jitter)).all()
+
+
+@st.composite
+def fault_models(draw: st.DrawFn, cfg: EnvConfig) -> dict:
+    """Random keys of the link, detection, false-alarm and failure models for ``cfg``."""
+    link = draw(st.sampled_from(["iid", "gilbert_elliott", "distance"]))
+    keys: dict = {"link_model": link}
+    if link == "gilbert_elliott":
+        keys |= {
+            "ge_p_bad": draw(st.sampled_from([0.0, 0.1, 0.5, 1.0])),
+            "ge_p_good": draw(st.sampled_from([0.05, 0.5, 1.0])),
+            "ge_loss_good": draw(st.sampled_from([0.0, 0.2])),
+            "ge_loss_bad": draw(st.sampled_from([0.7, 1.0])),
+        }
+    elif link == "distance":
+        keys |= {
+            "link_steepness": draw(st.sampled_from([0.0, 4.0, 10.0, 1e4])),
+            "link_midpoint": draw(st.sampled_from([0.0, 0.5, 1.0])),
+        }
+    if draw(st.booleans()):
+        keys |= {
+            "detection_model": "exponential",
+            "pod_at_zero": draw(st.sampled_from([0.3, 1.0])),
+            "pod_range": draw(st.sampled_from([0.5, 2.0])),
+        }
+    keys["false_alarm_rate"] = draw(st.sampled_from([0.0, 0.1, 1.0]))
+    keys["failure_rate"] = draw(st.sampled_from([0.0, 0.05, 1.0]))
+    keys["hazard_failure_prob"] = draw(st.sampled_from([0.0, 0.5, 1.0]))
+    schedule = st.lists(  # (step, drone), each drone at most once
+        st.tuples(st.integers(1, cfg.max_steps), st.integers(0, cfg.n_drones - 1)),
+        max_size=3,
+        unique_by=lambda e: e[1],
+    )
+    keys["failure_schedule"] = draw(schedule)
+    return keys
+
+
+@given(data=st.data(), cfg=odd_configs(), seed=st.integers(0, 2**31))
+@settings(max_examples=40, deadline=None)
+def test_link_detection_alarm_and_failure_models_on_random_small_configs(data, cfg, seed) -> None:
+    # compiled = reference on odd worlds with random models on; a failed drone never works
+    # again, never moves again and has no link; victims_pct counts true detections only
+    from stigmarl.sim.engine import Engine
+    from tests.sim.test_engine_reference import assert_same_metrics, assert_same_state
+
+    cfg = cfg.replace(**data.draw(fault_models(cfg)))
+    dropout = 0.3 if cfg.link_model == "iid" else 0.0
+    world = generate_world(cfg, np.random.default_rng(seed))
+    fast = Engine(cfg, comm="local", dropout=dropout)
+    ref = ReferenceEngine(cfg, comm="local", dropout=dropout)
+    fast.reset(world, np.random.default_rng(seed), streams(seed))
+    ref.reset(world, np.random.default_rng(seed), streams(seed))
+    assert_same_state(fast, ref, 0)
+    actions = np.random.default_rng(seed + 1).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    failed_at = {}
+    for t in range(cfg.max_steps):
+        fast.step(actions[t])
+        ref.step(actions[t])
+        assert_same_state(fast, ref, t + 1)
+        np.testing.assert_array_equal(fast.working, ref.working)
+        for i in np.flatnonzero(~fast.working):
+            failed_at.setdefault(int(i), (t + 1, fast.pos[i].copy()))
+            assert (fast.pos[i] == failed_at[int(i)][1]).all()  # it never moves again
+            assert not fast.links[i].any() and not fast.links[:, i].any()
+        for step, drone in cfg.failure_schedule:
+            assert fast.working[drone] == (step > t + 1 and drone not in failed_at)
+    m = fast.metrics()
+    assert_same_metrics(m, ref.metrics())
+    if failures_on(cfg):
+        assert m["drones_lost"] == int((~fast.working).sum()) == len(failed_at)
+    n_victims = len(world.victims)
+    assert m["victims_pct"] == (fast.detected.sum() / n_victims * 100.0 if n_victims else 0.0)

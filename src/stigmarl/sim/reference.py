@@ -55,9 +55,9 @@ Fault and sensing models (README, "Fault and sensing models"), each from its own
   before any cell is corrupted) and ``pos = q + 1``. So each cell is corrupted
   independently with probability ``p``, at one or two draws per corrupted cell.
 * False alarms: for each working drone in order, its window cells row-major, for a free cell
-  without a victim, one ``false_alarms`` draw; an alarm iff ``u < false_alarm_rate``: the
-  drone deposits ``deposit_victim`` on that cell (with its victim deposits) and the run's
-  ``false_alarms`` count grows; no reward.
+  (not an obstacle or a hazard) without a victim, one ``false_alarms`` draw; an alarm iff
+  ``u < false_alarm_rate``: the drone deposits ``deposit_victim`` on that cell (with its
+  victim deposits) and the run's ``false_alarms`` count grows; no reward.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stigmarl.sim.comm import Comm
-from stigmarl.sim.maps import HAZARD, OBSTACLE, World
+from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE, World
 from stigmarl.sim.metrics import draws_faults, metric_names
 from stigmarl.sim.params import check_comm_keys
 
@@ -148,6 +148,15 @@ def field_update(tau: np.ndarray, delta: np.ndarray, rho: float, diff: float) ->
     lap[:, :-1] += tau[:, 1:] - tau[:, :-1]  # east neighbour (col + 1)
     keep = 1.0 - rho  # a Python float, computed first
     return keep * tau + diff * lap + delta
+
+
+def _exp(x: float) -> float:
+    """``math.exp`` that overflows to ``inf`` as the compiled engine's does (a steep
+    distance link then has probability 0) instead of raising ``OverflowError``."""
+    try:
+        return math.exp(x)
+    except OverflowError:
+        return math.inf
 
 
 class ReferenceEngine:
@@ -473,7 +482,7 @@ class ReferenceEngine:
                         if not self._detect_rng.random() < pod:
                             continue
                     new_victims[i].append(v)
-                elif v is None and cfg.false_alarm_rate > 0 and self.kind[rr][cc] != OBSTACLE:
+                elif v is None and cfg.false_alarm_rate > 0 and self.kind[rr][cc] == FREE:
                     if self._alarm_rng.random() < cfg.false_alarm_rate:
                         alarms[i].append((rr, cc))
         self._false_alarms += sum(len(a) for a in alarms)
@@ -667,7 +676,7 @@ class ReferenceEngine:
             dc = self._pos[i][1] - self._pos[j][1]
             d = math.sqrt(dr * dr + dc * dc)
             ratio = d / cfg.comm_radius if cfg.comm_radius > 0.0 else 0.0
-            return u < 1.0 / (1.0 + math.exp(cfg.link_steepness * (ratio - cfg.link_midpoint)))
+            return u < 1.0 / (1.0 + _exp(cfg.link_steepness * (ratio - cfg.link_midpoint)))
         v = self.comm_rng.random()  # Gilbert-Elliott: the chain's draw u, the loss draw v
         bad = self._bad.get((i, j), False)
         if self.t == 0:  # the reset: the stationary start

@@ -19,7 +19,7 @@ from numba import njit
 
 from stigmarl.sim.features import observe
 from stigmarl.sim.fields import diffuse, diffuse_shared, merge_local
-from stigmarl.sim.maps import HAZARD, OBSTACLE
+from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE
 from stigmarl.sim.params import (
     COMM,
     COVERAGE,
@@ -231,7 +231,8 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
 @njit(cache=True, inline="always")
 def _false_alarms(st: State, p: KernelParams, t: int, tgt: np.ndarray, m, r: int, c: int) -> None:  # noqa: ANN001
     """False alarms of the drone at ``(r, c)`` writing map ``m``: one draw per free cell
-    without a victim of its window, row-major; an alarm deposits the victim pheromone."""
+    without a victim of its window (not an obstacle or a hazard), row-major; an alarm
+    deposits the victim pheromone."""
     kinds = st.kinds
     h, w = kinds.shape
     rs = p.sensing_radius
@@ -240,7 +241,7 @@ def _false_alarms(st: State, p: KernelParams, t: int, tgt: np.ndarray, m, r: int
         rr = np.uint64(row)
         for col in range(max(0, c - rs), min(w, c + rs + 1)):
             cc = np.uint64(col)
-            if st.victim_at[rr, cc] < 0 and kinds[rr, cc] != OBSTACLE:
+            if st.victim_at[rr, cc] < 0 and kinds[rr, cc] == FREE:
                 if next_double(rng) < p.false_alarm_rate:
                     tgt[m, VICTIM, rr, cc] += p.deposit_victim
                     st.alarm_step[rr, cc] = t
