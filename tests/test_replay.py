@@ -411,6 +411,24 @@ def test_replay_with_faults_is_the_evaluation_run(method) -> None:
         )
 
 
+def test_a_video_that_skips_steps_outlines_every_alarm_once(monkeypatch) -> None:
+    # frames every 4 steps: each outlines the alarms raised since the frame before it
+    import stigmarl.replay.video as video
+
+    ep = simulate(make_spec("random", FAULTY, map_index=0, eval_seed=5, run_seed=1), every=4)
+    assert len(ep.alarms) > len(np.unique(ep.alarms[:, 0]))  # alarms on steps between frames
+    drawn: list[np.ndarray] = []
+    monkeypatch.setattr(video, "render_frame", lambda *a, alarms, **k: drawn.append(alarms))
+    for _ in video.replay_frames(ep, cell_px=4):
+        pass
+    assert len(drawn) == len(ep.field_steps)
+    assert np.concatenate(drawn).tolist() == ep.alarms[:, 1:].tolist()
+    assert (
+        ep.alarms_at(4, since=0).tolist()
+        == ep.alarms[(ep.alarms[:, 0] >= 1) & (ep.alarms[:, 0] <= 4), 1:].tolist()
+    )
+
+
 def test_a_failed_drone_is_crossed_out_and_an_alarm_outlined(tmp_path) -> None:
     from stigmarl.render import COLORS, render_rgb
 

@@ -38,7 +38,7 @@ __all__ = [
 #: - ``comm_link_delayed``: dashed line of a link up that carried an older map (teal);
 #: - ``drone_failed``: a failed drone, a cross over its cell (dark red), without its window;
 #: - ``false_alarm``: 1-px outline of a cell where a false alarm was raised in the step
-#:   (magenta);
+#:   (in a video that skips steps: since the frame before) (magenta);
 #: - ``text``: labels, caption and colour-bar texts of :func:`render_frame` (near black).
 COLORS: dict[str, tuple[int, int, int]] = {
     "background": (255, 255, 255),
@@ -375,7 +375,7 @@ def render_rgb(
             ``heat_levels`` equally spaced steps of the scale; used for GIF palettes).
         failed: optional ``(N,) bool`` drones that have failed: drawn as a cross
             (``drone_failed``), without a sensing window or links.
-        alarms: optional ``(K, 2)`` cells of this step's false alarms: a 1-px outline
+        alarms: optional ``(K, 2)`` cells of this frame's false alarms: a 1-px outline
             (``false_alarm``) drawn after the windows and links, before the drones.
         down_links: optional ``(N, N) bool`` links in range but down this step: a dotted
             line (``comm_link_down``, every other pixel), drawn before the links up.

@@ -224,11 +224,15 @@ class Episode:
             return None
         return (self.failed_step >= 0) & (self.failed_step <= t)
 
-    def alarms_at(self, t: int) -> np.ndarray | None:
-        """``(K, 2)`` cells of the false alarms raised in step ``t`` (None: none can be)."""
+    def alarms_at(self, t: int, since: int | None = None) -> np.ndarray | None:
+        """``(K, 2)`` cells of the false alarms raised in step ``t``, or with ``since`` in
+        the steps after ``since`` up to ``t`` (a video frame's, when frames skip steps);
+        None: none can be raised."""
         if self.alarms is None:
             return None
-        return self.alarms[self.alarms[:, 0] == t, 1:]
+        step = self.alarms[:, 0]
+        first = t if since is None else since + 1
+        return self.alarms[(step >= first) & (step <= t), 1:]
 
     @property
     def steps(self) -> int:

@@ -97,11 +97,13 @@ def replay_frames(
     heat_levels: int | None = None,
     on_frame: Callable[[int], None] | None = None,
 ):
-    """Yield the labelled frame of every kept step (shared per-layer scale: the episode max)."""
+    """Yield the labelled frame of every kept step (shared per-layer scale: the episode max);
+    a frame outlines the false alarms raised since the frame before it."""
     spec, world = ep.spec, ep.world
     radius = spec.config.sensing_radius
     found = ep.victims_found()
     n_v = len(world.victims)
+    shown = -1  # the last step drawn: a frame outlines the false alarms raised since then
     for i, t in enumerate(ep.field_steps.tolist()):
         caption = (
             f"{spec.method}  map {spec.map_index}  step {t}/{ep.steps}  "
@@ -121,10 +123,11 @@ def replay_frames(
             caption=caption,
             heat_levels=heat_levels,
             failed=ep.failed(t),
-            alarms=ep.alarms_at(t),
+            alarms=ep.alarms_at(t, since=shown),
             down_links=ep.link_down_matrix(t),
             delayed_links=ep.link_delayed_matrix(t),
         )
+        shown = t
         if on_frame is not None:
             on_frame(i + 1)
 
