@@ -162,6 +162,14 @@ def _cli(capsys, *argv):
         (["train", "--method", "genius"], "--method"),
         (["train", "--method", "random"], "not a learned method"),
         (["train", "--method", "hybrid", "--set", "q_sharing=pooled"], "q_sharing"),
+        (
+            ["train", "--method", "hybrid", "--set", "comm_delay=2"],
+            "comm_delay: training runs in global comm, which has no links",
+        ),
+        (
+            ["train", "--method", "ippo", "--set", "link_model=distance"],
+            "link_model: training runs in global comm, which has no links",
+        ),
         (["evaluate", "--method", "hybrid"], "needs a trained model"),
         (["evaluate", "--method", "genius"], "--method"),
         (["evaluate", "--method", "hybrid", "--model", "/nonexistent"], "manifest.json"),
@@ -203,7 +211,16 @@ def test_resume_with_other_settings_is_refused(capsys, tmp_path):
     assert code == 2 and "learning_rate differs" in err
     code, err = _cli(capsys, *base, "--resume", "--set", "n_drones=2")
     assert code == 2 and "config hash differs" in err
+    # the fault keys, which the config hash leaves out, too (and config.json is kept)
+    code, err = _cli(capsys, *base, "--resume", "--set", "detection_model=exponential")
+    assert code == 2 and "detection_model differs" in err
     assert _files(out) == before
+    harsh = argv("train --method hybrid --preset smoke --episodes 50 --out", tmp_path / "h")
+    assert main([*harsh, "--set", "failure_rate=0.01"]) == 0
+    code, err = _cli(capsys, *harsh, "--resume", "--set", "failure_rate=0.2")
+    assert (
+        code == 2 and "failure_rate differs from the checkpoint (checkpoint 0.01, now 0.2)" in err
+    )
 
 
 def test_mismatched_model_is_refused_with_the_difference(capsys, smoke_model, tmp_path):
@@ -262,6 +279,18 @@ def test_shared_q_table(tmp_path):
     assert model.q.shape == (1, 92_160, 5)
     res = evaluate("no_density", SMOKE, model=model, maps=2)
     assert len(res.records) == 2
+
+
+def test_drones_that_fail_learn_nothing_after_their_last_step(tmp_path):
+    # all three smoke drones fail on step 1: each learns that step's transition alone, as the
+    # end of its episode (reward 0, nothing bootstrapped), and nothing of the other 299 steps
+    out = tmp_path / "failed"
+    cfg = SMOKE.replace(failure_schedule=((1, 0), (1, 1), (1, 2)))
+    train("hybrid", 0, cfg, TrainConfig(episodes=1), out)
+    model = load_model(out)
+    changed = np.argwhere(model.q != TrainConfig().q_init)
+    assert sorted(changed[:, 0].tolist()) == [0, 1, 2]  # one entry of each drone's table
+    assert (model.q[tuple(changed.T)] == 2.0 + 0.18 * (0.0 - 2.0)).all()
 
 
 def test_train_resume_removes_temp_files_left_by_a_kill(tmp_path):

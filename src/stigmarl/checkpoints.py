@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stigmarl import __version__
-from stigmarl.config import MEMORY_LIMIT, ConfigError, EnvConfig
+from stigmarl.config import FAULT_KEYS, MEMORY_LIMIT, ConfigError, EnvConfig
 from stigmarl.io import (
     LOCK_NAME,
     atomic_write_text,
@@ -412,6 +412,24 @@ def _manifest(
     return manifest
 
 
+def fault_key_change(
+    saved: Mapping[str, Any], config: Mapping[str, Any]
+) -> tuple[str, Any, Any] | None:
+    """The first fault or sensing key (:data:`~stigmarl.config.FAULT_KEYS`) whose value in
+    ``saved`` (a checkpoint's config, as its manifest holds it) is not the one in ``config``
+    (:meth:`EnvConfig.to_dict` of the run now), as ``(key, saved value, value now)``, or
+    ``None``. The config hash leaves these keys out (a model is evaluated under any of
+    them), but a run resumed under other faults would not continue the run it was."""
+    # a key at its default is left out of a saved config; tuples compare as the JSON lists
+    default = json.loads(EnvConfig().to_json(every_key=True))
+    now = json.loads(json.dumps(dict(config)))
+    for key in FAULT_KEYS:
+        was, is_ = saved.get(key, default[key]), now.get(key, default[key])
+        if was != is_:
+            return key, was, is_
+    return None
+
+
 def _check_resume(
     manifest: dict[str, Any],
     method: str,
@@ -427,6 +445,9 @@ def _check_resume(
         ("table count", manifest["n_tables"], n_tables),
         ("state count", manifest["n_states"], n_states(cfg, _features(method))),
     ]
+    changed = fault_key_change(manifest["config"], cfg.to_dict())
+    if changed is not None:
+        checks.append(changed)
     saved = dict(manifest["train_config"])
     now = tc.to_dict()
     for key in now:

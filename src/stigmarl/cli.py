@@ -518,6 +518,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--steps: for a deep method; {args.method!r} trains by --episodes")
     base = _recorded_config(args.out, deep=False) if args.resume else None
     cfg, train_values = _split_config(args, base=base)
+    _check_global_comm(cfg)
     if args.episodes is not None:
         train_values["episodes"] = args.episodes
     if args.checkpoint_every is not None:
@@ -559,9 +560,59 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_global_comm(cfg: EnvConfig) -> None:
+    """Refuse a link, delay or corruption key: training runs in global comm (SPEC §8)."""
+    for key in local_comm_keys_set(cfg)[:1]:
+        raise UsageError(
+            f"{key}: training runs in global comm, which has no links (set it on evaluate, "
+            "replay or a study with --comm local)"
+        )
+
+
+MEMORY_BOUND_KEYS = ("num_envs", "buffer_size")
+"""Training keys whose learner default may not fit a world under the learner's memory
+limits (its ``check_fits``): ``train`` lowers such a default it is not given."""
+
+
+def _fit_memory_defaults(learner, method: str, cfg: EnvConfig, tc, given: set[str]):  # noqa: ANN001, ANN202
+    """``tc`` with each of :data:`MEMORY_BOUND_KEYS` that is not ``given`` and whose default
+    breaks the learner's memory limits on ``cfg`` lowered to the largest value that fits (a
+    note on stderr says so); a value given, or one no lower value helps, is left for
+    training to refuse."""
+    import dataclasses
+
+    check = getattr(learner, "check_fits", None)
+    for key in MEMORY_BOUND_KEYS:
+        if check is None or key not in tc.keys() or key in given:
+            continue
+
+        def fits(value: int, key: str = key, tc=tc) -> bool:  # noqa: ANN001
+            try:
+                check(method, cfg, dataclasses.replace(tc, **{key: value}))
+            except ConfigError as exc:
+                return not str(exc).startswith(f"{key}:")  # (another key's limit: not this)
+            return True
+
+        default = getattr(tc, key)
+        if fits(default) or not fits(1):
+            continue
+        lo, hi = 1, default  # fits(lo), not fits(hi)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+        print(
+            f"stigmarl: note: {key}: the default {default} does not fit this world under "
+            f"{method}'s memory limit; training with {key} = {lo} (--set {key}=N to choose)",
+            file=sys.stderr,
+        )
+        tc = dataclasses.replace(tc, **{key: lo})
+    return tc
+
+
 def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a methods.Method
     """``train`` of a deep method: its learner's config, loop and checkpoints; a progress
     bar of agent-steps with the recent team return."""
+    from stigmarl.checkpoints import ModelError
     from stigmarl.deep.checkpoints import read_manifest
     from stigmarl.progress import Progress
 
@@ -570,13 +621,22 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
         raise UsageError(f"--episodes: {row.name!r} is a deep method: train it by --steps")
     base = _recorded_config(args.out, deep=True) if args.resume else None
     cfg, train_values = _split_config(args, learner.Config.keys(), base)
+    _check_global_comm(cfg)
     if args.steps is not None:
         train_values["total_steps"] = args.steps
     if args.checkpoint_every is not None:
         train_values["checkpoint_every"] = args.checkpoint_every
     if args.resume and (args.out / "manifest.json").is_file():  # the run's own settings
-        train_values = {**read_manifest(args.out)["train_config"], **train_values}
-    tc = learner.Config(**train_values)
+        manifest = read_manifest(args.out)
+        if manifest["method"] != row.name:  # (before its keys meet another learner's)
+            raise ModelError(
+                f"--resume: method differs from the checkpoint (checkpoint "
+                f"{manifest['method']!r}, now {row.name!r})"
+            )
+        train_values = {**manifest["train_config"], **train_values}
+    tc = _fit_memory_defaults(
+        learner, row.name, cfg, learner.Config(**train_values), set(train_values)
+    )
     bar = Progress(tc.total_steps, f"train {row.name} seed {args.seed}", unit="agent-step")
 
     def on_iteration(done: int, total: int, log_row: tuple) -> None:

@@ -18,7 +18,7 @@ pytest.importorskip("safetensors")
 
 from stigmarl.checkpoints import ModelError  # noqa: E402
 from stigmarl.cli import main  # noqa: E402
-from stigmarl.config import preset  # noqa: E402
+from stigmarl.config import ConfigError, preset  # noqa: E402
 from stigmarl.deep import (  # noqa: E402
     TORCH_THREADS,
     ippo,  # noqa: E402
@@ -162,6 +162,44 @@ def test_resume_refuses_other_settings(tmp_path):
     longer = ippo.Config(total_steps=2 * BATCH, checkpoint_every=1)
     with pytest.raises(ModelError, match=r"total_steps differs .*checkpoint 2880, now 5760\)"):
         ippo.train("ippo", 0, SMOKE, longer, tmp_path / "run", resume=True)
+    # so does a fault key, which the config hash leaves out (a model is evaluated under any)
+    harsher = SMOKE.replace(failure_rate=0.5)
+    same = ippo.Config(total_steps=BATCH, checkpoint_every=1)
+    with pytest.raises(ModelError, match=r"failure_rate differs .*checkpoint 0.0, now 0.5\)"):
+        ippo.train("ippo", 0, harsher, same, tmp_path / "run", resume=True)
+
+
+def test_a_rollout_over_the_memory_limit_is_refused_with_one_line(tmp_path, capsys):
+    from stigmarl.deep import ppo
+
+    long = SMOKE.replace(max_steps=1_000_000)  # one world's rollout alone is too large
+    with pytest.raises(ConfigError, match=r"^max_steps: a rollout of one world of 1000000 "):
+        ippo.check_fits("ippo", long, ippo.Config())
+    paper = preset("paper")  # 8 (F + N) + 64 bytes an agent-step
+    per_world = paper.max_steps * paper.n_drones * (8 * (ppo.n_features("ippo", paper) + 10) + 64)
+    most = ppo.ROLLOUT_LIMIT // per_world
+    ippo.check_fits("ippo", paper, ippo.Config(num_envs=most))
+    with pytest.raises(ConfigError, match=rf"^num_envs: .* use num_envs <= {most}$"):
+        ippo.check_fits("ippo", paper, ippo.Config(num_envs=most + 1))
+    out = tmp_path / "long"
+    code = main(["train", "--method", "ippo", "--set", "max_steps=1000000", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("stigmarl: error: max_steps: ")
+    assert not out.exists()
+
+
+def test_resume_of_another_learners_run_is_refused_with_one_line(tmp_path, capsys):
+    run = str(tmp_path / "iql")
+    assert main([*"train --method iql --preset smoke --steps 1 --out".split(), run]) == 0
+    before = sorted(p.name for p in Path(run).iterdir())
+    for method in ("ippo", "mappo", "qmix"):
+        assert main(["train", "--method", method, "--resume", "--out", run]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1] == (
+            "stigmarl: error: --resume: method differs from the checkpoint (checkpoint "
+            f"'iql', now '{method}')"
+        )
+    assert sorted(p.name for p in Path(run).iterdir()) == before
 
 
 def test_cli_resume_builds_on_the_runs_own_config(tmp_path, capsys):

@@ -243,6 +243,25 @@ def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):
         )
 
 
+def test_train_lowers_a_default_that_does_not_fit_and_says_so(capsys):
+    from stigmarl.cli import _fit_memory_defaults
+
+    paper = preset("paper")  # 16 worlds' states do not fit; 4 do (5 do not)
+    assert _fit_memory_defaults(mappo, "mappo", paper, mappo.Config(), set()) == mappo.Config(
+        num_envs=4
+    )
+    err = capsys.readouterr().err
+    assert "num_envs: the default 16 does not fit this world under mappo's memory limit; " in err
+    assert "training with num_envs = 4" in err
+    mappo.check_fits("mappo", paper, mappo.Config(num_envs=4))
+    with pytest.raises(ConfigError, match="num_envs"):
+        mappo.check_fits("mappo", paper, mappo.Config(num_envs=5))
+    given = mappo.Config(num_envs=16)  # a value given is left for training to refuse
+    assert _fit_memory_defaults(mappo, "mappo", paper, given, {"num_envs"}) is given
+    assert _fit_memory_defaults(mappo, "mappo", SMOKE, mappo.Config(), set()) == mappo.Config()
+    assert capsys.readouterr().err == ""
+
+
 @pytest.mark.slow
 def test_beats_the_random_walk_on_smoke(tmp_path, capsys):
     # the short budget: 100 iterations of 16 smoke episodes (288,000 agent-steps, ~40 s);

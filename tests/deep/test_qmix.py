@@ -366,6 +366,18 @@ def test_replay_re_simulates_the_evaluation_run(tmp_path):
         assert episode.metrics[key] == record[key], key
 
 
+def test_train_fits_qmix_buffer_to_the_paper_world(tmp_path, capsys):
+    from stigmarl.cli import _fit_memory_defaults
+
+    paper = preset("paper")
+    tc = _fit_memory_defaults(qmix, "qmix", paper, qmix.Config(), set())
+    assert tc == qmix.Config(buffer_size=898)  # the largest under iql.REPLAY_LIMIT
+    assert "training with buffer_size = 898" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match=r"use buffer_size <= 898"):
+        qmix.check_fits("qmix", paper, qmix.Config(buffer_size=899))
+    assert _fit_memory_defaults(vdn, "vdn", paper, vdn.Config(), set()) == vdn.Config()
+
+
 def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"buffer_size: .* use buffer_size <= 9"):
         qmix.train("qmix", 0, SMOKE, qmix.Config(buffer_size=10**5), tmp_path / "big")

@@ -50,7 +50,8 @@ def test_the_deep_presets_plan_every_deep_method_beside_hybrid():
 @pytest.mark.parametrize(
     "overrides,message",
     [
-        (['deep=["hybrid"]'], "deep: unknown method 'hybrid'"),
+        (['deep=["hybrid"]'], "deep: 'hybrid' is not a deep method (choose from ippo, "),
+        (['deep=["hybird"]'], "deep: unknown method 'hybird'"),
         (['deep=["ippo","ippo"]'], "deep: a method is listed twice in ['ippo', 'ippo']"),
         (["deep_steps=0"], "deep_steps: must be an integer in 1..10,000,000,000, got 0"),
         (

@@ -15,8 +15,10 @@ loop, :func:`stigmarl.deep.qmix.train_factorised`). A learner module provides:
   initialised weights, whose ``action_probs(obs, drone_ids)`` gives the policy (IQL's: the
   one-hot of its greedy action, as QMIX's and VDN's);
 - optionally ``check_fits(method, env_config, config)``: a one-line ``ConfigError`` when a run
-  would break the learner's memory limits (MAPPO's, IQL's, QMIX's and VDN's), which its
-  training loop raises too; ``reproduce`` and studies call it before they plan any job.
+  would break the learner's memory limits (every built-in learner has one), which its
+  training loop raises too; ``train`` (which lowers a memory-bound default that does not
+  fit, ``num_envs`` or ``buffer_size``, saying so), ``reproduce`` and studies call it
+  before they plan any job.
 
 Loading, verifying and running a trained model is shared (:func:`load_model`,
 :class:`~stigmarl.deep.checkpoints.DeepModel`, :mod:`stigmarl.deep.rollout`). Nothing here

@@ -43,6 +43,7 @@ from stigmarl import __version__
 from stigmarl.checkpoints import (
     ModelError,
     _check_saved_config,
+    fault_key_change,
     manifest_sha256,
     verified_manifest,
 )
@@ -368,6 +369,13 @@ def start_run(
                     f"--resume: {key} differs from the checkpoint (checkpoint {was!r:.80}, "
                     f"now {now!r:.80})"
                 )
+        changed = fault_key_change(manifest["config"], fields["config"])
+        if changed is not None:
+            key, was, now = changed
+            raise ModelError(
+                f"--resume: {key} differs from the checkpoint (checkpoint {was!r:.80}, "
+                f"now {now!r:.80})"
+            )
         remove_stale_temps(out)
         for old in out.glob("model-*.safetensors"):  # a kill between manifest and clean-up
             if old.name != manifest["model_file"]:

@@ -25,6 +25,7 @@ from stigmarl.deep.ppo import (
     Config,
     SharedActor,
     TrainResult,
+    check_fits,
     head,
     init_generator,
     manifest_train_config,
@@ -34,7 +35,16 @@ from stigmarl.deep.ppo import (
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["LOG_COLUMNS", "ActorCritic", "Config", "TrainResult", "build_network", "train"]
+__all__ = [
+    "LOG_COLUMNS",
+    "ActorCritic",
+    "Config",
+    "TrainResult",
+    "build_network",
+    "check_fits",
+    "train",
+]
+# check_fits: the PPO loop's (the rollout's memory; IPPO keeps no global states)
 
 # IPPO's hyper-parameters and log are the shared PPO ones: Config, LOG_COLUMNS
 

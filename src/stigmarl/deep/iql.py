@@ -69,11 +69,10 @@ from stigmarl.deep.ppo import (
     log_line,
     manifest_fields,
     manifest_train_config,
+    n_features,
 )
 from stigmarl.io import folder_lock
-from stigmarl.methods import get_method
 from stigmarl.seeding import stream
-from stigmarl.sim.params import pack
 
 torch = import_torch()
 nn = torch.nn
@@ -297,12 +296,6 @@ def check_replay(train_config: Config, n_features: int) -> None:
             f"the {REPLAY_LIMIT / 1e6:.0f} MB limit (iql.REPLAY_LIMIT); use buffer_size <= "
             f"{REPLAY_LIMIT // ReplayBuffer.n_bytes(1, n_features)}"
         )
-
-
-def n_features(method: str, config: EnvConfig) -> int:
-    """Features of one drone's observation of ``method`` on ``config`` (as the vector env
-    it trains on has them, without making one)."""
-    return pack(config, get_method(method).features).obs_size
 
 
 def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:

@@ -163,8 +163,10 @@ class CentralisedActorCritic(SharedActor):
 
 def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
     """One-line :class:`ConfigError` unless a run of ``train_config`` on ``config`` fits the
-    memory limits (its rollout's global states: :func:`~stigmarl.deep.ppo.check_state_buffer`);
-    what a protocol or study checks before it plans any job."""
+    memory limits (its rollout, :func:`~stigmarl.deep.ppo.check_fits`, and the rollout's
+    global states, :func:`~stigmarl.deep.ppo.check_state_buffer`); what a protocol or study
+    checks before it plans any job."""
+    ppo.check_fits(method, config, train_config)
     check_state_buffer(config, train_config)
 
 

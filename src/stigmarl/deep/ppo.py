@@ -47,14 +47,19 @@ from stigmarl.env import STATE_CHANNELS
 from stigmarl.io import folder_lock
 from stigmarl.methods import Method, get_method
 from stigmarl.seeding import stream
+from stigmarl.sim.params import pack
 
 torch = import_torch()
 nn = torch.nn
 
 __all__ = [
     "LOG_COLUMNS",
+    "ROLLOUT_LIMIT",
     "STATE_BUFFER_LIMIT",
+    "check_fits",
+    "check_rollout",
     "check_state_buffer",
+    "n_features",
     "Config",
     "PatchEncoder",
     "SharedActor",
@@ -91,6 +96,11 @@ STATE_BUFFER_LIMIT = 160 * 10**6
 num_envs, 11, H, W) float32``), so that a training worker stays under 1 GB: MAPPO on the
 paper preset peaked at 830 MB with 4 worlds (141 MB of states) and at 1.11 GB with 7
 (246 MB), torch, numba and the env taking about 600 MB. The paper's 40 x 40 grid fits 4."""
+
+ROLLOUT_LIMIT = 256 * 10**6
+"""Bytes a rollout's samples may take (:func:`check_rollout`), so that a training worker
+stays under 1 GB: IPPO on the ``patch`` window with its default 16 worlds of the paper
+preset takes 201 MB."""
 
 
 @dataclass(frozen=True)
@@ -384,6 +394,40 @@ def check_state_buffer(config: EnvConfig, train_config: Config) -> None:
         )
 
 
+def n_features(method: str, config: EnvConfig) -> int:
+    """Features of one drone's observation of ``method`` on ``config`` (as the vector env
+    it trains on has them, without making one)."""
+    return pack(config, get_method(method).features).obs_size
+
+
+def check_rollout(config: EnvConfig, train_config: Config, n_features: int) -> None:
+    """One-line :class:`ConfigError` unless a rollout's samples fit :data:`ROLLOUT_LIMIT`:
+    per agent-step the actor inputs twice (as collected, and the update's copy of the live
+    drones' ones) and eight numbers (action, log-probability, value, reward, done, alive,
+    advantage, return), some copied for the update too: ``8 (F + N) + 64`` bytes."""
+    T, N, B = config.max_steps, config.n_drones, train_config.num_envs
+    per_world = T * N * (8 * (n_features + N) + 64)
+    if B * per_world <= ROLLOUT_LIMIT:
+        return
+    limit = f"over the {ROLLOUT_LIMIT / 1e6:.0f} MB limit (ppo.ROLLOUT_LIMIT)"
+    if per_world > ROLLOUT_LIMIT:
+        raise ConfigError(
+            f"max_steps: a rollout of one world of {T} steps takes {per_world / 1e6:.0f} MB, "
+            f"{limit}"
+        )
+    raise ConfigError(
+        f"num_envs: a rollout of {B} worlds takes {B * per_world / 1e6:.0f} MB, {limit}; use "
+        f"num_envs <= {ROLLOUT_LIMIT // per_world}"
+    )
+
+
+def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
+    """One-line :class:`ConfigError` unless a PPO run's rollout fits the memory limit
+    (:func:`check_rollout`; IPPO's ``check_fits``, MAPPO's checks its states too); what a
+    protocol or study checks before it plans any job."""
+    check_rollout(config, train_config, n_features(method, config))
+
+
 def minibatches(
     rng: np.random.Generator, n_samples: int, n_minibatches: int, state_rows: torch.Tensor | None
 ) -> list[torch.Tensor]:
@@ -484,6 +528,7 @@ def train_learner(
     fields_ = manifest_fields(row, seed, config, F, tc)
     net = row.learner_module().build_network(fields_)
     state_shape = envs.state_space.shape[1:]  # (11, H, W)
+    check_rollout(config, tc, F)
     if net.uses_state:
         check_state_buffer(config, tc)
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.learning_rate, eps=1e-5)

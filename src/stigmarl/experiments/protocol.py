@@ -73,7 +73,8 @@ class Protocol:
     """Rule-based methods to evaluate."""
     deep: tuple[str, ...] = ()
     """Deep methods (torch learners, ``stigmarl[deep]``) to train and evaluate, each with its
-    learner's default hyper-parameters for ``deep_steps`` agent-steps (the ``deep`` preset)."""
+    learner's default hyper-parameters but for ``deep_config``, for ``deep_steps``
+    agent-steps (the ``deep`` preset)."""
     deep_steps: int = 2_000_000
     """Agent-steps (drone transitions) each deep method trains on, per seed (its learner's
     ``total_steps``, rounded up to whole iterations)."""
@@ -99,17 +100,22 @@ class Protocol:
             raise ConfigError(f"dropouts: need distinct values in [0, 1], got {self.dropouts!r}")
         object.__setattr__(self, "dropouts", drops)
         learned, rules, deep = learned_methods(), rule_methods(), deep_methods()
-        for key, allowed in (
-            ("learned", learned),
-            ("rules", rules),
-            ("deep", deep),
-            ("dropout_methods", learned + deep),
+        for key, allowed, kind in (
+            ("learned", learned, "learned"),
+            ("rules", rules, "rule-based"),
+            ("deep", deep, "deep"),
+            ("dropout_methods", learned + deep, "learned or deep"),
         ):
             value = getattr(self, key)
             if isinstance(value, str) or not isinstance(value, list | tuple):
                 raise ConfigError(f"{key}: expected a list of method names, got {value!r}")
             bad = [m for m in value if m not in allowed]
             if bad:
+                if bad[0] in (*learned, *rules, *deep):  # a method, of another kind
+                    raise ConfigError(
+                        f"{key}: {bad[0]!r} is not a {kind} method "
+                        f"(choose from {', '.join(allowed)})"
+                    )
                 raise ConfigError(f"{key}: unknown method {bad[0]!r}")
             if len(set(value)) != len(value):
                 raise ConfigError(f"{key}: a method is listed twice in {list(value)!r}")
