@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from stigmarl import maploader
-from stigmarl.checkpoints import MAX_Q_BYTES, ModelError, load_model, manifest_sha256
+from stigmarl.checkpoints import (
+    MAX_Q_BYTES,
+    ModelError,
+    fault_key_change,
+    load_model,
+    manifest_sha256,
+)
 from stigmarl.cli import main
 from stigmarl.config import MEMORY_LIMIT, preset, resolve_config
 from stigmarl.io import save_npz, sha256_file
@@ -261,3 +267,23 @@ def test_a_binary_training_log_is_refused_on_resume_in_one_line(tmp_path, capsys
     assert code == 2
     assert err == f"stigmarl: error: --resume: {out}/train_log.csv does not match the checkpoint\n"
     assert _files(out) == before
+
+
+@pytest.mark.parametrize(
+    ("saved", "now", "change"),
+    [
+        ({}, {}, None),  # both at the defaults (a saved config leaves them out)
+        ({}, {"false_alarm_rate": 0.0}, None),
+        ({"failure_rate": 0}, {"failure_rate": 0.0}, None),  # 0 is 0.0
+        ({"failure_schedule": [[3, 0], [1, 1]]}, {"failure_schedule": ((1, 1), (3, 0))}, None),
+        ({}, {"failure_rate": 0.5}, ("failure_rate", 0.0, 0.5)),
+        ({"detection_model": "exponential"}, {}, ("detection_model", "exponential", "perfect")),
+        (
+            {"failure_schedule": [[3, 0]]},
+            {"failure_schedule": ((4, 0),)},
+            ("failure_schedule", [[3, 0]], [[4, 0]]),
+        ),
+    ],
+)
+def test_fault_key_change_names_the_first_fault_key_that_differs(saved, now, change):
+    assert fault_key_change(saved, now) == change

@@ -416,7 +416,7 @@ def test_a_video_that_skips_steps_outlines_every_alarm_once(monkeypatch) -> None
     import stigmarl.replay.video as video
 
     ep = simulate(make_spec("random", FAULTY, map_index=0, eval_seed=5, run_seed=1), every=4)
-    assert len(ep.alarms) > len(np.unique(ep.alarms[:, 0]))  # alarms on steps between frames
+    assert (~np.isin(ep.alarms[:, 0], ep.field_steps)).any()  # alarms between frames
     drawn: list[np.ndarray] = []
     monkeypatch.setattr(video, "render_frame", lambda *a, alarms, **k: drawn.append(alarms))
     for _ in video.replay_frames(ep, cell_px=4):

@@ -425,7 +425,8 @@ def fault_key_change(
     now = json.loads(json.dumps(dict(config)))
     for key in FAULT_KEYS:
         was, is_ = saved.get(key, default[key]), now.get(key, default[key])
-        if was != is_:
+        same = sorted(was) == sorted(is_) if key == "failure_schedule" else was == is_
+        if not same:  # (a schedule's order is not a change)
             return key, was, is_
     return None
 

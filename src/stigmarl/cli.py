@@ -564,8 +564,8 @@ def _check_global_comm(cfg: EnvConfig) -> None:
     """Refuse a link, delay or corruption key: training runs in global comm (SPEC §8)."""
     for key in local_comm_keys_set(cfg)[:1]:
         raise UsageError(
-            f"{key}: training runs in global comm, which has no links (set it on evaluate, "
-            "replay or a study with --comm local)"
+            f"{key}: training runs in global comm, which has no links (set it for "
+            "evaluate or replay with --comm local, or for a study's local-comm runs)"
         )
 
 

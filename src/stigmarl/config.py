@@ -62,6 +62,7 @@ __all__ = [
     "field_buffers",
     "load_config",
     "local_comm_keys_set",
+    "without_faults",
     "memory_estimate",
     "parse_overrides",
     "preset",
@@ -415,6 +416,13 @@ its default. They set the conditions a method is evaluated under, not what it le
 :meth:`EnvConfig.config_hash` leaves them out (a model trained in SPEC's world is evaluated
 under any of them), and the training jobs of ``reproduce`` and of studies train without them
 (``stigmarl train --set ...`` trains under them)."""
+
+
+def without_faults(cfg: EnvConfig) -> EnvConfig:
+    """``cfg`` with every :data:`FAULT_KEYS` key at its default: the world the training jobs
+    of ``reproduce`` and of studies train in."""
+    return cfg.replace(**{k: _DEFAULTS[k] for k in FAULT_KEYS})
+
 
 OBSERVATION_OPTIONS = ("patch_radius",)
 """Keys of observations beyond SPEC's features, read only by the feature sets that name them

@@ -260,6 +260,11 @@ def test_train_lowers_a_default_that_does_not_fit_and_says_so(capsys):
     assert _fit_memory_defaults(mappo, "mappo", paper, given, {"num_envs"}) is given
     assert _fit_memory_defaults(mappo, "mappo", SMOKE, mappo.Config(), set()) == mappo.Config()
     assert capsys.readouterr().err == ""
+    # on the patch window the conv nets' activations count too (ppo.PATCH_SAMPLE_BYTES): 2
+    fitted = _fit_memory_defaults(mappo, "mappo_patch", paper, mappo.Config(), set())
+    assert fitted.num_envs == 2 and "training with num_envs = 2" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match=r"^num_envs: a rollout of 3 worlds .* <= 2$"):
+        mappo.check_fits("mappo_patch", paper, mappo.Config(num_envs=3))
 
 
 @pytest.mark.slow

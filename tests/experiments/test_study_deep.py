@@ -134,17 +134,23 @@ def test_deep_methods_train_per_seed_and_read_env_keys_not_training_keys() -> No
     assert job_episodes(job, env) == -(-6000 // per_iteration) * 16
 
 
-def test_a_deep_study_trains_without_the_fault_keys() -> None:
+@pytest.mark.parametrize(
+    "grid",
+    [
+        {"false_alarm_rate": [0.0, 0.2]},
+        {"link_model": ["iid", "distance"]},  # (a local-comm key: the training is global)
+        {"comm_delay": [0, 2]},
+    ],
+)
+def test_a_deep_study_trains_without_the_fault_keys(grid) -> None:
     pytest.importorskip("torch")
+    methods = [*DEEP["methods"], "mappo", "iql"]
     study = parse_study(
-        {
-            **DEEP,
-            "comm": [{"comm": "local", "dropout": 0.0}],
-            "grid": {"false_alarm_rate": [0.0, 0.2]},
-        }
+        {**DEEP, "methods": methods, "comm": [{"comm": "local", "dropout": 0.0}], "grid": grid}
     )
-    ippo_trains = {j.key for j in study.jobs if j.kind == "train" and j.method == "ippo"}
-    assert len(ippo_trains) == 2  # one model per seed serves both fault conditions
+    for method in ("ippo", "mappo", "iql"):
+        trains = {j.key for j in study.jobs if j.kind == "train" and j.method == method}
+        assert len(trains) == 2  # one model per seed serves both fault conditions
 
 
 def test_a_deep_study_without_torch_is_one_line_and_writes_nothing(

@@ -250,8 +250,9 @@ def deep_blocks(rows: Sequence[dict], welch_rows: Sequence[dict], logs: DeepLogs
         Para(
             "Each deep method trains with its learner's default hyper-parameters "
             "(`stigmarl.deep`, cited in their docstrings) but for the protocol's `deep_config` "
-            "(listed in the run metadata; the `deep` preset's keep MAPPO's rollout states and "
-            "QMIX's replay buffer under their memory limits) for a fixed budget of agent-steps, "
+            "(listed in the run metadata; the `deep` preset's values keep MAPPO's rollout "
+            "states and QMIX's replay buffer under their memory limits) for a fixed budget of "
+            "agent-steps, "
             "without the fault models, and is evaluated on the same maps and run streams as "
             "the other methods, global comm, sampling its policy. “Pooled” is the mean ± sample "
             "std over all runs, “across seeds” that of the per-seed means. The team return "

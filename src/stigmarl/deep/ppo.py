@@ -97,10 +97,16 @@ num_envs, 11, H, W) float32``), so that a training worker stays under 1 GB: MAPP
 paper preset peaked at 830 MB with 4 worlds (141 MB of states) and at 1.11 GB with 7
 (246 MB), torch, numba and the env taking about 600 MB. The paper's 40 x 40 grid fits 4."""
 
-ROLLOUT_LIMIT = 256 * 10**6
-"""Bytes a rollout's samples may take (:func:`check_rollout`), so that a training worker
-stays under 1 GB: IPPO on the ``patch`` window with its default 16 worlds of the paper
-preset takes 201 MB."""
+ROLLOUT_LIMIT = 400 * 10**6
+"""Bytes a rollout's samples may take, as :func:`check_rollout` counts them, so that a
+training worker stays under 1 GB: MAPPO on the ``patch`` window peaked at 950 MB with 2
+worlds of the paper preset (375 MB by that count) and at 1.3 GB with 4 (750 MB); IPPO on
+``hybrid`` features with its default 16 takes 24 MB."""
+
+PATCH_SAMPLE_BYTES = 35_000
+"""Bytes an agent-step of the ``patch`` window adds in the update: its conv nets'
+activations and their gradients. Measured: MAPPO on ``patch``, paper grid, 950 MB and
+1.3 GB peaks with 2 and 4 worlds, about 175 MB a world of 5,000 agent-steps."""
 
 
 @dataclass(frozen=True)
@@ -400,13 +406,16 @@ def n_features(method: str, config: EnvConfig) -> int:
     return pack(config, get_method(method).features).obs_size
 
 
-def check_rollout(config: EnvConfig, train_config: Config, n_features: int) -> None:
+def check_rollout(
+    config: EnvConfig, train_config: Config, n_features: int, patch: bool = False
+) -> None:
     """One-line :class:`ConfigError` unless a rollout's samples fit :data:`ROLLOUT_LIMIT`:
     per agent-step the actor inputs twice (as collected, and the update's copy of the live
     drones' ones) and eight numbers (action, log-probability, value, reward, done, alive,
-    advantage, return), some copied for the update too: ``8 (F + N) + 64`` bytes."""
+    advantage, return), some copied for the update too: ``8 (F + N) + 64`` bytes, and
+    :data:`PATCH_SAMPLE_BYTES` more on the ``patch`` window (``patch``)."""
     T, N, B = config.max_steps, config.n_drones, train_config.num_envs
-    per_world = T * N * (8 * (n_features + N) + 64)
+    per_world = T * N * (8 * (n_features + N) + 64 + (PATCH_SAMPLE_BYTES if patch else 0))
     if B * per_world <= ROLLOUT_LIMIT:
         return
     limit = f"over the {ROLLOUT_LIMIT / 1e6:.0f} MB limit (ppo.ROLLOUT_LIMIT)"
@@ -425,7 +434,8 @@ def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
     """One-line :class:`ConfigError` unless a PPO run's rollout fits the memory limit
     (:func:`check_rollout`; IPPO's ``check_fits``, MAPPO's checks its states too); what a
     protocol or study checks before it plans any job."""
-    check_rollout(config, train_config, n_features(method, config))
+    patch = get_method(method).features == "patch"
+    check_rollout(config, train_config, n_features(method, config), patch)
 
 
 def minibatches(
@@ -521,6 +531,7 @@ def train_learner(
     tc, out = train_config, Path(out)
     row = check_run(learner, method, seed, tc, out, resume)
     B, N, T = tc.num_envs, config.n_drones, config.max_steps
+    row.learner_module().check_fits(method, config, tc)  # (before any world is made)
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
     batch = T * B * N  # agent-steps per iteration
@@ -528,9 +539,6 @@ def train_learner(
     fields_ = manifest_fields(row, seed, config, F, tc)
     net = row.learner_module().build_network(fields_)
     state_shape = envs.state_space.shape[1:]  # (11, H, W)
-    check_rollout(config, tc, F)
-    if net.uses_state:
-        check_state_buffer(config, tc)
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.learning_rate, eps=1e-5)
     with folder_lock(out):
         manifest, log = ckpt.start_run(out, fields_, resume, force)

@@ -29,6 +29,7 @@ from stigmarl.config import (
     check_fits,
     load_config,
     parse_overrides,
+    without_faults,
 )
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RULE_METHODS
@@ -353,9 +354,10 @@ def deep_train_config(
     """The hyper-parameters a deep ``method`` trains with in a protocol: its learner's
     ``Config`` defaults with ``values`` and ``total_steps`` (imports torch; one line when it
     is missing, or for a key or value the learner refuses, named with the method). With
-    ``env``, also the learner's memory limits on that world (its ``check_fits``, when it has
-    one: MAPPO's global states, IQL's, QMIX's and VDN's replay), so that a protocol or study
-    that would fail there is refused before any job runs."""
+    ``env``, the world it trains in, also the learner's memory limits on that world (its
+    ``check_fits``: a PPO rollout, with MAPPO's global states, or IQL's, QMIX's and VDN's
+    replay), so that a protocol or study that would fail there is refused before any job
+    runs."""
     learner = get_method(method).learner_module()
     values = dict(values or {})
     unknown = [k for k in values if k not in learner.Config.keys()]
@@ -411,7 +413,9 @@ def plan_jobs(
     train_key: dict[tuple[str, int], str] = {}
     for method in learned:
         if get_method(method).deep:
-            hyper = deep_train_config(method, deep_steps, (deep_config or {}).get(method), env)
+            hyper = deep_train_config(
+                method, deep_steps, (deep_config or {}).get(method), without_faults(env)
+            )
         else:
             hyper = train.to_dict()
         for seed in range(seeds):
