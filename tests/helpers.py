@@ -13,8 +13,11 @@ all-zero fields).
 
 from __future__ import annotations
 
+import fcntl
 import math
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -191,3 +194,21 @@ def argv(*parts: object) -> list[str]:
     ``["replay", "--method", "frontier", "--out", str(tmp_path / "r.gif")]``.
     """
     return [w for p in parts for w in (p.split() if isinstance(p, str) else [str(p)])]
+
+
+def wait_until_unlocked(folder: Path, timeout: float = 30.0) -> None:
+    """Wait until no process holds ``folder``'s lock: a killed run's forked workers share its
+    ``flock`` (a fork shares the open file) until they are gone, a moment after the run."""
+    from stigmarl.io import LOCK_NAME
+
+    lock = Path(folder) / LOCK_NAME
+    deadline = time.monotonic() + timeout
+    while lock.exists() and time.monotonic() < deadline:
+        with lock.open("rb") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                time.sleep(0.05)
+                continue
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            return

@@ -19,7 +19,7 @@ import pytest
 from stigmarl.cli import main
 from stigmarl.experiments import reproduce, resolve_protocol
 from stigmarl.io import sha256_file
-from tests.helpers import argv
+from tests.helpers import argv, wait_until_unlocked
 
 EXE = str(Path(sys.executable).with_name("stigmarl"))
 VARYING = {"run_info.json", "wall_times.json"}  # wall times and machine: allowed to differ
@@ -161,7 +161,7 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     finished = len(list((victim / "jobs").glob("*/done.json")))
     assert 4 <= finished < 34, finished
     assert not (victim / "report.md").exists()
-    time.sleep(0.5)  # the workers die with the runner
+    wait_until_unlocked(victim)  # the workers die with the runner, a moment later
     assert main([*args, "--out", str(victim), "--resume"]) == 0
     assert snapshot(victim) == snapshot(ref)
 
