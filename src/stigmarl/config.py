@@ -23,7 +23,7 @@ import json
 import math
 import reprlib
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -418,10 +418,11 @@ under any of them), and the training jobs of ``reproduce`` and of studies train 
 (``stigmarl train --set ...`` trains under them)."""
 
 
-def without_faults(cfg: EnvConfig) -> EnvConfig:
-    """``cfg`` with every :data:`FAULT_KEYS` key at its default: the world the training jobs
-    of ``reproduce`` and of studies train in."""
-    return cfg.replace(**{k: _DEFAULTS[k] for k in FAULT_KEYS})
+def without_faults(cfg: EnvConfig, keys: Sequence[str] = FAULT_KEYS) -> EnvConfig:
+    """``cfg`` with each of ``keys`` at its default: with every :data:`FAULT_KEYS` key, the
+    world the training jobs of ``reproduce`` and of studies train in; with
+    :data:`LOCAL_COMM_KEYS`, that of a global-comm evaluation under a study's condition."""
+    return cfg.replace(**{k: _DEFAULTS[k] for k in keys})
 
 
 OBSERVATION_OPTIONS = ("patch_radius",)

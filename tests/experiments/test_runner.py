@@ -214,6 +214,29 @@ def test_a_tampered_model_is_trained_again_with_its_evaluations(
     assert sorted(changed) == sorted(rerun)  # the others keep the first call's times
 
 
+def test_the_call_time_is_rewritten_while_jobs_run(tiny, tmp_path, monkeypatch):
+    # every WallTimes.EVERY seconds with no job finished, this call's time so far (so a kill
+    # loses at most that much of it)
+    import stigmarl.experiments.runner as runner
+
+    written = []
+    real = runner.WallTimes.record
+
+    def record(self, key=None, seconds=None):
+        written.append(key)
+        return real(self, key, seconds)
+
+    monkeypatch.setattr(runner.WallTimes, "record", record)
+    counts = []
+    for every in (None, 0.001):  # never while jobs run, and every millisecond
+        monkeypatch.setattr(runner.WallTimes, "EVERY", every)
+        written.clear()
+        res = reproduce(*tiny, tmp_path / f"run-{every}", workers=1)
+        assert len([k for k in written if k is not None]) == res.jobs == 4
+        counts.append(written.count(None))
+    assert counts[1] > counts[0] + 10, counts  # jobs take far longer than a millisecond
+
+
 @pytest.mark.parametrize("damage", ["missing", "garbage", "wrong shape"])
 def test_earlier_calls_without_readable_times_leave_their_jobs_untimed(
     tiny, tiny_jobs, run_copy, damage, capsys

@@ -6,6 +6,7 @@ after kill -9)."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import shutil
 import signal
@@ -21,6 +22,7 @@ from stigmarl.analysis.readings import read_keys
 from stigmarl.cli import main
 from stigmarl.config import ConfigError
 from stigmarl.experiments.study import load_study, parse_study
+from tests.helpers import wait_until_unlocked
 
 ROOT = Path(__file__).resolve().parents[2]
 QUICK = ROOT / "studies" / "scaling-quick.toml"
@@ -235,6 +237,59 @@ def test_dry_run_counts_and_runs_nothing(quick_run: Path, tmp_path: Path, capsys
     assert snapshot(quick_run) == before
 
 
+def test_dry_run_calibrates_each_job_in_the_world_and_comm_it_runs_in(tmp_path: Path) -> None:
+    # trainings in the world without the fault keys, global comm; evaluations under each
+    # condition in their own comm (the link keys left out in global comm)
+    from stigmarl.experiments.study import dry_run
+
+    grids = {"comm_delay": [0, 2], "false_alarm_rate": [0.0, 0.1]}
+    study = parse_study(
+        {**BASE, "comm": [{"comm": "global"}, {"comm": "local", "dropout": 0.0}], "grid": grids}
+    )
+    calls = []
+
+    def calibrate(method, env, deep, comm):
+        calls.append((method, comm and comm.mode, env.comm_delay, env.false_alarm_rate))
+        return 0.0, 0.0
+
+    dry_run(study, tmp_path / "never", calibrate)
+    assert sorted(calls, key=str) == sorted(
+        [("hybrid", None, 0, 0.0)]
+        + [(m, "global", 0, fa) for m in ("random", "hybrid") for fa in (0.0, 0.1)]
+        + [(m, "local", d, fa) for m in ("random", "hybrid") for d in (0, 2) for fa in (0.0, 0.1)],
+        key=str,
+    )
+
+
+def test_dry_run_of_a_study_with_link_keys_runs_its_calibration(tmp_path: Path, capsys) -> None:
+    # a delay on a global-comm study is accepted with a note; so is its dry run (it failed)
+    path = tmp_path / "delay.toml"
+    path.write_text(
+        'preset = "smoke"\nmethods = ["random", "hybrid"]\nreference = "random"\n'
+        "seeds = 1\nmaps = 2\nepisodes = 5\n[grid]\ncomm_delay = [2, 0]\n"
+    )
+    assert main(["study", str(path), "--out", str(tmp_path / "never"), "--dry-run"]) == 0
+    assert "estimated CPU time" in capsys.readouterr().out
+    assert not (tmp_path / "never").exists()
+
+
+def test_run_info_is_strict_json_when_no_cost_exponent_can_be_fitted(tmp_path: Path) -> None:
+    # every evaluation of one size: no fit, cost_exponent null (json.dumps wrote NaN)
+    path = tmp_path / "same.toml"
+    path.write_text(
+        'preset = "smoke"\nmethods = ["random"]\nreference = "random"\nseeds = 1\nmaps = 1\n'
+        "[grid]\nfalse_alarm_rate = [0.0, 0.1]\n"
+    )
+    assert main(["study", str(path), "--out", str(tmp_path / "out"), "--workers", "1"]) == 0
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"not JSON: {name}")
+
+    info = json.loads((tmp_path / "out" / "run_info.json").read_text(), parse_constant=refuse)
+    assert info["cost_exponent"] is None
+    assert not (tmp_path / "out" / "timing.png").exists()
+
+
 def test_out_holding_another_study_is_refused(quick_run: Path, tmp_path: Path, capsys) -> None:
     other = tmp_path / "other.toml"
     other.write_text(QUICK.read_text().replace("maps = 2", "maps = 1"))
@@ -413,6 +468,7 @@ def test_sensitivity_resume_after_kill_9_is_byte_identical(
     done = len(list(out.glob("jobs/*/done.json")))
     assert 20 <= done < 60, done  # killed mid-run
     assert not (out / "report.md").exists()
+    wait_until_unlocked(out)  # (its workers die with it, a moment later)
     assert main(["study", str(SENSITIVITY), "--out", str(out), "--resume", "--workers", "2"]) == 0
     assert snapshot(out) == snapshot(sensitivity_run)
 

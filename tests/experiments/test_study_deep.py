@@ -241,14 +241,16 @@ def test_a_deep_study_dry_run_calibrates_a_short_deep_training(deep_study, capsy
     study = load_study(path)
     calls = []
 
-    def calibrate(method, env, deep):
-        calls.append((method, env.n_drones, deep and deep["total_steps"]))
+    def calibrate(method, env, deep, comm):
+        calls.append((method, env.n_drones, deep and deep["total_steps"], comm and comm.mode))
         return 0.5, 0.01
 
     plan = dry_run(study, out.with_name("never"), calibrate)
-    assert sorted(calls) == [
-        (m, n, s) for m, s in (("ippo", 6000), ("random", None)) for n in (2, 3)
-    ]
+    # a training (comm None) and an evaluation calibration each, per world
+    kinds = (("ippo", 6000, None), ("ippo", 6000, "global"), ("random", None, "global"))
+    assert sorted(calls, key=str) == sorted(
+        [(m, n, s, c) for m, s, c in kinds for n in (2, 3)], key=str
+    )
     # 4 trainings of 64 or 48 episodes, 8 evaluations of 2 maps, each 0.5 s fixed
     assert plan.cpu_seconds == pytest.approx(12 * 0.5 + 0.01 * (2 * 64 + 2 * 48 + 8 * 2))
     assert not out.with_name("never").exists()

@@ -45,11 +45,11 @@ class LocalBackend:
     def submit(self, spec, key, jobs_dir):
         return self._pool.submit(self._task, spec, key, jobs_dir)
 
-    def wait(self, futures: list) -> tuple[list, list]:
+    def wait(self, futures: list, timeout: float | None = None) -> tuple[list, list]:
         from concurrent.futures import FIRST_COMPLETED
         from concurrent.futures import wait as fwait
 
-        done, pending = fwait(futures, return_when=FIRST_COMPLETED)
+        done, pending = fwait(futures, timeout=timeout, return_when=FIRST_COMPLETED)
         return list(done), list(pending)
 
     def result(self, fut) -> dict[str, Any]:
@@ -114,8 +114,8 @@ class RayBackend:
     def submit(self, spec, key, jobs_dir):
         return self._remote.remote(spec, key, jobs_dir)
 
-    def wait(self, futures: list) -> tuple[list, list]:
-        done, pending = self._ray.wait(futures, num_returns=1)
+    def wait(self, futures: list, timeout: float | None = None) -> tuple[list, list]:
+        done, pending = self._ray.wait(futures, num_returns=1, timeout=timeout)
         return done, pending
 
     def result(self, fut) -> dict[str, Any]:

@@ -283,11 +283,15 @@ class WallTimes:
     across resumes, so that a run killed and resumed reports its whole time (``done.json``
     holds no time: it is byte-identical between runs).
 
-    The file is rewritten (atomically) as each job finishes: a call killed part way counts
-    up to its last finished job. A job that runs again gets its new time; a reused job keeps
-    the time of the call that ran it. Jobs finished by a version of stigmarl that kept no such
-    file have no time (:attr:`untimed`).
+    The file is rewritten (atomically) as each job finishes and every :attr:`EVERY` seconds
+    while jobs run: a call killed part way counts up to then. A job that runs again gets its
+    new time (a training job that continued a killed call's checkpoint: the time of its
+    rest); a reused job keeps the time of the call that ran it. Jobs finished by a version of
+    stigmarl that kept no such file have no time (:attr:`untimed`).
     """
+
+    EVERY = 30.0
+    """Seconds between rewrites of the file while no job finishes."""
 
     path: Path
     calls: list[float]
@@ -685,7 +689,10 @@ def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end
         if not running:
             continue
         alone = len(running) == 1
-        finished, _ = be.wait(list(running))
+        finished, _ = be.wait(list(running), timeout=WallTimes.EVERY)
+        if not finished:  # long jobs: this call's time so far, in case it is killed
+            times.record()
+            continue
         broken = False
         for fut in finished:
             job = running.pop(fut)

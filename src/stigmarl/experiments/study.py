@@ -59,6 +59,7 @@ import hashlib
 import io
 import itertools
 import json
+import math
 import time
 import tomllib
 from collections.abc import Callable, Sequence
@@ -67,7 +68,14 @@ from pathlib import Path
 from typing import Any
 
 from stigmarl import __version__
-from stigmarl.config import METHOD_OPTIONS, PRESETS, ConfigError, EnvConfig
+from stigmarl.config import (
+    LOCAL_COMM_KEYS,
+    METHOD_OPTIONS,
+    PRESETS,
+    ConfigError,
+    EnvConfig,
+    without_faults,
+)
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.evaluation import RECORD_COLUMNS
 from stigmarl.experiments.protocol import (
@@ -684,7 +692,8 @@ def run_study(study: Study, out: str | Path, options: RunOptions) -> StudyResult
             "jobs": len(study.jobs),
         }
         write_study_analysis(out, study, records, meta)
-        meta["cost_exponent"] = _write_timing(study, out, run)
+        exponent = _write_timing(study, out, run)
+        meta["cost_exponent"] = exponent if math.isfinite(exponent) else None  # (JSON: no NaN)
         meta["jobs_reused"] = run.reused
         meta["backend"] = options.backend
         meta["workers"] = options.workers or "every core"
@@ -722,58 +731,70 @@ class DryRun:
 
 
 def _episode_seconds(
-    method: str, env: EnvConfig, deep: dict[str, Any] | None = None
+    method: str, env: EnvConfig, deep: dict[str, Any] | None = None, comm: Comm | None = None
 ) -> tuple[float, float]:
-    """``(fixed, per_episode)`` estimated seconds of a job of ``method`` on ``env``; ``deep``
-    is a deep method's learner config (its training job's ``train``), else None.
+    """``(fixed, per_episode)`` estimated seconds of a job of ``method`` on ``env``: without
+    ``comm`` its training job (tabular or, with ``deep``, its learner config, a deep one: the
+    training job's ``train``), with ``comm`` an evaluation job in that comm (a learned or deep
+    method's with a model trained for one unit first, untimed).
 
     A run of ``n`` units of ``CALIBRATION_STEPS``-step episodes is taken to cost ``fixed + n
-    u``: a unit is an episode (a training episode for a learned method, an evaluation episode
-    for a rule-based one) or, for a deep method, a training iteration (``num_envs`` episodes,
-    with ``learning_starts`` 1 so that every step updates, as nearly all of a full run's do).
-    ``u`` is the difference between runs of ``1 + k`` and of 1 units over ``k``, with ``k`` =
-    4, 16, 64 until the difference exceeds ``CALIBRATION_MIN_SECONDS`` (short runs drown in
-    timer noise), each run the fastest of ``CALIBRATION_TRIALS``; ``per_episode`` is ``u`` per
-    episode, scaled to ``max_steps``. A first, untimed run compiles the kernels. A learned or
-    deep method's ``per_episode`` also stands for its evaluation episodes (an overestimate:
-    those do not learn)."""
+    u``: a unit is an episode (a training episode, or an evaluation episode on one map) or,
+    for a deep training, an iteration (``num_envs`` episodes, with ``learning_starts`` 1 so
+    that every step updates, as nearly all of a full run's do). ``u`` is the difference
+    between runs of ``1 + k`` and of 1 units over ``k``, with ``k`` = 4, 16, 64 until the
+    difference exceeds ``CALIBRATION_MIN_SECONDS`` (short runs drown in timer noise), each run
+    the fastest of ``CALIBRATION_TRIALS``; ``per_episode`` is ``u`` per episode, scaled to
+    ``max_steps``. A first, untimed run compiles the kernels."""
     import tempfile
 
+    from stigmarl.deep import load_model as load_deep_model
     from stigmarl.evaluation import evaluate
-    from stigmarl.training import train
+    from stigmarl.training import load_model, train
 
     row = get_method(method)
     short = env.replace(max_steps=min(env.max_steps, CALIBRATION_STEPS))
-    episodes_per_unit = 1 if deep is None else deep["num_envs"]
+    episodes_per_unit = 1 if deep is None or comm is not None else deep["num_envs"]
 
-    def run(units: int, folder: Path) -> None:
+    def trained(units: int, folder: Path) -> None:
         if deep is not None:
             learner = row.learner_module()
             steps = units * short.max_steps * deep["num_envs"] * short.n_drones
             starts = {"learning_starts": 1} if "learning_starts" in deep else {}
             config = learner.Config(**{**deep, **starts, "total_steps": steps})
             learner.train(method, 0, short, config, folder, force=True)
-        elif row.learned:
+        else:
             tc = TrainConfig(episodes=units, checkpoint_every=units)
             train(method, 0, short, tc, folder, force=True)
-        else:
-            evaluate(method, short, maps=units, seeds=[0])
 
-    def timed(units: int) -> float:
-        best = float("inf")
-        for _ in range(CALIBRATION_TRIALS):
-            with tempfile.TemporaryDirectory() as tmp:
-                t0 = time.perf_counter()
-                run(units, Path(tmp) / "m")
-                best = min(best, time.perf_counter() - t0)
-        return best
+    with tempfile.TemporaryDirectory() as models:
+        model = None
+        if comm is not None and row.trained:  # what the evaluation runs: a model, any
+            trained(1, Path(models) / "m")
+            load = load_deep_model if row.deep else load_model
+            model = load(Path(models) / "m")
 
-    timed(1)  # compiles the kernels of a first call
-    one = timed(1)
-    for k in (4, 16, 64):
-        extra = timed(1 + k) - one
-        if extra > CALIBRATION_MIN_SECONDS:
-            break
+        def run(units: int, folder: Path) -> None:
+            if comm is None:
+                trained(units, folder)
+            else:
+                evaluate(method, short, model=model, maps=units, seeds=[0], comm=comm)
+
+        def timed(units: int) -> float:
+            best = float("inf")
+            for _ in range(CALIBRATION_TRIALS):
+                with tempfile.TemporaryDirectory() as tmp:
+                    t0 = time.perf_counter()
+                    run(units, Path(tmp) / "m")
+                    best = min(best, time.perf_counter() - t0)
+            return best
+
+        timed(1)  # compiles the kernels of a first call
+        one = timed(1)
+        for k in (4, 16, 64):
+            extra = timed(1 + k) - one
+            if extra > CALIBRATION_MIN_SECONDS:
+                break
     per_unit = max(0.0, extra) / k
     per_episode = per_unit / episodes_per_unit * env.max_steps / short.max_steps
     return max(0.0, one - per_unit), per_episode
@@ -785,9 +806,12 @@ def dry_run(
     calibrate: Callable[..., tuple[float, float]] = _episode_seconds,
 ) -> DryRun:
     """Count the jobs ``out`` already holds (:func:`~stigmarl.experiments.runner.verify_job`)
-    and estimate the CPU time of the rest from ``calibrate(method, env, deep)``, ``(fixed,
-    per_episode)`` seconds (once per method, distinct env config and, for a deep method,
-    learner config ``deep``; else None): a job costs ``fixed`` plus ``per_episode`` times its
+    and estimate the CPU time of the rest from ``calibrate(method, env, deep, comm)``,
+    ``(fixed, per_episode)`` seconds (:func:`_episode_seconds`), once per kind of job,
+    method, world it runs in, comm and, for a deep method, learner config ``deep`` (else
+    None): a training job's world is its condition's without the fault keys, in global
+    comm (``comm`` None), an evaluation job's its condition's (without the link keys in
+    global comm) in the job's comm. A job costs ``fixed`` plus ``per_episode`` times its
     :func:`job_episodes`. Runs no job and changes nothing."""
     out = Path(out)
     status, _ = _check_jobs(list(study.jobs), out / "jobs") if (out / "jobs").is_dir() else ({}, [])
@@ -803,9 +827,14 @@ def dry_run(
         deep = None
         if get_method(job.method).deep:  # its learner config, from its training job
             deep = hyper[job.key if job.kind == "train" else job.depends[0]]
-        probe = (job.method, env.config_hash(), json.dumps(deep, sort_keys=True))
+        comm = None if job.kind == "train" else job.comm
+        world = without_faults(env) if comm is None else env
+        if comm is not None and not comm.local:
+            world = without_faults(env, LOCAL_COMM_KEYS)  # (no link to fail)
+        where = None if comm is None else comm.as_dict()
+        probe = (job.method, world.to_json(), json.dumps([deep, where], sort_keys=True))
         if probe not in cost:
-            cost[probe] = calibrate(job.method, env, deep)
+            cost[probe] = calibrate(job.method, world, deep, comm)
         fixed, per_episode = cost[probe]
         seconds += fixed + per_episode * job_episodes(job, env)
         per_condition[first] += 1
