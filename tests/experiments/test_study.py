@@ -261,12 +261,14 @@ def test_dry_run_calibrates_each_job_in_the_world_and_comm_it_runs_in(tmp_path: 
     )
 
 
-def test_dry_run_of_a_study_with_link_keys_runs_its_calibration(tmp_path: Path, capsys) -> None:
-    # a delay on a global-comm study is accepted with a note; so is its dry run (it failed)
+@pytest.mark.parametrize("comm", ["", 'comm = [{ comm = "local", dropout = 0.0 }]\n'])
+def test_dry_run_of_a_study_with_link_keys_runs_its_calibration(tmp_path, capsys, comm) -> None:
+    # a delay on a global-comm study is accepted with a note, and it applies to a local-comm
+    # one; so are their dry runs (they failed: the calibration ran the delay in global comm)
     path = tmp_path / "delay.toml"
     path.write_text(
         'preset = "smoke"\nmethods = ["random", "hybrid"]\nreference = "random"\n'
-        "seeds = 1\nmaps = 2\nepisodes = 5\n[grid]\ncomm_delay = [2, 0]\n"
+        f"seeds = 1\nmaps = 2\nepisodes = 5\n{comm}[grid]\ncomm_delay = [2, 0]\n"
     )
     assert main(["study", str(path), "--out", str(tmp_path / "never"), "--dry-run"]) == 0
     assert "estimated CPU time" in capsys.readouterr().out

@@ -756,16 +756,17 @@ def _episode_seconds(
     short = env.replace(max_steps=min(env.max_steps, CALIBRATION_STEPS))
     episodes_per_unit = 1 if deep is None or comm is not None else deep["num_envs"]
 
-    def trained(units: int, folder: Path) -> None:
+    def trained(units: int, folder: Path) -> None:  # (in the world training runs in)
+        world = without_faults(short)
         if deep is not None:
             learner = row.learner_module()
-            steps = units * short.max_steps * deep["num_envs"] * short.n_drones
+            steps = units * world.max_steps * deep["num_envs"] * world.n_drones
             starts = {"learning_starts": 1} if "learning_starts" in deep else {}
             config = learner.Config(**{**deep, **starts, "total_steps": steps})
-            learner.train(method, 0, short, config, folder, force=True)
+            learner.train(method, 0, world, config, folder, force=True)
         else:
             tc = TrainConfig(episodes=units, checkpoint_every=units)
-            train(method, 0, short, tc, folder, force=True)
+            train(method, 0, world, tc, folder, force=True)
 
     with tempfile.TemporaryDirectory() as models:
         model = None
