@@ -618,6 +618,22 @@ def test_whole_episode_equals_the_engine_with_delay_and_corruption(method: str, 
     assert got == res.metrics and curve.tobytes() == res.coverage_curve.tobytes()
 
 
+def _both_engines(cfg: EnvConfig, seed: int, dropout: float):  # noqa: ANN202
+    """A random world of ``cfg`` in both engines (local comm), checked equal after the reset,
+    and an episode of random actions: ``(world, compiled, reference, actions)``."""
+    from stigmarl.sim.engine import Engine
+    from tests.sim.test_engine_reference import assert_same_state
+
+    world = generate_world(cfg, np.random.default_rng(seed))
+    fast = Engine(cfg, comm="local", dropout=dropout)
+    ref = ReferenceEngine(cfg, comm="local", dropout=dropout)
+    fast.reset(world, np.random.default_rng(seed), streams(seed))
+    ref.reset(world, np.random.default_rng(seed), streams(seed))
+    assert_same_state(fast, ref, 0)
+    actions = np.random.default_rng(seed + 1).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    return world, fast, ref, actions
+
+
 @given(
     cfg=odd_configs(),
     seed=st.integers(0, 2**31),
@@ -632,19 +648,12 @@ def test_delay_and_corruption_on_random_small_configs(
 ) -> None:
     # compiled = reference on odd worlds; every merged map is at least the drone's own map
     # as sent (a max-merge), and every message's age is within comm_delay + 0..jitter
-    from stigmarl.sim.engine import Engine
     from tests.sim.test_engine_reference import assert_same_state
 
     delay = min(delay, cfg.max_steps - 1)
     jitter = min(jitter, cfg.max_steps - 1 - delay)
     cfg = cfg.replace(comm_delay=delay, comm_delay_jitter=jitter, map_corruption=corruption)
-    world = generate_world(cfg, np.random.default_rng(seed))
-    fast = Engine(cfg, comm="local", dropout=dropout)
-    ref = ReferenceEngine(cfg, comm="local", dropout=dropout)
-    fast.reset(world, np.random.default_rng(seed), streams(seed))
-    ref.reset(world, np.random.default_rng(seed), streams(seed))
-    assert_same_state(fast, ref, 0)
-    actions = np.random.default_rng(seed + 1).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    world, fast, ref, actions = _both_engines(cfg, seed, dropout)
     for t in range(cfg.max_steps):
         fast.step(actions[t])
         ref.step(actions[t])
@@ -696,18 +705,11 @@ def fault_models(draw: st.DrawFn, cfg: EnvConfig) -> dict:
 def test_link_detection_alarm_and_failure_models_on_random_small_configs(data, cfg, seed) -> None:
     # compiled = reference on odd worlds with random models on; a failed drone never works
     # again, never moves again and has no link; victims_pct counts true detections only
-    from stigmarl.sim.engine import Engine
     from tests.sim.test_engine_reference import assert_same_metrics, assert_same_state
 
     cfg = cfg.replace(**data.draw(fault_models(cfg)))
     dropout = 0.3 if cfg.link_model == "iid" else 0.0
-    world = generate_world(cfg, np.random.default_rng(seed))
-    fast = Engine(cfg, comm="local", dropout=dropout)
-    ref = ReferenceEngine(cfg, comm="local", dropout=dropout)
-    fast.reset(world, np.random.default_rng(seed), streams(seed))
-    ref.reset(world, np.random.default_rng(seed), streams(seed))
-    assert_same_state(fast, ref, 0)
-    actions = np.random.default_rng(seed + 1).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    world, fast, ref, actions = _both_engines(cfg, seed, dropout)
     failed_at = {}
     for t in range(cfg.max_steps):
         fast.step(actions[t])
