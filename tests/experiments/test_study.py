@@ -261,14 +261,24 @@ def test_dry_run_calibrates_each_job_in_the_world_and_comm_it_runs_in(tmp_path: 
     )
 
 
-@pytest.mark.parametrize("comm", ["", 'comm = [{ comm = "local", dropout = 0.0 }]\n'])
-def test_dry_run_of_a_study_with_link_keys_runs_its_calibration(tmp_path, capsys, comm) -> None:
+@pytest.mark.parametrize(
+    ("comm", "grid"),
+    [
+        ("", "comm_delay = [2, 0]"),
+        ('comm = [{ comm = "local", dropout = 0.0 }]\n', "comm_delay = [2, 0]"),
+        ("", "failure_schedule = [[[55, 0]], []]"),  # (past the calibration's 50 steps)
+    ],
+)
+def test_dry_run_of_a_study_with_fault_keys_runs_its_calibration(
+    tmp_path, capsys, comm, grid
+) -> None:
     # a delay on a global-comm study is accepted with a note, and it applies to a local-comm
-    # one; so are their dry runs (they failed: the calibration ran the delay in global comm)
-    path = tmp_path / "delay.toml"
+    # one; so are their dry runs (they failed: the calibration ran the delay in global comm,
+    # and kept a failure at step 55 of a 60-step world in its 50-step episodes)
+    path = tmp_path / "faults.toml"
     path.write_text(
         'preset = "smoke"\nmethods = ["random", "hybrid"]\nreference = "random"\n'
-        f"seeds = 1\nmaps = 2\nepisodes = 5\n{comm}[grid]\ncomm_delay = [2, 0]\n"
+        f"seeds = 1\nmaps = 2\nepisodes = 5\n{comm}[grid]\n{grid}\n"
     )
     assert main(["study", str(path), "--out", str(tmp_path / "never"), "--dry-run"]) == 0
     assert "estimated CPU time" in capsys.readouterr().out

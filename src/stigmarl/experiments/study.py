@@ -730,6 +730,14 @@ class DryRun:
     """New jobs per condition id (a shared job counts for its first condition)."""
 
 
+def _shortened(env: EnvConfig, steps: int) -> EnvConfig:
+    """``env`` with at most ``steps`` steps a episode, a failure schedule's steps scaled to
+    them (rounded up, at least 1), so that its drones fail as far into the episode."""
+    n = min(env.max_steps, steps)
+    schedule = tuple((max(1, -(-s * n // env.max_steps)), d) for s, d in env.failure_schedule)
+    return env.replace(max_steps=n, failure_schedule=schedule)
+
+
 def _episode_seconds(
     method: str, env: EnvConfig, deep: dict[str, Any] | None = None, comm: Comm | None = None
 ) -> tuple[float, float]:
@@ -753,7 +761,7 @@ def _episode_seconds(
     from stigmarl.training import load_model, train
 
     row = get_method(method)
-    short = env.replace(max_steps=min(env.max_steps, CALIBRATION_STEPS))
+    short = _shortened(env, CALIBRATION_STEPS)
     episodes_per_unit = 1 if deep is None or comm is not None else deep["num_envs"]
 
     def trained(units: int, folder: Path) -> None:  # (in the world training runs in)
