@@ -260,6 +260,12 @@ def test_train_lowers_a_default_that_does_not_fit_and_says_so(capsys):
     assert _fit_memory_defaults(mappo, "mappo", paper, given, {"num_envs"}) is given
     assert _fit_memory_defaults(mappo, "mappo", SMOKE, mappo.Config(), set()) == mappo.Config()
     assert capsys.readouterr().err == ""
+    # a world whose states alone are over the limit: named as such, and no default lowered
+    large = preset("large")
+    with pytest.raises(ConfigError, match=r"^max_steps: a rollout of one world of 1000 steps"):
+        mappo.check_fits("mappo", large, mappo.Config(num_envs=1))
+    assert _fit_memory_defaults(mappo, "mappo", large, mappo.Config(), set()) == mappo.Config()
+    assert capsys.readouterr().err == ""
     # on the patch window the conv nets' activations count too (ppo.PATCH_SAMPLE_BYTES): 2
     fitted = _fit_memory_defaults(mappo, "mappo_patch", paper, mappo.Config(), set())
     assert fitted.num_envs == 2 and "training with num_envs = 2" in capsys.readouterr().err

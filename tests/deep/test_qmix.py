@@ -376,6 +376,10 @@ def test_train_fits_qmix_buffer_to_the_paper_world(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"use buffer_size <= 898"):
         qmix.check_fits("qmix", paper, qmix.Config(buffer_size=899))
     assert _fit_memory_defaults(vdn, "vdn", paper, vdn.Config(), set()) == vdn.Config()
+    huge = paper.replace(height=1300, width=1300)  # one transition's two states: 149 MB
+    with pytest.raises(ConfigError, match=r"^height, width: one joint transition takes 149 MB"):
+        qmix.check_fits("qmix", huge, qmix.Config(buffer_size=1))
+    assert _fit_memory_defaults(qmix, "qmix", huge, qmix.Config(), set()) == qmix.Config()
 
 
 def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):

@@ -267,6 +267,7 @@ def test_dry_run_calibrates_each_job_in_the_world_and_comm_it_runs_in(tmp_path: 
         ("", "comm_delay = [2, 0]"),
         ('comm = [{ comm = "local", dropout = 0.0 }]\n', "comm_delay = [2, 0]"),
         ("", "failure_schedule = [[[55, 0]], []]"),  # (past the calibration's 50 steps)
+        ('comm = [{ comm = "local", dropout = 0.0 }]\n', "comm_delay = [0, 55]"),  # (too)
     ],
 )
 def test_dry_run_of_a_study_with_fault_keys_runs_its_calibration(

@@ -166,8 +166,8 @@ def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
     memory limits (its rollout, :func:`~stigmarl.deep.ppo.check_fits`, and the rollout's
     global states, :func:`~stigmarl.deep.ppo.check_state_buffer`); what a protocol or study
     checks before it plans any job."""
+    check_state_buffer(config, train_config)  # (first: it names a world too large for any)
     ppo.check_fits(method, config, train_config)
-    check_state_buffer(config, train_config)
 
 
 def build_network(manifest: dict[str, Any]) -> CentralisedActorCritic:

@@ -99,9 +99,11 @@ paper preset peaked at 830 MB with 4 worlds (141 MB of states) and at 1.11 GB wi
 
 ROLLOUT_LIMIT = 400 * 10**6
 """Bytes a rollout's samples may take, as :func:`check_rollout` counts them, so that a
-training worker stays under 1 GB: MAPPO on the ``patch`` window peaked at 950 MB with 2
-worlds of the paper preset (375 MB by that count) and at 1.3 GB with 4 (750 MB); IPPO on
-``hybrid`` features with its default 16 takes 24 MB."""
+training worker on the paper preset stays under 1 GB: MAPPO on the ``patch`` window peaked
+at 950 MB with 2 worlds (375 MB by that count) and at 1.3 GB with 4 (750 MB); IPPO on
+``hybrid`` features with its default 16 takes 24 MB. The count leaves out the MLPs'
+activations in the update, which grow with the world's drones and steps: IPPO on ``large``
+with 13 worlds (395 MB by the count) peaked at 1.35 GB, with 4 at 957 MB."""
 
 PATCH_SAMPLE_BYTES = 35_000
 """Bytes an agent-step of the ``patch`` window adds in the update: its conv nets'
@@ -392,6 +394,13 @@ def check_state_buffer(config: EnvConfig, train_config: Config) -> None:
     :data:`STATE_BUFFER_LIMIT`."""
     B = train_config.num_envs
     per_world = config.max_steps * len(STATE_CHANNELS) * config.height * config.width * 4
+    if per_world > STATE_BUFFER_LIMIT:  # (no number of worlds helps)
+        raise ConfigError(
+            f"max_steps: a rollout of one world of {config.max_steps} steps holds "
+            f"{per_world / 1e6:.0f} MB of global states ({config.height} x {config.width}), "
+            f"over the {STATE_BUFFER_LIMIT / 1e6:.0f} MB limit (ppo.STATE_BUFFER_LIMIT): a "
+            "critic on the state needs fewer steps or a smaller world"
+        )
     if B * per_world > STATE_BUFFER_LIMIT:
         raise ConfigError(
             f"num_envs: a rollout of {B} worlds holds {B * per_world / 1e6:.0f} MB of global "

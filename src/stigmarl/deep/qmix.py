@@ -376,8 +376,13 @@ def check_joint_replay(
     REPLAY_LIMIT`."""
     size = train_config.buffer_size
     replay_bytes = JointReplayBuffer.n_bytes(size, n_drones, n_features, state_size)
+    per = JointReplayBuffer.n_bytes(1, n_drones, n_features, state_size)
+    if per > REPLAY_LIMIT:  # (no buffer size helps)
+        raise ConfigError(
+            f"height, width: one joint transition takes {per / 1e6:.0f} MB, over the "
+            f"{REPLAY_LIMIT / 1e6:.0f} MB limit (iql.REPLAY_LIMIT): the world is too large"
+        )
     if replay_bytes > REPLAY_LIMIT:
-        per = JointReplayBuffer.n_bytes(1, n_drones, n_features, state_size)
         raise ConfigError(
             f"buffer_size: {size} joint transitions take {replay_bytes / 1e6:.0f} MB, "
             f"over the {REPLAY_LIMIT / 1e6:.0f} MB limit (iql.REPLAY_LIMIT); use buffer_size "

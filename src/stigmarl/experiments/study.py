@@ -731,9 +731,10 @@ class DryRun:
 
 
 def _shortened(env: EnvConfig, steps: int) -> EnvConfig:
-    """``env`` with at most ``steps`` steps a episode, a failure schedule's steps scaled to
-    them (rounded up, at least 1), so that its drones fail as far into the episode."""
-    n = min(env.max_steps, steps)
+    """``env`` with at most ``steps`` steps an episode (more when its message delay needs
+    them: ``comm_delay + comm_delay_jitter + 1``), a failure schedule's steps scaled to them
+    (rounded up, at least 1), so that its drones fail as far into the episode."""
+    n = min(env.max_steps, max(steps, env.comm_delay + env.comm_delay_jitter + 1))
     schedule = tuple((max(1, -(-s * n // env.max_steps)), d) for s, d in env.failure_schedule)
     return env.replace(max_steps=n, failure_schedule=schedule)
 
