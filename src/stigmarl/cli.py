@@ -569,43 +569,18 @@ def _check_global_comm(cfg: EnvConfig) -> None:
         )
 
 
-MEMORY_BOUND_KEYS = ("num_envs", "buffer_size")
-"""Training keys whose learner default may not fit a world under the learner's memory
-limits (its ``check_fits``): ``train`` lowers such a default it is not given."""
-
-
 def _fit_memory_defaults(learner, method: str, cfg: EnvConfig, tc, given: set[str]):  # noqa: ANN001, ANN202
-    """``tc`` with each of :data:`MEMORY_BOUND_KEYS` that is not ``given`` and whose default
-    breaks the learner's memory limits on ``cfg`` lowered to the largest value that fits (a
-    note on stderr says so); a value given, or one no lower value helps, is left for
-    training to refuse."""
-    import dataclasses
+    """:func:`stigmarl.deep.fit_memory_defaults`, with a note on stderr for each default
+    lowered."""
+    from stigmarl.deep import fit_memory_defaults
 
-    check = getattr(learner, "check_fits", None)
-    for key in MEMORY_BOUND_KEYS:
-        if check is None or key not in tc.keys() or key in given:
-            continue
-
-        def fits(value: int, key: str = key, tc=tc) -> bool:  # noqa: ANN001
-            try:
-                check(method, cfg, dataclasses.replace(tc, **{key: value}))
-            except ConfigError as exc:
-                return not str(exc).startswith(f"{key}:")  # (another key's limit: not this)
-            return True
-
-        default = getattr(tc, key)
-        if fits(default) or not fits(1):
-            continue
-        lo, hi = 1, default  # fits(lo), not fits(hi)
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    tc, lowered = fit_memory_defaults(learner, method, cfg, tc, given)
+    for key, default, value in lowered:
         print(
             f"stigmarl: note: {key}: the default {default} does not fit this world under "
-            f"{method}'s memory limit; training with {key} = {lo} (--set {key}=N to choose)",
+            f"{method}'s memory limit; training with {key} = {value} (--set {key}=N to choose)",
             file=sys.stderr,
         )
-        tc = dataclasses.replace(tc, **{key: lo})
     return tc
 
 

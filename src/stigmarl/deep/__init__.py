@@ -17,8 +17,8 @@ loop, :func:`stigmarl.deep.qmix.train_factorised`). A learner module provides:
 - optionally ``check_fits(method, env_config, config)``: a one-line ``ConfigError`` when a run
   would break the learner's memory limits (every built-in learner has one), which its
   training loop raises too; ``train`` (which lowers a memory-bound default that does not
-  fit, ``num_envs`` or ``buffer_size``, saying so), ``reproduce`` and studies call it
-  before they plan any job.
+  fit, :func:`fit_memory_defaults`, saying so), ``reproduce`` and studies call it before
+  they plan any job.
 
 Loading, verifying and running a trained model is shared (:func:`load_model`,
 :class:`~stigmarl.deep.checkpoints.DeepModel`, :mod:`stigmarl.deep.rollout`). Nothing here
@@ -28,9 +28,13 @@ fixes its thread count.
 
 from __future__ import annotations
 
+import dataclasses
 from types import ModuleType
+from typing import Any
 
-__all__ = ["TORCH_THREADS", "import_torch"]
+from stigmarl.errors import ConfigError
+
+__all__ = ["MEMORY_BOUND_KEYS", "TORCH_THREADS", "fit_memory_defaults", "import_torch"]
 
 TORCH_THREADS = 1
 """torch's intra-op thread count, fixed in code: on the CPU a rerun gives the same bits
@@ -59,3 +63,41 @@ def load_model(folder):  # noqa: ANN001, ANN201 - re-exported, typed there
     from stigmarl.deep.checkpoints import load_model as load
 
     return load(folder)
+
+
+MEMORY_BOUND_KEYS = ("num_envs", "buffer_size")
+"""Training keys whose learner default may not fit a world under the learner's memory
+limits (its ``check_fits``): :func:`fit_memory_defaults` lowers such a default."""
+
+
+def fit_memory_defaults(
+    learner: ModuleType, method: str, config: Any, train_config: Any, given: set[str]
+) -> tuple[Any, list[tuple[str, int, int]]]:
+    """``train_config`` with each of :data:`MEMORY_BOUND_KEYS` that is not ``given`` and whose
+    default breaks the ``learner``'s memory limits (its ``check_fits``) on the env
+    ``config`` lowered to the largest value that fits, and ``(key, default, value)`` of each
+    key lowered. A value given, or one no lower value helps (another key's limit, or a world
+    too large for any), is left for training to refuse."""
+    check = getattr(learner, "check_fits", None)
+    lowered = []
+    for key in MEMORY_BOUND_KEYS:
+        if check is None or key not in train_config.keys() or key in given:
+            continue
+
+        def fits(value: int, key: str = key, tc: Any = train_config) -> bool:
+            try:
+                check(method, config, dataclasses.replace(tc, **{key: value}))
+            except ConfigError as exc:
+                return not str(exc).startswith(f"{key}:")  # (another key's limit: not this)
+            return True
+
+        default = getattr(train_config, key)
+        if fits(default) or not fits(1):
+            continue
+        lo, hi = 1, default  # fits(lo), not fits(hi)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+        train_config = dataclasses.replace(train_config, **{key: lo})
+        lowered.append((key, default, lo))
+    return train_config, lowered

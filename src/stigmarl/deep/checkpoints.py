@@ -359,19 +359,7 @@ def start_run(
     """
     if resume and (out / "manifest.json").is_file():
         manifest = read_manifest(out)
-        for key in ("method", "learner", "seed", "config_hash", "train_config"):
-            was, now = manifest[key], fields[key]
-            if key == "train_config" and was != now:  # name the first key that differs
-                key = next(k for k in sorted({*was, *now}) if was.get(k) != now.get(k))
-                was, now = was.get(key), now.get(key)
-            if was != now:
-                raise ModelError(
-                    f"--resume: {key} differs from the checkpoint (checkpoint {was!r:.80}, "
-                    f"now {now!r:.80})"
-                )
-        changed = fault_key_change(manifest["config"], fields["config"])
-        if changed is not None:
-            key, was, now = changed
+        for key, was, now in _differences(manifest, fields):  # the first one is refused
             raise ModelError(
                 f"--resume: {key} differs from the checkpoint (checkpoint {was!r:.80}, "
                 f"now {now!r:.80})"
@@ -395,6 +383,22 @@ def start_run(
             f"--out: {out} is not empty (use --resume to continue or --force to start over)"
         )
     return None, ""
+
+
+def _differences(manifest: dict[str, Any], fields: dict[str, Any]):  # noqa: ANN202
+    """``(key, checkpoint value, value now)`` of each field of a run that differs from its
+    checkpoint's: the method, learner, seed, config hash, the first train-config key, and
+    the first fault key (which the config hash leaves out)."""
+    for key in ("method", "learner", "seed", "config_hash", "train_config"):
+        was, now = manifest[key], fields[key]
+        if key == "train_config" and was != now:  # name the first key that differs
+            key = next(k for k in sorted({*was, *now}) if was.get(k) != now.get(k))
+            was, now = was.get(key), now.get(key)
+        if was != now:
+            yield key, was, now
+    changed = fault_key_change(manifest["config"], fields["config"])
+    if changed is not None:
+        yield changed
 
 
 def _log_prefix(path: Path, manifest: dict[str, Any]) -> str:

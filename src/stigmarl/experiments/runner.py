@@ -361,9 +361,8 @@ class JobRun:
     phases: dict[str, float]
     """``train_seconds`` and ``evaluate_seconds``: when the last job of each kind finished."""
     times: WallTimes
-    """Wall time of each finished job (by key) and of each call, this one's last."""
-    started: float
-    """``time.perf_counter()`` at the start of the run."""
+    """Wall time of each finished job (by key) and of each call, this one's last (its
+    ``started``: ``time.perf_counter()`` at the start of the run)."""
 
 
 @dataclass(frozen=True)
@@ -499,7 +498,7 @@ def run_jobs(
             status, damaged = _check_jobs(jobs, out / "jobs")
             now = time.perf_counter()
             times = WallTimes(out / WALL_TIMES, [0.0], {}, now)  # (never written)
-            return JobRun(jobs, status, len(status), [], damaged, {}, times, now)
+            return JobRun(jobs, status, len(status), [], damaged, {}, times)
         run = _run(out, jobs, header, options)
         if not run.failed and assemble is not None:
             assemble(run)
@@ -625,7 +624,7 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         "train_seconds": phase_end.get("train", 0.0),
         "evaluate_seconds": phase_end.get("eval", 0.0),
     }
-    return JobRun(jobs, status, reused, failed, damaged, phases, times, started)
+    return JobRun(jobs, status, reused, failed, damaged, phases, times)
 
 
 def _dumps(obj: Any) -> str:
