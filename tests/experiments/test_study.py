@@ -303,6 +303,21 @@ def test_run_info_is_strict_json_when_no_cost_exponent_can_be_fitted(tmp_path: P
     assert not (tmp_path / "out" / "timing.png").exists()
 
 
+def test_a_list_valued_factor_beside_another_gets_its_figures(tmp_path: Path) -> None:
+    # failure_schedule's values are lists: the figures' panels key on them (a TypeError,
+    # unhashable list, after every job had run)
+    path = tmp_path / "schedules.toml"
+    path.write_text(
+        'preset = "smoke"\nmethods = ["frontier"]\nreference = "frontier"\nseeds = 1\n'
+        "maps = 1\n[grid]\nfailure_schedule = [[], [[10, 0]]]\nfalse_alarm_rate = [0.0, 0.01]\n"
+    )
+    out = tmp_path / "out"
+    assert main(["study", str(path), "--out", str(out), "--workers", "1"]) == 0
+    assert (out / "report.md").is_file()
+    for name in ("by_failure_schedule", "by_false_alarm_rate", "heatmap_coverage_pct"):
+        assert (out / "figures" / f"{name}.png").is_file()
+
+
 def test_out_holding_another_study_is_refused(quick_run: Path, tmp_path: Path, capsys) -> None:
     other = tmp_path / "other.toml"
     other.write_text(QUICK.read_text().replace("maps = 2", "maps = 1"))

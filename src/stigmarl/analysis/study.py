@@ -187,6 +187,12 @@ def _csv(rows: Sequence[dict], columns: Sequence[str]) -> str:
 
 
 # ---------------------------------------------------------------------- figures
+def _hashable(value: Any) -> Any:
+    """A factor's value as a set member or dict key: a list or table (``failure_schedule``'s
+    pairs) as its JSON text, anything else as it is."""
+    return json.dumps(value) if isinstance(value, list | dict) else value
+
+
 def _axis_values(study: Study, key: str) -> list[Any]:
     values: list[Any] = []
     for cond in study.conditions:
@@ -204,7 +210,7 @@ def _sliced(study: Study, key: str) -> bool:
     defaults: one panel per combination of their values would be more than
     :data:`MAX_PANELS`."""
     others = [k for k in study.axes if k != key]
-    combos = {(*(c.values[k] for k in others), c.comm) for c in study.conditions}
+    combos = {(*(_hashable(c.values[k]) for k in others), c.comm) for c in study.conditions}
     return len(combos) > MAX_PANELS
 
 
@@ -229,7 +235,8 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
         )
     panels = list(
         dict.fromkeys(
-            (*(c.values[k] for k in others), (c.comm.mode, c.comm.dropout)) for c in conditions
+            (*(_hashable(c.values[k]) for k in others), (c.comm.mode, c.comm.dropout))
+            for c in conditions
         )
     )
     xs = _axis_values(study, key)
@@ -245,7 +252,7 @@ def factor_figure(study: Study, summary: Sequence[dict], key: str, stat: str = "
         *fixed, (mode, dropout) = panel
         conds = {}
         for cond in conditions:
-            same = all(cond.values[k] == v for k, v in zip(others, fixed, strict=True))
+            same = all(_hashable(cond.values[k]) == v for k, v in zip(others, fixed, strict=True))
             if same and (cond.comm.mode, cond.comm.dropout) == (mode, dropout):
                 conds[xs.index(cond.values[key])] = cond.id
         title = (
