@@ -278,6 +278,38 @@ def test_delay_and_corruption_run_in_local_comm_and_are_refused_in_global(capsys
     assert not (tmp_path / "e").exists()
 
 
+def test_the_link_keys_note_comes_only_once_the_out_folder_is_accepted(capsys, tmp_path):
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "keep.txt").write_text("mine")
+    study = tmp_path / "s.toml"
+    study.write_text(
+        'preset = "smoke"\nmethods = ["frontier"]\nreference = "frontier"\nseeds = 1\n'
+        'maps = 1\ncomm = [{ comm = "global" }, { comm = "local" }]\n[base]\ncomm_delay = 2\n'
+    )
+    for words in (
+        f"reproduce --preset smoke --set comm_delay=2 --out {full}",
+        f"study {study} --out {full}",
+    ):
+        code, _, err = _run(capsys, *words.split())
+        assert code == 2 and err.count("\n") == 1 and err.startswith("stigmarl: error: --out")
+    assert (full / "keep.txt").read_text() == "mine" and len(list(full.iterdir())) == 1
+    code, _, err = _run(capsys, *f"study {study} --out {tmp_path / 'new'} --dry-run".split())
+    assert code == 0 and "note: the link keys" in err
+
+
+def test_a_study_without_local_comm_refuses_link_keys(capsys, tmp_path):
+    study = tmp_path / "g.toml"
+    study.write_text(
+        'preset = "smoke"\nmethods = ["frontier"]\nreference = "frontier"\nseeds = 1\n'
+        "maps = 1\n[grid]\ncomm_delay = [0, 2]\n"
+    )
+    code, _, err = _run(capsys, *f"study {study} --out {tmp_path / 'o'}".split())
+    assert code == 2 and err.startswith("stigmarl: error: comm_delay: needs a local-comm"), err
+    assert "(in the condition comm_delay=2)" in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
 # ---------------------------------------------------------------------- the one error path
 @pytest.mark.parametrize(
     "words,needle",

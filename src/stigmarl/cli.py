@@ -737,13 +737,15 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     protocol, env, tc = resolve_protocol(args.preset, args.config, args.overrides)
     out = args.out or Path("results") / args.preset
+    notes = []
     if local_comm_keys_set(env):
-        print(
-            f"stigmarl: note: {', '.join(local_comm_keys_set(env))} apply to the local-comm runs "
-            "(the dropout sweep); the global-comm runs have no links",
-            file=sys.stderr,
+        keys = local_comm_keys_set(env)
+        verb = "applies" if len(keys) == 1 else "apply"
+        notes.append(
+            f"stigmarl: note: {', '.join(keys)} {verb} to the local-comm runs (the dropout "
+            "sweep); the global-comm runs have no links"
         )
-    progress = _JobProgress(f"reproduce {args.preset}")
+    progress = _JobProgress(f"reproduce {args.preset}", notes)
     res = reproduce(
         protocol,
         env,
@@ -786,16 +788,20 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 class _JobProgress:
     """The runner's ``progress(done, total, label)`` callback as a progress bar of jobs (made at
-    the first call, which reports the cached jobs)."""
+    the first call, which reports the cached jobs). ``notes`` (lines for stderr) are printed
+    then: once the output folder has been accepted, so a refused one gets its error alone."""
 
-    def __init__(self, desc: str) -> None:
+    def __init__(self, desc: str, notes: Sequence[str] = ()) -> None:
         self.desc = desc
+        self.notes = notes
         self.bar = None
 
     def __call__(self, done: int, total: int, label: str) -> None:
         from stigmarl.progress import Progress
 
         if self.bar is None:
+            for line in self.notes:
+                print(line, file=sys.stderr)
             self.bar = Progress(total, self.desc, unit="job", initial=done)
         else:
             self.bar.update(done - self.bar.done)
@@ -829,15 +835,17 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
     study = load_study(args.file)
     out = args.out or Path("results") / "studies" / args.file.stem
-    if any(local_comm_keys_set(c.env) and not c.comm.local for c in study.conditions):
-        print(
-            "stigmarl: note: the link keys (link model, delay, corruption) apply to the "
-            "study's local-comm conditions; its global-comm conditions have no links",
-            file=sys.stderr,
-        )
     options = RunOptions(args.workers, args.backend, args.ray_address, args.resume).checked()
     check_out(study, out)
+    notes = []
+    if any(local_comm_keys_set(c.env) and not c.comm.local for c in study.conditions):
+        notes.append(
+            "stigmarl: note: the link keys (link model, delay, corruption) apply to the "
+            "study's local-comm conditions; its global-comm conditions have no links"
+        )
     if args.dry_run:
+        for line in notes:
+            print(line, file=sys.stderr)
         plan = dry_run(study, out)
         for cond in study.conditions:
             print(f"{cond.id}: {cond.label} ({plan.per_condition[cond.id]} new jobs)")
@@ -849,7 +857,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
             "nothing run"
         )
         return 0
-    progress = _JobProgress(f"study {study.name}")
+    progress = _JobProgress(f"study {study.name}", notes)
     res = run_study(study, out, dataclasses.replace(options, progress=progress))
     progress.close()
     if res.failed:

@@ -74,6 +74,7 @@ from stigmarl.config import (
     PRESETS,
     ConfigError,
     EnvConfig,
+    local_comm_keys_set,
     without_faults,
 )
 from stigmarl.config import resolve_config as resolve_env
@@ -479,11 +480,27 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
                     tuple(j for j in evals if j.kind == "eval"),
                 )
             )
+    _check_links_can_fail(conditions)
     base_env, base_train = _configs(spec, {}, {})
     defaults = {
         k: getattr(base_env if k in _ENV_KEYS else base_train, k) for k in factors if k != LABEL
     }
     return Study(name, spec, factors, tuple(conditions), _distinct(planned), defaults)
+
+
+def _check_links_can_fail(conditions: list[Condition]) -> None:
+    """Refuse link, delay or corruption keys in a study without a local-comm condition
+    (global comm has no links, so they would change nothing), as ``run`` refuses them."""
+    if any(c.comm.local for c in conditions):
+        return
+    for cond in conditions:
+        keys = local_comm_keys_set(cond.env)
+        if keys:
+            raise ConfigError(
+                f'{keys[0]}: needs a local-comm condition (comm = [{{ comm = "local" }}]); every '
+                f"condition of this study is global comm, where no link can fail (in the condition "
+                f"{_where(cond.values)})"
+            )
 
 
 def _where(values: dict) -> str:
