@@ -398,7 +398,12 @@ local comm only, so what a global-comm run leaves out."""
 
 def local_comm_keys_set(cfg: EnvConfig) -> tuple[str, ...]:
     """The :data:`LOCAL_COMM_KEYS` that ``cfg`` sets to something other than the default."""
-    return tuple(k for k in LOCAL_COMM_KEYS if getattr(cfg, k) != _DEFAULTS[k])
+    return keys_set(cfg, LOCAL_COMM_KEYS)
+
+
+def keys_set(cfg: EnvConfig, keys: Sequence[str]) -> tuple[str, ...]:
+    """The ``keys`` that ``cfg`` sets to something other than the default, in that order."""
+    return tuple(k for k in keys if getattr(cfg, k) != _DEFAULTS[k])
 
 
 FAULT_KEYS = (

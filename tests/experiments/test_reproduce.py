@@ -125,6 +125,26 @@ def test_smoke_report(smoke_run):
         assert "Welch" in text and "Run metadata" in text
         assert "99.2" in text  # the paper's inconsistency about Table 5 is stated
     assert "data:image/png;base64," in html
+    assert "Fault and sensing models on" not in md  # SPEC's world: nothing said
+    info = json.loads((smoke_run / "run_info.json").read_text())
+    assert "fault_models" not in info
+
+
+def test_a_report_under_fault_models_names_them(tmp_path):
+    # config_hash leaves the fault keys out: without this, the report of a run under them
+    # read exactly as that of a clean run
+    out = tmp_path / "faults"
+    keys = "--set comm_delay=1 --set false_alarm_rate=0.01 --set maps=1 --set seeds=1"
+    assert main(argv(f"reproduce --preset smoke --workers 1 {keys} --out {out}")) == 0
+    md = (out / "report.md").read_text()
+    assert (
+        "Fault and sensing models on (README, “Fault and sensing models”): `comm_delay = 1`, "
+        "`false_alarm_rate = 0.01`. `comm_delay` acts on the local-comm runs only"
+    ) in md
+    info = json.loads((out / "run_info.json").read_text())
+    assert info["fault_models"] == {"comm_delay": 1, "false_alarm_rate": 0.01}
+    pytest.importorskip("torch")
+    assert "torch" in info["versions"] and "safetensors" in info["versions"]
 
 
 @pytest.mark.slow

@@ -309,11 +309,16 @@ def test_a_list_valued_factor_beside_another_gets_its_figures(tmp_path: Path) ->
     path = tmp_path / "schedules.toml"
     path.write_text(
         'preset = "smoke"\nmethods = ["frontier"]\nreference = "frontier"\nseeds = 1\n'
-        "maps = 1\n[grid]\nfailure_schedule = [[], [[10, 0]]]\nfalse_alarm_rate = [0.0, 0.01]\n"
+        "maps = 1\n[base]\nhazard_failure_prob = 0.5\n"
+        "[grid]\nfailure_schedule = [[], [[10, 0]]]\nfalse_alarm_rate = [0.0, 0.01]\n"
     )
     out = tmp_path / "out"
     assert main(["study", str(path), "--out", str(out), "--workers", "1"]) == 0
-    assert (out / "report.md").is_file()
+    # the [base] keys are named: config_hash (in the metadata) leaves the fault keys out
+    assert (
+        "Every condition sets ([base]): `hazard_failure_prob = 0.5`."
+        in (out / "report.md").read_text()
+    )
     for name in ("by_failure_schedule", "by_false_alarm_rate", "heatmap_coverage_pct"):
         assert (out / "figures" / f"{name}.png").is_file()
 

@@ -15,9 +15,11 @@ files.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +47,7 @@ from stigmarl.analysis.tables import (
     method_order,
     write_tables,
 )
+from stigmarl.config import LOCAL_COMM_KEYS
 from stigmarl.io import atomic_write_text
 
 __all__ = ["METADATA_HEADING", "build_blocks", "render_html", "render_markdown", "write_report"]
@@ -168,6 +171,9 @@ def _intro(
         "communication. Rule-based methods use policy seeds in place of training seeds."
     )
     blocks: list[Block] = [Heading("What was run"), Para(text)]
+    faults = meta.get("fault_models")
+    if isinstance(faults, Mapping) and faults:
+        blocks.append(Para(_faults_text(faults)))
     if run_rows:
         blocks.append(
             Table(("Method", "Name", "Comm", "Dropout (%)", "Seeds", "Maps", "Runs"), run_rows)
@@ -189,6 +195,19 @@ def _intro(
     else:
         blocks.append(Para("No training logs were given."))
     return blocks
+
+
+def _faults_text(faults: Mapping[str, Any]) -> str:
+    """The sentence naming the fault and sensing models a run's evaluations ran under."""
+    keys = ", ".join(f"`{k} = {json.dumps(v)}`" for k, v in faults.items())
+    links = [k for k in faults if k in LOCAL_COMM_KEYS]
+    text = f"Fault and sensing models on (README, “Fault and sensing models”): {keys}. "
+    if links:
+        text += (
+            f"{', '.join(f'`{k}`' for k in links)} {'acts' if len(links) == 1 else 'act'} on "
+            "the local-comm runs only (global communication has no links). "
+        )
+    return text + "The evaluations run under them; the training runs without them."
 
 
 _COLUMN_NOTE = (

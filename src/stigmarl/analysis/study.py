@@ -360,6 +360,11 @@ def _blocks(study, summary, comparisons, figs, meta, paper=None) -> list[Block]:
             "with p Holm-corrected over every comparison of the study, Cohen's d (pooled SD), "
             "and the stratified-bootstrap CI of the mean difference."
         ),
+        *(
+            [Para(f"Every condition sets ([base]): {_base_text(study.spec['base'])}.")]
+            if study.spec.get("base")
+            else []
+        ),
         Heading("Conditions"),
         Table(
             ("Condition", *study.factors, "comm"),
@@ -433,6 +438,11 @@ def _blocks(study, summary, comparisons, figs, meta, paper=None) -> list[Block]:
     if paper is not None:
         blocks.extend(_paper_blocks(study, *paper))
     return blocks
+
+
+def _base_text(base: Mapping[str, Any]) -> str:
+    """``[base]``'s keys as Markdown code spans ``key = value`` (JSON values), in order."""
+    return ", ".join(f"`{k} = {json.dumps(v)}`" for k, v in base.items())
 
 
 def _method_jobs(cond, method: str) -> tuple[str, ...]:  # noqa: ANN001

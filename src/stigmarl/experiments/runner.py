@@ -46,7 +46,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from stigmarl import __version__
-from stigmarl.config import EnvConfig
+from stigmarl.config import FAULT_KEYS, EnvConfig, keys_set
 from stigmarl.deep import load_model as load_deep_model  # (imports torch only when called)
 from stigmarl.evaluation import OLD_COLUMNS, RECORD_COLUMNS, EvalResult, evaluate
 from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError, check_ray
@@ -795,19 +795,29 @@ def _assemble(
     return meta
 
 
+RECORDED_VERSIONS = (
+    *("numpy", "numba", "scipy", "matplotlib", "pettingzoo", "gymnasium", "ray"),
+    *("torch", "safetensors"),  # (the deep learners' bits depend on torch's version)
+)
+"""The distributions whose installed versions a run's metadata records (those installed)."""
+
+
 def _metadata(protocol, env, tc, preset_name, workers, backend, n_jobs, reused) -> dict:
     from importlib import metadata as md
 
     versions = {"python": platform.python_version(), "stigmarl": __version__}
-    for dist in ("numpy", "numba", "scipy", "matplotlib", "pettingzoo", "gymnasium", "ray"):
+    for dist in RECORDED_VERSIONS:
         try:
             versions[dist] = md.version(dist)
         except md.PackageNotFoundError:
             pass
+    faults = {k: getattr(env, k) for k in keys_set(env, FAULT_KEYS)}
     return {
         "preset": preset_name,
         "protocol": protocol.to_dict(),
         "config_hash": env.config_hash(),
+        # (config_hash leaves the fault keys out: the models train without them)
+        **({"fault_models": faults} if faults else {}),
         "train_config": tc.to_dict(),
         "versions": versions,
         "machine": {
