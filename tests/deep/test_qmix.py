@@ -336,6 +336,51 @@ def test_tampered_pickled_or_mismatched_models_are_refused(tmp_path, capsys):
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize(
+    "name,value,command,needle",
+    [
+        ("train.replay.action", 99, "resume", "train.replay.action holds 99, outside 0..4"),
+        ("adam.0.step", -5.0, "resume", "adam.0.step is -5.0, not a count of steps"),
+        ("adam.0.step", 2.5, "resume", "adam.0.step is 2.5, not a count of steps"),
+        ("adam.1.exp_avg_sq", -1.0, "resume", "adam.1.exp_avg_sq holds a negative value"),
+        ("net.agent.q.0.weight", float("nan"), "evaluate", "net.agent.q.0.weight holds a NaN"),
+        ("train.replay.reward", float("inf"), "resume", "train.replay.reward holds a NaN or an"),
+    ],
+)
+def test_re_signed_checkpoints_with_values_no_run_writes_are_refused(
+    tmp_path, capsys, name, value, command, needle
+):
+    # the manifest's hashes only show the file is the one it names: a tamperer recomputes
+    # them, and torch then failed inside (an index out of range, a complex Adam step)
+    run = tmp_path / "run"
+
+    def stop_after_three(done, total, row):
+        if row[0] == 3:
+            raise Stop
+
+    with pytest.raises(Stop):  # an unfinished run: 2 of 4 iterations checkpointed
+        _train("qmix", run, iterations=4, on_iteration=stop_after_three)
+    manifest = json.loads((run / "manifest.json").read_text())
+    model_file = run / manifest["model_file"]
+    tensors = ckpt.read_tensors(run, manifest)
+    assert name in tensors, sorted(tensors)
+    tensors[name].view(-1)[0] = value
+    data = save(tensors)
+    model_file.write_bytes(data)
+    sha = ckpt.hashlib.sha256(data).hexdigest()
+    _rewrite_manifest(run, file_sha256={**manifest["file_sha256"], "model": sha})
+    before = _files(run)
+    if command == "resume":
+        args = f"train --method qmix --preset smoke --steps {4 * BATCH} --out {run} --resume"
+        args += " --set buffer_size=2000 --set learning_starts=" + str(BATCH + 1)
+    else:
+        args = f"evaluate --method qmix --preset smoke --model {run} --out {tmp_path / 'e'}"
+    assert main(args.split()) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert _files(run) == before
+
+
 @pytest.mark.parametrize("method", ["qmix", "vdn"])
 def test_evaluation_is_greedy_paired_and_writes_episodes_csv(tmp_path, method):
     _train(method, tmp_path / "run", iterations=2)

@@ -35,6 +35,7 @@ import hashlib
 import json
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -253,10 +254,14 @@ def restore(
     optimizer: torch.optim.Optimizer | None = None,
     where: str = "model",
     train_state: dict[str, torch.Tensor] | None = None,
+    bounds: Mapping[str, tuple[int, int]] | None = None,
 ) -> None:
     """Load a checkpoint's tensors into ``network`` (and ``optimizer``, and the tensors of
     ``train_state`` in place, from ``train.<name>``): every name, shape and dtype must be
-    exactly what they hold, else :class:`ModelError`.
+    exactly what they hold, and every value one a run can write (:func:`_check_values`:
+    finite floats, Adam's step a count, ``bounds[name]`` the inclusive range of the integer
+    tensor ``train.<name>``), else :class:`ModelError`. The file's sha256 only shows that it
+    is the file the manifest names, and anyone can write both.
 
     A checkpoint holds either the whole Adam state or none (checkpoint 0, before the first
     update: a fresh optimizer is then exactly the saved one). Without an ``optimizer`` (a
@@ -293,6 +298,7 @@ def restore(
                 f"{where}: tensor {name} is {have.dtype} {tuple(have.shape)}, the network "
                 f"needs {need}"
             )
+    _check_values({k: tensors[k] for k in want}, where, bounds or {})
     network.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
     for k, v in (train_state or {}).items():
         v.copy_(tensors[f"train.{k}"])
@@ -302,6 +308,30 @@ def restore(
         state = {k: {key: tensors[f"adam.{k}.{key}"] for key in keys} for k in range(n_params)}
         groups = optimizer.state_dict()["param_groups"]
         optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+def _check_values(
+    tensors: Mapping[str, torch.Tensor], where: str, bounds: Mapping[str, tuple[int, int]]
+) -> None:
+    """:class:`ModelError` naming the first tensor with a value no run writes: a NaN or an
+    infinity, a negative or fractional Adam ``step``, a negative ``exp_avg_sq`` (its square
+    root is taken), or an integer of ``train.<name>`` outside ``bounds[name]``."""
+    import torch
+
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ModelError(f"{where}: tensor {name} holds a NaN or an infinity")
+        if name.endswith(".step") and not (bool((t >= 0).all()) and bool((t == t.round()).all())):
+            raise ModelError(f"{where}: tensor {name} is {t.item()!r}, not a count of steps")
+        if name.endswith(".exp_avg_sq") and bool((t < 0).any()):
+            raise ModelError(f"{where}: tensor {name} holds a negative value")
+    for name, (lo, hi) in bounds.items():
+        t = tensors[f"train.{name}"]
+        out = t[(t < lo) | (t > hi)]
+        if out.numel():
+            raise ModelError(
+                f"{where}: tensor train.{name} holds {int(out[0])}, outside {lo}..{hi}"
+            )
 
 
 def load_model(folder: str | Path) -> DeepModel:

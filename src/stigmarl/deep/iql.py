@@ -358,7 +358,8 @@ def train(
             ckpt.save_checkpoint(out, save, q_net, optimizer, log, train_state)
         else:
             tensors = ckpt.read_tensors(out, manifest)
-            ckpt.restore(tensors, q_net, optimizer, "--resume", train_state)
+            bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1), "replay.drone": (0, N - 1)}
+            ckpt.restore(tensors, q_net, optimizer, "--resume", train_state, bounds)
             start = manifest["iterations_done"]
             if not 0 <= buffer.count[0] <= start * batch:
                 raise ModelError("--resume: the checkpoint's replay count does not fit its run")

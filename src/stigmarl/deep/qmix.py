@@ -461,7 +461,8 @@ def train_factorised(
             ckpt.save_checkpoint(out, save, net, optimizer, log, train_state)
         else:
             tensors = ckpt.read_tensors(out, manifest)
-            ckpt.restore(tensors, net, optimizer, "--resume", train_state)
+            bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1)}
+            ckpt.restore(tensors, net, optimizer, "--resume", train_state, bounds)
             start = manifest["iterations_done"]
             if not 0 <= buffer.count[0] <= start * T * B:
                 raise ModelError("--resume: the checkpoint's replay count does not fit its run")
