@@ -612,7 +612,18 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
     tc = _fit_memory_defaults(
         learner, row.name, cfg, learner.Config(**train_values), set(train_values)
     )
-    bar = Progress(tc.total_steps, f"train {row.name} seed {args.seed}", unit="agent-step")
+    from stigmarl.deep import iteration_steps
+
+    batch = iteration_steps(cfg, tc)
+    total = -(-tc.total_steps // batch) * batch
+    if total != tc.total_steps:
+        print(
+            f"stigmarl: note: total_steps {tc.total_steps:,} rounded up to {total:,} "
+            f"agent-steps: a run trains whole iterations of {batch:,} (max_steps x num_envs x "
+            f"n_drones = {cfg.max_steps} x {tc.num_envs} x {cfg.n_drones})",
+            file=sys.stderr,
+        )
+    bar = Progress(total, f"train {row.name} seed {args.seed}", unit="agent-step")
 
     def on_iteration(done: int, total: int, log_row: tuple) -> None:
         if bar.done == 0:  # the first iteration of this process (resumed: later)
@@ -639,7 +650,8 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
     last = f"; last iteration's team return {ret:.1f}" if ret is not None else ""
     print(
         f"trained {row.name} seed {args.seed}: {res.agent_steps:,} agent-steps in "
-        f"{res.iterations} iterations{resumed}, {res.wall_seconds:.1f} s "
+        f"{res.iterations} iteration{'s' if res.iterations != 1 else ''}{resumed}, "
+        f"{res.wall_seconds:.1f} s "
         f"({rate:,.0f} agent-steps/s){last} -> {res.out}"
     )
     return 0

@@ -208,7 +208,22 @@ def test_cli_resume_builds_on_the_runs_own_config(tmp_path, capsys):
     assert main([*"train --method ippo --preset smoke --steps 2880 --out".split(), run]) == 0
     capsys.readouterr()
     assert main([*"train --method ippo --steps 2880 --resume --out".split(), run]) == 0
-    assert "2,880 agent-steps in 1 iterations (resumed at iteration 1)" in capsys.readouterr()[0]
+    assert "2,880 agent-steps in 1 iteration (resumed at iteration 1)" in capsys.readouterr()[0]
+
+
+def test_cli_says_when_it_rounds_the_steps_up_to_whole_iterations(tmp_path, capsys):
+    # 4 smoke worlds: iterations of 60 x 4 x 3 = 720 agent-steps
+    words = "train --method ippo --preset smoke --set num_envs=4 --out"
+    assert main([*words.split(), str(tmp_path / "a"), "--steps", "1000"]) == 0
+    out, err = capsys.readouterr()
+    assert err == (
+        "stigmarl: note: total_steps 1,000 rounded up to 1,440 agent-steps: a run trains whole "
+        "iterations of 720 (max_steps x num_envs x n_drones = 60 x 4 x 3)\n"
+    )
+    assert "1,440 agent-steps in 2 iterations," in out
+    assert main([*words.split(), str(tmp_path / "b"), "--steps", "720"]) == 0
+    out, err = capsys.readouterr()
+    assert err == "" and "720 agent-steps in 1 iteration," in out
 
 
 @pytest.mark.slow

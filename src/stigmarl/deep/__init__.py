@@ -34,7 +34,13 @@ from typing import Any
 
 from stigmarl.errors import ConfigError
 
-__all__ = ["MEMORY_BOUND_KEYS", "TORCH_THREADS", "fit_memory_defaults", "import_torch"]
+__all__ = [
+    "MEMORY_BOUND_KEYS",
+    "TORCH_THREADS",
+    "fit_memory_defaults",
+    "import_torch",
+    "iteration_steps",
+]
 
 TORCH_THREADS = 1
 """torch's intra-op thread count, fixed in code: on the CPU a rerun gives the same bits
@@ -101,3 +107,10 @@ def fit_memory_defaults(
         train_config = dataclasses.replace(train_config, **{key: lo})
         lowered.append((key, default, lo))
     return train_config, lowered
+
+
+def iteration_steps(config: Any, train_config: Any) -> int:
+    """Agent-steps of one training iteration of every built-in learner: one episode of each
+    of the ``num_envs`` worlds, ``max_steps x num_envs x n_drones``. A run trains whole
+    iterations, ``total_steps`` rounded up to a multiple of this."""
+    return config.max_steps * train_config.num_envs * config.n_drones

@@ -57,7 +57,7 @@ import numpy as np
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
-from stigmarl.deep import import_torch
+from stigmarl.deep import import_torch, iteration_steps
 from stigmarl.deep.curves import tensorboard_log
 from stigmarl.deep.ppo import (
     SharedActor,
@@ -334,7 +334,7 @@ def train(
     M = B * N  # drones of all worlds: the rows of a vector step, world-major
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = T * M  # agent-steps per iteration
+    batch = iteration_steps(config, tc)  # agent-steps per iteration: T x B x N
     iterations = -(-tc.total_steps // batch)
     total = iterations * batch
     check_replay(tc, F)

@@ -39,7 +39,7 @@ import numpy as np
 
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
-from stigmarl.deep import TORCH_THREADS, import_torch
+from stigmarl.deep import TORCH_THREADS, import_torch, iteration_steps
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep.curves import tensorboard_log
 from stigmarl.deep.rollout import sample_actions
@@ -543,7 +543,7 @@ def train_learner(
     row.learner_module().check_fits(method, config, tc)  # (before any world is made)
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = T * B * N  # agent-steps per iteration
+    batch = iteration_steps(config, tc)  # agent-steps per iteration: T x B x N
     iterations = -(-tc.total_steps // batch)
     fields_ = manifest_fields(row, seed, config, F, tc)
     net = row.learner_module().build_network(fields_)

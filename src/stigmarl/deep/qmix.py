@@ -72,7 +72,7 @@ import numpy as np
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
-from stigmarl.deep import import_torch, iql
+from stigmarl.deep import import_torch, iql, iteration_steps
 from stigmarl.deep.curves import tensorboard_log
 from stigmarl.deep.iql import (
     LOG_COLUMNS,
@@ -433,7 +433,7 @@ def train_factorised(
     M = B * N  # drones of all worlds
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = T * M  # agent-steps per iteration
+    batch = iteration_steps(config, tc)  # agent-steps per iteration: T x B x N
     iterations = -(-tc.total_steps // batch)
     total = iterations * batch
     uses_state = type(tc).mixer == "qmix"
