@@ -278,6 +278,27 @@ def test_delay_and_corruption_run_in_local_comm_and_are_refused_in_global(capsys
     assert not (tmp_path / "e").exists()
 
 
+@pytest.mark.parametrize(
+    "keys,header",
+    [
+        ("", "global comm"),
+        ("--comm local --dropout 0.2", "local comm, dropout 0.2"),
+        (
+            "--comm local --set link_model=gilbert_elliott --set ge_p_good=0.1",
+            "local comm, link_model=gilbert_elliott, ge_p_good=0.1",
+        ),
+        ("--comm local --set comm_delay=2", "local comm, dropout 0.0, comm_delay=2"),
+    ],
+)
+def test_run_and_evaluate_name_the_link_model_and_keys(capsys, tmp_path, keys, header):
+    # a Gilbert-Elliott run read "local comm, dropout 0.0", as a lossless one
+    code, out, err = _run(capsys, *argv(f"run --method frontier --preset smoke {keys}"))
+    assert code == 0 and out.startswith(f"frontier (seed 0, map 0, {header}, "), (out, err)
+    words = f"evaluate --method frontier --preset smoke --maps 1 --out {tmp_path / 'e'} {keys}"
+    code, out, err = _run(capsys, *argv(words))
+    assert code == 0 and f"(1 runs, {header}): coverage" in out, (out, err)
+
+
 def test_the_link_keys_note_comes_only_once_the_out_folder_is_accepted(capsys, tmp_path):
     full = tmp_path / "full"
     full.mkdir()

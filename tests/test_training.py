@@ -233,6 +233,10 @@ def test_mismatched_model_is_refused_with_the_difference(capsys, smoke_model, tm
     assert code == 2 and "drone count differs" in err
     code, err = _cli(capsys, *base, "--set", "comm_radius=3", "--out", str(tmp_path / "c"))
     assert code == 2 and "config hash differs" in err
+    assert err.rstrip().endswith("(comm_radius: the model has 6.0, the env 3.0)"), err
+    more = ["--set", "comm_radius=3", "--set", "max_steps=70", "--set", "sensing_radius=1"]
+    code, err = _cli(capsys, *base, *more, "--out", str(tmp_path / "d"))
+    assert err.rstrip().endswith("(comm_radius: the model has 6.0, the env 3.0, and 2 more keys)")
 
 
 def test_evaluate_cli_outputs(capsys, smoke_model, tmp_path):

@@ -242,7 +242,9 @@ def test_returned_arrays_are_not_overwritten_by_later_steps():
         ({"num_envs": -3}, "num_envs"),
         ({"num_envs": True}, "num_envs"),
         ({"num_envs": 2.0}, "num_envs"),
-        ({"num_envs": 10**7, "comm": "local"}, "num_envs"),  # beyond the memory limit
+        # beyond the memory limit (the smoke world's size: "about 0.0 MB" until it said kB)
+        ({"num_envs": 10**7, "comm": "local"}, r"num_envs: 10,000,000 worlds of about [1-9]\d* kB"),
+        ({"num_envs": 10**7}, r"num_envs: 10,000,000 worlds of about [1-9]\d* kB each"),
         ({"features": "raw"}, "features"),
         ({"seed": -1}, "seed"),
         ({"seed": True}, "seed"),

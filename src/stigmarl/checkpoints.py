@@ -129,7 +129,25 @@ class QModel:
             if have != need:
                 raise ModelError(
                     f"model: {what} differs: the model has {have!r}, the env needs {need!r}"
+                    + (config_difference(m.get("config"), config) if what == "config hash" else "")
                 )
+
+
+def config_difference(saved: Any, config: EnvConfig) -> str:
+    """`` (max_steps: the model has 60, the env 80)``: the first key behind a config hash
+    that differs from a model's saved config (``saved``, its manifest's ``config``), or ``""``
+    when the saved config cannot be read back."""
+    try:
+        model = EnvConfig.from_dict(saved)
+    except (ConfigError, TypeError, ValueError):
+        return ""
+    keys = model.hash_differences(config)
+    if not keys:
+        return ""
+    key = keys[0]
+    more = f", and {len(keys) - 1} more key{'s' if len(keys) > 2 else ''}" if len(keys) > 1 else ""
+    have, need = model.to_dict(every_key=True).get(key), config.to_dict(every_key=True).get(key)
+    return f" ({key}: the model has {have!r}, the env {need!r}{more})"
 
 
 def _compact(q: np.ndarray, touched: np.ndarray) -> dict[str, np.ndarray]:

@@ -476,10 +476,6 @@ def _write_run(out: Path, cfg: EnvConfig, rows) -> None:
     print(f"wrote {out}/config.json, metrics.json, curves.csv")
 
 
-def _dropout_text(row: dict) -> str:
-    return "" if row["comm"] == "global" else f", dropout {row['dropout']}"
-
-
 def _print_rows(rows, as_json: bool, cfg: EnvConfig) -> None:
     from stigmarl.sim.metrics import metric_names
 
@@ -489,8 +485,8 @@ def _print_rows(rows, as_json: bool, cfg: EnvConfig) -> None:
         return
     for row, _, wall in rows:
         print(
-            f"{row['method']} (seed {row['seed']}, map {row['map_index']}, {row['comm']} comm"
-            f"{_dropout_text(row)}, {wall * 1e3:.1f} ms)"
+            f"{row['method']} (seed {row['seed']}, map {row['map_index']}, "
+            f"{_comm_text(Comm(row['comm'], row['dropout']), cfg)}, {wall * 1e3:.1f} ms)"
         )
         for key in metric_names(cfg):  # (the fault models' metrics when they are on)
             v = row[key]
@@ -735,7 +731,7 @@ def _evaluate_into(args: argparse.Namespace, model, cfg: EnvConfig, n_runs: int)
     vic = [r["victims_pct"] for r in result.records]
     print(
         f"evaluated {args.method} on {args.maps} maps ({len(result.records)} runs, "
-        f"{_comm_text(args.comm)}): "
+        f"{_comm_text(args.comm, cfg)}): "
         f"coverage {sum(cov) / len(cov):.1f} %, victims {sum(vic) / len(vic):.1f} % "
         f"-> {args.out}/episodes.csv, curves.npz"
     )
@@ -957,15 +953,19 @@ def _replay_into(args: argparse.Namespace, spec, fmt: str, every: int) -> int:
     m = episode.metrics
     print(
         f"replayed {args.method} (map {spec.map_index}, run seed {spec.run_seed}, eval seed "
-        f"{spec.eval_seed}, {_comm_text(spec.comm)}): {cfg.max_steps} steps, coverage "
+        f"{spec.eval_seed}, {_comm_text(spec.comm, cfg)}): {cfg.max_steps} steps, coverage "
         f"{m['coverage_pct']:.2f} %, victims {m['victims_pct']:.1f} %; fields every {every} "
         f"steps -> {out} ({_size(out)}), {record} ({_size(record)}) in {wall:.1f} s"
     )
     return 0
 
 
-def _comm_text(comm: Comm) -> str:
-    return "global comm" if not comm.local else f"local comm, dropout {comm.dropout}"
+def _comm_text(comm: Comm, cfg: EnvConfig) -> str:
+    """``local comm, dropout 0.25``, with the link keys that are set (``link_model=distance``)."""
+    if not comm.local:
+        return "global comm"
+    text = "local comm" if cfg.link_model != "iid" else f"local comm, dropout {comm.dropout}"
+    return ", ".join([text, *(f"{k}={getattr(cfg, k)}" for k in local_comm_keys_set(cfg))])
 
 
 def _size(path: Path) -> str:

@@ -323,11 +323,20 @@ class EnvConfig:
         the :data:`METHOD_OPTIONS` and :data:`FAULT_KEYS` (they change how a method acts and
         the conditions it is evaluated under, not the world it learns in: a model is
         evaluated under any of them)."""
+        return hashlib.sha256(json.dumps(self._hashed(), sort_keys=True).encode()).hexdigest()
+
+    def _hashed(self) -> dict[str, Any]:
+        """The keys and values :meth:`config_hash` hashes."""
         d = json.loads(self.to_json())
         d.pop("map_file", None)
         for key in (*METHOD_OPTIONS, *FAULT_KEYS):
             d.pop(key, None)
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+        return d
+
+    def hash_differences(self, other: EnvConfig) -> tuple[str, ...]:
+        """The keys that make ``other``'s :meth:`config_hash` differ from this one's, sorted."""
+        a, b = self._hashed(), other._hashed()
+        return tuple(k for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k))
 
     def save_json(self, path: str | Path) -> Path:
         """Write the resolved config as JSON (atomically) and return the path."""

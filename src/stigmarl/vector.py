@@ -135,8 +135,8 @@ class VectorEnv:
         one = sum(memory_estimate(self.config, local=self.comm.local).values())
         if one * self.num_envs > MEMORY_LIMIT:
             raise ValueError(
-                f"num_envs: {self.num_envs} worlds of about {one / 1e6:.1f} MB each need more "
-                f"than the {MEMORY_LIMIT / 1e9:g} GB limit (config.MEMORY_LIMIT)"
+                f"num_envs: {self.num_envs:,} worlds of about {one / 1e3:,.0f} kB each need "
+                f"more than the {MEMORY_LIMIT / 1e9:g} GB limit (config.MEMORY_LIMIT)"
             )
         self.n_drones = self.config.n_drones
         self.n_features = self.params.obs_size

@@ -44,6 +44,7 @@ from stigmarl import __version__
 from stigmarl.checkpoints import (
     ModelError,
     _check_saved_config,
+    config_difference,
     fault_key_change,
     manifest_sha256,
     verified_manifest,
@@ -133,6 +134,7 @@ class DeepModel:
             if have != need:
                 raise ModelError(
                     f"model: {what} differs: the model has {have!r}, the env needs {need!r}"
+                    + (config_difference(m.get("config"), config) if what == "config hash" else "")
                 )
 
 

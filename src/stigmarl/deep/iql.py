@@ -148,8 +148,9 @@ class Config:
 
     def __post_init__(self) -> None:
         check_field_types(self)
-        if self.num_envs > 4096 or self.hidden > 4096:
-            raise ConfigError("num_envs and hidden: must be <= 4096")
+        for key in ("num_envs", "hidden"):
+            if getattr(self, key) > 4096:
+                raise ConfigError(f"{key}: must be <= 4096, got {getattr(self, key)}")
         for key in ("learning_rate", "max_grad_norm"):
             if getattr(self, key) <= 0:
                 raise ConfigError(f"{key}: must be > 0, got {getattr(self, key)}")
