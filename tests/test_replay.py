@@ -21,6 +21,7 @@ from stigmarl.evaluation import eval_world, evaluate
 from stigmarl.io import sha256_file
 from stigmarl.render import frame_layout
 from stigmarl.replay import (
+    FAULT_RECORD_KEYS,
     GIF_HEAT_LEVELS,
     RECORD_KEYS,
     ReplaySpec,
@@ -37,7 +38,7 @@ from stigmarl.replay import (
     write_mp4,
 )
 from stigmarl.rollout import run_episode
-from stigmarl.seeding import stream
+from stigmarl.seeding import FAULT_STREAMS, stream
 from stigmarl.training import ModelError, TrainConfig, load_model, train
 from tests.helpers import argv
 
@@ -466,6 +467,14 @@ def test_fault_replay_files_carry_the_failures_and_alarms(tmp_path, capsys) -> N
     assert main(["replay", *words[:8], "--out", str(plain)]) == 0
     assert '"failed_step"' not in plain.read_text()
     assert "failed_step" not in load_record(tmp_path / "plain.npz")
+    # the fault arrays beyond RECORD_KEYS, and the models' streams in the meta (0: eval seed)
+    assert set(rec) - set(RECORD_KEYS) - {"meta", "config", "fields_float"} <= set(
+        FAULT_RECORD_KEYS
+    )
+    streams = rec["meta"]["streams"]
+    assert streams["false_alarms"] == "stream(0, 'false_alarms', 0, 1)"
+    assert set(FAULT_STREAMS) <= set(streams)
+    assert not set(FAULT_STREAMS) & set(load_record(tmp_path / "plain.npz")["meta"]["streams"])
 
 
 def test_with_a_link_model_the_links_down_are_recorded_and_dotted(tmp_path) -> None:

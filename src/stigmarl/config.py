@@ -216,8 +216,9 @@ class EnvConfig:
     pod_range: float = 2.0
     """Exponential detection: the distance (cells) over which that probability falls by e."""
     false_alarm_rate: float = 0.0
-    """Per step, each sensed free cell without a victim raises a false detection with this
-    probability: victim pheromone is deposited there, no reward is given."""
+    """Per step and drone, each free cell without a victim in the drone's window raises a
+    false detection with this probability: victim pheromone is deposited there, no reward is
+    given (a cell in ``k`` windows can raise up to ``k``, each counted in ``false_alarms``)."""
     failure_rate: float = 0.0
     """Per step, each working drone fails with this probability (after its move)."""
     hazard_failure_prob: float = 0.0

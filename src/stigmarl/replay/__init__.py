@@ -29,6 +29,7 @@ from stigmarl.replay.html import ACTION_NAMES, write_html
 from stigmarl.replay.html import html_data as html_data
 from stigmarl.replay.html import html_text as html_text
 from stigmarl.replay.record import (
+    FAULT_RECORD_KEYS,
     RECORD_KEYS,
     load_record,
     record_path,
@@ -61,6 +62,7 @@ __all__ = [
     "FPS_LIMITS",
     "GIF_HEAT_LEVELS",
     "HTML_FIELD_BUDGET",
+    "FAULT_RECORD_KEYS",
     "RECORD_KEYS",
     "Episode",
     "ReplaySpec",

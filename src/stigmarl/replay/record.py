@@ -10,12 +10,20 @@ from typing import Any
 import numpy as np
 
 from stigmarl import __version__
-from stigmarl.config import ConfigError
+from stigmarl.config import FAULT_KEYS, ConfigError, keys_set
 from stigmarl.io import load_npz, save_npz
 from stigmarl.render import LAYER_NAMES
 from stigmarl.replay.simulate import Episode
+from stigmarl.seeding import FAULT_STREAMS
 
-__all__ = ["RECORD_KEYS", "load_record", "quantise_fields", "record_path", "save_record"]
+__all__ = [
+    "FAULT_RECORD_KEYS",
+    "RECORD_KEYS",
+    "load_record",
+    "quantise_fields",
+    "record_path",
+    "save_record",
+]
 
 RECORD_KEYS = (
     "positions",
@@ -45,7 +53,7 @@ RECORD_KEYS = (
     "meta_json",
 )
 """Arrays of the ``.npz`` episode record (see :func:`save_record`)."""
-FAULT_KEYS = ("failed_step", "alarms", "links_down", "links_delayed")
+FAULT_RECORD_KEYS = ("failed_step", "alarms", "links_down", "links_delayed")
 """Arrays a record holds only when their fault model is on (:func:`save_record`)."""
 
 _SCALAR_KEYS = (
@@ -92,6 +100,15 @@ def _meta(ep: Episode) -> dict[str, Any]:
             "map": f"stream({spec.eval_seed}, 'eval_maps', {spec.map_index})",
             "policy": f"stream({spec.eval_seed}, 'policy', {spec.run_seed}, {spec.map_index})",
             "comm": f"stream({spec.eval_seed}, 'comm', {spec.run_seed}, {spec.map_index})",
+            # the fault and sensing models' own streams, when one is on (each draws from its own)
+            **(
+                {
+                    name: f"stream({spec.eval_seed}, '{name}', {spec.run_seed}, {spec.map_index})"
+                    for name in FAULT_STREAMS
+                }
+                if keys_set(cfg, FAULT_KEYS)
+                else {}
+            ),
         },
         "layers": list(LAYER_NAMES),
         "field_scale": [float(v) for v in ep.field_max],
@@ -166,7 +183,8 @@ def save_record(ep: Episode, path: str | Path, fields_dtype: str = "uint8") -> P
     ``dropout``, ``eval_seed``, ``run_seed``, ``map_index``, ``every``) and two JSON strings,
     ``config_json`` (the resolved config) and ``meta_json`` (all of the above and the run's
     ``episodes.csv`` metrics); with drone failures on also ``failed_step (N,)`` (step each
-    drone failed, -1 never), with false alarms ``alarms (K, 3)`` ``(step, row, col)``, with a
+    drone failed, -1 never), with false alarms ``alarms (K, 3)`` ``(step, row, col)`` (each cell
+    where one was raised, once a step; the ``false_alarms`` metric counts every drone's), with a
     link model other than ``iid`` ``links_down (T+1, P) bool`` (in range, down), with message
     delay ``links_delayed (T+1, P) bool`` (up, carrying an older map). Read it
     with :func:`load_record` or ``numpy.load``.
