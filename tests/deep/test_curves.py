@@ -99,6 +99,17 @@ def test_a_resumed_run_drops_the_rows_past_its_checkpoint(tmp_path):
     assert _board(tmp_path) == _want(log)  # iteration 2 once: the resumed run's
 
 
+@pytest.mark.parametrize("learner", ["ippo", "iql", "qmix"])
+def test_a_resume_of_a_finished_run_adds_no_events_file(tmp_path, learner):
+    module = {"ippo": ippo, "iql": iql, "qmix": qmix}[learner]
+    tc = module.Config(total_steps=BATCH, checkpoint_every=1)
+    module.train(learner, 0, SMOKE, tc, tmp_path)
+    board = tmp_path / curves.TENSORBOARD_DIR
+    before = sorted(p.name for p in board.iterdir())
+    module.train(learner, 0, SMOKE, tc, tmp_path, resume=True)
+    assert sorted(p.name for p in board.iterdir()) == before and len(before) == 1
+
+
 def test_a_forced_run_starts_a_new_curve(tmp_path):
     _train(tmp_path, 2)
     _train(tmp_path, 1, force=True)

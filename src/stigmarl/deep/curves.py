@@ -53,9 +53,12 @@ class TensorBoardLog:
         self._writer.close()
 
 
-def tensorboard_log(out: Path, columns: Sequence[str], steps_done: int) -> TensorBoardLog | None:
+def tensorboard_log(
+    out: Path, columns: Sequence[str], steps_done: int, steps_total: int
+) -> TensorBoardLog | None:
     """A :class:`TensorBoardLog` of the run in ``out``, or None when ``tensorboard`` is not
-    installed (the CSV is then the only curve)."""
-    if importlib.util.find_spec("tensorboard") is None:
+    installed (the CSV is then the only curve) or no step is left to train (a resume of a
+    finished run: no new, empty events file)."""
+    if importlib.util.find_spec("tensorboard") is None or steps_done >= steps_total:
         return None
     return TensorBoardLog(out, columns, steps_done)
