@@ -587,3 +587,14 @@ def test_reproduce_verify_only_lists_damaged_jobs_and_changes_nothing(capsys, tm
     assert _tree(out) == before
     code, _, err = _run(capsys, *words, "--verify-only")
     assert code == 2 and err.startswith("stigmarl: error: --verify-only: needs --resume"), err
+
+
+def test_a_reader_that_leaves_early_is_not_an_error():
+    # `stigmarl config | head -1`: the pipe closes before the output is written
+    exe = str(Path(sys.executable).with_name("stigmarl"))
+    proc = subprocess.Popen(
+        [exe, "config", "--preset", "smoke"], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 141 and err == b""  # (128 + SIGPIPE), and nothing said

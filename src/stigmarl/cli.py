@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import tempfile
 import time
@@ -1012,10 +1013,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = _parser().parse_args(argv)
         if hasattr(args, "comm"):
             _parse_comm(args)
-        return _COMMANDS[args.command](args)
+        code = _COMMANDS[args.command](args)
+        sys.stdout.flush()  # (here: a reader gone is a BrokenPipeError caught below)
+        return code
     except KeyboardInterrupt:
         print("stigmarl: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader left (``stigmarl run | head -1``): not an error
+        # (stdout to /dev/null, so that the interpreter's flush at exit does not fail again)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # (128 + SIGPIPE, as a shell reports a command a closed pipe stopped)
     except Exception as exc:  # noqa: BLE001 - the one place every error becomes one line
         line = error_line(exc)
         if line is not None:
