@@ -67,11 +67,14 @@ class Progress:
         self._last_log = self._start  # (the first line after log_every seconds)
         self._logged = False
         self.postfix = ""
+        self._first: tuple[float, int] | None = None  # (time, done) at the first update
 
     def update(self, n: int = 1) -> None:
         """Record ``n`` more units done."""
         self.done += n
         now = time.monotonic()
+        if self._first is None:
+            self._first = (now, self.done)
         if self.enabled:
             if now - self._last_draw >= 0.1 or self.done >= self.total:
                 self._last_draw = now
@@ -81,8 +84,13 @@ class Progress:
             self._log(now)
 
     def rate(self) -> float:
-        """Units per second since the start (of this process's share of the work)."""
-        elapsed = time.monotonic() - self._start
+        """Units per second of this process's share of the work: from the first update on
+        once there is a later one (the set-up before the first unit, such as compiling the
+        kernels or building the worlds, is not the work's pace), else since the start."""
+        now = time.monotonic()
+        if self._first is not None and self.done > self._first[1] and now > self._first[0]:
+            return (self.done - self._first[1]) / (now - self._first[0])
+        elapsed = now - self._start
         return (self.done - self._start_done) / elapsed if elapsed > 0 else 0.0
 
     def _rate_and_eta(self) -> tuple[str, str]:
