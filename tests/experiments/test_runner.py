@@ -190,6 +190,12 @@ def test_a_tampered_evaluation_output_is_run_again(tiny, tiny_jobs, tiny_run, ru
     wall = info["wall_time"]
     assert wall["calls"] == 2 and wall["all_calls_seconds"] == sum(calls)
     assert calls[1] == wall["total_seconds"] and "jobs_untimed" not in wall
+    # the jobs' times by kind over both calls (the evaluation phase: this call's one job)
+    by_kind = {"train": 0.0, "eval": 0.0}
+    for j in tiny_jobs.values():
+        by_kind[j.kind] += info["job_seconds"][j.label]
+    assert wall["train_job_seconds"] == by_kind["train"] > 0
+    assert wall["evaluate_job_seconds"] == by_kind["eval"] > info["job_seconds"][job.label]
 
 
 def test_a_tampered_model_is_trained_again_with_its_evaluations(

@@ -545,6 +545,10 @@ def reproduce(
 
     def assemble(run: JobRun) -> None:
         phases.update(run.phases)
+        # every finished job's time by kind, over every call (worker-seconds: a resumed run's
+        # phases above are its last call's)
+        for kind, name in (("train", "train_job_seconds"), ("eval", "evaluate_job_seconds")):
+            phases[name] = sum(run.times.jobs.get(j.key, 0.0) for j in jobs if j.kind == kind)
         run.times.record()
         phases.update(run.times.summary())  # (the report's: up to the analysis)
         t0 = time.perf_counter()
