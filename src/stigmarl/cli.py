@@ -611,6 +611,9 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
     )
     from stigmarl.deep import iteration_steps
 
+    check = getattr(learner, "check_fits", None)
+    if check is not None:  # (a run over the memory limits: its one line, before any note)
+        check(row.name, cfg, tc)
     batch = iteration_steps(cfg, tc)
     total = -(-tc.total_steps // batch) * batch
     if total != tc.total_steps:

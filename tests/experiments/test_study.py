@@ -264,7 +264,6 @@ def test_dry_run_calibrates_each_job_in_the_world_and_comm_it_runs_in(tmp_path: 
 @pytest.mark.parametrize(
     ("comm", "grid"),
     [
-        ("", "comm_delay = [2, 0]"),
         ('comm = [{ comm = "local", dropout = 0.0 }]\n', "comm_delay = [2, 0]"),
         ("", "failure_schedule = [[[55, 0]], []]"),  # (past the calibration's 50 steps)
         ('comm = [{ comm = "local", dropout = 0.0 }]\n', "comm_delay = [0, 55]"),  # (too)
@@ -273,9 +272,10 @@ def test_dry_run_calibrates_each_job_in_the_world_and_comm_it_runs_in(tmp_path: 
 def test_dry_run_of_a_study_with_fault_keys_runs_its_calibration(
     tmp_path, capsys, comm, grid
 ) -> None:
-    # a delay on a global-comm study is accepted with a note, and it applies to a local-comm
-    # one; so are their dry runs (they failed: the calibration ran the delay in global comm,
-    # and kept a failure at step 55 of a 60-step world in its 50-step episodes)
+    # a delay applies to a local-comm study (a study without one refuses it:
+    # test_a_study_without_local_comm_refuses_link_keys); its dry run, and that of a failure
+    # at step 55, work (they failed: the calibration ran the delay in global comm, and kept a
+    # failure at step 55 of a 60-step world in its 50-step episodes)
     path = tmp_path / "faults.toml"
     path.write_text(
         'preset = "smoke"\nmethods = ["random", "hybrid"]\nreference = "random"\n'
