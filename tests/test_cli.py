@@ -356,6 +356,11 @@ def test_a_study_without_local_comm_refuses_link_keys(capsys, tmp_path):
         ("train --method hybrid --set battery_bins=1000000000000 --out {out}", "battery_bins: "),
         ("reproduce --set eval_seed=true --out {out}", "eval_seed: "),
         ("reproduce --set dropouts=[true,false] --out {out}", "dropouts: "),
+        (
+            "reproduce --preset smoke --set dropouts=[] --set comm_delay=1 --out {out}",
+            "comm_delay: needs the local-comm runs of a dropout sweep",
+        ),
+        ("reproduce --preset deep-quick --set map_corruption=0.1 --out {out}", "map_corruption: "),
         ("replay --method random --fps inf --out {out}/r.mp4", "--fps: must be a finite"),
         (
             "evaluate --method random --preset smoke --maps 100000 --seeds 1000 --out {out}",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 
+import pytest
+
 from stigmarl.progress import Progress, _rate
 
 
@@ -63,11 +65,15 @@ def test_resumed_work_counts_from_the_initial_value():
     assert bar.rate() > 0
 
 
-def test_the_rate_leaves_out_the_set_up_before_the_first_unit(monkeypatch):
-    clock = iter([0.0, 100.0, 100.0, 101.0, 101.0, 102.0, 102.0])  # 100 s of set-up
+@pytest.mark.parametrize("from_first,rate", [(True, 4.0), (False, 5 / 101)])
+def test_from_first_the_rate_leaves_out_the_set_up_before_the_first_unit(
+    monkeypatch, from_first, rate
+):
+    clock = iter([0.0, 100.0, 100.0, 101.0, 101.0])  # 100 s of set-up
     monkeypatch.setattr("stigmarl.progress.time.monotonic", lambda: next(clock))
-    bar = Progress(10, "train ippo", unit="agent-step", stream=io.StringIO(), enabled=False)
+    out = io.StringIO()
+    bar = Progress(10, "train", stream=out, enabled=False, from_first=from_first)
     bar.update(1)  # at 100 s: the first unit (one unit in 100 s so far)
     assert bar.rate() == 1 / 100
-    bar.update(4)  # at 101 s: 4 more units in 1 s
-    assert bar.rate() == 4.0
+    bar.update(4)  # at 101 s: 4 more units in 1 s (jobs of parallel workers: not from_first)
+    assert bar.rate() == rate

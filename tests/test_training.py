@@ -209,8 +209,8 @@ def test_resume_with_other_settings_is_refused(capsys, tmp_path):
     before = _files(out)
     code, err = _cli(capsys, *base, "--resume", "--set", "learning_rate=0.5")
     assert code == 2 and "learning_rate differs" in err
-    code, err = _cli(capsys, *base, "--resume", "--set", "n_drones=2")
-    assert code == 2 and "config hash differs" in err
+    code, err = _cli(capsys, *base, "--resume", "--set", "n_drones=2")  # (the key behind the hash)
+    assert code == 2 and "n_drones differs from the checkpoint (checkpoint 3, now 2)" in err
     # the fault keys, which the config hash leaves out, too (and config.json is kept)
     code, err = _cli(capsys, *base, "--resume", "--set", "detection_model=exponential")
     assert code == 2 and "detection_model differs" in err

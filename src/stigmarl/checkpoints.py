@@ -133,20 +133,27 @@ class QModel:
                 )
 
 
-def config_difference(saved: Any, config: EnvConfig) -> str:
-    """`` (max_steps: the model has 60, the env 80)``: the first key behind a config hash
-    that differs from a model's saved config (``saved``, its manifest's ``config``), or ``""``
-    when the saved config cannot be read back."""
+def config_key_changes(saved: Any, config: EnvConfig) -> list[tuple[str, Any, Any]]:
+    """``(key, saved value, value now)`` of each key behind a config hash that differs from a
+    model's saved config (``saved``, its manifest's ``config``), sorted by key; empty when the
+    saved config cannot be read back."""
     try:
         model = EnvConfig.from_dict(saved)
     except (ConfigError, TypeError, ValueError):
+        return []
+    was, now = model.to_dict(every_key=True), config.to_dict(every_key=True)
+    return [(k, was.get(k), now.get(k)) for k in model.hash_differences(config)]
+
+
+def config_difference(saved: Any, config: EnvConfig) -> str:
+    """`` (max_steps: the model has 60, the env 80)``: the first of
+    :func:`config_key_changes`, or ``""``."""
+    changes = config_key_changes(saved, config)
+    if not changes:
         return ""
-    keys = model.hash_differences(config)
-    if not keys:
-        return ""
-    key = keys[0]
-    more = f", and {len(keys) - 1} more key{'s' if len(keys) > 2 else ''}" if len(keys) > 1 else ""
-    have, need = model.to_dict(every_key=True).get(key), config.to_dict(every_key=True).get(key)
+    key, have, need = changes[0]
+    n = len(changes) - 1
+    more = f", and {n} more key{'s' if n > 1 else ''}" if n else ""
     return f" ({key}: the model has {have!r}, the env {need!r}{more})"
 
 
@@ -460,6 +467,8 @@ def _check_resume(
     checks = [
         ("method", manifest["method"], method),
         ("seed", manifest["seed"], seed),
+        # (the first key behind a changed hash, where the saved config names it)
+        *config_key_changes(manifest["config"], cfg)[:1],
         ("config hash", manifest["config_hash"], cfg.config_hash()),
         ("table count", manifest["n_tables"], n_tables),
         ("state count", manifest["n_states"], n_states(cfg, _features(method))),

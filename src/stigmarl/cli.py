@@ -526,7 +526,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     # a resumed run keeps its own recorded settings (total included) unless given here
     tc = resume_config(args.out, train_values) if args.resume else TrainConfig(**train_values)
     check_fits(cfg, q_tables=1 if tc.q_sharing == "shared" else cfg.n_drones)
-    bar = Progress(tc.episodes, f"train {args.method} seed {args.seed}", unit="ep")
+    bar = Progress(tc.episodes, f"train {args.method} seed {args.seed}", unit="ep", from_first=True)
 
     def on_episode(e: int, row: tuple) -> None:
         if bar.done == 0 and e > 0:
@@ -611,21 +611,19 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
     )
     from stigmarl.deep import iteration_steps
 
-    check = getattr(learner, "check_fits", None)
-    if check is not None:  # (a run over the memory limits: its one line, before any note)
-        check(row.name, cfg, tc)
-    batch = iteration_steps(cfg, tc)
-    total = -(-tc.total_steps // batch) * batch
-    if total != tc.total_steps:
-        print(
-            f"stigmarl: note: total_steps {tc.total_steps:,} rounded up to {total:,} "
-            f"agent-steps: a run trains whole iterations of {batch:,} (max_steps x num_envs x "
-            f"n_drones = {cfg.max_steps} x {tc.num_envs} x {cfg.n_drones})",
-            file=sys.stderr,
-        )
-    bar = Progress(total, f"train {row.name} seed {args.seed}", unit="agent-step")
+    batch = iteration_steps(cfg, tc.num_envs)
+    bar = Progress(
+        tc.total_steps, f"train {row.name} seed {args.seed}", unit="agent-step", from_first=True
+    )
 
     def on_iteration(done: int, total: int, log_row: tuple) -> None:
+        if log_row[0] == 1 and total != tc.total_steps:  # (the run's start, once it is under way)
+            print(
+                f"stigmarl: note: total_steps {tc.total_steps:,} rounded up to {total:,} "
+                f"agent-steps: a run trains whole iterations of {batch:,} (max_steps x "
+                f"num_envs x n_drones = {cfg.max_steps} x {tc.num_envs} x {cfg.n_drones})",
+                file=sys.stderr,
+            )
         if bar.done == 0:  # the first iteration of this process (resumed: later)
             bar.total = total
             bar.done = bar._start_done = done - (log_row[1] // log_row[0])
@@ -717,7 +715,7 @@ def _evaluate_into(args: argparse.Namespace, model, cfg: EnvConfig, n_runs: int)
     from stigmarl.evaluation import evaluate
     from stigmarl.progress import Progress
 
-    bar = Progress(n_runs, f"evaluate {args.method}", unit="run")
+    bar = Progress(n_runs, f"evaluate {args.method}", unit="run", from_first=True)
     result = evaluate(
         args.method,
         cfg,
@@ -1005,6 +1003,20 @@ _COMMANDS = {
 }
 
 
+def _reader_gone() -> bool:
+    """Whether stdout is a pipe whose reader has closed it (``poll`` reports an error on its
+    write end); False for a stdout without a file descriptor."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(events & select.POLLERR for _, events in poller.poll(0))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``stigmarl`` command; returns the exit code.
 
@@ -1022,11 +1034,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("stigmarl: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # the reader left (``stigmarl run | head -1``): not an error
-        # (stdout to /dev/null, so that the interpreter's flush at exit does not fail again)
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 141  # (128 + SIGPIPE, as a shell reports a command a closed pipe stopped)
     except Exception as exc:  # noqa: BLE001 - the one place every error becomes one line
+        if isinstance(exc, BrokenPipeError) and _reader_gone():
+            # the reader of stdout left (``stigmarl run | head -1``): not an error; stdout to
+            # /dev/null, so that the interpreter's flush at exit does not fail again
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141  # (128 + SIGPIPE, as a shell reports a command a closed pipe stopped)
         line = error_line(exc)
         if line is not None:
             print(f"stigmarl: error: {line}", file=sys.stderr)

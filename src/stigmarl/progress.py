@@ -51,6 +51,7 @@ class Progress:
         enabled: bool | None = None,
         initial: int = 0,
         log_every: float | None = None,
+        from_first: bool = False,
     ) -> None:
         self.total = max(0, int(total))
         self.desc = desc
@@ -67,6 +68,7 @@ class Progress:
         self._last_log = self._start  # (the first line after log_every seconds)
         self._logged = False
         self.postfix = ""
+        self.from_first = from_first
         self._first: tuple[float, int] | None = None  # (time, done) at the first update
 
     def update(self, n: int = 1) -> None:
@@ -84,12 +86,15 @@ class Progress:
             self._log(now)
 
     def rate(self) -> float:
-        """Units per second of this process's share of the work: from the first update on
-        once there is a later one (the set-up before the first unit, such as compiling the
-        kernels or building the worlds, is not the work's pace), else since the start."""
+        """Units per second of this process's share of the work since the start; with
+        ``from_first``, from the first update on once there is a later one (for work whose
+        first unit carries a set-up that is not its pace, such as compiling the kernels and
+        building the worlds of a training; not for work done in parallel, whose first units
+        end together)."""
         now = time.monotonic()
-        if self._first is not None and self.done > self._first[1] and now > self._first[0]:
-            return (self.done - self._first[1]) / (now - self._first[0])
+        first = self._first if self.from_first else None
+        if first is not None and self.done > first[1] and now > first[0]:
+            return (self.done - first[1]) / (now - first[0])
         elapsed = now - self._start
         return (self.done - self._start_done) / elapsed if elapsed > 0 else 0.0
 

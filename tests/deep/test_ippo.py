@@ -211,6 +211,22 @@ def test_cli_resume_builds_on_the_runs_own_config(tmp_path, capsys):
     assert "2,880 agent-steps in 1 iteration (resumed at iteration 1)" in capsys.readouterr()[0]
 
 
+def test_a_model_or_resume_on_another_config_names_the_key(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    assert main([*"train --method ippo --preset smoke --steps 2880 --out".split(), run]) == 0
+    capsys.readouterr()
+    words = f"evaluate --method ippo --model {run} --set comm_radius=3 --out {tmp_path / 'e'}"
+    assert main(words.split()) == 2
+    err = capsys.readouterr().err
+    assert err.rstrip().endswith("(comm_radius: the model has 6.0, the env 3.0)"), err
+    words = f"train --method ippo --steps 2880 --resume --set comm_radius=3 --out {run}"
+    assert main(words.split()) == 2
+    assert capsys.readouterr().err == (
+        "stigmarl: error: --resume: comm_radius differs from the checkpoint (checkpoint 6.0, "
+        "now 3.0)\n"
+    )
+
+
 def test_cli_says_when_it_rounds_the_steps_up_to_whole_iterations(tmp_path, capsys):
     # 4 smoke worlds: iterations of 60 x 4 x 3 = 720 agent-steps
     words = "train --method ippo --preset smoke --set num_envs=4 --out"

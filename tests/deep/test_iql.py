@@ -18,6 +18,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
+from safetensors.torch import save  # noqa: E402
 
 from stigmarl.checkpoints import ModelError  # noqa: E402
 from stigmarl.cli import main  # noqa: E402
@@ -258,6 +259,32 @@ def test_replay_re_simulates_the_evaluation_run(tmp_path):
     episode = rp.simulate(spec)
     for key in ("coverage_pct", "victims_pct", "collisions", "team_return"):
         assert episode.metrics[key] == record[key], key
+
+
+@pytest.mark.parametrize(
+    "name,value,needle",
+    [
+        ("train.replay.drone", 99, "train.replay.drone holds 99, outside 0..2"),
+        ("train.replay.action", -1, "train.replay.action holds -1, outside 0..4"),
+    ],
+)
+def test_a_re_signed_replay_out_of_range_is_refused(tmp_path, name, value, needle):
+    def stop_after_three(done, total, row):
+        if row[0] == 3:
+            raise Stop
+
+    run = tmp_path / "run"
+    with pytest.raises(Stop):  # an unfinished run: 2 of 4 iterations checkpointed
+        _train(run, iterations=4, on_iteration=stop_after_three)
+    manifest = json.loads((run / "manifest.json").read_text())
+    tensors = ckpt.read_tensors(run, manifest)
+    tensors[name].view(-1)[0] = value
+    data = save(tensors)
+    (run / manifest["model_file"]).write_bytes(data)
+    sha = ckpt.hashlib.sha256(data).hexdigest()
+    _rewrite_manifest(run, file_sha256={**manifest["file_sha256"], "model": sha})
+    with pytest.raises(ModelError, match=needle):
+        _train(run, iterations=4, resume=True)
 
 
 def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):

@@ -194,8 +194,9 @@ def test_a_tampered_evaluation_output_is_run_again(tiny, tiny_jobs, tiny_run, ru
     by_kind = {"train": 0.0, "eval": 0.0}
     for j in tiny_jobs.values():
         by_kind[j.kind] += info["job_seconds"][j.label]
-    assert wall["train_job_seconds"] == by_kind["train"] > 0
-    assert wall["evaluate_job_seconds"] == by_kind["eval"] > info["job_seconds"][job.label]
+    assert wall["train_job_seconds"] == pytest.approx(by_kind["train"]) and by_kind["train"] > 0
+    assert wall["evaluate_job_seconds"] == pytest.approx(by_kind["eval"])
+    assert by_kind["eval"] > info["job_seconds"][job.label]
 
 
 def test_a_tampered_model_is_trained_again_with_its_evaluations(

@@ -309,18 +309,21 @@ def test_a_list_valued_factor_beside_another_gets_its_figures(tmp_path: Path) ->
     path = tmp_path / "schedules.toml"
     path.write_text(
         'preset = "smoke"\nmethods = ["frontier"]\nreference = "frontier"\nseeds = 1\n'
-        "maps = 1\n[base]\nhazard_failure_prob = 0.5\n"
+        "maps = 1\n[base]\nhazard_failure_prob = 0.5\nfalse_alarm_rate = 0.05\n"
         "[grid]\nfailure_schedule = [[], [[10, 0]]]\nfalse_alarm_rate = [0.0, 0.01]\n"
     )
     out = tmp_path / "out"
     assert main(["study", str(path), "--out", str(out), "--workers", "1"]) == 0
-    # the [base] keys are named: config_hash (in the metadata) leaves the fault keys out
+    # the [base] keys are named (config_hash, in the metadata, leaves the fault keys out),
+    # but not one the grid sets
     assert (
         "Every condition sets ([base]): `hazard_failure_prob = 0.5`."
         in (out / "report.md").read_text()
     )
     for name in ("by_failure_schedule", "by_false_alarm_rate", "heatmap_coverage_pct"):
         assert (out / "figures" / f"{name}.png").is_file()
+    wall = json.loads((out / "run_info.json").read_text())["wall_time"]  # (jobs by kind)
+    assert wall["train_job_seconds"] == 0.0 and wall["evaluate_job_seconds"] > 0
 
 
 def test_out_holding_another_study_is_refused(quick_run: Path, tmp_path: Path, capsys) -> None:

@@ -361,8 +361,8 @@ def _blocks(study, summary, comparisons, figs, meta, paper=None) -> list[Block]:
             "and the stratified-bootstrap CI of the mean difference."
         ),
         *(
-            [Para(f"Every condition sets ([base]): {_base_text(study.spec['base'])}.")]
-            if study.spec.get("base")
+            [Para(f"Every condition sets ([base]): {_base_text(kept)}.")]
+            if (kept := {k: v for k, v in study.spec["base"].items() if k not in study.factors})
             else []
         ),
         Heading("Conditions"),
@@ -441,7 +441,8 @@ def _blocks(study, summary, comparisons, figs, meta, paper=None) -> list[Block]:
 
 
 def _base_text(base: Mapping[str, Any]) -> str:
-    """``[base]``'s keys as Markdown code spans ``key = value`` (JSON values), in order."""
+    """``[base]``'s keys (those no condition sets) as Markdown code spans ``key = value``
+    (JSON values), in order."""
     return ", ".join(f"`{k} = {json.dumps(v)}`" for k, v in base.items())
 
 

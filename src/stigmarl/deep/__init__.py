@@ -109,8 +109,8 @@ def fit_memory_defaults(
     return train_config, lowered
 
 
-def iteration_steps(config: Any, train_config: Any) -> int:
-    """Agent-steps of one training iteration of every built-in learner: one episode of each
-    of the ``num_envs`` worlds, ``max_steps x num_envs x n_drones``. A run trains whole
-    iterations, ``total_steps`` rounded up to a multiple of this."""
-    return config.max_steps * train_config.num_envs * config.n_drones
+def iteration_steps(config: Any, num_envs: int) -> int:
+    """Agent-steps of one training iteration of every built-in learner on the env ``config``:
+    one episode of each of the ``num_envs`` worlds, ``max_steps x num_envs x n_drones``. A run
+    trains whole iterations, ``total_steps`` rounded up to a multiple of this."""
+    return config.max_steps * num_envs * config.n_drones

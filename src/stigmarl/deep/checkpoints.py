@@ -45,6 +45,7 @@ from stigmarl.checkpoints import (
     ModelError,
     _check_saved_config,
     config_difference,
+    config_key_changes,
     fault_key_change,
     manifest_sha256,
     verified_manifest,
@@ -426,6 +427,10 @@ def _differences(manifest: dict[str, Any], fields: dict[str, Any]):  # noqa: ANN
         if key == "train_config" and was != now:  # name the first key that differs
             key = next(k for k in sorted({*was, *now}) if was.get(k) != now.get(k))
             was, now = was.get(key), now.get(key)
+        if key == "config_hash" and was != now:  # the first key behind it, where named
+            yield from config_key_changes(
+                manifest["config"], EnvConfig.from_dict(fields["config"])
+            )[:1]
         if was != now:
             yield key, was, now
     changed = fault_key_change(manifest["config"], fields["config"])

@@ -335,7 +335,7 @@ def train(
     M = B * N  # drones of all worlds: the rows of a vector step, world-major
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = iteration_steps(config, tc)  # agent-steps per iteration: T x B x N
+    batch = iteration_steps(config, tc.num_envs)  # agent-steps per iteration: T x B x N
     iterations = -(-tc.total_steps // batch)
     total = iterations * batch
     check_replay(tc, F)

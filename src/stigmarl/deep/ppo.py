@@ -544,7 +544,7 @@ def train_learner(
     row.learner_module().check_fits(method, config, tc)  # (before any world is made)
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = iteration_steps(config, tc)  # agent-steps per iteration: T x B x N
+    batch = iteration_steps(config, tc.num_envs)  # agent-steps per iteration: T x B x N
     iterations = -(-tc.total_steps // batch)
     fields_ = manifest_fields(row, seed, config, F, tc)
     net = row.learner_module().build_network(fields_)

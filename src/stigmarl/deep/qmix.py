@@ -433,7 +433,7 @@ def train_factorised(
     M = B * N  # drones of all worlds
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = iteration_steps(config, tc)  # agent-steps per iteration: T x B x N
+    batch = iteration_steps(config, tc.num_envs)  # agent-steps per iteration: T x B x N
     iterations = -(-tc.total_steps // batch)
     total = iterations * batch
     uses_state = type(tc).mixer == "qmix"

@@ -28,6 +28,7 @@ from stigmarl.config import (
     EnvConfig,
     check_fits,
     load_config,
+    local_comm_keys_set,
     parse_overrides,
     without_faults,
 )
@@ -275,6 +276,12 @@ def resolve_protocol(
         raise ConfigError(
             f"dropouts: read by link_model = 'iid' only (link_model is {env.link_model!r}); "
             "set dropouts = [0.0]"
+        )
+    links = local_comm_keys_set(env)
+    if links and not (protocol.dropouts and protocol.dropout_methods):
+        raise ConfigError(
+            f"{links[0]}: needs the local-comm runs of a dropout sweep (dropouts and "
+            "dropout_methods); this protocol runs global comm only, where no link can fail"
         )
     train_vals["episodes"] = protocol.episodes
     train = TrainConfig(**train_vals)

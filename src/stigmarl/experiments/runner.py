@@ -359,7 +359,9 @@ class JobRun:
     damaged: list[Damaged]
     """Finished jobs found unusable, in job order (see :class:`ReproduceResult`)."""
     phases: dict[str, float]
-    """``train_seconds`` and ``evaluate_seconds``: when the last job of each kind finished."""
+    """``train_seconds`` and ``evaluate_seconds``: when the last job of each kind finished in
+    this call; ``train_job_seconds`` and ``evaluate_job_seconds``: the finished jobs' times
+    of each kind over every call, summed."""
     times: WallTimes
     """Wall time of each finished job (by key) and of each call, this one's last (its
     ``started``: ``time.perf_counter()`` at the start of the run)."""
@@ -545,10 +547,6 @@ def reproduce(
 
     def assemble(run: JobRun) -> None:
         phases.update(run.phases)
-        # every finished job's time by kind, over every call (worker-seconds: a resumed run's
-        # phases above are its last call's)
-        for kind, name in (("train", "train_job_seconds"), ("eval", "evaluate_job_seconds")):
-            phases[name] = sum(run.times.jobs.get(j.key, 0.0) for j in jobs if j.kind == kind)
         run.times.record()
         phases.update(run.times.summary())  # (the report's: up to the analysis)
         t0 = time.perf_counter()
@@ -628,6 +626,10 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         "train_seconds": phase_end.get("train", 0.0),
         "evaluate_seconds": phase_end.get("eval", 0.0),
     }
+    # every finished job's time by kind, over every call (worker-seconds: a resumed run's
+    # phases above are its last call's)
+    for kind, name in (("train", "train_job_seconds"), ("eval", "evaluate_job_seconds")):
+        phases[name] = sum(times.jobs.get(j.key, 0.0) for j in jobs if j.kind == kind)
     return JobRun(jobs, status, reused, failed, damaged, phases, times)
 
 

@@ -78,6 +78,7 @@ from stigmarl.config import (
     without_faults,
 )
 from stigmarl.config import resolve_config as resolve_env
+from stigmarl.deep import iteration_steps
 from stigmarl.evaluation import RECORD_COLUMNS
 from stigmarl.experiments.protocol import (
     MAX_DEEP_STEPS,
@@ -627,7 +628,7 @@ def job_episodes(job: Job, env: EnvConfig) -> int:
     if not get_method(job.method).deep:
         return hyper["episodes"]
     worlds = hyper["num_envs"]
-    iterations = -(-hyper["total_steps"] // (env.max_steps * worlds * env.n_drones))
+    iterations = -(-hyper["total_steps"] // iteration_steps(env, worlds))
     return iterations * worlds
 
 
@@ -786,7 +787,7 @@ def _episode_seconds(
         world = without_faults(short)
         if deep is not None:
             learner = row.learner_module()
-            steps = units * world.max_steps * deep["num_envs"] * world.n_drones
+            steps = units * iteration_steps(world, deep["num_envs"])
             starts = {"learning_starts": 1} if "learning_starts" in deep else {}
             config = learner.Config(**{**deep, **starts, "total_steps": steps})
             learner.train(method, 0, world, config, folder, force=True)

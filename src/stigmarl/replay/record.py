@@ -10,11 +10,12 @@ from typing import Any
 import numpy as np
 
 from stigmarl import __version__
-from stigmarl.config import FAULT_KEYS, ConfigError, keys_set
+from stigmarl.config import ConfigError
 from stigmarl.io import load_npz, save_npz
 from stigmarl.render import LAYER_NAMES
 from stigmarl.replay.simulate import Episode
 from stigmarl.seeding import FAULT_STREAMS
+from stigmarl.sim.metrics import draws_faults
 
 __all__ = [
     "FAULT_RECORD_KEYS",
@@ -100,13 +101,13 @@ def _meta(ep: Episode) -> dict[str, Any]:
             "map": f"stream({spec.eval_seed}, 'eval_maps', {spec.map_index})",
             "policy": f"stream({spec.eval_seed}, 'policy', {spec.run_seed}, {spec.map_index})",
             "comm": f"stream({spec.eval_seed}, 'comm', {spec.run_seed}, {spec.map_index})",
-            # the fault and sensing models' own streams, when one is on (each draws from its own)
+            # the fault and sensing models' own streams, when one draws (each from its own)
             **(
                 {
                     name: f"stream({spec.eval_seed}, '{name}', {spec.run_seed}, {spec.map_index})"
                     for name in FAULT_STREAMS
                 }
-                if keys_set(cfg, FAULT_KEYS)
+                if draws_faults(cfg)
                 else {}
             ),
         },

@@ -163,8 +163,8 @@ def _sense(st: State, p: KernelParams, t: int, dst: np.ndarray, direct: np.ndarr
 
     A failed drone senses nothing. With exponential detection a victim unseen at the start
     of the step is seen only after a successful detection draw; with false alarms each free
-    cell without a victim may raise one (a victim deposit there, ``alarm_step`` and the
-    ``false_alarms`` statistic), one draw per such cell.
+    cell without a victim of the drone's window may raise one (a victim deposit there,
+    ``alarm_step`` and the ``false_alarms`` statistic), one draw per such cell and drone.
     """
     kinds = st.kinds
     victim_at = st.victim_at
