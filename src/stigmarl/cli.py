@@ -171,7 +171,7 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     tr.add_argument("--force", action="store_true", help="start over in a non-empty --out")
 
-    ev = sub.add_parser("evaluate", help="greedy evaluation on the evaluation maps (SPEC §10)")
+    ev = sub.add_parser("evaluate", help="evaluation on the evaluation maps (SPEC §10)")
     ev.add_argument("--method", required=True, help=", ".join(METHODS))
     ev.add_argument("--model", type=Path, help="trained model folder (learned methods)")
     ev.add_argument(
@@ -299,8 +299,15 @@ def _parser() -> argparse.ArgumentParser:
 
     mp = sub.add_parser("map", help="print a generated (or the configured) map as text")
     _add_config_args(mp)
-    mp.add_argument("--seed", type=_int_flag("--seed"), default=0)
-    mp.add_argument("--map-index", type=_int_flag("--map-index"), default=0)
+    mp.add_argument(
+        "--seed", type=_int_flag("--seed"), default=0, help="evaluation root seed (default 0)"
+    )
+    mp.add_argument(
+        "--map-index",
+        type=_int_flag("--map-index"),
+        default=0,
+        help="which evaluation map of that seed (default 0)",
+    )
     return p
 
 

@@ -208,7 +208,7 @@ states before and after)."""
 
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {},
-    # same structure, fewer seeds/episodes/maps: about a minute on two cores
+    # same structure, fewer seeds/episodes/maps: about 20 s on two cores
     "quick": {"seeds": 2, "episodes": 300, "maps": 10},
     # seconds; used by the tests
     "smoke": {

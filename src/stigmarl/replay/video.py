@@ -86,8 +86,8 @@ def check_replay_size(
             need += kept * lay.width * lay.height
     if need > MAX_REPLAY_BYTES:
         raise ValueError(
-            f"--every: keeping {kept:_} of {steps:_} steps needs {need / 1e9:.1f} GB "
-            f"(limit {MAX_REPLAY_BYTES / 1e9:.1f} GB); use a larger --every"
+            f"--every: keeping {kept:_} of {steps:_} steps needs {need / 2**30:.1f} GiB "
+            f"(limit {MAX_REPLAY_BYTES / 2**30:.1f} GiB); use a larger --every"
         )
 
 
