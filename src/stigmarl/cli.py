@@ -1012,12 +1012,14 @@ _COMMANDS = {
 
 def _reader_gone() -> bool:
     """Whether stdout is a pipe whose reader has closed it (``poll`` reports an error on its
-    write end); False for a stdout without a file descriptor."""
+    write end); False for a stdout without a file descriptor, or without ``poll`` (Windows)."""
     import select
 
     try:
         fd = sys.stdout.fileno()
     except (AttributeError, ValueError, OSError):
+        return False
+    if not hasattr(select, "poll"):
         return False
     poller = select.poll()
     poller.register(fd, select.POLLOUT)
