@@ -300,7 +300,7 @@ def _parser() -> argparse.ArgumentParser:
     mp = sub.add_parser("map", help="print a generated (or the configured) map as text")
     _add_config_args(mp)
     mp.add_argument(
-        "--seed", type=_int_flag("--seed"), default=0, help="evaluation root seed (default 0)"
+        "--seed", type=_int_flag("--seed"), default=0, help="root seed of the evaluation (0)"
     )
     mp.add_argument(
         "--map-index",
