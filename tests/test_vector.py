@@ -12,6 +12,7 @@ from stigmarl.seeding import stream
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import HAZARD, OBSTACLE, generate_world
 from stigmarl.sim.params import FEATURE_SETS
+from stigmarl.threads import max_threads
 from stigmarl.vector import VectorEnv, vector_env, world_seeds
 
 COMMS = [Comm("global"), Comm("local", 0.35)]
@@ -253,6 +254,10 @@ def test_returned_arrays_are_not_overwritten_by_later_steps():
         ({"dropout": 0.2}, "dropout"),  # global comm has no links
         ({"comm": "local", "dropout": 1.5}, "dropout"),
         ({"config": 3}, "config"),
+        ({"threads": 0}, r"threads: expected an integer in 1\.\.\d+"),
+        ({"threads": 2.0}, "threads"),
+        ({"threads": True}, "threads"),
+        ({"threads": 10**6}, "threads"),
     ],
 )
 def test_bad_arguments_are_refused_naming_the_argument(kwargs, message):
@@ -302,6 +307,53 @@ def test_vector_env_takes_a_comm_value_and_a_config():
     assert isinstance(env, VectorEnv) and env.comm == Comm("local", 0.25)
     assert env.config is cfg and env.features == "hybrid"
     assert vector_env("smoke").num_envs == 1
+
+
+# ---------------------------------------------------------------------- threads
+two_threads = pytest.mark.skipif(max_threads() < 2, reason="one numba thread here")
+
+
+@two_threads
+@pytest.mark.parametrize("comm", COMMS, ids=COMM_IDS)
+def test_worlds_stepped_on_two_threads_are_pettingzoo_envs(comm):
+    cfg = preset("smoke")
+    vec = vector_env(cfg, num_envs=5, comm=comm, seed=7, threads=2)
+    assert vec.threads == 2
+    _assert_worlds_are_pettingzoo_envs(vec, cfg.max_steps + 3, plan_seed=1)
+
+
+@two_threads
+@pytest.mark.parametrize("features", ["hybrid", "patch"])
+def test_two_threads_give_the_bits_of_one_with_every_fault_model(features):
+    cfg = preset("smoke").replace(
+        comm_delay=1,
+        comm_delay_jitter=1,
+        map_corruption=0.02,
+        detection_model="exponential",
+        false_alarm_rate=0.02,
+        failure_rate=0.01,
+    )
+    plan = _plan(6, cfg.max_steps + 4, 7, cfg.n_drones)
+    runs = [
+        _trajectory(vector_env(cfg, 7, features, "local", 0.3, seed=2, threads=k), plan)
+        for k in (1, 2)
+    ]
+    assert all(np.array_equal(x, y) for x, y in zip(*runs, strict=True))
+
+
+def _threaded_run(_):  # (module level: a pool's worker imports it)
+    cfg = preset("smoke")
+    return _trajectory(vector_env(cfg, 3, seed=5, threads=2), _plan(4, 12, 3, cfg.n_drones))
+
+
+@two_threads
+def test_threads_run_in_a_forked_worker_after_the_parent_used_them():
+    import multiprocessing
+
+    mine = _threaded_run(None)  # (the parent's threads are up before the fork)
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        theirs = pool.map(_threaded_run, [None])[0]
+    assert all(np.array_equal(x, y) for x, y in zip(mine, theirs, strict=True))
 
 
 # ---------------------------------------------------------------------- fault models

@@ -14,14 +14,23 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, typed
+from numba import njit, prange, typed
 
 from stigmarl.sim.episode import reset, tracked_step
 from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.patch import write_obs
 from stigmarl.sim.state import I_COLLIDED, I_ENTERED, STEP_CONTEXT_TYPE, current_fields
 
-__all__ = ["BatchOut", "global_states", "new_world_list", "reset_all", "step_all"]
+__all__ = [
+    "BatchOut",
+    "all_actions_valid",
+    "global_states",
+    "global_states_threads",
+    "new_world_list",
+    "reset_all",
+    "step_all",
+    "step_all_threads",
+]
 
 
 class BatchOut(NamedTuple):
@@ -36,6 +45,17 @@ class BatchOut(NamedTuple):
     terms: np.ndarray  # (B, N, R) float64 reward terms of the step (REWARD_TERMS)
     flags: np.ndarray  # (B, N, 2) bool collided, entered_hazard in the step
     working: np.ndarray  # (B, N) bool the drone has not failed (a step's)
+
+
+@njit(cache=True)
+def all_actions_valid(actions: np.ndarray) -> bool:
+    """Whether every entry of the C-contiguous int64 ``actions`` is in ``0..4``: the vector
+    env's check in one pass (its numpy form took 2.4 us a B = 64 step)."""
+    flat = actions.reshape(actions.size)
+    for q in range(flat.size):
+        if flat[q] < 0 or flat[q] > 4:
+            return False
+    return True
 
 
 def new_world_list() -> typed.List:
@@ -91,6 +111,17 @@ def step_all(ctxs, actions, t, out) -> None:
         _step_world(ctx.state, ctx.params, actions, t, b, out)
 
 
+@njit(cache=True, parallel=True)
+def step_all_threads(ctxs, actions, t, out) -> None:
+    """:func:`step_all` with the worlds shared among numba's threads (:mod:`stigmarl.threads`;
+    each world's step is the same call, so the same bits). Paper config, 64 worlds, random
+    actions, same host and hour: 174 us a step on 2 threads against 340 us on one (and 323
+    us for :func:`step_all`)."""
+    for b in prange(len(ctxs)):
+        ctx = ctxs[np.int64(b)]  # (prange's index is unsigned, the list's signed)
+        _step_world(ctx.state, ctx.params, actions, t, b, out)
+
+
 @njit(cache=True, _nrt=False)
 def _step_world(st, p, actions, t, b, out) -> None:  # noqa: ANN001
     """:func:`step_all` of world ``b``, compiled without reference counting.
@@ -122,30 +153,42 @@ def global_states(ctxs, t, out) -> None:
     clipped to ``[0, tau_max]``), obstacle, hazard, covered, victim unfound, victim found,
     drone count, battery left."""
     for b in range(len(ctxs)):
-        ctx = ctxs[b]
-        st = ctx.state
-        p = ctx.params
-        fields = current_fields(st)
-        n_maps, n_layers, h, w = fields.shape
-        for layer in range(n_layers):
-            for r in range(h):
-                for c in range(w):
-                    v = fields[0, layer, r, c]
-                    for m in range(1, n_maps):
-                        v = max(v, fields[m, layer, r, c])
-                    out[b, layer, r, c] = np.float32(min(max(v, 0.0), p.tau_max))
-        battery = np.float32((p.max_steps - t) / p.max_steps)
+        _global_state(ctxs[b], t, b, out)
+
+
+@njit(cache=True, parallel=True)
+def global_states_threads(ctxs, t, out) -> None:
+    """:func:`global_states` with the worlds shared among numba's threads."""
+    for b in prange(len(ctxs)):
+        _global_state(ctxs[np.int64(b)], t, b, out)
+
+
+@njit(cache=True, inline="always")
+def _global_state(ctx, t, b, out) -> None:  # noqa: ANN001
+    """World ``b``'s part of :func:`global_states`."""
+    st = ctx.state
+    p = ctx.params
+    fields = current_fields(st)
+    n_maps, n_layers, h, w = fields.shape
+    for layer in range(n_layers):
         for r in range(h):
             for c in range(w):
-                kind = st.kinds[r, c]
-                out[b, 4, r, c] = kind == OBSTACLE
-                out[b, 5, r, c] = kind == HAZARD
-                out[b, 6, r, c] = st.cover_step[r, c] >= 0
-                v = st.victim_at[r, c]
-                found = v >= 0 and st.detect_step[v] >= 0
-                out[b, 7, r, c] = v >= 0 and not found
-                out[b, 8, r, c] = found
-                out[b, 9, r, c] = 0.0
-                out[b, 10, r, c] = battery
-        for i in range(st.pos.shape[0]):
-            out[b, 9, st.pos[i, 0], st.pos[i, 1]] += 1.0
+                v = fields[0, layer, r, c]
+                for m in range(1, n_maps):
+                    v = max(v, fields[m, layer, r, c])
+                out[b, layer, r, c] = np.float32(min(max(v, 0.0), p.tau_max))
+    battery = np.float32((p.max_steps - t) / p.max_steps)
+    for r in range(h):
+        for c in range(w):
+            kind = st.kinds[r, c]
+            out[b, 4, r, c] = kind == OBSTACLE
+            out[b, 5, r, c] = kind == HAZARD
+            out[b, 6, r, c] = st.cover_step[r, c] >= 0
+            v = st.victim_at[r, c]
+            found = v >= 0 and st.detect_step[v] >= 0
+            out[b, 7, r, c] = v >= 0 and not found
+            out[b, 8, r, c] = found
+            out[b, 9, r, c] = 0.0
+            out[b, 10, r, c] = battery
+    for i in range(st.pos.shape[0]):
+        out[b, 9, st.pos[i, 0], st.pos[i, 1]] += 1.0

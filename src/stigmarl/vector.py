@@ -34,7 +34,9 @@ its seed ``world_seeds[b]`` is drawn from stream ``vector_env`` key ``b`` of the
 Where the time goes: one compiled call per ``reset`` / ``step`` runs every world's
 transition (the :class:`~stigmarl.sim.engine.Engine`'s, :mod:`stigmarl._vector_kernels`) and
 fills the batched arrays; only an episode start works per world in Python (drawing the map,
-allocating the state). One core; the worlds run one after another.
+allocating the state). With ``threads=1`` (the default) the worlds run one after another on
+one core; with more, ``step`` and ``state`` share them among that many threads
+(:mod:`stigmarl.threads`), with bit-identical results.
 """
 
 from __future__ import annotations
@@ -45,7 +47,16 @@ from typing import Any, NamedTuple
 import numpy as np
 from gymnasium import spaces
 
-from stigmarl._vector_kernels import BatchOut, global_states, new_world_list, reset_all, step_all
+from stigmarl._vector_kernels import (
+    BatchOut,
+    all_actions_valid,
+    global_states,
+    global_states_threads,
+    new_world_list,
+    reset_all,
+    step_all,
+    step_all_threads,
+)
 from stigmarl.config import MAX_SEED, MEMORY_LIMIT, EnvConfig, check_fits, memory_estimate, preset
 from stigmarl.env import N_ACTIONS, STATE_CHANNELS, observation_high
 from stigmarl.seeding import env_streams, stream
@@ -56,6 +67,7 @@ from stigmarl.sim.metrics import failures_on
 from stigmarl.sim.params import REWARD_TERMS, pack
 from stigmarl.sim.pcg64 import read_state
 from stigmarl.sim.state import new_state, step_context
+from stigmarl.threads import check_threads, running_on
 
 __all__ = ["VectorEnv", "VectorStep", "vector_env", "world_seeds"]
 
@@ -107,6 +119,8 @@ class VectorEnv:
         config, features, comm: as for :func:`stigmarl.parallel_env` (``comm`` a Comm).
         num_envs (``B``), n_drones (``N``), n_features (``F``).
         seed: the root seed of the last seeding; ``world_seeds (B,) int64`` its worlds' seeds.
+        threads: the threads ``step`` and ``state`` share the worlds among (1: one after
+            another; results are the same bits for any count).
         t: steps done in the current episodes (0 after a reset or an auto-reset).
         episode: index of the current episode of every world (0 for the first).
         single_observation_space / single_action_space: one drone's (as the PettingZoo env).
@@ -121,12 +135,14 @@ class VectorEnv:
         comm: Comm | str = "global",
         dropout: float | None = None,
         seed: int = 0,
+        threads: int = 1,
     ) -> None:
         self.config = preset(config) if isinstance(config, str) else config
         if not isinstance(self.config, EnvConfig):
             raise ValueError(f"config: expected an EnvConfig or a preset name, got {config!r}")
         self.num_envs = _check_int("num_envs", num_envs, 1, 2**31 - 1)
         self.seed = _check_int("seed", seed, 0, MAX_SEED)
+        self.threads = check_threads(threads)
         self.comm = Comm.of(comm, dropout)
         self.params = pack(self.config, features, self.comm)  # (refuses unknown features)
         self._fails = failures_on(self.config)
@@ -140,6 +156,7 @@ class VectorEnv:
             )
         self.n_drones = self.config.n_drones
         self.n_features = self.params.obs_size
+        self._patch_radius = np.array([self.params.patch_radius], dtype=np.int64)  # (read only)
         self.t = 0
         self.episode = -1
         self._ctxs: Any = None  # typed List of StepContext, one per world, after reset()
@@ -181,7 +198,7 @@ class VectorEnv:
         shape = (b, n) if step else (0, 0)
         return BatchOut(
             cols=self.params.cols,
-            patch_radius=np.array([self.params.patch_radius], dtype=np.int64),
+            patch_radius=self._patch_radius,
             obs=np.empty((b, n, f), dtype=np.float32),
             state_index=np.empty((b, n), dtype=np.int64),
             rewards=np.empty(shape),
@@ -234,7 +251,11 @@ class VectorEnv:
         acts = self._check_actions(actions)
         self.t += 1
         out = self._out(step=True)
-        step_all(self._ctxs, acts, self.t, out)
+        if self.threads == 1:
+            step_all(self._ctxs, acts, self.t, out)
+        else:
+            with running_on(self.threads):
+                step_all_threads(self._ctxs, acts, self.t, out)
         last = self.t >= self.config.max_steps
         info = {
             "reward_terms": out.terms,
@@ -268,6 +289,10 @@ class VectorEnv:
             raise ValueError(
                 f"actions: expected integers in 0..4 (N, S, W, E, HOVER), got dtype {acts.dtype}"
             )
+        if acts.dtype == np.int64:  # (the usual case: one compiled pass)
+            acts = np.ascontiguousarray(acts)
+            if all_actions_valid(acts):
+                return acts
         bad = (acts < 0) | (acts >= N_ACTIONS)
         if bad.any():
             b, i = np.argwhere(bad)[0].tolist()
@@ -283,7 +308,11 @@ class VectorEnv:
         if self._ctxs is None:
             raise RuntimeError("state() before reset()")
         out = np.empty(self.state_space.shape, dtype=np.float32)
-        global_states(self._ctxs, self.t, out)
+        if self.threads == 1:
+            global_states(self._ctxs, self.t, out)
+        else:
+            with running_on(self.threads):
+                global_states_threads(self._ctxs, self.t, out)
         return out
 
 
@@ -294,10 +323,14 @@ def vector_env(
     comm: Comm | str = "global",
     dropout: float | None = None,
     seed: int = 0,
+    threads: int = 1,
 ) -> VectorEnv:
     """Create the batched vector env of ``num_envs`` worlds (see :mod:`stigmarl.vector`).
 
     ``comm`` is ``global``, ``local`` (with ``dropout``, the link failure probability) or a
-    :class:`~stigmarl.sim.comm.Comm`, as for :func:`stigmarl.parallel_env`.
+    :class:`~stigmarl.sim.comm.Comm`, as for :func:`stigmarl.parallel_env`. ``threads``
+    (``1..NUMBA_NUM_THREADS``, by default the cores) steps the worlds on that many threads:
+    the same results, faster when the cores are free (not inside workers that already use
+    every core).
     """
-    return VectorEnv(config, num_envs, features, comm, dropout, seed)
+    return VectorEnv(config, num_envs, features, comm, dropout, seed, threads)
