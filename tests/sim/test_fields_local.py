@@ -84,8 +84,12 @@ def test_diffuse_shared_by_rows_equals_diffuse(live):
     keep = np.array([0.95, 0.98, 0.97, 0.96])
     diff = np.array([0.08, 0.05, 0.06, 0.07])
     diffuse(src, want, keep, diff, live)
-    diffuse_shared(src, got, keep, diff, live, same)
+    diffuse_shared(src, got, keep, diff, live, same, np.zeros(2 * shape[3]))
     assert got.tobytes() == want.tobytes()
+    mine = src.copy()  # in place: the same bits in the live layers, the others untouched
+    mine[:, live:] = want[:, live:] = 9.0
+    diffuse_shared(mine, mine, keep, diff, live, same, np.zeros(2 * shape[3]))
+    assert mine.tobytes() == want.tobytes()
 
 
 def _engines(cfg: EnvConfig, dropout: float, seed: int, features: str = "hybrid"):

@@ -22,7 +22,7 @@ from stigmarl.sim._simd import (
     vzero,
 )
 
-__all__ = ["diffuse", "diffuse_shared", "merge_local", "merge_max"]
+__all__ = ["by_rows", "diffuse", "diffuse_shared", "merge_local", "merge_max"]
 
 
 @njit(cache=True)
@@ -60,7 +60,7 @@ def diffuse(
 
 
 @njit(cache=True)
-def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
+def diffuse_shared(src, dst, keep, diff, live, same, rows) -> None:  # noqa: ANN001
     """:func:`diffuse` of local maps, each distinct map once: map ``m`` with
     ``0 <= same[m] < m`` is known to equal map ``same[m]`` (a merge group of the last step,
     :func:`merge_max`), so its update is a copy of that map's update (the same cells, the
@@ -77,19 +77,31 @@ def diffuse_shared(src, dst, keep, diff, live, same) -> None:  # noqa: ANN001
     interleaved rounds, min, busy host): 0.94 vs 1.36 ms per update without copies, 0.79 vs
     0.99 ms with a third of the maps copied.
 
+    Row by row, ``dst`` may be ``src`` itself (:func:`by_rows`): each row is copied before
+    it is overwritten, and its update reads the copies of itself and of the row above and
+    the row below as it still is, the very values of the two-buffer form. In place the maps
+    are read and written once a step instead of read from one buffer and written to
+    another, halving the update's memory (50 ``large`` maps' 3 layers: 12 MB instead of 24 MB,
+    against a 32 MB cache shared by both cores). Against the two buffers of commit 696d607
+    (``benchmarks/ab_trees.py --what large``, 4 interleaved rounds, quiet host, medians of
+    the rounds' 10th percentiles): a ``large`` local ``stigmergy`` episode in 524 against 595
+    ms (1.13x; 1.08x in a run beside the test suite).
+
     Args:
-        src, dst, keep, diff, live: as :func:`diffuse`.
+        src, dst, keep, diff, live: as :func:`diffuse` (``dst`` may be ``src`` when
+            :func:`by_rows`).
         same: ``(M,) int64`` the first map equal to each map (itself: no known copy).
+        rows: ``(>= 2 W,) float64`` work space (the row copies).
     """
     n = src.shape[0]
     live_size = live * src.shape[2] * src.shape[3]
-    by_rows = n * live_size > IN_CACHE_CELLS and src.shape[3] >= 2
+    rows_first = by_rows(src.shape, live)
     flat = dst.reshape(n, dst[0].size)
     for m in range(n):
         if 0 <= same[m] < m:
             continue  # copied from its first map's update
-        if by_rows:
-            _diffuse_rows(src, dst, m, keep, diff, live)
+        if rows_first:
+            _diffuse_rows(src, dst, m, keep, diff, live, rows)
         else:
             _diffuse_map(src, dst, m, keep, diff, live)
         theirs = flat[m]
@@ -120,31 +132,41 @@ def _diffuse_map(src, dst, m, keep, diff, live):
 
 
 @njit(cache=True, inline="always")
-def _diffuse_rows(src, dst, m, keep, diff, live):
+def by_rows(shape, live):
+    """Whether :func:`diffuse_shared` updates maps of ``shape`` ``(M, 4, H, W)`` row by row
+    (beyond ``IN_CACHE_CELLS`` live cells, ``W >= 2``), where it may update them in place."""
+    return shape[0] * live * shape[2] * shape[3] > IN_CACHE_CELLS and shape[3] >= 2
+
+
+@njit(cache=True, inline="always")
+def _diffuse_rows(src, dst, m, keep, diff, live, rows):
     """:func:`diffuse` of map ``m`` (layers ``0 .. live - 1``, ``w >= 2``) row by row, each
     row's inner cells in one loop over the literal expression that LLVM vectorises (four
     lanes with AVX2; the same operations in the same order per cell, hence the same bits).
     An edge row is its own out-of-grid neighbour row, an edge cell its own neighbour cell:
-    the difference is then exactly 0.0, as in :func:`_edge_cell`."""
+    the difference is then exactly 0.0, as in :func:`_edge_cell`.
+
+    Each row of ``src`` is first copied into ``rows`` (two rows: it and the one above), so
+    ``dst`` may be ``src``: a row is overwritten only after its copy is made, and the row
+    below it is read before its own turn."""
     n_layers, h, w = src.shape[1:]
     flat_src = src.reshape(src.size)
     flat_dst = dst.reshape(dst.size)
+    above = rows[:w]
+    here = rows[w : 2 * w]
     for k in range(live):
         base = (m * n_layers + k) * h * w
         a = keep[k]
         d = diff[k]
         for r in range(h):
             i = base + r * w
-            up = i - w if r > 0 else i  # (an edge row is its own out-of-grid neighbour)
-            down = i + w if r < h - 1 else i
-            _row(
-                flat_src[i : i + w],
-                flat_src[up : up + w],
-                flat_src[down : down + w],
-                flat_dst[i : i + w],
-                a,
-                d,
-            )
+            row = flat_src[i : i + w]
+            for c in range(w):
+                here[c] = row[c]
+            down = i + w if r < h - 1 else i  # (an edge row is its own out-of-grid neighbour)
+            south = flat_src[down : down + w] if r < h - 1 else here
+            _row(here, above if r > 0 else here, south, flat_dst[i : i + w], a, d)
+            above, here = here, above
 
 
 @njit(cache=True, inline="always")

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from stigmarl.sim.features import observe
-from stigmarl.sim.fields import diffuse, diffuse_shared, merge_local
+from stigmarl.sim.fields import by_rows, diffuse, diffuse_shared, merge_local
 from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE
 from stigmarl.sim.params import (
     COMM,
@@ -515,13 +515,20 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     B``), which then becomes the current one (``st.cur`` moves on). With a pair (no sent
     maps kept) the old buffer is scratch space for the next step; with more, the others keep
     the fields of the last steps, which the delayed merge reads (:func:`merge_messages`).
+    Local maps beyond the cache without sent maps kept (:func:`~stigmarl.sim.fields.by_rows`)
+    are updated in place instead: ``st.cur`` stays, the other buffer is scratch space.
     """
     n = st.pos.shape[0]
-    c = st.cur[0]
-    c_next = (c + 1) % st.bufs.shape[0]
-    fields = st.bufs[c]
-    nxt = st.bufs[c_next]
     live = p.live_layers
+    c = st.cur[0]
+    c_other = (c + 1) % st.bufs.shape[0]
+    # no sent maps kept and maps beyond the cache: updated in place (diffuse_shared), the
+    # other buffer is the merge's scratch space
+    in_place = p.local and p.sent_kept == 0 and by_rows(st.bufs[c].shape, live)
+    c_next = c if in_place else c_other
+    fields = st.bufs[c]  # before the step
+    nxt = st.bufs[c_next]  # after it (in place: the same array)
+    spare = st.bufs[c_other] if in_place else fields
     # Eq. (1) first (it reads only the old fields), then the deposits: straight into the new
     # fields for a drone that alone deposits on its window's cells (always in local comm:
     # each drone writes its own map), through ``delta`` for overlapping windows.
@@ -531,7 +538,7 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
         if t == 0:  # (a fresh state: no merge yet)
             for i in range(n):
                 same[i] = -1
-        diffuse_shared(fields, nxt, p.keep, p.diffusion, live, same)
+        diffuse_shared(fields, nxt, p.keep, p.diffusion, live, same, st.merge_work)
     else:
         diffuse(fields, nxt, p.keep, p.diffusion, live)
     direct = st.lone
@@ -551,7 +558,7 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
         merge_messages(st, p, t, c_next)
     elif p.local:
         windows = (st.pos, p.sensing_radius, live)
-        merge_local(nxt, fields, st.links, windows, st.merge_work, st.merge_ids)
+        merge_local(nxt, spare, st.links, windows, st.merge_work, st.merge_ids)
     st.cur[0] = c_next
     if p.observe != OBSERVE_NONE:
         observe(st, p, t)
