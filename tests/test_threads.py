@@ -48,3 +48,19 @@ def test_the_threading_layer_is_tbb():
     env.reset()
     env.step(np.zeros((2, env.n_drones), dtype=np.int64))
     assert numba.threading_layer() == "tbb"
+
+
+def test_more_than_one_thread_without_tbb_is_refused_in_one_line(monkeypatch):
+    import importlib.metadata
+
+    from stigmarl import threads
+
+    def no_tbb(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.delenv("NUMBA_THREADING_LAYER", raising=False)
+    monkeypatch.setattr(threads, "_ready", False)
+    monkeypatch.setattr(importlib.metadata, "files", no_tbb)
+    assert check_threads(1) == 1  # (one thread needs no layer)
+    with pytest.raises(ValueError, match=r"^threads: more than 1 needs Intel TBB, numba's "):
+        check_threads(2)

@@ -33,7 +33,8 @@ def max_threads() -> int:
 
 
 def check_threads(threads: object) -> int:
-    """``threads`` as an int in ``1..max_threads()``, else ValueError naming it."""
+    """``threads`` as an int in ``1..max_threads()``, else ValueError naming it; above 1,
+    with the threading layer loaded (ValueError when TBB cannot be)."""
     top = max_threads()
     if (
         isinstance(threads, bool)
@@ -44,6 +45,8 @@ def check_threads(threads: object) -> int:
             f"threads: expected an integer in 1..{top} (numba's threads, NUMBA_NUM_THREADS), "
             f"got {reprlib.repr(threads)}"
         )
+    if threads > 1:
+        _load_tbb()
     return int(threads)
 
 
@@ -52,7 +55,8 @@ def _load_tbb() -> None:
 
     pip puts the wheel's ``libtbb.so.12`` in ``<prefix>/lib``, which a virtual environment's
     loader does not search, and numba's TBB module links it by name: loading it by its path
-    first lets numba's find it (the one thing the ``tbb`` wheel does not do for us).
+    first lets numba's find it (the one thing the ``tbb`` wheel does not do for us). A layer
+    numba already runs (the caller's own parallel code) stays.
     """
     global _ready
     if _ready:

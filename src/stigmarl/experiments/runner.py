@@ -50,6 +50,7 @@ from stigmarl.config import FAULT_KEYS, EnvConfig, keys_set
 from stigmarl.deep import load_model as load_deep_model  # (imports torch only when called)
 from stigmarl.evaluation import OLD_COLUMNS, RECORD_COLUMNS, EvalResult, evaluate
 from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError, check_ray
+from stigmarl.experiments.deep_job import JobFailed, in_child, train_in_child
 from stigmarl.experiments.protocol import Job, Protocol, build_jobs
 from stigmarl.io import (
     atomic_write_bytes,
@@ -186,12 +187,15 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
             model_dir = folder / "model"
             remove_stale_temps(model_dir)  # a write cut short by a kill
             resume = (model_dir / "manifest.json").is_file()
-            if row.deep:  # its learner's loop and checkpoints (stigmarl.deep)
-                learner = row.learner_module()
-                run, config = learner.train, learner.Config(**spec["train"])
+            if in_child(row):  # in a process of its own (deep_job: the worker stays small)
+                train_in_child(row, spec["seed"], env, spec["train"], model_dir, resume)
             else:
-                run, config = train, TrainConfig(**spec["train"])
-            run(row.name, spec["seed"], env, config, model_dir, resume=resume, force=True)
+                if row.deep:  # its learner's loop and checkpoints (stigmarl.deep)
+                    learner = row.learner_module()
+                    run, config = learner.train, learner.Config(**spec["train"])
+                else:
+                    run, config = train, TrainConfig(**spec["train"])
+                run(row.name, spec["seed"], env, config, model_dir, resume=resume, force=True)
             model_file = json.loads((model_dir / "manifest.json").read_text())["model_file"]
             names = ("config.json", "manifest.json", "train_log.csv", model_file)
             outputs = sorted(f"model/{name}" for name in names)
@@ -222,11 +226,12 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
         atomic_write_text(done, _dumps(record))
         return {**record, "wall_seconds": time.perf_counter() - start}
     except Exception as exc:  # noqa: BLE001 - reported with its traceback, never raised
+        child = isinstance(exc, JobFailed)  # (the deep training process's own)
         return {
             "key": key,
             "status": "failed",
-            "error": f"{type(exc).__name__}: {exc}",
-            "traceback": traceback.format_exc(),
+            "error": exc.error if child else f"{type(exc).__name__}: {exc}",
+            "traceback": exc.traceback if child else traceback.format_exc(),
             "wall_seconds": time.perf_counter() - start,
         }
 
