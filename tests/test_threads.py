@@ -40,6 +40,10 @@ def test_running_on_sets_the_count_inside_and_restores_it_after():
     assert numba.get_num_threads() == before
 
 
+two_threads = pytest.mark.skipif(max_threads() < 2, reason="one numba thread here")
+
+
+@two_threads
 @pytest.mark.skipif("NUMBA_THREADING_LAYER" in os.environ, reason="the user's layer")
 def test_the_threading_layer_is_tbb():
     from stigmarl.vector import vector_env
@@ -50,17 +54,43 @@ def test_the_threading_layer_is_tbb():
     assert numba.threading_layer() == "tbb"
 
 
-def test_more_than_one_thread_without_tbb_is_refused_in_one_line(monkeypatch):
-    import importlib.metadata
-
+@two_threads
+def test_a_threading_layer_that_cannot_start_is_refused_in_one_line(monkeypatch):
     from stigmarl import threads
 
-    def no_tbb(name):
-        raise importlib.metadata.PackageNotFoundError(name)
+    def cannot_start():
+        raise ValueError("No threading layer could be loaded.\nHINT:\nIntel TBB is required")
 
-    monkeypatch.delenv("NUMBA_THREADING_LAYER", raising=False)
     monkeypatch.setattr(threads, "_ready", False)
-    monkeypatch.setattr(importlib.metadata, "files", no_tbb)
+    monkeypatch.setattr(numba, "get_num_threads", cannot_start)
     assert check_threads(1) == 1  # (one thread needs no layer)
-    with pytest.raises(ValueError, match=r"^threads: more than 1 needs Intel TBB, numba's "):
+    with pytest.raises(ValueError) as exc:
         check_threads(2)
+    assert str(exc.value) == (
+        "threads: more than 1 needs numba's threading layer, which could not start here "
+        "(No threading layer could be loaded.); use threads=1, install Intel TBB (pip "
+        "install tbb), or set NUMBA_THREADING_LAYER=workqueue"
+    )
+    assert not threads._ready
+
+
+@two_threads
+@pytest.mark.slow
+def test_numba_threading_layer_tbb_set_by_the_user_still_finds_the_wheels_library():
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, numba, stigmarl\n"
+        "env = stigmarl.vector_env('smoke', num_envs=2, threads=2)\n"
+        "env.reset()\n"
+        "env.step(np.zeros((2, env.n_drones), dtype=np.int64))\n"
+        "print(numba.threading_layer(), env.t)\n"
+    )
+    env = {**os.environ, "NUMBA_THREADING_LAYER": "tbb"}
+    env.pop("LD_LIBRARY_PATH", None)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["tbb", "1"]

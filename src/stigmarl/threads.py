@@ -17,6 +17,7 @@ import ctypes
 import importlib.metadata
 import os
 import reprlib
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -50,31 +51,47 @@ def check_threads(threads: object) -> int:
     return int(threads)
 
 
-def _load_tbb() -> None:
-    """Make TBB numba's threading layer, once, before a threaded kernel first runs.
+_TBB_LIBRARIES = ("libtbb.so.12", "libtbb.12.dylib", "tbb12.dll")
+"""The TBB library of the ``tbb`` wheel on Linux, macOS and Windows."""
 
-    pip puts the wheel's ``libtbb.so.12`` in ``<prefix>/lib``, which a virtual environment's
-    loader does not search, and numba's TBB module links it by name: loading it by its path
-    first lets numba's find it (the one thing the ``tbb`` wheel does not do for us). A layer
-    numba already runs (the caller's own parallel code) stays.
+
+def _load_tbb() -> None:
+    """Make TBB numba's threading layer and start numba's threads, once, before a threaded
+    kernel first runs; a one-line ValueError when that fails.
+
+    pip puts the wheel's library in ``<prefix>/lib`` (``Library/bin`` on Windows), which a
+    virtual environment's loader does not search, and numba's TBB module links it by name:
+    loading it by its path first lets numba's find it (the one thing the ``tbb`` wheel does
+    not do for us). An explicit ``NUMBA_THREADING_LAYER`` is respected (the library is still
+    loaded, for its ``tbb``); a layer numba already runs (the caller's own parallel code)
+    stays, and is then what the threads run on.
     """
     global _ready
     if _ready:
         return
-    if os.environ.get("NUMBA_THREADING_LAYER"):  # the user's choice
-        _ready = True
-        return
     try:
-        libs = [f for f in importlib.metadata.files("tbb") or () if f.name == "libtbb.so.12"]
-        for lib in libs:
-            ctypes.CDLL(str(lib.locate()), mode=ctypes.RTLD_GLOBAL)
-        from numba.np.ufunc import tbbpool  # noqa: F401 - fails here if TBB cannot load
-    except (importlib.metadata.PackageNotFoundError, ImportError, OSError) as exc:
+        found = importlib.metadata.files("tbb") or ()
+    except importlib.metadata.PackageNotFoundError:
+        found = ()  # (a TBB of the system's, or none: numba then finds it or not)
+    for lib in (f for f in found if f.name in _TBB_LIBRARIES):
+        path = lib.locate()
+        if os.name == "nt":
+            os.add_dll_directory(str(Path(path).parent))
+        try:
+            ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+        except OSError:
+            pass  # (numba's own search may still find one)
+    if not os.environ.get("NUMBA_THREADING_LAYER"):  # (else the user's choice)
+        numba.config.THREADING_LAYER = "tbb"
+    try:
+        numba.get_num_threads()  # (starts numba's threads on the layer)
+    except (ValueError, ImportError, OSError) as exc:
+        reason = str(exc).strip().splitlines()[0]
         raise ValueError(
-            f"threads: more than 1 needs Intel TBB, numba's threading layer here "
-            f"(pip install tbb): {exc}"
+            "threads: more than 1 needs numba's threading layer, which could not start "
+            f"here ({reason}); use threads=1, install Intel TBB (pip install tbb), or set "
+            "NUMBA_THREADING_LAYER=workqueue"
         ) from None
-    numba.config.THREADING_LAYER = "tbb"
     _ready = True
 
 

@@ -249,13 +249,14 @@ class VectorEnv:
         if self._ctxs is None:
             raise RuntimeError("step() needs a live episode: call reset() first")
         acts = self._check_actions(actions)
-        self.t += 1
+        t = self.t + 1
         out = self._out(step=True)
         if self.threads == 1:
-            step_all(self._ctxs, acts, self.t, out)
+            step_all(self._ctxs, acts, t, out)
         else:
             with running_on(self.threads):
-                step_all_threads(self._ctxs, acts, self.t, out)
+                step_all_threads(self._ctxs, acts, t, out)
+        self.t = t
         last = self.t >= self.config.max_steps
         info = {
             "reward_terms": out.terms,

@@ -14,7 +14,12 @@ pytest.importorskip("torch")
 
 from stigmarl.config import preset  # noqa: E402
 from stigmarl.deep import ippo  # noqa: E402
-from stigmarl.experiments.deep_job import JobFailed, in_child, train_in_child  # noqa: E402
+from stigmarl.experiments.deep_job import (  # noqa: E402
+    JobFailed,
+    in_child,
+    start_seconds,
+    train_in_child,
+)
 from stigmarl.methods import get_method, method_names, register_method  # noqa: E402
 
 SMOKE = preset("smoke")
@@ -88,9 +93,61 @@ def test_the_childs_error_and_traceback_come_back(tmp_path):
     assert "Traceback" in exc.value.traceback and "deep_job.py" in exc.value.traceback
 
 
-def test_a_child_that_dies_is_reported_with_its_exit_code(tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "script,message",
+    [
+        ("exit 3", "exited with code 3"),
+        ("kill -9 $$", r"was killed by SIGKILL \(out of memory\?\)"),
+    ],
+)
+def test_a_child_that_dies_without_a_word_is_reported(tmp_path, monkeypatch, script, message):
     import sys
 
-    monkeypatch.setattr(sys, "executable", "/bin/false")  # (exits 1 without a word)
-    with pytest.raises(JobFailed, match="^the deep training process exited with code 1$"):
+    fake = tmp_path / "python"
+    fake.write_text(f"#!/bin/sh\n{script}\n")
+    fake.chmod(0o755)
+    monkeypatch.setattr(sys, "executable", str(fake))
+    with pytest.raises(JobFailed, match=f"^the deep training process {message}$"):
         train_in_child(get_method("ippo"), 0, SMOKE, _train_dict(), tmp_path / "m", False)
+
+
+def test_a_learner_on_the_callers_sys_path_imports_in_the_child(tmp_path, monkeypatch):
+    (tmp_path / "lib").mkdir()
+    (tmp_path / "lib" / "my_learner.py").write_text(  # IPPO under another module's name
+        "from stigmarl.deep.ippo import *  # noqa: F403\n"
+        "from stigmarl.deep.ippo import Config, build_network, check_fits  # noqa: F401\n"
+        "from stigmarl.deep.ppo import train_learner\n\n\n"
+        "def train(method, seed, config, train_config, out, **kw):\n"
+        "    return train_learner(__name__, method, seed, config, train_config, out, **kw)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path / "lib"))  # (not on PYTHONPATH: the child's)
+    row = dataclasses.replace(get_method("ippo"), name="ippo_mine", learner="my_learner")
+    register_method(row)
+    try:
+        train_in_child(row, 0, SMOKE, _train_dict(), tmp_path / "m", resume=False)
+    finally:
+        from stigmarl import methods
+
+        methods._REGISTRY.pop("ippo_mine")
+    assert json.loads((tmp_path / "m" / "manifest.json").read_text())["method"] == "ippo_mine"
+
+
+def test_the_start_of_a_child_is_timed():
+    assert 0.0 < start_seconds(get_method("ippo")) < 120.0
+
+
+def test_a_failed_child_makes_a_failed_job_record_with_its_error(tmp_path):
+    from stigmarl.experiments import resolve_protocol
+    from stigmarl.experiments.protocol import build_jobs
+    from stigmarl.experiments.runner import execute
+
+    job = next(
+        j
+        for j in build_jobs(*resolve_protocol("deep-quick"))
+        if j.kind == "train" and j.method == "ippo"
+    )
+    spec = {**job.spec, "train": {**job.spec["train"], "hidden": 0}}
+    record = execute(spec, job.key, str(tmp_path))
+    assert record["status"] == "failed"
+    assert record["error"] == "ConfigError: hidden: expected an integer in [1, 1e12], got 0"
+    assert "deep_job.py" in record["traceback"] and "Traceback" in record["traceback"]

@@ -261,3 +261,21 @@ def test_a_deep_study_dry_run_calibrates_a_short_deep_training(deep_study, capsy
     line = capsys.readouterr().out.splitlines()[-1]
     seconds = float(line.split("estimated CPU time ")[1].split(" s")[0])
     assert 0.0 < seconds < 600.0  # the real calibration: a few seconds of work
+
+
+@pytest.mark.slow
+def test_a_deep_training_estimate_counts_the_start_of_its_own_process(monkeypatch) -> None:
+    import dataclasses
+
+    from stigmarl.config import preset
+    from stigmarl.deep import ippo
+    from stigmarl.experiments import study as study_module
+    from stigmarl.sim.comm import Comm
+
+    monkeypatch.setattr(study_module, "start_seconds", lambda row: 1000.0)
+    env = preset("smoke")
+    deep = dataclasses.asdict(ippo.Config(num_envs=2))
+    fixed, _ = study_module._episode_seconds("ippo", env, deep)  # its training job
+    assert 1000.0 <= fixed < 1100.0
+    fixed, _ = study_module._episode_seconds("ippo", env, deep, Comm("global"))  # evaluations
+    assert fixed < 1000.0

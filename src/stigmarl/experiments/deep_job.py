@@ -3,35 +3,48 @@
 A worker of ``reproduce`` or of a study runs one job after another. After several deep
 trainings its heap stays larger than any one of them needs: in the full ``deep`` preset the
 two workers peaked at 1.47 and 1.63 GB, where one ``stigmarl train`` of the largest (MAPPO on
-``patch``) peaks at 933 MB. So :func:`train_in_child` runs each deep training in a fresh
-interpreter, ``python -m stigmarl.experiments.deep_job``: it reads the job as JSON on stdin,
-trains into the job's model folder (continuing from its checkpoint when there is one, as
-``--resume`` does) and exits, handing all its memory back; the worker waits for it. The
-child dies with its worker (``PR_SET_PDEATHSIG``), as the worker dies with the runner.
+``patch``) peaks at 991 MB over its 2 M agent-steps. So :func:`train_in_child` runs each deep
+training in a fresh interpreter on the worker's ``sys.path`` (:data:`CHILD_CODE`): it reads
+the job as JSON on stdin, trains into the job's model folder (continuing from its checkpoint
+when there is one, as ``--resume`` does) and exits, handing all its memory back; the worker
+waits for it. Its stdout goes to the worker's stderr, its stderr to the worker's stderr; a
+failure comes back as JSON in a file of the model folder's parent. On Linux the child dies
+with its worker (``PR_SET_PDEATHSIG``), as the worker dies with the runner.
 
 The same code runs in the child as in the worker, on the same inputs (the job's env config,
 training config, seed and the method's registry row), so the weights are the same bits.
-A method whose learner module is the caller's ``__main__`` cannot be imported by a fresh
-process: it trains in the worker as before.
+Settings a caller changed in a module at run time (e.g. ``stigmarl.deep.iql.REPLAY_LIMIT``)
+do not reach the child; a method whose learner module is the caller's ``__main__``, which a
+fresh process cannot import, trains in the worker as before.
 """
 
 from __future__ import annotations
 
 import json
-import os
+import signal
 import subprocess
 import sys
+import tempfile
+import time
 import traceback
 from dataclasses import fields
+from importlib import import_module
 from pathlib import Path
 from typing import Any
 
 from stigmarl.config import EnvConfig
 from stigmarl.methods import Method, get_method, method_names, register_method
 
-__all__ = ["JobFailed", "in_child", "train_in_child"]
+__all__ = ["CHILD_CODE", "JobFailed", "in_child", "start_seconds", "train_in_child"]
 
 _ROW_SKIPPED = ("decide", "after", "memory")  # (a deep row has no kernels nor memory)
+
+CHILD_CODE = (
+    "import json, sys; sys.path[:0] = json.loads(sys.argv[1]); "
+    "from stigmarl.experiments.deep_job import main; main(sys.argv[2])"
+)
+"""What the child runs (``python -c``): the worker's ``sys.path`` first, then :func:`main`
+(a module the package imports, so not run with ``-m``)."""
 
 
 class JobFailed(Exception):
@@ -44,9 +57,18 @@ class JobFailed(Exception):
 
 
 def in_child(row: Method) -> bool:
-    """Whether ``row``'s training runs in a process of its own (a deep row whose learner a
-    fresh interpreter can import)."""
+    """Whether ``row``'s training runs in a process of its own: a deep row whose learner is
+    not the caller's ``__main__``."""
     return row.deep and not (row.learner or "").startswith("__main__")
+
+
+def _child(job: dict[str, Any], result: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", CHILD_CODE, json.dumps(sys.path), str(result)],
+        input=json.dumps(job).encode(),
+        stdout=2,  # (to stderr: the result is in the file, and the worker's stdout is the run's)
+        check=False,
+    )
 
 
 def train_in_child(
@@ -54,8 +76,8 @@ def train_in_child(
 ) -> None:
     """Train deep method ``row`` into ``out`` in a fresh interpreter and wait for it.
 
-    Raises :class:`JobFailed` with the child's error and traceback when it fails (or dies:
-    then the exit code and the end of its stderr).
+    Raises :class:`JobFailed` with the child's error and traceback when it fails, or with its
+    exit code or signal when it dies without a word.
     """
     job = {
         "row": {f.name: getattr(row, f.name) for f in fields(row) if f.name not in _ROW_SKIPPED},
@@ -65,31 +87,38 @@ def train_in_child(
         "out": str(out),
         "resume": resume,
     }
-    package_root = str(Path(__file__).resolve().parents[2])  # (this stigmarl, not another)
-    path = os.environ.get("PYTHONPATH")
-    child_env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, path]))}
-    proc = subprocess.run(
-        [sys.executable, "-m", "stigmarl.experiments.deep_job"],
-        input=json.dumps(job),
-        capture_output=True,
-        text=True,
-        env=child_env,
-        check=False,
-    )
-    if proc.returncode == 0:
-        return
-    try:
-        failure = json.loads(proc.stdout.strip().splitlines()[-1])
-        raise JobFailed(failure["error"], failure["traceback"])
-    except (IndexError, ValueError, KeyError, TypeError):
-        tail = proc.stderr.strip().splitlines()[-5:]
-        raise JobFailed(
-            f"the deep training process exited with code {proc.returncode}",
-            "\n".join(tail),
-        ) from None
+    with tempfile.TemporaryDirectory(prefix="stigmarl-deep-job-") as tmp:
+        result = Path(tmp) / "failure.json"
+        proc = _child(job, result)
+        if proc.returncode == 0:
+            return
+        if result.is_file():
+            failure = json.loads(result.read_text(encoding="utf-8"))
+            raise JobFailed(failure["error"], failure["traceback"])
+    code = proc.returncode
+    how = f"exited with code {code}"
+    if code < 0:
+        name = signal.Signals(-code).name if -code in signal.valid_signals() else str(-code)
+        how = f"was killed by {name}" + (" (out of memory?)" if -code == signal.SIGKILL else "")
+    raise JobFailed(f"the deep training process {how}", "(its output is above, on stderr)")
+
+
+def start_seconds(row: Method) -> float:
+    """Wall seconds a child takes to start and import ``row``'s learner (what each deep
+    training job pays on top of its training: a study's ``--dry-run`` adds it)."""
+    with tempfile.TemporaryDirectory(prefix="stigmarl-deep-job-") as tmp:
+        t0 = time.perf_counter()
+        proc = _child({"probe": row.learner}, Path(tmp) / "failure.json")
+        seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise JobFailed(f"the deep training process exited with code {proc.returncode}", "")
+    return seconds
 
 
 def _run(job: dict[str, Any]) -> None:
+    if "probe" in job:
+        import_module(job["probe"])
+        return
     values = dict(job["row"])
     for name in ("streams", "options"):
         values[name] = tuple(values[name])
@@ -109,20 +138,15 @@ def _run(job: dict[str, Any]) -> None:
     )
 
 
-def main() -> None:
-    """The child: one job from stdin; on failure one JSON line on stdout and exit code 1."""
+def main(result: str) -> None:
+    """The child (:data:`CHILD_CODE`): one job from stdin; on failure its error and traceback
+    as JSON in the file ``result`` and exit code 1."""
     from stigmarl.experiments.backends import _die_with_parent
 
     _die_with_parent()
-    out, sys.stdout = sys.stdout, sys.stderr  # (anything the training prints: not the result)
     try:
         _run(json.loads(sys.stdin.read()))
     except Exception as exc:  # noqa: BLE001 - handed to the worker, which records it
         failure = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
-        out.write(json.dumps(failure) + "\n")
-        out.flush()
+        Path(result).write_text(json.dumps(failure), encoding="utf-8")
         sys.exit(1)
-
-
-if __name__ == "__main__":
-    main()

@@ -80,6 +80,7 @@ from stigmarl.config import (
 from stigmarl.config import resolve_config as resolve_env
 from stigmarl.deep import iteration_steps
 from stigmarl.evaluation import RECORD_COLUMNS
+from stigmarl.experiments.deep_job import in_child, start_seconds
 from stigmarl.experiments.protocol import (
     MAX_DEEP_STEPS,
     Job,
@@ -772,7 +773,9 @@ def _episode_seconds(
     between runs of ``1 + k`` and of 1 units over ``k``, with ``k`` = 4, 16, 64 until the
     difference exceeds ``CALIBRATION_MIN_SECONDS`` (short runs drown in timer noise), each run
     the fastest of ``CALIBRATION_TRIALS``; ``per_episode`` is ``u`` per episode, scaled to
-    ``max_steps``. A first, untimed run compiles the kernels."""
+    ``max_steps``. A first, untimed run compiles the kernels. A deep training job's ``fixed``
+    also holds the start of the interpreter it runs in (:func:`~stigmarl.experiments.
+    deep_job.start_seconds`)."""
     import tempfile
 
     from stigmarl.deep import load_model as load_deep_model
@@ -825,7 +828,9 @@ def _episode_seconds(
                 break
     per_unit = max(0.0, extra) / k
     per_episode = per_unit / episodes_per_unit * env.max_steps / short.max_steps
-    return max(0.0, one - per_unit), per_episode
+    # a deep training job runs in a fresh interpreter (deep_job), which starts on top
+    start = start_seconds(row) if comm is None and deep is not None and in_child(row) else 0.0
+    return max(0.0, one - per_unit) + start, per_episode
 
 
 def dry_run(

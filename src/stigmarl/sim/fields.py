@@ -337,8 +337,9 @@ def merge_local(maps, spare, links, windows, work, ids) -> None:  # noqa: ANN001
 
     Args:
         maps: ``(N, 4, H, W)`` maps after the field update and the deposits; merged in place.
-        spare: ``(N, 4, H, W)`` scratch (the old fields: the next update overwrites every
-            live cell); its live layers are written in the windows.
+        spare: ``(N, 4, H, W)`` scratch (the old fields, or with the update in place the
+            other buffer: either way nothing reads it before it is written); its live layers
+            are written in the windows and read there only.
         links: ``(N, N) bool`` links up this step.
         windows: ``(pos, rs, live)``: ``(N, 2)`` positions, the sensing radius (each drone's
             deposits lie in its window) and the live layers (as :func:`merge_max`).

@@ -4,7 +4,8 @@ The tuple itself never changes during an episode; the arrays in it are updated i
 pheromone fields live in a ring of buffers (a pair; with a delay that can reach two steps or
 more, one per step of messages kept), ``bufs[cur[0]]`` being the current one:
 :func:`~stigmarl.sim.step.post_move` writes the next fields into the next buffer and moves
-``cur`` on itself, so no caller swaps anything.
+``cur`` on itself, so no caller swaps anything (local maps beyond the cache without messages
+kept are updated in place instead, ``cur`` staying: the other buffer is scratch space).
 
 numba passes a NamedTuple by value, field by field: cheap inside compiled code, where calls are
 inlined, but each call from Python unboxes every field and each call through a function
@@ -82,7 +83,8 @@ class State(NamedTuple):
     links: np.ndarray  # (N, N) bool links up this step
     lone: np.ndarray  # (N,) bool no other drone deposits on drone i's window this step
     merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map, or the corrupted
-    # cells' values of a message in the delayed merge ((0,) in global comm)
+    # cells' values of a message in the delayed merge, and the local update's row copies
+    # (diffuse_shared) before either ((0,) in global comm)
     merge_ids: np.ndarray  # (2, N) int64 the local merge's slots and groups (kept: next update)
     ints: np.ndarray  # (N, N_INTS) int64 per-drone results of the last step (I_*)
     terms: np.ndarray  # (N, R) float64 reward terms of the last step (REWARD_TERMS)
