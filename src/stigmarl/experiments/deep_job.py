@@ -2,14 +2,14 @@
 
 A worker of ``reproduce`` or of a study runs one job after another. After several deep
 trainings its heap stays larger than any one of them needs: in the full ``deep`` preset the
-two workers peaked at 1.47 and 1.63 GB, where one ``stigmarl train`` of the largest (MAPPO on
-``patch``) peaks at 991 MB over its 2 M agent-steps. So :func:`train_in_child` runs each deep
-training in a fresh interpreter on the worker's ``sys.path`` (:data:`CHILD_CODE`): it reads
-the job as JSON on stdin, trains into the job's model folder (continuing from its checkpoint
-when there is one, as ``--resume`` does) and exits, handing all its memory back; the worker
-waits for it. Its stdout goes to the worker's stderr, its stderr to the worker's stderr; a
-failure comes back as JSON in a file of the model folder's parent. On Linux the child dies
-with its worker (``PR_SET_PDEATHSIG``), as the worker dies with the runner.
+two workers peaked at 1.47 and 1.63 GB, where one ``stigmarl train`` of the largest (MAPPO
+on ``patch``) peaks at 0.95 GiB (996,640 KiB) over its 2 M agent-steps. So
+:func:`train_in_child` runs each deep training in a fresh interpreter on the worker's
+``sys.path`` (:data:`CHILD_CODE`): it reads the job as JSON on stdin, trains into the job's
+model folder (continuing from its checkpoint when there is one, as ``--resume`` does) and
+exits, handing all its memory back; the worker waits for it. The child's stdout and stderr
+go to the worker's stderr; a failure comes back as JSON in a temporary file. On Linux the
+child dies with its worker (``PR_SET_PDEATHSIG``), as the worker dies with the runner.
 
 The same code runs in the child as in the worker, on the same inputs (the job's env config,
 training config, seed and the method's registry row), so the weights are the same bits.
