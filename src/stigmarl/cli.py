@@ -177,9 +177,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--maps", type=_int_flag("--maps"), default=30, help="evaluation maps (default 30)"
     )
-    ev.add_argument(
-        "--seed", type=_int_flag("--seed"), default=0, help="root seed of the evaluation (0)"
-    )
+    _add_eval_seed(ev)
     ev.add_argument(
         "--seeds",
         type=_int_flag("--seeds"),
@@ -299,9 +297,7 @@ def _parser() -> argparse.ArgumentParser:
 
     mp = sub.add_parser("map", help="print a generated (or the configured) map as text")
     _add_config_args(mp)
-    mp.add_argument(
-        "--seed", type=_int_flag("--seed"), default=0, help="root seed of the evaluation (0)"
-    )
+    _add_eval_seed(mp)
     mp.add_argument(
         "--map-index",
         type=_int_flag("--map-index"),
@@ -309,6 +305,13 @@ def _parser() -> argparse.ArgumentParser:
         help="which evaluation map of that seed (default 0)",
     )
     return p
+
+
+def _add_eval_seed(p: argparse.ArgumentParser) -> None:
+    """``--seed``, the evaluation's root seed (``evaluate`` and ``map`` name the same maps)."""
+    p.add_argument(
+        "--seed", type=_int_flag("--seed"), default=0, help="root seed of the evaluation (0)"
+    )
 
 
 def _add_config_args(p: argparse.ArgumentParser, preset_default: str | None = "paper") -> None:

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("torch")
 
+from stigmarl import methods  # noqa: E402
 from stigmarl.config import preset  # noqa: E402
 from stigmarl.deep import ippo  # noqa: E402
 from stigmarl.experiments.deep_job import (  # noqa: E402
@@ -28,6 +30,16 @@ BATCH = SMOKE.max_steps * 16 * SMOKE.n_drones  # agent-steps of one IPPO iterati
 
 def _files(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+@contextmanager
+def _registered(row):
+    """``row`` in the method registry inside the block only."""
+    register_method(row)
+    try:
+        yield row
+    finally:
+        methods._REGISTRY.pop(row.name)
 
 
 def _train_dict(steps: int = BATCH) -> dict:
@@ -73,13 +85,8 @@ def test_a_child_resumes_from_the_checkpoint_it_finds(tmp_path):
 
 def test_a_row_registered_here_is_known_to_the_child(tmp_path):
     row = dataclasses.replace(get_method("ippo"), name="ippo_no_gradient", features="no_gradient")
-    register_method(row)
-    try:
+    with _registered(row):
         train_in_child(row, 0, SMOKE, _train_dict(), tmp_path / "m", resume=False)
-    finally:
-        from stigmarl import methods
-
-        methods._REGISTRY.pop("ippo_no_gradient")
     manifest = json.loads((tmp_path / "m" / "manifest.json").read_text())
     assert manifest["method"] == "ippo_no_gradient" and manifest["features"] == "no_gradient"
     assert "ippo_no_gradient" not in method_names()
@@ -122,13 +129,8 @@ def test_a_learner_on_the_callers_sys_path_imports_in_the_child(tmp_path, monkey
     )
     monkeypatch.syspath_prepend(str(tmp_path / "lib"))  # (not on PYTHONPATH: the child's)
     row = dataclasses.replace(get_method("ippo"), name="ippo_mine", learner="my_learner")
-    register_method(row)
-    try:
+    with _registered(row):
         train_in_child(row, 0, SMOKE, _train_dict(), tmp_path / "m", resume=False)
-    finally:
-        from stigmarl import methods
-
-        methods._REGISTRY.pop("ippo_mine")
     assert json.loads((tmp_path / "m" / "manifest.json").read_text())["method"] == "ippo_mine"
 
 
