@@ -241,7 +241,9 @@ def test_the_call_time_is_rewritten_while_jobs_run(tiny, tmp_path, monkeypatch):
         res = reproduce(*tiny, tmp_path / f"run-{every}", workers=1)
         assert len([k for k in written if k is not None]) == res.jobs == 4
         counts.append(written.count(None))
-    assert counts[1] > counts[0] + 10, counts  # jobs take far longer than a millisecond
+    # each job takes longer than a millisecond, so at least one rewrite while they run; how many
+    # depends on the host (each rewrite is an fsync), so no more is asked (CI saw 10 on a busy disk)
+    assert counts[1] > counts[0], counts
 
 
 @pytest.mark.parametrize("damage", ["missing", "garbage", "wrong shape"])
