@@ -545,16 +545,21 @@ CORRUPTION_ALONE = {"map_corruption": 0.03}  # (one sent map kept: this step's m
 
 @pytest.mark.parametrize("keys", [DELAY_AND_CORRUPTION, CORRUPTION_ALONE])
 @pytest.mark.parametrize("link_model", ["iid", "gilbert_elliott"])
-@pytest.mark.parametrize(("preset_name", "seed"), [("smoke", 0), ("paper", 1)])
+@pytest.mark.parametrize(("preset_name", "seed"), [("smoke", 0), ("paper", 1), ("wide", 2)])
 def test_compiled_equals_reference_with_delay_and_corruption(
     link_model, preset_name, seed, keys
 ) -> None:
     from stigmarl.sim.engine import Engine
+    from stigmarl.sim.fields import IN_CACHE_CELLS
     from tests.sim.test_engine_reference import assert_same_metrics, assert_same_state
 
-    cfg = preset(preset_name).replace(link_model=link_model, **keys, **EVERY_MODEL)
+    base = "paper" if preset_name == "wide" else preset_name
+    cfg = preset(base).replace(link_model=link_model, **keys, **EVERY_MODEL)
     if preset_name == "paper":
         cfg = cfg.replace(max_steps=60)
+    if preset_name == "wide":  # maps beyond the cache: corruption alone updates them in place
+        cfg = cfg.replace(max_steps=30, n_drones=30, start_size=7, exclusion_size=9)
+        assert cfg.n_drones * 4 * cfg.height * cfg.width > IN_CACHE_CELLS
     world = generate_world(cfg, np.random.default_rng(seed))
     dropout = 0.2 if link_model == "iid" else None
     fast = Engine(cfg, comm="local", dropout=dropout)
@@ -565,8 +570,10 @@ def test_compiled_equals_reference_with_delay_and_corruption(
     oldest = 0
     merged = 0
     read_from = set()  # where the messages of linked drones were kept: copied, or in place
+    buffers = set()  # the current field buffer of each step
     for t in range(cfg.max_steps):
         fast.step(actions[t])
+        buffers.add(int(fast.state.cur[0]))
         ref.step(actions[t])
         assert_same_state(fast, ref, t + 1)
         np.testing.assert_array_equal(fast.ages, ref.ages)
@@ -581,6 +588,8 @@ def test_compiled_equals_reference_with_delay_and_corruption(
     # with one step kept a drone linked only to earlier drones is read in place; with more,
     # every drone with links is copied
     assert read_from == ({False, True} if keys is CORRUPTION_ALONE else {False})
+    in_place = preset_name == "wide" and keys is CORRUPTION_ALONE
+    assert (len(buffers) == 1) == in_place  # (in place the current buffer stays)
 
 
 @pytest.mark.parametrize("keys", [DELAY_AND_CORRUPTION, CORRUPTION_ALONE])

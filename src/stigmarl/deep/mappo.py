@@ -133,9 +133,9 @@ class CentralisedActorCritic(SharedActor):
         flat = 2 * channels * -(-h // 4) * -(-w // 4)
         self.state_net = nn.Sequential(
             state_conv(c, channels, gen),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             state_conv(channels, 2 * channels, gen),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Flatten(),
             layer(flat, hidden, math.sqrt(2), gen),
             nn.Tanh(),
@@ -155,7 +155,7 @@ class CentralisedActorCritic(SharedActor):
         in state ``states[state_rows[m]]`` (``states (S, 11, H, W)``). The conv net runs once
         per distinct state of the rows, not once per drone."""
         distinct, row_of = torch.unique(state_rows, return_inverse=True)
-        z = self.state_net(states[distinct] / self.state_high)
+        z = self.state_net(states[distinct].div_(self.state_high))  # (scaled in its copy)
         if self.input_net is not None:
             x = self.input_net(x)
         return self.value_head(torch.cat([z[row_of], x], dim=-1))[:, 0]

@@ -204,12 +204,12 @@ class QMixer(nn.Module):
         flat = 2 * channels * -(-h // 4) * -(-w // 4)
         self.state_net = nn.Sequential(
             state_conv(c, channels, gen),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             state_conv(channels, 2 * channels, gen),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Flatten(),
             layer(flat, hypernet_embed, math.sqrt(2), gen),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
         )
         self.hyper_w1 = layer(hypernet_embed, n_drones * embed, 1.0, gen)
         self.hyper_b1 = layer(hypernet_embed, embed, 1.0, gen)

@@ -515,16 +515,18 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     B``), which then becomes the current one (``st.cur`` moves on). With a pair (no sent
     maps kept) the old buffer is scratch space for the next step; with more, the others keep
     the fields of the last steps, which the delayed merge reads (:func:`merge_messages`).
-    Local maps beyond the cache without sent maps kept (:func:`~stigmarl.sim.fields.by_rows`)
-    are updated in place instead: ``st.cur`` stays, the other buffer is scratch space.
+    Local maps beyond the cache (:func:`~stigmarl.sim.fields.by_rows`) with no sent maps
+    kept, or only this step's (map corruption without delay), are updated in place instead:
+    ``st.cur`` stays, the other buffer is scratch space.
     """
     n = st.pos.shape[0]
     live = p.live_layers
     c = st.cur[0]
     c_other = (c + 1) % st.bufs.shape[0]
-    # no sent maps kept and maps beyond the cache: updated in place (diffuse_shared), the
-    # other buffer is the merge's scratch space
-    in_place = p.local and p.sent_kept == 0 and by_rows(st.bufs[c].shape, live)
+    # maps beyond the cache with at most this step's sent maps kept (no delay): updated in
+    # place (diffuse_shared), the other buffer is the merge's scratch space (corruption's
+    # merge reads this step's messages only, from the current buffer or st.sent)
+    in_place = p.local and p.sent_kept <= 1 and by_rows(st.bufs[c].shape, live)
     c_next = c if in_place else c_other
     fields = st.bufs[c]  # before the step
     nxt = st.bufs[c_next]  # after it (in place: the same array)
