@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import fcntl
 import math
+import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,6 +26,11 @@ from stigmarl.config import EnvConfig
 from stigmarl.sim.engine import Engine
 from stigmarl.sim.maps import HAZARD, OBSTACLE, World, parse_map_text
 from stigmarl.sim.reference import ReferenceEngine
+
+KILLABLE = ["nice", "-n", "19"] if shutil.which("nice") else []
+"""Prefix of a command a test kills mid-run (``[*KILLABLE, EXE, ...]``): at the lowest
+priority the victim runs slower than the test that polls it on a busy host, so the kill still
+lands mid-run (``nice`` execs the command: the same pid)."""
 
 ENGINES = (Engine, ReferenceEngine)
 """Both engine classes: every hand-built scene runs through the compiled one and the oracle."""

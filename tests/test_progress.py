@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 
 import pytest
 
@@ -35,7 +36,9 @@ def test_short_work_is_silent_when_not_a_terminal(monkeypatch):
     assert out.getvalue() == ""
 
 
-def test_long_work_writes_plain_lines_when_not_a_terminal():
+def test_long_work_writes_plain_lines_when_not_a_terminal(monkeypatch):
+    clock = itertools.count(0.0, 0.001)  # a millisecond a reading, whatever the host's speed
+    monkeypatch.setattr("stigmarl.progress.time.monotonic", lambda: next(clock))
     out = io.StringIO()
     bar = Progress(3, "reproduce deep", unit="job", stream=out, log_every=0.0)
     bar.update(2)

@@ -26,7 +26,7 @@ from stigmarl.training import (
     resume_config,
     train,
 )
-from tests.helpers import argv
+from tests.helpers import KILLABLE, argv
 
 SMOKE = preset("smoke")
 EXE = str(Path(sys.executable).with_name("stigmarl"))
@@ -129,7 +129,9 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "killed"
     proc = subprocess.Popen(
-        [EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [*KILLABLE, EXE, *args, "--out", str(victim)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 120
     manifest = victim / "manifest.json"

@@ -133,7 +133,11 @@ def test_page_loads_without_console_errors(driver, smoke_run) -> None:
 
 
 def test_play_advances_the_step_counter(driver, smoke_run) -> None:
+    from selenium.webdriver.support.ui import Select
+
     _open(driver, smoke_run["html"])
+    # 5 steps/s: the 60 steps last 12 s, so a slow host's pause below still finds it playing
+    Select(driver.find_element("id", "speed")).select_by_value("5")
     driver.find_element("id", "play").click()
     assert _wait(lambda: _state(driver)["step"] > 0, timeout=10)
     text = driver.find_element("id", "step").text

@@ -27,6 +27,7 @@ from stigmarl.deep import (  # noqa: E402
 from stigmarl.deep import checkpoints as ckpt  # noqa: E402
 from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
 from stigmarl.methods import get_method  # noqa: E402
+from tests.helpers import KILLABLE  # noqa: E402
 
 SMOKE = preset("smoke")
 BATCH = SMOKE.max_steps * 16 * SMOKE.n_drones  # agent-steps of one iteration (2880)
@@ -267,7 +268,9 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "killed"
     proc = subprocess.Popen(
-        [EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [*KILLABLE, EXE, *args, "--out", str(victim)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     manifest = victim / "manifest.json"
     deadline = time.monotonic() + 300

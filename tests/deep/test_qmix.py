@@ -29,6 +29,7 @@ from stigmarl.deep import iql, load_model, qmix, vdn  # noqa: E402
 from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
 from stigmarl.io import _umask  # noqa: E402
 from stigmarl.methods import get_method, method_names  # noqa: E402
+from tests.helpers import KILLABLE  # noqa: E402
 
 SMOKE = preset("smoke")
 STEPS = SMOKE.max_steps * 16  # world-steps of one iteration (960)
@@ -492,7 +493,9 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "killed"
     proc = subprocess.Popen(
-        [EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [*KILLABLE, EXE, *args, "--out", str(victim)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     manifest = victim / "manifest.json"
     deadline = time.monotonic() + 300

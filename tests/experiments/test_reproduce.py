@@ -19,7 +19,7 @@ import pytest
 from stigmarl.cli import main
 from stigmarl.experiments import reproduce, resolve_protocol
 from stigmarl.io import sha256_file
-from tests.helpers import argv, wait_until_unlocked
+from tests.helpers import KILLABLE, argv, wait_until_unlocked
 
 EXE = str(Path(sys.executable).with_name("stigmarl"))
 VARYING = {"run_info.json", "wall_times.json"}  # wall times and machine: allowed to differ
@@ -169,7 +169,9 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "victim"
     proc = subprocess.Popen(
-        [EXE, *args, "--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [*KILLABLE, EXE, *args, "--out", str(victim)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:

@@ -22,7 +22,7 @@ from stigmarl.analysis.readings import read_keys
 from stigmarl.cli import main
 from stigmarl.config import ConfigError
 from stigmarl.experiments.study import load_study, parse_study
-from tests.helpers import wait_until_unlocked
+from tests.helpers import KILLABLE, wait_until_unlocked
 
 ROOT = Path(__file__).resolve().parents[2]
 QUICK = ROOT / "studies" / "scaling-quick.toml"
@@ -491,7 +491,7 @@ def test_sensitivity_resume_after_kill_9_is_byte_identical(
 ) -> None:
     out = tmp_path / "killed"
     proc = subprocess.Popen(
-        [EXE, "study", str(SENSITIVITY), "--out", str(out), "--workers", "1"],
+        [*KILLABLE, EXE, "study", str(SENSITIVITY), "--out", str(out), "--workers", "1"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,  # its workers too, like a machine that goes down
