@@ -27,10 +27,11 @@ from stigmarl.sim.engine import Engine
 from stigmarl.sim.maps import HAZARD, OBSTACLE, World, parse_map_text
 from stigmarl.sim.reference import ReferenceEngine
 
-KILLABLE = ["nice", "-n", "19"] if shutil.which("nice") else []
-"""Prefix of a command a test kills mid-run (``[*KILLABLE, EXE, ...]``): at the lowest
-priority the victim runs slower than the test that polls it on a busy host, so the kill still
-lands mid-run (``nice`` execs the command: the same pid)."""
+KILLABLE = ["nice", "-n", "10"] if shutil.which("nice") else []
+"""Prefix of a command a test kills mid-run (``[*KILLABLE, EXE, ...]``): at a lower priority
+the victim yields to the test that polls it on a busy host, so the kill still lands mid-run
+(``nice`` execs the command: the same pid). Not the lowest: a victim at 19 beside a busy
+process gets so little of a core that the test's wait for it could run out."""
 
 ENGINES = (Engine, ReferenceEngine)
 """Both engine classes: every hand-built scene runs through the compiled one and the oracle."""

@@ -133,7 +133,7 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300
     manifest = victim / "manifest.json"
     while time.monotonic() < deadline:
         if manifest.is_file():

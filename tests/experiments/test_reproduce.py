@@ -173,7 +173,7 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
         if len(list((victim / "jobs").glob("*/done.json"))) >= 4 if victim.is_dir() else False:
             break

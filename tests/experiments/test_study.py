@@ -496,7 +496,7 @@ def test_sensitivity_resume_after_kill_9_is_byte_identical(
         stderr=subprocess.DEVNULL,
         start_new_session=True,  # its workers too, like a machine that goes down
     )
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300
     while time.monotonic() < deadline and len(list(out.glob("jobs/*/done.json"))) < 20:
         time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGKILL)

@@ -541,6 +541,8 @@ def test_delay_and_corruption_need_local_comm() -> None:
 
 DELAY_AND_CORRUPTION = {"comm_delay": 2, "comm_delay_jitter": 2, "map_corruption": 0.03}
 CORRUPTION_ALONE = {"map_corruption": 0.03}  # (one sent map kept: this step's messages only)
+WIDE = {"max_steps": 30, "n_drones": 30, "start_size": 7, "exclusion_size": 9}
+"""The paper world with maps beyond the cache (30 drones' 4 layers of 40 x 40)."""
 
 
 @pytest.mark.parametrize("keys", [DELAY_AND_CORRUPTION, CORRUPTION_ALONE])
@@ -558,8 +560,12 @@ def test_compiled_equals_reference_with_delay_and_corruption(
     if preset_name == "paper":
         cfg = cfg.replace(max_steps=60)
     if preset_name == "wide":  # maps beyond the cache: corruption alone updates them in place
-        cfg = cfg.replace(max_steps=30, n_drones=30, start_size=7, exclusion_size=9)
-        assert cfg.n_drones * 4 * cfg.height * cfg.width > IN_CACHE_CELLS
+        cfg = cfg.replace(**WIDE)
+    # in place (the current buffer stays) when the maps are beyond the cache (by_rows) and no
+    # message of an earlier step is kept
+    in_place = (
+        cfg.n_drones * 4 * cfg.height * cfg.width > IN_CACHE_CELLS and keys is CORRUPTION_ALONE
+    )
     world = generate_world(cfg, np.random.default_rng(seed))
     dropout = 0.2 if link_model == "iid" else None
     fast = Engine(cfg, comm="local", dropout=dropout)
@@ -588,17 +594,20 @@ def test_compiled_equals_reference_with_delay_and_corruption(
     # with one step kept a drone linked only to earlier drones is read in place; with more,
     # every drone with links is copied
     assert read_from == ({False, True} if keys is CORRUPTION_ALONE else {False})
-    in_place = preset_name == "wide" and keys is CORRUPTION_ALONE
-    assert (len(buffers) == 1) == in_place  # (in place the current buffer stays)
+    assert (len(buffers) == 1) == in_place
+    assert in_place == (preset_name == "wide" and keys is CORRUPTION_ALONE)  # (both cases met)
 
 
 @pytest.mark.parametrize("keys", [DELAY_AND_CORRUPTION, CORRUPTION_ALONE])
 @pytest.mark.parametrize("method", ["random", "stigmergy", "hybrid"])
-def test_whole_episode_equals_the_engine_with_delay_and_corruption(method: str, keys) -> None:
+@pytest.mark.parametrize("base", ["smoke", "wide"])
+def test_whole_episode_equals_the_engine_with_delay_and_corruption(method: str, keys, base) -> None:
     from stigmarl.rollout import run_episode
     from stigmarl.sim.engine import Engine
 
     cfg = preset("smoke").replace(**keys)
+    if base == "wide":  # maps beyond the cache (the episode's 3 live layers too): in place
+        cfg = preset("paper").replace(**WIDE, **keys)
     world = generate_world(cfg, np.random.default_rng(5))
     q = None
     if method == "hybrid":

@@ -5,7 +5,8 @@ pheromone fields live in a ring of buffers (a pair; with a delay that can reach 
 more, one per step of messages kept), ``bufs[cur[0]]`` being the current one:
 :func:`~stigmarl.sim.step.post_move` writes the next fields into the next buffer and moves
 ``cur`` on itself, so no caller swaps anything (local maps beyond the cache without messages
-kept are updated in place instead, ``cur`` staying: the other buffer is scratch space).
+of earlier steps kept, i.e. without delay, are updated in place instead, ``cur`` staying: the
+other buffer is scratch space, or unused under map corruption).
 
 numba passes a NamedTuple by value, field by field: cheap inside compiled code, where calls are
 inlined, but each call from Python unboxes every field and each call through a function

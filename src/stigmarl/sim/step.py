@@ -517,14 +517,15 @@ def post_move(st: State, p: KernelParams, t: int) -> None:
     the fields of the last steps, which the delayed merge reads (:func:`merge_messages`).
     Local maps beyond the cache (:func:`~stigmarl.sim.fields.by_rows`) with no sent maps
     kept, or only this step's (map corruption without delay), are updated in place instead:
-    ``st.cur`` stays, the other buffer is scratch space.
+    ``st.cur`` stays; the other buffer is the merge's scratch space without sent maps kept,
+    and unused with corruption alone (:func:`merge_messages` keeps its copies in ``st.sent``).
     """
     n = st.pos.shape[0]
     live = p.live_layers
     c = st.cur[0]
     c_other = (c + 1) % st.bufs.shape[0]
     # maps beyond the cache with at most this step's sent maps kept (no delay): updated in
-    # place (diffuse_shared), the other buffer is the merge's scratch space (corruption's
+    # place (diffuse_shared); the other buffer is merge_local's scratch space (corruption's
     # merge reads this step's messages only, from the current buffer or st.sent)
     in_place = p.local and p.sent_kept <= 1 and by_rows(st.bufs[c].shape, live)
     c_next = c if in_place else c_other
