@@ -252,9 +252,10 @@ class PatchEncoder(nn.Module):
     :mod:`stigmarl.deep.qmix`) work in place: a convolution's or a linear layer's backward
     reads its input, not its output, so a ReLU can overwrite that output and the update keeps
     one activation a layer instead of two. The same bits (a ReLU's backward reads its result
-    either way); MAPPO on ``patch`` over its full 2 M agent-steps (paper preset, 2 worlds,
-    kernels cached, the two runs side by side, the same model files): a peak of 880,324
-    against 988,096 KiB.
+    either way). MAPPO on ``patch`` (paper preset, 2 worlds, kernels cached): 847,212 against
+    913,280 KiB over its first 4 iterations; over its full 2 M agent-steps the peak moves
+    from run to run by more than that (two pairs of runs side by side, the same model files:
+    880,324 against 988,096 KiB with seed 0, 998,896 against 969,236 with seed 1).
 
     Attributes:
         n_out: ``hidden + len(rest)``, the width of the encoded inputs.

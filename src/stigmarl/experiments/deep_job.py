@@ -3,8 +3,7 @@
 A worker of ``reproduce`` or of a study runs one job after another. After several deep
 trainings its heap stays larger than any one of them needs: in the full ``deep`` preset the
 two workers peaked at 1.47 and 1.63 GB, where one ``stigmarl train`` of the largest (MAPPO
-on ``patch``) peaked at 0.95 GiB (996,640 KiB) over its 2 M agent-steps then (0.84 GiB
-since its ReLUs work in place, :class:`~stigmarl.deep.ppo.PatchEncoder`). So
+on ``patch``) peaks at 0.84-0.95 GiB (880,324-998,896 KiB) over its 2 M agent-steps. So
 :func:`train_in_child` runs each deep training in a fresh interpreter on the worker's
 ``sys.path`` (:data:`CHILD_CODE`): it reads the job as JSON on stdin, trains into the job's
 model folder (continuing from its checkpoint when there is one, as ``--resume`` does) and
