@@ -20,6 +20,7 @@ fresh process cannot import, trains in the worker as before.
 
 from __future__ import annotations
 
+import functools
 import json
 import signal
 import subprocess
@@ -35,7 +36,7 @@ from typing import Any
 from stigmarl.config import EnvConfig
 from stigmarl.methods import Method, get_method, method_names, register_method
 
-__all__ = ["CHILD_CODE", "JobFailed", "in_child", "start_seconds", "train_in_child"]
+__all__ = ["CHILD_CODE", "JobFailed", "in_child", "start_seconds", "train_here", "train_in_child"]
 
 _ROW_SKIPPED = ("decide", "after", "memory")  # (a deep row has no kernels nor memory)
 
@@ -105,10 +106,16 @@ def train_in_child(
 
 def start_seconds(row: Method) -> float:
     """Wall seconds a child takes to start and import ``row``'s learner (what each deep
-    training job pays on top of its training: a study's ``--dry-run`` adds it)."""
+    training job pays on top of its training: a study's ``--dry-run`` adds it), measured once
+    per learner module in a process."""
+    return _start_seconds(row.learner)
+
+
+@functools.cache
+def _start_seconds(learner: str) -> float:
     with tempfile.TemporaryDirectory(prefix="stigmarl-deep-job-") as tmp:
         t0 = time.perf_counter()
-        proc = _child({"probe": row.learner}, Path(tmp) / "failure.json")
+        proc = _child({"probe": learner}, Path(tmp) / "failure.json")
         seconds = time.perf_counter() - t0
     if proc.returncode != 0:
         raise JobFailed(f"the deep training process exited with code {proc.returncode}", "")
@@ -125,17 +132,19 @@ def _run(job: dict[str, Any]) -> None:
     row = Method(decide=None, **values)
     if row.name not in method_names() or get_method(row.name) != row:
         register_method(row, replace=True)  # (a row the caller registered or changed)
-    learner = row.learner_module()
     env = EnvConfig.from_dict(job["env"])
-    learner.train(
-        row.name,
-        job["seed"],
-        env,
-        learner.Config(**job["train"]),
-        Path(job["out"]),
-        resume=job["resume"],
-        force=True,
-    )
+    train_here(row, job["seed"], env, job["train"], Path(job["out"]), job["resume"])
+
+
+def train_here(
+    row: Method, seed: int, env: EnvConfig, train: dict[str, Any], out: Path, resume: bool
+) -> None:
+    """Train deep method ``row`` into ``out`` in this process (arguments as
+    :func:`train_in_child`): what the child runs, and a worker for a learner it cannot hand
+    to one (:func:`in_child`)."""
+    learner = row.learner_module()
+    config = learner.Config(**train)
+    learner.train(row.name, seed, env, config, out, resume=resume, force=True)
 
 
 def main(result: str) -> None:

@@ -50,7 +50,7 @@ from stigmarl.config import FAULT_KEYS, EnvConfig, keys_set
 from stigmarl.deep import load_model as load_deep_model  # (imports torch only when called)
 from stigmarl.evaluation import OLD_COLUMNS, RECORD_COLUMNS, EvalResult, evaluate
 from stigmarl.experiments.backends import LocalBackend, RayBackend, RunError, check_ray
-from stigmarl.experiments.deep_job import JobFailed, in_child, train_in_child
+from stigmarl.experiments.deep_job import JobFailed, in_child, train_here, train_in_child
 from stigmarl.experiments.protocol import Job, Protocol, build_jobs
 from stigmarl.io import (
     atomic_write_bytes,
@@ -187,15 +187,14 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
             model_dir = folder / "model"
             remove_stale_temps(model_dir)  # a write cut short by a kill
             resume = (model_dir / "manifest.json").is_file()
+            job = (row, spec["seed"], env, spec["train"], model_dir, resume)
             if in_child(row):  # in a process of its own (deep_job: the worker stays small)
-                train_in_child(row, spec["seed"], env, spec["train"], model_dir, resume)
+                train_in_child(*job)
+            elif row.deep:  # its learner's loop and checkpoints (stigmarl.deep), here
+                train_here(*job)
             else:
-                if row.deep:  # its learner's loop and checkpoints (stigmarl.deep)
-                    learner = row.learner_module()
-                    run, config = learner.train, learner.Config(**spec["train"])
-                else:
-                    run, config = train, TrainConfig(**spec["train"])
-                run(row.name, spec["seed"], env, config, model_dir, resume=resume, force=True)
+                config = TrainConfig(**spec["train"])
+                train(row.name, spec["seed"], env, config, model_dir, resume=resume, force=True)
             model_file = json.loads((model_dir / "manifest.json").read_text())["model_file"]
             names = ("config.json", "manifest.json", "train_log.csv", model_file)
             outputs = sorted(f"model/{name}" for name in names)
