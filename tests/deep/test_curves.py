@@ -110,11 +110,47 @@ def test_a_resume_of_a_finished_run_adds_no_events_file(tmp_path, learner):
     assert sorted(p.name for p in board.iterdir()) == before and len(before) == 1
 
 
-def test_a_forced_run_starts_a_new_curve(tmp_path):
+def _last_in_order(out: Path) -> None:
+    """Rename the run's events file to sort after any later one (TensorBoard reads a folder's
+    files in name order; two written in the same second of one process can sort backwards)."""
+    (old,) = (out / curves.TENSORBOARD_DIR).iterdir()
+    old.rename(old.with_name("events.out.tfevents.9999999999.host.1.0"))
+
+
+def _wall_times(out: Path) -> dict[tuple[str, int], float]:
+    acc = EventAccumulator(str(out / curves.TENSORBOARD_DIR))
+    acc.Reload()
+    return {(t, e.step): e.wall_time for t in acc.Tags()["scalars"] for e in acc.Scalars(t)}
+
+
+@pytest.mark.parametrize("out_of_order", [False, True], ids=["in-order", "out-of-order"])
+def test_a_forced_run_starts_a_new_curve(tmp_path, out_of_order):
     _train(tmp_path, 2)
+    if out_of_order:
+        _last_in_order(tmp_path)
     _train(tmp_path, 1, force=True)
     board = _board(tmp_path)
     assert [s for s, _ in board["train/team_return"]] == [BATCH]
+    assert len(list((tmp_path / curves.TENSORBOARD_DIR).iterdir())) == 1
+
+
+def test_a_resume_keeps_its_rows_in_one_file_at_their_wall_times(tmp_path):
+    def stop_after_two(done, total, row):
+        if row[0] == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        _train(tmp_path, 3, on_iteration=stop_after_two)
+    first = _wall_times(tmp_path)
+    _last_in_order(tmp_path)  # the stopped run's file read last: no curve of its own
+    _train(tmp_path, 3, resume=True)
+    log = _csv(tmp_path)
+    assert _board(tmp_path) == _want(log)
+    assert len(list((tmp_path / curves.TENSORBOARD_DIR).iterdir())) == 1
+    now = _wall_times(tmp_path)
+    kept = {k: v for k, v in now.items() if k[1] == BATCH}  # iteration 1, before the checkpoint
+    assert kept and kept == {k: first[k] for k in kept}
+    assert all(now[k] > first[k] for k in now if k[1] == 2 * BATCH)  # iteration 2 trained again
 
 
 def test_without_tensorboard_only_the_csv(tmp_path, monkeypatch):

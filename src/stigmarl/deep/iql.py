@@ -366,7 +366,7 @@ def train(
                 raise ModelError("--resume: the checkpoint's replay count does not fit its run")
         ids = torch.arange(N).repeat(B)  # (M,) drone id of each row
         drone_ids = ids.numpy()
-        curves = tensorboard_log(out, LOG_COLUMNS, start * batch, iterations * batch)
+        curves = tensorboard_log(out, LOG_COLUMNS, log, start * batch, iterations * batch)
         t0 = time.perf_counter()
         last_row: tuple = ()
         for it in range(start, iterations):

@@ -583,7 +583,7 @@ def train_learner(
         val_buf = torch.zeros((T, B * N))
         rew_buf = torch.zeros((T, B * N))
         done_buf = torch.zeros((T, B * N))
-        curves = tensorboard_log(out, LOG_COLUMNS, start * batch, iterations * batch)
+        curves = tensorboard_log(out, LOG_COLUMNS, log, start * batch, iterations * batch)
         t0 = time.perf_counter()
         last_row: tuple = ()
         for it in range(start, iterations):

@@ -466,7 +466,7 @@ def train_factorised(
             start = manifest["iterations_done"]
             if not 0 <= buffer.count[0] <= start * T * B:
                 raise ModelError("--resume: the checkpoint's replay count does not fit its run")
-        curves = tensorboard_log(out, LOG_COLUMNS, start * batch, iterations * batch)
+        curves = tensorboard_log(out, LOG_COLUMNS, log, start * batch, iterations * batch)
         t0 = time.perf_counter()
         last_row: tuple = ()
         for it in range(start, iterations):
