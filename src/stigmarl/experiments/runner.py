@@ -39,7 +39,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -554,19 +554,9 @@ def reproduce(
         run.times.record()
         phases.update(run.times.summary())  # (the report's: up to the analysis)
         t0 = time.perf_counter()
-        meta = _assemble(
-            out,
-            jobs,
-            out / "jobs",
-            protocol,
-            env,
-            train_config,
-            preset_name,
-            phases,
-            options.workers,
-            backend,
-            run.reused,
-        )
+        meta = _metadata(protocol, env, train_config, preset_name, options, len(jobs), run.reused)
+        meta["wall_time"] = phases
+        _assemble(out, jobs, env.max_steps, meta)
         phases["analysis_seconds"] = time.perf_counter() - t0
         phases["total_seconds"] = run.times.record()
         phases.update(run.times.summary())
@@ -602,8 +592,8 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
     reused = len(status)
     times = WallTimes.begin(out, list(status), started)
     times.record()
-    atomic_write_text(out / "manifest.json", _dumps(_manifest(header, jobs, status)))
-    phase_end: dict[str, float] = {}
+    ledger = _Ledger(out, jobs, header, status, times, options.progress)
+    ledger.write_manifest()
     todo = [j for j in jobs if j.key not in status]
     if options.progress is not None:
         options.progress(reused, len(jobs), "cached jobs")
@@ -614,9 +604,7 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
             else LocalBackend(options.workers, execute)
         )
         try:
-            _schedule(
-                be, todo, status, jobs_dir, out, header, jobs, options.progress, phase_end, times
-            )
+            _schedule(be, todo, ledger)
         except BaseException:
             be.close(abort=True)
             raise
@@ -627,8 +615,8 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         if status[j.key]["status"] in ("failed", "skipped")
     ]
     phases = {
-        "train_seconds": phase_end.get("train", 0.0),
-        "evaluate_seconds": phase_end.get("eval", 0.0),
+        "train_seconds": ledger.phase_end.get("train", 0.0),
+        "evaluate_seconds": ledger.phase_end.get("eval", 0.0),
     }
     # every finished job's time by kind, over every call (worker-seconds: a resumed run's
     # phases above are its last call's)
@@ -641,8 +629,29 @@ def _dumps(obj: Any) -> str:
     return json.dumps(obj, indent=2, sort_keys=True) + "\n"
 
 
-def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end, times) -> None:
-    """Submit jobs as their dependencies finish; record each outcome in the manifest.
+@dataclass
+class _Ledger:
+    """What a call of :func:`run_jobs` records as its jobs finish (by :func:`_schedule`)."""
+
+    out: Path
+    jobs: list[Job]
+    header: dict[str, Any]
+    status: dict[str, dict[str, Any]]
+    """Each finished job's record by key (reused, done, failed or skipped)."""
+    times: WallTimes
+    progress: Callable[[int, int, str], None] | None
+    phase_end: dict[str, float] = field(default_factory=dict)
+    """Seconds into the call when the last job of each kind (``train``, ``eval``) ended."""
+
+    def write_manifest(self) -> None:
+        atomic_write_text(
+            self.out / "manifest.json", _dumps(_manifest(self.header, self.jobs, self.status))
+        )
+
+
+def _schedule(be: LocalBackend | RayBackend, todo: list[Job], ledger: _Ledger) -> None:
+    """Submit jobs as their dependencies finish; record each outcome in the ledger and the
+    manifest.
 
     At most ``be.workers`` jobs are in flight, so a job is only lost with the worker that
     runs it. When a worker dies (a broken pool: an OOM kill, a crash in compiled code) the
@@ -651,6 +660,7 @@ def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end
     """
     from concurrent.futures.process import BrokenProcessPool
 
+    status, times, jobs_dir = ledger.status, ledger.times, str(ledger.out / "jobs")
     waiting = list(todo)
     running: dict[Any, Job] = {}
     suspects: list[Job] = []  # were running when a worker died; re-run alone
@@ -677,9 +687,9 @@ def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end
             times.record(job.key, rec.get("wall_seconds"))
         left = [j for j in waiting + suspects + list(running.values()) if j.kind == job.kind]
         if not left:
-            phase_end[job.kind] = time.perf_counter() - times.started
-        if progress is not None:
-            progress(n_done, len(jobs), job.label)
+            ledger.phase_end[job.kind] = time.perf_counter() - times.started
+        if ledger.progress is not None:
+            ledger.progress(n_done, len(ledger.jobs), job.label)
 
     while waiting or running or suspects:
         for job in [j for j in waiting if blocked(j)]:
@@ -690,11 +700,11 @@ def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end
         if suspects:
             if not running:
                 job = suspects.pop(0)
-                running[be.submit(job.spec, job.key, str(jobs_dir))] = job
+                running[be.submit(job.spec, job.key, jobs_dir)] = job
         else:
             for job in [j for j in waiting if ready(j)][: max(0, be.workers - len(running))]:
                 waiting.remove(job)
-                running[be.submit(job.spec, job.key, str(jobs_dir))] = job
+                running[be.submit(job.spec, job.key, jobs_dir)] = job
         if not running:
             continue
         alone = len(running) == 1
@@ -729,7 +739,7 @@ def _schedule(be, todo, status, jobs_dir, out, header, jobs, progress, phase_end
             suspects.extend(running.values())
             running.clear()
             be.restart()
-        atomic_write_text(out / "manifest.json", _dumps(_manifest(header, jobs, status)))
+        ledger.write_manifest()
 
 
 def _read_records(path: Path) -> list[dict[str, Any]]:
@@ -761,10 +771,10 @@ def _read_records(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def _assemble(
-    out, jobs, jobs_dir, protocol, env, tc, preset_name, phases, workers, backend, reused
-) -> dict[str, Any]:
-    """Write episodes.csv, curves.npz, training logs and the analysis outputs."""
+def _assemble(out: Path, jobs: list[Job], max_steps: int, meta: dict[str, Any]) -> None:
+    """Write episodes.csv, curves.npz, training logs and the analysis outputs (the report's
+    run metadata ``meta``) from the finished jobs of ``out`` (episodes of ``max_steps``)."""
+    jobs_dir = out / "jobs"
     records: list[dict[str, Any]] = []
     curves: list[np.ndarray] = []
     text = io.StringIO()
@@ -795,14 +805,11 @@ def _assemble(
     if header is None:
         text.write(",".join(RECORD_COLUMNS) + "\n")
     atomic_write_text(out / "episodes.csv", text.getvalue())
-    all_curves = np.concatenate(curves) if curves else np.zeros((0, env.max_steps))
+    all_curves = np.concatenate(curves) if curves else np.zeros((0, max_steps))
     save_npz(out / "curves.npz", {"coverage": all_curves})
-    meta = _metadata(protocol, env, tc, preset_name, workers, backend, len(jobs), reused)
-    meta["wall_time"] = phases
     from stigmarl.analysis.report import write_report
 
     write_report(out, records, all_curves, train_logs, meta, deep_logs=deep_logs)
-    return meta
 
 
 RECORDED_VERSIONS = (
@@ -812,7 +819,17 @@ RECORDED_VERSIONS = (
 """The distributions whose installed versions a run's metadata records (those installed)."""
 
 
-def _metadata(protocol, env, tc, preset_name, workers, backend, n_jobs, reused) -> dict:
+def _metadata(
+    protocol: Protocol,
+    env: EnvConfig,
+    tc: TrainConfig,
+    preset_name: str,
+    options: RunOptions,
+    n_jobs: int,
+    reused: int,
+) -> dict[str, Any]:
+    """The report's run metadata: what ran (preset, protocol, configs), on what (versions,
+    machine) and how (backend, workers, jobs run and reused)."""
     from importlib import metadata as md
 
     versions = {"python": platform.python_version(), "stigmarl": __version__}
@@ -835,8 +852,8 @@ def _metadata(protocol, env, tc, preset_name, workers, backend, n_jobs, reused) 
             "processor": platform.machine(),
             "cpus": os.cpu_count(),
         },
-        "backend": backend,
-        "workers": workers,
+        "backend": options.backend,
+        "workers": options.workers,
         "jobs": n_jobs,
         "jobs_reused": reused,
     }
