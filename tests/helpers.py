@@ -203,19 +203,29 @@ def argv(*parts: object) -> list[str]:
     return [w for p in parts for w in (p.split() if isinstance(p, str) else [str(p)])]
 
 
-def wait_until_unlocked(folder: Path, timeout: float = 30.0) -> None:
+def wait_until_unlocked(folder: Path, timeout: float = 60.0) -> None:
     """Wait until no process holds ``folder``'s lock: a killed run's forked workers share its
-    ``flock`` (a fork shares the open file) until they are gone, a moment after the run."""
+    ``flock`` (a fork shares the open file) until they are gone, a moment after the run.
+    Fails the test if it is still held after ``timeout`` seconds."""
     from stigmarl.io import LOCK_NAME
 
     lock = Path(folder) / LOCK_NAME
     deadline = time.monotonic() + timeout
-    while lock.exists() and time.monotonic() < deadline:
-        with lock.open("rb") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                time.sleep(0.05)
-                continue
-            fcntl.flock(fh, fcntl.LOCK_UN)
-            return
+    while _locked(lock):
+        assert time.monotonic() < deadline, f"{folder} is still locked after {timeout} s"
+        time.sleep(0.05)
+
+
+def _locked(lock: Path) -> bool:
+    """Whether a process holds the ``flock`` on the file ``lock`` (False when it is gone)."""
+    try:
+        fh = lock.open("rb")
+    except FileNotFoundError:
+        return False
+    with fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        return False

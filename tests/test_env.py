@@ -25,19 +25,29 @@ def _random_actions(env, rng):
     return {a: int(rng.integers(5)) for a in env.agents}
 
 
+def _seeded(env):
+    """``env`` with the draws of PettingZoo's API tests fixed: they sample actions from the
+    (shared) action space and ``api_test`` resets without a seed (the streams then continue)."""
+    env.reset(seed=0)
+    env.action_space(env.possible_agents[0]).seed(0)
+    return env
+
+
 @pytest.mark.parametrize("features", FEATURES)
 @pytest.mark.parametrize("cfg", ["smoke", "paper"])
 def test_pettingzoo_api_tests_pass_without_warnings(cfg, features):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        parallel_api_test(stigmarl.parallel_env(cfg, features=features), num_cycles=70)
-        api_test(parallel_to_aec(stigmarl.parallel_env(cfg, features=features)), num_cycles=70)
+        parallel_api_test(_seeded(stigmarl.parallel_env(cfg, features=features)), num_cycles=70)
+        api_test(
+            _seeded(parallel_to_aec(stigmarl.parallel_env(cfg, features=features))), num_cycles=70
+        )
 
 
 def test_aec_helper_is_pettingzoo_conversion():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        api_test(stigmarl.env(config="smoke"), num_cycles=20)
+        api_test(_seeded(stigmarl.env(config="smoke")), num_cycles=20)
 
 
 @pytest.mark.parametrize("features", FEATURES)
@@ -398,16 +408,16 @@ def test_pettingzoo_api_tests_pass_with_drone_failures(comm):
     cfg = preset("smoke").replace(**FAULTY)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        parallel_api_test(stigmarl.parallel_env(cfg, comm=comm), num_cycles=70)
-        api_test(parallel_to_aec(stigmarl.parallel_env(cfg, comm=comm)), num_cycles=70)
+        parallel_api_test(_seeded(stigmarl.parallel_env(cfg, comm=comm)), num_cycles=70)
+        api_test(_seeded(parallel_to_aec(stigmarl.parallel_env(cfg, comm=comm))), num_cycles=70)
 
 
 def test_pettingzoo_api_tests_pass_with_message_delay_and_map_corruption():
     cfg = preset("smoke").replace(comm_delay=3, comm_delay_jitter=1, map_corruption=0.02)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        parallel_api_test(stigmarl.parallel_env(cfg, comm="local"), num_cycles=70)
-        api_test(parallel_to_aec(stigmarl.parallel_env(cfg, comm="local")), num_cycles=70)
+        parallel_api_test(_seeded(stigmarl.parallel_env(cfg, comm="local")), num_cycles=70)
+        api_test(_seeded(parallel_to_aec(stigmarl.parallel_env(cfg, comm="local"))), num_cycles=70)
     with pytest.raises(ValueError, match="comm_delay: 3 needs comm='local'"):
         stigmarl.parallel_env(cfg)
 

@@ -15,7 +15,9 @@ class _Tty(io.StringIO):
         return True
 
 
-def test_draws_count_rate_and_eta_on_a_terminal():
+def test_draws_count_rate_and_eta_on_a_terminal(monkeypatch):
+    clock = itertools.count(0.0, 0.001)  # (real time: 4 updates past 4 s would print s/ep)
+    monkeypatch.setattr("stigmarl.progress.time.monotonic", lambda: next(clock))
     out = _Tty()
     bar = Progress(4, "train hybrid", unit="ep", stream=out)
     for _ in range(4):

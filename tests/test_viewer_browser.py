@@ -142,7 +142,12 @@ def test_play_advances_the_step_counter(driver, smoke_run) -> None:
     assert _wait(lambda: _state(driver)["step"] > 0, timeout=10)
     text = driver.find_element("id", "step").text
     assert int(text.split(" / ")[0]) > 0
-    driver.find_element("id", "play").click()  # pause
+    # pause (a click on a finished replay would play it again: a host stalled past 12 s)
+    driver.execute_script(
+        "if (window.viewer.state().playing) document.getElementById('play').click()"
+    )
+    if _state(driver)["step"] == 60:
+        driver.find_element("id", "prev").click()  # (so the step button below can move)
     paused = _state(driver)
     assert paused["playing"] is False
     time.sleep(0.3)

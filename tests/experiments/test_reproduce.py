@@ -158,7 +158,11 @@ def test_workers_one_equals_two(smoke_run, tmp_path):
 def test_ray_backend_equals_local(smoke_run, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "ray"
-    assert main(argv("reproduce --preset smoke --workers 2 --backend ray --out", out)) == 0
+    # in a process of its own: Ray leaves threads and signal handlers in the process that ran
+    # it, and this worker forks process pools for later tests
+    cmd = [EXE, *argv("reproduce --preset smoke --workers 2 --backend ray --out", out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
     assert snapshot(out) == snapshot(smoke_run)
 
 

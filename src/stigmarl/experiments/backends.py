@@ -95,8 +95,9 @@ class RayBackend:
         }
         if address:
             kwargs["address"] = address
-        else:
-            kwargs["num_cpus"] = workers
+        else:  # a new local instance, never a cluster Ray would find on the machine
+            # (RAY_ADDRESS, or another user's `ray start`)
+            kwargs.update(address="local", num_cpus=workers)
         src = str(Path(__file__).resolve().parents[2])  # importable even when not installed
         kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": src}}
         try:
