@@ -14,10 +14,14 @@ all-zero fields).
 from __future__ import annotations
 
 import fcntl
+import json
 import math
+import os
 import shutil
+import signal
+import subprocess
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +36,55 @@ KILLABLE = ["nice", "-n", "10"] if shutil.which("nice") else []
 the victim yields to the test that polls it on a busy host, so the kill still lands mid-run
 (``nice`` execs the command: the same pid). Not the lowest: a victim at 19 beside a busy
 process gets so little of a core that the test's wait for it could run out."""
+
+
+def kill_mid_run(
+    cmd: Sequence[str],
+    progress: Callable[[], int],
+    at_least: int,
+    *,
+    group: bool = False,
+    timeout: float = 300.0,
+) -> int:
+    """Start ``cmd`` (at :data:`KILLABLE`'s priority, its output dropped), SIGKILL it once
+    ``progress()`` reaches ``at_least`` (read every 10 ms, for at most ``timeout`` s) and
+    return ``progress()`` after the kill: the kill-and-resume tests' victim. ``group``: the
+    command in a session of its own, killed with its workers (a machine that goes down)."""
+    proc = subprocess.Popen(
+        [*KILLABLE, *cmd],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=group,
+    )
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and progress() < at_least:
+        time.sleep(0.01)
+    if group:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    else:
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait() == -signal.SIGKILL
+    return progress()
+
+
+def checkpointed(manifest: Path, key: str) -> Callable[[], int]:
+    """A :func:`kill_mid_run` progress: the checkpoint count ``key`` (``iterations_done``,
+    ``episodes_done``) of the ``manifest.json`` at ``manifest``, 0 before there is one."""
+
+    def read() -> int:
+        try:
+            return int(json.loads(manifest.read_text())[key])
+        except (OSError, ValueError):
+            return 0
+
+    return read
+
+
+def finished_jobs(out: Path) -> Callable[[], int]:
+    """A :func:`kill_mid_run` progress: the jobs of the run in ``out`` with a ``done.json``."""
+    return lambda: len(list(out.glob("jobs/*/done.json")))
+
 
 ENGINES = (Engine, ReferenceEngine)
 """Both engine classes: every hand-built scene runs through the compiled one and the oracle."""

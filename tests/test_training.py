@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +24,7 @@ from stigmarl.training import (
     resume_config,
     train,
 )
-from tests.helpers import KILLABLE, argv
+from tests.helpers import argv, checkpointed, kill_mid_run
 
 SMOKE = preset("smoke")
 EXE = str(Path(sys.executable).with_name("stigmarl"))
@@ -128,25 +126,8 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     ref = tmp_path / "ref"
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [*KILLABLE, EXE, *args, "--out", str(victim)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 300
-    manifest = victim / "manifest.json"
-    while time.monotonic() < deadline:
-        if manifest.is_file():
-            try:
-                done = json.loads(manifest.read_text())["episodes_done"]
-            except ValueError:
-                done = 0
-            if done >= 500:
-                break
-        time.sleep(0.01)
-    os.kill(proc.pid, signal.SIGKILL)
-    assert proc.wait() == -signal.SIGKILL
-    done = json.loads(manifest.read_text())["episodes_done"]
+    progress = checkpointed(victim / "manifest.json", "episodes_done")
+    done = kill_mid_run([EXE, *args, "--out", str(victim)], progress, 500)
     assert 500 <= done < 6000, done  # killed mid-run, a checkpoint left behind
     assert main([*args, "--out", str(victim), "--resume"]) == 0
     assert _files(victim) == _files(ref)

@@ -7,10 +7,7 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +26,7 @@ from stigmarl.deep import iql, load_model, qmix, vdn  # noqa: E402
 from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
 from stigmarl.io import _umask  # noqa: E402
 from stigmarl.methods import get_method, method_names  # noqa: E402
-from tests.helpers import KILLABLE  # noqa: E402
+from tests.helpers import checkpointed, kill_mid_run  # noqa: E402
 
 SMOKE = preset("smoke")
 STEPS = SMOKE.max_steps * 16  # world-steps of one iteration (960)
@@ -492,24 +489,8 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     ref = tmp_path / "ref"
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [*KILLABLE, EXE, *args, "--out", str(victim)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    manifest = victim / "manifest.json"
-    deadline = time.monotonic() + 300
-    done = 0
-    while time.monotonic() < deadline and done < 6:
-        if manifest.is_file():
-            try:
-                done = json.loads(manifest.read_text())["iterations_done"]
-            except ValueError:
-                done = 0
-        time.sleep(0.01)
-    os.kill(proc.pid, signal.SIGKILL)
-    assert proc.wait() == -signal.SIGKILL
-    done = json.loads(manifest.read_text())["iterations_done"]
+    progress = checkpointed(victim / "manifest.json", "iterations_done")
+    done = kill_mid_run([EXE, *args, "--out", str(victim)], progress, 6)
     assert 6 <= done < 30, done  # killed mid-run (the buffer wrapped), a checkpoint left
     assert main([*args, "--out", str(victim), "--resume"]) == 0
     assert _files(victim) == _files(ref)

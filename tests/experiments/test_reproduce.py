@@ -6,10 +6,8 @@ from __future__ import annotations
 import csv
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -19,7 +17,7 @@ import pytest
 from stigmarl.cli import main
 from stigmarl.experiments import reproduce, resolve_protocol
 from stigmarl.io import sha256_file
-from tests.helpers import KILLABLE, argv, wait_until_unlocked
+from tests.helpers import argv, finished_jobs, kill_mid_run, wait_until_unlocked
 
 EXE = str(Path(sys.executable).with_name("stigmarl"))
 VARYING = {"run_info.json", "wall_times.json"}  # wall times and machine: allowed to differ
@@ -172,19 +170,7 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
     ref = tmp_path / "ref"
     assert main([*args, "--out", str(ref)]) == 0
     victim = tmp_path / "victim"
-    proc = subprocess.Popen(
-        [*KILLABLE, EXE, *args, "--out", str(victim)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        if len(list((victim / "jobs").glob("*/done.json"))) >= 4 if victim.is_dir() else False:
-            break
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    assert proc.wait() == -signal.SIGKILL
-    finished = len(list((victim / "jobs").glob("*/done.json")))
+    finished = kill_mid_run([EXE, *args, "--out", str(victim)], finished_jobs(victim), 4)
     assert 4 <= finished < 34, finished
     assert not (victim / "report.md").exists()
     wait_until_unlocked(victim)  # the workers die with the runner, a moment later

@@ -7,12 +7,8 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +18,7 @@ from stigmarl.analysis.readings import read_keys
 from stigmarl.cli import main
 from stigmarl.config import ConfigError
 from stigmarl.experiments.study import load_study, parse_study
-from tests.helpers import KILLABLE, wait_until_unlocked
+from tests.helpers import finished_jobs, kill_mid_run, wait_until_unlocked
 
 ROOT = Path(__file__).resolve().parents[2]
 QUICK = ROOT / "studies" / "scaling-quick.toml"
@@ -490,18 +486,8 @@ def test_sensitivity_resume_after_kill_9_is_byte_identical(
     sensitivity_run: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [*KILLABLE, EXE, "study", str(SENSITIVITY), "--out", str(out), "--workers", "1"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,  # its workers too, like a machine that goes down
-    )
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and len(list(out.glob("jobs/*/done.json"))) < 20:
-        time.sleep(0.01)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    done = len(list(out.glob("jobs/*/done.json")))
+    cmd = [EXE, "study", str(SENSITIVITY), "--out", str(out), "--workers", "1"]
+    done = kill_mid_run(cmd, finished_jobs(out), 20, group=True)  # its workers too
     assert 20 <= done < 60, done  # killed mid-run
     assert not (out / "report.md").exists()
     wait_until_unlocked(out)  # (its workers die with it, a moment later)
