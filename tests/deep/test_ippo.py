@@ -21,8 +21,13 @@ from stigmarl.deep import (  # noqa: E402
     load_model,
 )
 from stigmarl.deep import checkpoints as ckpt  # noqa: E402
-from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
+from stigmarl.evaluation import evaluate  # noqa: E402
 from stigmarl.methods import get_method  # noqa: E402
+from tests.deep.model_checks import (  # noqa: E402
+    assert_evaluate_command_writes_episodes,
+    assert_evaluation_is_paired,
+    assert_replay_matches_evaluation,
+)
 from tests.helpers import checkpointed, kill_mid_run  # noqa: E402
 
 SMOKE = preset("smoke")
@@ -139,14 +144,9 @@ def test_tampered_or_pickled_models_are_refused(tmp_path, capsys):
 def test_evaluation_is_paired_and_deterministic(tmp_path):
     _train(tmp_path / "run", iterations=1)
     model = load_model(tmp_path / "run")
-    a = evaluate("ippo", SMOKE, model=model, maps=3)
-    b = evaluate("ippo", SMOKE, model=model, maps=2)
-    assert a.records[:2] == b.records  # a run does not depend on the other runs
-    assert list(a.records[0])[: len(RECORD_COLUMNS)] == list(RECORD_COLUMNS)
-    assert [r["run_seed"] for r in a.records] == [0, 0, 0]
-    assert a.curves.shape == (3, SMOKE.max_steps)
-    with pytest.raises(ModelError, match="drone count differs"):
-        evaluate("ippo", preset("paper"), model=model, maps=1)
+    assert_evaluation_is_paired("ippo", model)
+    assert [r["run_seed"] for r in evaluate("ippo", SMOKE, model=model, maps=3).records] == [0] * 3
+    assert_evaluate_command_writes_episodes("ippo", tmp_path / "run", tmp_path / "eval")
 
 
 def test_resume_refuses_other_settings(tmp_path):
@@ -271,12 +271,5 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
 
 
 def test_replay_re_simulates_the_evaluation_run(tmp_path):
-    from stigmarl import replay as rp
-
     _train(tmp_path / "run", iterations=1)
-    model = load_model(tmp_path / "run")
-    record = evaluate("ippo", SMOKE, model=model, maps=2).records[1]
-    spec = rp.make_spec("ippo", SMOKE, model=model, map_index=1, maps=2)
-    episode = rp.simulate(spec)
-    for key in ("coverage_pct", "victims_pct", "collisions", "team_return"):
-        assert episode.metrics[key] == record[key], key
+    assert_replay_matches_evaluation("ippo", load_model(tmp_path / "run"))

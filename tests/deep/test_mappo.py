@@ -18,9 +18,14 @@ from stigmarl.cli import main  # noqa: E402
 from stigmarl.config import ConfigError, preset  # noqa: E402
 from stigmarl.deep import checkpoints as ckpt  # noqa: E402
 from stigmarl.deep import ippo, load_model, mappo, ppo  # noqa: E402
-from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
+from stigmarl.evaluation import evaluate  # noqa: E402
 from stigmarl.methods import get_method  # noqa: E402
 from stigmarl.vector import vector_env  # noqa: E402
+from tests.deep.model_checks import (  # noqa: E402
+    assert_evaluate_command_writes_episodes,
+    assert_evaluation_is_paired,
+    assert_replay_matches_evaluation,
+)
 from tests.helpers import checkpointed, kill_mid_run  # noqa: E402
 
 SMOKE = preset("smoke")
@@ -192,31 +197,13 @@ def test_evaluation_uses_the_actor_only(tmp_path, monkeypatch, capsys):
         raise AssertionError("the critic ran outside training")
 
     monkeypatch.setattr(mappo.CentralisedActorCritic, "value", no_critic)
-    a = evaluate("mappo", SMOKE, model=model, maps=3)
-    b = evaluate("mappo", SMOKE, model=model, maps=2)
-    assert a.records[:2] == b.records  # a run does not depend on the other runs
-    assert list(a.records[0])[: len(RECORD_COLUMNS)] == list(RECORD_COLUMNS)
-    assert [r["method"] for r in a.records] == ["mappo"] * 3
-    with pytest.raises(ModelError, match="drone count differs"):
-        evaluate("mappo", preset("paper"), model=model, maps=1)
-    out = tmp_path / "eval"
-    args = ["evaluate", "--method", "mappo", "--model", str(tmp_path / "run"), "--maps", "3"]
-    assert main([*args, "--out", str(out)]) == 0
-    rows = (out / "episodes.csv").read_text().splitlines()
-    assert rows[0].split(",")[: len(RECORD_COLUMNS)] == list(RECORD_COLUMNS) and len(rows) == 4
-    assert rows[1].split(",")[0] == "mappo"
+    assert_evaluation_is_paired("mappo", model)
+    assert_evaluate_command_writes_episodes("mappo", tmp_path / "run", tmp_path / "eval")
 
 
 def test_replay_re_simulates_the_evaluation_run(tmp_path):
-    from stigmarl import replay as rp
-
     _train(tmp_path / "run", iterations=1)
-    model = load_model(tmp_path / "run")
-    record = evaluate("mappo", SMOKE, model=model, maps=2).records[1]
-    spec = rp.make_spec("mappo", SMOKE, model=model, map_index=1, maps=2)
-    episode = rp.simulate(spec)
-    for key in ("coverage_pct", "victims_pct", "collisions", "team_return"):
-        assert episode.metrics[key] == record[key], key
+    assert_replay_matches_evaluation("mappo", load_model(tmp_path / "run"))
 
 
 def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):

@@ -23,9 +23,14 @@ from stigmarl.cli import main  # noqa: E402
 from stigmarl.config import ConfigError, preset  # noqa: E402
 from stigmarl.deep import checkpoints as ckpt  # noqa: E402
 from stigmarl.deep import iql, load_model, qmix, vdn  # noqa: E402
-from stigmarl.evaluation import RECORD_COLUMNS, evaluate  # noqa: E402
+from stigmarl.evaluation import evaluate  # noqa: E402
 from stigmarl.io import _umask  # noqa: E402
 from stigmarl.methods import get_method, method_names  # noqa: E402
+from tests.deep.model_checks import (  # noqa: E402
+    assert_evaluate_command_writes_episodes,
+    assert_evaluation_is_paired,
+    assert_replay_matches_evaluation,
+)
 from tests.helpers import checkpointed, kill_mid_run  # noqa: E402
 
 SMOKE = preset("smoke")
@@ -382,31 +387,13 @@ def test_re_signed_checkpoints_with_values_no_run_writes_are_refused(
 @pytest.mark.parametrize("method", ["qmix", "vdn"])
 def test_evaluation_is_greedy_paired_and_writes_episodes_csv(tmp_path, method):
     _train(method, tmp_path / "run", iterations=2)
-    model = load_model(tmp_path / "run")
-    a = evaluate(method, SMOKE, model=model, maps=3)
-    b = evaluate(method, SMOKE, model=model, maps=2)
-    assert a.records[:2] == b.records  # a run does not depend on the other runs
-    assert [r["method"] for r in a.records] == [method] * 3
-    with pytest.raises(ModelError, match="drone count differs"):
-        evaluate(method, preset("paper"), model=model, maps=1)
-    out = tmp_path / "eval"
-    args = ["evaluate", "--method", method, "--model", str(tmp_path / "run"), "--maps", "3"]
-    assert main([*args, "--out", str(out)]) == 0
-    rows = (out / "episodes.csv").read_text().splitlines()
-    assert rows[0].split(",")[: len(RECORD_COLUMNS)] == list(RECORD_COLUMNS) and len(rows) == 4
-    assert rows[1].split(",")[0] == method
+    assert_evaluation_is_paired(method, load_model(tmp_path / "run"))
+    assert_evaluate_command_writes_episodes(method, tmp_path / "run", tmp_path / "eval")
 
 
 def test_replay_re_simulates_the_evaluation_run(tmp_path):
-    from stigmarl import replay as rp
-
     _train("qmix", tmp_path / "run", iterations=1)
-    model = load_model(tmp_path / "run")
-    record = evaluate("qmix", SMOKE, model=model, maps=2).records[1]
-    spec = rp.make_spec("qmix", SMOKE, model=model, map_index=1, maps=2)
-    episode = rp.simulate(spec)
-    for key in ("coverage_pct", "victims_pct", "collisions", "team_return"):
-        assert episode.metrics[key] == record[key], key
+    assert_replay_matches_evaluation("qmix", load_model(tmp_path / "run"))
 
 
 def test_train_fits_qmix_buffer_to_the_paper_world(tmp_path, capsys):
