@@ -148,13 +148,28 @@ AFTER_SIGNATURE = types.void(CONTEXT_TYPE, _ACTIONS, types.int64)
 
 
 def decision_kernel(fn: Callable) -> Callable:
-    """Compile ``fn(ctx, actions)`` as a decision kernel (cached on disk)."""
-    return njit(DECIDE_SIGNATURE, cache=True)(fn)
+    """Compile ``fn(ctx, actions)`` as a decision kernel (cached on disk, :func:`_cached`)."""
+    return _cached(fn, DECIDE_SIGNATURE)
 
 
 def hook_kernel(fn: Callable) -> Callable:
-    """Compile ``fn(ctx, actions, t)`` as an after-step hook (cached on disk)."""
-    return njit(AFTER_SIGNATURE, cache=True)(fn)
+    """Compile ``fn(ctx, actions, t)`` as an after-step hook (cached on disk, :func:`_cached`)."""
+    return _cached(fn, AFTER_SIGNATURE)
+
+
+def _cached(fn: Callable, signature: types.Signature) -> Callable:
+    """``njit(signature, cache=True)(fn)``, compiled afresh over its cache entry when numba
+    cannot load that entry. numba keys a cached kernel by its file and name, not its module,
+    and rebuilds an entry by importing the module it was saved from: a file that ran under
+    another module name first (loaded by ``importlib`` under a name of its own, as the
+    tests load the examples, then run as a script) raised that name's ``ImportError``."""
+    try:
+        return njit(signature, cache=True)(fn)
+    except ImportError:
+        kernel = njit(cache=True)(fn)  # (lazy: nothing is compiled or loaded yet)
+        kernel._cache.flush()  # numba's Cache.flush: this kernel's entries, no other's
+        kernel.compile(signature)  # (and saved again, under this module)
+        return kernel
 
 
 def _function_at(signature: types.Signature) -> Callable:
