@@ -56,6 +56,7 @@ def test_run_json_is_deterministic(capsys):
     assert first == second
     row = json.loads(first)
     assert row["method"] == "random" and row["comm"] == "local" and row["dropout"] == 0.5
+    assert (row["eval_seed"], row["run_seed"], row["map_index"]) == (3, 0, 0)  # evaluate's run
     assert 0 <= row["coverage_pct"] <= 100
 
 
@@ -293,7 +294,7 @@ def test_delay_and_corruption_run_in_local_comm_and_are_refused_in_global(capsys
 def test_run_and_evaluate_name_the_link_model_and_keys(capsys, tmp_path, keys, header):
     # a Gilbert-Elliott run read "local comm, dropout 0.0", as a lossless one
     code, out, err = _run(capsys, *argv(f"run --method frontier --preset smoke {keys}"))
-    assert code == 0 and out.startswith(f"frontier (seed 0, map 0, {header}, "), (out, err)
+    assert code == 0 and out.startswith(f"frontier (eval seed 0, map 0, {header}, "), (out, err)
     words = f"evaluate --method frontier --preset smoke --maps 1 --out {tmp_path / 'e'} {keys}"
     code, out, err = _run(capsys, *argv(words))
     assert code == 0 and f"(1 runs, {header}): coverage" in out, (out, err)

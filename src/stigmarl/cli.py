@@ -460,9 +460,10 @@ def _run_methods(args: argparse.Namespace, cfg: EnvConfig, methods: list[str]) -
             fault_rngs=streams.faults,
         )
         wall = time.perf_counter() - start
-        row = {
+        row = {  # (the names of episodes.csv and of a replay for the run's seeds)
             "method": method,
-            "seed": args.seed,
+            "eval_seed": args.seed,
+            "run_seed": 0,
             "map_index": args.map_index,
             **args.comm.as_dict(),
             **res.metrics,
@@ -496,7 +497,7 @@ def _print_rows(rows, as_json: bool, cfg: EnvConfig) -> None:
         return
     for row, _, wall in rows:
         print(
-            f"{row['method']} (seed {row['seed']}, map {row['map_index']}, "
+            f"{row['method']} (eval seed {row['eval_seed']}, map {row['map_index']}, "
             f"{_comm_text(Comm(row['comm'], row['dropout']), cfg)}, {wall * 1e3:.1f} ms)"
         )
         for key in metric_names(cfg):  # (the fault models' metrics when they are on)
