@@ -460,7 +460,7 @@ def _run_methods(args: argparse.Namespace, cfg: EnvConfig, methods: list[str]) -
             fault_rngs=streams.faults,
         )
         wall = time.perf_counter() - start
-        row = {  # (the names of episodes.csv and of a replay for the run's seeds)
+        row = {  # (the seeds named as in a replay and in episodes.csv)
             "method": method,
             "eval_seed": args.seed,
             "run_seed": 0,
