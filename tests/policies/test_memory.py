@@ -10,11 +10,17 @@ import textwrap
 
 KERNEL = textwrap.dedent(
     """
+    from numba import njit
+
     from stigmarl.policies.memory import decision_kernel, hook_kernel
+
+    @njit(cache=True)
+    def hover():
+        return 4
 
     @decision_kernel
     def decide(ctx, actions):
-        actions[:] = 4
+        actions[:] = hover()  # (a cached helper of the file: its entry fails to load too)
 
     @hook_kernel
     def after(ctx, actions, t):

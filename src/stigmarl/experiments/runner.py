@@ -80,6 +80,8 @@ __all__ = [
 
 FORMAT = "stigmarl-reproduce"
 FORMAT_VERSION = 1
+JOBS_DIR = "jobs"
+"""The run folder's sub-folder of job folders (``OUT/jobs/<key>/``)."""
 
 
 # ---------------------------------------------------------------------- one job
@@ -501,7 +503,7 @@ def run_jobs(
     with folder_lock(out):
         _prepare(out, options.resume, [j.key for j in jobs], header)
         if options.verify_only:
-            status, damaged = _check_jobs(jobs, out / "jobs")
+            status, damaged = _check_jobs(jobs, out / JOBS_DIR)
             now = time.perf_counter()
             times = WallTimes(out / WALL_TIMES, [0.0], {}, now)  # (never written)
             return JobRun(jobs, status, len(status), [], damaged, {}, times)
@@ -582,7 +584,7 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
     """The body of :func:`run_jobs`, under the folder's lock."""
     if options.resume:
         remove_stale_temps(out, recursive=True)  # writes cut short when the run was killed
-    jobs_dir = out / "jobs"
+    jobs_dir = out / JOBS_DIR
     jobs_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     status, damaged = _check_jobs(jobs, jobs_dir)
@@ -660,7 +662,7 @@ def _schedule(be: LocalBackend | RayBackend, todo: list[Job], ledger: _Ledger) -
     """
     from concurrent.futures.process import BrokenProcessPool
 
-    status, times, jobs_dir = ledger.status, ledger.times, str(ledger.out / "jobs")
+    status, times, jobs_dir = ledger.status, ledger.times, str(ledger.out / JOBS_DIR)
     waiting = list(todo)
     running: dict[Any, Job] = {}
     suspects: list[Job] = []  # were running when a worker died; re-run alone
@@ -774,7 +776,7 @@ def _read_records(path: Path) -> list[dict[str, Any]]:
 def _assemble(out: Path, jobs: list[Job], max_steps: int, meta: dict[str, Any]) -> None:
     """Write episodes.csv, curves.npz, training logs and the analysis outputs (the report's
     run metadata ``meta``) from the finished jobs of ``out`` (episodes of ``max_steps``)."""
-    jobs_dir = out / "jobs"
+    jobs_dir = out / JOBS_DIR
     records: list[dict[str, Any]] = []
     curves: list[np.ndarray] = []
     text = io.StringIO()

@@ -36,6 +36,7 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, typeof, types
 from numba.core import cgutils
+from numba.core.dispatcher import Dispatcher
 from numba.core.extending import intrinsic
 from numba.experimental import structref
 from numba.experimental.function_type import _get_jit_address, _get_wrapper_address
@@ -158,17 +159,26 @@ def hook_kernel(fn: Callable) -> Callable:
 
 
 def _cached(fn: Callable, signature: types.Signature) -> Callable:
-    """``njit(signature, cache=True)(fn)``, compiled afresh over its cache entry when numba
-    cannot load that entry. numba keys a cached kernel by its file and name, not its module,
-    and rebuilds an entry by importing the module it was saved from: a file that ran under
-    another module name first (loaded by ``importlib`` under a name of its own, as the
-    tests load the examples, then run as a script) raised that name's ``ImportError``."""
+    """``njit(signature, cache=True)(fn)``, compiled afresh over the cache entries of its file
+    when numba cannot load them. numba keys a cached kernel by its file and name, not its
+    module, and rebuilds an entry by importing the module it was saved from: a file that ran
+    under another module name first (loaded by ``importlib`` under a name of its own, as the
+    tests load the examples, then run as a script) raised that name's ``ImportError``, for
+    the kernel and for each cached ``njit`` helper it calls from its file (defined above it)."""
     try:
         return njit(signature, cache=True)(fn)
     except ImportError:
         kernel = njit(cache=True)(fn)  # (lazy: nothing is compiled or loaded yet)
-        kernel._cache.flush()  # numba's Cache.flush: this kernel's entries, no other's
+        source = fn.__code__.co_filename
+        for f in [kernel, *fn.__globals__.values()]:  # (not those compiled or loaded since)
+            if (
+                isinstance(f, Dispatcher)
+                and not f.overloads
+                and f.py_func.__code__.co_filename == source
+            ):
+                f._cache.flush()  # numba's Cache.flush: that function's entries, no other's
         kernel.compile(signature)  # (and saved again, under this module)
+        kernel.disable_compile()  # (as njit with a signature: no other signature)
         return kernel
 
 
