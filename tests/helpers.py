@@ -57,8 +57,9 @@ def kill_mid_run(
         start_new_session=group,
     )
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and progress() < at_least:
+    while time.monotonic() < deadline and progress() < at_least and proc.poll() is None:
         time.sleep(0.01)
+    assert proc.poll() is None, f"{cmd[0]} exited ({proc.returncode}) before its kill: {cmd}"
     if group:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()

@@ -10,8 +10,10 @@ it starts from (none for a fresh or ``--force`` run; a resumed run's up to its c
 each at its first wall time) and then deletes the earlier files, so TensorBoard shows the
 CSV's curve. (TensorBoard's own purge step was the first way: it relies on files sorting in
 the order they were written, and two in the same second of one process sort by a counter as
-text, ``...9`` after ``...10``.) The event files hold wall times and are not part of the
-bit-identical outputs (weights, manifest, ``train_log.csv``).
+text, ``...9`` after ``...10``.) A TensorBoard left running while a run is resumed keeps
+what it read from the deleted file: restart it to see the resumed curve. The event files
+hold wall times and are not part of the bit-identical outputs (weights, manifest,
+``train_log.csv``).
 """
 
 from __future__ import annotations
@@ -49,20 +51,21 @@ class TensorBoardLog:
         wall_times = _wall_times(earlier)
         self._writer = SummaryWriter(str(board))
         for row in list(csv.reader(io.StringIO(log)))[1:]:
-            self.write(row, wall_times)
+            self._add(row, wall_times)
         for path in earlier:  # after the kept rows are on disk: a kill here loses none
             path.unlink()
 
-    def write(
-        self, row: Sequence[Any], wall_times: Mapping[tuple[str, int], float] | None = None
-    ) -> None:
-        """One log row (``columns`` order), at the wall times ``wall_times[(tag, step)]``
-        (now for a scalar not in it)."""
+    def write(self, row: Sequence[Any]) -> None:
+        """One log row (``columns`` order), now."""
+        self._add(row, {})
+
+    def _add(self, row: Sequence[Any], wall_times: Mapping[tuple[str, int], float]) -> None:
+        """``row`` at the wall times ``wall_times[(tag, step)]`` (now for a scalar not in it)."""
         step = int(row[self._x])
         for name, value in zip(self.columns, row, strict=True):
             if name != "agent_steps":
                 tag = f"train/{name}"
-                when = None if wall_times is None else wall_times.get((tag, step))
+                when = wall_times.get((tag, step))
                 self._writer.add_scalar(tag, float(value), step, walltime=when)
         self._writer.flush()
 
@@ -71,8 +74,11 @@ class TensorBoardLog:
 
 
 def _wall_times(files: Sequence[Path]) -> dict[tuple[str, int], float]:
-    """``(tag, step) -> wall time`` of the scalars in TensorBoard event ``files`` (a later
-    file's over an earlier one's)."""
+    """``(tag, step) -> wall time`` of the scalars in TensorBoard event ``files``, a later
+    file's in name order over an earlier one's. Two files hold the same row only when a run
+    was killed between writing its file and deleting the earlier ones (the same first wall
+    time in both), or in a folder of an earlier version (a stopped run's rows past its
+    checkpoint: only their wall times can then be off, never a value: values are the CSV's)."""
     from tensorboard.backend.event_processing.event_accumulator import (
         SCALARS,
         EventAccumulator,
