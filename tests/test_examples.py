@@ -90,13 +90,13 @@ def test_a_registered_method_runs_through_reproduce_on_local_workers(tmp_path):
     """The local backend forks its workers, so a method registered before ``reproduce`` is
     known to them: it is evaluated, tabled and reported like a built-in one."""
     from stigmarl.experiments.protocol import resolve_protocol
-    from stigmarl.experiments.runner import reproduce
+    from stigmarl.experiments.runner import RunOptions, reproduce
 
     _load("custom_method").register()
     keys = {"rules": ["random", "victim_scent"], "learned": ["hybrid"], "seeds": 1}
     keys |= {"dropout_methods": ["hybrid"], "dropouts": [0.0], "episodes": 4, "maps": 2}
     protocol, env, tc = resolve_protocol("smoke", None, keys)
-    res = reproduce(protocol, env, tc, tmp_path / "run", workers=2)
+    res = reproduce(protocol, env, tc, tmp_path / "run", RunOptions(workers=2))
     assert res.failed == []
     with open(tmp_path / "run" / "episodes.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["method"] == "victim_scent"]

@@ -754,7 +754,7 @@ def _evaluate_into(args: argparse.Namespace, model, cfg: EnvConfig, n_runs: int)
 # ---------------------------------------------------------------------- reproduce
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from stigmarl.experiments.protocol import resolve_protocol
-    from stigmarl.experiments.runner import reproduce
+    from stigmarl.experiments.runner import RunOptions, reproduce
 
     protocol, env, tc = resolve_protocol(args.preset, args.config, args.overrides)
     out = args.out or Path("results") / args.preset
@@ -767,19 +767,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             "sweep); the global-comm runs have no links"
         )
     progress = _JobProgress(f"reproduce {args.preset}", notes)
-    res = reproduce(
-        protocol,
-        env,
-        tc,
-        out,
-        workers=args.workers,
-        backend=args.backend,
-        ray_address=args.ray_address,
-        resume=args.resume,
-        progress=progress,
-        preset_name=args.preset,
-        verify_only=args.verify_only,
+    options = RunOptions(
+        args.workers, args.backend, args.ray_address, args.resume, args.verify_only, progress
     )
+    res = reproduce(protocol, env, tc, out, options, preset_name=args.preset)
     progress.close()
     if args.verify_only:
         for d in res.damaged:

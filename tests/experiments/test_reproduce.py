@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from stigmarl.cli import main
-from stigmarl.experiments import reproduce, resolve_protocol
+from stigmarl.experiments import RunOptions, reproduce, resolve_protocol
 from stigmarl.io import sha256_file
 from tests.helpers import argv, finished_jobs, kill_mid_run, wait_until_unlocked
 
@@ -191,7 +191,7 @@ def test_failed_job_is_reported_and_the_rest_kept(tmp_path, monkeypatch, capsys)
 
     monkeypatch.setattr(runner, "train", flaky)  # forked workers inherit the patch
     protocol, env, tc = resolve_protocol("smoke")
-    res = reproduce(protocol, env, tc, tmp_path / "f", workers=1)
+    res = reproduce(protocol, env, tc, tmp_path / "f", RunOptions(workers=1))
     failed = {f["label"]: f for f in res.failed}
     assert "train no_density seed 0" in failed
     assert failed["train no_density seed 0"]["status"] == "failed"
@@ -208,7 +208,7 @@ def test_failed_job_is_reported_and_the_rest_kept(tmp_path, monkeypatch, capsys)
     assert not (tmp_path / "f" / "report.md").exists()
     # the finished jobs are reused when the run is resumed
     monkeypatch.setattr(runner, "train", real_train)
-    res = reproduce(protocol, env, tc, tmp_path / "f", workers=1, resume=True)
+    res = reproduce(protocol, env, tc, tmp_path / "f", RunOptions(workers=1, resume=True))
     assert res.reused == 30 and not res.failed
 
 
@@ -275,7 +275,7 @@ def test_a_worker_that_dies_fails_its_job_and_the_rest_finish(tmp_path, monkeypa
         return real(method, *args, seeds=seeds, **kwargs)
 
     monkeypatch.setattr(runner, "evaluate", crashing)  # forked workers inherit the patch
-    res = reproduce(protocol, env, tc, tmp_path / "run", workers=1)
+    res = reproduce(protocol, env, tc, tmp_path / "run", RunOptions(workers=1))
     assert [f["label"] for f in res.failed] == ["eval frontier seed 1 global"]
     assert "worker died" in res.failed[0]["error"]
     manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
@@ -313,12 +313,12 @@ def test_training_job_outputs_ignore_an_interrupted_write(tmp_path):
 def test_resume_removes_temp_files_left_by_a_kill(tmp_path):
     protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10", "maps=1"])
     out = tmp_path / "run"
-    reproduce(protocol, env, tc, out, workers=1)
+    reproduce(protocol, env, tc, out, RunOptions(workers=1))
     before = {p.relative_to(out) for p in out.rglob("*") if p.is_file()}
     (out / ".manifest.json.k1ll3d.tmp").write_text("{")  # a kill during the manifest write
     job = next(p for p in (out / "jobs").iterdir() if (p / "model").is_dir())
     (job / "model" / ".train_log.csv.x.tmp").write_text("episode")
-    reproduce(protocol, env, tc, out, workers=1, resume=True)
+    reproduce(protocol, env, tc, out, RunOptions(workers=1, resume=True))
     after = {p.relative_to(out) for p in out.rglob("*") if p.is_file()}
     assert after == before
 
@@ -329,7 +329,7 @@ def test_resume_reads_job_outputs_with_the_old_column_names(tmp_path):
     ``--resume`` (same job keys) and give the same outputs."""
     protocol, env, tc = resolve_protocol("smoke", overrides=["episodes=10", "maps=1"])
     out = tmp_path / "run"
-    reproduce(protocol, env, tc, out, workers=1)
+    reproduce(protocol, env, tc, out, RunOptions(workers=1))
     before = snapshot(out)
     for csv_file in (out / "jobs").glob("*/episodes.csv"):
         text = csv_file.read_text()
@@ -342,7 +342,7 @@ def test_resume_reads_job_outputs_with_the_old_column_names(tmp_path):
         rec = json.loads(done.read_text())
         rec["sha256"]["episodes.csv"] = sha256_file(csv_file)
         done.write_text(json.dumps(rec))
-    res = reproduce(protocol, env, tc, out, workers=1, resume=True)
+    res = reproduce(protocol, env, tc, out, RunOptions(workers=1, resume=True))
     assert res.reused == res.jobs and not res.failed
     after = snapshot(out)
 

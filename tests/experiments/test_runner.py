@@ -16,7 +16,14 @@ import pytest
 from stigmarl.experiments import reproduce, resolve_protocol
 from stigmarl.experiments.backends import RunError
 from stigmarl.experiments.protocol import build_jobs
-from stigmarl.experiments.runner import DONE_KEYS, WALL_TIMES, Damaged, execute, verify_job
+from stigmarl.experiments.runner import (
+    DONE_KEYS,
+    WALL_TIMES,
+    Damaged,
+    RunOptions,
+    execute,
+    verify_job,
+)
 from stigmarl.io import LOCK_NAME, FolderInUse, folder_lock, sha256_file
 from tests.experiments.test_reproduce import snapshot
 
@@ -46,7 +53,7 @@ def tiny_jobs(tiny):
 def tiny_run(tiny, tmp_path_factory) -> Path:
     """A finished run of the tiny protocol; tests work on copies of it."""
     out = tmp_path_factory.mktemp("tiny") / "run"  # created by reproduce's folder lock
-    res = reproduce(*tiny, out, workers=1)
+    res = reproduce(*tiny, out, RunOptions(workers=1))
     assert res.jobs == 4 and not res.failed and not res.damaged
     return out
 
@@ -173,7 +180,7 @@ def test_a_tampered_evaluation_output_is_run_again(tiny, tiny_jobs, tiny_run, ru
     job = tiny_jobs["eval random seed 0 global"]
     _tamper_csv_row(run_copy / "jobs" / job.key / "episodes.csv")
     shutil.rmtree(run_copy / "tables")
-    res = reproduce(*tiny, run_copy, workers=1, resume=True)
+    res = reproduce(*tiny, run_copy, RunOptions(workers=1, resume=True))
     reason = f"jobs/{job.key}/episodes.csv does not match its sha256 in done.json"
     assert res.damaged == [Damaged(job.key, job.label, reason)]
     assert res.reused == 3 and not res.failed
@@ -207,7 +214,7 @@ def test_a_tampered_model_is_trained_again_with_its_evaluations(
     data = bytearray(model.read_bytes())
     data[len(data) // 2] ^= 0xFF
     model.write_bytes(bytes(data))
-    res = reproduce(*tiny, run_copy, workers=1, resume=True)
+    res = reproduce(*tiny, run_copy, RunOptions(workers=1, resume=True))
     rerun = ["train hybrid seed 0", "eval hybrid seed 0 global", "eval hybrid seed 0 local 0"]
     assert [d.label for d in res.damaged] == rerun
     assert "does not match its sha256" in res.damaged[0].reason
@@ -238,7 +245,7 @@ def test_the_call_time_is_rewritten_while_jobs_run(tiny, tmp_path, monkeypatch):
     for every in (None, 0.001):  # never while jobs run, and every millisecond
         monkeypatch.setattr(runner.WallTimes, "EVERY", every)
         written.clear()
-        res = reproduce(*tiny, tmp_path / f"run-{every}", workers=1)
+        res = reproduce(*tiny, tmp_path / f"run-{every}", RunOptions(workers=1))
         assert len([k for k in written if k is not None]) == res.jobs == 4
         counts.append(written.count(None))
     # each job takes longer than a millisecond, so at least one rewrite while they run; how many
@@ -257,7 +264,7 @@ def test_earlier_calls_without_readable_times_leave_their_jobs_untimed(
         times.write_text("\x00{" if damage == "garbage" else '{"calls": 3, "jobs": []}')
     job = tiny_jobs["eval random seed 0 global"]
     (run_copy / "jobs" / job.key / "done.json").unlink()
-    res = reproduce(*tiny, run_copy, workers=1, resume=True)
+    res = reproduce(*tiny, run_copy, RunOptions(workers=1, resume=True))
     assert res.reused == 3 and not res.failed
     err = capsys.readouterr().err
     assert err == (
@@ -275,7 +282,7 @@ def test_earlier_calls_without_readable_times_leave_their_jobs_untimed(
 def test_a_damaged_done_json_is_an_unfinished_job(tiny, tiny_jobs, tiny_run, run_copy, capsys):
     job = tiny_jobs["eval hybrid seed 0 local 0"]
     (run_copy / "jobs" / job.key / "done.json").write_bytes(b"\x89garbage\x00{")
-    res = reproduce(*tiny, run_copy, workers=1, resume=True)
+    res = reproduce(*tiny, run_copy, RunOptions(workers=1, resume=True))
     assert res.damaged == [
         Damaged(job.key, job.label, f"jobs/{job.key}/done.json is not valid JSON")
     ]
@@ -293,7 +300,7 @@ def test_verify_only_lists_the_damaged_jobs_and_changes_nothing(tiny, tiny_jobs,
     (run_copy / ".manifest.json.k1ll3d.tmp").write_text("{")  # a resume would remove it
     shutil.rmtree(run_copy / "tables")  # a resume would write it again
     before = _hashes(run_copy)
-    res = reproduce(*tiny, run_copy, workers=1, resume=True, verify_only=True)
+    res = reproduce(*tiny, run_copy, RunOptions(workers=1, resume=True, verify_only=True))
     assert res.damaged == [
         Damaged(
             random_job.key,
@@ -312,11 +319,11 @@ def test_verify_only_lists_the_damaged_jobs_and_changes_nothing(tiny, tiny_jobs,
 
 def test_verify_only_of_an_intact_run_and_without_resume(tiny, tiny_run):
     before = _hashes(tiny_run)
-    res = reproduce(*tiny, tiny_run, resume=True, verify_only=True)
+    res = reproduce(*tiny, tiny_run, RunOptions(resume=True, verify_only=True))
     assert res.damaged == [] and res.reused == res.jobs == 4
     assert _hashes(tiny_run) == before
     with pytest.raises(RunError, match="^--verify-only: needs --resume"):
-        reproduce(*tiny, tiny_run, verify_only=True)
+        reproduce(*tiny, tiny_run, RunOptions(verify_only=True))
 
 
 # ---------------------------------------------------------------------- one writer
@@ -347,9 +354,9 @@ def test_a_second_writer_is_refused_and_changes_nothing(tiny, run_copy, capsys):
         with pytest.raises(
             FolderInUse, match=f"^--out: {run_copy} is in use by process {holder.pid}$"
         ):
-            reproduce(*tiny, run_copy, workers=1, resume=True)
+            reproduce(*tiny, run_copy, RunOptions(workers=1, resume=True))
         with pytest.raises(FolderInUse):
-            reproduce(*tiny, run_copy, resume=True, verify_only=True)
+            reproduce(*tiny, run_copy, RunOptions(resume=True, verify_only=True))
         code = main(
             [
                 "reproduce",
@@ -380,7 +387,7 @@ def test_the_run_holds_the_lock_and_a_new_folder_with_only_the_lock_is_empty(tin
                 pass
         seen.append(label)
 
-    res = reproduce(*tiny, out, workers=1, progress=progress)
+    res = reproduce(*tiny, out, RunOptions(workers=1, progress=progress))
     assert not res.failed and len(seen) == 5  # "cached jobs", then each of the 4 jobs
     assert not (out / LOCK_NAME).exists()
     assert json.loads((out / "run_info.json").read_text())["jobs"] == 4

@@ -1,6 +1,13 @@
 """The paper protocol (SPEC §10) as a grid of small, cached, resumable jobs."""
 
 from stigmarl.experiments.protocol import PROTOCOLS, Protocol, resolve_protocol
-from stigmarl.experiments.runner import ReproduceResult, reproduce
+from stigmarl.experiments.runner import ReproduceResult, RunOptions, reproduce
 
-__all__ = ["PROTOCOLS", "Protocol", "ReproduceResult", "reproduce", "resolve_protocol"]
+__all__ = [
+    "PROTOCOLS",
+    "Protocol",
+    "ReproduceResult",
+    "RunOptions",
+    "reproduce",
+    "resolve_protocol",
+]

@@ -518,13 +518,8 @@ def reproduce(
     env: EnvConfig,
     train_config: TrainConfig,
     out: str | Path,
+    options: RunOptions | None = None,
     *,
-    workers: int | None = None,
-    backend: str = "local",
-    ray_address: str | None = None,
-    resume: bool = False,
-    verify_only: bool = False,
-    progress: Callable[[int, int, str], None] | None = None,
     preset_name: str = "custom",
 ) -> ReproduceResult:
     """Run (or resume) the protocol into ``out`` and write every output (module docstring).
@@ -533,21 +528,20 @@ def reproduce(
     same folder gets :class:`~stigmarl.io.FolderInUse` and changes nothing.
 
     Args:
-        workers: parallel jobs (default: every core).
-        backend: ``local`` (process pool) or ``ray``.
-        ray_address: a running Ray cluster (``HOST:PORT``); default a local Ray instance.
-        resume: reuse the finished jobs of an earlier run in ``out`` that pass
-            :func:`verify_job`; the others (and their dependants) run again.
-        verify_only: with ``resume``, only check the finished jobs: the result's ``damaged``
-            lists those a resume would run again, ``reused`` counts the others, and nothing
-            in ``out`` changes (no job runs, no file is written or removed; the lock file
-            is gone again after the call). The top-level outputs (episodes.csv, curves.npz,
-            training/, tables/, figures/, the report) are not checked: nothing records their
-            sha256, and every resume that finishes writes them again from the jobs.
-        progress: called with (done, total, label) as jobs finish.
+        options: how the jobs run (:class:`RunOptions`, as for a study: workers, backend,
+            Ray address, resume, verify only, progress; default ``RunOptions()``). With
+            ``resume``, the finished jobs of an earlier run in ``out`` that pass
+            :func:`verify_job` are reused and the others (and their dependants) run again.
+            ``verify_only`` only checks them: the result's ``damaged`` lists those a resume
+            would run again, ``reused`` counts the others, and nothing in ``out`` changes (no
+            job runs, no file is written or removed; the lock file is gone again after the
+            call). The top-level outputs (episodes.csv, curves.npz, training/, tables/,
+            figures/, the report) are not checked: nothing records their sha256, and every
+            resume that finishes writes them again from the jobs.
+        preset_name: the preset the report names.
     """
     out = Path(out)
-    options = RunOptions(workers, backend, ray_address, resume, verify_only, progress).checked()
+    options = (options or RunOptions()).checked()
     jobs = build_jobs(protocol, env, train_config)
     phases: dict[str, float] = {}
 
