@@ -4,9 +4,8 @@ A learner module (:mod:`stigmarl.deep.ippo`, :mod:`stigmarl.deep.mappo`) gives i
 a :class:`SharedActor` with its own critic, and calls :func:`train_learner`, which reads top
 to bottom as CleanRL's ``ppo.py``: collect a rollout from ``num_envs`` worlds of
 :func:`stigmarl.vector_env`, compute GAE advantages per drone, then ``update_epochs`` passes
-of clipped-surrogate minibatch updates, checkpointing into the output folder
-(:mod:`stigmarl.deep.checkpoints`; the log rows also to TensorBoard when it is installed,
-:mod:`stigmarl.deep.curves`).
+of clipped-surrogate minibatch updates; the run's folder, log rows, progress and checkpoints
+are every learner's :class:`~stigmarl.deep.record.TrainingRun`.
 
 Every drone acts on its own observation (the method's feature set from the vector env,
 scaled to ``[0, 1]``) plus a one-hot of its drone id, through one actor shared by all
@@ -29,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -41,10 +39,9 @@ from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import TORCH_THREADS, import_torch, iteration_steps
 from stigmarl.deep import checkpoints as ckpt
-from stigmarl.deep.curves import tensorboard_log
+from stigmarl.deep.record import TrainingRun, TrainResult
 from stigmarl.deep.rollout import sample_actions
 from stigmarl.env import STATE_CHANNELS
-from stigmarl.io import folder_lock
 from stigmarl.methods import Method, get_method
 from stigmarl.seeding import stream
 from stigmarl.sim.params import pack
@@ -69,7 +66,6 @@ __all__ = [
     "head",
     "init_generator",
     "layer",
-    "log_line",
     "manifest_fields",
     "manifest_train_config",
     "policy_mlp",
@@ -335,23 +331,6 @@ class SharedActor(nn.Module):
 
 
 # ---------------------------------------------------------------------- training
-@dataclass(frozen=True)
-class TrainResult:
-    """Summary of a finished run."""
-
-    out: Path
-    iterations: int
-    agent_steps: int
-    resumed_from: int
-    wall_seconds: float
-    final: dict[str, float]
-
-
-def log_line(values: tuple) -> str:
-    """One ``train_log.csv`` line of a log row (integers as such, floats by ``repr``)."""
-    return ",".join(str(v) if isinstance(v, int) else repr(v) for v in values) + "\n"
-
-
 def check_run(
     learner: str, method: str, seed: int, train_config: Any, out: Path, resume: bool
 ) -> Method:
@@ -559,17 +538,8 @@ def train_learner(
     net = row.learner_module().build_network(fields_)
     state_shape = envs.state_space.shape[1:]  # (11, H, W)
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.learning_rate, eps=1e-5)
-    with folder_lock(out):
-        manifest, log = ckpt.start_run(out, fields_, resume, force)
-        config.save_json(out / "config.json")
-        start = 0
-        if manifest is None:
-            log = ",".join(LOG_COLUMNS) + "\n"
-            save = {**fields_, "iterations_done": 0, "agent_steps_done": 0}
-            ckpt.save_checkpoint(out, save, net, optimizer, log)
-        else:
-            ckpt.restore(ckpt.read_tensors(out, manifest), net, optimizer, "--resume")
-            start = manifest["iterations_done"]
+    with TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration) as run:
+        start = run.begin(resume, force, net, optimizer)
         ids = torch.arange(N).repeat(B)  # (B*N,) drone id of each row, world-major
         worlds = torch.arange(B).repeat_interleave(N)  # (B*N,) world of each row
         # rollout storage, time-major: (T, B*N, ...); the inputs' one-hot id columns are
@@ -583,9 +553,6 @@ def train_learner(
         val_buf = torch.zeros((T, B * N))
         rew_buf = torch.zeros((T, B * N))
         done_buf = torch.zeros((T, B * N))
-        curves = tensorboard_log(out, LOG_COLUMNS, log, start * batch, iterations * batch)
-        t0 = time.perf_counter()
-        last_row: tuple = ()
         for it in range(start, iterations):
             lr = tc.learning_rate * (1.0 - it / iterations if tc.anneal_lr else 1.0)
             optimizer.param_groups[0]["lr"] = lr
@@ -677,17 +644,5 @@ def train_learner(
             done_it = it + 1
             pg, vl, ent, kl, cf = torch.stack(stats).mean(0).tolist()
             team_return = float(rew_buf.reshape(T, B, N).sum(dim=(0, 2)).double().mean())
-            last_row = (done_it, done_it * batch, lr, team_return, pg, vl, ent, kl, cf)
-            log += log_line(last_row)
-            if curves is not None:
-                curves.write(last_row)
-            if on_iteration is not None:
-                on_iteration(done_it * batch, iterations * batch, last_row)
-            if done_it % tc.checkpoint_every == 0 or done_it == iterations:
-                save = {**fields_, "iterations_done": done_it, "agent_steps_done": done_it * batch}
-                ckpt.save_checkpoint(out, save, net, optimizer, log)
-        wall = time.perf_counter() - t0
-        if curves is not None:
-            curves.close()
-    final = {"team_return": last_row[3]} if last_row else {}
-    return TrainResult(out, iterations, iterations * batch, start, wall, final)
+            run.end_iteration((done_it, done_it * batch, lr, team_return, pg, vl, ent, kl, cf))
+    return run.result()

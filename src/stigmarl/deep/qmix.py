@@ -61,7 +61,6 @@ agents (EPyMARL's and JaxMARL's are GRUs), episode-batched sampling.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,7 +72,6 @@ from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep import import_torch, iql, iteration_steps
-from stigmarl.deep.curves import tensorboard_log
 from stigmarl.deep.iql import (
     LOG_COLUMNS,
     REPLAY_LIMIT,
@@ -87,12 +85,11 @@ from stigmarl.deep.ppo import (
     TrainResult,
     check_run,
     layer,
-    log_line,
     manifest_fields,
     manifest_train_config,
 )
+from stigmarl.deep.record import TrainingRun
 from stigmarl.env import STATE_CHANNELS
-from stigmarl.io import folder_lock
 from stigmarl.seeding import stream
 
 torch = import_torch()
@@ -451,24 +448,16 @@ def train_factorised(
     # the target's weights and of the buffer's arrays (a resume fills them in place)
     train_state = {f"target.{k}": v for k, v in target.state_dict().items()}
     train_state.update({f"replay.{k}": torch.from_numpy(v) for k, v in buffer.arrays().items()})
-    with folder_lock(out):
-        manifest, log = ckpt.start_run(out, fields_, resume, force)
-        config.save_json(out / "config.json")
-        start = 0
-        if manifest is None:
-            log = ",".join(LOG_COLUMNS) + "\n"
-            save = {**fields_, "iterations_done": 0, "agent_steps_done": 0}
-            ckpt.save_checkpoint(out, save, net, optimizer, log, train_state)
-        else:
-            tensors = ckpt.read_tensors(out, manifest)
-            bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1)}
-            ckpt.restore(tensors, net, optimizer, "--resume", train_state, bounds)
-            start = manifest["iterations_done"]
-            if not 0 <= buffer.count[0] <= start * T * B:
-                raise ModelError("--resume: the checkpoint's replay count does not fit its run")
-        curves = tensorboard_log(out, LOG_COLUMNS, log, start * batch, iterations * batch)
-        t0 = time.perf_counter()
-        last_row: tuple = ()
+
+    def check_replay_count(iterations_done: int) -> None:
+        if not 0 <= buffer.count[0] <= iterations_done * T * B:
+            raise ModelError("--resume: the checkpoint's replay count does not fit its run")
+
+    bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1)}
+    with TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration) as run:
+        start = run.begin(
+            resume, force, net, optimizer, train_state, bounds=bounds, check=check_replay_count
+        )
         for it in range(start, iterations):
             # --- one episode of every world, an update every train_frequency steps
             env_seed = int(stream(seed, "deep_env", it).integers(0, 2**62))
@@ -534,18 +523,5 @@ def train_factorised(
             done_it = it + 1
             td_loss = float(torch.stack(losses).mean()) if losses else math.nan
             q_mean = float(torch.stack(q_means).mean()) if q_means else math.nan
-            team_return = reward_sum / B
-            last_row = (done_it, done_it * batch, eps, team_return, td_loss, q_mean)
-            log += log_line(last_row)
-            if curves is not None:
-                curves.write(last_row)
-            if on_iteration is not None:
-                on_iteration(done_it * batch, total, last_row)
-            if done_it % tc.checkpoint_every == 0 or done_it == iterations:
-                save = {**fields_, "iterations_done": done_it, "agent_steps_done": done_it * batch}
-                ckpt.save_checkpoint(out, save, net, optimizer, log, train_state)
-        wall = time.perf_counter() - t0
-        if curves is not None:
-            curves.close()
-    final = {"team_return": last_row[3]} if last_row else {}
-    return TrainResult(out, iterations, total, start, wall, final)
+            run.end_iteration((done_it, done_it * batch, eps, reward_sum / B, td_loss, q_mean))
+    return run.result()

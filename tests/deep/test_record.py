@@ -1,0 +1,130 @@
+"""A training run's record (stigmarl.deep.record): checkpoint cadence, the log, progress,
+the summary, and a resume refused after its tensors are read that leaves the folder as it was.
+No training here: the rows are made up, the network is IPPO's, untrained."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+from stigmarl.checkpoints import ModelError  # noqa: E402
+from stigmarl.config import preset  # noqa: E402
+from stigmarl.deep import checkpoints as ckpt  # noqa: E402
+from stigmarl.deep import ippo  # noqa: E402
+from stigmarl.deep.ppo import LOG_COLUMNS, manifest_fields  # noqa: E402
+from stigmarl.deep.record import TrainingRun, log_line  # noqa: E402
+from stigmarl.methods import get_method  # noqa: E402
+
+SMOKE = preset("smoke")
+BATCH = SMOKE.max_steps * 1 * SMOKE.n_drones  # agent-steps of an iteration with one world
+
+
+def _run(out: Path, iterations: int, every: int, calls: list | None = None) -> TrainingRun:
+    tc = ippo.Config(num_envs=1, total_steps=iterations * BATCH - 1, checkpoint_every=every)
+    fields = manifest_fields(get_method("ippo"), 0, SMOKE, 18, tc)
+    on_iteration = None if calls is None else (lambda *a: calls.append(a))
+    return TrainingRun(out, fields, LOG_COLUMNS, SMOKE, tc, on_iteration)
+
+
+def _net_and_optimizer(run: TrainingRun):
+    net = ippo.build_network(run.fields)
+    return net, torch.optim.Adam(net.parameters())
+
+
+def _row(done: int) -> tuple:
+    """A made-up log row of iteration ``done`` (team return ``10 * done``)."""
+    return (done, done * BATCH, 0.5, 10.0 * done, 0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize(
+    ("iterations", "every", "saved"),
+    [
+        (5, 2, [0, 2, 4, 5]),  # every 2 and after the last
+        (4, 2, [0, 2, 4]),  # the last is one of them
+        (3, 10, [0, 3]),  # fewer iterations than the cadence: checkpoint 0 and the last
+        (3, 1, [0, 1, 2, 3]),
+    ],
+)
+def test_checkpoints_are_due_every_k_iterations_and_after_the_last(
+    tmp_path, monkeypatch, iterations, every, saved
+):
+    written = []
+    real = ckpt.save_checkpoint
+    monkeypatch.setattr(
+        ckpt,
+        "save_checkpoint",
+        lambda out, f, *a: written.append(f["iterations_done"]) or real(out, f, *a),
+    )
+    run = _run(tmp_path / "run", iterations, every)
+    assert (run.batch, run.iterations) == (BATCH, iterations)  # total_steps rounded up
+    with run:
+        net, opt = _net_and_optimizer(run)
+        assert run.begin(False, False, net, opt) == 0
+        for it in range(iterations):
+            run.end_iteration(_row(it + 1))
+    assert written == saved
+    manifest = ckpt.read_manifest(tmp_path / "run")
+    assert (manifest["iterations_done"], manifest["agent_steps_done"]) == (
+        iterations,
+        iterations * BATCH,
+    )
+
+
+def test_the_log_progress_and_summary_are_the_rows(tmp_path):
+    calls = []
+    run = _run(tmp_path / "run", 3, 2, calls)
+    with run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+        for it in range(3):
+            run.end_iteration(_row(it + 1))
+    lines = [",".join(LOG_COLUMNS) + "\n"] + [log_line(_row(k)) for k in (1, 2, 3)]
+    assert (tmp_path / "run" / "train_log.csv").read_text() == "".join(lines)
+    assert calls == [(k * BATCH, 3 * BATCH, _row(k)) for k in (1, 2, 3)]
+    result = run.result()
+    assert (result.iterations, result.agent_steps, result.resumed_from) == (3, 3 * BATCH, 0)
+    assert result.final == {"team_return": 30.0} and result.wall_seconds >= 0.0
+
+
+def test_a_resume_starts_at_the_checkpoint_with_its_log(tmp_path):
+    out = tmp_path / "run"
+    with _run(out, 5, 2) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+        for it in range(3):  # stopped after iteration 3: the checkpoint is iteration 2's
+            run.end_iteration(_row(it + 1))
+    seen = []
+    with _run(out, 5, 2) as run:
+        net, opt = _net_and_optimizer(run)
+        assert run.begin(True, False, net, opt, check=seen.append) == 2
+        assert seen == [2]
+        assert run.log == ",".join(LOG_COLUMNS) + "\n" + log_line(_row(1)) + log_line(_row(2))
+        for it in range(2, 5):
+            run.end_iteration(_row(it + 1))
+    assert run.result().resumed_from == 2
+    assert ckpt.read_manifest(out)["iterations_done"] == 5
+
+
+def test_a_resume_its_check_refuses_leaves_the_folder_as_it_was(tmp_path):
+    out = tmp_path / "run"
+    with _run(out, 4, 1) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+        run.end_iteration(_row(1))
+    before = _files(out)
+
+    def refuse(done: int) -> None:
+        raise ModelError(f"--resume: refused at {done}")
+
+    with pytest.raises(ModelError, match="refused at 1"), _run(out, 4, 1) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(True, False, net, opt, check=refuse)
+    assert _files(out) == before  # (the TensorBoard events too, when it is installed)
