@@ -85,6 +85,32 @@ def test_hazard_failure_probability_one_fails_on_entry(engine_cls) -> None:
 
 
 @pytest.mark.parametrize("engine_cls", ENGINES)
+@pytest.mark.parametrize("h", [0.3, 0.7])
+def test_a_drone_fails_at_the_first_hazard_entry_whose_draw_is_below_the_probability(
+    engine_cls, h
+) -> None:
+    # hazards on every other cell: the drone enters one at steps 1, 3, 5, 7, and draws from
+    # the failures stream at each entry only (failure_rate 0); it fails at the first draw
+    # below h and stays where it failed. Over 60 seeds the first entry fails a fraction h.
+    world, cfg = scene(["D~.~.~.~."], max_steps=8, hazard_failure_prob=h)
+    first_entry = 0
+    for seed in range(60):
+        draws = streams(seed)[FAULT_STREAMS.index("failures")].random(4)
+        k = next((k for k, u in enumerate(draws) if u < h), None)  # the entry that fails
+        eng = start(engine_cls, world, cfg, seed)
+        failed_at = None
+        for t in range(1, cfg.max_steps + 1):
+            eng.step([E])
+            if failed_at is None and not eng.working[0]:
+                failed_at = t
+        assert failed_at == (None if k is None else 2 * k + 1), seed
+        assert tuple(eng.pos[0]) == (0, cfg.max_steps if k is None else 2 * k + 1)
+        first_entry += k == 0
+    se = math.sqrt(h * (1 - h) / 60)
+    assert abs(first_entry / 60 - h) < 4 * se, first_entry
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
 def test_failure_rate_matches_a_geometric_lifetime(engine_cls) -> None:
     # each working drone fails with probability p per step: lifetimes are geometric, mean 1/p
     p = 0.2
@@ -215,6 +241,41 @@ def test_models_draw_from_their_own_streams() -> None:
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
+@pytest.mark.parametrize("switched_on", [{"false_alarm_rate": 0.2}, {"map_corruption": 0.1}])
+def test_switching_a_model_on_changes_no_draw_of_the_others(switched_on) -> None:
+    # the same actions with every other drawing model on (Gilbert-Elliott links, exponential
+    # detection, jitter, failures): switching false alarms or map corruption on changes no
+    # link, no detection, no message age and no failure (neither changes where drones go)
+    cfg = preset("smoke").replace(
+        link_model="gilbert_elliott",
+        ge_p_bad=0.2,
+        ge_p_good=0.3,
+        detection_model="exponential",
+        pod_range=1.0,
+        comm_delay=1,
+        comm_delay_jitter=2,
+        failure_rate=0.01,
+    )
+    world = generate_world(cfg, np.random.default_rng(1))
+    actions = np.random.default_rng(2).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    runs = []
+    for extra in ({}, switched_on):
+        eng = ReferenceEngine(cfg.replace(**extra), comm="local")
+        eng.reset(world, np.random.default_rng(0), streams(4))
+        seen = []
+        for a in actions:
+            eng.step(a)
+            seen.append(
+                (eng.links.copy(), eng.detected.copy(), eng.ages.copy(), eng.working.copy())
+            )
+        runs.append([np.array(x) for x in zip(*seen, strict=True)])
+    for name, before, after in zip(("links", "detected", "ages", "working"), *runs, strict=True):
+        np.testing.assert_array_equal(before, after, err_msg=name)
+    assert runs[0][0].any() and not runs[0][0].all()  # (links both up and down)
+    assert not runs[0][3].all()  # (some drone failed)
+    assert (runs[0][2] > 1).any()  # (some message came late by its jitter)
+
+
 def test_fault_models_need_their_streams() -> None:
     world, cfg = scene(["D...."], false_alarm_rate=0.1)
     for engine_cls in ENGINES:
@@ -337,6 +398,33 @@ def test_a_gilbert_elliott_link_is_down_exactly_while_its_chain_is_bad(engine_cl
     assert got == [not b for b in bad]
     runs = "".join("b" if b else "g" for b in bad).split("g")
     assert max(len(x) for x in runs) >= 3  # a burst of several steps, not just flicker
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_gilbert_elliott_link_loses_with_its_states_loss_rate(engine_cls) -> None:
+    # losses strictly between 0 and 1: each step the pair's chain draw u moves the chain,
+    # then its loss draw v takes the link down when v >= 1 - (the state's loss)
+    p, r, good, bad = 0.3, 0.25, 0.2, 0.7
+    world, cfg = scene(
+        ["D.D", "...", "..."],
+        max_steps=200,
+        link_model="gilbert_elliott",
+        ge_p_bad=p,
+        ge_p_good=r,
+        ge_loss_good=good,
+        ge_loss_bad=bad,
+    )
+    draws = np.random.default_rng(4).random(2 * (cfg.max_steps + 1))
+    u, v = draws[::2], draws[1::2]
+    state = [u[0] < p / (p + r)]
+    for x in u[1:]:
+        state.append(not x < r if state[-1] else x < p)
+    want = [bool(y < 1.0 - (bad if b else good)) for b, y in zip(state, v, strict=True)]
+    assert _link_history(engine_cls, world, cfg, cfg.max_steps, seed=4) == want
+    # both states lose some links and keep others: neither loss acts as 0 or 1
+    for in_bad in (True, False):
+        ups = {w for b, w in zip(state, want, strict=True) if b == in_bad}
+        assert ups == {True, False}, in_bad
 
 
 def test_gilbert_elliott_up_fraction_and_burst_length_match_the_chain() -> None:
