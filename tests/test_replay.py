@@ -477,7 +477,7 @@ def test_fault_replay_files_carry_the_failures_and_alarms(tmp_path, capsys) -> N
     assert not set(FAULT_STREAMS) & set(load_record(tmp_path / "plain.npz")["meta"]["streams"])
 
 
-def test_with_a_link_model_the_links_down_are_recorded_and_dotted(tmp_path) -> None:
+def test_where_links_can_fail_the_links_down_are_recorded_and_dotted(tmp_path) -> None:
     from stigmarl.render import COLORS
 
     cfg = SMOKE.replace(link_model="gilbert_elliott", ge_p_good=0.2)
@@ -488,8 +488,13 @@ def test_with_a_link_model_the_links_down_are_recorded_and_dotted(tmp_path) -> N
     t = int(np.argmax(ep.links_down.any(axis=1)))
     grey = (frames[t] == COLORS["comm_link_down"]).all(axis=-1)
     assert grey.any()
-    plain = simulate(make_spec("stigmergy", SMOKE, map_index=0, comm="local", dropout=0.3))
-    assert plain.links_down is None  # the iid model: as before
+    iid = simulate(make_spec("stigmergy", SMOKE, map_index=0, comm="local", dropout=0.3))
+    assert iid.links_down.any() and not (iid.links_down & iid.links).any()  # dropout's too
+    t = int(np.argmax(iid.links_down.any(axis=1)))
+    assert (list(replay_frames(iid, cell_px=8))[t] == COLORS["comm_link_down"]).all(axis=-1).any()
+    for comm, dropout in (("local", 0.0), ("global", 0.0)):  # no link can fail: none recorded
+        spec = make_spec("stigmergy", SMOKE, map_index=0, comm=comm, dropout=dropout)
+        assert simulate(spec).links_down is None
 
 
 def test_with_message_delay_the_delayed_links_are_recorded_and_dashed(tmp_path) -> None:

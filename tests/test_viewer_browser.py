@@ -248,21 +248,27 @@ def test_a_fault_replay_crosses_out_failed_drones(driver, tmp_path) -> None:
     failed = [int(c) for c in _page_colour(driver, "drone_failed")]
 
     def has_colour(step: int) -> bool:
-        driver.execute_script(f"window.viewer.seek({step})")
-        return driver.execute_script(
-            "const c = document.getElementById('view'), g = c.getContext('2d');"
-            "const d = g.getImageData(0, 0, c.width, c.height).data, f = arguments[0];"
-            "for (let k = 0; k < d.length; k += 4)"
-            "  if (d[k] === f[0] && d[k + 1] === f[1] && d[k + 2] === f[2]) return true;"
-            "return false;",
-            failed,
-        )
+        return _pixels(driver, step, failed) > 0
 
     assert not has_colour(2) and has_colour(3) and has_colour(60)
     assert "failed at step 3" in driver.find_element("id", "drones").text
     legend = driver.find_element("id", "legend").text
     assert "failed drone" in legend and "false alarm" in legend
     assert _errors(driver) == []
+
+
+def _pixels(driver, step: int, colour: list) -> int:
+    """How many pixels of the canvas have ``colour`` (RGB) at ``step``."""
+    driver.execute_script(f"window.viewer.seek({step})")
+    return driver.execute_script(
+        "const c = document.getElementById('view'), g = c.getContext('2d');"
+        "const d = g.getImageData(0, 0, c.width, c.height).data, f = arguments[0];"
+        "let n = 0;"
+        "for (let k = 0; k < d.length; k += 4)"
+        "  if (d[k] === f[0] && d[k + 1] === f[1] && d[k + 2] === f[2]) n++;"
+        "return n;",
+        [int(c) for c in colour],
+    )
 
 
 def _page_colour(driver, name: str) -> list:
@@ -272,13 +278,18 @@ def _page_colour(driver, name: str) -> list:
     )
 
 
-def test_a_link_model_replay_draws_the_links_that_are_down(driver, tmp_path) -> None:
+@pytest.mark.parametrize(
+    "links", [["--set", "link_model=gilbert_elliott"], ["--dropout", "0.5"]], ids=["ge", "iid"]
+)
+def test_a_replay_where_links_fail_draws_the_links_that_are_down(driver, tmp_path, links) -> None:
     out = tmp_path / "links.html"
     words = "replay --method stigmergy --preset smoke --comm local --out"
-    assert main([*argv(words, out), "--set", "link_model=gilbert_elliott"]) == 0
+    assert main([*argv(words, out), *links]) == 0
     _open(driver, out)
     driver.execute_script("window.viewer.seek(30)")
     assert "link down (in range)" in driver.find_element("id", "legend").text
+    down = _page_colour(driver, "comm_link_down")
+    assert max(_pixels(driver, t, down) for t in range(0, 61, 3)) > 0  # drawn on the canvas
     assert _errors(driver) == []
 
 
@@ -289,4 +300,6 @@ def test_a_delayed_replay_draws_the_delayed_links(driver, tmp_path) -> None:
     _open(driver, out)
     driver.execute_script("window.viewer.seek(30)")
     assert "link up, map delayed" in driver.find_element("id", "legend").text
+    delayed = _page_colour(driver, "comm_link_delayed")
+    assert max(_pixels(driver, t, delayed) for t in range(0, 61, 3)) > 0
     assert _errors(driver) == []

@@ -185,8 +185,9 @@ def save_record(ep: Episode, path: str | Path, fields_dtype: str = "uint8") -> P
     ``config_json`` (the resolved config) and ``meta_json`` (all of the above and the run's
     ``episodes.csv`` metrics); with drone failures on also ``failed_step (N,)`` (step each
     drone failed, -1 never), with false alarms ``alarms (K, 3)`` ``(step, row, col)`` (each cell
-    where one was raised, once a step; the ``false_alarms`` metric counts every drone's), with a
-    link model other than ``iid`` ``links_down (T+1, P) bool`` (in range, down), with message
+    where one was raised, once a step; the ``false_alarms`` metric counts every drone's), where
+    links can fail (local comm with ``dropout > 0`` or a link model other than ``iid``)
+    ``links_down (T+1, P) bool`` (in range, down), with message
     delay ``links_delayed (T+1, P) bool`` (up, carrying an older map). Read it
     with :func:`load_record` or ``numpy.load``.
     """

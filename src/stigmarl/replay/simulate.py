@@ -353,10 +353,11 @@ def simulate(
 
     failed_step = np.full(n, -1, dtype=np.int64) if failures_on(cfg) else None
     alarms: list[np.ndarray] = []
-    # with a link model on, the links in range that are down are recorded too
+    # when links can fail (local comm with dropout or another link model), the links in
+    # range that are down are recorded too
     links_down = (
         np.zeros((T + 1, len(iu[0])), dtype=bool)
-        if spec.comm.local and cfg.link_model != "iid"
+        if spec.comm.local and (cfg.link_model != "iid" or spec.comm.dropout > 0)
         else None
     )
     # with message delay on, the links up that carried an older map
