@@ -3,6 +3,7 @@ refused pickles and tampered files, evaluation on the paired maps, and learning 
 
 from __future__ import annotations
 
+import csv
 import json
 import sys
 from pathlib import Path
@@ -273,3 +274,25 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path):
 def test_replay_re_simulates_the_evaluation_run(tmp_path):
     _train(tmp_path / "run", iterations=1)
     assert_replay_matches_evaluation("ippo", load_model(tmp_path / "run"))
+
+
+def test_train_progress_shows_agent_steps_rate_and_the_return(tmp_path, capsys, monkeypatch):
+    # in a log (not a terminal) a line at every update once LOG_EVERY has passed: with 0,
+    # every iteration; its count, unit and return are the iteration's, as train_log.csv says
+    import stigmarl.progress
+
+    monkeypatch.setattr(stigmarl.progress, "LOG_EVERY", 0.0)
+    out = tmp_path / "run"
+    words = f"train --method ippo --preset smoke --steps {2 * BATCH} --out {out}"
+    assert main(words.split()) == 0
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if x.startswith("train ippo seed 0  ")]
+    log = (out / "train_log.csv").read_text().splitlines()
+    returns = [float(r["team_return"]) for r in csv.DictReader(log)]
+    assert len(lines) == 3  # two iterations and the last line at the end
+    for line, done, ret in zip(
+        lines, (BATCH, 2 * BATCH, 2 * BATCH), returns + returns[-1:], strict=True
+    ):
+        assert line.startswith(f"train ippo seed 0  {done}/{2 * BATCH} agent-step  "), line
+        assert " agent-step/s  elapsed " in line and " ETA " in line
+        assert line.endswith(f" return {ret:.1f}"), line
