@@ -70,6 +70,16 @@ def test_resumed_work_counts_from_the_initial_value():
     assert bar.rate() > 0
 
 
+def test_work_that_learns_where_it_resumes_counts_from_there(monkeypatch):
+    clock = iter([0.0, 10.0, 10.0])  # start; the update; the rate
+    monkeypatch.setattr("stigmarl.progress.time.monotonic", lambda: next(clock))
+    bar = Progress(100, "train", stream=io.StringIO(), enabled=False)
+    bar.start_from(40, total=120)
+    bar.update(20)
+    assert (bar.done, bar.total) == (60, 120)
+    assert bar.rate() == 2.0  # the 20 units of this process in 10 s, not the 40 before
+
+
 @pytest.mark.parametrize("from_first,rate", [(True, 4.0), (False, 5 / 101)])
 def test_from_first_the_rate_leaves_out_the_set_up_before_the_first_unit(
     monkeypatch, from_first, rate

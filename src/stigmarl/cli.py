@@ -540,8 +540,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     bar = Progress(tc.episodes, f"train {args.method} seed {args.seed}", unit="ep", from_first=True)
 
     def on_episode(e: int, row: tuple) -> None:
-        if bar.done == 0 and e > 0:
-            bar.done = bar._start_done = e
+        if bar.done == 0 and e > 0:  # (resumed: the first episode of this process)
+            bar.start_from(e)
         bar.update()
 
     res = train(
@@ -636,8 +636,7 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
                 file=sys.stderr,
             )
         if bar.done == 0:  # the first iteration of this process (resumed: later)
-            bar.total = total
-            bar.done = bar._start_done = done - (log_row[1] // log_row[0])
+            bar.start_from(done - log_row[1] // log_row[0], total)
         bar.postfix = f"return {log_row[3]:.1f}"
         bar.update(done - bar.done)
 

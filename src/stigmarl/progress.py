@@ -85,6 +85,14 @@ class Progress:
             self._last_log = now
             self._log(now)
 
+    def start_from(self, done: int, total: int | None = None) -> None:
+        """Count from ``done`` units (and, when given, to a new ``total``): for work that
+        learns only once under way where it resumes (a resumed training run, whose first
+        update says where it was). The units before ``done`` are not in the rate."""
+        self.done = self._start_done = int(done)
+        if total is not None:
+            self.total = max(0, int(total))
+
     def rate(self) -> float:
         """Units per second of this process's share of the work since the start; with
         ``from_first``, from the first update on once there is a later one (for work whose
