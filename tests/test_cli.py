@@ -100,6 +100,44 @@ def test_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
     assert needle in err
 
 
+NESTED = "[" * 5000 + "]" * 5000  # (Python's parsers recurse a level at a time)
+
+
+@pytest.mark.parametrize("kind", ["config", "set", "study", "model manifest", "study manifest"])
+def test_input_nested_too_deeply_is_one_line_and_exit_2(capsys, tmp_path, kind):
+    if kind == "config":
+        (tmp_path / "c.toml").write_text(f'preset = "smoke"\nx = {NESTED}\n')
+        words, needle = ["run", "--config", str(tmp_path / "c.toml")], "nested too deeply"
+    elif kind == "set":
+        words, needle = (
+            ["run", "--preset", "smoke", "--set", f"failure_schedule={NESTED}"],
+            ("failure_schedule"),
+        )
+    elif kind == "study":
+        (tmp_path / "s.toml").write_text(f'methods = ["random"]\nx = {NESTED}\n')
+        words, needle = ["study", str(tmp_path / "s.toml"), "--dry-run"], "nested too deeply"
+    elif kind == "model manifest":
+        model = tmp_path / "model"
+        assert main(argv("train --method hybrid --preset smoke --episodes 2 --out", model)) == 0
+        (model / "manifest.json").write_text(NESTED)
+        out = tmp_path / "e"
+        words, needle = [*argv("evaluate --method hybrid --model", model, "--out", out)], "model"
+    else:
+        study = (
+            'preset = "smoke"\nmethods = ["random"]\nreference = "random"\nseeds = 1\nmaps = 1\n'
+        )
+        (tmp_path / "s.toml").write_text(study)
+        out = tmp_path / "study"
+        assert main(argv("study", tmp_path / "s.toml", "--out", out)) == 0
+        (out / "manifest.json").write_text(NESTED)
+        words, needle = [*argv("study", tmp_path / "s.toml", "--out", out, "--resume")], "JSON"
+    capsys.readouterr()
+    code, _, err = _run(capsys, *words)
+    assert code == 2, err
+    assert err.startswith("stigmarl: error: ") and err.count("\n") == 1, err
+    assert needle in err
+
+
 def test_bad_map_file_names_line_and_column(capsys, tmp_path):
     bad = tmp_path / "bad.txt"
     bad.write_text("D....\n..x..\n")

@@ -33,6 +33,7 @@ from stigmarl.io import (
     atomic_write_text,
     is_empty_folder,
     load_npz,
+    parse_json,
     remove_stale_temps,
     save_npz,
     sha256_array,
@@ -305,7 +306,7 @@ def verified_manifest(folder: Path, fmt: str, version: int, kind: str, hint: str
     if not path.is_file():
         raise ModelError(f"model: {folder} has no manifest.json (not a trained model folder)")
     try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
+        manifest = parse_json(path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise ModelError(f"model: {path} is not valid JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != fmt:
@@ -555,7 +556,7 @@ def _check_saved_config(out: Path, cfg: EnvConfig) -> None:
     if not path.is_file():
         return
     try:
-        saved = json.loads(path.read_text(encoding="utf-8"))
+        saved = parse_json(path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise ModelError(f"--resume: {path} is not valid JSON ({exc})") from None
     if not isinstance(saved, dict):

@@ -38,7 +38,7 @@ from stigmarl.config import (
     parse_overrides,
 )
 from stigmarl.config import resolve_config as _resolve_env
-from stigmarl.io import folder_lock, is_empty_folder
+from stigmarl.io import folder_lock, is_empty_folder, parse_json
 from stigmarl.seeding import stream
 from stigmarl.sim.comm import COMM_MODES, Comm
 from stigmarl.sim.maps import generate_world
@@ -399,7 +399,7 @@ def _recorded_config(out: Path, deep: bool) -> EnvConfig | None:
         values, where = read_manifest(out)["config"], "the checkpoint's config"
     elif (out / "config.json").is_file():
         try:
-            values = json.loads((out / "config.json").read_text(encoding="utf-8"))
+            values = parse_json((out / "config.json").read_text(encoding="utf-8"))
         except (ValueError, UnicodeDecodeError) as exc:
             raise ModelError(f"--resume: {out / 'config.json'} is not valid JSON ({exc})") from None
         where = str(out / "config.json")

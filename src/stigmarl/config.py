@@ -22,13 +22,13 @@ import hashlib
 import json
 import math
 import reprlib
-import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from stigmarl.errors import ConfigError
+from stigmarl.io import parse_toml
 
 if TYPE_CHECKING:
     from stigmarl.maploader import MapFile
@@ -946,8 +946,8 @@ def load_config(path: str | Path) -> dict[str, Any]:
     except UnicodeDecodeError:  # (its message would quote the file's bytes)
         raise ConfigError(f"config: {p}: not a UTF-8 TOML file") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+        data = parse_toml(text)
+    except ValueError as exc:  # (a TOMLDecodeError, or nested too deeply)
         raise ConfigError(f"config: {p} is not valid TOML: {exc}") from None
     mf = data.get("map_file")
     if isinstance(mf, str) and not Path(mf).is_absolute():
@@ -965,8 +965,8 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
             raise ConfigError(f"{item}: override must look like key=value")
         raw = raw.strip()
         try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
+            value = parse_toml(f"v = {raw}")["v"]
+        except ValueError:  # (not a TOML literal: the plain string)
             value = raw
         out[key] = value
     return out

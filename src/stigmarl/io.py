@@ -6,14 +6,17 @@ import errno
 import fcntl
 import hashlib
 import io
+import json
 import os
 import shutil
 import tempfile
+import tomllib
 import zipfile
 import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,11 +29,31 @@ __all__ = [
     "is_empty_folder",
     "atomic_write_text",
     "load_npz",
+    "parse_json",
+    "parse_toml",
     "remove_stale_temps",
     "save_npz",
     "sha256_array",
     "sha256_file",
 ]
+
+
+def parse_json(text: str | bytes) -> Any:
+    """``json.loads(text)``, with text nested too deeply for the parser (Python recurses per
+    level) a ``ValueError`` like any other bad JSON, not a ``RecursionError``."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError("nested too deeply to parse") from None
+
+
+def parse_toml(text: str) -> dict[str, Any]:
+    """``tomllib.loads(text)``, with text nested too deeply for the parser a ``ValueError``
+    (its ``TOMLDecodeError`` is one too), not a ``RecursionError``."""
+    try:
+        return tomllib.loads(text)
+    except RecursionError:
+        raise ValueError("nested too deeply to parse") from None
 
 
 def _umask() -> int:

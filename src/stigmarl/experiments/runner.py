@@ -58,6 +58,7 @@ from stigmarl.io import (
     folder_lock,
     is_empty_folder,
     load_npz,
+    parse_json,
     remove_stale_temps,
     save_npz,
     sha256_file,
@@ -109,7 +110,7 @@ def verify_job(folder: str | Path) -> tuple[dict[str, Any] | None, str | None]:
     if not done.is_file():
         return None, None
     try:
-        rec = json.loads(done.read_text())
+        rec = parse_json(done.read_text())
     except ValueError:  # also bytes that are not UTF-8
         return None, f"{where}/done.json is not valid JSON"
     if not isinstance(rec, dict):
@@ -197,7 +198,7 @@ def execute(spec: dict[str, Any], key: str, jobs_dir: str) -> dict[str, Any]:
             else:
                 config = TrainConfig(**spec["train"])
                 train(row.name, spec["seed"], env, config, model_dir, resume=resume, force=True)
-            model_file = json.loads((model_dir / "manifest.json").read_text())["model_file"]
+            model_file = parse_json((model_dir / "manifest.json").read_text())["model_file"]
             names = ("config.json", "manifest.json", "train_log.csv", model_file)
             outputs = sorted(f"model/{name}" for name in names)
         else:
@@ -319,7 +320,7 @@ class WallTimes:
         jobs: dict[str, float] = {}
         if path.is_file():  # (a new run's folder is empty)
             try:
-                old = json.loads(path.read_text())
+                old = parse_json(path.read_text())
                 calls = [float(c) for c in old["calls"]]
                 jobs = {k: float(old["jobs"][k]) for k in reused if k in old["jobs"]}
             except (ValueError, TypeError, KeyError, AttributeError):
@@ -440,7 +441,7 @@ def _prepare(out: Path, resume: bool, keys: list[str], header: dict[str, Any]) -
     if not manifest.is_file():
         raise RunError(f"--resume: {out} has no manifest.json of an earlier run")
     try:
-        old = json.loads(manifest.read_text())
+        old = parse_json(manifest.read_text())
     except ValueError:
         raise RunError(f"--resume: {manifest} is not valid JSON") from None
     if isinstance(old, dict) and "study_hash" in header and old.get("format") == header["format"]:

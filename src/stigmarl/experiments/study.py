@@ -61,7 +61,6 @@ import itertools
 import json
 import math
 import time
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -96,7 +95,7 @@ from stigmarl.experiments.runner import (
     _read_records,
     run_jobs,
 )
-from stigmarl.io import atomic_write_text
+from stigmarl.io import atomic_write_text, parse_json, parse_toml
 from stigmarl.methods import get_method, method_names
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.metrics import FAULT_METRICS, METRIC_NAMES
@@ -537,8 +536,8 @@ def load_study(path: str | Path) -> Study:
     except OSError as exc:
         raise ConfigError(f"study: cannot read {p}: {exc.strerror or exc}") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+        data = parse_toml(text)
+    except ValueError as exc:  # (a TOMLDecodeError, or nested too deeply)
         raise ConfigError(f"study: {p} is not valid TOML: {exc}") from None
     return parse_study(data, p.stem)
 
@@ -675,7 +674,7 @@ def check_out(study: Study, out: str | Path) -> None:
     if not manifest.is_file():
         return
     try:
-        old = json.loads(manifest.read_text())
+        old = parse_json(manifest.read_text())
     except ValueError:
         raise ConfigError(f"--out: {manifest} is not valid JSON") from None
     if not isinstance(old, dict) or old.get("format") != FORMAT:

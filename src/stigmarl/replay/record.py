@@ -11,7 +11,7 @@ import numpy as np
 
 from stigmarl import __version__
 from stigmarl.config import ConfigError
-from stigmarl.io import load_npz, save_npz
+from stigmarl.io import load_npz, parse_json, save_npz
 from stigmarl.render import LAYER_NAMES
 from stigmarl.replay.simulate import Episode
 from stigmarl.seeding import FAULT_STREAMS
@@ -204,8 +204,8 @@ def load_record(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path}: not a stigmarl replay record (lacks {', '.join(missing)})")
     for key in _SCALAR_KEYS:  # saved as 1-element arrays
         arrays[key] = arrays[key].reshape(-1)[0].item()
-    arrays["meta"] = json.loads(arrays["meta_json"])
-    arrays["config"] = json.loads(arrays["config_json"])
+    arrays["meta"] = parse_json(arrays["meta_json"])
+    arrays["config"] = parse_json(arrays["config_json"])
     f = arrays["fields"]
     if f.dtype == np.uint8:
         scale = arrays["field_scale"].astype(np.float32)[None, :, None, None]
