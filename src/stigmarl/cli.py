@@ -616,6 +616,9 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
                 f"--resume: method differs from the checkpoint (checkpoint "
                 f"{manifest['method']!r}, now {row.name!r})"
             )
+        from stigmarl.deep.ppo import manifest_train_config
+
+        manifest_train_config(learner.Config, manifest)  # (one line when it does not fit)
         train_values = {**manifest["train_config"], **train_values}
     tc = _fit_memory_defaults(
         learner, row.name, cfg, learner.Config(**train_values), set(train_values)

@@ -200,6 +200,23 @@ def test_resume_of_another_learners_run_is_refused_with_one_line(tmp_path, capsy
     assert sorted(p.name for p in Path(run).iterdir()) == before
 
 
+def test_resume_of_a_manifest_with_a_training_key_unknown_here_is_one_line(tmp_path, capsys):
+    from stigmarl.checkpoints import manifest_sha256
+
+    run = tmp_path / "run"
+    assert main([*"train --method ippo --preset smoke --steps 1 --out".split(), str(run)]) == 0
+    manifest = json.loads((run / "manifest.json").read_text())
+    manifest["train_config"]["zzz"] = 1  # (edited, and sealed again as an editor would)
+    manifest["manifest_sha256"] = manifest_sha256(manifest)
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    before = _files(run)
+    capsys.readouterr()
+    assert main(["train", "--method", "ippo", "--resume", "--out", str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "train_config does not fit" in err[0] and "zzz" in err[0], err
+    assert _files(run) == before
+
+
 def test_cli_resume_builds_on_the_runs_own_config(tmp_path, capsys):
     # a smoke run resumed without --preset: the run's recorded config (not paper's)
     run = str(tmp_path / "run")

@@ -280,7 +280,7 @@ def test_bad_settings_are_refused_with_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and bad.split("=")[0] in err[0], err
     for config in (iql.Config, ippo.Config):  # (the key given, not both)
-        with pytest.raises(ConfigError, match=r"^hidden: must be <= 4096, got 100000000$"):
+        with pytest.raises(ConfigError, match=r"^hidden: must be in \[1, 4096\], got 100000000$"):
             config(hidden=10**8)
     with pytest.raises(ConfigError, match="not trained by stigmarl.deep.iql"):
         iql.train("ippo", 0, SMOKE, iql.Config(total_steps=BATCH), tmp_path / "x")

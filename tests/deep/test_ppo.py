@@ -1,5 +1,5 @@
 """The PPO loop's minibatches (``stigmarl.deep.ppo.minibatches``): IPPO's samples permuted as
-CleanRL's, a state critic's grouped by world-step."""
+CleanRL's, a state critic's grouped by world-step; and the deep learners' ranges of values."""
 
 from __future__ import annotations
 
@@ -8,6 +8,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from stigmarl.cli import main  # noqa: E402
+from stigmarl.config import ConfigError, preset  # noqa: E402
+from stigmarl.deep import ppo  # noqa: E402
 from stigmarl.deep.ppo import minibatches  # noqa: E402
 
 
@@ -90,3 +93,44 @@ def test_rollout_values_are_the_per_step_values(learner):
         rollout_values(net, x_buf, state_buf, worlds, out=batched)
     assert torch.allclose(batched, per_step, rtol=0, atol=1e-5)  # (batched kernels' rounding)
     assert len(set(batched[-1].tolist())) == B * N  # one value per drone, the last step too
+
+
+@pytest.mark.parametrize(
+    ("learner", "key", "value"),
+    [
+        ("ippo", "learning_rate", 1e300),  # overflowed Adam's first step (exit 1)
+        ("ippo", "learning_rate", 2.0),
+        ("ippo", "clip_coef", 1e300),  # overflowed the clipped ratio
+        ("ippo", "ent_coef", 1e300),  # trained to NaN weights
+        ("mappo", "vf_coef", 1e30),
+        ("ippo", "max_grad_norm", 1e300),
+        ("ippo", "update_epochs", 99_999_999_999),  # ran for ever
+        ("iql", "learning_rate", 1e300),
+        ("qmix", "learning_rate", 1e300),
+        ("iql", "batch_size", 10**9),  # a minibatch larger than the buffer (out of memory)
+        ("vdn", "batch_size", 10**6),
+    ],
+)
+def test_values_beyond_what_training_can_carry_are_refused(learner, key, value):
+    import importlib
+
+    config = importlib.import_module(f"stigmarl.deep.{learner}").Config
+    with pytest.raises(ConfigError, match=rf"^{key}: must be "):
+        config(**{key: value})
+
+
+def test_more_minibatches_than_world_steps_are_refused():
+    smoke = preset("smoke")
+    tc = ppo.Config(num_envs=2, num_minibatches=10**6)
+    with pytest.raises(ConfigError, match=r"^num_minibatches: .* use num_minibatches <= 120$"):
+        ppo.check_fits("ippo", smoke, tc)
+    ppo.check_fits("ippo", smoke, ppo.Config(num_envs=2, num_minibatches=120))  # (fits)
+
+
+def test_a_refused_value_leaves_no_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    words = f"train --method mappo --preset smoke --set learning_rate=1e300 --out {out}"
+    assert main(words.split()) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["stigmarl: error: learning_rate: must be in (0, 1], got 1e+300"]
+    assert not out.exists()

@@ -12,11 +12,12 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
 from stigmarl.checkpoints import ModelError  # noqa: E402
-from stigmarl.config import preset  # noqa: E402
+from stigmarl.config import ConfigError, preset  # noqa: E402
 from stigmarl.deep import checkpoints as ckpt  # noqa: E402
 from stigmarl.deep import ippo  # noqa: E402
 from stigmarl.deep.ppo import LOG_COLUMNS, manifest_fields  # noqa: E402
 from stigmarl.deep.record import TrainingRun, log_line  # noqa: E402
+from stigmarl.io import LOCK_NAME  # noqa: E402
 from stigmarl.methods import get_method  # noqa: E402
 
 SMOKE = preset("smoke")
@@ -128,3 +129,18 @@ def test_a_resume_its_check_refuses_leaves_the_folder_as_it_was(tmp_path):
         net, opt = _net_and_optimizer(run)
         run.begin(True, False, net, opt, check=refuse)
     assert _files(out) == before  # (the TensorBoard events too, when it is installed)
+
+
+def test_weights_that_are_no_longer_finite_are_never_saved(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match=r"^training: .* after iteration 2 .* iteration 1$"):
+        with _run(out, 3, 1) as run:
+            net, opt = _net_and_optimizer(run)
+            run.begin(False, False, net, opt)
+            run.end_iteration(_row(1))
+            before = _files(out)
+            with torch.no_grad():
+                next(net.parameters())[0] = float("nan")  # (diverged updates)
+            run.end_iteration(_row(2))
+    del before[LOCK_NAME]  # (held while the run was on)
+    assert _files(out) == before  # iteration 1's checkpoint, log, manifest and curve alone

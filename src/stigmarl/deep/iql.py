@@ -61,6 +61,7 @@ from stigmarl.deep.ppo import (
     SharedActor,
     TrainResult,
     check_field_types,
+    check_ranges,
     check_run,
     init_generator,
     layer,
@@ -99,6 +100,21 @@ before the first update)."""
 REPLAY_LIMIT = 128 * 10**6
 """Bytes the replay buffer may hold: a checkpoint copies it once more while it is written, and
 with the ~600 MB that torch, numba and the env take a training worker stays under 1 GB."""
+
+
+IQL_RANGES: dict[str, tuple[float, float, bool]] = {
+    "num_envs": (1, 4096, True),
+    "hidden": (1, 4096, True),
+    "learning_rate": (0.0, 1.0, False),
+    "max_grad_norm": (0.0, 1e6, False),
+    "gamma": (0.0, 1.0, True),
+    "start_e": (0.0, 1.0, True),
+    "end_e": (0.0, 1.0, True),
+    "tau": (0.0, 1.0, False),
+    "exploration_fraction": (0.0, 1.0, False),
+}
+"""``key: (low, high, low included)`` of the Q-learners' numeric keys (QMIX's and VDN's
+too), as :data:`stigmarl.deep.ppo.PPO_RANGES`; a minibatch is at most the buffer."""
 
 
 @dataclass(frozen=True)
@@ -145,20 +161,13 @@ class Config:
 
     def __post_init__(self) -> None:
         check_field_types(self)
-        for key in ("num_envs", "hidden"):
-            if getattr(self, key) > 4096:
-                raise ConfigError(f"{key}: must be <= 4096, got {getattr(self, key)}")
-        for key in ("learning_rate", "max_grad_norm"):
-            if getattr(self, key) <= 0:
-                raise ConfigError(f"{key}: must be > 0, got {getattr(self, key)}")
-        for key in ("gamma", "start_e", "end_e"):
-            if not 0.0 <= getattr(self, key) <= 1.0:
-                raise ConfigError(f"{key}: must be in [0, 1], got {getattr(self, key)}")
-        for key in ("tau", "exploration_fraction"):
-            if not 0.0 < getattr(self, key) <= 1.0:
-                raise ConfigError(f"{key}: must be in (0, 1], got {getattr(self, key)}")
+        check_ranges(self, IQL_RANGES)
         if self.end_e > self.start_e:
             raise ConfigError(f"end_e: must be <= start_e ({self.start_e}), got {self.end_e}")
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(
+                f"batch_size: must be <= buffer_size ({self.buffer_size}), got {self.batch_size}"
+            )
 
     @classmethod
     def keys(cls) -> tuple[str, ...]:

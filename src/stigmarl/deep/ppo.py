@@ -62,6 +62,7 @@ __all__ = [
     "SharedActor",
     "TrainResult",
     "check_field_types",
+    "check_ranges",
     "check_run",
     "head",
     "init_generator",
@@ -145,18 +146,7 @@ class Config:
 
     def __post_init__(self) -> None:
         check_field_types(self)
-        for key in ("num_envs", "hidden"):
-            if getattr(self, key) > 4096:
-                raise ConfigError(f"{key}: must be <= 4096, got {getattr(self, key)}")
-        for key in ("learning_rate", "clip_coef", "max_grad_norm"):
-            if getattr(self, key) <= 0:
-                raise ConfigError(f"{key}: must be > 0, got {getattr(self, key)}")
-        for key in ("gamma", "gae_lambda"):
-            if not 0.0 <= getattr(self, key) <= 1.0:
-                raise ConfigError(f"{key}: must be in [0, 1], got {getattr(self, key)}")
-        for key in ("ent_coef", "vf_coef"):
-            if getattr(self, key) < 0:
-                raise ConfigError(f"{key}: must be >= 0, got {getattr(self, key)}")
+        check_ranges(self, PPO_RANGES)
 
     @classmethod
     def keys(cls) -> tuple[str, ...]:
@@ -166,6 +156,33 @@ class Config:
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of every key."""
         return dataclasses.asdict(self)
+
+
+PPO_RANGES: dict[str, tuple[float, float, bool]] = {
+    "num_envs": (1, 4096, True),
+    "hidden": (1, 4096, True),
+    "update_epochs": (1, 1000, True),
+    "learning_rate": (0.0, 1.0, False),
+    "clip_coef": (0.0, 10.0, False),
+    "max_grad_norm": (0.0, 1e6, False),
+    "gamma": (0.0, 1.0, True),
+    "gae_lambda": (0.0, 1.0, True),
+    "ent_coef": (0.0, 1e3, True),
+    "vf_coef": (0.0, 1e3, True),
+}
+"""``key: (low, high, low included)`` of PPO's numeric keys (``high`` always included):
+sizes a CPU trains in a day, and coefficients within what float32 updates can carry (a step
+size or a coefficient of 1e30 overflows the first update, or fills the weights with NaN)."""
+
+
+def check_ranges(config: Any, ranges: dict[str, tuple[float, float, bool]]) -> None:
+    """One-line :class:`ConfigError` for the first key of ``config`` outside its
+    ``ranges[key]`` ``(low, high, low included)``."""
+    for key, (low, high, closed) in ranges.items():
+        v = getattr(config, key)
+        if not ((low <= v if closed else low < v) and v <= high):
+            where = f"{'[' if closed else '('}{low:g}, {high:g}]"
+            raise ConfigError(f"{key}: must be in {where}, got {v!r}")
 
 
 def check_field_types(config: Any) -> None:
@@ -434,6 +451,13 @@ def check_fits(method: str, config: EnvConfig, train_config: Config) -> None:
     protocol or study checks before it plans any job."""
     patch = get_method(method).features == "patch"
     check_rollout(config, train_config, n_features(method, config), patch)
+    world_steps = config.max_steps * train_config.num_envs
+    if train_config.num_minibatches > world_steps:
+        raise ConfigError(
+            f"num_minibatches: a rollout holds {world_steps:,} world-steps (max_steps x "
+            f"num_envs), fewer than {train_config.num_minibatches:,} minibatches; use "
+            f"num_minibatches <= {world_steps:,}"
+        )
 
 
 def minibatches(

@@ -14,7 +14,11 @@ It holds the folder's lock, starts the run or resumes it
 back for a resumed one), and at the end of each iteration adds the row to ``train_log.csv``'s
 text, to the TensorBoard curve (:mod:`stigmarl.deep.curves`) and to the progress callback,
 then saves a checkpoint every ``checkpoint_every`` iterations and after the last. The log text
-is saved with each checkpoint only, so the CSV always matches the weights beside it.
+is saved with each checkpoint only, so the CSV always matches the weights beside it. An
+iteration after which the network's weights are no longer finite (diverged updates) is not
+recorded at all: the run stops there with a one-line :class:`~stigmarl.config.ConfigError`,
+its folder keeping the last checkpoint (such weights are a model no one could load:
+:func:`~stigmarl.deep.checkpoints.restore` refuses them).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from stigmarl.config import EnvConfig
+from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep import iteration_steps
 from stigmarl.deep.curves import tensorboard_log
@@ -155,6 +159,7 @@ class TrainingRun:
         """Record an iteration's log row (its first field the iterations done): the log, the
         curve, the progress callback, and a checkpoint when one is due."""
         done = row[0]
+        self._check_finite(done)
         self.last_row = row
         self.log += log_line(row)
         if self._curves is not None:
@@ -169,6 +174,18 @@ class TrainingRun:
         final = {"team_return": self.last_row[3]} if self.last_row else {}
         total = self.iterations * self.batch
         return TrainResult(self.out, self.iterations, total, self.start, self._wall, final)
+
+    def _check_finite(self, done: int) -> None:
+        """Stop the run, recording nothing of iteration ``done``, when the network's weights
+        are no longer finite."""
+        if all(bool(p.isfinite().all()) for p in self._saved[0].parameters()):
+            return
+        kept = ckpt.read_manifest(self.out)["iterations_done"]
+        raise ConfigError(
+            f"training: the network's weights hold a NaN or an infinity after iteration "
+            f"{done} (the updates diverged: a lower learning_rate may help); the folder keeps "
+            f"the checkpoint of iteration {kept}"
+        )
 
     def _save(self, done: int) -> None:
         network, optimizer, train_state = self._saved
