@@ -107,7 +107,7 @@ def test_rollout_values_are_the_per_step_values(learner):
         ("ippo", "update_epochs", 99_999_999_999),  # ran for ever
         ("iql", "learning_rate", 1e300),
         ("qmix", "learning_rate", 1e300),
-        ("iql", "batch_size", 10**9),  # a minibatch larger than the buffer (out of memory)
+        ("iql", "batch_size", 10**9),  # out of memory, naming no key
         ("vdn", "batch_size", 10**6),
     ],
 )

@@ -93,8 +93,8 @@ def fit_memory_defaults(
         def fits(value: int, key: str = key, tc: Any = train_config) -> bool:
             try:
                 check(method, config, dataclasses.replace(tc, **{key: value}))
-            except ConfigError as exc:
-                return not str(exc).startswith(f"{key}:")  # (another key's limit: not this)
+            except ConfigError as exc:  # (another key's limit, not this one's: it fits)
+                return key not in str(exc).partition(":")[0].split(", ")
             return True
 
         default = getattr(train_config, key)

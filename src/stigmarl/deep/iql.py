@@ -105,6 +105,7 @@ with the ~600 MB that torch, numba and the env take a training worker stays unde
 IQL_RANGES: dict[str, tuple[float, float, bool]] = {
     "num_envs": (1, 4096, True),
     "hidden": (1, 4096, True),
+    "batch_size": (1, 4096, True),
     "learning_rate": (0.0, 1.0, False),
     "max_grad_norm": (0.0, 1e6, False),
     "gamma": (0.0, 1.0, True),
@@ -114,7 +115,8 @@ IQL_RANGES: dict[str, tuple[float, float, bool]] = {
     "exploration_fraction": (0.0, 1.0, False),
 }
 """``key: (low, high, low included)`` of the Q-learners' numeric keys (QMIX's and VDN's
-too), as :data:`stigmarl.deep.ppo.PPO_RANGES`; a minibatch is at most the buffer."""
+too), as :data:`stigmarl.deep.ppo.PPO_RANGES` (a minibatch of QMIX's 4,096 joint transitions
+on ``large`` holds 3.6 GB of states)."""
 
 
 @dataclass(frozen=True)
@@ -164,10 +166,6 @@ class Config:
         check_ranges(self, IQL_RANGES)
         if self.end_e > self.start_e:
             raise ConfigError(f"end_e: must be <= start_e ({self.start_e}), got {self.end_e}")
-        if self.batch_size > self.buffer_size:
-            raise ConfigError(
-                f"batch_size: must be <= buffer_size ({self.buffer_size}), got {self.batch_size}"
-            )
 
     @classmethod
     def keys(cls) -> tuple[str, ...]:
