@@ -54,7 +54,11 @@ def snapshot(folder: Path) -> dict[str, bytes]:
         ({"methods": ["random", "nope"]}, "methods: unknown name 'nope'"),
         ({"base": {"episodes": 3}}, "base.episodes: set it with the top-level episodes key"),
         ({"comm": [{"comm": "global", "dropout": 0.5}]}, "comm[0]: dropout"),
-        ({"seeds": 0}, "seeds: must be an integer >= 1"),
+        ({"seeds": 0}, "seeds: must be an integer in 1..1,000"),
+        ({"seeds": 100_000_000}, "seeds: must be an integer in 1..1,000"),  # (planned for ever)
+        ({"maps": 10_000_000}, "maps: must be an integer in 1..100,000"),
+        ({"eval_seed": 2**64}, "eval_seed: must be an integer in 0..9,223,372,036,854,775,807"),
+        ({"episodes": 10**9}, "episodes: must be an integer in 1..10,000,000"),
         (
             {"grid": {"n_drones": [2, 3]}, "conditions": [{"n_drones": 2}]},
             "conditions[0].n_drones: also a grid key",

@@ -69,6 +69,10 @@ from typing import Any
 from stigmarl import __version__
 from stigmarl.config import (
     LOCAL_COMM_KEYS,
+    MAX_EPISODES,
+    MAX_EVAL_MAPS,
+    MAX_RUN_SEEDS,
+    MAX_SEED,
     METHOD_OPTIONS,
     PRESETS,
     ConfigError,
@@ -430,10 +434,10 @@ def parse_study(data: dict[str, Any], name: str = "study") -> Study:
         "preset": preset,
         "methods": methods,
         "reference": reference,
-        "seeds": _int(data, "seeds", 3, 1),
-        "maps": _int(data, "maps", 10, 1),
-        "eval_seed": _int(data, "eval_seed", 0, 0),
-        "episodes": _int(data, "episodes", TrainConfig().episodes, 1),
+        "seeds": _int(data, "seeds", 3, 1, MAX_RUN_SEEDS),  # (the CLI's --seeds, --maps,
+        "maps": _int(data, "maps", 10, 1, MAX_EVAL_MAPS),  # --seed ranges)
+        "eval_seed": _int(data, "eval_seed", 0, 0, MAX_SEED),
+        "episodes": _int(data, "episodes", TrainConfig().episodes, 1, MAX_EPISODES),
         "comm": [c.as_dict() for c in _comms(data)],
         "metrics": metrics,
         "base": base,
