@@ -141,7 +141,8 @@ GIB = 2**30
         ("n_actions", 4, "n_actions must be 5"),
         ("rows_stored", 10**12, "rows_stored must be in"),
         ("episodes_done", 99, "episodes_done must be in"),
-        ("seed", -1, "seed must be non-negative"),
+        ("seed", -1, "seed must be an integer in 0..9223372036854775807"),
+        ("seed", 2**70, "seed must be an integer in 0..9223372036854775807"),
         ("model_file", "../model-0000005.npz", "is not a model file name"),
         ("file_sha256", [], "file_sha256 must be a dict"),
         ("array_sha256", "x", "array_sha256 must be a dict"),
@@ -244,6 +245,21 @@ def test_truncated_corrupted_and_pickled_models_are_refused(model_dir, tmp_path)
     _edit(tampered, _set("file_sha256.model", sha256_file(tampered / MODEL)))
     with pytest.raises(ModelError, match="does not match its sha256"):
         load_model(tampered)
+
+
+def test_q_values_that_are_not_finite_are_refused_though_resealed(model_dir, tmp_path):
+    from stigmarl.io import sha256_array
+
+    for bad_value in (float("nan"), float("inf")):
+        bad = _copy(model_dir, tmp_path / f"bad-{bad_value}")
+        arrays = dict(np.load(bad / MODEL, allow_pickle=False))
+        arrays["values"] = arrays["values"].copy()
+        arrays["values"][0, 0] = bad_value
+        save_npz(bad / MODEL, arrays)
+        _edit(bad, _set("file_sha256.model", sha256_file(bad / MODEL)))
+        _edit(bad, _set("array_sha256.values", sha256_array(arrays["values"])))
+        with pytest.raises(ModelError, match="Q-values hold a NaN or an infinity"):
+            load_model(bad)
 
 
 def test_manifest_with_a_bad_config_is_one_line_exit_2(model_dir, tmp_path, capsys):

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stigmarl import __version__
-from stigmarl.config import FAULT_KEYS, MEMORY_LIMIT, ConfigError, EnvConfig
+from stigmarl.config import FAULT_KEYS, MAX_SEED, MEMORY_LIMIT, ConfigError, EnvConfig
 from stigmarl.io import (
     LOCK_NAME,
     atomic_write_text,
@@ -253,6 +253,8 @@ def _load_q(folder: Path, manifest: dict[str, Any]) -> QModel:
         if sha256_array(arrays[name]) != manifest["array_sha256"].get(name):
             raise ModelError(f"model: array {name!r} of {path} does not match its sha256")
     table, row, values = arrays["table"], arrays["row"], arrays["values"]
+    if not np.isfinite(values).all():  # (training writes finite values only)
+        raise ModelError(f"model: {path}: its Q-values hold a NaN or an infinity")
     if k and (table.min() < 0 or row.min() < 0 or table.max() >= n_tables or row.max() >= n_st):
         raise ModelError(f"model: {path} arrays do not fit {n_tables} tables of {n_st} states")
     q = np.full((n_tables, n_st, N_ACTIONS), float(manifest["train_config"]["q_init"]))
@@ -389,8 +391,8 @@ def _check_manifest_values(path: Path, manifest: dict[str, Any]) -> None:
         raise ModelError(f"model: {path}: rows_stored must be in [0, n_tables x n_states]")
     if not 0 <= manifest["episodes_done"] <= tc.episodes:
         raise ModelError(f"model: {path}: episodes_done must be in [0, train_config.episodes]")
-    if manifest["seed"] < 0:
-        raise ModelError(f"model: {path}: seed must be non-negative")
+    if not 0 <= manifest["seed"] <= MAX_SEED:
+        raise ModelError(f"model: {path}: seed must be an integer in 0..{MAX_SEED}")
 
 
 def _manifest(

@@ -4,6 +4,7 @@ No training here: the rows are made up, the network is IPPO's, untrained."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -32,8 +33,12 @@ def _run(out: Path, iterations: int, every: int, calls: list | None = None) -> T
 
 
 def _net_and_optimizer(run: TrainingRun):
+    """IPPO's network and an Adam that has made one step (so that it has a state to save)."""
     net = ippo.build_network(run.fields)
-    return net, torch.optim.Adam(net.parameters())
+    opt = torch.optim.Adam(net.parameters())
+    sum(p.sum() for p in net.parameters()).backward()
+    opt.step()
+    return net, opt
 
 
 def _row(done: int) -> tuple:
@@ -112,6 +117,45 @@ def test_a_resume_starts_at_the_checkpoint_with_its_log(tmp_path):
             run.end_iteration(_row(it + 1))
     assert run.result().resumed_from == 2
     assert ckpt.read_manifest(out)["iterations_done"] == 5
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        ({"iterations_done": 9, "agent_steps_done": 9 * BATCH}, "do not fit a run of 4"),
+        ({"agent_steps_done": 5}, "do not fit a run of 4"),
+        ({"n_features": 10**12}, "n_features differs"),
+        ({"n_drones": 5}, "n_drones differs"),
+        ({"features": "xyz"}, "features differs"),
+    ],
+)
+def test_a_resume_refuses_a_checkpoint_that_does_not_fit_its_run(tmp_path, edit, needle):
+    # a manifest edited and sealed again (its own sha256 recomputed, as an editor could)
+    from stigmarl.checkpoints import manifest_sha256
+
+    out = tmp_path / "run"
+    with _run(out, 4, 1) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+        run.end_iteration(_row(1))
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest.update(edit)
+    manifest["manifest_sha256"] = manifest_sha256(manifest)
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    before = _files(out)
+    with pytest.raises(ModelError, match=needle), _run(out, 4, 1) as run:
+        run.begin(True, False, *_net_and_optimizer(run))
+    assert _files(out) == before
+
+
+def test_a_resume_refuses_a_later_checkpoint_without_its_adam_state(tmp_path):
+    out = tmp_path / "run"
+    with _run(out, 4, 1) as run:
+        net = ippo.build_network(run.fields)
+        run.begin(False, False, net, torch.optim.Adam(net.parameters()))  # (never stepped)
+        run.end_iteration(_row(1))
+    with pytest.raises(ModelError, match="iteration 1 holds no Adam state"), _run(out, 4, 1) as run:
+        run.begin(True, False, *_net_and_optimizer(run))
 
 
 def test_a_resume_its_check_refuses_leaves_the_folder_as_it_was(tmp_path):

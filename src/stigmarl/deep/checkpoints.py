@@ -50,7 +50,7 @@ from stigmarl.checkpoints import (
     manifest_sha256,
     verified_manifest,
 )
-from stigmarl.config import ConfigError, EnvConfig
+from stigmarl.config import MAX_SEED, ConfigError, EnvConfig
 from stigmarl.io import (
     LOCK_NAME,
     atomic_write_named,
@@ -230,6 +230,11 @@ def read_manifest(folder: Path) -> dict[str, Any]:
         raise ModelError(f"model: {path}: model_file {manifest['model_file']!r:.60} is not a model")
     if not isinstance(manifest["file_sha256"].get("model"), str):
         raise ModelError(f"model: {path}: file_sha256 lacks 'model'")
+    if not 0 <= manifest["seed"] <= MAX_SEED:
+        raise ModelError(f"model: {path}: seed must be an integer in 0..{MAX_SEED}")
+    for key in ("iterations_done", "agent_steps_done"):
+        if manifest[key] < 0:
+            raise ModelError(f"model: {path}: {key} must be non-negative")
     return manifest
 
 
@@ -420,9 +425,11 @@ def start_run(
 
 def _differences(manifest: dict[str, Any], fields: dict[str, Any]):  # noqa: ANN202
     """``(key, checkpoint value, value now)`` of each field of a run that differs from its
-    checkpoint's: the method, learner, seed, config hash, the first train-config key, and
-    the first fault key (which the config hash leaves out)."""
-    for key in ("method", "learner", "seed", "config_hash", "train_config"):
+    checkpoint's: the method, learner, sizes (features, drones, inputs, actions), seed,
+    config hash, the first train-config key, and the first fault key (which the config hash
+    leaves out)."""
+    keys = ("method", "learner", "features", "n_drones", "n_features", "n_actions", "seed")
+    for key in (*keys, "config_hash", "train_config"):
         was, now = manifest[key], fields[key]
         if key == "train_config" and was != now:  # name the first key that differs
             key = next(k for k in sorted({*was, *now}) if was.get(k) != now.get(k))

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep import iteration_steps
@@ -143,9 +144,21 @@ class TrainingRun:
             self.log = ",".join(self.columns) + "\n"
             self._save(0)
         else:
-            tensors = ckpt.read_tensors(self.out, manifest)
-            ckpt.restore(tensors, network, optimizer, "--resume", train_state, bounds)
             self.start = manifest["iterations_done"]
+            if self.start > self.iterations or manifest["agent_steps_done"] != (
+                self.start * self.batch
+            ):
+                raise ModelError(
+                    f"--resume: the checkpoint's iterations_done {self.start} and "
+                    f"agent_steps_done {manifest['agent_steps_done']} do not fit a run of "
+                    f"{self.iterations} iterations of {self.batch} agent-steps"
+                )
+            tensors = ckpt.read_tensors(self.out, manifest)
+            if self.start > 0 and not any(k.startswith("adam.") for k in tensors):
+                raise ModelError(  # (only checkpoint 0, before any update, has none)
+                    f"--resume: the checkpoint of iteration {self.start} holds no Adam state"
+                )
+            ckpt.restore(tensors, network, optimizer, "--resume", train_state, bounds)
             if check is not None:
                 check(self.start)
         total = self.iterations * self.batch
