@@ -766,6 +766,12 @@ def test_to_json_round_trips_with_map_file(tmp_path: Path) -> None:
     assert EnvConfig.from_dict(cfg.to_dict()) == cfg  # a model manifest's config
 
 
+@pytest.mark.parametrize("values", [[1, 2], None, "paper"])
+def test_from_dict_of_something_not_a_dict_is_a_config_error(values) -> None:
+    with pytest.raises(ConfigError, match="^config: expected a dict of keys, got "):
+        EnvConfig.from_dict(values)
+
+
 def test_from_dict_refuses_a_map_file_changed_since_saving(tmp_path: Path) -> None:
     path = write(tmp_path / "tiny.txt", TINY_MAP)
     text = EnvConfig.from_map_file(path).to_json()

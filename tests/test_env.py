@@ -311,6 +311,14 @@ def test_reset_refuses_a_seed_that_is_not_a_non_negative_integer(seed):
         env.reset(seed=seed)
 
 
+def test_calls_without_a_live_episode_are_value_errors_too():
+    env = stigmarl.parallel_env("smoke", render_mode="ansi")
+    for call in (lambda: env.step({}), env.state, env.render):
+        with pytest.raises(stigmarl.NoLiveEpisode, match="reset") as info:
+            call()
+        assert isinstance(info.value, ValueError) and isinstance(info.value, RuntimeError)
+
+
 @pytest.mark.parametrize("seed", [np.int64(11), np.uint32(11), np.int8(11)])
 def test_reset_takes_numpy_integer_seeds(seed):
     env = stigmarl.parallel_env("smoke")

@@ -522,3 +522,20 @@ def test_replay_spec_refuses_a_comm_mode_name():
     one); a mode name is refused when the record is made, not deep in ``simulate``."""
     with pytest.raises(ValueError, match="comm: expected a Comm"):
         ReplaySpec("random", preset("smoke"), comm="local")
+
+
+def test_a_record_that_cannot_be_written_takes_the_new_replay_away(tmp_path, capsys, monkeypatch):
+    # a full disk while the .npz is written: neither file of the pair is left behind
+    import errno
+
+    import stigmarl.replay as rp
+
+    def full(episode, path, **kw):  # noqa: ANN001, ANN003
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(rp, "save_record", full)
+    out = tmp_path / "r.html"
+    assert main(["replay", "--method", "random", "--preset", "smoke", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"stigmarl: error: {tmp_path / 'r.npz'}: No space left on device\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # (no lock file either)

@@ -297,7 +297,7 @@ def test_step_and_state_before_reset_raise():
     env = vector_env("smoke", num_envs=2)
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros((2, 3), dtype=np.int64))
-    with pytest.raises(RuntimeError, match="reset"):
+    with pytest.raises(ValueError, match="reset"):  # (a NoLiveEpisode: both)
         env.state()
 
 

@@ -10,11 +10,13 @@ _jitcache.configure()  # before any kernel module is imported
 
 from stigmarl.config import ConfigError, EnvConfig, preset, resolve_config  # noqa: E402
 from stigmarl.env import StigmergyEnv, parallel_env  # noqa: E402
+from stigmarl.errors import NoLiveEpisode  # noqa: E402
 from stigmarl.vector import VectorEnv, vector_env  # noqa: E402
 
 __all__ = [
     "ConfigError",
     "EnvConfig",
+    "NoLiveEpisode",
     "StigmergyEnv",
     "VectorEnv",
     "__version__",

@@ -944,6 +944,7 @@ def _replay_into(args: argparse.Namespace, spec, fmt: str, every: int) -> int:
     bar = Progress(cfg.max_steps, f"replay {args.method}", unit="step")
     episode = rp.simulate(spec, every, on_step=lambda t: bar.update())
     bar.close()
+    new = not out.exists()
     if fmt == "html":
         rp.write_html(episode, out)
     else:
@@ -954,7 +955,12 @@ def _replay_into(args: argparse.Namespace, spec, fmt: str, every: int) -> int:
             kwargs["fps"] = args.fps
         writer(episode, out, on_frame=lambda i: frames.update(), **kwargs)
         frames.close()
-    rp.save_record(episode, record, fields_dtype=args.fields_dtype)
+    try:
+        rp.save_record(episode, record, fields_dtype=args.fields_dtype)
+    except BaseException:  # (a full disk, an interrupt: the two files or neither)
+        if new:
+            out.unlink(missing_ok=True)
+        raise
     wall = time.perf_counter() - start
     m = episode.metrics
     print(

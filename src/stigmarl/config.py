@@ -270,6 +270,8 @@ class EnvConfig:
         A ``map_file`` is read again (:meth:`from_map_file`); a ``map_sha256``, which
         :meth:`to_json` adds, must then match the file's content.
         """
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"config: expected a dict of keys, got {reprlib.repr(values)}")
         values = dict(values)
         sha = values.pop("map_sha256", None)
         cfg = _build(values)

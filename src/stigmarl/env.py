@@ -57,6 +57,7 @@ from pettingzoo import ParallelEnv
 
 from stigmarl._vector_kernels import global_states, new_world_list
 from stigmarl.config import MAX_SEED, EnvConfig, check_fits, preset
+from stigmarl.errors import NoLiveEpisode
 from stigmarl.seeding import env_streams
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.engine import Engine
@@ -215,7 +216,9 @@ class StigmergyEnv(ParallelEnv):
 
         ``seed`` re-creates the env's random streams (map, comm links); without it the
         streams continue, so successive resets give new maps (Gymnasium's contract). A seed
-        is ``None`` or an integer in ``0..MAX_SEED`` (numpy integers too; not a bool).
+        is ``None`` or an integer in ``0..MAX_SEED`` (numpy integers too; not a bool). The
+        env reads no ``options``: they are ignored, as PettingZoo's API test expects of an
+        env without any (it resets with ``options={"options": 1}``).
         """
         if seed is not None and not (
             isinstance(seed, int | np.integer)
@@ -249,7 +252,7 @@ class StigmergyEnv(ParallelEnv):
         not; numpy integers are), before anything changes.
         """
         if not self.agents:
-            raise RuntimeError("step() needs a live episode: call reset() first")
+            raise NoLiveEpisode("step() needs a live episode: call reset() first")
         if type(actions) is not dict and not isinstance(actions, Mapping):  # (dict: fast)
             raise ValueError(f"actions: expected a dict of agent -> action, got {type(actions)}")
         if self._fails:
@@ -362,7 +365,7 @@ class StigmergyEnv(ParallelEnv):
         """
         eng = self._engine
         if eng.world is None:
-            raise RuntimeError("state() before reset()")
+            raise NoLiveEpisode("state() before reset()")
         if eng.state is not self._state_of:  # a new episode: a new State
             self._state_ctxs = new_world_list()
             self._state_ctxs.append(step_context(eng.state, eng.kernel_params))
@@ -399,7 +402,7 @@ class StigmergyEnv(ParallelEnv):
 
         eng = self._engine
         if eng.world is None:
-            raise RuntimeError("render() before reset()")
+            raise NoLiveEpisode("render() before reset()")
         world = eng.world
         if self.render_mode == "ansi":
             return render_ansi(world.kinds, world.victims, eng.detected, eng.covered, eng.pos)

@@ -59,6 +59,7 @@ from stigmarl._vector_kernels import (
 )
 from stigmarl.config import MAX_SEED, MEMORY_LIMIT, EnvConfig, check_fits, memory_estimate, preset
 from stigmarl.env import N_ACTIONS, STATE_CHANNELS, observation_high
+from stigmarl.errors import NoLiveEpisode
 from stigmarl.seeding import env_streams, stream
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.episode import check_world, fault_states
@@ -244,10 +245,11 @@ class VectorEnv:
         """Move every drone of every world at once with ``actions (B, N)`` (integers in
         ``0..4``: N, S, W, E, HOVER; not bools). Auto-resets at an episode end (module
         docstring). Raises ``ValueError`` naming what is wrong (shape, dtype, the first
-        ``[b, i]`` out of range) before anything changes; ``RuntimeError`` before ``reset()``.
+        ``[b, i]`` out of range) before anything changes; before ``reset()``,
+        :class:`~stigmarl.errors.NoLiveEpisode` (a ``RuntimeError`` and a ``ValueError``).
         """
         if self._ctxs is None:
-            raise RuntimeError("step() needs a live episode: call reset() first")
+            raise NoLiveEpisode("step() needs a live episode: call reset() first")
         acts = self._check_actions(actions)
         t = self.t + 1
         out = self._out(step=True)
@@ -307,7 +309,7 @@ class VectorEnv:
         """``(B, 11, H, W) float32`` every world's global state now (after an auto-reset: the
         new episodes'), channel for channel :meth:`stigmarl.env.StigmergyEnv.state`."""
         if self._ctxs is None:
-            raise RuntimeError("state() before reset()")
+            raise NoLiveEpisode("state() before reset()")
         out = np.empty(self.state_space.shape, dtype=np.float32)
         if self.threads == 1:
             global_states(self._ctxs, self.t, out)

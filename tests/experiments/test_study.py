@@ -344,6 +344,9 @@ def test_bad_study_file_is_one_line_exit_2(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert err == "stigmarl: error: grid.n_drones: expected a non-empty list of values, got []\n"
     assert not (tmp_path / "o").exists()
+    bad.write_bytes(b"methods = [\xff\xfe]\n")  # (not UTF-8: named, its bytes not quoted)
+    assert main(["study", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err == f"stigmarl: error: study: {bad}: not a UTF-8 TOML file\n"
 
 
 def test_a_shared_job_runs_once_and_serves_every_condition(tmp_path: Path) -> None:

@@ -539,6 +539,8 @@ def load_study(path: str | Path) -> Study:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"study: cannot read {p}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:  # (its message would quote the file's bytes)
+        raise ConfigError(f"study: {p}: not a UTF-8 TOML file") from None
     try:
         data = parse_toml(text)
     except ValueError as exc:  # (a TOMLDecodeError, or nested too deeply)

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from stigmarl.config import EnvConfig
+from stigmarl.errors import NoLiveEpisode
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.episode import (
     check_fault_rngs,
@@ -146,9 +147,9 @@ class Engine:
     def step(self, actions: np.ndarray) -> None:
         """Advance one step with ``actions`` ``(N,)`` in ``0..4`` (N, S, W, E, HOVER)."""
         if self.state is None:
-            raise RuntimeError("step() before reset()")
+            raise NoLiveEpisode("step() before reset()")
         if self.t >= self.config.max_steps:
-            raise RuntimeError(f"episode is over: all {self.config.max_steps} steps are done")
+            raise NoLiveEpisode(f"episode is over: all {self.config.max_steps} steps are done")
         acts = np.asarray(actions)
         if acts.shape != self._actions.shape or acts.dtype.kind not in "iub":
             raise ValueError(
@@ -331,7 +332,7 @@ class Engine:
         """The §10 per-run record so far, with ``coverage_curve`` up to step ``t`` (every
         step, once every drone has failed: the episode is over)."""
         if self.state is None:
-            raise RuntimeError("metrics() before reset()")
+            raise NoLiveEpisode("metrics() before reset()")
         out = metrics(self.state, self.config.max_steps, self._metric_names)
         curve = self.state.curve[: self.t].copy()
         if not self.state.working.any():
