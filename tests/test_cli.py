@@ -379,6 +379,19 @@ def test_a_study_without_local_comm_refuses_link_keys(capsys, tmp_path):
         ("run --bogus", "unrecognized arguments: --bogus"),
         ("train --method hybrid --out {out} --episodes abc", "--episodes: expected an integer"),
         ("train --method hybrid --out {out} --episodes 0", "--episodes: must be >= 1"),
+        ("train --method hybrid --resume --force --out {out}", "--force: starts over, --resume"),
+        (
+            "train --method hybrid --episodes 2 --set episodes=3 --out {out}",
+            "--episodes: episodes is also set to 3 (--set or --config); give it once",
+        ),
+        (
+            "train --method ippo --steps 2000 --set total_steps=5000 --out {out}",
+            "--steps: total_steps is also set to 5000",
+        ),
+        (
+            "train --method hybrid --checkpoint-every 2 --set checkpoint_every=3 --out {out}",
+            "--checkpoint-every: checkpoint_every is also set to 3",
+        ),
         ("reproduce --backend bogus --out {out}", "--backend: invalid choice: 'bogus'"),
         ("reproduce --workers 100000 --out {out}", "--workers: must be <= 1,024"),
         ("evaluate --method random --seeds 100000000000000000000 --out {out}", "--seeds: must be"),
@@ -642,3 +655,17 @@ def test_a_reader_that_leaves_early_is_not_an_error():
     proc.stdout.close()
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 141 and err == b""  # (128 + SIGPIPE), and nothing said
+
+
+def test_seeds_for_a_learned_method_is_refused_not_ignored(capsys, tmp_path):
+    model, out = tmp_path / "model", tmp_path / "e"
+    assert main(argv("train --method hybrid --preset smoke --episodes 2 --out", model)) == 0
+    words = argv("evaluate --method hybrid --maps 2 --model", model, "--out", out)
+    capsys.readouterr()
+    assert main([*words, "--seeds", "3"]) == 2
+    assert capsys.readouterr().err == (
+        "stigmarl: error: --seeds: 'hybrid' runs with its model's training seed (one run a map)\n"
+    )
+    assert not out.exists()
+    assert main(words) == 0  # (without it: one run a map)
+    assert len((out / "episodes.csv").read_text().splitlines()) == 3

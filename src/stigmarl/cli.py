@@ -181,7 +181,6 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--seeds",
         type=_int_flag("--seeds"),
-        default=1,
         help="number of run seeds (policy seeds 0 .. N - 1) of a rule-based method "
         "(default 1); a learned method's run seed is its model's training "
         "seed",
@@ -507,6 +506,25 @@ def _print_rows(rows, as_json: bool, cfg: EnvConfig) -> None:
 
 
 # ---------------------------------------------------------------------- train
+_TRAIN_FLAGS = {"episodes": "--episodes", "total_steps": "--steps"}
+"""Training keys that have a flag of their own (besides ``--checkpoint-every``)."""
+
+
+def _flags_into(train_values: dict[str, Any], flags: dict[str, int | None]) -> None:
+    """Put the training flags given (``key: value``, None when not given) into
+    ``train_values``; a key also set by ``--set`` or ``--config`` is refused."""
+    for key, value in flags.items():
+        if value is None:
+            continue
+        flag = _TRAIN_FLAGS.get(key, f"--{key.replace('_', '-')}")
+        if key in train_values and train_values[key] != value:
+            raise UsageError(
+                f"{flag}: {key} is also set to {train_values[key]!r} (--set or --config); "
+                "give it once"
+            )
+        train_values[key] = value
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from stigmarl.methods import deep_methods, get_method, learned_methods
     from stigmarl.progress import Progress
@@ -519,6 +537,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             f"--method: {args.method!r} is not a learned method "
             f"(choose from {', '.join(LEARNED_METHODS)})"
         )
+    if args.resume and args.force:
+        raise UsageError("--force: starts over, --resume continues: give one of them")
     row = get_method(args.method)
     if row.deep:
         return _train_deep(args, row)
@@ -527,10 +547,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     base = _recorded_config(args.out, deep=False) if args.resume else None
     cfg, train_values = _split_config(args, base=base)
     _check_global_comm(cfg)
-    if args.episodes is not None:
-        train_values["episodes"] = args.episodes
-    if args.checkpoint_every is not None:
-        train_values["checkpoint_every"] = args.checkpoint_every
+    _flags_into(
+        train_values, {"episodes": args.episodes, "checkpoint_every": args.checkpoint_every}
+    )
     unknown = [k for k in train_values if k not in TrainConfig.keys()]
     if unknown:  # pragma: no cover - routing only sends known keys here
         raise UsageError(f"{unknown[0]}: unknown training key")
@@ -605,10 +624,9 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
     base = _recorded_config(args.out, deep=True) if args.resume else None
     cfg, train_values = _split_config(args, learner.Config.keys(), base)
     _check_global_comm(cfg)
-    if args.steps is not None:
-        train_values["total_steps"] = args.steps
-    if args.checkpoint_every is not None:
-        train_values["checkpoint_every"] = args.checkpoint_every
+    _flags_into(
+        train_values, {"total_steps": args.steps, "checkpoint_every": args.checkpoint_every}
+    )
     if args.resume and (args.out / "manifest.json").is_file():  # the run's own settings
         manifest = read_manifest(args.out)
         if manifest["method"] != row.name:  # (before its keys meet another learner's)
@@ -701,6 +719,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             f"--method: unknown method {args.method!r} (choose from {', '.join(method_names())})"
         )
     model, cfg = _model_and_config(args)
+    if model is not None and args.seeds is not None:
+        raise UsageError(
+            f"--seeds: {args.method!r} runs with its model's training seed (one run a map)"
+        )
+    args.seeds = 1 if args.seeds is None else args.seeds  # (the default: one run seed)
     check_fits(cfg, local=args.comm.local, q_tables=_q_tables(model))
     n_runs = args.maps * (1 if model is not None else args.seeds)
     curve_bytes = n_runs * cfg.max_steps * 8
