@@ -59,6 +59,10 @@ class Stop(Exception):
     pass
 
 
+def _tensors(run: Path) -> dict:
+    return ckpt.read_tensors(run, ckpt.read_manifest(run))
+
+
 def test_registry_row_names_its_learner():
     row = get_method("iql")
     assert row.deep and row.trained and not row.learned
@@ -137,6 +141,39 @@ def test_interrupted_run_resumes_to_the_same_bits(tmp_path):
     res = _train(tmp_path / "cut", iterations=4, resume=True)
     assert res.resumed_from == 2
     assert _files(tmp_path / "cut") == _files(tmp_path / "ref")
+
+
+def test_a_run_stopped_before_its_first_update_resumes_to_the_same_bits(tmp_path):
+    # SMALL's first update comes in iteration 2: the checkpoint of iteration 1 has no Adam
+    # state, and a resume from it is no tampered one
+    assert iql.first_update_iteration(iql.Config(**SMALL), SMOKE.max_steps, 48) == 2
+    _train(tmp_path / "ref", iterations=3)
+
+    def stop_at_two(done, total, row):
+        if row[0] == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        _train(tmp_path / "cut", iterations=3, on_iteration=stop_at_two)
+    assert not any(k.startswith("adam.") for k in _tensors(tmp_path / "cut"))
+    assert _train(tmp_path / "cut", iterations=3, resume=True).resumed_from == 1
+    assert _files(tmp_path / "cut") == _files(tmp_path / "ref")
+
+
+@pytest.mark.parametrize(
+    ("learning_starts", "train_frequency", "first"),
+    [
+        (10_000, 1, 4),  # step 209 of 60 a smoke iteration (48 rows a step): iteration 4
+        (1, 1, 1),
+        (48 * 60, 1, 1),  # step 60: the last of iteration 1
+        (48 * 60 + 1, 1, 2),
+        (1, 7, 1),
+        (48 * 58, 7, 2),  # step 58 is not a multiple of 7: step 63, in iteration 2
+    ],
+)
+def test_first_update_iteration(learning_starts, train_frequency, first):
+    tc = iql.Config(learning_starts=learning_starts, train_frequency=train_frequency)
+    assert iql.first_update_iteration(tc, SMOKE.max_steps, 48) == first
 
 
 def test_polyak_target_updates_resume_too(tmp_path):

@@ -177,6 +177,15 @@ class Config:
         return dataclasses.asdict(self)
 
 
+def first_update_iteration(tc: Config, max_steps: int, rows: int) -> int:
+    """The iteration (1-based) of a Q-learner's first update: at the first vector step ``s``
+    (counted from 1, ``rows`` transitions each) with ``s x rows >= learning_starts`` that
+    is a multiple of ``train_frequency``; its checkpoints from then on hold Adam's state."""
+    first = max(1, -(-tc.learning_starts // rows))
+    first = -(-first // tc.train_frequency) * tc.train_frequency
+    return (first - 1) // max_steps + 1
+
+
 def epsilon(tc: Config, agent_steps: int, total_steps: int) -> float:
     """Epsilon after ``agent_steps`` of a run of ``total_steps``: linear from ``start_e`` to
     ``end_e`` over ``exploration_fraction`` of the run, then ``end_e`` (CleanRL's
@@ -361,7 +370,14 @@ def train(
     bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1), "replay.drone": (0, N - 1)}
     with TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration) as run:
         start = run.begin(
-            resume, force, q_net, optimizer, train_state, bounds=bounds, check=check_replay_count
+            resume,
+            force,
+            q_net,
+            optimizer,
+            train_state,
+            bounds=bounds,
+            check=check_replay_count,
+            adam_from=first_update_iteration(tc, T, M),
         )
         ids = torch.arange(N).repeat(B)  # (M,) drone id of each row
         drone_ids = ids.numpy()

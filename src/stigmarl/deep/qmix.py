@@ -456,7 +456,14 @@ def train_factorised(
     bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1)}
     with TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration) as run:
         start = run.begin(
-            resume, force, net, optimizer, train_state, bounds=bounds, check=check_replay_count
+            resume,
+            force,
+            net,
+            optimizer,
+            train_state,
+            bounds=bounds,
+            check=check_replay_count,
+            adam_from=iql.first_update_iteration(tc, T, M),
         )
         for it in range(start, iterations):
             # --- one episode of every world, an update every train_frequency steps

@@ -125,6 +125,7 @@ class TrainingRun:
         *,
         bounds: Mapping[str, tuple[int, int]] | None = None,
         check: Callable[[int], None] | None = None,
+        adam_from: int = 1,
     ) -> int:
         """Start the run, or resume it (``resume``; ``force`` starts over): return the
         iterations done.
@@ -135,7 +136,9 @@ class TrainingRun:
         checkpoint (``bounds``, the integer tensors' ranges,
         :func:`~stigmarl.deep.checkpoints.restore`), then ``check(iterations_done)`` may
         refuse what was read (a :class:`~stigmarl.checkpoints.ModelError`) before the
-        TensorBoard curve is rewritten.
+        TensorBoard curve is rewritten. ``adam_from``: the first iteration with an update
+        (1 for PPO; a Q-learner's first ones may only fill its buffer): a checkpoint from
+        then on must hold Adam's state, which a resume without it would start afresh.
         """
         self._saved = (network, optimizer, train_state)
         manifest, self.log = ckpt.start_run(self.out, self.fields, resume, force)
@@ -154,8 +157,8 @@ class TrainingRun:
                     f"{self.iterations} iterations of {self.batch} agent-steps"
                 )
             tensors = ckpt.read_tensors(self.out, manifest)
-            if self.start > 0 and not any(k.startswith("adam.") for k in tensors):
-                raise ModelError(  # (only checkpoint 0, before any update, has none)
+            if self.start >= adam_from and not any(k.startswith("adam.") for k in tensors):
+                raise ModelError(  # (only checkpoints before the first update have none)
                     f"--resume: the checkpoint of iteration {self.start} holds no Adam state"
                 )
             ckpt.restore(tensors, network, optimizer, "--resume", train_state, bounds)
