@@ -100,7 +100,7 @@ def test_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
     assert needle in err
 
 
-NESTED = "[" * 5000 + "]" * 5000  # (Python's parsers recurse a level at a time)
+NESTED = "[" * 100_000 + "]" * 100_000  # (Python's parsers recurse a level at a time)
 
 
 @pytest.mark.parametrize("kind", ["config", "set", "study", "model manifest", "study manifest"])

@@ -525,7 +525,8 @@ def test_replay_spec_refuses_a_comm_mode_name():
 
 
 def test_a_record_that_cannot_be_written_takes_the_new_replay_away(tmp_path, capsys, monkeypatch):
-    # a full disk while the .npz is written: neither file of the pair is left behind
+    # a full disk while the .npz is written: no file of the pair is left behind, new or
+    # forced over an earlier pair (its record would sit beside another run's video)
     import errno
 
     import stigmarl.replay as rp
@@ -533,9 +534,19 @@ def test_a_record_that_cannot_be_written_takes_the_new_replay_away(tmp_path, cap
     def full(episode, path, **kw):  # noqa: ANN001, ANN003
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr(rp, "save_record", full)
     out = tmp_path / "r.html"
-    assert main(["replay", "--method", "random", "--preset", "smoke", "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err == f"stigmarl: error: {tmp_path / 'r.npz'}: No space left on device\n"
-    assert sorted(p.name for p in tmp_path.iterdir()) == []  # (no lock file either)
+    words = ["replay", "--method", "random", "--preset", "smoke", "--out", str(out)]
+    assert main([*words, "--map-index", "1"]) == 0  # an earlier pair, --force replaces it
+    monkeypatch.setattr(rp, "save_record", full)
+    for forced in ([], ["--force"]):
+        capsys.readouterr()
+        assert main([*words, *forced]) == 2
+        err = capsys.readouterr().err
+        if not forced:  # (the earlier pair is kept: refused before anything is written)
+            assert "exists (use --force" in err
+            assert sorted(p.name for p in tmp_path.iterdir()) == ["r.html", "r.npz"]
+            continue
+        assert err == f"stigmarl: error: {tmp_path / 'r.npz'}: No space left on device\n"
+        assert sorted(p.name for p in tmp_path.iterdir()) == []  # neither (nor the lock)
+    assert main(words) == 2  # (a new replay: the same)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -980,9 +980,10 @@ def _replay_into(args: argparse.Namespace, spec, fmt: str, every: int) -> int:
         frames.close()
     try:
         rp.save_record(episode, record, fields_dtype=args.fields_dtype)
-    except BaseException:  # (a full disk, an interrupt: the two files or neither)
-        if new:
-            out.unlink(missing_ok=True)
+    except BaseException:  # (a full disk, an interrupt: the new pair or neither file)
+        out.unlink(missing_ok=True)
+        if not new:  # (--force: the old record would sit beside nothing of its own)
+            record.unlink(missing_ok=True)
         raise
     wall = time.perf_counter() - start
     m = episode.metrics

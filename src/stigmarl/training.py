@@ -54,7 +54,7 @@ from stigmarl.checkpoints import (
     read_manifest,
     start_run,
 )
-from stigmarl.config import MAX_EPISODES, ConfigError, EnvConfig
+from stigmarl.config import MAX_EPISODES, MAX_SEED, ConfigError, EnvConfig
 from stigmarl.io import folder_lock
 from stigmarl.methods import get_method, learned_methods
 from stigmarl.rollout import Learning, run_episode
@@ -206,8 +206,8 @@ def train(
             f"method: {method!r} is not a learned method "
             f"(choose from {', '.join(learned_methods())})"
         )
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"seed: must be an integer in 0..{MAX_SEED}, got {seed!r}")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ModelError(f"--out: {out} exists and is not a folder")

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from stigmarl.checkpoints import ModelError
-from stigmarl.config import ConfigError, EnvConfig
+from stigmarl.config import MAX_SEED, ConfigError, EnvConfig
 from stigmarl.deep import TORCH_THREADS, import_torch, iteration_steps
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep.record import TrainingRun, TrainResult
@@ -353,7 +353,7 @@ def check_run(
 ) -> Method:
     """The registry row of ``method``, once the run's arguments are checked (one line each):
     ``method`` is trained by ``learner``, ``train_config`` is that learner's ``Config``,
-    ``seed`` is a non-negative integer, ``out`` is a folder or absent (present on resume)."""
+    ``seed`` is an integer in ``0..MAX_SEED``, ``out`` is a folder or absent (present on resume)."""
     row = get_method(method)
     if row.learner != learner:
         raise ConfigError(
@@ -364,8 +364,8 @@ def check_run(
         raise ConfigError(
             f"train_config: {learner} takes its own Config, got {type(train_config).__name__}"
         )
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: must be a non-negative integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"seed: must be an integer in 0..{MAX_SEED}, got {seed!r}")
     if out.exists() and not out.is_dir():
         raise ModelError(f"--out: {out} exists and is not a folder")
     if resume and not out.is_dir():

@@ -55,7 +55,8 @@ RECORD_KEYS = (
 )
 """Arrays of the ``.npz`` episode record (see :func:`save_record`)."""
 FAULT_RECORD_KEYS = ("failed_step", "alarms", "links_down", "links_delayed")
-"""Arrays a record holds only when their fault model is on (:func:`save_record`)."""
+"""Arrays a record holds only when they can hold something: drone failures or false alarms
+on, links that can fail (a dropout or a link model), message delay (:func:`save_record`)."""
 
 _SCALAR_KEYS = (
     "method",

@@ -191,8 +191,8 @@ class Episode:
     """``(K, 3) int64`` ``(step, row, col)`` of every false alarm, in step order (None: no
     false alarms can be raised)."""
     links_down: np.ndarray | None = None
-    """``(T + 1, P) bool`` pairs in range whose link is down, with a link model other than
-    ``iid`` on (None otherwise)."""
+    """``(T + 1, P) bool`` pairs in range whose link is down, where links can fail: local comm
+    with a dropout or a link model other than ``iid`` (None otherwise)."""
     links_delayed: np.ndarray | None = None
     """``(T + 1, P) bool`` pairs whose link is up and carried a map older than the step (in
     either direction), with message delay on (None otherwise)."""

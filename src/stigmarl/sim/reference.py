@@ -69,6 +69,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from stigmarl.errors import NoLiveEpisode
 from stigmarl.sim.comm import Comm
 from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE, World
 from stigmarl.sim.metrics import draws_faults, metric_names
@@ -328,10 +329,12 @@ class ReferenceEngine:
     def step(self, actions: Any) -> None:
         """Advance one step with one action per drone (SPEC §11 order)."""
         if not self._ready:
-            raise RuntimeError("step() called before reset()")
+            raise NoLiveEpisode("step() called before reset()")
         cfg = self.config
         if self.t >= cfg.max_steps:
-            raise RuntimeError(f"episode is over: {self.t} steps done, max_steps = {cfg.max_steps}")
+            raise NoLiveEpisode(
+                f"episode is over: {self.t} steps done, max_steps = {cfg.max_steps}"
+            )
         acts = self._check_actions(actions)
         n = cfg.n_drones
 
@@ -402,7 +405,7 @@ class ReferenceEngine:
     def metrics(self) -> dict:
         """Per-run metrics so far (SPEC §10)."""
         if not self._ready:
-            raise RuntimeError("metrics() called before reset()")
+            raise NoLiveEpisode("metrics() called before reset()")
         ms = self.config.max_steps
         n_v = len(self.victim_cells)
         n_det = sum(1 for d in self._detected if d)
