@@ -7,7 +7,9 @@ variant's median and its ratio to the baseline measured in the same rounds (the 
 within 2x). A model that fails drones makes an episode cheaper (a failed drone does nothing).
 Run: ``.venv/bin/python benchmarks/bench_faults.py [--preset paper|large] [--episodes N]
 [--rounds R] [--variants "delay 5 steps,corruption 0.01"]`` (``--variants``: some of them,
-the baseline always).
+the baseline always). ``--memory`` prints instead the peak resident memory of a ``stigmarl
+run`` process of the preset in local comm without and with ``comm_delay = 5`` (the issue's
+bound: 1 GB a worker on ``large``), each in a fresh process after one that compiles.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -104,6 +108,43 @@ def print_costs(med: dict[str, float]) -> None:
         print(f"{name:24s}: median {m * 1e3:9.2f} ms   x{ratio:5.2f}{verdict}")
 
 
+MEMORY_TARGET = 10**9
+"""Bytes a worker may take with ``comm_delay = 5`` on ``large`` (the issue's 1 GB)."""
+
+
+_PEAK = (
+    "import resource, sys; from stigmarl.cli import main; code = main(sys.argv[1:]); "
+    "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, code)"
+)
+"""A ``stigmarl`` command in a process that prints its own peak resident memory (KiB on
+Linux) and exit code after it."""
+
+
+def print_memory(preset_name: str, method: str) -> None:
+    """The peak resident memory of one ``stigmarl run`` of ``preset_name`` in local comm,
+    without and with ``comm_delay = 5``, each a fresh process (its kernels compiled by a
+    first, unmeasured run)."""
+    run = ["run", "--preset", preset_name, "--method", method, "--comm", "local"]
+    run += ["--dropout", "0.25", "--json"]
+    for label, extra in (
+        ("", []),
+        ("local iid", []),
+        ("comm_delay = 5", ["--set", "comm_delay=5"]),
+    ):
+        cmd = [sys.executable, "-c", _PEAK, *run, *extra]
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        kib, code = out.split()[-2:]
+        if not label:
+            continue  # (the first: compiles the kernels)
+        peak = int(kib) * 1024
+        verdict = "met" if peak < MEMORY_TARGET else "NOT met"
+        print(
+            f"  {label:15s}: peak {peak / 1e6:5.0f} MB (target < {MEMORY_TARGET / 1e9:g} GB: "
+            f"{verdict}){'' if code == '0' else f', exit {code}'}",
+            flush=True,
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="paper")
@@ -111,6 +152,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--method", default="stigmergy")
     ap.add_argument("--variants", help="comma-separated variant names (default: all)")
+    ap.add_argument("--memory", action="store_true", help="peak memory with comm_delay = 5")
     args = ap.parse_args()
     names = tuple(VARIANTS)
     if args.variants:
@@ -126,6 +168,9 @@ def main() -> None:
         f"({base.height}x{base.width}, {base.n_drones} drones, {base.max_steps} steps), "
         f"{args.method}, {Comm('local', 0.25)}"
     )
+    if args.memory:
+        print_memory(args.preset, args.method)
+        return
     print_costs(fault_costs(args.preset, args.episodes, args.rounds, args.method, names))
 
 
