@@ -126,16 +126,13 @@ def print_memory(preset_name: str, method: str) -> None:
     first, unmeasured run)."""
     run = ["run", "--preset", preset_name, "--method", method, "--comm", "local"]
     run += ["--dropout", "0.25", "--json"]
-    for label, extra in (
-        ("", []),
-        ("local iid", []),
-        ("comm_delay = 5", ["--set", "comm_delay=5"]),
-    ):
+    subprocess.run(
+        [sys.executable, "-c", _PEAK, *run], check=True, capture_output=True
+    )  # (compiles)
+    for label, extra in (("local iid", []), ("comm_delay = 5", ["--set", "comm_delay=5"])):
         cmd = [sys.executable, "-c", _PEAK, *run, *extra]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         kib, code = out.split()[-2:]
-        if not label:
-            continue  # (the first: compiles the kernels)
         peak = int(kib) * 1024
         verdict = "met" if peak < MEMORY_TARGET else "NOT met"
         print(

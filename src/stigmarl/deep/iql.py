@@ -56,7 +56,7 @@ import numpy as np
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
-from stigmarl.deep import import_torch, iteration_steps
+from stigmarl.deep import import_torch
 from stigmarl.deep.ppo import (
     SharedActor,
     TrainResult,
@@ -348,11 +348,10 @@ def train(
     M = B * N  # drones of all worlds: the rows of a vector step, world-major
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = iteration_steps(config, tc.num_envs)  # agent-steps per iteration: T x B x N
-    iterations = -(-tc.total_steps // batch)
-    total = iterations * batch
     check_replay(tc, F)
     fields_ = manifest_fields(row, seed, config, F, tc)
+    run = TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration)
+    batch, iterations, total = run.batch, run.iterations, run.total  # (T x B x N an iteration)
     q_net = build_network(fields_)
     target = build_network(fields_)
     target.load_state_dict(q_net.state_dict())
@@ -368,7 +367,7 @@ def train(
             raise ModelError("--resume: the checkpoint's replay count does not fit its run")
 
     bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1), "replay.drone": (0, N - 1)}
-    with TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration) as run:
+    with run:
         start = run.begin(
             resume,
             force,

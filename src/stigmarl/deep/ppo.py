@@ -37,7 +37,7 @@ import numpy as np
 
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import MAX_SEED, ConfigError, EnvConfig
-from stigmarl.deep import TORCH_THREADS, import_torch, iteration_steps
+from stigmarl.deep import TORCH_THREADS, import_torch
 from stigmarl.deep import checkpoints as ckpt
 from stigmarl.deep.record import TrainingRun, TrainResult
 from stigmarl.deep.rollout import sample_actions
@@ -556,13 +556,13 @@ def train_learner(
     row.learner_module().check_fits(method, config, tc)  # (before any world is made)
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = iteration_steps(config, tc.num_envs)  # agent-steps per iteration: T x B x N
-    iterations = -(-tc.total_steps // batch)
     fields_ = manifest_fields(row, seed, config, F, tc)
+    run = TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration)
+    batch, iterations = run.batch, run.iterations  # agent-steps an iteration: T x B x N
     net = row.learner_module().build_network(fields_)
     state_shape = envs.state_space.shape[1:]  # (11, H, W)
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.learning_rate, eps=1e-5)
-    with TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration) as run:
+    with run:
         start = run.begin(resume, force, net, optimizer)
         ids = torch.arange(N).repeat(B)  # (B*N,) drone id of each row, world-major
         worlds = torch.arange(B).repeat_interleave(N)  # (B*N,) world of each row

@@ -71,7 +71,7 @@ import numpy as np
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
-from stigmarl.deep import import_torch, iql, iteration_steps
+from stigmarl.deep import import_torch, iql
 from stigmarl.deep.iql import (
     LOG_COLUMNS,
     REPLAY_LIMIT,
@@ -430,15 +430,14 @@ def train_factorised(
     M = B * N  # drones of all worlds
     envs = vector_env(config, B, row.features, seed=0)
     F = envs.n_features
-    batch = iteration_steps(config, tc.num_envs)  # agent-steps per iteration: T x B x N
-    iterations = -(-tc.total_steps // batch)
-    total = iterations * batch
     uses_state = type(tc).mixer == "qmix"
     state_shape = envs.state_space.shape[1:] if uses_state else None
     state_size = int(np.prod(state_shape)) if uses_state else 0
     check_joint_replay(tc, N, F, state_size)
     module = row.learner_module()
     fields_ = manifest_fields(row, seed, config, F, tc)
+    run = TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration)
+    batch, iterations, total = run.batch, run.iterations, run.total  # (T x B x N an iteration)
     net = module.build_network(fields_)
     target = module.build_network(fields_)
     target.load_state_dict(net.state_dict())
@@ -454,7 +453,7 @@ def train_factorised(
             raise ModelError("--resume: the checkpoint's replay count does not fit its run")
 
     bounds = {"replay.action": (0, ckpt.N_ACTIONS - 1)}
-    with TrainingRun(out, fields_, LOG_COLUMNS, config, tc, on_iteration) as run:
+    with run:
         start = run.begin(
             resume,
             force,

@@ -91,6 +91,7 @@ class TrainingRun:
         self.config = config
         self.batch = iteration_steps(config, train_config.num_envs)
         self.iterations = -(-train_config.total_steps // self.batch)
+        self.total = self.iterations * self.batch  # (total_steps rounded up to whole ones)
         self.checkpoint_every = train_config.checkpoint_every
         self.on_iteration = on_iteration
         self.start = 0
@@ -164,9 +165,8 @@ class TrainingRun:
             ckpt.restore(tensors, network, optimizer, "--resume", train_state, bounds)
             if check is not None:
                 check(self.start)
-        total = self.iterations * self.batch
         self._curves = tensorboard_log(
-            self.out, self.columns, self.log, self.start * self.batch, total
+            self.out, self.columns, self.log, self.start * self.batch, self.total
         )
         self._t0 = time.perf_counter()
         return self.start
@@ -181,15 +181,14 @@ class TrainingRun:
         if self._curves is not None:
             self._curves.write(row)
         if self.on_iteration is not None:
-            self.on_iteration(done * self.batch, self.iterations * self.batch, row)
+            self.on_iteration(done * self.batch, self.total, row)
         if done % self.checkpoint_every == 0 or done == self.iterations:
             self._save(done)
 
     def result(self) -> TrainResult:
         """The run's summary (after the ``with`` block: its wall time is the loop's)."""
         final = {"team_return": self.last_row[3]} if self.last_row else {}
-        total = self.iterations * self.batch
-        return TrainResult(self.out, self.iterations, total, self.start, self._wall, final)
+        return TrainResult(self.out, self.iterations, self.total, self.start, self._wall, final)
 
     def _check_finite(self, done: int) -> None:
         """Stop the run, recording nothing of iteration ``done``, when the network's weights
