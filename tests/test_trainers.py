@@ -45,7 +45,7 @@ def test_torchrl_wraps_the_env_unchanged_and_collects():
 
 
 @pytest.mark.slow
-def test_supersuit_and_sb3_train_a_parameter_shared_ppo_reproducibly(tmp_path):
+def test_supersuit_and_sb3_train_a_parameter_shared_ppo_reproducibly(tmp_path, monkeypatch):
     torch = pytest.importorskip("torch")
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("supersuit")
@@ -54,6 +54,8 @@ def test_supersuit_and_sb3_train_a_parameter_shared_ppo_reproducibly(tmp_path):
     from stable_baselines3.common.utils import set_random_seed
 
     torch.set_num_threads(1)
+    # SB3's logger makes a folder for each learn() (in the system's temp folder by default)
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3_logs"))
 
     def make() -> PPO:
         venv = ss.pettingzoo_env_to_vec_env_v1(stigmarl.parallel_env("smoke"))
