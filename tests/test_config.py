@@ -260,6 +260,14 @@ ERROR_CASES = [
     ),
     pytest.param({"link_model": "gilbert_elliott", "ge_p_bad": 1.5}, "ge_p_bad", id="ge-p-above-1"),
     pytest.param(
+        {"link_model": "gilbert_elliott", "ge_loss_bad": 1.5}, "ge_loss_bad", id="ge-loss-above-1"
+    ),
+    pytest.param(
+        {"link_model": "gilbert_elliott", "ge_loss_good": -0.1},
+        "ge_loss_good",
+        id="ge-loss-below-0",
+    ),
+    pytest.param(
         {"link_model": "gilbert_elliott", "ge_p_bad": 0.0, "ge_p_good": 0.0},
         "ge_p_good",
         id="ge-chain-without-moves",
@@ -284,6 +292,7 @@ ERROR_CASES = [
     pytest.param({"false_alarm_rate": -0.1}, "false_alarm_rate", id="alarm-negative"),
     pytest.param({"failure_rate": 1.1}, "failure_rate", id="failure-above-1"),
     pytest.param({"hazard_failure_prob": 2}, "hazard_failure_prob", id="hazard-fail-above-1"),
+    pytest.param({"hazard_failure_prob": -0.5}, "hazard_failure_prob", id="hazard-fail-below-0"),
     pytest.param({"failure_schedule": [[0, 1]]}, "failure_schedule", id="schedule-step-0"),
     pytest.param({"failure_schedule": [[501, 1]]}, "failure_schedule", id="schedule-past-end"),
     pytest.param({"failure_schedule": [[3, 10]]}, "failure_schedule", id="schedule-no-drone"),

@@ -447,6 +447,34 @@ def test_a_failed_drone_terminates_and_leaves_the_agents():
     assert env.metrics()["drones_lost"] == 1
 
 
+def test_a_drone_lost_in_a_hazard_alone_terminates_and_leaves_the_agents():
+    # hazard failures only (no failure rate, no schedule): the env must still drop agents
+    cfg = preset("smoke").replace(hazard_failure_prob=1.0)
+    env = stigmarl.parallel_env(cfg)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    lost = []
+    while env.agents and not lost:
+        live = list(env.agents)
+        _, _, terms, _, infos = env.step({a: int(rng.integers(5)) for a in live})
+        lost = [a for a in live if terms[a]]
+    assert lost and env.engine.t < cfg.max_steps  # (a drone entered a hazard and failed)
+    for agent in lost:
+        assert infos[agent]["entered_hazard"] and agent not in env.agents
+        assert not env.engine.working[env.possible_agents.index(agent)]
+
+
+@pytest.mark.parametrize("bad", [True, 7, 2.0, "1"])
+def test_a_bad_action_is_refused_by_agent_with_failures_on(bad):
+    cfg = preset("smoke").replace(failure_schedule=[[30, 1]])
+    env = stigmarl.parallel_env(cfg)
+    env.reset(seed=0)
+    pos = env.engine.pos.copy()
+    with pytest.raises(ValueError, match=r"^actions\['drone_0'\]: must be an integer in 0\.\.4"):
+        env.step({"drone_0": bad, "drone_1": 4, "drone_2": 4})
+    assert env.engine.t == 0 and np.array_equal(env.engine.pos, pos)
+
+
 def test_env_with_every_fault_model_equals_the_compiled_episode():
     cfg = preset("smoke").replace(**FAULTY, failure_schedule=[[9, 0]])
     env = stigmarl.parallel_env(cfg)

@@ -111,6 +111,32 @@ def test_a_drone_fails_at_the_first_hazard_entry_whose_draw_is_below_the_probabi
 
 
 @pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_drone_failed_by_its_rate_draw_still_makes_its_hazard_draw(engine_cls) -> None:
+    # the failures stream's draws in order: each working drone's rate draw, then its hazard
+    # draw if it entered a hazard, even when the rate draw has failed it already
+    u = streams(0)[FAULT_STREAMS.index("failures")].random(4)
+    assert u[0] < 0.5 and u[1] < 0.5 and u[2] >= 0.5 and u[3] < 0.5  # (the seed's draws)
+    world, cfg = scene(
+        ["D~......", "........", "D......."], failure_rate=0.5, hazard_failure_prob=0.5
+    )
+    eng = start(engine_cls, world, cfg)
+    eng.step([E, HOVER])  # drone 0: u[0] fails it, u[1] is its hazard draw; drone 1: u[2]
+    assert eng.working.tolist() == [False, True]
+    eng.step([HOVER, HOVER])  # drone 1 alone draws: u[3]
+    assert eng.working.tolist() == [False, False]
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
+def test_a_failure_scheduled_on_the_last_step_happens(engine_cls) -> None:
+    world, cfg = scene(["D.......", "........", "D......."], max_steps=3, failure_schedule=[[3, 1]])
+    eng = start(engine_cls, world, cfg)
+    for t in range(1, 4):
+        eng.step([E, E])
+        assert bool(eng.working[1]) == (t < 3), t
+    assert eng.metrics()["drones_lost"] == 1
+
+
+@pytest.mark.parametrize("engine_cls", ENGINES)
 def test_failure_rate_matches_a_geometric_lifetime(engine_cls) -> None:
     # each working drone fails with probability p per step: lifetimes are geometric, mean 1/p
     p = 0.2
