@@ -638,6 +638,14 @@ def _train_deep(args: argparse.Namespace, row) -> int:  # noqa: ANN001 - a metho
 
         manifest_train_config(learner.Config, manifest)  # (one line when it does not fit)
         train_values = {**manifest["train_config"], **train_values}
+        from stigmarl.deep import machine_changes
+
+        for key, was, now in machine_changes(manifest):
+            print(
+                f"stigmarl: note: {key}: {now} here, {was} in the checkpoint: the run goes "
+                "on, but its weights will not be bit-identical to an uninterrupted run's",
+                file=sys.stderr,
+            )
     tc = _fit_memory_defaults(
         learner, row.name, cfg, learner.Config(**train_values), set(train_values)
     )

@@ -226,6 +226,19 @@ def test_cli_resume_builds_on_the_runs_own_config(tmp_path, capsys):
     assert "2,880 agent-steps in 1 iteration (resumed at iteration 1)" in capsys.readouterr()[0]
 
 
+def test_cli_resume_on_another_machine_says_its_bits_will_differ(tmp_path, capsys, monkeypatch):
+    run = str(tmp_path / "run")
+    assert main([*"train --method ippo --preset smoke --steps 2880 --out".split(), run]) == 0
+    here = json.loads((tmp_path / "run" / "manifest.json").read_text())["cpu_kernels"]
+    capsys.readouterr()
+    monkeypatch.setattr("stigmarl.deep.cpu_kernels", lambda: "avx9")
+    assert main([*"train --method ippo --steps 2880 --resume --out".split(), run]) == 0
+    assert capsys.readouterr().err.splitlines()[0] == (
+        f"stigmarl: note: cpu_kernels: avx9 here, {here} in the checkpoint: the run goes on, "
+        "but its weights will not be bit-identical to an uninterrupted run's"
+    )
+
+
 def test_a_model_or_resume_on_another_config_names_the_key(tmp_path, capsys):
     run = str(tmp_path / "run")
     assert main([*"train --method ippo --preset smoke --steps 2880 --out".split(), run]) == 0

@@ -15,7 +15,7 @@ pytest.importorskip("safetensors")
 from stigmarl.checkpoints import ModelError  # noqa: E402
 from stigmarl.config import ConfigError, preset  # noqa: E402
 from stigmarl.deep import checkpoints as ckpt  # noqa: E402
-from stigmarl.deep import ippo  # noqa: E402
+from stigmarl.deep import cpu_kernels, ippo, machine_changes  # noqa: E402
 from stigmarl.deep.ppo import LOG_COLUMNS, manifest_fields  # noqa: E402
 from stigmarl.deep.record import TrainingRun, log_line  # noqa: E402
 from stigmarl.io import LOCK_NAME  # noqa: E402
@@ -188,3 +188,63 @@ def test_weights_that_are_no_longer_finite_are_never_saved(tmp_path):
             run.end_iteration(_row(2))
     del before[LOCK_NAME]  # (held while the run was on)
     assert _files(out) == before  # iteration 1's checkpoint, log, manifest and curve alone
+
+
+@pytest.mark.parametrize(
+    ("features", "env", "kernels"),
+    [
+        ({"avx512f": True, "avx2": True}, {}, "avx512"),
+        ({"avx512f": False, "avx2": True}, {}, "avx2"),
+        ({}, {}, "below avx2"),
+        ({"avx512f": True}, {"ONEDNN_MAX_CPU_ISA": "AVX2"}, "avx512, ONEDNN_MAX_CPU_ISA=AVX2"),
+        ({"avx2": True}, {"DNNL_MAX_CPU_ISA": "SSE41"}, "avx2, DNNL_MAX_CPU_ISA=SSE41"),
+    ],
+)
+def test_cpu_kernels_name_the_vector_instructions_and_onednns_cap(
+    monkeypatch, features, env, kernels
+):
+    from llvmlite import binding
+
+    monkeypatch.setattr(binding, "get_host_cpu_features", lambda: features)
+    for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"):
+        monkeypatch.delenv(var, raising=False)
+    for var, value in env.items():
+        monkeypatch.setenv(var, value)
+    assert cpu_kernels() == kernels
+
+
+@pytest.mark.parametrize(
+    ("recorded", "changes"),
+    [
+        ({}, []),  # a manifest from before the machine was recorded
+        ({"cpu_kernels": "HERE"}, []),
+        ({"cpu_kernels": "avx9"}, [("cpu_kernels", "avx9", "HERE")]),
+        ({"cpu_kernels": "avx9 then HERE"}, []),  # moved here before
+        ({"cpu_kernels": "HERE then avx9"}, [("cpu_kernels", "HERE then avx9", "HERE")]),
+        ({"torch_version": "1.0"}, [("torch_version", "1.0", torch.__version__)]),
+        ({"torch_threads": 2}, [("torch_threads", 2, 1)]),
+    ],
+)
+def test_machine_changes_are_the_recorded_machine_fields_that_differ_here(
+    monkeypatch, recorded, changes
+):
+    monkeypatch.setattr("stigmarl.deep.cpu_kernels", lambda: "HERE")
+    assert machine_changes(recorded) == changes
+
+
+def test_a_resume_on_another_machine_records_both_in_its_checkpoints(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    with _run(out, 4, 1) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+        run.end_iteration(_row(1))
+    here = ckpt.read_manifest(out)["cpu_kernels"]
+    assert here == cpu_kernels()
+    monkeypatch.setattr("stigmarl.deep.cpu_kernels", lambda: "avx9")
+    for done, recorded in [(2, f"{here} then avx9"), (3, f"{here} then avx9")]:
+        with _run(out, 4, 1) as run:  # resumed twice on the other machine: named once
+            net, opt = _net_and_optimizer(run)
+            run.begin(True, False, net, opt)
+            run.end_iteration(_row(done))
+        manifest = ckpt.read_manifest(out)
+        assert (manifest["iterations_done"], manifest["cpu_kernels"]) == (done, recorded)

@@ -29,6 +29,7 @@ fixes its thread count.
 from __future__ import annotations
 
 import dataclasses
+import os
 from types import ModuleType
 from typing import Any
 
@@ -37,9 +38,13 @@ from stigmarl.errors import ConfigError
 __all__ = [
     "MEMORY_BOUND_KEYS",
     "TORCH_THREADS",
+    "cpu_kernels",
     "fit_memory_defaults",
     "import_torch",
     "iteration_steps",
+    "machine_changes",
+    "machine_fields",
+    "resumed_machine_fields",
 ]
 
 TORCH_THREADS = 1
@@ -62,6 +67,58 @@ def import_torch() -> ModuleType:
     if torch.get_num_threads() != TORCH_THREADS:
         torch.set_num_threads(TORCH_THREADS)
     return torch
+
+
+def cpu_kernels() -> str:
+    """The vector instructions of torch's CPU kernels here, which set a conv net's bits as the
+    thread count does: ``"avx512"``, ``"avx2"`` or ``"below avx2"`` by the CPU's features
+    (llvmlite's, numba's own reading of the host), then ``", ONEDNN_MAX_CPU_ISA=<value>"``
+    when that variable caps oneDNN's (its convolutions round differently under AVX2 and
+    AVX-512 kernels: MAPPO's 288 k smoke run reached 43.53 on AVX2 and 49.73 on AVX-512,
+    and 43.53 there with ``ONEDNN_MAX_CPU_ISA=AVX2``)."""
+    from llvmlite import binding
+
+    features = binding.get_host_cpu_features()
+    isa = "avx512" if features.get("avx512f") else "avx2" if features.get("avx2") else "below avx2"
+    for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"):  # (oneDNN reads either)
+        if os.environ.get(var):
+            return f"{isa}, {var}={os.environ[var]}"
+    return isa
+
+
+def machine_fields() -> dict[str, Any]:
+    """The manifest fields of the machine a run trains on, beside which a resume gives the
+    same bits as an uninterrupted run (:func:`machine_changes`)."""
+    torch = import_torch()
+    return {
+        "torch_version": torch.__version__,
+        "torch_threads": TORCH_THREADS,
+        "cpu_kernels": cpu_kernels(),
+    }
+
+
+def machine_changes(manifest: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """``(key, checkpoint value, value here)`` of each :func:`machine_fields` key recorded in
+    a checkpoint's ``manifest`` whose last value differs from this machine's. A resume
+    across them runs (a run may move machines) but its bits will not be an uninterrupted
+    run's; its later checkpoints record both values (:func:`resumed_machine_fields`)."""
+    changes = []
+    for key, now in machine_fields().items():
+        was = manifest.get(key)
+        if was is not None and str(was).rpartition(" then ")[2] != str(now):
+            changes.append((key, was, now))
+    return changes
+
+
+def resumed_machine_fields(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The :func:`machine_fields` a run resumed from ``manifest`` records: the checkpoint's
+    value where it has one (the machines the run has trained on), followed by this
+    machine's, ``"<checkpoint's> then <here>"``, where that differs."""
+    here = machine_fields()
+    fields = {**here, **{k: manifest[k] for k in here if k in manifest}}
+    for key, was, now in machine_changes(manifest):
+        fields[key] = f"{was} then {now}"
+    return fields
 
 
 def load_model(folder):  # noqa: ANN001, ANN201 - re-exported, typed there

@@ -5,8 +5,10 @@ Output folder of ``stigmarl train --method ippo`` (or ``mappo``, ``iql``, ``qmix
     manifest.json                commit point of the last checkpoint: format, method and its
                                  learner module, env config and its hash, seed, train config
                                  (the architecture's sizes among it), iterations and
-                                 agent-steps done, the sha256 of the model file and of the log,
-                                 and its own sha256 (``manifest_sha256``)
+                                 agent-steps done, the machine (torch version, threads, CPU
+                                 kernels: :func:`stigmarl.deep.machine_fields`), the sha256
+                                 of the model file and of the log, and its own sha256
+                                 (``manifest_sha256``)
     model-0000012.safetensors    the network's weights (``net.*``), the Adam state
                                  (``adam.<k>.exp_avg``, ``.exp_avg_sq``, ``.step``) and a
                                  learner's other training state (``train.*``: IQL's, QMIX's

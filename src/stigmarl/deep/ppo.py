@@ -37,8 +37,8 @@ import numpy as np
 
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import MAX_SEED, ConfigError, EnvConfig
-from stigmarl.deep import TORCH_THREADS, import_torch
 from stigmarl.deep import checkpoints as ckpt
+from stigmarl.deep import import_torch, machine_fields
 from stigmarl.deep.record import TrainingRun, TrainResult
 from stigmarl.deep.rollout import sample_actions
 from stigmarl.env import STATE_CHANNELS
@@ -389,8 +389,7 @@ def manifest_fields(
         "config_hash": config.config_hash(),
         "seed": seed,
         "train_config": train_config.to_dict(),
-        "torch_version": torch.__version__,
-        "torch_threads": TORCH_THREADS,
+        **machine_fields(),
     }
 
 

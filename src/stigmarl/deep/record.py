@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 from stigmarl.checkpoints import ModelError
 from stigmarl.config import ConfigError, EnvConfig
 from stigmarl.deep import checkpoints as ckpt
-from stigmarl.deep import iteration_steps
+from stigmarl.deep import iteration_steps, resumed_machine_fields
 from stigmarl.deep.curves import tensorboard_log
 from stigmarl.io import folder_lock
 
@@ -137,9 +137,11 @@ class TrainingRun:
         checkpoint (``bounds``, the integer tensors' ranges,
         :func:`~stigmarl.deep.checkpoints.restore`), then ``check(iterations_done)`` may
         refuse what was read (a :class:`~stigmarl.checkpoints.ModelError`) before the
-        TensorBoard curve is rewritten. ``adam_from``: the first iteration with an update
-        (1 for PPO; a Q-learner's first ones may only fill its buffer): a checkpoint from
-        then on must hold Adam's state, which a resume without it would start afresh.
+        TensorBoard curve is rewritten; a resume on another machine records both in its
+        later checkpoints (:func:`~stigmarl.deep.resumed_machine_fields`). ``adam_from``:
+        the first iteration with an update (1 for PPO; a Q-learner's first ones may only
+        fill its buffer): a checkpoint from then on must hold Adam's state, which a resume
+        without it would start afresh.
         """
         self._saved = (network, optimizer, train_state)
         manifest, self.log = ckpt.start_run(self.out, self.fields, resume, force)
@@ -165,6 +167,7 @@ class TrainingRun:
             ckpt.restore(tensors, network, optimizer, "--resume", train_state, bounds)
             if check is not None:
                 check(self.start)
+            self.fields = {**self.fields, **resumed_machine_fields(manifest)}
         self._curves = tensorboard_log(
             self.out, self.columns, self.log, self.start * self.batch, self.total
         )
