@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from stigmarl.cli import main
+from stigmarl.deep import cpu_kernels
 from stigmarl.experiments import RunOptions, reproduce, resolve_protocol
 from stigmarl.io import sha256_file
 from tests.helpers import argv, finished_jobs, kill_mid_run, wait_until_unlocked
@@ -83,6 +84,7 @@ def test_smoke_outputs_exist_and_parse(smoke_run):
     assert len(logs) == 8 and "hybrid-seed0.csv" in logs
     info = json.loads((smoke_run / "run_info.json").read_text())
     assert {"train_seconds", "evaluate_seconds", "analysis_seconds"} <= set(info["wall_time"])
+    assert info["machine"]["cpu_kernels"] == cpu_kernels()
 
 
 @pytest.mark.slow

@@ -829,6 +829,8 @@ def _metadata(
     machine) and how (backend, workers, jobs run and reused)."""
     from importlib import metadata as md
 
+    from stigmarl.deep import cpu_kernels  # (no torch: the CPU's vector instructions)
+
     versions = {"python": platform.python_version(), "stigmarl": __version__}
     for dist in RECORDED_VERSIONS:
         try:
@@ -848,6 +850,7 @@ def _metadata(
             "platform": platform.platform(),
             "processor": platform.machine(),
             "cpus": os.cpu_count(),
+            "cpu_kernels": cpu_kernels(),  # (a deep conv learner's bits depend on it)
         },
         "backend": options.backend,
         "workers": options.workers,
