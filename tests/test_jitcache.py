@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numba
@@ -10,6 +11,7 @@ import pytest
 import stigmarl
 from stigmarl import _jitcache
 from stigmarl._jitcache import kernel_files, source_digest
+from stigmarl.cli import main
 
 PACKAGE = Path(stigmarl.__file__).resolve().parent
 
@@ -119,3 +121,41 @@ def test_configure_uses_the_digest(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
     monkeypatch.setattr(numba.config, "CACHE_DIR", "unset")
     _jitcache.configure()  # an explicit NUMBA_CACHE_DIR is left alone
     assert numba.config.CACHE_DIR == "unset"
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _compile_kernel(module: str) -> None:
+    """Compile (no cache) a new kernel that says it is of ``module``."""
+
+    def kernel(x):
+        return x + 1
+
+    kernel.__module__ = module
+    numba.njit(kernel)(1)
+
+
+@pytest.mark.parametrize(
+    ("module", "terminal", "said"),
+    [
+        ("stigmarl.sim.fake", True, True),
+        ("stigmarl.sim.fake", False, False),  # a log or a captured stream stays as it was
+        ("numba.typed.fake", True, False),  # numba's own helpers
+        ("stigmarlx.fake", True, False),  # another package
+    ],
+)
+def test_a_compile_of_a_package_kernel_is_said_once_on_a_terminal(
+    monkeypatch: pytest.MonkeyPatch, module: str, terminal: bool, said: bool
+) -> None:
+    stream = _Terminal() if terminal else io.StringIO()
+    monkeypatch.setattr("sys.stderr", stream)
+    monkeypatch.setattr(_jitcache, "_SAID", False)
+    assert main(["config"]) == 0  # the command line listens (once a process)
+    _compile_kernel(module)
+    _compile_kernel(module)  # a second compile: nothing more
+    note = _jitcache.COMPILING_NOTE.format(folder=numba.config.CACHE_DIR) + "\n"
+    assert stream.getvalue().endswith(note) == said
+    assert stream.getvalue().count("compiling") == int(said)

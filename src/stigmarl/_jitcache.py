@@ -10,6 +10,9 @@ The kernel files are found, not listed: every module of the package that imports
 module level, and the package modules those import from, transitively (numba freezes their
 globals, e.g. ``maps.OBSTACLE``, into the compiled code). Finding them reads the package's
 ``.py`` files once at import (a few ms).
+
+A cold cache (the first run after an install or an upgrade) means minutes of compiling before
+anything shows; the command line says so on a terminal (:func:`note_compiling`).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import sys
 from pathlib import Path
 
 _NUMBA_IMPORT = re.compile(rb"^(?:from[ \t]+numba[ \t.]|import[ \t]+numba\b)", re.MULTILINE)
@@ -105,3 +109,55 @@ def configure() -> None:
     import numba
 
     numba.config.CACHE_DIR = str(folder)
+
+
+COMPILING_NOTE = (
+    "stigmarl: note: compiling the simulation kernels (the first run after an install or an "
+    "upgrade; a few minutes, then cached in {folder})"
+)
+"""What :func:`note_compiling` says, once a process."""
+
+
+def _compiling(event) -> None:  # noqa: ANN001 - a numba.core.event.Event
+    """A ``numba:compile`` event (a real compile, never a cache hit): :data:`COMPILING_NOTE` on
+    stderr the first time a kernel of the package compiles in this process, when stderr is a
+    terminal (a log or a test's captured stream stays as it was)."""
+    global _SAID
+    if _SAID:
+        return
+    py_func = getattr(event.data["dispatcher"], "py_func", None)
+    if not getattr(py_func, "__module__", "").startswith(__package__ + "."):
+        return  # (numba's own helpers, another package's kernels)
+    stream = sys.stderr
+    if stream is None or not stream.isatty():
+        return
+    _SAID = True
+    import numba
+
+    stream.write(COMPILING_NOTE.format(folder=numba.config.CACHE_DIR) + "\n")
+    stream.flush()
+
+
+_SAID = False
+_LISTENING = False
+
+
+def note_compiling() -> None:
+    """Say once on stderr (a terminal) when this process starts compiling a kernel of the
+    package, which only a cold cache makes it do, so that those minutes are not silent (the
+    command line calls it; calling it again changes nothing). numba's event API, whose
+    listeners must be its ``Listener`` class."""
+    global _LISTENING
+    if _LISTENING:
+        return
+    from numba.core import event
+
+    class Note(event.Listener):
+        def on_start(self, ev) -> None:  # noqa: ANN001
+            _compiling(ev)
+
+        def on_end(self, ev) -> None:  # noqa: ANN001
+            pass
+
+    event.register("numba:compile", Note())
+    _LISTENING = True

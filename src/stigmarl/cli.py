@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from stigmarl import __version__
+from stigmarl import __version__, _jitcache
 from stigmarl.config import (
     MAX_EPISODES,
     MAX_EVAL_MAPS,
@@ -1072,6 +1072,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = _parser().parse_args(argv)
         if hasattr(args, "comm"):
             _parse_comm(args)
+        _jitcache.note_compiling()  # (a cold kernel cache: minutes that are not silent)
         code = _COMMANDS[args.command](args)
         sys.stdout.flush()  # (here: a reader gone is a BrokenPipeError caught below)
         return code
