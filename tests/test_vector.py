@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from gymnasium import spaces
 
 import stigmarl
 from stigmarl.config import EnvConfig, preset
@@ -17,6 +18,13 @@ from stigmarl.vector import VectorEnv, vector_env, world_seeds
 
 COMMS = [Comm("global"), Comm("local", 0.35)]
 COMM_IDS = ["global", "local"]
+ISSUE_GRID = {
+    "height": 2000,
+    "width": 2000,
+    "n_drones": 441,
+    "start_size": 21,
+    "exclusion_size": 21,
+}
 
 
 def _plan(seed, steps, num_envs, n_drones):
@@ -246,6 +254,11 @@ def test_returned_arrays_are_not_overwritten_by_later_steps():
         # beyond the memory limit (the smoke world's size: "about 0.0 MB" until it said kB)
         ({"num_envs": 10**7, "comm": "local"}, r"num_envs: 10,000,000 worlds of about [1-9]\d* kB"),
         ({"num_envs": 10**7}, r"num_envs: 10,000,000 worlds of about [1-9]\d* kB each"),
+        # one world alone over the limit in local comm (global comm fits): its own key named
+        (
+            {"config": EnvConfig(**ISSUE_GRID), "comm": "local"},
+            r"^n_drones: local comm on a 2000 x 2000 grid with 441 drones needs about",
+        ),
         ({"features": "raw"}, "features"),
         ({"seed": -1}, "seed"),
         ({"seed": True}, "seed"),
@@ -394,3 +407,53 @@ def test_failed_drones_are_terminated_per_drone_like_the_pettingzoo_env():
         if t == 5:
             assert res.terminated[:, 0].all()  # the scheduled failure, in every world
     assert res.terminated.all()  # the episode's end
+
+
+def test_state_and_action_spaces_bound_every_channel_and_action():
+    cfg = preset("smoke")
+    env = vector_env(cfg, num_envs=2)
+    assert env.action_space == spaces.MultiDiscrete(np.full((2, cfg.n_drones), 5))
+    high = env.state_space.high
+    assert high.shape == (2, len(STATE_CHANNELS), cfg.height, cfg.width)
+    assert not env.state_space.low.any()
+    channels = [np.unique(high[:, k]).tolist() for k in range(len(STATE_CHANNELS))]
+    assert channels == [[cfg.tau_max]] * 4 + [[1.0]] * 5 + [[cfg.n_drones], [1.0]]
+
+
+@pytest.mark.parametrize(
+    "convert",
+    [
+        lambda a: a.astype(np.int32),
+        lambda a: a.astype(np.uint8),
+        np.asfortranarray,
+        lambda a: np.ascontiguousarray(a[:, ::-1])[:, ::-1],
+        lambda a: a.tolist(),
+    ],
+    ids=["int32", "uint8", "fortran", "strided", "list"],
+)
+def test_actions_of_any_integer_dtype_or_layout_step_as_int64_ones_do(convert):
+    cfg = preset("smoke")
+    plan = _plan(7, 6, 2, cfg.n_drones)
+    want = _trajectory(vector_env(cfg, num_envs=2, comm="local", seed=3), plan)
+    got = _trajectory(vector_env(cfg, num_envs=2, comm="local", seed=3), map(convert, plan))
+    assert all(np.array_equal(x, y) for x, y in zip(got, want, strict=True))
+
+
+@pytest.mark.parametrize("seed", [-1, 2**63, True, 1.5, "3"])
+def test_reset_refuses_a_bad_seed_and_keeps_its_streams(seed):
+    env = vector_env("smoke", num_envs=2, seed=5)
+    with pytest.raises(ValueError, match=r"^seed: expected an integer in 0\.\.9223372036854775807"):
+        env.reset(seed=seed)
+    assert env.seed == 5 and env.world_seeds.tolist() == world_seeds(5, 2).tolist()
+    assert np.array_equal(env.reset()[0], vector_env("smoke", num_envs=2, seed=5).reset()[0])
+
+
+def test_drones_still_flying_at_the_episode_end_are_terminated_with_it():
+    cfg = preset("smoke").replace(failure_schedule=[[5, 0]])  # drone 0 alone ever fails
+    vec = vector_env(cfg, num_envs=2, seed=9)
+    vec.reset()
+    for t, acts in enumerate(_plan(5, cfg.max_steps, 2, cfg.n_drones), start=1):
+        res = vec.step(acts)
+        last = t == cfg.max_steps
+        assert res.terminated.tolist() == [[t >= 5, last, last]] * 2, t
+        assert res.truncated.tolist() == [[False] * 3] * 2

@@ -5,6 +5,8 @@ No training here: the rows are made up, the network is IPPO's, untrained."""
 from __future__ import annotations
 
 import json
+import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -248,3 +250,134 @@ def test_a_resume_on_another_machine_records_both_in_its_checkpoints(tmp_path, m
             run.end_iteration(_row(done))
         manifest = ckpt.read_manifest(out)
         assert (manifest["iterations_done"], manifest["cpu_kernels"]) == (done, recorded)
+
+
+def _checkpointed(out: Path) -> None:
+    """A run of 4 iterations stopped after checkpoint 1 (with Adam's state)."""
+    with _run(out, 4, 1) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+        run.end_iteration(_row(1))
+
+
+def _seal(out: Path, manifest: dict) -> None:
+    """Write ``manifest`` with its own sha256 recomputed, as an editor could."""
+    from stigmarl.checkpoints import manifest_sha256
+
+    manifest["manifest_sha256"] = manifest_sha256(manifest)
+    (out / "manifest.json").write_text(json.dumps(manifest))
+
+
+DROP = object()  # (the key removed from the manifest)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "needle"),
+    [
+        ("log_sha256", DROP, "lacks log_sha256"),
+        ("train_config", DROP, "lacks train_config"),
+        ("seed", True, "seed must be a int, got True"),
+        ("n_drones", 3.0, "n_drones must be a int, got 3.0"),
+        ("file_sha256", "abc", "file_sha256 must be a dict, got 'abc'"),
+        ("seed", -1, "seed must be an integer in 0..9223372036854775807"),
+        ("seed", 2**63, "seed must be an integer in 0..9223372036854775807"),
+        ("model_file", "../run/model-0000001.safetensors", "is not a model"),
+        ("model_file", "model-0000001.pt", "is not a model"),
+        ("file_sha256", {}, "file_sha256 lacks 'model'"),
+        ("file_sha256", {"model": 5}, "file_sha256 lacks 'model'"),
+        ("iterations_done", -1, "iterations_done must be non-negative"),
+        ("agent_steps_done", -1, "agent_steps_done must be non-negative"),
+    ],
+)
+def test_a_manifest_sealed_again_with_a_bad_value_is_refused_naming_it(
+    tmp_path, key, value, needle
+):
+    out = tmp_path / "run"
+    _checkpointed(out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    if value is DROP:
+        del manifest[key]
+    else:
+        manifest[key] = value
+    _seal(out, manifest)
+    with pytest.raises(ModelError, match=re.escape(needle)):
+        ckpt.load_model(out)
+    with pytest.raises(ModelError, match=re.escape(needle)), _run(out, 4, 1) as run:
+        run.begin(True, False, *_net_and_optimizer(run))
+
+
+def test_checkpoint_0_reads_back_with_no_iterations_done(tmp_path):
+    out = tmp_path / "run"
+    with _run(out, 4, 1) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+    manifest = ckpt.read_manifest(out)
+    assert (manifest["iterations_done"], manifest["agent_steps_done"]) == (0, 0)
+    assert ckpt.load_model(out).manifest == manifest
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        # a weight of another dtype, the same shape: torch would have cast it silently
+        (
+            lambda ts: ts.update({"net.actor.0.weight": ts["net.actor.0.weight"].double()}),
+            "is torch.float64",
+        ),
+        # Adam's step, a 0-d tensor, as a 1-d one
+        (lambda ts: ts.update({"adam.0.step": ts["adam.0.step"].reshape(1)}), "needs a 0-d float"),
+        # the Adam state of a parameter the network does not have
+        (lambda ts: ts.update({"adam.99.step": ts["adam.0.step"]}), "unexpected ['adam.99.step']"),
+    ],
+    ids=["dtype", "step-shape", "extra-adam"],
+)
+def test_restore_for_training_refuses_tensors_that_differ_in_dtype_shape_or_name(
+    tmp_path, edit, needle
+):
+    out = tmp_path / "run"
+    _checkpointed(out)
+    tensors = ckpt.read_tensors(out, ckpt.read_manifest(out))
+    edit(tensors)
+    net = ippo.build_network(json.loads((out / "manifest.json").read_text()))
+    with pytest.raises(ModelError, match=re.escape(needle)):
+        ckpt.restore(tensors, net, torch.optim.Adam(net.parameters()), "--resume")
+
+
+def test_a_resume_deletes_a_model_left_by_a_kill_after_the_manifest(tmp_path):
+    out = tmp_path / "run"
+    _checkpointed(out)
+    (out / "model-0000000.safetensors").write_bytes(b"an older checkpoint's model")
+    (out / ".train_log.csv.abc.tmp").write_text("a cut write")
+    with _run(out, 4, 1) as run:
+        assert run.begin(True, False, *_net_and_optimizer(run)) == 1
+    assert sorted(p.name for p in out.glob("*model-*")) == ["model-0000001.safetensors"]
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_force_deletes_stale_temp_files_too(tmp_path):
+    out = tmp_path / "run"
+    _checkpointed(out)
+    (out / ".manifest.json.abc.tmp").write_text("a cut write")
+    with _run(out, 4, 1) as run:
+        assert run.begin(False, True, *_net_and_optimizer(run)) == 0
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_a_resume_without_a_manifest_but_a_model_file_is_refused(tmp_path):
+    out = tmp_path / "run"
+    _checkpointed(out)
+    (out / "manifest.json").unlink()
+    shutil.rmtree(out / "tensorboard", ignore_errors=True)  # (training's own files only)
+    with pytest.raises(ModelError, match="has no checkpoint"), _run(out, 4, 1) as run:
+        run.begin(True, False, *_net_and_optimizer(run))
+    assert (out / "model-0000001.safetensors").is_file()
+
+
+def test_a_resume_reads_the_log_up_to_the_checkpoint_when_a_kill_left_a_later_row(tmp_path):
+    out = tmp_path / "run"
+    _checkpointed(out)
+    with (out / "train_log.csv").open("a") as log:  # (killed between the log and manifest)
+        log.write(log_line(_row(2)))
+    with _run(out, 4, 1) as run:
+        assert run.begin(True, False, *_net_and_optimizer(run)) == 1
+        assert run.log == ",".join(LOG_COLUMNS) + "\n" + log_line(_row(1))
