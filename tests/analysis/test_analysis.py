@@ -254,6 +254,61 @@ def test_moving_average_by_hand() -> None:
         stats.moving_average(x, 6)
 
 
+def test_select_matches_dropout_to_one_in_a_billion() -> None:
+    recs = [
+        {"method": "hybrid", "comm": "local", "dropout": d, "run_seed": 0, "x": x}
+        for d, x in ((0.25, 1.0), (0.25 + 1e-12, 2.0), (0.251, 3.0), (0.75, 4.0))
+    ]
+    # 0.25 + 1e-12 is within the 1e-9 tolerance; 0.251 is a different dropout
+    assert [r["x"] for r in stats.select(recs, "hybrid", "local", 0.25)] == [1.0, 2.0]
+    assert list(stats.pooled_values(recs, "hybrid", "x", "local", 0.251)) == [3.0]
+
+
+def test_seed_means_are_means_not_medians() -> None:
+    # seed 0: 1, 2, 9 -> mean 4 (median 2); seed 1: 5; seed 2: 12
+    recs = [
+        {"method": "hybrid", "run_seed": s, "comm": "global", "dropout": 0.0, "x": x}
+        for s, x in ((0, 1.0), (0, 2.0), (0, 9.0), (1, 5.0), (2, 12.0))
+    ]
+    assert stats.seed_means(recs, "hybrid", "x") == {0: 4.0, 1: 5.0, 2: 12.0}
+    s = stats.summary(recs, "hybrid", "x")
+    assert s["mean_seeds"] == pytest.approx(7.0)  # (4 + 5 + 12) / 3; the median would be 5
+    assert s["std_seeds"] == pytest.approx(math.sqrt(19.0))  # (9 + 4 + 25) / 2
+    assert s["mean_pooled"] == pytest.approx(5.8)  # 29 / 5
+
+
+def test_cohens_d_of_two_different_constant_samples_is_nan() -> None:
+    # pooled SD 0 with a nonzero mean difference: undefined, not -inf
+    assert math.isnan(stats.cohens_d([1.0, 1.0], [3.0, 3.0, 3.0]))
+
+
+def test_bootstrap_ci_is_the_documented_scipy_percentile_interval() -> None:
+    from scipy.stats import bootstrap
+
+    rng = np.random.default_rng(9)
+    a, b = rng.exponential(2.0, 12), rng.exponential(1.0, 9)  # skewed: methods disagree
+    for confidence in (0.95, 0.8):
+        want = bootstrap(
+            (a, b),
+            lambda x, y, axis: np.mean(x, axis=axis) - np.mean(y, axis=axis),
+            n_resamples=300,
+            vectorized=True,
+            paired=False,
+            confidence_level=confidence,
+            method="percentile",
+            random_state=np.random.default_rng(11),
+        ).confidence_interval
+        got = stats.bootstrap_ci(a, b, seed=11, n_resamples=300, confidence=confidence)
+        assert got == (float(want.low), float(want.high)), confidence
+        if confidence == 0.95:  # the default level
+            assert stats.bootstrap_ci(a, b, seed=11, n_resamples=300) == got
+
+
+def test_moving_average_refuses_a_window_of_zero() -> None:
+    with pytest.raises(ValueError):
+        stats.moving_average([1.0, 2.0, 3.0], 0)
+
+
 # ----------------------------------------------------------------------------- tables
 
 
@@ -416,6 +471,95 @@ def test_missing_methods_are_skipped() -> None:
     no_hybrid, *_ = make_dataset(methods=("random", "frontier"))
     assert welch_rows(no_hybrid) == [] and table6_rows(no_hybrid) == []
     assert table4_rows([]) == [] and build_tables([])["welch"] == []
+
+
+def _hand(method, seed, comm, dropout, cov, vic, step, found) -> dict:  # noqa: ANN001
+    return {
+        "method": method,
+        "run_seed": seed,
+        "comm": comm,
+        "dropout": dropout,
+        "coverage_pct": cov,
+        "victims_pct": vic,
+        "first_victim_step": step,
+        "first_victim_found": found,
+    }
+
+
+# unequal runs per seed, so pooled and across-seed means differ
+HAND_RECORDS = [
+    # hybrid, global: coverage pooled 378 / 4 = 94.5, per seed 90 and 96 -> 93.0;
+    # victims pooled 275 / 4 = 68.75, per seed 80 and 65 -> 72.5; found 3 of 4 = 75 %
+    _hand("hybrid", 0, "global", 0.0, 90.0, 80.0, 3, True),
+    _hand("hybrid", 1, "global", 0.0, 96.0, 100.0, 5, True),
+    _hand("hybrid", 1, "global", 0.0, 99.0, 0.0, 60, False),
+    _hand("hybrid", 1, "global", 0.0, 93.0, 95.0, 4, True),
+    _hand("rl_only", 0, "global", 0.0, 80.0, 70.0, 6, True),
+    _hand("rl_only", 1, "global", 0.0, 84.0, 74.0, 7, True),
+    # hybrid, local 0.5: coverage pooled 344 / 4 = 86.0, sample std sqrt(66 / 3);
+    # per seed 80 and 88 -> mean 84.0, std sqrt(32); no victim found
+    _hand("hybrid", 0, "local", 0.5, 80.0, 70.0, 60, False),
+    _hand("hybrid", 1, "local", 0.5, 85.0, 75.0, 60, False),
+    _hand("hybrid", 1, "local", 0.5, 88.0, 80.0, 60, False),
+    _hand("hybrid", 1, "local", 0.5, 91.0, 85.0, 60, False),
+    _hand("hybrid", 0, "local", 0.45, 70.0, 60.0, 60, False),  # a dropout of its own
+    _hand("stigmergy", 0, "local", 0.75, 50.0, 40.0, 9, True),  # not a Table 6 method
+]
+
+
+def test_table4_and_table5_diffs_are_pooled_mean_minus_paper_by_hand() -> None:
+    rows = {r["method"]: r for r in table4_rows(HAND_RECORDS)}
+    assert list(rows) == ["rl_only", "hybrid"]
+    hybrid = rows["hybrid"]
+    assert (hybrid["n_seeds"], hybrid["n_runs"]) == (2, 4)
+    assert hybrid["coverage_pct_mean_pooled"] == 94.5
+    assert hybrid["coverage_pct_mean_seeds"] == 93.0
+    assert hybrid["coverage_pct_diff"] == pytest.approx(94.5 - 98.9)
+    assert hybrid["victims_pct_diff"] == pytest.approx(68.75 - 93.3)
+    (t5,) = table5_rows(HAND_RECORDS)
+    assert t5["victims_pct_mean_seeds"] == 72.5
+    assert t5["victims_pct_diff"] == pytest.approx(68.75 - 93.3)
+
+
+def test_table4_first_victim_found_pct_is_a_percentage_of_the_global_runs() -> None:
+    rows = {r["method"]: r for r in table4_rows(HAND_RECORDS)}
+    # hybrid: 3 of its 4 global runs found a victim (none of its local runs did)
+    assert rows["hybrid"]["first_victim_found_pct"] == 75.0
+    assert rows["rl_only"]["first_victim_found_pct"] == 100.0
+
+
+def test_table6_rows_by_hand() -> None:
+    rows = table6_rows(HAND_RECORDS)
+    # one row per dropout of hybrid / rl_only (0.45 and 0.5 kept apart); stigmergy's is not one
+    assert [r["dropout"] for r in rows] == [0.45, 0.5]
+    row = rows[1]
+    assert (row["hybrid_n_seeds"], row["hybrid_n_runs"]) == (2, 4)
+    assert row["hybrid_coverage_pct_mean_pooled"] == 86.0
+    assert row["hybrid_coverage_pct_std_pooled"] == pytest.approx(math.sqrt(22.0))
+    assert row["hybrid_coverage_pct_mean_seeds"] == 84.0
+    assert row["hybrid_coverage_pct_std_seeds"] == pytest.approx(math.sqrt(32.0))
+    assert row["hybrid_coverage_pct_paper"] == 99.3
+    assert row["hybrid_coverage_pct_diff"] == pytest.approx(86.0 - 99.3)
+    assert row["rl_only_n_runs"] == 0 and row["rl_only_coverage_pct_diff"] is None
+
+
+def test_welch_rows_carry_the_means_and_scipy_welch_statistics() -> None:
+    from scipy.stats import ttest_ind
+
+    rows = welch_rows(HAND_RECORDS, seed=3, n_resamples=200)
+    assert [(r["other"], r["metric"]) for r in rows] == [
+        ("rl_only", "coverage_pct"),
+        ("rl_only", "victims_pct"),
+    ]
+    cov = rows[0]
+    a, b = [90.0, 96.0, 99.0, 93.0], [80.0, 84.0]
+    assert (cov["mean_hybrid"], cov["mean_other"], cov["mean_diff"]) == (94.5, 82.0, 12.5)
+    ref = ttest_ind(a, b, equal_var=False)
+    assert cov["t"] == pytest.approx(ref.statistic, rel=1e-12)
+    assert cov["df"] == pytest.approx(ref.df, rel=1e-12)
+    assert cov["p"] == pytest.approx(ref.pvalue, rel=1e-12)
+    # the bootstrap uses the table's seed and number of resamples
+    assert (cov["ci_low"], cov["ci_high"]) == stats.bootstrap_ci(a, b, seed=3, n_resamples=200)
 
 
 # ----------------------------------------------------------------------------- figures
