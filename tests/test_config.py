@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from stigmarl.cli import main
 from stigmarl.config import (
     FAULT_KEYS,
     INT_RANGES,
@@ -32,6 +34,7 @@ from stigmarl.config import (
     preset,
     resolve_config,
 )
+from stigmarl.maploader import MAX_MAP_BYTES
 from stigmarl.sim.maps import parse_map_text
 
 # ---------------------------------------------------------------------- defaults and presets
@@ -189,6 +192,11 @@ def test_parse_overrides_later_wins() -> None:
 def test_parse_overrides_malformed(item: str) -> None:
     with pytest.raises(ConfigError):
         parse_overrides([item])
+
+
+def test_an_override_that_is_not_a_string_is_one_config_error() -> None:
+    with pytest.raises(ConfigError, match=r"^1: override must be a key=value string$"):
+        resolve_config("smoke", overrides=[1])
 
 
 def test_resolve_overrides_on_a_preset() -> None:
@@ -385,6 +393,8 @@ BOUND_CASES = [
     ),
     pytest.param("sensing_radius=2001", "sensing_radius: must be <= 2,000, got 2001", id="rs"),
     pytest.param("cone_depth=1000000", "cone_depth: must be <= 2,000, got 1000000", id="cone"),
+    pytest.param("cone_depth=0", "cone_depth: must be >= 1, got 0", id="cone-zero"),
+    pytest.param("battery_bins=0", "battery_bins: must be >= 1, got 0", id="battery_bins-zero"),
     pytest.param(
         "coverage_bin_edges=[" + ", ".join(str(k) for k in range(1, 102)) + "]",
         "coverage_bin_edges: at most 100 edges, got 101",
@@ -448,6 +458,92 @@ def test_long_values_are_shortened_in_messages() -> None:
 )
 def test_values_at_their_bound_are_accepted(keys: dict) -> None:
     assert EnvConfig(**keys).to_dict().items() >= keys.items()
+
+
+REFUSED_CASES = [
+    # (overrides, the exact message)
+    pytest.param(
+        ["evaporation=[0.1, 0.1, 0.1, 0.1, 0.1]"],
+        "evaporation: expected 4 values (coverage, victim, risk, comm), got 5",
+        id="quad-of-5",
+    ),
+    pytest.param(
+        ["failure_schedule=[[3, 1, 2]]"],
+        "failure_schedule: expected a list of [step, drone] pairs, got [[3, 1, 2]]",
+        id="schedule-triple",
+    ),
+    pytest.param(
+        ["failure_schedule=[[3, true]]"],
+        "failure_schedule: expected a list of [step, drone] pairs, got [[3, True]]",
+        id="schedule-bool-drone",
+    ),
+    pytest.param(
+        ["failure_schedule=[[3, -1]]"],
+        "failure_schedule: drone -1 of [3, -1] is not one of the drones 0..9",
+        id="schedule-negative-drone",
+    ),
+    pytest.param(
+        ["height=2001", "width=2001"],
+        "height: a 2001 x 2001 grid exceeds 4,000,000 cells (the memory of one run)",
+        id="square-area-names-height",
+    ),
+    pytest.param(["deposit_victim=-1.5"], "deposit_victim: must be >= 0, got -1.5", id="dv"),
+    pytest.param(["deposit_risk=-1"], "deposit_risk: must be >= 0, got -1.0", id="dr"),
+    pytest.param(["energy_move=-1"], "energy_move: must be >= 0, got -1.0", id="energy-move"),
+    pytest.param(["energy_hover=-0.5"], "energy_hover: must be >= 0, got -0.5", id="energy-hover"),
+    pytest.param(
+        ["coverage_bin_edges=[0.1, 0.1]"],
+        "coverage_bin_edges: edges must be strictly increasing, got [0.1, 0.1]",
+        id="edges-equal",
+    ),
+    pytest.param(
+        ["density_bin_edges=[-1, 3]"],
+        "density_bin_edges: edges are neighbour counts in 0..4096, got [-1, 3]",
+        id="density-edge-negative",
+    ),
+    pytest.param(
+        ["start_size=6"], "start_size: must be a positive odd number, got 6", id="start-even"
+    ),
+    pytest.param(["tau_max=inf"], "tau_max: expected a finite number, got inf", id="tau_max-inf"),
+    pytest.param(
+        ["diffusion=[-inf, 0, 0, 0]"],
+        "diffusion: expected a list of finite numbers, got [-inf, 0, 0, 0]",
+        id="diffusion-inf",
+    ),
+]
+
+
+@pytest.mark.parametrize(("overrides", "message"), REFUSED_CASES)
+def test_impossible_values_are_refused_in_one_exact_line(overrides: list, message: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve_config(overrides=overrides)
+    assert str(exc.value) == message
+
+
+@pytest.mark.parametrize(
+    "keys",
+    [
+        {"comm_radius": 0.0},
+        {"evaporation": (0.6, 0.02, 0.03, 0.04), "diffusion": (0.1, 0.05, 0.06, 0.07)},
+        {"coverage_bin_edges": tuple(float(k) for k in range(1, 101))},
+        {"link_model": "distance", "link_steepness": 0.0},
+        {"failure_schedule": ((500, 9),)},
+        {"eval_epsilon": 1.0, "false_alarm_rate": 1.0, "failure_rate": 1.0},
+        {"hazard_failure_prob": 1.0},
+    ],
+    ids=[
+        "comm_radius-zero",
+        "rho-plus-4D-equals-1",
+        "100-edges",
+        "steepness-zero",
+        "last-step-and-drone",
+        "rates-of-1",
+        "hazard-failure-of-1",
+    ],
+)
+def test_values_on_the_edge_of_their_range_are_accepted(keys: dict) -> None:
+    cfg = EnvConfig(**keys)
+    assert {k: getattr(cfg, k) for k in keys} == keys
 
 
 ISSUE_GRID = {"height": 2000, "width": 2000, "n_drones": 441, "start_size": 21}
@@ -640,6 +736,12 @@ def test_a_toml_path_that_is_no_regular_file_or_too_large_is_not_read(tmp_path: 
     assert str(exc.value) == f"config: {big}: larger than 1,000,000 bytes"
 
 
+def test_a_toml_file_of_exactly_the_size_limit_is_read(tmp_path: Path) -> None:
+    full = write(tmp_path / "full.toml", "# padding\n" * (MAX_CONFIG_BYTES // 10))
+    assert full.stat().st_size == MAX_CONFIG_BYTES
+    assert load_config(full) == {}
+
+
 @pytest.mark.parametrize("text", ['preset = ["smoke"]\n', "preset = {a = 1}\n"])
 def test_a_preset_that_is_not_a_name_is_refused(tmp_path: Path, text: str) -> None:
     with pytest.raises(ConfigError, match="^preset: unknown preset"):
@@ -695,6 +797,29 @@ def test_bad_map_file(tmp_path: Path, text: str, fragments: list[str]) -> None:
         assert fragment in str(exc.value)
 
 
+def test_a_ragged_map_is_refused_before_its_grid_is_built(tmp_path: Path, monkeypatch) -> None:
+    # a long first line, then a million empty ones: a grid of its first line's width would be
+    # 931 GiB (a MemoryError, or a machine's memory overcommitted), not the ragged line's name
+    path = write(tmp_path / "wide.txt", "D" + "." * 999_999 + "\n" * 1_000_001 + ".\n")
+    grids = []
+    monkeypatch.setattr(np, "zeros", lambda *a, **k: grids.append(a) or ())
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig.from_map_file(str(path))
+    assert str(exc.value) == (
+        f"map_file: {path} line 2: 0 columns, expected 1000000 (rows must all be the same length)"
+    )
+    assert grids == []
+
+
+def test_a_path_with_a_nul_is_named_as_the_key_it_was_given_for(capsys) -> None:
+    assert main(["config", "--set", 'map_file="a\\u0000b"']) == 2
+    assert capsys.readouterr().err == (
+        "stigmarl: error: map_file: 'a\\x00b': not a file name (a NUL)\n"
+    )
+    with pytest.raises(ConfigError, match=r"^config: 'a\\x00b': not a file name \(a NUL\)$"):
+        load_config("a\0b")
+
+
 def test_missing_map_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as exc:
         EnvConfig.from_map_file(str(tmp_path / "nope.txt"))
@@ -740,6 +865,39 @@ def test_a_bad_map_character_outside_printable_ascii_is_named_not_echoed(
         parse_map_text(f"D.{char}\n", source="scene.txt")
     assert named in str(exc.value) and char not in str(exc.value)
     assert str(exc.value).startswith("map_file: scene.txt line 1 column 3: unexpected ")
+
+
+def test_a_map_file_beyond_its_size_limit_is_refused_without_reading_it(tmp_path: Path) -> None:
+    path = tmp_path / "huge.txt"
+    path.write_bytes(b"")
+    os.truncate(path, MAX_MAP_BYTES + 1)  # sparse: no disk used
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig.from_map_file(path)
+    assert str(exc.value) == (
+        f"map_file: {path.resolve()}: not a text map file (64,000,001 bytes, at most 64,000,000)"
+    )
+    os.truncate(path, MAX_MAP_BYTES)  # at the limit it is read (and refused for its content)
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig.from_map_file(path)
+    assert str(exc.value) == f"map_file: {path.resolve()}: not a text map file (it has NUL bytes)"
+
+
+def test_a_map_path_under_the_home_folder_is_expanded(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    write(tmp_path / "tiny.txt", TINY_MAP)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    cfg = EnvConfig.from_map_file("~/tiny.txt")
+    assert cfg.map_file == str((tmp_path / "tiny.txt").resolve())
+
+
+def test_the_constructor_checks_the_type_of_map_file_and_takes_a_path(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as exc:
+        EnvConfig(map_file=3)  # type: ignore[arg-type]
+    assert str(exc.value) == "map_file: expected a file path, got 3"
+    loaded = EnvConfig.from_map_file(write(tmp_path / "tiny.txt", TINY_MAP))
+    same = loaded.replace(map_file=Path(loaded.map_file))
+    assert same.map_file == loaded.map_file and same.map_world is loaded.map_world
 
 
 def test_a_map_path_with_a_line_break_gives_a_one_line_message(tmp_path: Path) -> None:

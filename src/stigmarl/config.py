@@ -934,6 +934,8 @@ def load_config(path: str | Path) -> dict[str, Any]:
     ``preset = "smoke"`` to start from a preset. A relative ``map_file`` is taken relative to
     the TOML file's folder. A file that is not UTF-8 text is refused without quoting it.
     """
+    if "\0" in str(path):  # (no file has such a name; Path would raise its own error)
+        raise ConfigError(f"config: {str(path)!r}: not a file name (a NUL)")
     p = Path(path)
     try:
         if p.exists() and not p.is_file():  # a folder, a pipe or a device: never read
@@ -961,6 +963,8 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
     """Parse ``key=value`` strings; values are TOML literals, else plain strings."""
     out: dict[str, Any] = {}
     for item in items:
+        if not isinstance(item, str):
+            raise ConfigError(f"{item!r:.60}: override must be a key=value string")
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:

@@ -47,6 +47,8 @@ def read_map_file(map_file: str) -> MapFile:
     is not a text map file (not a regular file, too large, not UTF-8, NUL bytes) or is not a
     valid map. A message quotes the path and the problem, never the file's bytes.
     """
+    if "\0" in str(map_file):  # (no file has such a name; Path would raise its own error)
+        raise ConfigError(f"map_file: {_printable(str(map_file))}: not a file name (a NUL)")
     path = Path(map_file).expanduser().resolve()
     shown = _printable(str(path))
     try:

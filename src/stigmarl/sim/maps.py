@@ -141,15 +141,16 @@ def parse_map_text(text: str, source: str = "<map>") -> World:
     if not lines:
         raise ConfigError(f"map_file: {source} is empty")
     width = len(lines[0])
-    kinds = np.zeros((len(lines), width), dtype=np.int8)
-    victims: list[tuple[int, int]] = []
-    starts: list[tuple[int, int]] = []
-    for r, line in enumerate(lines):
+    for r, line in enumerate(lines):  # (before the grid: a ragged file's area is not its size)
         if len(line) != width:
             raise ConfigError(
                 f"map_file: {source} line {r + 1}: {len(line)} columns, expected {width} "
                 "(rows must all be the same length)"
             )
+    kinds = np.zeros((len(lines), width), dtype=np.int8)
+    victims: list[tuple[int, int]] = []
+    starts: list[tuple[int, int]] = []
+    for r, line in enumerate(lines):
         for c, ch in enumerate(line):
             if ch not in _CHARS:
                 raise ConfigError(
