@@ -350,17 +350,27 @@ _MANIFEST_TYPES: dict[str, type] = {
 }
 
 
+_JSON_KINDS = {str: "a string", int: "an integer", dict: "an object"}
+"""How a message names a manifest field's JSON type."""
+
+
+def check_field_types(path: Path, manifest: dict[str, Any], types: Mapping[str, type]) -> None:
+    """A one-line :class:`ModelError` naming the fields of ``types`` that the manifest at
+    ``path`` lacks, else the first one of another type (a bool is not an integer)."""
+    missing = [k for k in types if k not in manifest]
+    if missing:
+        raise ModelError(f"model: {path} lacks {', '.join(missing)}")
+    for key, typ in types.items():
+        v = manifest[key]
+        if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
+            raise ModelError(f"model: {path}: {key} must be {_JSON_KINDS[typ]}, got {v!r:.60}")
+
+
 def _check_manifest_values(path: Path, manifest: dict[str, Any]) -> None:
     """Types and ranges of a manifest's fields (whether or not its hash matched)."""
     from stigmarl.training import TrainConfig  # local: training imports this module
 
-    missing = [k for k in _MANIFEST_TYPES if k not in manifest]
-    if missing:
-        raise ModelError(f"model: {path} lacks {', '.join(missing)}")
-    for key, typ in _MANIFEST_TYPES.items():
-        v = manifest[key]
-        if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
-            raise ModelError(f"model: {path}: {key} must be a {typ.__name__}, got {v!r:.60}")
+    check_field_types(path, manifest, _MANIFEST_TYPES)
     if not isinstance(manifest["file_sha256"].get("model"), str):
         raise ModelError(f"model: {path}: file_sha256 lacks 'model'")
     if "q_init" not in manifest["train_config"]:

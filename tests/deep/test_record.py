@@ -276,9 +276,9 @@ DROP = object()  # (the key removed from the manifest)
     [
         ("log_sha256", DROP, "lacks log_sha256"),
         ("train_config", DROP, "lacks train_config"),
-        ("seed", True, "seed must be a int, got True"),
-        ("n_drones", 3.0, "n_drones must be a int, got 3.0"),
-        ("file_sha256", "abc", "file_sha256 must be a dict, got 'abc'"),
+        ("seed", True, "seed must be an integer, got True"),
+        ("n_drones", 3.0, "n_drones must be an integer, got 3.0"),
+        ("file_sha256", "abc", "file_sha256 must be an object, got 'abc'"),
         ("seed", -1, "seed must be an integer in 0..9223372036854775807"),
         ("seed", 2**63, "seed must be an integer in 0..9223372036854775807"),
         ("model_file", "../run/model-0000001.safetensors", "is not a model"),

@@ -46,6 +46,7 @@ from stigmarl import __version__
 from stigmarl.checkpoints import (
     ModelError,
     _check_saved_config,
+    check_field_types,
     config_difference,
     config_key_changes,
     fault_key_change,
@@ -221,13 +222,7 @@ def read_manifest(folder: Path) -> dict[str, Any]:
         )
     path = folder / "manifest.json"
     manifest = verified_manifest(folder, FORMAT, FORMAT_VERSION, "deep-model")
-    missing = [k for k in _MANIFEST_TYPES if k not in manifest]
-    if missing:
-        raise ModelError(f"model: {path} lacks {', '.join(missing)}")
-    for key, typ in _MANIFEST_TYPES.items():
-        v = manifest[key]
-        if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
-            raise ModelError(f"model: {path}: {key} must be a {typ.__name__}, got {v!r:.60}")
+    check_field_types(path, manifest, _MANIFEST_TYPES)
     if not _MODEL_NAME.fullmatch(manifest["model_file"]):
         raise ModelError(f"model: {path}: model_file {manifest['model_file']!r:.60} is not a model")
     if not isinstance(manifest["file_sha256"].get("model"), str):
