@@ -43,6 +43,14 @@ def _net_and_optimizer(run: TrainingRun):
     return net, opt
 
 
+def _checkpointed(out: Path) -> None:
+    """A run of 4 iterations stopped after checkpoint 1 (with Adam's state)."""
+    with _run(out, 4, 1) as run:
+        net, opt = _net_and_optimizer(run)
+        run.begin(False, False, net, opt)
+        run.end_iteration(_row(1))
+
+
 def _row(done: int) -> tuple:
     """A made-up log row of iteration ``done`` (team return ``10 * done``)."""
     return (done, done * BATCH, 0.5, 10.0 * done, 0.1, 0.2, 0.3, 0.4, 0.5)
@@ -136,10 +144,7 @@ def test_a_resume_refuses_a_checkpoint_that_does_not_fit_its_run(tmp_path, edit,
     from stigmarl.checkpoints import manifest_sha256
 
     out = tmp_path / "run"
-    with _run(out, 4, 1) as run:
-        net, opt = _net_and_optimizer(run)
-        run.begin(False, False, net, opt)
-        run.end_iteration(_row(1))
+    _checkpointed(out)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest.update(edit)
     manifest["manifest_sha256"] = manifest_sha256(manifest)
@@ -162,10 +167,7 @@ def test_a_resume_refuses_a_later_checkpoint_without_its_adam_state(tmp_path):
 
 def test_a_resume_its_check_refuses_leaves_the_folder_as_it_was(tmp_path):
     out = tmp_path / "run"
-    with _run(out, 4, 1) as run:
-        net, opt = _net_and_optimizer(run)
-        run.begin(False, False, net, opt)
-        run.end_iteration(_row(1))
+    _checkpointed(out)
     before = _files(out)
 
     def refuse(done: int) -> None:
@@ -236,10 +238,7 @@ def test_machine_changes_are_the_recorded_machine_fields_that_differ_here(
 
 def test_a_resume_on_another_machine_records_both_in_its_checkpoints(tmp_path, monkeypatch):
     out = tmp_path / "run"
-    with _run(out, 4, 1) as run:
-        net, opt = _net_and_optimizer(run)
-        run.begin(False, False, net, opt)
-        run.end_iteration(_row(1))
+    _checkpointed(out)
     here = ckpt.read_manifest(out)["cpu_kernels"]
     assert here == cpu_kernels()
     monkeypatch.setattr("stigmarl.deep.cpu_kernels", lambda: "avx9")
@@ -250,14 +249,6 @@ def test_a_resume_on_another_machine_records_both_in_its_checkpoints(tmp_path, m
             run.end_iteration(_row(done))
         manifest = ckpt.read_manifest(out)
         assert (manifest["iterations_done"], manifest["cpu_kernels"]) == (done, recorded)
-
-
-def _checkpointed(out: Path) -> None:
-    """A run of 4 iterations stopped after checkpoint 1 (with Adam's state)."""
-    with _run(out, 4, 1) as run:
-        net, opt = _net_and_optimizer(run)
-        run.begin(False, False, net, opt)
-        run.end_iteration(_row(1))
 
 
 def _seal(out: Path, manifest: dict) -> None:
