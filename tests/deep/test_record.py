@@ -199,7 +199,8 @@ def test_weights_that_are_no_longer_finite_are_never_saved(tmp_path):
     [
         ({"avx512f": True, "avx2": True}, {}, "avx512"),
         ({"avx512f": False, "avx2": True}, {}, "avx2"),
-        ({}, {}, "below avx2"),
+        ({}, {}, "cortex-a72"),  # no x86 vector features: the CPU's name
+        (RuntimeError, {}, "cortex-a72"),  # features LLVM cannot read
         ({"avx512f": True}, {"ONEDNN_MAX_CPU_ISA": "AVX2"}, "avx512, ONEDNN_MAX_CPU_ISA=AVX2"),
         ({"avx2": True}, {"DNNL_MAX_CPU_ISA": "SSE41"}, "avx2, DNNL_MAX_CPU_ISA=SSE41"),
     ],
@@ -209,7 +210,13 @@ def test_cpu_kernels_name_the_vector_instructions_and_onednns_cap(
 ):
     from llvmlite import binding
 
-    monkeypatch.setattr(binding, "get_host_cpu_features", lambda: features)
+    def read_features() -> dict:
+        if features is RuntimeError:
+            raise RuntimeError("failed to get host cpu features")
+        return features
+
+    monkeypatch.setattr(binding, "get_host_cpu_features", read_features)
+    monkeypatch.setattr(binding, "get_host_cpu_name", lambda: "cortex-a72")
     for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"):
         monkeypatch.delenv(var, raising=False)
     for var, value in env.items():

@@ -71,15 +71,24 @@ def import_torch() -> ModuleType:
 
 def cpu_kernels() -> str:
     """The vector instructions of torch's CPU kernels here, which set a conv net's bits as the
-    thread count does: ``"avx512"``, ``"avx2"`` or ``"below avx2"`` by the CPU's features
-    (llvmlite's, numba's own reading of the host), then ``", ONEDNN_MAX_CPU_ISA=<value>"``
-    when that variable caps oneDNN's (its convolutions round differently under AVX2 and
-    AVX-512 kernels: MAPPO's 288 k smoke run reached 43.53 on AVX2 and 49.73 on AVX-512,
-    and 43.53 there with ``ONEDNN_MAX_CPU_ISA=AVX2``)."""
+    thread count does: ``"avx512"`` or ``"avx2"`` by the CPU's features (llvmlite's, numba's
+    own reading of the host), else the CPU's name as LLVM knows it (an ARM host's), then
+    ``", ONEDNN_MAX_CPU_ISA=<value>"`` when that variable caps oneDNN's (its convolutions
+    round differently under AVX2 and AVX-512 kernels: MAPPO's 288 k smoke run reached 43.53
+    on AVX2 and 49.73 on AVX-512, and 43.53 there with ``ONEDNN_MAX_CPU_ISA=AVX2``)."""
     from llvmlite import binding
 
-    features = binding.get_host_cpu_features()
-    isa = "avx512" if features.get("avx512f") else "avx2" if features.get("avx2") else "below avx2"
+    try:
+        features = binding.get_host_cpu_features()
+    except RuntimeError:  # (a host whose features LLVM cannot read)
+        features = {}
+    isa = (
+        "avx512"
+        if features.get("avx512f")
+        else "avx2"
+        if features.get("avx2")
+        else binding.get_host_cpu_name()
+    )
     for var in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"):  # (oneDNN reads either)
         if os.environ.get(var):
             return f"{isa}, {var}={os.environ[var]}"
