@@ -111,8 +111,13 @@ def machine_changes(manifest: dict[str, Any]) -> list[tuple[str, Any, Any]]:
     a checkpoint's ``manifest`` whose last value differs from this machine's. A resume
     across them runs (a run may move machines) but its bits will not be an uninterrupted
     run's; its later checkpoints record both values (:func:`resumed_machine_fields`)."""
+    return _changes(manifest, machine_fields())
+
+
+def _changes(manifest: dict[str, Any], here: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """:func:`machine_changes` against the machine fields ``here``."""
     changes = []
-    for key, now in machine_fields().items():
+    for key, now in here.items():
         was = manifest.get(key)
         if was is not None and str(was).rpartition(" then ")[2] != str(now):
             changes.append((key, was, now))
@@ -125,7 +130,7 @@ def resumed_machine_fields(manifest: dict[str, Any]) -> dict[str, Any]:
     machine's, ``"<checkpoint's> then <here>"``, where that differs."""
     here = machine_fields()
     fields = {**here, **{k: manifest[k] for k in here if k in manifest}}
-    for key, was, now in machine_changes(manifest):
+    for key, was, now in _changes(manifest, here):
         fields[key] = f"{was} then {now}"
     return fields
 
