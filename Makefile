@@ -46,11 +46,13 @@ browser:
 		echo "note: no /usr/bin/chromium and no root apt-get here; the browser test will skip"; \
 	fi
 
-## test: lint, the formatting check and the full test suite, on two worker processes (one file
-## a worker at a time, so a module's fixtures are made once)
+## test: lint, the formatting check, numba's kernel cache filled once (tests/warm_kernels.py:
+## two processes, each compiling half; seconds when warm) and the full test suite, on two
+## worker processes (one file a worker at a time, so a module's fixtures are made once)
 test: $(DEV) browser
 	$(BIN)/ruff check src tests benchmarks docs examples
 	$(BIN)/ruff format --check src tests benchmarks docs examples
+	$(BIN)/python -m tests.warm_kernels
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(DEV)
