@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 
 import pytest
 
@@ -97,15 +98,26 @@ def test_deep_quick_trains_evaluates_and_reports_every_deep_method(deep_run):
 
 @pytest.mark.slow
 def test_deep_quick_is_the_same_with_one_worker_and_on_a_resume(deep_run, tmp_path, capsys):
+    # the two-worker run with every seed-1 job removed, resumed on one worker: half of every
+    # method's jobs (training and evaluation) are redone in one process, and every output is
+    # the same bytes (a whole second run took 205 s here, this half of it about 100 s)
     one = tmp_path / "one"
-    assert main(["reproduce", "--preset", "deep-quick", "--workers", "1", "--out", str(one)]) == 0
-    assert snapshot(one) == snapshot(deep_run)
+    shutil.copytree(deep_run, one)
+    jobs = json.loads((one / "manifest.json").read_text())["jobs"]
+    redo = [j for j in jobs if j["seed"] == 1]
+    assert {j["method"] for j in redo} == {*BESIDE, *DEEP} and len(redo) == len(jobs) // 2
+    for job in redo:
+        shutil.rmtree(one / "jobs" / job["key"])
     capsys.readouterr()
-    assert main(["reproduce", "--preset", "deep-quick", "--out", str(one), "--resume"]) == 0
+    args = ["reproduce", "--preset", "deep-quick", "--out", str(one), "--resume"]
+    assert main([*args, "--workers", "1"]) == 0
+    assert "38 jobs (19 reused)" in capsys.readouterr().out
+    assert snapshot(one) == snapshot(deep_run)
+    assert main(args) == 0
     line = capsys.readouterr().out
     assert "38 jobs (38 reused)" in line
     calls = json.loads((one / "wall_times.json").read_text())["calls"]
-    assert len(calls) == 2 and f"; 2 calls in all: {sum(calls):.1f} s) -> " in line
+    assert len(calls) == 3 and f"; 3 calls in all: {sum(calls):.1f} s) -> " in line
     assert snapshot(one) == snapshot(deep_run)
 
 
