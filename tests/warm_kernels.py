@@ -69,7 +69,7 @@ def main(argv: list[str]) -> int:
         subprocess.Popen([sys.executable, "-m", "tests.warm_kernels", half]) for half in HALVES
     ]
     codes = [child.wait() for child in children]
-    print(f"kernel cache warmed in {time.perf_counter() - start:.0f} s (two processes)")
+    print(f"kernel cache warmed in {time.perf_counter() - start:.0f} s ({len(HALVES)} processes)")
     for half, code in zip(HALVES, codes, strict=True):
         if code:  # the tests meet the same error and report it test by test
             print(f"warning: warming {half} failed (exit {code}); the tests go on")
