@@ -357,9 +357,11 @@ def _split_config(
     :class:`~stigmarl.training.TrainConfig`'s), from --preset, --config and --set: the keys
     of the file and of --set over ``base`` (a model's or a resumed run's config) when neither
     --preset nor the file names a preset, else over that preset (``paper`` by default)."""
-    from stigmarl.training import TrainConfig
+    if train_keys is None:  # (imported only then: it compiles the episode loop, which a
+        from stigmarl.training import TrainConfig  # deep training never runs, at import)
 
-    train_keys = set(TrainConfig.keys() if train_keys is None else train_keys)
+        train_keys = TrainConfig.keys()
+    train_keys = set(train_keys)
     file_values: dict[str, Any] = {}
     train_values: dict[str, Any] = {}
     if args.config is not None:
@@ -528,7 +530,6 @@ def _flags_into(train_values: dict[str, Any], flags: dict[str, int | None]) -> N
 def _cmd_train(args: argparse.Namespace) -> int:
     from stigmarl.methods import deep_methods, get_method, learned_methods
     from stigmarl.progress import Progress
-    from stigmarl.training import TrainConfig, resume_config, train
 
     LEARNED_METHODS = learned_methods() + deep_methods()
 
@@ -542,6 +543,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     row = get_method(args.method)
     if row.deep:
         return _train_deep(args, row)
+    # (imported here: importing it compiles the episode loop, which a deep training never
+    # runs, on a cold kernel cache: minutes and some hundred MB kept)
+    from stigmarl.training import TrainConfig, resume_config, train
+
     if args.steps is not None:
         raise UsageError(f"--steps: for a deep method; {args.method!r} trains by --episodes")
     base = _recorded_config(args.out, deep=False) if args.resume else None
