@@ -8,11 +8,11 @@ of ``workers`` that may be in flight. Scheduling, caching and resume are in
 
 from __future__ import annotations
 
-import os
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from stigmarl._child import die_with_parent
 
 __all__ = ["LocalBackend", "RayBackend", "RunError", "check_ray"]
 
@@ -39,7 +39,7 @@ class LocalBackend:
         self.workers = workers
         self._task = task
         self._pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context(method), initializer=_die_with_parent
+            max_workers=workers, mp_context=mp.get_context(method), initializer=die_with_parent
         )
 
     def submit(self, spec, key, jobs_dir):
@@ -63,21 +63,6 @@ class LocalBackend:
         """A fresh pool after a worker died (the old one is broken for good)."""
         self.close(abort=True)
         self.__init__(self.workers, self._task)
-
-
-def _die_with_parent() -> None:
-    """Linux: end a worker when the runner dies (even by SIGKILL), so no orphan keeps writing
-    into the run folder while a resumed run works there."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import signal
-
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):  # pragma: no cover - exotic libc
-            pass
-        if os.getppid() == 1:  # the runner died before prctl took effect
-            os._exit(1)
 
 
 class RayBackend:

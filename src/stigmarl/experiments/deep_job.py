@@ -150,9 +150,9 @@ def train_here(
 def main(result: str) -> None:
     """The child (:data:`CHILD_CODE`): one job from stdin; on failure its error and traceback
     as JSON in the file ``result`` and exit code 1."""
-    from stigmarl.experiments.backends import _die_with_parent
+    from stigmarl._child import die_with_parent
 
-    _die_with_parent()
+    die_with_parent()
     try:
         _run(json.loads(sys.stdin.read()))
     except Exception as exc:  # noqa: BLE001 - handed to the worker, which records it
