@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 from pathlib import Path
 
 import numba
@@ -159,3 +160,55 @@ def test_a_compile_of_a_package_kernel_is_said_once_on_a_terminal(
     note = _jitcache.COMPILING_NOTE.format(folder=numba.config.CACHE_DIR) + "\n"
     assert stream.getvalue().endswith(note) == said
     assert stream.getvalue().count("compiling") == int(said)
+
+
+def touch(path: str, fail: bool = False) -> None:
+    """A :func:`~stigmarl._jitcache.compile_apart` target: writes its process id to ``path``
+    (then raises, when ``fail``)."""
+    Path(path).write_text(str(os.getpid()))
+    if fail:
+        raise RuntimeError("a failing target")
+
+
+TOUCH = "tests.test_jitcache:touch"
+
+
+def test_compile_apart_runs_once_in_a_child(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path / "cache"))
+    ran = tmp_path / "ran"
+    assert _jitcache.compile_apart("probe", TOUCH, {"path": str(ran)})
+    assert int(ran.read_text()) != os.getpid()  # (another process)
+    records = list((tmp_path / "cache" / "compiled-apart").iterdir())
+    assert [p.name.split("-")[0] for p in records] == ["probe"]
+    ran.unlink()
+    assert not _jitcache.compile_apart("probe", TOUCH, {"path": str(ran)})  # recorded
+    assert not ran.exists()
+    assert _jitcache.compile_apart("other", TOUCH, {"path": str(ran)})  # another name
+    assert ran.exists()
+
+
+@pytest.mark.parametrize(
+    ("cache_dir", "disable_jit"), [("", False), ("cache", True)], ids=["unknown", "jit off"]
+)
+def test_compile_apart_without_a_cache_starts_no_child(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, cache_dir: str, disable_jit: bool
+) -> None:
+    monkeypatch.setattr(numba.config, "CACHE_DIR", cache_dir and str(tmp_path / cache_dir))
+    monkeypatch.setattr(numba.config, "DISABLE_JIT", disable_jit)
+    ran = tmp_path / "ran"
+    assert not _jitcache.compile_apart("probe", TOUCH, {"path": str(ran)})
+    assert not ran.exists()
+
+
+def test_a_failing_child_leaves_no_record_and_no_output(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path / "cache"))
+    ran = tmp_path / "ran"
+    assert not _jitcache.compile_apart("probe", TOUCH, {"path": str(ran), "fail": True})
+    assert ran.exists()  # it ran, and failed
+    assert not (tmp_path / "cache" / "compiled-apart").exists()
+    assert not _jitcache.compile_apart("probe", "tests.test_jitcache:no_such_target", {})
+    assert capfd.readouterr() == ("", "")  # (the caller compiles and reports itself)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
+import json
+
 import numpy as np
 import pytest
 from gymnasium import spaces
@@ -457,3 +460,62 @@ def test_drones_still_flying_at_the_episode_end_are_terminated_with_it():
         last = t == cfg.max_steps
         assert res.terminated.tolist() == [[t >= 5, last, last]] * 2, t
         assert res.truncated.tolist() == [[False] * 3] * 2
+
+
+def test_compile_apart_hands_its_child_what_builds_the_same_env(monkeypatch, tmp_path):
+    """The child's call (its JSON arguments, as they travel) builds an env of these settings
+    and steps it; its name tells the settings apart that compile other kernels."""
+    calls = []
+    monkeypatch.setattr(
+        "stigmarl._jitcache.compile_apart", lambda *call: calls.append(call) or True
+    )
+    cfg = preset("smoke").replace(failure_rate=0.01)
+    for state in (False, True):
+        assert vector_env(cfg, 3, "patch", comm="local", dropout=0.4).compile_apart(state=state)
+    names = [name for name, _, _ in calls]
+    assert names == ["vector-patch-local-threads1-state0", "vector-patch-local-threads1-state1"]
+    _, target, args = calls[1]
+    assert target == "stigmarl.vector:compile_kernels"
+    args = json.loads(json.dumps(args))
+    assert EnvConfig.from_dict(args["config"]) == cfg
+    assert (args["features"], args["comm"], args["dropout"]) == ("patch", "local", 0.4)
+    module, function = target.split(":")
+    made = []
+    monkeypatch.setattr(VectorEnv, "state", lambda env: made.append(env) or None)
+    getattr(importlib.import_module(module), function)(**args)
+    assert made[0].config == cfg and made[0].features == "patch"
+    assert made[0].comm == Comm("local", 0.4) and made[0].t == 1  # reset, one step, state
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize(
+    ("method", "state"),
+    [
+        ("ippo", False),
+        ("mappo", True),
+        ("mappo_patch", True),
+        ("iql", False),
+        ("qmix", True),
+        ("vdn", False),
+    ],
+)
+def test_each_learner_compiles_its_envs_kernels_apart_before_its_first_reset(
+    monkeypatch, tmp_path, method, state
+):
+    pytest.importorskip("torch")
+    from stigmarl.methods import get_method
+
+    seen = []
+
+    def compile_apart(env, state=False):
+        seen.append((state, env._ctxs is None))
+        raise _Stop
+
+    monkeypatch.setattr(VectorEnv, "compile_apart", compile_apart)
+    learner = get_method(method).learner_module()
+    with pytest.raises(_Stop):
+        learner.train(method, 0, preset("smoke"), learner.Config(), tmp_path / "run")
+    assert seen == [(state, True)]

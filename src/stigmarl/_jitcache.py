@@ -22,6 +22,7 @@ import os
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 _NUMBA_IMPORT = re.compile(rb"^(?:from[ \t]+numba[ \t.]|import[ \t]+numba\b)", re.MULTILINE)
 _FROM_IMPORT = re.compile(
@@ -161,3 +162,96 @@ def note_compiling() -> None:
 
     event.register("numba:compile", Note())
     _LISTENING = True
+
+
+APART_CODE = (
+    "import json, sys; sys.path[:0] = json.loads(sys.argv[1]); "
+    "from stigmarl._jitcache import _apart_child; _apart_child()"
+)
+"""What :func:`compile_apart`'s child runs (``python -c``): the caller's ``sys.path`` first."""
+
+
+def compile_apart(name: str, target: str, args: dict[str, Any]) -> bool:
+    """Run ``target(**args)`` in a child interpreter, unless one has run it to the end before
+    on this kernel cache, numba and CPU; True when a child ran it and exited 0.
+
+    ``target`` (``"module:function"``) calls the kernels a long run is about to use, so that
+    numba compiles them into the cache (or, on a warm cache, only loads them) in the child;
+    the caller then loads them from the cache. numba keeps what it compiled in the process
+    that compiled it: MAPPO on ``patch`` (paper preset, 2 worlds, 40 k agent-steps, each run
+    on a fresh cache, one after the other; 2026-12-25, AVX2 host) peaked at 1,432,836 KiB
+    compiling the vector env's kernels itself and at 892,172 KiB with them compiled in a
+    child (its own ``VmHWM``; 245 and 175 s, the same team return), which hands that memory
+    back when it exits; on a warm cache the same run peaks at about 840,000 KiB.
+
+    A child that ran to the end leaves a record, ``<cache folder>/compiled-apart/<name>-<key
+    of numba's version and the CPU>``: on a warm cache no child starts (one would cost about
+    2.6 s of imports here). Nothing is done when the cache folder is not known
+    (``configure`` left numba's default: the child's work might not be cached) or the JIT is
+    off. A child that fails changes nothing: the caller compiles the kernels itself, as
+    before, and meets any error there.
+    The child's stderr is the caller's (a terminal gets :func:`note_compiling`'s line).
+    """
+    import numba
+
+    folder = numba.config.CACHE_DIR
+    if not folder or numba.config.DISABLE_JIT:
+        return False
+    record = Path(folder) / "compiled-apart" / f"{name}-{_machine_key()}"
+    if record.is_file():
+        return False
+    import json
+    import subprocess
+
+    spec = json.dumps({"target": target, "args": args})
+    proc = subprocess.run(
+        [sys.executable, "-c", APART_CODE, json.dumps(sys.path)],
+        input=spec.encode(),
+        stdout=subprocess.DEVNULL,
+        check=False,
+    )
+    if proc.returncode != 0:
+        return False
+    from stigmarl.io import atomic_write_bytes
+
+    try:
+        atomic_write_bytes(record, spec.encode())
+    except OSError:
+        pass  # (a read-only cache: the next run starts a child again)
+    return True
+
+
+def _machine_key() -> str:
+    """12 hex digits naming what numba's cache index keys its entries by beyond the source:
+    numba's version and this CPU (name and features, or numba's ``NUMBA_CPU_NAME`` /
+    ``NUMBA_CPU_FEATURES`` overrides)."""
+    import numba
+    from llvmlite import binding
+
+    parts = (
+        numba.__version__,
+        binding.get_host_cpu_name(),
+        binding.get_host_cpu_features().flatten(),
+        numba.config.CPU_NAME or "",
+        numba.config.CPU_FEATURES or "",
+    )
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:12]
+
+
+def _apart_child() -> None:
+    """:data:`APART_CODE`'s body: the job from stdin; exit 1 on any failure, quietly (the
+    caller then compiles itself and reports what goes wrong there)."""
+    try:
+        from stigmarl._child import die_with_parent
+
+        die_with_parent()
+        import json
+        from importlib import import_module
+
+        job = json.loads(sys.stdin.read())
+        module, function = job["target"].split(":")
+        note_compiling()
+        getattr(import_module(module), function)(**job["args"])
+    except BaseException:  # noqa: BLE001 - interrupted or failed: the caller goes on
+        sys.stderr.flush()
+        os._exit(1)
