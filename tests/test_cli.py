@@ -188,6 +188,7 @@ def test_console_script_argparse_error_exit_2():
     assert proc.returncode == 0 and json.loads(proc.stdout)["method"] == "random"
 
 
+@pytest.mark.slow
 def test_a_deep_train_does_not_import_the_tabular_episode_loop(tmp_path):
     """Importing ``stigmarl.training`` compiles the episode loop (on a cold cache minutes and
     some hundred MB a deep training process would keep); ``train --method ippo`` needs none

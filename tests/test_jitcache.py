@@ -173,6 +173,7 @@ def touch(path: str, fail: bool = False) -> None:
 TOUCH = "tests.test_jitcache:touch"
 
 
+@pytest.mark.slow
 def test_compile_apart_runs_once_in_a_child(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
@@ -202,6 +203,7 @@ def test_compile_apart_without_a_cache_starts_no_child(
     assert not ran.exists()
 
 
+@pytest.mark.slow
 def test_a_failing_child_leaves_no_record_and_no_output(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:
@@ -212,3 +214,41 @@ def test_a_failing_child_leaves_no_record_and_no_output(
     assert not (tmp_path / "cache" / "compiled-apart").exists()
     assert not _jitcache.compile_apart("probe", "tests.test_jitcache:no_such_target", {})
     assert capfd.readouterr() == ("", "")  # (the caller compiles and reports itself)
+
+
+PROBE = """from numba import njit
+
+
+@njit(cache=True)
+def plus_one(x):
+    return x + 1
+
+
+def run():
+    plus_one(1)
+"""
+
+
+@pytest.mark.slow
+def test_after_compile_apart_the_caller_loads_the_kernel_and_compiles_nothing(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The child compiles into the caller's cache folder (set here in-process, as a script
+    may), so the caller's first call is a cache load, not a compile."""
+    from numba.core import event
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path / "cache"))
+    (tmp_path / "apart_probe.py").write_text(PROBE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert _jitcache.compile_apart("probe", "apart_probe:run", {})
+    import apart_probe
+
+    with event.install_recorder("numba:compile") as compiled:
+        assert apart_probe.plus_one(1) == 2
+    ours = [
+        e
+        for e in compiled.buffer
+        if e[1].data["dispatcher"].py_func is apart_probe.plus_one.py_func
+    ]
+    assert ours == []
+    assert apart_probe.plus_one.stats.cache_hits

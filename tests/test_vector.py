@@ -519,3 +519,19 @@ def test_each_learner_compiles_its_envs_kernels_apart_before_its_first_reset(
     with pytest.raises(_Stop):
         learner.train(method, 0, preset("smoke"), learner.Config(), tmp_path / "run")
     assert seen == [(state, True)]
+
+
+def test_a_resume_of_a_finished_run_compiles_nothing(monkeypatch, tmp_path):
+    pytest.importorskip("torch")
+    from stigmarl.deep import ippo
+
+    smoke = preset("smoke")
+    tc = ippo.Config(total_steps=1)  # (one iteration)
+    ippo.train("ippo", 0, smoke, tc, tmp_path / "run")
+
+    def compile_apart(env, state=False):
+        raise _Stop
+
+    monkeypatch.setattr(VectorEnv, "compile_apart", compile_apart)
+    res = ippo.train("ippo", 0, smoke, tc, tmp_path / "run", resume=True)
+    assert res.resumed_from == res.iterations == 1

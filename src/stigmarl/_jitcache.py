@@ -166,14 +166,16 @@ def note_compiling() -> None:
 
 APART_CODE = (
     "import json, sys; sys.path[:0] = json.loads(sys.argv[1]); "
-    "from stigmarl._jitcache import _apart_child; _apart_child()"
+    "from stigmarl._jitcache import _apart_child; _apart_child(int(sys.argv[2]))"
 )
-"""What :func:`compile_apart`'s child runs (``python -c``): the caller's ``sys.path`` first."""
+"""What :func:`compile_apart`'s child runs (``python -c``): the caller's ``sys.path`` first,
+then the job from stdin; the caller's process id in ``argv``."""
 
 
 def compile_apart(name: str, target: str, args: dict[str, Any]) -> bool:
     """Run ``target(**args)`` in a child interpreter, unless one has run it to the end before
-    on this kernel cache, numba and CPU; True when a child ran it and exited 0.
+    for this kernel cache, checkout, Python, numba and CPU; True when a child ran it and
+    exited 0.
 
     ``target`` (``"module:function"``) calls the kernels a long run is about to use, so that
     numba compiles them into the cache (or, on a warm cache, only loads them) in the child;
@@ -184,32 +186,39 @@ def compile_apart(name: str, target: str, args: dict[str, Any]) -> bool:
     child (its own ``VmHWM``; 245 and 175 s, the same team return), which hands that memory
     back when it exits; on a warm cache the same run peaks at about 840,000 KiB.
 
-    A child that ran to the end leaves a record, ``<cache folder>/compiled-apart/<name>-<key
-    of numba's version and the CPU>``: on a warm cache no child starts (one would cost about
-    2.6 s of imports here). Nothing is done when the cache folder is not known
-    (``configure`` left numba's default: the child's work might not be cached) or the JIT is
-    off. A child that fails changes nothing: the caller compiles the kernels itself, as
-    before, and meets any error there.
-    The child's stderr is the caller's (a terminal gets :func:`note_compiling`'s line).
+    The child gets the caller's cache folder (``NUMBA_CACHE_DIR``), ``sys.path`` and stderr
+    (a terminal gets :func:`note_compiling`'s line), and dies with the caller. A child that
+    ran to the end leaves a record, ``<cache folder>/compiled-apart/<name>-<key>``, the key
+    naming what numba's cache entries depend on beyond the source (:func:`_machine_key`): on
+    a warm cache no child starts (one would cost about 2.6 s of imports here). Nothing is
+    done when the cache folder is not known (``configure`` left numba's default: the child's
+    work might not be cached) or the JIT is off. A child that fails, or cannot start,
+    changes nothing: the caller compiles the kernels itself, as before, and meets any error
+    there.
     """
     import numba
 
     folder = numba.config.CACHE_DIR
     if not folder or numba.config.DISABLE_JIT:
         return False
-    record = Path(folder) / "compiled-apart" / f"{name}-{_machine_key()}"
-    if record.is_file():
-        return False
     import json
     import subprocess
 
-    spec = json.dumps({"target": target, "args": args})
-    proc = subprocess.run(
-        [sys.executable, "-c", APART_CODE, json.dumps(sys.path)],
-        input=spec.encode(),
-        stdout=subprocess.DEVNULL,
-        check=False,
-    )
+    try:
+        record = Path(folder) / "compiled-apart" / f"{name}-{_machine_key()}"
+        if record.is_file():
+            return False
+        path = json.dumps([p for p in sys.path if isinstance(p, str)])
+        spec = json.dumps({"target": target, "args": args})
+        proc = subprocess.run(
+            [sys.executable, "-c", APART_CODE, path, str(os.getpid())],
+            input=spec.encode(),
+            stdout=subprocess.DEVNULL,
+            env={**os.environ, "NUMBA_CACHE_DIR": folder},
+            check=False,
+        )
+    except (OSError, RuntimeError, ValueError):  # (no interpreter to start, an odd host)
+        return False
     if proc.returncode != 0:
         return False
     from stigmarl.io import atomic_write_bytes
@@ -222,29 +231,30 @@ def compile_apart(name: str, target: str, args: dict[str, Any]) -> bool:
 
 
 def _machine_key() -> str:
-    """12 hex digits naming what numba's cache index keys its entries by beyond the source:
-    numba's version and this CPU (name and features, or numba's ``NUMBA_CPU_NAME`` /
-    ``NUMBA_CPU_FEATURES`` overrides)."""
+    """12 hex digits naming what numba files its cache entries by beyond the source and the
+    cache folder: this package's folder (an entry is filed under its source's path), the
+    Python (``cache_tag``), numba's version and numba's own target key (triple, CPU name and
+    the features it compiles for, with ``NUMBA_CPU_NAME`` / ``NUMBA_CPU_FEATURES`` /
+    ``NUMBA_ENABLE_AVX`` applied)."""
     import numba
-    from llvmlite import binding
+    from numba.core.registry import cpu_target
 
     parts = (
+        str(Path(__file__).resolve().parent),
+        sys.implementation.cache_tag or "",
         numba.__version__,
-        binding.get_host_cpu_name(),
-        binding.get_host_cpu_features().flatten(),
-        numba.config.CPU_NAME or "",
-        numba.config.CPU_FEATURES or "",
+        *cpu_target.target_context.codegen().magic_tuple(),
     )
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:12]
 
 
-def _apart_child() -> None:
+def _apart_child(parent: int) -> None:
     """:data:`APART_CODE`'s body: the job from stdin; exit 1 on any failure, quietly (the
     caller then compiles itself and reports what goes wrong there)."""
     try:
         from stigmarl._child import die_with_parent
 
-        die_with_parent()
+        die_with_parent(parent)
         import json
         from importlib import import_module
 

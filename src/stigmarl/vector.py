@@ -311,7 +311,7 @@ class VectorEnv:
         ``state``) in a child process, when this kernel cache has not had them compiled so
         before; True when a child did. Call it before the first ``reset``: a long run then
         loads them from the cache and does not keep the compiler's memory (MAPPO on ``patch``
-        peaked at 1.43 GB compiling them itself, 0.89 GB with them compiled apart:
+        peaked at 1.47 GB compiling them itself, 0.91 GB with them compiled apart:
         :func:`stigmarl._jitcache.compile_apart`). The deep learners' training loops do."""
         from stigmarl._jitcache import compile_apart
 

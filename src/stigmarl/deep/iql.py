@@ -380,7 +380,8 @@ def train(
         )
         ids = torch.arange(N).repeat(B)  # (M,) drone id of each row
         drone_ids = ids.numpy()
-        envs.compile_apart()  # (a cold cache: the compiler's memory apart)
+        if start < iterations:  # (a cold cache: the compiler's memory apart)
+            envs.compile_apart()
         for it in range(start, iterations):
             # --- one episode of every world, an update every train_frequency steps
             env_seed = int(stream(seed, "deep_env", it).integers(0, 2**62))

@@ -576,7 +576,8 @@ def train_learner(
         val_buf = torch.zeros((T, B * N))
         rew_buf = torch.zeros((T, B * N))
         done_buf = torch.zeros((T, B * N))
-        envs.compile_apart(state=net.uses_state)  # (a cold cache: the compiler's memory apart)
+        if start < iterations:  # (a cold cache: the compiler's memory apart)
+            envs.compile_apart(state=net.uses_state)
         for it in range(start, iterations):
             lr = tc.learning_rate * (1.0 - it / iterations if tc.anneal_lr else 1.0)
             optimizer.param_groups[0]["lr"] = lr

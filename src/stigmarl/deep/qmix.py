@@ -464,7 +464,8 @@ def train_factorised(
             check=check_replay_count,
             adam_from=iql.first_update_iteration(tc, T, M),
         )
-        envs.compile_apart(state=uses_state)  # (a cold cache: the compiler's memory apart)
+        if start < iterations:  # (a cold cache: the compiler's memory apart)
+            envs.compile_apart(state=uses_state)
         for it in range(start, iterations):
             # --- one episode of every world, an update every train_frequency steps
             env_seed = int(stream(seed, "deep_env", it).integers(0, 2**62))

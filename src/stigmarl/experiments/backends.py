@@ -8,6 +8,7 @@ of ``workers`` that may be in flight. Scheduling, caching and resume are in
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,10 @@ class LocalBackend:
         self.workers = workers
         self._task = task
         self._pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context(method), initializer=die_with_parent
+            max_workers=workers,
+            mp_context=mp.get_context(method),
+            initializer=die_with_parent,
+            initargs=(os.getpid(),),
         )
 
     def submit(self, spec, key, jobs_dir):

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -42,7 +43,7 @@ _ROW_SKIPPED = ("decide", "after", "memory")  # (a deep row has no kernels nor m
 
 CHILD_CODE = (
     "import json, sys; sys.path[:0] = json.loads(sys.argv[1]); "
-    "from stigmarl.experiments.deep_job import main; main(sys.argv[2])"
+    "from stigmarl.experiments.deep_job import main; main(sys.argv[2], int(sys.argv[3]))"
 )
 """What the child runs (``python -c``): the worker's ``sys.path`` first, then :func:`main`
 (a module the package imports, so not run with ``-m``)."""
@@ -65,7 +66,7 @@ def in_child(row: Method) -> bool:
 
 def _child(job: dict[str, Any], result: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-c", CHILD_CODE, json.dumps(sys.path), str(result)],
+        [sys.executable, "-c", CHILD_CODE, json.dumps(sys.path), str(result), str(os.getpid())],
         input=json.dumps(job).encode(),
         stdout=2,  # (to stderr: the result is in the file, and the worker's stdout is the run's)
         check=False,
@@ -147,12 +148,12 @@ def train_here(
     learner.train(row.name, seed, env, config, out, resume=resume, force=True)
 
 
-def main(result: str) -> None:
+def main(result: str, parent: int) -> None:
     """The child (:data:`CHILD_CODE`): one job from stdin; on failure its error and traceback
     as JSON in the file ``result`` and exit code 1."""
     from stigmarl._child import die_with_parent
 
-    die_with_parent()
+    die_with_parent(parent)
     try:
         _run(json.loads(sys.stdin.read()))
     except Exception as exc:  # noqa: BLE001 - handed to the worker, which records it
