@@ -192,19 +192,21 @@ def test_console_script_argparse_error_exit_2():
 def test_a_deep_train_does_not_import_the_tabular_episode_loop(tmp_path):
     """Importing ``stigmarl.training`` compiles the episode loop (on a cold cache minutes and
     some hundred MB a deep training process would keep); ``train --method ippo`` needs none
-    of it."""
+    of it, nor any method's decision kernel (60 MB)."""
     pytest.importorskip("torch")
     code = (
         "import sys; from stigmarl.cli import main; "
         "code = main(sys.argv[1:]); "
-        "print(code, [m for m in ('stigmarl.rollout', 'stigmarl.training') if m in sys.modules])"
+        "from stigmarl.policies import kernels as k; "
+        "print(code, [m for m in ('stigmarl.rollout', 'stigmarl.training') if m in sys.modules], "
+        "[n for n in dir(k) if getattr(getattr(k, n), 'overloads', None)])"
     )
     out = tmp_path / "run"
     flags = ["train", "--method", "ippo", "--preset", "smoke", "--steps", "1", "--out", str(out)]
     proc = subprocess.run(
         [sys.executable, "-c", code, *flags], capture_output=True, text=True, check=False
     )
-    assert proc.stdout.splitlines()[-1] == "0 []", proc.stderr
+    assert proc.stdout.splitlines()[-1] == "0 [] []", proc.stderr
     assert (out / "manifest.json").is_file()
 
 

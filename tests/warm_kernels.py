@@ -28,11 +28,14 @@ import numpy as np
 
 
 def _engine() -> None:
-    """The method-agnostic episode loop (compiled at import, with the methods' kernels), then
-    the engine's reset and step and the global state, through the PettingZoo env on the
-    smoke world (the types the tests use)."""
+    """The method-agnostic episode loop (compiled at import) and every registered method's
+    kernels (compiled at their first use), then the engine's reset and step and the global
+    state, through the PettingZoo env on the smoke world (the types the tests use)."""
     import stigmarl
     import stigmarl.rollout  # noqa: F401 - importing it compiles it
+    from stigmarl.methods import compile_kernels
+
+    compile_kernels()
 
     env = stigmarl.parallel_env("smoke", comm="local", dropout=0.4)
     env.reset(seed=0)

@@ -34,7 +34,7 @@ from stigmarl.policies.kernels import (
     random_decide,
     stigmergy_decide,
 )
-from stigmarl.policies.memory import Memory, new_memory
+from stigmarl.policies.memory import Memory, compiled, new_memory
 from stigmarl.sim.maps import World
 from stigmarl.sim.params import FEATURE_SETS, KNOW_SHARED, KernelParams
 
@@ -42,6 +42,7 @@ __all__ = [
     "KINDS",
     "Method",
     "check_q_tables",
+    "compile_kernels",
     "deep_methods",
     "get_method",
     "learned_methods",
@@ -249,6 +250,17 @@ def learned_methods() -> tuple[str, ...]:
 def deep_methods() -> tuple[str, ...]:
     """The registered deep methods (torch learners)."""
     return tuple(m.name for m in _REGISTRY.values() if m.deep)
+
+
+def compile_kernels() -> None:
+    """Compile (or load from the disk cache) every registered method's kernels, which are
+    otherwise compiled at their first use (:func:`~stigmarl.policies.memory.compiled`): a
+    process that forks workers to run methods does this first, so that every worker starts
+    with them loaded."""
+    for m in _REGISTRY.values():
+        for kernel in (m.decide, m.after):
+            if kernel is not None:
+                compiled(kernel)
 
 
 def _q_method(name: str, label: str, colour: str, description: str) -> Method:

@@ -1,5 +1,5 @@
-"""The method kernels' decorators (``stigmarl.policies.memory``): a kernel file cached under
-one module name loads under another."""
+"""The method kernels' decorators (``stigmarl.policies.memory``): compiled at their first use,
+for their signature only; a kernel file cached under one module name loads under another."""
 
 from __future__ import annotations
 
@@ -7,6 +7,15 @@ import os
 import subprocess
 import sys
 import textwrap
+
+from stigmarl.policies.memory import (
+    AFTER_SIGNATURE,
+    DECIDE_SIGNATURE,
+    compiled,
+    decision_kernel,
+    hook_kernel,
+    kernel_addresses,
+)
 
 KERNEL = textwrap.dedent(
     """
@@ -35,6 +44,9 @@ LOAD = textwrap.dedent(
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
+    from stigmarl.policies.memory import compiled
+    print(len(module.decide.signatures), len(module.after.signatures), end=" ")
+    compiled(module.decide), compiled(module.after)
     print(len(module.decide.signatures), len(module.after.signatures), end=" ")
     print(sum(module.decide.stats.cache_hits.values()), sum(module.after.stats.cache_hits.values()))
     """
@@ -59,5 +71,48 @@ def test_a_kernel_file_cached_as_one_module_loads_as_another(tmp_path):
         )
         assert done.returncode == 0, done.stderr[-2000:]
         hits.append(done.stdout.strip())
-    # compiled, loaded; compiled again over the entry of ``first``, loaded (each kernel)
-    assert hits == ["1 1 0 0", "1 1 1 1", "1 1 0 0", "1 1 1 1"]
+    # nothing at import; then compiled, loaded; compiled again over the entry of ``first``,
+    # loaded (each kernel)
+    assert hits == ["0 0 1 1 0 0", "0 0 1 1 1 1", "0 0 1 1 0 0", "0 0 1 1 1 1"]
+
+
+@decision_kernel
+def _hover_all(ctx, actions):
+    for i in range(actions.shape[0]):
+        actions[i] = 4
+
+
+@hook_kernel
+def _nothing(ctx, actions, t):
+    pass
+
+
+def test_a_kernel_compiles_at_its_first_use_for_its_signature_only():
+    import numpy as np
+    import pytest
+
+    assert _hover_all.signatures == [] and _nothing.signatures == []  # (nothing at import)
+    addresses = kernel_addresses(_hover_all, _nothing)
+    assert _hover_all.signatures == [DECIDE_SIGNATURE.args]
+    assert _nothing.signatures == [AFTER_SIGNATURE.args]
+    assert addresses.shape == (4,) and np.all(addresses != 0)
+    assert compiled(_hover_all) is _hover_all and _hover_all.signatures == [DECIDE_SIGNATURE.args]
+    with pytest.raises(TypeError):  # (no other signature: as njit with one)
+        _hover_all(1, 2)
+
+
+def test_the_registry_kernels_compile_when_used_or_asked():
+    import subprocess as sp
+
+    code = (
+        "import stigmarl.methods as m; "
+        "from stigmarl.policies import kernels as k; "
+        "ready = lambda: ' '.join(n for n in dir(k) if getattr(getattr(k, n), 'overloads', 0)); "
+        "print(ready()); m.compile_kernels(); print(ready())"
+    )
+    done = sp.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    before, after = done.stdout.split("\n")[:2]
+    assert before == ""  # importing the registry compiles none of them
+    kernels = "frontier_after frontier_decide q_after q_decide random_decide stigmergy_decide"
+    assert set(kernels.split()) <= set(after.split())

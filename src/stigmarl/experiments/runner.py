@@ -63,7 +63,7 @@ from stigmarl.io import (
     save_npz,
     sha256_file,
 )
-from stigmarl.methods import get_method
+from stigmarl.methods import compile_kernels, get_method
 from stigmarl.sim.comm import Comm
 from stigmarl.training import TrainConfig, load_model, train
 
@@ -595,6 +595,8 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
     if options.progress is not None:
         options.progress(reused, len(jobs), "cached jobs")
     if todo:
+        if options.backend != "ray":
+            compile_kernels()  # (before the workers fork: each starts with them loaded)
         be = (
             RayBackend(options.workers, options.ray_address, execute)
             if options.backend == "ray"

@@ -51,6 +51,7 @@ __all__ = [
     "Context",
     "Memory",
     "after_at",
+    "compiled",
     "decide_at",
     "decision_kernel",
     "hook_kernel",
@@ -149,28 +150,52 @@ AFTER_SIGNATURE = types.void(CONTEXT_TYPE, _ACTIONS, types.int64)
 
 
 def decision_kernel(fn: Callable) -> Callable:
-    """Compile ``fn(ctx, actions)`` as a decision kernel (cached on disk, :func:`_cached`)."""
-    return _cached(fn, DECIDE_SIGNATURE)
+    """Make ``fn(ctx, actions)`` a decision kernel, compiled at its first use
+    (:func:`compiled`)."""
+    return _kernel(fn, DECIDE_SIGNATURE)
 
 
 def hook_kernel(fn: Callable) -> Callable:
-    """Compile ``fn(ctx, actions, t)`` as an after-step hook (cached on disk, :func:`_cached`)."""
-    return _cached(fn, AFTER_SIGNATURE)
+    """Make ``fn(ctx, actions, t)`` an after-step hook, compiled at its first use
+    (:func:`compiled`)."""
+    return _kernel(fn, AFTER_SIGNATURE)
 
 
-def _cached(fn: Callable, signature: types.Signature) -> Callable:
-    """``njit(signature, cache=True)(fn)``, compiled afresh over the cache entries of its file
-    when numba cannot load them. numba keys a cached kernel by its file and name, not its
-    module, and rebuilds an entry by importing the module it was saved from: a file that ran
-    under another module name first (loaded by ``importlib`` under a name of its own, as the
-    tests load the examples, then run as a script) raised that name's ``ImportError``, for
-    the kernel and for each cached ``njit`` helper it calls from its file (defined above it)."""
+def _kernel(fn: Callable, signature: types.Signature) -> Callable:
+    """``njit(cache=True)(fn)`` that :func:`compiled` compiles for ``signature``."""
+    kernel = njit(cache=True)(fn)  # (lazy: nothing is compiled or loaded yet)
+    kernel.kernel_signature = signature
+    return kernel
+
+
+def compiled(kernel: Callable) -> Callable:
+    """``kernel`` ready to be called or to have its address taken: a kernel of
+    :func:`decision_kernel` or :func:`hook_kernel` is compiled for its signature (or loaded
+    from the disk cache) the first time, and takes no other signature after; any other
+    kernel is returned as it is.
+
+    The kernels are compiled at their first use rather than at import, so that a process
+    that runs none of them compiles and loads none: the registry (:mod:`stigmarl.methods`)
+    names every built-in method's kernels, and a deep training imports it for its own row.
+    MAPPO on ``patch`` (paper preset, 40 k agent-steps) on a fresh cache then peaked at
+    815,508 against 906,092 KiB and took 2 min 47 s against 4 min 35 s; importing torch and
+    a learner takes 2.8-3.0 against 3.8-4.2 s on a warm cache (same host, one after the
+    other; the warm peaks 829,676 and 826,628 KiB).
+
+    When numba cannot load a cache entry, the kernel is compiled afresh over the entries of
+    its file. numba keys a cached kernel by its file and name, not its module, and rebuilds an
+    entry by importing the module it was saved from: a file that ran under another module
+    name first (loaded by ``importlib`` under a name of its own, as the tests load the
+    examples, then run as a script) raised that name's ``ImportError``, for the kernel and
+    for each cached ``njit`` helper it calls from its file (defined above it)."""
+    signature = getattr(kernel, "kernel_signature", None)
+    if signature is None or kernel.overloads:
+        return kernel
     try:
-        return njit(signature, cache=True)(fn)
+        kernel.compile(signature)
     except ImportError:
-        kernel = njit(cache=True)(fn)  # (lazy: nothing is compiled or loaded yet)
-        source = fn.__code__.co_filename
-        for f in [kernel, *fn.__globals__.values()]:  # (not those compiled or loaded since)
+        source = kernel.py_func.__code__.co_filename
+        for f in [kernel, *kernel.py_func.__globals__.values()]:  # (not those loaded since)
             if (
                 isinstance(f, Dispatcher)
                 and not f.overloads
@@ -178,8 +203,8 @@ def _cached(fn: Callable, signature: types.Signature) -> Callable:
             ):
                 f._cache.flush()  # numba's Cache.flush: that function's entries, no other's
         kernel.compile(signature)  # (and saved again, under this module)
-        kernel.disable_compile()  # (as njit with a signature: no other signature)
-        return kernel
+    kernel.disable_compile()  # (as njit with a signature: no other signature)
+    return kernel
 
 
 def _function_at(signature: types.Signature) -> Callable:
@@ -225,6 +250,7 @@ def kernel_addresses(decide: Callable, after: Callable) -> np.ndarray:
     if hit is None or hit[0] is not decide or hit[1] is not after:
         addresses = []
         for kernel, signature in ((decide, DECIDE_SIGNATURE), (after, AFTER_SIGNATURE)):
+            compiled(kernel)
             if not hasattr(kernel, "signatures") or signature.args not in kernel.signatures:
                 raise ValueError(
                     f"kernel: {getattr(kernel, '__name__', kernel)!r} is not compiled "
