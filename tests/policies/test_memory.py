@@ -116,3 +116,28 @@ def test_the_registry_kernels_compile_when_used_or_asked():
     assert before == ""  # importing the registry compiles none of them
     kernels = "frontier_after frontier_decide q_after q_decide random_decide stigmergy_decide"
     assert set(kernels.split()) <= set(after.split())
+
+
+@decision_kernel
+def _hover_too(ctx, actions):
+    for i in range(actions.shape[0]):
+        actions[i] = 4
+
+
+def test_two_threads_compiling_one_kernel_both_get_it():
+    import threading
+
+    errors = []
+
+    def use():
+        try:
+            compiled(_hover_too)
+        except Exception as e:  # noqa: BLE001 - the test reports whatever a thread met
+            errors.append(e)
+
+    threads = [threading.Thread(target=use) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and _hover_too.signatures == [DECIDE_SIGNATURE.args]

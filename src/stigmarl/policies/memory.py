@@ -29,6 +29,7 @@ reference-count update per array in it, which measured up to 1.4 us per call her
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -189,14 +190,25 @@ def compiled(kernel: Callable) -> Callable:
     examples, then run as a script) raised that name's ``ImportError``, for the kernel and
     for each cached ``njit`` helper it calls from its file (defined above it)."""
     signature = getattr(kernel, "kernel_signature", None)
-    if signature is None or kernel.overloads:
+    if signature is None or signature.args in kernel.signatures:
         return kernel
+    with _COMPILING:  # (one thread compiles; the others find it compiled)
+        if signature.args not in kernel.signatures:
+            _compile(kernel, signature)
+    return kernel
+
+
+_COMPILING = threading.Lock()
+
+
+def _compile(kernel: Callable, signature: types.Signature) -> None:
+    """:func:`compiled`'s compile of a kernel that does not have ``signature`` yet."""
     try:
         kernel.compile(signature)
     except ImportError:
         source = kernel.py_func.__code__.co_filename
         for f in [kernel, *kernel.py_func.__globals__.values()]:  # (not those loaded since)
-            if (
+            if f is kernel or (
                 isinstance(f, Dispatcher)
                 and not f.overloads
                 and f.py_func.__code__.co_filename == source
@@ -204,7 +216,6 @@ def compiled(kernel: Callable) -> Callable:
                 f._cache.flush()  # numba's Cache.flush: that function's entries, no other's
         kernel.compile(signature)  # (and saved again, under this module)
     kernel.disable_compile()  # (as njit with a signature: no other signature)
-    return kernel
 
 
 def _function_at(signature: types.Signature) -> Callable:
