@@ -78,7 +78,8 @@ def test_rollout_values_are_the_per_step_values(learner):
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
     x_buf = torch.zeros((T, B * N, len(high) + N))
-    state_buf = torch.zeros((T, B, *env.state_space.shape[1:])) if net.uses_state else None
+    shape = env.state_space.shape[1:]
+    state_buf = ppo.StateBuffer(T, B, shape, N) if net.uses_state else None
     per_step = torch.zeros((T, B * N))
     with torch.no_grad():
         for t in range(T):  # (smoke episodes are shorter: the worlds reset themselves)
@@ -86,13 +87,46 @@ def test_rollout_values_are_the_per_step_values(learner):
             if state_buf is None:
                 per_step[t] = net.value(x_buf[t], None, None)
             else:
-                state_buf[t] = torch.from_numpy(env.state())
-                per_step[t] = net.value(x_buf[t], state_buf[t], worlds)
+                states = env.state()
+                state_buf.put(t, states)
+                per_step[t] = net.value(x_buf[t], torch.from_numpy(states), worlds)
             obs = env.step(rng.integers(0, 5, (B, N))).obs
         batched = torch.full((T, B * N), float("nan"))
         rollout_values(net, x_buf, state_buf, worlds, out=batched)
     assert torch.allclose(batched, per_step, rtol=0, atol=1e-5)  # (batched kernels' rounding)
     assert len(set(batched[-1].tolist())) == B * N  # one value per drone, the last step too
+
+
+def test_the_state_buffer_gives_back_the_states_bit_for_bit_in_less_memory():
+    from stigmarl.env import STATE_CHANNELS
+    from stigmarl.vector import vector_env
+
+    config = preset("smoke")
+    B, N, T = 2, config.n_drones, 30
+    env = vector_env(config, B, "hybrid", seed=0)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    buf = ppo.StateBuffer(T, B, env.state_space.shape[1:], N)
+    written = []
+    for t in range(T):
+        written.append(env.state())
+        buf.put(t, written[-1])
+        env.step(rng.integers(0, 5, (B, N)))
+    want = torch.from_numpy(np.stack(written).reshape(T * B, *env.state_space.shape[1:]))
+    assert want[:, STATE_CHANNELS.index("drones")].max() > 1  # (counts, not only masks)
+    rows = torch.tensor([7, 0, 59, 7, 31])
+    got = buf[rows]
+    assert got.dtype == torch.float32 and torch.equal(
+        got.view(torch.int32), want[rows].view(torch.int32)
+    )
+    nbytes = buf._floats.nbytes + buf._ints.nbytes
+    assert nbytes == T * B * config.height * config.width * (5 * 4 + 6)  # 6 channels a byte
+    # more drones than a byte counts: every channel float32, still exact
+    many = np.zeros((1, len(STATE_CHANNELS), 2, 2), dtype=np.float32)
+    many[0, STATE_CHANNELS.index("drones"), 0, 0] = 300.0
+    big = ppo.StateBuffer(1, 1, many.shape[1:], 300)
+    big.put(0, many)
+    assert torch.equal(big[torch.tensor([0])], torch.from_numpy(many))
 
 
 @pytest.mark.parametrize(

@@ -152,8 +152,9 @@ class CentralisedActorCritic(SharedActor):
         self, x: torch.Tensor, states: torch.Tensor, state_rows: torch.Tensor
     ) -> torch.Tensor:
         """``(M,)`` the values of the rows ``x (M, F + N)``, row ``m`` a drone of the world
-        in state ``states[state_rows[m]]`` (``states (S, 11, H, W)``). The conv net runs once
-        per distinct state of the rows, not once per drone."""
+        in state ``states[state_rows[m]]`` (``states`` a ``(S, 11, H, W)`` tensor or the
+        rollout's :class:`~stigmarl.deep.ppo.StateBuffer`). The conv net runs once per
+        distinct state of the rows, not once per drone."""
         distinct, row_of = torch.unique(state_rows, return_inverse=True)
         z = self.state_net(states[distinct].div_(self.state_high))  # (scaled in its copy)
         if self.input_net is not None:

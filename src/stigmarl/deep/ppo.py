@@ -53,6 +53,7 @@ __all__ = [
     "LOG_COLUMNS",
     "ROLLOUT_LIMIT",
     "STATE_BUFFER_LIMIT",
+    "StateBuffer",
     "check_fits",
     "check_rollout",
     "check_state_buffer",
@@ -321,8 +322,9 @@ class SharedActor(nn.Module):
     A learner's subclass sets ``actor`` (:func:`head` ``"policy"`` on :attr:`n_inputs`) and its
     critic, and defines ``value(x, states, state_rows) -> (M,)``: the values of the rows ``x
     (M, n_inputs)`` (actor inputs), where, when ``uses_state`` is True, row ``m`` is a drone
-    of the world whose global state is ``states[state_rows[m]]`` (``states (S, 11, H, W)``;
-    else both are None). Only :meth:`action_probs` is used once trained.
+    of the world whose global state is ``states[state_rows[m]]`` (``states`` a ``(S, 11, H,
+    W)`` tensor or a :class:`StateBuffer`; else both are None). Only :meth:`action_probs` is
+    used once trained.
 
     Attributes:
         obs_high: ``(F,) float32`` buffer, the observation space's upper bounds.
@@ -396,7 +398,8 @@ def manifest_fields(
 def check_state_buffer(config: EnvConfig, train_config: Config) -> None:
     """One-line :class:`ConfigError` unless the global states of a rollout of ``num_envs``
     worlds, which a critic on the state keeps for its update, fit
-    :data:`STATE_BUFFER_LIMIT`."""
+    :data:`STATE_BUFFER_LIMIT`, counted as ``float32`` (a :class:`StateBuffer` holds 6 of the
+    11 channels in a byte each: the count is the bound, and the defaults it fits stay)."""
     B = train_config.num_envs
     per_world = config.max_steps * len(STATE_CHANNELS) * config.height * config.width * 4
     if per_world > STATE_BUFFER_LIMIT:  # (no number of worlds helps)
@@ -425,9 +428,10 @@ def check_rollout(
 ) -> None:
     """One-line :class:`ConfigError` unless a rollout's samples fit :data:`ROLLOUT_LIMIT`:
     per agent-step the actor inputs twice (as collected, and the update's copy of the live
-    drones' ones) and eight numbers (action, log-probability, value, reward, done, alive,
-    advantage, return), some copied for the update too: ``8 (F + N) + 64`` bytes, and
-    :data:`PATCH_SAMPLE_BYTES` more on the ``patch`` window (``patch``)."""
+    drones' ones, made only once a drone has failed: the count is the bound) and eight
+    numbers (action, log-probability, value, reward, done, alive, advantage, return), some
+    copied for the update too: ``8 (F + N) + 64`` bytes, and :data:`PATCH_SAMPLE_BYTES`
+    more on the ``patch`` window (``patch``)."""
     T, N, B = config.max_steps, config.n_drones, train_config.num_envs
     per_world = T * N * (8 * (n_features + N) + 64 + (PATCH_SAMPLE_BYTES if patch else 0))
     if B * per_world <= ROLLOUT_LIMIT:
@@ -491,19 +495,58 @@ VALUE_CHUNK_STATES = 256
 computes in one call."""
 
 
+class StateBuffer:
+    """A rollout's global states ``(T, B, 11, H, W)``, kept for a critic on the state, with
+    the channels that hold small integers (``obstacle`` .. ``drones`` of
+    :data:`~stigmarl.env.STATE_CHANNELS`: masks and drone counts) as ``uint8`` and the others
+    as ``float32``. Reading states back (``buffer[rows]``) gives exactly the ``float32``
+    values written, so the critic sees the same bits as from one ``float32`` buffer, in 20.8
+    against 35.2 MB a world of the paper preset (500 steps of 40 x 40). With more than 255
+    drones a cell could count more than a byte holds: every channel is then ``float32``.
+    """
+
+    def __init__(self, steps: int, worlds: int, shape: tuple[int, ...], n_drones: int) -> None:
+        c, h, w = shape
+        lo, hi = STATE_CHANNELS.index("obstacle"), STATE_CHANNELS.index("drones") + 1
+        self._split = (lo, hi) if n_drones <= 255 and c == len(STATE_CHANNELS) else (c, c)
+        lo, hi = self._split
+        self.shape = shape
+        self._floats = torch.zeros((steps * worlds, c - (hi - lo), h, w))
+        self._ints = torch.zeros((steps * worlds, hi - lo, h, w), dtype=torch.uint8)
+        self._worlds = worlds
+
+    def put(self, t: int, states: np.ndarray) -> None:
+        """Store step ``t``'s states ``(B, 11, H, W) float32`` (world ``b`` at row ``t B + b``)."""
+        lo, hi = self._split
+        rows = slice(t * self._worlds, (t + 1) * self._worlds)
+        s = torch.from_numpy(states)
+        self._floats[rows, :lo] = s[:, :lo]
+        self._floats[rows, lo:] = s[:, hi:]
+        self._ints[rows] = s[:, lo:hi]  # (whole numbers of 0 .. 255: exact)
+
+    def __getitem__(self, rows: torch.Tensor) -> torch.Tensor:
+        """``(len(rows), 11, H, W) float32`` the states of the flat rows ``t B + b``."""
+        lo, hi = self._split
+        out = torch.empty((len(rows), *self.shape))
+        out[:, :lo] = self._floats[rows, :lo]
+        out[:, lo:hi] = self._ints[rows]
+        out[:, hi:] = self._floats[rows, lo:]
+        return out
+
+
 def rollout_values(
     net: SharedActor,
     x_buf: torch.Tensor,
-    state_buf: torch.Tensor | None,
+    states: StateBuffer | None,
     worlds: torch.Tensor,
     out: torch.Tensor,
 ) -> None:
     """``out (T, B*N)``: the critic's values of a rollout's inputs ``x_buf (T, B*N, F + N)``
-    (and, for a critic on the state, its global states ``state_buf (T, B, 11, H, W)``;
-    ``worlds (B*N,)`` the world of each row), computed after the rollout in chunks of
-    :data:`VALUE_CHUNK_STATES` world-steps rather than one call per step: the weights do not
-    change during a rollout and the actions never read a value, so the values are the same
-    ones (up to the last bits of batched kernels).
+    (and, for a critic on the state, its global states ``states``, row ``t B + b`` world
+    ``b``'s at step ``t``; ``worlds (B*N,)`` the world of each row), computed after the
+    rollout in chunks of :data:`VALUE_CHUNK_STATES` world-steps rather than one call per step:
+    the weights do not change during a rollout and the actions never read a value, so the
+    values are the same ones (up to the last bits of batched kernels).
 
     Measured against one call per step on the same rollout (MAPPO's critic, paper preset,
     2 worlds x 500 steps, one thread, same process, 6 interleaved rounds, median, busy host):
@@ -514,11 +557,10 @@ def rollout_values(
     for t0 in range(0, T, chunk):
         t1 = min(T, t0 + chunk)
         x = x_buf[t0:t1].reshape(-1, x_buf.shape[-1])
-        if state_buf is None:
+        if states is None:
             out[t0:t1] = net.value(x, None, None).reshape(t1 - t0, -1)
         else:
-            states = state_buf[t0:t1].reshape(-1, *state_buf.shape[2:])
-            rows = (torch.arange(t1 - t0)[:, None] * B + worlds).reshape(-1)
+            rows = (torch.arange(t0, t1)[:, None] * B + worlds).reshape(-1)
             out[t0:t1] = net.value(x, states, rows).reshape(t1 - t0, -1)
 
 
@@ -570,7 +612,7 @@ def train_learner(
         # for a critic that reads them
         x_buf = torch.zeros((T, B * N, F + N))
         x_buf[:, :, F:] = net.inputs(torch.zeros((B * N, F)), ids)[:, F:]
-        state_buf = torch.zeros((T, B, *state_shape)) if net.uses_state else None
+        state_buf = StateBuffer(T, B, state_shape, N) if net.uses_state else None
         act_buf = torch.zeros((T, B * N), dtype=torch.int64)
         logp_buf = torch.zeros((T, B * N))
         val_buf = torch.zeros((T, B * N))
@@ -597,7 +639,7 @@ def train_learner(
                     act_buf[t] = action
                     logp_buf[t] = logp_all.gather(1, action[:, None])[:, 0]
                     if state_buf is not None:
-                        state_buf[t] = torch.from_numpy(envs.state())
+                        state_buf.put(t, envs.state())
                     alive_buf[t] = alive
                     step = envs.step(action.reshape(B, N).numpy())
                     obs = step.obs
@@ -619,16 +661,17 @@ def train_learner(
                     adv[t], next_val = next_adv, val_buf[t]
                 returns = adv + val_buf
 
-            # --- update: the samples of drones still flying
+            # --- update: the samples of drones still flying (all of them: the buffers as
+            # they are, not a copy)
             live = alive_buf.reshape(-1) > 0
+            live = slice(None) if bool(live.all()) else live
             b_x = x_buf.reshape(-1, F + N)[live]
             b_act, b_logp = act_buf.reshape(-1)[live], logp_buf.reshape(-1)[live]
             b_adv, b_ret = adv.reshape(-1)[live], returns.reshape(-1)[live]
             b_val = val_buf.reshape(-1)[live]
-            if state_buf is None:
-                b_states = b_state_rows = None
-            else:  # each sample's state: row t * B + world of the flat (T * B, ...) states
-                b_states = state_buf.reshape(T * B, *state_shape)
+            b_states = state_buf  # each sample's state: row t * B + world of the buffer
+            b_state_rows = None
+            if state_buf is not None:
                 b_state_rows = (torch.arange(T)[:, None] * B + worlds).reshape(-1)[live]
             order_rng = stream(seed, "deep_minibatch", it)
             stats = []
