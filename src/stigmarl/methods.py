@@ -18,7 +18,7 @@ or evaluated, so the registry (and the core package) never imports torch.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from types import ModuleType
 
@@ -29,12 +29,19 @@ from stigmarl.policies.kernels import (
     frontier_after,
     frontier_decide,
     label_components,
+    no_after,
     q_after,
     q_decide,
     random_decide,
     stigmergy_decide,
 )
-from stigmarl.policies.memory import Memory, compiled, new_memory
+from stigmarl.policies.memory import (
+    AFTER_SIGNATURE,
+    DECIDE_SIGNATURE,
+    Memory,
+    compiled,
+    new_memory,
+)
 from stigmarl.sim.maps import World
 from stigmarl.sim.params import FEATURE_SETS, KNOW_SHARED, KernelParams
 
@@ -252,15 +259,17 @@ def deep_methods() -> tuple[str, ...]:
     return tuple(m.name for m in _REGISTRY.values() if m.deep)
 
 
-def compile_kernels() -> None:
-    """Compile (or load from the disk cache) every registered method's kernels, which are
-    otherwise compiled at their first use (:func:`~stigmarl.policies.memory.compiled`): a
-    process that forks workers to run methods does this first, so that every worker starts
-    with them loaded."""
-    for m in _REGISTRY.values():
-        for kernel in (m.decide, m.after):
-            if kernel is not None:
-                compiled(kernel)
+def compile_kernels(names: Iterable[str] | None = None) -> None:
+    """Compile (or load from the disk cache) the kernels of the methods ``names`` (default:
+    every registered one; a deep method has none), which are otherwise compiled at their
+    first use (:func:`~stigmarl.policies.memory.compiled`), with the hook the episode loop
+    gives a method without one: a process that forks workers to run these methods does this
+    first, so that every worker starts with them loaded."""
+    for name in _REGISTRY if names is None else names:
+        m = get_method(name)
+        if not m.deep:
+            compiled(m.decide, DECIDE_SIGNATURE)
+            compiled(no_after if m.after is None else m.after, AFTER_SIGNATURE)
 
 
 def _q_method(name: str, label: str, colour: str, description: str) -> Method:

@@ -44,9 +44,9 @@ LOAD = textwrap.dedent(
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
-    from stigmarl.policies.memory import compiled
+    from stigmarl.policies.memory import AFTER_SIGNATURE, DECIDE_SIGNATURE, compiled
     print(len(module.decide.signatures), len(module.after.signatures), end=" ")
-    compiled(module.decide), compiled(module.after)
+    compiled(module.decide, DECIDE_SIGNATURE), compiled(module.after, AFTER_SIGNATURE)
     print(len(module.decide.signatures), len(module.after.signatures), end=" ")
     print(sum(module.decide.stats.cache_hits.values()), sum(module.after.stats.cache_hits.values()))
     """
@@ -96,7 +96,8 @@ def test_a_kernel_compiles_at_its_first_use_for_its_signature_only():
     assert _hover_all.signatures == [DECIDE_SIGNATURE.args]
     assert _nothing.signatures == [AFTER_SIGNATURE.args]
     assert addresses.shape == (4,) and np.all(addresses != 0)
-    assert compiled(_hover_all) is _hover_all and _hover_all.signatures == [DECIDE_SIGNATURE.args]
+    assert compiled(_hover_all, DECIDE_SIGNATURE) is _hover_all
+    assert _hover_all.signatures == [DECIDE_SIGNATURE.args]
     with pytest.raises(TypeError):  # (no other signature: as njit with one)
         _hover_all(1, 2)
 
@@ -114,7 +115,8 @@ def test_the_registry_kernels_compile_when_used_or_asked():
     assert done.returncode == 0, done.stderr[-2000:]
     before, after = done.stdout.split("\n")[:2]
     assert before == ""  # importing the registry compiles none of them
-    kernels = "frontier_after frontier_decide q_after q_decide random_decide stigmergy_decide"
+    kernels = "frontier_after frontier_decide no_after q_after q_decide random_decide"
+    kernels += " stigmergy_decide"
     assert set(kernels.split()) <= set(after.split())
 
 
@@ -131,7 +133,7 @@ def test_two_threads_compiling_one_kernel_both_get_it():
 
     def use():
         try:
-            compiled(_hover_too)
+            compiled(_hover_too, DECIDE_SIGNATURE)
         except Exception as e:  # noqa: BLE001 - the test reports whatever a thread met
             errors.append(e)
 
@@ -141,3 +143,62 @@ def test_two_threads_compiling_one_kernel_both_get_it():
     for t in threads:
         t.join()
     assert errors == [] and _hover_too.signatures == [DECIDE_SIGNATURE.args]
+
+
+@decision_kernel
+def _hover_direct(ctx, actions):
+    for i in range(actions.shape[0]):
+        actions[i] = 4
+
+
+def test_a_kernel_called_before_takes_no_other_signature_after():
+    import numpy as np
+    import pytest
+
+    import stigmarl
+    from stigmarl.methods import get_method
+    from stigmarl.policies.memory import new_context
+
+    env = stigmarl.parallel_env("smoke")
+    env.reset(seed=0)
+    eng = env.engine
+    mem = get_method("random").memory(eng.kernel_params, eng.world, np.zeros(4, np.uint64))
+    ctx = new_context(eng.state, eng.kernel_params, mem)
+    actions = np.zeros(2 * eng.pos.shape[0], dtype=np.int64)
+    _hover_direct(ctx, actions[: eng.pos.shape[0]])  # (called directly first: compiled so)
+    assert _hover_direct.signatures == [DECIDE_SIGNATURE.args]
+    compiled(_hover_direct, DECIDE_SIGNATURE)
+    with pytest.raises(TypeError):  # a strided array would have compiled a second version
+        _hover_direct(ctx, actions[::2])
+    assert _hover_direct.signatures == [DECIDE_SIGNATURE.args]
+
+
+def test_a_method_row_pickled_before_its_kernels_compiled_runs_in_another_process():
+    # numba pickles a kernel with the signatures compiled so far: none yet, and not the tag
+    import pickle
+    import subprocess as sp
+
+    code = (
+        "import pickle, sys, numpy as np, stigmarl; "
+        "from stigmarl.rollout import run_episode; "
+        "from stigmarl.sim.maps import generate_world; "
+        "row = pickle.loads(sys.stdin.buffer.read()); cfg = stigmarl.preset('smoke'); "
+        "w = generate_world(cfg, np.random.default_rng(0)); "
+        "r = run_episode(cfg, w, method=row, policy_rng=np.random.default_rng(1)); "
+        "again = run_episode(cfg, w, method='frontier', policy_rng=np.random.default_rng(1)); "
+        "print(len(row.decide.signatures), r.metrics == again.metrics)"
+    )
+    blob = sp.run(
+        [
+            sys.executable,
+            "-c",
+            "import pickle, sys; from stigmarl.methods import get_method; "
+            "sys.stdout.buffer.write(pickle.dumps(get_method('frontier')))",
+        ],
+        capture_output=True,
+        check=True,
+    ).stdout
+    assert pickle.loads(blob).name == "frontier"
+    done = sp.run([sys.executable, "-c", code], input=blob, capture_output=True, check=False)
+    assert done.returncode == 0, done.stderr[-2000:].decode()
+    assert done.stdout.decode().split() == ["1", "True"]  # (as the registry's own row)

@@ -596,7 +596,8 @@ def _run(out: Path, jobs: list[Job], header: dict[str, Any], options: RunOptions
         options.progress(reused, len(jobs), "cached jobs")
     if todo:
         if options.backend != "ray":
-            compile_kernels()  # (before the workers fork: each starts with them loaded)
+            # (before the workers fork: each starts with its methods' kernels loaded)
+            compile_kernels({j.method for j in todo})
         be = (
             RayBackend(options.workers, options.ray_address, execute)
             if options.backend == "ray"

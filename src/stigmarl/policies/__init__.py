@@ -22,7 +22,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from stigmarl.policies.memory import Context, Memory, compiled, new_context
+from stigmarl.policies.memory import (
+    AFTER_SIGNATURE,
+    DECIDE_SIGNATURE,
+    Context,
+    Memory,
+    compiled,
+    new_context,
+)
 from stigmarl.sim.params import n_states
 from stigmarl.sim.pcg64 import read_state, write_state
 
@@ -75,9 +82,9 @@ class Policy:
         self.explore_rng = explore_rng if explores else None
         self.method = method
         self.name = method.name
-        compiled(method.decide)  # (a registry kernel is compiled at its first use)
+        compiled(method.decide, DECIDE_SIGNATURE)  # (a kernel is compiled at its first use)
         if method.after is not None:
-            compiled(method.after)
+            compiled(method.after, AFTER_SIGNATURE)
         self.env = env
         self.rng = rng
         self.q = None if q is None else _check_q(method, env, q)

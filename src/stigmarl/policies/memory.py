@@ -169,11 +169,13 @@ def _kernel(fn: Callable, signature: types.Signature) -> Callable:
     return kernel
 
 
-def compiled(kernel: Callable) -> Callable:
-    """``kernel`` ready to be called or to have its address taken: a kernel of
-    :func:`decision_kernel` or :func:`hook_kernel` is compiled for its signature (or loaded
-    from the disk cache) the first time, and takes no other signature after; any other
-    kernel is returned as it is.
+def compiled(kernel: Callable, signature: types.Signature) -> Callable:
+    """``kernel`` ready to be called or to have its address taken as the ``signature`` slot
+    (:data:`DECIDE_SIGNATURE` or :data:`AFTER_SIGNATURE`): a kernel of :func:`decision_kernel`
+    or :func:`hook_kernel`, or a numba function never compiled yet (one of theirs rebuilt from
+    a pickle, which keeps neither the tag nor a compile not yet made), is compiled for that
+    signature (or loaded from the disk cache) the first time, and then takes no other
+    signature; any other kernel is returned as it is.
 
     The kernels are compiled at their first use rather than at import, so that a process
     that runs none of them compiles and loads none: the registry (:mod:`stigmarl.methods`)
@@ -189,12 +191,15 @@ def compiled(kernel: Callable) -> Callable:
     name first (loaded by ``importlib`` under a name of its own, as the tests load the
     examples, then run as a script) raised that name's ``ImportError``, for the kernel and
     for each cached ``njit`` helper it calls from its file (defined above it)."""
-    signature = getattr(kernel, "kernel_signature", None)
-    if signature is None or signature.args in kernel.signatures:
+    if not isinstance(kernel, Dispatcher):
         return kernel
+    ours = getattr(kernel, "kernel_signature", None) == signature
+    if not (ours or not kernel.overloads):
+        return kernel  # (someone else's kernel, compiled already: as it is)
     with _COMPILING:  # (one thread compiles; the others find it compiled)
         if signature.args not in kernel.signatures:
             _compile(kernel, signature)
+        kernel.disable_compile()  # (as njit with a signature: no other signature)
     return kernel
 
 
@@ -215,7 +220,6 @@ def _compile(kernel: Callable, signature: types.Signature) -> None:
             ):
                 f._cache.flush()  # numba's Cache.flush: that function's entries, no other's
         kernel.compile(signature)  # (and saved again, under this module)
-    kernel.disable_compile()  # (as njit with a signature: no other signature)
 
 
 def _function_at(signature: types.Signature) -> Callable:
@@ -261,7 +265,7 @@ def kernel_addresses(decide: Callable, after: Callable) -> np.ndarray:
     if hit is None or hit[0] is not decide or hit[1] is not after:
         addresses = []
         for kernel, signature in ((decide, DECIDE_SIGNATURE), (after, AFTER_SIGNATURE)):
-            compiled(kernel)
+            compiled(kernel, signature)
             if not hasattr(kernel, "signatures") or signature.args not in kernel.signatures:
                 raise ValueError(
                     f"kernel: {getattr(kernel, '__name__', kernel)!r} is not compiled "
