@@ -87,6 +87,11 @@ def _nothing(ctx, actions, t):
     pass
 
 
+@hook_kernel
+def _nothing_yet(ctx, actions, t):
+    pass
+
+
 def test_a_kernel_compiles_at_its_first_use_for_its_signature_only():
     import numpy as np
     import pytest
@@ -100,6 +105,10 @@ def test_a_kernel_compiles_at_its_first_use_for_its_signature_only():
     assert _hover_all.signatures == [DECIDE_SIGNATURE.args]
     with pytest.raises(TypeError):  # (no other signature: as njit with one)
         _hover_all(1, 2)
+    # a hook in the decision slot is not compiled as one: refused with one line
+    with pytest.raises(ValueError, match="is not compiled for"):
+        kernel_addresses(_nothing_yet, _nothing)
+    assert _nothing_yet.signatures == []
 
 
 def test_the_registry_kernels_compile_when_used_or_asked():

@@ -193,9 +193,9 @@ def compiled(kernel: Callable, signature: types.Signature) -> Callable:
     for each cached ``njit`` helper it calls from its file (defined above it)."""
     if not isinstance(kernel, Dispatcher):
         return kernel
-    ours = getattr(kernel, "kernel_signature", None) == signature
-    if not (ours or not kernel.overloads):
-        return kernel  # (someone else's kernel, compiled already: as it is)
+    tag = getattr(kernel, "kernel_signature", None)
+    if tag != signature and (tag is not None or kernel.overloads):
+        return kernel  # (the other slot's kernel, or someone else's compiled: as it is)
     with _COMPILING:  # (one thread compiles; the others find it compiled)
         if signature.args not in kernel.signatures:
             _compile(kernel, signature)
