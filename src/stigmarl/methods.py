@@ -174,6 +174,12 @@ class Method:
                 )
 
     @property
+    def kernels(self) -> tuple[Callable, Callable]:
+        """``(decide, after)`` as the compiled episode loop takes them: a method without a
+        hook gets the one that does nothing (``no_after``). Not for a deep method."""
+        return self.decide, no_after if self.after is None else self.after
+
+    @property
     def learned(self) -> bool:
         """Whether the method is tabular Q (needs trained Q-tables)."""
         return self.kind == "learned"
@@ -268,8 +274,9 @@ def compile_kernels(names: Iterable[str] | None = None) -> None:
     for name in _REGISTRY if names is None else names:
         m = get_method(name)
         if not m.deep:
-            compiled(m.decide, DECIDE_SIGNATURE)
-            compiled(no_after if m.after is None else m.after, AFTER_SIGNATURE)
+            decide, after = m.kernels
+            compiled(decide, DECIDE_SIGNATURE)
+            compiled(after, AFTER_SIGNATURE)
 
 
 def _q_method(name: str, label: str, colour: str, description: str) -> Method:

@@ -18,7 +18,6 @@ from numba import njit, types
 
 from stigmarl.config import EnvConfig
 from stigmarl.methods import Method, check_q_tables, get_method
-from stigmarl.policies.kernels import no_after
 from stigmarl.policies.memory import (
     MEMORY_TYPE,
     Memory,
@@ -283,7 +282,7 @@ def _run(
     trace_act: np.ndarray,
 ) -> None:
     try:
-        kernels = kernel_addresses(m.decide, no_after if m.after is None else m.after)
+        kernels = kernel_addresses(*m.kernels)
         _rollout(kernels, m.after is not None, st, kp, mem, trace_pos, trace_act)
     except TypeError:
         _check_types(st, kp, mem)  # names the offending field, else re-raise
