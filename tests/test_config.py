@@ -1196,7 +1196,7 @@ def test_sent_maps_count_in_the_memory_estimate(keys, kept) -> None:
     st_ = new_state(pack(cfg, comm="local").kernel, world, np.zeros(4))
     assert st_.sent.shape[0] == kept
     got = memory_estimate(cfg, local=True)["sent maps"]
-    arrays = (st_.sent, st_.sent_in, st_.sent_max, st_.ages, st_.corrupt_at)
+    arrays = (st_.sent, st_.sent_in, st_.sent_max, st_.ages, st_.corrupt_at, st_.corrupt_values)
     assert got == sum(a.nbytes for a in arrays)
     assert st_.bufs.shape[0] == max(2, kept)  # (the fields of the last `kept` steps)
     maps = memory_estimate(cfg, local=True)["pheromone maps"]

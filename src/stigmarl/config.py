@@ -641,11 +641,12 @@ def memory_estimate(
         + n * 64 * _F64,
         # the maps the drones sent at the last steps (State.sent), where each is
         # (State.sent_in), their layer maxima, the ages of the messages merged (State.ages)
-        # and with map corruption the corrupted cells of a message (State.corrupt_at)
+        # and with map corruption the corrupted cells of a merge pass's three messages, their
+        # values and the merged cells (State.corrupt_at, corrupt_values)
         "sent maps": (
             kept * n * (N_LAYERS * (cells + 1) + 1)
             + (n * n if kept else 0)
-            + (N_LAYERS * cells if local and cfg.map_corruption > 0 else 0)
+            + (7 * N_LAYERS * cells if local and cfg.map_corruption > 0 else 0)
         )
         * _F64,
         "coverage curve": cfg.max_steps * _F64,

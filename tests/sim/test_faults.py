@@ -659,6 +659,34 @@ WIDE = {"max_steps": 30, "n_drones": 30, "start_size": 7, "exclusion_size": 9}
 """The paper world with maps beyond the cache (30 drones' 4 layers of 40 x 40)."""
 
 
+@pytest.mark.parametrize("delay", [0, 1])
+@pytest.mark.parametrize("rate", [0.4, 1.0])
+def test_compiled_equals_reference_with_many_messages_corrupting_the_same_cells(
+    delay, rate
+) -> None:
+    """Twelve drones in one crowd, every link up: each drone merges up to eleven messages,
+    three a pass, and at these rates a cell is corrupted in two or three messages of one
+    pass (at 1.0 in all of them); the compiled merge equals the reference's one message after
+    the other."""
+    from stigmarl.sim.engine import Engine
+    from tests.sim.test_engine_reference import assert_same_state
+
+    cfg = preset("paper").replace(
+        n_drones=12, max_steps=6, comm_delay=delay, map_corruption=rate, comm_radius=60.0
+    )
+    world = generate_world(cfg, np.random.default_rng(5))
+    fast = Engine(cfg, comm="local", dropout=0.0)
+    ref = ReferenceEngine(cfg, comm="local", dropout=0.0)
+    fast.reset(world, np.random.default_rng(5), streams(5))
+    ref.reset(world, np.random.default_rng(5), streams(5))
+    actions = np.random.default_rng(8).integers(0, 5, size=(cfg.max_steps, cfg.n_drones))
+    for t in range(cfg.max_steps):
+        fast.step(actions[t])
+        ref.step(actions[t])
+        assert fast.links.sum() == 12 * 11  # (every pair linked)
+        assert_same_state(fast, ref, t + 1)
+
+
 @pytest.mark.parametrize("keys", [DELAY_AND_CORRUPTION, CORRUPTION_ALONE])
 @pytest.mark.parametrize("link_model", ["iid", "gilbert_elliott"])
 @pytest.mark.parametrize(("preset_name", "seed"), [("smoke", 0), ("paper", 1), ("wide", 2)])

@@ -107,8 +107,10 @@ class State(NamedTuple):
     sent_max: np.ndarray  # (K, N, 4) float64 each sent map's layer maxima
     ages: np.ndarray  # (N, N) int64 age (steps) of the message i merged from j at the last
     # step, -1 none ((0, 0) when K is 0)
-    corrupt_at: np.ndarray  # (4 H W,) int64 the corrupted cells of one message ((0,) without
-    # map corruption or in global comm)
+    corrupt_at: np.ndarray  # (4, 4 H W) int64 the corrupted cells of the (up to) three
+    # messages of a merge pass, and the merged cells to write over ((4, 0) without map
+    # corruption or in global comm)
+    corrupt_values: np.ndarray  # (3, 4 H W) float64 the drawn values of those cells
 
 
 @njit(cache=True, inline="always")
@@ -131,6 +133,7 @@ def new_state(
     h, w = kinds.shape
     n = world.starts.shape[0]
     n_maps = n if p.local else 1
+    corrupted_cells = N_LAYERS * h * w if p.local and p.map_corruption > 0 else 0
     counters = np.zeros(3, dtype=np.int64)
     counters[C_FREE] = int(np.count_nonzero(kinds != OBSTACLE))
     return State(
@@ -169,9 +172,8 @@ def new_state(
         sent_in=np.full((p.sent_kept, n), -1, dtype=np.int64),
         sent_max=np.zeros((p.sent_kept, n, N_LAYERS)),
         ages=np.full((n, n) if p.sent_kept else (0, 0), -1, dtype=np.int64),
-        corrupt_at=np.zeros(
-            N_LAYERS * h * w if p.local and p.map_corruption > 0 else 0, dtype=np.int64
-        ),
+        corrupt_at=np.zeros((4, corrupted_cells), dtype=np.int64),
+        corrupt_values=np.zeros((3, corrupted_cells)),
     )
 
 

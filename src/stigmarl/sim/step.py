@@ -358,6 +358,17 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
     merging it in one loop and then writing those cells' values over; and the copy and the
     layer maxima in one pass. Delay 5 (15 drones linked, 16 links): 1.02-1.16 -> 0.40-0.42
     ms a call; corruption 0.01 (28 linked, 42 links): 3.25-3.34 -> 1.62-1.71 ms.
+
+    A drone's messages are merged three a pass (:func:`_merge_pass`: each pass reads and
+    writes its map once, where one message a pass did so for every message; the corrupted
+    cells of a pass's messages are merged apart first and written over after it). Against
+    one a pass (``8c708fa``), each tree's kernels compiled afresh, interleaved:
+    ``Engine.step`` on ``large`` (4 layers, dropout 0.25, random actions: 134 links a step;
+    the mean of steps 200-400; 2 rounds) delay 5 9.29 and 10.46 -> 6.38 and 7.13 ms a step,
+    corruption 0.01 14.68 and 12.59 -> 11.08 and 10.55 ms; whole ``large`` ``stigmergy``
+    episodes (``benchmarks/bench_faults.py --episodes 1 --rounds 2``, 2 rounds, the second's
+    medians; few links there) delay 5 3.97 -> 3.66 s, delay 2 + jitter 3 4.05 -> 3.64 s,
+    corruption 0.01 3.92 -> 3.43 s, the iid baseline 1.85 and 1.77 s.
     """
     maps = st.bufs[slot_now]
     n, n_layers, h, w = maps.shape
@@ -398,13 +409,13 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
             for q in range(live):
                 ring[q] = mine[q]
     all_bufs = st.bufs.reshape(st.bufs.shape[0], n, size)
-    work = st.merge_work
-    log_keep = math.log1p(-corrupt) if 0.0 < corrupt < 1.0 else 0.0
     jitter_rng = st.fault_rng[F_DELAY_JITTER]
-    corrupt_rng = st.fault_rng[F_CORRUPTION]
+    msgs = st.merge_ids[0]  # drone i's messages, merged three a pass
     for i in range(n):
         st.merge_ids[1, i] = -1
         mine = flat[i]
+        n_msgs = 0
+        c0 = c1 = c2 = 0  # the corrupted cells of the pass's messages
         for j in range(n):
             st.ages[i, j] = -1
             if j == i or not st.links[i, j]:
@@ -416,29 +427,136 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
             empty = age > t  # (sent before the start: the empty map, its draws still made)
             old = (t - age) % kept
             where = st.sent_in[old, j]
-            msg = sent[old, j] if where < 0 else all_bufs[where, j]
-            n_bad = 0  # the corrupted live cells, and what each ends as: in corrupt_at, work
+            g = n_msgs % 3  # (its place in the pass)
+            n_bad = 0
             if corrupt > 0.0:
-                tops = st.sent_max[old, j]  # (the sent map's layer maxima)
-                q = 0
-                while True:  # one gap draw, then one value draw per corrupted cell
-                    u = next_double(corrupt_rng)
-                    gap = math.log(1.0 - u) / log_keep if corrupt < 1.0 else 0.0  # >= 0
-                    if gap >= size - q:
-                        break
-                    q += int(gap)
-                    y = next_double(corrupt_rng) * (0.0 if empty else tops[q // hw])
-                    if q < live:
-                        st.corrupt_at[n_bad] = q
-                        work[n_bad] = y if y > mine[q] else mine[q]
-                        n_bad += 1
-                    q += 1
-            if not empty:
-                for q in range(live):
-                    y = msg[q]
-                    mine[q] = y if y > mine[q] else mine[q]
-                for b in range(n_bad):  # (a corrupted cell: its drawn value, not the sent one)
-                    mine[st.corrupt_at[b]] = work[b]
+                n_bad = _corrupted_cells(st, p, st.sent_max[old, j], empty, hw, live, g)
+            if empty:
+                continue  # (nothing to merge: the next message takes its place)
+            if g == 0:
+                c0 = n_bad
+            elif g == 1:
+                c1 = n_bad
+            else:
+                c2 = n_bad
+            msgs[n_msgs] = where * n + j if where >= 0 else -1 - (old * n + j)  # (where it is)
+            n_msgs += 1
+            if g == 2:
+                _merge_pass(st, mine, msgs[n_msgs - 3 : n_msgs], (c0, c1, c2), sent, all_bufs, live)
+        rest = n_msgs % 3
+        if rest:
+            counts = (c0, c1 if rest > 1 else 0, 0)
+            _merge_pass(st, mine, msgs[n_msgs - rest : n_msgs], counts, sent, all_bufs, live)
+
+
+@njit(cache=True, inline="always")
+def _corrupted_cells(st: State, p: KernelParams, tops, empty, hw, live, g) -> int:  # noqa: ANN001
+    """Draw one message's corrupted cells (the reference's order): geometric gap draws over
+    the message's ``4 H W`` cells (``hw = H W``; layer-major, all four layers whatever
+    ``p.live_layers`` is, so the draws do not depend on it), one gap draw and then one value
+    draw per corrupted cell, its value ``v * tops[layer]`` (the sent map's layer maximum; 0
+    for the empty map). The corrupted cells below ``live`` and their values go to row ``g``
+    of ``st.corrupt_at`` and ``st.corrupt_values``, in increasing order; their count is
+    returned."""
+    corrupt = p.map_corruption
+    log_keep = math.log1p(-corrupt) if corrupt < 1.0 else 0.0
+    rng = st.fault_rng[F_CORRUPTION]
+    size = st.bufs.shape[2] * hw
+    n_bad = 0
+    q = 0
+    while True:  # one gap draw, then one value draw per corrupted cell
+        u = next_double(rng)
+        gap = math.log(1.0 - u) / log_keep if corrupt < 1.0 else 0.0  # >= 0
+        if gap >= size - q:
+            break
+        q += int(gap)
+        y = next_double(rng) * (0.0 if empty else tops[q // hw])
+        if q < live:
+            st.corrupt_at[g, n_bad] = q
+            st.corrupt_values[g, n_bad] = y
+            n_bad += 1
+        q += 1
+    return n_bad
+
+
+@njit(cache=True, inline="always")
+def _merge_pass(st: State, mine, codes, counts, sent, all_bufs, live) -> None:  # noqa: ANN001
+    """Merge up to three messages (``codes``, :func:`_message`; a missing one is ``mine``
+    itself, which changes no maximum) into ``mine`` in one pass over its live cells ``0 ..
+    live - 1``. Their corrupted cells (``st.corrupt_at`` / ``st.corrupt_values`` rows 0-2,
+    as many as ``counts``) are merged first from the map before the pass, each message
+    giving its drawn value there instead of its own, into ``st.corrupt_at`` row 3 and
+    ``st.merge_work``, and written over after it. The maximum is exact, so this is the
+    merge of one message after the other, bit for bit."""
+    k = codes.shape[0]
+    m1 = _message(codes[0], sent, all_bufs)
+    m2 = _message(codes[1], sent, all_bufs) if k > 1 else mine
+    m3 = _message(codes[2], sent, all_bufs) if k > 2 else mine
+    cells = st.corrupt_at
+    values = st.corrupt_values
+    c1, c2, c3 = counts
+    fixed = st.merge_work
+    n_fix = 0
+    a = b = c = 0
+    while a < c1 or b < c2 or c < c3:  # the corrupted cells in increasing order, each once
+        qa = cells[0, a] if a < c1 else live
+        qb = cells[1, b] if b < c2 else live
+        qc = cells[2, c] if c < c3 else live
+        q = min(qa, qb, qc)
+        x = mine[q]
+        if qa == q:
+            y = values[0, a]
+            a += 1
+        else:
+            y = m1[q]
+        x = y if y > x else x
+        if qb == q:
+            y = values[1, b]
+            b += 1
+        else:
+            y = m2[q]
+        x = y if y > x else x
+        if qc == q:
+            y = values[2, c]
+            c += 1
+        else:
+            y = m3[q]
+        cells[3, n_fix] = q
+        fixed[n_fix] = y if y > x else x
+        n_fix += 1
+    if k == 1:  # (a loop per count: a missing message read as mine itself would alias
+        for q in range(live):  # the written map and keep the loop from vectorising)
+            x = mine[q]
+            y = m1[q]
+            mine[q] = y if y > x else x
+    elif k == 2:
+        for q in range(live):
+            x = mine[q]
+            y = m1[q]
+            x = y if y > x else x
+            y = m2[q]
+            mine[q] = y if y > x else x
+    else:
+        for q in range(live):
+            x = mine[q]
+            y = m1[q]
+            x = y if y > x else x
+            y = m2[q]
+            x = y if y > x else x
+            y = m3[q]
+            mine[q] = y if y > x else x
+    for f in range(n_fix):  # (a corrupted cell: its drawn value, not the sent one)
+        mine[cells[3, f]] = fixed[f]
+
+
+@njit(cache=True, inline="always")
+def _message(code, sent, all_bufs):  # noqa: ANN001, ANN202
+    """The message :func:`merge_messages` coded as ``b * N + j`` (drone ``j``'s map in field
+    buffer ``b``) or ``-1 - (s * N + j)`` (its copy in ring slot ``s`` of ``sent``)."""
+    n = all_bufs.shape[1]
+    if code >= 0:
+        return all_bufs[code // n, code % n]
+    return sent[(-1 - code) // n, (-1 - code) % n]
 
 
 @njit(cache=True, inline="always")
