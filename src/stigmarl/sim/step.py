@@ -342,12 +342,10 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
     Then each drone ``i`` merges, for each drone ``j`` linked to it in drone order, the
     message ``j`` sent ``age = comm_delay + U{0..comm_delay_jitter}`` steps ago (one
     ``delay_jitter`` draw when the jitter is on; a message from before the start is the
-    empty map), with each cell corrupted with probability ``map_corruption``: the cells
-    between corrupted ones come from geometric gap draws over the message's ``4 H W`` cells
-    (layer-major, all four layers whatever ``p.live_layers`` is, so the draws do not depend
-    on it), one gap draw and then one value draw per corrupted cell, its value ``v * (the
-    layer's maximum in the sent map)``. The maximum over the messages is exact, so the order
-    of the messages changes no bit. No two maps are known equal after this merge
+    empty map), with each cell corrupted with probability ``map_corruption``
+    (:func:`_corrupted_cells` draws which, and their values). The maximum over the messages
+    is exact, so neither their order nor how many a pass merges changes a bit. No two maps
+    are known equal after this merge
     (``merge_ids[1]`` is -1: :func:`diffuse_shared` updates every map).
 
     Three things pay, against copying every sent map into ``st.sent`` and merging a
