@@ -22,7 +22,7 @@ from stigmarl.sim._simd import (
     vzero,
 )
 
-__all__ = ["by_rows", "diffuse", "diffuse_shared", "merge_local", "merge_max"]
+__all__ = ["by_rows", "diffuse", "diffuse_shared", "max_into", "merge_local", "merge_max"]
 
 
 @njit(cache=True)
@@ -284,7 +284,7 @@ def merge_max(maps: np.ndarray, spare: np.ndarray, links: np.ndarray, live, work
     its leader) and copied to the others. The maps are merged chunk by chunk
     (``MERGE_CHUNK`` cells of every map at a time): each group's result for a chunk goes to
     its slot in ``work`` (each pass takes the maximum of the running one and three linked
-    maps, :func:`_max_into`), and only when every group has its result is the chunk written
+    maps, :func:`max_into`), and only when every group has its result is the chunk written
     back into the maps. Each linked map is so read from memory once and written once, and no copy of
     the pre-merge maps is made. The previous form (commit c3c77ff) copied every linked map to
     ``spare`` and merged whole maps pass by pass: on the links of 101 steps of a ``large``
@@ -475,11 +475,11 @@ def _merge_cells(maps, links, ids, work, span, by_class):
                         j1 = j
                     else:
                         maps3 = (flat[j0][q0:], flat[j1][q0:], flat[j][q0:])
-                        _max_into(out, own, maps3, length, taken > 3)
+                        max_into(out, own, maps3, length, taken > 3)
                     k = (k + 1) % 3
             if k > 0 or taken == 0:  # the last one or two (repeated: the same maximum)
                 maps3 = (flat[j0][q0:], flat[j1][q0:], flat[j1][q0:])
-                _max_into(out, own, maps3, length, taken > 3)
+                max_into(out, own, maps3, length, taken > 3)
         for i in range(n):
             s = _slot(code, i)
             if s >= 0:
@@ -523,7 +523,7 @@ def _adds(i, j, links, same, by_class):
 
 
 @njit(cache=True, inline="always")
-def _max_into(dst, a, maps, size, running):
+def max_into(dst, a, maps, size, running):
     """``dst[:size] = max(x, b, c, d)`` element-wise, taken in that order, ``x`` the running
     maximum ``dst`` if ``running`` else ``a`` (``maps``: ``(b, c, d)``; a map repeated
     changes no value). The running maximum is read from ``dst`` itself, not passed as ``a``:

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from stigmarl.sim.features import observe
-from stigmarl.sim.fields import by_rows, diffuse, diffuse_shared, merge_local
+from stigmarl.sim.fields import by_rows, diffuse, diffuse_shared, max_into, merge_local
 from stigmarl.sim.maps import FREE, HAZARD, OBSTACLE
 from stigmarl.sim.params import (
     COMM,
@@ -479,13 +479,14 @@ def _corrupted_cells(st: State, p: KernelParams, tops, empty, hw, live, g) -> in
 
 @njit(cache=True, inline="always")
 def _merge_pass(st: State, mine, codes, counts, sent, all_bufs, live) -> None:  # noqa: ANN001
-    """Merge up to three messages (``codes``, :func:`_message`; a missing one is ``mine``
-    itself, which changes no maximum) into ``mine`` in one pass over its live cells ``0 ..
-    live - 1``. Their corrupted cells (``st.corrupt_at`` / ``st.corrupt_values`` rows 0-2,
-    as many as ``counts``) are merged first from the map before the pass, each message
-    giving its drawn value there instead of its own, into ``st.corrupt_at`` row 3 and
-    ``st.merge_work``, and written over after it. The maximum is exact, so this is the
-    merge of one message after the other, bit for bit."""
+    """Merge up to three messages (``codes``, :func:`_message`) into ``mine`` in one pass
+    over its live cells ``0 .. live - 1`` (:func:`~stigmarl.sim.fields.max_into`). Their
+    corrupted cells (``st.corrupt_at`` / ``st.corrupt_values`` rows 0-2, as many as
+    ``counts``) are merged first from the map before the pass, each message giving its
+    drawn value there instead of its own (a missing message there is ``mine`` itself, which
+    changes no maximum), into ``st.corrupt_at`` row 3 and ``st.merge_work``, and written over
+    after it. The maximum is exact, so this is the merge of one message after the other, bit
+    for bit."""
     k = codes.shape[0]
     m1 = _message(codes[0], sent, all_bufs)
     m2 = _message(codes[1], sent, all_bufs) if k > 1 else mine
@@ -522,27 +523,9 @@ def _merge_pass(st: State, mine, codes, counts, sent, all_bufs, live) -> None:  
         cells[3, n_fix] = q
         fixed[n_fix] = y if y > x else x
         n_fix += 1
-    if k == 1:  # (a loop per count: a missing message read as mine itself would alias
-        for q in range(live):  # the written map and keep the loop from vectorising)
-            x = mine[q]
-            y = m1[q]
-            mine[q] = y if y > x else x
-    elif k == 2:
-        for q in range(live):
-            x = mine[q]
-            y = m1[q]
-            x = y if y > x else x
-            y = m2[q]
-            mine[q] = y if y > x else x
-    else:
-        for q in range(live):
-            x = mine[q]
-            y = m1[q]
-            x = y if y > x else x
-            y = m2[q]
-            x = y if y > x else x
-            y = m3[q]
-            mine[q] = y if y > x else x
+    # (a missing message repeats the first: mine itself would alias the map written and
+    # keep the loop from vectorising)
+    max_into(mine, mine, (m1, m2 if k > 1 else m1, m3 if k > 2 else m1), live, True)
     for f in range(n_fix):  # (a corrupted cell: its drawn value, not the sent one)
         mine[cells[3, f]] = fixed[f]
 
