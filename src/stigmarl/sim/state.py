@@ -83,10 +83,11 @@ class State(NamedTuple):
     link_bad: np.ndarray  # (P,) bool Gilbert-Elliott: the pair's chain is bad ((0,) else)
     links: np.ndarray  # (N, N) bool links up this step
     lone: np.ndarray  # (N,) bool no other drone deposits on drone i's window this step
-    merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map, or the corrupted
-    # cells' values of a message in the delayed merge, and the local update's row copies
-    # (diffuse_shared) before either ((0,) in global comm)
-    merge_ids: np.ndarray  # (2, N) int64 the local merge's slots and groups (kept: next update)
+    merge_work: np.ndarray  # (4 H W,) float64 the local merge's work map, or the merged
+    # values of a merge pass's corrupted cells (merge_messages), and the local update's row
+    # copies (diffuse_shared) before either ((0,) in global comm)
+    merge_ids: np.ndarray  # (2, N) int64 the local merge's slots and groups (kept: next
+    # update); merge_messages lists a drone's messages in row 0
     ints: np.ndarray  # (N, N_INTS) int64 per-drone results of the last step (I_*)
     terms: np.ndarray  # (N, R) float64 reward terms of the last step (REWARD_TERMS)
     rewards: np.ndarray  # (N,) float64 rewards of the last step
