@@ -18,7 +18,11 @@ PettingZoo step's agent-steps/s, and the PettingZoo step's speed against issue 1
 
 The worker runs on the old API too (``stigmarl.sim.episode.run_episode``, commit 557494d),
 so a tree exported with ``git archive <commit> src | tar -x -C <dir>`` can be compared.
-Run: ``.venv/bin/python benchmarks/ab_trees.py old=<dir> new=. [--rounds N] [--what ...]``.
+Run: ``.venv/bin/python benchmarks/ab_trees.py old=<dir> new=. [--rounds N] [--what ...]
+[--fresh-caches]``. ``--fresh-caches`` gives each tree a numba cache of its own, compiled in
+this run (the first round then compiles): a tree's kernel cache from an earlier session ran
+its episodes 5-35 % slower than one compiled in the run in a comparison on 2026-12-25 (cause
+not found), so a fair A/B compiles both.
 """
 
 from __future__ import annotations
@@ -204,6 +208,11 @@ def main() -> None:
     ap.add_argument("trees", nargs="*", help="name=path of a tree holding src/stigmarl")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--what", default=",".join(MEASURES), help="comma-separated measures")
+    ap.add_argument(
+        "--fresh-caches",
+        action="store_true",
+        help="a numba cache per tree, compiled in this run (NUMBA_CACHE_DIR)",
+    )
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -212,10 +221,13 @@ def main() -> None:
     trees = dict(t.split("=", 1) for t in args.trees)
     names = list(trees)
     results: dict[str, dict[str, list]] = {n: {} for n in names}
+    caches = tempfile.TemporaryDirectory(prefix="ab-trees-") if args.fresh_caches else None
     for r in range(args.rounds):
         order = names[r % len(names) :] + names[: r % len(names)]
         for name in order:
             env = dict(os.environ, PYTHONPATH=str(Path(trees[name]).resolve() / "src"))
+            if caches is not None:
+                env["NUMBA_CACHE_DIR"] = str(Path(caches.name) / name)
             cmd = [sys.executable, __file__, "--worker", "--what", args.what]
             proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -244,6 +256,8 @@ def main() -> None:
                 )
                 print(f"speed of {name} against {base}, {k:<18}: {ratio:6.2f}x")
     _env_summary(results, names)
+    if caches is not None:
+        caches.cleanup()
 
 
 def _env_summary(results: dict[str, dict[str, list]], names: list[str]) -> None:
