@@ -364,9 +364,9 @@ def merge_messages(st: State, p: KernelParams, t: int, slot_now: int) -> None:
     ``Engine.step`` on ``large`` (4 layers, dropout 0.25, random actions: 134 links a step;
     the mean of steps 200-400; 2 rounds) delay 5 9.29 and 10.46 -> 6.38 and 7.13 ms a step,
     corruption 0.01 14.68 and 12.59 -> 11.08 and 10.55 ms; whole ``large`` ``stigmergy``
-    episodes (``benchmarks/bench_faults.py --episodes 1 --rounds 2``, 2 rounds, the second's
-    medians; few links there) delay 5 3.97 -> 3.66 s, delay 2 + jitter 3 4.05 -> 3.64 s,
-    corruption 0.01 3.92 -> 3.43 s, the iid baseline 1.85 and 1.77 s.
+    episodes (``benchmarks/bench_faults.py --episodes 1 --rounds 2``, 2 rounds, medians;
+    few links there) delay 5 3.82-3.85 -> 3.26-3.37 s, delay 2 + jitter 3 3.78-3.84 ->
+    3.16-3.27 s, corruption 0.01 3.50-3.69 -> 3.30-3.37 s, the iid baseline 1.64-1.79 s.
     """
     maps = st.bufs[slot_now]
     n, n_layers, h, w = maps.shape
