@@ -498,28 +498,17 @@ def _merge_pass(st: State, mine, codes, counts, sent, all_bufs, live) -> None:  
     n_fix = 0
     a = b = c = 0
     while a < c1 or b < c2 or c < c3:  # the corrupted cells in increasing order, each once
-        qa = cells[0, a] if a < c1 else live
-        qb = cells[1, b] if b < c2 else live
-        qc = cells[2, c] if c < c3 else live
-        q = min(qa, qb, qc)
+        q = min(
+            cells[0, a] if a < c1 else live,
+            cells[1, b] if b < c2 else live,
+            cells[2, c] if c < c3 else live,
+        )
         x = mine[q]
-        if qa == q:
-            y = values[0, a]
-            a += 1
-        else:
-            y = m1[q]
+        y, a = _value_at(q, m1, 0, a, c1, cells, values)
         x = y if y > x else x
-        if qb == q:
-            y = values[1, b]
-            b += 1
-        else:
-            y = m2[q]
+        y, b = _value_at(q, m2, 1, b, c2, cells, values)
         x = y if y > x else x
-        if qc == q:
-            y = values[2, c]
-            c += 1
-        else:
-            y = m3[q]
+        y, c = _value_at(q, m3, 2, c, c3, cells, values)
         cells[3, n_fix] = q
         fixed[n_fix] = y if y > x else x
         n_fix += 1
@@ -528,6 +517,16 @@ def _merge_pass(st: State, mine, codes, counts, sent, all_bufs, live) -> None:  
     max_into(mine, mine, (m1, m2 if k > 1 else m1, m3 if k > 2 else m1), live, True)
     for f in range(n_fix):  # (a corrupted cell: its drawn value, not the sent one)
         mine[cells[3, f]] = fixed[f]
+
+
+@njit(cache=True, inline="always")
+def _value_at(q, msg, row, at, count, cells, values):  # noqa: ANN001, ANN202
+    """What message ``row`` of a pass gives cell ``q``, and its corrupted-cell cursor after:
+    the drawn value where its next corrupted cell (``cells[row, at]``, ``at < count``) is
+    ``q`` (the cursor moves on), else its sent value ``msg[q]``."""
+    if at < count and cells[row, at] == q:
+        return values[row, at], at + 1
+    return msg[q], at
 
 
 @njit(cache=True, inline="always")
