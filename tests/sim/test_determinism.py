@@ -208,6 +208,39 @@ def test_non_integer_actions_raise(engine_cls, bad) -> None:
         eng.step(bad)
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+ACTION_FORMS = {
+    "list": lambda a: a.tolist(),
+    "int32": lambda a: a.astype(np.int32),
+    "uint8": lambda a: a.astype(np.uint8),
+    "read-only int64": lambda a: _read_only(a.astype(np.int64)),
+    "strided int64": lambda a: np.repeat(a.astype(np.int64), 2)[::2],
+}
+
+
+@pytest.mark.parametrize("form", list(ACTION_FORMS))
+def test_engine_takes_every_integer_array_form(form: str) -> None:
+    """The compiled step is called through its entry point for one argument type (C-contiguous
+    writable int64, ``episode.compiled_step``): every other integer form the engine takes
+    reaches it as that and steps exactly as a list does."""
+    world = generate_world(SMOKE, np.random.default_rng(21))
+    plan = np.asarray(random_actions(SMOKE, 22))
+
+    def run(convert):
+        eng = Engine(SMOKE, comm="local", dropout=0.3)
+        eng.reset(world, np.random.default_rng(23))
+        for a in plan:
+            eng.step(convert(a))
+        return eng.pos.copy(), eng.fields.copy(), eng.rewards.copy()
+
+    for x, y in zip(run(ACTION_FORMS["list"]), run(ACTION_FORMS[form]), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 @pytest.mark.parametrize("engine_cls", [Engine, ReferenceEngine])
 def test_step_before_reset_raises(engine_cls) -> None:
     with pytest.raises(RuntimeError):

@@ -19,7 +19,7 @@ from stigmarl.sim.comm import Comm
 from stigmarl.sim.episode import (
     check_fault_rngs,
     check_world,
-    context_step,
+    compiled_step,
     fault_states,
     metrics,
     reset,
@@ -140,6 +140,7 @@ class Engine:
         self._fault_saved = fault_st[1]
         self._draws = self.comm.local or bool(faults)  # a step draws from a generator
         self._ctx = step_context(self.state, self.kernel_params)
+        self._step_fn = compiled_step(self._ctx)
         self.t = 0
         reset(self.state, self.kernel_params)
         self._sync_comm_rng()
@@ -155,19 +156,21 @@ class Engine:
             raise ValueError(
                 f"actions: expected {self.config.n_drones} integers in 0..4, got {actions!r}"
             )
-        acts = np.ascontiguousarray(acts, dtype=np.int64)  # no copy for a list of ints
         if self.comm.local and (acts.min() < 0 or acts.max() > 4):
             # checked before the link draws so a refused step leaves the comm stream alone
             raise ValueError("actions: every action must be in 0..4 (N, S, W, E, HOVER)")
+        self._actions[:] = acts  # the compiled step's argument type (compiled_step)
         # the kernel checks the action range before it changes anything else
-        self._step_unchecked(acts)
+        self._step_unchecked(self._actions)
 
     def _step_unchecked(self, actions: np.ndarray) -> None:
         """:meth:`step` without its checks, for a caller in this package that has made them
         (the PettingZoo env's step): an episode under way and not over, ``actions (N,) int64``
-        C-contiguous with every action in ``0..4``. Private because nothing is checked: a
-        step past the episode's end or a short ``actions`` reads and writes outside the
-        state's arrays (the compiled step does no bounds checks). With it and the env's
+        C-contiguous and writable with every action in ``0..4``. Private because nothing is
+        checked: a step past the episode's end or a short ``actions`` reads and writes outside
+        the state's arrays (the compiled step does no bounds checks, and is called through its
+        entry point, :func:`~stigmarl.sim.episode.compiled_step`, which reads any array as
+        that type). With it and the env's
         one-call action picker, the PettingZoo env step took 24.5 against 27.2 us
         (``benchmarks/ab_trees.py --what env``, 3 interleaved rounds, busy host, medians of
         the rounds' 10th percentiles; b7e0c20: 29.4 us)."""
@@ -178,7 +181,7 @@ class Engine:
             if self._fault_rngs:
                 states, self._fault_saved = fault_states(self._fault_rngs)
                 self.state.fault_rng[:] = states
-        context_step(self._ctx, actions, self.t + 1)
+        self._step_fn(self._ctx, actions, self.t + 1)
         self.t += 1
         if self._draws:
             self._sync_comm_rng()

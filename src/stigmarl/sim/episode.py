@@ -7,9 +7,10 @@ whole-episode loop of :mod:`stigmarl.rollout` and the step-at-a-time
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -44,6 +45,7 @@ __all__ = [
     "METRIC_NAMES",
     "EpisodeResult",
     "check_world",
+    "compiled_step",
     "context_step",
     "metrics",
     "reset",
@@ -113,6 +115,21 @@ def _tracked_step_nrt_free(st: State, p: KernelParams, actions: np.ndarray, t: i
     env``, 3 interleaved rounds, busy host, medians of the rounds' 10th percentiles): 29.6 ->
     25.2 us (1.18x)."""
     tracked_step(st, p, actions, t)
+
+
+_ACTIONS_TYPE = numba.typeof(np.zeros(1, dtype=np.int64))
+"""numba's type of the step's actions: ``(N,) int64``, C-contiguous and writable."""
+
+
+def compiled_step(ctx: StepContext) -> Callable[[StepContext, np.ndarray, int], None]:
+    """:func:`context_step` compiled for ``ctx``'s type, to be called without numba's
+    dispatcher (the Engine's step): the dispatcher types every argument of every call (0.46
+    against 1.72 us for a call of an empty kernel with these arguments, this host,
+    2026-12-25), this entry point only converts them to the compiled types. So the caller
+    must pass exactly those types: this context, ``(N,) int64`` C-contiguous writable
+    actions and an ``int`` step (the entry point does not check an array's type or layout:
+    it would read an ``int32`` or strided array as if it were one)."""
+    return context_step.compile((numba.typeof(ctx), _ACTIONS_TYPE, numba.int64))
 
 
 def metrics(
