@@ -11,8 +11,10 @@ class does not change the numba cache key, :mod:`stigmarl._jitcache`.)
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 from numba import njit, prange, typed
 
@@ -24,6 +26,7 @@ from stigmarl.sim.state import I_COLLIDED, I_ENTERED, STEP_CONTEXT_TYPE, current
 __all__ = [
     "BatchOut",
     "all_actions_valid",
+    "compiled_global_states",
     "global_states",
     "global_states_threads",
     "new_world_list",
@@ -154,6 +157,15 @@ def global_states(ctxs, t, out) -> None:
     drone count, battery left."""
     for b in range(len(ctxs)):
         _global_state(ctxs[b], t, b, out)
+
+
+def compiled_global_states(ctxs: Any) -> Callable[[Any, int, np.ndarray], None]:
+    """:func:`global_states` compiled for the world list ``ctxs``'s type, to be called
+    without numba's dispatcher (the PettingZoo env's ``state()``, a call per step: the
+    dispatcher's typing of the arguments is a tenth of a paper world's read-out). The caller
+    passes exactly the compiled types: ``ctxs``, an ``int`` step and a C-contiguous writable
+    ``(B, 11, H, W) float32`` ``out`` (the entry point does not check an array's type)."""
+    return global_states.compile((numba.typeof(ctxs), numba.int64, numba.float32[:, :, :, ::1]))
 
 
 @njit(cache=True, parallel=True)

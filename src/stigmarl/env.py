@@ -49,13 +49,13 @@ from __future__ import annotations
 import operator
 import reprlib
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from stigmarl._vector_kernels import global_states, new_world_list
+from stigmarl._vector_kernels import compiled_global_states, new_world_list
 from stigmarl.config import MAX_SEED, EnvConfig, check_fits, preset
 from stigmarl.errors import NoLiveEpisode
 from stigmarl.seeding import env_streams
@@ -65,6 +65,9 @@ from stigmarl.sim.maps import world_for
 from stigmarl.sim.metrics import failures_on
 from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, feature_columns
 from stigmarl.sim.state import State, step_context
+
+if TYPE_CHECKING:
+    from stigmarl.sim.engine import _Views
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
 
@@ -198,6 +201,7 @@ class StigmergyEnv(ParallelEnv):
         # state(): the compiled read-out's one-world list, made again for each episode's State
         self._state_of: State | None = None
         self._state_ctxs: Any = None
+        self._state_fn: Any = None  # the read-out's entry point for that list
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Box:
@@ -233,7 +237,7 @@ class StigmergyEnv(ParallelEnv):
         world = world_for(self.config, self._map_rng)
         self._engine.reset(world, self._comm_rng, self._fault_rngs)
         self.agents = list(self.possible_agents)
-        return self._observations(), self._infos()
+        return self._observations(), self._infos(self._engine._views)
 
     def step(
         self, actions: dict[str, int]
@@ -272,10 +276,14 @@ class StigmergyEnv(ParallelEnv):
         eng._step_unchecked(self._acts)
         done = eng.t >= self.config.max_steps
         agents = self.possible_agents
-        rewards = dict(zip(agents, eng.rewards.tolist(), strict=False))
+        views = eng._views  # the state's arrays, read here without a property call each
+        # zip without its keyword (`strict`): a keyword costs 0.5 us a call (Python 3.11;
+        # the lists have one entry per agent)
+        rewards = dict(zip(agents, views.rewards.tolist()))  # noqa: B905
         terminations = (self._all_true if done else self._all_false).copy()
         truncations = self._all_false.copy()
-        obs, infos = self._observations(), self._infos()
+        obs = dict(zip(agents, eng.obs))  # noqa: B905 (row views of a new array)
+        infos = self._infos(views)
         if done:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
@@ -299,7 +307,7 @@ class StigmergyEnv(ParallelEnv):
         done = self._engine.t >= self.config.max_steps
         working = self._engine.working.tolist()
         rewards_all = self._engine.rewards.tolist()
-        obs_all, infos_all = self._observations(), self._infos()
+        obs_all, infos_all = self._observations(), self._infos(self._engine._views)
         idx = self._index
         rewards = {a: rewards_all[idx[a]] for a in live}
         terminations = {a: done or not working[idx[a]] for a in live}
@@ -332,24 +340,22 @@ class StigmergyEnv(ParallelEnv):
     def _observations(self) -> dict[str, np.ndarray]:
         return dict(zip(self.possible_agents, self._engine.obs, strict=False))  # row views
 
-    def _infos(self) -> dict[str, dict[str, Any]]:
-        eng = self._engine
+    def _infos(self, v: _Views) -> dict[str, dict[str, Any]]:
+        """Every agent's infos from the engine's state views ``v`` (``Engine._views``)."""
         # one literal dict per agent, rows of one copy of the terms: an agent-step's infos
         # are the costliest Python part of a step after the observations
+        collided, entered = v.flag_ints.T.tolist()
+        rows = zip(  # noqa: B905 (without `strict`, as in step)
+            self.possible_agents, v.state_index.tolist(), v.terms.copy(), collided, entered
+        )
         return {
             agent: {
                 "state_index": state,
                 "reward_terms": terms,
-                "collided": _BOOL[collided],
-                "entered_hazard": _BOOL[entered],
+                "collided": _BOOL[c],
+                "entered_hazard": _BOOL[e],
             }
-            for agent, state, terms, (collided, entered) in zip(
-                self.possible_agents,
-                eng.state_index.tolist(),
-                eng.reward_terms.copy(),
-                eng.step_flag_ints.tolist(),
-                strict=False,
-            )
+            for agent, state, terms, c, e in rows
         }
 
     def state(self) -> np.ndarray:
@@ -369,9 +375,10 @@ class StigmergyEnv(ParallelEnv):
         if eng.state is not self._state_of:  # a new episode: a new State
             self._state_ctxs = new_world_list()
             self._state_ctxs.append(step_context(eng.state, eng.kernel_params))
+            self._state_fn = compiled_global_states(self._state_ctxs)
             self._state_of = eng.state
         out = np.empty((1, *self.state_space.shape), dtype=np.float32)
-        global_states(self._state_ctxs, eng.t, out)
+        self._state_fn(self._state_ctxs, eng.t, out)
         return out[0]
 
     # ------------------------------------------------------------------ extras
