@@ -237,7 +237,7 @@ class StigmergyEnv(ParallelEnv):
         world = world_for(self.config, self._map_rng)
         self._engine.reset(world, self._comm_rng, self._fault_rngs)
         self.agents = list(self.possible_agents)
-        return self._observations(), self._infos(self._engine._views)
+        return self._observations(), self._infos()
 
     def step(
         self, actions: dict[str, int]
@@ -307,7 +307,7 @@ class StigmergyEnv(ParallelEnv):
         done = self._engine.t >= self.config.max_steps
         working = self._engine.working.tolist()
         rewards_all = self._engine.rewards.tolist()
-        obs_all, infos_all = self._observations(), self._infos(self._engine._views)
+        obs_all, infos_all = self._observations(), self._infos()
         idx = self._index
         rewards = {a: rewards_all[idx[a]] for a in live}
         terminations = {a: done or not working[idx[a]] for a in live}
@@ -340,8 +340,10 @@ class StigmergyEnv(ParallelEnv):
     def _observations(self) -> dict[str, np.ndarray]:
         return dict(zip(self.possible_agents, self._engine.obs, strict=False))  # row views
 
-    def _infos(self, v: _Views) -> dict[str, dict[str, Any]]:
-        """Every agent's infos from the engine's state views ``v`` (``Engine._views``)."""
+    def _infos(self, views: _Views | None = None) -> dict[str, dict[str, Any]]:
+        """Every agent's infos, from the engine's state views (``Engine._views``; ``views``
+        when the caller has read them already)."""
+        v = self._engine._views if views is None else views
         # one literal dict per agent, rows of one copy of the terms: an agent-step's infos
         # are the costliest Python part of a step after the observations
         collided, entered = v.flag_ints.T.tolist()
