@@ -49,7 +49,7 @@ from __future__ import annotations
 import operator
 import reprlib
 from collections.abc import Callable, Mapping, Sequence
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 from gymnasium import spaces
@@ -65,9 +65,6 @@ from stigmarl.sim.maps import world_for
 from stigmarl.sim.metrics import failures_on
 from stigmarl.sim.params import FEATURE_NAMES, PHEROMONE_FEATURES, REWARD_TERMS, feature_columns
 from stigmarl.sim.state import State, step_context
-
-if TYPE_CHECKING:
-    from stigmarl.sim.engine import _Views
 
 _BOOL = (False, True)  # 0/1 flag -> bool, faster than bool() in the per-step infos
 
@@ -276,14 +273,13 @@ class StigmergyEnv(ParallelEnv):
         eng._step_unchecked(self._acts)
         done = eng.t >= self.config.max_steps
         agents = self.possible_agents
-        views = eng._views  # the state's arrays, read here without a property call each
-        # zip without its keyword (`strict`): a keyword costs 0.5 us a call (Python 3.11;
-        # the lists have one entry per agent)
-        rewards = dict(zip(agents, views.rewards.tolist()))  # noqa: B905
+        # the state's arrays through eng._views, not a property call each; zip without its
+        # keyword (`strict`): a keyword costs 0.5 us a call (Python 3.11; the lists have one
+        # entry per agent)
+        rewards = dict(zip(agents, eng._views.rewards.tolist()))  # noqa: B905
         terminations = (self._all_true if done else self._all_false).copy()
         truncations = self._all_false.copy()
-        obs = dict(zip(agents, eng.obs))  # noqa: B905 (row views of a new array)
-        infos = self._infos(views)
+        obs, infos = self._observations(), self._infos()
         if done:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
@@ -338,12 +334,13 @@ class StigmergyEnv(ParallelEnv):
                 )
 
     def _observations(self) -> dict[str, np.ndarray]:
-        return dict(zip(self.possible_agents, self._engine.obs, strict=False))  # row views
+        """Every agent's observation: row views of a new array (zip without ``strict``, as
+        in :meth:`step`)."""
+        return dict(zip(self.possible_agents, self._engine.obs))  # noqa: B905
 
-    def _infos(self, views: _Views | None = None) -> dict[str, dict[str, Any]]:
-        """Every agent's infos, from the engine's state views (``Engine._views``; ``views``
-        when the caller has read them already)."""
-        v = self._engine._views if views is None else views
+    def _infos(self) -> dict[str, dict[str, Any]]:
+        """Every agent's infos, from the engine's state views (``Engine._views``)."""
+        v = self._engine._views
         # one literal dict per agent, rows of one copy of the terms: an agent-step's infos
         # are the costliest Python part of a step after the observations
         collided, entered = v.flag_ints.T.tolist()
