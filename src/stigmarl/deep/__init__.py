@@ -28,8 +28,11 @@ fixes its thread count.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import os
+import platform
+import sys
 from types import ModuleType
 from typing import Any
 
@@ -42,6 +45,7 @@ __all__ = [
     "fit_memory_defaults",
     "import_torch",
     "iteration_steps",
+    "map_large_blocks_apart",
     "machine_changes",
     "machine_fields",
     "resumed_machine_fields",
@@ -54,9 +58,80 @@ these small networks on the 2-core machines (``benchmarks/bench_ippo.py``), and 
 other core to a second worker."""
 
 
+LARGE_BLOCK_BYTES = 4 * 2**20
+"""Allocations from this size up get a memory map of their own in a deep learner's process
+(:func:`map_large_blocks_apart`), handed back whole when freed."""
+
+HEAP_TOP_KEPT_BYTES = 2**30
+"""Free memory at the top of the heap that glibc keeps rather than hands back, once
+:func:`map_large_blocks_apart` has fixed the thresholds (the heap then holds blocks under
+:data:`LARGE_BLOCK_BYTES` only; glibc's default of 128 kB would hand back and fault in
+again the top of the heap at every update)."""
+
+
+def map_large_blocks_apart() -> bool:
+    """Before torch is imported: have glibc's ``malloc`` give every block of at least
+    :data:`LARGE_BLOCK_BYTES` a memory map of its own (``mallopt(M_MMAP_THRESHOLD)``, and
+    ``M_TRIM_THRESHOLD`` :data:`HEAP_TOP_KEPT_BYTES`), and torch's allocator ask for huge
+    pages for its large tensors (``THP_MEM_ALLOC_ENABLE=1``); whether it did. The same
+    results bit for bit: only where memory comes from changes.
+
+    Why: glibc's default threshold grows to the size of the largest block freed (up to 32
+    MB), so an update's activations, convolution buffers and gathered global states, freed
+    and made again in a changing order, go into the heap and leave holes in it that the
+    resident set keeps: at the peak of MAPPO on ``patch`` (paper preset, 2 worlds) the
+    heap held about 250 MB of live blocks and 170-310 MB of free ones. Mapped apart, each
+    such block goes back to the system when it is freed. Without huge pages each new map
+    costs a page fault per 4 kB (10.5 M against 1.8 M minor faults over 8 iterations, 8.8
+    against 6.7-7.3 s an iteration); with them about as many as before (1.8 M).
+
+    Measured (MAPPO on ``patch``, paper preset, 2 worlds, one host, 2026-12-25; the same
+    model file bit for bit): over the full 2 M agent-steps, side by side with the code
+    before, a peak of 713,600 against 831,012 KiB at 7.43 against 6.93 s an iteration; over
+    8 iterations one after the other, 725,096 against 772,140-800,568 KiB. IPPO (16 worlds,
+    3 rounds): 572-575 against 638-657 MB, 37.3-40.6 against 35.6-40.5 k agent-steps/s.
+
+    Not done (returns False, nothing changed) off Linux's glibc, when the kernel gives no
+    transparent huge pages (``/sys/kernel/mm/transparent_hugepage/enabled`` at ``never``),
+    once torch is imported (its allocator reads the variable once), or when the user has
+    set ``MALLOC_MMAP_THRESHOLD_``, ``THP_MEM_ALLOC_ENABLE`` (other than ``1``, which child
+    processes inherit) or a malloc tunable (``GLIBC_TUNABLES``) of their own. It applies
+    to the whole process: :func:`import_torch` calls it, so every process that trains or
+    runs a deep learner has it.
+    """
+    if "torch" in sys.modules or not sys.platform.startswith("linux"):
+        return False
+    if platform.libc_ver()[0] != "glibc":
+        return False
+    env = os.environ
+    if (
+        "MALLOC_MMAP_THRESHOLD_" in env
+        or env.get("THP_MEM_ALLOC_ENABLE", "1") != "1"
+        or "glibc.malloc." in env.get("GLIBC_TUNABLES", "")
+    ):
+        return False
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled") as f:
+            if "[never]" in f.read():
+                return False
+    except OSError:
+        return False
+    mallopt = ctypes.CDLL(None).mallopt  # glibc's, in the interpreter's own process
+    m_trim_threshold, m_mmap_threshold = -1, -3  # (malloc.h)
+    if not mallopt(m_mmap_threshold, LARGE_BLOCK_BYTES):
+        return False
+    mallopt(m_trim_threshold, HEAP_TOP_KEPT_BYTES)
+    env["THP_MEM_ALLOC_ENABLE"] = "1"
+    return True
+
+
 def import_torch() -> ModuleType:
-    """``torch``, with its thread count fixed (:data:`TORCH_THREADS`); a ``ValueError`` of one
-    line when the ``deep`` extra is not installed."""
+    """``torch``, with its thread count fixed (:data:`TORCH_THREADS`), in a process whose
+    large blocks are mapped apart (:func:`map_large_blocks_apart`, on the first call before
+    torch is imported); a ``ValueError`` of one line when the ``deep`` extra is not
+    installed."""
+    if "torch" not in sys.modules:
+        map_large_blocks_apart()
     try:
         import torch
     except ImportError:
