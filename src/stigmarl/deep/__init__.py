@@ -22,14 +22,16 @@ loop, :func:`stigmarl.deep.qmix.train_factorised`). A learner module provides:
 
 Loading, verifying and running a trained model is shared (:func:`load_model`,
 :class:`~stigmarl.deep.checkpoints.DeepModel`, :mod:`stigmarl.deep.rollout`). Nothing here
-imports torch at import time; :func:`import_torch` does, once a deep method is used, and
-fixes its thread count.
+imports torch at import time; :func:`import_torch` does, once a deep method is used, fixes its
+thread count and, before that import, maps the process's large blocks apart
+(:func:`map_large_blocks_apart`).
 """
 
 from __future__ import annotations
 
 import ctypes
 import dataclasses
+import importlib.util
 import os
 import platform
 import sys
@@ -45,9 +47,9 @@ __all__ = [
     "fit_memory_defaults",
     "import_torch",
     "iteration_steps",
-    "map_large_blocks_apart",
     "machine_changes",
     "machine_fields",
+    "map_large_blocks_apart",
     "resumed_machine_fields",
 ]
 
@@ -65,8 +67,8 @@ LARGE_BLOCK_BYTES = 4 * 2**20
 HEAP_TOP_KEPT_BYTES = 2**30
 """Free memory at the top of the heap that glibc keeps rather than hands back, once
 :func:`map_large_blocks_apart` has fixed the thresholds (the heap then holds blocks under
-:data:`LARGE_BLOCK_BYTES` only; glibc's default of 128 kB would hand back and fault in
-again the top of the heap at every update)."""
+:data:`LARGE_BLOCK_BYTES` only; at glibc's default, 128 kB, it hands back the heap's free
+top whenever it grows past that, to fault it in again at the next update)."""
 
 
 def map_large_blocks_apart() -> bool:
@@ -130,8 +132,8 @@ def import_torch() -> ModuleType:
     large blocks are mapped apart (:func:`map_large_blocks_apart`, on the first call before
     torch is imported); a ``ValueError`` of one line when the ``deep`` extra is not
     installed."""
-    if "torch" not in sys.modules:
-        map_large_blocks_apart()
+    if "torch" not in sys.modules and importlib.util.find_spec("torch") is not None:
+        map_large_blocks_apart()  # (not in a process without torch: it gets the error below)
     try:
         import torch
     except ImportError:
