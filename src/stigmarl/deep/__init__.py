@@ -95,15 +95,16 @@ def map_large_blocks_apart() -> bool:
 
     Not done (returns False, nothing changed) off Linux's glibc, when the kernel gives no
     transparent huge pages (``/sys/kernel/mm/transparent_hugepage/enabled`` at ``never``),
-    once torch is imported (its allocator reads the variable once), or when the user has
+    once torch is imported (its allocator reads the variable once), in a process without
+    torch to import, or when the user has
     set ``MALLOC_MMAP_THRESHOLD_``, ``THP_MEM_ALLOC_ENABLE`` (other than ``1``, which child
     processes inherit) or a malloc tunable (``GLIBC_TUNABLES``) of their own. It applies
     to the whole process: :func:`import_torch` calls it, so every process that trains or
     runs a deep learner has it.
     """
-    if "torch" in sys.modules or not sys.platform.startswith("linux"):
-        return False
-    if platform.libc_ver()[0] != "glibc":
+    if "torch" in sys.modules or importlib.util.find_spec("torch") is None:
+        return False  # (too late, or a process without torch: it gets import_torch's error)
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
         return False
     env = os.environ
     if (
@@ -132,8 +133,7 @@ def import_torch() -> ModuleType:
     large blocks are mapped apart (:func:`map_large_blocks_apart`, on the first call before
     torch is imported); a ``ValueError`` of one line when the ``deep`` extra is not
     installed."""
-    if "torch" not in sys.modules and importlib.util.find_spec("torch") is not None:
-        map_large_blocks_apart()  # (not in a process without torch: it gets the error below)
+    map_large_blocks_apart()  # (a no-op once torch is imported)
     try:
         import torch
     except ImportError:
