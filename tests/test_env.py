@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import json
+import pickle
 import warnings
 
 import numpy as np
@@ -103,6 +106,99 @@ def test_infos_are_flat_and_typed():
     kept = {a: infos[a]["reward_terms"].copy() for a in env.possible_agents}
     env.step({a: 4 for a in env.agents})  # a later step leaves the returned infos alone
     assert all(np.array_equal(infos[a]["reward_terms"], kept[a]) for a in kept)
+
+
+def _stepped_infos(seed=1):
+    """A fresh step's infos, not read yet (the paper config after one step)."""
+    env = stigmarl.parallel_env("paper")
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    return env.step(_random_actions(env, rng))[4]
+
+
+_OTHER = {"drone_0": 0}
+# every way to read or change a dict, on a step's infos before their first read: the same
+# result and the same entries after it as on the plain dict those infos build
+INFO_OPERATIONS = {
+    "item": lambda d: d["drone_3"],
+    "missing item": lambda d: d.get("nobody", "none"),
+    "get": lambda d: d.get("drone_9"),
+    "len": len,
+    "bool": bool,
+    "iter": list,
+    "reversed": lambda d: list(reversed(d)),
+    "in": lambda d: ("drone_3" in d, "nobody" in d),
+    "keys": lambda d: list(d.keys()),
+    "values": lambda d: list(d.values()),
+    "items": lambda d: list(d.items()),
+    "repr": repr,
+    "str": str,
+    "f-string": lambda d: f"{d}",
+    "==": lambda d: (d == _stepped_infos_plain(), d == _OTHER),
+    "== reflected": lambda d: (_stepped_infos_plain() == d, _OTHER == d),
+    "!=": lambda d: (d != _stepped_infos_plain(), _OTHER != d),
+    "dict()": dict,
+    "**": lambda d: {**d},
+    "|": lambda d: d | _OTHER,
+    "| reflected": lambda d: _OTHER | d,
+    "update another": lambda d: {**_OTHER}.update(d),
+    "copy": lambda d: (d.copy(), type(d.copy())),
+    "copy.copy": lambda d: (copy.copy(d), type(copy.copy(d))),
+    "deepcopy": lambda d: (copy.deepcopy(d), type(copy.deepcopy(d))),
+    "pickle": lambda d: (pickle.loads(pickle.dumps(d)), type(pickle.loads(pickle.dumps(d)))),
+    "json keys": lambda d: json.dumps({k: v["state_index"] for k, v in d.items()}),
+    "setitem": lambda d: d.__setitem__("extra", 1),
+    "delitem": lambda d: d.__delitem__("drone_2"),
+    "|=": lambda d: d.__ior__(_OTHER),
+    "pop": lambda d: d.pop("drone_0"),
+    "popitem": lambda d: d.popitem(),
+    "setdefault": lambda d: (d.setdefault("drone_1"), d.setdefault("extra", 2)),
+    "update": lambda d: d.update(extra=3),
+    "clear": lambda d: d.clear(),
+}
+
+
+def _stepped_infos_plain():
+    """The same step's infos as a plain dict (read once)."""
+    return copy.deepcopy(_stepped_infos())
+
+
+def _outcome(op, infos):
+    """What ``op`` gives on ``infos`` and the entries after it, or the error it raises (``==``
+    on dicts of arrays raises, on the plain dict too), as text."""
+    try:
+        return repr((op(infos), infos))
+    except Exception as e:  # noqa: BLE001 (the error is the outcome compared)
+        return f"{type(e).__name__}: {e}"
+
+
+@pytest.mark.parametrize("name", list(INFO_OPERATIONS))
+def test_infos_built_on_first_read_act_as_a_dict(name):
+    op = INFO_OPERATIONS[name]
+    infos, plain = _stepped_infos(), _stepped_infos_plain()
+    assert type(plain) is dict and len(plain) == 10
+    assert _outcome(op, infos) == _outcome(op, plain)
+    assert isinstance(infos, dict)
+
+
+def test_infos_read_late_are_those_of_their_step():
+    env = stigmarl.parallel_env("paper")
+    eng, rng = env.engine, np.random.default_rng(4)
+
+    def now():
+        return eng.state_index.tolist(), eng.reward_terms.copy(), eng.step_flags.copy()
+
+    kept, expected = [env.reset(seed=4)[1]], [now()]
+    for _ in range(6):
+        kept.append(env.step(_random_actions(env, rng))[4])
+        expected.append(now())
+    for infos, (states, terms, flags) in zip(kept, expected, strict=True):  # read only now
+        assert list(infos) == env.possible_agents
+        for k, agent in enumerate(env.possible_agents):
+            info = infos[agent]
+            assert info["state_index"] == states[k]
+            assert np.array_equal(info["reward_terms"], terms[k])
+            assert (info["collided"], info["entered_hazard"]) == tuple(flags[k].tolist())
 
 
 def _episode_trace(env, seed, actions):

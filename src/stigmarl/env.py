@@ -26,7 +26,8 @@ Rewards:
     as it is): ``state_index`` (``int``, the Table 3 state of the returned observation),
     ``reward_terms`` (``(R,) float64``, the reward's terms in ``REWARD_TERMS`` order, summing
     to it in that order), ``collided`` and ``entered_hazard`` (``bool``, in the step); zeros and
-    False after ``reset``.
+    False after ``reset``. ``infos`` itself is a ``dict`` whose entries are built on its first
+    read, from copies taken in the step (``_PendingInfos``).
 
 Episode End:
     All drones terminate together when the battery runs out (``max_steps`` steps); there
@@ -121,6 +122,70 @@ class MissingAction(ValueError, KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""
+
+
+class _Infos(dict):
+    """A step's (or a reset's) ``infos`` once read: a ``dict`` of agent -> info dict, as
+    PettingZoo's API has it; its copies and pickles are plain dicts."""
+
+    __slots__ = ("_rows",)
+
+    def __reduce_ex__(self, protocol: Any) -> tuple[type, tuple[dict]]:
+        return (dict, (dict(self),))
+
+
+class _PendingInfos(_Infos):
+    """``infos`` before their first read: the step keeps only copies of the arrays the info
+    dicts come from (``_rows``: agents, state indices, reward terms, 0/1 flags); the first
+    read or write of any kind (an item, ``in``, ``len``, iteration, a method, ``==``, ``|``, a
+    copy) builds every agent's dict and turns the object into an :class:`_Infos`, which reads
+    as fast as any dict subclass.
+
+    Why: building the ten 4-key dicts was about a fifth of a step (5.6 of 26.3 us, in-process,
+    paper config, busy host), paid every step by training loops that never read infos.
+    """
+
+    __slots__ = ()
+
+    def _build(self) -> None:
+        agents, states, terms, flags = self._rows
+        collided, entered = flags.T.tolist()
+        rows = zip(agents, states, terms, collided, entered)  # noqa: B905 (as in step)
+        self.__class__ = _Infos  # before filling it: its own methods build no more
+        for agent, state, agent_terms, c, e in rows:
+            self[agent] = {
+                "state_index": state,
+                "reward_terms": agent_terms,
+                "collided": _BOOL[c],
+                "entered_hazard": _BOOL[e],
+            }
+        self._rows = None
+
+
+def _built_first(name: str) -> Callable[..., Any]:
+    """``dict``'s method ``name`` for a :class:`_PendingInfos`: build it, then call it."""
+    method = getattr(dict, name)
+
+    def built_first(self: _PendingInfos, *args: Any, **kwargs: Any) -> Any:
+        self._build()
+        return method(self, *args, **kwargs)
+
+    built_first.__name__ = built_first.__qualname__ = name
+    built_first.__doc__ = method.__doc__
+    return built_first
+
+
+_DICT_METHODS = (
+    "__contains__", "__delitem__", "__eq__", "__getitem__", "__ior__", "__iter__", "__len__",
+    "__ne__", "__or__", "__repr__", "__reversed__", "__setitem__", "clear", "copy", "get",
+    "items", "keys", "pop", "popitem", "setdefault", "update", "values",
+)  # fmt: skip
+"""Every ``dict`` method that reads or writes the entries. The rest build through these:
+``dict(infos)``, ``{**infos}``, ``other | infos`` and ``other.update(infos)`` through
+``keys()`` (``__iter__`` is not dict's), copies and pickles through :class:`_Infos`'
+``__reduce_ex__`` (``dict(self)``)."""
+for _name in _DICT_METHODS:
+    setattr(_PendingInfos, _name, _built_first(_name))
 
 
 def _action_picker(agents: Sequence[str]) -> Callable[[Mapping[str, Any]], tuple[Any, ...]]:
@@ -339,23 +404,17 @@ class StigmergyEnv(ParallelEnv):
         return dict(zip(self.possible_agents, self._engine.obs))  # noqa: B905
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        """Every agent's infos, from the engine's state views (``Engine._views``)."""
+        """Every agent's infos, built on their first read (:class:`_PendingInfos`) from
+        copies of the engine's state views (``Engine._views``) taken now."""
         v = self._engine._views
-        # one literal dict per agent, rows of one copy of the terms: an agent-step's infos
-        # are the costliest Python part of a step after the observations
-        collided, entered = v.flag_ints.T.tolist()
-        rows = zip(  # noqa: B905 (without `strict`, as in step)
-            self.possible_agents, v.state_index.tolist(), v.terms.copy(), collided, entered
+        infos = _PendingInfos()
+        infos._rows = (
+            self.possible_agents,
+            v.state_index.tolist(),
+            v.terms.copy(),
+            v.flag_ints.copy(),
         )
-        return {
-            agent: {
-                "state_index": state,
-                "reward_terms": terms,
-                "collided": _BOOL[c],
-                "entered_hazard": _BOOL[e],
-            }
-            for agent, state, terms, c, e in rows
-        }
+        return infos
 
     def state(self) -> np.ndarray:
         """Global state for centralised training: ``(11, H, W) float32`` (see STATE_CHANNELS).
