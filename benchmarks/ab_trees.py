@@ -1,20 +1,20 @@
 """Interleaved A/B of whole source trees (e.g. an old commit against this one), same run.
 
 Each round starts one worker process per tree (``PYTHONPATH=<tree>/src``), the order rotating
-round by round, and each worker times, on the paper config: the compiled episode of
-``random`` with the full state and as run (lazy), a local-comm full-state episode (dropout
-0.25), a ``large``-preset local-comm ``stigmergy`` episode as run (dropout 0 and 0.25,
-``LARGE_MAPS`` maps each), a Q-learning episode of ``hybrid`` (``run_episode`` with
-learning), ``train`` of ``hybrid`` (per episode, from its progress callback) and the
-PettingZoo API (per env step: ``env`` the step alone, ``env_state`` the step and then
-``state()``, as a centralised trainer or TorchRL's ``PettingZooWrapper(return_state=True)``
-calls them) and the vector env (``vector``: per step of ``VECTOR_WORLDS`` worlds, auto-resets
-included). The summary gives, per tree, the minimum and the median over rounds of each
-worker's 10th percentile and median (on a busy host the 10th percentile is the steadier
-figure), and, with two trees or more, each tree's speed against the first (the first's time
-over its, from the 10th percentiles: above 1 is faster); then the vector env's and the
-PettingZoo step's agent-steps/s, and the PettingZoo step's speed against issue 13's target
-(``PZ_TARGET`` times the first tree's, the first being main at b7e0c20).
+round by round, and each worker times, on the paper config: the compiled episode of ``random``
+with the full state and as run (lazy), a local-comm full-state episode (dropout 0.25), a
+``large``-preset local-comm ``stigmergy`` episode as run (dropout 0 and 0.25, ``LARGE_MAPS``
+maps each), a Q-learning episode of ``hybrid`` (``run_episode`` with learning), ``train`` of
+``hybrid`` (per episode, from its progress callback) and the PettingZoo API (per env step:
+``env`` the step alone, ``env_infos`` the step and a read of every agent's infos, ``env_state``
+the step and then ``state()``, as a centralised trainer or TorchRL's
+``PettingZooWrapper(return_state=True)`` calls them) and the vector env (``vector``: per step
+of ``VECTOR_WORLDS`` worlds, auto-resets included). The summary gives, per tree, the minimum
+and the median over rounds of each worker's 10th percentile and median (on a busy host the 10th
+percentile is the steadier figure), and, with two trees or more, each tree's speed against the
+first (the first's time over its, from the 10th percentiles: above 1 is faster); then the
+vector env's and the PettingZoo step's agent-steps/s, and the PettingZoo step's speed against
+issue 13's target (``PZ_TARGET`` times the first tree's, the first being main at b7e0c20).
 
 The worker runs on the old API too (``stigmarl.sim.episode.run_episode``, commit 557494d),
 so a tree exported with ``git archive <commit> src | tar -x -C <dir>`` can be compared.
@@ -39,7 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-MEASURES = ("full", "lazy", "local", "large", "qlearn", "train", "env", "env_state", "vector")
+MEASURES = (
+    "full", "lazy", "local", "large", "qlearn", "train", "env", "env_infos", "env_state", "vector"
+)  # fmt: skip
 
 
 VECTOR_WORLDS = 64
@@ -148,9 +150,9 @@ def worker(what: list[str]) -> dict:
                 on_episode=lambda e, row: stamps.append(time.perf_counter()),
             )
         out["train ms/episode"] = _spread(np.diff(stamps) * 1e3)
-    for measure in ("env", "env_state"):
+    for measure in ("env", "env_infos", "env_state"):
         if measure in what:
-            out[f"{measure} us/step"] = _spread(_env_steps(cfg, with_state=measure == "env_state"))
+            out[f"{measure} us/step"] = _spread(_env_steps(cfg, measure))
     if "vector" in what:
         out["vector us/step"] = _spread(_vector_steps(cfg))
     return out
@@ -176,9 +178,10 @@ def _vector_steps(cfg) -> list[float]:  # noqa: ANN001
     return ts
 
 
-def _env_steps(cfg, with_state: bool) -> list[float]:  # noqa: ANN001
-    """Microseconds per PettingZoo env step (and ``state()`` after it, ``with_state``), in
-    blocks of 50 steps of 12 episodes of random actions."""
+def _env_steps(cfg, measure: str) -> list[float]:  # noqa: ANN001
+    """Microseconds per PettingZoo env step (``env``; with a read of every agent's infos after
+    it, ``env_infos``; with ``state()`` after it, ``env_state``), in blocks of 50 steps of 12
+    episodes of random actions."""
     import stigmarl
 
     env = stigmarl.parallel_env(cfg)
@@ -192,10 +195,14 @@ def _env_steps(cfg, with_state: bool) -> list[float]:  # noqa: ANN001
         env.reset(seed=ep)
         for k in range(0, len(acts), 50):
             t0 = time.perf_counter()
-            if with_state:
+            if measure == "env_state":
                 for a in acts[k : k + 50]:
                     env.step(a)
                     env.state()
+            elif measure == "env_infos":
+                for a in acts[k : k + 50]:
+                    for info in env.step(a)[4].values():
+                        info["state_index"]
             else:
                 for a in acts[k : k + 50]:
                     env.step(a)
@@ -273,7 +280,7 @@ def _env_summary(results: dict[str, dict[str, list]], names: list[str]) -> None:
                 us = statistics.median(x[1] for x in results[name]["vector us/step"])
                 rate = VECTOR_WORLDS * n * 1e6 / us
                 print(f"vector env, B={VECTOR_WORLDS} {name:<8}: {rate:11,.0f} agent-steps/s")
-    for k in ("env us/step", "env_state us/step"):
+    for k in ("env us/step", "env_infos us/step", "env_state us/step"):
         p10 = {
             name: statistics.median(x[1] for x in results[name][k])
             for name in names
@@ -281,18 +288,20 @@ def _env_summary(results: dict[str, dict[str, list]], names: list[str]) -> None:
         }
         if not p10:
             continue
-        what = "step" if k == "env us/step" else "step + state()"
+        what = {"env": "step", "env_infos": "step + infos", "env_state": "step + state()"}[
+            k.split()[0]
+        ]
         for name, us in p10.items():
             print(f"PettingZoo {what:<14} {name:<8}: {n * 1e6 / us:11,.0f} agent-steps/s")
         base = names[0]
         for name in names[1:]:
             if base in p10 and name in p10:
                 ratio = p10[base] / p10[name]
-                verdict = "met" if ratio >= PZ_TARGET else "NOT met"
-                print(
-                    f"PettingZoo {what} of {name} against {base}: {ratio:.2f}x "
-                    f"(issue 13's target >= {PZ_TARGET:g}x: {verdict})"
-                )
+                line = f"PettingZoo {what} of {name} against {base}: {ratio:.2f}x"
+                if k == "env us/step":  # (the issue's target is for the step)
+                    verdict = "met" if ratio >= PZ_TARGET else "NOT met"
+                    line += f" (issue 13's target >= {PZ_TARGET:g}x: {verdict})"
+                print(line)
 
 
 if __name__ == "__main__":
