@@ -9,12 +9,14 @@ maps each), a Q-learning episode of ``hybrid`` (``run_episode`` with learning), 
 ``env`` the step alone, ``env_infos`` the step and a read of every agent's infos, ``env_state``
 the step and then ``state()``, as a centralised trainer or TorchRL's
 ``PettingZooWrapper(return_state=True)`` calls them) and the vector env (``vector``: per step
-of ``VECTOR_WORLDS`` worlds, auto-resets included). The summary gives, per tree, the minimum
-and the median over rounds of each worker's 10th percentile and median (on a busy host the 10th
-percentile is the steadier figure), and, with two trees or more, each tree's speed against the
-first (the first's time over its, from the 10th percentiles: above 1 is faster); then the
-vector env's and the PettingZoo step's agent-steps/s, and the PettingZoo step's speed against
-issue 13's target (``PZ_TARGET`` times the first tree's, the first being main at b7e0c20).
+of ``VECTOR_WORLDS`` worlds, auto-resets included; ``vector2`` on two threads, a tree that has
+them). The summary gives, per tree, the minimum and the median over rounds of each worker's
+10th percentile and median (on a busy host the 10th percentile is the steadier figure), and,
+with two trees or more, each tree's speed against the first (the first's time over its, from
+the 10th percentiles: above 1 is faster); then the vector env's agent-steps/s (and its speed
+against each tree's PettingZoo step), the PettingZoo step's, and the PettingZoo step's speed
+against issue 13's target (``PZ_TARGET`` times the first tree's, the first being main at
+b7e0c20).
 
 The worker runs on the old API too (``stigmarl.sim.episode.run_episode``, commit 557494d),
 so a tree exported with ``git archive <commit> src | tar -x -C <dir>`` can be compared.
@@ -40,7 +42,8 @@ from pathlib import Path
 import numpy as np
 
 MEASURES = (
-    "full", "lazy", "local", "large", "qlearn", "train", "env", "env_infos", "env_state", "vector"
+    "full", "lazy", "local", "large", "qlearn", "train", "env", "env_infos", "env_state",
+    "vector", "vector2",
 )  # fmt: skip
 
 
@@ -155,15 +158,21 @@ def worker(what: list[str]) -> dict:
             out[f"{measure} us/step"] = _spread(_env_steps(cfg, measure))
     if "vector" in what:
         out["vector us/step"] = _spread(_vector_steps(cfg))
+    if "vector2" in what:
+        try:
+            out["vector2 us/step"] = _spread(_vector_steps(cfg, threads=2))
+        except TypeError:  # (a tree from before the vector env's threads)
+            pass
     return out
 
 
-def _vector_steps(cfg) -> list[float]:  # noqa: ANN001
-    """Microseconds per vector env step of ``VECTOR_WORLDS`` worlds (auto-resets included),
-    in blocks of 50 steps of two episodes of random actions."""
+def _vector_steps(cfg, threads: int = 1) -> list[float]:  # noqa: ANN001
+    """Microseconds per vector env step of ``VECTOR_WORLDS`` worlds (auto-resets included) on
+    ``threads`` threads, in blocks of 50 steps of two episodes of random actions."""
     from stigmarl.vector import vector_env
 
-    env = vector_env(cfg, num_envs=VECTOR_WORLDS, seed=0)
+    kwargs = {} if threads == 1 else {"threads": threads}
+    env = vector_env(cfg, num_envs=VECTOR_WORLDS, seed=0, **kwargs)
     shape = (2 * cfg.max_steps, VECTOR_WORLDS, cfg.n_drones)
     plan = np.random.default_rng(0).integers(0, 5, size=shape)
     env.reset()
@@ -274,12 +283,22 @@ def _env_summary(results: dict[str, dict[str, list]], names: list[str]) -> None:
     from stigmarl.config import preset
 
     n = preset("paper").n_drones
-    if any(results[name].get("vector us/step") for name in names):
+    pz = {  # each tree's PettingZoo step, agent-steps/s
+        name: n * 1e6 / statistics.median(x[1] for x in results[name]["env us/step"])
+        for name in names
+        if results[name].get("env us/step")
+    }
+    for k, threads in (("vector us/step", 1), ("vector2 us/step", 2)):
         for name in names:
-            if results[name].get("vector us/step"):
-                us = statistics.median(x[1] for x in results[name]["vector us/step"])
+            if results[name].get(k):
+                us = statistics.median(x[1] for x in results[name][k])
                 rate = VECTOR_WORLDS * n * 1e6 / us
-                print(f"vector env, B={VECTOR_WORLDS} {name:<8}: {rate:11,.0f} agent-steps/s")
+                line = f"vector env, B={VECTOR_WORLDS}, {threads} thread(s) {name:<8}: "
+                line += f"{rate:11,.0f} agent-steps/s"
+                line += "".join(
+                    f"; {rate / r:.2f}x the PettingZoo env of {t}" for t, r in pz.items()
+                )
+                print(line)
     for k in ("env us/step", "env_infos us/step", "env_state us/step"):
         p10 = {
             name: statistics.median(x[1] for x in results[name][k])
