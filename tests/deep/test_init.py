@@ -16,6 +16,11 @@ import pytest
 
 pytest.importorskip("torch")
 
+from stigmarl.deep import LARGE_BLOCK_BYTES  # noqa: E402 (after the skip)
+
+ABOVE = 5 * LARGE_BLOCK_BYTES // 4  # (5 MB): mapped apart
+BELOW = LARGE_BLOCK_BYTES // 2  # (2 MB): in the heap
+
 _THP = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 pytestmark = pytest.mark.skipif(
     not sys.platform.startswith("linux")
@@ -25,9 +30,10 @@ pytestmark = pytest.mark.skipif(
     reason="glibc's malloc and transparent huge pages (Linux)",
 )
 
-# malloc 6 MB, free it, malloc 5 MB: prints the bytes glibc mapped apart for the 5 MB block
-# (by glibc's default, freeing the 6 MB map raises its threshold to 6 MB: the 5 MB block
-# then goes into the heap and nothing is mapped for it)
+# malloc 1.5 LARGE_BLOCK_BYTES (6 MB), free it, malloc a block (ABOVE or BELOW the
+# threshold): prints the bytes glibc mapped apart for that block (by glibc's default, freeing
+# the 6 MB map raises its threshold to 6 MB: a smaller block then goes into the heap and
+# nothing is mapped for it)
 _PROBE = textwrap.dedent(
     """
     import ctypes, os, sys
@@ -41,9 +47,9 @@ _PROBE = textwrap.dedent(
     libc.malloc.argtypes = [ctypes.c_size_t]
     libc.free.argtypes = [ctypes.c_void_p]
     {setup}
-    libc.free(libc.malloc(6 << 20))
+    libc.free(libc.malloc({big}))
     before = libc.mallinfo2().hblkhd
-    block = libc.malloc(5 << 20)
+    block = libc.malloc({block})
     mapped = libc.mallinfo2().hblkhd - before
     libc.free(block)
     print(result, mapped, os.environ.get("THP_MEM_ALLOC_ENABLE"), "torch" in sys.modules)
@@ -51,8 +57,8 @@ _PROBE = textwrap.dedent(
 )
 
 
-def _probe(setup: str, **env: str) -> tuple[str, int, str, str]:
-    code = _PROBE.format(setup=setup)
+def _probe(setup: str, block: int = ABOVE, **env: str) -> tuple[str, int, str, str]:
+    code = _PROBE.format(setup=setup, big=3 * LARGE_BLOCK_BYTES // 2, block=block)
     environ = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
     out = subprocess.run(
         [sys.executable, "-c", code],
@@ -65,13 +71,18 @@ def _probe(setup: str, **env: str) -> tuple[str, int, str, str]:
 
 
 def test_import_torch_maps_large_blocks_apart_and_asks_for_huge_pages() -> None:
-    # the default first: the 5 MB block goes into the heap
+    # the default first: the ABOVE block goes into the heap
     assert _probe("result = 'none'") == ("none", 0, "None", "False")
     result, mapped, thp, torch_in = _probe(
         "from stigmarl.deep import import_torch\nresult = import_torch().__name__"
     )
     assert (result, thp, torch_in) == ("torch", "1", "True")
-    assert mapped >= 5 << 20
+    assert mapped >= ABOVE
+    # and a block under the threshold stays in the heap
+    below = _probe(
+        "from stigmarl.deep import import_torch\nresult = import_torch().__name__", BELOW
+    )
+    assert below[1] == 0
 
 
 @pytest.mark.parametrize(
@@ -92,4 +103,4 @@ def test_map_large_blocks_apart_leaves_a_process_as_it_is(setup: str, env: dict)
     )
     assert result == "False"
     assert thp == env.get("THP_MEM_ALLOC_ENABLE", "None")
-    assert mapped == 0  # (the user's threshold of 64 MB puts the 5 MB block in the heap too)
+    assert mapped == 0  # (the user's threshold of 64 MB puts the ABOVE block in the heap too)

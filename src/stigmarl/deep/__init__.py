@@ -90,8 +90,16 @@ def map_large_blocks_apart() -> bool:
     Measured (MAPPO on ``patch``, paper preset, 2 worlds, one host, 2026-12-25; the same
     model file bit for bit): over the full 2 M agent-steps, side by side with the code
     before, a peak of 713,600 against 831,012 KiB at 7.43 against 6.93 s an iteration; over
-    8 iterations one after the other, 725,096 against 772,140-800,568 KiB. IPPO (16 worlds,
-    3 rounds): 572-575 against 638-657 MB, 37.3-40.6 against 35.6-40.5 k agent-steps/s.
+    8 iterations one after the other, 725,096 against 772,140-800,568 KiB.
+
+    Why 4 MiB: 4, 8 and 16 MiB, 2 rounds one after the other later that day (MAPPO on
+    ``patch`` over 8 iterations, IPPO on ``paper`` over 2 M agent-steps): MAPPO 709-735,
+    797-807 and 934-963 MB at 6.44-6.59, 5.83-6.32 and 5.61-5.69 s an iteration; IPPO
+    49.7-50.9, 53.8-54.2 and 50.1-50.8 k agent-steps/s at 574-575, 727-731 and 712-745 MB
+    (glibc's default: 48.2-51.4 k, 661-682 MB). 8 MiB keeps IPPO's activations (minibatches
+    of 20,000 rows of 64 floats, 5.1 MB) in the heap, 7 % faster, but MAPPO on ``patch``
+    then peaked at 889,072 KiB over the full 2 M agent-steps (6.35 s an iteration), near
+    the 1 GB a worker has, where 4 MiB keeps it at 714-725 MB.
 
     Not done (returns False, nothing changed) off Linux's glibc, when the kernel gives no
     transparent huge pages (``/sys/kernel/mm/transparent_hugepage/enabled`` at ``never``),
