@@ -181,6 +181,14 @@ def test_infos_built_on_first_read_act_as_a_dict(name):
     assert isinstance(infos, dict)
 
 
+def test_a_read_that_began_before_the_infos_were_built_ends_on_the_built_dict():
+    # (another thread's read: it took the pending infos' method, then this one built them)
+    infos = _stepped_infos()
+    length, get = type(infos).__len__, type(infos).get
+    assert infos["drone_0"]["state_index"] >= 0  # (built now)
+    assert length(infos) == 10 and get(infos, "drone_9") is infos["drone_9"]
+
+
 def test_infos_read_late_are_those_of_their_step():
     env = stigmarl.parallel_env("paper")
     eng, rng = env.engine, np.random.default_rng(4)

@@ -133,6 +133,30 @@ class _Infos(dict):
     def __reduce_ex__(self, protocol: Any) -> tuple[type, tuple[dict]]:
         return (dict, (dict(self),))
 
+    def _build(self) -> None:
+        """Build every agent's dict from ``_rows`` (a :class:`_PendingInfos`); nothing once
+        built (a read that began before another thread built it ends here)."""
+        rows = self._rows
+        if rows is None:  # (built meanwhile, by another thread's read)
+            return
+        agents, states, terms, flags = rows
+        collided, entered = flags.T.tolist()
+        per_agent = zip(agents, states, terms, collided, entered)  # noqa: B905 (as in step)
+        built = {
+            agent: {
+                "state_index": state,
+                "reward_terms": agent_terms,
+                "collided": _BOOL[c],
+                "entered_hazard": _BOOL[e],
+            }
+            for agent, state, agent_terms, c, e in per_agent
+        }
+        # filled in one call and only then an _Infos: a read through dict's own methods (once
+        # it is one) never sees it half-filled
+        dict.update(self, built)
+        self.__class__ = _Infos
+        self._rows = None
+
 
 class _PendingInfos(_Infos):
     """``infos`` before their first read: the step keeps only copies of the arrays the info
@@ -141,25 +165,13 @@ class _PendingInfos(_Infos):
     copy) builds every agent's dict and turns the object into an :class:`_Infos`, which reads
     as fast as any dict subclass.
 
-    Why: building the ten 4-key dicts was about a fifth of a step (5.6 of 26.3 us, in-process,
-    paper config, busy host), paid every step by training loops that never read infos.
+    Why: building the ten 4-key dicts in the step was a fifth of it, paid every step by
+    training loops that never read infos (paper config: 19.12 against 24.53 us a step, and
+    26.56 against 25.43 us with every agent's infos read after it; ``benchmarks/ab_trees.py
+    --what env,env_infos --fresh-caches``, 4 rounds, 2026-12-25).
     """
 
     __slots__ = ()
-
-    def _build(self) -> None:
-        agents, states, terms, flags = self._rows
-        collided, entered = flags.T.tolist()
-        rows = zip(agents, states, terms, collided, entered)  # noqa: B905 (as in step)
-        self.__class__ = _Infos  # before filling it: its own methods build no more
-        for agent, state, agent_terms, c, e in rows:
-            self[agent] = {
-                "state_index": state,
-                "reward_terms": agent_terms,
-                "collided": _BOOL[c],
-                "entered_hazard": _BOOL[e],
-            }
-        self._rows = None
 
 
 def _built_first(name: str) -> Callable[..., Any]:
