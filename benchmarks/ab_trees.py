@@ -30,6 +30,7 @@ not found), so a fair A/B compiles both.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import statistics
@@ -159,10 +160,10 @@ def worker(what: list[str]) -> dict:
     if "vector" in what:
         out["vector us/step"] = _spread(_vector_steps(cfg))
     if "vector2" in what:
-        try:
+        from stigmarl.vector import vector_env
+
+        if "threads" in inspect.signature(vector_env).parameters:  # (a tree that has them)
             out["vector2 us/step"] = _spread(_vector_steps(cfg, threads=2))
-        except TypeError:  # (a tree from before the vector env's threads)
-            pass
     return out
 
 

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import copy
+import importlib
 import json
 import pickle
+import threading
+import time
 import warnings
 
 import numpy as np
@@ -20,6 +23,7 @@ from stigmarl.seeding import env_streams
 from stigmarl.sim.maps import HAZARD, OBSTACLE
 from stigmarl.sim.params import FEATURE_SETS
 
+env_module = importlib.import_module("stigmarl.env")  # (`stigmarl.env` is also a function)
 FEATURES = list(FEATURE_SETS)
 OBS_LEN = {"hybrid": 18, "rl_only": 9, "no_gradient": 10, "no_density": 17, "patch": 6 * 7 * 7 + 2}
 
@@ -147,6 +151,10 @@ INFO_OPERATIONS = {
     "deepcopy": lambda d: (copy.deepcopy(d), type(copy.deepcopy(d))),
     "pickle": lambda d: (pickle.loads(pickle.dumps(d)), type(pickle.loads(pickle.dumps(d)))),
     "json keys": lambda d: json.dumps({k: v["state_index"] for k, v in d.items()}),
+    "json.dumps": lambda d: json.dumps(d, default=lambda a: a.tolist()),
+    "json.dumps inside": lambda d: json.dumps({"infos": d}, default=lambda a: a.tolist()),
+    "== pending": lambda d: d == _stepped_infos(),
+    "type()": lambda d: type(d)(extra=1),
     "setitem": lambda d: d.__setitem__("extra", 1),
     "delitem": lambda d: d.__delitem__("drone_2"),
     "|=": lambda d: d.__ior__(_OTHER),
@@ -179,6 +187,35 @@ def test_infos_built_on_first_read_act_as_a_dict(name):
     assert type(plain) is dict and len(plain) == 10
     assert _outcome(op, infos) == _outcome(op, plain)
     assert isinstance(infos, dict)
+
+
+def test_a_read_past_the_dict_methods_sees_every_agent_and_a_placeholder():
+    infos = _stepped_infos()
+    assert list(dict.keys(infos)) == [f"drone_{i}" for i in range(10)]
+    assert "not built yet" in repr(dict.get(infos, "drone_0"))
+    assert isinstance(dict.get(infos, "drone_0"), type(env_module._NOT_BUILT))
+    assert isinstance(infos["drone_0"]["state_index"], int)  # (built now)
+    assert dict.get(infos, "drone_0") is infos["drone_0"]
+
+
+def test_two_threads_first_reads_build_the_infos_once(monkeypatch):
+    infos = _stepped_infos()
+    started = threading.Event()
+
+    class SlowBool(tuple):  # (the build's flag lookups: the other thread reads meanwhile)
+        def __getitem__(self, i):
+            started.set()
+            time.sleep(0.002)
+            return tuple.__getitem__(self, i)
+
+    monkeypatch.setattr(env_module, "_BOOL", SlowBool((False, True)))
+    seen = {}
+    first = threading.Thread(target=lambda: seen.update(a=infos["drone_0"]))
+    first.start()
+    started.wait()
+    seen["b"] = infos["drone_0"]
+    first.join()
+    assert seen["a"] is seen["b"] is infos["drone_0"]
 
 
 def test_a_read_that_began_before_the_infos_were_built_ends_on_the_built_dict():

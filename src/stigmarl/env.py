@@ -27,7 +27,8 @@ Rewards:
     ``reward_terms`` (``(R,) float64``, the reward's terms in ``REWARD_TERMS`` order, summing
     to it in that order), ``collided`` and ``entered_hazard`` (``bool``, in the step); zeros and
     False after ``reset``. ``infos`` itself is a ``dict`` whose entries are built on its first
-    read, from copies taken in the step (``_PendingInfos``).
+    read, from copies taken in the step (``_PendingInfos``; with drone failures on, in the
+    step).
 
 Episode End:
     All drones terminate together when the battery runs out (``max_steps`` steps); there
@@ -49,6 +50,7 @@ from __future__ import annotations
 
 import operator
 import reprlib
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NoReturn
 
@@ -124,9 +126,27 @@ class MissingAction(ValueError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+class _NotBuilt:
+    """The value of every agent in infos not built yet (:class:`_PendingInfos`): what code
+    that reads a dict's storage directly, past its methods, sees (e.g. ``dict.get(infos, a)``
+    unbound, or orjson); every read through the dict's methods builds the real values."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "<stigmarl infos not built yet: read them through the dict's methods>"
+
+
+_NOT_BUILT = _NotBuilt()
+_BUILD_LOCK = threading.Lock()  # (two threads' first reads: one builds, the other waits)
+
+
 class _Infos(dict):
     """A step's (or a reset's) ``infos`` once read: a ``dict`` of agent -> info dict, as
-    PettingZoo's API has it; its copies and pickles are plain dicts."""
+    PettingZoo's API has it; its copies and pickles are plain dicts.
+
+    ``_build`` and the ``_rows`` slot are this class's, not only :class:`_PendingInfos`':
+    a read that began on the pending infos may end after they became an ``_Infos``."""
 
     __slots__ = ("_rows",)
 
@@ -134,36 +154,41 @@ class _Infos(dict):
         return (dict, (dict(self),))
 
     def _build(self) -> None:
-        """Build every agent's dict from ``_rows`` (a :class:`_PendingInfos`); nothing once
-        built (a read that began before another thread built it ends here)."""
-        rows = self._rows
-        if rows is None:  # (built meanwhile, by another thread's read)
+        """Fill in every agent's dict from ``_rows`` (a :class:`_PendingInfos`) and become an
+        ``_Infos``; nothing once built. One dict update and only then the class: a read
+        through dict's own methods never sees the infos half-built."""
+        if type(self) is _Infos:
             return
-        agents, states, terms, flags = rows
-        collided, entered = flags.T.tolist()
-        per_agent = zip(agents, states, terms, collided, entered)  # noqa: B905 (as in step)
-        built = {
-            agent: {
-                "state_index": state,
-                "reward_terms": agent_terms,
-                "collided": _BOOL[c],
-                "entered_hazard": _BOOL[e],
-            }
-            for agent, state, agent_terms, c, e in per_agent
-        }
-        # filled in one call and only then an _Infos: a read through dict's own methods (once
-        # it is one) never sees it half-filled
-        dict.update(self, built)
-        self.__class__ = _Infos
-        self._rows = None
+        _BUILD_LOCK.acquire()  # (not `with`: 0.2 us less)
+        try:
+            rows = getattr(self, "_rows", None)  # (None: built meanwhile, or made by type())
+            if rows is not None:
+                agents, states, terms, flags = rows
+                collided, entered = flags.T.tolist()
+                per_agent = zip(agents, states, terms, collided, entered)  # noqa: B905
+                built = {
+                    agent: {
+                        "state_index": state,
+                        "reward_terms": agent_terms,
+                        "collided": _BOOL[c],
+                        "entered_hazard": _BOOL[e],
+                    }
+                    for agent, state, agent_terms, c, e in per_agent
+                }
+                dict.update(self, built)
+            self.__class__ = _Infos
+            self._rows = None
+        finally:
+            _BUILD_LOCK.release()
 
 
 class _PendingInfos(_Infos):
-    """``infos`` before their first read: the step keeps only copies of the arrays the info
-    dicts come from (``_rows``: agents, state indices, reward terms, 0/1 flags); the first
-    read or write of any kind (an item, ``in``, ``len``, iteration, a method, ``==``, ``|``, a
-    copy) builds every agent's dict and turns the object into an :class:`_Infos`, which reads
-    as fast as any dict subclass.
+    """``infos`` before their first read: every agent maps to :data:`_NOT_BUILT`, and the
+    step keeps only copies of the arrays the info dicts come from (``_rows``: agents, state
+    indices, reward terms, 0/1 flags). The first use through a dict method of any kind (an
+    item, ``in``, ``len``, iteration, ``==``, ``|``, a copy, ``json.dumps``, which goes through
+    ``items()``) builds every agent's dict and turns the object into an :class:`_Infos`,
+    which reads as fast as any dict subclass (so ``type(infos)`` changes then).
 
     Why: building the ten 4-key dicts in the step was a fifth of it, paid every step by
     training loops that never read infos (paper config: 19.12 against 24.53 us a step, and
@@ -175,11 +200,15 @@ class _PendingInfos(_Infos):
 
 
 def _built_first(name: str) -> Callable[..., Any]:
-    """``dict``'s method ``name`` for a :class:`_PendingInfos`: build it, then call it."""
+    """``dict``'s method ``name`` for a :class:`_PendingInfos`: build it (and any pending
+    infos among the arguments: ``a == b``, ``a | b``), then call it."""
     method = getattr(dict, name)
 
     def built_first(self: _PendingInfos, *args: Any, **kwargs: Any) -> Any:
         self._build()
+        for arg in args:
+            if type(arg) is _PendingInfos:
+                arg._build()
         return method(self, *args, **kwargs)
 
     built_first.__name__ = built_first.__qualname__ = name
@@ -192,10 +221,11 @@ _DICT_METHODS = (
     "__ne__", "__or__", "__repr__", "__reversed__", "__setitem__", "clear", "copy", "get",
     "items", "keys", "pop", "popitem", "setdefault", "update", "values",
 )  # fmt: skip
-"""Every ``dict`` method that reads or writes the entries. The rest build through these:
-``dict(infos)``, ``{**infos}``, ``other | infos`` and ``other.update(infos)`` through
-``keys()`` (``__iter__`` is not dict's), copies and pickles through :class:`_Infos`'
-``__reduce_ex__`` (``dict(self)``)."""
+# Every dict method that reads or writes the entries is wrapped. The rest build through
+# these: dict(infos), {**infos}, f(**infos), other | infos and other.update(infos) through
+# keys() (as __iter__ is not dict's own), copies and pickles through _Infos.__reduce_ex__
+# (dict(self)), json.dumps through items(). Code that reads the storage past the methods sees
+# _NOT_BUILT values.
 for _name in _DICT_METHODS:
     setattr(_PendingInfos, _name, _built_first(_name))
 
@@ -252,6 +282,7 @@ class StigmergyEnv(ParallelEnv):
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self._all_true = dict.fromkeys(self.possible_agents, True)  # copied for each step
         self._all_false = dict.fromkeys(self.possible_agents, False)
+        self._not_built = dict.fromkeys(self.possible_agents, _NOT_BUILT)  # (pending infos)
         self._acts = np.zeros(n, dtype=np.int64)  # the step's actions for the engine
         self._pick = _action_picker(self.possible_agents)
         high = observation_high(
@@ -419,7 +450,7 @@ class StigmergyEnv(ParallelEnv):
         """Every agent's infos, built on their first read (:class:`_PendingInfos`) from
         copies of the engine's state views (``Engine._views``) taken now."""
         v = self._engine._views
-        infos = _PendingInfos()
+        infos = _PendingInfos(self._not_built)  # (every agent: _NOT_BUILT)
         infos._rows = (
             self.possible_agents,
             v.state_index.tolist(),
