@@ -191,9 +191,9 @@ class _PendingInfos(_Infos):
     which reads as fast as any dict subclass (so ``type(infos)`` changes then).
 
     Why: building the ten 4-key dicts in the step was a fifth of it, paid every step by
-    training loops that never read infos (paper config: 19.12 against 24.53 us a step, and
-    26.56 against 25.43 us with every agent's infos read after it; ``benchmarks/ab_trees.py
-    --what env,env_infos --fresh-caches``, 4 rounds, 2026-12-25).
+    training loops that never read infos (paper config: 20.00 against 25.08 us a step, and
+    29.05 against 26.09 us with every agent's infos read after it; ``benchmarks/ab_trees.py
+    --what env,env_infos --fresh-caches``, 3 rounds, 2026-12-25).
     """
 
     __slots__ = ()
