@@ -42,10 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-MEASURES = (
-    "full", "lazy", "local", "large", "qlearn", "train", "env", "env_infos", "env_state",
-    "vector", "vector2",
-)  # fmt: skip
+MEASURES = tuple(
+    "full lazy local large qlearn train env env_infos env_state vector vector2".split()
+)
 
 
 VECTOR_WORLDS = 64

@@ -216,11 +216,11 @@ def _built_first(name: str) -> Callable[..., Any]:
     return built_first
 
 
-_DICT_METHODS = (
-    "__contains__", "__delitem__", "__eq__", "__getitem__", "__ior__", "__iter__", "__len__",
-    "__ne__", "__or__", "__repr__", "__reversed__", "__setitem__", "clear", "copy", "get",
-    "items", "keys", "pop", "popitem", "setdefault", "update", "values",
-)  # fmt: skip
+_DICT_METHODS = tuple(
+    "__contains__ __delitem__ __eq__ __getitem__ __ior__ __iter__ __len__ __ne__ __or__ "
+    "__repr__ __reversed__ __setitem__ clear copy get items keys pop popitem setdefault "
+    "update values".split()
+)
 # Every dict method that reads or writes the entries is wrapped. The rest build through
 # these: dict(infos), {**infos}, f(**infos), other | infos and other.update(infos) through
 # keys() (as __iter__ is not dict's own), copies and pickles through _Infos.__reduce_ex__
